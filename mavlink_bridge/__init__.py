@@ -1,1 +1,36 @@
-"""formation-gcs."""
+"""mavlink_bridge: the asyncio ground-side MAVLink 2 bridge of formation-gcs.
+
+MAVLink 2 is forced before pymavlink is imported anywhere in this package.
+"""
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from .autopilot import PX4, ArduCopter, Autopilot, CommandSpec
+from .bridge import OPS, Bridge, BridgeConfig, BridgeStats
+from .codec import Encoder, FrameParser, ParserCounters
+from .commands import CommandOutcome
+from .errors import (
+    BridgeError,
+    LinkError,
+    LinkURLError,
+    TlogDamaged,
+    TlogError,
+    UnknownVehicleError,
+)
+from .events import BridgeEvent, EventBus
+from .frames import LocalTangentPlane
+from .link import LinkStats
+from .replay import ReplayTransport
+from .tlog import TlogRecord, TlogWriter, read_tlog
+from .url import LinkURL, parse_link_url
+from .vehicle import VehicleState
+
+__all__ = [
+    "OPS", "PX4", "ArduCopter", "Autopilot", "Bridge", "BridgeConfig", "BridgeError", "BridgeEvent",
+    "BridgeStats", "CommandOutcome", "CommandSpec", "Encoder", "EventBus", "FrameParser",
+    "LinkError", "LinkStats", "LinkURL", "LinkURLError", "LocalTangentPlane", "ParserCounters",
+    "ReplayTransport", "TlogDamaged", "TlogError", "TlogRecord", "TlogWriter",
+    "UnknownVehicleError", "VehicleState", "parse_link_url", "read_tlog",
+]

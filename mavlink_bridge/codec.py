@@ -1,0 +1,289 @@
+"""MAVLink 2 framing, checking, decoding and encoding on top of pymavlink's generated dialect.
+
+The parser splits frames itself instead of using ``MAVLink.parse_buffer`` so that each kind of
+damage is counted separately (bad CRC, garbage / truncated bytes, unknown message ids, rejected
+signatures) and so that frames the bridge does not use are not decoded at all: pymavlink's
+decoder is pure Python and decoding is most of the ingest cost. Every input byte ends up either
+in an accepted frame (``bytes_ok``), skipped (``bytes_skipped``), or still buffered waiting for
+the rest of a frame (stream links only), which the fuzz tests check.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import time
+from collections.abc import Callable, Collection
+from dataclasses import dataclass, field
+
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+try:  # pymavlink depends on fastcrc; fall back to its own (slow) CRC if it is missing.
+    from fastcrc.crc16 import mcrf4xx as _crc16
+except ImportError:  # pragma: no cover
+    def _crc16(data: bytes, initial: int | None = None) -> int:
+        crc = mavlink.x25crc()
+        if initial is not None:
+            crc.crc = initial
+        crc.accumulate(data)
+        return crc.crc
+
+STX_V2 = 0xFD
+STX_V1 = 0xFE
+_STX = (b"\xfd", b"\xfe")
+HEADER_V2 = 10
+HEADER_V1 = 6
+SIGNATURE_LEN = 13
+MAX_FRAME = HEADER_V2 + 255 + 2 + SIGNATURE_LEN
+# Signing timestamps count 10 µs units since 2015-01-01 00:00 UTC (MAVLink 2 signing spec).
+_SIGNING_EPOCH = 1420070400.0
+
+CRC_EXTRA: dict[int, int] = {mid: cls.crc_extra for mid, cls in mavlink.mavlink_map.items()}
+MSG_ID: dict[str, int] = {cls.msgname: mid for mid, cls in mavlink.mavlink_map.items()}
+
+Message = mavlink.MAVLink_message
+# (msgid, sysid, compid, seq, raw frame, decoded message or None when not wanted)
+FrameHandler = Callable[[int, int, int, int, bytes, "Message | None"], None]
+ErrorHandler = Callable[[str, str], None]
+
+ERROR_KINDS = ("bad_crc", "parse_errors", "unknown_ids", "signature_rejected")
+
+
+def signing_timestamp(t_unix: float | None = None) -> int:
+    """MAVLink 2 signing timestamp (10 µs units since 2015-01-01) of ``t_unix`` (default now)."""
+    return int(((time.time() if t_unix is None else t_unix) - _SIGNING_EPOCH) * 100_000)
+
+
+def _check_key(key: bytes) -> bytes:
+    if not isinstance(key, bytes | bytearray) or len(key) != 32:
+        raise ValueError(f"signing_key must be 32 bytes, got {type(key).__name__} of length "
+                         f"{len(key) if hasattr(key, '__len__') else '?'}")
+    return bytes(key)
+
+
+@dataclass
+class ParserCounters:
+    """Counts kept by one :class:`FrameParser`."""
+
+    frames_ok: int = 0
+    bad_crc: int = 0
+    parse_errors: int = 0        # garbage runs, truncated frames, bad flags, undecodable payloads
+    unknown_ids: int = 0
+    signature_rejected: int = 0  # unsigned or wrongly signed frames while signing is on
+    bytes_in: int = 0
+    bytes_ok: int = 0
+    bytes_skipped: int = 0
+    by_msgid: dict[int, int] = field(default_factory=dict)
+
+
+class FrameParser:
+    """Splits a byte stream (or datagrams) into checked MAVLink frames.
+
+    ``wanted`` limits decoding to those message ids (others are still checked, counted and passed
+    on raw with ``msg=None``); ``None`` decodes everything. With a ``signing_key`` every frame is
+    decoded, because pymavlink's decoder is what verifies signatures.
+    """
+
+    def __init__(self, on_frame: FrameHandler, *, on_error: ErrorHandler | None = None,
+                 wanted: Collection[int] | None = None, signing_key: bytes | None = None) -> None:
+        self._on_frame = on_frame
+        self._on_error = on_error
+        self._wanted = frozenset(wanted) if wanted is not None else None
+        self._buf = bytearray()
+        self.counters = ParserCounters()
+        self._mav = mavlink.MAVLink(None)
+        self._mav.robust_parsing = False
+        if signing_key is not None:
+            self._mav.signing.secret_key = _check_key(signing_key)
+            # Accept new streams only if signed within the last minute (replay protection).
+            self._mav.signing.timestamp = signing_timestamp()
+            self._mav.signing.allow_unsigned_callback = None
+            self._wanted = None
+        self.signing = signing_key is not None
+
+    @property
+    def buffered(self) -> int:
+        """Bytes held waiting for the rest of a frame (stream mode)."""
+        return len(self._buf)
+
+    def _error(self, kind: str, detail: str) -> None:
+        if self._on_error is not None:
+            self._on_error(kind, detail)
+
+    def _skip_garbage(self, buf: bytes | bytearray, i: int, n: int) -> int:
+        """Skip a run of non-STX bytes starting at ``i``; returns the next STX index (or n)."""
+        j2 = buf.find(_STX[0], i)
+        j1 = buf.find(_STX[1], i)
+        j = min(x for x in (j1, j2, n) if x >= 0)
+        c = self.counters
+        c.parse_errors += 1
+        c.bytes_skipped += j - i
+        self._error("parse_errors", f"{j - i} byte(s) of garbage (no MAVLink start byte)")
+        return j
+
+    def feed(self, data: bytes | bytearray | memoryview, *, datagram: bool = False) -> int:
+        """Parse ``data``; calls ``on_frame`` for every good frame; returns how many were found.
+
+        ``datagram=True`` treats the end of ``data`` as the end of the input (UDP): an incomplete
+        frame there is counted as truncated instead of being kept for the next call.
+        """
+        c = self.counters
+        c.bytes_in += len(data)
+        if self._buf:
+            self._buf += data
+            buf: bytes | bytearray = self._buf
+        else:
+            buf = bytes(data)
+        n = len(buf)
+        i = 0
+        found = 0
+        wanted = self._wanted
+        while i < n:
+            b = buf[i]
+            if b == STX_V2:
+                if n - i < HEADER_V2:
+                    if not datagram:
+                        break
+                    i = self._truncated(i, n)
+                    continue
+                plen = buf[i + 1]
+                incompat = buf[i + 2]
+                if incompat & 0xFE:
+                    c.parse_errors += 1
+                    c.bytes_skipped += 1
+                    self._error("parse_errors", f"unknown incompat_flags 0x{incompat:02x}")
+                    i += 1
+                    continue
+                hdr = HEADER_V2
+                flen = HEADER_V2 + plen + 2 + (SIGNATURE_LEN if incompat & 1 else 0)
+                seq = buf[i + 4]
+                sysid = buf[i + 5]
+                compid = buf[i + 6]
+                msgid = buf[i + 7] | (buf[i + 8] << 8) | (buf[i + 9] << 16)
+            elif b == STX_V1:
+                if n - i < HEADER_V1:
+                    if not datagram:
+                        break
+                    i = self._truncated(i, n)
+                    continue
+                plen = buf[i + 1]
+                hdr = HEADER_V1
+                flen = HEADER_V1 + plen + 2
+                seq = buf[i + 2]
+                sysid = buf[i + 3]
+                compid = buf[i + 4]
+                msgid = buf[i + 5]
+            else:
+                i = self._skip_garbage(buf, i, n)
+                continue
+            if n - i < flen:
+                if not datagram:
+                    break
+                i = self._truncated(i, n)
+                continue
+            crc_extra = CRC_EXTRA.get(msgid)
+            if crc_extra is None:
+                # A frame of a message this dialect lacks cannot be CRC-checked. Skip it whole only
+                # when its end lands on a plausible boundary; otherwise the start byte was noise.
+                end = i + flen
+                c.unknown_ids += 1
+                self._error("unknown_ids", f"unknown message id {msgid} from {sysid}/{compid}")
+                if end == n or buf[end] in (STX_V1, STX_V2):
+                    c.bytes_skipped += flen
+                    i = end
+                else:
+                    i = self._resync(buf, i, flen)
+                continue
+            body_end = i + hdr + plen
+            crc = _crc16(bytes((crc_extra,)), _crc16(buf[i + 1:body_end]))
+            if crc != buf[body_end] | (buf[body_end + 1] << 8):
+                c.bad_crc += 1
+                self._error("bad_crc", f"bad CRC on message id {msgid} from {sysid}/{compid}")
+                i = self._resync(buf, i, flen)
+                continue
+            frame = bytes(buf[i:i + flen])
+            i += flen
+            msg = None
+            if wanted is None or msgid in wanted:
+                try:
+                    msg = self._mav.decode(bytearray(frame))
+                except mavlink.MAVError as exc:
+                    text = str(exc)
+                    if "signature" in text:
+                        c.signature_rejected += 1
+                        c.bytes_skipped += flen
+                        self._error("signature_rejected",
+                                    f"message id {msgid} from {sysid}/{compid}: "
+                                    f"{'unsigned' if not incompat & 1 else 'bad signature'}")
+                    else:
+                        c.parse_errors += 1
+                        c.bytes_skipped += flen
+                        self._error("parse_errors", f"message id {msgid}: {text}")
+                    continue
+            c.frames_ok += 1
+            c.bytes_ok += flen
+            c.by_msgid[msgid] = c.by_msgid.get(msgid, 0) + 1
+            found += 1
+            self._on_frame(msgid, sysid, compid, seq, frame, msg)
+        if i < n:
+            self._buf = bytearray(buf[i:])
+        elif self._buf:
+            self._buf = bytearray()
+        return found
+
+    def _resync(self, buf: bytes | bytearray, i: int, flen: int) -> int:
+        """After a rejected frame at ``i``: continue at the next start byte inside it (the one at
+        ``i`` may have been noise), else after it. Bytes passed over belong to the rejected frame
+        (already counted), not to a new garbage run."""
+        end = i + flen
+        nxt = [j for j in (buf.find(_STX[0], i + 1, end), buf.find(_STX[1], i + 1, end)) if j >= 0]
+        j = min(nxt) if nxt else end
+        self.counters.bytes_skipped += j - i
+        return j
+
+    def _truncated(self, i: int, n: int) -> int:
+        c = self.counters
+        c.parse_errors += 1
+        c.bytes_skipped += 1
+        self._error("parse_errors", f"truncated frame ({n - i} byte(s) at the end of a datagram)")
+        return i + 1
+
+
+class Encoder:
+    """Packs outbound messages with one sequence counter, optionally signed (MAVLink 2 signing)."""
+
+    def __init__(self, system_id: int, component_id: int, *, signing_key: bytes | None = None,
+                 link_id: int = 0) -> None:
+        if not (1 <= system_id <= 255 and 0 <= component_id <= 255):
+            raise ValueError(f"bad source ids {system_id}/{component_id}")
+        self._mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        if signing_key is not None:
+            s = self._mav.signing
+            s.secret_key = _check_key(signing_key)
+            s.sign_outgoing = True
+            s.link_id = link_id & 0xFF
+            s.timestamp = signing_timestamp()
+
+    @property
+    def signing(self) -> bool:
+        return bool(self._mav.signing.sign_outgoing)
+
+    def encode(self, msg: Message) -> bytes:
+        """Frame ``msg`` (MAVLink 2) with the next sequence number; returns the raw bytes."""
+        mav = self._mav
+        if mav.signing.sign_outgoing:
+            # Keep the signing clock at least at wall time so a restarted GCS is not "in the past".
+            mav.signing.timestamp = max(mav.signing.timestamp, signing_timestamp())
+        raw = msg.pack(mav)
+        mav.seq = (mav.seq + 1) & 0xFF
+        return raw
+
+
+def decode_frame(raw: bytes) -> Message:
+    """Decode one complete raw frame (no signature check); raises ``ValueError`` if it is bad."""
+    try:
+        return mavlink.MAVLink(None).decode(bytearray(raw))
+    except mavlink.MAVError as exc:
+        raise ValueError(f"not a valid MAVLink frame: {exc}") from None

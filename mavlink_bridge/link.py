@@ -1,0 +1,200 @@
+"""One link: a transport, a frame parser per peer, an encoder and the link's statistics.
+
+A link may carry many vehicles (all the stubs to one ``udpin`` port) and learns each vehicle's
+address from what it receives, so replies go where that vehicle listens.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Collection
+from dataclasses import dataclass
+from typing import Any
+
+from .codec import ERROR_KINDS, Encoder, FrameParser, Message, ParserCounters
+from .transport import Address, Transport, open_transport
+from .url import LinkURL
+
+log = logging.getLogger(__name__)
+# Bound on per-address parsers kept for udpin: spoofed sources cannot exhaust memory.
+MAX_PEERS = 4096
+
+# (link, addr, msgid, sysid, compid, raw frame, message or None)
+LinkFrameHandler = Callable[["Link", Address, int, int, int, bytes, "Message | None"], None]
+LinkErrorHandler = Callable[["Link", str, str], None]
+
+
+@dataclass(frozen=True)
+class LinkStats:
+    """Counts for one link (or their sum over all links, named "total")."""
+
+    name: str
+    packets_in: int = 0
+    packets_out: int = 0
+    bytes_in: int = 0
+    bytes_out: int = 0
+    drops: int = 0                # sequence-number gaps on received streams
+    bad_crc: int = 0
+    parse_errors: int = 0
+    unknown_ids: int = 0
+    signature_rejected: int = 0
+    send_errors: int = 0
+    duplicate_sysid: int = 0      # frames from a second source claiming a known system id
+    peers: int = 0
+    connected: bool = False
+
+
+class Link:
+    """A running link: frames go to ``on_frame``, damage to ``on_error`` (first of a kind is
+    logged)."""
+
+    def __init__(self, url: LinkURL, *, encoder: Encoder, on_frame: LinkFrameHandler,
+                 on_error: LinkErrorHandler | None = None, wanted: Collection[int] | None = None,
+                 signing_key: bytes | None = None, transport: Transport | None = None,
+                 transport_options: dict[str, Any] | None = None) -> None:
+        self.url = url
+        self.name = url.name
+        self.transport = transport or open_transport(url, **(transport_options or {}))
+        self.transport.on_data = self._on_data
+        self.transport.on_reset = self._on_reset
+        self._encoder = encoder
+        self._on_frame_cb = on_frame
+        self._on_error_cb = on_error
+        self._wanted = wanted
+        self._signing_key = signing_key
+        self._parsers: dict[Address, FrameParser] = {}
+        self._retired = ParserCounters()
+        self._last_seq: dict[tuple[Address, int, int], int] = {}
+        self.drops = 0
+        self.packets_out = 0
+        self.bytes_out = 0
+        self.duplicate_sysid = 0
+        self._logged: set[str] = set()
+
+    async def start(self) -> None:
+        await self.transport.open()
+
+    async def stop(self) -> None:
+        await self.transport.close()
+
+    @property
+    def peers(self) -> list[Address]:
+        return list(self._parsers)
+
+    # --- inbound --------------------------------------------------------------------------------
+    def _parser(self, addr: Address) -> FrameParser:
+        p = self._parsers.get(addr)
+        if p is None:
+            if len(self._parsers) >= MAX_PEERS:
+                # Forget the oldest peer's parser; keep its counts.
+                old_addr = next(iter(self._parsers))
+                self._retire(self._parsers.pop(old_addr))
+            p = FrameParser(lambda mid, s, c, q, raw, msg, a=addr:
+                            self._frame(a, mid, s, c, q, raw, msg),
+                            on_error=self._error, wanted=self._wanted,
+                            signing_key=self._signing_key)
+            self._parsers[addr] = p
+        return p
+
+    def _retire(self, p: FrameParser) -> None:
+        r, c = self._retired, p.counters
+        for f in ("frames_ok", "bad_crc", "parse_errors", "unknown_ids", "signature_rejected",
+                  "bytes_in", "bytes_ok", "bytes_skipped"):
+            setattr(r, f, getattr(r, f) + getattr(c, f))
+
+    def _on_data(self, data: bytes, addr: Address) -> None:
+        self._parser(addr).feed(data, datagram=self.transport.datagram)
+
+    def _on_reset(self) -> None:
+        # A new TCP connection: bytes held from the old one belong to no frame.
+        for p in self._parsers.values():
+            self._retire(p)
+        self._parsers.clear()
+        self._last_seq.clear()
+
+    def _frame(self, addr: Address, msgid: int, sysid: int, compid: int, seq: int, raw: bytes,
+               msg: Message | None) -> None:
+        key = (addr, sysid, compid)
+        last = self._last_seq.get(key)
+        if last is not None:
+            gap = (seq - last - 1) & 0xFF
+            if gap:
+                self.drops += gap
+                self._on_gap(sysid, compid, gap)
+        self._last_seq[key] = seq
+        self._on_frame_cb(self, addr, msgid, sysid, compid, raw, msg)
+
+    def _on_gap(self, sysid: int, compid: int, gap: int) -> None:
+        """Hook for the bridge to attribute drops to a vehicle (set by the bridge)."""
+
+    def _error(self, kind: str, detail: str) -> None:
+        if kind not in self._logged:
+            self._logged.add(kind)
+            log.warning("%s: %s (first of its kind; further ones only counted)", self.name, detail)
+        if self._on_error_cb is not None:
+            self._on_error_cb(self, kind, detail)
+
+    # --- outbound -------------------------------------------------------------------------------
+    def send(self, msg: Message, addr: Address | None) -> bytes | None:
+        """Encode and send ``msg`` to ``addr`` (None: the transport's default peer).
+
+        Returns the raw frame (for the .tlog) or None if it could not go out.
+        """
+        if self.transport.read_only:
+            return None
+        target = addr if addr is not None else self.transport.default_address
+        raw = self._encoder.encode(msg)
+        if not self.transport.send(raw, target):
+            return None
+        self.packets_out += 1
+        self.bytes_out += len(raw)
+        return raw
+
+    def broadcast(self, msg: Message) -> tuple[bytes | None, int]:
+        """Send one encoding of ``msg`` to every known peer (or the default one); (raw, count)."""
+        if self.transport.read_only:
+            return None, 0
+        targets: list[Address | None] = list(self._parsers) if self.transport.datagram else []
+        if not targets and self.transport.default_address is not None:
+            targets = [None]
+        if not targets:
+            return None, 0
+        raw = self._encoder.encode(msg)
+        sent = 0
+        for t in targets:
+            if self.transport.send(raw, t):
+                sent += 1
+        self.packets_out += sent
+        self.bytes_out += sent * len(raw)
+        return (raw if sent else None), sent
+
+    # --- stats ----------------------------------------------------------------------------------
+    def counters(self) -> ParserCounters:
+        total = ParserCounters()
+        for c in [self._retired, *(p.counters for p in self._parsers.values())]:
+            for f in ("frames_ok", "bad_crc", "parse_errors", "unknown_ids", "signature_rejected",
+                      "bytes_in", "bytes_ok", "bytes_skipped"):
+                setattr(total, f, getattr(total, f) + getattr(c, f))
+        return total
+
+    def stats(self) -> LinkStats:
+        c = self.counters()
+        return LinkStats(
+            name=self.name, packets_in=c.frames_ok, packets_out=self.packets_out,
+            bytes_in=c.bytes_in, bytes_out=self.bytes_out, drops=self.drops, bad_crc=c.bad_crc,
+            parse_errors=c.parse_errors, unknown_ids=c.unknown_ids,
+            signature_rejected=c.signature_rejected, send_errors=self.transport.send_errors,
+            duplicate_sysid=self.duplicate_sysid, peers=len(self._parsers),
+            connected=self.transport.connected)
+
+
+def sum_stats(items: list[LinkStats]) -> LinkStats:
+    """The "total" row: every count summed; connected if any link is."""
+    fields = ("packets_in", "packets_out", "bytes_in", "bytes_out", "drops", "bad_crc",
+              "parse_errors", "unknown_ids", "signature_rejected", "send_errors",
+              "duplicate_sysid", "peers")
+    totals = {f: sum(getattr(s, f) for s in items) for f in fields}
+    return LinkStats(name="total", connected=any(s.connected for s in items), **totals)
+
+
+assert set(ERROR_KINDS) <= set(LinkStats.__dataclass_fields__)

@@ -1,0 +1,73 @@
+"""The transport interface every link kind implements, and the factory choosing one from a URL.
+
+A transport moves bytes only; framing and MAVLink live in :mod:`.codec` and :mod:`.link`.
+``datagram`` transports (UDP, replay) deliver whole datagrams; stream transports (TCP, serial)
+deliver arbitrary chunks and call ``on_reset`` when the byte stream restarts (reconnect).
+"""
+
+from __future__ import annotations
+
+import abc
+from collections.abc import Callable
+from typing import Any
+
+from .url import LinkURL
+
+Address = Any  # (host, port) for UDP; a constant per-link key for stream transports
+DataHandler = Callable[[bytes, Address], None]
+ResetHandler = Callable[[], None]
+
+
+class Transport(abc.ABC):
+    """Bytes in and out of one link."""
+
+    datagram: bool = True
+    read_only: bool = False
+
+    def __init__(self, url: LinkURL) -> None:
+        self.url = url
+        self.on_data: DataHandler = lambda data, addr: None
+        self.on_reset: ResetHandler = lambda: None
+        self.send_errors = 0
+        self.connected = False
+
+    @abc.abstractmethod
+    async def open(self) -> None:
+        """Open sockets / start reader tasks; raise :class:`LinkError` naming the URL on failure."""
+
+    @abc.abstractmethod
+    def send(self, data: bytes, addr: Address | None) -> bool:
+        """Send ``data`` to ``addr`` (``None``: the single peer); False if it was dropped."""
+
+    @abc.abstractmethod
+    async def close(self) -> None:
+        """Stop every task and close every socket; safe to call twice."""
+
+    @property
+    def default_address(self) -> Address | None:
+        """Where outbound packets go when no peer address is known (None: nowhere yet)."""
+        return None
+
+    @property
+    def local_address(self) -> Any:
+        """The bound local address (useful with port 0), or None."""
+        return None
+
+
+def open_transport(url: LinkURL, **options: Any) -> Transport:
+    """Create (not yet open) the transport for ``url``."""
+    if url.kind in ("udpin", "udpout"):
+        from .udp import UdpInTransport, UdpOutTransport
+
+        return UdpInTransport(url) if url.kind == "udpin" else UdpOutTransport(url)
+    if url.kind == "tcp":
+        from .tcp import TcpTransport
+
+        return TcpTransport(url)
+    if url.kind == "serial":
+        from .serial_port import SerialTransport
+
+        return SerialTransport(url)
+    from .replay import ReplayTransport
+
+    return ReplayTransport(url, **options)

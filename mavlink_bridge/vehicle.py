@@ -1,0 +1,261 @@
+"""The vehicle model: a live :class:`VehicleRecord` updated from messages (no I/O), and the
+immutable :class:`VehicleState` copies handed to callers.
+
+Inbound messages go through a table of ``_handle_<MESSAGE>`` methods keyed by message id; each
+may return events (mode or armed changes, status texts) for the bridge to publish.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Literal
+
+from .autopilot import Autopilot
+from .codec import MSG_ID, Message
+from .frames import LocalTangentPlane
+
+LandedState = Literal["unknown", "on_ground", "in_air", "takeoff", "landing"]
+# MAV_LANDED_STATE 0..4
+LANDED_STATES: tuple[LandedState, ...] = ("unknown", "on_ground", "in_air", "takeoff", "landing")
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+SETPOINT_WINDOW_S = 1.0
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """An immutable copy of what the bridge knows about one vehicle (fleet NED, SI units)."""
+
+    sysid: int
+    autopilot: Literal["px4", "ardupilot", "unknown"]
+    mode: str
+    custom_mode: int
+    armed: bool
+    landed_state: LandedState
+    position: tuple[float, float, float] | None     # fleet NED, from GLOBAL_POSITION_INT
+    velocity: tuple[float, float, float] | None     # NED, m/s
+    lat: float | None
+    lon: float | None
+    alt_amsl: float | None
+    relative_alt: float | None
+    battery_voltage: float | None
+    battery_remaining: int | None
+    heartbeat_age_s: float
+    lost: bool
+    last_position_time: float                        # time.monotonic() of the last position update
+    link: str
+    setpoint_rate_hz: float
+    command_rtt_ms: float | None
+    packets_in: int
+    packets_out: int
+    drops: int
+    # Additions beyond docs/architecture.md (appended so positional use stays valid):
+    local_position: tuple[float, float, float] | None = None   # the vehicle's own LOCAL_NED
+    local_velocity: tuple[float, float, float] | None = None
+    local_offset: tuple[float, float, float] | None = None      # fleet NED of its LOCAL_NED origin
+    home: tuple[float, float, float] | None = None              # lat, lon, alt AMSL
+    attitude: tuple[float, float, float] | None = None          # roll, pitch, yaw (rad)
+
+
+class FleetFrame:
+    """The fleet origin shared by every vehicle: fixed from config or set by the first vehicle."""
+
+    def __init__(self, origin: tuple[float, float, float] | None = None) -> None:
+        self.plane: LocalTangentPlane | None = (
+            LocalTangentPlane.from_origin(origin) if origin is not None else None)
+
+    def ensure(self, lat: float, lon: float, alt: float) -> LocalTangentPlane:
+        if self.plane is None:
+            self.plane = LocalTangentPlane(lat, lon, alt)
+        return self.plane
+
+
+class VehicleRecord:
+    """Mutable, live state of one vehicle (system id, component 1) on one link."""
+
+    def __init__(self, sysid: int, link_name: str, frame: FleetFrame) -> None:
+        self.sysid = sysid
+        self.link_name = link_name
+        self.frame = frame
+        self.autopilot = Autopilot()
+        self.mav_type = 0
+        self.mode = "UNKNOWN"
+        self.custom_mode = 0
+        self.base_mode = 0
+        self.armed = False
+        self.landed_state: LandedState = "unknown"
+        self.lat: float | None = None
+        self.lon: float | None = None
+        self.alt_amsl: float | None = None
+        self.relative_alt: float | None = None
+        self.position: tuple[float, float, float] | None = None
+        self.velocity: tuple[float, float, float] | None = None
+        self.global_boot_ms = 0
+        self.local_position: tuple[float, float, float] | None = None
+        self.local_velocity: tuple[float, float, float] | None = None
+        self.local_boot_ms = 0
+        self.local_offset: tuple[float, float, float] | None = None
+        self._offset_from_home = False
+        self.home: tuple[float, float, float] | None = None
+        self.attitude: tuple[float, float, float] | None = None
+        self.battery_voltage: float | None = None
+        self.battery_remaining: int | None = None
+        self.last_heartbeat = time.monotonic()
+        self.lost = False
+        self.last_position_time = 0.0
+        self.setpoint_times: deque[float] = deque()
+        self.command_rtt_ms: float | None = None
+        self.packets_in = 0
+        self.packets_out = 0
+        self.drops = 0
+        self.msg_counts: dict[int, int] = {}
+        self.statustexts: deque[tuple[int, str]] = deque(maxlen=50)
+
+    # --- snapshot -------------------------------------------------------------------------------
+    def setpoint_rate_hz(self, now: float | None = None) -> float:
+        now = time.monotonic() if now is None else now
+        q = self.setpoint_times
+        while q and now - q[0] > SETPOINT_WINDOW_S:
+            q.popleft()
+        return len(q) / SETPOINT_WINDOW_S
+
+    def note_setpoint(self, now: float) -> None:
+        self.setpoint_times.append(now)
+        if len(self.setpoint_times) > 1000:  # bounded even if nobody reads the rate
+            self.setpoint_rate_hz(now)
+
+    def state(self) -> VehicleState:
+        now = time.monotonic()
+        return VehicleState(
+            sysid=self.sysid, autopilot=self.autopilot.name, mode=self.mode,
+            custom_mode=self.custom_mode, armed=self.armed, landed_state=self.landed_state,
+            position=self.position, velocity=self.velocity, lat=self.lat, lon=self.lon,
+            alt_amsl=self.alt_amsl, relative_alt=self.relative_alt,
+            battery_voltage=self.battery_voltage, battery_remaining=self.battery_remaining,
+            heartbeat_age_s=now - self.last_heartbeat, lost=self.lost,
+            last_position_time=self.last_position_time, link=self.link_name,
+            setpoint_rate_hz=self.setpoint_rate_hz(now), command_rtt_ms=self.command_rtt_ms,
+            packets_in=self.packets_in, packets_out=self.packets_out, drops=self.drops,
+            local_position=self.local_position, local_velocity=self.local_velocity,
+            local_offset=self.local_offset, home=self.home, attitude=self.attitude)
+
+    def home_alt_amsl(self) -> float | None:
+        if self.home is not None:
+            return self.home[2]
+        if self.alt_amsl is not None and self.relative_alt is not None:
+            return self.alt_amsl - self.relative_alt
+        return None
+
+    def to_local(self, fleet_ned: tuple[float, float, float]) -> tuple[float, float, float] | None:
+        """A fleet-NED point in this vehicle's own LOCAL_NED (None until the offset is known)."""
+        o = self.local_offset
+        if o is None:
+            return None
+        return (fleet_ned[0] - o[0], fleet_ned[1] - o[1], fleet_ned[2] - o[2])
+
+    # --- handlers -------------------------------------------------------------------------------
+    def handle(self, msgid: int, msg: Message) -> list[tuple[str, dict[str, Any]]]:
+        """Apply ``msg``; returns (event kind, data) pairs. Unhandled ids are ignored."""
+        self.msg_counts[msgid] = self.msg_counts.get(msgid, 0) + 1
+        handler = _HANDLERS.get(msgid)
+        if handler is None:
+            return []
+        return handler(self, msg) or []
+
+    def _handle_HEARTBEAT(self, m: Message) -> list[tuple[str, dict[str, Any]]]:
+        events: list[tuple[str, dict[str, Any]]] = []
+        self.last_heartbeat = time.monotonic()
+        if self.autopilot.name == "unknown" or self.mav_type != m.type:
+            self.autopilot = Autopilot.from_heartbeat(m.autopilot)
+            self.mav_type = m.type
+        armed = bool(m.base_mode & MAV_MODE_FLAG_SAFETY_ARMED)
+        mode = self.autopilot.mode_name(m.custom_mode, m.base_mode)
+        if mode != self.mode:
+            events.append(("mode_changed", {"old": self.mode, "new": mode,
+                                            "custom_mode": m.custom_mode}))
+        if armed != self.armed:
+            events.append(("armed_changed", {"armed": armed}))
+        self.mode, self.custom_mode, self.base_mode = mode, m.custom_mode, m.base_mode
+        self.armed = armed
+        return events
+
+    def _handle_GLOBAL_POSITION_INT(self, m: Message) -> None:
+        lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3
+        self.lat, self.lon, self.alt_amsl, self.relative_alt = lat, lon, alt, m.relative_alt * 1e-3
+        plane = self.frame.plane or self.frame.ensure(lat, lon, alt)
+        self.position = plane.to_ned(lat, lon, alt)
+        self.velocity = (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01)
+        self.global_boot_ms = m.time_boot_ms
+        self.last_position_time = time.monotonic()
+        if not self._offset_from_home:
+            self._estimate_offset()
+
+    def _handle_LOCAL_POSITION_NED(self, m: Message) -> None:
+        self.local_position = (m.x, m.y, m.z)
+        self.local_velocity = (m.vx, m.vy, m.vz)
+        self.local_boot_ms = m.time_boot_ms
+        if not self._offset_from_home:
+            self._estimate_offset()
+
+    def _estimate_offset(self) -> None:
+        """Fleet NED of the local origin from the latest global and local fixes (used until a
+        HOME_POSITION gives it exactly); the local fix is moved to the global one's time."""
+        if self.position is None or self.local_position is None or self.local_velocity is None:
+            return
+        dt = (self.global_boot_ms - self.local_boot_ms) * 1e-3
+        if abs(dt) > 0.2:
+            return
+        lp, lv, p = self.local_position, self.local_velocity, self.position
+        est = tuple(p[k] - (lp[k] + lv[k] * dt) for k in range(3))
+        o = self.local_offset
+        # Low-pass: the two messages are not sampled at the same instant.
+        self.local_offset = est if o is None else tuple(  # type: ignore[assignment]
+            o[k] + 0.2 * (est[k] - o[k]) for k in range(3))
+
+    def _handle_HOME_POSITION(self, m: Message) -> None:
+        lat, lon, alt = m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3
+        self.home = (lat, lon, alt)
+        plane = self.frame.plane or self.frame.ensure(lat, lon, alt)
+        h = plane.to_ned(lat, lon, alt)
+        # HOME_POSITION gives home both geodetically and in the local frame: the exact offset.
+        self.local_offset = (h[0] - m.x, h[1] - m.y, h[2] - m.z)
+        self._offset_from_home = True
+
+    def _handle_EXTENDED_SYS_STATE(self, m: Message) -> None:
+        s = m.landed_state
+        self.landed_state = LANDED_STATES[s] if 0 <= s < len(LANDED_STATES) else "unknown"
+
+    def _handle_SYS_STATUS(self, m: Message) -> None:
+        if m.voltage_battery != 0xFFFF:
+            self.battery_voltage = m.voltage_battery * 1e-3
+        if m.battery_remaining >= 0:
+            self.battery_remaining = int(m.battery_remaining)
+
+    def _handle_BATTERY_STATUS(self, m: Message) -> None:
+        if m.id != 0:
+            return
+        cells = [v for v in m.voltages if v != 0xFFFF]
+        if cells:
+            # The first cell may carry the whole pack voltage (UINT16_MAX - 1 means "use ext").
+            self.battery_voltage = sum(cells) * 1e-3
+        if m.battery_remaining >= 0:
+            self.battery_remaining = int(m.battery_remaining)
+
+    def _handle_ATTITUDE(self, m: Message) -> None:
+        if math.isfinite(m.roll) and math.isfinite(m.pitch) and math.isfinite(m.yaw):
+            self.attitude = (m.roll, m.pitch, m.yaw)
+
+    def _handle_STATUSTEXT(self, m: Message) -> list[tuple[str, dict[str, Any]]]:
+        text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
+        self.statustexts.append((m.severity, text))
+        return [("statustext", {"severity": m.severity, "text": text})]
+
+
+_HANDLERS: dict[int, Callable[[VehicleRecord, Message], Any]] = {
+    MSG_ID[name[len("_handle_"):]]: fn
+    for name, fn in vars(VehicleRecord).items() if name.startswith("_handle_")
+}
+HANDLED_IDS = frozenset(_HANDLERS)

@@ -1,0 +1,59 @@
+"""/api/fleet: vehicle states and fleet-wide commands."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from fastapi import APIRouter, Body, Request
+
+from service.api.deps import CONTROL
+from service.api.models import FleetCommand, FleetCommandResult
+from service.errors import Conflict
+from service.frames import vehicle_json
+
+router = APIRouter(prefix="/api/fleet", tags=["fleet"])
+
+_OPS = {"arm": "arm", "disarm": "disarm", "takeoff": "takeoff", "land": "land", "hold": "hold"}
+
+
+@router.get("")
+async def get_fleet(request: Request) -> dict[str, Any]:
+    rt = request.app.state.runtime
+    bridge = rt.fleet_source()
+    snap = bridge.snapshot()
+    origin = getattr(bridge, "origin", None)
+    return {"vehicles": [vehicle_json(snap[s]) for s in sorted(snap)],
+            "origin": list(origin) if origin is not None else None}
+
+
+@router.post("/{command}", dependencies=CONTROL, response_model=FleetCommandResult)
+async def fleet_command(command: Literal["arm", "disarm", "takeoff", "land", "hold"],
+                        request: Request, body: FleetCommand | None = Body(None)) -> Any:
+    rt = request.app.state.runtime
+    if rt.replay is not None:
+        raise Conflict("a replay is running: vehicle commands are disabled until it stops")
+    body = body or FleetCommand()
+    snap = rt.bridge.snapshot()
+    ids = sorted(snap) if body.ids is None else body.ids
+    unknown = [i for i in ids if i not in snap]
+    if unknown:
+        from service.errors import InvalidField
+
+        raise InvalidField("ids", f"unknown vehicle id(s) {unknown}; known: {sorted(snap)}")
+    kwargs: dict[str, Any] = {}
+    if command == "takeoff":
+        kwargs["altitude_m"] = body.altitude_m or rt.config.altitude_m
+    outcomes = await rt.bridge.for_all(_OPS[command], ids, **kwargs)
+    out = []
+    for sysid in ids:
+        o = outcomes.get(sysid)
+        if isinstance(o, BaseException) or o is None:
+            out.append({"id": sysid, "command": command, "ok": False,
+                        "detail": str(o) if o is not None else "no outcome"})
+            rt.emit("command_failed", f"{command} vehicle {sysid}: {o}", "error", sysid)
+        else:
+            out.append({"id": sysid, "command": command, "ok": bool(o.ok), "detail": o.detail})
+            if not o.ok:
+                rt.emit("command_failed", f"{command} vehicle {sysid}: {o.detail}", "error",
+                        sysid)
+    return {"outcomes": out}

@@ -1,0 +1,85 @@
+"""/api/recordings (list, download) and /api/replay (inside a running service)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from fastapi import APIRouter, Request
+from fastapi.responses import FileResponse
+
+from service.api.deps import CONTROL
+from service.api.models import ReplaySeek, ReplaySpeed, ReplayStart, ReplayStatus
+from service.errors import Conflict
+from service.recording import RecordingNotFound, events_path_for, list_recordings, resolve
+
+router = APIRouter(tags=["recordings"])
+
+
+@router.get("/api/recordings")
+async def get_recordings(request: Request) -> dict[str, Any]:
+    import asyncio
+
+    rt = request.app.state.runtime
+    items = await asyncio.to_thread(list_recordings, rt.config.record_dir)
+    return {"recordings": items}
+
+
+@router.get("/api/recordings/{name}")
+async def download_recording(name: str, request: Request) -> FileResponse:
+    path = resolve(request.app.state.runtime.config.record_dir, name)
+    return FileResponse(path, media_type="application/octet-stream", filename=name)
+
+
+@router.get("/api/recordings/{name}/events")
+async def download_events(name: str, request: Request) -> FileResponse:
+    path = events_path_for(resolve(request.app.state.runtime.config.record_dir, name))
+    if not path.is_file():
+        raise RecordingNotFound(f"recording {name!r} has no events log")
+    return FileResponse(path, media_type="application/x-ndjson", filename=path.name)
+
+
+def _status(rt: Any) -> dict[str, Any]:
+    return rt.replay.status() if rt.replay is not None else {"active": False}
+
+
+@router.get("/api/replay", response_model=ReplayStatus)
+async def get_replay(request: Request) -> Any:
+    return _status(request.app.state.runtime)
+
+
+@router.post("/api/replay", dependencies=CONTROL, response_model=ReplayStatus)
+async def start_replay(body: ReplayStart, request: Request) -> Any:
+    rt = request.app.state.runtime
+    return await rt.start_replay(body.name, body.speed, body.shadow)
+
+
+@router.put("/api/replay", dependencies=CONTROL, response_model=ReplayStatus)
+async def set_replay_speed(body: ReplaySpeed, request: Request) -> Any:
+    rt = request.app.state.runtime
+    if rt.replay is None:
+        raise Conflict("no replay is running")
+    rt.replay.set_speed(body.speed)
+    return _status(rt)
+
+
+@router.post("/api/replay/seek", dependencies=CONTROL, response_model=ReplayStatus)
+async def seek_replay(body: ReplaySeek, request: Request) -> Any:
+    rt = request.app.state.runtime
+    if rt.replay is None:
+        raise Conflict("no replay is running")
+    rt.replay.seek(body.position_s)
+    return _status(rt)
+
+
+@router.post("/api/replay/{command}", dependencies=CONTROL, response_model=ReplayStatus)
+async def replay_command(command: Literal["pause", "resume", "stop"], request: Request) -> Any:
+    rt = request.app.state.runtime
+    if rt.replay is None:
+        raise Conflict("no replay is running")
+    if command == "stop":
+        await rt.stop_replay()
+    elif command == "pause":
+        rt.replay.pause()
+    else:
+        rt.replay.resume()
+    return _status(rt)

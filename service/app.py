@@ -1,0 +1,45 @@
+"""The FastAPI application: API routers, the WebSocket, and the dashboard at /."""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.staticfiles import StaticFiles
+
+from service.api import controller, errors, fleet, mission, obstacles, recordings, ws
+from service.api.models import AuthInfo
+
+
+def web_dir() -> Path | None:
+    try:
+        path = Path(str(resources.files("web")))
+    except (ModuleNotFoundError, TypeError):
+        return None
+    return path if path.is_dir() else None
+
+
+def create_app(runtime: Any, *, serve_web: bool = True) -> FastAPI:
+    app = FastAPI(title="formation-gcs", version="0.1.0",
+                  description="MAVLink ground station flying a fleet in formation with one "
+                              "centralized MPC. Positions in the fleet NED frame (m).")
+    app.state.runtime = runtime
+    errors.install(app)
+
+    @app.get("/api/auth", response_model=AuthInfo, tags=["auth"])
+    async def auth(request: Request) -> Any:
+        return {"required": bool(request.app.state.runtime.config.auth_required)}
+
+    for module in (fleet, mission, obstacles, controller, recordings, ws):
+        app.include_router(module.router)
+    if runtime.config.cors_origins:
+        from fastapi.middleware.cors import CORSMiddleware
+
+        app.add_middleware(CORSMiddleware, allow_origins=list(runtime.config.cors_origins),
+                           allow_methods=["*"], allow_headers=["Authorization", "Content-Type"])
+    directory = web_dir() if serve_web else None
+    if directory is not None:
+        app.mount("/", StaticFiles(directory=directory, html=True), name="web")
+    return app

@@ -1,0 +1,230 @@
+"""The ``formation-gcs`` console script.
+
+Sub-commands are registered by adder functions listed in :data:`COMMANDS`; each adder receives
+the argparse sub-parsers object, creates its parser and sets ``handler`` to a function
+``(args) -> int``. Another module adds a sub-command by writing such an adder (e.g.
+``add_serve_parser``) and appending it to ``COMMANDS`` - nothing else here changes.
+
+Exit codes: 0 success (for ``simulate``: completed with no collision), 1 the run did not
+complete or collided, 2 bad usage (unknown scenario or method, invalid option values).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+__all__ = ["COMMANDS", "EXIT_FAILED", "EXIT_OK", "EXIT_USAGE", "build_parser", "main"]
+
+EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+
+SubParsers = Any  # argparse._SubParsersAction is private
+
+
+class UsageError(Exception):
+    """Bad command-line input: printed as one line, exit code 2."""
+
+
+# ---------------------------------------------------------------------------------- simulate
+
+_ROWS: tuple[tuple[str, str, str], ...] = (
+    ("completed", "completed", ""),
+    ("collisions", "collisions", "events"),
+    ("min_separation_m", "min separation", "m"),
+    ("min_clearance_m", "min clearance", "m"),
+    ("formation_error_rms_m", "formation error (RMS)", "m"),
+    ("formation_error_final_m", "formation error (final)", "m"),
+    ("time_to_goal_s", "time to goal", "s"),
+    ("control_effort", "control effort", "m²/s³"),
+    ("solve_ms_median", "solve time median", "ms"),
+    ("solve_ms_p95", "solve time p95", "ms"),
+    ("solve_ms_max", "solve time max", "ms"),
+    ("solver_failures", "solver failures", "ticks"),
+    ("fallbacks_shifted", "fallback: shifted plan", "ticks"),
+    ("fallbacks_braking", "fallback: braking", "ticks"),
+    ("ticks", "ticks", ""),
+)
+
+
+def _format(value: Any) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, bool):
+        return "yes" if value else "no"
+    if isinstance(value, float):
+        return "inf" if math.isinf(value) else f"{value:.3f}"
+    return str(value)
+
+
+def metrics_table(metrics: dict[str, Any]) -> str:
+    """The metrics as an aligned two-column table with units."""
+    labels = [label for _, label, _ in _ROWS]
+    width = max(map(len, labels))
+    values = [_format(metrics.get(key)) for key, _, _ in _ROWS]
+    value_width = max(map(len, values))
+    return "\n".join(
+        f"{label:<{width}}  {value:>{value_width}} {unit}".rstrip()
+        for (_, label, unit), value in zip(_ROWS, values, strict=True)
+    )
+
+
+def _json_safe(value: Any) -> Any:
+    """JSON without NaN/Infinity (not valid JSON): non-finite floats become null."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def _config_dict(scenario: Any) -> dict[str, Any]:
+    import dataclasses
+
+    return {
+        "mpc": dataclasses.asdict(scenario.mpc),
+        "plant": dataclasses.asdict(scenario.plant),
+        "duration_s": scenario.duration_s,
+        "goal_tolerance_m": scenario.goal_tolerance_m,
+        "seed": scenario.seed,
+        "n_drones": scenario.n_drones,
+        "n_obstacles": len(scenario.obstacles),
+    }
+
+
+def run_simulate(args: argparse.Namespace) -> int:
+    from service.mpc import AVOIDANCE_METHODS
+    from service.scenario import ScenarioError, load_scenario, scenario_names
+    from service.simulation import simulate
+
+    if args.avoidance is not None and args.avoidance not in AVOIDANCE_METHODS:
+        raise UsageError(
+            f"unknown avoidance method {args.avoidance!r} (known: {', '.join(AVOIDANCE_METHODS)})"
+        )
+    try:
+        scenario = load_scenario(
+            args.scenario,
+            avoidance=args.avoidance,
+            formation=args.formation,
+            horizon=args.horizon,
+            control_horizon=args.control_horizon,
+        )
+    except ScenarioError as err:
+        if err.key == "name":
+            known = ", ".join(scenario_names())
+            raise UsageError(f"unknown scenario {args.scenario!r} (known: {known})") from None
+        raise UsageError(str(err)) from None
+    if not args.quiet:
+        print(
+            f"simulating {scenario.name}: {scenario.n_drones} drones, {len(scenario.obstacles)} "
+            f"obstacles, {scenario.mpc.avoidance} avoidance, {scenario.mpc.formation} formation, "
+            f"K = {scenario.mpc.horizon}, C = {scenario.mpc.control_horizon}, "
+            f"{scenario.duration_s:g} s",
+            file=sys.stderr,
+        )
+    result = simulate(scenario)
+    if not args.quiet:
+        print(metrics_table(result.metrics))
+    if args.json is not None:
+        payload = {
+            "scenario": scenario.name,
+            "description": scenario.description,
+            "method": scenario.mpc.avoidance,
+            "formation": scenario.mpc.formation,
+            "config": _config_dict(scenario),
+            "metrics": result.metrics,
+            **result.metrics,
+        }
+        Path(args.json).write_text(json.dumps(_json_safe(payload), indent=2), encoding="utf-8")
+    if args.plot is not None:
+        from service.plotting import save_plot
+
+        save_plot(result, args.plot)
+    ok = bool(result.metrics["completed"]) and result.metrics["collisions"] == 0
+    return EXIT_OK if ok else EXIT_FAILED
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def add_simulate_parser(subparsers: SubParsers) -> None:
+    p = subparsers.add_parser(
+        "simulate",
+        help="run a scenario offline in closed loop and report metrics",
+        description="Run a shipped scenario (by name) or a scenario TOML file in closed loop.",
+    )
+    p.add_argument("scenario", help="scenario name (see `formation-gcs scenarios`) or TOML path")
+    p.add_argument("--avoidance", metavar="METHOD",
+                   help="explicit | penalty-linear | log-barrier | polyhedral")
+    p.add_argument("--formation", choices=("virtual", "consensus"))
+    p.add_argument("--horizon", type=_positive_int, metavar="K", help="prediction horizon K")
+    p.add_argument("--control-horizon", type=_positive_int, metavar="C", help="control horizon C")
+    p.add_argument("--json", type=Path, metavar="OUT", help="write metrics and config as JSON")
+    p.add_argument("--plot", type=Path, metavar="OUT.png", help="write top and side view PNG")
+    p.add_argument("--quiet", action="store_true", help="print nothing; use the exit code")
+    p.set_defaults(handler=run_simulate)
+
+
+# --------------------------------------------------------------------------------- scenarios
+
+def run_scenarios(args: argparse.Namespace) -> int:
+    from service.scenario import load_scenario, scenario_names
+
+    names = scenario_names()
+    width = max(map(len, names), default=0)
+    for name in names:
+        s = load_scenario(name)
+        print(f"{name:<{width}}  {s.n_drones:>2} drones  {s.description}")
+    return EXIT_OK
+
+
+def add_scenarios_parser(subparsers: SubParsers) -> None:
+    p = subparsers.add_parser("scenarios", help="list the shipped scenarios")
+    p.set_defaults(handler=run_scenarios)
+
+
+# ------------------------------------------------------------------------------------- main
+
+#: Sub-command adders, in help order. Append ``add_serve_parser`` etc. here.
+COMMANDS: list[Callable[[SubParsers], None]] = [add_simulate_parser, add_scenarios_parser]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> Any:  # one line, exit code 2, no traceback
+        self.print_usage(sys.stderr)
+        raise UsageError(f"{self.prog}: {message}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="formation-gcs", description=__doc__.splitlines()[0])
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    subparsers.required = True
+    for add in COMMANDS:
+        add(subparsers)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        args = build_parser().parse_args(argv)
+        return int(args.handler(args))
+    except UsageError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return EXIT_USAGE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,83 @@
+"""What the tick sends: a fresh plan, the previous plan shifted, or braking.
+
+Pure functions of the solve outcome and the previous plan, so the policy is testable without a
+loop or a solver:
+
+* fresh, successful, finite solve -> its first input;
+* late solve (deadline passed) -> the previous plan shifted by one step (``shifted_plan``);
+  braking when there is none left (never a plan beyond its horizon);
+* failed solve -> the shifted previous plan on the first failure in a row when possible,
+  braking (``braking_input``) otherwise.
+Every input is checked finite and clipped to the acceleration box before it leaves.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from service.mpc import Limits, MPCResult, braking_input, shifted_plan
+
+Source = Literal["solve", "shifted", "brake"]
+
+
+@dataclass(frozen=True)
+class Decision:
+    inputs: np.ndarray            # (N, 3), finite, within the acceleration box
+    plan: MPCResult | None        # the plan the inputs came from (kept for the next tick)
+    source: Source
+    reason: str                   # why a fallback was used ("" for a fresh solve)
+
+
+def _finite_plan(result: MPCResult | None, n: int) -> bool:
+    if result is None:
+        return False
+    u = np.asarray(result.u)
+    x = np.asarray(result.x)
+    return (u.ndim == 3 and u.shape[1] == n and u.shape[0] >= 1
+            and bool(np.all(np.isfinite(u))) and bool(np.all(np.isfinite(x))))
+
+
+def _clip(u: np.ndarray, limits: Limits) -> np.ndarray:
+    return np.clip(u, -limits.a_max, limits.a_max)
+
+
+def _brake(x0: np.ndarray, limits: Limits, dt: float, reason: str) -> Decision:
+    u = np.asarray(braking_input(x0, limits, dt), dtype=float)
+    if not np.all(np.isfinite(u)):
+        u = np.zeros_like(x0[:, :3])
+    return Decision(_clip(u, limits), None, "brake", reason)
+
+
+def _shift(previous: MPCResult | None, n: int) -> MPCResult | None:
+    if previous is None or not _finite_plan(previous, n):
+        return None
+    shifted = shifted_plan(previous)
+    return shifted if _finite_plan(shifted, n) else None
+
+
+def decide(result: MPCResult | None, *, late: bool, error: str | None, previous: MPCResult | None,
+           x0: np.ndarray, limits: Limits, dt: float, consecutive_failures: int) -> Decision:
+    """Inputs for this tick (see the module docstring for the policy)."""
+    n = x0.shape[0]
+    if not late and error is None and result is not None and result.success:
+        if _finite_plan(result, n):
+            return Decision(_clip(np.asarray(result.first_input(), float), limits), result,
+                            "solve", "")
+        error = "solver returned a non-finite plan"
+    if late:
+        reason = "solve missed its deadline"
+        shifted = _shift(previous, n)
+        if shifted is not None:
+            return Decision(_clip(np.asarray(shifted.first_input(), float), limits), shifted,
+                            "shifted", reason)
+        return _brake(x0, limits, dt, reason + "; no previous plan left: braking")
+    reason = error or f"solve failed ({result.status if result is not None else 'no result'})"
+    if consecutive_failures <= 1:
+        shifted = _shift(previous, n)
+        if shifted is not None:
+            return Decision(_clip(np.asarray(shifted.first_input(), float), limits), shifted,
+                            "shifted", reason)
+    return _brake(x0, limits, dt, reason + ": braking")

@@ -1,0 +1,220 @@
+"""The control tick: snapshot -> reference -> sensed obstacles -> solve (deadline) -> setpoints.
+
+Scheduling is drift-free: tick k is due at ``start + k * period`` (wall clock); when the loop
+falls more than one period behind, the missed ticks are skipped and counted rather than run in
+a burst. Time inside the loop is *service time* in simulated seconds
+(``(wall - start) * time_scale``), so the MPC step ``dt = 1 / tick_hz`` is the same at any
+time scale.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any, Protocol
+
+import numpy as np
+
+from service.control.decision import decide
+from service.control.metrics import LoopMetrics
+from service.control.obstacles import ObstacleRecord, ObstacleStore
+from service.control.solver import SolveRequest, SolverWorker
+from service.mission.plan import FlightPlan
+from service.mpc import FormationSpec, MPCConfig, MPCResult, desired_states, sensed
+from service.reference import reference_window
+
+Vec3 = tuple[float, float, float]
+
+
+class Fleet(Protocol):
+    """What the loop needs of the bridge."""
+
+    def snapshot(self) -> Mapping[int, Any]: ...
+    def send_acceleration(self, sysid: int, accel_ned: Any) -> None: ...
+    def send_position_hold(self, sysid: int, position_common_ned: Any) -> None: ...
+
+
+@dataclass(frozen=True)
+class ControlDemand:
+    """What the mission wants from this tick."""
+
+    plan: FlightPlan | None = None
+    t_ref: float = 0.0                         # reference time for step 0
+    send: frozenset[int] = frozenset()         # vehicles whose accelerations go out
+    hold: Mapping[int, Vec3] = field(default_factory=dict)   # position keep-alive setpoints
+
+
+IDLE = ControlDemand()
+
+
+@dataclass(frozen=True)
+class TickReport:
+    tick: int
+    t: float
+    snapshot: Mapping[int, Any]
+    sysids: tuple[int, ...]                    # vehicles in the solve
+    inputs: dict[int, list[float]]             # what was sent (or computed, in shadow mode)
+    plans: dict[int, list[list[float]]]        # predicted positions over the horizon
+    ref_position: list[float] | None
+    ref_velocity: list[float] | None
+    obstacles: list[ObstacleRecord]
+    source: str | None                         # solve | shifted | brake | None (no solve)
+    warnings: list[dict[str, object]]
+
+
+def _vehicle_usable(state: Any) -> bool:
+    return (state is not None and not state.lost and state.position is not None
+            and state.velocity is not None)
+
+
+class ControlLoop:
+    def __init__(self, *, fleet: Fleet, demand: Callable[[float, Mapping[int, Any]], ControlDemand],
+                 obstacles: ObstacleStore, mpc_config: Callable[[], MPCConfig],
+                 worker: SolverWorker, tick_hz: float = 10.0, time_scale: float = 1.0,
+                 deadline_fraction: float = 0.8,
+                 on_tick: Callable[[TickReport], None] = lambda r: None,
+                 on_event: Callable[[str, str, str, int | None], None] = lambda *a: None,
+                 shadow: bool = False, clock: Callable[[], float] = time.monotonic) -> None:
+        self.fleet = fleet
+        self.demand = demand
+        self.obstacles = obstacles
+        self.mpc_config = mpc_config
+        self.worker = worker
+        self.tick_hz = tick_hz
+        self.time_scale = time_scale
+        self.dt = 1.0 / tick_hz
+        self.wall_period = 1.0 / (tick_hz * time_scale)
+        self.deadline_s = deadline_fraction * self.wall_period
+        self.on_tick = on_tick
+        self.on_event = on_event
+        self.shadow = shadow
+        self.clock = clock
+        self.metrics = LoopMetrics(tick_hz=tick_hz, deadline_ms=self.deadline_s * 1e3)
+        self._start = clock()
+        self._plan: MPCResult | None = None
+        self._plan_ids: tuple[int, ...] = ()
+        self._u_prev: dict[int, np.ndarray] = {}
+        self._failures = 0
+        self._last_tick_wall: float | None = None
+
+    def now(self) -> float:
+        """Service time, simulated seconds."""
+        return (self.clock() - self._start) * self.time_scale
+
+    async def run(self) -> None:
+        k = 0
+        while True:
+            due = self._start + k * self.wall_period
+            delay = due - self.clock()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            wall = self.clock()
+            behind = int((wall - due) // self.wall_period)
+            if behind >= 1:
+                self.metrics.skipped_ticks += behind
+                k += behind
+                due = self._start + k * self.wall_period
+            self.metrics.jitter_ms.add(max(0.0, wall - due) * 1e3)
+            if self._last_tick_wall is not None:
+                self.metrics.period_ms.add((wall - self._last_tick_wall) * 1e3)
+            self._last_tick_wall = wall
+            await self.step()
+            k += 1
+
+    def _forget_plan(self) -> None:
+        self._plan = None
+        self._plan_ids = ()
+        self._failures = 0
+
+    async def step(self) -> TickReport:
+        """One control tick (also called directly by tests)."""
+        t = self.now()
+        snap = self.fleet.snapshot()
+        demand = self.demand(t, snap)
+        if not self.shadow:
+            for sysid, pos in demand.hold.items():
+                self.fleet.send_position_hold(sysid, pos)
+        plan = demand.plan
+        sysids = tuple(s for s in (plan.sysids if plan else ()) if _vehicle_usable(snap.get(s)))
+        obstacles_now = self.obstacles.list(t)
+        report = TickReport(self.metrics.ticks, t, snap, sysids, {}, {}, None, None,
+                            obstacles_now, None, [])
+        if plan is None or not sysids:
+            self._forget_plan()
+            self.metrics.ticks += 1
+            self.on_tick(report)
+            return report
+
+        cfg = replace(self.mpc_config(), dt=self.dt)
+        x0 = np.array([[*snap[s].position, *snap[s].velocity] for s in sysids], float)
+        u_prev = np.array([self._u_prev.get(s, np.zeros(3)) for s in sysids], float)
+        ref_pos, ref_vel = reference_window(plan.reference, demand.t_ref, cfg.dt, cfg.horizon)
+        offsets = plan.offsets_for(sysids)
+        formation = FormationSpec(offsets=offsets)
+        mpc_obstacles = [rec.to_mpc() for rec in obstacles_now]
+        visible = tuple(sensed(mpc_obstacles, x0[:, :3], cfg.avoidance_params.sensing_range))
+        if sysids != self._plan_ids:
+            self._forget_plan()   # a plan for another vehicle set cannot be shifted onto this one
+        key = (cfg, sysids, offsets.tobytes())
+        request = SolveRequest(key, cfg, formation, x0, u_prev, ref_pos, ref_vel, visible,
+                               self._plan)
+        late = False
+        outcome = None
+        if self.worker.busy:
+            late = True
+        else:
+            t0 = time.perf_counter()
+            outcome = await self.worker.solve(request, self.deadline_s)
+            if outcome is None:
+                late = True
+            else:
+                self.metrics.solve_ms.add((time.perf_counter() - t0) * 1e3)
+        result = outcome.result if outcome else None
+        error = outcome.error if outcome else None
+        failed = not late and (result is None or not result.success)
+        if late:
+            self.metrics.late_solves += 1
+        if failed:
+            self.metrics.solver_failures += 1
+            self._failures += 1
+            why = error or (result.status if result is not None else "no result")
+            self.on_event("solver_failure", f"solve failed: {why}", "warning", None)
+        elif not late:
+            self._failures = 0
+        decision = decide(result, late=late, error=error, previous=self._plan, x0=x0,
+                          limits=cfg.limits, dt=cfg.dt, consecutive_failures=self._failures)
+        if decision.source == "shifted":
+            self.metrics.shifted += 1
+        elif decision.source == "brake":
+            self.metrics.brake += 1
+        if decision.source != "solve":
+            self.on_event("fallback", f"{decision.source}: {decision.reason}", "warning", None)
+        self._plan = decision.plan
+        self._plan_ids = sysids if decision.plan is not None else ()
+
+        inputs: dict[int, list[float]] = {}
+        for i, s in enumerate(sysids):
+            u = decision.inputs[i]
+            inputs[s] = [float(v) for v in u]
+            if s in demand.send or self.shadow:
+                self._u_prev[s] = u
+                if not self.shadow:
+                    self.fleet.send_acceleration(s, (float(u[0]), float(u[1]), float(u[2])))
+        plans: dict[int, list[list[float]]] = {}
+        if decision.plan is not None:
+            xs = np.asarray(decision.plan.x)
+            for i, s in enumerate(sysids):
+                plans[s] = xs[:, i, :3].round(3).tolist()
+
+        positions = x0[:, :3]
+        warnings = self.metrics.update_safety(sysids, positions, mpc_obstacles)
+        desired = desired_states(formation, ref_pos[:1], ref_vel[:1])[0, :, :3]
+        self.metrics.formation_error_m = float(np.linalg.norm(positions - desired, axis=1).mean())
+        self.metrics.ticks += 1
+        report = replace(report, inputs=inputs, plans=plans, ref_position=ref_pos[0].tolist(),
+                         ref_velocity=ref_vel[0].tolist(), source=decision.source,
+                         warnings=warnings)
+        self.on_tick(report)
+        return report

@@ -1,0 +1,84 @@
+"""Counters and safety figures of the control loop (what GET /api/metrics reports)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.control.stats import Rolling
+from service.mpc import Cylinder, Prism, clearance
+
+
+@dataclass
+class LoopMetrics:
+    tick_hz: float
+    deadline_ms: float
+    ticks: int = 0
+    skipped_ticks: int = 0
+    solver_failures: int = 0
+    late_solves: int = 0
+    shifted: int = 0
+    brake: int = 0
+    collisions: int = 0
+    min_separation_m: float | None = None
+    min_clearance_m: float | None = None
+    formation_error_m: float | None = None
+    period_ms: Rolling = field(default_factory=Rolling)
+    jitter_ms: Rolling = field(default_factory=Rolling)
+    solve_ms: Rolling = field(default_factory=Rolling)
+    separation_limit_m: float = 0.6
+    clearance_limit_m: float = 0.3
+    _colliding: set[tuple[str, ...]] = field(default_factory=set)
+
+    def as_dict(self) -> dict[str, object]:
+        solve = self.solve_ms.summary()
+        return {
+            "ticks": self.ticks, "skipped_ticks": self.skipped_ticks, "tick_hz": self.tick_hz,
+            "tick_period_ms": self.period_ms.summary(), "tick_jitter_ms": self.jitter_ms.summary(),
+            "solve_ms": {"last": self.solve_ms.last, **solve}, "deadline_ms": self.deadline_ms,
+            "solver_failures": self.solver_failures, "late_solves": self.late_solves,
+            "fallbacks": {"shifted": self.shifted, "brake": self.brake},
+            "min_separation_m": self.min_separation_m, "min_clearance_m": self.min_clearance_m,
+            "formation_error_m": self.formation_error_m, "collisions": self.collisions,
+            "safety": {"separation_m": self.separation_limit_m,
+                       "clearance_m": self.clearance_limit_m},
+        }
+
+    def update_safety(self, sysids: tuple[int, ...], positions: np.ndarray,
+                      obstacles: list[Cylinder | Prism]) -> list[dict[str, object]]:
+        """Separation / clearance of this tick; counts collision onsets; returns warnings."""
+        warnings: list[dict[str, object]] = []
+        colliding: set[tuple[str, ...]] = set()
+        n = len(sysids)
+        self.min_separation_m = None
+        if n >= 2:
+            d = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=2)
+            iu = np.triu_indices(n, 1)
+            self.min_separation_m = float(d[iu].min())
+            for i, j in zip(*iu, strict=True):
+                if d[i, j] < 2.0 * self.separation_limit_m:
+                    warnings.append({"kind": "separation", "ids": [sysids[i], sysids[j]],
+                                     "distance_m": float(d[i, j])})
+                if d[i, j] < self.separation_limit_m:
+                    colliding.add(("pair", str(sysids[i]), str(sysids[j])))
+        self.min_clearance_m = None
+        best = math.inf
+        for obs in obstacles:
+            inside_z = (positions[:, 2] >= obs.z_min) & (positions[:, 2] <= obs.z_max)
+            if not inside_z.any():
+                continue
+            c = np.asarray(clearance(obs, positions), float)
+            for i in np.flatnonzero(inside_z):
+                best = min(best, float(c[i]))
+                if c[i] < 2.0 * self.clearance_limit_m:
+                    warnings.append({"kind": "clearance", "ids": [sysids[i]],
+                                     "distance_m": float(c[i]), "obstacle": obs.id})
+                if c[i] < self.clearance_limit_m:
+                    colliding.add(("obstacle", str(sysids[i]), obs.id))
+        if math.isfinite(best):
+            self.min_clearance_m = best
+        self.collisions += len(colliding - self._colliding)
+        self._colliding = colliding
+        return warnings

@@ -1,0 +1,99 @@
+"""The MPC solver, run off the event loop in one dedicated thread.
+
+The FormationMPC object is created and used from that thread only (CasADi objects are not
+shared between threads). Rebuilding for a new vehicle set or a new configuration happens in the
+same job as the next solve, so a rebuild is subject to the same deadline as a solve.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from service.mpc import FormationMPC, FormationSpec, MPCConfig, MPCResult
+
+
+class Solver(Protocol):
+    def solve(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray, ref_vel: np.ndarray,
+              obstacles: Sequence[Any] = (), warm: MPCResult | None = None) -> MPCResult: ...
+
+    def reset(self) -> None: ...
+
+
+SolverFactory = Callable[[MPCConfig, FormationSpec], Solver]
+
+
+def default_solver_factory(config: MPCConfig, formation: FormationSpec) -> Solver:
+    return FormationMPC(config, formation)
+
+
+@dataclass(frozen=True)
+class SolveRequest:
+    key: tuple[Any, ...]          # identifies (config, vehicle set, offsets): rebuild when it changes
+    config: MPCConfig
+    formation: FormationSpec
+    x0: np.ndarray
+    u_prev: np.ndarray
+    ref_pos: np.ndarray
+    ref_vel: np.ndarray
+    obstacles: tuple[Any, ...]
+    warm: MPCResult | None
+
+
+@dataclass(frozen=True)
+class SolveOutcome:
+    result: MPCResult | None      # None: the solve raised (error holds why)
+    error: str | None
+    rebuilt: bool
+
+
+class SolverWorker:
+    """Single-thread executor owning the solver instance."""
+
+    def __init__(self, factory: SolverFactory = default_solver_factory) -> None:
+        self._factory = factory
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mpc")
+        self._solver: Solver | None = None
+        self._key: tuple[Any, ...] | None = None
+        self._pending: Future[SolveOutcome] | None = None
+
+    @property
+    def busy(self) -> bool:
+        """A previous (late) job is still running in the thread."""
+        return self._pending is not None and not self._pending.done()
+
+    def _run(self, req: SolveRequest) -> SolveOutcome:
+        rebuilt = False
+        try:
+            if self._solver is None or self._key != req.key:
+                self._solver = self._factory(req.config, req.formation)
+                self._key = req.key
+                rebuilt = True
+            result = self._solver.solve(req.x0, req.u_prev, req.ref_pos, req.ref_vel,
+                                        req.obstacles, None if rebuilt else req.warm)
+            return SolveOutcome(result, None, rebuilt)
+        except Exception as exc:  # a broken solve is data for the fallback logic, not a crash
+            self._solver = None
+            self._key = None
+            return SolveOutcome(None, f"{type(exc).__name__}: {exc}", rebuilt)
+
+    async def solve(self, req: SolveRequest, deadline_s: float) -> SolveOutcome | None:
+        """Outcome, or None when the deadline passed (the job keeps running; see ``busy``)."""
+        loop = asyncio.get_running_loop()
+        fut = self._executor.submit(self._run, req)
+        self._pending = fut
+        wrapped = asyncio.wrap_future(fut, loop=loop)
+        try:
+            return await asyncio.wait_for(asyncio.shield(wrapped), deadline_s)
+        except TimeoutError:
+            # Retrieve the late outcome so it is not reported as never-awaited; it is discarded.
+            wrapped.add_done_callback(lambda f: f.exception() if not f.cancelled() else None)
+            return None
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=True, cancel_futures=True)

@@ -1,0 +1,139 @@
+"""From a mission description and where the fleet is to a flight plan the controller flies.
+
+Conventions (documented in docs/service.md):
+
+* ``waypoints`` missions: the reference starts above the fleet's horizontal centroid at the
+  formation altitude, then visits the given waypoints (fleet NED, absolute) at the given speeds.
+* ``case1`` / ``case2``: the paper's references (from the shipped scenario of that name) translated
+  so that their start lies above the fleet's centroid at the formation altitude. The scenario's
+  obstacles are moved by the same horizontal shift (they stay where the paper put them relative
+  to the path).
+* Formation: explicit per-vehicle offsets, else the scenario's offsets when the fleet size
+  matches, else a ring of N vehicles whose neighbours are ``spacing_m`` apart, starting at 45 deg
+  (four vehicles: the paper's square at 45 deg about the reference point).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from service.mission.spec import MissionSpec, MissionSpecError
+from service.reference import Reference, WaypointReference
+
+
+class ShiftedReference:
+    """A reference translated by a constant offset (velocity unchanged)."""
+
+    def __init__(self, base: Reference, shift: np.ndarray) -> None:
+        self.base = base
+        self.shift = np.asarray(shift, dtype=float).reshape(3)
+        self.duration = float(base.duration)
+
+    def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        pos, vel = self.base.sample(t)
+        return pos + self.shift, vel
+
+
+@dataclass(frozen=True)
+class FlightPlan:
+    """One phase of flight: a reference for the formation point and offsets per vehicle."""
+
+    reference: Reference
+    sysids: tuple[int, ...]
+    offsets: np.ndarray                   # (N, 3), row i for sysids[i]
+    waypoints: np.ndarray                 # (M, 3) for display
+    obstacle_shift: tuple[float, float]   # applied to scenario obstacles
+    goal: np.ndarray                      # (3,) reference end point
+
+    @property
+    def duration(self) -> float:
+        return float(self.reference.duration)
+
+    def path(self, points: int = 200) -> np.ndarray:
+        t = np.linspace(0.0, max(self.duration, 1e-6), points)
+        return self.reference.sample(t)[0]
+
+    def offsets_for(self, sysids: tuple[int, ...]) -> np.ndarray:
+        index = {s: i for i, s in enumerate(self.sysids)}
+        return self.offsets[[index[s] for s in sysids]]
+
+
+def ring_offsets(n: int, spacing_m: float) -> np.ndarray:
+    """N offsets on a horizontal circle, neighbours ``spacing_m`` apart, the first at 45 deg."""
+    if n <= 1:
+        return np.zeros((max(n, 0), 3))
+    radius = spacing_m / (2.0 * math.sin(math.pi / n))
+    angles = math.pi / 4 + 2.0 * math.pi * np.arange(n) / n
+    return np.stack([radius * np.cos(angles), radius * np.sin(angles), np.zeros(n)], axis=1)
+
+
+ScenarioReferenceLoader = Callable[[str], tuple[Reference, np.ndarray | None]]
+
+
+def _formation(spec: MissionSpec, n: int, scenario_offsets: np.ndarray | None) -> np.ndarray:
+    if spec.offsets is not None:
+        if len(spec.offsets) < n:
+            raise MissionSpecError(
+                "formation.offsets", f"{len(spec.offsets)} given for a fleet of {n} vehicles")
+        return np.asarray(spec.offsets[:n], dtype=float)
+    if scenario_offsets is not None and scenario_offsets.shape == (n, 3):
+        return np.asarray(scenario_offsets, dtype=float)
+    return ring_offsets(n, spec.spacing_m)
+
+
+def build_mission_plan(spec: MissionSpec, sysids: tuple[int, ...], positions: np.ndarray,
+                       load_reference: ScenarioReferenceLoader,
+                       corner_accel: float = 1.0) -> FlightPlan:
+    """Flight plan for the mission proper, starting above the fleet's centroid."""
+    if not sysids:
+        raise MissionSpecError("mission", "no vehicles to fly the mission with")
+    centroid = np.asarray(positions, dtype=float).mean(axis=0)
+    start = np.array([centroid[0], centroid[1], -spec.altitude_m])
+    scenario_offsets: np.ndarray | None = None
+    if spec.type == "waypoints":
+        points = np.vstack([start] + [np.asarray(w.position, float) for w in spec.waypoints])
+        speeds = np.array([w.speed for w in spec.waypoints])
+        keep = np.concatenate([[True], np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-6])
+        points, speeds = points[keep], speeds[keep[1:]]
+        reference: Reference = (WaypointReference(points, speeds, accel=corner_accel)
+                                if len(points) >= 2 else WaypointReference(points[:1]))
+        waypoints = points
+        shift = np.zeros(3)
+    else:
+        base, scenario_offsets = load_reference(spec.type)
+        p0 = base.sample(np.array([0.0]))[0][0]
+        shift = start - p0
+        reference = ShiftedReference(base, shift)
+        t = np.linspace(0.0, base.duration, 9)
+        waypoints = reference.sample(t)[0]
+    offsets = _formation(spec, len(sysids), scenario_offsets)
+    goal = reference.sample(np.array([reference.duration]))[0][0]
+    return FlightPlan(reference, tuple(sysids), offsets, waypoints,
+                      (float(shift[0]), float(shift[1])), goal)
+
+
+def build_takeoff_plan(sysids: tuple[int, ...], positions: np.ndarray, altitude_m: float,
+                       climb_speed: float) -> FlightPlan:
+    """Vertical climb of the fleet as it stands: offsets are the current horizontal layout."""
+    pos = np.asarray(positions, dtype=float)
+    centroid = pos.mean(axis=0)
+    offsets = pos - centroid
+    offsets[:, 2] = 0.0
+    top = np.array([centroid[0], centroid[1], -altitude_m])
+    bottom = np.array([centroid[0], centroid[1], centroid[2]])
+    if abs(top[2] - bottom[2]) < 0.05:
+        reference = WaypointReference(top[None, :])
+    else:
+        reference = WaypointReference(np.stack([bottom, top]), climb_speed, accel=1.0)
+    return FlightPlan(reference, tuple(sysids), offsets, np.stack([top]), (0.0, 0.0), top)
+
+
+def build_hold_plan(base: FlightPlan, point: np.ndarray) -> FlightPlan:
+    """Hold the formation of ``base`` about a fixed point."""
+    ref = WaypointReference(np.asarray(point, float)[None, :])
+    return FlightPlan(ref, base.sysids, base.offsets, base.waypoints, base.obstacle_shift,
+                      np.asarray(point, float))

@@ -1,0 +1,236 @@
+"""Polyhedral (convex) avoidance, Eq. 15-16, as one sparse QP solved with OSQP.
+
+For each drone i, obstacle o in reach and step s the free space is under-approximated by the
+half-space n^T p_i(s) >= g + R_drone + margin whose normal points from o's closest point (o as
+predicted at s dt) to the linearisation point: the warm start's predicted position of i at step s
+(the shifted previous plan, or x0 propagated with zero input). g = max_{w in W_o} n^T w (Eq. 16,
+written with the outward normal): n^T c + R for a cylinder, the max over the vertices for a prism;
+bounded obstacles may instead get their top / bottom plane. Drone pairs get
+n_ij^T (p_j(s) - p_i(s)) >= 2 R_drone + margin with n_ij from the linearisation point.
+
+Feasibility: every avoidance row owns a slack sigma >= 0 (an exact L1 penalty, weight
+SLACK_WEIGHT, plus a tiny quadratic term for strict convexity). One slack per row rather than per
+pair keeps the KKT system block-local in time; a shared slack would couple all steps of a pair and
+fill the factorisation. A solution with sigma > SLACK_TOL is reported
+as success=False, so conflicting hard constraints degrade into a failed-but-finite plan.
+
+Structure: the matrices are built once; obstacle slots (the same count per drone) and the pair set
+are reserved, inactive rows get infinite bounds, and per tick only q, l, u and A's values change
+(``update(q=, l=, u=, Ax=)``). The problem is rebuilt only when more obstacle slots are needed
+(doubling) or a new pair enters reach (the pair set only grows).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from ..problem import MethodOutput, Problem, Tick
+from .base import AvoidanceMethod
+from .geometry import obstacle_halfspaces, pair_normals
+
+INF = 1e30
+SLACK_WEIGHT = 1e4
+SLACK_QUAD = 1.0
+SLACK_TOL = 1e-2
+OSQP_SETTINGS = dict(
+    verbose=False, eps_abs=1e-4, eps_rel=1e-4, polishing=False, warm_starting=True,
+    max_iter=4000, adaptive_rho=True, check_termination=10,
+)
+
+
+class PolyhedralAvoidance(AvoidanceMethod):
+    name = "polyhedral"
+    hard = True
+
+    def __init__(self, problem: Problem) -> None:
+        super().__init__(problem)
+        self._solver: osqp.OSQP | None = None
+        self._slots = 0
+        self._pairs: tuple[tuple[int, int], ...] = ()
+        self._pair_pos: dict[tuple[int, int], int] = {}
+
+    def reset(self) -> None:
+        self._solver = None
+        self._slots = 0
+        self._pairs = ()
+
+    # ---------------------------------------------------------------- build
+    def _build(self, slots: int, pairs: tuple[tuple[int, int], ...]) -> None:
+        lay = self.problem.layout
+        n, k, nz = lay.n, lay.k, lay.nz
+        self._slots, self._pairs = slots, pairs
+        self._pair_pos = {p: m for m, p in enumerate(pairs)}
+        n_os, n_ps = n * slots * k, len(pairs) * k
+        self._nvar = nz + n_os + n_ps
+        nv = self._nvar
+        rows, cols, vals = [], [], []
+        r0 = 0
+        for block in (lay.dynamics, lay.jerk, sp.eye(nz, format="coo")):
+            coo = block.tocoo()
+            rows.append(coo.row + r0)
+            cols.append(coo.col)
+            vals.append(coo.data)
+            r0 += block.shape[0]
+        self._static_nnz = int(sum(len(v) for v in vals))
+        self._row_dyn = lay.dynamics.shape[0]
+        self._row_jerk = self._row_dyn
+        self._row_box = self._row_dyn + lay.nu
+        self._row_obs = r0
+        pos = lay.pos_idx()
+        # Obstacle rows (i, slot, s): n . p_i(s) + sigma_{i,slot} >= h.
+        ii, _, ll = np.meshgrid(np.arange(n), np.arange(slots), np.arange(1, k + 1),
+                                 indexing="ij")
+        obs_rows = r0 + np.arange(n * slots * k).reshape(n, slots, k)
+        sig = nz + np.arange(n_os).reshape(n, slots, k)
+        if n_os:
+            rr = np.repeat(obs_rows[..., None], 4, axis=-1)
+            cc = np.concatenate([pos[ll, ii], sig[..., None]], axis=-1)
+            rows.append(rr.ravel())
+            cols.append(cc.ravel())
+            vals.append(np.ones(rr.size))
+        r0 += n * slots * k
+        self._row_pair = r0
+        if n_ps:
+            n_pairs = len(pairs)
+            pi = np.array([p[0] for p in pairs])
+            pj = np.array([p[1] for p in pairs])
+            steps = np.arange(1, k + 1)
+            pr = r0 + np.arange(n_ps).reshape(n_pairs, k)
+            ci = pos[steps[None, :], pi[:, None]]  # (P, K, 3)
+            cj = pos[steps[None, :], pj[:, None]]
+            cs = (nz + n_os + np.arange(n_ps)).reshape(n_pairs, k, 1)
+            cc = np.concatenate([ci, cj, cs], axis=-1)
+            rows.append(np.repeat(pr[..., None], 7, axis=-1).ravel())
+            cols.append(cc.ravel())
+            vals.append(np.ones(cc.size))
+        r0 += n_ps
+        self._row_slack = r0
+        if n_os + n_ps:
+            rows.append(r0 + np.arange(n_os + n_ps))
+            cols.append(nz + np.arange(n_os + n_ps))
+            vals.append(np.ones(n_os + n_ps))
+        r0 += n_os + n_ps
+        self._m = r0
+        rows_a = np.concatenate(rows)
+        cols_a = np.concatenate(cols)
+        self._values = np.concatenate(vals).astype(float)
+        # Map our entry order to CSC storage order, so that Ax updates are one gather.
+        order = sp.csc_matrix((np.arange(1, len(rows_a) + 1, dtype=float), (rows_a, cols_a)),
+                              shape=(r0, nv))
+        self._perm = order.data.astype(np.int64) - 1
+        self._a_shape = (r0, nv)
+        self._a_indices, self._a_indptr = order.indices.copy(), order.indptr.copy()
+        hess = sp.block_diag(
+            [self.problem.cost.hessian, SLACK_QUAD * sp.eye(n_os + n_ps)], format="csc"
+        ) if n_os + n_ps else self.problem.cost.hessian
+        self._p = sp.triu(hess, format="csc")
+        self._vlo, self._vhi = lay.variable_bounds(self.problem.config.limits)
+        a = sp.csc_matrix((self._values[self._perm], self._a_indices, self._a_indptr),
+                          shape=self._a_shape)
+        self._q_slack = np.full(n_os + n_ps, SLACK_WEIGHT)
+        solver = osqp.OSQP()
+        solver.setup(P=self._p, q=np.zeros(nv), A=a, l=np.full(r0, -INF), u=np.full(r0, INF),
+                     **OSQP_SETTINGS)
+        self._solver = solver
+
+    # ---------------------------------------------------------------- solve
+    def solve(self, tick: Tick) -> MethodOutput:
+        prob = self.problem
+        lay = prob.layout
+        cfg = prob.config
+        ap = cfg.avoidance_params
+        n, k, nz = lay.n, lay.k, lay.nz
+        counts = np.bincount([i for i, _ in tick.obstacle_pairs], minlength=n)
+        need = int(counts.max()) if len(tick.obstacle_pairs) else 0
+        build = 0.0
+        if (self._solver is None or need > self._slots
+                or not set(tick.pairs) <= set(self._pair_pos)):
+            t0 = time.perf_counter()
+            slots = self._slots
+            while slots < need:
+                slots = max(1, 2 * slots)
+            pairs = tuple(sorted(set(self._pairs) | set(tick.pairs)))
+            self._build(slots, pairs)
+            build = time.perf_counter() - t0
+        assert self._solver is not None
+        slots = self._slots
+        lo = np.full(self._m, -INF)
+        hi = np.full(self._m, INF)
+        rhs = lay.dynamics_rhs(tick.x0)
+        lo[: self._row_dyn] = rhs
+        hi[: self._row_dyn] = rhs
+        jl, jh = lay.jerk_bounds(tick.u_prev, cfg.limits)
+        lo[self._row_jerk: self._row_box] = jl
+        hi[self._row_jerk: self._row_box] = jh
+        lo[self._row_box: self._row_obs] = np.maximum(self._vlo, -INF)
+        hi[self._row_box: self._row_obs] = np.minimum(self._vhi, INF)
+        values = self._values
+        guess = tick.guess_x
+        # Obstacle half-spaces.
+        if slots:
+            normals = np.tile(np.array([1.0, 0.0, 0.0]), (n, slots, k, 1))
+            bounds = np.full((n, slots, k), -INF)
+            slot_of = np.zeros(n, dtype=int)
+            times = cfg.dt * np.arange(1, k + 1)
+            by_obstacle: dict[int, list[tuple[int, int]]] = {}
+            for i, o in tick.obstacle_pairs:
+                by_obstacle.setdefault(o, []).append((i, int(slot_of[i])))
+                slot_of[i] += 1
+            for o, members in by_obstacle.items():
+                di = np.array([m[0] for m in members])
+                sl = np.array([m[1] for m in members])
+                pts = guess[1:, di, :3].transpose(1, 0, 2).reshape(-1, 3)
+                tt = np.tile(times, len(di))
+                nrm, off = obstacle_halfspaces(tick.obstacles[o], pts, tt)
+                normals[di, sl] = nrm.reshape(len(di), k, 3)
+                bounds[di, sl] = off.reshape(len(di), k) + ap.r_drone + ap.margin
+            start = self._static_nnz
+            block = values[start: start + n * slots * k * 4].reshape(n, slots, k, 4)
+            block[..., :3] = normals
+            lo[self._row_obs: self._row_pair] = bounds.ravel()
+        # Pair half-spaces.
+        n_ps = len(self._pairs)
+        active_pairs = set(tick.pairs)
+        if n_ps:
+            # n_ps here counts pairs; rows are n_ps * k.
+            pi = np.array([p[0] for p in self._pairs])
+            pj = np.array([p[1] for p in self._pairs])
+            gi = guess[1:, pi, :3].transpose(1, 0, 2).reshape(-1, 3)
+            gj = guess[1:, pj, :3].transpose(1, 0, 2).reshape(-1, 3)
+            fb = np.repeat(tick.x0[pj, :3] - tick.x0[pi, :3], k, axis=0)
+            nrm = pair_normals(gi, gj, fb).reshape(n_ps, k, 3)
+            start = self._static_nnz + n * slots * k * 4
+            block = values[start: start + n_ps * k * 7].reshape(n_ps, k, 7)
+            block[..., :3] = -nrm
+            block[..., 3:6] = nrm
+            on = np.array([p in active_pairs for p in self._pairs])
+            pb = np.where(on[:, None], 2.0 * ap.r_drone + ap.margin, -INF)
+            lo[self._row_pair: self._row_slack] = np.broadcast_to(pb, (n_ps, k)).ravel()
+        lo[self._row_slack:] = 0.0
+        q = np.concatenate([tick.q, self._q_slack])
+        solver = self._solver
+        solver.update(q=q, l=lo, u=hi, Ax=values[self._perm])
+        z0 = np.concatenate([lay.pack(tick.guess_u, tick.guess_x),
+                             np.zeros(self._nvar - nz)])
+        solver.warm_start(x=z0)
+        res = solver.solve(raise_error=False)
+        status = str(res.info.status)
+        ok = status in ("solved", "solved inaccurate")
+        z = np.asarray(res.x, dtype=float) if res.x is not None else np.full(self._nvar, np.nan)
+        if not ok or not np.all(np.isfinite(z)):
+            z = np.full(self._nvar, np.nan)
+            ok = False
+        slack = float(np.max(z[nz:], initial=0.0)) if ok else 0.0
+        if ok and slack > SLACK_TOL:
+            ok = False
+            status = f"{status}, avoidance constraints relaxed (max slack {slack:.3g} m)"
+        u_blocks = z[: lay.nu].reshape(lay.c, n, 3)
+        return MethodOutput(
+            u_blocks=u_blocks, ok=ok, status=f"osqp: {status}", iterations=int(res.info.iter),
+            build_time_s=build, n_obstacle_terms=len(tick.obstacle_pairs),
+            n_pair_terms=len(tick.pairs), slack=slack,
+        )

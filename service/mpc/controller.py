@@ -1,0 +1,253 @@
+"""The centralized formation MPC of Eq. 5, one solve per control tick."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from .avoidance import get_method
+from .config import Limits, MPCConfig
+from .cost import TrackingCost
+from .errors import ConfigError, ObstacleError
+from .fallback import braking_plan
+from .formation import FormationSpec, desired_states, relative_targets, rotations_along
+from .layout import Layout
+from .model import double_integrator, validate_model
+from .obstacles import Cylinder, Obstacle, Prism, at_time, clearance, sensed
+from .problem import MethodOutput, Problem, Tick
+from .reach import reachable_obstacles, reachable_pairs
+from .result import MPCResult
+from .terminal import stage_weights, terminal_weight
+
+#: Clearance (m) below which a plan counts as touching an obstacle or another drone.
+CONTACT_TOL = 1e-3
+
+
+class FormationMPC:
+    """Formation flight MPC for N vehicles (Section II), built once, solved every tick.
+
+    ``model`` optionally replaces Eq. 1 with another linear per-vehicle (A, B), shapes (6, 6) and
+    (6, 3), state [p, v], input acceleration-like (bounds apply to it).
+    """
+
+    def __init__(self, config: MPCConfig, formation: FormationSpec, *,
+                 model: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        if not isinstance(config, MPCConfig):
+            raise ConfigError(f"config must be an MPCConfig, got {type(config).__name__}")
+        if not isinstance(formation, FormationSpec):
+            raise ConfigError(f"formation must be a FormationSpec, got {type(formation).__name__}")
+        self.config = config
+        self.formation = formation
+        a, b = double_integrator(config.dt) if model is None else validate_model(*model)
+        q, r = stage_weights(config.weights)
+        w = terminal_weight(a, b, config.weights)
+        layout = Layout(formation.n, config.horizon, config.control_horizon, a, b, config.dt)
+        assert formation.edges is not None
+        cost = TrackingCost(layout, q, r, w, config.formation, formation.edges)
+        self.problem = Problem(config=config, layout=layout, cost=cost, a=a, b=b)
+        self.method = get_method(config.avoidance)(self.problem)
+        self._previous: MPCResult | None = None
+        self._hold: np.ndarray | None = None
+
+    @property
+    def n(self) -> int:
+        return self.formation.n
+
+    def reset(self) -> None:
+        """Forget the warm start, the held heading and the solver's duals."""
+        self._previous = None
+        self._hold = None
+        self.method.reset()
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
+              ref_vel: np.ndarray, obstacles: Sequence[Obstacle] = (),
+              warm: MPCResult | None = None) -> MPCResult:
+        """Plan K steps from ``x0`` (N, 6) after ``u_prev`` (N, 3) toward the reference window
+        ``ref_pos`` / ``ref_vel`` (K + 1, 3) around the obstacles as sensed now.
+
+        Raises ConfigError for malformed arrays and ObstacleError when a drone starts inside (or
+        within R_drone of) an obstacle; a failed solve is a result with success=False.
+        """
+        cfg = self.config
+        n, k, c = self.n, cfg.horizon, cfg.control_horizon
+        x0 = _array("x0", x0, (n, 6))
+        u_prev = _array("u_prev", u_prev, (n, 3))
+        ref_pos = _array("ref_pos", ref_pos, (k + 1, 3))
+        ref_vel = _array("ref_vel", ref_vel, (k + 1, 3))
+        obstacles = tuple(obstacles)
+        for o in obstacles:
+            if not isinstance(o, Cylinder | Prism):
+                raise ConfigError(f"obstacles must be Cylinder or Prism, got {type(o).__name__}")
+        self._check_start(x0, obstacles)
+        lim = cfg.limits
+        u_prev = np.clip(u_prev, -lim.a_max, lim.a_max)
+
+        rots = rotations_along(ref_vel, self._hold)
+        xd = desired_states(self.formation, ref_pos, ref_vel, self._hold)
+        if cfg.formation == "consensus":
+            drel = relative_targets(self.formation, ref_vel, self._hold)
+        else:
+            drel = np.zeros((k + 1, 0, 3))
+        self._hold = rots[min(1, k)]
+
+        known = tuple(sensed(obstacles, x0[:, :3], cfg.avoidance_params.sensing_range))
+        guess_u, from_solution = self._guess(warm)
+        guess_x = _propagate(self.problem, x0, guess_u)
+        tick = Tick(
+            x0=x0, u_prev=u_prev, xd=xd, drel=drel, obstacles=known,
+            obstacle_pairs=reachable_obstacles(x0, known, cfg),
+            pairs=reachable_pairs(x0, cfg),
+            guess_u=guess_u, guess_x=guess_x, warm_from_solution=from_solution,
+            q=self.problem.cost.gradient(xd, drel),
+        )
+        start = time.perf_counter()
+        try:
+            out = self.method.solve(tick)
+        except (ArithmeticError, RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
+            out = MethodOutput(u_blocks=np.full((c, n, 3), np.nan), ok=False,
+                               status=f"solver error: {type(exc).__name__}: {exc}", iterations=0)
+        elapsed = time.perf_counter() - start
+        result = self._finish(tick, out, elapsed)
+        self._previous = result
+        return result
+
+    # ---------------------------------------------------------------- helpers
+    def _check_start(self, x0: np.ndarray, obstacles: tuple[Obstacle, ...]) -> None:
+        r = self.config.avoidance_params.r_drone
+        for o in obstacles:
+            cl = clearance(o, x0[:, :3])
+            bad = np.nonzero(cl < r)[0]
+            if len(bad):
+                i = int(bad[0])
+                where = "inside" if cl[i] < 0 else f"within its radius {r:.2f} m of"
+                raise ObstacleError(
+                    f"drone {i} starts {where} obstacle {o.id!r} (clearance {cl[i]:.2f} m)"
+                )
+
+    def _guess(self, warm: MPCResult | None) -> tuple[np.ndarray, bool]:
+        """Input blocks (C, N, 3) of the shifted warm plan (or zeros); is it a solution?"""
+        n, k, c = self.n, self.config.horizon, self.config.control_horizon
+        source = warm if warm is not None else self._previous
+        if source is None:
+            return np.zeros((c, n, 3)), False
+        u = np.asarray(source.u, dtype=float)
+        if u.shape != (k, n, 3):
+            raise ConfigError(f"warm.u must be (K, N, 3) = ({k}, {n}, 3), got {u.shape}")
+        if not np.all(np.isfinite(u)):
+            return np.zeros((c, n, 3)), False
+        shifted = np.concatenate([u[1:], u[-1:]], axis=0)
+        return shifted[:c].copy(), bool(source.success)
+
+    def _finish(self, tick: Tick, out: MethodOutput, elapsed: float) -> MPCResult:
+        cfg = self.config
+        prob = self.problem
+        ok = bool(out.ok) and np.all(np.isfinite(out.u_blocks))
+        status = out.status
+        if ok:
+            blocks = project_inputs(out.u_blocks, tick.u_prev, cfg.limits, cfg.dt)
+            u = blocks[prob.layout.hold]
+            x = _propagate(prob, tick.x0, blocks)
+            ok = bool(np.all(np.isfinite(x)))
+            if not ok:
+                status = f"{status}; non-finite plan"
+        min_cl, min_sep = math.inf, math.inf
+        if ok:
+            min_cl, min_sep = self._plan_clearance(tick, x)
+            touching = min(min_cl, min_sep) <= (0.0 if self.method.name == "log-barrier"
+                                                else -CONTACT_TOL)
+            if touching and self.method.hard:
+                ok = False
+                status = (f"{status}; plan comes within R_drone of an obstacle or drone "
+                          f"(clearance {min(min_cl, min_sep):.3f} m)")
+            elif touching:
+                status = f"{status}; plan penetrates (clearance {min(min_cl, min_sep):.3f} m)"
+        if ok:
+            cost = prob.cost.value(x, u, tick.xd, tick.drel)
+        else:
+            u, x, how = self._fallback(tick)
+            status = f"{status}; fallback: {how}"
+            cost = prob.cost.value(x, u, tick.xd, tick.drel)
+            if not math.isfinite(cost):
+                cost = math.inf
+        return MPCResult(
+            success=bool(ok), status=status, method=self.method.name, u=u, x=x, cost=cost,
+            solve_time_s=elapsed, build_time_s=out.build_time_s, iterations=int(out.iterations),
+            n_obstacle_terms=int(out.n_obstacle_terms), n_pair_terms=int(out.n_pair_terms),
+            slack=float(out.slack), min_clearance_m=min_cl, min_separation_m=min_sep, dt=cfg.dt,
+        )
+
+    def _fallback(self, tick: Tick) -> tuple[np.ndarray, np.ndarray, str]:
+        prev = self._previous
+        k = self.config.horizon
+        if prev is not None and np.all(np.isfinite(prev.u)):
+            u = np.concatenate([prev.u[1:], prev.u[-1:]], axis=0)
+            x = self._propagate_full(tick.x0, u)
+            if np.all(np.isfinite(x)):
+                return u, x, "shifted previous plan"
+        u, x = braking_plan(tick.x0, self.config.limits, self.config.dt, k)
+        x = self._propagate_full(tick.x0, u)
+        if not np.all(np.isfinite(x)):
+            u, x = braking_plan(tick.x0, self.config.limits, self.config.dt, k)
+        return u, x, "braking"
+
+    def _propagate_full(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x = np.empty((u.shape[0] + 1, *x0.shape))
+        x[0] = x0
+        for s in range(u.shape[0]):
+            x[s + 1] = x[s] @ self.problem.a.T + u[s] @ self.problem.b.T
+        return x
+
+    def _plan_clearance(self, tick: Tick, x: np.ndarray) -> tuple[float, float]:
+        ap = self.config.avoidance_params
+        min_cl = math.inf
+        for oi in sorted({o for _, o in tick.obstacle_pairs}):
+            drones = [i for i, o in tick.obstacle_pairs if o == oi]
+            for s in range(1, x.shape[0]):
+                moved = at_time(tick.obstacles[oi], s * self.config.dt)
+                cl = clearance(moved, x[s, drones, :3]) - ap.r_drone
+                min_cl = min(min_cl, float(np.min(cl)))
+        min_sep = math.inf
+        if tick.pairs:
+            ij = np.array(tick.pairs)
+            d = np.linalg.norm(x[1:, ij[:, 0], :3] - x[1:, ij[:, 1], :3], axis=-1)
+            min_sep = float(np.min(d)) - 2.0 * ap.r_drone
+        return min_cl, min_sep
+
+
+def project_inputs(blocks: np.ndarray, u_prev: np.ndarray, limits: Limits,
+                   dt: float) -> np.ndarray:
+    """Remove solver-tolerance violations: clip each block into the input box and within
+    jerk_max * dt of the previous one (u_prev for the first); always feasible since u_prev is
+    inside the box."""
+    step = limits.jerk_max * dt
+    out = np.array(blocks, dtype=float)
+    prev = u_prev
+    for ci in range(out.shape[0]):
+        lo = np.maximum(-limits.a_max, prev - step)
+        hi = np.minimum(limits.a_max, prev + step)
+        out[ci] = np.clip(out[ci], lo, hi)
+        prev = out[ci]
+    return out
+
+
+def _propagate(problem: Problem, x0: np.ndarray, blocks: np.ndarray) -> np.ndarray:
+    lay = problem.layout
+    x = np.empty((lay.k + 1, *x0.shape))
+    x[0] = x0
+    at, bt = problem.a.T, problem.b.T
+    for s in range(lay.k):
+        x[s + 1] = x[s] @ at + blocks[lay.hold[s]] @ bt
+    return x
+
+
+def _array(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != shape:
+        raise ConfigError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{name} must be finite")
+    return arr

@@ -1,0 +1,63 @@
+"""What every avoidance method receives: the fixed problem structure and the per-tick data."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import MPCConfig
+from .cost import TrackingCost
+from .layout import Layout
+from .obstacles import Obstacle
+
+
+@dataclass(frozen=True, eq=False)
+class Problem:
+    """Fixed per controller: config, model, variable layout and tracking cost."""
+
+    config: MPCConfig
+    layout: Layout
+    cost: TrackingCost
+    a: np.ndarray
+    b: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return self.layout.n
+
+
+@dataclass(frozen=True, eq=False)
+class Tick:
+    """One solve's data. ``obstacles`` are the sensed ones at t = 0; ``obstacle_pairs`` the
+    (drone, obstacle index) combinations and ``pairs`` the drone pairs (i < j) that can come
+    within reach during the horizon. ``guess_u`` (C, N, 3) / ``guess_x`` (K + 1, N, 6) is the
+    warm start (shifted previous plan, re-propagated from x0), also the linearisation point.
+    """
+
+    x0: np.ndarray
+    u_prev: np.ndarray
+    xd: np.ndarray
+    drel: np.ndarray
+    obstacles: tuple[Obstacle, ...]
+    obstacle_pairs: tuple[tuple[int, int], ...]
+    pairs: tuple[tuple[int, int], ...]
+    guess_u: np.ndarray
+    guess_x: np.ndarray
+    warm_from_solution: bool
+    q: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+@dataclass
+class MethodOutput:
+    """A method's raw answer; the controller turns it into an MPCResult (or a fallback)."""
+
+    u_blocks: np.ndarray
+    ok: bool
+    status: str
+    iterations: int
+    build_time_s: float = 0.0
+    n_obstacle_terms: int = 0
+    n_pair_terms: int = 0
+    slack: float = 0.0
+    extra: dict[str, float] = field(default_factory=dict)

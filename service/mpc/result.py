@@ -1,0 +1,54 @@
+"""The MPC's answer for one tick."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class MPCResult:
+    """One solved (or failed) tick of the formation MPC.
+
+    ``u`` (K, N, 3) are the planned inputs, held constant after the control horizon C; ``x``
+    (K + 1, N, 6) the states predicted with the exact model, ``x[0]`` = x0. ``cost`` is the Eq. 17
+    tracking value V(x_k) = sum_{s=0}^{K-1} (e_s^T Q e_s + u_s^T R u_s) + e_K^T P e_K of the
+    returned plan (avoidance terms excluded, so that methods compare; for consensus the stage term
+    is Eq. 7's). Both arrays are always finite, also when ``success`` is False (then they
+    hold a fallback plan and ``status`` says which).
+
+    ``n_obstacle_terms`` counts (drone, obstacle) combinations in the problem, ``n_pair_terms``
+    drone pairs in it. ``slack`` is the largest exact-penalty slack of the hard avoidance rows (m);
+    ``min_clearance_m`` / ``min_separation_m`` are the smallest surface clearance minus R_drone and
+    centre distance minus 2 R_drone of the plan against the obstacles and pairs in the problem.
+    """
+
+    success: bool
+    status: str
+    method: str
+    u: np.ndarray
+    x: np.ndarray
+    cost: float
+    solve_time_s: float
+    build_time_s: float
+    iterations: int
+    n_obstacle_terms: int
+    n_pair_terms: int
+    slack: float = 0.0
+    min_clearance_m: float = math.inf
+    min_separation_m: float = math.inf
+    dt: float | None = None
+
+    @property
+    def horizon(self) -> int:
+        return int(self.u.shape[0])
+
+    @property
+    def n_vehicles(self) -> int:
+        return int(self.u.shape[1])
+
+    def first_input(self) -> np.ndarray:
+        """The input to apply now, (N, 3)."""
+        return self.u[0].copy()

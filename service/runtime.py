@@ -1,0 +1,418 @@
+"""The service wired together: bridge, mission driver, control loop, events, recording, replay.
+
+One asyncio loop runs all of it (and the API); the only other thread is the solver's. Every task
+the runtime starts is tracked and cancelled/awaited in ``stop()``.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import secrets
+import time
+from collections import deque
+from collections.abc import Callable, Coroutine
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.broadcast import Broadcast
+from service.config import ServiceConfig
+from service.control.loop import ControlDemand, ControlLoop, TickReport
+from service.control.obstacles import ObstacleStore
+from service.control.settings import ControllerSettings
+from service.control.solver import SolverFactory, SolverWorker, default_solver_factory
+from service.errors import Conflict
+from service.frames import obstacle_json
+from service.mission.driver import MissionDriver
+from service.mission.plan import FlightPlan
+from service.mission.spec import MissionSpec, Waypoint
+from service.mpc import MPCConfig
+from service.recording import EventLog, SessionPaths, session_paths
+from service.reference import Reference, WaypointReference
+
+log = logging.getLogger(__name__)
+
+PATH_EVERY_TICKS = 50
+THROTTLE_S = 0.5                  # per kind: at most one fallback/solver event per this (wall s)
+LOST_COAST_S = 1.0                # a lost vehicle's obstacle coasts this long, then stays
+
+
+def _scenario_overrides(config: ServiceConfig) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    if config.avoidance:
+        out["avoidance"] = config.avoidance
+    if config.formation:
+        out["formation"] = config.formation
+    return out
+
+
+class Runtime:
+    """Everything ``serve`` runs; the API talks to this object only."""
+
+    def __init__(self, config: ServiceConfig, *, solver_factory: SolverFactory = default_solver_factory,
+                 bridge_factory: Callable[[Any], Any] | None = None,
+                 expected_vehicles: int | None = None, links: tuple[str, ...] | None = None,
+                 shadow: bool = False, record: bool | None = None) -> None:
+        self.config = config
+        self.token = config.token or (secrets.token_urlsafe(24) if config.auth_required else None)
+        self.scenario = None
+        if config.scenario:
+            from service.scenario import load_scenario
+
+            self.scenario = load_scenario(config.scenario, **_scenario_overrides(config))
+        mpc = self.scenario.mpc if self.scenario else MPCConfig()
+        if not self.scenario and (config.avoidance or config.formation):
+            mpc = replace(mpc, **_scenario_overrides(config))
+        self.settings = ControllerSettings(mpc, config.tick_hz)
+        self.obstacles = ObstacleStore()
+        if self.scenario:
+            self.obstacles.load_scenario(self.scenario.obstacles)
+        self.hub = Broadcast()
+        self.recent_events: deque[dict[str, Any]] = deque(maxlen=500)
+        self.record = config.record if record is None else record
+        self.paths: SessionPaths | None = session_paths(config.record_dir) if self.record else None
+        self.event_log = EventLog(self.paths.events if self.paths else None)
+        self.links = links if links is not None else config.links
+        self.expected_vehicles = expected_vehicles if expected_vehicles is not None else config.stub
+        self.shadow = shadow
+        self._bridge_factory = bridge_factory
+        self._solver_factory = solver_factory
+        self._tasks: set[asyncio.Task[Any]] = set()
+        self._throttle: dict[str, float] = {}
+        self._tick_count = 0
+        self._path_sent_tick = -PATH_EVERY_TICKS
+        self._path: list[list[float]] | None = None
+        self._path_plan: FlightPlan | None = None
+        self.last_frame: dict[str, Any] | None = None
+        self.bridge: Any = None
+        self.loop: ControlLoop | None = None
+        self.mission: MissionDriver | None = None
+        self.worker: SolverWorker | None = None
+        self.replay: Any = None          # service.replay.ReplayController while one is active
+        self.started_unix = time.time()
+
+    # ---- lifecycle -----------------------------------------------------------------------
+    async def start(self) -> None:
+        from mavlink_bridge import Bridge, BridgeConfig
+
+        factory = self._bridge_factory or Bridge
+        self.bridge = factory(BridgeConfig(
+            links=tuple(self.links), origin=self.config.origin,
+            heartbeat_timeout_s=self.config.heartbeat_timeout_s,
+            tlog_path=self.paths.tlog if self.paths else None))
+        await self.bridge.start()
+        self.worker = SolverWorker(self._solver_factory)
+        self.loop = ControlLoop(
+            fleet=self.bridge, demand=self._demand, obstacles=self.obstacles,
+            mpc_config=lambda: self.settings.config, worker=self.worker,
+            tick_hz=self.config.tick_hz, time_scale=self.config.time_scale,
+            deadline_fraction=self.config.deadline_fraction, on_tick=self._on_tick,
+            on_event=lambda kind, msg, level, vehicle: self.emit(kind, msg, level, vehicle),
+            shadow=self.shadow)
+        p = self.settings.config.avoidance_params
+        self.loop.metrics.separation_limit_m = (self.config.safety_separation_m
+                                                or 2.0 * p.r_drone)
+        self.loop.metrics.clearance_limit_m = p.r_drone
+        self.mission = MissionDriver(
+            self.bridge, self.config, self._load_reference, now=self.loop.now, emit=self.emit,
+            formation_error=lambda: self.loop.metrics.formation_error_m if self.loop else None,
+            expected_vehicles=self.expected_vehicles)
+        self.mission.on_mission_plan = self._on_mission_plan
+        self.mission.on_plan = self._on_plan
+        initial = self.initial_mission()
+        if initial is not None:
+            self.mission.spec = initial
+        self.spawn(self._pump_bridge_events(self.bridge), "bridge-events")
+        self.spawn(self.loop.run(), "control-loop")
+        self.emit("service", f"service started (tick {self.config.tick_hz} Hz, time scale "
+                  f"{self.config.time_scale})", "info", None)
+
+    async def stop(self) -> None:
+        try:
+            if self.replay is not None:
+                await self.replay.stop()
+            if self.mission is not None:
+                await self.mission.close()
+        finally:
+            for task in list(self._tasks):
+                task.cancel()
+            for task in list(self._tasks):
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
+            self._tasks.clear()
+            try:
+                if self.bridge is not None:
+                    await self.bridge.stop()
+            finally:
+                if self.worker is not None:
+                    self.worker.close()
+                self.event_log.close()
+
+    async def __aenter__(self) -> Runtime:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.stop()
+
+    def spawn(self, coro: Coroutine[Any, Any, Any], name: str) -> asyncio.Task[Any]:
+        task = asyncio.create_task(coro, name=name)
+        self._tasks.add(task)
+        task.add_done_callback(self._task_done)
+        return task
+
+    def _task_done(self, task: asyncio.Task[Any]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            exc = task.exception()
+            log.error("task %s failed: %r", task.get_name(), exc)
+            self.emit("error", f"internal task {task.get_name()} failed: {exc!r}", "error", None)
+
+    # ---- mission -------------------------------------------------------------------------
+    def initial_mission(self) -> MissionSpec | None:
+        sc = self.scenario
+        if sc is None:
+            return None
+        p0 = sc.reference.sample(np.array([0.0]))[0][0]
+        altitude = max(-float(p0[2]), 1.0) if p0[2] < -1.0 else self.config.altitude_m
+        if sc.name in ("case1", "case2"):
+            return MissionSpec(type=sc.name, altitude_m=altitude)
+        ref = sc.reference
+        if isinstance(ref, WaypointReference) and len(ref.waypoints) >= 2:
+            wps = tuple(Waypoint(tuple(map(float, w)), float(s))
+                        for w, s in zip(ref.waypoints[1:], ref.speeds, strict=True))
+            return MissionSpec(type="waypoints", altitude_m=altitude,
+                               waypoints=(Waypoint(tuple(map(float, ref.waypoints[0])),
+                                                   float(ref.speeds[0])), *wps))
+        return None
+
+    def _load_reference(self, name: str) -> tuple[Reference, np.ndarray | None]:
+        from service.scenario import load_scenario
+
+        if self.scenario is not None and self.scenario.name == name:
+            sc = self.scenario
+        else:
+            sc = load_scenario(name)
+        return sc.reference, np.asarray(sc.formation.offsets, float)
+
+    def _on_mission_plan(self, plan: FlightPlan, t0: float) -> None:
+        spec = self.mission.spec if self.mission else None
+        if self.scenario is not None and spec is not None and spec.type == self.scenario.name:
+            self.obstacles.load_scenario(self.scenario.obstacles, t0, plan.obstacle_shift)
+        self._record_plan(plan, t0, "mission")
+
+    def _on_plan(self, plan: FlightPlan, t0: float) -> None:
+        self._record_plan(plan, t0, "phase")
+
+    def _record_plan(self, plan: FlightPlan, t0: float, what: str) -> None:
+        dt = 1.0 / self.config.tick_hz
+        t = np.arange(0.0, plan.duration + dt, dt)
+        pos, vel = plan.reference.sample(t)
+        self.event_log.write({
+            "kind": "plan", "what": what, "t": t0, "time_scale": self.config.time_scale,
+            "sysids": list(plan.sysids), "offsets": plan.offsets.round(4).tolist(),
+            "dt": dt, "positions": pos.round(4).tolist(), "velocities": vel.round(4).tolist(),
+        })
+
+    def _demand(self, t: float, snapshot: Any) -> ControlDemand:
+        if self.replay is not None:
+            return self.replay.demand(t, snapshot)
+        assert self.mission is not None
+        return self.mission.demand(t, snapshot)
+
+    # ---- events --------------------------------------------------------------------------
+    def now(self) -> float:
+        return self.loop.now() if self.loop is not None else 0.0
+
+    def emit(self, kind: str, message: str, level: str = "info", vehicle: int | None = None,
+             **extra: Any) -> None:
+        if kind in ("fallback", "solver_failure"):
+            wall = time.monotonic()
+            if wall - self._throttle.get(kind, -1e9) < THROTTLE_S:
+                return
+            self._throttle[kind] = wall
+        event = {"type": "event", "t": round(self.now(), 3), "kind": kind, "vehicle": vehicle,
+                 "message": message, "level": level}
+        self.recent_events.append(event)
+        self.hub.publish(event)
+        self.event_log.write({**event, **extra})
+
+    async def _pump_bridge_events(self, bridge: Any) -> None:
+        queue = bridge.subscribe()
+        levels = {"link_lost": "warning", "command_failed": "error", "link_regained": "info",
+                  "statustext": "info", "duplicate_sysid": "error"}
+        while True:
+            ev = await queue.get()
+            if ev.kind == "packet_error":
+                continue
+            if bridge is not self.bridge and self.replay is None:
+                return
+            message = _describe(ev)
+            level = levels.get(ev.kind, "info")
+            if ev.kind == "statustext":
+                sev = ev.data.get("severity")
+                level = "warning" if isinstance(sev, int) and sev <= 4 else "info"
+            self.emit(ev.kind, message, level, ev.sysid)
+            if ev.kind == "link_lost" and ev.sysid is not None:
+                self._vehicle_lost(ev.sysid)
+            elif ev.kind == "link_regained" and ev.sysid is not None:
+                if self.obstacles.remove_lost_vehicle(ev.sysid):
+                    self.emit("obstacle", f"vehicle {ev.sysid} is back: no longer an obstacle",
+                              "info", ev.sysid)
+
+    def _vehicle_lost(self, sysid: int) -> None:
+        mission = self.mission
+        if mission is None or sysid not in mission.sysids or not mission.plan:
+            return
+        state = self.bridge.snapshot().get(sysid)
+        if state is None or state.position is None:
+            return
+        p = self.settings.config.avoidance_params
+        radius = 2.0 * p.r_drone + p.margin
+        velocity = state.velocity or (0.0, 0.0, 0.0)
+        self.obstacles.add_lost_vehicle(sysid, state.position, velocity, radius, self.now(),
+                                        LOST_COAST_S)
+        self.emit("obstacle", f"vehicle {sysid} lost: now a moving obstacle of radius "
+                  f"{radius:.2f} m at its last position", "warning", sysid)
+
+    # ---- frames --------------------------------------------------------------------------
+    def _on_tick(self, report: TickReport) -> None:
+        self._tick_count = report.tick
+        frame = self.state_frame(report)
+        self.last_frame = frame
+        self.hub.publish(frame)
+        if report.source is not None:
+            self.event_log.write({"kind": "tick", "t": round(report.t, 3), "tick": report.tick,
+                                  "source": report.source,
+                                  "solve_ms": self.loop.metrics.solve_ms.last if self.loop else None,
+                                  "inputs": {str(k): [round(x, 4) for x in v]
+                                             for k, v in report.inputs.items()}})
+
+    def state_frame(self, report: TickReport) -> dict[str, Any]:
+        m = self.loop.metrics if self.loop else None
+        plan = self.mission.plan if self.mission else None
+        if self.replay is not None:
+            plan = self.replay.plan
+        reference = None
+        if report.ref_position is not None:
+            reference = {"position": report.ref_position, "velocity": report.ref_velocity}
+            if plan is not self._path_plan or report.tick - self._path_sent_tick >= PATH_EVERY_TICKS:
+                self._path_plan = plan
+                self._path_sent_tick = report.tick
+                self._path = plan.path(120).round(3).tolist() if plan is not None else None
+                reference["path"] = self._path
+        vehicles = []
+        for sysid in sorted(report.snapshot):
+            st = report.snapshot[sysid]
+            vehicles.append({
+                "id": sysid, "position": list(st.position) if st.position else None,
+                "velocity": list(st.velocity) if st.velocity else None, "armed": bool(st.armed),
+                "mode": st.mode, "lost": bool(st.lost), "input": report.inputs.get(sysid)})
+        mission_plan = self.mission.mission_plan if self.mission else None
+        waypoints = mission_plan.waypoints.round(3).tolist() if mission_plan is not None else []
+        ap = self.settings.config.avoidance_params
+        return {
+            "type": "state", "t": round(report.t, 3), "tick": report.tick, "vehicles": vehicles,
+            "reference": reference, "waypoints": waypoints,
+            "plans": {str(k): v for k, v in report.plans.items()},
+            "obstacles": [obstacle_json(o) for o in report.obstacles],
+            "sensing_range_m": ap.sensing_range,
+            "mission": {"state": self.mission.state.value if self.mission else "idle",
+                        "progress": self.mission.progress() if self.mission else 0.0},
+            "metrics": {
+                "solve_ms": m.solve_ms.last if m else None,
+                "min_separation_m": m.min_separation_m if m else None,
+                "min_clearance_m": m.min_clearance_m if m else None,
+                "formation_error_m": m.formation_error_m if m else None,
+                "deadline_ms": m.deadline_ms if m else None,
+                "input_norms": {str(k): float(np.linalg.norm(v)) for k, v in report.inputs.items()},
+                "source": report.source,
+            },
+            "warnings": report.warnings,
+            "replay": self.replay.status() if self.replay is not None else None,
+        }
+
+    # ---- fleet, start checks, replay -----------------------------------------------------
+    def fleet_source(self) -> Any:
+        """The bridge whose vehicles are shown: the replay's while one runs."""
+        return self.replay.bridge if self.replay is not None else self.bridge
+
+    def check_ready_to_start(self) -> None:
+        """Refuse (409) a start with no vehicles, or with vehicles not reporting a position."""
+        snap = self.bridge.snapshot()
+        live = {s: v for s, v in snap.items() if not v.lost}
+        if not live:
+            raise Conflict("cannot start: no vehicle is connected")
+        waiting = sorted(s for s, v in live.items() if v.position is None or v.velocity is None)
+        if waiting:
+            raise Conflict(f"cannot start: vehicle(s) {waiting} report no position yet")
+        if len(live) < self.expected_vehicles:
+            raise Conflict(f"cannot start: {len(live)} of {self.expected_vehicles} expected "
+                           f"vehicles connected")
+
+    async def start_replay(self, name: str, speed: float, shadow: bool) -> dict[str, Any]:
+        from service.mission.machine import MissionState as S
+        from service.recording import resolve
+        from service.replay import ReplayController
+
+        if self.replay is not None:
+            raise Conflict(f"a replay of {self.replay.name} is already running: stop it first")
+        if self.mission is not None and self.mission.state not in (S.IDLE, S.COMPLETED,
+                                                                    S.ABORTED):
+            raise Conflict(f"cannot replay while the mission is {self.mission.state.value}")
+        path = resolve(self.config.record_dir, name)
+        if self.paths is not None and path.resolve() == self.paths.tlog.resolve():
+            raise Conflict("cannot replay the recording of the running session")
+        ctl = await ReplayController.open(path, speed, shadow)
+        self.replay = ctl
+        assert self.loop is not None
+        self.loop.fleet = ctl.bridge
+        self.loop.shadow = True
+        self.spawn(self._pump_bridge_events(ctl.bridge), "replay-events")
+        self.emit("replay", f"replay of {name} started (speed {speed}, shadow {shadow})", "info")
+        return ctl.status()
+
+    async def stop_replay(self) -> None:
+        ctl = self.replay
+        if ctl is None:
+            raise Conflict("no replay is running")
+        if not ctl.owns_bridge:
+            raise Conflict("this service is a replay: stop the process instead")
+        self.replay = None
+        assert self.loop is not None
+        self.loop.fleet = self.bridge
+        self.loop.shadow = self.shadow
+        await ctl.stop()
+        self.emit("replay", f"replay of {ctl.name} stopped", "info")
+
+    def metrics(self) -> dict[str, Any]:
+        assert self.loop is not None
+        return self.loop.metrics.as_dict()
+
+
+def _describe(ev: Any) -> str:
+    d = ev.data or {}
+    who = f"vehicle {ev.sysid}" if ev.sysid is not None else "bridge"
+    if ev.kind == "statustext":
+        return f"{who}: {d.get('text', '')}"
+    if ev.kind == "mode_changed":
+        return f"{who} mode {d.get('old', '?')} -> {d.get('new', d.get('mode', '?'))}"
+    if ev.kind == "armed_changed":
+        return f"{who} {'armed' if d.get('armed') else 'disarmed'}"
+    if ev.kind == "link_lost":
+        return f"{who}: link lost (no heartbeat)"
+    if ev.kind == "link_regained":
+        return f"{who}: link regained"
+    if ev.kind == "vehicle_found":
+        return f"{who} found ({d.get('autopilot', 'unknown')}) on {d.get('link', '?')}"
+    if ev.kind == "command_failed":
+        return f"{who}: {d.get('command', 'command')} failed: {d.get('detail', d)}"
+    return f"{who}: {ev.kind} {d}" if d else f"{who}: {ev.kind}"
+
+
+def default_record_dir() -> Path:
+    return Path("recordings")

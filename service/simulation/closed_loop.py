@@ -1,0 +1,183 @@
+"""The offline closed loop: sense -> reference window -> MPC solve -> apply the first input.
+
+Every tick (paper Sec. II-C: ``x(k+1) = A x(k) + B u*(k)``, then solve again):
+
+1. the obstacles are moved to their current positions (``at_time``) and those within sensing
+   range of at least one drone are handed to the controller (``sensed``) - no prior map;
+2. the reference window for steps 0..K starts at the current time;
+3. ``FormationMPC.solve`` is warm-started with the previous result;
+4. on success the first planned input is applied. A failed solve (``success`` False) falls back
+   to the last good plan shifted by one step (``shifted_plan``); after ``C`` consecutive shifts
+   the plan is exhausted (beyond the control horizon it only repeats its last input, which nobody
+   optimised for the obstacles now in view), and the fleet brakes (``braking_input``) until a
+   solve succeeds again. A non-finite input is treated as a failure, so
+   the plant never sees a NaN. Failures and fallbacks by kind are counted.
+
+The controller can be replaced (``controller=``) by anything with the ``solve``/``reset``
+interface, which is how the tests inject a failing solver.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+
+from service.mpc import (
+    FormationMPC,
+    MPCResult,
+    at_time,
+    braking_input,
+    desired_states,
+    sensed,
+    shifted_plan,
+)
+from service.reference import reference_window
+
+from .metrics import fleet_metrics
+from .plant import Plant, Trajectory
+
+if TYPE_CHECKING:
+    from service.scenario import Scenario
+
+__all__ = ["Controller", "SimulationResult", "simulate"]
+
+
+class Controller(Protocol):
+    def solve(
+        self,
+        x0: np.ndarray,
+        u_prev: np.ndarray,
+        ref_pos: np.ndarray,
+        ref_vel: np.ndarray,
+        obstacles: Sequence[Any] = (),
+        warm: MPCResult | None = None,
+    ) -> MPCResult: ...
+
+    def reset(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class SimulationResult:
+    """One closed-loop run. Arrays are indexed by tick; ``states`` includes the final state."""
+
+    scenario: str
+    method: str
+    formation: str
+    times: np.ndarray  # (T + 1,) s
+    states: np.ndarray  # (T + 1, N, 6) true states at the ticks
+    inputs: np.ndarray  # (T, N, 3) applied inputs
+    plans: np.ndarray  # (T, K + 1, N, 6) the plan behind each applied input
+    desired: np.ndarray  # (T + 1, N, 3) desired formation positions (Eq. 3)
+    reference: np.ndarray  # (T + 1, 3) reference point
+    fallbacks: tuple[str, ...]  # per tick: "none" | "shifted" | "braking"
+    statuses: tuple[str, ...]  # per tick solver status
+    solve_times_s: np.ndarray  # (T,)
+    trajectory: Trajectory  # exact piecewise-quadratic trajectory (sub-steps)
+    obstacles: tuple[Any, ...]  # as defined at t = 0
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+
+def simulate(
+    scenario: Scenario,
+    *,
+    controller: Controller | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> SimulationResult:
+    """Run ``scenario`` in closed loop for ``scenario.duration_s``; see the module docstring."""
+    cfg = scenario.mpc
+    dt, horizon = cfg.dt, cfg.horizon
+    ctrl: Controller = controller or FormationMPC(cfg, scenario.formation)
+    ctrl.reset()
+    plant = Plant(scenario.plant, scenario.initial_states, dt, seed=scenario.seed)
+    n = scenario.n_drones
+    ticks = round(scenario.duration_s / dt)
+    u_prev = np.zeros((n, 3))
+    warm: MPCResult | None = None
+    backup: MPCResult | None = None  # the plan to shift when a solve fails
+    inputs = np.zeros((ticks, n, 3))
+    plans = np.zeros((ticks, horizon + 1, n, 6))
+    states = [plant.x.copy()]
+    solve_times = np.zeros(ticks)
+    fallbacks: list[str] = []
+    statuses: list[str] = []
+    failures = 0
+    shifts = 0  # consecutive shifted-plan ticks
+    for k in range(ticks):
+        t = k * dt
+        x_meas = plant.measure()
+        now = [at_time(o, t) for o in scenario.obstacles]
+        visible = sensed(now, x_meas[:, :3], cfg.avoidance_params.sensing_range)
+        ref_pos, ref_vel = reference_window(scenario.reference, t, dt, horizon)
+        result = ctrl.solve(x_meas, u_prev, ref_pos, ref_vel, visible, warm=warm)
+        solve_times[k] = result.solve_time_s
+        statuses.append(result.status)
+        u = result.first_input() if result.success else None
+        if u is not None and np.all(np.isfinite(u)):
+            kind, backup, warm, shifts = "none", result, result, 0
+        else:
+            failures += 1
+            warm = None  # a failed solve is no warm start
+            shifts += 1
+            exhausted = backup is None or shifts > cfg.control_horizon
+            backup = None if exhausted else shifted_plan(backup)
+            u = backup.first_input() if backup is not None else None
+            if u is not None and np.all(np.isfinite(u)):
+                kind = "shifted"
+            else:
+                kind, backup = "braking", None
+                u = braking_input(x_meas, cfg.limits, dt)
+        fallbacks.append(kind)
+        plan = backup.x if backup is not None else None
+        if plan is not None and plan.shape == plans.shape[1:]:
+            plans[k] = plan
+        else:
+            plans[k] = np.nan
+        inputs[k] = u
+        plant.step(u)
+        states.append(plant.x.copy())
+        u_prev = u
+        if progress is not None:
+            progress(k + 1, ticks)
+
+    times = dt * np.arange(ticks + 1)
+    ref_pos, ref_vel = scenario.reference.sample(times)
+    # One call over the whole run, so rests keep the last heading exactly as the MPC holds it.
+    desired = desired_states(scenario.formation, ref_pos, ref_vel)[..., :3]
+    trajectory = plant.trajectory()
+    state_array = np.array(states)
+    counts = Counter(fallbacks)
+    metrics = fleet_metrics(
+        trajectory=trajectory,
+        tick_times=times,
+        tick_states=state_array,
+        desired_positions=desired,
+        inputs=inputs,
+        dt=dt,
+        obstacles=scenario.obstacles,
+        r_drone=cfg.avoidance_params.r_drone,
+        goal_tolerance_m=scenario.goal_tolerance_m,
+        solve_times_s=solve_times,
+        solver_failures=failures,
+        fallbacks=counts,
+    )
+    return SimulationResult(
+        scenario=scenario.name,
+        method=cfg.avoidance,
+        formation=cfg.formation,
+        times=times,
+        states=state_array,
+        inputs=inputs,
+        plans=plans,
+        desired=desired,
+        reference=ref_pos,
+        fallbacks=tuple(fallbacks),
+        statuses=tuple(statuses),
+        solve_times_s=solve_times,
+        trajectory=trajectory,
+        obstacles=tuple(scenario.obstacles),
+        metrics=metrics,
+    )

@@ -1,0 +1,156 @@
+"""CLI: ``python -m sim_sitl_stub --count N [options]``; runs until SIGINT/SIGTERM, exits 0."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import signal
+import sys
+from collections.abc import Sequence
+
+from .config import StubConfig
+from .errors import StubConfigError
+from .fleet import StubFleet
+
+
+def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
+    parts = text.split(",")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{what}: {text!r} is not {n} comma-separated numbers"
+        ) from None
+    if len(values) != n:
+        raise argparse.ArgumentTypeError(f"{what}: {text!r} has {len(values)} values, expected {n}")
+    return values
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m sim_sitl_stub",
+        description="MAVLink stub vehicles (PX4 / ArduPilot Copter personalities) over UDP. "
+        "Vehicle i (system id i+1) sends to 127.0.0.1:(base-port + i), PX4 SITL style, and "
+        "answers whoever sends to it.",
+    )
+    p.add_argument("--count", type=int, default=1, help="number of vehicles (default 1)")
+    p.add_argument(
+        "--autopilot",
+        choices=("px4", "ardupilot", "mixed"),
+        default="px4",
+        help="personality; mixed alternates px4, ardupilot (default px4)",
+    )
+    p.add_argument("--base-port", type=int, default=14540, help="vehicle i sends to this + i")
+    p.add_argument("--gcs-port", type=int, default=None, help="send every vehicle to this port")
+    p.add_argument("--host", default="127.0.0.1", help="GCS host (default 127.0.0.1)")
+    p.add_argument(
+        "--home",
+        type=lambda s: _floats(s, 3, "--home"),
+        default=StubConfig.home,
+        metavar="LAT,LON,ALT",
+        help="home of vehicle 0 (alt AMSL, m)",
+    )
+    p.add_argument(
+        "--spacing",
+        type=float,
+        default=StubConfig.spacing_m,
+        metavar="M",
+        help="vehicle i's home is i * M east of vehicle 0's",
+    )
+    p.add_argument(
+        "--time-scale",
+        type=float,
+        default=1.0,
+        metavar="X",
+        help="simulated seconds per wall second",
+    )
+    p.add_argument(
+        "--ready-after",
+        type=float,
+        default=StubConfig.ready_after_s,
+        metavar="S",
+        help="arming refused for the first S simulated seconds",
+    )
+    p.add_argument(
+        "--wind",
+        type=lambda s: _floats(s, 3, "--wind"),
+        default=(0.0, 0.0, 0.0),
+        metavar="N,E,D",
+        help="wind velocity, m/s",
+    )
+    p.add_argument(
+        "--noise", type=float, default=0.0, metavar="M", help="position noise standard deviation, m"
+    )
+    p.add_argument(
+        "--latency", type=float, default=0.0, metavar="S", help="link latency each way, s"
+    )
+    p.add_argument(
+        "--loss", type=float, default=0.0, metavar="P", help="packet loss probability each way"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    return p
+
+
+def autopilot_list(kind: str, count: int) -> list[str]:
+    if kind == "mixed":
+        return ["px4" if i % 2 == 0 else "ardupilot" for i in range(count)]
+    return [kind] * count
+
+
+async def run(args: argparse.Namespace) -> None:
+    names = autopilot_list(args.autopilot, args.count)
+    config = StubConfig(
+        autopilot=names[0],  # type: ignore[arg-type]
+        home=args.home,
+        spacing_m=args.spacing,
+        ready_after_s=args.ready_after,
+        time_scale=args.time_scale,
+        wind_ned=args.wind,
+        position_noise_m=args.noise,
+        latency_s=args.latency,
+        packet_loss=args.loss,
+        seed=args.seed,
+    )
+    fleet = StubFleet(
+        args.count,
+        config,
+        base_port=args.base_port,
+        gcs_port=args.gcs_port,
+        autopilots=names,
+        host=args.host,
+    )
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    await fleet.start()
+    try:
+        for v in fleet.vehicles:
+            local = v.local_address
+            print(
+                f"sysid={v.sysid} autopilot={v.autopilot.name} port={v.destination[1]} "
+                f"local={local[0]}:{local[1]}"
+                if local
+                else "",
+                flush=True,
+            )
+        await stop.wait()
+    finally:
+        await fleet.stop()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        asyncio.run(run(args))
+    except StubConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"error: cannot open UDP sockets: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

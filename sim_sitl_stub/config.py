@@ -1,0 +1,77 @@
+"""StubConfig: the settings shared by every vehicle of a stub fleet (frozen, validated)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+from .errors import StubConfigError
+
+AutopilotName = Literal["px4", "ardupilot"]
+AUTOPILOTS: tuple[str, ...] = ("px4", "ardupilot")
+
+
+@dataclass(frozen=True)
+class StubConfig:
+    """Settings of a stub fleet; every time below is simulated time (see ``time_scale``).
+
+    ``wind_ned`` is the wind velocity (m/s, NED, the direction the air moves); the vehicle feels
+    it as a constant disturbance acceleration ``WIND_DRAG_PER_S * wind_ned`` while airborne
+    (see ``dynamics.PointMass``). ``position_noise_m`` is the standard deviation of the Gaussian
+    noise on reported positions (telemetry only; the true state in ``vehicle.state`` is exact).
+    ``latency_s`` delays every datagram in both directions; ``packet_loss`` drops each datagram
+    with that probability in both directions. ``seed`` makes noise and loss reproducible.
+    """
+
+    autopilot: AutopilotName = "px4"
+    home: tuple[float, float, float] = (47.397742, 8.545594, 488.0)
+    spacing_m: float = 5.0
+    ready_after_s: float = 2.0
+    tau_s: float = 0.15
+    a_max: float = 8.0
+    v_max: float = 12.0
+    physics_hz: float = 200.0
+    time_scale: float = 1.0
+    wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    position_noise_m: float = 0.0
+    latency_s: float = 0.0
+    packet_loss: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.autopilot not in AUTOPILOTS:
+            raise StubConfigError(
+                f"StubConfig.autopilot={self.autopilot!r}: expected one of {AUTOPILOTS}"
+            )
+        if len(self.home) != 3 or not all(math.isfinite(v) for v in self.home):
+            raise StubConfigError(f"StubConfig.home={self.home!r}: expected finite (lat, lon, alt)")
+        lat, lon, _ = self.home
+        if not (-89.0 <= lat <= 89.0 and -180.0 <= lon <= 180.0):
+            raise StubConfigError(f"StubConfig.home={self.home!r}: latitude/longitude out of range")
+        if len(self.wind_ned) != 3 or not all(math.isfinite(v) for v in self.wind_ned):
+            raise StubConfigError(
+                f"StubConfig.wind_ned={self.wind_ned!r}: expected 3 finite values"
+            )
+        _positive(self, "tau_s", "a_max", "v_max", "physics_hz", "time_scale")
+        _non_negative(self, "spacing_m", "ready_after_s", "position_noise_m", "latency_s")
+        if self.physics_hz < 100.0:
+            raise StubConfigError(f"StubConfig.physics_hz={self.physics_hz}: must be >= 100")
+        if not 0.0 <= self.packet_loss < 1.0:
+            raise StubConfigError(f"StubConfig.packet_loss={self.packet_loss}: must be in [0, 1)")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int):
+            raise StubConfigError(f"StubConfig.seed={self.seed!r}: must be an int")
+
+
+def _positive(config: StubConfig, *names: str) -> None:
+    for name in names:
+        value = getattr(config, name)
+        if not (isinstance(value, int | float) and math.isfinite(value) and value > 0):
+            raise StubConfigError(f"StubConfig.{name}={value!r}: must be a finite number > 0")
+
+
+def _non_negative(config: StubConfig, *names: str) -> None:
+    for name in names:
+        value = getattr(config, name)
+        if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+            raise StubConfigError(f"StubConfig.{name}={value!r}: must be a finite number >= 0")

@@ -1,0 +1,157 @@
+"""Scenario files: by name and by path, every shipped one loads, errors name file/key/value."""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service.mpc import Cylinder, MPCConfig, Prism
+from service.reference import GaussianReference, WaypointReference
+from service.scenario import Scenario, ScenarioError, load_scenario, scenario_names
+from service.simulation import PlantConfig
+
+SHIPPED = ("case1", "case2", "crossing", "forest", "swap")
+
+MINIMAL = """
+description = "a test scenario"
+duration_s = 5.0
+[formation]
+shape = "polygon"
+count = 3
+radius = 1.5
+[reference]
+kind = "waypoints"
+waypoints = [[0, 0, -5], [10, 0, -5]]
+speed = 1.0
+"""
+
+
+def _write(tmp_path: Path, text: str, name: str = "mine.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def test_shipped_scenarios_are_listed() -> None:
+    assert set(SHIPPED) <= set(scenario_names())
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_every_shipped_scenario_loads(name: str) -> None:
+    s = load_scenario(name)
+    assert isinstance(s, Scenario) and s.name == name and s.description
+    assert isinstance(s.mpc, MPCConfig) and isinstance(s.plant, PlantConfig)
+    assert s.initial_states.shape == (s.n_drones, 6) == (s.formation.offsets.shape[0], 6)
+    assert np.all(np.isfinite(s.initial_states))
+    assert np.all(s.initial_states[:, 2] < 0), "NED: flying altitude means z < 0"
+    assert 0 < s.duration_s <= 60
+    # Nobody starts inside an obstacle or too close to another drone.
+    r = s.mpc.avoidance_params.r_drone
+    for o in s.obstacles:
+        centre = o.center if isinstance(o, Cylinder) else np.mean(o.vertices, axis=0)
+        assert np.min(np.linalg.norm(s.initial_states[:, :2] - centre, axis=1)) > 1.0
+    d = np.linalg.norm(s.initial_states[:, None, :3] - s.initial_states[None, :, :3], axis=-1)
+    assert np.min(d + np.eye(s.n_drones) * 1e9) > 2 * r
+
+
+def test_paper_cases_have_the_paper_setup() -> None:
+    c1, c2 = load_scenario("case1"), load_scenario("case2")
+    assert isinstance(c1.reference, GaussianReference) and c1.mpc.formation == "consensus"
+    assert isinstance(c2.reference, WaypointReference) and c2.mpc.formation == "virtual"
+    for s in (c1, c2):
+        assert s.n_drones == 4
+        angles = np.degrees(np.arctan2(s.formation.offsets[:, 1], s.formation.offsets[:, 0]))
+        np.testing.assert_allclose(np.sort(angles % 360), [45, 135, 225, 315], atol=1e-9)
+        assert any(isinstance(o, Cylinder) for o in s.obstacles)
+        assert any(np.any(np.asarray(o.velocity) != 0) for o in s.obstacles), "a moving obstacle"
+    assert any(isinstance(o, Prism) for o in c1.obstacles + c2.obstacles)
+    # Case 2: horizontal, then a vertical climb (NED: z decreases).
+    wp = c2.reference.waypoints
+    assert wp[1, 2] == wp[0, 2] and wp[1, 0] > wp[0, 0] and wp[2, 2] < wp[1, 2]
+
+
+def test_forest_is_seeded_and_swap_goals_are_antipodal() -> None:
+    a, b = load_scenario("forest"), load_scenario("forest")
+    assert a.n_drones == 16 and len(a.obstacles) >= 10
+    assert [o.center for o in a.obstacles] == [o.center for o in b.obstacles]
+    other = load_scenario("forest", seed=99)
+    assert [o.center for o in other.obstacles] != [o.center for o in a.obstacles]
+    swap = load_scenario("swap")
+    goals = swap.reference.sample(np.array([0.0]))[0] + swap.formation.offsets
+    np.testing.assert_allclose(goals[:, :2], -swap.initial_states[:, :2] , atol=0.35)
+
+
+def test_load_by_path(tmp_path: Path) -> None:
+    s = load_scenario(_write(tmp_path, MINIMAL))
+    assert s.name == "mine" and s.n_drones == 3 and s.obstacles == ()
+    assert s.mpc == MPCConfig()  # defaults where the file is silent
+    same = load_scenario(str(tmp_path / "mine.toml"))
+    np.testing.assert_array_equal(same.initial_states, s.initial_states)
+
+
+def test_overrides() -> None:
+    s = load_scenario("case2", avoidance="explicit", formation="consensus", horizon=30,
+                      control_horizon=15, duration_s=10.0)
+    assert (s.mpc.avoidance, s.mpc.formation, s.mpc.horizon, s.mpc.control_horizon) == (
+        "explicit", "consensus", 30, 15)
+    assert s.duration_s == 10.0
+    base = load_scenario("case2")
+    assert base.mpc.limits == s.mpc.limits  # untouched parts stay
+    replaced = dataclasses.replace(base, mpc=dataclasses.replace(base.mpc, avoidance="log-barrier"))
+    assert replaced.mpc.avoidance == "log-barrier"
+    assert load_scenario("case2", avoidance=None).mpc.avoidance == base.mpc.avoidance
+
+
+@pytest.mark.parametrize(
+    ("edit", "key", "value"),
+    [
+        (("speed = 1.0", "speed = 1.0\nsped = 2.0"), "reference.sped", 2.0),
+        (("speed = 1.0", 'speed = "fast"'), "reference.speed", "fast"),
+        (("count = 3", "count = 2.5"), "formation.count", 2.5),
+        (('kind = "waypoints"', 'kind = "spline"'), "reference.kind", "spline"),
+        (("duration_s = 5.0", "duration_s = -1.0"), "duration_s", -1.0),
+        (("[formation]", "[mpc]\nhorizon = 0\n[formation]"), "mpc", None),
+        (("[formation]", "[mpc.limits]\na_max = -2.0\n[formation]"), "mpc.limits", None),
+        (("[formation]", "[mpc.weights]\nq_poz = 1.0\n[formation]"), "mpc.weights.q_poz", 1.0),
+        (("[formation]", "colour = 'red'\n[formation]"), "colour", "red"),
+    ],
+)
+def test_errors_name_file_key_and_value(tmp_path: Path, edit: tuple, key: str, value: object
+                                        ) -> None:
+    path = _write(tmp_path, MINIMAL.replace(*edit, 1))
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    err = info.value
+    assert err.source == str(path) and err.key == key
+    assert str(path) in str(err) and key in str(err)
+    if value is not None:
+        assert err.value == value and repr(value) in str(err)
+
+
+def test_obstacle_errors(tmp_path: Path) -> None:
+    bad_prism = MINIMAL + """
+[[obstacles]]
+kind = "prism"
+vertices = [[0, 0], [1, 1], [2, 2]]
+"""
+    with pytest.raises(ScenarioError, match=r"obstacles\[0\]"):
+        load_scenario(_write(tmp_path, bad_prism))
+    bad_kind = MINIMAL + '\n[[obstacles]]\nkind = "sphere"\n'
+    with pytest.raises(ScenarioError, match="sphere"):
+        load_scenario(_write(tmp_path, bad_kind))
+
+
+def test_unknown_name_lists_the_known_ones() -> None:
+    with pytest.raises(ScenarioError, match="unknown scenario") as info:
+        load_scenario("case9")
+    assert "case1" in str(info.value) and info.value.key == "name"
+
+
+def test_unknown_override_and_missing_file(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match="colour"):
+        load_scenario("case1", colour="red")
+    with pytest.raises(ScenarioError, match="avoidance"):
+        load_scenario("case1", avoidance="teleport")
+    with pytest.raises(ScenarioError, match="nothere.toml"):
+        load_scenario(tmp_path / "nothere.toml")

@@ -1,0 +1,135 @@
+"""Plant integration and the closed loop's fallbacks (shifted plan, then braking, never NaN)."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from service.mpc import FormationMPC, MPCResult
+from service.scenario import load_scenario
+from service.simulation import Plant, PlantConfig, simulate
+
+
+def test_plant_integrates_the_double_integrator_exactly() -> None:
+    x0 = np.array([[1.0, 2.0, -10.0, 0.5, -0.5, 0.0], [0.0, 0.0, -5.0, 0.0, 0.0, 1.0]])
+    u = np.array([[0.3, -0.2, 0.1], [-1.0, 0.0, 0.5]])
+    for substeps in (1, 7):
+        plant = Plant(PlantConfig(substeps=substeps), x0, dt=0.1)
+        for _ in range(20):
+            plant.step(u)
+        t = 2.0
+        np.testing.assert_allclose(plant.x[:, :3], x0[:, :3] + x0[:, 3:] * t + 0.5 * u * t * t,
+                                   atol=1e-12)
+        np.testing.assert_allclose(plant.x[:, 3:], x0[:, 3:] + u * t, atol=1e-12)
+        traj = plant.trajectory()
+        assert traj.t.shape == (20 * substeps + 1,) and traj.a.shape == (20 * substeps, 2, 3)
+        assert traj.t[-1] == pytest.approx(2.0)
+
+
+def test_actuator_lag_is_first_order() -> None:
+    tau, dt = 0.2, 0.1
+    plant = Plant(PlantConfig(actuator_tau=tau, substeps=10), np.zeros((1, 6)), dt=dt)
+    plant.step(np.array([[1.0, 0.0, 0.0]]))
+    assert plant.accel[0, 0] == pytest.approx(1.0 - np.exp(-dt / tau), rel=1e-12)
+    for _ in range(30):
+        plant.step(np.array([[1.0, 0.0, 0.0]]))
+    assert plant.accel[0, 0] == pytest.approx(1.0, abs=1e-6)
+    # The lag makes the drone lag behind an ideal one.
+    ideal = 0.5 * 3.1**2
+    assert plant.x[0, 0] < ideal - 0.1
+
+
+def test_measurement_noise_is_seeded_and_leaves_the_truth_alone() -> None:
+    cfg = PlantConfig(position_noise=0.05, velocity_noise=0.02)
+    x0 = np.zeros((200, 6))
+    a, b = Plant(cfg, x0, 0.1, seed=3), Plant(cfg, x0, 0.1, seed=3)
+    ma, mb = a.measure(), b.measure()
+    np.testing.assert_array_equal(ma, mb)
+    np.testing.assert_array_equal(a.x, x0)
+    assert np.std(ma[:, :3]) == pytest.approx(0.05, rel=0.15)
+    assert np.std(ma[:, 3:]) == pytest.approx(0.02, rel=0.15)
+    assert not np.array_equal(Plant(cfg, x0, 0.1, seed=4).measure(), ma)
+
+
+def test_plant_rejects_bad_input() -> None:
+    plant = Plant(PlantConfig(), np.zeros((2, 6)), 0.1)
+    with pytest.raises(ValueError, match="finite"):
+        plant.step(np.full((2, 3), np.nan))
+    with pytest.raises(ValueError, match="substeps"):
+        PlantConfig(substeps=0)
+
+
+class FailingMPC:
+    """A real FormationMPC whose result is replaced by a failure (NaN plan) on chosen ticks."""
+
+    def __init__(self, scenario, fail_ticks) -> None:
+        self.inner = FormationMPC(scenario.mpc, scenario.formation)
+        self.fail_ticks = set(fail_ticks)
+        self.tick = 0
+        self.results: list[MPCResult] = []
+
+    def reset(self) -> None:
+        self.inner.reset()
+        self.tick = 0
+
+    def solve(self, x0, u_prev, ref_pos, ref_vel, obstacles=(), warm=None) -> MPCResult:
+        result = self.inner.solve(x0, u_prev, ref_pos, ref_vel, obstacles, warm=warm)
+        if self.tick in self.fail_ticks:
+            result = dataclasses.replace(result, success=False, status="injected failure",
+                                         u=np.full_like(result.u, np.nan))
+        self.results.append(result)
+        self.tick += 1
+        return result
+
+
+@pytest.fixture(scope="module")
+def short_case2():
+    return load_scenario("case2", duration_s=4.0)
+
+
+def test_failed_solves_fly_the_shifted_plan(short_case2) -> None:
+    ctrl = FailingMPC(short_case2, range(10, 14))
+    result = simulate(short_case2, controller=ctrl)
+    assert result.fallbacks[10:14] == ("shifted",) * 4
+    assert set(result.fallbacks[:10] + result.fallbacks[14:]) == {"none"}
+    assert result.metrics["solver_failures"] == 4
+    assert result.metrics["fallbacks_shifted"] == 4 and result.metrics["fallbacks_braking"] == 0
+    # Tick 10 + s applies step s + 1 of the plan solved at tick 9.
+    last_good = ctrl.results[9]
+    for s in range(4):
+        np.testing.assert_allclose(result.inputs[10 + s], last_good.u[1 + s], atol=1e-12)
+    assert np.all(np.isfinite(result.states)) and np.all(np.isfinite(result.inputs))
+
+
+def test_persistent_failure_brakes_after_the_plan_is_exhausted(short_case2) -> None:
+    c = short_case2.mpc.control_horizon
+    ctrl = FailingMPC(short_case2, range(5, 10_000))
+    result = simulate(short_case2, controller=ctrl)
+    assert result.fallbacks[5:5 + c] == ("shifted",) * c
+    assert set(result.fallbacks[5 + c:]) == {"braking"}
+    assert result.metrics["solver_failures"] == len(result.fallbacks) - 5
+    assert result.metrics["fallbacks_braking"] == len(result.fallbacks) - 5 - c
+    assert np.all(np.isfinite(result.inputs)) and np.all(np.isfinite(result.states))
+    a_max = short_case2.mpc.limits.a_max
+    assert np.max(np.abs(result.inputs)) <= a_max + 1e-9
+    # Braking slows the fleet: speeds fall monotonically once braking has begun.
+    speed = np.linalg.norm(result.states[5 + c + 1:, :, 3:], axis=-1).max(axis=1)
+    assert np.all(np.diff(speed) <= 1e-9) and speed[-1] < speed[0]
+
+
+def test_failure_without_any_plan_brakes_at_once(short_case2) -> None:
+    moving = dataclasses.replace(short_case2, initial_states=short_case2.initial_states.copy())
+    moving.initial_states[:, 3] = 1.0  # flying north at 1 m/s
+    result = simulate(moving, controller=FailingMPC(moving, range(10_000)))
+    assert set(result.fallbacks) == {"braking"}
+    np.testing.assert_allclose(result.states[-1, :, 3:], 0.0, atol=1e-9)
+
+
+def test_closed_loop_result_shapes_and_sensing(short_case2) -> None:
+    result = simulate(short_case2)
+    t = len(result.times) - 1
+    n, k = short_case2.n_drones, short_case2.mpc.horizon
+    assert t == 40 and result.states.shape == (t + 1, n, 6) and result.inputs.shape == (t, n, 3)
+    assert result.plans.shape == (t, k + 1, n, 6) and result.desired.shape == (t + 1, n, 3)
+    np.testing.assert_allclose(result.plans[:, 0], result.states[:-1], atol=1e-9)
+    assert result.metrics["ticks"] == t and result.metrics["solver_failures"] == 0

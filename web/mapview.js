@@ -1,0 +1,591 @@
+// Top-down map of the fleet (north up, east right): grid, reference and its path, waypoints,
+// obstacles with their safety rings and velocities, sensing ranges, trails, MPC plans, drones,
+// and the warnings highlighted. Drawing happens in draw(), called from the rAF loop.
+import { arrow, gridLabel, niceStep, obstacleClearance, traceGrownPolygon } from "./geometry.js";
+import { Viewport } from "./viewport.js";
+
+const CLICK_SLOP_PX = 4;
+const VELOCITY_ARROW_S = 2.0;   // a velocity arrow points where the thing will be in this many seconds
+
+export class MapView {
+  /**
+   * @param {HTMLCanvasElement} canvas
+   * @param {import("./store.js").Store} store
+   * @param {object} hooks {onAddObstacle(x, y), onMoveObstacle(obs, dx, dy), onSelectObstacle(obs|null),
+   *                        onDraftChange(), onCursor(x, y)}
+   */
+  constructor(canvas, store, hooks) {
+    this.canvas = canvas;
+    this.ctx = canvas.getContext("2d");
+    this.store = store;
+    this.hooks = hooks;
+    this.view = new Viewport();
+    this.tool = "select";
+    this.show = { sensing: false, plans: true, trails: true, follow: false };
+    this.draft = null;             // {points: [[x, y, z]], selected: index | -1} while editing waypoints
+    this.selectedObstacle = null;  // id
+    this.moving = null;            // {id, dx, dy} obstacle drag preview (world metres)
+    this.drag = null;
+    this.dirty = true;
+    this.fitted = false;
+    this.dpr = 1;
+    new ResizeObserver(() => this.resize()).observe(canvas);
+    this.resize();
+    this.bindInput();
+  }
+
+  resize() {
+    const r = this.canvas.getBoundingClientRect();
+    this.dpr = window.devicePixelRatio || 1;
+    this.canvas.width = Math.max(1, Math.round(r.width * this.dpr));
+    this.canvas.height = Math.max(1, Math.round(r.height * this.dpr));
+    this.view.width = r.width;
+    this.view.height = r.height;
+    this.dirty = true;
+  }
+
+  setTool(tool) {
+    this.tool = tool;
+    this.canvas.classList.toggle("tool-obstacle", tool === "obstacle");
+    this.canvas.classList.toggle("tool-waypoints", tool === "waypoints");
+    this.dirty = true;
+  }
+
+  /** Bounding box of everything worth seeing, [xmin, xmax, ymin, ymax] or null. */
+  extent() {
+    const xs = [];
+    const ys = [];
+    const add = (x, y) => {
+      if (Number.isFinite(x) && Number.isFinite(y)) {
+        xs.push(x);
+        ys.push(y);
+      }
+    };
+    const s = this.store;
+    for (const v of s.vehicles.values()) if (v.position) add(v.position[0], v.position[1]);
+    for (const p of s.referencePath) add(p[0], p[1]);
+    for (const p of s.waypoints) add(p[0], p[1]);
+    for (const o of s.obstacles) {
+      if (o.kind === "prism") for (const p of o.vertices || []) add(p[0], p[1]);
+      else if (o.center) {
+        add(o.center[0] - o.radius, o.center[1] - o.radius);
+        add(o.center[0] + o.radius, o.center[1] + o.radius);
+      }
+    }
+    if (this.draft) for (const p of this.draft.points) add(p[0], p[1]);
+    if (!xs.length) return null;
+    return [Math.min(...xs), Math.max(...xs), Math.min(...ys), Math.max(...ys)];
+  }
+
+  fit() {
+    const e = this.extent();
+    if (!e) return false;
+    this.view.fit(e[0] - 2, e[1] + 2, e[2] - 2, e[3] + 2);
+    this.dirty = true;
+    return true;
+  }
+
+  // ---- input -------------------------------------------------------------------------------
+
+  eventPos(ev) {
+    const r = this.canvas.getBoundingClientRect();
+    return [ev.clientX - r.left, ev.clientY - r.top];
+  }
+
+  /** The obstacle under screen point (sx, sy), with a few pixels of slack for thin ones. */
+  obstacleAt(sx, sy) {
+    const [x, y] = this.view.toWorld(sx, sy);
+    const slack = 6 / this.view.scale;
+    let best = null;
+    let bestD = Infinity;
+    for (const o of this.store.obstacles) {
+      const d = obstacleClearance(o, x, y);
+      if (d <= slack && d < bestD) {
+        best = o;
+        bestD = d;
+      }
+    }
+    return best;
+  }
+
+  draftPointAt(sx, sy) {
+    if (!this.draft) return -1;
+    const pts = this.draft.points;
+    for (let i = pts.length - 1; i >= 0; i--) {
+      const [px, py] = this.view.toScreen(pts[i][0], pts[i][1]);
+      if (Math.hypot(px - sx, py - sy) <= 8) return i;
+    }
+    return -1;
+  }
+
+  bindInput() {
+    const c = this.canvas;
+    c.addEventListener("wheel", (ev) => {
+      ev.preventDefault();
+      const [sx, sy] = this.eventPos(ev);
+      this.view.zoomAt(sx, sy, Math.exp(-ev.deltaY * 0.0015));
+      this.dirty = true;
+    }, { passive: false });
+
+    c.addEventListener("contextmenu", (ev) => {
+      if (this.tool !== "waypoints" || !this.draft) return;
+      ev.preventDefault();
+      const i = this.draftPointAt(...this.eventPos(ev));
+      if (i >= 0) {
+        this.draft.points.splice(i, 1);
+        this.draft.selected = -1;
+        this.hooks.onDraftChange();
+        this.dirty = true;
+      }
+    });
+
+    c.addEventListener("pointerdown", (ev) => {
+      if (ev.button !== 0) return;
+      const [sx, sy] = this.eventPos(ev);
+      c.setPointerCapture(ev.pointerId);
+      const d = { sx, sy, lastX: sx, lastY: sy, moved: false, kind: "pan", target: null };
+      if (this.tool === "select") {
+        const o = this.obstacleAt(sx, sy);
+        if (o) {
+          d.kind = "obstacle";
+          d.target = o;
+          this.moving = { id: o.id, dx: 0, dy: 0 };
+        }
+      } else if (this.tool === "waypoints" && this.draft) {
+        const i = this.draftPointAt(sx, sy);
+        if (i >= 0) {
+          d.kind = "waypoint";
+          d.target = i;
+          this.draft.selected = i;
+          this.hooks.onDraftChange();
+        } else {
+          d.kind = "click";
+        }
+      } else if (this.tool === "obstacle") {
+        d.kind = "click";
+      }
+      this.drag = d;
+    });
+
+    c.addEventListener("pointermove", (ev) => {
+      const [sx, sy] = this.eventPos(ev);
+      const [wx, wy] = this.view.toWorld(sx, sy);
+      this.hooks.onCursor(wx, wy);
+      const d = this.drag;
+      if (!d) return;
+      if (!d.moved && Math.hypot(sx - d.sx, sy - d.sy) > CLICK_SLOP_PX) {
+        d.moved = true;
+        if (d.kind === "click") d.kind = "pan";
+        c.classList.add("dragging");
+      }
+      if (!d.moved) return;
+      if (d.kind === "pan") {
+        this.view.panBy(sx - d.lastX, sy - d.lastY);
+        this.show.follow = false;
+      } else if (d.kind === "obstacle") {
+        const [x0, y0] = this.view.toWorld(d.sx, d.sy);
+        this.moving = { id: d.target.id, dx: wx - x0, dy: wy - y0 };
+      } else if (d.kind === "waypoint") {
+        const p = this.draft.points[d.target];
+        p[0] = wx;
+        p[1] = wy;
+        this.hooks.onDraftChange();
+      }
+      d.lastX = sx;
+      d.lastY = sy;
+      this.dirty = true;
+    });
+
+    const finish = (ev) => {
+      const d = this.drag;
+      this.drag = null;
+      c.classList.remove("dragging");
+      if (!d) return;
+      const [sx, sy] = this.eventPos(ev);
+      const [wx, wy] = this.view.toWorld(sx, sy);
+      if (d.kind === "obstacle") {
+        if (d.moved && this.moving) {
+          this.hooks.onMoveObstacle(d.target, this.moving.dx, this.moving.dy);
+        } else {
+          this.moving = null;
+          this.selectedObstacle = d.target.id;
+          this.hooks.onSelectObstacle(d.target);
+        }
+      } else if (d.kind === "click" && !d.moved && ev.type === "pointerup") {
+        if (this.tool === "obstacle") this.hooks.onAddObstacle(wx, wy);
+        else if (this.tool === "waypoints" && this.draft) {
+          const alt = this.hooks.draftAltitude ? this.hooks.draftAltitude() : 5;
+          this.draft.points.push([wx, wy, -alt]);
+          this.draft.selected = this.draft.points.length - 1;
+          this.hooks.onDraftChange();
+        }
+      } else if (d.kind === "pan" && !d.moved && this.tool === "select") {
+        this.selectedObstacle = null;
+        this.hooks.onSelectObstacle(null);
+      }
+      this.dirty = true;
+    };
+    c.addEventListener("pointerup", finish);
+    c.addEventListener("pointercancel", finish);
+  }
+
+  // ---- drawing -----------------------------------------------------------------------------
+
+  draw() {
+    const s = this.store;
+    if (!this.fitted && s.vehicles.size && this.fit()) this.fitted = true;
+    if (this.show.follow) this.follow();
+    const ctx = this.ctx;
+    ctx.setTransform(this.dpr, 0, 0, this.dpr, 0, 0);
+    ctx.clearRect(0, 0, this.view.width, this.view.height);
+    this.drawGrid(ctx);
+    this.drawReference(ctx);
+    this.drawWaypoints(ctx, s.waypoints, "#f0b429", Boolean(this.draft));
+    const warn = this.warningTargets();
+    this.drawObstacles(ctx, warn);
+    if (this.show.sensing) this.drawSensing(ctx);
+    if (this.show.trails) this.drawTrails(ctx);
+    if (this.show.plans) this.drawPlans(ctx);
+    this.drawDrones(ctx, warn);
+    if (this.draft) this.drawDraft(ctx);
+    this.drawScale(ctx);
+    this.dirty = false;
+  }
+
+  follow() {
+    let n = 0;
+    let sx = 0;
+    let sy = 0;
+    for (const v of this.store.vehicles.values()) {
+      if (!v.position) continue;
+      sx += v.position[0];
+      sy += v.position[1];
+      n++;
+    }
+    if (n) {
+      this.view.cn = sx / n;
+      this.view.ce = sy / n;
+    }
+  }
+
+  drawGrid(ctx) {
+    const v = this.view;
+    const step = niceStep(70 / v.scale);
+    const [nTop, eLeft] = v.toWorld(0, 0);
+    const [nBot, eRight] = v.toWorld(v.width, v.height);
+    ctx.lineWidth = 1;
+    ctx.font = "10px ui-monospace, monospace";
+    ctx.fillStyle = "#6b7888";
+    ctx.textBaseline = "top";
+    for (let e = Math.ceil(eLeft / step) * step; e <= eRight; e += step) {
+      const [sx] = v.toScreen(0, e);
+      ctx.strokeStyle = Math.abs(e) < step / 2 ? "#3a4758" : "#1c2430";
+      ctx.beginPath();
+      ctx.moveTo(Math.round(sx) + 0.5, 0);
+      ctx.lineTo(Math.round(sx) + 0.5, v.height);
+      ctx.stroke();
+      ctx.fillText(`${gridLabel(e, step)}`, sx + 2, v.height - 12);
+    }
+    for (let n = Math.ceil(nBot / step) * step; n <= nTop; n += step) {
+      const [, sy] = v.toScreen(n, 0);
+      ctx.strokeStyle = Math.abs(n) < step / 2 ? "#3a4758" : "#1c2430";
+      ctx.beginPath();
+      ctx.moveTo(0, Math.round(sy) + 0.5);
+      ctx.lineTo(v.width, Math.round(sy) + 0.5);
+      ctx.stroke();
+      ctx.fillText(`${gridLabel(n, step)}`, 2, sy + 2);
+    }
+    ctx.fillStyle = "#8593a3";
+    ctx.fillText("N ↑  E →  (m)", v.width - 86, 4);
+  }
+
+  drawScale(ctx) {
+    const v = this.view;
+    const step = niceStep(80 / v.scale);
+    const len = step * v.scale;
+    const x0 = v.width - len - 14;
+    const y0 = v.height - 22;
+    ctx.strokeStyle = "#d9e1ea";
+    ctx.lineWidth = 2;
+    ctx.beginPath();
+    ctx.moveTo(x0, y0);
+    ctx.lineTo(x0 + len, y0);
+    ctx.stroke();
+    ctx.fillStyle = "#d9e1ea";
+    ctx.textBaseline = "bottom";
+    ctx.fillText(`${gridLabel(step, step)} m`, x0, y0 - 2);
+  }
+
+  polyline(ctx, pts, getX, getY, n) {
+    ctx.beginPath();
+    let started = false;
+    for (let i = 0; i < n; i++) {
+      const x = getX(pts, i);
+      const y = getY(pts, i);
+      if (!Number.isFinite(x) || !Number.isFinite(y)) continue;
+      const [sx, sy] = this.view.toScreen(x, y);
+      if (started) ctx.lineTo(sx, sy);
+      else {
+        ctx.moveTo(sx, sy);
+        started = true;
+      }
+    }
+    ctx.stroke();
+  }
+
+  drawReference(ctx) {
+    const s = this.store;
+    const path = s.referencePath;
+    if (path.length > 1) {
+      ctx.strokeStyle = "rgba(240, 180, 41, 0.45)";
+      ctx.lineWidth = 1.5;
+      ctx.setLineDash([6, 4]);
+      this.polyline(ctx, path, (p, i) => p[i][0], (p, i) => p[i][1], path.length);
+      ctx.setLineDash([]);
+    }
+    const tr = s.referenceTrail;
+    if (tr.length > 1) {
+      ctx.strokeStyle = "rgba(240, 180, 41, 0.9)";
+      ctx.lineWidth = 1.5;
+      this.polyline(ctx, tr, (r, i) => r.get(i, 0), (r, i) => r.get(i, 1), tr.length);
+    }
+    if (s.reference?.position) {
+      const [x, y] = s.reference.position;
+      const [sx, sy] = this.view.toScreen(x, y);
+      ctx.fillStyle = "#f0b429";
+      ctx.beginPath();
+      ctx.moveTo(sx, sy - 7);
+      ctx.lineTo(sx + 7, sy);
+      ctx.lineTo(sx, sy + 7);
+      ctx.lineTo(sx - 7, sy);
+      ctx.closePath();
+      ctx.fill();
+      const vel = s.reference.velocity;
+      if (vel) {
+        ctx.strokeStyle = "#f0b429";
+        ctx.lineWidth = 1.5;
+        const [ex, ey] = this.view.toScreen(x + vel[0] * VELOCITY_ARROW_S, y + vel[1] * VELOCITY_ARROW_S);
+        arrow(ctx, sx, sy, ex, ey);
+      }
+      ctx.fillStyle = "#f0b429";
+      ctx.textBaseline = "middle";
+      ctx.fillText("ref", sx + 9, sy - 8);
+    }
+  }
+
+  drawWaypoints(ctx, pts, color, faded) {
+    if (!pts.length) return;
+    ctx.globalAlpha = faded ? 0.35 : 1;
+    ctx.strokeStyle = color;
+    ctx.lineWidth = 1;
+    ctx.fillStyle = color;
+    ctx.textBaseline = "bottom";
+    pts.forEach((p, i) => {
+      const [sx, sy] = this.view.toScreen(p[0], p[1]);
+      ctx.strokeRect(sx - 5, sy - 5, 10, 10);
+      ctx.fillText(`W${i + 1}`, sx + 7, sy - 4);
+    });
+    ctx.globalAlpha = 1;
+  }
+
+  drawDraft(ctx) {
+    const pts = this.draft.points;
+    ctx.strokeStyle = "#ff8c42";
+    ctx.lineWidth = 1.5;
+    ctx.setLineDash([4, 3]);
+    this.polyline(ctx, pts, (p, i) => p[i][0], (p, i) => p[i][1], pts.length);
+    ctx.setLineDash([]);
+    ctx.textBaseline = "bottom";
+    pts.forEach((p, i) => {
+      const [sx, sy] = this.view.toScreen(p[0], p[1]);
+      ctx.fillStyle = i === this.draft.selected ? "#ffffff" : "#ff8c42";
+      ctx.beginPath();
+      ctx.arc(sx, sy, 6, 0, 2 * Math.PI);
+      ctx.fill();
+      ctx.fillStyle = "#ff8c42";
+      ctx.fillText(`${i + 1}`, sx + 8, sy - 4);
+    });
+  }
+
+  /** Which drones / obstacles the current warnings point at. */
+  warningTargets() {
+    const drones = new Set();
+    const obstacles = new Set();
+    const pairs = [];
+    const s = this.store;
+    for (const w of s.activeWarnings()) {
+      const ids = Array.isArray(w.ids) ? w.ids : [];
+      const nums = ids.filter((i) => typeof i === "number" || /^\d+$/.test(String(i))).map(Number);
+      const strs = ids.filter((i) => typeof i === "string" && !/^\d+$/.test(i));
+      for (const id of nums) drones.add(id);
+      if (w.kind === "separation" && nums.length >= 2) pairs.push([nums[0], nums[1]]);
+      if (w.kind === "clearance") {
+        for (const id of strs) obstacles.add(id);
+        // No obstacle named: highlight the one nearest each warned drone.
+        if (!strs.length) {
+          for (const id of nums) {
+            const v = s.vehicles.get(id);
+            if (!v?.position) continue;
+            let best = null;
+            let bestD = Infinity;
+            for (const o of s.obstacles) {
+              const d = obstacleClearance(o, v.position[0], v.position[1]);
+              if (d < bestD) {
+                bestD = d;
+                best = o;
+              }
+            }
+            if (best) obstacles.add(best.id);
+          }
+        }
+      }
+    }
+    return { drones, obstacles, pairs };
+  }
+
+  drawObstacles(ctx, warn) {
+    const s = this.store;
+    const grow = s.avoidance.r_drone + s.avoidance.margin;
+    const scale = this.view.scale;
+    for (const o of s.obstacles) {
+      const moving = this.moving && this.moving.id === o.id ? this.moving : null;
+      const dx = moving ? moving.dx : 0;
+      const dy = moving ? moving.dy : 0;
+      const hot = warn.obstacles.has(o.id);
+      const selected = this.selectedObstacle === o.id;
+      const body = hot ? "rgba(255, 92, 92, 0.35)" : "rgba(133, 147, 163, 0.28)";
+      const edge = hot ? "#ff5c5c" : selected ? "#4aa3ff" : o.source === "lost_vehicle" ? "#e86bd2" : "#a9b4c2";
+      let cx;
+      let cy;
+      if (o.kind === "prism" && Array.isArray(o.vertices) && o.vertices.length >= 3) {
+        const pts = o.vertices.map((p) => this.view.toScreen(p[0] + dx, p[1] + dy));
+        ctx.beginPath();
+        pts.forEach(([px, py], i) => (i ? ctx.lineTo(px, py) : ctx.moveTo(px, py)));
+        ctx.closePath();
+        ctx.fillStyle = body;
+        ctx.fill();
+        ctx.strokeStyle = edge;
+        ctx.lineWidth = selected || hot ? 2 : 1;
+        ctx.stroke();
+        ctx.setLineDash([3, 3]);
+        ctx.lineWidth = 1;
+        traceGrownPolygon(ctx, pts, grow * scale);
+        ctx.stroke();
+        ctx.setLineDash([]);
+        cx = pts.reduce((a, p) => a + p[0], 0) / pts.length;
+        cy = pts.reduce((a, p) => a + p[1], 0) / pts.length;
+      } else if (o.center) {
+        [cx, cy] = this.view.toScreen(o.center[0] + dx, o.center[1] + dy);
+        ctx.beginPath();
+        ctx.arc(cx, cy, Math.max(1, o.radius * scale), 0, 2 * Math.PI);
+        ctx.fillStyle = body;
+        ctx.fill();
+        ctx.strokeStyle = edge;
+        ctx.lineWidth = selected || hot ? 2 : 1;
+        ctx.stroke();
+        ctx.setLineDash([3, 3]);
+        ctx.lineWidth = 1;
+        ctx.beginPath();
+        ctx.arc(cx, cy, (o.radius + grow) * scale, 0, 2 * Math.PI);
+        ctx.stroke();
+        ctx.setLineDash([]);
+      } else continue;
+      const vel = o.velocity || [0, 0];
+      if (Math.hypot(vel[0], vel[1]) > 1e-3) {
+        ctx.strokeStyle = edge;
+        ctx.lineWidth = 1.5;
+        arrow(ctx, cx, cy, cx + vel[1] * VELOCITY_ARROW_S * scale, cy - vel[0] * VELOCITY_ARROW_S * scale, 8);
+      }
+      ctx.fillStyle = edge;
+      ctx.textBaseline = "middle";
+      ctx.fillText(String(o.id), cx + 3, cy);
+    }
+  }
+
+  drawSensing(ctx) {
+    const r = this.store.sensingRange * this.view.scale;
+    if (!(r > 0)) return;
+    ctx.lineWidth = 1;
+    for (const v of this.store.vehicles.values()) {
+      if (!v.position) continue;
+      const [sx, sy] = this.view.toScreen(v.position[0], v.position[1]);
+      ctx.strokeStyle = v.color;
+      ctx.globalAlpha = 0.25;
+      ctx.beginPath();
+      ctx.arc(sx, sy, r, 0, 2 * Math.PI);
+      ctx.stroke();
+    }
+    ctx.globalAlpha = 1;
+  }
+
+  drawTrails(ctx) {
+    ctx.lineWidth = 1;
+    ctx.globalAlpha = 0.55;
+    for (const v of this.store.vehicles.values()) {
+      const tr = v.trail;
+      if (tr.length < 2) continue;
+      ctx.strokeStyle = v.color;
+      this.polyline(ctx, tr, (r, i) => r.get(i, 0), (r, i) => r.get(i, 1), tr.length);
+    }
+    ctx.globalAlpha = 1;
+  }
+
+  drawPlans(ctx) {
+    ctx.lineWidth = 1.2;
+    ctx.setLineDash([2, 3]);
+    for (const [key, plan] of Object.entries(this.store.plans)) {
+      if (!Array.isArray(plan) || plan.length < 2) continue;
+      const v = this.store.vehicles.get(Number(key));
+      ctx.strokeStyle = v ? v.color : "#ffffff";
+      this.polyline(ctx, plan, (p, i) => p[i][0], (p, i) => p[i][1], plan.length);
+    }
+    ctx.setLineDash([]);
+  }
+
+  drawDrones(ctx, warn) {
+    const s = this.store;
+    const rPx = Math.max(4, s.avoidance.r_drone * this.view.scale);
+    ctx.font = "11px ui-monospace, monospace";
+    for (const [a, b] of warn.pairs) {
+      const pa = s.vehicles.get(a)?.position;
+      const pb = s.vehicles.get(b)?.position;
+      if (!pa || !pb) continue;
+      const [x1, y1] = this.view.toScreen(pa[0], pa[1]);
+      const [x2, y2] = this.view.toScreen(pb[0], pb[1]);
+      ctx.strokeStyle = "#ff5c5c";
+      ctx.lineWidth = 2;
+      ctx.beginPath();
+      ctx.moveTo(x1, y1);
+      ctx.lineTo(x2, y2);
+      ctx.stroke();
+    }
+    for (const v of s.vehicles.values()) {
+      if (!v.position) continue;
+      const [sx, sy] = this.view.toScreen(v.position[0], v.position[1]);
+      if (v.velocity) {
+        ctx.strokeStyle = v.color;
+        ctx.lineWidth = 1.5;
+        const [ex, ey] = this.view.toScreen(
+          v.position[0] + v.velocity[0] * VELOCITY_ARROW_S, v.position[1] + v.velocity[1] * VELOCITY_ARROW_S);
+        arrow(ctx, sx, sy, ex, ey);
+      }
+      ctx.beginPath();
+      ctx.arc(sx, sy, rPx, 0, 2 * Math.PI);
+      ctx.fillStyle = v.lost ? "#444c57" : v.color;
+      ctx.fill();
+      ctx.lineWidth = 1.5;
+      ctx.strokeStyle = v.armed ? "#ffffff" : "#0c1015";
+      ctx.stroke();
+      if (warn.drones.has(v.id)) {
+        ctx.strokeStyle = "#ff5c5c";
+        ctx.lineWidth = 2.5;
+        ctx.beginPath();
+        ctx.arc(sx, sy, rPx + 6, 0, 2 * Math.PI);
+        ctx.stroke();
+      }
+      ctx.fillStyle = v.lost ? "#ff5c5c" : "#ffffff";
+      ctx.textBaseline = "bottom";
+      ctx.fillText(v.lost ? `${v.id} LOST` : String(v.id), sx + rPx + 2, sy - rPx);
+    }
+  }
+}

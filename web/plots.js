@@ -1,0 +1,137 @@
+// Rolling time plots: solve time vs the tick deadline, minimum separation / clearance vs their
+// safety lines, formation error, and |u| per drone. Data come from the store's rings.
+import { Chart, paddedRange } from "./chart.js";
+
+function drawSeries(chart, ring, color, t0) {
+  const ctx = chart.ctx;
+  ctx.strokeStyle = color;
+  ctx.lineWidth = 1.3;
+  ctx.beginPath();
+  let started = false;
+  // Find the first sample inside the window by scanning back from the newest (rings are in time order).
+  let i = ring.length - 1;
+  while (i > 0 && ring.get(i - 1, 0) >= t0) i--;
+  if (i > 0) i--;
+  for (; i < ring.length; i++) {
+    const v = ring.get(i, 1);
+    if (!Number.isFinite(v)) continue;
+    const px = chart.sx(ring.get(i, 0));
+    const py = chart.sy(v);
+    if (started) ctx.lineTo(px, py);
+    else {
+      ctx.moveTo(px, py);
+      started = true;
+    }
+  }
+  ctx.stroke();
+}
+
+function windowMax(ring, t0) {
+  let hi = -Infinity;
+  let lo = Infinity;
+  for (let i = ring.length - 1; i >= 0; i--) {
+    if (ring.get(i, 0) < t0) break;
+    const v = ring.get(i, 1);
+    if (Number.isFinite(v)) {
+      hi = Math.max(hi, v);
+      lo = Math.min(lo, v);
+    }
+  }
+  return [lo, hi];
+}
+
+function legend(chart, items) {
+  const ctx = chart.ctx;
+  let x = chart.width - chart.pad.r;
+  ctx.textBaseline = "top";
+  for (let k = items.length - 1; k >= 0; k--) {
+    const [label, color] = items[k];
+    const w = ctx.measureText(label).width;
+    x -= w;
+    ctx.fillStyle = color;
+    ctx.fillText(label, x, 2);
+    x -= 10;
+  }
+}
+
+export class Plots {
+  constructor(canvases, store) {
+    this.store = store;
+    this.window = 60;
+    this.charts = {
+      solve: new Chart(canvases.solve),
+      dist: new Chart(canvases.dist),
+      ferr: new Chart(canvases.ferr),
+      input: new Chart(canvases.input),
+    };
+    this.drawn = -1;
+  }
+
+  draw() {
+    const s = this.store;
+    const resized = Object.values(this.charts).some((c) => c.resized);
+    if (this.drawn === s.version && !resized) return;
+    this.drawn = s.version;
+    for (const c of Object.values(this.charts)) c.resized = false;
+    const t1 = Math.max(s.t, this.window);
+    const t0 = t1 - this.window;
+    const sr = s.series;
+
+    // solve time vs deadline
+    {
+      const c = this.charts.solve;
+      const [, hi] = windowMax(sr.solve, t0);
+      const deadline = sr.deadline.last(1);
+      const top = Math.max(Number.isFinite(hi) ? hi : 0, Number.isFinite(deadline) ? deadline * 1.15 : 10);
+      c.setRange(t0, t1, 0, top * 1.05);
+      c.begin("solve time (ms)");
+      c.hline(deadline, "#ff5c5c", "deadline");
+      drawSeries(c, sr.solve, "#4aa3ff", t0);
+      c.end();
+    }
+    // minimum distances vs safety lines
+    {
+      const c = this.charts.dist;
+      const sep = s.separationLimit();
+      const clr = s.clearanceLimit();
+      const [lo1, hi1] = windowMax(sr.separation, t0);
+      const [lo2, hi2] = windowMax(sr.clearance, t0);
+      const lo = Math.min(0, lo1, lo2);
+      const hi = Math.max(sep, clr, Number.isFinite(hi1) ? hi1 : 0, Number.isFinite(hi2) ? hi2 : 0);
+      c.setRange(t0, t1, lo, hi * 1.1 + 0.1);
+      c.begin("min distance (m)");
+      c.hline(sep, "#ff5c5c", "separation limit");
+      c.hline(clr, "#ff8c42", "clearance limit", "left");
+      drawSeries(c, sr.separation, "#4aa3ff", t0);
+      drawSeries(c, sr.clearance, "#3fbf7f", t0);
+      legend(c, [["separation", "#4aa3ff"], ["clearance", "#3fbf7f"]]);
+      c.end();
+    }
+    // formation error
+    {
+      const c = this.charts.ferr;
+      const [, hi] = windowMax(sr.formation, t0);
+      c.setRange(t0, t1, 0, Math.max(0.5, Number.isFinite(hi) ? hi * 1.1 : 0));
+      c.begin("formation error (m)");
+      drawSeries(c, sr.formation, "#e86bd2", t0);
+      c.end();
+    }
+    // input magnitude per drone
+    {
+      const c = this.charts.input;
+      let hi = 0.5;
+      for (const ring of sr.inputs.values()) {
+        const [, h] = windowMax(ring, t0);
+        if (Number.isFinite(h)) hi = Math.max(hi, h);
+      }
+      const [, top] = paddedRange(0, hi, 0.5);
+      c.setRange(t0, t1, 0, top);
+      c.begin("|u| per drone (m/s²)");
+      for (const [id, ring] of sr.inputs) {
+        const v = s.vehicles.get(id);
+        drawSeries(c, ring, v ? v.color : "#ffffff", t0);
+      }
+      c.end();
+    }
+  }
+}
