@@ -264,8 +264,8 @@ class Bridge:
                 rec.drops += gap
         return on_gap
 
-    def _publish(self, kind: str, sysid: int | None, **data: Any) -> None:
-        self._bus.publish(BridgeEvent(kind, sysid, data))  # type: ignore[arg-type]
+    def _publish(self, event_kind: str, sysid: int | None, **data: Any) -> None:
+        self._bus.publish(BridgeEvent(event_kind, sysid, data))  # type: ignore[arg-type]
 
     def _on_link_error(self, link: Link, kind: str, detail: str) -> None:
         if (link.name, kind) not in self._error_events:  # one event per kind per link

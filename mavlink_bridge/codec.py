@@ -14,9 +14,11 @@ import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
+import struct
 import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
+from operator import itemgetter
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -49,6 +51,20 @@ FrameHandler = Callable[[int, int, int, int, bytes, "Message | None"], None]
 ErrorHandler = Callable[[str, str], None]
 
 ERROR_KINDS = ("bad_crc", "parse_errors", "unknown_ids", "signature_rejected")
+
+
+def _fast_entry(cls: type) -> tuple[type, struct.Struct, itemgetter, int] | None:
+    """Decoding plan for messages of scalar fields only (no arrays, no strings), or None."""
+    if len(cls.orders) < 2 or sum(cls.lengths) != len(cls.lengths):
+        return None
+    if any(t.startswith("char") for t in cls.fieldtypes):
+        return None
+    return cls, cls.unpacker, itemgetter(*cls.orders), cls.unpacker.size
+
+
+# The parser has already checked the CRC; this skips pymavlink's second pass over the frame and
+# its per-field Python loops (the bulk of the ingest cost for positions at 50 Hz x 64 vehicles).
+_FAST = {mid: e for mid, cls in mavlink.mavlink_map.items() if (e := _fast_entry(cls)) is not None}
 
 
 def signing_timestamp(t_unix: float | None = None) -> int:
@@ -169,6 +185,7 @@ class FrameParser:
                     i = self._truncated(i, n)
                     continue
                 plen = buf[i + 1]
+                incompat = 0
                 hdr = HEADER_V1
                 flen = HEADER_V1 + plen + 2
                 seq = buf[i + 2]
@@ -206,7 +223,19 @@ class FrameParser:
             frame = bytes(buf[i:i + flen])
             i += flen
             msg = None
-            if wanted is None or msgid in wanted:
+            fast = None if self.signing else _FAST.get(msgid)
+            if fast is not None and (wanted is None or msgid in wanted):
+                cls, unpacker, getter, size = fast
+                payload = frame[hdr:hdr + plen]
+                if plen != size:  # MAVLink 2 drops trailing zeros; newer peers may add fields
+                    payload = payload[:size] if plen > size else payload + bytes(size - plen)
+                msg = cls(*getter(unpacker.unpack(payload)))
+                msg._msgbuf = bytearray(frame)
+                msg._payload = payload
+                msg._crc = crc
+                msg._header = mavlink.MAVLink_header(
+                    msgid, incompat if hdr == HEADER_V2 else 0, 0, plen, seq, sysid, compid)
+            elif wanted is None or msgid in wanted:
                 try:
                     msg = self._mav.decode(bytearray(frame))
                 except mavlink.MAVError as exc:

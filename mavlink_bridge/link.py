@@ -40,6 +40,7 @@ class LinkStats:
     signature_rejected: int = 0
     send_errors: int = 0
     duplicate_sysid: int = 0      # frames from a second source claiming a known system id
+    handler_errors: int = 0       # exceptions raised while handling a frame (bugs; logged once)
     peers: int = 0
     connected: bool = False
 
@@ -65,10 +66,12 @@ class Link:
         self._parsers: dict[Address, FrameParser] = {}
         self._retired = ParserCounters()
         self._last_seq: dict[tuple[Address, int, int], int] = {}
+        self._valid_peers: dict[Address, None] = {}  # addresses that sent a valid frame, in order
         self.drops = 0
         self.packets_out = 0
         self.bytes_out = 0
         self.duplicate_sysid = 0
+        self.handler_errors = 0
         self._logged: set[str] = set()
 
     async def start(self) -> None:
@@ -79,7 +82,8 @@ class Link:
 
     @property
     def peers(self) -> list[Address]:
-        return list(self._parsers)
+        """Addresses that sent at least one valid frame (garbage senders are not peers)."""
+        return list(self._valid_peers)
 
     # --- inbound --------------------------------------------------------------------------------
     def _parser(self, addr: Address) -> FrameParser:
@@ -89,6 +93,7 @@ class Link:
                 # Forget the oldest peer's parser; keep its counts.
                 old_addr = next(iter(self._parsers))
                 self._retire(self._parsers.pop(old_addr))
+                self._valid_peers.pop(old_addr, None)
             p = FrameParser(lambda mid, s, c, q, raw, msg, a=addr:
                             self._frame(a, mid, s, c, q, raw, msg),
                             on_error=self._error, wanted=self._wanted,
@@ -97,13 +102,18 @@ class Link:
         return p
 
     def _retire(self, p: FrameParser) -> None:
-        r, c = self._retired, p.counters
-        for f in ("frames_ok", "bad_crc", "parse_errors", "unknown_ids", "signature_rejected",
-                  "bytes_in", "bytes_ok", "bytes_skipped"):
-            setattr(r, f, getattr(r, f) + getattr(c, f))
+        _add_counters(self._retired, p.counters)
 
     def _on_data(self, data: bytes, addr: Address) -> None:
-        self._parser(addr).feed(data, datagram=self.transport.datagram)
+        try:
+            self._parser(addr).feed(data, datagram=self.transport.datagram)
+        except Exception:
+            # A bug in a handler must not kill the transport's reader: count it, log it once.
+            self.handler_errors += 1
+            if "handler" not in self._logged:
+                self._logged.add("handler")
+                log.exception("%s: error while handling a received packet (further ones only "
+                              "counted)", self.name)
 
     def _on_reset(self) -> None:
         # A new TCP connection: bytes held from the old one belong to no frame.
@@ -111,6 +121,7 @@ class Link:
             self._retire(p)
         self._parsers.clear()
         self._last_seq.clear()
+        self._valid_peers.clear()
 
     def _frame(self, addr: Address, msgid: int, sysid: int, compid: int, seq: int, raw: bytes,
                msg: Message | None) -> None:
@@ -122,6 +133,8 @@ class Link:
                 self.drops += gap
                 self._on_gap(sysid, compid, gap)
         self._last_seq[key] = seq
+        if addr not in self._valid_peers:
+            self._valid_peers[addr] = None
         self._on_frame_cb(self, addr, msgid, sysid, compid, raw, msg)
 
     def _on_gap(self, sysid: int, compid: int, gap: int) -> None:
@@ -154,7 +167,7 @@ class Link:
         """Send one encoding of ``msg`` to every known peer (or the default one); (raw, count)."""
         if self.transport.read_only:
             return None, 0
-        targets: list[Address | None] = list(self._parsers) if self.transport.datagram else []
+        targets: list[Address | None] = list(self._valid_peers) if self.transport.datagram else []
         if not targets and self.transport.default_address is not None:
             targets = [None]
         if not targets:
@@ -170,11 +183,10 @@ class Link:
 
     # --- stats ----------------------------------------------------------------------------------
     def counters(self) -> ParserCounters:
+        """The parser counts of this link, summed over its peers (and forgotten peers)."""
         total = ParserCounters()
         for c in [self._retired, *(p.counters for p in self._parsers.values())]:
-            for f in ("frames_ok", "bad_crc", "parse_errors", "unknown_ids", "signature_rejected",
-                      "bytes_in", "bytes_ok", "bytes_skipped"):
-                setattr(total, f, getattr(total, f) + getattr(c, f))
+            _add_counters(total, c)
         return total
 
     def stats(self) -> LinkStats:
@@ -184,15 +196,27 @@ class Link:
             bytes_in=c.bytes_in, bytes_out=self.bytes_out, drops=self.drops, bad_crc=c.bad_crc,
             parse_errors=c.parse_errors, unknown_ids=c.unknown_ids,
             signature_rejected=c.signature_rejected, send_errors=self.transport.send_errors,
-            duplicate_sysid=self.duplicate_sysid, peers=len(self._parsers),
+            duplicate_sysid=self.duplicate_sysid, handler_errors=self.handler_errors,
+            peers=len(self._valid_peers),
             connected=self.transport.connected)
+
+
+_COUNTER_FIELDS = ("frames_ok", "bad_crc", "parse_errors", "unknown_ids", "signature_rejected",
+                   "bytes_in", "bytes_ok", "bytes_skipped")
+
+
+def _add_counters(into: ParserCounters, c: ParserCounters) -> None:
+    for f in _COUNTER_FIELDS:
+        setattr(into, f, getattr(into, f) + getattr(c, f))
+    for mid, n in c.by_msgid.items():
+        into.by_msgid[mid] = into.by_msgid.get(mid, 0) + n
 
 
 def sum_stats(items: list[LinkStats]) -> LinkStats:
     """The "total" row: every count summed; connected if any link is."""
     fields = ("packets_in", "packets_out", "bytes_in", "bytes_out", "drops", "bad_crc",
               "parse_errors", "unknown_ids", "signature_rejected", "send_errors",
-              "duplicate_sysid", "peers")
+              "duplicate_sysid", "handler_errors", "peers")
     totals = {f: sum(getattr(s, f) for s in items) for f in fields}
     return LinkStats(name="total", connected=any(s.connected for s in items), **totals)
 

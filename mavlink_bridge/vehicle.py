@@ -190,8 +190,6 @@ class VehicleRecord:
         self.velocity = (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01)
         self.global_boot_ms = m.time_boot_ms
         self.last_position_time = time.monotonic()
-        if not self._offset_from_home:
-            self._estimate_offset()
 
     def _handle_LOCAL_POSITION_NED(self, m: Message) -> None:
         self.local_position = (m.x, m.y, m.z)
@@ -203,17 +201,21 @@ class VehicleRecord:
     def _estimate_offset(self) -> None:
         """Fleet NED of the local origin from the latest global and local fixes (used until a
         HOME_POSITION gives it exactly); the local fix is moved to the global one's time."""
-        if self.position is None or self.local_position is None or self.local_velocity is None:
+        p, lp, lv = self.position, self.local_position, self.local_velocity
+        if p is None or lp is None or lv is None:
             return
         dt = (self.global_boot_ms - self.local_boot_ms) * 1e-3
         if abs(dt) > 0.2:
             return
-        lp, lv, p = self.local_position, self.local_velocity, self.position
-        est = tuple(p[k] - (lp[k] + lv[k] * dt) for k in range(3))
+        ex = p[0] - (lp[0] + lv[0] * dt)
+        ey = p[1] - (lp[1] + lv[1] * dt)
+        ez = p[2] - (lp[2] + lv[2] * dt)
         o = self.local_offset
-        # Low-pass: the two messages are not sampled at the same instant.
-        self.local_offset = est if o is None else tuple(  # type: ignore[assignment]
-            o[k] + 0.2 * (est[k] - o[k]) for k in range(3))
+        if o is None:
+            self.local_offset = (ex, ey, ez)
+        else:  # low-pass: GPS-derived and local fixes each carry their own noise
+            self.local_offset = (o[0] + 0.2 * (ex - o[0]), o[1] + 0.2 * (ey - o[1]),
+                                 o[2] + 0.2 * (ez - o[2]))
 
     def _handle_HOME_POSITION(self, m: Message) -> None:
         lat, lon, alt = m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3

@@ -22,6 +22,7 @@ from typing import Any
 __all__ = ["COMMANDS", "EXIT_FAILED", "EXIT_OK", "EXIT_USAGE", "build_parser", "main"]
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
+DESCRIPTION = "Fly a drone fleet in formation, collision-free, with one centralized MPC."
 
 SubParsers = Any  # argparse._SubParsersAction is private
 
@@ -209,7 +210,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="formation-gcs", description=__doc__.splitlines()[0])
+    parser = _Parser(prog="formation-gcs", description=DESCRIPTION)
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     subparsers.required = True
     for add in COMMANDS:

@@ -2,12 +2,12 @@
 altitude), drawn with matplotlib's Agg backend (no display needed).
 
 The top view has x (north) to the right and y (east) up, as the paper's x-y plots. Drawn: every
-drone's path, the reference path (dashed), the formation shape at a few instants
-(lines joining the drones in index order, closed), the obstacles - cylinders as circles, prisms
-as polygons, moving ones at their start (solid) and end (faded) positions joined by an arrow - in
-the top view, and the same paths against altitude (-z) in the side view. The side view's
-horizontal axis is the distance along the reference's overall horizontal direction (start to
-end), or north if the reference does not move horizontally.
+drone's path, the reference path (dashed), the formation shape at a few instants (lines joining
+each drone to its nearest neighbours in the formation), the obstacles - cylinders as circles,
+prisms as polygons, moving ones at their start (solid) and end (faded) positions joined by an
+arrow - in the top view, and the same paths against altitude (-z) in the side view. The side
+view's horizontal axis is the distance along the reference's overall horizontal direction (start
+to end), or north if the reference does not move horizontally.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from matplotlib.patches import Circle, FancyArrowPatch, Polygon
 
 from service.simulation.closed_loop import SimulationResult
 
-__all__ = ["plot_result", "save_plot"]
+__all__ = ["plot_result", "save_plot", "shape_edges"]
 
 
 def _along_track_axis(reference: np.ndarray) -> np.ndarray:
@@ -45,6 +45,19 @@ def _obstacle_centre(obstacle: Any) -> np.ndarray:
     if hasattr(obstacle, "radius"):
         return np.asarray(obstacle.center, dtype=float)
     return np.asarray(obstacle.vertices, dtype=float).mean(axis=0)
+
+
+def shape_edges(offsets: np.ndarray) -> list[tuple[int, int]]:
+    """Pairs to join when drawing the formation: each drone with its nearest neighbours in the
+    formation (within 5 % of its nearest distance) - the sides of a polygon, the lines of a grid,
+    and separate shapes for separate groups."""
+    n = offsets.shape[0]
+    if n < 2:
+        return []
+    d = np.linalg.norm(offsets[:, None] - offsets[None], axis=-1) + np.diag(np.full(n, np.inf))
+    nearest = d.min(axis=1)
+    return [(i, j) for i in range(n) for j in range(i + 1, n)
+            if d[i, j] <= 1.05 * nearest[i] or d[i, j] <= 1.05 * nearest[j]]
 
 
 def _formation_instants(n_ticks: int, count: int = 5) -> np.ndarray:
@@ -81,11 +94,13 @@ def plot_result(result: SimulationResult, title: str | None = None) -> Figure:
     for i in range(n):
         top.plot(pos[:, i, 0], pos[:, i, 1], color=colours[i], lw=1.3, label=f"drone {i}", zorder=5)
         side.plot(along(pos[:, i]), -pos[:, i, 2], color=colours[i], lw=1.3, label=f"drone {i}")
+    edges = shape_edges(result.offsets)
     for k in _formation_instants(len(result.times)):
-        ring = np.vstack([pos[k], pos[k][:1]])
-        top.plot(ring[:, 0], ring[:, 1], "-", color="0.5", lw=0.8, zorder=6)
+        for i, j in edges:
+            seg = pos[k, [i, j]]
+            top.plot(seg[:, 0], seg[:, 1], "-", color="0.5", lw=0.8, zorder=6)
+            side.plot(along(seg), -seg[:, 2], "-", color="0.5", lw=0.8)
         top.plot(pos[k, :, 0], pos[k, :, 1], "o", color="0.2", ms=3, zorder=7)
-        side.plot(along(ring), -ring[:, 2], "-", color="0.5", lw=0.8)
         side.plot(along(pos[k]), -pos[k, :, 2], "o", color="0.2", ms=3)
     top.plot([], [], "o-", color="0.4", ms=3, lw=0.8, label="formation")
 

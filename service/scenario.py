@@ -9,7 +9,8 @@ documented by the shipped scenarios; in short::
     duration_s = 40.0              # simulated time
     goal_tolerance_m = 0.5
     seed = 0
-    [mpc]                          # any MPCConfig field; sub-tables limits / weights / avoidance
+    [mpc]                          # MPCConfig fields; also [mpc.limits], [mpc.weights],
+                                   # [mpc.avoidance_params]
     [formation]                    # shape = "polygon" | "grid" | "offsets"; edges for consensus
     [reference]                    # kind = "waypoints" | "gaussian" | "static"
     [initial]                      # optional; default: at rest on the formation at t = 0
@@ -227,11 +228,15 @@ class _MPCFlat:
 def formation_offsets(table: _Table) -> np.ndarray:
     """Offsets (N, 3) from a shape description: polygon, grid or explicit offsets.
 
+    Offsets are in the formation's body frame (x forward along the reference velocity, y right,
+    z down; Eq. 3 rotates them, see ``service.mpc.formation``); for a static reference the body
+    frame is the NED frame.
+
     * ``shape = "polygon"``: ``count`` drones on a horizontal circle of ``radius`` about the
-      reference point, the first at ``angle_deg`` from north (a square at 45 degrees is
-      ``count = 4, angle_deg = 45``, paper Sec. IV).
+      reference point, the first at ``angle_deg`` from the forward axis towards the right (a
+      square at 45 degrees is ``count = 4, angle_deg = 45``, paper Sec. IV).
     * ``shape = "grid"``: ``rows`` x ``cols`` drones ``spacing`` apart, centred on the point.
-    * ``shape = "offsets"``: an explicit ``offsets`` list of [north, east, down].
+    * ``shape = "offsets"``: an explicit ``offsets`` list of [forward, right, down].
     """
     shape = table.string("shape", choices=("polygon", "grid", "offsets"))
     if shape == "offsets":

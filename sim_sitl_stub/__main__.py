@@ -100,7 +100,7 @@ def autopilot_list(kind: str, count: int) -> list[str]:
 async def run(args: argparse.Namespace) -> None:
     names = autopilot_list(args.autopilot, args.count)
     config = StubConfig(
-        autopilot=names[0],  # type: ignore[arg-type]
+        autopilot="px4" if names[0] == "px4" else "ardupilot",
         home=args.home,
         spacing_m=args.spacing,
         ready_after_s=args.ready_after,

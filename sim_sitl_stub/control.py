@@ -28,31 +28,30 @@ IGNORE_ACC = (64, 128, 256)
 FORCE_SET = 512
 
 
+OptVec3 = tuple[float | None, float | None, float | None]
+
+
 @dataclass(frozen=True)
 class Setpoint:
     """One SET_POSITION_TARGET_LOCAL_NED in the vehicle's local NED frame (None = ignored)."""
 
     time: float
     type_mask: int
-    position: tuple[float | None, float | None, float | None]
-    velocity: tuple[float | None, float | None, float | None]
-    acceleration: tuple[float | None, float | None, float | None]
+    position: OptVec3
+    velocity: OptVec3
+    acceleration: OptVec3
 
     @classmethod
     def from_fields(cls, time: float, type_mask: int, pos: Vec3, vel: Vec3, acc: Vec3) -> Setpoint:
-        def pick(values: Vec3, bits: tuple[int, int, int]) -> tuple[float | None, ...]:
-            return tuple(
-                None if (type_mask & b) or not math.isfinite(x) else float(x)
-                for x, b in zip(values, bits, strict=True)
-            )
+        def one(x: float, bit: int) -> float | None:
+            return None if (type_mask & bit) or not math.isfinite(x) else float(x)
+
+        def pick(values: Vec3, bits: tuple[int, int, int]) -> OptVec3:
+            return one(values[0], bits[0]), one(values[1], bits[1]), one(values[2], bits[2])
 
         return cls(
-            time,
-            type_mask,
-            pick(pos, IGNORE_POS),
-            pick(vel, IGNORE_VEL),  # type: ignore[arg-type]
-            pick(acc, IGNORE_ACC),
-        )  # type: ignore[arg-type]
+            time, type_mask, pick(pos, IGNORE_POS), pick(vel, IGNORE_VEL), pick(acc, IGNORE_ACC)
+        )
 
     @property
     def is_empty(self) -> bool:
@@ -151,6 +150,37 @@ class GoTo(Behaviour):
             KV_VEL * (vy_sp - v[1]),
             KP_POS * (self.z - p[2]) - KD_POS * v[2],
         )
+
+
+class ReturnHome(Behaviour):
+    """RTL: climb to the return altitude (if lower), fly to home (local origin), descend."""
+
+    def __init__(
+        self,
+        p: list[float],
+        return_alt: float,
+        climb_speed: float,
+        cruise_speed: float,
+        land_speed: float,
+    ) -> None:
+        self.cruise_speed, self.land_speed = cruise_speed, land_speed
+        self.phase: Behaviour = Climb((p[0], p[1]), min(p[2], -return_alt), climb_speed)
+
+    @property
+    def climbing(self) -> bool:
+        return isinstance(self.phase, Climb)
+
+    @property
+    def descending(self) -> bool:
+        return isinstance(self.phase, Descend)
+
+    def accel(self, p: list[float], v: list[float]) -> Vec3:
+        phase = self.phase
+        if phase.done and isinstance(phase, Climb):
+            self.phase = GoTo((0.0, 0.0), phase.target_z, self.cruise_speed)
+        elif phase.done and isinstance(phase, GoTo):
+            self.phase = Descend((0.0, 0.0), self.land_speed)
+        return self.phase.accel(p, v)
 
 
 class FollowSetpoint(Behaviour):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import socket
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from types import TracebackType
 
 from .clock import SimClock
@@ -62,7 +62,7 @@ class StubFleet:
         self.clock = SimClock(config.time_scale)
         self.vehicles: list[StubVehicle] = []
         for i, name in enumerate(names):
-            port = gcs_port if gcs_port is not None else base_port + i  # type: ignore[operator]
+            port = gcs_port if gcs_port is not None else (base_port or 0) + i
             home = ned_to_geodetic(config.home, 0.0, i * config.spacing_m, 0.0)
             self.vehicles.append(StubVehicle(i, config, name, home, (host, port), self.clock))
         self._task: asyncio.Task[None] | None = None
@@ -118,9 +118,29 @@ class StubFleet:
         """Wait until the fleet's simulated clock has advanced by ``sim_seconds``."""
         target = self.clock.now + sim_seconds
         while self.clock.now < target:
-            if self._task is None or self._task.done():
-                raise RuntimeError("StubFleet.sleep: the fleet is not running")
+            self._check_running("sleep")
             await asyncio.sleep(TICK_WALL_S)
+
+    def _check_running(self, caller: str) -> None:
+        if self._task is None:
+            raise RuntimeError(f"StubFleet.{caller}: the fleet is not running (start() it)")
+        if self._task.done():
+            self._task.result()  # re-raises what killed the scheduler loop
+            raise RuntimeError(f"StubFleet.{caller}: the scheduler loop has ended")
+
+    async def wait_until(self, predicate: Callable[[], bool], timeout_s: float) -> float:
+        """Poll ``predicate`` every scheduler tick until it holds; returns the simulated time then.
+
+        ``timeout_s`` is simulated seconds; raises TimeoutError naming it when it passes first.
+        """
+        deadline = self.clock.now + timeout_s
+        while True:
+            if predicate():
+                return self.clock.now
+            if self.clock.now > deadline:
+                raise TimeoutError(f"condition not met within {timeout_s} simulated seconds")
+            self._check_running("wait_until")
+            await asyncio.sleep(TICK_WALL_S / 5)
 
     async def __aenter__(self) -> StubFleet:
         await self.start()

@@ -17,9 +17,9 @@ from .control import (
     Climb,
     Descend,
     FollowSetpoint,
-    GoTo,
     Hold,
     Idle,
+    ReturnHome,
     Setpoint,
     clip_horizontal,
 )
@@ -62,9 +62,7 @@ class Autopilot(ABC):
         self.mode = self.initial_mode()
         self.behaviour: Behaviour = Idle()
         self.params = ParamTable(self.make_params(core.sysid, core.config), self.param_encoding)
-        self.airborne_since_arm = False
         self._landed_since: float | None = None
-        self._rtl_phase = ""
 
     # ---- personality-specific -------------------------------------------------------------
     @abstractmethod
@@ -144,7 +142,6 @@ class Autopilot(ABC):
                 self.core.statustext(SEV_CRITICAL, why)
                 return FAILED
         self.armed = True
-        self.airborne_since_arm = False
         self._landed_since = t
         self.behaviour = Idle() if self.pm.on_ground else Hold()
         self.core.statustext(SEV_INFO, "Armed")
@@ -174,10 +171,9 @@ class Autopilot(ABC):
         self.behaviour = Descend((p[0], p[1]), speed)
 
     def start_rtl(self, return_alt: float, climb_speed: float) -> None:
-        p = self.pm.p
-        z = min(p[2], -return_alt)
-        self._rtl_phase = "climb"
-        self.behaviour = Climb((p[0], p[1]), z, climb_speed)
+        self.behaviour = ReturnHome(
+            self.pm.p, return_alt, climb_speed, self.rtl_speed(), self.land_speed()
+        )
 
     def hold(self) -> None:
         self.behaviour = Hold() if not self.pm.on_ground else Idle()
@@ -188,13 +184,22 @@ class Autopilot(ABC):
         else:
             self.behaviour = FollowSetpoint(setpoint)
 
+    def _climbing(self) -> bool:
+        b = self.behaviour
+        return isinstance(b, Climb) or (isinstance(b, ReturnHome) and b.climbing)
+
+    def _descending(self) -> bool:
+        b = self.behaviour
+        return isinstance(b, Descend) or (isinstance(b, ReturnHome) and b.descending)
+
     @property
     def landed_state(self) -> int:
-        if self.pm.landed and not (self.armed and isinstance(self.behaviour, Climb)):
+        """MAV_LANDED_STATE for EXTENDED_SYS_STATE."""
+        if self.pm.landed and not (self.armed and self._climbing()):
             return LANDED_ON_GROUND
-        if isinstance(self.behaviour, Climb) and self._rtl_phase != "climb":
+        if isinstance(self.behaviour, Climb):
             return LANDED_TAKEOFF
-        if isinstance(self.behaviour, Descend):
+        if self._descending():
             return LANDED_LANDING
         return LANDED_IN_AIR
 
@@ -211,26 +216,16 @@ class Autopilot(ABC):
         if not self.armed:
             return
         pm = self.pm
-        if not pm.on_ground:
-            self.airborne_since_arm = True
         if isinstance(self.behaviour, Climb) and self.behaviour.done:
-            if self._rtl_phase == "climb":
-                self._rtl_phase = "cruise"
-                self.behaviour = GoTo((0.0, 0.0), pm.p[2], self.rtl_speed())
-            else:
-                self.on_takeoff_done(t)
-        elif isinstance(self.behaviour, GoTo) and self.behaviour.done:
-            self._rtl_phase = "land"
-            self.start_landing(self.land_speed())
-        if not pm.landed or isinstance(self.behaviour, Climb):
+            self.on_takeoff_done(t)
+        if not pm.landed or self._climbing():
             self._landed_since = None
             return
         if self._landed_since is None:
             self._landed_since = t
         landed_for = t - self._landed_since
-        if self.mode in self.landing_modes() or isinstance(self.behaviour, Descend):
+        if self.mode in self.landing_modes() or self._descending():
             if landed_for >= LAND_DISARM_AFTER_S:
-                self._rtl_phase = ""
                 self._disarm("Landing detected, disarmed")
         else:
             delay = self.preflight_disarm_s()

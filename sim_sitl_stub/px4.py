@@ -24,6 +24,7 @@ from .personality import (
     TEMPORARILY_REJECTED,
     UNSUPPORTED,
     Autopilot,
+    VehicleCore,
 )
 
 MAIN_MANUAL, MAIN_ALTCTL, MAIN_POSCTL, MAIN_AUTO, MAIN_OFFBOARD = 1, 2, 3, 4, 6
@@ -74,7 +75,7 @@ class PX4(Autopilot):
     mav_autopilot = 12  # MAV_AUTOPILOT_PX4
     param_encoding = "bytewise"
 
-    def __init__(self, core, start_time: float) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, core: VehicleCore, start_time: float) -> None:
         super().__init__(core, start_time)
         self._setpoint_times: deque[float] = deque(maxlen=256)
         self._last_setpoint: Setpoint | None = None

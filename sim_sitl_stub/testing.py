@@ -17,6 +17,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil
 
+Vec3 = tuple[float, float, float]
 POLL_S = 0.002
 ACCEL_ONLY_MASK = 3135
 
@@ -118,10 +119,10 @@ class GcsLink:
         self,
         sysid: int,
         type_mask: int,
-        pos=(0.0, 0.0, 0.0),
-        vel=(0.0, 0.0, 0.0),
-        acc=(0.0, 0.0, 0.0),
-    ) -> None:  # type: ignore[no-untyped-def]
+        pos: Vec3 = (0.0, 0.0, 0.0),
+        vel: Vec3 = (0.0, 0.0, 0.0),
+        acc: Vec3 = (0.0, 0.0, 0.0),
+    ) -> None:
         self.conn.mav.set_position_target_local_ned_send(
             0, sysid, 1, 1, type_mask, *pos, *vel, *acc, 0, 0
         )

@@ -13,7 +13,7 @@ import math
 import random
 import socket
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -37,13 +37,22 @@ CMD_GET_MESSAGE_INTERVAL, CMD_SET_MESSAGE_INTERVAL, CMD_REQUEST_MESSAGE = 510, 5
 CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
 MSG_AUTOPILOT_VERSION, MSG_HOME_POSITION = 148, 242
 
+# REQUEST_DATA_STREAM (deprecated, still what MAVProxy/Mission Planner send to ArduPilot):
+# MAV_DATA_STREAM id -> the message ids ArduCopter puts in that group.
+DATA_STREAM_GROUPS: dict[int, tuple[int, ...]] = {
+    2: (1, 24),  # EXTENDED_STATUS: SYS_STATUS, GPS_RAW_INT
+    6: (32, 33),  # POSITION: LOCAL_POSITION_NED, GLOBAL_POSITION_INT
+    10: (30,),  # EXTRA1: ATTITUDE
+    12: (147, 193, 245),  # EXTRA3: BATTERY_STATUS, EKF_STATUS_REPORT, EXTENDED_SYS_STATE
+}
+
 
 @dataclass(frozen=True)
 class StubState:
     """True state of a vehicle for tests (local NED about its own home, simulated time)."""
 
     sysid: int
-    autopilot: Literal["px4", "ardupilot"]
+    autopilot: str  # "px4" | "ardupilot"
     time: float
     position: tuple[float, float, float]
     velocity: tuple[float, float, float]
@@ -115,6 +124,7 @@ class StubVehicle:
             "PARAM_REQUEST_LIST": self._on_param_request_list,
             "PARAM_REQUEST_READ": self._on_param_request_read,
             "PARAM_SET": self._on_param_set,
+            "REQUEST_DATA_STREAM": self._on_request_data_stream,
             "TIMESYNC": self._on_timesync,
             "PING": self._on_ping,
         }
@@ -128,7 +138,7 @@ class StubVehicle:
         sock = transport.get_extra_info("socket")
         if sock is not None:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, SOCKET_RCVBUF)
-        self._transport = transport  # type: ignore[assignment]
+        self._transport = transport
         self.running = True
 
     def close(self) -> None:
@@ -151,7 +161,7 @@ class StubVehicle:
             self.sysid,
             ap.name,
             self.time,
-            (pm.p[0], pm.p[1], pm.p[2]),  # type: ignore[arg-type]
+            (pm.p[0], pm.p[1], pm.p[2]),
             (pm.v[0], pm.v[1], pm.v[2]),
             (pm.a[0], pm.a[1], pm.a[2]),
             ap.armed,
@@ -329,6 +339,19 @@ class StubVehicle:
             hz = 1e6 / interval_us
         self.streams.set_rate(msgid, hz, t)
         return ACCEPTED
+
+    def _on_request_data_stream(self, msg: Any) -> None:
+        if not self._for_me(msg):
+            return
+        groups = (
+            DATA_STREAM_GROUPS.values()
+            if msg.req_stream_id == 0
+            else (DATA_STREAM_GROUPS.get(msg.req_stream_id, ()),)
+        )
+        hz = float(msg.req_message_rate) if msg.start_stop else 0.0
+        for group in groups:
+            for msgid in group:
+                self.streams.set_rate(msgid, hz, self._clock.now)
 
     def _on_setpoint(self, msg: Any) -> None:
         if not self._for_me(msg) or msg.coordinate_frame != FRAME_LOCAL_NED:

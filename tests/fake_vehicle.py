@@ -7,6 +7,7 @@ check the bridge against an independent MAVLink implementation.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import time
 from dataclasses import dataclass, field
@@ -14,7 +15,7 @@ from typing import Any
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 
 class _Sink:
@@ -70,11 +71,9 @@ class FakeVehicle(asyncio.DatagramProtocol):
     async def close(self) -> None:
         for t in self._tasks:
             t.cancel()
-        for t in self._tasks:
-            try:
+        for t in list(self._tasks):
+            with contextlib.suppress(asyncio.CancelledError):
                 await t
-            except asyncio.CancelledError:
-                pass
         if self.transport is not None:
             self.transport.close()
 
@@ -142,7 +141,8 @@ class FakeVehicle(asyncio.DatagramProtocol):
             self.custom_mode = int(m.param2) << 16 if self.autopilot == 12 else int(m.param2)
         if m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM and script.result == 0:
             armed = mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-            self.base_mode = (self.base_mode | armed) if m.param1 == 1 else (self.base_mode & ~armed)
+            on = m.param1 == 1
+            self.base_mode = (self.base_mode | armed) if on else (self.base_mode & ~armed)
 
     def of_type(self, name: str) -> list[Any]:
         return [m for m in self.received if m.get_type() == name]

@@ -62,7 +62,7 @@ def test_scenarios_lists_shipped_ones(capsys) -> None:
 
 def test_sub_commands_are_pluggable() -> None:
     def add_hello(subparsers) -> None:
-        p = subparsers.add_parser("hello")
+        p = subparsers.add_parser("hello", help="say hello")
         p.set_defaults(handler=lambda args: 7)
 
     COMMANDS.append(add_hello)

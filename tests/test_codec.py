@@ -4,10 +4,10 @@ import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
-import pytest  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from mavlink_bridge.codec import Encoder, FrameParser, signing_timestamp  # noqa: E402
+from mavlink_bridge.codec import Encoder, FrameParser, signing_timestamp
 
 KEY = bytes(range(32))
 

@@ -7,10 +7,10 @@ from collections.abc import AsyncIterator
 
 os.environ.setdefault("MAVLINK20", "1")
 
-import pytest  # noqa: E402
-from fake_vehicle import CommandScript, FakeVehicle  # noqa: E402
+import pytest
+from fake_vehicle import CommandScript, FakeVehicle
 
-from mavlink_bridge import Bridge, BridgeConfig  # noqa: E402
+from mavlink_bridge import Bridge, BridgeConfig
 
 ARM = 400
 
@@ -81,7 +81,7 @@ async def test_denied_is_not_retried(pair: tuple[Bridge, FakeVehicle]) -> None:
 
 async def test_for_all_one_outcome_each_with_errors_as_values(
         pair: tuple[Bridge, FakeVehicle]) -> None:
-    bridge, fake = pair
+    bridge, _ = pair
     outs = await bridge.for_all("arm", [2, 77])
     assert set(outs) == {2, 77}
     assert outs[2].ok
@@ -104,7 +104,7 @@ async def test_mode_commands_follow_the_autopilot(pair: tuple[Bridge, FakeVehicl
 
 async def test_telemetry_rates_requested_on_first_heartbeat(
         pair: tuple[Bridge, FakeVehicle]) -> None:
-    bridge, fake = pair
+    _, fake = pair
     for _ in range(50):
         if len(fake.scripts.get(512, CommandScript()).seen) >= 1:
             break

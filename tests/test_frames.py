@@ -37,11 +37,12 @@ def _geodesic_m(lat1: float, lon1: float, lat2: float, lon2: float) -> float:
     return b * A * (sigma - ds)
 
 
-@pytest.mark.parametrize("origin", [(47.397742, 8.545594, 488.0), (-35.363261, 149.165230, 584.0),
-                                    (64.1, -21.9, 10.0)])
+@pytest.mark.parametrize("origin", [(47.397742, 8.545594, 488.0),
+                                    (-35.363261, 149.165230, 584.0), (64.1, -21.9, 10.0)])
 def test_round_trip_and_accuracy(origin: tuple[float, float, float]) -> None:
     plane = LocalTangentPlane.from_origin(origin)
-    for north, east in [(1000.0, 0.0), (0.0, 1000.0), (700.0, -700.0), (-2000.0, 1500.0), (3000.0, 3000.0)]:
+    offsets = [(1000.0, 0.0), (0.0, 1000.0), (700.0, -700.0), (-2000.0, 1500.0), (3000.0, 3000.0)]
+    for north, east in offsets:
         lat, lon, alt = plane.to_geodetic(north, east, -30.0)
         assert alt == pytest.approx(origin[2] + 30.0)
         back = plane.to_ned(lat, lon, alt)

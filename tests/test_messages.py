@@ -37,8 +37,8 @@ def test_acceleration_setpoint_bytes() -> None:
     raw = Encoder(255, 190).encode(acceleration_setpoint(7, 123456, (1.5, -2.0, 0.25)))
     assert _msgid(raw) == 84
     assert (raw[5], raw[6]) == (255, 190)
-    t, x, y, z, vx, vy, vz, ax, ay, az, yaw, yr, mask, tsys, tcomp, frame = SPT.unpack(
-        _payload(raw, SPT.size))
+    fields = SPT.unpack(_payload(raw, SPT.size))
+    t, (ax, ay, az), (mask, tsys, tcomp, frame) = fields[0], fields[7:10], fields[12:]
     assert mask == 3135 == 0x0C3F
     assert frame == 1  # MAV_FRAME_LOCAL_NED
     assert (tsys, tcomp) == (7, 1)
@@ -64,7 +64,7 @@ def test_heartbeat_is_gcs() -> None:
     raw = Encoder(255, 190).encode(gcs_heartbeat())
     assert _msgid(raw) == 0
     # HEARTBEAT: custom_mode u32, type, autopilot, base_mode, system_status, mavlink_version u8
-    custom, typ, ap, base, status, ver = struct.unpack("<IBBBBB", _payload(raw, 9))
+    _, typ, ap, *_ = struct.unpack("<IBBBBB", _payload(raw, 9))
     assert (typ, ap) == (6, 8)
 
 

@@ -5,11 +5,11 @@ import os
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from hypothesis import given, settings  # noqa: E402
-from hypothesis import strategies as st  # noqa: E402
-from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from mavlink_bridge.codec import FrameParser  # noqa: E402
+from mavlink_bridge.codec import FrameParser
 
 _MAV = mavlink.MAVLink(None, srcSystem=5, srcComponent=1)
 
@@ -23,7 +23,8 @@ def _valid(i: int) -> bytes:
 VALID = [_valid(i) for i in range(32)]
 # Garbage never contains a start byte here, so it cannot swallow a following valid frame; the
 # start-byte case is covered by the mutated-frame test (which only asserts consistency).
-garbage = st.binary(max_size=64).map(lambda b: b.replace(b"\xfd", b"\x00").replace(b"\xfe", b"\x01"))
+garbage = st.binary(max_size=64).map(
+    lambda b: b.replace(b"\xfd", b"\x00").replace(b"\xfe", b"\x01"))
 
 
 def _check_accounting(p: FrameParser) -> None:
@@ -94,3 +95,29 @@ def test_mutated_frames_are_counted_and_next_frame_decodes(i: int, flips: list,
         assert decoded == [tail]
         c = p.counters
         assert c.bad_crc + c.parse_errors + c.unknown_ids >= 1
+
+
+FAST_IDS = sorted(_FAST)
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.sampled_from(FAST_IDS), st.data())
+def test_fast_decoder_matches_pymavlink(msgid: int, data: st.DataObject) -> None:
+    """The parser's own decoder for scalar-only messages gives what pymavlink's decode gives,
+    for any payload bytes and any (truncated or extended) MAVLink 2 payload length."""
+    size = _FAST[msgid][3]
+    payload = data.draw(st.binary(min_size=1, max_size=min(255, size + 8)))
+    header = bytes((0xFD, len(payload), 0, 0, 7, 42, 1, msgid & 0xFF, (msgid >> 8) & 0xFF,
+                    msgid >> 16))
+    crc = _crc16(bytes((CRC_EXTRA[msgid],)), _crc16(header[1:] + payload))
+    frame = header + payload + crc.to_bytes(2, "little")
+    got: list = []
+    FrameParser(lambda *a: got.append(a[5])).feed(frame, datagram=True)
+    ref = mavlink.MAVLink(None).decode(bytearray(frame))
+    (mine,) = got
+    assert type(mine) is type(ref)
+    for name in ref.get_fieldnames():
+        a, b = getattr(mine, name), getattr(ref, name)
+        assert repr(a) == repr(b), name  # repr: NaN == NaN, -0.0 != 0.0
+    assert mine.get_srcSystem() == 42 and mine.get_seq() == 7
+    assert bytes(mine.get_msgbuf()) == frame

@@ -37,3 +37,14 @@ def test_figure_content(result) -> None:
     import matplotlib.pyplot as plt
 
     plt.close(fig)
+
+
+def test_shape_edges_follow_the_formation() -> None:
+    import numpy as np
+
+    from service.plotting import shape_edges
+
+    square = np.array([[1.0, 1, 0], [-1, 1, 0], [-1, -1, 0], [1, -1, 0]])
+    assert sorted(shape_edges(square)) == [(0, 1), (0, 3), (1, 2), (2, 3)]  # sides, no diagonals
+    two_groups = np.vstack([square, square + [20.0, 0, 0]])
+    assert all((i < 4) == (j < 4) for i, j in shape_edges(two_groups))

@@ -153,5 +153,5 @@ def test_unknown_override_and_missing_file(tmp_path: Path) -> None:
         load_scenario("case1", colour="red")
     with pytest.raises(ScenarioError, match="avoidance"):
         load_scenario("case1", avoidance="teleport")
-    with pytest.raises(ScenarioError, match="nothere.toml"):
+    with pytest.raises(ScenarioError, match=r"nothere\.toml"):
         load_scenario(tmp_path / "nothere.toml")

@@ -133,3 +133,16 @@ def test_closed_loop_result_shapes_and_sensing(short_case2) -> None:
     assert result.plans.shape == (t, k + 1, n, 6) and result.desired.shape == (t + 1, n, 3)
     np.testing.assert_allclose(result.plans[:, 0], result.states[:-1], atol=1e-9)
     assert result.metrics["ticks"] == t and result.metrics["solver_failures"] == 0
+
+
+def test_a_refused_solve_is_a_failure_not_a_crash(short_case2) -> None:
+    from service.mpc import Cylinder
+
+    x0 = short_case2.initial_states
+    trap = Cylinder(id="trap", center=(float(x0[0, 0]), float(x0[0, 1])), radius=0.5)
+    scenario = dataclasses.replace(short_case2, obstacles=(trap,), duration_s=1.0)
+    result = simulate(scenario)
+    assert result.metrics["solver_failures"] == 10
+    assert set(result.fallbacks) == {"braking"}
+    assert all(s.startswith("refused") for s in result.statuses)
+    assert result.metrics["collisions"] >= 1 and not result.metrics["completed"]

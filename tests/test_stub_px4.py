@@ -22,9 +22,9 @@ ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED = 0, 1, 2, 3
 
 
 @contextlib.asynccontextmanager
-async def px4(ready_after_s: float = 0.0, time_scale: float = 2.0) -> AsyncIterator[
-    tuple[StubFleet, GcsLink]
-]:
+async def px4(
+    ready_after_s: float = 0.0, time_scale: float = 2.0
+) -> AsyncIterator[tuple[StubFleet, GcsLink]]:
     port = free_udp_base_port(1)
     gcs = GcsLink(port)
     config = StubConfig(autopilot="px4", ready_after_s=ready_after_s, time_scale=time_scale)
@@ -37,18 +37,22 @@ async def px4(ready_after_s: float = 0.0, time_scale: float = 2.0) -> AsyncItera
 
 
 @contextlib.asynccontextmanager
-async def accel_stream(fleet: StubFleet, gcs: GcsLink, accel: tuple[float, float, float],
-                       hz: float = 10.0) -> AsyncIterator[None]:
-    """Stream acceleration setpoints at ``hz`` of simulated time while the block runs."""
+async def accel_stream(
+    fleet: StubFleet, gcs: GcsLink, accel: tuple[float, float, float], hz: float = 10.0
+) -> AsyncIterator[list[float]]:
+    """Stream acceleration setpoints at ``hz`` of simulated time while the block runs; yields
+    the list of simulated send times."""
+    sent: list[float] = []
 
     async def run() -> None:
         while True:
             gcs.send_accel(1, accel)
+            sent.append(fleet.time)
             await fleet.sleep(1.0 / hz)
 
     task = asyncio.create_task(run())
     try:
-        yield
+        yield sent
     finally:
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
@@ -101,19 +105,20 @@ async def test_offboard_needs_a_setpoint_stream_and_falls_back_to_hold() -> None
         gcs.send_accel(1, (0.0, 0.0, 0.0))  # a single setpoint is no stream
         assert (await gcs.command(1, SET_MODE, 1, 6)).result == DENIED
 
-        async with accel_stream(fleet, gcs, (0.0, 0.0, -1.0)):
+        async with accel_stream(fleet, gcs, (0.0, 0.0, -1.0)) as sent:
             await fleet.sleep(1.2)
             assert (await gcs.command(1, SET_MODE, 1, 6)).result == ACCEPTED
             hb = await gcs.recv("HEARTBEAT", lambda m: m.custom_mode == OFFBOARD)
             assert hb.base_mode & 128
             await fleet.sleep(1.0)
             assert fleet.vehicles[0].state.velocity[2] < -0.5  # climbing as commanded
-        stopped = fleet.time
-        await fleet.sleep(0.6)  # within COM_OF_LOSS_T = 1 s: still offboard
-        assert fleet.vehicles[0].state.mode == "OFFBOARD"
+        last_setpoint = sent[-1]
         mark = gcs.mark()
+        switched = await fleet.wait_until(lambda: fleet.vehicles[0].state.mode != "OFFBOARD", 3.0)
+        # COM_OF_LOSS_T = 1 s after the last setpoint; 0.1 s slack for scheduler ticks.
+        assert 1.0 <= switched - last_setpoint <= 1.1
+        assert fleet.vehicles[0].state.mode == "AUTO.LOITER"
         await gcs.recv("HEARTBEAT", lambda m: m.custom_mode == LOITER, timeout_s=3.0, since=mark)
-        assert fleet.time - stopped > 1.0
         text = await gcs.recv("STATUSTEXT", lambda m: "offboard" in m.text.lower(), since=mark - 50)
         assert "Hold" in text.text
         await fleet.sleep(3.0)
@@ -124,10 +129,12 @@ async def test_offboard_needs_a_setpoint_stream_and_falls_back_to_hold() -> None
 async def test_offboard_acceleration_moves_the_vehicle_by_the_lagged_double_integrator() -> None:
     async with px4(time_scale=2.0) as (fleet, gcs):
         await gcs.command(1, ARM, 1)
-        assert (await gcs.command(1, TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan,
-                                  HOME[2] + 3.0)).result == ACCEPTED
-        await gcs.recv("HEARTBEAT", lambda m: m.custom_mode == LOITER, timeout_s=10.0,
-                       since=gcs.mark())
+        assert (
+            await gcs.command(1, TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, HOME[2] + 3.0)
+        ).result == ACCEPTED
+        await gcs.recv(
+            "HEARTBEAT", lambda m: m.custom_mode == LOITER, timeout_s=10.0, since=gcs.mark()
+        )
         await fleet.sleep(1.0)
         async with accel_stream(fleet, gcs, (0.0, 0.0, 0.0), hz=20.0):
             await fleet.sleep(1.1)
@@ -141,9 +148,7 @@ async def test_offboard_acceleration_moves_the_vehicle_by_the_lagged_double_inte
         # setpoints land on 10 ms scheduler ticks and the stream starts/stops on loop timing.
         expected_v = 1.0 * (dt - 0.15 * (1 - math.exp(-dt / 0.15)))
         assert s1.velocity[0] - s0.velocity[0] == pytest.approx(expected_v, rel=0.15)
-        assert s1.position[0] - s0.position[0] == pytest.approx(
-            dt**2 / 2 - 0.15 * dt, rel=0.2
-        )
+        assert s1.position[0] - s0.position[0] == pytest.approx(dt**2 / 2 - 0.15 * dt, rel=0.2)
         assert abs(s1.position[1] - s0.position[1]) < 0.05
         assert abs(s1.position[2] - s0.position[2]) < 0.1  # afz = 0 holds altitude
 
@@ -181,8 +186,9 @@ async def test_takeoff_with_nan_altitude_uses_mis_takeoff_alt() -> None:
     async with px4(time_scale=4.0) as (fleet, gcs):
         await gcs.command(1, ARM, 1)
         await gcs.command(1, TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
-        await gcs.recv("HEARTBEAT", lambda m: m.custom_mode == LOITER, timeout_s=5.0,
-                       since=gcs.mark())
+        await gcs.recv(
+            "HEARTBEAT", lambda m: m.custom_mode == LOITER, timeout_s=5.0, since=gcs.mark()
+        )
         assert fleet.vehicles[0].state.position[2] == pytest.approx(-2.5, abs=0.15)
 
 
@@ -232,5 +238,34 @@ async def test_autopilot_version_on_request() -> None:
 async def test_px4_streams_telemetry_unasked() -> None:
     async with px4(time_scale=1.0) as (_, gcs):
         types = {m.get_type() for m in await gcs.collect(1.2)}
-    assert {"SYS_STATUS", "ATTITUDE", "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT",
-            "EXTENDED_SYS_STATE", "BATTERY_STATUS", "GPS_RAW_INT", "HEARTBEAT"} <= types
+    assert {
+        "SYS_STATUS",
+        "ATTITUDE",
+        "LOCAL_POSITION_NED",
+        "GLOBAL_POSITION_INT",
+        "EXTENDED_SYS_STATE",
+        "BATTERY_STATUS",
+        "GPS_RAW_INT",
+        "HEARTBEAT",
+    } <= types
+
+
+async def test_setpoints_apply_only_in_offboard_and_position_targets_are_tracked() -> None:
+    async with px4(time_scale=4.0) as (fleet, gcs):
+        await gcs.command(1, ARM, 1)
+        await gcs.command(1, TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, HOME[2] + 3.0)
+        await fleet.wait_until(lambda: fleet.vehicles[0].state.mode == "AUTO.LOITER", 10.0)
+        await fleet.sleep(1.0)
+        position_only = 3576  # SET_POSITION_TARGET_LOCAL_NED type_mask: x, y, z only
+        for _ in range(15):  # in AUTO.LOITER: ignored
+            gcs.send_setpoint(1, position_only, pos=(4.0, -2.0, -6.0))
+            await fleet.sleep(0.1)
+        s = fleet.vehicles[0].state
+        assert math.dist(s.position, (0.0, 0.0, -3.0)) < 0.1
+        assert (await gcs.command(1, SET_MODE, 1, 6)).result == ACCEPTED
+        for _ in range(80):
+            gcs.send_setpoint(1, position_only, pos=(4.0, -2.0, -6.0))
+            await fleet.sleep(0.1)
+        s = fleet.vehicles[0].state
+        assert math.dist(s.position, (4.0, -2.0, -6.0)) < 0.1
+        assert math.sqrt(sum(c * c for c in s.velocity)) < 0.1

@@ -12,7 +12,6 @@ from typing import Any
 
 import httpx
 import pytest
-
 import web_support as ws
 
 pytestmark = [
@@ -81,10 +80,12 @@ def test_error_messages_in_words(page: Any) -> None:
     described = page.evaluate(
         """async () => {
             const m = await import('/errors.js');
+            const item = (loc, msg) => ({detail: [{loc, msg, type: 'value_error'}]});
             return [
-              m.describeError(422, {detail: [{loc: ['body', 'horizon'], msg: 'Value error, must be ≥ control horizon', type: 'value_error'}]}),
-              m.describeError(422, {detail: [{loc: ['body', 'waypoints', 1, 'speed'], msg: 'Input should be greater than 0', type: 'greater_than'}]}),
-              m.describeError(409, {detail: 'cannot pause while idle: only a flying mission can be paused'}),
+              m.describeError(422, item(['body', 'horizon'],
+                                        'Value error, must be ≥ control horizon')),
+              m.describeError(422, item(['body', 'waypoints', 1, 'speed'], 'Input should be > 0')),
+              m.describeError(409, {detail: 'cannot pause while idle'}),
               m.describeError(401, null),
               m.describeError(404, {detail: "no obstacle 'x'"}),
             ];
@@ -92,8 +93,8 @@ def test_error_messages_in_words(page: Any) -> None:
     )
     assert described == [
         "Field 'horizon': must be ≥ control horizon",
-        "Field 'waypoints[1].speed': Input should be greater than 0",
-        "cannot pause while idle: only a flying mission can be paused",
+        "Field 'waypoints[1].speed': Input should be > 0",
+        "cannot pause while idle",
         "A valid access token is required (HTTP 401)",
         "Not found: no obstacle 'x'",
     ]
@@ -188,7 +189,8 @@ def test_start_needs_the_token_and_warnings_show(page: Any, fake: ws.Served) -> 
     assert api(fake, "/api/mission")["state"] == "flying"
     # buttons follow "allowed": flying -> pause/abort/land on, start/resume off
     enabled = page.evaluate(
-        "[...document.querySelectorAll('#mission-buttons button')].filter(b => !b.disabled).map(b => b.dataset.cmd)"
+        "[...document.querySelectorAll('#mission-buttons button')]"
+        ".filter(b => !b.disabled).map(b => b.dataset.cmd)"
     )
     assert sorted(enabled) == ["abort", "land", "pause"]
     # 0.5 m spacing is below the 0.8 m separation line: banner, highlighted rows
@@ -209,8 +211,8 @@ def test_buffers_are_bounded(page: Any) -> None:
             for (let i = 0; i < 10000; i++) r.push(i, 2 * i);
             const s = window.gcs.store;
             const trails = [...s.vehicles.values()].map(v => v.trail.data.length);
-            return {len: r.length, first: r.get(0, 0), last: r.last(1), bytes: r.data.length, trails,
-                    log: document.querySelectorAll('#event-log li').length};
+            return {len: r.length, first: r.get(0, 0), last: r.last(1), bytes: r.data.length,
+                    trails, log: document.querySelectorAll('#event-log li').length};
         }"""
     )
     assert sizes["len"] == 100 and sizes["first"] == 9900 and sizes["last"] == 19998

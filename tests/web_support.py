@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
+import json
 import math
 import os
 import secrets
@@ -149,6 +151,8 @@ class FakeService:
         }
     )
     events: list[dict[str, Any]] = field(default_factory=list)
+    latest: dict[str, Any] = field(default_factory=dict)
+    ticked: asyncio.Event = field(default_factory=asyncio.Event)
     ticks: int = 0
     next_obstacle: int = 1
 
@@ -216,6 +220,10 @@ class FakeService:
             s -= seg
         return list(map(float, self.waypoints[-1])), [0.0, 0.0, 0.0]
 
+    @functools.cached_property
+    def formation_offsets(self) -> list[tuple[float, float]]:
+        return self.offsets()
+
     def offsets(self) -> list[tuple[float, float]]:
         side = max(1, math.ceil(math.sqrt(self.count)))
         return [
@@ -230,7 +238,7 @@ class FakeService:
         if not flying:
             return [0.0, i * 5.0, 0.0], [0.0, 0.0, 0.0]
         (rp, rv) = self.reference(t)
-        ox, oy = self.offsets()[i]
+        ox, oy = self.formation_offsets[i]
         w = 0.4 * math.sin(0.7 * t + i)
         # the first seconds blend from the home spot into the formation (a take-off, roughly)
         u = min(1.0, t / 4.0)
@@ -377,10 +385,19 @@ def fake_app(service: FakeService) -> FastAPI:
     @contextlib.asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         async def tick() -> None:
+            # a fixed schedule (not sleep-after-work), one frame computed per tick for all clients
+            loop = asyncio.get_running_loop()
+            period = 1.0 / service.tick_hz
+            next_at = loop.time()
             while True:
                 service.step()
-                await asyncio.sleep(1.0 / service.tick_hz)
+                service.latest = service.frame()
+                done, service.ticked = service.ticked, asyncio.Event()
+                done.set()
+                next_at += period
+                await asyncio.sleep(max(0.0, next_at - loop.time()))
 
+        service.ticked = asyncio.Event()
         task = asyncio.get_running_loop().create_task(tick())
         try:
             yield
@@ -653,11 +670,11 @@ def fake_app(service: FakeService) -> FastAPI:
         sent_events = len(service.events)
         try:
             while True:
-                await websocket.send_json(service.frame())
+                await service.ticked.wait()
+                await websocket.send_text(json.dumps(service.latest))
                 while sent_events < len(service.events):
                     await websocket.send_json(service.events[sent_events])
                     sent_events += 1
-                await asyncio.sleep(1.0 / service.tick_hz)
         except (WebSocketDisconnect, RuntimeError):
             return
 
@@ -733,23 +750,36 @@ def start_fake(log_dir: Path, **options: Any) -> Served:
     return served
 
 
-def formation_gcs_command() -> list[str] | None:
-    """How to run `formation-gcs`, or None if the console script is not installed."""
+def serve_command() -> list[str]:
+    """The command line that runs `formation-gcs serve` here.
+
+    The console script when it has the sub-command; else `python -m service.serve_cli serve`
+    (the same code, before service/cli.py lists it). Raises RuntimeError saying why neither works.
+    """
+    candidates = []
     exe = Path(sys.executable).with_name("formation-gcs")
-    return [str(exe)] if exe.exists() else None
+    if exe.exists():
+        candidates.append([str(exe), "serve"])
+    candidates.append([sys.executable, "-m", "service.serve_cli", "serve"])
+    why = []
+    for cmd in candidates:
+        try:
+            out = subprocess.run([*cmd, "--help"], capture_output=True, timeout=60, text=True)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            why.append(f"{' '.join(cmd)}: {exc}")
+            continue
+        if out.returncode == 0 and "--stub" in out.stdout:
+            return cmd
+        why.append(f"{' '.join(cmd)}: {(out.stdout + out.stderr).strip()[-200:]}")
+    raise RuntimeError("no way to run formation-gcs serve: " + "; ".join(why))
 
 
 def service_has_serve() -> str | None:
-    """None if `formation-gcs serve` exists, else why not (for a skip reason)."""
-    cmd = formation_gcs_command()
-    if cmd is None:
-        return "the formation-gcs console script is not installed"
+    """None if the service can be started, else why not."""
     try:
-        out = subprocess.run([*cmd, "serve", "--help"], capture_output=True, timeout=60, text=True)
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        return f"formation-gcs serve --help failed: {exc}"
-    if out.returncode != 0 or "--stub" not in out.stdout:
-        return f"formation-gcs serve has no --stub option yet: {(out.stdout + out.stderr)[-300:]}"
+        serve_command()
+    except RuntimeError as exc:
+        return str(exc)
     return None
 
 
@@ -760,36 +790,30 @@ def start_service(
     time_scale: float = 3.0,
     extra: list[str] | None = None,
     timeout_s: float = 90.0,
+    record_dir: Path | None = None,
 ) -> Served:
-    """`formation-gcs serve --stub N` on a free port; returns once /api/fleet lists N vehicles."""
-    cmd = formation_gcs_command()
-    if cmd is None:
-        raise RuntimeError("formation-gcs is not installed in this environment")
+    """`formation-gcs serve --stub N` on free ports; returns once /api/fleet lists N positions.
+
+    Stub UDP ports and the recording directory (default <log_dir>/recordings) are private to
+    this run, so parallel runs (and other engineers' tests) do not collide.
+    """
+    from sim_sitl_stub import free_udp_base_port
+
+    cmd = serve_command()
     port = free_port()
-    served = _spawn(
-        [
-            *cmd,
-            "serve",
-            "--stub",
-            str(stubs),
-            "--scenario",
-            scenario,
-            "--port",
-            str(port),
-            "--time-scale",
-            str(time_scale),
-            *(extra or []),
-        ],
-        port,
-        log_dir,
-        "service",
-    )
-    _wait_http(
-        served,
-        "/api/fleet",
-        timeout_s,
-        ready=lambda body: len([v for v in body.get("vehicles", []) if v.get("position")]) >= stubs,
-    )
+    record_dir = record_dir or log_dir / "recordings"
+    record_dir.mkdir(parents=True, exist_ok=True)
+    args = [
+        *cmd, "--stub", str(stubs), "--scenario", scenario, "--port", str(port),
+        "--time-scale", str(time_scale), "--stub-base-port", str(free_udp_base_port(stubs)),
+        "--record-dir", str(record_dir), *(extra or []),
+    ]  # fmt: skip
+    served = _spawn(args, port, log_dir, "service")
+
+    def ready(body: dict[str, Any]) -> bool:
+        return len([v for v in body.get("vehicles", []) if v.get("position")]) >= stubs
+
+    _wait_http(served, "/api/fleet", timeout_s, ready=ready)
     return served
 
 

@@ -15,9 +15,13 @@ import { Store } from "./store.js";
 
 const $ = (id) => document.getElementById(id);
 
+// ?redraw=always draws every animation frame even without new data (bench/dashboard.py measures
+// the full drawing cost that way); normally a frame is drawn only when data or the view changed.
+const ALWAYS_REDRAW = new URLSearchParams(location.search).get("redraw") === "always";
+
 const store = new Store();
 const log = new EventLog($("event-log"));
-const stats = { rafFrames: 0, draws: 0, drawMs: new Ring(600, 1), wsFrames: 0, startedAt: performance.now() };
+const stats = { rafFrames: 0, draws: 0, maxPlans: 0, drawMs: new Ring(600, 1), wsFrames: 0, startedAt: performance.now() };
 
 // ---- messages to the operator ------------------------------------------------------------
 
@@ -235,6 +239,7 @@ function renderConnection() {
 function onMessage(msg) {
   if (msg.type === "state") {
     stats.wsFrames++;
+    stats.maxPlans = Math.max(stats.maxPlans, Object.keys(msg.plans || {}).length);
     store.applyState(msg);
     if (msg.replay) replay.update(msg.replay);
   } else if (msg.type === "event") {
@@ -302,7 +307,8 @@ function slowUpdates(now) {
   for (const w of warnings) {
     for (const id of w.ids || []) if (typeof id === "number") warned.add(id);
     const limit = w.kind === "separation" ? store.separationLimit() : store.clearanceLimit();
-    const who = w.ids?.length ? ` (${w.kind === "separation" ? "drones" : "drone/obstacle"} ${w.ids.join(" & ")})` : "";
+    const names = [...(w.ids || []), ...(typeof w.obstacle === "string" ? [w.obstacle] : [])];
+    const who = names.length ? ` (${w.kind === "separation" ? "drones" : "drone/obstacle"} ${names.join(" & ")})` : "";
     const what = w.kind === "separation" ? "Drones too close" : "Too close to an obstacle";
     parts.push(`${what}${who}: ${Number(w.distance_m).toFixed(2)} m < ${limit.toFixed(2)} m`);
   }
@@ -314,7 +320,9 @@ function slowUpdates(now) {
   }
   fleet.updateLive(store, warned);
   const rate = stats.wsFrames / Math.max(1, (now - stats.startedAt) / 1000);
-  $("frame-info").textContent = store.frames ? `t ${store.t.toFixed(1)} s · tick ${store.tick} · ${store.vehicles.size} drones` : "";
+  const source = store.metrics?.source && store.metrics.source !== "solve" ? ` · control: ${store.metrics.source}` : "";
+  const info = store.frames ? `t ${store.t.toFixed(1)} s · tick ${store.tick} · ${store.vehicles.size} drones${source}` : "";
+  if ($("frame-info").textContent !== info) $("frame-info").textContent = info;
   stats.wsRate = rate;
   if (store.mission?.state && lastMissionState === null) $("mission-state").textContent = `mission: ${store.mission.state}`;
 }
@@ -325,12 +333,12 @@ function frame(now) {
     lastSlow = now;
     slowUpdates(now);
   }
-  if (store.version !== drawnVersion || map.dirty) {
+  if (ALWAYS_REDRAW || store.version !== drawnVersion || map.dirty) {
     const t0 = performance.now();
     drawnVersion = store.version;
     map.draw();
     alt.draw();
-    plots.draw();
+    plots.draw(ALWAYS_REDRAW);
     stats.draws++;
     stats.drawMs.push(performance.now() - t0);
   }

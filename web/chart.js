@@ -61,7 +61,8 @@ export class Chart {
       ctx.moveTo(px, t);
       ctx.lineTo(px, this.height - b);
       ctx.stroke();
-      ctx.fillText(gridLabel(x, xs), px + 2, this.height - b + 3);
+      const label = gridLabel(x, xs);
+      if (px + 2 + ctx.measureText(label).width < this.width - 1) ctx.fillText(label, px + 2, this.height - b + 3);
     }
     ctx.textBaseline = "middle";
     for (let y = Math.ceil(this.y0 / ys) * ys; y <= this.y1 + 1e-9; y += ys) {

@@ -417,6 +417,8 @@ export class MapView {
       const ids = Array.isArray(w.ids) ? w.ids : [];
       const nums = ids.filter((i) => typeof i === "number" || /^\d+$/.test(String(i))).map(Number);
       const strs = ids.filter((i) => typeof i === "string" && !/^\d+$/.test(i));
+      // the service names the obstacle in "obstacle" (beside "ids", which then holds the drone)
+      if (typeof w.obstacle === "string") strs.push(w.obstacle);
       for (const id of nums) drones.add(id);
       if (w.kind === "separation" && nums.length >= 2) pairs.push([nums[0], nums[1]]);
       if (w.kind === "clearance") {

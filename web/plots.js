@@ -26,6 +26,18 @@ function drawSeries(chart, ring, color, t0) {
   ctx.stroke();
 }
 
+/** Ticks flown on a fallback: ticks along the bottom (orange = shifted plan, red = brake). */
+function drawFallbacks(chart, ring, t0) {
+  const ctx = chart.ctx;
+  const y = chart.height - chart.pad.b;
+  for (let i = ring.length - 1; i >= 0; i--) {
+    const t = ring.get(i, 0);
+    if (t < t0) break;
+    ctx.fillStyle = ring.get(i, 1) === 2 ? "#ff5c5c" : "#ff8c42";
+    ctx.fillRect(chart.sx(t) - 1, y - 6, 2, 6);
+  }
+}
+
 function windowMax(ring, t0) {
   let hi = -Infinity;
   let lo = Infinity;
@@ -67,10 +79,10 @@ export class Plots {
     this.drawn = -1;
   }
 
-  draw() {
+  draw(force = false) {
     const s = this.store;
     const resized = Object.values(this.charts).some((c) => c.resized);
-    if (this.drawn === s.version && !resized) return;
+    if (this.drawn === s.version && !resized && !force) return;
     this.drawn = s.version;
     for (const c of Object.values(this.charts)) c.resized = false;
     const t1 = Math.max(s.t, this.window);
@@ -85,8 +97,10 @@ export class Plots {
       const top = Math.max(Number.isFinite(hi) ? hi : 0, Number.isFinite(deadline) ? deadline * 1.15 : 10);
       c.setRange(t0, t1, 0, top * 1.05);
       c.begin("solve time (ms)");
+      legend(c, [["solve", "#4aa3ff"], ["shifted", "#ff8c42"], ["brake", "#ff5c5c"]]);
       c.hline(deadline, "#ff5c5c", "deadline");
       drawSeries(c, sr.solve, "#4aa3ff", t0);
+      drawFallbacks(c, sr.fallback, t0);
       c.end();
     }
     // minimum distances vs safety lines

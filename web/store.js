@@ -39,6 +39,7 @@ export class Store {
       separation: new Ring(SERIES_POINTS, 2),
       clearance: new Ring(SERIES_POINTS, 2),
       formation: new Ring(SERIES_POINTS, 2),
+      fallback: new Ring(SERIES_POINTS, 2),   // (t, 1 = shifted plan, 2 = brake) when not solved
       inputs: new Map(),            // id -> Ring
     };
     this.listeners = new Set();
@@ -54,7 +55,7 @@ export class Store {
     for (const v of this.vehicles.values()) v.trail.clear();
     this.referenceTrail.clear();
     const s = this.series;
-    for (const r of [s.solve, s.deadline, s.separation, s.clearance, s.formation]) r.clear();
+    for (const r of [s.solve, s.deadline, s.separation, s.clearance, s.formation, s.fallback]) r.clear();
     for (const r of s.inputs.values()) r.clear();
   }
 
@@ -119,6 +120,8 @@ export class Store {
     if (typeof m.min_separation_m === "number") s.separation.push(t, m.min_separation_m);
     if (typeof m.min_clearance_m === "number") s.clearance.push(t, m.min_clearance_m);
     if (typeof m.formation_error_m === "number") s.formation.push(t, m.formation_error_m);
+    // metrics.source (service extension): which command went out this tick
+    if (m.source === "shifted" || m.source === "brake") s.fallback.push(t, m.source === "brake" ? 2 : 1);
     if (m.input_norms) {
       for (const [key, value] of Object.entries(m.input_norms)) {
         const id = Number(key);

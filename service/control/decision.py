@@ -29,6 +29,7 @@ class Decision:
     plan: MPCResult | None        # the plan the inputs came from (kept for the next tick)
     source: Source
     reason: str                   # why a fallback was used ("" for a fresh solve)
+    age: int = 0                  # steps the plan has been shifted since it was solved
 
 
 def _finite_plan(result: MPCResult | None, n: int) -> bool:
@@ -51,15 +52,17 @@ def _brake(x0: np.ndarray, limits: Limits, dt: float, reason: str) -> Decision:
     return Decision(_clip(u, limits), None, "brake", reason)
 
 
-def _shift(previous: MPCResult | None, n: int) -> MPCResult | None:
-    if previous is None or not _finite_plan(previous, n):
+def _shift(previous: MPCResult | None, n: int, age: int) -> MPCResult | None:
+    # shifted_plan repeats the last input forever; a plan is only trusted within its horizon.
+    if previous is None or not _finite_plan(previous, n) or age + 1 >= previous.u.shape[0]:
         return None
     shifted = shifted_plan(previous)
     return shifted if _finite_plan(shifted, n) else None
 
 
 def decide(result: MPCResult | None, *, late: bool, error: str | None, previous: MPCResult | None,
-           x0: np.ndarray, limits: Limits, dt: float, consecutive_failures: int) -> Decision:
+           x0: np.ndarray, limits: Limits, dt: float, consecutive_failures: int,
+           previous_age: int = 0) -> Decision:
     """Inputs for this tick (see the module docstring for the policy)."""
     n = x0.shape[0]
     if not late and error is None and result is not None and result.success:
@@ -69,15 +72,15 @@ def decide(result: MPCResult | None, *, late: bool, error: str | None, previous:
         error = "solver returned a non-finite plan"
     if late:
         reason = "solve missed its deadline"
-        shifted = _shift(previous, n)
+        shifted = _shift(previous, n, previous_age)
         if shifted is not None:
             return Decision(_clip(np.asarray(shifted.first_input(), float), limits), shifted,
-                            "shifted", reason)
+                            "shifted", reason, previous_age + 1)
         return _brake(x0, limits, dt, reason + "; no previous plan left: braking")
     reason = error or f"solve failed ({result.status if result is not None else 'no result'})"
     if consecutive_failures <= 1:
-        shifted = _shift(previous, n)
+        shifted = _shift(previous, n, previous_age)
         if shifted is not None:
             return Decision(_clip(np.asarray(shifted.first_input(), float), limits), shifted,
-                            "shifted", reason)
+                            "shifted", reason, previous_age + 1)
     return _brake(x0, limits, dt, reason + ": braking")

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import asyncio
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
@@ -20,9 +20,18 @@ import numpy as np
 from service.control.decision import decide
 from service.control.metrics import LoopMetrics
 from service.control.obstacles import ObstacleRecord, ObstacleStore
+from service.control.recovery import recover_start
 from service.control.solver import SolveRequest, SolverWorker
 from service.mission.plan import FlightPlan
-from service.mpc import FormationSpec, MPCConfig, MPCResult, desired_states, sensed
+from service.mpc import (
+    FormationSpec,
+    MPCConfig,
+    MPCResult,
+    desired_states,
+    sensed,
+    shifted_plan,
+)
+from service.mpc.formation import rotations_along
 from service.reference import reference_window
 
 Vec3 = tuple[float, float, float]
@@ -76,7 +85,8 @@ class ControlLoop:
                  deadline_fraction: float = 0.8,
                  on_tick: Callable[[TickReport], None] = lambda r: None,
                  on_event: Callable[[str, str, str, int | None], None] = lambda *a: None,
-                 shadow: bool = False, clock: Callable[[], float] = time.monotonic) -> None:
+                 shadow: bool = False, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], Awaitable[None]] = asyncio.sleep) -> None:
         self.fleet = fleet
         self.demand = demand
         self.obstacles = obstacles
@@ -91,13 +101,18 @@ class ControlLoop:
         self.on_event = on_event
         self.shadow = shadow
         self.clock = clock
+        self.sleep = sleep
         self.metrics = LoopMetrics(tick_hz=tick_hz, deadline_ms=self.deadline_s * 1e3)
         self._start = clock()
         self._plan: MPCResult | None = None
+        self._plan_age = 0
         self._plan_ids: tuple[int, ...] = ()
         self._u_prev: dict[int, np.ndarray] = {}
         self._failures = 0
         self._last_tick_wall: float | None = None
+        self._late_tick: tuple[int, tuple[int, ...]] | None = None
+        self._hold_rot: np.ndarray | None = None
+        self._hold_key: tuple[Any, ...] | None = None
 
     def now(self) -> float:
         """Service time, simulated seconds."""
@@ -109,7 +124,7 @@ class ControlLoop:
             due = self._start + k * self.wall_period
             delay = due - self.clock()
             if delay > 0:
-                await asyncio.sleep(delay)
+                await self.sleep(delay)
             wall = self.clock()
             behind = int((wall - due) // self.wall_period)
             if behind >= 1:
@@ -123,8 +138,31 @@ class ControlLoop:
             await self.step()
             k += 1
 
+    def _adopt_late_result(self, sysids: tuple[int, ...]) -> None:
+        """A solve that missed its deadline but has landed since: its plan, advanced to now,
+        is fresher than shifting an older one further."""
+        late = self.worker.take_late()
+        if late is None or self._late_tick is None:
+            return
+        tick, ids = self._late_tick
+        self._late_tick = None
+        result = late.result
+        if result is None or not result.success or ids != sysids:
+            return
+        plan: MPCResult | None = result
+        age = self.metrics.ticks - tick - 1
+        if age + 1 >= result.u.shape[0]:
+            return
+        for _ in range(age):
+            plan = shifted_plan(plan) if plan is not None else None
+        if plan is not None and np.all(np.isfinite(plan.u)) and np.all(np.isfinite(plan.x)):
+            self._plan = plan
+            self._plan_age = age
+            self._plan_ids = sysids
+
     def _forget_plan(self) -> None:
         self._plan = None
+        self._plan_age = 0
         self._plan_ids = ()
         self._failures = 0
 
@@ -154,9 +192,15 @@ class ControlLoop:
         offsets = plan.offsets_for(sysids)
         formation = FormationSpec(offsets=offsets)
         mpc_obstacles = [rec.to_mpc() for rec in obstacles_now]
-        visible = tuple(sensed(mpc_obstacles, x0[:, :3], cfg.avoidance_params.sensing_range))
+        visible_list = sensed(mpc_obstacles, x0[:, :3], cfg.avoidance_params.sensing_range)
+        recovered, notes = recover_start(list(visible_list), x0[:, :3],
+                                         cfg.avoidance_params.r_drone)
+        for note in notes:
+            self.on_event("fallback", note, "warning", None)
+        visible = tuple(recovered)
         if sysids != self._plan_ids:
             self._forget_plan()   # a plan for another vehicle set cannot be shifted onto this one
+        self._adopt_late_result(sysids)
         key = (cfg, sysids, offsets.tobytes())
         request = SolveRequest(key, cfg, formation, x0, u_prev, ref_pos, ref_vel, visible,
                                self._plan)
@@ -169,11 +213,17 @@ class ControlLoop:
             outcome = await self.worker.solve(request, self.deadline_s)
             if outcome is None:
                 late = True
+                self._late_tick = (self.metrics.ticks, sysids)
             else:
                 self.metrics.solve_ms.add((time.perf_counter() - t0) * 1e3)
         result = outcome.result if outcome else None
         error = outcome.error if outcome else None
-        failed = not late and (result is None or not result.success)
+        finite = (result is not None and bool(np.all(np.isfinite(result.u)))
+                  and bool(np.all(np.isfinite(result.x))))
+        failed = not late and (result is None or not result.success or not finite)
+        if failed and error is None and result is not None and result.success:
+            error = "solver returned a non-finite plan"
+
         if late:
             self.metrics.late_solves += 1
         if failed:
@@ -184,7 +234,8 @@ class ControlLoop:
         elif not late:
             self._failures = 0
         decision = decide(result, late=late, error=error, previous=self._plan, x0=x0,
-                          limits=cfg.limits, dt=cfg.dt, consecutive_failures=self._failures)
+                          limits=cfg.limits, dt=cfg.dt, consecutive_failures=self._failures,
+                          previous_age=self._plan_age)
         if decision.source == "shifted":
             self.metrics.shifted += 1
         elif decision.source == "brake":
@@ -192,6 +243,7 @@ class ControlLoop:
         if decision.source != "solve":
             self.on_event("fallback", f"{decision.source}: {decision.reason}", "warning", None)
         self._plan = decision.plan
+        self._plan_age = decision.age
         self._plan_ids = sysids if decision.plan is not None else ()
 
         inputs: dict[int, list[float]] = {}
@@ -210,7 +262,12 @@ class ControlLoop:
 
         positions = x0[:, :3]
         warnings = self.metrics.update_safety(sysids, positions, mpc_obstacles)
-        desired = desired_states(formation, ref_pos[:1], ref_vel[:1])[0, :, :3]
+        # Mirror the core's heading hold (Eq. 3 is undefined at rest / climbing vertically).
+        if key != self._hold_key:
+            self._hold_rot, self._hold_key = None, key
+        rots = rotations_along(ref_vel, self._hold_rot)
+        desired = desired_states(formation, ref_pos[:1], ref_vel[:1], self._hold_rot)[0, :, :3]
+        self._hold_rot = rots[min(1, len(rots) - 1)]
         self.metrics.formation_error_m = float(np.linalg.norm(positions - desired, axis=1).mean())
         self.metrics.ticks += 1
         report = replace(report, inputs=inputs, plans=plans, ref_position=ref_pos[0].tolist(),

@@ -8,6 +8,7 @@ same job as the next solve, so a rebuild is subject to the same deadline as a so
 from __future__ import annotations
 
 import asyncio
+import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -50,6 +51,7 @@ class SolveOutcome:
     result: MPCResult | None      # None: the solve raised (error holds why)
     error: str | None
     rebuilt: bool
+    elapsed_s: float = 0.0        # in the solver thread, build included
 
 
 class SolverWorker:
@@ -61,6 +63,8 @@ class SolverWorker:
         self._solver: Solver | None = None
         self._key: tuple[Any, ...] | None = None
         self._pending: Future[SolveOutcome] | None = None
+        self.rebuilds = 0
+        self._late: Future[SolveOutcome] | None = None
 
     @property
     def busy(self) -> bool:
@@ -69,18 +73,21 @@ class SolverWorker:
 
     def _run(self, req: SolveRequest) -> SolveOutcome:
         rebuilt = False
+        t0 = time.perf_counter()
         try:
             if self._solver is None or self._key != req.key:
                 self._solver = self._factory(req.config, req.formation)
                 self._key = req.key
+                self.rebuilds += 1
                 rebuilt = True
             result = self._solver.solve(req.x0, req.u_prev, req.ref_pos, req.ref_vel,
                                         req.obstacles, None if rebuilt else req.warm)
-            return SolveOutcome(result, None, rebuilt)
+            return SolveOutcome(result, None, rebuilt, time.perf_counter() - t0)
         except Exception as exc:  # a broken solve is data for the fallback logic, not a crash
             self._solver = None
             self._key = None
-            return SolveOutcome(None, f"{type(exc).__name__}: {exc}", rebuilt)
+            return SolveOutcome(None, f"{type(exc).__name__}: {exc}", rebuilt,
+                                time.perf_counter() - t0)
 
     async def solve(self, req: SolveRequest, deadline_s: float) -> SolveOutcome | None:
         """Outcome, or None when the deadline passed (the job keeps running; see ``busy``)."""
@@ -91,9 +98,20 @@ class SolverWorker:
         try:
             return await asyncio.wait_for(asyncio.shield(wrapped), deadline_s)
         except TimeoutError:
-            # Retrieve the late outcome so it is not reported as never-awaited; it is discarded.
+            # Kept: once it lands, the caller may still use it (shifted) as its previous plan.
             wrapped.add_done_callback(lambda f: f.exception() if not f.cancelled() else None)
+            self._late = fut
             return None
+
+    def take_late(self) -> SolveOutcome | None:
+        """The outcome of the last solve that missed its deadline, once it has finished."""
+        fut = self._late
+        if fut is None or not fut.done():
+            return None
+        self._late = None
+        if fut.cancelled() or fut.exception() is not None:
+            return None
+        return fut.result()
 
     def close(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)

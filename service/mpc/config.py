@@ -84,6 +84,9 @@ class AvoidanceParams:
     penalty_weight: float = 50.0
     barrier_weight: float = 1.0
     sensing_range: float = 15.0
+    #: Polyhedral method only: per-axis trust region (m) around the linearisation point, see
+    #: avoidance/polyhedral.py. ``inf`` disables it.
+    trust_region: float = 0.5
 
     def __post_init__(self) -> None:
         _positive("AvoidanceParams", "r_drone", self.r_drone)
@@ -93,6 +96,10 @@ class AvoidanceParams:
         _positive("AvoidanceParams", "penalty_weight", self.penalty_weight)
         _positive("AvoidanceParams", "barrier_weight", self.barrier_weight)
         _positive("AvoidanceParams", "sensing_range", self.sensing_range)
+        if not (isinstance(self.trust_region, int | float) and self.trust_region > 0):
+            raise ConfigError(
+                f"AvoidanceParams.trust_region must be > 0 (inf: none), got {self.trust_region!r}"
+            )
         if self.l_allowed > self.l_danger:
             raise ConfigError(
                 f"AvoidanceParams.l_allowed ({self.l_allowed}) must not exceed "

@@ -11,7 +11,9 @@ Every tick (paper Sec. II-C: ``x(k+1) = A x(k) + B u*(k)``, then solve again):
    the plan is exhausted (beyond the control horizon it only repeats its last input, which nobody
    optimised for the obstacles now in view), and the fleet brakes (``braking_input``) until a
    solve succeeds again. A non-finite input is treated as a failure, so
-   the plant never sees a NaN. Failures and fallbacks by kind are counted.
+   the plant never sees a NaN. A solve the core refuses (``ObstacleError``: a drone already
+   within its radius of an obstacle) counts as a failure too. Failures and fallbacks by kind are
+   counted.
 
 The controller can be replaced (``controller=``) by anything with the ``solve``/``reset``
 interface, which is how the tests inject a failing solver.
@@ -29,6 +31,7 @@ import numpy as np
 from service.mpc import (
     FormationMPC,
     MPCResult,
+    ObstacleError,
     at_time,
     braking_input,
     desired_states,
@@ -78,6 +81,7 @@ class SimulationResult:
     solve_times_s: np.ndarray  # (T,)
     trajectory: Trajectory  # exact piecewise-quadratic trajectory (sub-steps)
     obstacles: tuple[Any, ...]  # as defined at t = 0
+    offsets: np.ndarray  # (N, 3) formation offsets (body frame), for drawing the shape
     metrics: dict[str, Any] = field(default_factory=dict)
 
 
@@ -112,11 +116,19 @@ def simulate(
         now = [at_time(o, t) for o in scenario.obstacles]
         visible = sensed(now, x_meas[:, :3], cfg.avoidance_params.sensing_range)
         ref_pos, ref_vel = reference_window(scenario.reference, t, dt, horizon)
-        result = ctrl.solve(x_meas, u_prev, ref_pos, ref_vel, visible, warm=warm)
-        solve_times[k] = result.solve_time_s
-        statuses.append(result.status)
-        u = result.first_input() if result.success else None
-        if u is not None and np.all(np.isfinite(u)):
+        try:
+            result: MPCResult | None = ctrl.solve(x_meas, u_prev, ref_pos, ref_vel, visible,
+                                                  warm=warm)
+        except ObstacleError as err:
+            # The core refuses to plan from inside an obstacle's radius (a drone already in
+            # contact): that tick fails and the fallback flies, the run goes on and is scored.
+            result = None
+            statuses.append(f"refused: {err}")
+        if result is not None:
+            solve_times[k] = result.solve_time_s
+            statuses.append(result.status)
+        u = result.first_input() if result is not None and result.success else None
+        if result is not None and u is not None and np.all(np.isfinite(u)):
             kind, backup, warm, shifts = "none", result, result, 0
         else:
             failures += 1
@@ -179,5 +191,6 @@ def simulate(
         solve_times_s=solve_times,
         trajectory=trajectory,
         obstacles=tuple(scenario.obstacles),
+        offsets=np.asarray(scenario.formation.offsets, dtype=float),
         metrics=metrics,
     )

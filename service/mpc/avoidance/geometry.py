@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..obstacles import Obstacle, separating_halfspaces
+from ..obstacles import Obstacle, clearance, separating_halfspaces
 
 
 def obstacle_halfspaces(obstacle: Obstacle, points: np.ndarray,
@@ -32,3 +32,10 @@ def pair_normals(pi: np.ndarray, pj: np.ndarray, fallback: np.ndarray) -> np.nda
         d[still] = np.array([1.0, 0.0, 0.0])
         norm[still] = 1.0
     return d / norm[:, None]
+
+
+def predicted_clearance(obstacle: Obstacle, points: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """Signed clearance of points (P, 3) to the obstacle as predicted at times (P,)."""
+    shift = np.zeros((points.shape[0], 3))
+    shift[:, :2] = np.outer(times, obstacle.velocity)
+    return clearance(obstacle, points - shift)

@@ -14,6 +14,9 @@ pair keeps the KKT system block-local in time; a shared slack would couple all s
 fill the factorisation. A solution with sigma > SLACK_TOL is reported
 as success=False, so conflicting hard constraints degrade into a failed-but-finite plan.
 
+Trust region and sparsity: see selection.py (positions stay within rho_s per axis of the
+linearisation point; only pairs and obstacles that can come into contact get rows).
+
 Structure: the matrices are built once; obstacle slots (the same count per drone) and the pair set
 are reserved, inactive rows get infinite bounds, and per tick only q, l, u and A's values change
 (``update(q=, l=, u=, Ax=)``). The problem is rebuilt only when more obstacle slots are needed
@@ -31,11 +34,22 @@ import scipy.sparse as sp
 from ..problem import MethodOutput, Problem, Tick
 from .base import AvoidanceMethod
 from .geometry import obstacle_halfspaces, pair_normals
+from .selection import (
+    close_obstacles,
+    close_pairs,
+    grow_slots,
+    slot_assignment,
+    trust_bounds,
+    trust_radii,
+)
 
 INF = 1e30
 SLACK_WEIGHT = 1e4
 SLACK_QUAD = 1.0
 SLACK_TOL = 1e-2
+#: Extra distance (m) on the selection thresholds when a rebuild picks the reserved pair set, so
+#: that pairs hovering around the threshold do not force rebuild after rebuild.
+PAIR_HYSTERESIS = 0.5
 OSQP_SETTINGS = dict(
     verbose=False, eps_abs=1e-4, eps_rel=1e-4, polishing=False, warm_starting=True,
     max_iter=4000, adaptive_rho=True, check_termination=10,
@@ -128,7 +142,6 @@ class PolyhedralAvoidance(AvoidanceMethod):
             [self.problem.cost.hessian, SLACK_QUAD * sp.eye(n_os + n_ps)], format="csc"
         ) if n_os + n_ps else self.problem.cost.hessian
         self._p = sp.triu(hess, format="csc")
-        self._vlo, self._vhi = lay.variable_bounds(self.problem.config.limits)
         a = sp.csc_matrix((self._values[self._perm], self._a_indices, self._a_indptr),
                           shape=self._a_shape)
         self._q_slack = np.full(n_os + n_ps, SLACK_WEIGHT)
@@ -136,6 +149,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
         solver.setup(P=self._p, q=np.zeros(nv), A=a, l=np.full(r0, -INF), u=np.full(r0, INF),
                      **OSQP_SETTINGS)
         self._solver = solver
+        self._last_ax: np.ndarray | None = None
 
     # ---------------------------------------------------------------- solve
     def solve(self, tick: Tick) -> MethodOutput:
@@ -144,17 +158,19 @@ class PolyhedralAvoidance(AvoidanceMethod):
         cfg = prob.config
         ap = cfg.avoidance_params
         n, k, nz = lay.n, lay.k, lay.nz
-        counts = np.bincount([i for i, _ in tick.obstacle_pairs], minlength=n)
-        need = int(counts.max()) if len(tick.obstacle_pairs) else 0
+        rho = trust_radii(prob)
+        guess = tick.guess_x
+        pairs_now = close_pairs(prob, tick, rho)
+        combos = close_obstacles(prob, tick, rho)
+        counts = np.bincount([i for i, _ in combos], minlength=n)
+        need = int(counts.max()) if combos else 0
         build = 0.0
         if (self._solver is None or need > self._slots
-                or not set(tick.pairs) <= set(self._pair_pos)):
+                or not set(pairs_now) <= set(self._pair_pos)):
             t0 = time.perf_counter()
-            slots = self._slots
-            while slots < need:
-                slots = max(1, 2 * slots)
-            pairs = tuple(sorted(set(self._pairs) | set(tick.pairs)))
-            self._build(slots, pairs)
+            reserve = close_pairs(prob, tick, rho, PAIR_HYSTERESIS)
+            self._build(grow_slots(self._slots, need),
+                        tuple(sorted(set(reserve) | set(pairs_now))))
             build = time.perf_counter() - t0
         assert self._solver is not None
         slots = self._slots
@@ -166,20 +182,16 @@ class PolyhedralAvoidance(AvoidanceMethod):
         jl, jh = lay.jerk_bounds(tick.u_prev, cfg.limits)
         lo[self._row_jerk: self._row_box] = jl
         hi[self._row_jerk: self._row_box] = jh
-        lo[self._row_box: self._row_obs] = np.maximum(self._vlo, -INF)
-        hi[self._row_box: self._row_obs] = np.minimum(self._vhi, INF)
+        vlo, vhi = trust_bounds(prob, tick, rho)
+        lo[self._row_box: self._row_obs] = np.maximum(vlo, -INF)
+        hi[self._row_box: self._row_obs] = np.minimum(vhi, INF)
         values = self._values
-        guess = tick.guess_x
         # Obstacle half-spaces.
         if slots:
             normals = np.tile(np.array([1.0, 0.0, 0.0]), (n, slots, k, 1))
             bounds = np.full((n, slots, k), -INF)
-            slot_of = np.zeros(n, dtype=int)
             times = cfg.dt * np.arange(1, k + 1)
-            by_obstacle: dict[int, list[tuple[int, int]]] = {}
-            for i, o in tick.obstacle_pairs:
-                by_obstacle.setdefault(o, []).append((i, int(slot_of[i])))
-                slot_of[i] += 1
+            by_obstacle = slot_assignment(combos, n)
             for o, members in by_obstacle.items():
                 di = np.array([m[0] for m in members])
                 sl = np.array([m[1] for m in members])
@@ -194,7 +206,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
             lo[self._row_obs: self._row_pair] = bounds.ravel()
         # Pair half-spaces.
         n_ps = len(self._pairs)
-        active_pairs = set(tick.pairs)
+        active_pairs = set(pairs_now)
         if n_ps:
             # n_ps here counts pairs; rows are n_ps * k.
             pi = np.array([p[0] for p in self._pairs])
@@ -213,7 +225,13 @@ class PolyhedralAvoidance(AvoidanceMethod):
         lo[self._row_slack:] = 0.0
         q = np.concatenate([tick.q, self._q_slack])
         solver = self._solver
-        solver.update(q=q, l=lo, u=hi, Ax=values[self._perm])
+        ax = values[self._perm]
+        if self._last_ax is None or not np.array_equal(ax, self._last_ax):
+            # Changing A refactors the KKT system: skip it when no normal moved.
+            solver.update(q=q, l=lo, u=hi, Ax=ax)
+            self._last_ax = ax
+        else:
+            solver.update(q=q, l=lo, u=hi)
         z0 = np.concatenate([lay.pack(tick.guess_u, tick.guess_x),
                              np.zeros(self._nvar - nz)])
         solver.warm_start(x=z0)
@@ -231,6 +249,6 @@ class PolyhedralAvoidance(AvoidanceMethod):
         u_blocks = z[: lay.nu].reshape(lay.c, n, 3)
         return MethodOutput(
             u_blocks=u_blocks, ok=ok, status=f"osqp: {status}", iterations=int(res.info.iter),
-            build_time_s=build, n_obstacle_terms=len(tick.obstacle_pairs),
-            n_pair_terms=len(tick.pairs), slack=slack,
+            build_time_s=build, n_obstacle_terms=len(combos),
+            n_pair_terms=len(pairs_now), slack=slack,
         )

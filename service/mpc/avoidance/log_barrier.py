@@ -1,0 +1,75 @@
+"""Log-barrier avoidance (Eq. 10): sum over the horizon of -a log(l) for sensed obstacles and pairs.
+
+l is Eq. 11/12's clearance minus R_drone (sd of nlp.py minus R_drone for obstacles,
+||p_i - p_j|| - 2 R_drone for pairs). The barrier is never clipped or smoothed, so it is +inf at
+contact and undefined inside: IPOPT backtracks on the resulting non-finite values, the initial
+guess is made strictly feasible (when a newly sensed obstacle or a drone sits on the warm start,
+the polyhedral QP of Eq. 15-16 supplies a plan with clearance >= R_drone + margin, else braking),
+and a returned plan with any l <= 0 is reported as success=False. Terms are limited to obstacles
+and pairs that can come into contact inside the trust region (selection.py); the others stay at
+least R_drone + margin away anyway.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..fallback import braking_plan
+from ..problem import Problem, Tick
+from .base import AvoidanceMethod
+from .nlp import PAIR_HYSTERESIS, NLPAvoidance, Selection, min_l
+from .selection import close_obstacles, close_pairs, trust_bounds, trust_radii
+
+#: Smallest l (m) an initial guess must keep to count as strictly feasible.
+REPAIR_GAP = 1e-3
+
+
+class LogBarrierAvoidance(NLPAvoidance):
+    name = "log-barrier"
+    hard = True
+    kind = "barrier"
+
+    def __init__(self, problem: Problem) -> None:
+        super().__init__(problem)
+        self._repair: AvoidanceMethod | None = None
+
+    def select(self, tick: Tick) -> Selection:
+        rho = trust_radii(self.problem)
+        combos = close_obstacles(self.problem, tick, rho)
+        pairs = close_pairs(self.problem, tick, rho)
+        a = self.problem.config.avoidance_params.barrier_weight
+        lbx, ubx = trust_bounds(self.problem, tick, rho)
+        return combos, pairs, dict.fromkeys(combos, a), dict.fromkeys(pairs, a), lbx, ubx
+
+    def reserve_pairs(self, tick: Tick) -> tuple[tuple[int, int], ...]:
+        return close_pairs(self.problem, tick, trust_radii(self.problem), PAIR_HYSTERESIS)
+
+    def prepare_guess(self, tick: Tick, u0: np.ndarray, combos: list[tuple[int, int]],
+                      pairs: tuple[tuple[int, int], ...]) -> np.ndarray:
+        """A strictly feasible initial guess: the warm start if every l > 0 along it, else the
+        polyhedral QP's plan (hard clearance R_drone + margin), else braking."""
+        lay = self.problem.layout
+        candidates = [lambda: u0]
+        candidates.append(lambda: self._repair_qp(tick))
+        candidates.append(lambda: self._braking(tick))
+        for make in candidates:
+            guess = make()
+            if guess is None or not np.all(np.isfinite(guess)):
+                continue
+            x = self.plan_states(tick, guess.reshape(lay.c, lay.n, 3))
+            if min_l(self.problem, tick, x, combos, pairs) > REPAIR_GAP:
+                return guess.ravel()
+        return u0
+
+    def _repair_qp(self, tick: Tick) -> np.ndarray | None:
+        if self._repair is None:
+            from .polyhedral import PolyhedralAvoidance
+
+            self._repair = PolyhedralAvoidance(self.problem)
+        out = self._repair.solve(tick)
+        return out.u_blocks.ravel() if out.ok else None
+
+    def _braking(self, tick: Tick) -> np.ndarray:
+        cfg = self.problem.config
+        u, _ = braking_plan(tick.x0, cfg.limits, cfg.dt, cfg.control_horizon)
+        return u.ravel()

@@ -1,0 +1,372 @@
+"""Shared CasADi/IPOPT machinery of the three NLP methods (explicit, penalty-linear, log-barrier).
+
+The NLP is built ONCE per structure (obstacle slots per drone, prism edge count, z-bounds, the
+reserved pair set) with every tick-varying quantity as a parameter or a bound: the tracking
+gradient q, the obstacle geometry per slot, activation weights, the dynamics right-hand side, the
+jerk bounds against u_prev and the trust-region box. Per tick only ``solver(x0=, p=, lbg=, ubg=,
+lbx=, ubx=, lam_*0=)`` runs (SX, expanded). Variables are the sparse layout of layout.py.
+
+Obstacle distance (any slot, smooth): with terms t = [circle: ||p_xy - c(t)|| - R,
+prism faces: n_e^T p_xy - b_e(t), top: z_min - p_z, bottom: p_z - z_max] (unused terms disabled
+far below zero), the signed distance used is
+    sd = LSE_beta(t) - log(m) / beta,   LSE_beta(t) = log(sum exp(beta t)) / beta,
+m = number of live terms. LSE >= max and LSE <= max + log(m)/beta, so sd <= max(t), and max(t) is
+itself a lower bound of the true (3D) distance to the convex solid: sd never overstates the
+clearance (conservative by at most log(m)/beta = 0.07 m for a square prism at beta = 20 / m), and
+for an infinite cylinder sd is the exact Eq. 11 distance.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+from ..config import AvoidanceParams
+from ..obstacles import Cylinder, Obstacle, Prism
+from ..problem import MethodOutput, Problem, Tick
+from .base import AvoidanceMethod
+from .selection import grow_slots, slot_assignment
+
+BETA = 20.0
+OFF = -1e3  # value of a disabled distance term
+FAR = 1e3   # distance of a parked (unused) obstacle slot
+EPS = 1e-9
+#: Obstacle slot parameters: cx cy R vx vy zmin zmax shift weight, then (nx ny b) per edge.
+BASE_PARAMS = 9
+PAIR_HYSTERESIS = 0.5
+
+
+#: (obstacle combos, pairs, weight per combo, weight per pair, lbx, ubx) of one tick.
+Selection = tuple[
+    list[tuple[int, int]], tuple[tuple[int, int], ...], dict[tuple[int, int], float],
+    dict[tuple[int, int], float], np.ndarray, np.ndarray,
+]
+
+
+@dataclass(frozen=True)
+class Structure:
+    slots: int
+    edges: int
+    bounded: bool
+    pairs: tuple[tuple[int, int], ...]
+
+
+def ipopt_options(max_iter: int) -> dict[str, object]:
+    return {
+        "expand": True,
+        "print_time": False,
+        "error_on_fail": False,
+        "ipopt.print_level": 0,
+        "ipopt.sb": "yes",
+        "ipopt.tol": 1e-4,
+        "ipopt.acceptable_tol": 1e-3,
+        "ipopt.acceptable_iter": 3,
+        "ipopt.constr_viol_tol": 1e-5,
+        "ipopt.max_iter": int(max_iter),
+        "ipopt.mu_strategy": "adaptive",
+        "ipopt.hessian_constant": "no",
+        "ipopt.linear_solver": "mumps",
+    }
+
+
+class NLPAvoidance(AvoidanceMethod):
+    """Base of the NLP methods: subclasses choose the terms and which combinations are active."""
+
+    #: "constraint" (Eq. 8), "linear" (Eq. 9) or "barrier" (Eq. 10)
+    kind: str = "constraint"
+
+    def __init__(self, problem: Problem) -> None:
+        super().__init__(problem)
+        self._structure: Structure | None = None
+        self._solver: ca.Function | None = None
+        self._duals: tuple[np.ndarray, np.ndarray] | None = None
+        lay = problem.layout
+        nu = lay.nu
+        self._gamma = lay.response()
+        hess = problem.cost.hessian
+        self._h_xx = hess[nu:, nu:]
+        self._h_xu = hess[nu:, :nu]
+        hc = hess[:nu, :nu] + self._gamma.T @ self._h_xx @ self._gamma
+        hc = hc + self._gamma.T @ self._h_xu + self._h_xu.T @ self._gamma
+        self._hc = sp.csc_matrix(hc)
+        self._jerk_u = sp.csc_matrix(lay.jerk[:, :nu])
+        self._pos_rows = (lay.pos_idx()[1:] - nu).ravel()
+
+    def reset(self) -> None:
+        self._duals = None
+
+    # ----------------------------------------------------------- subclass API
+    def select(self, tick: Tick) -> Selection:
+        """Which obstacles / pairs enter this tick, their weights and the variable bounds."""
+        raise NotImplementedError
+
+    def prepare_guess(self, tick: Tick, u0: np.ndarray, combos: list[tuple[int, int]],
+                      pairs: tuple[tuple[int, int], ...]) -> np.ndarray:
+        """Initial guess of the inputs (flat); the warm start unless a method must repair it."""
+        return u0
+
+    # ------------------------------------------------------------------ build
+    def _build(self, st: Structure) -> float:
+        t0 = time.perf_counter()
+        prob = self.problem
+        lay = prob.layout
+        n, k = lay.n, lay.k
+        ap = prob.config.avoidance_params
+        dt = prob.config.dt
+        u = ca.SX.sym("u", lay.nu)
+        qc = ca.SX.sym("q", lay.nu)
+        pfree = ca.SX.sym("pfree", k * n * 3)
+        npar = BASE_PARAMS + 3 * st.edges
+        op = ca.SX.sym("obs", n * st.slots * npar)
+        pp = ca.SX.sym("pair", len(st.pairs))
+        f = 0.5 * ca.dot(u, ca.mtimes(_dm(self._hc), u)) + ca.dot(qc, u)
+        positions = ca.mtimes(_dm(self._gamma[self._pos_rows]), u) + pfree  # (K N 3)
+
+        def pos(s: int, i: int, a: int) -> ca.SX:
+            return positions[((s - 1) * n + i) * 3 + a]
+
+        g = [ca.mtimes(_dm(self._jerk_u), u), ca.mtimes(_dm(self._gamma), u)]
+        obstacle_g, pair_g = [], []
+        for i in range(n):
+            for sl in range(st.slots):
+                base = (i * st.slots + sl) * npar
+                par = [op[base + m] for m in range(npar)]
+                cx, cy, rad, vx, vy, zmin, zmax, shift, weight = par[:BASE_PARAMS]
+                for s in range(1, k + 1):
+                    t = s * dt
+                    px, py, pz = pos(s, i, 0), pos(s, i, 1), pos(s, i, 2)
+                    dx, dy = px - cx - vx * t, py - cy - vy * t
+                    terms = [ca.sqrt(dx * dx + dy * dy + EPS) - rad]
+                    for e in range(st.edges):
+                        nx, ny, b = par[BASE_PARAMS + 3 * e: BASE_PARAMS + 3 * e + 3]
+                        terms.append(nx * px + ny * py - b - (nx * vx + ny * vy) * t)
+                    if st.bounded:
+                        terms += [zmin - pz, pz - zmax]
+                    sd = terms[0] if len(terms) == 1 else _soft_max(terms) - shift
+                    expr = self._obstacle_expr(sd, weight, ap)
+                    if self.kind == "constraint":
+                        obstacle_g.append(expr)
+                    else:
+                        f = f + expr
+        for m, (i, j) in enumerate(st.pairs):
+            for s in range(1, k + 1):
+                d = [pos(s, j, a) - pos(s, i, a) for a in range(3)]
+                dist2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+                expr = self._pair_expr(dist2, pp[m], ap)
+                if self.kind == "constraint":
+                    pair_g.append(expr)
+                else:
+                    f = f + expr
+        g_all = ca.vertcat(*g, *obstacle_g, *pair_g)
+        nlp = {"x": u, "p": ca.vertcat(qc, pfree, op, pp), "f": f, "g": g_all}
+        self._solver = ca.nlpsol(f"mpc_{self.name.replace('-', '_')}", "ipopt", nlp,
+                                 ipopt_options(prob.config.max_iter))
+        self._structure = st
+        self._npar = npar
+        self._duals = None
+        return time.perf_counter() - t0
+
+    def _obstacle_expr(self, sd: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
+        if self.kind == "constraint":
+            return sd - (ap.r_drone + ap.margin)
+        lval = sd - ap.r_drone
+        if self.kind == "linear":
+            return -weight * (lval - ap.l_allowed)
+        return -weight * ca.log(lval)
+
+    def _pair_expr(self, dist2: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
+        if self.kind == "constraint":
+            return dist2 - (2.0 * ap.r_drone + ap.margin) ** 2
+        lval = ca.sqrt(dist2 + EPS) - 2.0 * ap.r_drone
+        if self.kind == "linear":
+            return -weight * (lval - ap.l_allowed)
+        return -weight * ca.log(lval)
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, tick: Tick) -> MethodOutput:
+        prob = self.problem
+        lay = prob.layout
+        n = lay.n
+        combos, pairs, wc, wp, lbx, ubx = self.select(tick)
+        counts = np.bincount([i for i, _ in combos], minlength=n)
+        need = int(counts.max()) if combos else 0
+        edges = max((len(tick.obstacles[o].vertices) for _, o in combos
+                     if isinstance(tick.obstacles[o], Prism)), default=0)
+        bounded = any(_bounded(tick.obstacles[o]) for _, o in combos)
+        st = self._structure
+        build = 0.0
+        if (st is None or need > st.slots or edges > st.edges or (bounded and not st.bounded)
+                or not set(pairs) <= set(st.pairs)):
+            old = st or Structure(0, 0, False, ())
+            reserve = set(pairs) | set(self.reserve_pairs(tick))
+            st = Structure(grow_slots(old.slots, need), max(old.edges, edges),
+                           old.bounded or bounded, tuple(sorted(reserve)))
+            build = self._build(st)
+        assert self._solver is not None and self._structure is not None
+        st = self._structure
+        obs_par = self._obstacle_params(tick, combos, wc, st)
+        pair_index = {p: m for m, p in enumerate(st.pairs)}
+        pair_par = np.zeros(len(st.pairs))
+        for p, weight in wp.items():
+            pair_par[pair_index[p]] = weight
+        xfree = lay.free_response(tick.x0).ravel()
+        lbg, ubg = self._constraint_bounds(tick, combos, pairs, st, lbx, ubx, xfree)
+        u0 = self.prepare_guess(tick, tick.guess_u.ravel(), combos, pairs)
+        # Condensed gradient: q_c = S^T (H z_free + q) with z = S u + z_free, S = [I; Gamma].
+        hz_x = self._h_xx @ xfree + tick.q[lay.nu:]
+        qc = self._h_xu.T @ xfree + tick.q[: lay.nu] + self._gamma.T @ hz_x
+        pfree = xfree.reshape(lay.k, n, 6)[:, :, :3].ravel()
+        args: dict[str, object] = dict(
+            x0=u0, p=np.concatenate([qc, pfree, obs_par, pair_par]), lbg=lbg, ubg=ubg,
+            lbx=lbx[: lay.nu], ubx=ubx[: lay.nu],
+        )
+        if self._duals is not None and tick.warm_from_solution:
+            args["lam_x0"], args["lam_g0"] = self._duals
+        sol = self._solver(**args)
+        stats = self._solver.stats()
+        status = str(stats.get("return_status", "unknown"))
+        ok = bool(stats.get("success", False)) or status in (
+            "Solve_Succeeded", "Solved_To_Acceptable_Level")
+        z = np.asarray(sol["x"]).ravel()
+        if np.all(np.isfinite(z)):
+            self._duals = (np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
+        else:
+            ok = False
+            self._duals = None
+        if ok and self.kind == "barrier":
+            ok, status = self._check_barrier(z, tick, combos, pairs, status)
+        return MethodOutput(
+            u_blocks=z.reshape(lay.c, n, 3), ok=ok, status=f"ipopt: {status}",
+            iterations=int(stats.get("iter_count", 0)), build_time_s=build,
+            n_obstacle_terms=len(combos), n_pair_terms=len(pairs),
+        )
+
+    def reserve_pairs(self, tick: Tick) -> tuple[tuple[int, int], ...]:
+        return ()
+
+    def _check_barrier(self, z: np.ndarray, tick: Tick, combos: list[tuple[int, int]],
+                       pairs: tuple[tuple[int, int], ...], status: str) -> tuple[bool, str]:
+        """A barrier plan with any l <= 0 (Eq. 10 undefined) is a failure, never clipped."""
+        x = self.plan_states(tick, z.reshape(self.problem.layout.c, -1, 3))
+        lmin = min_l(self.problem, tick, x, combos, pairs)
+        if lmin <= 0.0:
+            return False, f"{status}, barrier argument l = {lmin:.3g} <= 0"
+        return True, status
+
+    def plan_states(self, tick: Tick, u_blocks: np.ndarray) -> np.ndarray:
+        """States (K + 1, N, 6) of input blocks (C, N, 3) from x0."""
+        lay = self.problem.layout
+        x = np.empty((lay.k + 1, lay.n, 6))
+        x[0] = tick.x0
+        x[1:] = (self._gamma @ u_blocks.ravel() + lay.free_response(tick.x0).ravel()).reshape(
+            lay.k, lay.n, 6)
+        return x
+
+    def _constraint_bounds(self, tick: Tick, combos: list[tuple[int, int]],
+                           pairs: tuple[tuple[int, int], ...], st: Structure,
+                           lbx: np.ndarray, ubx: np.ndarray,
+                           xfree: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lay = self.problem.layout
+        k = lay.k
+        jl, jh = lay.jerk_bounds(tick.u_prev, self.problem.config.limits)
+        lbg = [jl, lbx[lay.nu:] - xfree]
+        ubg = [jh, ubx[lay.nu:] - xfree]
+        if self.kind == "constraint":
+            obs_lb = np.full((lay.n, st.slots, k), -np.inf)
+            for members in slot_assignment(combos, lay.n).values():
+                for i, sl in members:
+                    obs_lb[i, sl] = 0.0
+            active = set(pairs)
+            pair_lb = np.array([[0.0 if p in active else -np.inf] * k for p in st.pairs])
+            lbg += [obs_lb.ravel(), pair_lb.ravel()]
+            ubg += [np.full(obs_lb.size, np.inf), np.full(pair_lb.size, np.inf)]
+        return np.concatenate(lbg), np.concatenate(ubg)
+
+    def _obstacle_params(self, tick: Tick, combos: list[tuple[int, int]],
+                         weights: dict[tuple[int, int], float], st: Structure) -> np.ndarray:
+        n = self.problem.layout.n
+        par = np.zeros((n, st.slots, self._npar))
+        # Parked slots: a small cylinder far away, weight 0, every other term disabled.
+        par[:, :, 0] = tick.x0[:, None, 0] + FAR
+        par[:, :, 1] = tick.x0[:, None, 1]
+        par[:, :, 2] = 1.0
+        par[:, :, 5] = -FAR
+        par[:, :, 6] = FAR
+        edge_b = par[:, :, BASE_PARAMS + 2::3]
+        edge_b[...] = -OFF
+        par[:, :, BASE_PARAMS + 2::3] = edge_b
+        for o, members in slot_assignment(combos, n).items():
+            obstacle = tick.obstacles[o]
+            row = _slot_row(obstacle, st, self._npar)
+            for i, sl in members:
+                par[i, sl] = row
+                par[i, sl, 8] = weights.get((i, o), 1.0)
+        return par.ravel()
+
+
+def _bounded(o: Obstacle) -> bool:
+    return not (math.isinf(o.z_min) and math.isinf(o.z_max))
+
+
+def _slot_row(o: Obstacle, st: Structure, npar: int) -> np.ndarray:
+    row = np.zeros(npar)
+    row[BASE_PARAMS + 2::3] = -OFF  # disabled faces: n = 0, b = 1e3 -> term = -1e3
+    live = 1
+    if isinstance(o, Cylinder):
+        row[0:3] = [o.center[0], o.center[1], o.radius]
+    else:
+        centroid = np.mean(np.array(o.vertices), axis=0)
+        row[0:3] = [centroid[0], centroid[1], FAR]  # circle term disabled (sd - 1e3)
+        normals, offsets = o.edges()
+        for e, (nv, b) in enumerate(zip(normals, offsets, strict=True)):
+            row[BASE_PARAMS + 3 * e: BASE_PARAMS + 3 * e + 3] = [nv[0], nv[1], b]
+        live = len(offsets)
+    row[3:5] = o.velocity
+    zmin = o.z_min if math.isfinite(o.z_min) else -FAR
+    zmax = o.z_max if math.isfinite(o.z_max) else FAR
+    row[5:7] = [zmin, zmax]
+    if st.bounded and _bounded(o):
+        live += int(math.isfinite(o.z_min)) + int(math.isfinite(o.z_max))
+    row[7] = math.log(live) / BETA
+    return row
+
+
+def _soft_max(terms: list[ca.SX]) -> ca.SX:
+    """log-sum-exp with the max shifted out (exact and overflow-free)."""
+    top = terms[0]
+    for t in terms[1:]:
+        top = ca.fmax(top, t)
+    total = 0
+    for t in terms:
+        total = total + ca.exp(BETA * (t - top))
+    return top + ca.log(total) / BETA
+
+
+def _dm(matrix: sp.spmatrix) -> ca.DM:
+    csc = sp.csc_matrix(matrix)
+    csc.sort_indices()
+    sparsity = ca.Sparsity(csc.shape[0], csc.shape[1], csc.indptr.tolist(), csc.indices.tolist())
+    return ca.DM(sparsity, csc.data.tolist())
+
+
+def min_l(problem: Problem, tick: Tick, x: np.ndarray, combos: list[tuple[int, int]],
+           pairs: tuple[tuple[int, int], ...]) -> float:
+    """Smallest Eq. 11/12 argument l (clearance - R_drone) of the plan over active terms."""
+    from .geometry import predicted_clearance
+
+    ap = problem.config.avoidance_params
+    k = problem.layout.k
+    times = problem.config.dt * np.arange(1, k + 1)
+    lmin = math.inf
+    for i, o in combos:
+        cl = predicted_clearance(tick.obstacles[o], x[1:, i, :3], times)
+        lmin = min(lmin, float(np.min(cl)) - ap.r_drone)
+    for i, j in pairs:
+        d = np.linalg.norm(x[1:, i, :3] - x[1:, j, :3], axis=-1)
+        lmin = min(lmin, float(np.min(d)) - 2.0 * ap.r_drone)
+    return lmin

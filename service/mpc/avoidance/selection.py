@@ -1,0 +1,95 @@
+"""Trust region and the (drone, obstacle) / pair selection it allows (shared by the methods).
+
+Positions may move at most rho_s per axis from the linearisation point (the warm start) at step
+s, rho_s = min(a_max t_s^2, trust_region). Any two plans from x0 with inputs in the box differ by
+at most a_max t_s^2 per axis at t_s = s dt, so the first part restricts nothing; the cap
+(AvoidanceParams.trust_region, the classic SCP trust region) keeps linearisations honest and makes
+the problems sparse: a pair needs terms only if its linearisation points come closer than
+2 sqrt(3) rho_s + 2 R_drone + margin at some step, a (drone, obstacle) combination only if the
+drone's clearance drops below sqrt(3) rho_s + R_drone + margin. Every other pair / obstacle is out
+of contact for every plan inside the trust region. The trust region moves with the warm start each
+tick, so the late part of the plan can change by up to trust_region per axis per tick.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..problem import Problem, Tick
+from .geometry import predicted_clearance
+
+ROOT3 = math.sqrt(3.0)
+
+
+def trust_radii(problem: Problem) -> np.ndarray:
+    """rho_s for s = 1..K, (K,)."""
+    cfg = problem.config
+    times = cfg.dt * np.arange(1, cfg.horizon + 1)
+    return np.minimum(cfg.limits.a_max * times**2, cfg.avoidance_params.trust_region)
+
+
+def trust_bounds(problem: Problem, tick: Tick, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Variable bounds of Eq. 5 with the position box intersected with the trust region."""
+    lay = problem.layout
+    lo, hi = lay.variable_bounds(problem.config.limits)
+    pos = lay.pos_idx()[1:]
+    centre = tick.guess_x[1:, :, :3]
+    box_lo, box_hi = lo[pos], hi[pos]
+    lo[pos] = np.clip(centre - rho[:, None, None], box_lo, box_hi)
+    hi[pos] = np.clip(centre + rho[:, None, None], box_lo, box_hi)
+    return lo, hi
+
+
+def pair_gaps(tick: Tick, rho: np.ndarray) -> np.ndarray:
+    """Smallest possible centre distance of each reachable pair inside the trust region."""
+    if not tick.pairs:
+        return np.zeros(0)
+    ij = np.array(tick.pairs)
+    c = tick.guess_x[1:, :, :3]
+    d = np.linalg.norm(c[:, ij[:, 0]] - c[:, ij[:, 1]], axis=-1)  # (K, P)
+    return np.min(d - 2.0 * ROOT3 * rho[:, None], axis=0)
+
+
+def close_pairs(problem: Problem, tick: Tick, rho: np.ndarray,
+                extra: float = 0.0) -> tuple[tuple[int, int], ...]:
+    ap = problem.config.avoidance_params
+    gaps = pair_gaps(tick, rho)
+    need = 2.0 * ap.r_drone + ap.margin + extra
+    return tuple(p for p, g in zip(tick.pairs, gaps, strict=True) if g < need)
+
+
+def close_obstacles(problem: Problem, tick: Tick, rho: np.ndarray) -> list[tuple[int, int]]:
+    """(drone, obstacle index) combinations that can come within R_drone + margin."""
+    ap = problem.config.avoidance_params
+    k = len(rho)
+    times = problem.config.dt * np.arange(1, k + 1)
+    out = []
+    by_obstacle: dict[int, list[int]] = {}
+    for i, o in tick.obstacle_pairs:
+        by_obstacle.setdefault(o, []).append(i)
+    for o, drones in by_obstacle.items():
+        pts = tick.guess_x[1:, drones, :3].transpose(1, 0, 2).reshape(-1, 3)
+        cl = predicted_clearance(tick.obstacles[o], pts, np.tile(times, len(drones)))
+        gap = np.min(cl.reshape(len(drones), k) - ROOT3 * rho[None], axis=1)
+        out += [(i, o) for i, g in zip(drones, gap, strict=True) if g < ap.r_drone + ap.margin]
+    return sorted(out)
+
+
+def grow_slots(current: int, need: int) -> int:
+    """Reserved obstacle slots per drone: doubled until they fit ``need``."""
+    slots = current
+    while slots < need:
+        slots = max(1, 2 * slots)
+    return slots
+
+
+def slot_assignment(combos: list[tuple[int, int]], n: int) -> dict[int, list[tuple[int, int]]]:
+    """obstacle index -> [(drone, slot)] filling each drone's slots in order."""
+    slot_of = np.zeros(n, dtype=int)
+    out: dict[int, list[tuple[int, int]]] = {}
+    for i, o in combos:
+        out.setdefault(o, []).append((i, int(slot_of[i])))
+        slot_of[i] += 1
+    return out

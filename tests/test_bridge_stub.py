@@ -1,0 +1,242 @@
+"""The bridge flying the real stub vehicles (sim_sitl_stub) over real UDP sockets.
+
+The acceleration profile (+1 m/s² north for 2 s, then -1 m/s² for 2 s, simulated time) is
+compared with the prediction of the stub's plant model fed with the setpoints exactly as sent:
+a double integrator behind a first-order acceleration lag (tau = StubConfig.tau_s), integrated
+from the bridge's measured state at the start of the profile.
+"""
+
+import asyncio
+import math
+import os
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import pytest
+
+from mavlink_bridge import Bridge, BridgeConfig, BridgeEvent
+
+sim = pytest.importorskip("sim_sitl_stub")
+StubConfig, StubFleet, free_udp_base_port = sim.StubConfig, sim.StubFleet, sim.free_udp_base_port
+
+TIME_SCALE = 3.0
+RATE_HZ = 15.0           # setpoints per simulated second
+ALT_M = 5.0
+POS_TOL_M = 0.25         # displacement vs lag-model prediction (covers ~1 telemetry period)
+VEL_TOL = 0.15
+
+
+def _cfg(**kw) -> StubConfig:
+    return StubConfig(time_scale=TIME_SCALE, ready_after_s=0.5, **kw)
+
+
+def _free_udp_port() -> int:
+    return free_udp_base_port(1)
+
+
+async def _until(pred, timeout_s: float, what: str, period: float = 0.05) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(period)
+
+
+async def _arm_all(bridge: Bridge, ids: list[int]) -> None:
+    # The stubs refuse arming until their simulated estimator is ready: retry what was refused.
+    pending = list(ids)
+    deadline = time.monotonic() + 10
+    while pending:
+        outs = await bridge.for_all("arm", pending)
+        pending = [s for s, o in outs.items() if not o.ok]
+        assert time.monotonic() < deadline, f"arming refused: {outs}"
+        if pending:
+            await asyncio.sleep(0.2)
+
+
+async def _take_off(bridge: Bridge, fleet: StubFleet, ids: list[int]) -> None:
+    ap = {s: bridge.vehicles[s].autopilot for s in ids}
+    guided = [s for s in ids if ap[s] == "ardupilot"]
+    if guided:  # ArduCopter takes off only in GUIDED, armed
+        outs = await bridge.for_all("set_offboard", guided)
+        assert all(o.ok for o in outs.values()), outs
+    await _arm_all(bridge, ids)
+    outs = await bridge.for_all("takeoff", ids, altitude_m=ALT_M)
+    assert all(o.ok for o in outs.values()), outs
+    await _until(lambda: all(bridge.vehicles[s].relative_alt is not None
+                             and bridge.vehicles[s].relative_alt > ALT_M - 0.3 for s in ids),
+                 40 / TIME_SCALE + 10, "the climb to take-off altitude")
+    await fleet.sleep(1.0)
+
+
+async def _stream(bridge: Bridge, fleet: StubFleet, ids: list[int], accel, duration_s: float,
+                  log: list[tuple[float, float]] | None = None) -> None:
+    """Send accel(t) (north, simulated time since start) to every vehicle at RATE_HZ (sim)."""
+    t0 = fleet.time
+    while (t := fleet.time - t0) < duration_s:
+        a = accel(t)
+        for s in ids:
+            bridge.send_acceleration(s, (a, 0.0, 0.0))
+        if log is not None:
+            log.append((fleet.time, a))
+        await asyncio.sleep(1.0 / (RATE_HZ * TIME_SCALE))
+
+
+def _lag_prediction(log: list[tuple[float, float]], t_end: float, tau: float, p0: float,
+                    v0: float) -> tuple[float, float]:
+    """Position/velocity after the zero-order-held commands in ``log`` pass through
+    a' = (u - a) / tau, v' = a, p' = v (Euler at 1 ms, from rest acceleration)."""
+    p, v, a = p0, v0, 0.0
+    dt = 1e-3
+    t = log[0][0]
+    k = 0
+    while t < t_end:
+        while k + 1 < len(log) and log[k + 1][0] <= t:
+            k += 1
+        u = log[k][1]
+        a += (u - a) * dt / tau
+        v += a * dt
+        p += v * dt
+        t += dt
+    return p, v
+
+
+def _profile(t: float) -> float:
+    return 1.0 if t < 2.0 else (-1.0 if t < 4.0 else 0.0)
+
+
+async def _fly_profile(bridge: Bridge, fleet: StubFleet, ids: list[int]) -> None:
+    # Prime the setpoint stream (PX4 enters OFFBOARD only with one running), then switch.
+    await _stream(bridge, fleet, ids, lambda t: 0.0, 1.0)
+    px4 = [s for s in ids if bridge.vehicles[s].autopilot == "px4"]
+    if px4:
+        async def keep_streaming() -> None:
+            await _stream(bridge, fleet, ids, lambda t: 0.0, 1.0)
+        streamer = asyncio.create_task(keep_streaming())
+        outs = await bridge.for_all("set_offboard", px4)
+        await streamer
+        assert all(o.ok for o in outs.values()), outs
+        assert all(bridge.vehicles[s].mode == "OFFBOARD" for s in px4)
+    start = {s: bridge.vehicles[s] for s in ids}
+    log: list[tuple[float, float]] = []
+    await _stream(bridge, fleet, ids, _profile, 5.0, log)
+    t_end = fleet.time
+    for s in ids:
+        st = bridge.vehicles[s]
+        p_pred, v_pred = _lag_prediction(log, t_end, fleet.config.tau_s, start[s].position[0],
+                                         start[s].velocity[0])
+        # Telemetry is up to one period old: compare at the measurement, corrected by velocity.
+        assert st.position[0] == pytest.approx(p_pred, abs=POS_TOL_M), (s, st.position, p_pred)
+        assert st.velocity[0] == pytest.approx(v_pred, abs=VEL_TOL), (s, st.velocity, v_pred)
+        assert st.position[0] - start[s].position[0] == pytest.approx(4.0, abs=0.5)
+        assert st.position[1] == pytest.approx(start[s].position[1], abs=0.1)
+        assert -st.position[2] == pytest.approx(-start[s].position[2], abs=0.3)
+        assert st.setpoint_rate_hz > 2.0
+
+
+async def _land(bridge: Bridge, ids: list[int]) -> None:
+    outs = await bridge.for_all("land", ids)
+    assert all(o.ok for o in outs.values()), outs
+    await _until(lambda: all(bridge.vehicles[s].landed_state == "on_ground"
+                             and not bridge.vehicles[s].armed for s in ids),
+                 30 / TIME_SCALE + 10, "landing and disarm")
+
+
+def _check_fleet_frame(bridge: Bridge, fleet: StubFleet) -> None:
+    """Vehicle i's home is i * spacing east of vehicle 0's: the common frame must show that."""
+    snap = bridge.snapshot()
+    for i, v in enumerate(fleet.vehicles):
+        st = snap[v.sysid]
+        true = v.state.position  # local NED about its own home
+        east_home = i * fleet.config.spacing_m
+        assert st.position[0] == pytest.approx(true[0], abs=0.1)
+        assert st.position[1] - east_home == pytest.approx(true[1], abs=0.1)
+
+
+@pytest.mark.timeout(120)
+async def test_eight_vehicles_on_one_link() -> None:
+    port = _free_udp_port()
+    async with StubFleet(8, _cfg(), gcs_port=port) as fleet, \
+            Bridge(BridgeConfig(links=(f"udpin://127.0.0.1:{port}",),
+                                origin=fleet.config.home)) as bridge:
+        ids = await bridge.wait_for_vehicles(8, timeout_s=10)
+        assert ids == list(range(1, 9))
+        assert {bridge.vehicles[s].autopilot for s in ids} == {"px4"}
+        await _take_off(bridge, fleet, ids)
+        _check_fleet_frame(bridge, fleet)
+        await _fly_profile(bridge, fleet, ids)
+        _check_fleet_frame(bridge, fleet)
+        await _land(bridge, ids)
+        stats = bridge.stats()
+        assert stats.total.bad_crc == 0 and stats.total.parse_errors == 0
+        assert stats.links[f"udpin://127.0.0.1:{port}"].peers == 8
+
+
+@pytest.mark.timeout(120)
+async def test_eight_vehicles_on_eight_links_mixed_autopilots() -> None:
+    base = free_udp_base_port(8)
+    aps = ["px4", "ardupilot"] * 4
+    async with StubFleet(8, _cfg(), base_port=base, autopilots=aps) as fleet, \
+            Bridge(BridgeConfig(links=tuple(f"udpin://127.0.0.1:{base + i}" for i in range(8)))
+                   ) as bridge:
+        ids = await bridge.wait_for_vehicles(8, timeout_s=10)
+        assert ids == list(range(1, 9))
+        assert [bridge.vehicles[s].autopilot for s in ids] == aps
+        # No configured origin: the first vehicle's position became the fleet origin.
+        assert bridge.origin is not None
+        await _take_off(bridge, fleet, ids)
+        await _fly_profile(bridge, fleet, ids)
+        await _land(bridge, ids)
+        for i, s in enumerate(ids):
+            assert bridge.vehicles[s].link == f"udpin://127.0.0.1:{base + i}"
+
+
+@pytest.mark.timeout(120)
+async def test_link_loss_and_setpoint_loss_failsafes() -> None:
+    port = _free_udp_port()
+    async with StubFleet(3, _cfg(), gcs_port=port, autopilots=["px4", "px4", "ardupilot"]
+                         ) as fleet, \
+            Bridge(BridgeConfig(links=(f"udpin://127.0.0.1:{port}",))) as bridge:
+        events = bridge.subscribe()
+        ids = await bridge.wait_for_vehicles(3, timeout_s=10)
+        await _take_off(bridge, fleet, ids)
+        await _stream(bridge, fleet, ids, lambda t: 0.0, 1.0)
+        task = asyncio.create_task(_stream(bridge, fleet, ids, lambda t: 0.0, 1.0))
+        assert (await bridge.set_offboard(2)).ok
+        await task
+        # Vehicle 1 (index 0) goes silent while the others keep flying on setpoints.
+        t_stop = time.monotonic()
+        await fleet.stop_vehicle(0)
+        # Long enough (simulated) to outlast the 3 s (wall) heartbeat timeout.
+        streaming = asyncio.create_task(
+            _stream(bridge, fleet, [2, 3], lambda t: 0.15, 5.0 * TIME_SCALE))
+        lost: BridgeEvent | None = None
+        while lost is None:
+            ev = await asyncio.wait_for(events.get(), timeout=5.0)
+            if ev.kind == "link_lost":
+                lost = ev
+        assert lost.sysid == 1
+        assert time.monotonic() - t_stop < 3.0 + 0.5
+        assert bridge.vehicles[1].lost and not bridge.vehicles[2].lost
+        assert not streaming.done()
+        before = {s: bridge.vehicles[s].last_position_time for s in (2, 3)}
+        await asyncio.sleep(0.3)
+        for s in (2, 3):
+            assert bridge.vehicles[s].last_position_time > before[s]  # telemetry keeps coming
+        await streaming
+        for s in (2, 3):
+            assert bridge.vehicles[s].velocity[0] > 0.5               # and they followed setpoints
+            assert bridge.vehicles[s].mode in ("OFFBOARD", "GUIDED")
+        # Setpoints stop: PX4 falls back to Hold after COM_OF_LOSS_T (1 s); ArduPilot drops the
+        # acceleration target after GUID_TIMEOUT (3 s) and hovers.
+        t_quiet = fleet.time
+        await _until(lambda: bridge.vehicles[2].mode == "AUTO.LOITER", 3.0,
+                     "PX4 leaving OFFBOARD")
+        assert fleet.time - t_quiet >= 1.0 - 0.2
+        await fleet.sleep(3.0 + 2.0)
+        ap = bridge.vehicles[3]
+        assert ap.mode == "GUIDED"
+        assert math.hypot(*ap.velocity[:2]) < 0.15, ap.velocity
+        assert ap.landed_state == "in_air"
+        assert bridge.vehicles[3].setpoint_rate_hz == 0.0

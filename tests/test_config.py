@@ -1,0 +1,69 @@
+"""service.config: typed, frozen config whose errors name the key and the value."""
+
+from pathlib import Path
+
+import pytest
+
+from service.config import ServiceConfig, ServiceConfigError, build_config, is_loopback, load_config
+
+
+def test_defaults_are_loopback_real_time():
+    cfg = ServiceConfig()
+    assert cfg.host == "127.0.0.1" and not cfg.auth_required
+    assert cfg.tick_period_s == pytest.approx(0.1)
+    assert cfg.wall_period_s == pytest.approx(0.1)
+    assert cfg.deadline_s == pytest.approx(0.08)
+
+
+def test_time_scale_shortens_the_wall_period_not_the_mpc_step():
+    cfg = ServiceConfig(tick_hz=10.0, time_scale=4.0)
+    assert cfg.tick_period_s == pytest.approx(0.1)
+    assert cfg.wall_period_s == pytest.approx(0.025)
+
+
+@pytest.mark.parametrize(("key", "value"), [
+    ("tick_hz", -1.0), ("time_scale", 0.0), ("port", 70000), ("stub", -2),
+    ("autopilot", "inav"), ("deadline_fraction", 1.5), ("formation", "flock"),
+])
+def test_bad_values_name_key_and_value(key, value):
+    with pytest.raises(ServiceConfigError) as info:
+        build_config({key: value})
+    assert info.value.key == key
+    assert key in str(info.value) and repr(value) in str(info.value)
+
+
+def test_unknown_key_is_refused_by_name():
+    with pytest.raises(ServiceConfigError, match="'tick_rate'"):
+        build_config({"tick_rate": 10})
+
+
+def test_wrong_type_is_refused():
+    with pytest.raises(ServiceConfigError, match="'port' = '80'"):
+        build_config({"port": "80"})
+
+
+def test_toml_file_and_overrides(tmp_path: Path):
+    path = tmp_path / "gcs.toml"
+    path.write_text('[service]\nhost = "0.0.0.0"\ntick_hz = 20\nlinks = ["udpin://0.0.0.0:14540"]\n')
+    cfg = load_config(path, {"tick_hz": 5.0, "port": None})
+    assert cfg.host == "0.0.0.0" and cfg.auth_required
+    assert cfg.tick_hz == 5.0           # the flag wins over the file
+    assert cfg.port == 8000             # a flag left unset does not override
+    assert cfg.links == ("udpin://0.0.0.0:14540",)
+
+
+def test_bad_toml_names_the_file(tmp_path: Path):
+    path = tmp_path / "bad.toml"
+    path.write_text("tick_hz = = 3")
+    with pytest.raises(ServiceConfigError, match="bad.toml"):
+        load_config(path)
+
+
+def test_stub_and_links_are_exclusive():
+    with pytest.raises(ServiceConfigError, match="links"):
+        ServiceConfig(stub=2, links=("udpin://0.0.0.0:14540",))
+
+
+def test_loopback_detection():
+    assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
+    assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.10")

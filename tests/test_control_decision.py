@@ -1,0 +1,86 @@
+"""service.control.decision: fresh plan, shifted previous plan, or braking; never NaN."""
+
+import numpy as np
+import pytest
+
+from service.control.decision import decide
+from service.mpc import Limits, MPCResult
+
+K, N, DT = 5, 2, 0.1
+LIM = Limits(a_max=3.0)
+X0 = np.array([[0, 0, -5, 1.0, 0, 0], [3, 0, -5, -2.0, 0.5, 0]], float)
+
+
+def result(u0: float = 1.0, success: bool = True, nan: bool = False) -> MPCResult:
+    u = np.zeros((K, N, 3))
+    for s in range(K):
+        u[s, :, 0] = u0 + s          # distinguishable steps
+    if nan:
+        u[0, 0, 0] = np.nan
+    x = np.zeros((K + 1, N, 6))
+    x[0] = X0
+    for s in range(K):
+        x[s + 1, :, 3:] = x[s, :, 3:] + u[s] * DT
+        x[s + 1, :, :3] = x[s, :, :3] + x[s, :, 3:] * DT
+    return MPCResult(success, "ok" if success else "infeasible", "test", u, x, 0.0, 0.01, 0.0,
+                     3, 0, 1, dt=DT)
+
+
+def call(res, *, late=False, error=None, previous=None, failures=0, age=0):
+    return decide(res, late=late, error=error, previous=previous, x0=X0, limits=LIM, dt=DT,
+                  consecutive_failures=failures, previous_age=age)
+
+
+def test_fresh_solve_sends_its_first_input():
+    d = call(result(1.0))
+    assert d.source == "solve" and d.age == 0
+    np.testing.assert_allclose(d.inputs[:, 0], [1.0, 1.0])
+
+
+def test_late_solve_uses_previous_plan_shifted_one_step():
+    prev = result(1.0)
+    d = call(None, late=True, previous=prev)
+    assert d.source == "shifted" and d.age == 1
+    np.testing.assert_allclose(d.inputs[:, 0], [2.0, 2.0])   # step 1 of the previous plan
+    d2 = call(None, late=True, previous=d.plan, age=d.age)
+    np.testing.assert_allclose(d2.inputs[:, 0], [3.0, 3.0])  # clipped at a_max = 3
+
+
+def test_late_without_previous_plan_brakes():
+    d = call(None, late=True)
+    assert d.source == "brake"
+    np.testing.assert_allclose(d.inputs, np.clip(-X0[:, 3:] / DT, -3, 3))
+
+
+def test_plan_is_never_used_beyond_its_horizon():
+    d = call(None, late=True, previous=result(), age=K - 1)
+    assert d.source == "brake"
+
+
+def test_first_failure_shifts_then_brakes():
+    prev = result(0.5)
+    d = call(result(success=False), previous=prev, failures=1)
+    assert d.source == "shifted"
+    d = call(result(success=False), previous=d.plan, failures=2, age=d.age)
+    assert d.source == "brake" and "braking" in d.reason
+
+
+def test_exception_from_solver_brakes_without_previous():
+    d = call(None, error="RuntimeError: boom", failures=1)
+    assert d.source == "brake" and "boom" in d.reason
+
+
+@pytest.mark.parametrize("source", ["fresh", "previous"])
+def test_nan_plans_are_never_sent(source):
+    bad = result(nan=True)
+    if source == "fresh":
+        d = call(bad, failures=0)
+    else:
+        d = call(None, late=True, previous=bad)
+    assert d.source == "brake"
+    assert np.all(np.isfinite(d.inputs))
+
+
+def test_inputs_are_clipped_to_the_box():
+    d = call(result(10.0))
+    assert np.all(np.abs(d.inputs) <= LIM.a_max)

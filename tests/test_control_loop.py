@@ -1,0 +1,185 @@
+"""service.control.loop: the tick with a fake fleet and injected slow / failing solvers."""
+
+import asyncio
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from service.control.loop import ControlDemand, ControlLoop
+from service.control.obstacles import ObstacleStore
+from service.control.solver import SolverWorker
+from service.mission.plan import build_hold_plan, build_takeoff_plan
+from service.mpc import MPCConfig, MPCResult
+
+
+@dataclass(frozen=True)
+class State:
+    sysid: int
+    position: tuple
+    velocity: tuple
+    lost: bool = False
+    armed: bool = True
+    mode: str = "OFFBOARD"
+
+
+class FakeFleet:
+    def __init__(self, n: int = 2) -> None:
+        self.states = {i + 1: State(i + 1, (0.0, 5.0 * i, -5.0), (0.5, 0.0, 0.0))
+                       for i in range(n)}
+        self.sent: list[tuple[int, tuple]] = []
+        self.holds: list[tuple[int, tuple]] = []
+
+    def snapshot(self):
+        return dict(self.states)
+
+    def send_acceleration(self, sysid, accel):
+        self.sent.append((sysid, tuple(accel)))
+
+    def send_position_hold(self, sysid, pos):
+        self.holds.append((sysid, tuple(pos)))
+
+
+class ScriptedSolver:
+    """Plans a constant input; ``behaviour`` per call: ok | slow | fail | raise | nan."""
+
+    def __init__(self, config, formation, script, release):
+        self.k = config.horizon
+        self.n = formation.offsets.shape[0]
+        self.script = script
+        self.release = release
+
+    def solve(self, x0, u_prev, ref_pos, ref_vel, obstacles=(), warm=None):
+        what = self.script.pop(0) if self.script else "ok"
+        if what == "slow":
+            self.release.wait(2.0)
+        if what == "raise":
+            raise RuntimeError("solver blew up")
+        u = np.full((self.k, self.n, 3), 0.25)
+        u[:, :, 1] = np.arange(self.k)[:, None] * 0.1    # step index visible in the y input
+        if what == "nan":
+            u[0, 0, 0] = np.nan
+        x = np.zeros((self.k + 1, self.n, 6))
+        x[0] = x0
+        return MPCResult(what != "fail", what, "scripted", u, x, 0.0, 0.001, 0.0, 1, 0, 0, dt=0.1)
+
+    def reset(self):
+        pass
+
+
+def make_loop(script, n=2):
+    fleet = FakeFleet(n)
+    release = threading.Event()
+    worker = SolverWorker(lambda c, f: ScriptedSolver(c, f, script, release))
+    positions = np.array([s.position for s in fleet.states.values()])
+    plan = build_hold_plan(build_takeoff_plan(tuple(fleet.states), positions, 5.0, 1.0),
+                           np.array([0.0, 2.5, -5.0]))
+    demand = ControlDemand(plan=plan, t_ref=0.0, send=frozenset(fleet.states))
+    events = []
+    loop = ControlLoop(fleet=fleet, demand=lambda t, s: demand, obstacles=ObstacleStore(),
+                       mpc_config=lambda: MPCConfig(horizon=6, control_horizon=3),
+                       worker=worker, tick_hz=10.0, time_scale=1.0, deadline_fraction=0.3,
+                       on_event=lambda kind, msg, level, v: events.append((kind, msg)))
+    return loop, fleet, worker, release, events
+
+
+def last_inputs(fleet, n=2):
+    return np.array([a for _, a in fleet.sent[-n:]])
+
+
+async def test_fresh_solves_are_sent():
+    loop, fleet, worker, release, events = make_loop(["ok", "ok"])
+    try:
+        report = await loop.step()
+        assert report.source == "solve"
+        np.testing.assert_allclose(last_inputs(fleet)[:, 0], [0.25, 0.25])
+        assert set(report.plans) == {1, 2}
+        assert not events
+    finally:
+        release.set()
+        worker.close()
+
+
+async def test_overrun_uses_shifted_plan_and_is_counted():
+    loop, fleet, worker, release, events = make_loop(["ok", "slow", "ok"])
+    try:
+        await loop.step()
+        report = await loop.step()          # the slow solve misses its 30 ms deadline
+        assert report.source == "shifted"
+        np.testing.assert_allclose(last_inputs(fleet)[:, 1], [0.1, 0.1])   # step 1 of plan 0
+        assert loop.metrics.late_solves == 1 and loop.metrics.shifted == 1
+        assert any(kind == "fallback" for kind, _ in events)
+        report = await loop.step()          # the thread is still busy: shifted again
+        assert report.source == "shifted"
+        np.testing.assert_allclose(last_inputs(fleet)[:, 1], [0.2, 0.2])
+    finally:
+        release.set()
+        worker.close()
+
+
+async def test_failures_brake_and_never_send_nan():
+    loop, fleet, worker, release, events = make_loop(["fail", "raise", "nan", "ok"])
+    try:
+        for expected in ("brake", "brake", "brake", "solve"):
+            report = await loop.step()
+            assert report.source == expected
+            assert np.all(np.isfinite(last_inputs(fleet)))
+        assert loop.metrics.solver_failures == 3 and loop.metrics.brake == 3
+        braking = -np.array([0.5, 0.0, 0.0]) / 0.1
+        assert loop.metrics.brake == 3
+        assert np.allclose(fleet.sent[0][1], np.clip(braking, -4, 4))
+        assert any(kind == "solver_failure" for kind, _ in events)
+    finally:
+        release.set()
+        worker.close()
+
+
+async def test_lost_vehicle_is_left_out_of_the_solve():
+    loop, fleet, worker, release, _ = make_loop(["ok", "ok"], n=3)
+    try:
+        await loop.step()
+        fleet.states[2] = State(2, (0.0, 5.0, -5.0), (0.0, 0.0, 0.0), lost=True)
+        fleet.sent.clear()
+        report = await loop.step()
+        assert report.sysids == (1, 3)
+        assert {s for s, _ in fleet.sent} == {1, 3}
+    finally:
+        release.set()
+        worker.close()
+
+
+async def test_schedule_is_drift_free_and_counts_skips():
+    clock = {"t": 0.0}
+    starts = []
+
+    async def fake_sleep(delay):
+        clock["t"] += delay
+        await asyncio.sleep(0)
+
+    loop, fleet, worker, release, _ = make_loop([])
+    loop.clock = lambda: clock["t"]
+    loop.sleep = fake_sleep
+    loop._start = 0.0
+
+    async def fake_step():
+        starts.append(clock["t"])
+        clock["t"] += 0.01 if len(starts) != 3 else 0.35    # tick 3 overruns by 3.5 periods
+        await asyncio.sleep(0)
+
+    loop.step = fake_step
+    task = asyncio.ensure_future(loop.run())
+    try:
+        while len(starts) < 8:
+            await asyncio.sleep(0)
+    finally:
+        task.cancel()
+        release.set()
+        worker.close()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    # Tick 2 ends at 0.55 s: slots 3 and 4 are skipped (counted), slot 5 runs at once (late by
+    # 50 ms, recorded as jitter), and later ticks are back on the k * period grid (no drift).
+    np.testing.assert_allclose(starts, [0.0, 0.1, 0.2, 0.55, 0.6, 0.7, 0.8, 0.9], atol=1e-9)
+    assert loop.metrics.skipped_ticks == 2
+    assert loop.metrics.jitter_ms.summary()["max"] == pytest.approx(50.0)

@@ -1,0 +1,80 @@
+"""Paper Case 1 and Case 2 (Sec. IV, Fig. 3-6) in closed loop with every avoidance method.
+
+Each run is simulated once (module-scoped fixture) and must: complete (every drone within the goal
+tolerance of its final formation position), have zero collision events, keep clearance >= 0 and
+separation >= 2 R_drone in continuous time (between the samples too), end with a final formation
+error below FINAL_ERROR_M and keep the RMS formation error over the whole run below RMS_ERROR_M
+(the formation is broken only to avoid obstacles, as in the paper).
+"""
+
+import pytest
+
+from service.mpc import AVOIDANCE_METHODS
+from service.scenario import load_scenario
+from service.simulation import simulate
+
+FINAL_ERROR_M = 0.5
+RMS_ERROR_M = 1.0
+
+RUNS = (
+    [("case1", method, None) for method in AVOIDANCE_METHODS]
+    + [("case2", method, None) for method in AVOIDANCE_METHODS]
+    + [("case2", method, "consensus") for method in AVOIDANCE_METHODS]
+)
+
+
+@pytest.fixture(scope="module", params=RUNS, ids=lambda r: "-".join(filter(None, r)))
+def run(request):
+    case, method, formation = request.param
+    scenario = load_scenario(case, avoidance=method, formation=formation)
+    return scenario, simulate(scenario)
+
+
+def test_completes_without_collision(run) -> None:
+    scenario, result = run
+    m = result.metrics
+    assert m["collisions"] == 0, m
+    assert m["completed"], m
+    assert m["time_to_goal_s"] is not None and m["time_to_goal_s"] <= scenario.duration_s
+
+
+def test_continuous_time_clearance_and_separation(run) -> None:
+    scenario, result = run
+    m = result.metrics
+    r_drone = scenario.mpc.avoidance_params.r_drone
+    assert m["min_clearance_m"] >= 0.0, m
+    assert m["min_separation_m"] >= 2 * r_drone, m
+
+
+def test_formation_is_kept(run) -> None:
+    _, result = run
+    m = result.metrics
+    assert m["formation_error_final_m"] < FINAL_ERROR_M, m
+    assert m["formation_error_rms_m"] < RMS_ERROR_M, m
+
+
+def test_obstacles_were_actually_in_the_way(run) -> None:
+    # Guard against a scenario that passes trivially: the fleet came within 1 m of an obstacle
+    # surface (a run that ignored them would collide, see the plain-tracking check below).
+    _, result = run
+    assert result.metrics["min_clearance_m"] < 1.0
+
+
+@pytest.mark.parametrize("case", ["case1", "case2"])
+def test_obstacles_block_the_unavoided_path(case) -> None:
+    """The same run with the obstacles removed from the controller's view collides."""
+    scenario = load_scenario(case)
+
+    class Blind:
+        def __init__(self) -> None:
+            from service.mpc import FormationMPC
+
+            self.inner = FormationMPC(scenario.mpc, scenario.formation)
+
+        def reset(self) -> None:
+            self.inner.reset()
+
+        def solve(self, x0, u_prev, ref_pos, ref_vel, obstacles=(), warm=None):
+            return self.inner.solve(x0, u_prev, ref_pos, ref_vel, (), warm=warm)
+
+    assert simulate(scenario, controller=Blind()).metrics["obstacle_collisions"] > 0

@@ -1,0 +1,142 @@
+""".tlog written by the bridge: readable by pymavlink and mavlogdump.py with every message and
+timestamp intact; damaged files are read up to the damage with one clear warning."""
+
+import asyncio
+import os
+import struct
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import pytest
+from fake_vehicle import FakeVehicle
+from pymavlink import mavutil
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from mavlink_bridge import Bridge, BridgeConfig, TlogDamaged, TlogWriter, read_tlog
+
+MAVLOGDUMP = Path(sys.executable).parent / "mavlogdump.py"
+
+
+def _frames(n: int) -> list[bytes]:
+    mav = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
+    out = []
+    for i in range(n):
+        out.append(mavlink.MAVLink_local_position_ned_message(i, i * 0.5, 0, -1, 0, 0, 0).pack(mav))
+        mav.seq = (mav.seq + 1) % 256
+    return out
+
+
+def _write(path: Path, frames: list[bytes], t0: float = 1_700_000_000.0) -> list[float]:
+    times = [t0 + 0.1 * i for i in range(len(frames))]
+    with TlogWriter(path) as w:
+        for raw, t in zip(frames, times, strict=True):
+            w.write(raw, t)
+    return times
+
+
+def test_layout_is_timestamp_then_frame(tmp_path: Path) -> None:
+    frames = _frames(3)
+    _write(tmp_path / "a.tlog", frames)
+    data = (tmp_path / "a.tlog").read_bytes()
+    (usec,) = struct.unpack(">Q", data[:8])
+    assert usec == 1_700_000_000_000_000
+    assert data[8:8 + len(frames[0])] == frames[0]
+    assert len(data) == sum(8 + len(f) for f in frames)
+
+
+def test_round_trip_and_pymavlink_reads_it(tmp_path: Path) -> None:
+    frames = _frames(50)
+    times = _write(tmp_path / "a.tlog", frames)
+    recs = list(read_tlog(tmp_path / "a.tlog"))
+    assert [r.raw for r in recs] == frames
+    assert [r.t_unix for r in recs] == pytest.approx(times, abs=1e-6)
+    assert [r.msg.time_boot_ms for r in recs] == list(range(50))
+    conn = mavutil.mavlink_connection(str(tmp_path / "a.tlog"))
+    got = []
+    while (m := conn.recv_match()) is not None:
+        got.append((m._timestamp, m.time_boot_ms))
+    conn.close()
+    assert [g[1] for g in got] == list(range(50))
+    assert [g[0] for g in got] == pytest.approx(times, abs=1e-5)
+
+
+def test_writer_flushes_within_a_second(tmp_path: Path) -> None:
+    w = TlogWriter(tmp_path / "f.tlog")
+    w.write(_frames(1)[0], time.time())
+    time.sleep(1.05)
+    w.flush_if_due()
+    # Another process (another reader) sees it before close.
+    assert (tmp_path / "f.tlog").stat().st_size > 0
+    w.close()
+
+
+@pytest.mark.parametrize("cut", [3, 8 + 5])
+def test_truncated_tail_read_up_to_damage(tmp_path: Path, cut: int) -> None:
+    frames = _frames(10)
+    _write(tmp_path / "t.tlog", frames)
+    data = (tmp_path / "t.tlog").read_bytes()
+    (tmp_path / "t.tlog").write_bytes(data[:-(len(frames[-1]) + 8) + cut])
+    with pytest.warns(TlogDamaged, match=r"damaged at byte offset \d+ .*read 9 record") as w:
+        recs = list(read_tlog(tmp_path / "t.tlog"))
+    assert len(recs) == 9 and len(w) == 1
+    assert str(sum(8 + len(f) for f in frames[:9])) in str(w[0].message)
+
+
+def test_corrupted_bytes_stop_reading_with_offset(tmp_path: Path) -> None:
+    frames = _frames(10)
+    _write(tmp_path / "c.tlog", frames)
+    data = bytearray((tmp_path / "c.tlog").read_bytes())
+    offset_5 = sum(8 + len(f) for f in frames[:5])
+    data[offset_5 + 8 + 12] ^= 0xFF   # a payload byte of record 5: bad CRC
+    (tmp_path / "c.tlog").write_bytes(bytes(data))
+    with pytest.warns(TlogDamaged, match=f"offset {offset_5 + 8} .*bad CRC.*read 5 record"):
+        recs = list(read_tlog(tmp_path / "c.tlog"))
+    assert len(recs) == 5
+    data[offset_5 + 8] = 0x42         # not a start byte any more
+    (tmp_path / "c.tlog").write_bytes(bytes(data))
+    with pytest.warns(TlogDamaged, match="not a MAVLink start byte"):
+        assert len(list(read_tlog(tmp_path / "c.tlog"))) == 5
+
+
+async def test_bridge_records_in_and_out_and_mavlogdump_reads_it(tmp_path: Path) -> None:
+    path = tmp_path / "flight.tlog"
+    async with Bridge(BridgeConfig(links=("udpin://127.0.0.1:0",), tlog_path=path)) as b:
+        port = b.links[0].transport.local_address[1]
+        fake = await FakeVehicle(2, ("127.0.0.1", port)).open()
+        try:
+            for i in range(20):
+                fake.global_position(47.0 + i * 1e-6, 8.0, 500.0, t_ms=i)
+                await asyncio.sleep(0.01)
+            await b.wait_for_vehicles(1, 2.0)
+            for _ in range(5):
+                b.send_acceleration(2, (0.1, 0.0, 0.0))
+            await asyncio.sleep(1.1)
+            assert path.stat().st_size > 0  # flushed while running
+        finally:
+            await fake.close()
+    recs = list(read_tlog(path))
+    kinds = [r.msg.get_type() for r in recs]
+    assert kinds.count("SET_POSITION_TARGET_LOCAL_NED") == 5
+    assert kinds.count("GLOBAL_POSITION_INT") >= 15      # those after the bridge started
+    assert "COMMAND_LONG" in kinds and "HEARTBEAT" in kinds
+    sources = {r.msg.get_srcSystem() for r in recs}
+    assert sources == {2, 255}
+    ts = [r.t_unix for r in recs]
+    assert ts == sorted(ts) and abs(ts[-1] - time.time()) < 10
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, str(MAVLOGDUMP), "--types",
+        "GLOBAL_POSITION_INT,SET_POSITION_TARGET_LOCAL_NED", str(path),
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+    stdout, stderr = await asyncio.wait_for(proc.communicate(), 60)
+    assert proc.returncode == 0, stderr.decode()
+    lines = [ln for ln in stdout.decode().splitlines() if ln.strip()]
+    assert len(lines) == kinds.count("GLOBAL_POSITION_INT") + 5
+    assert sum("type_mask : 3135" in ln for ln in lines) == 5
+    # mavlogdump prints each record's own timestamp: the first one matches ours to the ms.
+    first = next(r for r in recs if r.msg.get_type() in ("GLOBAL_POSITION_INT",
+                                                         "SET_POSITION_TARGET_LOCAL_NED"))
+    stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(first.t_unix))
+    assert lines[0].startswith(stamp)

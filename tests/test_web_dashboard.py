@@ -1,0 +1,222 @@
+"""The dashboard in headless Chromium against the real service with stub vehicles
+(`formation-gcs serve --stub 4 --scenario case2 --time-scale 3`): it loads without console
+errors, shows the drones moving, Start flies the mission and the plots update, an obstacle placed
+by clicking the map reaches the API, and a recording replays. Screenshots go to
+artifacts/screenshots/."""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import web_support as ws
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.skipif(
+        not ws.CHROMIUM.exists(), reason="Debian chromium is not installed at /usr/bin/chromium"
+    ),
+]
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return tmp_path_factory.mktemp("service")
+
+
+@pytest.fixture(scope="module")
+def service(workdir: Path) -> Iterator[ws.Served]:
+    served = ws.start_service(workdir, stubs=4, scenario="case2", time_scale=3.0)
+    yield served
+    ws.stop(served)
+
+
+@pytest.fixture(scope="module")
+def page(service: ws.Served) -> Iterator[Any]:
+    with ws.chromium_browser() as browser:
+        context = browser.new_context(viewport={"width": 1600, "height": 1000})
+        page = context.new_page()
+        page.console_errors = []
+        page.on("console", lambda m: m.type == "error" and page.console_errors.append(m.text))
+        page.on("pageerror", lambda e: page.console_errors.append(f"uncaught: {e}"))
+        page.goto(service.base_url + "/")
+        yield page
+        context.close()
+
+
+def api(service: ws.Served, method: str, path: str, **kwargs: Any) -> Any:
+    r = httpx.request(method, service.base_url + path, timeout=10, **kwargs)
+    r.raise_for_status()
+    return r.json()
+
+
+def wait_until(what: str, check: Callable[[], Any], timeout_s: float, service: ws.Served) -> Any:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = check()
+        if value:
+            return value
+        time.sleep(0.2)
+    raise AssertionError(
+        f"{what} not seen within {timeout_s} s; service log:\n{service.log_tail(3000)}"
+    )
+
+
+def shot(page: Any, name: str) -> None:
+    ws.SCREENSHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(ws.SCREENSHOTS / f"{name}.png"))
+
+
+def positions(page: Any) -> dict[int, list[float]]:
+    raw = page.evaluate(
+        "Object.fromEntries([...window.gcs.store.vehicles].map(([id, v]) => [id, v.position]))"
+    )
+    return {int(k): v for k, v in raw.items() if v}
+
+
+def test_loads_without_errors_and_shows_the_fleet(page: Any, service: ws.Served) -> None:
+    page.wait_for_function(
+        "document.querySelector('#conn').dataset.state === 'live'", timeout=15000
+    )
+    page.wait_for_function("window.gcs.store.vehicles.size === 4", timeout=10000)
+    page.wait_for_function(
+        "document.querySelectorAll('#fleet-table tbody tr').length === 4", timeout=5000
+    )
+    fleet_ids = sorted(v["id"] for v in api(service, "GET", "/api/fleet")["vehicles"])
+    rows = page.eval_on_selector_all(
+        "#fleet-table tbody tr", "rows => rows.map(r => Number(r.dataset.id))"
+    )
+    assert sorted(rows) == fleet_ids
+    # the map follows the frames: every drone's last drawn position is the one the WS sent
+    assert sorted(positions(page)) == fleet_ids
+    shot(page, "01-loaded")
+    assert page.console_errors == []
+
+
+def test_start_flies_the_mission_and_plots_update(page: Any, service: ws.Served) -> None:
+    start = page.locator("#mission-buttons [data-cmd=start]")
+    page.wait_for_function(
+        "!document.querySelector('#mission-buttons [data-cmd=start]').disabled", timeout=10000
+    )
+    assert page.locator("#mission-buttons [data-cmd=pause]").is_disabled()
+    start.click()
+    wait_until(
+        "mission flying",
+        lambda: api(service, "GET", "/api/mission")["state"] == "flying",
+        60.0,
+        service,
+    )
+    page.wait_for_function(
+        "document.querySelector('#mission-state').textContent.includes('flying')", timeout=5000
+    )
+    before = positions(page)
+    solves_before = page.evaluate("window.gcs.store.series.solve.length")
+    plot_before = page.evaluate("document.querySelector('#plot-solve').toDataURL()")
+    page.wait_for_timeout(3000)
+    after = positions(page)
+    moved = {i: math.dist(before[i], after[i]) for i in before if i in after}
+    assert moved and min(moved.values()) > 0.5, f"drones did not move: {moved}"
+    assert page.evaluate("window.gcs.store.series.solve.length") > solves_before + 10
+    assert page.evaluate("document.querySelector('#plot-solve').toDataURL()") != plot_before
+    # every drone's MPC plan came through (fallback ticks carry none, so: at some point)
+    assert page.evaluate("window.gcs.stats.maxPlans") == 4
+    # pause is offered while flying; start is not
+    assert page.locator("#mission-buttons [data-cmd=pause]").is_enabled()
+    assert start.is_disabled()
+    shot(page, "02-flying")
+    assert page.console_errors == []
+
+
+def test_obstacle_added_by_clicking_the_map(page: Any, service: ws.Served) -> None:
+    before = {o["id"] for o in api(service, "GET", "/api/obstacles")["obstacles"]}
+    page.click("#btn-fit")
+    ps = list(positions(page).values())
+    # beside the fleet, not on it: 12 m east of the easternmost drone
+    x = sum(p[0] for p in ps) / len(ps)
+    y = max(p[1] for p in ps) + 12.0
+    page.fill("#obs-radius", "1.2")
+    page.click("button.tool[data-tool=obstacle]")
+    sx, sy = page.evaluate(f"window.gcs.map.view.toScreen({x}, {y})")
+    box = page.locator("#map").bounding_box()
+    page.mouse.click(box["x"] + sx, box["y"] + sy)
+
+    def added() -> list[dict[str, Any]]:
+        return [
+            o for o in api(service, "GET", "/api/obstacles")["obstacles"] if o["id"] not in before
+        ]
+
+    new = wait_until("the clicked obstacle in GET /api/obstacles", added, 5.0, service)
+    assert len(new) == 1
+    o = new[0]
+    assert o["kind"] == "cylinder" and o["source"] == "api" and o["radius"] == pytest.approx(1.2)
+    assert math.dist(o["center"], [x, y]) < 0.3
+    page.wait_for_function(
+        f"window.gcs.store.obstacles.some(o => o.id === {o['id']!r})", timeout=5000
+    )
+    page.click("button.tool[data-tool=select]")
+    shot(page, "03-obstacle")
+    assert page.console_errors == []
+
+
+def test_replay_plays(page: Any, service: ws.Served, workdir: Path) -> None:
+    """Fly, land, restart the service on the same recording directory (a running session's own
+    recording is refused), then replay the first session from the dashboard."""
+    page.wait_for_function(
+        "!document.querySelector('#mission-buttons [data-cmd=abort]').disabled", timeout=5000
+    )
+    page.click("#mission-buttons [data-cmd=abort]")
+    wait_until(
+        "the fleet back on the ground",
+        lambda: api(service, "GET", "/api/mission")["state"] in ("aborted", "completed", "idle"),
+        90.0,
+        service,
+    )
+    flown = api(service, "GET", "/api/recordings")["recordings"]
+    assert flown, "the flight left no recording"
+    ws.stop(service)
+    # the page notices the service went away
+    page.wait_for_selector("#conn.badge-bad", timeout=15000)
+    second = ws.start_service(
+        workdir / "second", stubs=4, scenario="case2", time_scale=3.0,
+        record_dir=workdir / "recordings",
+    )  # fmt: skip
+    try:
+        page.goto(second.base_url + "/")
+        page.wait_for_function(
+            "document.querySelector('#conn').dataset.state === 'live'", timeout=15000
+        )
+        page.console_errors.clear()  # the refused connections while the service was down
+        name = flown[0]["name"]
+        page.wait_for_function(
+            f"[...document.querySelectorAll('#rec-select option')].some(o => o.value === {name!r})",
+            timeout=5000,
+        )
+        page.select_option("#rec-select", name)
+        page.select_option("#rp-speed", "4")
+        page.click("#rp-play")
+
+        def replay() -> dict[str, Any]:
+            return api(second, "GET", "/api/replay")
+
+        assert wait_until("replay active", lambda: replay().get("active"), 10.0, second)
+        assert replay()["name"] == name
+        page.wait_for_selector("#replay-badge:not([hidden])", timeout=5000)
+        page.wait_for_function(
+            "window.gcs.store.replay && window.gcs.store.replay.active", timeout=10000
+        )
+        p0 = page.evaluate("window.gcs.store.replay.position_s")
+        page.wait_for_function(f"window.gcs.store.replay.position_s > {p0} + 0.5", timeout=10000)
+        assert page.evaluate("window.gcs.store.vehicles.size") >= 1
+        shot(page, "04-replay")
+        page.click("#rp-pause")
+        wait_until("replay paused", lambda: replay().get("paused"), 5.0, second)
+        page.click("#rp-stop")
+        wait_until("replay stopped", lambda: not replay().get("active"), 10.0, second)
+        assert page.console_errors == []
+    finally:
+        ws.stop(second)
