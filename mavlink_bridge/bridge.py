@@ -13,16 +13,15 @@ import logging
 import math
 import time
 from collections.abc import Callable, Coroutine, Iterable, Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
 from .autopilot import CommandSpec
-from .codec import MSG_ID, Encoder, Message, _check_key
+from .codec import MSG_ID, Encoder, Message
 from .commands import CommandOutcome, CommandSender
-from .errors import BridgeError, LinkURLError, UnknownVehicleError
+from .config import BridgeConfig, BridgeStats
+from .errors import BridgeError, UnknownVehicleError
 from .events import BridgeEvent, EventBus
-from .link import Link, LinkStats, sum_stats
+from .link import Link, sum_stats
 from .messages import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_REQUEST_MESSAGE,
@@ -38,7 +37,6 @@ from .messages import (
 from .replay import ReplayTransport
 from .tlog import TlogWriter
 from .transport import Address
-from .url import LinkURL, parse_link_url
 from .vehicle import HANDLED_IDS, FleetFrame, VehicleRecord, VehicleState
 
 log = logging.getLogger(__name__)
@@ -50,62 +48,6 @@ HOUSEKEEPING_HZ = 10.0
 RATE_CHECK_S = 5.0
 MAX_RATE_REREQUESTS = 5
 OPS = ("arm", "disarm", "set_offboard", "hold", "takeoff", "land")
-
-
-@dataclass(frozen=True)
-class BridgeConfig:
-    """Bridge settings, validated once here (errors name the field)."""
-
-    links: tuple[str, ...]
-    origin: tuple[float, float, float] | None = None
-    gcs_system_id: int = 255
-    gcs_component_id: int = 190
-    heartbeat_timeout_s: float = 3.0
-    telemetry_rate_hz: float = 20.0
-    signing_key: bytes | None = None
-    tlog_path: Path | None = None
-    command_timeout_s: float = 0.5
-    command_retries: int = 3
-    parsed_links: tuple[LinkURL, ...] = field(init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:
-        if isinstance(self.links, str):
-            raise LinkURLError(f"links must be a tuple of URLs, got one string {self.links!r}")
-        if not self.links:
-            raise LinkURLError("links: at least one link URL is needed")
-        object.__setattr__(self, "links", tuple(self.links))
-        object.__setattr__(self, "parsed_links", tuple(parse_link_url(u) for u in self.links))
-        if len({u.url for u in self.parsed_links}) != len(self.parsed_links):
-            raise LinkURLError(f"links: the same URL is listed twice in {self.links}")
-        if self.origin is not None:
-            if len(self.origin) != 3 or not all(math.isfinite(float(v)) for v in self.origin):
-                raise ValueError(f"origin must be finite (lat, lon, alt), got {self.origin!r}")
-            if not (-90 < self.origin[0] < 90 and -180 <= self.origin[1] <= 180):
-                raise ValueError(f"origin {self.origin!r}: latitude/longitude out of range")
-        if not 1 <= self.gcs_system_id <= 255:
-            raise ValueError(f"gcs_system_id must be 1..255, got {self.gcs_system_id}")
-        if not 0 <= self.gcs_component_id <= 255:
-            raise ValueError(f"gcs_component_id must be 0..255, got {self.gcs_component_id}")
-        for name in ("heartbeat_timeout_s", "telemetry_rate_hz", "command_timeout_s"):
-            v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
-        if not (isinstance(self.command_retries, int) and self.command_retries >= 0):
-            raise ValueError(f"command_retries must be an int >= 0, got {self.command_retries!r}")
-        if self.signing_key is not None:
-            _check_key(self.signing_key)
-        if self.tlog_path is not None:
-            object.__setattr__(self, "tlog_path", Path(self.tlog_path))
-
-
-@dataclass(frozen=True)
-class BridgeStats:
-    """Per-link counts (by link URL) and their total."""
-
-    links: dict[str, LinkStats]
-    total: LinkStats
-    events_dropped: int = 0
-    tlog_records: int = 0
 
 
 class _LiveVehicles(Mapping[int, VehicleState]):
@@ -290,6 +232,8 @@ class Bridge:
             self._publish("vehicle_found", sysid, link=link.name, address=str(addr),
                           autopilot=rec.autopilot.name)
             self._spawn(self._request_telemetry(sysid), f"telemetry request {sysid}")
+            for cb in self._listeners:
+                cb(sysid, msgid, msg)
             return
         owner_link, owner_addr = self._addr[sysid]
         if owner_link is not link or owner_addr != addr:

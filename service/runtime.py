@@ -10,6 +10,7 @@ import asyncio
 import contextlib
 import logging
 import secrets
+import sys
 import time
 from collections import deque
 from collections.abc import Callable, Coroutine
@@ -21,7 +22,7 @@ import numpy as np
 
 from service.broadcast import Broadcast
 from service.config import ServiceConfig
-from service.control.loop import ControlDemand, ControlLoop, TickReport
+from service.control.loop import LOST_COAST_S, ControlDemand, ControlLoop, TickReport
 from service.control.obstacles import ObstacleStore
 from service.control.settings import ControllerSettings
 from service.control.solver import SolverFactory, SolverWorker, default_solver_factory
@@ -37,8 +38,8 @@ from service.reference import Reference, WaypointReference
 log = logging.getLogger(__name__)
 
 PATH_EVERY_TICKS = 50
+SWITCH_INTERVAL_S = 0.0005
 THROTTLE_S = 0.5                  # per kind: at most one fallback/solver event per this (wall s)
-LOST_COAST_S = 1.0                # a lost vehicle's obstacle coasts this long, then stays
 
 
 def _scenario_overrides(config: ServiceConfig) -> dict[str, Any]:
@@ -94,11 +95,17 @@ class Runtime:
         self.worker: SolverWorker | None = None
         self.replay: Any = None          # service.replay.ReplayController while one is active
         self.started_unix = time.time()
+        self._switch_interval: float | None = None
 
     # ---- lifecycle -----------------------------------------------------------------------
     async def start(self) -> None:
         from mavlink_bridge import Bridge, BridgeConfig
 
+        # The solver thread and the loop share the GIL; with the default 5 ms switch interval a
+        # solve that hands the GIL back and forth (numpy between C calls) waits ~5 ms per handoff
+        # while the loop is busy, which turned 10 ms solves into 100+ ms ones under load.
+        self._switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(SWITCH_INTERVAL_S)
         factory = self._bridge_factory or Bridge
         self.bridge = factory(BridgeConfig(
             links=tuple(self.links), origin=self.config.origin,
@@ -151,6 +158,9 @@ class Runtime:
                 if self.worker is not None:
                     self.worker.close()
                 self.event_log.close()
+                if self._switch_interval is not None:
+                    sys.setswitchinterval(self._switch_interval)
+                    self._switch_interval = None
 
     async def __aenter__(self) -> Runtime:
         await self.start()
@@ -230,16 +240,17 @@ class Runtime:
 
     def emit(self, kind: str, message: str, level: str = "info", vehicle: int | None = None,
              **extra: Any) -> None:
+        event = {"type": "event", "t": round(self.now(), 3), "kind": kind, "vehicle": vehicle,
+                 "message": message, "level": level}
+        self.event_log.write({**event, **extra})
         if kind in ("fallback", "solver_failure"):
+            # Every one is in the log; the dashboard gets at most one per kind per THROTTLE_S.
             wall = time.monotonic()
             if wall - self._throttle.get(kind, -1e9) < THROTTLE_S:
                 return
             self._throttle[kind] = wall
-        event = {"type": "event", "t": round(self.now(), 3), "kind": kind, "vehicle": vehicle,
-                 "message": message, "level": level}
         self.recent_events.append(event)
         self.hub.publish(event)
-        self.event_log.write({**event, **extra})
 
     async def _pump_bridge_events(self, bridge: Any) -> None:
         queue = bridge.subscribe()
@@ -274,8 +285,11 @@ class Runtime:
         p = self.settings.config.avoidance_params
         radius = 2.0 * p.r_drone + p.margin
         velocity = state.velocity or (0.0, 0.0, 0.0)
-        self.obstacles.add_lost_vehicle(sysid, state.position, velocity, radius, self.now(),
-                                        LOST_COAST_S)
+        # Last seen when its last position arrived, not now: the link is declared lost only
+        # after the heartbeat timeout.
+        age = max(0.0, time.monotonic() - state.last_position_time) * self.config.time_scale
+        self.obstacles.add_lost_vehicle(sysid, state.position, velocity, radius,
+                                        self.now() - age, LOST_COAST_S)
         self.emit("obstacle", f"vehicle {sysid} lost: now a moving obstacle of radius "
                   f"{radius:.2f} m at its last position", "warning", sysid)
 

@@ -23,8 +23,11 @@ StubConfig, StubFleet, free_udp_base_port = sim.StubConfig, sim.StubFleet, sim.f
 TIME_SCALE = 3.0
 RATE_HZ = 15.0           # setpoints per simulated second
 ALT_M = 5.0
-POS_TOL_M = 0.25         # displacement vs lag-model prediction (covers ~1 telemetry period)
-VEL_TOL = 0.15
+# Tolerances vs the lag-model prediction. Observed errors are ~1 cm and ~0.005 m/s; the margin
+# covers setpoint delivery jitter on a loaded machine (each 10 ms of wall delay shifts a profile
+# edge by 30 ms of simulated time: 0.03 m/s at 1 m/s²) and one telemetry period of staleness.
+POS_TOL_M = 0.12
+VEL_TOL = 0.1
 
 
 def _cfg(**kw) -> StubConfig:
@@ -126,9 +129,10 @@ async def _fly_profile(bridge: Bridge, fleet: StubFleet, ids: list[int]) -> None
         st = bridge.vehicles[s]
         p_pred, v_pred = _lag_prediction(log, t_end, fleet.config.tau_s, start[s].position[0],
                                          start[s].velocity[0])
-        # Telemetry is up to one period old: compare at the measurement, corrected by velocity.
         assert st.position[0] == pytest.approx(p_pred, abs=POS_TOL_M), (s, st.position, p_pred)
         assert st.velocity[0] == pytest.approx(v_pred, abs=VEL_TOL), (s, st.velocity, v_pred)
+        # The ideal double integrator says 4 m; sampling the profile at RATE_HZ stretches each
+        # phase by up to one period (1/15 s), hence the coarse tolerance on this one.
         assert st.position[0] - start[s].position[0] == pytest.approx(4.0, abs=0.5)
         assert st.position[1] == pytest.approx(start[s].position[1], abs=0.1)
         assert -st.position[2] == pytest.approx(-start[s].position[2], abs=0.3)

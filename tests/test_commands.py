@@ -113,3 +113,23 @@ async def test_telemetry_rates_requested_on_first_heartbeat(
     assert intervals[33] == 50000 and intervals[32] == 50000  # 20 Hz positions
     assert {245, 1, 30, 242} <= set(intervals)
     assert int(fake.scripts[512].seen[0].param1) == 242  # REQUEST_MESSAGE HOME_POSITION
+
+
+async def test_low_telemetry_rate_is_requested_again(monkeypatch) -> None:
+    import mavlink_bridge.bridge as bridge_module
+
+    monkeypatch.setattr(bridge_module, "RATE_CHECK_S", 0.5)
+    async with Bridge(BridgeConfig(links=("udpin://127.0.0.1:0",), command_timeout_s=0.1,
+                                   command_retries=0, telemetry_rate_hz=20.0)) as bridge:
+        port = bridge.links[0].transport.local_address[1]
+        fake = await FakeVehicle(3, ("127.0.0.1", port)).open()
+        try:
+            # Positions at 2 Hz, far below the 20 Hz asked for.
+            for i in range(12):
+                fake.global_position(47.0, 8.0, 500.0, t_ms=i * 500)
+                await asyncio.sleep(0.1)
+            requests = [m for m in fake.scripts[511].seen if int(m.param1) == 33]
+            assert len(requests) >= 2
+            assert all(m.param2 == 50000 for m in requests)
+        finally:
+            await fake.close()

@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from mavlink_bridge.codec import FrameParser
+from mavlink_bridge.codec import _FAST, CRC_EXTRA, FrameParser, _crc16
 
 _MAV = mavlink.MAVLink(None, srcSystem=5, srcComponent=1)
 

@@ -168,3 +168,22 @@ async def test_latency_delays_both_directions() -> None:
             assert rtt >= 0.2  # 0.1 s each way
     finally:
         link.close()
+
+
+async def test_sixty_four_vehicles_in_one_process() -> None:
+    port = free_udp_base_port(1)
+    link = GcsLink(port)
+    link.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
+    autopilots = ["px4" if i % 2 else "ardupilot" for i in range(64)]
+    try:
+        config = StubConfig(time_scale=2.0)
+        async with StubFleet(64, config, base_port=None, gcs_port=port, autopilots=autopilots):
+            seen: dict[int, int] = {}
+            msgs = await link.collect(1.2)
+            for m in msgs:
+                if m.get_type() == "HEARTBEAT":
+                    seen[m.get_srcSystem()] = m.autopilot
+        assert sorted(seen) == list(range(1, 65))
+        assert all(seen[i + 1] == (12 if ap == "px4" else 3) for i, ap in enumerate(autopilots))
+    finally:
+        link.close()

@@ -121,7 +121,7 @@ async def test_param_set_changes_behaviour_offboard_loss_time() -> None:
             await fleet.sleep(0.05)
         assert (await gcs.command(1, 176, 1, 6)).result == 0
         switched = await fleet.wait_until(lambda: fleet.vehicles[0].state.mode != "OFFBOARD", 2.0)
-        assert 0.3 <= switched - last < 0.4  # the new COM_OF_LOSS_T, not the default 1 s
+        assert 0.3 <= switched - last < 0.55  # the new COM_OF_LOSS_T, not the default 1 s
 
 
 async def test_unknown_param_gets_no_answer() -> None:

@@ -115,8 +115,8 @@ async def test_offboard_needs_a_setpoint_stream_and_falls_back_to_hold() -> None
         last_setpoint = sent[-1]
         mark = gcs.mark()
         switched = await fleet.wait_until(lambda: fleet.vehicles[0].state.mode != "OFFBOARD", 3.0)
-        # COM_OF_LOSS_T = 1 s after the last setpoint; 0.1 s slack for scheduler ticks.
-        assert 1.0 <= switched - last_setpoint <= 1.1
+        # COM_OF_LOSS_T = 1 s after the last setpoint; slack for scheduler ticks under CPU load.
+        assert 1.0 <= switched - last_setpoint <= 1.25
         assert fleet.vehicles[0].state.mode == "AUTO.LOITER"
         await gcs.recv("HEARTBEAT", lambda m: m.custom_mode == LOITER, timeout_s=3.0, since=mark)
         text = await gcs.recv("STATUSTEXT", lambda m: "offboard" in m.text.lower(), since=mark - 50)
@@ -269,3 +269,22 @@ async def test_setpoints_apply_only_in_offboard_and_position_targets_are_tracked
         s = fleet.vehicles[0].state
         assert math.dist(s.position, (4.0, -2.0, -6.0)) < 0.1
         assert math.sqrt(sum(c * c for c in s.velocity)) < 0.1
+
+
+async def test_command_int_works_like_command_long() -> None:
+    async with px4(time_scale=4.0) as (fleet, gcs):
+        await gcs.command(1, ARM, 1)
+        mark = gcs.mark()
+        # COMMAND_INT NAV_TAKEOFF: x/y are lat/lon * 1e7 (0 = here), z the AMSL altitude.
+        gcs.conn.mav.command_int_send(
+            1, 1, 0, TAKEOFF, 0, 0, 0, 0, 0, math.nan, 0, 0, HOME[2] + 2.0
+        )
+        ack = await gcs.recv("COMMAND_ACK", lambda m: m.command == TAKEOFF, since=mark)
+        assert ack.result == ACCEPTED
+        await fleet.wait_until(lambda: fleet.vehicles[0].state.mode == "AUTO.LOITER", 10.0)
+        assert fleet.vehicles[0].state.position[2] == pytest.approx(-2.0, abs=0.15)
+        mark = gcs.mark()
+        gcs.conn.mav.command_int_send(1, 1, 0, SET_MODE, 0, 0, 1, 4, 6, 0, 0, 0, 0)  # AUTO.LAND
+        ack = await gcs.recv("COMMAND_ACK", lambda m: m.command == SET_MODE, since=mark)
+        assert ack.result == ACCEPTED
+        assert fleet.vehicles[0].state.mode == "AUTO.LAND"

@@ -126,6 +126,15 @@ async def test_bridge_records_in_and_out_and_mavlogdump_reads_it(tmp_path: Path)
     assert sources == {2, 255}
     ts = [r.t_unix for r in recs]
     assert ts == sorted(ts) and abs(ts[-1] - time.time()) < 10
+    # pymavlink's own reader sees every record, in order, with the same timestamps.
+    conn = mavutil.mavlink_connection(str(path))
+    theirs = []
+    while (m := conn.recv_match()) is not None:
+        theirs.append((m.get_type(), m._timestamp, bytes(m.get_msgbuf())))
+    conn.close()
+    assert [t[0] for t in theirs] == kinds
+    assert [t[1] for t in theirs] == pytest.approx(ts, abs=1e-5)
+    assert [t[2] for t in theirs] == [r.raw for r in recs]
     proc = await asyncio.create_subprocess_exec(
         sys.executable, str(MAVLOGDUMP), "--types",
         "GLOBAL_POSITION_INT,SET_POSITION_TARGET_LOCAL_NED", str(path),

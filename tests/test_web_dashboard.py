@@ -135,25 +135,27 @@ def test_start_flies_the_mission_and_plots_update(page: Any, service: ws.Served)
 def test_obstacle_added_by_clicking_the_map(page: Any, service: ws.Served) -> None:
     before = {o["id"] for o in api(service, "GET", "/api/obstacles")["obstacles"]}
     page.click("#btn-fit")
+    box = page.locator("#map").bounding_box()
+    # a visible spot well clear of every drone: scan the right part of the map
     ps = list(positions(page).values())
-    # beside the fleet, not on it: 12 m east of the easternmost drone
-    x = sum(p[0] for p in ps) / len(ps)
-    y = max(p[1] for p in ps) + 12.0
+    for fx, fy in [(0.85, 0.5), (0.85, 0.25), (0.85, 0.75), (0.15, 0.5), (0.15, 0.25), (0.5, 0.15)]:
+        sx, sy = fx * box["width"], fy * box["height"]
+        x, y = page.evaluate(f"window.gcs.map.view.toWorld({sx}, {sy})")
+        if min(math.dist([x, y], p[:2]) for p in ps) > 4.0:
+            break
     page.fill("#obs-radius", "1.2")
     page.click("button.tool[data-tool=obstacle]")
-    sx, sy = page.evaluate(f"window.gcs.map.view.toScreen({x}, {y})")
-    box = page.locator("#map").bounding_box()
     page.mouse.click(box["x"] + sx, box["y"] + sy)
 
     def added() -> list[dict[str, Any]]:
-        return [
-            o for o in api(service, "GET", "/api/obstacles")["obstacles"] if o["id"] not in before
-        ]
+        # (the service may add "lost_vehicle" obstacles on its own meanwhile)
+        obstacles = api(service, "GET", "/api/obstacles")["obstacles"]
+        return [o for o in obstacles if o["id"] not in before and o["source"] == "api"]
 
     new = wait_until("the clicked obstacle in GET /api/obstacles", added, 5.0, service)
     assert len(new) == 1
     o = new[0]
-    assert o["kind"] == "cylinder" and o["source"] == "api" and o["radius"] == pytest.approx(1.2)
+    assert o["kind"] == "cylinder" and o["radius"] == pytest.approx(1.2)
     assert math.dist(o["center"], [x, y]) < 0.3
     page.wait_for_function(
         f"window.gcs.store.obstacles.some(o => o.id === {o['id']!r})", timeout=5000

@@ -64,7 +64,12 @@ export class AltitudeView {
       xhi = 10;
     }
     const [x0, x1] = timeMode ? [xlo, Math.max(xhi, xlo + 1)] : paddedRange(xlo, xhi, 10);
-    const [y0, y1] = paddedRange(alo, ahi, 4);
+    let [y0, y1] = paddedRange(alo, ahi, 4);
+    if (alo >= 0) {
+      // nothing below the ground: keep the ground line near the bottom edge
+      y1 = Math.max(y1, 4) + Math.max(0, -0.5 - y0);
+      y0 = Math.max(y0, -0.5);
+    }
     const r = this.smooth([x0, x1, y0, y1]);
     if (timeMode) {
       // time always scrolls: only the altitude axis is smoothed

@@ -59,7 +59,7 @@ export class FleetTable {
       const bat = v.battery || {};
       this.set(r, "autopilot", v.autopilot ?? "—");
       this.set(r, "mode", v.mode ?? "—");
-      this.set(r, "armed", v.armed ? "ARMED" : "disarmed");
+      this.set(r, "armed", v.armed ? "armed" : "—");
       const batText = `${fmt(bat.voltage, 1)} V ${bat.remaining == null ? "" : `${bat.remaining}%`}`.trim();
       this.set(r, "battery", batText);
       this.set(r, "link", `${link.lost ? "LOST" : "ok"}${link.drops ? ` (${link.drops} drops)` : ""}`,

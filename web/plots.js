@@ -97,11 +97,11 @@ export class Plots {
       const top = Math.max(Number.isFinite(hi) ? hi : 0, Number.isFinite(deadline) ? deadline * 1.15 : 10);
       c.setRange(t0, t1, 0, top * 1.05);
       c.begin("solve time (ms)");
-      legend(c, [["solve", "#4aa3ff"], ["shifted", "#ff8c42"], ["brake", "#ff5c5c"]]);
       c.hline(deadline, "#ff5c5c", "deadline");
       drawSeries(c, sr.solve, "#4aa3ff", t0);
       drawFallbacks(c, sr.fallback, t0);
       c.end();
+      legend(c, [["solve", "#4aa3ff"], ["shifted", "#ff8c42"], ["brake", "#ff5c5c"]]);
     }
     // minimum distances vs safety lines
     {
@@ -118,8 +118,8 @@ export class Plots {
       c.hline(clr, "#ff8c42", "clearance limit", "left");
       drawSeries(c, sr.separation, "#4aa3ff", t0);
       drawSeries(c, sr.clearance, "#3fbf7f", t0);
-      legend(c, [["separation", "#4aa3ff"], ["clearance", "#3fbf7f"]]);
       c.end();
+      legend(c, [["separation", "#4aa3ff"], ["clearance", "#3fbf7f"]]);
     }
     // formation error
     {

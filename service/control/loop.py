@@ -19,7 +19,7 @@ import numpy as np
 
 from service.control.decision import decide
 from service.control.metrics import LoopMetrics
-from service.control.obstacles import ObstacleRecord, ObstacleStore
+from service.control.obstacles import ObstacleRecord, ObstacleStore, lost_vehicle_record
 from service.control.recovery import recover_start
 from service.control.solver import SolveRequest, SolverWorker
 from service.mission.plan import FlightPlan
@@ -56,6 +56,8 @@ class ControlDemand:
 
 
 IDLE = ControlDemand()
+STALE_AFTER_S = 0.5     # wall s without a position update: planned around, not with
+LOST_COAST_S = 1.0      # a vehicle gone silent coasts on its last velocity this long (simulated s)
 
 
 @dataclass(frozen=True)
@@ -102,6 +104,7 @@ class ControlLoop:
         self.shadow = shadow
         self.clock = clock
         self.sleep = sleep
+        self.stale_after_s = STALE_AFTER_S
         self.metrics = LoopMetrics(tick_hz=tick_hz, deadline_ms=self.deadline_s * 1e3)
         self._start = clock()
         self._plan: MPCResult | None = None
@@ -137,6 +140,18 @@ class ControlLoop:
             self._last_tick_wall = wall
             await self.step()
             k += 1
+
+    @staticmethod
+    def _age(state: Any, mono: float) -> float:
+        last = getattr(state, "last_position_time", None)
+        return 0.0 if last is None else mono - last
+
+    def _stale_obstacle(self, state: Any, t: float, mono: float, cfg: MPCConfig) -> ObstacleRecord:
+        p = cfg.avoidance_params
+        t_seen = t - self._age(state, mono) * self.time_scale
+        rec = lost_vehicle_record(state.sysid, state.position, state.velocity,
+                                  2.0 * p.r_drone + p.margin, t_seen, LOST_COAST_S)
+        return rec.at(t)
 
     def _adopt_late_result(self, sysids: tuple[int, ...]) -> None:
         """A solve that missed its deadline but has landed since: its plan, advanced to now,
@@ -175,8 +190,17 @@ class ControlLoop:
             for sysid, pos in demand.hold.items():
                 self.fleet.send_position_hold(sysid, pos)
         plan = demand.plan
-        sysids = tuple(s for s in (plan.sysids if plan else ()) if _vehicle_usable(snap.get(s)))
+        mono = time.monotonic()
+        cfg = replace(self.mpc_config(), dt=self.dt)
+        candidates = [s for s in (plan.sysids if plan else ()) if _vehicle_usable(snap.get(s))]
+        sysids = tuple(s for s in candidates if self._age(snap[s], mono) <= self.stale_after_s)
         obstacles_now = self.obstacles.list(t)
+        known_lost = self.obstacles.lost_sysids()
+        for s in candidates:
+            if s not in sysids and s not in known_lost:
+                # Telemetry stopped but the link is not yet declared lost: fly around where it
+                # must be now rather than plan with a frozen state.
+                obstacles_now.append(self._stale_obstacle(snap[s], t, mono, cfg))
         report = TickReport(self.metrics.ticks, t, snap, sysids, {}, {}, None, None,
                             obstacles_now, None, [])
         if plan is None or not sysids:
@@ -185,7 +209,6 @@ class ControlLoop:
             self.on_tick(report)
             return report
 
-        cfg = replace(self.mpc_config(), dt=self.dt)
         x0 = np.array([[*snap[s].position, *snap[s].velocity] for s in sysids], float)
         u_prev = np.array([self._u_prev.get(s, np.zeros(3)) for s in sysids], float)
         ref_pos, ref_vel = reference_window(plan.reference, demand.t_ref, cfg.dt, cfg.horizon)
@@ -262,6 +285,8 @@ class ControlLoop:
 
         positions = x0[:, :3]
         warnings = self.metrics.update_safety(sysids, positions, mpc_obstacles)
+        for what in self.metrics.new_collisions:
+            self.on_event("collision", what, "error", None)
         # Mirror the core's heading hold (Eq. 3 is undefined at rest / climbing vertically).
         if key != self._hold_key:
             self._hold_rot, self._hold_key = None, key

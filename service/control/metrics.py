@@ -30,7 +30,10 @@ class LoopMetrics:
     solve_ms: Rolling = field(default_factory=Rolling)
     separation_limit_m: float = 0.6
     clearance_limit_m: float = 0.3
+    worst_separation_m: float | None = None
+    worst_clearance_m: float | None = None
     _colliding: set[tuple[str, ...]] = field(default_factory=set)
+    new_collisions: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, object]:
         solve = self.solve_ms.summary()
@@ -42,6 +45,8 @@ class LoopMetrics:
             "fallbacks": {"shifted": self.shifted, "brake": self.brake},
             "min_separation_m": self.min_separation_m, "min_clearance_m": self.min_clearance_m,
             "formation_error_m": self.formation_error_m, "collisions": self.collisions,
+            "worst_separation_m": self.worst_separation_m,
+            "worst_clearance_m": self.worst_clearance_m,
             "safety": {"separation_m": self.separation_limit_m,
                        "clearance_m": self.clearance_limit_m},
         }
@@ -79,6 +84,16 @@ class LoopMetrics:
                     colliding.add(("obstacle", str(sysids[i]), obs.id))
         if math.isfinite(best):
             self.min_clearance_m = best
-        self.collisions += len(colliding - self._colliding)
+        for attr, value in (("worst_separation_m", self.min_separation_m),
+                            ("worst_clearance_m", self.min_clearance_m)):
+            old = getattr(self, attr)
+            if value is not None and (old is None or value < old):
+                setattr(self, attr, value)
+        onsets = colliding - self._colliding
+        self.collisions += len(onsets)
+        self.new_collisions = [
+            f"vehicles {a} and {b} closer than {self.separation_limit_m:.2f} m" if kind == "pair"
+            else f"vehicle {a} within {self.clearance_limit_m:.2f} m of obstacle {b}"
+            for kind, a, b in sorted(onsets)]
         self._colliding = colliding
         return warnings

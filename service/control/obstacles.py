@@ -101,6 +101,16 @@ def from_mpc(obstacle: Cylinder | Prism, source: ObstacleSource = "scenario") ->
                           z_min=z_min, z_max=z_max, source=source)
 
 
+def lost_vehicle_record(sysid: int, position: tuple[float, float, float],
+                        velocity: tuple[float, float, float], radius: float, t_seen: float,
+                        coast_s: float) -> ObstacleRecord:
+    """A vehicle we no longer hear from, last seen at service time ``t_seen``."""
+    return ObstacleRecord(f"lost-{sysid}", "cylinder", center=(position[0], position[1]),
+                          radius=radius, velocity=(velocity[0], velocity[1]),
+                          source="lost_vehicle", t_set=t_seen, coast_until=t_seen + coast_s,
+                          sysid=sysid)
+
+
 class ObstacleStore:
     """All known obstacles by id. ``now`` is the service clock (simulated seconds)."""
 
@@ -159,12 +169,9 @@ class ObstacleStore:
             raise ObstacleNotFound(f"no obstacle with id {obstacle_id!r}")
 
     def add_lost_vehicle(self, sysid: int, position: tuple[float, float, float],
-                         velocity: tuple[float, float, float], radius: float, now: float,
+                         velocity: tuple[float, float, float], radius: float, t_seen: float,
                          coast_s: float) -> ObstacleRecord:
-        rec = ObstacleRecord(f"lost-{sysid}", "cylinder", center=(position[0], position[1]),
-                             radius=radius, velocity=(velocity[0], velocity[1]),
-                             source="lost_vehicle", t_set=now, coast_until=now + coast_s,
-                             sysid=sysid)
+        rec = lost_vehicle_record(sysid, position, velocity, radius, t_seen, coast_s)
         self._items[rec.id] = rec
         return rec
 

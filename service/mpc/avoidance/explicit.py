@@ -23,7 +23,7 @@ class ExplicitAvoidance(NLPAvoidance):
         rho = trust_radii(self.problem)
         combos = close_obstacles(self.problem, tick, rho)
         pairs = close_pairs(self.problem, tick, rho)
-        lbx, ubx = trust_bounds(self.problem, tick, rho)
+        lbx, ubx = trust_bounds(self.problem, tick, rho, combos, pairs)
         return combos, pairs, {}, {}, lbx, ubx
 
     def reserve_pairs(self, tick: Tick) -> tuple[tuple[int, int], ...]:

@@ -38,7 +38,7 @@ class LogBarrierAvoidance(NLPAvoidance):
         combos = close_obstacles(self.problem, tick, rho)
         pairs = close_pairs(self.problem, tick, rho)
         a = self.problem.config.avoidance_params.barrier_weight
-        lbx, ubx = trust_bounds(self.problem, tick, rho)
+        lbx, ubx = trust_bounds(self.problem, tick, rho, combos, pairs)
         return combos, pairs, dict.fromkeys(combos, a), dict.fromkeys(pairs, a), lbx, ubx
 
     def reserve_pairs(self, tick: Tick) -> tuple[tuple[int, int], ...]:

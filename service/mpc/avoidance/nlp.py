@@ -61,6 +61,9 @@ def ipopt_options(max_iter: int) -> dict[str, object]:
         "expand": True,
         "print_time": False,
         "error_on_fail": False,
+        # The log barrier is undefined inside obstacles by design; IPOPT backtracks on NaN.
+        "show_eval_warnings": False,
+        "calc_lam_p": False,
         "ipopt.print_level": 0,
         "ipopt.sb": "yes",
         "ipopt.tol": 1e-4,

@@ -182,7 +182,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
         jl, jh = lay.jerk_bounds(tick.u_prev, cfg.limits)
         lo[self._row_jerk: self._row_box] = jl
         hi[self._row_jerk: self._row_box] = jh
-        vlo, vhi = trust_bounds(prob, tick, rho)
+        vlo, vhi = trust_bounds(prob, tick, rho, combos, pairs_now)
         lo[self._row_box: self._row_obs] = np.maximum(vlo, -INF)
         hi[self._row_box: self._row_obs] = np.minimum(vhi, INF)
         values = self._values

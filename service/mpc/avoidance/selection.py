@@ -8,7 +8,9 @@ the problems sparse: a pair needs terms only if its linearisation points come cl
 2 sqrt(3) rho_s + 2 R_drone + margin at some step, a (drone, obstacle) combination only if the
 drone's clearance drops below sqrt(3) rho_s + R_drone + margin. Every other pair / obstacle is out
 of contact for every plan inside the trust region. The trust region moves with the warm start each
-tick, so the late part of the plan can change by up to trust_region per axis per tick.
+tick, so the late part of the plan can change by up to trust_region per axis per tick. It is
+imposed only on drones that actually have an omitted partner (a pair or obstacle reachable from x0
+per reach.py but left out here); a drone with nothing left out flies unrestricted.
 """
 
 from __future__ import annotations
@@ -30,12 +32,22 @@ def trust_radii(problem: Problem) -> np.ndarray:
     return np.minimum(cfg.limits.a_max * times**2, cfg.avoidance_params.trust_region)
 
 
-def trust_bounds(problem: Problem, tick: Tick, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Variable bounds of Eq. 5 with the position box intersected with the trust region."""
+def trust_bounds(problem: Problem, tick: Tick, rho: np.ndarray,
+                 combos: list[tuple[int, int]],
+                 pairs: tuple[tuple[int, int], ...]) -> tuple[np.ndarray, np.ndarray]:
+    """Variable bounds of Eq. 5 with the position box intersected with the trust region for the
+    drones that have an omitted pair or obstacle."""
     lay = problem.layout
     lo, hi = lay.variable_bounds(problem.config.limits)
-    pos = lay.pos_idx()[1:]
-    centre = tick.guess_x[1:, :, :3]
+    confined = np.zeros(lay.n, dtype=bool)
+    for i, j in set(tick.pairs) - set(pairs):
+        confined[i] = confined[j] = True
+    for i, _ in set(tick.obstacle_pairs) - set(combos):
+        confined[i] = True
+    if not np.any(confined):
+        return lo, hi
+    pos = lay.pos_idx()[1:, confined]
+    centre = tick.guess_x[1:, confined, :3]
     box_lo, box_hi = lo[pos], hi[pos]
     lo[pos] = np.clip(centre - rho[:, None, None], box_lo, box_hi)
     hi[pos] = np.clip(centre + rho[:, None, None], box_lo, box_hi)

@@ -1,0 +1,174 @@
+"""End to end: the service flies stub vehicles over real UDP MAVLink, driven through REST/WS.
+
+Runs sped up (``time_scale``): the stubs and the control loop run X times faster than real
+time while the MPC step stays 0.1 s of simulated time.
+"""
+
+import asyncio
+import json
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import websockets
+
+from service.config import ServiceConfig
+from service.testing import running_service
+
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(240)]
+
+TIME_SCALE = 2.0
+FORMATION_ERROR_BOUND_M = 1.0     # mean distance to the formation slots once holding at the goal
+FRAME_RATE_TOLERANCE = 0.25       # WS state frames per second within 25 % of tick_hz * scale
+REPLAY_TOLERANCE_M = 0.5          # 90th percentile of replayed vs recorded position
+
+
+async def wait_fleet(c: httpx.AsyncClient, n: int, timeout_s: float = 20.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        fleet = (await c.get("/api/fleet")).json()
+        vs = fleet["vehicles"]
+        if len(vs) >= n and all(v["position"] is not None for v in vs):
+            return fleet
+        await asyncio.sleep(0.1)
+    raise AssertionError(f"fleet of {n} not ready: {fleet}")
+
+
+async def fly_until(c: httpx.AsyncClient, states: set[str], timeout_s: float,
+                    samples: list | None = None, on_sample=None) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        m = (await c.get("/api/mission")).json()
+        if samples is not None:
+            fleet = (await c.get("/api/fleet")).json()
+            samples.append((time.time(), {v["id"]: v["position"] for v in fleet["vehicles"]}))
+        if on_sample is not None:
+            await on_sample(m)
+        if m["state"] in states:
+            return m
+        assert m["state"] not in {"aborted"}, m
+        await asyncio.sleep(0.1)
+    raise AssertionError(f"mission did not reach {states}: {m}")
+
+
+class FrameWatcher:
+    """Reads /ws in the background: worst separation seen, events, frame times."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url
+        self.frames: list[tuple[float, dict]] = []
+        self.events: list[dict] = []
+        self.min_separation = np.inf
+        self.task: asyncio.Task | None = None
+
+    async def _run(self) -> None:
+        async with websockets.connect(self.url, max_size=None) as ws:
+            async for raw in ws:
+                msg = json.loads(raw)
+                if msg["type"] == "event":
+                    self.events.append(msg)
+                    continue
+                self.frames.append((time.monotonic(), msg))
+                sep = msg["metrics"]["min_separation_m"]
+                if sep is not None:
+                    self.min_separation = min(self.min_separation, sep)
+
+    async def __aenter__(self):
+        self.task = asyncio.create_task(self._run())
+        return self
+
+    async def __aexit__(self, *exc):
+        self.task.cancel()
+        try:
+            await self.task
+        except (asyncio.CancelledError, websockets.ConnectionClosed):
+            pass
+
+
+def interpolate(samples, t):
+    """Recorded fleet positions at unix time ``t`` (linear between /api/fleet samples)."""
+    times = np.array([s[0] for s in samples])
+    i = int(np.searchsorted(times, t))
+    if i <= 0 or i >= len(samples):
+        return None
+    (t0, a), (t1, b) = samples[i - 1], samples[i]
+    w = (t - t0) / (t1 - t0)
+    out = {}
+    for k in a:
+        if a[k] is not None and b.get(k) is not None:
+            out[k] = (1 - w) * np.array(a[k]) + w * np.array(b[k])
+    return out
+
+
+async def test_case2_flown_to_completion_then_replayed(tmp_path: Path):
+    cfg = ServiceConfig(scenario="case2", time_scale=TIME_SCALE, record_dir=tmp_path)
+    samples: list = []
+    async with running_service(cfg, count=4) as svc, httpx.AsyncClient(
+            base_url=svc.base_url, timeout=10) as c, FrameWatcher(svc.ws_url) as ws:
+        await wait_fleet(c, 4)
+        r = await c.put("/api/mission", json={"type": "case2", "altitude_m": 10})
+        assert r.status_code == 200, r.text
+        r = await c.post("/api/mission/start")
+        assert r.status_code == 200 and r.json()["state"] == "preparing"
+        await fly_until(c, {"flying"}, 40)
+
+        # WebSocket: one state frame per tick (tick_hz * time_scale per wall second).
+        n0 = len(ws.frames)
+        await asyncio.sleep(2.0)
+        rate = (len(ws.frames) - n0) / 2.0
+        expected = cfg.tick_hz * TIME_SCALE
+        assert abs(rate - expected) <= FRAME_RATE_TOLERANCE * expected, rate
+
+        final = await fly_until(c, {"holding"}, 90, samples)
+        assert final["progress"] == 1.0
+        metrics = (await c.get("/api/metrics")).json()
+        tlog = svc.runtime.paths.tlog
+    assert metrics["collisions"] == 0, [e for e in ws.events if e["kind"] == "collision"]
+    assert metrics["formation_error_m"] < FORMATION_ERROR_BOUND_M, metrics
+    assert ws.min_separation >= metrics["safety"]["separation_m"], ws.min_separation
+    frame = ws.frames[-1][1]
+    assert frame["mission"]["state"] == "holding" and len(frame["vehicles"]) == 4
+    assert {o["id"] for o in frame["obstacles"]} >= {"pillar-a", "block", "crosser"}
+    kinds = {e["kind"] for e in ws.events}
+    assert "mission_state" in kinds
+    events_log = tlog.with_name(tlog.name.replace(".tlog", ".events.jsonl"))
+    assert events_log.stat().st_size > 0 and tlog.stat().st_size > 0
+
+    # Replay the .tlog through the bridge: positions match what /api/fleet showed in flight.
+    await check_replay(tlog, samples, tmp_path)
+
+
+async def check_replay(tlog: Path, samples: list, tmp_path: Path) -> None:
+    from service.replay import ReplayController, replay_url
+    from service.runtime import Runtime
+
+    speed = 4.0
+    cfg = ServiceConfig(record=False, record_dir=tmp_path / "replay")
+    rt = Runtime(cfg, links=(replay_url(tlog, speed),), shadow=True, record=False)
+    errors = []
+    await rt.start()
+    try:
+        ctl = ReplayController(tlog, speed, False, rt.bridge, owns_bridge=False)
+        await ctl.prepare()
+        rt.replay = ctl
+        start = time.monotonic()
+        while time.monotonic() - start < 40:
+            await asyncio.sleep(0.05)
+            player = rt.bridge.replay
+            t_rec = ctl.t0_unix + player.position_s
+            recorded = interpolate(samples, t_rec)
+            if recorded:
+                for sysid, st in rt.bridge.snapshot().items():
+                    if st.position is not None and sysid in recorded:
+                        errors.append(np.linalg.norm(np.array(st.position) - recorded[sysid]))
+            if player.finished.is_set():
+                break
+        assert player.finished.is_set()
+    finally:
+        await rt.stop()
+    assert len(errors) > 100
+    # Replay time is read a little after the frames that produced the state (scheduling), so
+    # compare robustly: 90 % of samples within the tolerance.
+    assert np.percentile(errors, 90) < REPLAY_TOLERANCE_M, np.percentile(errors, [50, 90, 99])
