@@ -21,6 +21,7 @@ the tick rate); ``auto`` tries the service and falls back to the fake, saying so
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import statistics
 import sys
@@ -30,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
@@ -116,8 +118,14 @@ def measure_fps(browser: Any, url: str, seconds: float, drones: int) -> dict[str
         page.wait_for_function(
             f"window.gcs && window.gcs.store.vehicles.size >= {drones}", timeout=60000
         )
+        # the real controller sends plans only on solved ticks: give them a minute to appear
+        with contextlib.suppress(PlaywrightTimeout):
+            page.wait_for_function(
+                f"Object.keys(window.gcs.store.plans).length >= {drones}", timeout=60000
+            )
         page.wait_for_timeout(2000)  # let the first fit and trails settle
         r = page.evaluate(RAF_COUNT_JS, seconds)
+        r["max_plans_seen"] = page.evaluate("window.gcs.stats.maxPlans")
     finally:
         page.close()
     ms = r.pop("draw_ms")
@@ -215,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
                         f"draw {r['draw_ms_median']:.2f} ms median / "
                         f"{r['draw_ms_p95']:.2f} ms p95, "
                         f"WS {r['ws_hz']:.1f} Hz, {r['drones']} drones, {r['plans']} plans, "
-                        f"{r['obstacles']} obstacles"
+                        f"{r['obstacles']} obstacles (max {r['max_plans_seen']} plans seen)"
                     )
                 print(f"memory over {minutes:g} min (sampled every 30 s after GC):")
                 mem = measure_memory(browser, served.base_url + "/", minutes, args.drones)

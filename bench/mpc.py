@@ -336,7 +336,7 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [m for m in methods if m not in AVOIDANCE_METHODS]
     if unknown:
         parser.error(f"unknown method(s) {unknown}; known: {', '.join(AVOIDANCE_METHODS)}")
-    ticks, probe_s = (12, 0.5) if args.quick else (40, 3.0)
+    ticks, probe_s = (8, 0.5) if args.quick else (40, 3.0)
     drones = DRONES[:3] if args.quick else DRONES
     args.out.mkdir(parents=True, exist_ok=True)
     t_start = time.perf_counter()
@@ -345,9 +345,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         print(f"  (--quick: N = 32 not run; probe budget {probe_s:g} s)")
     print("\nnaive CasADi Opti + IPOPT baseline, rebuilt every tick (case2):", flush=True)
-    base = baseline(methods, ticks=10 if args.quick else 30)
+    base = baseline(methods, ticks=6 if args.quick else 30)
     print("\nwhole case2 closed loop per method:", flush=True)
-    runs = whole_runs(methods)
+    whole = [m for m in methods if m == "polyhedral"] if args.quick else methods
+    if args.quick:
+        print(f"  (--quick: only {', '.join(whole) or 'none'}; the NLP methods take "
+              "tens of seconds per run - see the full benchmark)")
+    runs = whole_runs(whole)
     print()
     print(_table("solve time vs number of drones (Fig. 7a)", sweeps["drones"], "N"))
     print(_table("\nsolve time vs control horizon, K = max(20, C) (Fig. 7b)",

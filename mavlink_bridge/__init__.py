@@ -1,5 +1,13 @@
 """mavlink_bridge: the asyncio ground-side MAVLink 2 bridge of formation-gcs.
 
+    async with Bridge(BridgeConfig(links=("udpin://0.0.0.0:14550",))) as bridge:
+        ids = await bridge.wait_for_vehicles(4, timeout_s=30)
+        outcomes = await bridge.for_all("arm", ids)          # {sysid: CommandOutcome}
+        bridge.send_acceleration(ids[0], (1.0, 0.0, 0.0))    # fleet NED, m/s²
+        state = bridge.snapshot()[ids[0]]                    # VehicleState, fleet NED
+
+Layers, one per module: url -> transport (udp, tcp, serial_port, replay) -> codec -> link ->
+vehicle / autopilot / commands / messages / frames -> bridge; tlog and events on the side.
 MAVLink 2 is forced before pymavlink is imported anywhere in this package.
 """
 

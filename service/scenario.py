@@ -197,19 +197,60 @@ def _dataclass_from(table: _Table, cls: type, name: str) -> Any:
         raise ScenarioError(table.source, table.prefix or name, kwargs, str(err)) from None
 
 
-def _mpc_config(table: _Table, overrides: Mapping[str, Any]) -> MPCConfig:
+def _mpc_parts(table: _Table) -> dict[str, Any]:
+    """MPCConfig keyword arguments from an [mpc]-like table (scalars plus the three sub-tables),
+    holding only the keys the table sets."""
     nested = {"limits": Limits, "weights": Weights, "avoidance_params": AvoidanceParams}
     parts: dict[str, Any] = {}
     for key, cls in nested.items():
-        sub = _Table(table.source, table.key(key), table.data.get(key, {}))
-        parts[key] = _dataclass_from(sub, cls, table.key(key))
+        if key in table.data:
+            sub = _Table(table.source, table.key(key), table.data[key])
+            parts[key] = (cls, sub)
     flat = {k: v for k, v in table.data.items() if k not in nested}
     base = _dataclass_from(_Table(table.source, table.prefix, flat), _MPCFlat, table.prefix)
-    kwargs = {**dataclasses.asdict(base), **parts, **overrides}
+    parts.update({k: getattr(base, k) for k in flat})
+    return parts
+
+
+def _mpc_config(table: _Table, overrides: Mapping[str, Any]) -> MPCConfig:
+    """[mpc], then [mpc.tuning.<method>] for the method finally chosen, then the overrides.
+
+    ``tuning`` holds per-method settings (the penalty methods need their own weights, paper
+    Sec. IV), e.g. ``[mpc.tuning.penalty-linear.avoidance_params] penalty_weight = 15.0``; they
+    are merged field by field over the common ones.
+    """
+    from service.mpc import AVOIDANCE_METHODS
+
+    data = dict(table.data)
+    tuning = data.pop("tuning", {})
+    if not isinstance(tuning, dict):
+        raise ScenarioError(table.source, table.key("tuning"), tuning, "must be a table")
+    for method in tuning:
+        if method not in AVOIDANCE_METHODS:
+            raise ScenarioError(table.source, table.key(f"tuning.{method}"), tuning[method],
+                                f"unknown avoidance method (known: {', '.join(AVOIDANCE_METHODS)})")
+    common = _mpc_parts(_Table(table.source, table.prefix, data))
+    method = overrides.get("avoidance") or common.get("avoidance") or MPCConfig.avoidance
+    specific: dict[str, Any] = {}
+    if method in tuning:
+        specific = _mpc_parts(_Table(table.source, table.key(f"tuning.{method}"), tuning[method]))
+    kwargs: dict[str, Any] = {}
+    for key in {*common, *specific}:
+        a, b = common.get(key), specific.get(key)
+        if isinstance(a, tuple) or isinstance(b, tuple):  # a sub-table: merge field by field
+            if isinstance(b, tuple):
+                _dataclass_from(b[1], b[0], b[1].prefix)  # its own errors name its own keys
+            cls, sub = a if isinstance(a, tuple) else b
+            merged = dict(a[1].data) if isinstance(a, tuple) else {}
+            merged.update(b[1].data if isinstance(b, tuple) else {})
+            kwargs[key] = _dataclass_from(_Table(sub.source, sub.prefix, merged), cls, sub.prefix)
+        else:
+            kwargs[key] = b if key in specific else a
+    kwargs.update(overrides)
     try:
         return MPCConfig(**kwargs)
     except (MPCError, ValueError, TypeError) as err:
-        shown = {k: v for k, v in kwargs.items() if k not in nested}
+        shown = {k: v for k, v in kwargs.items() if not dataclasses.is_dataclass(v)}
         raise ScenarioError(table.source, table.prefix, shown, str(err)) from None
 
 

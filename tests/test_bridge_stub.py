@@ -7,6 +7,7 @@ from the bridge's measured state at the start of the profile.
 """
 
 import asyncio
+import itertools
 import math
 import os
 import time
@@ -20,14 +21,18 @@ from mavlink_bridge import Bridge, BridgeConfig, BridgeEvent
 sim = pytest.importorskip("sim_sitl_stub")
 StubConfig, StubFleet, free_udp_base_port = sim.StubConfig, sim.StubFleet, sim.free_udp_base_port
 
-TIME_SCALE = 3.0
+TIME_SCALE = 2.0
 RATE_HZ = 15.0           # setpoints per simulated second
 ALT_M = 5.0
-# Tolerances vs the lag-model prediction. Observed errors are ~1 cm and ~0.005 m/s; the margin
-# covers setpoint delivery jitter on a loaded machine (each 10 ms of wall delay shifts a profile
-# edge by 30 ms of simulated time: 0.03 m/s at 1 m/s²) and one telemetry period of staleness.
-POS_TOL_M = 0.12
-VEL_TOL = 0.1
+# The stub shares the event loop and advances its clock in ticks of TICK_WALL_S (wall): a
+# setpoint takes effect at the tick it was sent in or, if a tick falls between the send and the
+# datagram's delivery, one tick (TICK_WALL_S * TIME_SCALE simulated) later. A step of du at time
+# t_e moves the position at t_end by du * (t_end - t_e) per second of delay and the velocity by
+# du, so the tolerance is that sensitivity times one tick, summed over the profile's steps, plus
+# the model residual (observed ~1-2 cm, ~0.005 m/s).
+TICK_SIM_S = getattr(sim.fleet, "TICK_WALL_S", 0.01) * TIME_SCALE
+RESIDUAL_POS_M = 0.03
+RESIDUAL_VEL = 0.02
 
 
 def _cfg(**kw) -> StubConfig:
@@ -105,6 +110,15 @@ def _lag_prediction(log: list[tuple[float, float]], t_end: float, tau: float, p0
     return p, v
 
 
+def _velocities(log: list[tuple[float, float]]) -> list[float]:
+    """Velocity after each zero-order-held command of ``log`` (no lag), from rest."""
+    v, out = 0.0, []
+    for (t0, u), (t1, _) in itertools.pairwise(log):
+        v += u * (t1 - t0)
+        out.append(v)
+    return out
+
+
 def _profile(t: float) -> float:
     return 1.0 if t < 2.0 else (-1.0 if t < 4.0 else 0.0)
 
@@ -125,15 +139,24 @@ async def _fly_profile(bridge: Bridge, fleet: StubFleet, ids: list[int]) -> None
     log: list[tuple[float, float]] = []
     await _stream(bridge, fleet, ids, _profile, 5.0, log)
     t_end = fleet.time
+    steps = [(log[0][0], log[0][1])]  # from the zero-acceleration priming stream
+    steps += [(t, u - log[k][1]) for k, (t, u) in enumerate(log[1:]) if u != log[k][1]]
+    pos_tol = RESIDUAL_POS_M + TICK_SIM_S * sum(abs(du) * (t_end - t) for t, du in steps)
+    vel_tol = RESIDUAL_VEL + TICK_SIM_S * sum(abs(du) for _, du in steps)
+    assert len(steps) == 3 and pos_tol < 0.35
     for s in ids:
         st = bridge.vehicles[s]
         p_pred, v_pred = _lag_prediction(log, t_end, fleet.config.tau_s, start[s].position[0],
                                          start[s].velocity[0])
-        assert st.position[0] == pytest.approx(p_pred, abs=POS_TOL_M), (s, st.position, p_pred)
-        assert st.velocity[0] == pytest.approx(v_pred, abs=VEL_TOL), (s, st.velocity, v_pred)
-        # The ideal double integrator says 4 m; sampling the profile at RATE_HZ stretches each
-        # phase by up to one period (1/15 s), hence the coarse tolerance on this one.
-        assert st.position[0] - start[s].position[0] == pytest.approx(4.0, abs=0.5)
+        assert st.position[0] == pytest.approx(p_pred, abs=pos_tol), (s, st.position, p_pred)
+        assert st.velocity[0] == pytest.approx(v_pred, abs=vel_tol), (s, st.velocity, v_pred)
+        # The double integrator without the lag (the profile as sent; about 4 m) is within
+        # tau * v_max of it, the brief's simpler bound.
+        p_ideal, _ = _lag_prediction(log, t_end, 1e-3, start[s].position[0],
+                                     start[s].velocity[0])
+        v_max = max(abs(v) for v in _velocities(log))
+        assert st.position[0] == pytest.approx(p_ideal, abs=fleet.config.tau_s * v_max + pos_tol)
+        assert 3.5 < p_ideal - start[s].position[0] < 5.0
         assert st.position[1] == pytest.approx(start[s].position[1], abs=0.1)
         assert -st.position[2] == pytest.approx(-start[s].position[2], abs=0.3)
         assert st.setpoint_rate_hz > 2.0

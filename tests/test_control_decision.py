@@ -26,9 +26,9 @@ def result(u0: float = 1.0, success: bool = True, nan: bool = False) -> MPCResul
                      3, 0, 1, dt=DT)
 
 
-def call(res, *, late=False, error=None, previous=None, failures=0, age=0):
+def call(res, *, late=False, error=None, previous=None, age=0, max_age=3):
     return decide(res, late=late, error=error, previous=previous, x0=X0, limits=LIM, dt=DT,
-                  consecutive_failures=failures, previous_age=age)
+                  previous_age=age, max_age=max_age)
 
 
 def test_fresh_solve_sends_its_first_input():
@@ -52,21 +52,24 @@ def test_late_without_previous_plan_brakes():
     np.testing.assert_allclose(d.inputs, np.clip(-X0[:, 3:] / DT, -3, 3))
 
 
-def test_plan_is_never_used_beyond_its_horizon():
-    d = call(None, late=True, previous=result(), age=K - 1)
-    assert d.source == "brake"
+def test_plan_is_never_shifted_beyond_max_age_or_its_horizon():
+    assert call(None, late=True, previous=result(), age=2, max_age=3).source == "shifted"
+    assert call(None, late=True, previous=result(), age=3, max_age=3).source == "brake"
+    assert call(None, late=True, previous=result(), age=K - 1, max_age=50).source == "brake"
 
 
-def test_first_failure_shifts_then_brakes():
-    prev = result(0.5)
-    d = call(result(success=False), previous=prev, failures=1)
-    assert d.source == "shifted"
-    d = call(result(success=False), previous=d.plan, failures=2, age=d.age)
-    assert d.source == "brake" and "braking" in d.reason
+def test_failures_shift_the_last_good_plan_then_brake():
+    d = call(result(success=False), previous=result(0.5))
+    sources = [d.source]
+    while d.source == "shifted":
+        d = call(result(success=False), previous=d.plan, age=d.age)
+        sources.append(d.source)
+    assert sources == ["shifted"] * 3 + ["brake"]
+    assert "braking" in d.reason and "infeasible" in d.reason
 
 
 def test_exception_from_solver_brakes_without_previous():
-    d = call(None, error="RuntimeError: boom", failures=1)
+    d = call(None, error="RuntimeError: boom")
     assert d.source == "brake" and "boom" in d.reason
 
 
@@ -74,7 +77,7 @@ def test_exception_from_solver_brakes_without_previous():
 def test_nan_plans_are_never_sent(source):
     bad = result(nan=True)
     if source == "fresh":
-        d = call(bad, failures=0)
+        d = call(bad)
     else:
         d = call(None, late=True, previous=bad)
     assert d.source == "brake"

@@ -119,6 +119,7 @@ async def test_overrun_uses_shifted_plan_and_is_counted():
 
 
 async def test_failures_brake_and_never_send_nan():
+    # No good plan yet: every failure brakes.
     loop, fleet, worker, release, events = make_loop(["fail", "raise", "nan", "ok"])
     try:
         for expected in ("brake", "brake", "brake", "solve"):
@@ -127,7 +128,6 @@ async def test_failures_brake_and_never_send_nan():
             assert np.all(np.isfinite(last_inputs(fleet)))
         assert loop.metrics.solver_failures == 3 and loop.metrics.brake == 3
         braking = -np.array([0.5, 0.0, 0.0]) / 0.1
-        assert loop.metrics.brake == 3
         assert np.allclose(fleet.sent[0][1], np.clip(braking, -4, 4))
         assert any(kind == "solver_failure" for kind, _ in events)
     finally:
@@ -183,3 +183,17 @@ async def test_schedule_is_drift_free_and_counts_skips():
     np.testing.assert_allclose(starts, [0.0, 0.1, 0.2, 0.55, 0.6, 0.7, 0.8, 0.9], atol=1e-9)
     assert loop.metrics.skipped_ticks == 2
     assert loop.metrics.jitter_ms.summary()["max"] == pytest.approx(50.0)
+
+
+async def test_failure_after_a_good_plan_flies_it_shifted():
+    loop, fleet, worker, release, events = make_loop(["ok", "fail", "raise"])
+    try:
+        await loop.step()
+        for step in (1, 2):
+            report = await loop.step()
+            assert report.source == "shifted"
+            np.testing.assert_allclose(last_inputs(fleet)[:, 1], [0.1 * step] * 2)
+        assert loop.metrics.solver_failures == 2 and loop.metrics.shifted == 2
+    finally:
+        release.set()
+        worker.close()

@@ -19,7 +19,7 @@ from service.testing import running_service
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(240)]
 
-TIME_SCALE = 2.0
+TIME_SCALE = 1.5
 FORMATION_ERROR_BOUND_M = 1.0     # mean distance to the formation slots once holding at the goal
 FRAME_RATE_TOLERANCE = 0.25       # WS state frames per second within 25 % of tick_hz * scale
 REPLAY_TOLERANCE_M = 0.5          # 90th percentile of replayed vs recorded position

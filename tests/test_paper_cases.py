@@ -16,14 +16,22 @@ from service.simulation import simulate
 FINAL_ERROR_M = 0.5
 RMS_ERROR_M = 1.0
 
-RUNS = (
-    [("case1", method, None) for method in AVOIDANCE_METHODS]
-    + [("case2", method, None) for method in AVOIDANCE_METHODS]
-    + [("case2", method, "consensus") for method in AVOIDANCE_METHODS]
-)
+# The NLP methods (IPOPT) take tens of seconds per run: marked slow so that a quick local run
+# can deselect them (-m "not slow"); CI runs everything. Both formation methods are compared on
+# Case 2 with the two hard-constraint methods.
+_SLOW = pytest.mark.slow
+RUNS = [
+    pytest.param((case, method, formation), marks=() if method == "polyhedral" else _SLOW,
+                 id="-".join(filter(None, (case, method, formation))))
+    for case, method, formation in (
+        [("case1", m, None) for m in AVOIDANCE_METHODS]
+        + [("case2", m, None) for m in AVOIDANCE_METHODS]
+        + [("case2", m, "consensus") for m in ("polyhedral", "explicit")]
+    )
+]
 
 
-@pytest.fixture(scope="module", params=RUNS, ids=lambda r: "-".join(filter(None, r)))
+@pytest.fixture(scope="module", params=RUNS)
 def run(request):
     case, method, formation = request.param
     scenario = load_scenario(case, avoidance=method, formation=formation)

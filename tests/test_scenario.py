@@ -155,3 +155,32 @@ def test_unknown_override_and_missing_file(tmp_path: Path) -> None:
         load_scenario("case1", avoidance="teleport")
     with pytest.raises(ScenarioError, match=r"nothere\.toml"):
         load_scenario(tmp_path / "nothere.toml")
+
+
+def test_per_method_tuning(tmp_path: Path) -> None:
+    text = MINIMAL + """
+[mpc]
+horizon = 15
+[mpc.avoidance_params]
+margin = 0.3
+penalty_weight = 40.0
+[mpc.tuning.penalty-linear]
+max_iter = 60
+[mpc.tuning.penalty-linear.avoidance_params]
+penalty_weight = 12.0
+"""
+    path = _write(tmp_path, text)
+    tuned = load_scenario(path, avoidance="penalty-linear").mpc
+    assert (tuned.max_iter, tuned.horizon) == (60, 15)
+    assert tuned.avoidance_params.penalty_weight == 12.0
+    assert tuned.avoidance_params.margin == 0.3  # the common value stays
+    plain = load_scenario(path, avoidance="explicit").mpc
+    assert plain.max_iter == MPCConfig().max_iter and plain.avoidance_params.penalty_weight == 40.0
+    bad = _write(tmp_path, MINIMAL + "[mpc.tuning.magic]\nmax_iter = 3\n", "bad.toml")
+    with pytest.raises(ScenarioError, match="magic") as info:
+        load_scenario(bad)
+    assert info.value.key == "mpc.tuning.magic"
+    typo = _write(tmp_path, MINIMAL + "[mpc.tuning.explicit.weights]\nq_poss = 3.0\n", "t.toml")
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(typo, avoidance="explicit")
+    assert info.value.key == "mpc.tuning.explicit.weights.q_poss"

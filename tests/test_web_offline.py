@@ -219,3 +219,47 @@ def test_buffers_are_bounded(page: Any) -> None:
     assert sizes["bytes"] == 200
     assert len(set(sizes["trails"])) == 1  # fixed-size storage, whatever the flight length
     assert sizes["log"] <= 300
+
+
+def test_replay_seek_and_speed(page: Any, fake: ws.Served) -> None:
+    page.click("#mission-buttons [data-cmd=abort]")
+    page.wait_for_function(
+        "document.querySelector('#mission-state').textContent.includes('aborted')"
+    )
+    page.click("#rec-refresh")
+    page.select_option("#rec-select", "fake-flight.tlog")
+    page.click("#rp-play")
+    page.wait_for_selector("#replay-badge:not([hidden])", timeout=5000)
+    assert api(fake, "/api/replay")["active"]
+    # the slider seeks when released (its "change" event)
+    page.eval_on_selector(
+        "#rp-seek", "el => { el.value = '30'; el.dispatchEvent(new Event('change')); }"
+    )
+    page.wait_for_function("window.gcs.store.replay && window.gcs.store.replay.position_s >= 30")
+    assert 30 <= api(fake, "/api/replay")["position_s"] < 35
+    page.select_option("#rp-speed", "4")
+    page.wait_for_function("window.gcs.store.replay.speed === 4")
+    assert api(fake, "/api/replay")["speed"] == 4
+    page.click("#rp-pause")
+    page.wait_for_function("document.querySelector('#rp-pause').textContent === 'Resume'")
+    assert api(fake, "/api/replay")["paused"]
+    page.click("#rp-stop")
+    page.wait_for_selector("#replay-badge[hidden]", state="attached", timeout=5000)
+    assert not api(fake, "/api/replay")["active"]
+
+
+def test_avoidance_method_and_views(page: Any, fake: ws.Served) -> None:
+    options = page.eval_on_selector_all(
+        "#ctrl-form select[name=avoidance] option", "os => os.map(o => o.value)"
+    )
+    assert options == api(fake, "/api/controller")["methods"]
+    page.select_option("#ctrl-form select[name=avoidance]", "log-barrier")
+    page.click("#ctrl-apply")
+    page.wait_for_function("document.querySelector('#ctrl-status').textContent === 'applied'")
+    assert api(fake, "/api/controller")["avoidance"] == "log-barrier"
+    # altitude against time, sensing rings: drawn without errors
+    page.select_option("#alt-axis", "t")
+    page.check("#tog-sensing")
+    page.wait_for_timeout(500)
+    page.screenshot(path=str(ws.SCREENSHOTS / "offline-time-axis.png"))
+    assert not page.errors

@@ -52,8 +52,8 @@ export class AltitudeView {
       for (const p of s.referencePath) take(p[0], p[2]);
       for (const p of s.waypoints) take(p[0], p[2]);
     } else {
-      xlo = s.t - this.window;
-      xhi = s.t;
+      xhi = Math.max(s.t, this.window);
+      xlo = xhi - this.window;
       for (const v of s.vehicles.values()) {
         const tr = v.trail;
         for (let i = Math.max(0, tr.length - 300); i < tr.length; i += 4) take(s.t, tr.get(i, 2));

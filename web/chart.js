@@ -89,7 +89,8 @@ export class Chart {
     this.ctx.restore();
   }
 
-  hline(y, color, label, align = "right") {
+  /** Dashed horizontal line at value y, labelled above it (or below, for the lower of two). */
+  hline(y, color, label, align = "right", below = false) {
     if (!Number.isFinite(y)) return;
     const ctx = this.ctx;
     const py = this.sy(y);
@@ -103,9 +104,9 @@ export class Chart {
     ctx.setLineDash([]);
     if (label) {
       ctx.fillStyle = color;
-      ctx.textBaseline = "bottom";
+      ctx.textBaseline = below ? "top" : "bottom";
       const x = align === "right" ? this.width - this.pad.r - ctx.measureText(label).width - 2 : this.pad.l + 2;
-      ctx.fillText(label, x, py - 1);
+      ctx.fillText(label, x, below ? py + 2 : py - 1);
     }
   }
 }

@@ -52,16 +52,20 @@ function windowMax(ring, t0) {
   return [lo, hi];
 }
 
+/** Series names, top right inside the plot area (clear of the title on narrow plots). */
 function legend(chart, items) {
   const ctx = chart.ctx;
-  let x = chart.width - chart.pad.r;
+  let x = chart.width - chart.pad.r - 4;
+  const y = chart.pad.t + 3;
   ctx.textBaseline = "top";
+  const widths = items.map(([label]) => ctx.measureText(label).width);
+  const total = widths.reduce((a, w) => a + w + 10, -10);
+  ctx.fillStyle = "rgba(12, 16, 21, 0.8)";
+  ctx.fillRect(x - total - 3, y - 1, total + 6, 13);
   for (let k = items.length - 1; k >= 0; k--) {
-    const [label, color] = items[k];
-    const w = ctx.measureText(label).width;
-    x -= w;
-    ctx.fillStyle = color;
-    ctx.fillText(label, x, 2);
+    x -= widths[k];
+    ctx.fillStyle = items[k][1];
+    ctx.fillText(items[k][0], x, y);
     x -= 10;
   }
 }
@@ -97,7 +101,7 @@ export class Plots {
       const top = Math.max(Number.isFinite(hi) ? hi : 0, Number.isFinite(deadline) ? deadline * 1.15 : 10);
       c.setRange(t0, t1, 0, top * 1.05);
       c.begin("solve time (ms)");
-      c.hline(deadline, "#ff5c5c", "deadline");
+      c.hline(deadline, "#ff5c5c", "deadline", "left");
       drawSeries(c, sr.solve, "#4aa3ff", t0);
       drawFallbacks(c, sr.fallback, t0);
       c.end();
@@ -114,8 +118,8 @@ export class Plots {
       const hi = Math.max(sep, clr, Number.isFinite(hi1) ? hi1 : 0, Number.isFinite(hi2) ? hi2 : 0);
       c.setRange(t0, t1, lo, hi * 1.1 + 0.1);
       c.begin("min distance (m)");
-      c.hline(sep, "#ff5c5c", "separation limit");
-      c.hline(clr, "#ff8c42", "clearance limit", "left");
+      c.hline(sep, "#ff5c5c", "separation limit", "left", sep < clr);
+      c.hline(clr, "#ff8c42", "clearance limit", "left", clr < sep);
       drawSeries(c, sr.separation, "#4aa3ff", t0);
       drawSeries(c, sr.clearance, "#3fbf7f", t0);
       c.end();

@@ -4,10 +4,11 @@ Pure functions of the solve outcome and the previous plan, so the policy is test
 loop or a solver:
 
 * fresh, successful, finite solve -> its first input;
-* late solve (deadline passed) -> the previous plan shifted by one step (``shifted_plan``);
-  braking when there is none left (never a plan beyond its horizon);
-* failed solve -> the shifted previous plan on the first failure in a row when possible,
-  braking (``braking_input``) otherwise.
+* late or failed solve -> the last good plan shifted by one more step (``shifted_plan``), for
+  at most ``max_age`` steps (the control horizon C: beyond it the plan only repeats its last
+  input, which nobody optimised for the obstacles now in view); then braking
+  (``braking_input``) until a solve succeeds. The same policy as the offline closed loop
+  (service.simulation), so what is simulated is what flies.
 Every input is checked finite and clipped to the acceleration box before it leaves.
 """
 
@@ -52,17 +53,19 @@ def _brake(x0: np.ndarray, limits: Limits, dt: float, reason: str) -> Decision:
     return Decision(_clip(u, limits), None, "brake", reason)
 
 
-def _shift(previous: MPCResult | None, n: int, age: int) -> MPCResult | None:
-    # shifted_plan repeats the last input forever; a plan is only trusted within its horizon.
-    if previous is None or not _finite_plan(previous, n) or age + 1 >= previous.u.shape[0]:
+def _shift(previous: MPCResult | None, n: int, age: int, max_age: int) -> MPCResult | None:
+    # shifted_plan repeats the last input forever; a plan is only trusted for max_age steps.
+    if previous is None or not _finite_plan(previous, n):
+        return None
+    if age + 1 > min(max_age, previous.u.shape[0] - 1):
         return None
     shifted = shifted_plan(previous)
     return shifted if _finite_plan(shifted, n) else None
 
 
 def decide(result: MPCResult | None, *, late: bool, error: str | None, previous: MPCResult | None,
-           x0: np.ndarray, limits: Limits, dt: float, consecutive_failures: int,
-           previous_age: int = 0) -> Decision:
+           x0: np.ndarray, limits: Limits, dt: float, previous_age: int = 0,
+           max_age: int = 10) -> Decision:
     """Inputs for this tick (see the module docstring for the policy)."""
     n = x0.shape[0]
     if not late and error is None and result is not None and result.success:
@@ -72,15 +75,10 @@ def decide(result: MPCResult | None, *, late: bool, error: str | None, previous:
         error = "solver returned a non-finite plan"
     if late:
         reason = "solve missed its deadline"
-        shifted = _shift(previous, n, previous_age)
-        if shifted is not None:
-            return Decision(_clip(np.asarray(shifted.first_input(), float), limits), shifted,
-                            "shifted", reason, previous_age + 1)
-        return _brake(x0, limits, dt, reason + "; no previous plan left: braking")
-    reason = error or f"solve failed ({result.status if result is not None else 'no result'})"
-    if consecutive_failures <= 1:
-        shifted = _shift(previous, n, previous_age)
-        if shifted is not None:
-            return Decision(_clip(np.asarray(shifted.first_input(), float), limits), shifted,
-                            "shifted", reason, previous_age + 1)
-    return _brake(x0, limits, dt, reason + ": braking")
+    else:
+        reason = error or f"solve failed ({result.status if result is not None else 'no result'})"
+    shifted = _shift(previous, n, previous_age, max_age)
+    if shifted is not None:
+        return Decision(_clip(np.asarray(shifted.first_input(), float), limits), shifted,
+                        "shifted", reason, previous_age + 1)
+    return _brake(x0, limits, dt, reason + "; no usable previous plan: braking")

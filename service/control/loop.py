@@ -57,7 +57,7 @@ class ControlDemand:
 
 IDLE = ControlDemand()
 STALE_AFTER_S = 0.5     # wall s without a position update: planned around, not with
-LOST_COAST_S = 1.0      # a vehicle gone silent coasts on its last velocity this long (simulated s)
+LOST_COAST_S = 1.0      # a vehicle gone silent may coast on this long (simulated s)
 
 
 @dataclass(frozen=True)
@@ -159,6 +159,7 @@ class ControlLoop:
         late = self.worker.take_late()
         if late is None or self._late_tick is None:
             return
+        self.metrics.solve_ms.add(late.elapsed_s * 1e3)   # late ones count in the statistics
         tick, ids = self._late_tick
         self._late_tick = None
         result = late.result
@@ -230,15 +231,18 @@ class ControlLoop:
         late = False
         outcome = None
         if self.worker.busy:
+            # Last tick's solve is still running: wait for it within this tick's deadline and
+            # fly its plan (one step old) rather than shift an older one further.
             late = True
+            if await self.worker.wait_pending(self.deadline_s):
+                self._adopt_late_result(sysids)
         else:
-            t0 = time.perf_counter()
             outcome = await self.worker.solve(request, self.deadline_s)
             if outcome is None:
                 late = True
                 self._late_tick = (self.metrics.ticks, sysids)
             else:
-                self.metrics.solve_ms.add((time.perf_counter() - t0) * 1e3)
+                self.metrics.solve_ms.add(outcome.elapsed_s * 1e3)
         result = outcome.result if outcome else None
         error = outcome.error if outcome else None
         finite = (result is not None and bool(np.all(np.isfinite(result.u)))
@@ -257,8 +261,8 @@ class ControlLoop:
         elif not late:
             self._failures = 0
         decision = decide(result, late=late, error=error, previous=self._plan, x0=x0,
-                          limits=cfg.limits, dt=cfg.dt, consecutive_failures=self._failures,
-                          previous_age=self._plan_age)
+                          limits=cfg.limits, dt=cfg.dt, previous_age=self._plan_age,
+                          max_age=cfg.control_horizon)
         if decision.source == "shifted":
             self.metrics.shifted += 1
         elif decision.source == "brake":
@@ -284,7 +288,10 @@ class ControlLoop:
                 plans[s] = xs[:, i, :3].round(3).tolist()
 
         positions = x0[:, :3]
-        warnings = self.metrics.update_safety(sysids, positions, mpc_obstacles)
+        silent = {s: tuple(snap[s].position) for s in (plan.sysids if plan else ())
+                  if s not in sysids and s in snap and snap[s].position is not None}
+        scored = [rec.to_mpc() for rec in obstacles_now if rec.source != "lost_vehicle"]
+        warnings = self.metrics.update_safety(sysids, positions, scored, silent)
         for what in self.metrics.new_collisions:
             self.on_event("collision", what, "error", None)
         # Mirror the core's heading hold (Eq. 3 is undefined at rest / climbing vertically).

@@ -52,16 +52,32 @@ class LoopMetrics:
         }
 
     def update_safety(self, sysids: tuple[int, ...], positions: np.ndarray,
-                      obstacles: list[Cylinder | Prism]) -> list[dict[str, object]]:
-        """Separation / clearance of this tick; counts collision onsets; returns warnings."""
+                      obstacles: list[Cylinder | Prism],
+                      silent: dict[int, tuple[float, float, float]] | None = None,
+                      ) -> list[dict[str, object]]:
+        """Separation / clearance of this tick; counts collision onsets; returns warnings.
+
+        ``silent`` are vehicles no longer heard from, at their last reported positions: they
+        are still bodies to keep clear of (their obstacles are inflated for planning, so they
+        are not scored as obstacles here).
+        """
         warnings: list[dict[str, object]] = []
         colliding: set[tuple[str, ...]] = set()
-        n = len(sysids)
+        silent = silent or {}
+        all_ids = (*sysids, *silent)
+        if silent:
+            positions = np.vstack([positions, np.array(list(silent.values()), float)])
+        n = len(all_ids)
+        n_active = len(sysids)
         self.min_separation_m = None
-        if n >= 2:
+        if n >= 2 and n_active >= 1:
             d = np.linalg.norm(positions[:, None, :] - positions[None, :, :], axis=2)
             iu = np.triu_indices(n, 1)
-            self.min_separation_m = float(d[iu].min())
+            keep = iu[0] < n_active                 # silent-silent pairs are not ours to score
+            iu = (iu[0][keep], iu[1][keep])
+            sysids = all_ids
+            if len(iu[0]):
+                self.min_separation_m = float(d[iu].min())
             for i, j in zip(*iu, strict=True):
                 if d[i, j] < 2.0 * self.separation_limit_m:
                     warnings.append({"kind": "separation", "ids": [sysids[i], sysids[j]],
@@ -70,6 +86,7 @@ class LoopMetrics:
                     colliding.add(("pair", str(sysids[i]), str(sysids[j])))
         self.min_clearance_m = None
         best = math.inf
+        positions = positions[:n_active]
         for obs in obstacles:
             inside_z = (positions[:, 2] >= obs.z_min) & (positions[:, 2] <= obs.z_max)
             if not inside_z.any():

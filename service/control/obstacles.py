@@ -1,8 +1,8 @@
 """The obstacles the controller knows about: scenario, operator (API) and lost vehicles.
 
 Positions are in fleet NED; an obstacle with a velocity moves (its position is advanced from
-the time it was last set). A lost vehicle coasts with its last velocity for ``coast_s`` and then
-stays where it is: its autopilot's failsafe stops it, and that is the spot to keep clear of.
+the time it was last set). A lost vehicle is a static circle covering where it was last seen and
+where it could have coasted to (see :func:`lost_vehicle_record`).
 """
 
 from __future__ import annotations
@@ -104,11 +104,19 @@ def from_mpc(obstacle: Cylinder | Prism, source: ObstacleSource = "scenario") ->
 def lost_vehicle_record(sysid: int, position: tuple[float, float, float],
                         velocity: tuple[float, float, float], radius: float, t_seen: float,
                         coast_s: float) -> ObstacleRecord:
-    """A vehicle we no longer hear from, last seen at service time ``t_seen``."""
-    return ObstacleRecord(f"lost-{sysid}", "cylinder", center=(position[0], position[1]),
-                          radius=radius, velocity=(velocity[0], velocity[1]),
-                          source="lost_vehicle", t_set=t_seen, coast_until=t_seen + coast_s,
-                          sysid=sysid)
+    """A vehicle we no longer hear from, last seen at service time ``t_seen``.
+
+    Where a silent vehicle goes is unknown: one that crashed stays put, one whose autopilot
+    keeps flying coasts on (PX4's offboard-loss failsafe brakes to a hold after about a second).
+    The obstacle is therefore the circle covering both: centred halfway along the ``coast_s``
+    of travel at its last velocity, radius ``radius`` (2 r_drone + margin) plus half that
+    distance. It does not move after that.
+    """
+    vx, vy = float(velocity[0]), float(velocity[1])
+    half = 0.5 * coast_s * math.hypot(vx, vy)
+    centre = (position[0] + 0.5 * coast_s * vx, position[1] + 0.5 * coast_s * vy)
+    return ObstacleRecord(f"lost-{sysid}", "cylinder", center=centre, radius=radius + half,
+                          source="lost_vehicle", t_set=t_seen, sysid=sysid)
 
 
 class ObstacleStore:

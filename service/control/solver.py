@@ -103,6 +103,19 @@ class SolverWorker:
             self._late = fut
             return None
 
+    async def wait_pending(self, timeout_s: float) -> bool:
+        """Wait (bounded) for a running late job; True when the thread is free again."""
+        fut = self._pending
+        if fut is None or fut.done():
+            return True
+        try:
+            await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(fut)), timeout_s)
+        except TimeoutError:
+            return False
+        except Exception:  # its outcome is read through take_late()
+            return True
+        return True
+
     def take_late(self) -> SolveOutcome | None:
         """The outcome of the last solve that missed its deadline, once it has finished."""
         fut = self._late

@@ -8,9 +8,11 @@ Conventions (documented in docs/service.md):
   so that their start lies above the fleet's centroid at the formation altitude. The scenario's
   obstacles are moved by the same horizontal shift (they stay where the paper put them relative
   to the path).
-* Formation: explicit per-vehicle offsets, else the scenario's offsets when the fleet size
-  matches, else a ring of N vehicles whose neighbours are ``spacing_m`` apart, starting at 45 deg
-  (four vehicles: the paper's square at 45 deg about the reference point).
+* Formation: explicit per-vehicle offsets (kept as given, row i for the i-th smallest system
+  id), else the scenario's offsets when the fleet size matches, else a ring of N vehicles whose
+  neighbours are ``spacing_m`` apart, starting at 45 deg (four vehicles: the paper's square at
+  45 deg about the reference point). Non-explicit slots are assigned to the vehicles by least
+  total squared distance from where they are, so nobody crosses the fleet to reach its slot.
 """
 
 from __future__ import annotations
@@ -20,8 +22,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.optimize import linear_sum_assignment
 
 from service.mission.spec import MissionSpec, MissionSpecError
+from service.mpc import rotation_from_velocity
 from service.reference import Reference, WaypointReference
 
 
@@ -111,9 +115,36 @@ def build_mission_plan(spec: MissionSpec, sysids: tuple[int, ...], positions: np
         t = np.linspace(0.0, base.duration, 9)
         waypoints = reference.sample(t)[0]
     offsets = _formation(spec, len(sysids), scenario_offsets)
+    if spec.offsets is None:
+        offsets = assign_slots(offsets, np.asarray(positions, float), reference, start)
     goal = reference.sample(np.array([reference.duration]))[0][0]
     return FlightPlan(reference, tuple(sysids), offsets, waypoints,
                       (float(shift[0]), float(shift[1])), goal)
+
+
+def _initial_rotation(reference: Reference) -> np.ndarray:
+    """Eq. 3 rotation of the formation once the reference starts moving."""
+    t = np.linspace(0.0, max(reference.duration, 1e-6), 50)
+    _, vel = reference.sample(t)
+    moving = np.flatnonzero(np.linalg.norm(vel, axis=1) > 0.05)
+    if not len(moving):
+        return np.eye(3)
+    return rotation_from_velocity(vel[moving[0]])
+
+
+def assign_slots(offsets: np.ndarray, positions: np.ndarray, reference: Reference,
+                 start: np.ndarray) -> np.ndarray:
+    """Permute the formation slots among the vehicles so that getting into formation from
+    where they are is as short as possible (least total squared distance, horizontally): the
+    default order would send the vehicles of a line across each other's paths."""
+    if len(offsets) != len(positions) or len(offsets) < 2:
+        return offsets
+    slots = start + offsets @ _initial_rotation(reference).T
+    diff = positions[:, None, :2] - slots[None, :, :2]
+    rows, cols = linear_sum_assignment(np.einsum("ijk,ijk->ij", diff, diff))
+    order = np.empty(len(offsets), dtype=int)
+    order[rows] = cols
+    return offsets[order]
 
 
 def build_takeoff_plan(sysids: tuple[int, ...], positions: np.ndarray, altitude_m: float,

@@ -72,6 +72,7 @@ class FormationMPC:
         Raises ConfigError for malformed arrays and ObstacleError when a drone starts inside (or
         within R_drone of) an obstacle; a failed solve is a result with success=False.
         """
+        t_start = time.perf_counter()
         cfg = self.config
         n, k, c = self.n, cfg.horizon, cfg.control_horizon
         x0 = _array("x0", x0, (n, 6))
@@ -104,14 +105,12 @@ class FormationMPC:
             guess_u=guess_u, guess_x=guess_x, warm_from_solution=from_solution,
             q=self.problem.cost.gradient(xd, drel),
         )
-        start = time.perf_counter()
         try:
             out = self.method.solve(tick)
         except (ArithmeticError, RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
             out = MethodOutput(u_blocks=np.full((c, n, 3), np.nan), ok=False,
                                status=f"solver error: {type(exc).__name__}: {exc}", iterations=0)
-        elapsed = time.perf_counter() - start
-        result = self._finish(tick, out, elapsed)
+        result = self._finish(tick, out, t_start)
         self._previous = result
         return result
 
@@ -142,7 +141,7 @@ class FormationMPC:
         shifted = np.concatenate([u[1:], u[-1:]], axis=0)
         return shifted[:c].copy(), bool(source.success)
 
-    def _finish(self, tick: Tick, out: MethodOutput, elapsed: float) -> MPCResult:
+    def _finish(self, tick: Tick, out: MethodOutput, t_start: float) -> MPCResult:
         cfg = self.config
         prob = self.problem
         ok = bool(out.ok) and np.all(np.isfinite(out.u_blocks))
@@ -173,6 +172,7 @@ class FormationMPC:
             cost = prob.cost.value(x, u, tick.xd, tick.drel)
             if not math.isfinite(cost):
                 cost = math.inf
+        elapsed = time.perf_counter() - t_start
         return MPCResult(
             success=bool(ok), status=status, method=self.method.name, u=u, x=x, cost=cost,
             solve_time_s=elapsed, build_time_s=out.build_time_s, iterations=int(out.iterations),

@@ -19,8 +19,10 @@ class MPCResult:
     is Eq. 7's). Both arrays are always finite, also when ``success`` is False (then they
     hold a fallback plan and ``status`` says which).
 
-    ``n_obstacle_terms`` counts (drone, obstacle) combinations in the problem, ``n_pair_terms``
-    drone pairs in it. ``slack`` is the largest exact-penalty slack of the hard avoidance rows (m);
+    ``solve_time_s`` is the wall time of the whole ``solve`` call (including any rebuild, whose
+    share is ``build_time_s``). ``n_obstacle_terms`` counts (drone, obstacle) combinations in the
+    problem, ``n_pair_terms`` drone pairs in it. ``slack`` is the largest exact-penalty slack of
+    the hard avoidance rows (m);
     ``min_clearance_m`` / ``min_separation_m`` are the smallest surface clearance minus R_drone and
     centre distance minus 2 R_drone of the plan against the obstacles and pairs in the problem.
     """

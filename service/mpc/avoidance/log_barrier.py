@@ -1,7 +1,9 @@
 """Log-barrier avoidance (Eq. 10): sum over the horizon of -a log(l) for sensed obstacles and pairs.
 
-l is Eq. 11/12's clearance minus R_drone (sd of nlp.py minus R_drone for obstacles,
-||p_i - p_j|| - 2 R_drone for pairs). The barrier is never clipped or smoothed, so it is +inf at
+l is Eq. 11/12's clearance minus R_drone, minus the margin as well (sd of nlp.py - R_drone -
+margin for obstacles, ||p_i - p_j|| - 2 R_drone - margin for pairs): the barrier acts at the
+samples only, and the margin covers the motion between them as it does for the hard methods.
+The barrier is never clipped or smoothed, so it is +inf at
 contact and undefined inside: IPOPT backtracks on the resulting non-finite values, the initial
 guess is made strictly feasible (when a newly sensed obstacle or a drone sits on the warm start,
 the polyhedral QP of Eq. 15-16 supplies a plan with clearance >= R_drone + margin, else braking),
@@ -11,6 +13,8 @@ least R_drone + margin away anyway.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 
@@ -22,6 +26,8 @@ from .selection import close_obstacles, close_pairs, trust_bounds, trust_radii
 
 #: Smallest l (m) an initial guess must keep to count as strictly feasible.
 REPAIR_GAP = 1e-3
+#: Extra clearance (m) the repair QP keeps so that its plan is strictly inside the barrier.
+REPAIR_MARGIN = 0.15
 
 
 class LogBarrierAvoidance(NLPAvoidance):
@@ -47,7 +53,8 @@ class LogBarrierAvoidance(NLPAvoidance):
     def prepare_guess(self, tick: Tick, u0: np.ndarray, combos: list[tuple[int, int]],
                       pairs: tuple[tuple[int, int], ...]) -> np.ndarray:
         """A strictly feasible initial guess: the warm start if every l > 0 along it, else the
-        polyhedral QP's plan (hard clearance R_drone + margin), else braking."""
+        polyhedral QP's plan (hard clearance R_drone + margin, i.e. l >= 0 up to its slack), else
+        braking."""
         lay = self.problem.layout
         candidates = [lambda: u0]
         candidates.append(lambda: self._repair_qp(tick))
@@ -65,7 +72,13 @@ class LogBarrierAvoidance(NLPAvoidance):
         if self._repair is None:
             from .polyhedral import PolyhedralAvoidance
 
-            self._repair = PolyhedralAvoidance(self.problem)
+            # The QP keeps R_drone + margin + REPAIR_MARGIN, so its plan has l >= REPAIR_MARGIN.
+            cfg = self.problem.config
+            ap = dataclasses.replace(cfg.avoidance_params,
+                                     margin=cfg.avoidance_params.margin + REPAIR_MARGIN)
+            problem = dataclasses.replace(
+                self.problem, config=dataclasses.replace(cfg, avoidance_params=ap))
+            self._repair = PolyhedralAvoidance(problem)
         out = self._repair.solve(tick)
         return out.u_blocks.ravel() if out.ok else None
 

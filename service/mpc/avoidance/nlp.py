@@ -89,16 +89,7 @@ class NLPAvoidance(AvoidanceMethod):
         self._solver: ca.Function | None = None
         self._duals: tuple[np.ndarray, np.ndarray] | None = None
         lay = problem.layout
-        nu = lay.nu
-        self._gamma = lay.response()
-        hess = problem.cost.hessian
-        self._h_xx = hess[nu:, nu:]
-        self._h_xu = hess[nu:, :nu]
-        hc = hess[:nu, :nu] + self._gamma.T @ self._h_xx @ self._gamma
-        hc = hc + self._gamma.T @ self._h_xu + self._h_xu.T @ self._gamma
-        self._hc = sp.csc_matrix(hc)
-        self._jerk_u = sp.csc_matrix(lay.jerk[:, :nu])
-        self._pos_rows = (lay.pos_idx()[1:] - nu).ravel()
+        self._lin = sp.vstack([lay.dynamics, lay.jerk], format="csc")
 
     def reset(self) -> None:
         self._duals = None
@@ -121,19 +112,18 @@ class NLPAvoidance(AvoidanceMethod):
         n, k = lay.n, lay.k
         ap = prob.config.avoidance_params
         dt = prob.config.dt
-        u = ca.SX.sym("u", lay.nu)
-        qc = ca.SX.sym("q", lay.nu)
-        pfree = ca.SX.sym("pfree", k * n * 3)
+        w = ca.SX.sym("z", lay.nz)
+        q = ca.SX.sym("q", lay.nz)
         npar = BASE_PARAMS + 3 * st.edges
         op = ca.SX.sym("obs", n * st.slots * npar)
         pp = ca.SX.sym("pair", len(st.pairs))
-        f = 0.5 * ca.dot(u, ca.mtimes(_dm(self._hc), u)) + ca.dot(qc, u)
-        positions = ca.mtimes(_dm(self._gamma[self._pos_rows]), u) + pfree  # (K N 3)
+        f = 0.5 * ca.dot(w, ca.mtimes(_dm(prob.cost.hessian), w)) + ca.dot(q, w)
+        pos_idx = lay.pos_idx()
 
         def pos(s: int, i: int, a: int) -> ca.SX:
-            return positions[((s - 1) * n + i) * 3 + a]
+            return w[int(pos_idx[s, i, a])]
 
-        g = [ca.mtimes(_dm(self._jerk_u), u), ca.mtimes(_dm(self._gamma), u)]
+        g = [ca.mtimes(_dm(self._lin), w)]
         obstacle_g, pair_g = [], []
         for i in range(n):
             for sl in range(st.slots):
@@ -166,7 +156,7 @@ class NLPAvoidance(AvoidanceMethod):
                 else:
                     f = f + expr
         g_all = ca.vertcat(*g, *obstacle_g, *pair_g)
-        nlp = {"x": u, "p": ca.vertcat(qc, pfree, op, pp), "f": f, "g": g_all}
+        nlp = {"x": w, "p": ca.vertcat(q, op, pp), "f": f, "g": g_all}
         self._solver = ca.nlpsol(f"mpc_{self.name.replace('-', '_')}", "ipopt", nlp,
                                  ipopt_options(prob.config.max_iter))
         self._structure = st
@@ -177,18 +167,17 @@ class NLPAvoidance(AvoidanceMethod):
     def _obstacle_expr(self, sd: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
         if self.kind == "constraint":
             return sd - (ap.r_drone + ap.margin)
-        lval = sd - ap.r_drone
         if self.kind == "linear":
-            return -weight * (lval - ap.l_allowed)
-        return -weight * ca.log(lval)
+            return -weight * (sd - ap.r_drone - ap.l_allowed)
+        return -weight * ca.log(sd - ap.r_drone - ap.margin)
 
     def _pair_expr(self, dist2: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
         if self.kind == "constraint":
             return dist2 - (2.0 * ap.r_drone + ap.margin) ** 2
-        lval = ca.sqrt(dist2 + EPS) - 2.0 * ap.r_drone
+        dist = ca.sqrt(dist2 + EPS)
         if self.kind == "linear":
-            return -weight * (lval - ap.l_allowed)
-        return -weight * ca.log(lval)
+            return -weight * (dist - 2.0 * ap.r_drone - ap.l_allowed)
+        return -weight * ca.log(dist - 2.0 * ap.r_drone - ap.margin)
 
     # ------------------------------------------------------------------ solve
     def solve(self, tick: Tick) -> MethodOutput:
@@ -217,16 +206,12 @@ class NLPAvoidance(AvoidanceMethod):
         pair_par = np.zeros(len(st.pairs))
         for p, weight in wp.items():
             pair_par[pair_index[p]] = weight
-        xfree = lay.free_response(tick.x0).ravel()
-        lbg, ubg = self._constraint_bounds(tick, combos, pairs, st, lbx, ubx, xfree)
+        lbg, ubg = self._constraint_bounds(tick, combos, pairs, st)
         u0 = self.prepare_guess(tick, tick.guess_u.ravel(), combos, pairs)
-        # Condensed gradient: q_c = S^T (H z_free + q) with z = S u + z_free, S = [I; Gamma].
-        hz_x = self._h_xx @ xfree + tick.q[lay.nu:]
-        qc = self._h_xu.T @ xfree + tick.q[: lay.nu] + self._gamma.T @ hz_x
-        pfree = xfree.reshape(lay.k, n, 6)[:, :, :3].ravel()
+        z0 = lay.pack(u0, self.plan_states(tick, u0.reshape(lay.c, n, 3)))
         args: dict[str, object] = dict(
-            x0=u0, p=np.concatenate([qc, pfree, obs_par, pair_par]), lbg=lbg, ubg=ubg,
-            lbx=lbx[: lay.nu], ubx=ubx[: lay.nu],
+            x0=z0, p=np.concatenate([tick.q, obs_par, pair_par]), lbg=lbg, ubg=ubg,
+            lbx=lbx, ubx=ubx,
         )
         if self._duals is not None and tick.warm_from_solution:
             args["lam_x0"], args["lam_g0"] = self._duals
@@ -244,7 +229,7 @@ class NLPAvoidance(AvoidanceMethod):
         if ok and self.kind == "barrier":
             ok, status = self._check_barrier(z, tick, combos, pairs, status)
         return MethodOutput(
-            u_blocks=z.reshape(lay.c, n, 3), ok=ok, status=f"ipopt: {status}",
+            u_blocks=z[: lay.nu].reshape(lay.c, n, 3), ok=ok, status=f"ipopt: {status}",
             iterations=int(stats.get("iter_count", 0)), build_time_s=build,
             n_obstacle_terms=len(combos), n_pair_terms=len(pairs),
         )
@@ -255,7 +240,8 @@ class NLPAvoidance(AvoidanceMethod):
     def _check_barrier(self, z: np.ndarray, tick: Tick, combos: list[tuple[int, int]],
                        pairs: tuple[tuple[int, int], ...], status: str) -> tuple[bool, str]:
         """A barrier plan with any l <= 0 (Eq. 10 undefined) is a failure, never clipped."""
-        x = self.plan_states(tick, z.reshape(self.problem.layout.c, -1, 3))
+        x = self.plan_states(tick, z[: self.problem.layout.nu].reshape(
+            self.problem.layout.c, -1, 3))
         lmin = min_l(self.problem, tick, x, combos, pairs)
         if lmin <= 0.0:
             return False, f"{status}, barrier argument l = {lmin:.3g} <= 0"
@@ -266,19 +252,20 @@ class NLPAvoidance(AvoidanceMethod):
         lay = self.problem.layout
         x = np.empty((lay.k + 1, lay.n, 6))
         x[0] = tick.x0
-        x[1:] = (self._gamma @ u_blocks.ravel() + lay.free_response(tick.x0).ravel()).reshape(
-            lay.k, lay.n, 6)
+        at, bt = lay.a.T, lay.b.T
+        for s in range(lay.k):
+            x[s + 1] = x[s] @ at + u_blocks[lay.hold[s]] @ bt
         return x
 
     def _constraint_bounds(self, tick: Tick, combos: list[tuple[int, int]],
-                           pairs: tuple[tuple[int, int], ...], st: Structure,
-                           lbx: np.ndarray, ubx: np.ndarray,
-                           xfree: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                           pairs: tuple[tuple[int, int], ...],
+                           st: Structure) -> tuple[np.ndarray, np.ndarray]:
         lay = self.problem.layout
         k = lay.k
+        rhs = lay.dynamics_rhs(tick.x0)
         jl, jh = lay.jerk_bounds(tick.u_prev, self.problem.config.limits)
-        lbg = [jl, lbx[lay.nu:] - xfree]
-        ubg = [jh, ubx[lay.nu:] - xfree]
+        lbg = [rhs, jl]
+        ubg = [rhs, jh]
         if self.kind == "constraint":
             obs_lb = np.full((lay.n, st.slots, k), -np.inf)
             for members in slot_assignment(combos, lay.n).values():
@@ -350,6 +337,28 @@ def _soft_max(terms: list[ca.SX]) -> ca.SX:
     return top + ca.log(total) / BETA
 
 
+def smooth_distance(o: Obstacle, points: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """The NLP's signed distance sd (module docstring) in numpy, for points (P, 3) at times (P,)."""
+    shift = np.outer(times, o.velocity)
+    pxy = points[:, :2] - shift
+    if isinstance(o, Cylinder):
+        terms = [np.linalg.norm(pxy - np.array(o.center), axis=1) - o.radius]
+    else:
+        normals, offsets = o.edges()
+        terms = list((pxy @ normals.T - offsets[None]).T)
+    if _bounded(o):
+        if math.isfinite(o.z_min):
+            terms.append(o.z_min - points[:, 2])
+        if math.isfinite(o.z_max):
+            terms.append(points[:, 2] - o.z_max)
+    t = np.array(terms)
+    if len(t) == 1:
+        return t[0]
+    top = np.max(t, axis=0)
+    lse = top + np.log(np.sum(np.exp(BETA * (t - top)), axis=0)) / BETA
+    return lse - math.log(len(t)) / BETA
+
+
 def _dm(matrix: sp.spmatrix) -> ca.DM:
     csc = sp.csc_matrix(matrix)
     csc.sort_indices()
@@ -359,17 +368,15 @@ def _dm(matrix: sp.spmatrix) -> ca.DM:
 
 def min_l(problem: Problem, tick: Tick, x: np.ndarray, combos: list[tuple[int, int]],
            pairs: tuple[tuple[int, int], ...]) -> float:
-    """Smallest Eq. 11/12 argument l (clearance - R_drone) of the plan over active terms."""
-    from .geometry import predicted_clearance
-
+    """Smallest barrier argument l (clearance - R_drone - margin) of the plan over the terms."""
     ap = problem.config.avoidance_params
     k = problem.layout.k
     times = problem.config.dt * np.arange(1, k + 1)
     lmin = math.inf
     for i, o in combos:
-        cl = predicted_clearance(tick.obstacles[o], x[1:, i, :3], times)
-        lmin = min(lmin, float(np.min(cl)) - ap.r_drone)
+        cl = smooth_distance(tick.obstacles[o], x[1:, i, :3], times)
+        lmin = min(lmin, float(np.min(cl)) - ap.r_drone - ap.margin)
     for i, j in pairs:
         d = np.linalg.norm(x[1:, i, :3] - x[1:, j, :3], axis=-1)
-        lmin = min(lmin, float(np.min(d)) - 2.0 * ap.r_drone)
+        lmin = min(lmin, float(np.min(d)) - 2.0 * ap.r_drone - ap.margin)
     return lmin

@@ -1,0 +1,128 @@
+"""Each avoidance method in short closed loops with the exact model, sampled between ticks."""
+
+import numpy as np
+import pytest
+
+from service.mpc import (
+    AVOIDANCE_METHODS,
+    AvoidanceParams,
+    ConfigError,
+    Cylinder,
+    FormationMPC,
+    FormationSpec,
+    MPCConfig,
+    Prism,
+    at_time,
+    clearance,
+    get_method,
+)
+from service.mpc.avoidance.base import AvoidanceMethod
+
+SUBSTEPS = 20  # plant samples per tick (exact under the piecewise-constant input)
+R_DRONE = AvoidanceParams().r_drone
+
+
+def closed_loop(method, obstacles, x0, targets=None, ref_vel=(2.0, 0.0, 0.0), ticks=50,
+                params=None):
+    """Fly ``ticks`` ticks; returns (plant samples (T, N, 3) with times, results).
+
+    With ``targets`` (N, 3) the reference rests at the origin and the drones hold those offsets;
+    otherwise a single drone follows a reference starting at its position with ``ref_vel``.
+    """
+    n = x0.shape[0]
+    cfg = MPCConfig(avoidance=method, avoidance_params=params or AvoidanceParams())
+    offsets = np.zeros((n, 3)) if targets is None else np.asarray(targets, dtype=float)
+    mpc = FormationMPC(cfg, FormationSpec(offsets=offsets))
+    k, dt = cfg.horizon, cfg.dt
+    vel = np.zeros(3) if targets is not None else np.asarray(ref_vel, dtype=float)
+    origin = np.zeros(3) if targets is not None else x0[0, :3].copy()
+    x, u = x0.astype(float).copy(), np.zeros((n, 3))
+    samples, times, results = [x[:, :3].copy()], [0.0], []
+    for tick in range(ticks):
+        ts = (tick + np.arange(k + 1)) * dt
+        res = mpc.solve(x, u, origin + ts[:, None] * vel, np.tile(vel, (k + 1, 1)),
+                        [at_time(o, tick * dt) for o in obstacles])
+        assert np.all(np.isfinite(res.u)) and np.all(np.isfinite(res.x))
+        results.append(res)
+        u = res.first_input()
+        h = dt / SUBSTEPS
+        for sub in range(SUBSTEPS):
+            x[:, :3] += h * x[:, 3:] + 0.5 * h * h * u
+            x[:, 3:] += h * u
+            samples.append(x[:, :3].copy())
+            times.append(tick * dt + (sub + 1) * h)
+    return np.array(samples), np.array(times), results
+
+
+def min_clearance(obstacle, samples, times):
+    pairs = zip(samples, times, strict=True)
+    return min(float(np.min(clearance(at_time(obstacle, t), p))) for p, t in pairs)
+
+
+def start(y=0.2):
+    return np.array([[0.0, y, -5.0, 2.0, 0.0, 0.0]])
+
+
+OBSTACLES = {
+    "cylinder": Cylinder("pillar", (6.0, 0.0), 1.0),
+    # A diamond: heading straight at its front vertex.
+    "prism": Prism("block", ((5.0, 0.0), (6.2, -1.2), (7.4, 0.0), (6.2, 1.2))),
+}
+
+
+@pytest.mark.parametrize("method", AVOIDANCE_METHODS)
+@pytest.mark.parametrize("shape", sorted(OBSTACLES))
+def test_drone_goes_around_a_static_obstacle(method, shape):
+    obstacle = OBSTACLES[shape]
+    samples, times, results = closed_loop(method, [obstacle], start())
+    assert min_clearance(obstacle, samples, times) - R_DRONE >= 0.0
+    assert samples[-1, 0, 0] > 8.0, "did not get past the obstacle"
+    assert sum(r.success for r in results) >= len(results) - 3
+    assert max(r.n_obstacle_terms for r in results) >= 1
+
+
+@pytest.mark.parametrize("method", AVOIDANCE_METHODS)
+def test_moving_obstacle_crossing_the_path_is_avoided(method):
+    # Crosses the drone's straight path (x = 6 at t = 3 s) from the south at 2 m/s.
+    obstacle = Cylinder("walker", (6.0, -6.0), 0.8, velocity=(0.0, 2.0))
+    params = AvoidanceParams(l_danger=8.0) if method == "penalty-linear" else AvoidanceParams()
+    samples, times, results = closed_loop(method, [obstacle], start(), ticks=60, params=params)
+    assert min_clearance(obstacle, samples, times) - R_DRONE >= 0.0
+    assert max(r.n_obstacle_terms for r in results) >= 1
+
+
+@pytest.mark.parametrize("method", AVOIDANCE_METHODS)
+def test_two_drones_head_on_keep_two_radii_apart(method):
+    x0 = np.array([[0.0, 0.1, -5.0, 0.0, 0.0, 0.0], [12.0, -0.1, -5.0, 0.0, 0.0, 0.0]])
+    targets = np.array([[12.0, 0.1, -5.0], [0.0, -0.1, -5.0]])
+    samples, _, results = closed_loop(method, [], x0, targets=targets, ticks=60)
+    separation = np.linalg.norm(samples[:, 0] - samples[:, 1], axis=1)
+    assert np.min(separation) >= 2.0 * R_DRONE
+    assert max(r.n_pair_terms for r in results) >= 1
+    # They swapped sides (went around each other rather than stopping).
+    assert samples[-1, 0, 0] > 9.0 and samples[-1, 1, 0] < 3.0
+
+
+@pytest.mark.parametrize("method", AVOIDANCE_METHODS)
+def test_obstacles_beyond_sensing_range_do_not_enter_the_problem(method):
+    obstacle = Cylinder("ahead", (4.5, 0.0), 1.0)
+    x0 = start(0.0)
+    ref = np.tile([0.0, 0.0, -5.0], (21, 1)) + 0.2 * np.arange(21)[:, None] * [1, 0, 0]
+    vel = np.tile([2.0, 0.0, 0.0], (21, 1))
+    counts = {}
+    for rng in (3.0, 15.0):
+        cfg = MPCConfig(avoidance=method, avoidance_params=AvoidanceParams(sensing_range=rng))
+        mpc = FormationMPC(cfg, FormationSpec(offsets=np.zeros((1, 3))))
+        counts[rng] = mpc.solve(x0, np.zeros((1, 3)), ref, vel, [obstacle]).n_obstacle_terms
+    assert counts[3.0] == 0  # 3.5 m to the surface: unknown to the drone
+    assert counts[15.0] >= 1
+
+
+def test_registry():
+    for name in AVOIDANCE_METHODS:
+        cls = get_method(name)
+        assert issubclass(cls, AvoidanceMethod) and cls.name == name
+    with pytest.raises(ConfigError, match="known methods: explicit, penalty-linear"):
+        get_method("potential-field")
+    with pytest.raises(ConfigError, match="avoidance"):
+        MPCConfig(avoidance="potential-field")

@@ -1,0 +1,164 @@
+"""FormationMPC (Eq. 5): constraint residuals for every method, errors, warm start, consensus."""
+
+import math
+
+import numpy as np
+import pytest
+
+from service.mpc import (
+    AVOIDANCE_METHODS,
+    ConfigError,
+    Cylinder,
+    FormationMPC,
+    FormationSpec,
+    Limits,
+    MPCConfig,
+    MPCResult,
+    ObstacleError,
+    Prism,
+)
+
+#: Input box / jerk / hold residual tolerance: the controller projects the solver's inputs, so
+#: these hold to rounding.
+INPUT_TOL = 1e-9
+#: Speed box residual (m/s): states come from the exact model of the projected inputs, the solver
+#: enforces the box to its own tolerance.
+SPEED_TOL = 1e-3
+
+SQUARE = np.array([[1.5, 1.5, 0.0], [1.5, -1.5, 0.0], [-1.5, -1.5, 0.0], [-1.5, 1.5, 0.0]])
+
+
+def reference(k, t0=0.0, speed=3.0):
+    ts = t0 + 0.1 * np.arange(k + 1)
+    pos = np.stack([speed * ts, np.zeros_like(ts), np.full_like(ts, -10.0)], axis=1)
+    return pos, np.tile([speed, 0.0, 0.0], (k + 1, 1))
+
+
+def check_residuals(res: MPCResult, cfg: MPCConfig, u_prev: np.ndarray) -> None:
+    lim = cfg.limits
+    step = lim.jerk_max * cfg.dt
+    u, x = res.u, res.x
+    k, c = cfg.horizon, cfg.control_horizon
+    assert u.shape == (k, 4, 3) and x.shape == (k + 1, 4, 6)
+    assert np.all(np.isfinite(u)) and np.all(np.isfinite(x))
+    assert np.max(np.abs(u)) <= lim.a_max + INPUT_TOL
+    assert np.max(np.abs(u[0] - u_prev)) <= step + INPUT_TOL
+    assert np.max(np.abs(np.diff(u, axis=0))) <= step + INPUT_TOL
+    np.testing.assert_array_equal(u[c:], np.broadcast_to(u[c - 1], u[c:].shape))
+    assert np.max(np.abs(x[1:, :, 3:])) <= lim.v_max + SPEED_TOL
+    dt = cfg.dt
+    np.testing.assert_allclose(x[1:, :, :3], x[:-1, :, :3] + dt * x[:-1, :, 3:] + 0.5 * dt**2 * u,
+                               atol=1e-9)
+    np.testing.assert_allclose(x[1:, :, 3:], x[:-1, :, 3:] + dt * u, atol=1e-9)
+
+
+@pytest.mark.parametrize("method", AVOIDANCE_METHODS)
+def test_planned_inputs_respect_bounds_jerk_and_hold(method):
+    cfg = MPCConfig(avoidance=method, limits=Limits(a_max=3.0, v_max=4.0, jerk_max=20.0))
+    mpc = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
+    x = np.zeros((4, 6))
+    x[:, :3] = SQUARE + np.array([0.0, 0.0, -10.0])
+    # The previous input points the wrong way: the jerk bound against it must bind.
+    u_prev = np.tile([-3.0, 2.0, 0.0], (4, 1))
+    obstacles = [Cylinder("pillar", (9.0, 0.0), 1.0), Prism("box", ((12, 3), (14, 3), (14, 5)))]
+    for tick in range(8):
+        ref_pos, ref_vel = reference(cfg.horizon, 0.1 * tick)
+        res = mpc.solve(x, u_prev, ref_pos, ref_vel, obstacles)
+        assert res.success, res.status
+        check_residuals(res, cfg, u_prev)
+        assert res.method == method and res.solve_time_s > 0 and math.isfinite(res.cost)
+        u_prev = res.first_input()
+        x = res.x[1].copy()
+    # The jerk bound made the first input climb from u_prev, not jump to the optimum.
+    assert u_prev[0, 0] > -3.0
+
+
+def test_errors_are_clear():
+    with pytest.raises(ConfigError, match="control_horizon C = 21 must not exceed"):
+        MPCConfig(horizon=20, control_horizon=21)
+    with pytest.raises(ConfigError, match="known methods"):
+        MPCConfig(avoidance="magic")
+    with pytest.raises(ConfigError, match="dt"):
+        MPCConfig(dt=0.0)
+    with pytest.raises(ConfigError, match="p_min"):
+        Limits(p_min=(0.0, 0.0, 0.0), p_max=(0.0, 1.0, 1.0))
+    mpc = FormationMPC(MPCConfig(), FormationSpec(offsets=np.zeros((3, 3))))
+    ref_pos, ref_vel = reference(20)
+    with pytest.raises(ConfigError, match=r"x0 must have shape \(3, 6\)"):
+        mpc.solve(np.zeros((2, 6)), np.zeros((3, 3)), ref_pos, ref_vel)
+    with pytest.raises(ConfigError, match="ref_pos"):
+        mpc.solve(np.zeros((3, 6)), np.zeros((3, 3)), ref_pos[:5], ref_vel)
+    bad = np.zeros((3, 6))
+    bad[1, 2] = np.nan
+    with pytest.raises(ConfigError, match="x0 must be finite"):
+        mpc.solve(bad, np.zeros((3, 3)), ref_pos, ref_vel)
+
+
+def test_drone_starting_inside_an_obstacle_is_named():
+    mpc = FormationMPC(MPCConfig(), FormationSpec(offsets=np.zeros((3, 3))))
+    x0 = np.zeros((3, 6))
+    x0[:, 0] = [0.0, 10.0, 20.0]
+    x0[2, :2] = [20.4, 0.0]
+    ref_pos, ref_vel = reference(20)
+    with pytest.raises(ObstacleError) as err:
+        mpc.solve(x0, np.zeros((3, 3)), ref_pos, ref_vel, [Cylinder("pillar-1", (20.0, 0.0), 0.8)])
+    assert str(err.value) == "drone 2 starts inside obstacle 'pillar-1' (clearance -0.40 m)"
+    x0[2, :2] = [20.0, 1.0]  # 0.2 m from the surface: within R_drone
+    with pytest.raises(ObstacleError, match=r"drone 2 starts within its radius 0\.30 m"):
+        mpc.solve(x0, np.zeros((3, 3)), ref_pos, ref_vel, [Cylinder("pillar-1", (20.0, 0.0), 0.8)])
+
+
+def test_warm_start_argument_is_checked_and_used():
+    cfg = MPCConfig(avoidance="polyhedral")
+    mpc = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
+    x = np.zeros((4, 6))
+    x[:, :3] = SQUARE
+    ref_pos, ref_vel = reference(cfg.horizon)
+    first = mpc.solve(x, np.zeros((4, 3)), ref_pos, ref_vel)
+    assert first.success
+    mpc.reset()
+    cold = mpc.solve(x, np.zeros((4, 3)), ref_pos, ref_vel)
+    np.testing.assert_allclose(cold.u, first.u, atol=1e-6)  # reset forgets everything
+    mpc.reset()
+    warm = mpc.solve(x, np.zeros((4, 3)), ref_pos, ref_vel, warm=first)
+    assert warm.success
+    # Warm-started from the plan it linearises (and centres its trust region) around that plan.
+    assert not np.allclose(warm.u, cold.u, atol=1e-3)
+    wrong = MPCResult(True, "", "polyhedral", np.zeros((5, 4, 3)), np.zeros((6, 4, 6)), 0.0,
+                      0.0, 0.0, 0, 0, 0)
+    with pytest.raises(ConfigError, match=r"warm\.u"):
+        mpc.solve(x, np.zeros((4, 3)), ref_pos, ref_vel, warm=wrong)
+
+
+def test_consensus_formation_converges_to_the_relative_offsets():
+    offsets = np.array([[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [0.0, 3.0, 0.0]])
+    cfg = MPCConfig(formation="consensus", avoidance="polyhedral")
+    spec = FormationSpec(offsets=offsets)
+    mpc = FormationMPC(cfg, spec)
+    x = np.zeros((3, 6))
+    x[:, :3] = [[1.0, 1.0, -5.0], [2.0, -1.0, -5.0], [-1.0, 2.0, -4.0]]
+    target = np.array([0.0, 0.0, -5.0])
+    ref_pos = np.tile(target, (cfg.horizon + 1, 1))
+    ref_vel = np.zeros((cfg.horizon + 1, 3))
+
+    def rel_error(state):
+        return max(np.linalg.norm((state[j, :3] - state[i, :3]) - (offsets[j] - offsets[i]))
+                   for i, j in spec.edges)
+
+    before = rel_error(x)
+    u = np.zeros((3, 3))
+    for _ in range(60):
+        res = mpc.solve(x, u, ref_pos, ref_vel)
+        assert res.success, res.status
+        u = res.first_input()
+        x = res.x[1].copy()
+    assert rel_error(x) < 0.1 * before
+    # The terminal term anchors the formation on the reference (no free drift of the centroid).
+    assert np.linalg.norm(x[:, :3].mean(axis=0) - (target + offsets.mean(axis=0))) < 0.5
+
+
+def test_formation_and_config_types_are_checked():
+    with pytest.raises(ConfigError, match="MPCConfig"):
+        FormationMPC("config", FormationSpec(offsets=np.zeros((1, 3))))  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="FormationSpec"):
+        FormationMPC(MPCConfig(), np.zeros((1, 3)))  # type: ignore[arg-type]
