@@ -1,0 +1,70 @@
+"""Bearer tokens off loopback: control endpoints and /ws refuse without the token."""
+
+import socket
+
+import httpx
+import pytest
+import websockets
+
+from service.config import ServiceConfig
+from service.testing import running_service
+
+TOKEN = "test-token-0123456789"
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def config(**kw) -> ServiceConfig:
+    return ServiceConfig(links=(f"udpin://127.0.0.1:{free_udp_port()}",), record=False, **kw)
+
+
+async def test_off_loopback_requires_the_token_for_control_and_ws():
+    # Configured for 0.0.0.0 (the auth decision); the test harness itself listens on loopback.
+    async with running_service(config(host="0.0.0.0", token=TOKEN), count=0) as svc:
+        async with httpx.AsyncClient(base_url=svc.base_url, timeout=5) as c:
+            assert (await c.get("/api/auth")).json() == {"required": True}
+            assert (await c.get("/api/fleet")).status_code == 200        # GETs stay open
+            r = await c.post("/api/mission/pause")
+            assert r.status_code == 401 and r.headers["www-authenticate"] == "Bearer"
+            r = await c.post("/api/obstacles", json={"kind": "cylinder", "center": [1, 2],
+                                                     "radius": 1.0},
+                             headers={"Authorization": "Bearer wrong-token-xxxxxxxx"})
+            assert r.status_code == 401
+            auth = {"Authorization": f"Bearer {TOKEN}"}
+            r = await c.post("/api/obstacles", json={"kind": "cylinder", "center": [1, 2],
+                                                     "radius": 1.0}, headers=auth)
+            assert r.status_code == 201
+            r = await c.post("/api/mission/pause", headers=auth)
+            assert r.status_code == 409                 # past auth: refused for its state
+        with pytest.raises(websockets.InvalidStatus):
+            async with websockets.connect(svc.ws_url):
+                pass
+        async with websockets.connect(f"{svc.ws_url}?token={TOKEN}") as ws:
+            assert '"type"' in await ws.recv()
+
+
+async def test_generated_token_when_none_is_configured():
+    async with running_service(config(host="0.0.0.0"), count=0) as svc:
+        token = svc.runtime.token
+        assert token and len(token) >= 24
+        async with httpx.AsyncClient(base_url=svc.base_url, timeout=5) as c:
+            assert (await c.put("/api/controller", json={"horizon": 15})).status_code == 401
+            r = await c.put("/api/controller", json={"horizon": 15},
+                            headers={"Authorization": f"Bearer {token}"})
+            assert r.status_code == 200 and r.json()["horizon"] == 15
+
+
+async def test_loopback_needs_no_token_and_has_no_cors():
+    async with running_service(config(), count=0) as svc:
+        async with httpx.AsyncClient(base_url=svc.base_url, timeout=5) as c:
+            assert (await c.get("/api/auth")).json() == {"required": False}
+            r = await c.put("/api/controller", json={"horizon": 12},
+                            headers={"Origin": "http://evil.example"})
+            assert r.status_code == 200
+            assert "access-control-allow-origin" not in r.headers
+        async with websockets.connect(svc.ws_url) as ws:
+            assert '"type"' in await ws.recv()
