@@ -84,6 +84,17 @@ def slope_per_minute(samples: list[tuple[float, float]]) -> float:
     )
 
 
+def theil_sen_per_minute(samples: list[tuple[float, float]]) -> float:
+    """Median of pairwise slopes, value per minute: one late GC does not tilt it."""
+    slopes = [
+        (v2 - v1) / (t2 - t1)
+        for k, (t1, v1) in enumerate(samples)
+        for t2, v2 in samples[k + 1 :]
+        if t2 > t1
+    ]
+    return 60.0 * statistics.median(slopes) if slopes else 0.0
+
+
 def start_feed(source: str, drones: int, log_dir: Path) -> tuple[ws.Served, str]:
     if source in ("auto", "service"):
         why = ws.service_has_serve()
@@ -187,6 +198,8 @@ def measure_memory(
         "heap_first_bytes": heap[0][1],
         "heap_last_bytes": heap[-1][1],
         "heap_slope_bytes_per_min": slope_per_minute(heap),
+        "heap_theil_sen_bytes_per_min": theil_sen_per_minute(heap),
+        "heap_median_bytes": statistics.median(v for _, v in heap),
         "nodes_first": nodes[0][1],
         "nodes_last": nodes[-1][1],
         "nodes_slope_per_min": slope_per_minute(nodes),
@@ -234,7 +247,9 @@ def main(argv: list[str] | None = None) -> int:
     print(
         f"JS heap: first {mem['heap_first_bytes'] / mb:.2f} MB, "
         f"last {mem['heap_last_bytes'] / mb:.2f} MB, "
-        f"slope {mem['heap_slope_bytes_per_min'] / 1e3:+.1f} kB/min; "
+        f"median {mem['heap_median_bytes'] / mb:.2f} MB, "
+        f"slope {mem['heap_slope_bytes_per_min'] / 1e3:+.1f} kB/min least squares, "
+        f"{mem['heap_theil_sen_bytes_per_min'] / 1e3:+.1f} kB/min Theil-Sen; "
         f"DOM nodes {mem['nodes_first']:.0f} -> {mem['nodes_last']:.0f} "
         f"({mem['nodes_slope_per_min']:+.2f}/min)"
     )

@@ -1,9 +1,10 @@
 """The ``formation-gcs`` console script.
 
 Sub-commands are registered by adder functions listed in :data:`COMMANDS`; each adder receives
-the argparse sub-parsers object, creates its parser and sets ``handler`` to a function
-``(args) -> int``. Another module adds a sub-command by writing such an adder (e.g.
-``add_serve_parser``) and appending it to ``COMMANDS`` - nothing else here changes.
+the argparse sub-parsers object, creates its parser and sets ``handler`` (or ``func``) to a
+function ``(args) -> int``. Another module adds a sub-command by writing such an adder and
+appending it to ``COMMANDS`` - nothing else here changes. ``serve`` and ``replay`` come from
+``service.serve_cli`` this way.
 
 Exit codes: 0 success (for ``simulate``: completed with no collision), 1 the run did not
 complete or collided, 2 bad usage (unknown scenario or method, invalid option values).
@@ -199,8 +200,20 @@ def add_scenarios_parser(subparsers: SubParsers) -> None:
 
 # ------------------------------------------------------------------------------------- main
 
-#: Sub-command adders, in help order. Append ``add_serve_parser`` etc. here.
-COMMANDS: list[Callable[[SubParsers], None]] = [add_simulate_parser, add_scenarios_parser]
+def add_service_parsers(subparsers: SubParsers) -> None:
+    """``serve`` and ``replay`` (service.serve_cli), imported only when the parser is built."""
+    from service.serve_cli import add_replay_parser, add_serve_parser
+
+    add_serve_parser(subparsers)
+    add_replay_parser(subparsers)
+
+
+#: Sub-command adders, in help order.
+COMMANDS: list[Callable[[SubParsers], None]] = [
+    add_simulate_parser,
+    add_scenarios_parser,
+    add_service_parsers,
+]
 
 
 class _Parser(argparse.ArgumentParser):
@@ -221,7 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     try:
         args = build_parser().parse_args(argv)
-        return int(args.handler(args))
+        handler = getattr(args, "handler", None) or args.func
+        return int(handler(args))
     except UsageError as err:
         print(f"error: {err}", file=sys.stderr)
         return EXIT_USAGE

@@ -41,13 +41,13 @@ class ServiceConfig:
     host: str = "127.0.0.1"
     port: int = 8000
     tick_hz: float = 10.0
-    time_scale: float = 1.0          # simulated seconds per wall second (stubs + loop sped up alike)
+    time_scale: float = 1.0          # simulated s per wall s (stubs and loop sped up alike)
     deadline_fraction: float = 0.8   # solve deadline as a fraction of the tick period
     token: str | None = None
     cors_origins: tuple[str, ...] = ()
     record_dir: Path = Path("recordings")
     record: bool = True
-    scenario: str | None = None      # name or TOML path: initial mission, formation, obstacles, MPC config
+    scenario: str | None = None      # name or TOML path: mission, formation, obstacles, MPC
     avoidance: str | None = None     # overrides the scenario's avoidance method
     formation: FormationChoice | None = None
     links: tuple[str, ...] = ()      # mavlink_bridge link URLs (--connect)
@@ -62,7 +62,7 @@ class ServiceConfig:
     altitude_m: float = 5.0          # default formation altitude when a mission does not say
     climb_speed: float = 1.5         # m/s, PX4 climb flown by the controller
     goal_tolerance_m: float = 1.0
-    settle_timeout_s: float = 15.0   # after the reference ends, wait this long for the fleet to arrive
+    settle_timeout_s: float = 15.0   # after the reference ends, wait this long for the fleet
     safety_separation_m: float | None = None   # None: 2 * r_drone
     extra: Mapping[str, Any] = field(default_factory=dict, compare=False)
 
@@ -147,7 +147,8 @@ def _coerce(key: str, value: Any) -> Any:
             raise ServiceConfigError(key, value, "must be a list of strings")
         return tuple(value)
     if key == "origin" and value is not None:
-        if not isinstance(value, list | tuple) or not all(isinstance(v, int | float) for v in value):
+        if not isinstance(value, list | tuple) or not all(
+                isinstance(v, int | float) for v in value):
             raise ServiceConfigError(key, value, "must be [lat, lon, alt_amsl]")
         return tuple(float(v) for v in value)
     if key in {"port", "stub", "stub_base_port"}:
@@ -174,7 +175,8 @@ def build_config(values: Mapping[str, Any]) -> ServiceConfig:
     kwargs: dict[str, Any] = {}
     for key, value in values.items():
         if key not in _FIELD_NAMES:
-            raise ServiceConfigError(key, value, f"unknown key (known: {', '.join(sorted(_FIELD_NAMES))})")
+            known = ", ".join(sorted(_FIELD_NAMES))
+            raise ServiceConfigError(key, value, f"unknown key (known: {known})")
         kwargs[key] = _coerce(key, value)
     return ServiceConfig(**kwargs)
 
@@ -195,7 +197,8 @@ def read_config_file(path: Path) -> dict[str, Any]:
     return data
 
 
-def load_config(path: Path | None = None, overrides: Mapping[str, Any] | None = None) -> ServiceConfig:
+def load_config(path: Path | None = None,
+                overrides: Mapping[str, Any] | None = None) -> ServiceConfig:
     """File values (if any) overridden by explicit ones (CLI flags that were given)."""
     values: dict[str, Any] = read_config_file(path) if path is not None else {}
     values.update({k: v for k, v in (overrides or {}).items() if v is not None})

@@ -36,7 +36,8 @@ def session_paths(record_dir: Path, now: datetime | None = None) -> SessionPaths
     record_dir.mkdir(parents=True, exist_ok=True)
     stamp = (now or datetime.now(UTC)).strftime("%Y%m%dT%H%M%SZ")
     stem, n = stamp, 1
-    while (record_dir / f"{stem}.tlog").exists() or (record_dir / f"{stem}{EVENTS_SUFFIX}").exists():
+    while ((record_dir / f"{stem}.tlog").exists()
+           or (record_dir / f"{stem}{EVENTS_SUFFIX}").exists()):
         n += 1
         stem = f"{stamp}-{n}"
     return SessionPaths(record_dir / f"{stem}.tlog", record_dir / f"{stem}{EVENTS_SUFFIX}")
@@ -92,7 +93,7 @@ def read_events(path: Path) -> list[dict[str, Any]]:
 
 
 def resolve(record_dir: Path, name: str) -> Path:
-    """Path of recording ``name`` inside ``record_dir``; refuses anything that is not a plain name."""
+    """Path of recording ``name`` in ``record_dir``; refuses anything but a plain file name."""
     if not _NAME.match(name) or "/" in name or ".." in name:
         raise RecordingNotFound(f"no recording named {name!r}")
     path = record_dir / name

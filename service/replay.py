@@ -14,7 +14,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote
 
 import numpy as np
 
@@ -27,7 +26,8 @@ _ENDS = ("-> landing", "-> completed", "-> aborted", "-> idle")
 
 
 def replay_url(path: Path, speed: float) -> str:
-    return f"replay://{quote(str(Path(path).resolve()))}?speed={speed:g}"
+    # mavlink_bridge takes the path verbatim (no percent-decoding).
+    return f"replay://{Path(path).resolve()}?speed={speed:g}"
 
 
 class SampledReference:
@@ -76,7 +76,8 @@ def load_plan_timeline(events_path: Path) -> list[_PlanRecord]:
 class ReplayController:
     """One replay: its bridge (owned, or the runtime's own in ``formation-gcs replay``)."""
 
-    def __init__(self, path: Path, speed: float, shadow: bool, bridge: Any, owns_bridge: bool) -> None:
+    def __init__(self, path: Path, speed: float, shadow: bool, bridge: Any,
+                 owns_bridge: bool) -> None:
         self.path = Path(path)
         self.name = self.path.name
         self.shadow = shadow

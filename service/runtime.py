@@ -54,7 +54,8 @@ def _scenario_overrides(config: ServiceConfig) -> dict[str, Any]:
 class Runtime:
     """Everything ``serve`` runs; the API talks to this object only."""
 
-    def __init__(self, config: ServiceConfig, *, solver_factory: SolverFactory = default_solver_factory,
+    def __init__(self, config: ServiceConfig, *,
+                 solver_factory: SolverFactory = default_solver_factory,
                  bridge_factory: Callable[[Any], Any] | None = None,
                  expected_vehicles: int | None = None, links: tuple[str, ...] | None = None,
                  shadow: bool = False, record: bool | None = None) -> None:
@@ -270,10 +271,10 @@ class Runtime:
             self.emit(ev.kind, message, level, ev.sysid)
             if ev.kind == "link_lost" and ev.sysid is not None:
                 self._vehicle_lost(ev.sysid)
-            elif ev.kind == "link_regained" and ev.sysid is not None:
-                if self.obstacles.remove_lost_vehicle(ev.sysid):
-                    self.emit("obstacle", f"vehicle {ev.sysid} is back: no longer an obstacle",
-                              "info", ev.sysid)
+            elif (ev.kind == "link_regained" and ev.sysid is not None
+                  and self.obstacles.remove_lost_vehicle(ev.sysid)):
+                self.emit("obstacle", f"vehicle {ev.sysid} is back: no longer an obstacle",
+                          "info", ev.sysid)
 
     def _vehicle_lost(self, sysid: int) -> None:
         mission = self.mission
@@ -302,7 +303,8 @@ class Runtime:
         if report.source is not None:
             self.event_log.write({"kind": "tick", "t": round(report.t, 3), "tick": report.tick,
                                   "source": report.source,
-                                  "solve_ms": self.loop.metrics.solve_ms.last if self.loop else None,
+                                  "solve_ms": self.loop.metrics.solve_ms.last
+                                  if self.loop else None,
                                   "inputs": {str(k): [round(x, 4) for x in v]
                                              for k, v in report.inputs.items()}})
 
@@ -314,7 +316,8 @@ class Runtime:
         reference = None
         if report.ref_position is not None:
             reference = {"position": report.ref_position, "velocity": report.ref_velocity}
-            if plan is not self._path_plan or report.tick - self._path_sent_tick >= PATH_EVERY_TICKS:
+            stale = report.tick - self._path_sent_tick >= PATH_EVERY_TICKS
+            if plan is not self._path_plan or stale:
                 self._path_plan = plan
                 self._path_sent_tick = report.tick
                 self._path = plan.path(120).round(3).tolist() if plan is not None else None

@@ -154,7 +154,7 @@ async def run_replay(config: ServiceConfig, path: Path, speed: float, shadow: bo
     from service.replay import ReplayController, replay_url
     from service.runtime import Runtime
 
-    if not path.is_file():
+    if not await asyncio.to_thread(path.is_file):
         raise ServiceConfigError("file", str(path), "no such recording")
     runtime = Runtime(config, links=(replay_url(path, speed),), shadow=True, record=False,
                       expected_vehicles=0)

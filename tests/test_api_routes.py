@@ -19,9 +19,9 @@ def free_udp_port() -> int:
 async def client(tmp_path):
     cfg = ServiceConfig(links=(f"udpin://127.0.0.1:{free_udp_port()}",), scenario="case2",
                         record_dir=tmp_path)
-    async with running_service(cfg, count=0) as svc:
-        async with httpx.AsyncClient(base_url=svc.base_url, timeout=5) as c:
-            yield c
+    async with running_service(cfg, count=0) as svc, httpx.AsyncClient(
+            base_url=svc.base_url, timeout=5) as c:
+        yield c
 
 
 def field_of(response) -> list:

@@ -38,7 +38,7 @@ def test_unknown_key_is_refused_by_name():
 
 
 def test_wrong_type_is_refused():
-    with pytest.raises(ServiceConfigError, match="'port' = '80'"):
+    with pytest.raises(ServiceConfigError, match=r"'port' = '80'"):
         build_config({"port": "80"})
 
 
@@ -55,7 +55,7 @@ def test_toml_file_and_overrides(tmp_path: Path):
 def test_bad_toml_names_the_file(tmp_path: Path):
     path = tmp_path / "bad.toml"
     path.write_text("tick_hz = = 3")
-    with pytest.raises(ServiceConfigError, match="bad.toml"):
+    with pytest.raises(ServiceConfigError, match=r"bad\.toml"):
         load_config(path)
 
 

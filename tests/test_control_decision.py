@@ -76,10 +76,7 @@ def test_exception_from_solver_brakes_without_previous():
 @pytest.mark.parametrize("source", ["fresh", "previous"])
 def test_nan_plans_are_never_sent(source):
     bad = result(nan=True)
-    if source == "fresh":
-        d = call(bad)
-    else:
-        d = call(None, late=True, previous=bad)
+    d = call(bad) if source == "fresh" else call(None, late=True, previous=bad)
     assert d.source == "brake"
     assert np.all(np.isfinite(d.inputs))
 

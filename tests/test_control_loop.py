@@ -157,21 +157,24 @@ async def test_schedule_is_drift_free_and_counts_skips():
         clock["t"] += delay
         await asyncio.sleep(0)
 
-    loop, fleet, worker, release, _ = make_loop([])
+    loop, _, worker, release, _ = make_loop([])
     loop.clock = lambda: clock["t"]
     loop.sleep = fake_sleep
     loop._start = 0.0
 
+    enough = asyncio.Event()
+
     async def fake_step():
         starts.append(clock["t"])
         clock["t"] += 0.01 if len(starts) != 3 else 0.35    # tick 3 overruns by 3.5 periods
+        if len(starts) >= 8:
+            enough.set()
         await asyncio.sleep(0)
 
     loop.step = fake_step
     task = asyncio.ensure_future(loop.run())
     try:
-        while len(starts) < 8:
-            await asyncio.sleep(0)
+        await asyncio.wait_for(enough.wait(), 5.0)
     finally:
         task.cancel()
         release.set()
@@ -180,13 +183,13 @@ async def test_schedule_is_drift_free_and_counts_skips():
         await task
     # Tick 2 ends at 0.55 s: slots 3 and 4 are skipped (counted), slot 5 runs at once (late by
     # 50 ms, recorded as jitter), and later ticks are back on the k * period grid (no drift).
-    np.testing.assert_allclose(starts, [0.0, 0.1, 0.2, 0.55, 0.6, 0.7, 0.8, 0.9], atol=1e-9)
+    np.testing.assert_allclose(starts[:8], [0.0, 0.1, 0.2, 0.55, 0.6, 0.7, 0.8, 0.9], atol=1e-9)
     assert loop.metrics.skipped_ticks == 2
     assert loop.metrics.jitter_ms.summary()["max"] == pytest.approx(50.0)
 
 
 async def test_failure_after_a_good_plan_flies_it_shifted():
-    loop, fleet, worker, release, events = make_loop(["ok", "fail", "raise"])
+    loop, fleet, worker, release, _ = make_loop(["ok", "fail", "raise"])
     try:
         await loop.step()
         for step in (1, 2):

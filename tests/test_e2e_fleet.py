@@ -1,6 +1,7 @@
 """End to end: a mixed PX4 + ArduPilot fleet, and a vehicle lost mid-flight."""
 
 import asyncio
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -129,10 +130,8 @@ async def test_vehicle_lost_mid_flight_becomes_an_obstacle(tmp_path: Path):
         final = await wait_state(c, {"holding"}, 120, track)
         metrics = (await c.get("/api/metrics")).json()
         watcher.cancel()
-        try:
+        with contextlib.suppress(asyncio.CancelledError, websockets.ConnectionClosed):
             await watcher
-        except (asyncio.CancelledError, websockets.ConnectionClosed):
-            pass
     assert final["state"] == "holding"
     assert any(e["kind"] == "link_lost" and e["vehicle"] == lost_id for e in events), events
     assert obstacle["id"] == f"lost-{lost_id}" and obstacle["radius"] >= 2 * 0.3 + 0.2

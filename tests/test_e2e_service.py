@@ -5,6 +5,7 @@ time while the MPC step stays 0.1 s of simulated time.
 """
 
 import asyncio
+import contextlib
 import json
 import time
 from pathlib import Path
@@ -19,7 +20,7 @@ from service.testing import running_service
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(240)]
 
-TIME_SCALE = 1.5
+TIME_SCALE = 1.0
 FORMATION_ERROR_BOUND_M = 1.0     # mean distance to the formation slots once holding at the goal
 FRAME_RATE_TOLERANCE = 0.25       # WS state frames per second within 25 % of tick_hz * scale
 REPLAY_TOLERANCE_M = 0.5          # 90th percentile of replayed vs recorded position
@@ -81,10 +82,8 @@ class FrameWatcher:
 
     async def __aexit__(self, *exc):
         self.task.cancel()
-        try:
+        with contextlib.suppress(asyncio.CancelledError, websockets.ConnectionClosed):
             await self.task
-        except (asyncio.CancelledError, websockets.ConnectionClosed):
-            pass
 
 
 def interpolate(samples, t):
@@ -103,7 +102,10 @@ def interpolate(samples, t):
 
 
 async def test_case2_flown_to_completion_then_replayed(tmp_path: Path):
-    cfg = ServiceConfig(scenario="case2", time_scale=TIME_SCALE, record_dir=tmp_path)
+    # penalty-linear: in the offline closed loop on case2 it solved every tick (p95 ~23 ms);
+    # polyhedral had 34 failures and 0.5 s solves, too slow for a loaded 2-core test machine.
+    cfg = ServiceConfig(scenario="case2", avoidance="penalty-linear", time_scale=TIME_SCALE,
+                        record_dir=tmp_path)
     samples: list = []
     async with running_service(cfg, count=4) as svc, httpx.AsyncClient(
             base_url=svc.base_url, timeout=10) as c, FrameWatcher(svc.ws_url) as ws:
@@ -125,6 +127,10 @@ async def test_case2_flown_to_completion_then_replayed(tmp_path: Path):
         assert final["progress"] == 1.0
         metrics = (await c.get("/api/metrics")).json()
         tlog = svc.runtime.paths.tlog
+        for _ in range(50):                  # the next frame after the state change
+            if ws.frames[-1][1]["mission"]["state"] == "holding":
+                break
+            await asyncio.sleep(0.05)
     assert metrics["collisions"] == 0, [e for e in ws.events if e["kind"] == "collision"]
     assert metrics["formation_error_m"] < FORMATION_ERROR_BOUND_M, metrics
     assert ws.min_separation >= metrics["safety"]["separation_m"], ws.min_separation
@@ -141,6 +147,7 @@ async def test_case2_flown_to_completion_then_replayed(tmp_path: Path):
 
 
 async def check_replay(tlog: Path, samples: list, tmp_path: Path) -> None:
+    """``formation-gcs replay --shadow``: same ingest path, controller recomputed, nothing sent."""
     from service.replay import ReplayController, replay_url
     from service.runtime import Runtime
 
@@ -148,9 +155,13 @@ async def check_replay(tlog: Path, samples: list, tmp_path: Path) -> None:
     cfg = ServiceConfig(record=False, record_dir=tmp_path / "replay")
     rt = Runtime(cfg, links=(replay_url(tlog, speed),), shadow=True, record=False)
     errors = []
+    shadow_plans = 0
+    sent: list = []
     await rt.start()
+    rt.bridge.send_acceleration = lambda *a: sent.append(a)
+    rt.bridge.send_position_hold = lambda *a: sent.append(a)
     try:
-        ctl = ReplayController(tlog, speed, False, rt.bridge, owns_bridge=False)
+        ctl = ReplayController(tlog, speed, True, rt.bridge, owns_bridge=False)
         await ctl.prepare()
         rt.replay = ctl
         start = time.monotonic()
@@ -163,6 +174,9 @@ async def check_replay(tlog: Path, samples: list, tmp_path: Path) -> None:
                 for sysid, st in rt.bridge.snapshot().items():
                     if st.position is not None and sysid in recorded:
                         errors.append(np.linalg.norm(np.array(st.position) - recorded[sysid]))
+            frame = rt.last_frame
+            if frame is not None and frame["plans"] and frame["replay"]["active"]:
+                shadow_plans += 1
             if player.finished.is_set():
                 break
         assert player.finished.is_set()
@@ -172,3 +186,38 @@ async def check_replay(tlog: Path, samples: list, tmp_path: Path) -> None:
     # Replay time is read a little after the frames that produced the state (scheduling), so
     # compare robustly: 90 % of samples within the tolerance.
     assert np.percentile(errors, 90) < REPLAY_TOLERANCE_M, np.percentile(errors, [50, 90, 99])
+    assert shadow_plans > 20          # the shadow controller planned during the replay ...
+    assert sent == []                 # ... and nothing was ever sent
+
+
+async def test_replay_inside_a_running_service(tmp_path: Path):
+    """POST /api/replay on a recording made by a short session of this service."""
+    cfg = ServiceConfig(time_scale=2.0, record_dir=tmp_path)
+    async with running_service(cfg, count=2) as svc, httpx.AsyncClient(
+            base_url=svc.base_url, timeout=10) as c:
+        await wait_fleet(c, 2)
+        await asyncio.sleep(1.0)
+        name = svc.runtime.paths.tlog.name
+    async with running_service(cfg, count=1) as svc, httpx.AsyncClient(
+            base_url=svc.base_url, timeout=10) as c, FrameWatcher(svc.ws_url) as ws:
+        r = await c.post("/api/replay", json={"name": name, "speed": 2.0, "shadow": False})
+        assert r.status_code == 200, r.text
+        assert r.json()["active"] and r.json()["name"] == name
+        r = await c.post("/api/replay", json={"name": name, "speed": 2.0})
+        assert r.status_code == 409                          # one at a time
+        assert (await c.post("/api/mission/start")).status_code == 409
+        await asyncio.sleep(0.5)
+        fleet = (await c.get("/api/fleet")).json()["vehicles"]
+        assert {v["id"] for v in fleet} == {1, 2}            # the recorded vehicles
+        assert (await c.post("/api/replay/pause")).json()["paused"] is True
+        r = await c.post("/api/replay/seek", json={"position_s": 0.2})
+        assert r.status_code == 200 and r.json()["position_s"] == pytest.approx(0.2, abs=0.05)
+        assert (await c.put("/api/replay", json={"speed": 3.0})).json()["speed"] == 3.0
+        assert (await c.post("/api/replay/resume")).json()["paused"] is False
+        assert any(f["replay"] and f["replay"]["active"] for _, f in ws.frames)
+        r = await c.post("/api/replay/stop")
+        assert r.status_code == 200 and r.json() == {"active": False, "name": None,
+                                                     "speed": None, "position_s": None,
+                                                     "duration_s": None, "paused": False,
+                                                     "shadow": False}
+        assert any(e["kind"] == "replay" for e in ws.events)

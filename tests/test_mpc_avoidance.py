@@ -126,3 +126,28 @@ def test_registry():
         get_method("potential-field")
     with pytest.raises(ConfigError, match="avoidance"):
         MPCConfig(avoidance="potential-field")
+
+
+@pytest.mark.parametrize("method", ["explicit", "log-barrier"])
+def test_nlp_solvers_are_silent(method, capfd):
+    """No IPOPT banner, no CasADi evaluation warnings (the barrier meets NaN by design)."""
+    closed_loop(method, [OBSTACLES["cylinder"]], start(), ticks=25)
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
+
+
+def test_barrier_initial_guess_is_repaired_when_an_obstacle_appears_on_the_plan():
+    cfg = MPCConfig(avoidance="log-barrier")
+    mpc = FormationMPC(cfg, FormationSpec(offsets=np.zeros((1, 3))))
+    x0 = np.array([[0.0, 0.0, -5.0, 4.0, 0.0, 0.0]])
+    ref = x0[0, :3] + 0.4 * np.arange(21)[:, None] * np.array([1.0, 0.0, 0.0])
+    vel = np.tile([4.0, 0.0, 0.0], (21, 1))
+    first = mpc.solve(x0, np.zeros((1, 3)), ref, vel)
+    assert first.success
+    # A pillar pops up on the straight-line plan.
+    pillar = Cylinder("popup", (3.6, 0.1), 0.3)
+    assert np.min(clearance(pillar, first.x[:, 0, :3])) < 0
+    res = mpc.solve(first.x[1], first.first_input(), ref + 0.4 * np.array([1.0, 0, 0]), vel,
+                    [pillar])
+    assert res.success, res.status
+    assert res.min_clearance_m > 0.0

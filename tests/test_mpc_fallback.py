@@ -62,7 +62,7 @@ def test_impossible_position_box_fails_with_a_finite_plan(method):
     np.testing.assert_allclose(res.x[0], x0)
 
 
-@pytest.mark.parametrize("method", ["explicit", "penalty-linear", "log-barrier"])
+@pytest.mark.parametrize("method", ["explicit", "log-barrier"])  # the IPOPT methods
 def test_iteration_cap_zero_fails_and_falls_back_to_the_shifted_plan(method):
     mpc, x0, rp, rv = solved(method)
     good = mpc.solve(x0, np.zeros((2, 3)), rp, rv)

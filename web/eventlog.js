@@ -16,9 +16,10 @@ export class EventLog {
     if (e.kind) li.dataset.kind = e.kind;
     const t = document.createElement("span");
     t.className = "t mono";
+    // one clock for every line (when it arrived here); the service's own time goes in the tooltip
     const wall = new Date();
-    t.textContent = typeof e.t === "number" ? `${e.t.toFixed(1)}s` : wall.toTimeString().slice(0, 8);
-    t.title = wall.toLocaleTimeString();
+    t.textContent = wall.toTimeString().slice(0, 8);
+    t.title = typeof e.t === "number" ? `service time ${e.t.toFixed(2)} s` : "dashboard";
     li.appendChild(t);
     const who = e.vehicle == null ? "" : `#${e.vehicle} `;
     const kind = e.kind ? `[${e.kind.replace(/_/g, " ")}] ` : "";

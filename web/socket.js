@@ -52,11 +52,8 @@ export class LiveSocket {
       if (this.ws !== ws) return;
       this.ws = null;
       if (!opened) this.failuresWithoutOpen++;
-      // 1008 (policy) / 4401 are how a server says "token missing or wrong"; a handshake that
-      // never opens while a token is required means the same thing.
-      const refused = ev.code === 1008 || ev.code === 4401 || ev.code === 4403
-        || (auth.required && !opened && this.failuresWithoutOpen >= 2);
-      if (refused) auth.onUnauthorized();
+      if (ev.code === 1008 || ev.code === 4401 || ev.code === 4403) auth.onUnauthorized();
+      else if (auth.required && !opened && this.failuresWithoutOpen >= 2) this.checkRefused();
       if (this.stopped) {
         this.onState("closed", "stopped");
         return;
@@ -66,6 +63,20 @@ export class LiveSocket {
       this.onState("closed", `retry in ${(wait / 1000).toFixed(1)} s`);
       this.timer = setTimeout(() => this.connect(), wait);
     };
+  }
+
+  /**
+   * A server that refuses the token before accepting the socket answers the handshake with
+   * HTTP 403, which a browser reports only as close code 1006 — the same as a service that is
+   * down. Tell them apart by asking the HTTP side: reachable means the token was refused.
+   */
+  async checkRefused() {
+    try {
+      const r = await fetch("/api/auth", { cache: "no-store" });
+      if (r.ok) auth.onUnauthorized();
+    } catch {
+      // service down: keep the token and keep retrying
+    }
   }
 
   /** Reconnect now (e.g. after a new token was entered). */

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Body, Request
 
@@ -13,6 +13,7 @@ from service.frames import vehicle_json
 
 router = APIRouter(prefix="/api/fleet", tags=["fleet"])
 
+OptionalCommand = Annotated[FleetCommand | None, Body()]
 _OPS = {"arm": "arm", "disarm": "disarm", "takeoff": "takeoff", "land": "land", "hold": "hold"}
 
 
@@ -28,7 +29,7 @@ async def get_fleet(request: Request) -> dict[str, Any]:
 
 @router.post("/{command}", dependencies=CONTROL, response_model=FleetCommandResult)
 async def fleet_command(command: Literal["arm", "disarm", "takeoff", "land", "hold"],
-                        request: Request, body: FleetCommand | None = Body(None)) -> Any:
+                        request: Request, body: OptionalCommand = None) -> Any:
     rt = request.app.state.runtime
     if rt.replay is not None:
         raise Conflict("a replay is running: vehicle commands are disabled until it stops")

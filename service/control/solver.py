@@ -8,6 +8,8 @@ same job as the next solve, so a rebuild is subject to the same deadline as a so
 from __future__ import annotations
 
 import asyncio
+import os
+import signal
 import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -35,7 +37,7 @@ def default_solver_factory(config: MPCConfig, formation: FormationSpec) -> Solve
 
 @dataclass(frozen=True)
 class SolveRequest:
-    key: tuple[Any, ...]          # identifies (config, vehicle set, offsets): rebuild when it changes
+    key: tuple[Any, ...]          # (config, vehicle set, offsets): rebuild when it changes
     config: MPCConfig
     formation: FormationSpec
     x0: np.ndarray
@@ -82,6 +84,10 @@ class SolverWorker:
                 rebuilt = True
             result = self._solver.solve(req.x0, req.u_prev, req.ref_pos, req.ref_vel,
                                         req.obstacles, None if rebuilt else req.warm)
+            if "interrupt" in str(result.status).lower():
+                # OSQP installs its own SIGINT handler while it solves: an operator's Ctrl-C
+                # that lands then only stops that solve. Hand it on to the process.
+                os.kill(os.getpid(), signal.SIGINT)
             return SolveOutcome(result, None, rebuilt, time.perf_counter() - t0)
         except Exception as exc:  # a broken solve is data for the fallback logic, not a crash
             self._solver = None

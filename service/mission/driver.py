@@ -126,10 +126,8 @@ class MissionDriver:
                   "info", None)
 
     def _event(self, name: str, message: str = "") -> None:
-        try:
+        with contextlib.suppress(MissionConflict):   # an operator command got there first
             self._announce(self.machine.event(name, message))
-        except MissionConflict:
-            pass   # an operator command got there first
 
     def _set_plan(self, plan: FlightPlan, phase_start: float) -> None:
         self.plan = plan

@@ -164,10 +164,11 @@ class FormationMPC:
                           f"(clearance {min(min_cl, min_sep):.3f} m)")
             elif touching:
                 status = f"{status}; plan penetrates (clearance {min(min_cl, min_sep):.3f} m)"
+        age = 0
         if ok:
             cost = prob.cost.value(x, u, tick.xd, tick.drel)
         else:
-            u, x, how = self._fallback(tick)
+            u, x, how, age = self._fallback(tick)
             status = f"{status}; fallback: {how}"
             cost = prob.cost.value(x, u, tick.xd, tick.drel)
             if not math.isfinite(cost):
@@ -178,21 +179,26 @@ class FormationMPC:
             solve_time_s=elapsed, build_time_s=out.build_time_s, iterations=int(out.iterations),
             n_obstacle_terms=int(out.n_obstacle_terms), n_pair_terms=int(out.n_pair_terms),
             slack=float(out.slack), min_clearance_m=min_cl, min_separation_m=min_sep, dt=cfg.dt,
+            age=age,
         )
 
-    def _fallback(self, tick: Tick) -> tuple[np.ndarray, np.ndarray, str]:
+    def _fallback(self, tick: Tick) -> tuple[np.ndarray, np.ndarray, str, int]:
+        """The previous plan shifted one step (re-propagated from x0) while it has steps left,
+        keeps the speed box and stays clear of the known obstacles and drones; else braking."""
         prev = self._previous
         k = self.config.horizon
-        if prev is not None and np.all(np.isfinite(prev.u)):
+        v_max = self.config.limits.v_max
+        if prev is not None and np.all(np.isfinite(prev.u)) and prev.age + 1 < k:
             u = np.concatenate([prev.u[1:], prev.u[-1:]], axis=0)
             x = self._propagate_full(tick.x0, u)
-            if np.all(np.isfinite(x)):
-                return u, x, "shifted previous plan"
+            if (np.all(np.isfinite(x)) and np.max(np.abs(x[1:, :, 3:])) <= v_max + 1e-6
+                    and min(self._plan_clearance(tick, x)) > 0.0):
+                return u, x, "shifted previous plan", prev.age + 1
         u, x = braking_plan(tick.x0, self.config.limits, self.config.dt, k)
         x = self._propagate_full(tick.x0, u)
         if not np.all(np.isfinite(x)):
             u, x = braking_plan(tick.x0, self.config.limits, self.config.dt, k)
-        return u, x, "braking"
+        return u, x, "braking", 0
 
     def _propagate_full(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         x = np.empty((u.shape[0] + 1, *x0.shape))

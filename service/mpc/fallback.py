@@ -19,14 +19,15 @@ def _step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
 
 def shifted_plan(result, dt: float | None = None):
     """The plan of ``result`` advanced by one step: inputs u[1:], last input repeated, states
-    re-propagated from x[1] with the double integrator of Eq. 1 (time step inferred from the
-    plan unless ``dt`` is given). None when the plan has no step left to shift.
+    re-propagated from x[1] with the double integrator of Eq. 1 (time step from the result, or
+    inferred from the plan, unless ``dt`` is given). None when the plan is exhausted: it has been
+    shifted through its whole horizon already (``age`` + 1 >= K), so nothing of the solved plan
+    would be left but the held last input.
     """
     u = np.asarray(result.u)
     x = np.asarray(result.x)
-    if u.shape[0] < 1 or x.shape[0] < 2:
-        return None
-    if u.shape[0] == 1:
+    age = int(getattr(result, "age", 0))
+    if u.shape[0] <= 1 or x.shape[0] < 2 or age + 1 >= u.shape[0]:
         return None
     if dt is None:
         dt = result.dt if getattr(result, "dt", None) else _infer_dt(x, u)
@@ -37,7 +38,8 @@ def shifted_plan(result, dt: float | None = None):
         new_x[s + 1] = _step(new_x[s], new_u[s], dt)
     if not (np.all(np.isfinite(new_u)) and np.all(np.isfinite(new_x))):
         return None
-    return dataclasses.replace(result, u=new_u, x=new_x, status=f"shifted: {result.status}")
+    return dataclasses.replace(result, u=new_u, x=new_x, status=f"shifted: {result.status}",
+                               age=age + 1)
 
 
 def _infer_dt(x: np.ndarray, u: np.ndarray) -> float:

@@ -13,6 +13,8 @@ import scipy.sparse as sp
 
 from .config import Limits
 
+SPEED_BACKOFF = 1e-3
+
 
 class Layout:
     """Index bookkeeping plus dynamics / jerk matrices for N vehicles, horizons K and C."""
@@ -98,44 +100,13 @@ class Layout:
         xh = np.empty((self.k, self.n, 6))
         xl[:, :, :3] = np.array(limits.p_min)
         xh[:, :, :3] = np.array(limits.p_max)
-        xl[:, :, 3:] = -limits.v_max
-        xh[:, :, 3:] = limits.v_max
+        # Back off 0.1 %: first-order solvers meet the box only to their tolerance.
+        xl[:, :, 3:] = -limits.v_max * (1.0 - SPEED_BACKOFF)
+        xh[:, :, 3:] = limits.v_max * (1.0 - SPEED_BACKOFF)
         lo[self.nu:] = xl.ravel()
         hi[self.nu:] = xh.ravel()
         return lo, hi
 
-    def response(self) -> sp.csc_matrix:
-        """Gamma (K N 6) x nu: the states x_1..x_K as a linear function of the input blocks."""
-        per = np.zeros((self.k, 6, self.c, 3))  # per-vehicle response, identical for all
-        for s in range(self.k):
-            if s > 0:
-                per[s] = np.einsum("ij,jca->ica", self.a, per[s - 1])
-            per[s, :, self.hold[s]] += self.b
-        rows, cols, vals = [], [], []
-        nz_idx = np.argwhere(np.abs(per) > 1e-15)
-        for s, m, ci, ax in nz_idx:
-            for i in range(self.n):
-                rows.append(self.x_idx[s + 1, i, m] - self.nu)
-                cols.append(self.u_idx[ci, i, ax])
-                vals.append(per[s, m, ci, ax])
-        return sp.csc_matrix((vals, (rows, cols)), shape=(self.nx, self.nu))
-
-    def free_response(self, x0: np.ndarray) -> np.ndarray:
-        """States x_1..x_K with all inputs zero, (K, N, 6)."""
-        x = np.empty((self.k, self.n, 6))
-        prev = x0
-        for s in range(self.k):
-            prev = prev @ self.a.T
-            x[s] = prev
-        return x
-
     def pack(self, u_blocks: np.ndarray, x: np.ndarray) -> np.ndarray:
         """z from (C, N, 3) input blocks and (K + 1, N, 6) states (x[0] dropped)."""
         return np.concatenate([np.asarray(u_blocks).ravel(), np.asarray(x)[1:].ravel()])
-
-    def unpack(self, z: np.ndarray, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        u = np.asarray(z[: self.nu]).reshape(self.c, self.n, 3)
-        x = np.empty((self.k + 1, self.n, 6))
-        x[0] = x0
-        x[1:] = np.asarray(z[self.nu: self.nz]).reshape(self.k, self.n, 6)
-        return u, x

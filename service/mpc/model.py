@@ -9,7 +9,6 @@ model (A 6x6, B 6x3) may replace it; the state must stay [p, v] since bounds ref
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -47,32 +46,3 @@ def fleet_matrices(n: int, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np
         raise ConfigError(f"the fleet needs at least one vehicle, got n = {n}")
     a, b = validate_model(a, b)
     return np.kron(np.eye(n), a), np.kron(np.eye(n), b)
-
-
-@dataclass(frozen=True, eq=False)
-class HorizonModel:
-    """Per-vehicle model over the horizon with the control-horizon hold (Eq. 5).
-
-    Only C input blocks exist; step s uses block ``hold[s] = min(s, C - 1)``.
-    """
-
-    a: np.ndarray
-    b: np.ndarray
-    horizon: int
-    control_horizon: int
-
-    @property
-    def hold(self) -> np.ndarray:
-        return np.minimum(np.arange(self.horizon), self.control_horizon - 1)
-
-    def expand(self, u_blocks: np.ndarray) -> np.ndarray:
-        """(C, N, 3) decision inputs -> (K, N, 3) applied inputs (last block held)."""
-        return np.asarray(u_blocks)[self.hold]
-
-    def propagate(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
-        """States (len(u) + 1, N, 6) from x0 (N, 6) under inputs u (T, N, 3)."""
-        x = np.empty((u.shape[0] + 1, *np.shape(x0)))
-        x[0] = x0
-        for s in range(u.shape[0]):
-            x[s + 1] = x[s] @ self.a.T + u[s] @ self.b.T
-        return x

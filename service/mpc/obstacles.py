@@ -7,7 +7,7 @@ means z < z_min. Moving obstacles keep a constant horizontal velocity; :func:`at
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -238,7 +238,3 @@ def separating_halfspaces(obstacle: Obstacle, p: np.ndarray) -> tuple[np.ndarray
             offsets = np.where(better, hz, offsets)
             sep = np.where(better, sep_z, sep)
     return normals, offsets
-
-
-def obstacle_ids(obstacles: Sequence[Obstacle]) -> list[str]:
-    return [o.id for o in obstacles]

@@ -42,6 +42,8 @@ class MPCResult:
     min_clearance_m: float = math.inf
     min_separation_m: float = math.inf
     dt: float | None = None
+    #: Ticks since this plan was solved (0 = solved now; a shifted fallback plan ages by one).
+    age: int = 0
 
     @property
     def horizon(self) -> int:

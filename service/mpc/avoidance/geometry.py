@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..obstacles import Obstacle, clearance, separating_halfspaces
+from ..obstacles import Cylinder, Obstacle, clearance, separating_halfspaces
 
 
 def obstacle_halfspaces(obstacle: Obstacle, points: np.ndarray,
@@ -18,6 +18,41 @@ def obstacle_halfspaces(obstacle: Obstacle, points: np.ndarray,
     shift[:, :2] = np.outer(times, obstacle.velocity)
     normals, offsets = separating_halfspaces(obstacle, points - shift)
     return normals, offsets + np.einsum("pa,pa->p", normals, shift)
+
+
+def side_normal(obstacle: Obstacle, x0: np.ndarray) -> np.ndarray:
+    """Horizontal unit normal "pass on the side you are on": from the obstacle's centre toward
+    the drone (state x0), with the component along the drone's velocity relative to the obstacle
+    removed. Used where the linearisation point lies inside the inflated obstacle (e.g. a newly
+    sensed obstacle on the old plan): the closest-point normal would flip across the obstacle's
+    centre along the plan and demand being in front and behind it at once."""
+    if isinstance(obstacle, Cylinder):
+        centre = np.array(obstacle.center)
+    else:
+        centre = np.mean(np.array(obstacle.vertices), axis=0)
+    d = x0[:2] - centre
+    v = x0[3:5] - np.array(obstacle.velocity)
+    speed = float(np.linalg.norm(v))
+    if speed > 1e-6:
+        along = v / speed
+        d = d - (d @ along) * along
+        if np.linalg.norm(d) < 1e-6:  # dead ahead: pass on the left of the velocity
+            d = np.array([-along[1], along[0]])
+    if np.linalg.norm(d) < 1e-9:
+        d = np.array([1.0, 0.0])
+    out = np.zeros(3)
+    out[:2] = d / np.linalg.norm(d)
+    return out
+
+
+def support(obstacle: Obstacle, normals: np.ndarray, times: np.ndarray) -> np.ndarray:
+    """max over the obstacle (predicted at times (P,)) of n^T w for horizontal normals (P, 3)."""
+    shift = np.outer(times, obstacle.velocity)
+    if isinstance(obstacle, Cylinder):
+        c = np.array(obstacle.center)[None] + shift
+        return np.einsum("pa,pa->p", normals[:, :2], c) + obstacle.radius
+    v = np.array(obstacle.vertices)
+    return np.max(normals[:, :2] @ v.T, axis=1) + np.einsum("pa,pa->p", normals[:, :2], shift)
 
 
 def pair_normals(pi: np.ndarray, pj: np.ndarray, fallback: np.ndarray) -> np.ndarray:

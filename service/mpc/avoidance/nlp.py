@@ -72,6 +72,12 @@ def ipopt_options(max_iter: int) -> dict[str, object]:
         "ipopt.constr_viol_tol": 1e-5,
         "ipopt.max_iter": int(max_iter),
         "ipopt.mu_strategy": "adaptive",
+        # Warm start from the shifted plan and the previous tick's multipliers; a small mu_init
+        # keeps IPOPT from pushing a near-optimal guess back into the interior.
+        "ipopt.warm_start_init_point": "yes",
+        "ipopt.warm_start_bound_push": 1e-6,
+        "ipopt.warm_start_mult_bound_push": 1e-6,
+        "ipopt.mu_init": 1e-4,
         "ipopt.hessian_constant": "no",
         "ipopt.linear_solver": "mumps",
     }

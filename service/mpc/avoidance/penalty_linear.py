@@ -1,4 +1,4 @@
-"""Linear penalty avoidance (Eq. 9, 11-14), an NLP solved with IPOPT.
+"""Linear penalty avoidance (Eq. 9, 11-14).
 
 Per tick and per (drone, obstacle) combination in reach, the term is switched on when the drone is
 in danger (Eq. 9 as the text describes it; the printed inequality l > l_D is a typo):
@@ -7,18 +7,30 @@ with l(k) the current clearance minus R_drone (Eq. 11) and l_sp the predicted cl
 (Eq. 13): the distance from the obstacle to the drone's velocity ray p + v t, t >= 0 (velocity
 relative to a moving obstacle), minus R_obs and R_drone — i.e. the perpendicular distance from the
 obstacle to the velocity line when the obstacle is ahead, the current distance when it is behind.
-For prisms the ray is sampled against the exact clearance. When on, the cost gets
-sum_{s=1..K} -a (l(k+s|k) - l_M) (Eq. 12, 14), a = penalty_weight; pairs likewise with
-l = ||p_i - p_j|| - 2 R_drone and the relative velocity. Soft: a plan may still collide.
+For prisms the ray is sampled against the exact clearance. Pairs likewise, with
+l = ||p_i - p_j|| - 2 R_drone and the relative velocity.
+
+When on, the cost gets sum_{s=1..K} -a (l(k+s|k) - l_M) (Eq. 12, 14), a = penalty_weight. The
+term is linear in l; l itself is linearised at the warm start (the shifted previous plan): around
+the predicted position p_bar, l(p) = n^T p - h - R_drone with the separating plane (n, h) of
+Eq. 15-16 through the obstacle's closest point (exact to first order: n is the gradient of the
+clearance), and n_ij^T (p_j - p_i) - 2 R_drone for pairs. -a l then adds a constant linear cost, so
+each tick is a convex QP (solved with OSQP, built once) that the next tick re-linearises. The
+exact -a ||.|| term is concave, and IPOPT needed its full iteration budget on it with 16 drones;
+the linearised one keeps the method's character (a constant push of a per step away from each
+obstacle in danger) at QP speed. Soft: a plan may still collide, which the result reports.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from ..obstacles import Cylinder, Obstacle, clearance
-from ..problem import Tick
-from .nlp import NLPAvoidance, Selection
+from ..problem import MethodOutput, Problem, Tick
+from .base import AvoidanceMethod
+from .geometry import obstacle_halfspaces, pair_normals
 
 RAY_SAMPLES = 64
 
@@ -41,16 +53,25 @@ def closest_approach(obstacle: Obstacle, p: np.ndarray, v: np.ndarray, horizon_s
     return float(np.min(clearance(obstacle, pts)))
 
 
-class LinearPenaltyAvoidance(NLPAvoidance):
+class LinearPenaltyAvoidance(AvoidanceMethod):
     name = "penalty-linear"
     hard = False
-    kind = "linear"
 
-    def select(self, tick: Tick) -> Selection:
+    def __init__(self, problem: Problem) -> None:
+        super().__init__(problem)
+        from .polyhedral import PolyhedralAvoidance
+
+        # The tracking QP without avoidance rows; the penalty enters through q only.
+        self._qp = PolyhedralAvoidance(problem)
+
+    def reset(self) -> None:
+        self._qp.reset()
+
+    def active(self, tick: Tick) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
+        """The (drone, obstacle) combinations and pairs in danger now (Eq. 9, 11, 13)."""
         prob = self.problem
         ap = prob.config.avoidance_params
         horizon_s = prob.config.horizon * prob.config.dt
-        a = ap.penalty_weight
         combos = []
         for i, o in tick.obstacle_pairs:
             obstacle = tick.obstacles[o]
@@ -69,6 +90,34 @@ class LinearPenaltyAvoidance(NLPAvoidance):
             l_sp = float(np.linalg.norm(d0 + vr * t)) - 2.0 * ap.r_drone
             if l_now < ap.l_danger and (l_sp < ap.l_allowed or l_now < ap.l_allowed):
                 pairs.append((i, j))
-        lbx, ubx = prob.layout.variable_bounds(prob.config.limits)
-        return (sorted(combos), tuple(pairs), dict.fromkeys(combos, a), dict.fromkeys(pairs, a),
-                lbx, ubx)
+        return combos, pairs
+
+    def penalty_gradient(self, tick: Tick, combos: list[tuple[int, int]],
+                         pairs: list[tuple[int, int]]) -> np.ndarray:
+        """d/dz of sum_s -a l(k+s|k) with l linearised at the warm start, (nz,)."""
+        prob = self.problem
+        lay = prob.layout
+        a = prob.config.avoidance_params.penalty_weight
+        k = lay.k
+        times = prob.config.dt * np.arange(1, k + 1)
+        pos = lay.pos_idx()[1:]  # (K, N, 3)
+        grad = np.zeros(lay.nz)
+        guess = tick.guess_x[1:, :, :3]
+        for i, o in combos:
+            normals, _ = obstacle_halfspaces(tick.obstacles[o], guess[:, i], times)
+            np.add.at(grad, pos[:, i].ravel(), -a * normals.ravel())
+        for i, j in pairs:
+            fb = np.tile(tick.x0[j, :3] - tick.x0[i, :3], (k, 1))
+            n = pair_normals(guess[:, i], guess[:, j], fb)
+            np.add.at(grad, pos[:, j].ravel(), -a * n.ravel())
+            np.add.at(grad, pos[:, i].ravel(), a * n.ravel())
+        return grad
+
+    def solve(self, tick: Tick) -> MethodOutput:
+        combos, pairs = self.active(tick)
+        grad = self.penalty_gradient(tick, combos, pairs)
+        qp_tick = dataclasses.replace(tick, q=tick.q + grad, obstacle_pairs=(), pairs=())
+        out = self._qp.solve(qp_tick)
+        out.n_obstacle_terms = len(combos)
+        out.n_pair_terms = len(pairs)
+        return out

@@ -33,7 +33,13 @@ import scipy.sparse as sp
 
 from ..problem import MethodOutput, Problem, Tick
 from .base import AvoidanceMethod
-from .geometry import obstacle_halfspaces, pair_normals
+from .geometry import (
+    obstacle_halfspaces,
+    pair_normals,
+    predicted_clearance,
+    side_normal,
+    support,
+)
 from .selection import (
     close_obstacles,
     close_pairs,
@@ -197,7 +203,15 @@ class PolyhedralAvoidance(AvoidanceMethod):
                 sl = np.array([m[1] for m in members])
                 pts = guess[1:, di, :3].transpose(1, 0, 2).reshape(-1, 3)
                 tt = np.tile(times, len(di))
-                nrm, off = obstacle_halfspaces(tick.obstacles[o], pts, tt)
+                ob = tick.obstacles[o]
+                nrm, off = obstacle_halfspaces(ob, pts, tt)
+                # Linearisation points inside the inflated obstacle: pass on the near side.
+                inside = predicted_clearance(ob, pts, tt) < ap.r_drone + ap.margin
+                if np.any(inside):
+                    sides = np.stack([side_normal(ob, tick.x0[i]) for i in di])
+                    side = np.repeat(sides, k, axis=0)
+                    nrm[inside] = side[inside]
+                    off[inside] = support(ob, side[inside], tt[inside])
                 normals[di, sl] = nrm.reshape(len(di), k, 3)
                 bounds[di, sl] = off.reshape(len(di), k) + ap.r_drone + ap.margin
             start = self._static_nnz

@@ -1,0 +1,165 @@
+"""service.mission.driver against a scripted fake bridge (no sockets): the lifecycle's I/O side."""
+
+import asyncio
+from dataclasses import dataclass, replace
+
+import numpy as np
+import pytest
+
+from service.config import ServiceConfig
+from service.mission.driver import MissionDriver
+from service.mission.machine import MissionConflict, MissionState
+from service.mission.spec import MissionSpec, Waypoint
+
+S = MissionState
+SCALE = 50.0          # the driver's waits are simulated seconds: run them 50x faster
+
+
+@dataclass(frozen=True)
+class V:
+    sysid: int
+    autopilot: str
+    position: tuple
+    velocity: tuple = (0.0, 0.0, 0.0)
+    armed: bool = False
+    lost: bool = False
+    mode: str = "LOITER"
+    landed_state: str = "on_ground"
+
+
+@dataclass(frozen=True)
+class Outcome:
+    ok: bool
+    detail: str
+
+
+class FakeBridge:
+    """Refuses arming twice (estimator not ready), then obeys; takeoff/land move vehicles."""
+
+    def __init__(self, autopilots):
+        self.v = {i + 1: V(i + 1, ap, (0.0, 5.0 * i, 0.0)) for i, ap in enumerate(autopilots)}
+        self.calls: list[tuple[str, tuple]] = []
+        self.arm_refusals = 2
+
+    def snapshot(self):
+        return dict(self.v)
+
+    async def for_all(self, op, sysids, **kw):
+        sysids = tuple(sysids)
+        self.calls.append((op, sysids))
+        out = {}
+        for s in sysids:
+            if op == "arm" and self.arm_refusals > 0:
+                out[s] = Outcome(False, "Arming denied: estimator not ready")
+                continue
+            out[s] = Outcome(True, "accepted")
+            if op == "arm":
+                self.v[s] = replace(self.v[s], armed=True)
+            elif op == "set_offboard":
+                mode = "OFFBOARD" if self.v[s].autopilot == "px4" else "GUIDED"
+                self.v[s] = replace(self.v[s], mode=mode)
+            elif op == "takeoff":
+                self.takeoff_alt = kw["altitude_m"]      # climbs when climb() is called
+            elif op == "land":
+                p = self.v[s].position
+                self.v[s] = replace(self.v[s], position=(p[0], p[1], 0.0), armed=False,
+                                    landed_state="on_ground")
+            elif op == "disarm":
+                self.v[s] = replace(self.v[s], armed=False)
+        if op == "arm" and self.arm_refusals > 0:
+            self.arm_refusals -= 1
+        return out
+
+    def climb(self, alt):
+        """The PX4 climb (flown by the controller) and the ArduPilot takeoff, completed."""
+        for s, v in self.v.items():
+            self.v[s] = replace(v, position=(v.position[0], v.position[1], -alt),
+                                landed_state="in_air")
+
+
+class Clock:
+    def __init__(self):
+        self.t0 = asyncio.get_running_loop().time()
+
+    def __call__(self):
+        return (asyncio.get_running_loop().time() - self.t0) * SCALE
+
+
+async def wait_for(pred, limit_s=5.0):
+    for _ in range(int(limit_s / 0.01)):
+        if pred():
+            return
+        await asyncio.sleep(0.01)
+    raise AssertionError("condition not reached")
+
+
+def make(autopilots=("px4", "ardupilot")):
+    bridge = FakeBridge(autopilots)
+    events = []
+    cfg = ServiceConfig(time_scale=SCALE, links=("udpin://127.0.0.1:1",), settle_timeout_s=2.0)
+    drv = MissionDriver(bridge, cfg, lambda name: None, now=Clock(),
+                        emit=lambda kind, msg, level, v: events.append((kind, msg)),
+                        formation_error=lambda: 0.1, expected_vehicles=len(autopilots))
+    legs = (Waypoint((0, 2.5, -4), 2.0), Waypoint((6, 2.5, -4), 2.0))
+    spec = MissionSpec("waypoints", 4.0, legs)
+    drv.set_mission(spec)
+    return drv, bridge, events
+
+
+async def test_lifecycle_mixed_fleet_with_arming_retries():
+    drv, bridge, events = make()
+    drv.command("start")
+    assert drv.state == S.PREPARING
+    # Keep-alive position setpoints go out before the mode switch.
+    await wait_for(lambda: set(drv.demand(drv.now(), bridge.snapshot()).hold) == {1, 2})
+    await wait_for(lambda: drv.state == S.TAKING_OFF)
+    ops = [op for op, _ in bridge.calls]
+    assert ops[:4] == ["set_offboard", "arm", "arm", "arm"]        # refused twice, retried
+    assert bridge.v[1].mode == "OFFBOARD" and bridge.v[2].mode == "GUIDED"
+    assert ("takeoff", (2,)) in bridge.calls                       # ArduPilot: NAV_TAKEOFF
+    d = drv.demand(drv.now(), bridge.snapshot())
+    assert d.plan is not None and d.send == {1}                    # PX4 climbs on setpoints
+    bridge.climb(4.0)
+    await wait_for(lambda: drv.state == S.FLYING)
+    assert drv.demand(drv.now(), bridge.snapshot()).send == {1, 2}
+
+    drv.command("pause")
+    t_pause = drv.now()
+    held = drv.demand(t_pause, bridge.snapshot())
+    p0 = held.plan.reference.sample(np.array([0.0]))[0][0]
+    p1 = held.plan.reference.sample(np.array([5.0]))[0][0]
+    np.testing.assert_allclose(p0, p1)                             # frozen while paused
+    with pytest.raises(MissionConflict):
+        drv.command("pause")
+    drv.command("resume")
+    await wait_for(lambda: drv.state == S.HOLDING, limit_s=10)
+    assert drv.progress() == 1.0
+    drv.command("land")
+    await wait_for(lambda: drv.state == S.COMPLETED)
+    assert not any(v.armed for v in bridge.v.values())
+    assert [k for k, _ in events].count("mission_state") >= 6
+
+
+async def test_abort_holds_then_lands_and_ends_aborted():
+    drv, bridge, _ = make(("px4",))
+    bridge.arm_refusals = 0
+    drv.command("start")
+    await wait_for(lambda: drv.state == S.TAKING_OFF)
+    bridge.climb(4.0)
+    await wait_for(lambda: drv.state == S.FLYING)
+    drv.command("abort")
+    assert drv.state == S.LANDING
+    d = drv.demand(drv.now(), bridge.snapshot())
+    assert d.plan is not None and d.send == {1}                    # holding with the controller
+    assert "land" not in [op for op, _ in bridge.calls]
+    await wait_for(lambda: drv.state == S.ABORTED)
+    assert ("land", (1,)) in bridge.calls
+
+
+async def test_arming_timeout_aborts_with_the_reason():
+    drv, bridge, _ = make(("px4",))
+    bridge.arm_refusals = 10**6
+    drv.command("start")
+    await wait_for(lambda: drv.state == S.ABORTED, limit_s=10)
+    assert "estimator not ready" in drv.machine.message
+    assert ("disarm", (1,)) in bridge.calls
