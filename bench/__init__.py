@@ -1,1 +1,1 @@
-"""formation-gcs."""
+"""Benchmarks of formation-gcs (``python -m bench.mpc``, ...); not tests."""

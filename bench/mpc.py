@@ -46,6 +46,8 @@ class TimedMPC:
         self.inner = FormationMPC(scenario.mpc, scenario.formation)
         self.times: list[float] = []
         self.failures = 0
+        self.obstacle_terms: list[int] = []
+        self.pair_terms: list[int] = []
 
     def reset(self) -> None:
         self.inner.reset()
@@ -56,6 +58,8 @@ class TimedMPC:
         result = self.inner.solve(x0, u_prev, ref_pos, ref_vel, obstacles, warm=warm)
         self.times.append(time.perf_counter() - t0)
         self.failures += not result.success
+        self.obstacle_terms.append(result.n_obstacle_terms)
+        self.pair_terms.append(result.n_pair_terms)
         return result
 
 
@@ -109,6 +113,9 @@ def _time_ticks(scenario: Scenario, ticks: int, probe_s: float) -> dict[str, Any
     out = _stats(ctrl.times, warmup=2)
     out["failures"] = ctrl.failures
     out["collisions"] = result.metrics["collisions"]
+    # How much of the fleet/obstacle set each method actually put into its problems.
+    out["obstacle_terms_mean"] = float(np.mean(ctrl.obstacle_terms))
+    out["pair_terms_mean"] = float(np.mean(ctrl.pair_terms))
     return out
 
 
@@ -142,7 +149,9 @@ def fig7(methods: list[str], ticks: int, probe_s: float, drones: tuple[int, ...]
 def _short(entry: dict[str, Any]) -> str:
     if "skipped" in entry:
         return "skipped: " + entry["skipped"]
-    return f"median {entry['median_ms']:.1f} ms, p95 {entry['p95_ms']:.1f} ms"
+    return (f"median {entry['median_ms']:.1f} ms, p95 {entry['p95_ms']:.1f} ms "
+            f"({entry['obstacle_terms_mean']:.0f} obstacle / {entry['pair_terms_mean']:.0f} pair "
+            "terms per tick)")
 
 
 # ------------------------------------------------------------------------------ naive baseline

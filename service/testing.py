@@ -68,8 +68,9 @@ async def running_service(config: ServiceConfig, *, count: int = 4,
         if fleet is not None:
             await fleet.start()
         app = create_app(runtime, serve_web=False)
-        bind = "127.0.0.1" if config.loopback else config.host
-        server, task, port = await _start_http(app, bind)
+        # Always loopback: a test of the off-loopback rules (config.host = 0.0.0.0) must not
+        # open a port on every interface of the machine running it.
+        server, task, port = await _start_http(app, "127.0.0.1")
         host = "127.0.0.1"
         yield RunningService(runtime, fleet, f"http://{host}:{port}", f"ws://{host}:{port}/ws",
                              server)

@@ -108,9 +108,11 @@ class StreamScheduler:
         for msgid, entry in self._streams.items():
             if now >= entry[1]:
                 out.append(msgid)
-                # Keep the phase; after a long stall skip missed periods instead of bursting.
+                # Keep the phase, so a late tick is made up by the next one (at most one message
+                # per stream per tick: no bursts); only when more than a whole period behind
+                # (a stall) skip the missed periods.
                 entry[1] += entry[0]
-                if entry[1] <= now:
+                if entry[1] <= now - entry[0]:
                     entry[1] = now + entry[0]
         return out
 

@@ -12,6 +12,7 @@ import asyncio
 import math
 import random
 import socket
+from collections import deque
 from dataclasses import dataclass
 from typing import Any
 
@@ -30,6 +31,8 @@ PERSONALITIES: dict[str, type[Autopilot]] = {"px4": PX4, "ardupilot": ArduCopter
 COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1: MAVSDK ignores component 0
 FRAME_LOCAL_NED = 1
 SOCKET_RCVBUF = 1 << 20
+SETPOINT_LOG_LEN = 4096
+"""Setpoints kept in ``StubVehicle.setpoint_log`` (about 4 minutes at 15 Hz)."""
 
 CMD_NAV_RTL, CMD_NAV_LAND, CMD_NAV_TAKEOFF = 20, 21, 22
 CMD_DO_SET_MODE, CMD_GET_HOME_POSITION, CMD_ARM_DISARM = 176, 410, 400
@@ -117,6 +120,10 @@ class StubVehicle:
         self._transport: asyncio.DatagramTransport | None = None
         self.running = False
         self.packets_in = self.packets_out = self.send_errors = self.dropped = 0
+        # (physics time from which it acts, setpoint) of each SET_POSITION_TARGET_LOCAL_NED
+        # received for this vehicle in MAV_FRAME_LOCAL_NED, whether the autopilot follows it or
+        # not: lets tests predict the motion from what arrived, free of delivery jitter.
+        self.setpoint_log: deque[tuple[float, Setpoint]] = deque(maxlen=SETPOINT_LOG_LEN)
         self._handlers = {
             "COMMAND_LONG": self._on_command_long,
             "COMMAND_INT": self._on_command_int,
@@ -363,6 +370,8 @@ class StubVehicle:
             (msg.vx, msg.vy, msg.vz),
             (msg.afx, msg.afy, msg.afz),
         )
+        # Physics has been stepped up to self.time; the next step is the first to use ``sp``.
+        self.setpoint_log.append((self.time, sp))
         if not sp.is_empty:
             self.autopilot.on_setpoint(sp, self._clock.now)
 

@@ -1,9 +1,15 @@
 """The bridge flying the real stub vehicles (sim_sitl_stub) over real UDP sockets.
 
-The acceleration profile (+1 m/s² north for 2 s, then -1 m/s² for 2 s, simulated time) is
-compared with the prediction of the stub's plant model fed with the setpoints exactly as sent:
-a double integrator behind a first-order acceleration lag (tau = StubConfig.tau_s), integrated
-from the bridge's measured state at the start of the profile.
+The acceleration profile (+1 m/s² north for 2 s, then -1 m/s² for 2 s, then 0 for 1 s, simulated
+time) goes out through ``Bridge.send_acceleration``. Each stub records every setpoint it receives
+with the physics time from which it acts (``StubVehicle.setpoint_log``); the test checks that
+every setpoint arrived with the values and type_mask sent, then compares the position the bridge
+reports (GLOBAL_POSITION_INT -> fleet NED) with the double integrator behind the stub's
+first-order acceleration lag (tau = StubConfig.tau_s) fed with those setpoints, integrated from
+the bridge's measured state at the start of the profile. Using the arrival times (not the send
+times) keeps the test independent of how busy the machine is: on a loaded machine a datagram can
+reach the stub several scheduler ticks after it was sent, which shifts the motion by up to
+du * delay * (time remaining) and is no fault of the bridge.
 """
 
 import asyncio
@@ -24,14 +30,12 @@ StubConfig, StubFleet, free_udp_base_port = sim.StubConfig, sim.StubFleet, sim.f
 TIME_SCALE = 2.0
 RATE_HZ = 15.0           # setpoints per simulated second
 ALT_M = 5.0
-# The stub shares the event loop and advances its clock in ticks of TICK_WALL_S (wall): a
-# setpoint takes effect at the tick it was sent in or, if a tick falls between the send and the
-# datagram's delivery, one tick (TICK_WALL_S * TIME_SCALE simulated) later. A step of du at time
-# t_e moves the position at t_end by du * (t_end - t_e) per second of delay and the velocity by
-# du, so the tolerance is that sensitivity times one tick, summed over the profile's steps, plus
-# the model residual (observed ~1-2 cm, ~0.005 m/s).
-TICK_SIM_S = getattr(sim.fleet, "TICK_WALL_S", 0.01) * TIME_SCALE
-RESIDUAL_POS_M = 0.03
+# Tolerances: the stub's physics runs in steps of 1 / physics_hz, so a setpoint acts up to one
+# step after its recorded time (du * step * time remaining, summed over the profile's steps);
+# the rest is the model residual (1 ms Euler here vs the stub's exact step, position telemetry
+# rounded to 1e-7 deg / 1 mm, read up to one telemetry period late while nearly at rest):
+# observed ~1-2 cm and ~0.005 m/s.
+RESIDUAL_POS_M = 0.05
 RESIDUAL_VEL = 0.02
 
 
@@ -123,6 +127,18 @@ def _profile(t: float) -> float:
     return 1.0 if t < 2.0 else (-1.0 if t < 4.0 else 0.0)
 
 
+def _received_profile(fleet: StubFleet, sysid: int, sent: list[tuple[float, float]]
+                      ) -> list[tuple[float, float]]:
+    """(physics time, afx) of the last ``len(sent)`` setpoints the stub ``sysid`` received,
+    after checking they are exactly what the bridge was asked to send, in order."""
+    got = list(fleet.vehicles[sysid - 1].setpoint_log)[-len(sent):]
+    assert len(got) == len(sent), (sysid, len(got), len(sent))
+    for (_, sp), (_, a) in zip(got, sent, strict=True):
+        assert sp.type_mask == 3135, sp
+        assert sp.acceleration == (a, 0.0, 0.0) and sp.position == sp.velocity == (None,) * 3
+    return [(t, sp.acceleration[0]) for t, sp in got]
+
+
 async def _fly_profile(bridge: Bridge, fleet: StubFleet, ids: list[int]) -> None:
     # Prime the setpoint stream (PX4 enters OFFBOARD only with one running), then switch.
     await _stream(bridge, fleet, ids, lambda t: 0.0, 1.0)
@@ -136,21 +152,25 @@ async def _fly_profile(bridge: Bridge, fleet: StubFleet, ids: list[int]) -> None
         assert all(o.ok for o in outs.values()), outs
         assert all(bridge.vehicles[s].mode == "OFFBOARD" for s in px4)
     start = {s: bridge.vehicles[s] for s in ids}
-    log: list[tuple[float, float]] = []
-    await _stream(bridge, fleet, ids, _profile, 5.0, log)
+    sent: list[tuple[float, float]] = []
+    await _stream(bridge, fleet, ids, _profile, 5.0, sent)
+    rates = {s: bridge.vehicles[s].setpoint_rate_hz for s in ids}
+    await fleet.sleep(0.2)  # the last setpoints reach the stubs, telemetry catches up
     t_end = fleet.time
-    steps = [(log[0][0], log[0][1])]  # from the zero-acceleration priming stream
-    steps += [(t, u - log[k][1]) for k, (t, u) in enumerate(log[1:]) if u != log[k][1]]
-    pos_tol = RESIDUAL_POS_M + TICK_SIM_S * sum(abs(du) * (t_end - t) for t, du in steps)
-    vel_tol = RESIDUAL_VEL + TICK_SIM_S * sum(abs(du) for _, du in steps)
-    assert len(steps) == 3 and pos_tol < 0.35
+    step_s = 1.0 / fleet.config.physics_hz
     for s in ids:
+        log = _received_profile(fleet, s, sent)
+        steps = [log[0]]  # the first profile setpoint: +1 after the zero-acceleration priming
+        steps += [(t, u - log[k][1]) for k, (t, u) in enumerate(log[1:]) if u != log[k][1]]
+        assert len(steps) == 3  # +1, -2, +1 m/s²
+        pos_tol = RESIDUAL_POS_M + step_s * sum(abs(du) * (t_end - t) for t, du in steps)
+        vel_tol = RESIDUAL_VEL + step_s * sum(abs(du) for _, du in steps)
         st = bridge.vehicles[s]
         p_pred, v_pred = _lag_prediction(log, t_end, fleet.config.tau_s, start[s].position[0],
                                          start[s].velocity[0])
         assert st.position[0] == pytest.approx(p_pred, abs=pos_tol), (s, st.position, p_pred)
         assert st.velocity[0] == pytest.approx(v_pred, abs=vel_tol), (s, st.velocity, v_pred)
-        # The double integrator without the lag (the profile as sent; about 4 m) is within
+        # The double integrator without the lag (the profile as received; about 4 m) is within
         # tau * v_max of it, the brief's simpler bound.
         p_ideal, _ = _lag_prediction(log, t_end, 1e-3, start[s].position[0],
                                      start[s].velocity[0])
@@ -159,7 +179,7 @@ async def _fly_profile(bridge: Bridge, fleet: StubFleet, ids: list[int]) -> None
         assert 3.5 < p_ideal - start[s].position[0] < 5.0
         assert st.position[1] == pytest.approx(start[s].position[1], abs=0.1)
         assert -st.position[2] == pytest.approx(-start[s].position[2], abs=0.3)
-        assert st.setpoint_rate_hz > 2.0
+        assert rates[s] > 2.0
 
 
 async def _land(bridge: Bridge, ids: list[int]) -> None:

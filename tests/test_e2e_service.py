@@ -102,16 +102,19 @@ def interpolate(samples, t):
 
 
 async def test_case2_flown_to_completion_then_replayed(tmp_path: Path):
-    # penalty-linear: in the offline closed loop on case2 it solved every tick (p95 ~23 ms);
-    # polyhedral had 34 failures and 0.5 s solves, too slow for a loaded 2-core test machine.
-    cfg = ServiceConfig(scenario="case2", avoidance="penalty-linear", time_scale=TIME_SCALE,
-                        record_dir=tmp_path)
+    cfg = ServiceConfig(scenario="case2", time_scale=TIME_SCALE, record_dir=tmp_path)
     samples: list = []
     async with running_service(cfg, count=4) as svc, httpx.AsyncClient(
             base_url=svc.base_url, timeout=10) as c, FrameWatcher(svc.ws_url) as ws:
         await wait_fleet(c, 4)
         r = await c.put("/api/mission", json={"type": "case2", "altitude_m": 10})
         assert r.status_code == 200, r.text
+        # Operator tuning for a shared 2-core test machine: a shorter horizon halves the solve
+        # time (K = 12, C = 6), and 0.4 m of margin covers the stubs' 0.15 s acceleration lag,
+        # which the MPC's double integrator does not model.
+        r = await c.put("/api/controller", json={"horizon": 12, "control_horizon": 6,
+                                                 "avoidance_params": {"margin": 0.4}})
+        assert r.status_code == 200 and r.json()["avoidance_params"]["margin"] == 0.4
         r = await c.post("/api/mission/start")
         assert r.status_code == 200 and r.json()["state"] == "preparing"
         await fly_until(c, {"flying"}, 40)

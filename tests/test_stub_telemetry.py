@@ -33,6 +33,20 @@ def test_scheduler_skips_missed_periods_instead_of_bursting() -> None:
     assert s.due(10.001) == []
 
 
+def test_scheduler_keeps_the_rate_when_ticks_jitter() -> None:
+    # Scheduler ticks 10-30 ms apart (a busy machine) against a 50 Hz stream: a late tick is
+    # made up by the next one, so the stream keeps its rate (skipping there would give ~43 Hz).
+    s = StreamScheduler()
+    s.set_rate(33, 50.0, now=0.0)
+    gaps = [0.010, 0.012, 0.015, 0.030, 0.011]
+    t, sent, k = 0.0, 0, 0
+    while t < 10.0:
+        sent += 33 in s.due(t)
+        t += gaps[k % len(gaps)]
+        k += 1
+    assert 49.0 * 10 <= sent <= 50 * 10 + 1
+
+
 def test_battery_drains_only_while_armed() -> None:
     b = Battery()
     b.drain(600.0, armed=False)

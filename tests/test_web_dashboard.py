@@ -98,6 +98,27 @@ def test_loads_without_errors_and_shows_the_fleet(page: Any, service: ws.Served)
     assert page.console_errors == []
 
 
+def test_invalid_controller_change_is_explained(page: Any, service: ws.Served) -> None:
+    before = api(service, "GET", "/api/controller")
+    page.fill("#ctrl-form input[name=control_horizon]", str(before["horizon"] + 5))
+    page.click("#ctrl-apply")
+    page.wait_for_function(
+        "document.querySelector('#ctrl-status').textContent.startsWith('Field ')", timeout=5000
+    )
+    status = page.inner_text("#ctrl-status")
+    assert "horizon" in status, status  # names the field, in words, not a JSON dump
+    assert "{" not in status and "loc" not in status
+    assert api(service, "GET", "/api/controller")["control_horizon"] == before["control_horizon"]
+    page.click("#ctrl-reload")
+    page.wait_for_function(
+        "document.querySelector('#ctrl-form input[name=control_horizon]').value"
+        f" === '{before['control_horizon']}'"
+    )
+    # the browser logs the refused PUT on its console; that one is expected, nothing else is
+    page.console_errors[:] = [e for e in page.console_errors if "status of 422" not in e]
+    assert page.console_errors == []
+
+
 def test_start_flies_the_mission_and_plots_update(page: Any, service: ws.Served) -> None:
     start = page.locator("#mission-buttons [data-cmd=start]")
     page.wait_for_function(

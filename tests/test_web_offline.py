@@ -121,12 +121,28 @@ def click_world(page: Any, x: float, y: float, button: str = "left") -> None:
     page.mouse.click(box["x"] + sx, box["y"] + sy, button=button)
 
 
+def drag_world(page: Any, a: tuple[float, float], b: tuple[float, float]) -> None:
+    box = page.locator("#map").bounding_box()
+    (ax, ay), (bx, by) = (
+        page.evaluate(f"window.gcs.map.view.toScreen({x}, {y})") for x, y in (a, b)
+    )
+    page.mouse.move(box["x"] + ax, box["y"] + ay)
+    page.mouse.down()
+    for k in range(1, 11):
+        page.mouse.move(box["x"] + ax + (bx - ax) * k / 10, box["y"] + ay + (by - ay) * k / 10)
+    page.mouse.up()
+
+
 def test_waypoints_edited_on_the_map(page: Any, fake: ws.Served) -> None:
-    page.wait_for_function("!document.querySelector('#wp-apply').disabled || true")
+    assert page.locator("#wp-apply").is_enabled()  # idle: the mission may be changed
     page.click("button.tool[data-tool=waypoints]")
     page.wait_for_selector("#waypoint-panel:not([hidden])")
-    before = len(api(fake, "/api/mission")["mission"]["waypoints"])
+    original = api(fake, "/api/mission")["mission"]["waypoints"]
+    before = len(original)
     assert page.locator("#wp-list li").count() == before
+    # drag the second waypoint 6 m north
+    x0, y0 = original[1]["position"][:2]
+    drag_world(page, (x0, y0), (x0 + 6.0, y0))
     click_world(page, 10.0, 20.0)
     click_world(page, 25.0, 35.0)
     click_world(page, 25.0, 35.0, button="right")  # right-click deletes the point under the cursor
@@ -140,6 +156,8 @@ def test_waypoints_edited_on_the_map(page: Any, fake: ws.Served) -> None:
     assert math.dist(wps[-2]["position"][:2], [10.0, 20.0]) < 0.5
     assert math.dist(wps[-1]["position"][:2], [30.0, 40.0]) < 0.5
     assert wps[-1]["speed"] == 3
+    assert math.dist(wps[1]["position"][:2], [x0 + 6.0, y0]) < 0.5
+    assert wps[0]["position"] == original[0]["position"]
 
 
 def test_obstacle_dragged_edited_deleted(page: Any, fake: ws.Served) -> None:

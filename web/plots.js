@@ -52,16 +52,13 @@ function windowMax(ring, t0) {
   return [lo, hi];
 }
 
-/** Series names, top right inside the plot area (clear of the title on narrow plots). */
+/** Series names on a header row of their own, under the title (see LEGEND_PAD). */
 function legend(chart, items) {
   const ctx = chart.ctx;
-  let x = chart.width - chart.pad.r - 4;
-  const y = chart.pad.t + 3;
+  let x = chart.width - chart.pad.r;
+  const y = 14;
   ctx.textBaseline = "top";
   const widths = items.map(([label]) => ctx.measureText(label).width);
-  const total = widths.reduce((a, w) => a + w + 10, -10);
-  ctx.fillStyle = "rgba(12, 16, 21, 0.8)";
-  ctx.fillRect(x - total - 3, y - 1, total + 6, 13);
   for (let k = items.length - 1; k >= 0; k--) {
     x -= widths[k];
     ctx.fillStyle = items[k][1];
@@ -70,13 +67,16 @@ function legend(chart, items) {
   }
 }
 
+// Charts with a legend get a second header row so names never sit on the data or line labels.
+const LEGEND_PAD = { l: 38, r: 8, t: 28, b: 18 };
+
 export class Plots {
   constructor(canvases, store) {
     this.store = store;
     this.window = 60;
     this.charts = {
-      solve: new Chart(canvases.solve),
-      dist: new Chart(canvases.dist),
+      solve: new Chart(canvases.solve, LEGEND_PAD),
+      dist: new Chart(canvases.dist, LEGEND_PAD),
       ferr: new Chart(canvases.ferr),
       input: new Chart(canvases.input),
     };
@@ -118,8 +118,8 @@ export class Plots {
       const hi = Math.max(sep, clr, Number.isFinite(hi1) ? hi1 : 0, Number.isFinite(hi2) ? hi2 : 0);
       c.setRange(t0, t1, lo, hi * 1.1 + 0.1);
       c.begin("min distance (m)");
-      c.hline(sep, "#ff5c5c", "separation limit", "left", sep < clr);
-      c.hline(clr, "#ff8c42", "clearance limit", "left", clr < sep);
+      c.hline(sep, "#ff5c5c", "separation limit", "left");
+      c.hline(clr, "#ff8c42", "clearance limit", "right");
       drawSeries(c, sr.separation, "#4aa3ff", t0);
       drawSeries(c, sr.clearance, "#3fbf7f", t0);
       c.end();

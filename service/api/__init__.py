@@ -1,0 +1,1 @@
+"""REST + WebSocket API (docs/api.md): one router per resource."""

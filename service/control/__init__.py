@@ -1,0 +1,1 @@
+"""The control tick: loop, solver thread, fallback decisions, obstacles, metrics."""

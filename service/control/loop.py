@@ -218,7 +218,8 @@ class ControlLoop:
         mpc_obstacles = [rec.to_mpc() for rec in obstacles_now]
         visible_list = sensed(mpc_obstacles, x0[:, :3], cfg.avoidance_params.sensing_range)
         recovered, notes = recover_start(list(visible_list), x0[:, :3],
-                                         cfg.avoidance_params.r_drone)
+                                         cfg.avoidance_params.r_drone,
+                                         cfg.avoidance_params.margin)
         for note in notes:
             self.on_event("fallback", note, "warning", None)
         visible = tuple(recovered)

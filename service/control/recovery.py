@@ -1,8 +1,9 @@
 """Keep the MPC problem well-posed when a drone is already too close to an obstacle.
 
-The MPC core refuses to plan from a state within ``r_drone`` of an obstacle (the avoidance
-constraints of Eq. 8-16 would be infeasible at step 0). Refusing every tick would leave the
-fallback braking the drone *where it is*, next to the obstacle, forever. Instead the offending
+The MPC core refuses to plan from a state within ``r_drone`` of an obstacle, and within
+``r_drone + margin`` its avoidance constraints (Eq. 8-16) are violated from the first step
+(the solve fails with relaxed constraints). Failing every tick would leave the fallback braking
+the drone *where it is*, next to the obstacle, forever. Instead the offending
 obstacle is shrunk, for this solve only, until the current state is just clear of it
 (cylinder: smaller radius; prism: scaled about its centroid), so the plan's constraints push the
 drone out rather than pin it. An obstacle that would have to shrink to nothing is left out.
@@ -16,7 +17,7 @@ import numpy as np
 
 from service.mpc import Cylinder, Prism, clearance
 
-EPS_M = 0.05
+EPS_M = 0.1
 MIN_RADIUS_M = 0.05
 
 
@@ -25,13 +26,16 @@ def _ok(obstacle: Cylinder | Prism, positions: np.ndarray, need: float) -> bool:
 
 
 def recover_start(obstacles: list[Cylinder | Prism], positions: np.ndarray,
-                  r_drone: float) -> tuple[list[Cylinder | Prism], list[str]]:
-    """Obstacles adjusted so every drone starts at least ``r_drone + EPS_M`` clear of them."""
-    need = r_drone + EPS_M
+                  r_drone: float, margin: float = 0.0) -> tuple[list[Cylinder | Prism], list[str]]:
+    """Obstacles adjusted so every drone starts at least ``r_drone + margin + EPS_M`` clear of
+    them (the clearance the avoidance constraints ask for), when one is closer than
+    ``r_drone`` (the core refuses) or than ``r_drone + margin`` (the constraints would be
+    violated from the first step, and the solve fails with relaxed constraints)."""
+    need = r_drone + margin + EPS_M
     out: list[Cylinder | Prism] = []
     notes: list[str] = []
     for obs in obstacles:
-        if _ok(obs, positions, r_drone):
+        if _ok(obs, positions, r_drone + margin):
             out.append(obs)
             continue
         fixed: Cylinder | Prism | None = None
@@ -56,5 +60,5 @@ def recover_start(obstacles: list[Cylinder | Prism], positions: np.ndarray,
         else:
             out.append(fixed)
             notes.append(f"obstacle {obs.id} shrunk for this solve: a drone is within "
-                         f"{r_drone:.2f} m of it")
+                         f"{r_drone + margin:.2f} m of it")
     return out, notes

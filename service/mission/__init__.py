@@ -1,0 +1,1 @@
+"""Mission lifecycle: pure state machine, mission description and plans, async driver."""

@@ -78,7 +78,7 @@ class SimulationResult:
     reference: np.ndarray  # (T + 1, 3) reference point
     fallbacks: tuple[str, ...]  # per tick: "none" | "shifted" | "braking"
     statuses: tuple[str, ...]  # per tick solver status
-    solve_times_s: np.ndarray  # (T,)
+    solve_times_s: np.ndarray  # (T,) s, NaN where the core refused to plan
     trajectory: Trajectory  # exact piecewise-quadratic trajectory (sub-steps)
     obstacles: tuple[Any, ...]  # as defined at t = 0
     offsets: np.ndarray  # (N, 3) formation offsets (body frame), for drawing the shape
@@ -105,7 +105,7 @@ def simulate(
     inputs = np.zeros((ticks, n, 3))
     plans = np.zeros((ticks, horizon + 1, n, 6))
     states = [plant.x.copy()]
-    solve_times = np.zeros(ticks)
+    solve_times = np.full(ticks, np.nan)  # NaN where the core refused to solve
     fallbacks: list[str] = []
     statuses: list[str] = []
     failures = 0
@@ -172,7 +172,7 @@ def simulate(
         obstacles=scenario.obstacles,
         r_drone=cfg.avoidance_params.r_drone,
         goal_tolerance_m=scenario.goal_tolerance_m,
-        solve_times_s=solve_times,
+        solve_times_s=solve_times[np.isfinite(solve_times)],
         solver_failures=failures,
         fallbacks=counts,
     )

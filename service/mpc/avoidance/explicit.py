@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from ..problem import Tick
 from .nlp import PAIR_HYSTERESIS, NLPAvoidance, Selection
-from .selection import close_obstacles, close_pairs, trust_bounds, trust_radii
+from .selection import close_pairs, select, trust_radii
 
 
 class ExplicitAvoidance(NLPAvoidance):
@@ -20,10 +20,7 @@ class ExplicitAvoidance(NLPAvoidance):
     kind = "constraint"
 
     def select(self, tick: Tick) -> Selection:
-        rho = trust_radii(self.problem)
-        combos = close_obstacles(self.problem, tick, rho)
-        pairs = close_pairs(self.problem, tick, rho)
-        lbx, ubx = trust_bounds(self.problem, tick, rho, combos, pairs)
+        _, combos, pairs, lbx, ubx = select(self.problem, tick)
         return combos, pairs, {}, {}, lbx, ubx
 
     def reserve_pairs(self, tick: Tick) -> tuple[tuple[int, int], ...]:

@@ -22,7 +22,7 @@ from ..fallback import braking_plan
 from ..problem import Problem, Tick
 from .base import AvoidanceMethod
 from .nlp import PAIR_HYSTERESIS, NLPAvoidance, Selection, min_l
-from .selection import close_obstacles, close_pairs, trust_bounds, trust_radii
+from .selection import close_pairs, select, trust_radii
 
 #: Smallest l (m) an initial guess must keep to count as strictly feasible.
 REPAIR_GAP = 1e-3
@@ -40,11 +40,8 @@ class LogBarrierAvoidance(NLPAvoidance):
         self._repair: AvoidanceMethod | None = None
 
     def select(self, tick: Tick) -> Selection:
-        rho = trust_radii(self.problem)
-        combos = close_obstacles(self.problem, tick, rho)
-        pairs = close_pairs(self.problem, tick, rho)
+        _, combos, pairs, lbx, ubx = select(self.problem, tick)
         a = self.problem.config.avoidance_params.barrier_weight
-        lbx, ubx = trust_bounds(self.problem, tick, rho, combos, pairs)
         return combos, pairs, dict.fromkeys(combos, a), dict.fromkeys(pairs, a), lbx, ubx
 
     def reserve_pairs(self, tick: Tick) -> tuple[tuple[int, int], ...]:

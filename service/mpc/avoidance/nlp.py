@@ -38,7 +38,7 @@ FAR = 1e3   # distance of a parked (unused) obstacle slot
 EPS = 1e-9
 #: Obstacle slot parameters: cx cy R vx vy zmin zmax shift weight, then (nx ny b) per edge.
 BASE_PARAMS = 9
-PAIR_HYSTERESIS = 0.5
+PAIR_HYSTERESIS = 0.25
 
 
 #: (obstacle combos, pairs, weight per combo, weight per pair, lbx, ubx) of one tick.

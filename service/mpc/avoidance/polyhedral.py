@@ -40,14 +40,7 @@ from .geometry import (
     side_normal,
     support,
 )
-from .selection import (
-    close_obstacles,
-    close_pairs,
-    grow_slots,
-    slot_assignment,
-    trust_bounds,
-    trust_radii,
-)
+from .selection import close_pairs, grow_slots, select, slot_assignment
 
 INF = 1e30
 SLACK_WEIGHT = 1e4
@@ -55,7 +48,7 @@ SLACK_QUAD = 1.0
 SLACK_TOL = 1e-2
 #: Extra distance (m) on the selection thresholds when a rebuild picks the reserved pair set, so
 #: that pairs hovering around the threshold do not force rebuild after rebuild.
-PAIR_HYSTERESIS = 0.5
+PAIR_HYSTERESIS = 0.25
 OSQP_SETTINGS = dict(
     verbose=False, eps_abs=1e-4, eps_rel=1e-4, polishing=False, warm_starting=True,
     max_iter=4000, adaptive_rho=True, check_termination=10,
@@ -164,10 +157,8 @@ class PolyhedralAvoidance(AvoidanceMethod):
         cfg = prob.config
         ap = cfg.avoidance_params
         n, k, nz = lay.n, lay.k, lay.nz
-        rho = trust_radii(prob)
+        rho, combos, pairs_now, vlo, vhi = select(prob, tick)
         guess = tick.guess_x
-        pairs_now = close_pairs(prob, tick, rho)
-        combos = close_obstacles(prob, tick, rho)
         counts = np.bincount([i for i, _ in combos], minlength=n)
         need = int(counts.max()) if combos else 0
         build = 0.0
@@ -188,7 +179,6 @@ class PolyhedralAvoidance(AvoidanceMethod):
         jl, jh = lay.jerk_bounds(tick.u_prev, cfg.limits)
         lo[self._row_jerk: self._row_box] = jl
         hi[self._row_jerk: self._row_box] = jh
-        vlo, vhi = trust_bounds(prob, tick, rho, combos, pairs_now)
         lo[self._row_box: self._row_obs] = np.maximum(vlo, -INF)
         hi[self._row_box: self._row_obs] = np.minimum(vhi, INF)
         values = self._values

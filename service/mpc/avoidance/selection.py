@@ -105,3 +105,32 @@ def slot_assignment(combos: list[tuple[int, int]], n: int) -> dict[int, list[tup
         out.setdefault(o, []).append((i, int(slot_of[i])))
         slot_of[i] += 1
     return out
+
+
+def select(problem: Problem, tick: Tick) -> tuple[
+        np.ndarray, list[tuple[int, int]], tuple[tuple[int, int], ...], np.ndarray, np.ndarray]:
+    """(rho, obstacle combos, pairs, lbx, ubx) of the hard methods.
+
+    A drone whose warm start comes within trust_region of an obstacle's inflated surface
+    (clearance < R_drone + margin + trust_region somewhere) is freed from the trust region: its
+    correction may need more than one trust region, so all its pairs and obstacles reachable from
+    x0 (reach.py) enter the problem instead, and nothing is left out for it.
+    """
+    ap = problem.config.avoidance_params
+    rho = trust_radii(problem)
+    combos = set(close_obstacles(problem, tick, rho))
+    pairs = set(close_pairs(problem, tick, rho))
+    k = len(rho)
+    times = problem.config.dt * np.arange(1, k + 1)
+    free: set[int] = set()
+    for i, o in combos:
+        cl = predicted_clearance(tick.obstacles[o], tick.guess_x[1:, i, :3], times)
+        if float(np.min(cl)) < ap.r_drone + ap.margin + ap.trust_region:
+            free.add(i)
+    if free:
+        combos |= {(i, o) for i, o in tick.obstacle_pairs if i in free}
+        pairs |= {(i, j) for i, j in tick.pairs if i in free or j in free}
+    combo_list = sorted(combos)
+    pair_tuple = tuple(sorted(pairs))
+    lbx, ubx = trust_bounds(problem, tick, rho, combo_list, pair_tuple)
+    return rho, combo_list, pair_tuple, lbx, ubx
