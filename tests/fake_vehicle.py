@@ -56,6 +56,7 @@ class FakeVehicle(asyncio.DatagramProtocol):
         self.base_mode = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         self.scripts: dict[int, CommandScript] = {}
         self.received: list[Any] = []
+        self.received_at: list[float] = []  # time.monotonic() of each entry of ``received``
         self.rx_errors = 0
         self.transport: asyncio.DatagramTransport | None = None
         self._tasks: set[asyncio.Task[Any]] = set()
@@ -118,8 +119,10 @@ class FakeVehicle(asyncio.DatagramProtocol):
         except mavlink.MAVError:
             self.rx_errors += 1
             return
+        now = time.monotonic()
         for m in msgs:
             self.received.append(m)
+            self.received_at.append(now)
             if m.get_type() == "COMMAND_LONG" and m.target_system == self.sysid:
                 self._on_command(m)
 
@@ -146,3 +149,7 @@ class FakeVehicle(asyncio.DatagramProtocol):
 
     def of_type(self, name: str) -> list[Any]:
         return [m for m in self.received if m.get_type() == name]
+
+    def arrival_times(self, name: str) -> list[float]:
+        return [t for m, t in zip(self.received, self.received_at, strict=True)
+                if m.get_type() == name]

@@ -2,6 +2,7 @@
 GCS heartbeats, link loss, duplicate system ids, damaged packets, signing, setpoints."""
 
 import asyncio
+import itertools
 import math
 import os
 import time
@@ -126,14 +127,16 @@ async def test_origin_from_first_position_when_not_configured() -> None:
         assert b.vehicles[1].position == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
 
 
-async def test_gcs_heartbeat_reaches_every_peer(bridge: Bridge) -> None:
+async def test_gcs_heartbeat_reaches_every_peer_at_1hz(bridge: Bridge) -> None:
     fakes = [await _fake(bridge, s) for s in (1, 2)]
-    await asyncio.sleep(1.2)
+    await _until(lambda: all(len(f.of_type("HEARTBEAT")) >= 3 for f in fakes), 4.0)
     for f in fakes:
         hbs = f.of_type("HEARTBEAT")
-        assert hbs, "no GCS heartbeat"
         assert (hbs[0].type, hbs[0].autopilot) == (6, 8)
         assert hbs[0].get_srcSystem() == 255 and hbs[0].get_srcComponent() == 190
+        # 1 Hz: each gap about a second (wide bounds: a loaded machine delays the loop).
+        t = f.arrival_times("HEARTBEAT")
+        assert all(0.6 < b - a < 1.6 for a, b in itertools.pairwise(t)), t
 
 
 async def test_link_lost_and_regained(bridge: Bridge) -> None:

@@ -8,7 +8,8 @@ the problems sparse: a pair needs terms only if its linearisation points come cl
 2 sqrt(3) rho_s + 2 R_drone + margin at some step, a (drone, obstacle) combination only if the
 drone's clearance drops below sqrt(3) rho_s + R_drone + margin. Every other pair / obstacle is out
 of contact for every plan inside the trust region. The trust region moves with the warm start each
-tick, so the late part of the plan can change by up to trust_region per axis per tick. It is
+tick, so the late part of the plan can change by up to trust_region per axis per tick (more for a
+drone whose warm start needs a larger correction near an obstacle, see select). It is
 imposed only on drones that actually have an omitted partner (a pair or obstacle reachable from x0
 per reach.py but left out here); a drone with nothing left out flies unrestricted.
 """
@@ -25,11 +26,13 @@ from .geometry import predicted_clearance
 ROOT3 = math.sqrt(3.0)
 
 
-def trust_radii(problem: Problem) -> np.ndarray:
-    """rho_s for s = 1..K, (K,)."""
+def trust_radii(problem: Problem, extra: np.ndarray | None = None) -> np.ndarray:
+    """rho_s per drone, (K, N): min(a_max t_s^2, trust_region + extra_i)."""
     cfg = problem.config
+    n = problem.layout.n
     times = cfg.dt * np.arange(1, cfg.horizon + 1)
-    return np.minimum(cfg.limits.a_max * times**2, cfg.avoidance_params.trust_region)
+    cap = cfg.avoidance_params.trust_region + (np.zeros(n) if extra is None else extra)
+    return np.minimum(cfg.limits.a_max * times[:, None] ** 2, cap[None, :])
 
 
 def trust_bounds(problem: Problem, tick: Tick, rho: np.ndarray,
@@ -49,19 +52,20 @@ def trust_bounds(problem: Problem, tick: Tick, rho: np.ndarray,
     pos = lay.pos_idx()[1:, confined]
     centre = tick.guess_x[1:, confined, :3]
     box_lo, box_hi = lo[pos], hi[pos]
-    lo[pos] = np.clip(centre - rho[:, None, None], box_lo, box_hi)
-    hi[pos] = np.clip(centre + rho[:, None, None], box_lo, box_hi)
+    r = rho[:, confined, None]
+    lo[pos] = np.clip(centre - r, box_lo, box_hi)
+    hi[pos] = np.clip(centre + r, box_lo, box_hi)
     return lo, hi
 
 
 def pair_gaps(tick: Tick, rho: np.ndarray) -> np.ndarray:
-    """Smallest possible centre distance of each reachable pair inside the trust region."""
+    """Smallest possible centre distance of each reachable pair inside the trust regions."""
     if not tick.pairs:
         return np.zeros(0)
     ij = np.array(tick.pairs)
     c = tick.guess_x[1:, :, :3]
     d = np.linalg.norm(c[:, ij[:, 0]] - c[:, ij[:, 1]], axis=-1)  # (K, P)
-    return np.min(d - 2.0 * ROOT3 * rho[:, None], axis=0)
+    return np.min(d - ROOT3 * (rho[:, ij[:, 0]] + rho[:, ij[:, 1]]), axis=0)
 
 
 def close_pairs(problem: Problem, tick: Tick, rho: np.ndarray,
@@ -72,21 +76,28 @@ def close_pairs(problem: Problem, tick: Tick, rho: np.ndarray,
     return tuple(p for p, g in zip(tick.pairs, gaps, strict=True) if g < need)
 
 
-def close_obstacles(problem: Problem, tick: Tick, rho: np.ndarray) -> list[tuple[int, int]]:
-    """(drone, obstacle index) combinations that can come within R_drone + margin."""
-    ap = problem.config.avoidance_params
-    k = len(rho)
+def obstacle_gaps(problem: Problem, tick: Tick,
+                  rho: np.ndarray) -> dict[tuple[int, int], float]:
+    """Smallest guess clearance minus sqrt(3) rho_s of every reachable (drone, obstacle)."""
+    k = rho.shape[0]
     times = problem.config.dt * np.arange(1, k + 1)
-    out = []
+    out: dict[tuple[int, int], float] = {}
     by_obstacle: dict[int, list[int]] = {}
     for i, o in tick.obstacle_pairs:
         by_obstacle.setdefault(o, []).append(i)
     for o, drones in by_obstacle.items():
         pts = tick.guess_x[1:, drones, :3].transpose(1, 0, 2).reshape(-1, 3)
         cl = predicted_clearance(tick.obstacles[o], pts, np.tile(times, len(drones)))
-        gap = np.min(cl.reshape(len(drones), k) - ROOT3 * rho[None], axis=1)
-        out += [(i, o) for i, g in zip(drones, gap, strict=True) if g < ap.r_drone + ap.margin]
-    return sorted(out)
+        gap = np.min(cl.reshape(len(drones), k) - ROOT3 * rho[:, drones].T, axis=1)
+        out.update({(i, o): float(g) for i, g in zip(drones, gap, strict=True)})
+    return out
+
+
+def close_obstacles(problem: Problem, tick: Tick, rho: np.ndarray) -> list[tuple[int, int]]:
+    """(drone, obstacle index) combinations that can come within R_drone + margin."""
+    ap = problem.config.avoidance_params
+    gaps = obstacle_gaps(problem, tick, rho)
+    return sorted(c for c, g in gaps.items() if g < ap.r_drone + ap.margin)
 
 
 def grow_slots(current: int, need: int) -> int:
@@ -109,28 +120,28 @@ def slot_assignment(combos: list[tuple[int, int]], n: int) -> dict[int, list[tup
 
 def select(problem: Problem, tick: Tick) -> tuple[
         np.ndarray, list[tuple[int, int]], tuple[tuple[int, int], ...], np.ndarray, np.ndarray]:
-    """(rho, obstacle combos, pairs, lbx, ubx) of the hard methods.
+    """(rho (K, N), obstacle combos, pairs, lbx, ubx) of the hard methods.
 
-    A drone whose warm start comes within trust_region of an obstacle's inflated surface
-    (clearance < R_drone + margin + trust_region somewhere) is freed from the trust region: its
-    correction may need more than one trust region, so all its pairs and obstacles reachable from
-    x0 (reach.py) enter the problem instead, and nothing is left out for it.
+    A drone whose warm start comes closer than trust_region to an obstacle's inflated surface
+    (or enters it, e.g. a newly sensed or a moving obstacle) may need a larger correction than one
+    trust region: its trust region grows by that shortfall, and pairs and obstacles are selected
+    with the grown region, so the exclusion argument still holds.
     """
     ap = problem.config.avoidance_params
+    n = problem.layout.n
     rho = trust_radii(problem)
-    combos = set(close_obstacles(problem, tick, rho))
-    pairs = set(close_pairs(problem, tick, rho))
-    k = len(rho)
-    times = problem.config.dt * np.arange(1, k + 1)
-    free: set[int] = set()
-    for i, o in combos:
-        cl = predicted_clearance(tick.obstacles[o], tick.guess_x[1:, i, :3], times)
-        if float(np.min(cl)) < ap.r_drone + ap.margin + ap.trust_region:
-            free.add(i)
-    if free:
-        combos |= {(i, o) for i, o in tick.obstacle_pairs if i in free}
-        pairs |= {(i, j) for i, j in tick.pairs if i in free or j in free}
-    combo_list = sorted(combos)
-    pair_tuple = tuple(sorted(pairs))
-    lbx, ubx = trust_bounds(problem, tick, rho, combo_list, pair_tuple)
-    return rho, combo_list, pair_tuple, lbx, ubx
+    combos = close_obstacles(problem, tick, rho)
+    if combos:
+        k = rho.shape[0]
+        times = problem.config.dt * np.arange(1, k + 1)
+        extra = np.zeros(n)
+        for i, o in combos:
+            cl = predicted_clearance(tick.obstacles[o], tick.guess_x[1:, i, :3], times)
+            short = ap.r_drone + ap.margin + ap.trust_region - float(np.min(cl))
+            extra[i] = max(extra[i], short)
+        if np.any(extra > 0):
+            rho = trust_radii(problem, np.maximum(extra, 0.0))
+            combos = close_obstacles(problem, tick, rho)
+    pairs = close_pairs(problem, tick, rho)
+    lbx, ubx = trust_bounds(problem, tick, rho, combos, pairs)
+    return rho, combos, pairs, lbx, ubx
