@@ -119,6 +119,8 @@ class MPCConfig:
     limits: Limits = field(default_factory=Limits)
     weights: Weights = field(default_factory=Weights)
     avoidance_params: AvoidanceParams = field(default_factory=AvoidanceParams)
+    #: IPOPT iteration cap of the NLP methods (explicit, log-barrier); the OSQP methods use
+    #: OSQP's own limit.
     max_iter: int = 100
 
     def __post_init__(self) -> None:

@@ -1,7 +1,8 @@
 """Collision-avoidance methods of Section II-D, one module each, chosen by name.
 
-``explicit`` (Eq. 8, NLP), ``penalty-linear`` (Eq. 9, 11-14, NLP), ``log-barrier`` (Eq. 10, NLP),
-``polyhedral`` (Eq. 15-16, QP via OSQP). All share :class:`AvoidanceMethod`.
+``explicit`` (Eq. 8, NLP via IPOPT), ``penalty-linear`` (Eq. 9, 11-14; l linearised at the warm
+start, a QP via OSQP), ``log-barrier`` (Eq. 10, NLP via IPOPT), ``polyhedral`` (Eq. 15-16, QP via
+OSQP). All share :class:`AvoidanceMethod`; selection.py decides which obstacles and pairs enter.
 """
 
 from __future__ import annotations
