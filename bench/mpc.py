@@ -79,14 +79,19 @@ def _with_drones(base: Scenario, n: int) -> Scenario:
 
 
 def _with_obstacles(base: Scenario, m: int, seed: int = 0) -> Scenario:
-    """Case 2's fleet with m static cylinders beside its path, all within sensing range."""
+    """Case 2's fleet with m static cylinders lining its path.
+
+    They stand in two rows just outside the drones' tracks (|y| 2.7-4.5 m, the tracks are at
+    +-1.4 m), close enough for every method to take them into its problem - the core leaves out
+    obstacles it cannot reach within the horizon - without blocking the way.
+    """
     rng = np.random.default_rng(seed)
     obstacles = []
     while len(obstacles) < m:
-        x = rng.uniform(2.0, 28.0)
-        y = rng.choice([-1.0, 1.0]) * rng.uniform(3.6, 8.0)
-        r = rng.uniform(0.3, 0.6)
-        if all(math.hypot(x - o.center[0], y - o.center[1]) > r + o.radius + 0.5
+        x = rng.uniform(2.0, 34.0)
+        y = rng.choice([-1.0, 1.0]) * rng.uniform(2.7, 4.5)
+        r = rng.uniform(0.2, 0.4)
+        if all(math.hypot(x - o.center[0], y - o.center[1]) > r + o.radius + 0.3
                for o in obstacles):
             obstacles.append(Cylinder(id=f"b{len(obstacles)}", center=(x, y), radius=r))
     return dataclasses.replace(base, obstacles=tuple(obstacles))

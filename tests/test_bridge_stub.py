@@ -190,15 +190,21 @@ async def _land(bridge: Bridge, ids: list[int]) -> None:
                  30 / TIME_SCALE + 10, "landing and disarm")
 
 
-def _check_fleet_frame(bridge: Bridge, fleet: StubFleet) -> None:
-    """Vehicle i's home is i * spacing east of vehicle 0's: the common frame must show that."""
+def _check_fleet_frame(bridge: Bridge, fleet: StubFleet, *, origin_is_home0: bool) -> None:
+    """Vehicle i's home is i * spacing east of vehicle 0's: the common frame must show that,
+    relative to vehicle 0 always, absolutely when the fleet origin is vehicle 0's home."""
     snap = bridge.snapshot()
+    b0, t0 = snap[1].position, fleet.vehicles[0].state.position
     for i, v in enumerate(fleet.vehicles):
         st = snap[v.sysid]
         true = v.state.position  # local NED about its own home
         east_home = i * fleet.config.spacing_m
-        assert st.position[0] == pytest.approx(true[0], abs=0.1)
-        assert st.position[1] - east_home == pytest.approx(true[1], abs=0.1)
+        rel = (st.position[0] - b0[0], st.position[1] - b0[1] - east_home, st.position[2] - b0[2])
+        assert rel == pytest.approx((true[0] - t0[0], true[1] - t0[1], true[2] - t0[2]), abs=0.1)
+        if origin_is_home0:
+            assert st.position[0] == pytest.approx(true[0], abs=0.1)
+            assert st.position[1] - east_home == pytest.approx(true[1], abs=0.1)
+            assert st.position[2] == pytest.approx(true[2], abs=0.1)
 
 
 @pytest.mark.timeout(120)
@@ -211,9 +217,9 @@ async def test_eight_vehicles_on_one_link() -> None:
         assert ids == list(range(1, 9))
         assert {bridge.vehicles[s].autopilot for s in ids} == {"px4"}
         await _take_off(bridge, fleet, ids)
-        _check_fleet_frame(bridge, fleet)
+        _check_fleet_frame(bridge, fleet, origin_is_home0=True)
         await _fly_profile(bridge, fleet, ids)
-        _check_fleet_frame(bridge, fleet)
+        _check_fleet_frame(bridge, fleet, origin_is_home0=True)
         await _land(bridge, ids)
         stats = bridge.stats()
         assert stats.total.bad_crc == 0 and stats.total.parse_errors == 0
@@ -233,7 +239,9 @@ async def test_eight_vehicles_on_eight_links_mixed_autopilots() -> None:
         # No configured origin: the first vehicle's position became the fleet origin.
         assert bridge.origin is not None
         await _take_off(bridge, fleet, ids)
+        _check_fleet_frame(bridge, fleet, origin_is_home0=False)
         await _fly_profile(bridge, fleet, ids)
+        _check_fleet_frame(bridge, fleet, origin_is_home0=False)
         await _land(bridge, ids)
         for i, s in enumerate(ids):
             assert bridge.vehicles[s].link == f"udpin://127.0.0.1:{base + i}"

@@ -88,9 +88,9 @@ class FormationMPC:
         u_prev = np.clip(u_prev, -lim.a_max, lim.a_max)
 
         rots = rotations_along(ref_vel, self._hold)
-        xd = desired_states(self.formation, ref_pos, ref_vel, self._hold)
+        xd = desired_states(self.formation, ref_pos, ref_vel, rotations=rots)
         if cfg.formation == "consensus":
-            drel = relative_targets(self.formation, ref_vel, self._hold)
+            drel = relative_targets(self.formation, ref_vel, rotations=rots)
         else:
             drel = np.zeros((k + 1, 0, 3))
         self._hold = rots[min(1, k)]

@@ -169,6 +169,18 @@ def rotations_along(ref_vel: np.ndarray, hold: np.ndarray | None = None) -> np.n
     heading psi (the yaw is then undefined).
     """
     vel = np.asarray(ref_vel, dtype=float)
+    horiz = np.hypot(vel[:, 0], vel[:, 1])
+    if vel.shape[0] and np.all(horiz >= REST_SPEED):
+        # Common case, vectorised: always moving with a defined heading.
+        psi = np.arctan2(vel[:, 1], vel[:, 0])
+        gamma = np.arctan2(-vel[:, 2], horiz)
+        cp, sp, cg, sg = np.cos(psi), np.sin(psi), np.cos(gamma), np.sin(gamma)
+        zero = np.zeros_like(psi)
+        return np.stack([
+            np.stack([cp * cg, -sp, cp * sg], axis=-1),
+            np.stack([sp * cg, cp, sp * sg], axis=-1),
+            np.stack([-sg, zero, cg], axis=-1),
+        ], axis=1)
     rots = np.empty((vel.shape[0], 3, 3))
     last = None if hold is None else np.asarray(hold, dtype=float)
     last_psi = None
@@ -212,8 +224,10 @@ def desired_states(
     ref_pos: np.ndarray,
     ref_vel: np.ndarray,
     hold: np.ndarray | None = None,
+    rotations: np.ndarray | None = None,
 ) -> np.ndarray:
-    """Desired state of every drone at every step, (T, N, 6), Eq. 3.
+    """Desired state of every drone at every step, (T, N, 6), Eq. 3 (``rotations``: the
+    (T, 3, 3) result of :func:`rotations_along` when the caller has it already).
 
     Position: reference position + R(v_ref) @ offset_i; velocity: the reference velocity.
     """
@@ -225,7 +239,7 @@ def desired_states(
         )
     if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(vel))):
         raise FormationError("ref_pos and ref_vel must be finite")
-    rots = rotations_along(vel, hold)
+    rots = rotations_along(vel, hold) if rotations is None else rotations
     out = np.empty((pos.shape[0], spec.n, 6))
     out[:, :, :3] = pos[:, None, :] + np.einsum("tab,nb->tna", rots, spec.offsets)
     out[:, :, 3:] = vel[:, None, :]
@@ -233,7 +247,9 @@ def desired_states(
 
 
 def relative_targets(spec: FormationSpec, ref_vel: np.ndarray,
-                     hold: np.ndarray | None = None) -> np.ndarray:
+                     hold: np.ndarray | None = None,
+                     rotations: np.ndarray | None = None) -> np.ndarray:
     """D_ij(s) of Eq. 7 in NED per step and edge, (T, E, 3): the body-frame D rotated by Eq. 3."""
-    rots = rotations_along(np.asarray(ref_vel, dtype=float), hold)
+    rots = rotations_along(np.asarray(ref_vel, dtype=float), hold) if rotations is None \
+        else rotations
     return np.einsum("tab,eb->tea", rots, spec.edge_relative())

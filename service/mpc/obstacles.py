@@ -6,6 +6,7 @@ means z < z_min. Moving obstacles keep a constant horizontal velocity; :func:`at
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass, replace
@@ -89,6 +90,11 @@ class Prism:
 
     def edges(self) -> tuple[np.ndarray, np.ndarray]:
         """Outward unit normals (E, 2) and offsets (E,): inside means normals @ p <= offsets."""
+        return self._edge_data
+
+    @functools.cached_property
+    def _edge_data(self) -> tuple[np.ndarray, np.ndarray]:
+        # Cached in the instance dict (allowed on a frozen dataclass); the obstacle is immutable.
         v = np.array(self.vertices)
         d = np.roll(v, -1, axis=0) - v
         normals = np.stack([d[:, 1], -d[:, 0]], axis=1)
