@@ -79,21 +79,26 @@ def _with_drones(base: Scenario, n: int) -> Scenario:
 
 
 def _with_obstacles(base: Scenario, m: int, seed: int = 0) -> Scenario:
-    """Case 2's fleet with m static cylinders lining its path.
+    """Case 2's fleet with m small static cylinders lining the first 10 m of its path.
 
-    They stand in two rows just outside the drones' tracks (|y| 2.7-4.5 m, the tracks are at
-    +-1.4 m), close enough for every method to take them into its problem - the core leaves out
-    obstacles it cannot reach within the horizon - without blocking the way.
+    Two rows hug the outside of the drones' tracks (|y| 1.95-2.8 m, tracks at +-1.4 m), so the
+    fleet brushes past all of them within the timed ticks: the core leaves out obstacles that
+    cannot come into contact within its horizon / trust region, and obstacles further away would
+    not be in its problem at all (the tables print the terms that were).
     """
     rng = np.random.default_rng(seed)
-    obstacles = []
-    while len(obstacles) < m:
-        x = rng.uniform(2.0, 34.0)
-        y = rng.choice([-1.0, 1.0]) * rng.uniform(2.7, 4.5)
-        r = rng.uniform(0.2, 0.4)
-        if all(math.hypot(x - o.center[0], y - o.center[1]) > r + o.radius + 0.3
+    obstacles: list[Cylinder] = []
+    for _ in range(20000):
+        if len(obstacles) == m:
+            break
+        x = rng.uniform(1.5, 9.5)
+        y = rng.choice([-1.0, 1.0]) * rng.uniform(1.95, 2.8)
+        r = rng.uniform(0.15, 0.3)
+        if all(math.hypot(x - o.center[0], y - o.center[1]) > r + o.radius + 0.15
                for o in obstacles):
             obstacles.append(Cylinder(id=f"b{len(obstacles)}", center=(x, y), radius=r))
+    if len(obstacles) < m:
+        raise RuntimeError(f"only {len(obstacles)} of {m} obstacles fit")
     return dataclasses.replace(base, obstacles=tuple(obstacles))
 
 
@@ -143,7 +148,8 @@ def fig7(methods: list[str], ticks: int, probe_s: float, drones: tuple[int, ...]
             print(f"  {method:>14}  C = {c:>2}: {_short(entry)}", flush=True)
         sweeps["obstacles"][method] = {}
         for m in OBSTACLES:
-            sweeps["obstacles"][method][str(m)] = _time_ticks(_with_obstacles(b, m), ticks,
+            # Twice the ticks: the fleet has to fly past the obstacles while it is timed.
+            sweeps["obstacles"][method][str(m)] = _time_ticks(_with_obstacles(b, m), 2 * ticks,
                                                               probe_s)
             print(f"  {method:>14}  M = {m:>2}: {_short(sweeps['obstacles'][method][str(m)])}",
                   flush=True)

@@ -106,6 +106,7 @@ class VehicleRecord:
         self.last_heartbeat = time.monotonic()
         self.lost = False
         self.last_position_time = 0.0
+        self.no_fix_positions = 0   # GLOBAL_POSITION_INT ignored: lat/lon 0/0 or out of range
         self.setpoint_times: deque[float] = deque()
         self.command_rtt_ms: float | None = None
         self.packets_in = 0
@@ -183,6 +184,11 @@ class VehicleRecord:
         return events
 
     def _handle_GLOBAL_POSITION_INT(self, m: Message) -> None:
+        if not _valid_fix(m.lat, m.lon):
+            # ArduPilot streams zeros before its EKF has an origin: no position, and above all
+            # no fleet origin at (0, 0).
+            self.no_fix_positions += 1
+            return
         lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3
         self.lat, self.lon, self.alt_amsl, self.relative_alt = lat, lon, alt, m.relative_alt * 1e-3
         plane = self.frame.plane or self.frame.ensure(lat, lon, alt)
@@ -218,6 +224,8 @@ class VehicleRecord:
                                  o[2] + 0.2 * (ez - o[2]))
 
     def _handle_HOME_POSITION(self, m: Message) -> None:
+        if not _valid_fix(m.latitude, m.longitude):
+            return  # home not set yet
         lat, lon, alt = m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3
         self.home = (lat, lon, alt)
         plane = self.frame.plane or self.frame.ensure(lat, lon, alt)
@@ -254,6 +262,12 @@ class VehicleRecord:
         text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
         self.statustexts.append((m.severity, text))
         return [("statustext", {"severity": m.severity, "text": text})]
+
+
+def _valid_fix(lat_e7: int, lon_e7: int) -> bool:
+    """A usable latitude/longitude (degE7): in range and not the 0/0 sent before a fix."""
+    return (-900_000_000 < lat_e7 < 900_000_000 and -1_800_000_000 <= lon_e7 <= 1_800_000_000
+            and (lat_e7, lon_e7) != (0, 0))
 
 
 _HANDLERS: dict[int, Callable[[VehicleRecord, Message], Any]] = {

@@ -289,10 +289,13 @@ class Runtime:
         # Last seen when its last position arrived, not now: the link is declared lost only
         # after the heartbeat timeout.
         age = max(0.0, time.monotonic() - state.last_position_time) * self.config.time_scale
-        self.obstacles.add_lost_vehicle(sysid, state.position, velocity, radius,
-                                        self.now() - age, LOST_COAST_S)
-        self.emit("obstacle", f"vehicle {sysid} lost: now a moving obstacle of radius "
-                  f"{radius:.2f} m at its last position", "warning", sysid)
+        rec = self.obstacles.add_lost_vehicle(sysid, state.position, velocity, radius,
+                                              self.now() - age, LOST_COAST_S)
+        assert rec.center is not None and rec.radius is not None
+        self.emit("obstacle", f"vehicle {sysid} lost: now an obstacle of radius "
+                  f"{rec.radius:.2f} m at ({rec.center[0]:.1f}, {rec.center[1]:.1f}), covering "
+                  f"its last position and {LOST_COAST_S:g} s of coasting", "warning", sysid,
+                  obstacle=obstacle_json(rec))
 
     # ---- frames --------------------------------------------------------------------------
     def _on_tick(self, report: TickReport) -> None:

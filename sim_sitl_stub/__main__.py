@@ -26,6 +26,18 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
     return values
 
 
+def _signing_key(text: str) -> bytes:
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--signing-key: {text!r} is not hex") from None
+    if len(key) != 32:
+        raise argparse.ArgumentTypeError(
+            f"--signing-key: {len(key)} bytes, expected 32 (64 hex digits)"
+        )
+    return key
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="python -m sim_sitl_stub",
@@ -88,6 +100,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--loss", type=float, default=0.0, metavar="P", help="packet loss probability each way"
     )
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--signing-key",
+        type=_signing_key,
+        default=None,
+        metavar="HEX",
+        help="MAVLink 2 signing key, 64 hex digits (32 bytes); default: no signing",
+    )
     return p
 
 
@@ -110,6 +129,7 @@ async def run(args: argparse.Namespace) -> None:
         latency_s=args.latency,
         packet_loss=args.loss,
         seed=args.seed,
+        signing_key=args.signing_key,
     )
     fleet = StubFleet(
         args.count,

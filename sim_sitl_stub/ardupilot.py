@@ -15,7 +15,7 @@ import math
 from .config import StubConfig
 from .control import FollowSetpoint, Setpoint
 from .params import MAV_PARAM_TYPE_INT8, MAV_PARAM_TYPE_REAL32, Param
-from .personality import ACCEPTED, FAILED, SEV_CRITICAL, SEV_INFO, Autopilot
+from .personality import ACCEPTED, FAILED, SEV_CRITICAL, Autopilot
 
 MODES: dict[str, int] = {
     "STABILIZE": 0,
@@ -27,6 +27,8 @@ MODES: dict[str, int] = {
 }
 _BY_NUMBER = {v: k for k, v in MODES.items()}
 ARMABLE = frozenset({"STABILIZE", "GUIDED", "LOITER"})
+FORCE_SET = 512  # SET_POSITION_TARGET_LOCAL_NED type_mask bits
+ACCEL_IGNORE = 64 | 128 | 256
 
 
 class ArduCopter(Autopilot):
@@ -120,9 +122,11 @@ class ArduCopter(Autopilot):
     def on_setpoint(self, setpoint: Setpoint, t: float) -> None:
         if self.mode != "GUIDED" or not self.armed or self.pm.on_ground:
             return
-        if setpoint.type_mask & 512:
-            # FORCE_SET with an acceleration: ArduCopter rejects it and leaves GUIDED (observed).
-            self.core.statustext(SEV_INFO, "Guided: FORCE_SET not supported")
+        if setpoint.type_mask & FORCE_SET and setpoint.type_mask & ACCEL_IGNORE != ACCEL_IGNORE:
+            # FORCE_SET with an acceleration: ArduCopter drops the target and re-initialises
+            # GUIDED (GCS_MAVLink_Copter.cpp: mode_guided.init()), so the copter stops following
+            # and holds where it is (PROTOCOL.md: it leaves the guided target, observed).
+            self.hold()
             return
         self.follow(setpoint)
 

@@ -22,6 +22,8 @@ class StubConfig:
     noise on reported positions (telemetry only; the true state in ``vehicle.state`` is exact).
     ``latency_s`` delays every datagram in both directions; ``packet_loss`` drops each datagram
     with that probability in both directions. ``seed`` makes noise and loss reproducible.
+    ``signing_key`` (32 bytes) turns on MAVLink 2 message signing: every vehicle signs what it
+    sends and ignores frames that are unsigned or signed with another key.
     """
 
     autopilot: AutopilotName = "px4"
@@ -38,6 +40,7 @@ class StubConfig:
     latency_s: float = 0.0
     packet_loss: float = 0.0
     seed: int = 0
+    signing_key: bytes | None = None
 
     def __post_init__(self) -> None:
         if self.autopilot not in AUTOPILOTS:
@@ -61,6 +64,10 @@ class StubConfig:
             raise StubConfigError(f"StubConfig.packet_loss={self.packet_loss}: must be in [0, 1)")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise StubConfigError(f"StubConfig.seed={self.seed!r}: must be an int")
+        if self.signing_key is not None and (
+            not isinstance(self.signing_key, bytes) or len(self.signing_key) != 32
+        ):
+            raise StubConfigError("StubConfig.signing_key: must be 32 bytes (MAVLink 2 signing)")
 
 
 def _positive(config: StubConfig, *names: str) -> None:

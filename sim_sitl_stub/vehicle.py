@@ -12,6 +12,7 @@ import asyncio
 import math
 import random
 import socket
+import time
 from collections import deque
 from dataclasses import dataclass
 from typing import Any
@@ -29,6 +30,7 @@ from .telemetry import STREAM_DEFAULT_HZ, Battery, StreamScheduler, Telemetry
 
 PERSONALITIES: dict[str, type[Autopilot]] = {"px4": PX4, "ardupilot": ArduCopter}
 COMPONENT_ID = 1  # MAV_COMP_ID_AUTOPILOT1: MAVSDK ignores component 0
+SIGNING_EPOCH = 1420070400.0  # MAVLink 2 signing timestamps: 10 µs units since 2015-01-01 UTC
 FRAME_LOCAL_NED = 1
 SOCKET_RCVBUF = 1 << 20
 SETPOINT_LOG_LEN = 4096
@@ -104,6 +106,13 @@ class StubVehicle:
         self.time = clock.now
         self.mav = mavlink.MAVLink(self, srcSystem=self.sysid, srcComponent=COMPONENT_ID)
         self.mav.robust_parsing = True
+        if config.signing_key is not None:
+            # Sign everything sent; pymavlink's parser then rejects unsigned and wrongly signed
+            # frames (they come out as BAD_DATA, which no handler takes).
+            signing = self.mav.signing
+            signing.secret_key = config.signing_key
+            signing.sign_outgoing = True
+            signing.timestamp = int((time.time() - SIGNING_EPOCH) * 100_000)
         dt = 1.0 / config.physics_hz
         self.pm = PointMass(
             DynamicsParams(config.tau_s, config.a_max, config.v_max, dt, config.wind_ned)
@@ -251,11 +260,16 @@ class StubVehicle:
     def _ingest(self, data: bytes, addr: tuple[str, int]) -> None:
         if not self.running:
             return
-        self.gcs_address = addr
+        if self.config.signing_key is None:
+            self.gcs_address = addr
         try:
             msgs = self.mav.parse_buffer(data) or []
         except mavlink.MAVError:
             return
+        if self.config.signing_key is not None:
+            msgs = [m for m in msgs if m.get_type() != "BAD_DATA"]
+            if msgs:  # only a verified sender may take over the replies
+                self.gcs_address = addr
         for msg in msgs:
             self.packets_in += 1
             handler = self._handlers.get(msg.get_type())

@@ -213,6 +213,11 @@ async def test_sequence_gaps_are_drops(bridge: Bridge) -> None:
 
 async def test_setpoints_sent_now_and_rate_measured(bridge: Bridge) -> None:
     fake = await _fake(bridge, 8)
+    # Let the telemetry requests (the last is REQUEST_MESSAGE) finish: then only setpoints go out.
+    await _until(lambda: fake.of_type("COMMAND_LONG")
+                 and fake.of_type("COMMAND_LONG")[-1].command == 512)
+    await asyncio.sleep(0.05)
+    out_before, link_out_before = bridge.vehicles[8].packets_out, bridge.stats().total.packets_out
     for _ in range(10):
         bridge.send_acceleration(8, (0.5, -0.25, 0.0))
         await asyncio.sleep(0.02)
@@ -222,6 +227,11 @@ async def test_setpoints_sent_now_and_rate_measured(bridge: Bridge) -> None:
         3135, 1, 8, 1)
     assert (sp.afx, sp.afy, sp.afz) == (0.5, -0.25, 0.0)
     assert bridge.vehicles[8].setpoint_rate_hz == pytest.approx(10.0, abs=1.0)
+    # Packet counts: per vehicle exactly the setpoints; the link also carries GCS heartbeats.
+    st = bridge.vehicles[8]
+    assert st.packets_out - out_before == 10
+    assert bridge.stats().total.packets_out - link_out_before >= 10
+    assert 0 < st.packets_in <= bridge.stats().total.packets_in
     with pytest.raises(ValueError, match="finite"):
         bridge.send_acceleration(8, (math.nan, 0, 0))
     with pytest.raises(UnknownVehicleError):

@@ -16,11 +16,13 @@ import asyncio
 import itertools
 import math
 import os
+import socket
 import time
 
 os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge import Bridge, BridgeConfig, BridgeEvent
 
@@ -272,6 +274,9 @@ async def test_link_loss_and_setpoint_loss_failsafes() -> None:
             if ev.kind == "link_lost":
                 lost = ev
         assert lost.sysid == 1
+        # Marked lost once its heartbeat is 3 s old (not earlier), a housekeeping tick (0.1 s)
+        # later (slack for a loaded machine); its last heartbeat came before the stop.
+        assert 3.0 <= lost.data["heartbeat_age_s"] < 3.0 + 0.5
         assert time.monotonic() - t_stop < 3.0 + 0.5
         assert bridge.vehicles[1].lost and not bridge.vehicles[2].lost
         assert not streaming.done()
@@ -295,3 +300,46 @@ async def test_link_loss_and_setpoint_loss_failsafes() -> None:
         assert math.hypot(*ap.velocity[:2]) < 0.15, ap.velocity
         assert ap.landed_state == "in_air"
         assert bridge.vehicles[3].setpoint_rate_hz == 0.0
+
+
+def _command_frame(target: int, command: int, p1: float, p2: float = 0.0,
+                   key: bytes | None = None) -> bytes:
+    mav = mavlink.MAVLink(None, srcSystem=200, srcComponent=190)
+    if key is not None:
+        mav.signing.secret_key = key
+        mav.signing.sign_outgoing = True
+        mav.signing.timestamp = int((time.time() - 1420070400) * 100_000)
+    return mavlink.MAVLink_command_long_message(target, 1, command, 0, p1, p2, 0, 0, 0, 0,
+                                                0).pack(mav)
+
+
+@pytest.mark.timeout(60)
+async def test_signed_link_between_bridge_and_stubs() -> None:
+    """MAVLink 2 signing end to end: the bridge and vehicle 1 share a key, vehicle 2 has another.
+    Only vehicle 1 is found and commanded; frames unsigned or signed with another key change
+    nothing on either stub and do not take over where it sends."""
+    key = bytes(range(100, 132))
+    base = free_udp_base_port(2)
+    good = StubFleet(1, _cfg(signing_key=key), base_port=base)
+    wrong = StubFleet(1, _cfg(signing_key=bytes(32)), base_port=base + 1)
+    async with good, wrong, Bridge(BridgeConfig(
+            links=(f"udpin://127.0.0.1:{base}", f"udpin://127.0.0.1:{base + 1}"),
+            signing_key=key)) as bridge:
+        assert await bridge.wait_for_vehicles(1, timeout_s=10) == [1]
+        await good.sleep(1.0)  # the wrong-key vehicle has had time to be heard too
+        assert list(bridge.vehicles) == [1]
+        stats = bridge.stats()
+        assert stats.links[f"udpin://127.0.0.1:{base + 1}"].signature_rejected > 0
+        assert stats.links[f"udpin://127.0.0.1:{base}"].signature_rejected == 0
+        await _arm_all(bridge, [1])  # the stub verified the bridge's signed commands
+        assert good.vehicles[0].state.armed
+        # An intruder: arm the other vehicle with the bridge's key, disarm ours unsigned.
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as intruder:
+            intruder.bind(("127.0.0.1", 0))
+            intruder.sendto(_command_frame(1, 400, 1.0, key=key),
+                            wrong.vehicles[0].local_address)
+            intruder.sendto(_command_frame(1, 400, 0.0, 21196.0), good.vehicles[0].local_address)
+            await good.sleep(0.5)
+        assert good.vehicles[0].state.armed and not wrong.vehicles[0].state.armed
+        assert good.vehicles[0].gcs_address == bridge.links[0].transport.local_address[:2]
+        assert wrong.vehicles[0].gcs_address == ("127.0.0.1", base + 1)

@@ -109,12 +109,10 @@ async def test_case2_flown_to_completion_then_replayed(tmp_path: Path):
         await wait_fleet(c, 4)
         r = await c.put("/api/mission", json={"type": "case2", "altitude_m": 10})
         assert r.status_code == 200, r.text
-        # Operator tuning for a shared 2-core test machine: a shorter horizon halves the solve
-        # time (K = 12, C = 6), and 0.4 m of margin covers the stubs' 0.15 s acceleration lag,
-        # which the MPC's double integrator does not model.
-        r = await c.put("/api/controller", json={"horizon": 12, "control_horizon": 6,
-                                                 "avoidance_params": {"margin": 0.4}})
-        assert r.status_code == 200 and r.json()["avoidance_params"]["margin"] == 0.4
+        # The scenario's own controller settings (K = 20, C = 10, margin 0.2 m), untuned.
+        ctl = (await c.get("/api/controller")).json()
+        assert (ctl["horizon"], ctl["control_horizon"]) == (20, 10)
+        assert ctl["avoidance_params"]["margin"] == 0.2
         r = await c.post("/api/mission/start")
         assert r.status_code == 200 and r.json()["state"] == "preparing"
         await fly_until(c, {"flying"}, 40)
@@ -135,6 +133,7 @@ async def test_case2_flown_to_completion_then_replayed(tmp_path: Path):
                 break
             await asyncio.sleep(0.05)
     assert metrics["collisions"] == 0, [e for e in ws.events if e["kind"] == "collision"]
+    assert metrics["worst_clearance_m"] >= metrics["safety"]["clearance_m"], metrics
     assert metrics["formation_error_m"] < FORMATION_ERROR_BOUND_M, metrics
     assert ws.min_separation >= metrics["safety"]["separation_m"], ws.min_separation
     frame = ws.frames[-1][1]

@@ -46,5 +46,5 @@ def test_shape_edges_follow_the_formation() -> None:
 
     square = np.array([[1.0, 1, 0], [-1, 1, 0], [-1, -1, 0], [1, -1, 0]])
     assert sorted(shape_edges(square)) == [(0, 1), (0, 3), (1, 2), (2, 3)]  # sides, no diagonals
-    two_groups = np.vstack([square, square + [20.0, 0, 0]])
+    two_groups = np.vstack([square, square + np.array([20.0, 0, 0])])
     assert all((i < 4) == (j < 4) for i, j in shape_edges(two_groups))

@@ -105,3 +105,9 @@ def test_parser_and_mixed_autopilots() -> None:
     assert args.home == (47.1, 8.2, 400.0) and args.wind == (1.0, 0.0, 0.0)
     assert autopilot_list("mixed", 3) == ["px4", "ardupilot", "px4"]
     assert autopilot_list("ardupilot", 2) == ["ardupilot", "ardupilot"]
+    assert args.signing_key is None
+    key = bytes(range(32))
+    assert build_parser().parse_args(["--signing-key", key.hex()]).signing_key == key
+    for bad in ("zz", "00" * 31):
+        with pytest.raises(SystemExit):
+            build_parser().parse_args(["--signing-key", bad])

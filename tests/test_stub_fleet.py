@@ -36,6 +36,7 @@ def test_free_udp_base_port_gives_bindable_consecutive_ports() -> None:
         ({"home": (95.0, 0.0, 0.0)}, "home"),
         ({"tau_s": -0.1}, "tau_s"),
         ({"wind_ned": (1.0, math.nan, 0.0)}, "wind_ned"),
+        ({"signing_key": b"short"}, "signing_key"),
     ],
 )
 def test_config_errors_name_the_field(kwargs: dict, field: str) -> None:

@@ -166,6 +166,30 @@ def test_ardupilot_force_set_is_rejected() -> None:
     assert abs(v.pm.v[0]) < 0.05
 
 
+def test_ardupilot_force_set_with_acceleration_drops_the_running_target() -> None:
+    # ArduCopter re-initialises GUIDED on FORCE_SET + acceleration: the copter that was
+    # following an acceleration target stops and holds, still in GUIDED.
+    v, clock = make("ardupilot")
+    ap = v.autopilot
+    ap.set_mode(1, 4, 0, clock.now)
+    ap.arm(clock.now)
+    ap.takeoff((0,) * 6 + (3.0,), clock.now)
+    run(v, clock, 4.0)
+    run(v, clock, 1.0, setpoint_hz=10.0, accel=(1.0, 0.0, 0.0))
+    assert v.pm.v[0] > 0.5
+    sp = Setpoint.from_fields(clock.now, ACCEL_ONLY | 512, (0, 0, 0), (0, 0, 0), (1.0, 0, 0))
+    ap.on_setpoint(sp, clock.now)
+    run(v, clock, 2.5)  # within GUID_TIMEOUT (3 s): only the FORCE_SET can have stopped it
+    assert math.sqrt(sum(c * c for c in v.pm.v)) < 0.1
+    assert ap.mode == "GUIDED" and ap.armed
+    # FORCE_SET with the acceleration ignored (a position target) is accepted.
+    p = v.pm.p
+    sp = Setpoint.from_fields(clock.now, 3576 | 512, (p[0] + 2.0, p[1], p[2]), (0, 0, 0), (0, 0, 0))
+    ap.on_setpoint(sp, clock.now)
+    run(v, clock, 5.0)
+    assert v.pm.p[0] == pytest.approx(sp.position[0], abs=0.1)
+
+
 def test_ardupilot_takeoff_refused_when_flying_or_nan() -> None:
     v, clock = make("ardupilot")
     ap = v.autopilot

@@ -135,17 +135,18 @@ async def test_bridge_records_in_and_out_and_mavlogdump_reads_it(tmp_path: Path)
     assert [t[0] for t in theirs] == kinds
     assert [t[1] for t in theirs] == pytest.approx(ts, abs=1e-5)
     assert [t[2] for t in theirs] == [r.raw for r in recs]
+    # mavlogdump.py prints every record, in order, stamped with the record's own timestamp
+    # (to the centisecond), source and sequence number.
     proc = await asyncio.create_subprocess_exec(
-        sys.executable, str(MAVLOGDUMP), "--types",
-        "GLOBAL_POSITION_INT,SET_POSITION_TARGET_LOCAL_NED", str(path),
+        sys.executable, str(MAVLOGDUMP), "--show-source", "--show-seq", str(path),
         stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
     stdout, stderr = await asyncio.wait_for(proc.communicate(), 60)
     assert proc.returncode == 0, stderr.decode()
     lines = [ln for ln in stdout.decode().splitlines() if ln.strip()]
-    assert len(lines) == kinds.count("GLOBAL_POSITION_INT") + 5
+    assert len(lines) == len(recs)
+    for ln, r in zip(lines, recs, strict=True):
+        stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(r.t_unix))
+        assert ln.startswith(f"{stamp}.{int(r.t_unix * 100.0) % 100:02d}: {r.msg.get_type()} "), ln
+        assert ln.endswith(f" srcSystem={r.msg.get_srcSystem()} srcComponent="
+                           f"{r.msg.get_srcComponent()} seq={r.msg.get_seq()}"), ln
     assert sum("type_mask : 3135" in ln for ln in lines) == 5
-    # mavlogdump prints each record's own timestamp: the first one matches ours to the ms.
-    first = next(r for r in recs if r.msg.get_type() in ("GLOBAL_POSITION_INT",
-                                                         "SET_POSITION_TARGET_LOCAL_NED"))
-    stamp = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(first.t_unix))
-    assert lines[0].startswith(stamp)

@@ -64,6 +64,24 @@ def test_local_offset_estimate_corrects_for_time_skew() -> None:
     assert rec.to_local((11.0, 6.0, -3.0)) == pytest.approx((1.0, 1.0, -3.0), abs=0.02)
 
 
+def test_no_fix_positions_set_neither_position_nor_fleet_origin() -> None:
+    # ArduPilot streams GLOBAL_POSITION_INT / HOME_POSITION with lat = lon = 0 before its EKF
+    # has an origin; a bridge without a configured origin must not put the fleet at (0, 0).
+    frame = FleetFrame(None)
+    rec = VehicleRecord(1, "test", frame)
+    _apply(rec, mavlink.MAVLink_global_position_int_message(100, 0, 0, 0, 0, 0, 0, 0, 0))
+    _apply(rec, mavlink.MAVLink_home_position_message(0, 0, 0, 0.0, 0.0, 0.0, [1, 0, 0, 0],
+                                                      0, 0, 0))
+    _apply(rec, mavlink.MAVLink_global_position_int_message(
+        100, 950_000_000, 80_000_000, 0, 0, 0, 0, 0, 0))  # 95 deg: out of range
+    assert rec.position is None and rec.home is None and frame.plane is None
+    assert rec.no_fix_positions == 2
+    _apply(rec, mavlink.MAVLink_global_position_int_message(
+        200, 470_000_000, 80_000_000, 500_000, 0, 0, 0, 0, 0))
+    assert frame.plane is not None and frame.plane.origin == pytest.approx(ORIGIN)
+    assert rec.position == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
+
+
 def test_statustext_event() -> None:
     rec = _rec()
     ev = _apply(rec, mavlink.MAVLink_statustext_message(4, b"PreArm: EKF not ready"))

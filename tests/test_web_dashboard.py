@@ -37,16 +37,21 @@ def service(workdir: Path) -> Iterator[ws.Served]:
 
 
 @pytest.fixture(scope="module")
-def page(service: ws.Served) -> Iterator[Any]:
-    with ws.chromium_browser() as browser:
-        context = browser.new_context(viewport={"width": 1600, "height": 1000})
-        page = context.new_page()
-        page.console_errors = []
-        page.on("console", lambda m: m.type == "error" and page.console_errors.append(m.text))
-        page.on("pageerror", lambda e: page.console_errors.append(f"uncaught: {e}"))
-        page.goto(service.base_url + "/")
-        yield page
-        context.close()
+def browser() -> Iterator[Any]:
+    with ws.chromium_browser() as b:
+        yield b
+
+
+@pytest.fixture(scope="module")
+def page(browser: Any, service: ws.Served) -> Iterator[Any]:
+    context = browser.new_context(viewport={"width": 1600, "height": 1000})
+    page = context.new_page()
+    page.console_errors = []
+    page.on("console", lambda m: m.type == "error" and page.console_errors.append(m.text))
+    page.on("pageerror", lambda e: page.console_errors.append(f"uncaught: {e}"))
+    page.goto(service.base_url + "/")
+    yield page
+    context.close()
 
 
 def api(service: ws.Served, method: str, path: str, **kwargs: Any) -> Any:
@@ -235,6 +240,11 @@ def test_replay_plays(page: Any, service: ws.Served, workdir: Path) -> None:
         p0 = page.evaluate("window.gcs.store.replay.position_s")
         page.wait_for_function(f"window.gcs.store.replay.position_s > {p0} + 0.5", timeout=10000)
         assert page.evaluate("window.gcs.store.vehicles.size") >= 1
+        # the fleet cannot be commanded while a replay is shown (the service would refuse)
+        page.wait_for_function(
+            "document.querySelector('#mission-buttons [data-cmd=start]').disabled", timeout=5000
+        )
+        assert "replay" in (page.get_attribute("#mission-buttons [data-cmd=start]", "title") or "")
         shot(page, "04-replay")
         page.click("#rp-pause")
         wait_until("replay paused", lambda: replay().get("paused"), 5.0, second)
@@ -243,3 +253,86 @@ def test_replay_plays(page: Any, service: ws.Served, workdir: Path) -> None:
         assert page.console_errors == []
     finally:
         ws.stop(second)
+
+
+def test_lost_vehicle_is_shown_and_hold_stops_the_rest(browser: Any, tmp_path: Path) -> None:
+    """A stub goes silent mid-flight (the harness stops it in-process): its row turns red with
+    LOST and a growing heartbeat age, the map draws it grey and labelled LOST, the event log says
+    so, and the autopilot Hold stops the others while its failure on the lost one is reported."""
+    served = ws.start_harness(tmp_path, count=4, scenario="case2", time_scale=3.0)
+    try:
+        context = browser.new_context(viewport={"width": 1600, "height": 1000})
+        page = context.new_page()
+        errors: list[str] = []
+        page.on("console", lambda m: m.type == "error" and errors.append(m.text))
+        page.on("pageerror", lambda e: errors.append(f"uncaught: {e}"))
+        page.goto(served.base_url + "/")
+        page.wait_for_function("window.gcs.store.vehicles.size === 4", timeout=15000)
+        hold = page.locator("#mission-buttons [data-cmd=hold]")
+        disarm = page.locator("#mission-buttons [data-cmd=disarm]")
+        assert hold.is_disabled() and disarm.is_disabled()  # nothing armed yet
+        page.wait_for_function(
+            "!document.querySelector('#mission-buttons [data-cmd=start]').disabled",
+            timeout=10000,
+        )
+        page.click("#mission-buttons [data-cmd=start]")
+        wait_until(
+            "mission flying",
+            lambda: api(served, "GET", "/api/mission")["state"] == "flying",
+            60.0,
+            served,
+        )
+        page.wait_for_function(
+            "!document.querySelector('#mission-buttons [data-cmd=hold]').disabled",
+            timeout=5000,
+        )
+        assert disarm.is_disabled()  # never offered in the air
+
+        ws.silence_last_vehicle(served)
+        row = page.locator("#fleet-table tbody tr[data-id='4']")
+        page.wait_for_selector("#fleet-table tbody tr.lost[data-id='4']", timeout=15000)
+        assert page.locator("#fleet-table tbody tr.lost").count() == 1
+        cells = row.locator("td").all_inner_texts()
+        assert "LOST" in cells[5], cells
+        assert float(cells[6].split()[0]) >= 2.0, cells  # heartbeat age, in seconds
+        page.wait_for_function("window.gcs.store.vehicles.get(4)?.lost === true", timeout=5000)
+        page.wait_for_function(
+            "[...document.querySelectorAll('#event-log li')]"
+            ".some(li => li.textContent.includes('link lost'))",
+            timeout=5000,
+        )
+        # drawn grey: the pixel at its centre on the map is the lost colour
+        page.evaluate("window.gcs.map.fit()")
+        page.wait_for_timeout(300)
+        rgb = page.evaluate(
+            """() => {
+                const m = window.gcs.map;
+                const p = window.gcs.store.vehicles.get(4).position;
+                const [sx, sy] = m.view.toScreen(p[0], p[1]);
+                const d = m.dpr;
+                return [...m.ctx.getImageData(Math.round(sx * d), Math.round(sy * d), 1, 1).data];
+            }"""
+        )
+        assert rgb[:3] == [0x44, 0x4C, 0x57], rgb
+        shot(page, "05-lost-vehicle")
+
+        hold.click()
+        # the three live vehicles go to the autopilot's hold; vehicle 4 cannot answer
+        wait_until(
+            "the live vehicles holding",
+            lambda: all(
+                v["mode"] in ("AUTO.LOITER", "LOITER")
+                for v in api(served, "GET", "/api/fleet")["vehicles"]
+                if not v["link"]["lost"]
+            ),
+            15.0,
+            served,
+        )
+        page.wait_for_selector("#error-banner:not([hidden])", timeout=10000)
+        banner = page.inner_text("#error-text")
+        assert "vehicle 4" in banner, banner
+        shot(page, "06-hold-after-loss")
+        assert errors == []
+        context.close()
+    finally:
+        ws.stop(served)

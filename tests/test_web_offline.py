@@ -101,11 +101,15 @@ def test_error_messages_in_words(page: Any) -> None:
 
 
 def test_controller_422_shown_and_valid_change_applied(page: Any, fake: ws.Served) -> None:
+    page.click("#error-close")
+    map_before = page.locator("#map").bounding_box()
     page.fill("#ctrl-form input[name=control_horizon]", "30")
     page.click("#ctrl-apply")
     page.wait_for_function("document.querySelector('#ctrl-status').textContent.includes('horizon')")
     assert page.inner_text("#ctrl-status") == "Field 'horizon': must be ≥ control horizon"
     assert "Field 'horizon'" in page.inner_text("#error-banner")
+    # the banner has its own strip: the map does not jump under the operator's cursor
+    assert page.locator("#map").bounding_box() == map_before
     assert api(fake, "/api/controller")["control_horizon"] == 10
     page.fill("#ctrl-form input[name=control_horizon]", "8")
     page.fill("#ctrl-form input[name='weights.q_pos']", "2.5")
@@ -148,15 +152,20 @@ def test_waypoints_edited_on_the_map(page: Any, fake: ws.Served) -> None:
     click_world(page, 25.0, 35.0, button="right")  # right-click deletes the point under the cursor
     click_world(page, 30.0, 40.0)
     assert page.locator("#wp-list li").count() == before + 2
+    # a click on the first leg inserts a waypoint there, not at the end
+    (n0, e0), (n1, e1) = original[0]["position"][:2], (x0 + 6.0, y0)
+    click_world(page, (n0 + n1) / 2, (e0 + e1) / 2)
+    assert page.locator("#wp-list li").count() == before + 3
     page.fill("#wp-speed", "3")
     page.click("#wp-apply")
     page.wait_for_selector("#waypoint-panel[hidden]", state="attached", timeout=5000)
     wps = api(fake, "/api/mission")["mission"]["waypoints"]
-    assert len(wps) == before + 2
+    assert len(wps) == before + 3
+    assert math.dist(wps[1]["position"][:2], [(n0 + n1) / 2, (e0 + e1) / 2]) < 0.5
     assert math.dist(wps[-2]["position"][:2], [10.0, 20.0]) < 0.5
     assert math.dist(wps[-1]["position"][:2], [30.0, 40.0]) < 0.5
     assert wps[-1]["speed"] == 3
-    assert math.dist(wps[1]["position"][:2], [x0 + 6.0, y0]) < 0.5
+    assert math.dist(wps[2]["position"][:2], [x0 + 6.0, y0]) < 0.5
     assert wps[0]["position"] == original[0]["position"]
 
 
@@ -205,15 +214,21 @@ def test_start_needs_the_token_and_warnings_show(page: Any, fake: ws.Served) -> 
         "document.querySelector('#mission-state').textContent.includes('flying')", timeout=5000
     )
     assert api(fake, "/api/mission")["state"] == "flying"
-    # buttons follow "allowed": flying -> pause/abort/land on, start/resume off
+    # buttons follow "allowed": flying -> pause/abort/land on, start/resume off; the
+    # autopilot hold is offered while armed, disarm is not (the fleet is in the air)
+    page.wait_for_function("window.gcs.controls.anyArmed", timeout=5000)
     enabled = page.evaluate(
         "[...document.querySelectorAll('#mission-buttons button')]"
         ".filter(b => !b.disabled).map(b => b.dataset.cmd)"
     )
-    assert sorted(enabled) == ["abort", "land", "pause"]
+    assert sorted(enabled) == ["abort", "hold", "land", "pause"]
+    disarm = page.locator("#mission-buttons [data-cmd=disarm]")
+    assert "flying" in (disarm.get_attribute("title") or "")
     # 0.5 m spacing is below the 0.8 m separation line: banner, highlighted rows
     page.wait_for_selector("#warning-banner:not([hidden])", timeout=5000)
-    assert "Drones too close" in page.inner_text("#warning-banner")
+    banner = page.inner_text("#warning-banner")
+    assert "Drones closer than allowed" in banner, banner
+    assert " < 0.80 m allowed" in banner, banner  # the number is below the line it names
     assert page.locator("#fleet-table tr.warn").count() >= 2
     page.wait_for_function("window.gcs.store.series.solve.length > 20", timeout=10000)
     Path(ws.SCREENSHOTS).mkdir(parents=True, exist_ok=True)
@@ -237,6 +252,25 @@ def test_buffers_are_bounded(page: Any) -> None:
     assert sizes["bytes"] == 200
     assert len(set(sizes["trails"])) == 1  # fixed-size storage, whatever the flight length
     assert sizes["log"] <= 300
+
+
+def test_repeated_events_are_counted_not_repeated(page: Any) -> None:
+    texts = page.evaluate(
+        """() => {
+            const log = window.gcs.log;
+            log.clear();
+            const e = {kind: "fallback", message: "shifted: solve missed its deadline",
+                       level: "warning", vehicle: null};
+            for (let i = 0; i < 5; i++) log.add(e);
+            log.add({kind: "link_lost", message: "vehicle 3: link lost", level: "warning",
+                     vehicle: 3});
+            log.add(e);
+            return [...document.querySelectorAll('#event-log li')].map(li => li.textContent);
+        }"""
+    )
+    assert len(texts) == 3, texts
+    assert texts[0].endswith("deadline ×5") and "link lost" in texts[1], texts
+    assert "×" not in texts[2], texts
 
 
 def test_replay_seek_and_speed(page: Any, fake: ws.Served) -> None:

@@ -689,6 +689,61 @@ def run_fake(port: int, options: dict[str, Any]) -> None:
     uvicorn.run(fake_app(FakeService(**options)), host="127.0.0.1", port=port, log_level="warning")
 
 
+# ---- the real service with in-process stubs ------------------------------------------------
+
+
+def run_harness(port: int, options: dict[str, Any]) -> None:
+    """The real service (runtime, API, dashboard) on 127.0.0.1:port with its stub vehicles in
+    this process, so one of them can be silenced: SIGUSR1 stops the last vehicle (its link is
+    then lost, as when a drone crashes or flies out of radio range). Blocking; run it in a
+    subprocess (`start_harness`). `options`: count, scenario, time_scale, record_dir."""
+
+    async def main() -> None:
+        import uvicorn
+
+        from service.app import create_app
+        from service.config import load_config
+        from service.runtime import Runtime
+        from sim_sitl_stub import StubConfig, StubFleet, free_udp_base_port
+
+        count = int(options.get("count", 4))
+        base = free_udp_base_port(count)
+        config = load_config(None, {
+            "port": port, "scenario": options.get("scenario", "case2"),
+            "time_scale": float(options.get("time_scale", 3.0)), "stub": count,
+            "stub_base_port": base, "record_dir": options.get("record_dir"),
+        })  # fmt: skip
+        links = tuple(f"udpin://127.0.0.1:{base + i}" for i in range(count))
+        runtime = Runtime(config, links=links)
+        fleet = StubFleet(count, StubConfig(time_scale=config.time_scale), base_port=base)
+        loop = asyncio.get_running_loop()
+        silenced = asyncio.Event()
+        loop.add_signal_handler(signal.SIGUSR1, silenced.set)
+        server = uvicorn.Server(uvicorn.Config(create_app(runtime), host="127.0.0.1", port=port,
+                                               log_level="warning", lifespan="off"))
+        loop.add_signal_handler(signal.SIGTERM, lambda: setattr(server, "should_exit", True))
+
+        async def silence() -> None:
+            await silenced.wait()
+            await fleet.stop_vehicle(count - 1)
+
+        await runtime.start()
+        try:
+            await fleet.start()
+            watcher = asyncio.create_task(silence())
+            try:
+                await server.serve()
+            finally:
+                watcher.cancel()
+        finally:
+            try:
+                await runtime.stop()
+            finally:
+                await fleet.stop()
+
+    asyncio.run(main())
+
+
 # ---- processes ------------------------------------------------------------------------------
 
 
@@ -748,6 +803,30 @@ def start_fake(log_dir: Path, **options: Any) -> Served:
     served = _spawn([sys.executable, "-c", code], port, log_dir, "fake")
     _wait_http(served, "/api/auth", 20.0)
     return served
+
+
+def start_harness(log_dir: Path, **options: Any) -> Served:
+    """`run_harness` in a subprocess; returns once /api/fleet lists every stub with a position.
+    `silence_last_vehicle(served)` then cuts the last one off."""
+    port = free_port()
+    count = int(options.get("count", 4))
+    options = {**options, "record_dir": str(options.get("record_dir") or log_dir / "recordings")}
+    code = (
+        f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import web_support; "
+        f"web_support.run_harness({port}, {options!r})"
+    )
+    served = _spawn([sys.executable, "-c", code], port, log_dir, "harness")
+
+    def ready(body: dict[str, Any]) -> bool:
+        return len([v for v in body.get("vehicles", []) if v.get("position")]) >= count
+
+    _wait_http(served, "/api/fleet", 90.0, ready=ready)
+    return served
+
+
+def silence_last_vehicle(served: Served) -> None:
+    """The harness's last stub vehicle goes silent (see `run_harness`)."""
+    os.kill(served.proc.pid, signal.SIGUSR1)
 
 
 def serve_command() -> list[str]:

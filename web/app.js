@@ -28,6 +28,7 @@ const stats = { rafFrames: 0, draws: 0, maxPlans: 0, drawMs: new Ring(600, 1), w
 let errorTimer = 0;
 function showError(msg) {
   $("error-text").textContent = msg;
+  $("error-text").title = msg;
   $("error-banner").hidden = false;
   clearTimeout(errorTimer);
   errorTimer = setTimeout(() => ($("error-banner").hidden = true), 10000);
@@ -107,6 +108,7 @@ const map = new MapView($("map"), store, {
   onDraftChange: () => renderDraft(),
   onCursor: (x, y) => ($("cursor-pos").textContent = `N ${x.toFixed(1)}  E ${y.toFixed(1)} m`),
   draftAltitude: () => Number($("wp-alt").value) || 5,
+  onFollowOff: () => ($("tog-follow").checked = false),
 });
 
 $("obs-apply").addEventListener("click", async () => {
@@ -309,13 +311,19 @@ function slowUpdates(now) {
     const limit = w.kind === "separation" ? store.separationLimit() : store.clearanceLimit();
     const names = [...(w.ids || []), ...(typeof w.obstacle === "string" ? [w.obstacle] : [])];
     const who = names.length ? ` (${w.kind === "separation" ? "drones" : "drone/obstacle"} ${names.join(" & ")})` : "";
-    const what = w.kind === "separation" ? "Drones too close" : "Too close to an obstacle";
-    parts.push(`${what}${who}: ${Number(w.distance_m).toFixed(2)} m < ${limit.toFixed(2)} m`);
+    // The service warns early (below twice the safety line); say which side of the line it is.
+    const d = Number(w.distance_m);
+    const inside = d < limit;
+    const what = w.kind === "separation"
+      ? (inside ? "Drones closer than allowed" : "Drones getting close")
+      : (inside ? "Inside an obstacle's safety clearance" : "Close to an obstacle");
+    parts.push(`${what}${who}: ${d.toFixed(2)} m ${inside ? "<" : "vs"} ${limit.toFixed(2)} m allowed`);
   }
   const text = parts.length ? `⚠ ${parts.join(" · ")}` : "";
   if (text !== lastWarnText) {
     lastWarnText = text;
     $("warning-banner").textContent = text;
+    $("warning-banner").title = parts.join("\n");
     $("warning-banner").hidden = !text;
   }
   fleet.updateLive(store, warned);

@@ -20,6 +20,7 @@ export class Controls {
     this.mission = null;       // last GET /api/mission body
     this.controller = null;    // last GET /api/controller body
     this.anyArmed = false;
+    this.vehicles = [];        // last GET /api/fleet vehicles
     this.busy = new Set();
     this.bindMission();
     this.bindController();
@@ -37,29 +38,45 @@ export class Controls {
     return new Set(this.mission?.allowed || []);
   }
 
-  /** Whether a button's command is valid now, and through which endpoint. */
+  /**
+   * Whether a button's command is valid now: {path} for the endpoint to POST, or {why} in words.
+   * Mission commands follow GET /api/mission "allowed"; fleet commands (arm, take-off, hold,
+   * disarm) follow the fleet's state. Nothing is commanded while a replay is shown.
+   */
   route(cmd) {
+    if (this.store.replay?.active) return { why: "a replay is running: stop it to command the fleet" };
     const allowed = this.allowed();
-    const state = this.mission?.state;
+    const state = this.mission?.state ?? "unknown";
+    const missionFlying = allowed.has("pause") || allowed.has("resume");
     if (MISSION_COMMANDS.includes(cmd)) {
-      if (allowed.has(cmd)) return `/api/mission/${cmd}`;
+      if (allowed.has(cmd)) return { path: `/api/mission/${cmd}` };
       // Landing stays possible for armed vehicles outside a mission (after a manual take-off).
-      if (cmd === "land" && this.anyArmed && !allowed.has("abort")) return "/api/fleet/land";
-      return null;
+      if (cmd === "land" && this.anyArmed && !allowed.has("abort")) return { path: "/api/fleet/land" };
+      return { why: `not allowed while the mission is ${state}` };
+    }
+    if (cmd === "hold") {
+      // The autopilot's own hold (PX4 AUTO.LOITER / ArduPilot LOITER): always offered while
+      // something is armed, as the way to stop the fleet where it is.
+      return this.anyArmed ? { path: "/api/fleet/hold" } : { why: "no vehicle is armed" };
+    }
+    if (cmd === "disarm") {
+      if (!this.anyArmed) return { why: "no vehicle is armed" };
+      if (missionFlying || !EDITABLE_STATES.has(state)) return { why: `not while the mission is ${state}` };
+      const airborne = this.vehicles.filter((v) => v.armed && v.landed_state !== "on_ground").map((v) => v.id);
+      if (airborne.length) return { why: `vehicle ${airborne.join(", ")} not reported on the ground` };
+      return { path: "/api/fleet/disarm" };
     }
     // arm / takeoff are fleet commands; the service may list them in "allowed", else they are
     // offered only while no mission is flying.
-    if (allowed.has(cmd) || (!allowed.has("pause") && !allowed.has("resume") && EDITABLE_STATES.has(state))) {
-      return `/api/fleet/${cmd}`;
-    }
-    return null;
+    if (allowed.has(cmd) || (!missionFlying && EDITABLE_STATES.has(state))) return { path: `/api/fleet/${cmd}` };
+    return { why: `not while the mission is ${state}` };
   }
 
   updateMissionButtons() {
     for (const b of document.querySelectorAll("#mission-buttons button")) {
       const route = this.route(b.dataset.cmd);
-      b.disabled = !route || this.busy.has(b.dataset.cmd);
-      b.title = route ? `POST ${route}` : `not allowed while ${this.mission?.state ?? "unknown"}`;
+      b.disabled = !route.path || this.busy.has(b.dataset.cmd);
+      b.title = route.path ? `POST ${route.path}` : route.why;
     }
     const wpApply = $("wp-apply");
     // The service lists "set" when PUT /api/mission is accepted; older bodies may not say.
@@ -76,12 +93,13 @@ export class Controls {
   }
 
   setFleet(body) {
-    this.anyArmed = (body?.vehicles || []).some((v) => v.armed);
+    this.vehicles = body?.vehicles || [];
+    this.anyArmed = this.vehicles.some((v) => v.armed);
     this.updateMissionButtons();
   }
 
   async command(cmd, button) {
-    const route = this.route(cmd);
+    const route = this.route(cmd).path;
     if (!route) return;
     this.busy.add(cmd);
     this.updateMissionButtons();

@@ -11,7 +11,26 @@ export class EventLog {
 
   /** @param {{t?: number, kind?: string, vehicle?: number|null, message: string, level?: string}} e */
   add(e) {
+    // A repeat of the newest line (a fallback every tick, say) bumps its count and time instead
+    // of pushing older lines - a link loss, a mode change - out of the log.
+    const key = `${e.level || "info"}|${e.kind || ""}|${e.vehicle ?? ""}|${e.message}`;
+    const last = this.list.lastElementChild;
+    if (last && last.dataset.key === key) {
+      const n = Number(last.dataset.repeat || 1) + 1;
+      last.dataset.repeat = String(n);
+      last.querySelector(".t").textContent = new Date().toTimeString().slice(0, 8);
+      let badge = last.querySelector(".repeat");
+      if (!badge) {
+        badge = document.createElement("span");
+        badge.className = "repeat";
+        last.appendChild(badge);
+      }
+      badge.textContent = ` ×${n}`;
+      this.count++;
+      return;
+    }
     const li = document.createElement("li");
+    li.dataset.key = key;
     li.className = e.level || "info";
     if (e.kind) li.dataset.kind = e.kind;
     const t = document.createElement("span");

@@ -28,6 +28,10 @@ export class MapView {
     this.drag = null;
     this.dirty = true;
     this.fitted = false;
+    // Until the operator pans or zooms, the view keeps the fleet, the reference path, the
+    // waypoints and the obstacles in sight (re-fitting when something leaves it); "Fit" or a
+    // double-click hands the view back to this automatic mode.
+    this.autoFit = true;
     this.dpr = 1;
     new ResizeObserver(() => this.resize()).observe(canvas);
     this.resize();
@@ -81,8 +85,29 @@ export class MapView {
     const e = this.extent();
     if (!e) return false;
     this.view.fit(e[0] - 2, e[1] + 2, e[2] - 2, e[3] + 2);
+    this.autoFit = true;
     this.dirty = true;
     return true;
+  }
+
+  /** Whether world point (x, y) is on the canvas, `inset` CSS pixels inside its edges. */
+  inView(x, y, inset = 0) {
+    const [sx, sy] = this.view.toScreen(x, y);
+    return sx >= inset && sy >= inset && sx <= this.view.width - inset && sy <= this.view.height - inset;
+  }
+
+  /** Automatic mode: re-fit when a drone or the reference comes near the edge of the view. */
+  keepInView() {
+    const s = this.store;
+    let out = false;
+    for (const v of s.vehicles.values()) if (v.position && !this.inView(v.position[0], v.position[1], 12)) out = true;
+    if (s.reference?.position && !this.inView(s.reference.position[0], s.reference.position[1], 12)) out = true;
+    if (out) this.fit();
+  }
+
+  /** The operator took the view: stop re-fitting automatically. */
+  takeView() {
+    this.autoFit = false;
   }
 
   // ---- input -------------------------------------------------------------------------------
@@ -118,14 +143,37 @@ export class MapView {
     return -1;
   }
 
+  /** Index i of the draft leg (point i -> i + 1) within a few pixels of (sx, sy), else -1. */
+  draftLegAt(sx, sy) {
+    if (!this.draft) return -1;
+    const pts = this.draft.points;
+    let best = -1;
+    let bestD = 6;
+    for (let i = 0; i + 1 < pts.length; i++) {
+      const [ax, ay] = this.view.toScreen(pts[i][0], pts[i][1]);
+      const [bx, by] = this.view.toScreen(pts[i + 1][0], pts[i + 1][1]);
+      const len2 = (bx - ax) ** 2 + (by - ay) ** 2;
+      const u = len2 > 0 ? Math.max(0, Math.min(1, ((sx - ax) * (bx - ax) + (sy - ay) * (by - ay)) / len2)) : 0;
+      const d = Math.hypot(sx - (ax + u * (bx - ax)), sy - (ay + u * (by - ay)));
+      if (d < bestD && u > 0 && u < 1) {
+        best = i;
+        bestD = d;
+      }
+    }
+    return best;
+  }
+
   bindInput() {
     const c = this.canvas;
     c.addEventListener("wheel", (ev) => {
       ev.preventDefault();
       const [sx, sy] = this.eventPos(ev);
       this.view.zoomAt(sx, sy, Math.exp(-ev.deltaY * 0.0015));
+      this.takeView();
       this.dirty = true;
     }, { passive: false });
+
+    c.addEventListener("dblclick", () => this.fit());
 
     c.addEventListener("contextmenu", (ev) => {
       if (this.tool !== "waypoints" || !this.draft) return;
@@ -181,7 +229,11 @@ export class MapView {
       if (!d.moved) return;
       if (d.kind === "pan") {
         this.view.panBy(sx - d.lastX, sy - d.lastY);
-        this.show.follow = false;
+        this.takeView();
+        if (this.show.follow) {
+          this.show.follow = false;
+          this.hooks.onFollowOff?.();
+        }
       } else if (d.kind === "obstacle") {
         const [x0, y0] = this.view.toWorld(d.sx, d.sy);
         this.moving = { id: d.target.id, dx: wx - x0, dy: wy - y0 };
@@ -215,8 +267,12 @@ export class MapView {
         if (this.tool === "obstacle") this.hooks.onAddObstacle(wx, wy);
         else if (this.tool === "waypoints" && this.draft) {
           const alt = this.hooks.draftAltitude ? this.hooks.draftAltitude() : 5;
-          this.draft.points.push([wx, wy, -alt]);
-          this.draft.selected = this.draft.points.length - 1;
+          // on a leg: insert between its ends (at their altitude); elsewhere: append
+          const leg = this.draftLegAt(sx, sy);
+          const at = leg >= 0 ? leg + 1 : this.draft.points.length;
+          const z = leg >= 0 ? (this.draft.points[leg][2] + this.draft.points[leg + 1][2]) / 2 : -alt;
+          this.draft.points.splice(at, 0, [wx, wy, Number.isFinite(z) ? z : -alt]);
+          this.draft.selected = at;
           this.hooks.onDraftChange();
         }
       } else if (d.kind === "pan" && !d.moved && this.tool === "select") {
@@ -235,6 +291,7 @@ export class MapView {
     const s = this.store;
     if (!this.fitted && s.vehicles.size && this.fit()) this.fitted = true;
     if (this.show.follow) this.follow();
+    else if (this.autoFit && this.fitted && !this.drag) this.keepInView();
     const ctx = this.ctx;
     ctx.setTransform(this.dpr, 0, 0, this.dpr, 0, 0);
     ctx.clearRect(0, 0, this.view.width, this.view.height);
@@ -247,6 +304,7 @@ export class MapView {
     if (this.show.trails) this.drawTrails(ctx);
     if (this.show.plans) this.drawPlans(ctx);
     this.drawDrones(ctx, warn);
+    this.drawOffscreen(ctx);
     if (this.draft) this.drawDraft(ctx);
     this.drawScale(ctx);
     this.dirty = false;
@@ -544,6 +602,37 @@ export class MapView {
     ctx.setLineDash([]);
   }
 
+  /** A marker on the edge of the map for each drone outside the view, pointing at it. */
+  drawOffscreen(ctx) {
+    const v = this.view;
+    const m = 14;
+    ctx.font = "11px ui-monospace, monospace";
+    ctx.textBaseline = "middle";
+    for (const d of this.store.vehicles.values()) {
+      if (!d.position || this.inView(d.position[0], d.position[1])) continue;
+      const [sx, sy] = v.toScreen(d.position[0], d.position[1]);
+      const cx = v.width / 2;
+      const cy = v.height / 2;
+      const dx = sx - cx;
+      const dy = sy - cy;
+      const k = Math.min((v.width / 2 - m) / Math.abs(dx || 1e-9), (v.height / 2 - m) / Math.abs(dy || 1e-9));
+      const ex = cx + dx * k;
+      const ey = cy + dy * k;
+      const a = Math.atan2(dy, dx);
+      ctx.fillStyle = d.lost ? "#444c57" : d.color;
+      ctx.beginPath();
+      ctx.moveTo(ex + 9 * Math.cos(a), ey + 9 * Math.sin(a));
+      ctx.lineTo(ex + 7 * Math.cos(a + 2.5), ey + 7 * Math.sin(a + 2.5));
+      ctx.lineTo(ex + 7 * Math.cos(a - 2.5), ey + 7 * Math.sin(a - 2.5));
+      ctx.closePath();
+      ctx.fill();
+      ctx.fillStyle = d.lost ? "#ff5c5c" : "#ffffff";
+      const label = d.lost ? `${d.id} LOST` : String(d.id);
+      const tx = ex < cx ? ex + 10 : ex - 10 - ctx.measureText(label).width;
+      ctx.fillText(label, tx, ey + (ey < cy ? 10 : -10));
+    }
+  }
+
   drawDrones(ctx, warn) {
     const s = this.store;
     const rPx = Math.max(4, s.avoidance.r_drone * this.view.scale);
@@ -564,7 +653,8 @@ export class MapView {
     for (const v of s.vehicles.values()) {
       if (!v.position) continue;
       const [sx, sy] = this.view.toScreen(v.position[0], v.position[1]);
-      if (v.velocity) {
+      // A lost drone's velocity is stale: no arrow (its coasting area is the lost_vehicle obstacle).
+      if (v.velocity && !v.lost) {
         ctx.strokeStyle = v.color;
         ctx.lineWidth = 1.5;
         const [ex, ey] = this.view.toScreen(
@@ -585,9 +675,19 @@ export class MapView {
         ctx.arc(sx, sy, rPx + 6, 0, 2 * Math.PI);
         ctx.stroke();
       }
-      ctx.fillStyle = v.lost ? "#ff5c5c" : "#ffffff";
       ctx.textBaseline = "bottom";
-      ctx.fillText(v.lost ? `${v.id} LOST` : String(v.id), sx + rPx + 2, sy - rPx);
+      if (v.lost) {
+        // on a dark plate: it sits on top of its own lost-vehicle obstacle and its label
+        const label = `${v.id} LOST`;
+        const w = ctx.measureText(label).width;
+        ctx.fillStyle = "rgba(12, 16, 21, 0.85)";
+        ctx.fillRect(sx + rPx + 1, sy - rPx - 13, w + 4, 13);
+        ctx.fillStyle = "#ff5c5c";
+        ctx.fillText(label, sx + rPx + 3, sy - rPx);
+      } else {
+        ctx.fillStyle = "#ffffff";
+        ctx.fillText(String(v.id), sx + rPx + 2, sy - rPx);
+      }
     }
   }
 }

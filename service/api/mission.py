@@ -35,7 +35,8 @@ def status(rt: Any) -> dict[str, Any]:
     drv = rt.mission
     return {"state": drv.state.value, "mission": to_model(drv.spec) if drv.spec else None,
             "progress": drv.progress(), "elapsed_s": drv.elapsed(),
-            "message": drv.machine.message, "allowed": drv.machine.allowed()}
+            "message": drv.machine.message, "allowed": drv.machine.allowed(),
+            "reference_delay_s": round(drv.reference_delay_s, 3)}
 
 
 @router.get("", response_model=MissionStatus)

@@ -63,6 +63,8 @@ class MissionStatus(BaseModel):
     elapsed_s: float
     message: str
     allowed: list[str]
+    reference_delay_s: float = Field(0.0, description="how far the reference governor has held "
+                                     "the mission reference back while the fleet lagged, s")
 
 
 class ObstacleIn(BaseModel):

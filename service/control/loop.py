@@ -58,6 +58,7 @@ class ControlDemand:
 IDLE = ControlDemand()
 STALE_AFTER_S = 0.5     # wall s without a position update: planned around, not with
 LOST_COAST_S = 1.0      # a vehicle gone silent may coast on this long (simulated s)
+SPEED_MARGIN = 0.002    # solver states are clipped to (1 - this) * v_max per axis
 
 
 @dataclass(frozen=True)
@@ -73,6 +74,21 @@ class TickReport:
     obstacles: list[ObstacleRecord]
     source: str | None                         # solve | shifted | brake | None (no solve)
     warnings: list[dict[str, object]]
+
+
+def clip_speed(x0: np.ndarray, v_max: float) -> np.ndarray:
+    """States for the solver with each velocity component inside the speed box.
+
+    A real vehicle lags the commanded acceleration (the stubs by 0.15 s), so one the plan
+    drives at ``v_max`` overshoots it a little. Planned from a velocity outside the box, the
+    speed constraint of Eq. 5 cannot hold at step 1 (the jerk bound keeps the first input near
+    the last one), the QP is infeasible, and every tick falls back to braking at full speed.
+    The measured state is kept for the fallbacks and the metrics.
+    """
+    out = np.array(x0, dtype=float, copy=True)
+    bound = v_max * (1.0 - SPEED_MARGIN)
+    out[:, 3:] = np.clip(out[:, 3:], -bound, bound)
+    return out
 
 
 def _vehicle_usable(state: Any) -> bool:
@@ -211,6 +227,7 @@ class ControlLoop:
             return report
 
         x0 = np.array([[*snap[s].position, *snap[s].velocity] for s in sysids], float)
+        x0_solve = clip_speed(x0, cfg.limits.v_max)
         u_prev = np.array([self._u_prev.get(s, np.zeros(3)) for s in sysids], float)
         ref_pos, ref_vel = reference_window(plan.reference, demand.t_ref, cfg.dt, cfg.horizon)
         offsets = plan.offsets_for(sysids)
@@ -227,7 +244,7 @@ class ControlLoop:
             self._forget_plan()   # a plan for another vehicle set cannot be shifted onto this one
         self._adopt_late_result(sysids)
         key = (cfg, sysids, offsets.tobytes())
-        request = SolveRequest(key, cfg, formation, x0, u_prev, ref_pos, ref_vel, visible,
+        request = SolveRequest(key, cfg, formation, x0_solve, u_prev, ref_pos, ref_vel, visible,
                                self._plan)
         late = False
         outcome = None

@@ -3,10 +3,21 @@
 The MPC core refuses to plan from a state within ``r_drone`` of an obstacle, and within
 ``r_drone + margin`` its avoidance constraints (Eq. 8-16) are violated from the first step
 (the solve fails with relaxed constraints). Failing every tick would leave the fallback braking
-the drone *where it is*, next to the obstacle, forever. Instead the offending
-obstacle is shrunk, for this solve only, until the current state is just clear of it
-(cylinder: smaller radius; prism: scaled about its centroid), so the plan's constraints push the
-drone out rather than pin it. An obstacle that would have to shrink to nothing is left out.
+the drone *where it is*, next to the obstacle, forever; leaving the obstacle out would let the
+plan fly straight into it. Instead, for this solve only, the obstacle is replaced by the part
+of it that lies behind the drone, cut so that the drone is just clear of what remains:
+
+* prism: the polygon clipped by the half-plane ``n . (x - p) <= -need``, where ``n`` is the
+  direction from the nearest point of the obstacle to the drone ``p`` (inside: towards the
+  nearest way out);
+* cylinder: the circle inside the original one that touches it at the point farthest from the
+  drone and whose surface is ``need`` from the drone.
+
+Either way the replacement is a subset of the original obstacle, so the plan can never take a
+drone deeper into it than the clearance the constraints keep, and the constraint's normal points
+the drone out along the shortest way. With several drones too close, the cuts are applied one
+after the other (each result is a subset of the last, so earlier drones stay clear). Only an
+obstacle with nothing left behind the drone (smaller than the clearance itself) is left out.
 """
 
 from __future__ import annotations
@@ -17,48 +28,112 @@ import numpy as np
 
 from service.mpc import Cylinder, Prism, clearance
 
-EPS_M = 0.1
+EPS_M = 0.05           # the recovered obstacle keeps the drone this much beyond r_drone + margin
 MIN_RADIUS_M = 0.05
+MIN_AREA_M2 = 1e-4
+
+Obstacle = Cylinder | Prism
 
 
-def _ok(obstacle: Cylinder | Prism, positions: np.ndarray, need: float) -> bool:
+def _ok(obstacle: Obstacle, positions: np.ndarray, need: float) -> bool:
     return bool(np.all(np.asarray(clearance(obstacle, positions), float) >= need))
 
 
-def recover_start(obstacles: list[Cylinder | Prism], positions: np.ndarray,
-                  r_drone: float, margin: float = 0.0) -> tuple[list[Cylinder | Prism], list[str]]:
+def _cut_cylinder(obs: Cylinder, p: np.ndarray, need: float) -> Cylinder | None:
+    c = np.asarray(obs.center, float)
+    d_vec = p[:2] - c
+    d = float(np.hypot(*d_vec))
+    u = d_vec / d if d > 1e-9 else np.array([1.0, 0.0])
+    radius = 0.5 * (d + obs.radius - need)
+    if radius < MIN_RADIUS_M:
+        return None
+    centre = c - (obs.radius - radius) * u
+    return replace(obs, center=(float(centre[0]), float(centre[1])), radius=float(radius))
+
+
+def _nearest_on_polygon(verts: np.ndarray, p: np.ndarray) -> np.ndarray:
+    a = verts
+    b = np.roll(verts, -1, axis=0)
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab),
+                                                                  1e-18), 0.0, 1.0)
+    q = a + t[:, None] * ab
+    return q[int(np.argmin(np.linalg.norm(q - p, axis=1)))]
+
+
+def _clip_halfplane(verts: np.ndarray, n: np.ndarray, offset: float) -> np.ndarray:
+    """Sutherland-Hodgman against one half-plane ``n . x <= offset``."""
+    out: list[np.ndarray] = []
+    m = len(verts)
+    for i in range(m):
+        a, b = verts[i], verts[(i + 1) % m]
+        fa, fb = float(n @ a - offset), float(n @ b - offset)
+        if fa <= 0.0:
+            out.append(a)
+        if (fa < 0.0 < fb) or (fb < 0.0 < fa):
+            out.append(a + (b - a) * (fa / (fa - fb)))
+    return np.array(out) if out else np.zeros((0, 2))
+
+
+def _area(verts: np.ndarray) -> float:
+    if len(verts) < 3:
+        return 0.0
+    x, y = verts[:, 0], verts[:, 1]
+    return 0.5 * abs(float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1))))
+
+
+def _cut_prism(obs: Prism, p: np.ndarray, need: float) -> Prism | None:
+    verts = np.asarray(obs.vertices, float)
+    q = _nearest_on_polygon(verts, p[:2])
+    inside = float(np.asarray(clearance(obs, p[None, :]), float)[0]) < 0.0
+    diff = (q - p[:2]) if inside else (p[:2] - q)
+    norm = float(np.hypot(*diff))
+    if norm < 1e-9:   # on the boundary: away from the centroid
+        diff = p[:2] - verts.mean(axis=0)
+        norm = float(np.hypot(*diff))
+        if norm < 1e-9:
+            diff, norm = np.array([1.0, 0.0]), 1.0
+    n = diff / norm
+    clipped = _clip_halfplane(verts, n, float(n @ p[:2]) - need)
+    if _area(clipped) < MIN_AREA_M2:
+        return None
+    try:
+        return replace(obs, vertices=tuple((float(x), float(y)) for x, y in clipped))
+    except ValueError:
+        return None
+
+
+def recover_start(obstacles: list[Obstacle], positions: np.ndarray,
+                  r_drone: float, margin: float = 0.0) -> tuple[list[Obstacle], list[str]]:
     """Obstacles adjusted so every drone starts at least ``r_drone + margin + EPS_M`` clear of
-    them (the clearance the avoidance constraints ask for), when one is closer than
-    ``r_drone`` (the core refuses) or than ``r_drone + margin`` (the constraints would be
-    violated from the first step, and the solve fails with relaxed constraints)."""
-    need = r_drone + margin + EPS_M
-    out: list[Cylinder | Prism] = []
+    them, for those some drone is closer to than ``r_drone + margin`` (see the module
+    docstring). Returns the obstacles for the solve and one note per obstacle changed."""
+    limit = r_drone + margin
+    need = limit + EPS_M
+    positions = np.asarray(positions, float)
+    out: list[Obstacle] = []
     notes: list[str] = []
     for obs in obstacles:
-        if _ok(obs, positions, r_drone + margin):
+        c0 = np.asarray(clearance(obs, positions), float)
+        if bool(np.all(c0 >= limit)):
             out.append(obs)
             continue
-        fixed: Cylinder | Prism | None = None
-        if isinstance(obs, Cylinder):
-            d = np.hypot(positions[:, 0] - obs.center[0], positions[:, 1] - obs.center[1])
-            radius = float(d.min()) - need
-            if radius >= MIN_RADIUS_M:
-                fixed = replace(obs, radius=radius)
-        else:
-            verts = np.asarray(obs.vertices, float)
-            centroid = verts.mean(axis=0)
-            scale = 1.0
-            for _ in range(12):
-                scale *= 0.75
-                candidate = replace(obs, vertices=tuple(
-                    (float(x), float(y)) for x, y in centroid + (verts - centroid) * scale))
-                if _ok(candidate, positions, need):
-                    fixed = candidate
-                    break
-        if fixed is None:
-            notes.append(f"obstacle {obs.id} left out of this solve: a drone is inside it")
+        fixed: Obstacle | None = obs
+        for i in np.argsort(c0):
+            if fixed is None:
+                break
+            if float(np.asarray(clearance(fixed, positions[i][None, :]), float)[0]) >= need:
+                continue
+            fixed = (_cut_cylinder(fixed, positions[i], need) if isinstance(fixed, Cylinder)
+                     else _cut_prism(fixed, positions[i], need))
+        worst = float(c0.min())
+        where = "inside it" if worst < 0.0 else f"{worst:.2f} m from it"
+        if fixed is None or not _ok(fixed, positions, limit):
+            notes.append(f"obstacle {obs.id} left out of this solve: a drone is {where} and "
+                         f"nothing of it is left behind the drone")
         else:
             out.append(fixed)
-            notes.append(f"obstacle {obs.id} shrunk for this solve: a drone is within "
-                         f"{r_drone + margin:.2f} m of it")
+            notes.append(f"obstacle {obs.id} cut back for this solve: a drone is {where} "
+                         f"(< {limit:.2f} m); the plan pushes it out")
     return out, notes
+

@@ -32,6 +32,24 @@ _CONTROLLED = (S.TAKING_OFF, S.FLYING, S.PAUSED, S.HOLDING, S.LANDING)
 EventSink = Callable[[str, str, str, int | None], None]
 ABORT_HOLD_S = 2.0       # hold before landing on abort, simulated s
 STREAM_LEAD_S = 1.2      # setpoint stream before the OFFBOARD switch (PX4 wants > 1 s), simulated s
+# Reference governor while flying: the reference point slows down when the fleet lags behind
+# its formation slots (mean distance, m) and runs at full speed again once it has caught up.
+GOVERNOR_FULL_M = 1.0    # at or below this formation error: full speed
+GOVERNOR_SLOW_M = 2.5    # at or above: the slowest rate
+GOVERNOR_MIN_RATE = 0.2  # never stopped outright, so a vehicle stuck behind an obstacle cannot
+                         # hold the whole fleet forever
+
+
+def governor_rate(formation_error_m: float | None) -> float:
+    """Reference time advanced per unit of mission time, from the fleet's formation error.
+
+    Without it, a fleet that had to brake (a failed solve) or detour finds its reference far
+    ahead and chases it at the speed limit, where the avoidance constraints are hardest to meet.
+    """
+    if formation_error_m is None or formation_error_m <= GOVERNOR_FULL_M:
+        return 1.0
+    frac = (formation_error_m - GOVERNOR_FULL_M) / (GOVERNOR_SLOW_M - GOVERNOR_FULL_M)
+    return float(max(GOVERNOR_MIN_RATE, 1.0 - (1.0 - GOVERNOR_MIN_RATE) * min(frac, 1.0)))
 
 
 class MissionFailed(Exception):
@@ -67,6 +85,8 @@ class MissionDriver:
         self.on_plan: Callable[[FlightPlan, float], None] = lambda plan, t0: None
         self.on_mission_plan: Callable[[FlightPlan, float], None] = lambda plan, t0: None
         self._pause_plan: FlightPlan | None = None
+        self._governed_t: float | None = None         # mission time of the last governor step
+        self.reference_delay_s = 0.0                  # reference held back so far (this phase)
 
     # ---- operator side -------------------------------------------------------------------
     @property
@@ -117,8 +137,20 @@ class MissionDriver:
             return ControlDemand(hold=dict(self._hold))
         if self.plan is None or self.state not in _CONTROLLED:
             return IDLE
+        self._govern(t)
         return ControlDemand(plan=self.plan, t_ref=max(0.0, t - self._phase_start),
                              send=self._send)
+
+    def _govern(self, t: float) -> None:
+        """Hold the mission reference back (shift the phase start) while the fleet lags."""
+        last, self._governed_t = self._governed_t, t
+        if (self.state != S.FLYING or self.plan is not self.mission_plan or last is None
+                or t <= last):
+            return
+        delay = (1.0 - governor_rate(self.formation_error())) * (t - last)
+        if delay > 0.0:
+            self._phase_start += delay
+            self.reference_delay_s += delay
 
     # ---- internals -----------------------------------------------------------------------
     def _announce(self, tr: Transition) -> None:
@@ -132,6 +164,9 @@ class MissionDriver:
     def _set_plan(self, plan: FlightPlan, phase_start: float) -> None:
         self.plan = plan
         self._phase_start = phase_start
+        self._governed_t = None
+        if plan is self.mission_plan and plan is not self._pause_plan:
+            self.reference_delay_s = 0.0
         self.on_plan(plan, phase_start)
 
     def _restart_task(self, coro: Coroutine[Any, Any, None]) -> None:

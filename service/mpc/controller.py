@@ -16,7 +16,7 @@ from .fallback import braking_plan
 from .formation import FormationSpec, desired_states, relative_targets, rotations_along
 from .layout import Layout
 from .model import double_integrator, validate_model
-from .obstacles import Cylinder, Obstacle, Prism, at_time, clearance, sensed
+from .obstacles import Cylinder, Obstacle, Prism, clearance
 from .problem import MethodOutput, Problem, Tick
 from .reach import reachable_obstacles, reachable_pairs
 from .result import MPCResult
@@ -51,6 +51,7 @@ class FormationMPC:
         self.method = get_method(config.avoidance)(self.problem)
         self._previous: MPCResult | None = None
         self._hold: np.ndarray | None = None
+        self._pair_cache: tuple[tuple[tuple[int, int], ...], np.ndarray] | None = None
 
     @property
     def n(self) -> int:
@@ -83,7 +84,11 @@ class FormationMPC:
         for o in obstacles:
             if not isinstance(o, Cylinder | Prism):
                 raise ConfigError(f"obstacles must be Cylinder or Prism, got {type(o).__name__}")
-        self._check_start(x0, obstacles)
+        # Clearance of every drone now to every given obstacle, (N, M): computed once for the
+        # start check, the sensing range and the reach test.
+        cl0 = (np.stack([clearance(o, x0[:, :3]) for o in obstacles], axis=1) if obstacles
+               else np.zeros((n, 0)))
+        self._check_start(x0, obstacles, cl0)
         lim = cfg.limits
         u_prev = np.clip(u_prev, -lim.a_max, lim.a_max)
 
@@ -95,12 +100,15 @@ class FormationMPC:
             drel = np.zeros((k + 1, 0, 3))
         self._hold = rots[min(1, k)]
 
-        known = tuple(sensed(obstacles, x0[:, :3], cfg.avoidance_params.sensing_range))
+        # sensed(): the obstacles within sensing range of at least one drone.
+        seen = [m for m in range(len(obstacles))
+                if float(np.min(cl0[:, m])) <= cfg.avoidance_params.sensing_range]
+        known = tuple(obstacles[m] for m in seen)
         guess_u, from_solution = self._guess(warm)
         guess_x = _propagate(self.problem, x0, guess_u)
         tick = Tick(
             x0=x0, u_prev=u_prev, xd=xd, drel=drel, obstacles=known,
-            obstacle_pairs=reachable_obstacles(x0, known, cfg),
+            obstacle_pairs=reachable_obstacles(x0, known, cfg, clearances=cl0[:, seen]),
             pairs=reachable_pairs(x0, cfg),
             guess_u=guess_u, guess_x=guess_x, warm_from_solution=from_solution,
             q=self.problem.cost.gradient(xd, drel),
@@ -115,10 +123,11 @@ class FormationMPC:
         return result
 
     # ---------------------------------------------------------------- helpers
-    def _check_start(self, x0: np.ndarray, obstacles: tuple[Obstacle, ...]) -> None:
+    def _check_start(self, x0: np.ndarray, obstacles: tuple[Obstacle, ...],
+                     clearances: np.ndarray) -> None:
         r = self.config.avoidance_params.r_drone
-        for o in obstacles:
-            cl = clearance(o, x0[:, :3])
+        for m, o in enumerate(obstacles):
+            cl = clearances[:, m]
             bad = np.nonzero(cl < r)[0]
             if len(bad):
                 i = int(bad[0])
@@ -208,20 +217,43 @@ class FormationMPC:
         return x
 
     def _plan_clearance(self, tick: Tick, x: np.ndarray) -> tuple[float, float]:
+        """Smallest obstacle clearance and pair separation of the plan ``x`` over steps 1..,
+        both minus the drone radii. One vectorised clearance call per obstacle: a moving
+        obstacle at t is the t = 0 one shifted by v t, so the points are shifted back instead."""
         ap = self.config.avoidance_params
         min_cl = math.inf
-        for oi in sorted({o for _, o in tick.obstacle_pairs}):
-            drones = [i for i, o in tick.obstacle_pairs if o == oi]
-            for s in range(1, x.shape[0]):
-                moved = at_time(tick.obstacles[oi], s * self.config.dt)
-                cl = clearance(moved, x[s, drones, :3]) - ap.r_drone
-                min_cl = min(min_cl, float(np.min(cl)))
+        if tick.obstacle_pairs:
+            groups: dict[int, list[int]] = {}
+            for i, o in tick.obstacle_pairs:
+                groups.setdefault(o, []).append(i)
+            steps = x.shape[0] - 1
+            for oi, drones in groups.items():
+                ob = tick.obstacles[oi]
+                pts = x[1:, drones, :3]
+                vx, vy = ob.velocity
+                if vx != 0.0 or vy != 0.0:
+                    t = self.config.dt * np.arange(1, steps + 1)
+                    pts = pts.copy()
+                    pts[..., 0] -= vx * t[:, None]
+                    pts[..., 1] -= vy * t[:, None]
+                cl = float(np.min(clearance(ob, pts))) - ap.r_drone
+                min_cl = min(min_cl, cl)
         min_sep = math.inf
         if tick.pairs:
-            ij = np.array(tick.pairs)
-            d = np.linalg.norm(x[1:, ij[:, 0], :3] - x[1:, ij[:, 1], :3], axis=-1)
-            min_sep = float(np.min(d)) - 2.0 * ap.r_drone
+            ij = self._pair_index(tick.pairs)
+            d = x[1:, ij[0], :3] - x[1:, ij[1], :3]
+            min_sep = math.sqrt(float(np.min(np.einsum("spa,spa->sp", d, d)))) \
+                - 2.0 * ap.r_drone
         return min_cl, min_sep
+
+    def _pair_index(self, pairs: tuple[tuple[int, int], ...]) -> np.ndarray:
+        """(2, P) index arrays of ``pairs``, cached while the pair set stays the same."""
+        cached = self._pair_cache
+        if cached is not None and cached[0] == pairs:
+            return cached[1]
+        ij = np.array(pairs, dtype=np.intp).T.reshape(2, -1)
+        self._pair_cache = (pairs, ij)
+        return ij
 
 
 def project_inputs(blocks: np.ndarray, u_prev: np.ndarray, limits: Limits,

@@ -93,6 +93,14 @@ class Prism:
         return self._edge_data
 
     @functools.cached_property
+    def _segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Boundary segments a -> a + ab as (1, E, 2) starts, (1, E, 2) vectors and (1, E)
+        squared lengths (cached like ``_edge_data``)."""
+        v = np.array(self.vertices)
+        ab = (np.roll(v, -1, axis=0) - v)[None]
+        return v[None], ab, np.einsum("pea,pea->pe", ab, ab)
+
+    @functools.cached_property
     def _edge_data(self) -> tuple[np.ndarray, np.ndarray]:
         # Cached in the instance dict (allowed on a frozen dataclass); the obstacle is immutable.
         v = np.array(self.vertices)
@@ -155,15 +163,13 @@ def horizontal_distance(obstacle: Obstacle, p: np.ndarray) -> np.ndarray:
     pts = np.asarray(p, dtype=float)[..., :2]
     if isinstance(obstacle, Cylinder):
         return np.linalg.norm(pts - np.array(obstacle.center), axis=-1) - obstacle.radius
-    v = np.array(obstacle.vertices)
+    a, ab, ab2 = obstacle._segments
     normals, offsets = obstacle.edges()
     flat = pts.reshape(-1, 2)
     gaps = flat @ normals.T - offsets[None]
     inside = np.max(gaps, axis=1)
-    a = v[None]
-    ab = (np.roll(v, -1, axis=0) - v)[None]
     ap = flat[:, None, :] - a
-    tpar = np.clip(np.einsum("pea,pea->pe", ap, ab) / np.einsum("pea,pea->pe", ab, ab), 0.0, 1.0)
+    tpar = np.clip(np.einsum("pea,pea->pe", ap, ab) / ab2, 0.0, 1.0)
     seg = np.linalg.norm(ap - tpar[..., None] * ab, axis=-1).min(axis=1)
     out = np.where(inside <= 0.0, inside, seg)
     return out.reshape(pts.shape[:-1])

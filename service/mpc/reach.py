@@ -41,15 +41,18 @@ def reachable_pairs(x0: np.ndarray, config: MPCConfig) -> tuple[tuple[int, int],
 
 
 def reachable_obstacles(x0: np.ndarray, obstacles: Sequence[Obstacle],
-                        config: MPCConfig) -> tuple[tuple[int, int], ...]:
-    """(drone, obstacle index) combinations, sorted by drone then obstacle."""
+                        config: MPCConfig, *,
+                        clearances: np.ndarray | None = None) -> tuple[tuple[int, int], ...]:
+    """(drone, obstacle index) combinations, sorted by drone then obstacle. ``clearances``
+    (N, M), when given, is ``clearance(obstacle m, x0[:, :3])`` already computed."""
     if not obstacles:
         return ()
     ap = config.avoidance_params
     t = config.horizon * config.dt
     reach = reach_distances(x0, config)
     out = []
-    cl = np.stack([clearance(o, x0[:, :3]) for o in obstacles], axis=1)  # (N, M)
+    cl = (np.stack([clearance(o, x0[:, :3]) for o in obstacles], axis=1)  # (N, M)
+          if clearances is None else clearances)
     ospeed = np.array([math.hypot(*o.velocity) for o in obstacles])
     limit = reach[:, None] + ospeed[None] * t + ap.r_drone + ap.margin
     for i, o in zip(*np.nonzero(cl < limit), strict=True):

@@ -125,42 +125,48 @@ class NLPAvoidance(AvoidanceMethod):
         pp = ca.SX.sym("pair", len(st.pairs))
         f = 0.5 * ca.dot(w, ca.mtimes(_dm(prob.cost.hessian), w)) + ca.dot(q, w)
         pos_idx = lay.pos_idx()
-
-        def pos(s: int, i: int, a: int) -> ca.SX:
-            return w[int(pos_idx[s, i, a])]
-
         g = [ca.mtimes(_dm(self._lin), w)]
         obstacle_g, pair_g = [], []
-        for i in range(n):
-            for sl in range(st.slots):
-                base = (i * st.slots + sl) * npar
-                par = [op[base + m] for m in range(npar)]
-                cx, cy, rad, vx, vy, zmin, zmax, shift, weight = par[:BASE_PARAMS]
-                for s in range(1, k + 1):
-                    t = s * dt
-                    px, py, pz = pos(s, i, 0), pos(s, i, 1), pos(s, i, 2)
-                    dx, dy = px - cx - vx * t, py - cy - vy * t
-                    terms = [ca.sqrt(dx * dx + dy * dy + EPS) - rad]
-                    for e in range(st.edges):
-                        nx, ny, b = par[BASE_PARAMS + 3 * e: BASE_PARAMS + 3 * e + 3]
-                        terms.append(nx * px + ny * py - b - (nx * vx + ny * vy) * t)
-                    if st.bounded:
-                        terms += [zmin - pz, pz - zmax]
-                    sd = terms[0] if len(terms) == 1 else _soft_max(terms) - shift
-                    expr = self._obstacle_expr(sd, weight, ap)
-                    if self.kind == "constraint":
-                        obstacle_g.append(expr)
-                    else:
-                        f = f + expr
-        for m, (i, j) in enumerate(st.pairs):
-            for s in range(1, k + 1):
-                d = [pos(s, j, a) - pos(s, i, a) for a in range(3)]
-                dist2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-                expr = self._pair_expr(dist2, pp[m], ap)
-                if self.kind == "constraint":
-                    pair_g.append(expr)
-                else:
-                    f = f + expr
+        # Built vectorised, one SX column per quantity over all rows: obstacle rows ordered
+        # (drone i, slot, step s), pair rows (pair m, step s); each row is the scalar formula of
+        # the module docstring.
+        if st.slots:
+            ii, sl, ss = (a.ravel() for a in np.meshgrid(
+                np.arange(n), np.arange(st.slots), np.arange(1, k + 1), indexing="ij"))
+            base = (ii * st.slots + sl) * npar
+
+            def par(m: int) -> ca.SX:
+                return op[(base + m).tolist()]
+
+            cx, cy, rad, vx, vy, zmin, zmax, shift, weight = (par(m) for m in range(BASE_PARAMS))
+            t = ca.DM(ss * dt)
+            px, py, pz = (w[pos_idx[ss, ii, a].tolist()] for a in range(3))
+            dx, dy = px - cx - vx * t, py - cy - vy * t
+            terms = [ca.sqrt(dx * dx + dy * dy + EPS) - rad]
+            for e in range(st.edges):
+                nx, ny, b = (par(BASE_PARAMS + 3 * e + m) for m in range(3))
+                terms.append(nx * px + ny * py - b - (nx * vx + ny * vy) * t)
+            if st.bounded:
+                terms += [zmin - pz, pz - zmax]
+            sd = terms[0] if len(terms) == 1 else _soft_max(terms) - shift
+            expr = self._obstacle_expr(sd, weight, ap)
+            if self.kind == "constraint":
+                obstacle_g.append(expr)
+            else:
+                f = f + ca.sum1(expr)
+        if st.pairs:
+            mm, ss = (a.ravel() for a in np.meshgrid(np.arange(len(st.pairs)), np.arange(1, k + 1),
+                                                     indexing="ij"))
+            pi = np.array([p[0] for p in st.pairs])[mm]
+            pj = np.array([p[1] for p in st.pairs])[mm]
+            d = [w[pos_idx[ss, pj, a].tolist()] - w[pos_idx[ss, pi, a].tolist()]
+                 for a in range(3)]
+            dist2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
+            expr = self._pair_expr(dist2, pp[mm.tolist()], ap)
+            if self.kind == "constraint":
+                pair_g.append(expr)
+            else:
+                f = f + ca.sum1(expr)
         g_all = ca.vertcat(*g, *obstacle_g, *pair_g)
         nlp = {"x": w, "p": ca.vertcat(q, op, pp), "f": f, "g": g_all}
         self._solver = ca.nlpsol(f"mpc_{self.name.replace('-', '_')}", "ipopt", nlp,

@@ -77,6 +77,8 @@ class PolyhedralAvoidance(AvoidanceMethod):
         n, k, nz = lay.n, lay.k, lay.nz
         self._slots, self._pairs = slots, pairs
         self._pair_pos = {p: m for m, p in enumerate(pairs)}
+        self._pair_i = np.array([p[0] for p in pairs], dtype=np.intp)
+        self._pair_j = np.array([p[1] for p in pairs], dtype=np.intp)
         n_os, n_ps = n * slots * k, len(pairs) * k
         self._nvar = nz + n_os + n_ps
         nv = self._nvar
@@ -182,12 +184,15 @@ class PolyhedralAvoidance(AvoidanceMethod):
         lo[self._row_box: self._row_obs] = np.maximum(vlo, -INF)
         hi[self._row_box: self._row_obs] = np.minimum(vhi, INF)
         values = self._values
-        # Obstacle half-spaces.
+        # Obstacle half-spaces. Only the rows of active slots are written: an inactive row has
+        # l = -inf (never binding), so its coefficients are left as they were, and a tick whose
+        # active rows did not move leaves A unchanged (no KKT refactorisation, see below).
         if slots:
-            normals = np.tile(np.array([1.0, 0.0, 0.0]), (n, slots, k, 1))
             bounds = np.full((n, slots, k), -INF)
             times = cfg.dt * np.arange(1, k + 1)
             by_obstacle = slot_assignment(combos, n)
+            start = self._static_nnz
+            block = values[start: start + n * slots * k * 4].reshape(n, slots, k, 4)
             for o, members in by_obstacle.items():
                 di = np.array([m[0] for m in members])
                 sl = np.array([m[1] for m in members])
@@ -202,30 +207,28 @@ class PolyhedralAvoidance(AvoidanceMethod):
                     side = np.repeat(sides, k, axis=0)
                     nrm[inside] = side[inside]
                     off[inside] = support(ob, side[inside], tt[inside])
-                normals[di, sl] = nrm.reshape(len(di), k, 3)
+                block[di, sl, :, :3] = nrm.reshape(len(di), k, 3)
                 bounds[di, sl] = off.reshape(len(di), k) + ap.r_drone + ap.margin
-            start = self._static_nnz
-            block = values[start: start + n * slots * k * 4].reshape(n, slots, k, 4)
-            block[..., :3] = normals
             lo[self._row_obs: self._row_pair] = bounds.ravel()
-        # Pair half-spaces.
+        # Pair half-spaces (active pairs only, as for the obstacle rows).
         n_ps = len(self._pairs)
-        active_pairs = set(pairs_now)
-        if n_ps:
+        if n_ps and pairs_now:
             # n_ps here counts pairs; rows are n_ps * k.
-            pi = np.array([p[0] for p in self._pairs])
-            pj = np.array([p[1] for p in self._pairs])
+            act = np.array([self._pair_pos[p] for p in pairs_now], dtype=np.intp)
+            pi = self._pair_i[act]
+            pj = self._pair_j[act]
+            n_act = len(act)
             gi = guess[1:, pi, :3].transpose(1, 0, 2).reshape(-1, 3)
             gj = guess[1:, pj, :3].transpose(1, 0, 2).reshape(-1, 3)
             fb = np.repeat(tick.x0[pj, :3] - tick.x0[pi, :3], k, axis=0)
-            nrm = pair_normals(gi, gj, fb).reshape(n_ps, k, 3)
+            nrm = pair_normals(gi, gj, fb).reshape(n_act, k, 3)
             start = self._static_nnz + n * slots * k * 4
             block = values[start: start + n_ps * k * 7].reshape(n_ps, k, 7)
-            block[..., :3] = -nrm
-            block[..., 3:6] = nrm
-            on = np.array([p in active_pairs for p in self._pairs])
-            pb = np.where(on[:, None], 2.0 * ap.r_drone + ap.margin, -INF)
-            lo[self._row_pair: self._row_slack] = np.broadcast_to(pb, (n_ps, k)).ravel()
+            block[act, :, :3] = -nrm
+            block[act, :, 3:6] = nrm
+            pb = np.full((n_ps, k), -INF)
+            pb[act] = 2.0 * ap.r_drone + ap.margin
+            lo[self._row_pair: self._row_slack] = pb.ravel()
         lo[self._row_slack:] = 0.0
         q = np.concatenate([tick.q, self._q_slack])
         solver = self._solver
