@@ -348,7 +348,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench.mpc",
                                      description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer ticks, tighter skip budget")
-    parser.add_argument("--out", type=Path, default=Path("bench-results"), help="output directory")
+    parser.add_argument("--out", type=Path, default=Path("bench/results"),
+                        help="output directory (default bench/results)")
     parser.add_argument("--methods", default=",".join(AVOIDANCE_METHODS),
                         help="comma-separated avoidance methods")
     args = parser.parse_args(argv)

@@ -32,7 +32,10 @@ async def test_mission_get_shape_and_initial_mission_from_scenario(client):
     body = (await client.get("/api/mission")).json()
     assert body["state"] == "idle" and body["allowed"] == ["start", "set"]
     assert body["mission"]["type"] == "case2" and body["mission"]["altitude_m"] == 10.0
-    assert set(body) == {"state", "mission", "progress", "elapsed_s", "message", "allowed"}
+    # docs/api.md's keys, plus the additions of docs/service.md
+    assert set(body) == {"state", "mission", "progress", "elapsed_s", "message", "allowed",
+                         "reference_delay_s"}
+    assert body["reference_delay_s"] == 0.0
 
 
 async def test_put_mission_validation_names_the_field(client):

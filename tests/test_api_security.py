@@ -68,3 +68,21 @@ async def test_loopback_needs_no_token_and_has_no_cors():
             assert "access-control-allow-origin" not in r.headers
         async with websockets.connect(svc.ws_url) as ws:
             assert '"type"' in await ws.recv()
+
+
+async def test_every_control_endpoint_refuses_without_the_token():
+    """Walks the service's own OpenAPI schema, so an endpoint added without the dependency
+    fails here: every non-GET route under /api but /api/auth answers 401 without a token."""
+    async with running_service(config(host="0.0.0.0", token=TOKEN), count=0) as svc, \
+            httpx.AsyncClient(base_url=svc.base_url, timeout=5) as c:
+        paths = (await c.get("/openapi.json")).json()["paths"]
+        control = [(m.upper(), p) for p, ops in paths.items() for m in ops
+                   if m not in ("get", "head") and p.startswith("/api/") and p != "/api/auth"]
+        # fleet, mission (PUT, commands), obstacles (POST, PUT, DELETE), controller, replay
+        # (POST, PUT, seek, commands)
+        assert len(control) >= 11, control
+        for method, path in control:
+            url = path.replace("{command}", "start").replace("{obstacle_id}", "obs-1")
+            r = await c.request(method, url, json={})
+            assert r.status_code == 401, (method, path, r.status_code, r.text)
+            assert r.headers["www-authenticate"] == "Bearer"

@@ -84,3 +84,22 @@ def test_nan_plans_are_never_sent(source):
 def test_inputs_are_clipped_to_the_box():
     d = call(result(10.0))
     assert np.all(np.abs(d.inputs) <= LIM.a_max)
+
+
+def test_shifted_plan_into_an_obstacle_known_now_brakes_instead():
+    """A late solve's fallback plan was made without the obstacle that appeared since (a
+    vehicle just lost ahead): it is checked against the obstacles as known now."""
+    from service.mpc import Cylinder
+
+    prev = result(1.0)
+    path = np.asarray(prev.x)[2:, 0, :2]              # where drone 0 will be in 2.. steps
+    ahead = Cylinder("lost-9", (float(path[-1, 0]) + 0.2, float(path[-1, 1])), 0.3)
+    far = Cylinder("far", (50.0, 50.0), 1.0)
+    kwargs = dict(late=True, error=None, previous=prev, x0=X0, limits=LIM, dt=DT, max_age=3)
+    assert decide(None, **kwargs, obstacles=[far], clear_m=0.3).source == "shifted"
+    d = decide(None, **kwargs, obstacles=[far, ahead], clear_m=0.3)
+    assert d.source == "brake" and "obstacle known now" in d.reason
+    # A moving obstacle is checked where it will be, not where it is.
+    coming = Cylinder("crosser", (float(path[-1, 0]), float(path[-1, 1]) - 3.0), 0.3,
+                      velocity=(0.0, 3.0 / (DT * (K - 1))))
+    assert decide(None, **kwargs, obstacles=[coming], clear_m=0.3).source == "brake"

@@ -200,3 +200,60 @@ async def test_failure_after_a_good_plan_flies_it_shifted():
     finally:
         release.set()
         worker.close()
+
+
+async def test_solver_sees_velocities_inside_the_speed_box():
+    """A vehicle that overshot v_max (acceleration lag) is planned from the box edge, so the
+    QP stays feasible; what goes out is still that solve's input, not a brake."""
+    seen: list[np.ndarray] = []
+
+    class Recording(ScriptedSolver):
+        def solve(self, x0, *args, **kwargs):
+            seen.append(np.array(x0))
+            return super().solve(x0, *args, **kwargs)
+
+    loop, fleet, worker, release, _events = make_loop([])
+    worker._factory = lambda c, f: Recording(c, f, ["ok"], release)
+    v_max = MPCConfig().limits.v_max
+    fleet.states[1] = State(1, (0.0, 0.0, -5.0), (v_max + 0.4, -(v_max + 1.0), 0.1))
+    try:
+        report = await loop.step()
+        assert report.source == "solve"
+        vel = seen[-1][:, 3:]
+        assert np.all(np.abs(vel) < v_max)
+        assert vel[0, 0] == pytest.approx(v_max * (1 - 0.002))
+        assert vel[0, 1] == pytest.approx(-v_max * (1 - 0.002))
+        assert vel[0, 2] == pytest.approx(0.1)            # inside the box: untouched
+        np.testing.assert_allclose(last_inputs(fleet)[:, 0], [0.25, 0.25])
+    finally:
+        release.set()
+        worker.close()
+
+
+async def test_vehicle_inside_an_obstacle_is_planned_against_its_cut_back_part():
+    """The obstacle is never left out when a drone is in it: the solve gets the part behind
+    the drone, and the cut is reported as a fallback event."""
+    got: list[tuple] = []
+
+    class Recording(ScriptedSolver):
+        def solve(self, x0, u_prev, ref_pos, ref_vel, obstacles=(), warm=None):
+            got.append(tuple(obstacles))
+            return super().solve(x0, u_prev, ref_pos, ref_vel, obstacles, warm)
+
+    loop, fleet, worker, release, events = make_loop([])
+    worker._factory = lambda c, f: Recording(c, f, ["ok"], release)
+    from service.control.obstacles import ObstacleRecord
+    from service.mpc import clearance
+    loop.obstacles.add(ObstacleRecord("box", "prism", vertices=((-0.5, -1.0), (3.0, -1.0),
+                                                                 (3.0, 1.0), (-0.5, 1.0))), 0.0)
+    try:
+        await loop.step()
+        (cut,) = got[-1]
+        p = np.array([fleet.states[1].position])
+        cfg = MPCConfig().avoidance_params
+        assert clearance(cut, p)[0] >= cfg.r_drone + cfg.margin
+        assert min(x for x, _ in cut.vertices) > 0.0      # the part east of the drone remains
+        assert any(k == "fallback" and "box cut back" in m for k, m in events), events
+    finally:
+        release.set()
+        worker.close()

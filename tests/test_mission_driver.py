@@ -163,3 +163,55 @@ async def test_arming_timeout_aborts_with_the_reason():
     await wait_for(lambda: drv.state == S.ABORTED, limit_s=10)
     assert "estimator not ready" in drv.machine.message
     assert ("disarm", (1,)) in bridge.calls
+
+
+def test_governor_rate_slows_with_the_formation_error_but_never_stops():
+    from service.mission.driver import GOVERNOR_FULL_M, GOVERNOR_MIN_RATE, GOVERNOR_SLOW_M
+    from service.mission.driver import governor_rate as rate
+
+    assert rate(None) == 1.0 and rate(0.0) == 1.0 and rate(GOVERNOR_FULL_M) == 1.0
+    mid = rate(0.5 * (GOVERNOR_FULL_M + GOVERNOR_SLOW_M))
+    assert GOVERNOR_MIN_RATE < mid < 1.0
+    assert rate(GOVERNOR_SLOW_M) == rate(50.0) == GOVERNOR_MIN_RATE > 0.0
+
+
+async def test_reference_waits_for_a_lagging_fleet():
+    """While flying, the reference time advances at the governor's rate: a fleet far from its
+    slots (it braked, or detoured) is not left chasing a reference that ran ahead."""
+    from service.mission.driver import GOVERNOR_MIN_RATE
+    from service.mission.plan import build_mission_plan
+
+    bridge = FakeBridge(("px4", "px4"))
+    clock = [0.0]
+    err = [0.1]
+    cfg = ServiceConfig(links=("udpin://127.0.0.1:1",))
+    drv = MissionDriver(bridge, cfg, lambda name: None, now=lambda: clock[0],
+                        emit=lambda *a: None, formation_error=lambda: err[0],
+                        expected_vehicles=2)
+    spec = MissionSpec("waypoints", 4.0, (Waypoint((0, 2.5, -4), 2.0),
+                                          Waypoint((20, 2.5, -4), 2.0)))
+    drv.set_mission(spec)
+    positions = np.array([v.position for v in bridge.v.values()])
+    plan = build_mission_plan(spec, (1, 2), positions, lambda name: None)
+    drv.machine.state = S.FLYING
+    drv.mission_plan = plan
+    drv._set_plan(plan, 0.0)
+
+    def t_ref(t):
+        clock[0] = t
+        return drv.demand(t, bridge.snapshot()).t_ref
+
+    assert t_ref(0.0) == 0.0
+    assert t_ref(1.0) == pytest.approx(1.0)             # in formation: full speed
+    err[0] = 10.0                                       # far behind
+    assert t_ref(2.0) == pytest.approx(1.0 + GOVERNOR_MIN_RATE)
+    assert t_ref(3.0) == pytest.approx(1.0 + 2 * GOVERNOR_MIN_RATE)
+    assert drv.reference_delay_s == pytest.approx(2 * (1 - GOVERNOR_MIN_RATE))
+    err[0] = 0.2                                        # caught up
+    assert t_ref(4.0) == pytest.approx(2.0 + 2 * GOVERNOR_MIN_RATE)
+    assert drv.progress() == pytest.approx((2.0 + 2 * GOVERNOR_MIN_RATE) / plan.duration)
+    drv.machine.state = S.PAUSED                        # not governed outside FLYING
+    err[0] = 10.0
+    before = drv.reference_delay_s
+    drv.demand(5.0, bridge.snapshot())
+    assert drv.reference_delay_s == before

@@ -207,8 +207,16 @@ def test_replay_plays(page: Any, service: ws.Served, workdir: Path) -> None:
     flown = api(service, "GET", "/api/recordings")["recordings"]
     assert flown, "the flight left no recording"
     ws.stop(service)
-    # the page notices the service went away
+    # the page notices the service went away, and says over the map that it is not live
     page.wait_for_selector("#conn.badge-bad", timeout=15000)
+    page.wait_for_function("window.gcs.map.staleText.startsWith('NOT LIVE')", timeout=5000)
+    # nothing can be commanded and the fleet table says its values are old
+    page.wait_for_function(
+        "[...document.querySelectorAll('#mission-buttons button')].every(b => b.disabled)",
+        timeout=5000,
+    )
+    page.wait_for_selector("#fleet-table.stale", timeout=5000)
+    shot(page, "04a-disconnected")
     second = ws.start_service(
         workdir / "second", stubs=4, scenario="case2", time_scale=3.0,
         record_dir=workdir / "recordings",

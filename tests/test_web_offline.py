@@ -101,7 +101,7 @@ def test_error_messages_in_words(page: Any) -> None:
 
 
 def test_controller_422_shown_and_valid_change_applied(page: Any, fake: ws.Served) -> None:
-    page.click("#error-close")
+    page.evaluate("document.querySelector('#error-banner').hidden = true")
     map_before = page.locator("#map").bounding_box()
     page.fill("#ctrl-form input[name=control_horizon]", "30")
     page.click("#ctrl-apply")

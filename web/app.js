@@ -269,6 +269,7 @@ async function pollMission() {
     }
   } catch (err) {
     $("mission-message").textContent = err.message;
+    if (err.status === 0) controls.setUnreachable();
   }
 }
 async function pollFleet() {
@@ -276,8 +277,11 @@ async function pollFleet() {
     const body = await get("/api/fleet");
     fleet.updateFleet(body);
     controls.setFleet(body);
+    $("fleet-table").classList.remove("stale");
   } catch {
-    // the connection badge tells; the table keeps its last values
+    // the table keeps its last values, dimmed and titled as such; the badge tells why
+    $("fleet-table").classList.add("stale");
+    $("fleet-count").textContent = "not updating: the service cannot be reached";
   }
 }
 async function pollMetrics() {
@@ -303,6 +307,15 @@ let lastSlow = 0;
 let lastWarnText = "";
 function slowUpdates(now) {
   renderConnection();
+  // frozen positions are marked on the map (after a first frame; replays count as live)
+  const age = (performance.now() - store.lastFrameWall) / 1000;
+  const pausedReplay = Boolean(replay.status?.active && replay.status?.paused);
+  const stale = store.frames > 0 && (connState !== "open" || (age > 2 && !pausedReplay))
+    ? `NOT LIVE — positions ${age.toFixed(0)} s old${connState === "open" ? "" : " (disconnected)"}` : "";
+  if (stale !== map.staleText) {
+    map.staleText = stale;
+    map.dirty = true;
+  }
   const warnings = store.activeWarnings();
   const warned = new Set();
   const parts = [];

@@ -103,6 +103,8 @@ export class Chart {
     ctx.stroke();
     ctx.setLineDash([]);
     if (label) {
+      // under the line only where there is room above the x axis
+      if (below && py + 13 > this.height - this.pad.b) below = false;
       ctx.fillStyle = color;
       ctx.textBaseline = below ? "top" : "bottom";
       const x = align === "right" ? this.width - this.pad.r - ctx.measureText(label).width - 2 : this.pad.l + 2;

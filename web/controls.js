@@ -21,6 +21,7 @@ export class Controls {
     this.controller = null;    // last GET /api/controller body
     this.anyArmed = false;
     this.vehicles = [];        // last GET /api/fleet vehicles
+    this.reachable = true;     // false while GET /api/mission fails: nothing can be commanded
     this.busy = new Set();
     this.bindMission();
     this.bindController();
@@ -44,6 +45,7 @@ export class Controls {
    * disarm) follow the fleet's state. Nothing is commanded while a replay is shown.
    */
   route(cmd) {
+    if (!this.reachable) return { why: "the service cannot be reached" };
     if (this.store.replay?.active) return { why: "a replay is running: stop it to command the fleet" };
     const allowed = this.allowed();
     const state = this.mission?.state ?? "unknown";
@@ -89,6 +91,14 @@ export class Controls {
 
   setMission(body) {
     this.mission = body;
+    this.reachable = true;
+    this.updateMissionButtons();
+  }
+
+  /** The service stopped answering: grey every command out until it answers again. */
+  setUnreachable() {
+    if (!this.reachable) return;
+    this.reachable = false;
     this.updateMissionButtons();
   }
 

@@ -32,6 +32,7 @@ export class MapView {
     // waypoints and the obstacles in sight (re-fitting when something leaves it); "Fit" or a
     // double-click hands the view back to this automatic mode.
     this.autoFit = true;
+    this.staleText = "";           // set while no live frames arrive: drawn across the map
     this.dpr = 1;
     new ResizeObserver(() => this.resize()).observe(canvas);
     this.resize();
@@ -307,6 +308,7 @@ export class MapView {
     this.drawOffscreen(ctx);
     if (this.draft) this.drawDraft(ctx);
     this.drawScale(ctx);
+    if (this.staleText) this.drawStale(ctx);
     this.dirty = false;
   }
 
@@ -600,6 +602,21 @@ export class MapView {
       this.polyline(ctx, plan, (p, i) => p[i][0], (p, i) => p[i][1], plan.length);
     }
     ctx.setLineDash([]);
+  }
+
+  /** Positions are not live: say so over the map, so nobody steers by a frozen picture. */
+  drawStale(ctx) {
+    const v = this.view;
+    ctx.fillStyle = "rgba(12, 16, 21, 0.55)";
+    ctx.fillRect(0, 0, v.width, v.height);
+    ctx.font = "bold 15px system-ui, sans-serif";
+    const w = ctx.measureText(this.staleText).width;
+    ctx.fillStyle = "rgba(92, 22, 22, 0.92)";
+    ctx.fillRect(v.width / 2 - w / 2 - 12, 28, w + 24, 28);
+    ctx.fillStyle = "#ffffff";
+    ctx.textBaseline = "middle";
+    ctx.fillText(this.staleText, v.width / 2 - w / 2, 42);
+    ctx.font = "11px ui-monospace, monospace";
   }
 
   /** A marker on the edge of the map for each drone outside the view, pointing at it. */

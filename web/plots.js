@@ -118,8 +118,9 @@ export class Plots {
       const hi = Math.max(sep, clr, Number.isFinite(hi1) ? hi1 : 0, Number.isFinite(hi2) ? hi2 : 0);
       c.setRange(t0, t1, lo, hi * 1.1 + 0.1);
       c.begin("min distance (m)");
-      c.hline(sep, "#ff5c5c", "separation limit", "left");
-      c.hline(clr, "#ff8c42", "clearance limit", "right");
+      c.hline(sep, "#ff5c5c", "sep. limit", "left");
+      // the lower line's label goes under it, so the two never overlap when the lines are close
+      c.hline(clr, "#ff8c42", "clear. limit", "right", clr <= sep);
       drawSeries(c, sr.separation, "#4aa3ff", t0);
       drawSeries(c, sr.clearance, "#3fbf7f", t0);
       c.end();

@@ -14,12 +14,22 @@ Every input is checked finite and clipped to the acceleration box before it leav
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
-from service.mpc import Limits, MPCResult, braking_input, shifted_plan
+from service.mpc import (
+    Cylinder,
+    Limits,
+    MPCResult,
+    Prism,
+    at_time,
+    braking_input,
+    clearance,
+    shifted_plan,
+)
 
 Source = Literal["solve", "shifted", "brake"]
 
@@ -53,6 +63,22 @@ def _brake(x0: np.ndarray, limits: Limits, dt: float, reason: str) -> Decision:
     return Decision(_clip(u, limits), None, "brake", reason)
 
 
+def plan_clear(plan: MPCResult, obstacles: Sequence[Cylinder | Prism], clear_m: float,
+               dt: float) -> bool:
+    """True when every predicted position of ``plan`` (steps 1..K) keeps ``clear_m`` from
+    each obstacle as it is predicted then (moving ones advanced by their velocity)."""
+    x = np.asarray(plan.x)
+    for obs in obstacles:
+        for step in range(1, x.shape[0]):
+            pos = x[step, :, :3]
+            moved = at_time(obs, step * dt)
+            inside_z = (pos[:, 2] >= moved.z_min) & (pos[:, 2] <= moved.z_max)
+            if inside_z.any() and float(np.min(np.asarray(
+                    clearance(moved, pos[inside_z]), float))) < clear_m:
+                return False
+    return True
+
+
 def _shift(previous: MPCResult | None, n: int, age: int, max_age: int) -> MPCResult | None:
     # shifted_plan repeats the last input forever; a plan is only trusted for max_age steps.
     if previous is None or not _finite_plan(previous, n):
@@ -65,8 +91,13 @@ def _shift(previous: MPCResult | None, n: int, age: int, max_age: int) -> MPCRes
 
 def decide(result: MPCResult | None, *, late: bool, error: str | None, previous: MPCResult | None,
            x0: np.ndarray, limits: Limits, dt: float, previous_age: int = 0,
-           max_age: int = 10) -> Decision:
-    """Inputs for this tick (see the module docstring for the policy)."""
+           max_age: int = 10, obstacles: Sequence[Cylinder | Prism] = (),
+           clear_m: float = 0.0) -> Decision:
+    """Inputs for this tick (see the module docstring for the policy).
+
+    A shifted plan was made without the obstacles that have appeared (or moved) since; it is
+    only flown while its predicted positions keep ``clear_m`` from ``obstacles`` as known now,
+    else the fleet brakes."""
     n = x0.shape[0]
     if not late and error is None and result is not None and result.success:
         if _finite_plan(result, n):
@@ -78,6 +109,9 @@ def decide(result: MPCResult | None, *, late: bool, error: str | None, previous:
     else:
         reason = error or f"solve failed ({result.status if result is not None else 'no result'})"
     shifted = _shift(previous, n, previous_age, max_age)
+    if shifted is not None and obstacles and not plan_clear(shifted, obstacles, clear_m, dt):
+        return _brake(x0, limits, dt, reason + "; the previous plan runs into an obstacle "
+                      "known now: braking")
     if shifted is not None:
         return Decision(_clip(np.asarray(shifted.first_input(), float), limits), shifted,
                         "shifted", reason, previous_age + 1)

@@ -280,7 +280,8 @@ class ControlLoop:
             self._failures = 0
         decision = decide(result, late=late, error=error, previous=self._plan, x0=x0,
                           limits=cfg.limits, dt=cfg.dt, previous_age=self._plan_age,
-                          max_age=cfg.control_horizon)
+                          max_age=cfg.control_horizon, obstacles=visible,
+                          clear_m=cfg.avoidance_params.r_drone)
         if decision.source == "shifted":
             self.metrics.shifted += 1
         elif decision.source == "brake":

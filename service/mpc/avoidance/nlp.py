@@ -30,7 +30,7 @@ from ..config import AvoidanceParams
 from ..obstacles import Cylinder, Obstacle, Prism
 from ..problem import MethodOutput, Problem, Tick
 from .base import AvoidanceMethod
-from .selection import grow_slots, slot_assignment
+from .selection import grow_slots, reserved_pairs, slot_assignment
 
 BETA = 20.0
 OFF = -1e3  # value of a disabled distance term
@@ -136,11 +136,11 @@ class NLPAvoidance(AvoidanceMethod):
             base = (ii * st.slots + sl) * npar
 
             def par(m: int) -> ca.SX:
-                return op[(base + m).tolist()]
+                return _take(op, base + m)
 
             cx, cy, rad, vx, vy, zmin, zmax, shift, weight = (par(m) for m in range(BASE_PARAMS))
             t = ca.DM(ss * dt)
-            px, py, pz = (w[pos_idx[ss, ii, a].tolist()] for a in range(3))
+            px, py, pz = (_take(w, pos_idx[ss, ii, a]) for a in range(3))
             dx, dy = px - cx - vx * t, py - cy - vy * t
             terms = [ca.sqrt(dx * dx + dy * dy + EPS) - rad]
             for e in range(st.edges):
@@ -153,20 +153,20 @@ class NLPAvoidance(AvoidanceMethod):
             if self.kind == "constraint":
                 obstacle_g.append(expr)
             else:
-                f = f + ca.sum1(expr)
+                f = _add_terms(f, expr)
         if st.pairs:
             mm, ss = (a.ravel() for a in np.meshgrid(np.arange(len(st.pairs)), np.arange(1, k + 1),
                                                      indexing="ij"))
             pi = np.array([p[0] for p in st.pairs])[mm]
             pj = np.array([p[1] for p in st.pairs])[mm]
-            d = [w[pos_idx[ss, pj, a].tolist()] - w[pos_idx[ss, pi, a].tolist()]
+            d = [_take(w, pos_idx[ss, pj, a]) - _take(w, pos_idx[ss, pi, a])
                  for a in range(3)]
             dist2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-            expr = self._pair_expr(dist2, pp[mm.tolist()], ap)
+            expr = self._pair_expr(dist2, _take(pp, mm), ap)
             if self.kind == "constraint":
                 pair_g.append(expr)
             else:
-                f = f + ca.sum1(expr)
+                f = _add_terms(f, expr)
         g_all = ca.vertcat(*g, *obstacle_g, *pair_g)
         nlp = {"x": w, "p": ca.vertcat(q, op, pp), "f": f, "g": g_all}
         self._solver = ca.nlpsol(f"mpc_{self.name.replace('-', '_')}", "ipopt", nlp,
@@ -207,9 +207,17 @@ class NLPAvoidance(AvoidanceMethod):
         if (st is None or need > st.slots or edges > st.edges or (bounded and not st.bounded)
                 or not set(pairs) <= set(st.pairs)):
             old = st or Structure(0, 0, False, ())
-            reserve = set(pairs) | set(self.reserve_pairs(tick))
-            st = Structure(grow_slots(old.slots, need), max(old.edges, edges),
-                           old.bounded or bounded, tuple(sorted(reserve)))
+            # Reserve generously so that rebuilds (an IPOPT rebuild costs ticks) stay rare: the
+            # pair set only grows, at least one obstacle slot once anything is sensed, and the
+            # faces / z-bounds of every sensed obstacle, not only of those in reach now.
+            # Unused slots, faces and pairs are parked or disabled (no effect on the optimum).
+            reserve = reserved_pairs(tick, pairs, self.reserve_pairs(tick), old.pairs)
+            sensed_edges = max((len(o.vertices) for o in tick.obstacles
+                                if isinstance(o, Prism)), default=0)
+            st = Structure(grow_slots(old.slots, max(need, int(bool(tick.obstacles)))),
+                           max(old.edges, edges, sensed_edges),
+                           old.bounded or bounded or any(_bounded(o) for o in tick.obstacles),
+                           reserve)
             build = self._build(st)
         assert self._solver is not None and self._structure is not None
         st = self._structure
@@ -336,6 +344,19 @@ def _slot_row(o: Obstacle, st: Structure, npar: int) -> np.ndarray:
         live += int(math.isfinite(o.z_min)) + int(math.isfinite(o.z_max))
     row[7] = math.log(live) / BETA
     return row
+
+
+def _take(v: ca.SX, idx: np.ndarray) -> ca.SX:
+    """Column of the elements ``idx`` of ``v`` (also for a 1 x 1 ``v``, whose indexing would
+    otherwise return a row)."""
+    return ca.vec(v[[int(i) for i in idx]])
+
+
+def _add_terms(f: ca.SX, terms: ca.SX) -> ca.SX:
+    """f + terms[0] + terms[1] + ... in row order (the summation order of a scalar loop)."""
+    for r in range(terms.numel()):
+        f = f + terms[r]
+    return f
 
 
 def _soft_max(terms: list[ca.SX]) -> ca.SX:

@@ -40,7 +40,7 @@ from .geometry import (
     side_normal,
     support,
 )
-from .selection import close_pairs, grow_slots, select, slot_assignment
+from .selection import close_pairs, grow_slots, reserved_pairs, select, slot_assignment
 
 INF = 1e30
 SLACK_WEIGHT = 1e4
@@ -168,8 +168,10 @@ class PolyhedralAvoidance(AvoidanceMethod):
                 or not set(pairs_now) <= set(self._pair_pos)):
             t0 = time.perf_counter()
             reserve = close_pairs(prob, tick, rho, PAIR_HYSTERESIS)
-            self._build(grow_slots(self._slots, need),
-                        tuple(sorted(set(reserve) | set(pairs_now))))
+            # The pair set only grows and one obstacle slot is reserved once anything is
+            # sensed, so that rebuilds stay rare (inactive rows have l = -inf: no effect).
+            self._build(grow_slots(self._slots, max(need, int(bool(tick.obstacles)))),
+                        reserved_pairs(tick, reserve, pairs_now, self._pairs))
             build = time.perf_counter() - t0
         assert self._solver is not None
         slots = self._slots

@@ -100,6 +100,21 @@ def close_obstacles(problem: Problem, tick: Tick, rho: np.ndarray) -> list[tuple
     return sorted(c for c, g in gaps.items() if g < ap.r_drone + ap.margin)
 
 
+#: When a problem is (re)built and at most this many pairs are reachable (reach.py), all of them
+#: get reserved rows (inactive until selected), so that small fleets never rebuild for a pair.
+RESERVE_ALL_PAIRS = 8
+
+
+def reserved_pairs(tick: Tick, *groups: tuple[tuple[int, int], ...]) -> tuple[tuple[int, int], ...]:
+    """The pair set of a (re)build: the union of ``groups`` (the selected pairs, the reserve and
+    the previously reserved ones: the set only grows), plus every reachable pair of a small
+    fleet (at most RESERVE_ALL_PAIRS)."""
+    out = set().union(*groups)
+    if len(tick.pairs) <= RESERVE_ALL_PAIRS:
+        out |= set(tick.pairs)
+    return tuple(sorted(out))
+
+
 def grow_slots(current: int, need: int) -> int:
     """Reserved obstacle slots per drone: doubled until they fit ``need``."""
     slots = current
