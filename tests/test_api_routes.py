@@ -101,6 +101,12 @@ async def test_controller_partial_update_validated(client):
     assert r.status_code == 422 and field_of(r) == [("body", "dt")]
     r = await client.put("/api/controller", json={"limits": {"a_max": -1}})
     assert r.status_code == 422 and ("body", "limits", "a_max") in field_of(r)
+    # What GET returns can be PUT back as it is (every field the core has, e.g. trust_region).
+    again = (await client.get("/api/controller")).json()
+    r = await client.put("/api/controller", json=again)
+    assert r.status_code == 200, r.text
+    r = await client.put("/api/controller", json={"avoidance_params": {"trust_region": 0.7}})
+    assert r.status_code == 200 and r.json()["avoidance_params"]["trust_region"] == 0.7
 
 
 async def test_metrics_and_fleet_shapes(client):

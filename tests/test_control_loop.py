@@ -257,3 +257,31 @@ async def test_vehicle_inside_an_obstacle_is_planned_against_its_cut_back_part()
     finally:
         release.set()
         worker.close()
+
+
+@dataclass(frozen=True)
+class TimedState(State):
+    last_position_time: float = 0.0
+
+
+@pytest.mark.parametrize(("time_scale", "stale"), [(1.0, False), (2.0, True)])
+async def test_silent_vehicle_is_flown_around_after_half_a_second_of_vehicle_time(
+        time_scale, stale):
+    """0.3 s (wall) without a position: fresh at real time, but 0.6 s of vehicle time at
+    --time-scale 2, so that vehicle leaves the solve and becomes a lost-vehicle obstacle
+    before the bridge declares its link lost."""
+    import time
+
+    loop, fleet, worker, release, _ = make_loop(["ok", "ok"], n=3)
+    loop.time_scale = time_scale
+    now = time.monotonic()
+    for s, st in list(fleet.states.items()):
+        age = 0.3 if s == 2 else 0.0
+        fleet.states[s] = TimedState(s, st.position, st.velocity, last_position_time=now - age)
+    try:
+        report = await loop.step()
+        assert report.sysids == ((1, 3) if stale else (1, 2, 3))
+        assert ("lost-2" in {o.id for o in report.obstacles}) is stale
+    finally:
+        release.set()
+        worker.close()

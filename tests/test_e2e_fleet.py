@@ -79,11 +79,13 @@ async def test_mixed_px4_and_ardupilot_fleet_flies_and_lands(tmp_path: Path):
     assert min(v["position"][0] for v in fleet) > 8.0
 
 
-async def test_vehicle_lost_mid_flight_becomes_an_obstacle(tmp_path: Path):
-    """A vehicle at the back of the square goes silent; the other three fly on.
+@pytest.mark.parametrize("which", ["rear", "front"])
+async def test_vehicle_lost_mid_flight_becomes_an_obstacle(tmp_path: Path, which: str):
+    """A vehicle of the square goes silent; the other three fly on.
 
-    (A vehicle lost *ahead* on a follower's track is the hard case: there the follower has to
-    leave the formation around it; see docs/service.md, known limitations.)"""
+    ``rear``: nobody has to pass it. ``front``: it is lost ahead on a follower's track, the
+    follower has to leave the formation around its obstacle (while the reference governor slows
+    the fleet down) and then close up again."""
     cfg = ServiceConfig(time_scale=TIME_SCALE, record_dir=tmp_path, altitude_m=5.0,
                         heartbeat_timeout_s=2.0)
     events: list[dict] = []
@@ -107,7 +109,8 @@ async def test_vehicle_lost_mid_flight_becomes_an_obstacle(tmp_path: Path):
         await wait_state(c, {"flying"}, 60)
         await asyncio.sleep(6.0 / TIME_SCALE)          # well into the first leg
         vehicles = (await c.get("/api/fleet")).json()["vehicles"]
-        lost_id = min(vehicles, key=lambda v: v["position"][0])["id"]   # rear-most
+        pick = min if which == "rear" else max                # by north position
+        lost_id = pick(vehicles, key=lambda v: v["position"][0])["id"]
         await svc.fleet.stop_vehicle(lost_id - 1)      # sysid i + 1 is stub i: it goes silent
         distances: list[float] = []      # from the others to where vehicle 1 went silent
         clearances: list[float] = []     # from the others to the surface of its obstacle
@@ -135,8 +138,11 @@ async def test_vehicle_lost_mid_flight_becomes_an_obstacle(tmp_path: Path):
     assert final["state"] == "holding"
     assert any(e["kind"] == "link_lost" and e["vehicle"] == lost_id for e in events), events
     assert obstacle["id"] == f"lost-{lost_id}" and obstacle["radius"] >= 2 * 0.3 + 0.2
-    # The others kept clear of where that vehicle went silent (its last reported position):
-    # never closer than 2 r_drone + margin = 0.8 m, and never inside its obstacle.
-    assert distances and min(distances) >= 0.8, min(distances)
-    assert clearances and min(clearances) >= 0.0, min(clearances)
+    # The others kept clear of where that vehicle went silent (its last reported position).
+    # Rear: never closer than 2 r_drone + margin = 0.8 m, and never inside its obstacle.
+    # Front (the follower passes it): never closer than 2 r_drone = 0.6 m, no collision.
+    bound = 0.8 if which == "rear" else 0.6
+    assert distances and min(distances) >= bound, min(distances)
+    if which == "rear":
+        assert clearances and min(clearances) >= 0.0, min(clearances)
     assert metrics["collisions"] == 0, metrics

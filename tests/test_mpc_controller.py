@@ -162,3 +162,28 @@ def test_formation_and_config_types_are_checked():
         FormationMPC("config", FormationSpec(offsets=np.zeros((1, 3))))  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="FormationSpec"):
         FormationMPC(MPCConfig(), np.zeros((1, 3)))  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("method", AVOIDANCE_METHODS)
+def test_warm_up_builds_ahead_and_forgets_its_plan(method):
+    """warm_up() moves the construction out of the first tick: that tick builds nothing, and it
+    plans as a fresh controller does (warm_up's plan is not used as a warm start)."""
+    cfg = MPCConfig(avoidance=method)
+    x = np.zeros((4, 6))
+    x[:, :3] = SQUARE
+    x[:, 2] = -10.0
+    x[:, 3] = 3.0
+    ref_pos, ref_vel = reference(cfg.horizon)
+    obstacles = [Cylinder("pillar", (6.0, 1.5), 0.6), Prism("box", ((5, -3), (7, -3), (6, -1)))]
+    fresh = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
+    cold = fresh.solve(x, np.zeros((4, 3)), ref_pos, ref_vel, obstacles)
+    assert cold.build_time_s > 0.0
+    mpc = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
+    ahead = mpc.warm_up(x, np.zeros((4, 3)), ref_pos, ref_vel, obstacles)
+    assert ahead.build_time_s > 0.0
+    first = mpc.solve(x, np.zeros((4, 3)), ref_pos, ref_vel, obstacles)
+    assert first.build_time_s == 0.0
+    assert first.success == cold.success
+    assert first.n_obstacle_terms == cold.n_obstacle_terms > 0
+    # Same problem from the same start (zero duals, initial OSQP rho): the same plan.
+    np.testing.assert_allclose(first.u, cold.u, atol=1e-6)

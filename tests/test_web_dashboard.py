@@ -1,8 +1,10 @@
 """The dashboard in headless Chromium against the real service with stub vehicles
 (`formation-gcs serve --stub 4 --scenario case2 --time-scale 3`): it loads without console
 errors, shows the drones moving, Start flies the mission and the plots update, an obstacle placed
-by clicking the map reaches the API, and a recording replays. Screenshots go to
-artifacts/screenshots/."""
+by clicking the map reaches the API (a cylinder, and a prism from clicked corners), a recording
+replays, and a vehicle whose link is lost mid-flight is shown as lost while Hold stops the rest
+(`web_support.start_harness`: the real service with its stubs in-process, so one can be
+silenced). Screenshots go to artifacts/screenshots/."""
 
 from __future__ import annotations
 
@@ -162,6 +164,11 @@ def test_obstacle_added_by_clicking_the_map(page: Any, service: ws.Served) -> No
     before = {o["id"] for o in api(service, "GET", "/api/obstacles")["obstacles"]}
     page.click("#btn-fit")
     box = page.locator("#map").bounding_box()
+    # with the pointer over the map the view holds still (no automatic re-fit under it)
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.wait_for_function("window.gcs.map.hover")
+    assert page.inner_text("#cursor-pos").startswith("N ")
+    assert page.locator("#map").bounding_box() == box  # the read-out did not re-wrap the toolbar
     # a visible spot well clear of every drone: scan the right part of the map
     ps = list(positions(page).values())
     for fx, fy in [(0.85, 0.5), (0.85, 0.25), (0.85, 0.75), (0.15, 0.5), (0.15, 0.25), (0.5, 0.15)]:
@@ -186,6 +193,35 @@ def test_obstacle_added_by_clicking_the_map(page: Any, service: ws.Served) -> No
     page.wait_for_function(
         f"window.gcs.store.obstacles.some(o => o.id === {o['id']!r})", timeout=5000
     )
+
+    # a prism: four corners and a point inside them, double-click on the last corner; the
+    # service gets their convex hull (the four corners)
+    page.click("button.tool[data-tool=prism]")
+    for fx, fy in [(0.15, 0.2), (0.85, 0.2), (0.5, 0.85), (0.15, 0.5)]:
+        px, py = fx * box["width"], fy * box["height"]
+        if (
+            min(
+                math.dist(page.evaluate(f"window.gcs.map.view.toWorld({px}, {py})"), p[:2])
+                for p in ps
+            )
+            > 6.0
+            and math.dist((px, py), (sx, sy)) > 120
+        ):
+            break  # fmt: skip
+    corners = [(px - 25, py - 20), (px + 25, py - 20), (px + 30, py + 25), (px - 20, py + 25)]
+    for cx, cy in [*corners[:3], (px, py)]:
+        page.mouse.click(box["x"] + cx, box["y"] + cy)
+    assert "4 corners" in page.inner_text("#prism-hint")
+    page.mouse.dblclick(box["x"] + corners[3][0], box["y"] + corners[3][1])
+    expected = [page.evaluate(f"window.gcs.map.view.toWorld({a}, {b})") for a, b in corners]
+
+    def prisms() -> list[dict[str, Any]]:
+        return [o for o in added() if o["kind"] == "prism"]
+
+    prism = wait_until("the prism in GET /api/obstacles", prisms, 5.0, service)[0]
+    assert len(prism["vertices"]) == 4
+    for v in expected:
+        assert min(math.dist(v, w) for w in prism["vertices"]) < 0.3, (expected, prism)
     page.click("button.tool[data-tool=select]")
     shot(page, "03-obstacle")
     assert page.console_errors == []

@@ -109,7 +109,17 @@ const map = new MapView($("map"), store, {
   onCursor: (x, y) => ($("cursor-pos").textContent = `N ${x.toFixed(1)}  E ${y.toFixed(1)} m`),
   draftAltitude: () => Number($("wp-alt").value) || 5,
   onFollowOff: () => ($("tog-follow").checked = false),
+  onAddPrism: async (vertices) => {
+    await controls.addPrism(vertices);
+    prismHint(0);
+  },
+  onPrismChange: (n, why) => prismHint(n, why),
 });
+function prismHint(n, why = "") {
+  const el = $("prism-hint");
+  el.textContent = why || (n ? `${n} corner${n === 1 ? "" : "s"}: double-click or Enter to place, Esc to start over`
+    : "click the corners");
+}
 
 $("obs-apply").addEventListener("click", async () => {
   if (!selectedObstacle) return;
@@ -136,6 +146,8 @@ for (const b of document.querySelectorAll("button.tool")) {
 function setTool(tool) {
   for (const b of document.querySelectorAll("button.tool")) b.classList.toggle("active", b.dataset.tool === tool);
   map.setTool(tool);
+  $("prism-hint").hidden = tool !== "prism";
+  if (tool === "prism") prismHint(0);
   if (tool === "waypoints") {
     if (!map.draft) map.draft = { points: controls.draftFromMission(), selected: -1 };
     $("waypoint-panel").hidden = false;
@@ -178,6 +190,10 @@ $("wp-apply").addEventListener("click", async () => {
   if (map.draft && (await controls.applyWaypoints(map.draft.points))) setTool("select");
 });
 document.addEventListener("keydown", (ev) => {
+  if (map.tool === "prism" && !(ev.target instanceof HTMLInputElement)) {
+    if (ev.key === "Enter") map.finishPrism();
+    if (ev.key === "Escape") map.cancelPrism();
+  }
   if ((ev.key === "Delete" || ev.key === "Backspace") && map.draft && map.draft.selected >= 0
       && !(ev.target instanceof HTMLInputElement)) {
     $("wp-delete").click();

@@ -5,6 +5,10 @@ import { del, get, post, put } from "./api.js";
 
 const MISSION_COMMANDS = ["start", "pause", "resume", "abort", "land"];
 const EDITABLE_STATES = new Set(["idle", "completed", "aborted", "holding"]);
+const HINTS = {
+  hold: "the autopilots' own hold (loiter where they are), outside mission control",
+  disarm: "stop the motors (only offered with every armed vehicle on the ground)",
+};
 
 const $ = (id) => document.getElementById(id);
 
@@ -78,7 +82,8 @@ export class Controls {
     for (const b of document.querySelectorAll("#mission-buttons button")) {
       const route = this.route(b.dataset.cmd);
       b.disabled = !route.path || this.busy.has(b.dataset.cmd);
-      b.title = route.path ? `POST ${route.path}` : route.why;
+      const what = HINTS[b.dataset.cmd];
+      b.title = route.path ? `${what ? `${what}: ` : ""}POST ${route.path}` : route.why;
     }
     const wpApply = $("wp-apply");
     // The service lists "set" when PUT /api/mission is accepted; older bodies may not say.
@@ -219,6 +224,19 @@ export class Controls {
       return o;
     } catch (err) {
       this.report.error(`Obstacle not added: ${err.message}`, "command_failed");
+      return null;
+    }
+  }
+
+  async addPrism(vertices) {
+    const body = { kind: "prism", vertices, velocity: [0, 0], z_min: null, z_max: null };
+    try {
+      const o = await post("/api/obstacles", body);
+      this.report.info(`prism ${o.id} added with ${vertices.length} corners`, "obstacle");
+      await this.refreshObstacles();
+      return o;
+    } catch (err) {
+      this.report.error(`Prism not added: ${err.message}`, "command_failed");
       return null;
     }
   }

@@ -1,7 +1,8 @@
 // Top-down map of the fleet (north up, east right): grid, reference and its path, waypoints,
 // obstacles with their safety rings and velocities, sensing ranges, trails, MPC plans, drones,
 // and the warnings highlighted. Drawing happens in draw(), called from the rAF loop.
-import { arrow, gridLabel, niceStep, obstacleClearance, traceGrownPolygon } from "./geometry.js";
+import { arrow, convexHull, obstacleClearance, traceGrownPolygon } from "./geometry.js";
+import { drawGrid, drawOffscreen, drawPrismDraft, drawScale, drawStale } from "./maplayers.js";
 import { Viewport } from "./viewport.js";
 
 const CLICK_SLOP_PX = 4;
@@ -32,6 +33,8 @@ export class MapView {
     // waypoints and the obstacles in sight (re-fitting when something leaves it); "Fit" or a
     // double-click hands the view back to this automatic mode.
     this.autoFit = true;
+    this.hover = false;            // pointer over the map
+    this.prism = null;             // [[x, y], ...] corners clicked so far with the prism tool
     this.staleText = "";           // set while no live frames arrive: drawn across the map
     this.dpr = 1;
     new ResizeObserver(() => this.resize()).observe(canvas);
@@ -51,7 +54,8 @@ export class MapView {
 
   setTool(tool) {
     this.tool = tool;
-    this.canvas.classList.toggle("tool-obstacle", tool === "obstacle");
+    this.prism = tool === "prism" ? [] : null;
+    this.canvas.classList.toggle("tool-obstacle", tool === "obstacle" || tool === "prism");
     this.canvas.classList.toggle("tool-waypoints", tool === "waypoints");
     this.dirty = true;
   }
@@ -174,7 +178,13 @@ export class MapView {
       this.dirty = true;
     }, { passive: false });
 
-    c.addEventListener("dblclick", () => this.fit());
+    // The view never re-fits itself under the operator's pointer (a click would land elsewhere).
+    c.addEventListener("pointerenter", () => (this.hover = true));
+    c.addEventListener("pointerleave", () => (this.hover = false));
+    c.addEventListener("dblclick", () => {
+      if (this.tool === "prism") this.finishPrism();
+      else this.fit();
+    });
 
     c.addEventListener("contextmenu", (ev) => {
       if (this.tool !== "waypoints" || !this.draft) return;
@@ -210,7 +220,7 @@ export class MapView {
         } else {
           d.kind = "click";
         }
-      } else if (this.tool === "obstacle") {
+      } else if (this.tool === "obstacle" || this.tool === "prism") {
         d.kind = "click";
       }
       this.drag = d;
@@ -266,6 +276,14 @@ export class MapView {
         }
       } else if (d.kind === "click" && !d.moved && ev.type === "pointerup") {
         if (this.tool === "obstacle") this.hooks.onAddObstacle(wx, wy);
+        else if (this.tool === "prism" && this.prism) {
+          // a double-click's second click lands on the last corner: not a new one
+          const last = this.prism[this.prism.length - 1];
+          if (!last || Math.hypot(...this.view.toScreen(last[0], last[1]).map((v, k) => v - [sx, sy][k])) > 4) {
+            this.prism.push([wx, wy]);
+            this.hooks.onPrismChange?.(this.prism.length);
+          }
+        }
         else if (this.tool === "waypoints" && this.draft) {
           const alt = this.hooks.draftAltitude ? this.hooks.draftAltitude() : 5;
           // on a leg: insert between its ends (at their altitude); elsewhere: append
@@ -292,11 +310,11 @@ export class MapView {
     const s = this.store;
     if (!this.fitted && s.vehicles.size && this.fit()) this.fitted = true;
     if (this.show.follow) this.follow();
-    else if (this.autoFit && this.fitted && !this.drag) this.keepInView();
+    else if (this.autoFit && this.fitted && !this.drag && !this.hover) this.keepInView();
     const ctx = this.ctx;
     ctx.setTransform(this.dpr, 0, 0, this.dpr, 0, 0);
     ctx.clearRect(0, 0, this.view.width, this.view.height);
-    this.drawGrid(ctx);
+    drawGrid(this, ctx);
     this.drawReference(ctx);
     this.drawWaypoints(ctx, s.waypoints, "#f0b429", Boolean(this.draft));
     const warn = this.warningTargets();
@@ -305,10 +323,11 @@ export class MapView {
     if (this.show.trails) this.drawTrails(ctx);
     if (this.show.plans) this.drawPlans(ctx);
     this.drawDrones(ctx, warn);
-    this.drawOffscreen(ctx);
+    drawOffscreen(this, ctx);
     if (this.draft) this.drawDraft(ctx);
-    this.drawScale(ctx);
-    if (this.staleText) this.drawStale(ctx);
+    if (this.prism) drawPrismDraft(this, ctx);
+    drawScale(this, ctx);
+    if (this.staleText) drawStale(this, ctx);
     this.dirty = false;
   }
 
@@ -328,53 +347,7 @@ export class MapView {
     }
   }
 
-  drawGrid(ctx) {
-    const v = this.view;
-    const step = niceStep(70 / v.scale);
-    const [nTop, eLeft] = v.toWorld(0, 0);
-    const [nBot, eRight] = v.toWorld(v.width, v.height);
-    ctx.lineWidth = 1;
-    ctx.font = "10px ui-monospace, monospace";
-    ctx.fillStyle = "#6b7888";
-    ctx.textBaseline = "top";
-    for (let e = Math.ceil(eLeft / step) * step; e <= eRight; e += step) {
-      const [sx] = v.toScreen(0, e);
-      ctx.strokeStyle = Math.abs(e) < step / 2 ? "#3a4758" : "#1c2430";
-      ctx.beginPath();
-      ctx.moveTo(Math.round(sx) + 0.5, 0);
-      ctx.lineTo(Math.round(sx) + 0.5, v.height);
-      ctx.stroke();
-      ctx.fillText(`${gridLabel(e, step)}`, sx + 2, v.height - 12);
-    }
-    for (let n = Math.ceil(nBot / step) * step; n <= nTop; n += step) {
-      const [, sy] = v.toScreen(n, 0);
-      ctx.strokeStyle = Math.abs(n) < step / 2 ? "#3a4758" : "#1c2430";
-      ctx.beginPath();
-      ctx.moveTo(0, Math.round(sy) + 0.5);
-      ctx.lineTo(v.width, Math.round(sy) + 0.5);
-      ctx.stroke();
-      ctx.fillText(`${gridLabel(n, step)}`, 2, sy + 2);
-    }
-    ctx.fillStyle = "#8593a3";
-    ctx.fillText("N ↑  E →  (m)", v.width - 86, 4);
-  }
 
-  drawScale(ctx) {
-    const v = this.view;
-    const step = niceStep(80 / v.scale);
-    const len = step * v.scale;
-    const x0 = v.width - len - 14;
-    const y0 = v.height - 22;
-    ctx.strokeStyle = "#d9e1ea";
-    ctx.lineWidth = 2;
-    ctx.beginPath();
-    ctx.moveTo(x0, y0);
-    ctx.lineTo(x0 + len, y0);
-    ctx.stroke();
-    ctx.fillStyle = "#d9e1ea";
-    ctx.textBaseline = "bottom";
-    ctx.fillText(`${gridLabel(step, step)} m`, x0, y0 - 2);
-  }
 
   polyline(ctx, pts, getX, getY, n) {
     ctx.beginPath();
@@ -604,51 +577,23 @@ export class MapView {
     ctx.setLineDash([]);
   }
 
-  /** Positions are not live: say so over the map, so nobody steers by a frozen picture. */
-  drawStale(ctx) {
-    const v = this.view;
-    ctx.fillStyle = "rgba(12, 16, 21, 0.55)";
-    ctx.fillRect(0, 0, v.width, v.height);
-    ctx.font = "bold 15px system-ui, sans-serif";
-    const w = ctx.measureText(this.staleText).width;
-    ctx.fillStyle = "rgba(92, 22, 22, 0.92)";
-    ctx.fillRect(v.width / 2 - w / 2 - 12, 28, w + 24, 28);
-    ctx.fillStyle = "#ffffff";
-    ctx.textBaseline = "middle";
-    ctx.fillText(this.staleText, v.width / 2 - w / 2, 42);
-    ctx.font = "11px ui-monospace, monospace";
+  /** Prism tool: the convex hull of the corners clicked so far goes to the hooks (>= 3 corners). */
+  finishPrism() {
+    const hull = this.prism ? convexHull(this.prism) : [];
+    if (hull.length >= 3) this.hooks.onAddPrism?.(hull);
+    else if (this.prism && this.prism.length) this.hooks.onPrismChange?.(this.prism.length, "a prism needs 3 corners that are not in a line");
+    if (this.prism) this.prism = [];
+    this.dirty = true;
   }
 
-  /** A marker on the edge of the map for each drone outside the view, pointing at it. */
-  drawOffscreen(ctx) {
-    const v = this.view;
-    const m = 14;
-    ctx.font = "11px ui-monospace, monospace";
-    ctx.textBaseline = "middle";
-    for (const d of this.store.vehicles.values()) {
-      if (!d.position || this.inView(d.position[0], d.position[1])) continue;
-      const [sx, sy] = v.toScreen(d.position[0], d.position[1]);
-      const cx = v.width / 2;
-      const cy = v.height / 2;
-      const dx = sx - cx;
-      const dy = sy - cy;
-      const k = Math.min((v.width / 2 - m) / Math.abs(dx || 1e-9), (v.height / 2 - m) / Math.abs(dy || 1e-9));
-      const ex = cx + dx * k;
-      const ey = cy + dy * k;
-      const a = Math.atan2(dy, dx);
-      ctx.fillStyle = d.lost ? "#444c57" : d.color;
-      ctx.beginPath();
-      ctx.moveTo(ex + 9 * Math.cos(a), ey + 9 * Math.sin(a));
-      ctx.lineTo(ex + 7 * Math.cos(a + 2.5), ey + 7 * Math.sin(a + 2.5));
-      ctx.lineTo(ex + 7 * Math.cos(a - 2.5), ey + 7 * Math.sin(a - 2.5));
-      ctx.closePath();
-      ctx.fill();
-      ctx.fillStyle = d.lost ? "#ff5c5c" : "#ffffff";
-      const label = d.lost ? `${d.id} LOST` : String(d.id);
-      const tx = ex < cx ? ex + 10 : ex - 10 - ctx.measureText(label).width;
-      ctx.fillText(label, tx, ey + (ey < cy ? 10 : -10));
-    }
+  cancelPrism() {
+    if (this.prism) this.prism = [];
+    this.hooks.onPrismChange?.(0);
+    this.dirty = true;
   }
+
+
+
 
   drawDrones(ctx, warn) {
     const s = this.store;

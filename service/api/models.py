@@ -102,6 +102,7 @@ class WeightsUpdate(BaseModel):
     q_vel: float | None = Field(None, ge=0)
     r: float | None = Field(None, gt=0)
     terminal: Literal["lqr", "qn"] | None = None
+    qn_scale: float | None = Field(None, gt=0, description="Qn = qn_scale * Q (terminal qn)")
 
 
 class LimitsUpdate(BaseModel):
@@ -120,6 +121,8 @@ class AvoidanceParamsUpdate(BaseModel):
     penalty_weight: float | None = Field(None, ge=0)
     barrier_weight: float | None = Field(None, ge=0)
     sensing_range: float | None = Field(None, gt=0)
+    trust_region: float | None = Field(None, gt=0, description="polyhedral method: per-axis "
+                                       "trust region around the linearisation point, m")
 
 
 class ControllerUpdate(BaseModel):

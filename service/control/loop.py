@@ -56,7 +56,8 @@ class ControlDemand:
 
 
 IDLE = ControlDemand()
-STALE_AFTER_S = 0.5     # wall s without a position update: planned around, not with
+STALE_AFTER_S = 0.5     # vehicle (simulated) s without a position update: planned around,
+                        # not with (at --time-scale X that is 0.5 / X wall s)
 LOST_COAST_S = 1.0      # a vehicle gone silent may coast on this long (simulated s)
 SPEED_MARGIN = 0.002    # solver states are clipped to (1 - this) * v_max per axis
 
@@ -210,7 +211,8 @@ class ControlLoop:
         mono = time.monotonic()
         cfg = replace(self.mpc_config(), dt=self.dt)
         candidates = [s for s in (plan.sysids if plan else ()) if _vehicle_usable(snap.get(s))]
-        sysids = tuple(s for s in candidates if self._age(snap[s], mono) <= self.stale_after_s)
+        sysids = tuple(s for s in candidates
+                       if self._age(snap[s], mono) * self.time_scale <= self.stale_after_s)
         obstacles_now = self.obstacles.list(t)
         known_lost = self.obstacles.lost_sysids()
         for s in candidates:

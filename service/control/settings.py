@@ -7,6 +7,7 @@ can reach a solve. ``dt`` follows the tick rate and cannot be changed here.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import asdict, fields, replace
 from typing import Any
@@ -76,6 +77,8 @@ class ControllerSettings:
             "weights": asdict(cfg.weights),
             "limits": {"a_max": lim["a_max"], "v_max": lim["v_max"],
                        "jerk_max": lim["jerk_max"]},
-            "avoidance_params": asdict(cfg.avoidance_params),
+            # Strict JSON: a disabled bound (inf, e.g. trust_region) is reported as null.
+            "avoidance_params": {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
+                                 for k, v in asdict(cfg.avoidance_params).items()},
             "methods": list(AVOIDANCE_METHODS),
         }

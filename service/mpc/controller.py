@@ -63,6 +63,21 @@ class FormationMPC:
         self._hold = None
         self.method.reset()
 
+    def warm_up(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
+                ref_vel: np.ndarray, obstacles: Sequence[Obstacle] = ()) -> MPCResult:
+        """Build the solver structure for this situation before the first control tick.
+
+        Runs one :meth:`solve` (same arguments) and then forgets its warm-start state (the plan,
+        the held heading and the duals) but keeps the built problem, so that the first real
+        tick does not pay the construction (for the NLP methods an IPOPT build takes 0.1-1 s).
+        Returns that solve's result; its ``build_time_s`` is the time moved out of the loop.
+        """
+        result = self.solve(x0, u_prev, ref_pos, ref_vel, obstacles)
+        self._previous = None
+        self._hold = None
+        self.method.forget_duals()
+        return result
+
     # ------------------------------------------------------------------ solve
     def solve(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
               ref_vel: np.ndarray, obstacles: Sequence[Obstacle] = (),

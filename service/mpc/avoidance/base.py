@@ -29,3 +29,8 @@ class AvoidanceMethod(ABC):
 
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget solver warm-start state (duals)."""
+
+    def forget_duals(self) -> None:
+        """Forget the duals but keep the built solver (after a warm-up solve); defaults to
+        :meth:`reset`."""
+        self.reset()

@@ -80,6 +80,11 @@ def ipopt_options(max_iter: int) -> dict[str, object]:
         "ipopt.mu_init": 1e-4,
         "ipopt.hessian_constant": "no",
         "ipopt.linear_solver": "mumps",
+        # The KKT systems here are well scaled (unit dynamics rows, O(1) weights); MUMPS's own
+        # row/column scaling and permuting cost more than they return: same iterations, about
+        # 15-25 % less time per solve (measured on case2 with N = 4 and N = 16).
+        "ipopt.mumps_scaling": 0,
+        "ipopt.mumps_permuting_scaling": 0,
     }
 
 

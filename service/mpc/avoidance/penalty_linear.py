@@ -67,6 +67,9 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
     def reset(self) -> None:
         self._qp.reset()
 
+    def forget_duals(self) -> None:
+        self._qp.forget_duals()
+
     def active(self, tick: Tick) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
         """The (drone, obstacle) combinations and pairs in danger now (Eq. 9, 11, 13)."""
         prob = self.problem

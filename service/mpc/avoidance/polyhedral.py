@@ -49,8 +49,10 @@ SLACK_TOL = 1e-2
 #: Extra distance (m) on the selection thresholds when a rebuild picks the reserved pair set, so
 #: that pairs hovering around the threshold do not force rebuild after rebuild.
 PAIR_HYSTERESIS = 0.25
+#: OSQP's initial ADMM step size (its default), restored by forget_duals.
+OSQP_RHO = 0.1
 OSQP_SETTINGS = dict(
-    verbose=False, eps_abs=1e-4, eps_rel=1e-4, polishing=False, warm_starting=True,
+    rho=OSQP_RHO, verbose=False, eps_abs=1e-4, eps_rel=1e-4, polishing=False, warm_starting=True,
     max_iter=4000, adaptive_rho=True, check_termination=10,
 )
 
@@ -65,11 +67,16 @@ class PolyhedralAvoidance(AvoidanceMethod):
         self._slots = 0
         self._pairs: tuple[tuple[int, int], ...] = ()
         self._pair_pos: dict[tuple[int, int], int] = {}
+        self._zero_duals = False
 
     def reset(self) -> None:
+        """Forget the solver state (duals, adapted rho): the next solve sets OSQP up afresh,
+        with the reserved slot and pair counts kept (they only grow)."""
         self._solver = None
-        self._slots = 0
-        self._pairs = ()
+
+    def forget_duals(self) -> None:
+        """Keep the built OSQP problem; the next solve starts from zero duals."""
+        self._zero_duals = True
 
     # ---------------------------------------------------------------- build
     def _build(self, slots: int, pairs: tuple[tuple[int, int], ...]) -> None:
@@ -243,7 +250,13 @@ class PolyhedralAvoidance(AvoidanceMethod):
             solver.update(q=q, l=lo, u=hi)
         z0 = np.concatenate([lay.pack(tick.guess_u, tick.guess_x),
                              np.zeros(self._nvar - nz)])
-        solver.warm_start(x=z0)
+        if self._zero_duals:
+            # As freshly set up: initial rho (adaptive rho may have moved it) and zero duals.
+            solver.update_settings(rho=OSQP_RHO)
+            solver.warm_start(x=z0, y=np.zeros(self._m))
+            self._zero_duals = False
+        else:
+            solver.warm_start(x=z0)
         res = solver.solve(raise_error=False)
         status = str(res.info.status)
         ok = status in ("solved", "solved inaccurate")
