@@ -8,7 +8,8 @@ loop or a solver:
   at most ``max_age`` steps (the control horizon C: beyond it the plan only repeats its last
   input, which nobody optimised for the obstacles now in view); then braking
   (``braking_input``) until a solve succeeds. The same policy as the offline closed loop
-  (service.simulation), so what is simulated is what flies.
+  (service.simulation), with one check the live loop needs on top: a shifted plan is flown
+  only while it stays clear of the obstacles known *now* (a vehicle lost since it was made).
 Every input is checked finite and clipped to the acceleration box before it leaves.
 """
 

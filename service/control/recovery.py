@@ -13,9 +13,9 @@ of it that lies behind the drone, cut so that the drone is just clear of what re
 * cylinder: the circle inside the original one that touches it at the point farthest from the
   drone and whose surface is ``need`` from the drone.
 
-Either way the replacement is a subset of the original obstacle, so the plan can never take a
-drone deeper into it than the clearance the constraints keep, and the constraint's normal points
-the drone out along the shortest way. With several drones too close, the cuts are applied one
+Either way the replacement is a subset of the original obstacle and the constraint's normal
+points the drone out along the shortest way. There is no memory between ticks: a plan that keeps
+pressing inwards can gain at most ``EPS_M`` per tick on the obstacle. With several drones too close, the cuts are applied one
 after the other (each result is a subset of the last, so earlier drones stay clear). Only an
 obstacle with nothing left behind the drone (smaller than the clearance itself) is left out.
 """

@@ -213,13 +213,13 @@ class NLPAvoidance(AvoidanceMethod):
                 or not set(pairs) <= set(st.pairs)):
             old = st or Structure(0, 0, False, ())
             # Reserve generously so that rebuilds (an IPOPT rebuild costs ticks) stay rare: the
-            # pair set only grows, at least one obstacle slot once anything is sensed, and the
+            # pair set only grows, at least one obstacle slot once any obstacle is in reach, and the
             # faces / z-bounds of every sensed obstacle, not only of those in reach now.
             # Unused slots, faces and pairs are parked or disabled (no effect on the optimum).
             reserve = reserved_pairs(tick, pairs, self.reserve_pairs(tick), old.pairs)
             sensed_edges = max((len(o.vertices) for o in tick.obstacles
                                 if isinstance(o, Prism)), default=0)
-            st = Structure(grow_slots(old.slots, max(need, int(bool(tick.obstacles)))),
+            st = Structure(grow_slots(old.slots, max(need, int(bool(tick.obstacle_pairs)))),
                            max(old.edges, edges, sensed_edges),
                            old.bounded or bounded or any(_bounded(o) for o in tick.obstacles),
                            reserve)

@@ -176,8 +176,8 @@ class PolyhedralAvoidance(AvoidanceMethod):
             t0 = time.perf_counter()
             reserve = close_pairs(prob, tick, rho, PAIR_HYSTERESIS)
             # The pair set only grows and one obstacle slot is reserved once anything is
-            # sensed, so that rebuilds stay rare (inactive rows have l = -inf: no effect).
-            self._build(grow_slots(self._slots, max(need, int(bool(tick.obstacles)))),
+            # in reach, so that rebuilds stay rare (inactive rows have l = -inf: no effect).
+            self._build(grow_slots(self._slots, max(need, int(bool(tick.obstacle_pairs)))),
                         reserved_pairs(tick, reserve, pairs_now, self._pairs))
             build = time.perf_counter() - t0
         assert self._solver is not None
