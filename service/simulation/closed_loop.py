@@ -21,6 +21,7 @@ interface, which is how the tests inject a failing solver.
 
 from __future__ import annotations
 
+import time
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -98,6 +99,7 @@ def simulate(
     ctrl.reset()
     plant = Plant(scenario.plant, scenario.initial_states, dt, seed=scenario.seed)
     n = scenario.n_drones
+    warm_up_s = _warm_up(ctrl, scenario, plant.measure(), np.zeros((n, 3)))
     ticks = round(scenario.duration_s / dt)
     u_prev = np.zeros((n, 3))
     warm: MPCResult | None = None
@@ -176,6 +178,7 @@ def simulate(
         solver_failures=failures,
         fallbacks=counts,
     )
+    metrics["warm_up_ms"] = 1e3 * warm_up_s
     return SimulationResult(
         scenario=scenario.name,
         method=cfg.avoidance,
@@ -194,3 +197,21 @@ def simulate(
         offsets=np.asarray(scenario.formation.offsets, dtype=float),
         metrics=metrics,
     )
+
+
+def _warm_up(ctrl: Controller, scenario: Scenario, x0: np.ndarray, u0: np.ndarray) -> float:
+    """Build the solver before the first tick, as the service does before it flies, so tick
+    solve times are what a running controller spends; returns the seconds this took."""
+    warm_up = getattr(ctrl, "warm_up", None)
+    if warm_up is None:
+        return 0.0
+    cfg = scenario.mpc
+    visible = sensed([at_time(o, 0.0) for o in scenario.obstacles], x0[:, :3],
+                     cfg.avoidance_params.sensing_range)
+    ref_pos, ref_vel = reference_window(scenario.reference, 0.0, cfg.dt, cfg.horizon)
+    t0 = time.perf_counter()
+    try:
+        warm_up(x0, u0, ref_pos, ref_vel, visible)
+    except ObstacleError:
+        return 0.0  # the first tick reports it: a start inside an obstacle is a failed tick
+    return time.perf_counter() - t0
