@@ -80,3 +80,42 @@ def test_only_an_obstacle_with_nothing_behind_the_drone_is_left_out():
     pos = np.array([[0.05, 0.0, -5.0]])
     out, notes = recover_start([tiny], pos, R_DRONE, MARGIN)
     assert out == [] and "left out" in notes[0] and "inside" in notes[0]
+
+
+def test_a_kept_cut_stops_a_drone_pressing_inwards_from_gaining_on_it():
+    """Tick after tick the plan moves the drone as far in as the cut allows; with last tick's
+    cut passed back, the face stays put instead of receding EPS_M per tick."""
+    box = Prism("b", ((0.0, 0.0), (4.0, 0.0), (4.0, 4.0), (0.0, 4.0)))
+    for memory in (False, True):
+        x = -0.3                                   # 0.3 m west of the box: too close
+        previous: dict = {}
+        for _ in range(20):
+            cuts: dict = {}
+            (cut,), _ = recover_start([box], np.array([[x, 2.0, -5.0]]), R_DRONE, MARGIN,
+                                      previous if memory else None, cuts)
+            face = float(np.asarray(cut.vertices)[:, 0].min())
+            x = face - NEED                        # the deepest the plan may go this tick
+            previous = cuts
+        if memory:
+            assert x == pytest.approx(-0.3 + EPS_M)   # gained one EPS_M, once
+        else:
+            assert x > 0.5                            # crept into the box
+    # The drone backs off: the cut grows back with it; far enough away, no cut at all.
+    cuts = {}
+    out, _ = recover_start([box], np.array([[-0.45, 2.0, -5.0]]), R_DRONE, MARGIN,
+                           previous, cuts)
+    assert float(np.asarray(out[0].vertices)[:, 0].min()) < -0.45 + NEED + EPS_M + 1e-9
+    out, notes = recover_start([box], np.array([[-2.0, 2.0, -5.0]]), R_DRONE, MARGIN,
+                               cuts, {})
+    assert out == [box] and notes == []
+
+
+def test_a_kept_cut_is_dropped_when_the_obstacle_was_moved():
+    old = Cylinder("a", (1.0, 0.0), 0.8)
+    pos = np.array([[0.1, 0.0, -5.0]])
+    cuts: dict = {}
+    recover_start([old], pos, R_DRONE, MARGIN, None, cuts)
+    moved = Cylinder("a", (1.0, 3.0), 0.8)          # PUT /api/obstacles/a elsewhere
+    pos2 = np.array([[1.0, 2.5, -5.0]])
+    (cut,), _ = recover_start([moved], pos2, R_DRONE, MARGIN, cuts, {})
+    assert subset(cut, moved)

@@ -133,6 +133,7 @@ class ControlLoop:
         self._late_tick: tuple[int, tuple[int, ...]] | None = None
         self._hold_rot: np.ndarray | None = None
         self._hold_key: tuple[Any, ...] | None = None
+        self._cuts: dict[str, Any] = {}      # obstacles cut back last tick (recovery), by id
 
     def now(self) -> float:
         """Service time, simulated seconds."""
@@ -236,9 +237,11 @@ class ControlLoop:
         formation = FormationSpec(offsets=offsets)
         mpc_obstacles = [rec.to_mpc() for rec in obstacles_now]
         visible_list = sensed(mpc_obstacles, x0[:, :3], cfg.avoidance_params.sensing_range)
+        cuts: dict[str, Any] = {}
         recovered, notes = recover_start(list(visible_list), x0[:, :3],
                                          cfg.avoidance_params.r_drone,
-                                         cfg.avoidance_params.margin)
+                                         cfg.avoidance_params.margin, self._cuts, cuts)
+        self._cuts = cuts
         for note in notes:
             self.on_event("fallback", note, "warning", None)
         visible = tuple(recovered)

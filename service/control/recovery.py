@@ -14,14 +14,18 @@ of it that lies behind the drone, cut so that the drone is just clear of what re
   drone and whose surface is ``need`` from the drone.
 
 Either way the replacement is a subset of the original obstacle and the constraint's normal
-points the drone out along the shortest way. There is no memory between ticks: a plan that keeps
-pressing inwards can gain at most ``EPS_M`` per tick on the obstacle. With several drones too close, the cuts are applied one
-after the other (each result is a subset of the last, so earlier drones stay clear). Only an
-obstacle with nothing left behind the drone (smaller than the clearance itself) is left out.
+points the drone out along the shortest way. The caller passes last tick's cuts back in: a
+static obstacle's cut is kept while it still leaves the drones clear, so a plan pressing inwards
+meets the same face every tick rather than one re-cut ``EPS_M`` deeper each time (only tracking
+error, the drone ending a tick closer than the plan said, lets it gain). With several drones
+too close, the cuts are applied one after the other (each result is a subset of the last, so
+earlier drones stay clear). Only an obstacle with nothing left behind the drone (smaller than
+the clearance itself) is left out.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import replace
 
 import numpy as np
@@ -103,11 +107,43 @@ def _cut_prism(obs: Prism, p: np.ndarray, need: float) -> Prism | None:
         return None
 
 
+def _size(obs: Obstacle) -> float:
+    if isinstance(obs, Cylinder):
+        return float(np.pi * obs.radius ** 2)
+    return _area(np.asarray(obs.vertices, float))
+
+
+def _static(obs: Obstacle) -> bool:
+    return obs.velocity[0] == 0.0 and obs.velocity[1] == 0.0
+
+
+def _within(inner: Obstacle, outer: Obstacle, tol: float = 1e-6) -> bool:
+    """``inner`` lies inside ``outer`` (so a kept cut is still part of an obstacle that may
+    have been moved through the API since)."""
+    if isinstance(inner, Cylinder) and isinstance(outer, Cylinder):
+        d = float(np.hypot(inner.center[0] - outer.center[0], inner.center[1] - outer.center[1]))
+        return d + inner.radius <= outer.radius + tol
+    if isinstance(inner, Prism) and isinstance(outer, Prism):
+        pts = np.asarray(inner.vertices, float)
+        pts3 = np.column_stack([pts, np.zeros(len(pts))])
+        return bool(np.all(np.asarray(clearance(outer, pts3), float) <= tol))
+    return False
+
+
 def recover_start(obstacles: list[Obstacle], positions: np.ndarray,
-                  r_drone: float, margin: float = 0.0) -> tuple[list[Obstacle], list[str]]:
+                  r_drone: float, margin: float = 0.0,
+                  previous: Mapping[str, Obstacle] | None = None,
+                  cuts: dict[str, Obstacle] | None = None,
+                  ) -> tuple[list[Obstacle], list[str]]:
     """Obstacles adjusted so every drone starts at least ``r_drone + margin + EPS_M`` clear of
     them, for those some drone is closer to than ``r_drone + margin`` (see the module
-    docstring). Returns the obstacles for the solve and one note per obstacle changed."""
+    docstring). Returns the obstacles for the solve and one note per obstacle changed.
+
+    ``previous``: the cuts used last tick, by obstacle id. A static obstacle's previous cut is
+    kept while it still leaves every drone ``r_drone + margin`` clear and is larger than a fresh
+    one: a plan pressing inwards then meets the same face every tick instead of one re-cut
+    ``EPS_M`` deeper each time, and the cut grows back as the drone moves away. ``cuts`` (if
+    given) receives this tick's cuts, to pass as ``previous`` next tick."""
     limit = r_drone + margin
     need = limit + EPS_M
     positions = np.asarray(positions, float)
@@ -126,14 +162,23 @@ def recover_start(obstacles: list[Obstacle], positions: np.ndarray,
                 continue
             fixed = (_cut_cylinder(fixed, positions[i], need) if isinstance(fixed, Cylinder)
                      else _cut_prism(fixed, positions[i], need))
+        if fixed is not None and not _ok(fixed, positions, limit):
+            fixed = None
+        kept = (previous or {}).get(obs.id)
+        held = (kept is not None and _static(obs) and _within(kept, obs)
+                and _ok(kept, positions, limit)
+                and (fixed is None or _size(kept) > _size(fixed)))
+        if held:
+            fixed = kept
         worst = float(c0.min())
         where = "inside it" if worst < 0.0 else f"{worst:.2f} m from it"
-        if fixed is None or not _ok(fixed, positions, limit):
+        if fixed is None:
             notes.append(f"obstacle {obs.id} left out of this solve: a drone is {where} and "
                          f"nothing of it is left behind the drone")
-        else:
-            out.append(fixed)
-            notes.append(f"obstacle {obs.id} cut back for this solve: a drone is {where} "
-                         f"(< {limit:.2f} m); the plan pushes it out")
+            continue
+        out.append(fixed)
+        if cuts is not None:
+            cuts[obs.id] = fixed
+        notes.append(f"obstacle {obs.id} {'kept' if held else 'cut'} back for this solve: a "
+                     f"drone is {where} (< {limit:.2f} m); the plan pushes it out")
     return out, notes
-
