@@ -156,6 +156,23 @@ async def test_abort_holds_then_lands_and_ends_aborted():
     assert ("land", (1,)) in bridge.calls
 
 
+async def test_hand_over_stops_the_setpoints_and_ends_aborted():
+    drv, bridge, events = make(("px4",))
+    bridge.arm_refusals = 0
+    drv.command("start")
+    await wait_for(lambda: drv.state == S.TAKING_OFF)
+    bridge.climb(4.0)
+    await wait_for(lambda: drv.state == S.FLYING)
+    assert drv.demand(drv.now(), bridge.snapshot()).send == {1}
+    drv.hand_over("operator sent hold to the fleet")
+    assert drv.state == S.ABORTED
+    d = drv.demand(drv.now(), bridge.snapshot())
+    assert d.plan is None and not d.send and not d.hold            # nothing more is sent
+    await asyncio.sleep(0.2)
+    assert "land" not in [op for op, _ in bridge.calls]            # the autopilot holds
+    assert any("operator sent hold" in msg for _, msg in events)
+
+
 async def test_arming_timeout_aborts_with_the_reason():
     drv, bridge, _ = make(("px4",))
     bridge.arm_refusals = 10**6

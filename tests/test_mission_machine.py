@@ -85,3 +85,26 @@ def test_start_needs_a_mission():
 def test_unexpected_event_is_refused():
     with pytest.raises(MissionConflict):
         MissionMachine().event("airborne")
+
+
+@pytest.mark.parametrize("state_of", ["preparing", "flying", "paused", "holding", "landing"])
+def test_handover_ends_any_active_mission_aborted(state_of):
+    m = MissionMachine()
+    m.command("start")
+    if state_of != "preparing":
+        m.event("ready")
+        m.event("airborne")
+    if state_of == "paused":
+        m.command("pause")
+    elif state_of == "holding":
+        m.event("reached_hold")
+    elif state_of == "landing":
+        m.command("land")
+    m.event("handover", "operator sent hold")
+    assert m.state == S.ABORTED and m.message == "operator sent hold"
+    assert not m.airborne_control
+
+
+def test_handover_is_refused_when_no_mission_flies():
+    with pytest.raises(MissionConflict):
+        MissionMachine().event("handover")

@@ -375,6 +375,10 @@ def test_lost_vehicle_is_shown_and_hold_stops_the_rest(browser: Any, tmp_path: P
         page.wait_for_selector("#error-banner:not([hidden])", timeout=10000)
         banner = page.inner_text("#error-text")
         assert "vehicle 4" in banner, banner
+        # the operator took the fleet over: the mission let go of it and says so
+        mission = api(served, "GET", "/api/mission")
+        assert mission["state"] == "aborted", mission
+        assert "operator sent hold" in mission["message"], mission
         shot(page, "06-hold-after-loss")
         assert errors == []
         context.close()

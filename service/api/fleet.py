@@ -10,6 +10,7 @@ from service.api.deps import CONTROL
 from service.api.models import FleetCommand, FleetCommandResult
 from service.errors import Conflict
 from service.frames import vehicle_json
+from service.mission.machine import ACTIVE
 
 router = APIRouter(prefix="/api/fleet", tags=["fleet"])
 
@@ -41,6 +42,7 @@ async def fleet_command(command: Literal["arm", "disarm", "takeoff", "land", "ho
         from service.errors import InvalidField
 
         raise InvalidField("ids", f"unknown vehicle id(s) {unknown}; known: {sorted(snap)}")
+    _settle_with_mission(rt, command, ids, sorted(snap))
     kwargs: dict[str, Any] = {}
     if command == "takeoff":
         kwargs["altitude_m"] = body.altitude_m or rt.config.altitude_m
@@ -58,3 +60,22 @@ async def fleet_command(command: Literal["arm", "disarm", "takeoff", "land", "ho
                 rt.emit("command_failed", f"{command} vehicle {sysid}: {o.detail}", "error",
                         sysid)
     return {"outcomes": out}
+
+
+def _settle_with_mission(rt: Any, command: str, ids: list[int], known: list[int]) -> None:
+    """A direct fleet command while a mission owns the vehicles: hold and land for the whole
+    fleet hand the vehicles to their autopilots (the mission stops sending and ends aborted);
+    anything else would fight the controller or endanger an airborne vehicle, so it is refused."""
+    mission = rt.mission
+    if mission is None or mission.state not in ACTIVE:
+        return
+    state = mission.state.value
+    if command in ("hold", "land"):
+        if sorted(ids) != known:
+            raise Conflict(f"cannot {command} part of the fleet while the mission is {state}: "
+                           f"the controller flies all vehicles together; {command} the whole "
+                           "fleet, or pause/abort the mission")
+        mission.hand_over(f"operator sent {command} to the fleet: autopilots in control")
+        return
+    raise Conflict(f"cannot {command} while the mission is {state}: pause, abort or land the "
+                   "mission first")

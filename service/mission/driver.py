@@ -120,6 +120,19 @@ class MissionDriver:
         self._wake.set()
         return tr
 
+    def hand_over(self, reason: str) -> Transition:
+        """Stop flying the mission because the operator took the vehicles over (fleet hold or
+        land sent to the autopilots): no more setpoints, the mission ends as aborted."""
+        old = self._task
+        if old is not None and not old.done():
+            old.cancel()
+        self._task = None
+        tr = self.machine.event("handover", reason)
+        self.plan = None
+        self._announce(tr)
+        self._wake.set()
+        return tr
+
     def progress(self) -> float:
         if self.state in (S.COMPLETED,) or (self.state == S.HOLDING and self.mission_plan):
             return 1.0
