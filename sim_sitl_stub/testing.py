@@ -8,14 +8,18 @@ pymavlink so tests of the stub do not depend on ``mavlink_bridge``.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import os
 import time
-from collections.abc import Callable, Iterable
-from typing import Any
+from collections.abc import AsyncIterator, Callable, Iterable
+from typing import Any, Literal
 
 os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil
+
+from .config import StubConfig
+from .fleet import StubFleet, free_udp_base_port
 
 Vec3 = tuple[float, float, float]
 POLL_S = 0.002
@@ -129,3 +133,20 @@ class GcsLink:
 
     def set_message_interval(self, sysid: int, msgid: int, interval_us: float) -> None:
         self.conn.mav.command_long_send(sysid, 1, 511, 0, msgid, interval_us, 0, 0, 0, 0, 0)
+
+
+@contextlib.asynccontextmanager
+async def one_vehicle(
+    autopilot: Literal["px4", "ardupilot"], *, ready_after_s: float = 0.0,
+    time_scale: float = 1.0
+) -> AsyncIterator[tuple[StubFleet, GcsLink]]:
+    """One stub vehicle on a free port and a pymavlink GCS that has seen its first heartbeat."""
+    port = free_udp_base_port(1)
+    gcs = GcsLink(port)
+    config = StubConfig(autopilot=autopilot, ready_after_s=ready_after_s, time_scale=time_scale)
+    try:
+        async with StubFleet(1, config, base_port=port) as fleet:
+            await gcs.recv("HEARTBEAT")
+            yield fleet, gcs
+    finally:
+        gcs.close()

@@ -1,13 +1,11 @@
 """ArduPilot Copter personality over real UDP with a plain pymavlink GCS."""
 
-import contextlib
 import math
-from collections.abc import AsyncIterator
 
 import pytest
 
-from sim_sitl_stub import StubConfig, StubFleet, free_udp_base_port
-from sim_sitl_stub.testing import GcsLink
+from sim_sitl_stub import StubFleet
+from sim_sitl_stub.testing import GcsLink, one_vehicle
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -17,19 +15,8 @@ ACCEPTED, FAILED = 0, 4
 GLOBAL_POSITION_INT = 33
 
 
-@contextlib.asynccontextmanager
-async def copter(
-    ready_after_s: float = 0.0, time_scale: float = 4.0
-) -> AsyncIterator[tuple[StubFleet, GcsLink]]:
-    port = free_udp_base_port(1)
-    gcs = GcsLink(port)
-    config = StubConfig(autopilot="ardupilot", ready_after_s=ready_after_s, time_scale=time_scale)
-    try:
-        async with StubFleet(1, config, base_port=port) as fleet:
-            await gcs.recv("HEARTBEAT")
-            yield fleet, gcs
-    finally:
-        gcs.close()
+def copter(ready_after_s: float = 0.0, time_scale: float = 4.0):
+    return one_vehicle("ardupilot", ready_after_s=ready_after_s, time_scale=time_scale)
 
 
 async def guided_airborne(fleet: StubFleet, gcs: GcsLink, altitude: float = 5.0) -> None:

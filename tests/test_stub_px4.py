@@ -7,10 +7,10 @@ from collections.abc import AsyncIterator
 
 import pytest
 
-from sim_sitl_stub import StubConfig, StubFleet, free_udp_base_port
+from sim_sitl_stub import StubConfig, StubFleet
 from sim_sitl_stub.geo import geodetic_to_ned
 from sim_sitl_stub.px4 import custom_mode_of
-from sim_sitl_stub.testing import GcsLink
+from sim_sitl_stub.testing import GcsLink, one_vehicle
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -21,19 +21,8 @@ ARM, SET_MODE, TAKEOFF, LAND = 400, 176, 22, 21
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED = 0, 1, 2, 3
 
 
-@contextlib.asynccontextmanager
-async def px4(
-    ready_after_s: float = 0.0, time_scale: float = 2.0
-) -> AsyncIterator[tuple[StubFleet, GcsLink]]:
-    port = free_udp_base_port(1)
-    gcs = GcsLink(port)
-    config = StubConfig(autopilot="px4", ready_after_s=ready_after_s, time_scale=time_scale)
-    try:
-        async with StubFleet(1, config, base_port=port) as fleet:
-            await gcs.recv("HEARTBEAT")
-            yield fleet, gcs
-    finally:
-        gcs.close()
+def px4(ready_after_s: float = 0.0, time_scale: float = 2.0):
+    return one_vehicle("px4", ready_after_s=ready_after_s, time_scale=time_scale)
 
 
 @contextlib.asynccontextmanager
