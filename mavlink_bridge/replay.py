@@ -15,7 +15,7 @@ from pathlib import Path
 
 from .errors import LinkError
 from .tlog import TlogRecord, read_tlog
-from .transport import Address, Transport
+from .transport import Address, TaskTransport
 from .url import LinkURL
 
 REPLAY_ADDRESS = ("replay", 0)
@@ -37,7 +37,7 @@ def vehicle_records(path: str | Path, gcs_system_id: int = 255) -> list[TlogReco
     return out
 
 
-class ReplayTransport(Transport):
+class ReplayTransport(TaskTransport):
     """Plays back recorded frames in (scaled) real time."""
 
     datagram = True
@@ -54,7 +54,6 @@ class ReplayTransport(Transport):
         self._base_wall = 0.0
         self._paused = False
         self._changed = asyncio.Event()
-        self._task: asyncio.Task[None] | None = None
         self.finished = asyncio.Event()
         self.dropped_writes = 0
 
@@ -149,14 +148,6 @@ class ReplayTransport(Transport):
     def send(self, data: bytes, addr: Address | None) -> bool:
         self.dropped_writes += 1
         return False
-
-    async def close(self) -> None:
-        task, self._task = self._task, None
-        if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
-        self.connected = False
 
     @property
     def default_address(self) -> Address | None:

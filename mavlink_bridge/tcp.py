@@ -6,7 +6,7 @@ import asyncio
 import contextlib
 import logging
 
-from .transport import Address, Transport
+from .transport import Address, TaskTransport
 from .url import LinkURL
 
 log = logging.getLogger(__name__)
@@ -15,7 +15,7 @@ BACKOFF_MAX_S = 8.0
 READ_CHUNK = 65536
 
 
-class TcpTransport(Transport):
+class TcpTransport(TaskTransport):
     """Connects to HOST:PORT; on failure or disconnect retries after 0.25, 0.5, 1, ... 8 s."""
 
     datagram = False
@@ -23,7 +23,6 @@ class TcpTransport(Transport):
     def __init__(self, url: LinkURL) -> None:
         super().__init__(url)
         self._writer: asyncio.StreamWriter | None = None
-        self._task: asyncio.Task[None] | None = None
         self.connections = 0
         self.connected_event = asyncio.Event()
 
@@ -70,14 +69,6 @@ class TcpTransport(Transport):
             return False
         w.write(data)
         return True
-
-    async def close(self) -> None:
-        task, self._task = self._task, None
-        if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
-        self.connected = False
 
     @property
     def default_address(self) -> Address | None:

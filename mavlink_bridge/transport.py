@@ -8,6 +8,8 @@ deliver arbitrary chunks and call ``on_reset`` when the byte stream restarts (re
 from __future__ import annotations
 
 import abc
+import asyncio
+import contextlib
 from collections.abc import Callable
 from typing import Any
 
@@ -52,6 +54,23 @@ class Transport(abc.ABC):
     def local_address(self) -> Any:
         """The bound local address (useful with port 0), or None."""
         return None
+
+
+class TaskTransport(Transport):
+    """A transport driven by one background task (the TCP reconnect loop, the replay player):
+    closing it cancels and awaits that task."""
+
+    def __init__(self, url: LinkURL) -> None:
+        super().__init__(url)
+        self._task: asyncio.Task[None] | None = None
+
+    async def close(self) -> None:
+        task, self._task = self._task, None
+        if task is not None:
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        self.connected = False
 
 
 def open_transport(url: LinkURL, **options: Any) -> Transport:
