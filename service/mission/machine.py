@@ -44,6 +44,10 @@ _COMMAND_TABLE: dict[str, dict[MissionState, MissionState]] = {
             S.HOLDING: S.HOLDING},
 }
 
+# States in which the mission owns the vehicles (direct fleet commands must not fight it).
+ACTIVE: tuple[MissionState, ...] = (S.PREPARING, S.TAKING_OFF, S.FLYING, S.PAUSED, S.HOLDING,
+                                    S.LANDING)
+
 # Driver-reported events.
 _EVENT_TABLE: dict[str, dict[MissionState, MissionState]] = {
     "ready": {S.PREPARING: S.TAKING_OFF},
@@ -54,13 +58,8 @@ _EVENT_TABLE: dict[str, dict[MissionState, MissionState]] = {
     "failed": {S.PREPARING: S.ABORTED, S.TAKING_OFF: S.LANDING, S.FLYING: S.LANDING,
                S.PAUSED: S.LANDING, S.HOLDING: S.LANDING, S.LANDING: S.ABORTED},
     # The operator commanded the autopilots directly (fleet hold/land): the mission lets go.
-    "handover": {S.PREPARING: S.ABORTED, S.TAKING_OFF: S.ABORTED, S.FLYING: S.ABORTED,
-                 S.PAUSED: S.ABORTED, S.HOLDING: S.ABORTED, S.LANDING: S.ABORTED},
+    "handover": dict.fromkeys(ACTIVE, S.ABORTED),
 }
-
-# States in which the mission owns the vehicles (direct fleet commands must not fight it).
-ACTIVE: tuple[MissionState, ...] = (S.PREPARING, S.TAKING_OFF, S.FLYING, S.PAUSED, S.HOLDING,
-                                    S.LANDING)
 
 _WHY = {
     "start": "a mission can only be started when idle, completed, aborted or holding",
