@@ -9,7 +9,8 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.staticfiles import StaticFiles
 
-from service.api import controller, errors, fleet, mission, obstacles, recordings, ws
+from service.api import controller, docs, errors, fleet, mission, obstacles, recordings, ws
+from service.api.limits import BodyLimit
 from service.api.models import AuthInfo
 
 
@@ -24,9 +25,11 @@ def web_dir() -> Path | None:
 def create_app(runtime: Any, *, serve_web: bool = True) -> FastAPI:
     app = FastAPI(title="formation-gcs", version="0.1.0",
                   description="MAVLink ground station flying a fleet in formation with one "
-                              "centralized MPC. Positions in the fleet NED frame (m).")
+                              "centralized MPC. Positions in the fleet NED frame (m).",
+                  docs_url=None, redoc_url=None)
     app.state.runtime = runtime
     errors.install(app)
+    docs.install(app)
 
     @app.get("/api/auth", response_model=AuthInfo, tags=["auth"])
     async def auth(request: Request) -> Any:
@@ -39,6 +42,8 @@ def create_app(runtime: Any, *, serve_web: bool = True) -> FastAPI:
 
         app.add_middleware(CORSMiddleware, allow_origins=list(runtime.config.cors_origins),
                            allow_methods=["*"], allow_headers=["Authorization", "Content-Type"])
+    # Outermost: an oversized body is refused before any other layer reads it.
+    app.add_middleware(BodyLimit)
     directory = web_dir() if serve_web else None
     if directory is not None:
         app.mount("/", StaticFiles(directory=directory, html=True), name="web")

@@ -1,23 +1,51 @@
-"""Pydantic models of the REST API (docs/api.md); OpenAPI at /docs is generated from these."""
+"""Pydantic models of the REST API (docs/api.md); OpenAPI at /docs is generated from these.
+
+Every number an operator sends is finite and within the physical bounds of service/bounds.py
+(the table in docs/api.md), so it is refused here, naming the field, before anything changes.
+"""
 
 from __future__ import annotations
 
-from typing import Literal
+import math
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from service import bounds as B
+
+# Inputs: finite and bounded. NaN, Infinity and 1e400 (which JSON parses to inf) are refused.
+North = Annotated[float, Field(ge=-B.HORIZONTAL_M, le=B.HORIZONTAL_M)]
+Down = Annotated[float, Field(ge=B.DOWN_MIN_M, le=B.DOWN_MAX_M)]
+OffsetCoord = Annotated[float, Field(ge=-B.OFFSET_MAX_M, le=B.OFFSET_MAX_M)]
+ObstacleSpeed = Annotated[float, Field(ge=-B.OBSTACLE_SPEED_MAX_MPS,
+                                       le=B.OBSTACLE_SPEED_MAX_MPS)]
+Latitude = Annotated[float, Field(ge=-90, le=90)]
+Longitude = Annotated[float, Field(ge=-180, le=180)]
+AltitudeAMSL = Annotated[float, Field(ge=-1_000, le=B.DOWN_MAX_M)]
+SystemId = Annotated[int, Field(ge=1, le=255)]
+Vec3In = tuple[North, North, Down]
+Vec2In = tuple[North, North]
+GeoIn = tuple[Latitude, Longitude]
+AltRef = Literal["home", "amsl"]
+
+# Outputs: whatever the service holds (already validated on the way in).
 Vec3 = tuple[float, float, float]
 Vec2 = tuple[float, float]
+
+
+class Input(BaseModel):
+    """Base of request bodies: unknown keys refused, numbers finite."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class AuthInfo(BaseModel):
     required: bool
 
 
-class FleetCommand(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    ids: list[int] | None = None
-    altitude_m: float | None = Field(None, gt=0, le=500)
+class FleetCommand(Input):
+    ids: list[SystemId] | None = Field(None, max_length=B.VEHICLES_MAX)
+    altitude_m: float | None = Field(None, gt=0, le=B.ALTITUDE_MAX_M)
 
 
 class Outcome(BaseModel):
@@ -31,22 +59,74 @@ class FleetCommandResult(BaseModel):
     outcomes: list[Outcome]
 
 
+class WaypointIn(Input):
+    """A waypoint in fleet NED (``position``) or in latitude/longitude (``lat``, ``lon``, ``alt``
+    with ``alt_ref``: "home" = metres above the fleet origin, "amsl" = above mean sea level)."""
+
+    position: Vec3In | None = None
+    lat: Latitude | None = None
+    lon: Longitude | None = None
+    alt: AltitudeAMSL | None = Field(None, description="altitude, m (see alt_ref)")
+    alt_ref: AltRef = "home"
+    speed: float = Field(gt=0, le=B.SPEED_MAX_MPS, description="speed of the leg ending here, m/s")
+
+    @model_validator(mode="after")
+    def _one_frame(self) -> WaypointIn:
+        geo = (self.lat, self.lon, self.alt)
+        if self.position is None and None in geo:
+            raise ValueError("give either position [x, y, z] (fleet NED) or lat, lon and alt")
+        if self.position is not None and any(v is not None for v in geo):
+            raise ValueError("give either position or lat/lon/alt, not both")
+        return self
+
+    @property
+    def geo(self) -> bool:
+        return self.position is None
+
+
 class WaypointModel(BaseModel):
-    model_config = ConfigDict(extra="forbid")
     position: Vec3
-    speed: float = Field(gt=0, le=30, description="speed of the leg ending here, m/s")
+    speed: float = Field(description="speed of the leg ending here, m/s")
 
 
-class FormationModel(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    offsets: list[Vec3] | None = None
+class FormationIn(Input):
+    offsets: list[tuple[OffsetCoord, OffsetCoord, OffsetCoord]] | None = Field(
+        None, max_length=B.VEHICLES_MAX)
     spacing_m: float = Field(3.0, gt=0, le=100)
 
 
+class FormationModel(BaseModel):
+    offsets: list[Vec3] | None = None
+    spacing_m: float = 3.0
+
+
+MissionType = Literal["waypoints", "case1", "case2"]
+
+
+class MissionIn(Input):
+    """``PUT /api/mission``: a mission, or ``plan`` = a QGroundControl .plan document whose
+    waypoint items become the formation's path (then ``type`` defaults to "waypoints")."""
+
+    type: MissionType = "waypoints"
+    altitude_m: float | None = Field(None, gt=0, le=B.ALTITUDE_MAX_M,
+                                     description="formation altitude, m (required without plan)")
+    waypoints: list[WaypointIn] = Field(default_factory=list, max_length=B.WAYPOINTS_MAX)
+    formation: FormationIn = Field(default_factory=FormationIn)
+    end: Literal["hold", "land"] = "hold"
+    plan: dict[str, object] | None = Field(None, description="a QGroundControl .plan (JSON)")
+
+    @model_validator(mode="after")
+    def _plan_or_waypoints(self) -> MissionIn:
+        if self.plan is not None and self.waypoints:
+            raise ValueError("give either plan or waypoints, not both")
+        if self.plan is None and self.altitude_m is None:
+            raise ValueError("altitude_m is required (unless a plan gives the path)")
+        return self
+
+
 class MissionModel(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    type: Literal["waypoints", "case1", "case2"]
-    altitude_m: float = Field(gt=0, le=500, description="formation altitude, m")
+    type: MissionType
+    altitude_m: float = Field(description="formation altitude, m")
     waypoints: list[WaypointModel] = Field(default_factory=list)
     formation: FormationModel = Field(default_factory=FormationModel)
     end: Literal["hold", "land"] = "hold"
@@ -67,17 +147,41 @@ class MissionStatus(BaseModel):
                                      "the mission reference back while the fleet lagged, s")
 
 
-class ObstacleIn(BaseModel):
-    """An obstacle as the operator gives it (``id`` and ``source`` are ignored if sent)."""
+class ObstacleIn(Input):
+    """An obstacle as the operator gives it (``id`` and ``source`` are ignored if sent).
 
-    model_config = ConfigDict(extra="ignore")
+    Horizontal geometry in fleet NED (``center``, ``vertices``) or in latitude/longitude
+    (``center_geo``, ``vertices_geo`` as [lat, lon]); heights as NED ``z_min``/``z_max`` or as
+    altitudes ``alt_min``/``alt_max`` (``alt_ref`` home or amsl)."""
+
+    model_config = ConfigDict(extra="ignore", allow_inf_nan=False)
     kind: Literal["cylinder", "prism"]
-    center: Vec2 | None = None
-    radius: float | None = Field(None, gt=0)
-    vertices: list[Vec2] | None = None
-    velocity: Vec2 = (0.0, 0.0)
-    z_min: float | None = None
-    z_max: float | None = None
+    center: Vec2In | None = None
+    center_geo: GeoIn | None = None
+    radius: float | None = Field(None, gt=0, le=B.OBSTACLE_RADIUS_MAX_M)
+    vertices: list[Vec2In] | None = Field(None, max_length=B.VERTICES_MAX)
+    vertices_geo: list[GeoIn] | None = Field(None, max_length=B.VERTICES_MAX)
+    velocity: tuple[ObstacleSpeed, ObstacleSpeed] = (0.0, 0.0)
+    z_min: Down | None = None
+    z_max: Down | None = None
+    alt_min: AltitudeAMSL | None = None
+    alt_max: AltitudeAMSL | None = None
+    alt_ref: AltRef = "home"
+
+    @model_validator(mode="after")
+    def _consistent(self) -> ObstacleIn:
+        if math.hypot(*self.velocity) > B.OBSTACLE_SPEED_MAX_MPS:
+            raise ValueError(f"velocity: speed must be <= {B.OBSTACLE_SPEED_MAX_MPS} m/s")
+        for ned, geo in (("center", "center_geo"), ("vertices", "vertices_geo"),
+                         ("z_min", "alt_max"), ("z_max", "alt_min")):
+            if getattr(self, ned) is not None and getattr(self, geo) is not None:
+                raise ValueError(f"give either {ned} or {geo}, not both")
+        return self
+
+    @property
+    def geo(self) -> bool:
+        return any(v is not None for v in (self.center_geo, self.vertices_geo, self.alt_min,
+                                           self.alt_max))
 
 
 class ObstacleOut(BaseModel):
@@ -96,67 +200,65 @@ class ObstacleList(BaseModel):
     obstacles: list[ObstacleOut]
 
 
-class WeightsUpdate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    q_pos: float | None = Field(None, ge=0)
-    q_vel: float | None = Field(None, ge=0)
-    r: float | None = Field(None, gt=0)
+class WeightsUpdate(Input):
+    q_pos: float | None = Field(None, ge=0, le=B.WEIGHT_MAX)
+    q_vel: float | None = Field(None, ge=0, le=B.WEIGHT_MAX)
+    r: float | None = Field(None, gt=0, le=B.WEIGHT_MAX)
     terminal: Literal["lqr", "qn"] | None = None
-    qn_scale: float | None = Field(None, gt=0, description="Qn = qn_scale * Q (terminal qn)")
+    qn_scale: float | None = Field(None, gt=0, le=B.WEIGHT_MAX,
+                                   description="Qn = qn_scale * Q (terminal qn)")
 
 
-class LimitsUpdate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    a_max: float | None = Field(None, gt=0)
-    v_max: float | None = Field(None, gt=0)
-    jerk_max: float | None = Field(None, gt=0)
+class LimitsUpdate(Input):
+    a_max: float | None = Field(None, gt=0, le=B.ACCEL_MAX_MPS2)
+    v_max: float | None = Field(None, gt=0, le=B.VEL_MAX_MPS)
+    jerk_max: float | None = Field(None, gt=0, le=B.JERK_MAX_MPS3)
 
 
-class AvoidanceParamsUpdate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    r_drone: float | None = Field(None, gt=0)
-    margin: float | None = Field(None, ge=0)
-    l_danger: float | None = Field(None, gt=0)
-    l_allowed: float | None = Field(None, ge=0)
-    penalty_weight: float | None = Field(None, ge=0)
-    barrier_weight: float | None = Field(None, ge=0)
-    sensing_range: float | None = Field(None, gt=0)
-    trust_region: float | None = Field(None, gt=0, description="polyhedral method: per-axis "
+class AvoidanceParamsUpdate(Input):
+    r_drone: float | None = Field(None, gt=0, le=B.DRONE_RADIUS_MAX_M)
+    margin: float | None = Field(None, ge=0, le=B.DISTANCE_MAX_M)
+    l_danger: float | None = Field(None, gt=0, le=B.DISTANCE_MAX_M)
+    l_allowed: float | None = Field(None, ge=0, le=B.DISTANCE_MAX_M)
+    penalty_weight: float | None = Field(None, ge=0, le=B.PENALTY_WEIGHT_MAX)
+    barrier_weight: float | None = Field(None, ge=0, le=B.PENALTY_WEIGHT_MAX)
+    sensing_range: float | None = Field(None, gt=0, le=B.SENSING_RANGE_MAX_M)
+    trust_region: float | None = Field(None, gt=0, le=B.DISTANCE_MAX_M,
+                                       description="polyhedral method: per-axis "
                                        "trust region around the linearisation point, m")
 
 
-class ControllerUpdate(BaseModel):
+class ControllerUpdate(Input):
     """Partial update; read-only fields (dt, tick_hz, methods) are accepted and must not change."""
 
-    model_config = ConfigDict(extra="forbid")
     formation: Literal["virtual", "consensus"] | None = None
-    avoidance: str | None = None
-    horizon: int | None = Field(None, ge=2, le=200)
-    control_horizon: int | None = Field(None, ge=1, le=200)
-    max_iter: int | None = Field(None, ge=1, le=10000)
+    avoidance: str | None = Field(None, max_length=64)
+    horizon: int | None = Field(None, ge=2, le=B.HORIZON_MAX)
+    control_horizon: int | None = Field(None, ge=1, le=B.HORIZON_MAX)
+    max_iter: int | None = Field(None, ge=1, le=B.MAX_ITER_MAX)
     weights: WeightsUpdate | None = None
     limits: LimitsUpdate | None = None
     avoidance_params: AvoidanceParamsUpdate | None = None
     dt: float | None = None
     tick_hz: float | None = None
-    methods: list[str] | None = None
+    methods: list[str] | None = Field(None, max_length=32)
 
 
-class ReplayStart(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    name: str
-    speed: float = Field(1.0, gt=0, le=100)
+RecordingName = Annotated[str, Field(min_length=1, max_length=B.RECORDING_NAME_MAX)]
+
+
+class ReplayStart(Input):
+    name: RecordingName
+    speed: float = Field(1.0, gt=0, le=B.REPLAY_SPEED_MAX)
     shadow: bool = False
 
 
-class ReplaySeek(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    position_s: float = Field(ge=0)
+class ReplaySeek(Input):
+    position_s: float = Field(ge=0, le=B.REPLAY_POSITION_MAX_S)
 
 
-class ReplaySpeed(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    speed: float = Field(gt=0, le=100)
+class ReplaySpeed(Input):
+    speed: float = Field(gt=0, le=B.REPLAY_SPEED_MAX)
 
 
 class ReplayStatus(BaseModel):

@@ -4,15 +4,18 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Path, Request
 from fastapi.responses import FileResponse
 
 from service.api.deps import CONTROL
 from service.api.models import ReplaySeek, ReplaySpeed, ReplayStart, ReplayStatus
+from service.bounds import RECORDING_NAME_MAX
 from service.errors import Conflict
 from service.recording import RecordingNotFound, events_path_for, list_recordings, resolve
 
 router = APIRouter(tags=["recordings"])
+# A name longer than any file name is refused here (422), not by the file system (500).
+NamePath = Path(max_length=RECORDING_NAME_MAX)
 
 
 @router.get("/api/recordings")
@@ -25,13 +28,13 @@ async def get_recordings(request: Request) -> dict[str, Any]:
 
 
 @router.get("/api/recordings/{name}")
-async def download_recording(name: str, request: Request) -> FileResponse:
+async def download_recording(request: Request, name: str = NamePath) -> FileResponse:
     path = resolve(request.app.state.runtime.config.record_dir, name)
     return FileResponse(path, media_type="application/octet-stream", filename=name)
 
 
 @router.get("/api/recordings/{name}/events")
-async def download_events(name: str, request: Request) -> FileResponse:
+async def download_events(request: Request, name: str = NamePath) -> FileResponse:
     path = events_path_for(resolve(request.app.state.runtime.config.record_dir, name))
     if not path.is_file():
         raise RecordingNotFound(f"recording {name!r} has no events log")

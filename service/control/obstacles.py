@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass, replace
 from typing import Literal
 
+from service import bounds as B
 from service.errors import InvalidField, NotFound
 from service.mpc import Cylinder, Prism
 
@@ -70,15 +71,37 @@ class ObstacleRecord:
 
 
 def validate(record: ObstacleRecord) -> ObstacleRecord:
-    """Check geometry here so a bad obstacle is refused at the API, not at the next solve."""
+    """Check geometry here so a bad obstacle is refused at the API, not at the next solve.
+
+    Every number is finite and within service/bounds.py, so nothing stored can overflow when
+    it is moved by its velocity (a 1e308 m/s obstacle once reached inf and ended the loop)."""
     if record.kind == "cylinder":
         if record.center is None:
             raise ObstacleInvalid("center", "required for a cylinder")
-        if record.radius is None or not record.radius > 0:
-            raise ObstacleInvalid("radius", f"must be > 0 for a cylinder, got {record.radius}")
+        if len(record.center) != 2 or not B.horizontal_ok(*record.center):
+            raise ObstacleInvalid("center", f"must be finite and within {B.HORIZONTAL_M:.0f} m "
+                                  "of the origin")
+        if record.radius is None or not B.within(record.radius, 1e-9, B.OBSTACLE_RADIUS_MAX_M):
+            raise ObstacleInvalid("radius", f"must be > 0 and <= {B.OBSTACLE_RADIUS_MAX_M} for a "
+                                  f"cylinder, got {record.radius}")
     else:
         if record.vertices is None or len(record.vertices) < 3:
             raise ObstacleInvalid("vertices", "a prism needs at least 3")
+        if len(record.vertices) > B.VERTICES_MAX:
+            raise ObstacleInvalid("vertices", f"{len(record.vertices)}: at most {B.VERTICES_MAX}")
+        for i, v in enumerate(record.vertices):
+            if len(v) != 2 or not B.horizontal_ok(*v):
+                raise ObstacleInvalid(f"vertices.{i}", f"must be finite and within "
+                                      f"{B.HORIZONTAL_M:.0f} m of the origin")
+    if (len(record.velocity) != 2 or not B.finite(record.velocity)
+            or math.hypot(*record.velocity) > B.OBSTACLE_SPEED_MAX_MPS):
+        raise ObstacleInvalid("velocity", f"speed must be finite and <= "
+                              f"{B.OBSTACLE_SPEED_MAX_MPS} m/s")
+    for name in ("z_min", "z_max"):
+        z = getattr(record, name)
+        if z is not None and not B.within(z, B.DOWN_MIN_M, B.DOWN_MAX_M):
+            raise ObstacleInvalid(name, f"must be finite and within [{B.DOWN_MIN_M}, "
+                                  f"{B.DOWN_MAX_M}] m")
     if record.z_min is not None and record.z_max is not None and record.z_min >= record.z_max:
         raise ObstacleInvalid("z_min", f"{record.z_min} must be below z_max {record.z_max}")
     try:
@@ -192,3 +215,7 @@ class ObstacleStore:
 
     def for_solver(self, now: float) -> list[Cylinder | Prism]:
         return [rec.to_mpc() for rec in self.list(now)]
+
+    def count(self, source: ObstacleSource) -> int:
+        """How many stored obstacles came from ``source`` (the API caps operator obstacles)."""
+        return sum(1 for r in self._items.values() if r.source == source)
