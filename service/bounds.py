@@ -46,10 +46,13 @@ WAYPOINTS_MAX = 1_000
 VERTICES_MAX = 1_000
 OBSTACLES_MAX = 10_000            # operator-added obstacles stored at once
 VEHICLES_MAX = 254                # MAVLink system ids 1..254
-PLAN_ITEMS_MAX = 2_000            # items of an imported QGroundControl .plan
+PLAN_ITEMS_MAX = 1_000            # items of an imported QGroundControl .plan
 
-# Request bodies (bytes): a 1,000-waypoint mission or a QGC .plan of 2,000 items fits with room.
-BODY_MAX_BYTES = 1_048_576
+# Request bodies (bytes). json.loads and pydantic hold the GIL, so parsing in a thread would not
+# free the control loop: the cap itself keeps the parse short. 256 KiB parses and validates in
+# under ~10 ms even when every byte is wrong (bench/api_parse.py), and holds a 1,000-waypoint
+# mission (~50 kB) or a pretty-printed QGC .plan of ~500 items.
+BODY_MAX_BYTES = 262_144
 
 
 def finite(values: Iterable[float]) -> bool:

@@ -217,10 +217,10 @@ def test_bodies_over_the_cap_are_413_with_and_without_content_length(http):
 
 
 def test_errors_never_echo_megabytes(http):
-    r = http.put("/api/mission", json={"type": "t" * 900_000, "altitude_m": 5})
+    r = http.put("/api/mission", json={"type": "t" * 200_000, "altitude_m": 5})
     assert r.status_code == 422 and len(r.content) < 2000
-    # 50,000 bad waypoints: the count is refused, the error list stays short.
-    wps = [{"position": [0, 0, "x"], "speed": -1}] * 20_000
+    # 5,000 bad waypoints: the count is refused, the error list stays short.
+    wps = [{"position": [0, 0, "x"], "speed": -1}] * 5_000
     r = http.put("/api/mission", json={"type": "waypoints", "altitude_m": 5, "waypoints": wps})
     assert r.status_code == 422 and len(r.content) < 8192
 
@@ -235,7 +235,7 @@ def test_counts_are_capped(http):
 
 
 def test_deep_nesting_is_a_client_error(http):
-    for text in ("[" * 100_000 + "]" * 100_000, '{"a":' * 50_000 + "1" + "}" * 50_000):
+    for text in ("[" * 100_000 + "]" * 100_000, '{"a":' * 20_000 + "1" + "}" * 20_000):
         for path in ("/api/mission", "/api/controller"):
             check(send(http, "PUT", path, text))
 
@@ -360,7 +360,7 @@ def test_any_json_text_to_any_route_is_never_a_server_error(http, live, routes):
 
 huge_array = st.tuples(st.sampled_from(["1e308", "NaN", '{"position": [0, 0, -5], "speed": 1}',
                                         "[0, 0]", "[]"]),
-                       st.integers(1_000, 300_000)).map(lambda t: "[" + ", ".join([t[0]] * t[1])
+                       st.integers(1_000, 60_000)).map(lambda t: "[" + ", ".join([t[0]] * t[1])
                                                         + "]")
 
 
