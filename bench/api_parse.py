@@ -13,6 +13,7 @@ and max in ms.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import statistics
 import time
@@ -60,6 +61,7 @@ def cases() -> dict[str, tuple[Callable[[str], None], str]]:
     ring = [[100 * i / B.VERTICES_MAX, 0.0] for i in range(B.VERTICES_MAX)]
     filler = '{"position": [0, 0, "x"], "speed": -1}'
     bad_n = B.BODY_MAX_BYTES // (len(filler) + 2) - 10
+    floats = B.BODY_MAX_BYTES // 7 - 10
     item = len(json.dumps(_plan(1)["mission"]["items"][0])) + 2
     plan_n = min(B.PLAN_ITEMS_MAX, (B.BODY_MAX_BYTES - 400) // item)
     return {
@@ -73,7 +75,7 @@ def cases() -> dict[str, tuple[Callable[[str], None], str]]:
                                                              + "]}"),
         "mission, ~cap of 1e308 in a position (invalid)": (_mission, '{"altitude_m": 5, '
                                                              '"waypoints": [{"position": ['
-                                                             + ", ".join(["1e308"] * (B.BODY_MAX_BYTES // 7 - 10))
+                                                             + ", ".join(["1e308"] * floats)
                                                              + '], "speed": 1}]}'),
         f"prism, {B.VERTICES_MAX} vertices (valid)": (_obstacle, json.dumps(
             {"kind": "prism", "vertices": ring})),
@@ -86,10 +88,8 @@ def measure(fn: Callable[[str], None], body: str, repeat: int) -> list[float]:
     out = []
     for _ in range(repeat):
         t0 = time.perf_counter()
-        try:
+        with contextlib.suppress(ValidationError, ValueError, RecursionError):
             fn(body)
-        except (ValidationError, ValueError, RecursionError):
-            pass
         out.append((time.perf_counter() - t0) * 1e3)
     return out
 

@@ -8,33 +8,23 @@ invalid is stored (the control loop keeps ticking, every GET stays strict JSON).
 
 from __future__ import annotations
 
-import asyncio
 import json
 import math
 import threading
 from collections.abc import Iterator
-from dataclasses import dataclass
 from typing import Any
 
 import httpx
 import pytest
+from api_support import Live, live_service
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from service import bounds as B
-from service.config import ServiceConfig
-from service.testing import running_service
 
 NASTY = ["NaN", "Infinity", "-Infinity", "1e308", "-1e308", "1e400", "-1e400", "1e-400", "0",
          "-0.0", "1e999999", "9" * 400, '""', '"x"', "null", "true", "[]", "{}",
          '"' + "A" * 5000 + '"', "[1e308, 0]", "[NaN, NaN, NaN]", "[Infinity, 0]"]
-
-
-@dataclass
-class Live:
-    base_url: str
-    runtime: Any
-    loop: asyncio.AbstractEventLoop
 
 
 def _strict(text: str) -> Any:
@@ -45,37 +35,8 @@ def _strict(text: str) -> Any:
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
-    """The real service (no vehicles) on its own event loop in a thread, shared by the module:
-    hypothesis examples are then plain synchronous HTTP requests against it."""
-    ready = threading.Event()
-    box: dict[str, Any] = {}
-    cfg = ServiceConfig(links=("udpin://127.0.0.1:0",), scenario="case2",
-                        record_dir=tmp_path_factory.mktemp("rec"),
-                        origin=(47.397742, 8.545594, 488.0))
-
-    async def main() -> None:
-        stop = asyncio.Event()
-        box["stop"] = stop
-        async with running_service(cfg, count=0) as svc:
-            box["live"] = Live(svc.base_url, svc.runtime, asyncio.get_running_loop())
-            ready.set()
-            await stop.wait()
-
-    def run() -> None:
-        try:
-            asyncio.run(main())
-        except BaseException as exc:  # reported by the fixture, not lost in the thread
-            box["error"] = exc
-            ready.set()
-
-    thread = threading.Thread(target=run, name="live-service", daemon=True)
-    thread.start()
-    assert ready.wait(30), "service did not start"
-    if "error" in box:
-        raise box["error"]
-    yield box["live"]
-    box["live"].loop.call_soon_threadsafe(box["stop"].set)
-    thread.join(30)
+    with live_service(tmp_path_factory.mktemp("rec")) as svc:
+        yield svc
 
 
 @pytest.fixture(scope="module")
