@@ -48,6 +48,7 @@ class ServiceConfig:
     record_dir: Path = Path("recordings")
     record: bool = True
     scenario: str | None = None      # name or TOML path: mission, formation, obstacles, MPC
+    mission: Path | None = None      # QGroundControl .plan: its waypoints replace the mission
     avoidance: str | None = None     # overrides the scenario's avoidance method
     formation: FormationChoice | None = None
     links: tuple[str, ...] = ()      # mavlink_bridge link URLs (--connect)
@@ -136,7 +137,7 @@ _TUPLE_KEYS = {"links", "cors_origins"}
 
 
 def _coerce(key: str, value: Any) -> Any:
-    if key == "record_dir":
+    if key in ("record_dir", "mission"):
         if not isinstance(value, str | Path):
             raise ServiceConfigError(key, value, "must be a path string")
         return Path(value)

@@ -48,6 +48,9 @@ def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--connect", action="append", default=None, metavar="URL", dest="links",
                    help="vehicle link, repeatable: udpin://0.0.0.0:14540, tcp://127.0.0.1:5760")
     p.add_argument("--scenario", default=None, help="scenario name (case1, case2, ...) or file")
+    p.add_argument("--mission", type=Path, default=None, metavar="FILE.plan",
+                   help="QGroundControl .plan: its waypoint items become the formation's path "
+                   "(converted to the fleet frame once the fleet origin is known)")
     p.add_argument("--time-scale", type=float, default=None, dest="time_scale",
                    help="run stubs and control loop this many times faster than real time")
     p.add_argument("--record-dir", type=Path, default=None, dest="record_dir",
@@ -74,7 +77,7 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 _SERVE_KEYS = ("host", "port", "token", "tick_hz", "stub", "autopilot", "links", "scenario",
-               "time_scale", "record_dir", "avoidance", "formation", "stub_base_port")
+               "time_scale", "record_dir", "avoidance", "formation", "stub_base_port", "mission")
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
@@ -130,16 +133,53 @@ async def _serve_http(runtime: Any, config: ServiceConfig) -> None:
     await server.serve()
 
 
+def read_mission_plan(config: ServiceConfig) -> Any:
+    """The ``--mission`` .plan, parsed before anything starts (a bad file is one line, exit 2)."""
+    if config.mission is None:
+        return None
+    from service.mission.qgc_plan import PlanError, read_plan
+
+    try:
+        return read_plan(config.mission)
+    except PlanError as exc:
+        raise ServiceConfigError("mission", str(config.mission), str(exc)) from exc
+
+
+async def apply_mission_plan(runtime: Any, plan: Any, poll_s: float = 0.2) -> None:
+    """Set the .plan as the mission once the fleet origin is known (fixed in the config, or from
+    the first vehicle's global position): lat/lon has no place in the fleet frame before that."""
+    from mavlink_bridge.frames import LocalTangentPlane
+    from service.errors import ServiceError
+    from service.mission.qgc_plan import plan_to_spec
+
+    origin = runtime.config.origin
+    while origin is None:
+        origin = getattr(runtime.bridge, "origin", None)
+        if origin is None:
+            await asyncio.sleep(poll_s)
+    try:
+        spec = plan_to_spec(plan, LocalTangentPlane.from_origin(origin))
+        runtime.mission.set_mission(spec)
+    except (ServiceError, ValueError) as exc:
+        runtime.emit("mission_state", f"mission from {runtime.config.mission} not set: {exc}",
+                     "error", None)
+        return
+    log.info("mission from %s: %d waypoints", runtime.config.mission, len(spec.waypoints))
+
+
 async def run_serve(config: ServiceConfig) -> None:
     from service.runtime import Runtime
 
     links = stub_links(config) if config.stub else config.links
     if not links:
         raise ServiceConfigError("links", (), "no vehicles: give --stub N or --connect URL")
+    plan = read_mission_plan(config)
     proc = None
     runtime = Runtime(config, links=links)
     try:
         await runtime.start()
+        if plan is not None:
+            runtime.spawn(apply_mission_plan(runtime, plan), "mission-plan")
         if config.stub:
             proc = await start_stub_process(config)
         await _serve_http(runtime, config)

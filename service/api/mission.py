@@ -10,7 +10,7 @@ from service.api.deps import CONTROL
 from service.api.geo import fleet_plane
 from service.api.models import FormationModel, MissionIn, MissionModel, MissionStatus, WaypointModel
 from service.errors import Conflict
-from service.mission.qgc_plan import altitude_above_home, geo_to_ned, parse_plan
+from service.mission.qgc_plan import geo_to_ned, parse_plan, plan_to_spec
 from service.mission.spec import MissionSpec, Waypoint
 
 router = APIRouter(prefix="/api/mission", tags=["mission"])
@@ -34,29 +34,13 @@ def to_spec(m: MissionIn, rt: Any) -> MissionSpec:
     """The request -> a validated MissionSpec (nothing is changed until it is built)."""
     offsets = tuple(tuple(o) for o in m.formation.offsets) if m.formation.offsets else None
     if m.plan is not None:
-        return plan_spec(parse_plan(m.plan), rt, altitude_m=m.altitude_m, offsets=offsets,
-                         spacing_m=m.formation.spacing_m,
-                         end=m.end if "end" in m.model_fields_set else None)
+        plan = parse_plan(m.plan)
+        return plan_to_spec(plan, fleet_plane(rt), altitude_m=m.altitude_m, offsets=offsets,
+                            spacing_m=m.formation.spacing_m,
+                            end=m.end if "end" in m.model_fields_set else None)
     assert m.altitude_m is not None
     return MissionSpec(type=m.type, altitude_m=m.altitude_m, waypoints=_waypoints(m, rt),
                        offsets=offsets, spacing_m=m.formation.spacing_m, end=m.end)
-
-
-def plan_spec(plan: Any, rt: Any, *, altitude_m: float | None = None,
-              offsets: Any = None, spacing_m: float = 3.0, end: str | None = None) -> MissionSpec:
-    """A parsed QGroundControl plan -> a waypoints mission in fleet NED.
-
-    The formation altitude is the request's, else the plan's take-off altitude, else the first
-    waypoint's height above home; the mission ends in land if the plan ends with NAV_LAND."""
-    plane = fleet_plane(rt)
-    wps = tuple(Waypoint(geo_to_ned(plane, w.lat, w.lon, w.alt, w.alt_ref,
-                                    f"plan.waypoints.{i}"), w.speed)
-                for i, w in enumerate(plan.waypoints))
-    if altitude_m is None:
-        altitude_m = plan.takeoff_altitude_m or altitude_above_home(plane, plan.waypoints[0])
-    return MissionSpec(type="waypoints", altitude_m=altitude_m, waypoints=wps, offsets=offsets,
-                       spacing_m=spacing_m,
-                       end=end if end is not None else ("land" if plan.ends_with_land else "hold"))
 
 
 def to_model(spec: MissionSpec) -> MissionModel:

@@ -26,6 +26,7 @@ from typing import Any, Literal
 from mavlink_bridge.frames import LocalTangentPlane
 from service import bounds as B
 from service.errors import InvalidField
+from service.mission.spec import MissionEnd, MissionSpec, Waypoint
 
 NAV_WAYPOINT = 16
 NAV_LAND = 21
@@ -186,3 +187,22 @@ def geo_to_ned(plane: LocalTangentPlane, lat: float, lon: float, alt: float, alt
 
 def altitude_above_home(plane: LocalTangentPlane, wp: GeoWaypoint) -> float:
     return wp.alt if wp.alt_ref == "home" else wp.alt - plane.alt0
+
+
+def plan_to_spec(plan: QgcPlan, plane: LocalTangentPlane, *, altitude_m: float | None = None,
+                 offsets: tuple[tuple[float, float, float], ...] | None = None,
+                 spacing_m: float = 3.0, end: MissionEnd | None = None) -> MissionSpec:
+    """A parsed plan -> a waypoints mission in fleet NED around ``plane``'s origin.
+
+    The formation altitude is ``altitude_m`` if given, else the plan's take-off altitude, else
+    the first waypoint's height above home; the mission ends in land if the plan ends with
+    NAV_LAND (unless ``end`` says otherwise)."""
+    wps = tuple(Waypoint(geo_to_ned(plane, w.lat, w.lon, w.alt, w.alt_ref,
+                                    f"plan.waypoints.{i}"), w.speed)
+                for i, w in enumerate(plan.waypoints))
+    if altitude_m is None:
+        altitude_m = plan.takeoff_altitude_m or altitude_above_home(plane, plan.waypoints[0])
+    if end is None:
+        end = "land" if plan.ends_with_land else "hold"
+    return MissionSpec(type="waypoints", altitude_m=altitude_m, waypoints=wps, offsets=offsets,
+                       spacing_m=spacing_m, end=end)

@@ -1,0 +1,38 @@
+"""``formation-gcs serve --mission FILE.plan`` (service/serve_cli.py, config key ``mission``)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from test_qgc_plan import SQUARE
+
+from service.cli import main
+from service.config import load_config
+
+
+def test_mission_flag_and_config_key(tmp_path: Path):
+    cfg = load_config(None, {"mission": str(tmp_path / "a.plan")})
+    assert cfg.mission == tmp_path / "a.plan"
+    toml = tmp_path / "gcs.toml"
+    toml.write_text('mission = "b.plan"\n')
+    assert load_config(toml).mission == Path("b.plan")
+
+
+@pytest.mark.parametrize(("text", "words"), [
+    (None, "cannot read"),
+    ("{not json", "cannot read"),
+    (json.dumps({**SQUARE, "mission": {**SQUARE["mission"], "items": [
+        {"type": "ComplexItem", "complexItemType": "survey"}]}}), "ComplexItem (survey)"),
+])
+def test_a_bad_plan_is_one_line_and_exit_2(tmp_path: Path, capsys, text, words):
+    path = tmp_path / "m.plan"
+    if text is not None:
+        path.write_text(text)
+    code = main(["serve", "--stub", "1", "--port", "0", "--record-dir", str(tmp_path),
+                 "--mission", str(path)])
+    err = capsys.readouterr().err
+    assert code == 2 and words in err and "m.plan" in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert list(tmp_path.glob("*.tlog")) == []          # nothing was started
