@@ -4,6 +4,7 @@
 import { auth, get, loadAuth } from "./api.js";
 import { AltitudeView } from "./altview.js";
 import { Controls } from "./controls.js";
+import { CursorReadout } from "./cursor.js";
 import { EventLog } from "./eventlog.js";
 import { FleetTable } from "./fleet.js";
 import { MapView } from "./mapview.js";
@@ -97,6 +98,7 @@ function showObstaclePanel(o) {
   $("obs-vy").value = String(o.velocity?.[1] ?? 0);
 }
 
+const cursor = new CursorReadout($("cursor-pos"));
 const map = new MapView($("map"), store, {
   onAddObstacle: (x, y) => controls.addObstacle(x, y),
   onMoveObstacle: async (o, dx, dy) => {
@@ -106,7 +108,7 @@ const map = new MapView($("map"), store, {
   },
   onSelectObstacle: (o) => showObstaclePanel(o),
   onDraftChange: () => renderDraft(),
-  onCursor: (x, y) => ($("cursor-pos").textContent = `N ${x.toFixed(1)}  E ${y.toFixed(1)} m`),
+  onCursor: (x, y) => cursor.show(x, y),
   draftAltitude: () => Number($("wp-alt").value) || 5,
   onFollowOff: () => ($("tog-follow").checked = false),
   onAddPrism: async (vertices) => {
@@ -293,6 +295,7 @@ async function pollFleet() {
     const body = await get("/api/fleet");
     fleet.updateFleet(body);
     controls.setFleet(body);
+    cursor.setOrigin(body.origin);
     $("fleet-table").classList.remove("stale");
   } catch {
     // the table keeps its last values, dimmed and titled as such; the badge tells why
@@ -384,7 +387,7 @@ function frame(now) {
 
 // ---- start --------------------------------------------------------------------------------
 
-window.gcs = { store, map, alt, plots, controls, replay, fleet, log, socket, stats, auth };
+window.gcs = { store, map, alt, plots, controls, replay, fleet, log, socket, stats, auth, cursor };
 
 (async () => {
   const required = await loadAuth();
