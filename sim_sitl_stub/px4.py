@@ -1,10 +1,12 @@
 """PX4 personality: custom_mode = main << 16 | sub << 24, OFFBOARD rules, PX4 parameters.
 
 Behaviour follows PX4 v1.14+ commander/navigator as seen from MAVLink: OFFBOARD (main mode 6)
-engages only while SET_POSITION_TARGET_LOCAL_NED already streams above 2 Hz (measured over the
-last second); losing the stream for COM_OF_LOSS_T falls back to Hold (AUTO.LOITER, the
+engages once the last SET_POSITION_TARGET_LOCAL_NED is younger than COM_OF_LOSS_T (offboardCheck.cpp
+``data_is_recent``: one fresh setpoint is enough, which is what MAVSDK's "one set_*() then
+start()" relies on); losing the stream for COM_OF_LOSS_T falls back to Hold (AUTO.LOITER, the
 COM_OBL_RC_ACT default without RC); MAV_CMD_NAV_TAKEOFF takes an AMSL altitude in param7 (NaN:
-MIS_TAKEOFF_ALT above home), climbs at MPC_TKO_SPEED in AUTO.TAKEOFF, then holds in AUTO.LOITER.
+MIS_TAKEOFF_ALT above home; below MIS_TAKEOFF_ALT is raised to it, with a STATUSTEXT), climbs at
+MPC_TKO_SPEED in AUTO.TAKEOFF, then holds in AUTO.LOITER.
 There is no RC in the stub, so MANUAL/ALTCTL/POSCTL hold position like AUTO.LOITER.
 """
 
@@ -43,7 +45,6 @@ MODES: dict[str, tuple[int, int]] = {
 }
 _BY_NUMBERS = {v: k for k, v in MODES.items()}
 
-OFFBOARD_MIN_RATE_HZ = 2.0
 RATE_WINDOW_S = 1.0
 
 # MAVLink message ids and the rates PX4 streams them at on its API link without being asked
@@ -132,6 +133,12 @@ class PX4(Autopilot):
         cutoff = t - RATE_WINDOW_S
         return sum(1 for s in self._setpoint_times if s > cutoff) / RATE_WINDOW_S
 
+    def setpoint_is_recent(self, t: float) -> bool:
+        """PX4's offboard availability: the last setpoint is younger than COM_OF_LOSS_T."""
+        if self._last_setpoint is None or not self._setpoint_times:
+            return False
+        return t - self._setpoint_times[-1] <= self.params.get("COM_OF_LOSS_T")
+
     def set_mode(self, base_mode: float, custom: float, sub: float, t: float) -> int:
         if not int(base_mode) & 1:  # MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
             return UNSUPPORTED
@@ -145,7 +152,7 @@ class PX4(Autopilot):
         if name == self.mode:
             return ACCEPTED
         if name == "OFFBOARD":
-            if self.setpoint_rate_hz(t) <= OFFBOARD_MIN_RATE_HZ or self._last_setpoint is None:
+            if not self.setpoint_is_recent(t):
                 self.core.statustext(SEV_CRITICAL, "Switching to Offboard denied: no setpoints")
                 return DENIED
             self.mode = name
@@ -175,7 +182,13 @@ class PX4(Autopilot):
             if not math.isfinite(alt_amsl)
             else (alt_amsl - home_alt)
         )
-        rel = max(rel, 1.0)
+        minimum = self.params.get("MIS_TAKEOFF_ALT")
+        if rel < minimum:
+            # navigator/takeoff.cpp: a take-off below the minimum is raised to it, with a warning.
+            self.core.statustext(
+                SEV_WARNING, f"Using minimum takeoff altitude: {minimum:.2f} m"
+            )
+            rel = minimum
         self.mode = "AUTO.TAKEOFF"
         self.start_takeoff(-rel, self.params.get("MPC_TKO_SPEED"))
         return ACCEPTED

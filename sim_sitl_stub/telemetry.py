@@ -26,6 +26,9 @@ MAV_STATE_STANDBY, MAV_STATE_ACTIVE = 3, 4
 # SYS_STATUS sensor bits: gyro, accel, mag, baro, GPS, rate/attitude/yaw/z/xy control, motors, AHRS
 SENSORS = 1 | 2 | 4 | 8 | 32 | 1024 | 2048 | 4096 | 8192 | 16384 | 32768 | 0x200000
 PREARM_CHECK = 0x10000000
+# No fence is configured, so, as ArduPilot's GCS_Common reports it, the geofence bit is neither
+# present nor enabled but healthy (not breached): MAVProxy says "fence breach" when it is clear.
+GEOFENCE = 0x100000
 
 # EKF_STATUS_REPORT flags: attitude, velocity h/v, position h rel/abs, v abs, predicted h rel/abs
 EKF_OK_FLAGS = 1 | 2 | 4 | 8 | 16 | 32 | 256 | 512
@@ -131,7 +134,7 @@ class Telemetry:
         self._ess = mav.extended_sys_state_encode(0, 1)
         self._gps = mav.gps_raw_int_encode(0, 3, 0, 0, 0, 80, 120, 0, 0, 12)
         self._sys = mav.sys_status_encode(
-            SENSORS, SENSORS, SENSORS, 200, 0, 0, 100, 0, 0, 0, 0, 0, 0
+            SENSORS, SENSORS, SENSORS | GEOFENCE, 200, 0, 0, 100, 0, 0, 0, 0, 0, 0
         )
         self._bat = mav.battery_status_encode(0, 0, 1, 32767, [UINT16_MAX] * 10, 0, 0, -1, 100)
         self._ekf = mav.ekf_status_report_encode(EKF_INIT_FLAGS, 0.01, 0.01, 0.01, 0.01, 0.0)
@@ -214,7 +217,7 @@ class Telemetry:
 
     def sys_status(self, t: float) -> mavlink.MAVLink_message:
         bat, m = self.v.battery, self._sys
-        health = SENSORS | (PREARM_CHECK if self.v.autopilot.is_ready(t) else 0)
+        health = SENSORS | GEOFENCE | (PREARM_CHECK if self.v.autopilot.is_ready(t) else 0)
         m.onboard_control_sensors_present = SENSORS | PREARM_CHECK
         m.onboard_control_sensors_enabled = SENSORS | PREARM_CHECK
         m.onboard_control_sensors_health = health

@@ -5,10 +5,10 @@ REQUEST_MESSAGE for AUTOPILOT_VERSION (148) and HOME_POSITION (242), SET_MESSAGE
 EXTENDED_SYS_STATE, ARM_DISARM, NAV_TAKEOFF (param7 NaN), DO_SET_MODE (OFFBOARD / Hold),
 NAV_LAND, PARAM_REQUEST_READ / PARAM_SET and SET_POSITION_TARGET_LOCAL_NED (type_mask 3135).
 
-Deliberate difference from real PX4: PX4 (offboardCheck.cpp) allows OFFBOARD once the *last*
-setpoint is younger than COM_OF_LOSS_T, so MAVSDK's "one set_*() then start()" works there; the
-stub enforces the documented rule (a stream above 2 Hz over the last second) so a GCS that passes
-here is safe on PX4. MAVSDK re-sends at 20 Hz only after start(), so this test streams first.
+OFFBOARD follows PX4's rule (offboardCheck.cpp): the mode is allowed once the last setpoint is
+younger than COM_OF_LOSS_T. MAVSDK 4.1 starts re-sending a setpoint at ~20 Hz from the first
+``set_*()`` call, so its own example pattern (one ``set_acceleration_ned``, then ``start()``)
+works, as on PX4; ``test_mavsdk_one_set_then_start_enters_offboard`` checks exactly that.
 """
 
 import asyncio
@@ -103,7 +103,7 @@ async def test_mavsdk_connects_arms_takes_off_flies_offboard_and_lands() -> None
             assert pv.position.down_m == pytest.approx(-2.5, abs=0.15)
             assert (await telemetry.position()).relative_altitude_m == pytest.approx(2.5, abs=0.15)
 
-            # The stub wants the setpoint stream running (> 2 Hz over 1 s) before OFFBOARD.
+            # A GCS that streams for a while before switching works too.
             for _ in range(12):
                 await offboard.set_acceleration_ned(AccelerationNed(0.0, 0.0, 0.0))
                 await fleet.sleep(0.1)
@@ -146,6 +146,41 @@ async def test_mavsdk_connects_arms_takes_off_flies_offboard_and_lands() -> None
             )
             s = vehicle.state
             assert s.landed and not s.armed and s.position[2] == 0.0
+        finally:
+            mavsdk.destroy()
+            await asyncio.sleep(0)
+
+
+async def test_mavsdk_one_set_then_start_enters_offboard() -> None:
+    """MAVSDK's documented pattern: one set_acceleration_ned(), then offboard.start() at once."""
+    port = free_udp_base_port(1)
+    config = StubConfig(autopilot="px4", ready_after_s=0.5, time_scale=2.0)
+    async with StubFleet(1, config, base_port=port) as fleet:
+        mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        try:
+            await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+            system = await mavsdk.first_autopilot(5.0)
+            assert system is not None, "MAVSDK found no autopilot"
+            telemetry, action = TelemetryAsync(system), ActionAsync(system)
+            offboard = OffboardAsync(system)
+            vehicle = fleet.vehicles[0]
+            await fleet.wait_until(lambda: vehicle.autopilot.is_ready(fleet.time), 3.0)
+            await eventually(fleet, lambda: _health_ok(telemetry), 3.0, "health ok")
+            await action.arm()
+            await action.takeoff()
+            await fleet.wait_until(lambda: vehicle.state.mode == "AUTO.LOITER", 10.0)
+
+            await offboard.set_acceleration_ned(AccelerationNed(0.0, 0.0, 0.0))
+            await offboard.start()  # no OffboardError: the stub accepted the mode
+            assert vehicle.state.mode == "OFFBOARD"
+            assert await eventually(
+                fleet, lambda: _is(telemetry.flight_mode(), FlightMode.OFFBOARD), 2.0, "OFFBOARD"
+            )
+            # MAVSDK keeps re-sending on its own, so the vehicle stays in OFFBOARD past
+            # COM_OF_LOSS_T without further set_*() calls.
+            await fleet.sleep(2.0)
+            assert vehicle.state.mode == "OFFBOARD"
+            await offboard.stop()
         finally:
             mavsdk.destroy()
             await asyncio.sleep(0)

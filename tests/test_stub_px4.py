@@ -84,18 +84,19 @@ async def test_unknown_command_is_unsupported() -> None:
         assert ack.result == UNSUPPORTED and ack.command == 31000
 
 
-async def test_offboard_needs_a_setpoint_stream_and_falls_back_to_hold() -> None:
+async def test_offboard_needs_a_recent_setpoint_and_falls_back_to_hold() -> None:
     async with px4() as (fleet, gcs):
         assert (await gcs.command(1, ARM, 1)).result == ACCEPTED
         mark = gcs.mark()
         ack = await gcs.command(1, SET_MODE, 1, 6)
         assert ack.result == DENIED
         assert "Offboard" in (await gcs.recv("STATUSTEXT", since=mark)).text
-        gcs.send_accel(1, (0.0, 0.0, 0.0))  # a single setpoint is no stream
+        gcs.send_accel(1, (0.0, 0.0, 0.0))
+        await fleet.sleep(1.3)  # older than COM_OF_LOSS_T = 1 s: stale, as on PX4
         assert (await gcs.command(1, SET_MODE, 1, 6)).result == DENIED
 
         async with accel_stream(fleet, gcs, (0.0, 0.0, -1.0)) as sent:
-            await fleet.sleep(1.2)
+            await fleet.sleep(0.05)  # one fresh setpoint is enough (offboardCheck.cpp)
             assert (await gcs.command(1, SET_MODE, 1, 6)).result == ACCEPTED
             hb = await gcs.recv("HEARTBEAT", lambda m: m.custom_mode == OFFBOARD)
             assert hb.base_mode & 128
@@ -175,6 +176,21 @@ async def test_takeoff_with_nan_altitude_uses_mis_takeoff_alt() -> None:
     async with px4(time_scale=4.0) as (fleet, gcs):
         await gcs.command(1, ARM, 1)
         await gcs.command(1, TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, math.nan)
+        await gcs.recv(
+            "HEARTBEAT", lambda m: m.custom_mode == LOITER, timeout_s=5.0, since=gcs.mark()
+        )
+        assert fleet.vehicles[0].state.position[2] == pytest.approx(-2.5, abs=0.15)
+
+
+async def test_takeoff_below_mis_takeoff_alt_is_raised_to_it_with_a_statustext() -> None:
+    async with px4(time_scale=4.0) as (fleet, gcs):
+        await gcs.command(1, ARM, 1)
+        mark = gcs.mark()
+        # param7 = 10 is AMSL on PX4: far below home, so PX4 climbs to its minimum instead.
+        ack = await gcs.command(1, TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, 10.0)
+        assert ack.result == ACCEPTED
+        text = await gcs.recv("STATUSTEXT", lambda m: "minimum takeoff" in m.text, since=mark)
+        assert "2.50 m" in text.text
         await gcs.recv(
             "HEARTBEAT", lambda m: m.custom_mode == LOITER, timeout_s=5.0, since=gcs.mark()
         )
@@ -266,12 +282,12 @@ async def test_command_int_works_like_command_long() -> None:
         mark = gcs.mark()
         # COMMAND_INT NAV_TAKEOFF: x/y are lat/lon * 1e7 (0 = here), z the AMSL altitude.
         gcs.conn.mav.command_int_send(
-            1, 1, 0, TAKEOFF, 0, 0, 0, 0, 0, math.nan, 0, 0, HOME[2] + 2.0
+            1, 1, 0, TAKEOFF, 0, 0, 0, 0, 0, math.nan, 0, 0, HOME[2] + 3.0
         )
         ack = await gcs.recv("COMMAND_ACK", lambda m: m.command == TAKEOFF, since=mark)
         assert ack.result == ACCEPTED
         await fleet.wait_until(lambda: fleet.vehicles[0].state.mode == "AUTO.LOITER", 10.0)
-        assert fleet.vehicles[0].state.position[2] == pytest.approx(-2.0, abs=0.15)
+        assert fleet.vehicles[0].state.position[2] == pytest.approx(-3.0, abs=0.15)
         mark = gcs.mark()
         gcs.conn.mav.command_int_send(1, 1, 0, SET_MODE, 0, 0, 1, 4, 6, 0, 0, 0, 0)  # AUTO.LAND
         ack = await gcs.recv("COMMAND_ACK", lambda m: m.command == SET_MODE, since=mark)

@@ -117,6 +117,9 @@ async def test_request_message_sends_one_message_and_status_fields() -> None:
             if name == "SYS_STATUS":
                 assert msg.voltage_battery == pytest.approx(16800, abs=5)
                 assert msg.onboard_control_sensors_health & 0x10000000  # pre-arm checks pass
+                # Geofence: none configured, not breached (MAVProxy: no "fence breach").
+                assert msg.onboard_control_sensors_health & 0x100000
+                assert not msg.onboard_control_sensors_present & 0x100000
             elif name == "GPS_RAW_INT":
                 assert msg.fix_type == 3 and msg.satellites_visible >= 6
             elif name == "BATTERY_STATUS":
