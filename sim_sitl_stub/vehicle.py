@@ -23,6 +23,7 @@ from .ardupilot import ArduCopter
 from .config import StubConfig
 from .control import Setpoint
 from .dynamics import DynamicsParams, PointMass, PositionNoise
+from .mission import MissionProtocol, home_item
 from .params import Param, ParamError
 from .personality import ACCEPTED, DENIED, FORCE_MAGIC, UNSUPPORTED, Autopilot
 from .px4 import PX4
@@ -133,6 +134,12 @@ class StubVehicle:
         # received for this vehicle in MAV_FRAME_LOCAL_NED, whether the autopilot follows it or
         # not: lets tests predict the motion from what arrived, free of delivery jitter.
         self.setpoint_log: deque[tuple[float, Setpoint]] = deque(maxlen=SETPOINT_LOG_LEN)
+        self.mission = MissionProtocol(
+            self.mav,
+            self.send,
+            self.statustext,
+            (lambda: home_item(self.home)) if self.autopilot.mission_home_at_seq0 else None,
+        )
         self._handlers = {
             "COMMAND_LONG": self._on_command_long,
             "COMMAND_INT": self._on_command_int,
@@ -144,6 +151,8 @@ class StubVehicle:
             "TIMESYNC": self._on_timesync,
             "PING": self._on_ping,
         }
+        for name in self.mission.message_types:
+            self._handlers[name] = self._on_mission
 
     # ---- lifecycle ------------------------------------------------------------------------
     async def open(self, bind_host: str) -> None:
@@ -240,6 +249,8 @@ class StubVehicle:
             if self._next_heartbeat <= now:
                 self._next_heartbeat = now + 1.0
             self.send(self.telemetry.heartbeat(now))
+        if self.mission.upload is not None:
+            self.mission.tick(time.monotonic())
         builders = self.telemetry.builders
         for msgid in self.streams.due(now):
             self.send(builders[msgid](now))
@@ -432,6 +443,11 @@ class StubVehicle:
             self.statustext(4, str(exc)[:50])
             param = table.by_name(msg.param_id)
         self._param_value(param)
+
+    def _on_mission(self, msg: Any) -> None:
+        # Wall time: the handshake's retries pace themselves to the GCS, not to the simulation.
+        if self._for_me(msg):
+            self.mission.handle(msg, time.monotonic())
 
     def _on_timesync(self, msg: Any) -> None:
         if msg.tc1 == 0:

@@ -18,9 +18,11 @@ import pytest
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.info import InfoAsync
+from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
 from mavsdk.asyncio.plugins.offboard import OffboardAsync
 from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.plugins.mission_raw import MissionItem
 from mavsdk.plugins.offboard import AccelerationNed
 from mavsdk.plugins.telemetry import FlightMode, LandedState
 
@@ -181,6 +183,40 @@ async def test_mavsdk_one_set_then_start_enters_offboard() -> None:
             await fleet.sleep(2.0)
             assert vehicle.state.mode == "OFFBOARD"
             await offboard.stop()
+        finally:
+            mavsdk.destroy()
+            await asyncio.sleep(0)
+
+
+@pytest.mark.parametrize("autopilot", ["px4", "ardupilot"])
+async def test_mavsdk_mission_raw_uploads_downloads_and_clears(autopilot: str) -> None:
+    port = free_udp_base_port(1)
+    config = StubConfig(autopilot=autopilot, ready_after_s=0.5)
+    home = config.home
+    async with StubFleet(1, config, base_port=port) as fleet:
+        mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        try:
+            await mavsdk.add_any_connection(f"udpin://127.0.0.1:{port}")
+            system = await mavsdk.first_autopilot(5.0)
+            assert system is not None, "MAVSDK found no autopilot"
+            mission = MissionRawAsync(system)
+            items = [
+                MissionItem(
+                    seq, 6, 16, int(seq == 0), 1, 0.0, 0.0, 0.0, math.nan,
+                    round((home[0] + 1e-4 * seq) * 1e7), round(home[1] * 1e7), 20.0, 0,
+                )
+                for seq in range(4)
+            ]
+            await mission.upload_mission(items)
+            stored = fleet.vehicles[0].mission.items()
+            assert len(stored) == 4
+            assert stored[3].x == items[3].x and stored[3].z == 20.0
+            back = await mission.download_mission()
+            assert [i.x for i in back[1:]] == [i.x for i in items[1:]]
+            assert [i.z for i in back[1:]] == [20.0] * 3
+            await mission.clear_mission()
+            left = fleet.vehicles[0].mission.items()
+            assert len(left) == (1 if autopilot == "ardupilot" else 0)  # ArduPilot keeps home
         finally:
             mavsdk.destroy()
             await asyncio.sleep(0)

@@ -53,10 +53,15 @@ def airborne_px4(alt: float = 3.0) -> tuple[StubVehicle, Clock]:
     return v, clock
 
 
-@pytest.mark.parametrize(("hz", "accepted"), [(2.0, False), (3.5, True), (20.0, True)])
-def test_px4_offboard_needs_more_than_2hz_over_the_last_second(hz: float, accepted: bool) -> None:
+@pytest.mark.parametrize(("age_s", "accepted"), [(0.0, True), (0.5, True), (1.1, False)])
+def test_px4_offboard_needs_a_setpoint_younger_than_com_of_loss_t(
+    age_s: float, accepted: bool
+) -> None:
+    # One setpoint is enough, as on PX4 (offboardCheck.cpp data_is_recent): MAVSDK's pattern.
     v, clock = airborne_px4()
-    run(v, clock, 1.5, setpoint_hz=hz)
+    sp = Setpoint.from_fields(clock.now, ACCEL_ONLY, (0, 0, 0), (0, 0, 0), (0.0, 0.0, 0.0))
+    v.autopilot.on_setpoint(sp, clock.now)
+    run(v, clock, age_s)
     result = v.autopilot.set_mode(1, 6, 0, clock.now)
     assert (result == ACCEPTED) is accepted
     assert (v.autopilot.mode == "OFFBOARD") is accepted
