@@ -7,8 +7,10 @@ under a ``[service]`` table); CLI flags override file values.
 
 from __future__ import annotations
 
+import difflib
 import ipaddress
 import math
+import re
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
@@ -22,11 +24,32 @@ FormationChoice = Literal["virtual", "consensus"]
 class ServiceConfigError(ValueError):
     """A configuration key has an invalid value (the message names both)."""
 
-    def __init__(self, key: str, value: object, why: str) -> None:
-        super().__init__(f"config key {key!r} = {value!r}: {why}")
+    def __init__(self, key: str, value: object, why: str, *, message: str | None = None) -> None:
+        super().__init__(message or f"config key {key!r} = {value!r}: {why}")
         self.key = key
         self.value = value
         self.why = why
+
+
+TYPO_CUTOFF = 0.6
+_TOML_POSITION = re.compile(r"\s*\(at line (\d+), column (\d+)\)\s*$")
+
+
+def unknown_key_hint(key: str, known: Any) -> str:
+    """``did you mean 'x'?`` for the closest known key (difflib), else the list of known ones."""
+    names = sorted(known)
+    close = difflib.get_close_matches(key, names, n=1, cutoff=TYPO_CUTOFF)
+    return f"did you mean {close[0]!r}?" if close else f"known: {', '.join(names)}"
+
+
+def toml_error_message(source: str, err: tomllib.TOMLDecodeError) -> str:
+    """``FILE, line L, column C: invalid TOML: why`` from tomllib's message."""
+    text = str(err)
+    m = _TOML_POSITION.search(text)
+    if m is None:
+        return f"{source}: invalid TOML: {text}"
+    why = _TOML_POSITION.sub("", text)
+    return f"{source}, line {m.group(1)}, column {m.group(2)}: invalid TOML: {why}"
 
 
 def _positive(key: str, value: float) -> None:
@@ -175,8 +198,8 @@ def build_config(values: Mapping[str, Any]) -> ServiceConfig:
     kwargs: dict[str, Any] = {}
     for key, value in values.items():
         if key not in _FIELD_NAMES:
-            known = ", ".join(sorted(_FIELD_NAMES))
-            raise ServiceConfigError(key, value, f"unknown key (known: {known})")
+            raise ServiceConfigError(key, value, "unknown key", message=f"unknown config key "
+                                     f"{key!r} ({unknown_key_hint(key, _FIELD_NAMES)})")
         kwargs[key] = _coerce(key, value)
     return ServiceConfig(**kwargs)
 
@@ -188,7 +211,8 @@ def read_config_file(path: Path) -> dict[str, Any]:
     except OSError as exc:
         raise ServiceConfigError("config", str(path), f"cannot be read: {exc}") from exc
     except tomllib.TOMLDecodeError as exc:
-        raise ServiceConfigError("config", str(path), f"is not valid TOML: {exc}") from exc
+        raise ServiceConfigError("config", str(path), f"is not valid TOML: {exc}",
+                                 message=toml_error_message(str(path), exc)) from None
     if "service" in data:
         table = data.pop("service")
         if not isinstance(table, dict):

@@ -25,6 +25,7 @@ Overrides: ``load_scenario("case2", avoidance="explicit", formation="consensus",
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -34,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from service.config import TYPO_CUTOFF, toml_error_message, unknown_key_hint
 from service.mpc import (
     AvoidanceParams,
     Cylinder,
@@ -56,9 +58,27 @@ Obstacle = Cylinder | Prism
 class ScenarioError(ValueError):
     """A scenario file or override is invalid; names the file, the key and the value."""
 
-    def __init__(self, source: str, key: str, value: Any, reason: str) -> None:
+    def __init__(
+        self, source: str, key: str, value: Any, reason: str, *, message: str | None = None
+    ) -> None:
         self.source, self.key, self.value, self.reason = source, key, value, reason
-        super().__init__(f"{source}: {key} = {value!r}: {reason}")
+        super().__init__(message or f"{source}: {key} = {value!r}: {reason}")
+
+
+def _table_label(prefix: str) -> str:
+    return f"in [{prefix}]" if prefix else "at the top level"
+
+
+def unknown_key_error(
+    source: str, prefix: str, key: str, value: Any, known: Any
+) -> ScenarioError:
+    """An unknown key, named with the closest known one (a typo is the usual cause)."""
+    full = f"{prefix}.{key}" if prefix else key
+    return ScenarioError(
+        source, full, value, "unknown key",
+        message=f"{source}: unknown key {key!r} {_table_label(prefix)} "
+        f"({unknown_key_hint(key, known)})",
+    )
 
 
 @dataclass(frozen=True)
@@ -110,6 +130,16 @@ class _Table:
         self._used.add(name)
         if name not in self.data:
             if default is ...:
+                # A required key that is missing next to an unknown one is usually a typo of it.
+                unused = [k for k in self.data if k not in self._used]
+                close = difflib.get_close_matches(name, unused, n=1, cutoff=TYPO_CUTOFF)
+                if close:
+                    typo = close[0]
+                    raise ScenarioError(
+                        self.source, self.key(typo), self.data[typo], "unknown key",
+                        message=f"{self.source}: unknown key {typo!r} "
+                        f"{_table_label(self.prefix)} (did you mean {name!r}?)",
+                    )
                 raise ScenarioError(self.source, self.key(name), None, "missing required key")
             return default
         return self.data[name]
@@ -166,7 +196,8 @@ class _Table:
     def done(self) -> None:
         unknown = sorted(set(self.data) - self._used)
         if unknown:
-            raise self.error(unknown[0], f"unknown key (known: {', '.join(sorted(self._used))})")
+            key = unknown[0]
+            raise unknown_key_error(self.source, self.prefix, key, self.data[key], self._used)
 
 
 def _dataclass_from(table: _Table, cls: type, name: str) -> Any:
@@ -175,7 +206,7 @@ def _dataclass_from(table: _Table, cls: type, name: str) -> Any:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     for key in table.data:
         if key not in fields:
-            raise table.error(key, f"unknown key (known: {', '.join(fields)})")
+            raise unknown_key_error(table.source, table.prefix, key, table.data[key], fields)
         default = getattr(cls(), key)
         annotation = fields[key].type
         kind = annotation if isinstance(annotation, str) else getattr(annotation, "__name__", "")
@@ -467,7 +498,9 @@ def load_scenario(name_or_path: str | Path, **overrides: Any) -> Scenario:
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as err:
-        raise ScenarioError(source, "<toml>", None, str(err)) from None
+        raise ScenarioError(
+            source, "<toml>", None, str(err), message=toml_error_message(source, err)
+        ) from None
     root = _Table(source, "", data)
     seed = root.integer("seed", 0)
     if "seed" in overrides:

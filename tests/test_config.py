@@ -55,8 +55,17 @@ def test_toml_file_and_overrides(tmp_path: Path):
 def test_bad_toml_names_the_file(tmp_path: Path):
     path = tmp_path / "bad.toml"
     path.write_text("tick_hz = = 3")
-    with pytest.raises(ServiceConfigError, match=r"bad\.toml"):
+    with pytest.raises(ServiceConfigError, match=r"bad\.toml, line 1, column 11: invalid TOML"):
         load_config(path)
+
+
+def test_misspelled_key_suggests_the_known_one(tmp_path: Path):
+    path = tmp_path / "gcs.toml"
+    path.write_text("[service]\ntick_hzz = 20\n")
+    with pytest.raises(ServiceConfigError) as info:
+        load_config(path)
+    assert str(info.value) == "unknown config key 'tick_hzz' (did you mean 'tick_hz'?)"
+    assert info.value.key == "tick_hzz"
 
 
 def test_stub_and_links_are_exclusive():

@@ -124,9 +124,50 @@ def test_errors_name_file_key_and_value(tmp_path: Path, edit: tuple, key: str, v
         load_scenario(path)
     err = info.value
     assert err.source == str(path) and err.key == key
-    assert str(path) in str(err) and key in str(err)
-    if value is not None:
-        assert err.value == value and repr(value) in str(err)
+    assert str(path) in str(err)
+    if err.reason == "unknown key":  # named as written, with the table it is in
+        table, _, name = key.rpartition(".")
+        assert repr(name) in str(err) and (f"[{table}]" if table else "top level") in str(err)
+        assert err.value == value
+    else:
+        assert key in str(err)
+        if value is not None:
+            assert err.value == value and repr(value) in str(err)
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (("waypoints =", "waypionts ="),
+         "unknown key 'waypionts' in [reference] (did you mean 'waypoints'?)"),
+        (("duration_s", "duratoin_s"), "unknown key 'duratoin_s' at the top level "
+                                       "(did you mean 'duration_s'?)"),
+        (("[formation]", "[mpc]\nhorizn = 12\n[formation]"),
+         "unknown key 'horizn' in [mpc] (did you mean 'horizon'?)"),
+        (("[formation]", "[mpc.weights]\nq_poz = 1.0\n[formation]"),
+         "unknown key 'q_poz' in [mpc.weights] (did you mean 'q_pos'?)"),
+        (("count = 3", "count = 3\nzzz = 1"), "unknown key 'zzz' in [formation] (known: "),
+    ],
+)
+def test_misspelled_key_is_named_with_the_likely_intended_one(
+    tmp_path: Path, edit: tuple, message: str
+) -> None:
+    path = _write(tmp_path, MINIMAL.replace(*edit, 1))
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert str(info.value).startswith(f"{path}: ")
+    assert message in str(info.value)
+    assert "missing required key" not in str(info.value)
+
+
+def test_toml_syntax_error_names_file_line_and_column(tmp_path: Path) -> None:
+    path = _write(tmp_path, MINIMAL.replace("count = 3", "count = ", 1))
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    text = str(info.value)
+    line = MINIMAL.splitlines().index("count = 3") + 1
+    assert text.startswith(f"{path}, line {line}, column ") and "invalid TOML" in text
+    assert "None" not in text and "<toml>" not in text
 
 
 def test_obstacle_errors(tmp_path: Path) -> None:
