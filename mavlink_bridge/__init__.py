@@ -35,10 +35,23 @@ from .tlog import TlogRecord, TlogWriter, read_tlog
 from .url import LinkURL, parse_link_url
 from .vehicle import VehicleState
 
+
+def _version() -> str:
+    """The installed distribution's version; a source checkout that is not installed says so."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("formation-gcs")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+__version__ = _version()
+
 __all__ = [
     "OPS", "PX4", "ArduCopter", "Autopilot", "Bridge", "BridgeConfig", "BridgeError", "BridgeEvent",
     "BridgeStats", "CommandOutcome", "CommandSpec", "Encoder", "EventBus", "FrameParser",
     "LinkError", "LinkStats", "LinkURL", "LinkURLError", "LocalTangentPlane", "ParserCounters",
     "ReplayTransport", "TlogDamaged", "TlogError", "TlogRecord", "TlogWriter",
-    "UnknownVehicleError", "VehicleState", "parse_link_url", "read_tlog",
+    "UnknownVehicleError", "VehicleState", "__version__", "parse_link_url", "read_tlog",
 ]

@@ -32,6 +32,19 @@ from .errors import StubConfigError, StubError
 from .fleet import StubFleet, free_udp_base_port
 from .vehicle import StubState, StubVehicle
 
+
+def _version() -> str:
+    """The installed distribution's version; a source checkout that is not installed says so."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("formation-gcs")
+    except PackageNotFoundError:
+        return "0+unknown"
+
+
+__version__ = _version()
+
 __all__ = [
     "StubConfig",
     "StubConfigError",
@@ -39,5 +52,6 @@ __all__ = [
     "StubFleet",
     "StubState",
     "StubVehicle",
+    "__version__",
     "free_udp_base_port",
 ]

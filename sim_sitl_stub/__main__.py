@@ -7,7 +7,9 @@ import asyncio
 import signal
 import sys
 from collections.abc import Sequence
+from typing import Any
 
+from . import __version__
 from .config import StubConfig
 from .errors import StubConfigError
 from .fleet import StubFleet
@@ -38,14 +40,33 @@ def _signing_key(text: str) -> bytes:
     return key
 
 
+MAX_COUNT = 254  # system ids 1..254 (255 is the usual GCS id)
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> Any:  # one line naming what is wrong, exit code 2
+        self.exit(2, f"error: {self.prog}: {message} (see --help)\n")
+
+
+def _count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if not 1 <= value <= MAX_COUNT:
+        raise argparse.ArgumentTypeError(f"must be in 1..{MAX_COUNT}, got {value}")
+    return value
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
+    p = _Parser(
         prog="python -m sim_sitl_stub",
         description="MAVLink stub vehicles (PX4 / ArduPilot Copter personalities) over UDP. "
         "Vehicle i (system id i+1) sends to 127.0.0.1:(base-port + i), PX4 SITL style, and "
         "answers whoever sends to it.",
     )
-    p.add_argument("--count", type=int, default=1, help="number of vehicles (default 1)")
+    p.add_argument("--version", action="version", version=f"sim_sitl_stub {__version__}")
+    p.add_argument("--count", type=_count, default=1, help="number of vehicles (default 1)")
     p.add_argument(
         "--autopilot",
         choices=("px4", "ardupilot", "mixed"),

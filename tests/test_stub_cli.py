@@ -100,6 +100,41 @@ def test_bad_options_exit_with_a_message() -> None:
         build_parser().parse_args(["--home", "1,2"])
 
 
+@pytest.mark.parametrize(
+    ("argv", "needle"),
+    [
+        (["--count", "0"], "--count: must be in 1..254, got 0"),
+        (["--count", "two"], "--count: expected an integer"),
+        (["--home", "1,2"], "--home"),
+        (["--autopilot", "betaflight"], "betaflight"),
+        (["--bogus"], "--bogus"),
+        (["--base-port", "65530", "--count", "10"], "base_port"),
+    ],
+)
+def test_each_wrong_usage_exits_2_with_one_line_and_no_traceback(
+    argv: list[str], needle: str
+) -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "sim_sitl_stub", *argv], capture_output=True, text=True, timeout=30
+    )
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and needle in lines[0], proc.stderr
+    assert "Traceback" not in proc.stderr and proc.stdout == ""
+
+
+def test_version_prints_the_package_version() -> None:
+    import sim_sitl_stub
+
+    proc = subprocess.run(
+        [sys.executable, "-m", "sim_sitl_stub", "--version"],
+        capture_output=True, text=True, timeout=30,
+    )
+    assert proc.returncode == 0
+    assert proc.stdout.strip() == f"sim_sitl_stub {sim_sitl_stub.__version__}"
+    assert sim_sitl_stub.__version__[0].isdigit()
+
+
 def test_parser_and_mixed_autopilots() -> None:
     args = build_parser().parse_args(["--count", "3", "--home", "47.1,8.2,400", "--wind", "1,0,0"])
     assert args.home == (47.1, 8.2, 400.0) and args.wind == (1.0, 0.0, 0.0)
