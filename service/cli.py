@@ -218,12 +218,14 @@ COMMANDS: list[Callable[[SubParsers], None]] = [
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> Any:  # one line, exit code 2, no traceback
-        self.print_usage(sys.stderr)
-        raise UsageError(f"{self.prog}: {message}")
+        raise UsageError(f"{self.prog}: {message} (see {self.prog} --help)")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from service import __version__
+
     parser = _Parser(prog="formation-gcs", description=DESCRIPTION)
+    parser.add_argument("--version", action="version", version=f"formation-gcs {__version__}")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     subparsers.required = True
     for add in COMMANDS:

@@ -15,6 +15,7 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import socket
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -34,6 +35,10 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tick-hz", type=float, default=None, dest="tick_hz",
                    help="control tick rate (default 10)")
     p.add_argument("--config", type=Path, default=None, help="TOML file with the same keys")
+    p.add_argument("--log-level", default="info", dest="log_level", type=str.lower,
+                   choices=("debug", "info", "warning", "error"),
+                   help="console log level (default info: state changes, fallbacks, link "
+                   "events and a status line every 10 s)")
 
 
 def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -108,8 +113,74 @@ async def stop_process(proc: asyncio.subprocess.Process | None) -> None:
         await proc.wait()
 
 
-def _announce(runtime: Any, config: ServiceConfig) -> None:
-    url = f"http://{config.host}:{config.port}"
+def startup_errors() -> tuple[type[Exception], ...]:
+    """Errors that mean the command line or a file named on it is wrong: one line, exit 2."""
+    from mavlink_bridge.errors import LinkURLError
+    from service.mpc.errors import MPCError
+    from service.scenario import ScenarioError
+
+    return (ServiceConfigError, ScenarioError, LinkURLError, MPCError)
+
+
+def check_serve_config(config: ServiceConfig) -> None:
+    """What would otherwise fail half-way through start-up, checked before anything starts:
+    the avoidance method, the scenario (name, keys, values), the link URLs."""
+    from mavlink_bridge.url import parse_link_url
+    from service.mpc import AVOIDANCE_METHODS
+    from service.scenario import ScenarioError, load_scenario, scenario_names
+
+    if config.avoidance is not None and config.avoidance not in AVOIDANCE_METHODS:
+        raise ServiceConfigError("avoidance", config.avoidance, "unknown avoidance method",
+                                 message=f"unknown avoidance method {config.avoidance!r} "
+                                 f"(known: {', '.join(AVOIDANCE_METHODS)})")
+    if config.scenario:
+        overrides = {k: v for k, v in (("avoidance", config.avoidance),
+                                       ("formation", config.formation)) if v}
+        try:
+            load_scenario(config.scenario, **overrides)
+        except ScenarioError as err:
+            if err.key == "name":
+                raise ServiceConfigError("scenario", config.scenario, "unknown scenario",
+                                         message=f"unknown scenario {config.scenario!r} (known: "
+                                         f"{', '.join(scenario_names())})") from None
+            raise
+    for url in config.links:
+        parse_link_url(url)
+
+
+def bind_http(host: str, port: int) -> socket.socket:
+    """The API's listening socket, bound before anything is announced or started (uvicorn is
+    handed this socket, so a port in use is reported as a usage error, not after start-up)."""
+    try:
+        family, kind, proto, _, addr = socket.getaddrinfo(
+            host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)[0]
+    except socket.gaierror as exc:
+        raise ServiceConfigError("host", host, f"cannot be resolved ({exc.strerror})") from None
+    sock = socket.socket(family, kind, proto)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind(addr)
+    except OSError as exc:
+        sock.close()
+        why = exc.strerror or str(exc)
+        raise ServiceConfigError("port", port, why, message=f"cannot listen on {host}:{port}: "
+                                 f"{why.lower()} (choose another --port)") from None
+    return sock
+
+
+def configure_logging(level: str) -> None:
+    logging.basicConfig(level=getattr(logging, level.upper(), logging.INFO),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def _usage_error(command: str, exc: Exception) -> int:
+    print(f"error: formation-gcs {command}: {exc}", file=sys.stderr)
+    return 2
+
+
+def _announce(runtime: Any, config: ServiceConfig, sock: socket.socket | None = None) -> None:
+    port = sock.getsockname()[1] if sock is not None else config.port
+    url = f"http://{config.host}:{port}"
     print(f"formation-gcs: API and dashboard at {url} (OpenAPI at {url}/docs)", flush=True)
     if config.auth_required:
         print(f"formation-gcs: bound off loopback: control endpoints need "
@@ -118,7 +189,8 @@ def _announce(runtime: Any, config: ServiceConfig) -> None:
         print(f"formation-gcs: recording to {runtime.paths.tlog}", flush=True)
 
 
-async def _serve_http(runtime: Any, config: ServiceConfig) -> None:
+async def _serve_http(runtime: Any, config: ServiceConfig,
+                      sock: socket.socket | None = None) -> None:
     import uvicorn
 
     from service.app import create_app
@@ -126,11 +198,16 @@ async def _serve_http(runtime: Any, config: ServiceConfig) -> None:
     app = create_app(runtime)
     server = uvicorn.Server(uvicorn.Config(app, host=config.host, port=config.port,
                                            log_level="warning", lifespan="off"))
-    _announce(runtime, config)
-    await server.serve()
+    if sock is None:
+        sock = bind_http(config.host, config.port)
+    _announce(runtime, config, sock)
+    try:
+        await server.serve(sockets=[sock])
+    finally:
+        sock.close()
 
 
-async def run_serve(config: ServiceConfig) -> None:
+async def run_serve(config: ServiceConfig, sock: socket.socket | None = None) -> None:
     from service.runtime import Runtime
 
     links = stub_links(config) if config.stub else config.links
@@ -142,7 +219,7 @@ async def run_serve(config: ServiceConfig) -> None:
         await runtime.start()
         if config.stub:
             proc = await start_stub_process(config)
-        await _serve_http(runtime, config)
+        await _serve_http(runtime, config, sock)
     finally:
         try:
             await runtime.stop()
@@ -150,7 +227,8 @@ async def run_serve(config: ServiceConfig) -> None:
             await stop_process(proc)
 
 
-async def run_replay(config: ServiceConfig, path: Path, speed: float, shadow: bool) -> None:
+async def run_replay(config: ServiceConfig, path: Path, speed: float, shadow: bool,
+                     sock: socket.socket | None = None) -> None:
     from service.replay import ReplayController, replay_url
     from service.runtime import Runtime
 
@@ -163,25 +241,28 @@ async def run_replay(config: ServiceConfig, path: Path, speed: float, shadow: bo
         ctl = ReplayController(path, speed, shadow, runtime.bridge, owns_bridge=False)
         await ctl.prepare()
         runtime.replay = ctl
-        await _serve_http(runtime, config)
+        await _serve_http(runtime, config, sock)
     finally:
         await runtime.stop()
 
 
 def serve_main(args: argparse.Namespace) -> int:
+    errors = startup_errors()
     try:
         config = config_from_args(args)
-    except ServiceConfigError as exc:
-        print(f"formation-gcs serve: {exc}", file=sys.stderr)
-        return 2
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+        check_serve_config(config)
+        sock = bind_http(config.host, config.port)
+    except errors as exc:
+        return _usage_error("serve", exc)
+    configure_logging(getattr(args, "log_level", "info"))
     try:
-        asyncio.run(run_serve(config))
-    except ServiceConfigError as exc:
-        print(f"formation-gcs serve: {exc}", file=sys.stderr)
-        return 2
+        asyncio.run(run_serve(config, sock))
+    except errors as exc:
+        return _usage_error("serve", exc)
     except KeyboardInterrupt:
         pass
+    finally:
+        sock.close()
     return 0
 
 
@@ -190,17 +271,18 @@ def replay_main(args: argparse.Namespace) -> int:
         config = config_from_args(args)
         config = ServiceConfig(**{**{f: getattr(config, f) for f in config.__dataclass_fields__},
                                   "record": False, "time_scale": 1.0})
+        sock = bind_http(config.host, config.port)
     except ServiceConfigError as exc:
-        print(f"formation-gcs replay: {exc}", file=sys.stderr)
-        return 2
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+        return _usage_error("replay", exc)
+    configure_logging(getattr(args, "log_level", "info"))
     try:
-        asyncio.run(run_replay(config, args.file, args.speed, args.shadow))
-    except ServiceConfigError as exc:
-        print(f"formation-gcs replay: {exc}", file=sys.stderr)
-        return 2
+        asyncio.run(run_replay(config, args.file, args.speed, args.shadow, sock))
+    except startup_errors() as exc:
+        return _usage_error("replay", exc)
     except KeyboardInterrupt:
         pass
+    finally:
+        sock.close()
     return 0
 
 
