@@ -1,11 +1,19 @@
 """The formation-gcs console script: simulate (JSON, plot, exit codes) and scenarios."""
 
 import json
+import socket
+import subprocess
+import sys
+from importlib import resources
+from pathlib import Path
 
 import pytest
 
 from service.cli import COMMANDS, build_parser, main
 from service.simulation import METRIC_KEYS
+from sim_sitl_stub import free_udp_base_port
+
+SHIPPED_CASE2 = (resources.files("service") / "scenarios" / "case2.toml").read_text("utf-8")
 
 
 def test_simulate_writes_json_and_plot(tmp_path, capsys) -> None:
@@ -71,3 +79,82 @@ def test_sub_commands_are_pluggable() -> None:
         assert "hello" in build_parser().format_help()
     finally:
         COMMANDS.remove(add_hello)
+
+
+# ---------------------------------------------------- serve: wrong usage, as a user runs it
+
+def _run_all(cases: list[list[str]], cwd: Path) -> list[subprocess.CompletedProcess[str]]:
+    """Run ``python -m service.cli ARGS`` for every case at once (each is a fresh interpreter)."""
+    procs = [
+        subprocess.Popen([sys.executable, "-m", "service.cli", *argv], cwd=cwd, text=True,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        for argv in cases
+    ]
+    out = []
+    for argv, proc in zip(cases, procs, strict=True):
+        stdout, stderr = proc.communicate(timeout=120)
+        out.append(subprocess.CompletedProcess(argv, proc.returncode, stdout, stderr))
+    return out
+
+
+def test_each_wrong_serve_usage_exits_2_with_one_line_and_no_traceback(tmp_path: Path) -> None:
+    typo = tmp_path / "typo.toml"
+    typo.write_text(SHIPPED_CASE2.replace("horizon = 20", "horizn = 20"), encoding="utf-8")
+    broken = tmp_path / "broken.toml"
+    broken.write_text(SHIPPED_CASE2.replace("horizon = 20", "horizon = "), encoding="utf-8")
+    line = SHIPPED_CASE2.splitlines().index("horizon = 20") + 1
+    port = _free_tcp_port()
+    base = ["serve", "--port", str(port), "--record-dir", str(tmp_path / "rec"),
+            "--stub-base-port", str(free_udp_base_port(2))]
+    cases = {
+        "unknown scenario 'nosuch' (known: case1": [*base, "--stub", "1", "--scenario", "nosuch"],
+        "unknown key 'horizn' in [mpc] (did you mean 'horizon'?)":
+            [*base, "--stub", "1", "--scenario", str(typo)],
+        f"broken.toml, line {line}, column ": [*base, "--stub", "1", "--scenario", str(broken)],
+        "unknown avoidance method 'nosuch' (known: explicit":
+            [*base, "--stub", "1", "--avoidance", "nosuch"],
+        "unknown scheme 'foo'": [*base, "--connect", "foo://bar"],
+        "invalid choice: 'blob'": [*base, "--stub", "1", "--formation", "blob"],
+    }
+    for (needle, argv), proc in zip(cases.items(), _run_all(list(cases.values()), tmp_path),
+                                    strict=True):
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2, (argv, proc.stderr)
+        assert len(lines) == 1 and lines[0].startswith("error: formation-gcs serve: "), proc.stderr
+        assert needle in lines[0], (needle, lines[0])
+        assert "Traceback" not in proc.stderr and proc.stdout == ""
+    assert not (tmp_path / "rec").exists()  # nothing started, nothing recorded
+
+
+def test_serve_on_a_port_in_use_says_so_before_announcing_anything(tmp_path: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        [proc] = _run_all([["serve", "--stub", "1", "--port", str(port), "--record-dir",
+                            str(tmp_path / "rec"), "--stub-base-port",
+                            str(free_udp_base_port(1))]], tmp_path)
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == (f"error: formation-gcs serve: cannot listen on 127.0.0.1:"
+                                   f"{port}: address already in use (choose another --port)")
+    assert "API and dashboard" not in proc.stdout and proc.stdout == ""
+    assert not (tmp_path / "rec").exists()
+
+
+def test_version(capsys) -> None:
+    import mavlink_bridge
+    import service
+    import sim_sitl_stub
+
+    with pytest.raises(SystemExit) as info:
+        main(["--version"])
+    assert info.value.code == 0
+    assert capsys.readouterr().out.strip() == f"formation-gcs {service.__version__}"
+    assert service.__version__ == mavlink_bridge.__version__ == sim_sitl_stub.__version__
+    assert service.__version__[0].isdigit()
+
+
+def _free_tcp_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
