@@ -22,6 +22,7 @@ import numpy as np
 
 from service.broadcast import Broadcast
 from service.config import ServiceConfig
+from service.console import log_event
 from service.control.loop import LOST_COAST_S, ControlDemand, ControlLoop, TickReport
 from service.control.obstacles import ObstacleStore
 from service.control.settings import ControllerSettings
@@ -250,6 +251,7 @@ class Runtime:
             if wall - self._throttle.get(kind, -1e9) < THROTTLE_S:
                 return
             self._throttle[kind] = wall
+        log_event(kind, message, level)
         self.recent_events.append(event)
         self.hub.publish(event)
 

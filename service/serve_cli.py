@@ -208,6 +208,7 @@ async def _serve_http(runtime: Any, config: ServiceConfig,
 
 
 async def run_serve(config: ServiceConfig, sock: socket.socket | None = None) -> None:
+    from service.console import report_status
     from service.runtime import Runtime
 
     links = stub_links(config) if config.stub else config.links
@@ -217,6 +218,7 @@ async def run_serve(config: ServiceConfig, sock: socket.socket | None = None) ->
     runtime = Runtime(config, links=links)
     try:
         await runtime.start()
+        runtime.spawn(report_status(runtime), "console-status")
         if config.stub:
             proc = await start_stub_process(config)
         await _serve_http(runtime, config, sock)
