@@ -16,6 +16,7 @@ import argparse
 import json
 import math
 import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -130,8 +131,19 @@ def run_simulate(args: argparse.Namespace) -> int:
             f"{scenario.duration_s:g} s",
             file=sys.stderr,
         )
-    result = simulate(scenario)
+    started = time.monotonic()
+    meter = TerminalProgress(scenario.name, scenario.mpc.dt) if (
+        not args.quiet and sys.stderr.isatty()) else None
+    try:
+        result = simulate(scenario, progress=meter)
+    finally:
+        if meter is not None:
+            meter.clear()
     if not args.quiet:
+        m = result.metrics
+        print(f"{scenario.name}: {m.get('ticks')} ticks in {time.monotonic() - started:.1f} s "
+              f"wall, {'completed' if m.get('completed') else 'NOT completed'}, "
+              f"{m.get('collisions')} collisions", file=sys.stderr)
         print(metrics_table(result.metrics))
     if args.json is not None:
         payload = {
@@ -150,6 +162,46 @@ def run_simulate(args: argparse.Namespace) -> int:
         save_plot(result, args.plot)
     ok = bool(result.metrics["completed"]) and result.metrics["collisions"] == 0
     return EXIT_OK if ok else EXIT_FAILED
+
+
+class TerminalProgress:
+    """One updating line on a terminal while ``simulate`` runs: simulated time, ticks, the
+    wall time per tick (mostly the solve) and an estimate of what is left."""
+
+    MIN_INTERVAL_S = 0.2
+
+    def __init__(self, name: str, dt: float, stream: Any = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.name, self.dt = name, dt
+        self.stream = stream if stream is not None else sys.stderr
+        self.clock = clock
+        self.start = self._last_draw = clock()
+        self._last_tick, self._last_tick_wall = 0, self.start
+        self._ms_per_tick: float | None = None
+        self._width = 0
+
+    def __call__(self, done: int, total: int) -> None:
+        now = self.clock()
+        if now - self._last_draw < self.MIN_INTERVAL_S and done < total:
+            return
+        if done > self._last_tick:
+            self._ms_per_tick = (now - self._last_tick_wall) * 1000.0 / (done - self._last_tick)
+        self._last_tick, self._last_tick_wall, self._last_draw = done, now, now
+        per_tick = (now - self.start) / done if done else 0.0
+        left = per_tick * (total - done)
+        ms = "-" if self._ms_per_tick is None else f"{self._ms_per_tick:.0f}"
+        line = (f"{self.name}: t = {done * self.dt:.1f} / {total * self.dt:.1f} s, "
+                f"tick {done}/{total}, {ms} ms/tick, ~{left:.0f} s left")
+        pad = max(0, self._width - len(line))
+        self._width = len(line)
+        self.stream.write("\r" + line + " " * pad)
+        self.stream.flush()
+
+    def clear(self) -> None:
+        if self._width:
+            self.stream.write("\r" + " " * self._width + "\r")
+            self.stream.flush()
+            self._width = 0
 
 
 def _positive_int(text: str) -> int:

@@ -158,3 +158,28 @@ def _free_tcp_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def test_terminal_progress_updates_one_line_and_clears_it() -> None:
+    import io
+
+    from service.cli import TerminalProgress
+
+    out, wall = io.StringIO(), [0.0]
+    meter = TerminalProgress("forest", 0.1, stream=out, clock=lambda: wall[0])
+    for k in range(1, 101):
+        wall[0] += 0.05  # 50 ms per tick
+        meter(k, 100)
+    text = out.getvalue()
+    frames = [f for f in text.split("\r") if f]
+    assert "\n" not in text and len(frames) < 30  # redrawn in place, at most 5 times a second
+    assert frames[-1].startswith("forest: t = 10.0 / 10.0 s, tick 100/100, 50 ms/tick")
+    meter.clear()
+    assert out.getvalue().endswith("\r") and out.getvalue()[len(text):].strip() == ""
+
+
+def test_simulate_off_a_terminal_prints_no_progress_and_a_summary(capsys) -> None:
+    assert main(["simulate", "case1", "--horizon", "8", "--control-horizon", "4"]) in (0, 1)
+    err = capsys.readouterr().err
+    assert "\r" not in err
+    assert "case1: 360 ticks in " in err and "collisions" in err
