@@ -84,6 +84,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="arming refused for the first S simulated seconds",
     )
     p.add_argument(
+        "--home-after",
+        type=float,
+        default=None,
+        metavar="S",
+        help="ArduPilot: HOME_POSITION from S s after boot (default 0.4 x --ready-after)",
+    )
+    p.add_argument(
+        "--origin-after",
+        type=float,
+        default=None,
+        metavar="S",
+        help="ArduPilot: EKF origin (LOCAL_POSITION_NED, arming) from S s (0.9 x --ready-after)",
+    )
+    p.add_argument(
         "--wind",
         type=lambda s: _floats(s, 3, "--wind"),
         default=(0.0, 0.0, 0.0),
@@ -123,6 +137,8 @@ async def run(args: argparse.Namespace) -> None:
         home=args.home,
         spacing_m=args.spacing,
         ready_after_s=args.ready_after,
+        home_after_s=args.home_after,
+        origin_after_s=args.origin_after,
         time_scale=args.time_scale,
         wind_ned=args.wind,
         position_noise_m=args.noise,

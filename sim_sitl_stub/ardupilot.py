@@ -6,13 +6,16 @@ unless the copter is in GUIDED, armed and airborne; velocity/acceleration target
 GUID_TIMEOUT and the copter hovers (position targets stay); MAV_CMD_NAV_TAKEOFF takes a *relative*
 altitude in param7 and works only in GUIDED while armed on the ground; LAND lands and disarms.
 Without RC, STABILIZE and LOITER hold position. ArduPilot's speed/accel parameters are in cm.
+Before its EKF has an origin the copter sends no LOCAL_POSITION_NED and refuses to arm
+(MAV_RESULT_FAILED + "PreArm: EKF not ready"); HOME_POSITION comes earlier (StubConfig
+``home_after_s`` / ``origin_after_s``; real SITL: about 15 s and 37 s after boot).
 """
 
 from __future__ import annotations
 
 import math
 
-from .config import StubConfig
+from .config import StubConfig, ekf_times
 from .control import FollowSetpoint, Setpoint
 from .params import MAV_PARAM_TYPE_INT8, MAV_PARAM_TYPE_REAL32, Param
 from .personality import ACCEPTED, FAILED, SEV_CRITICAL, Autopilot
@@ -79,6 +82,16 @@ class ArduCopter(Autopilot):
 
     def not_ready_reply(self) -> tuple[int, str]:
         return FAILED, "PreArm: EKF not ready"
+
+    def is_ready(self, t: float) -> bool:
+        # No position estimate without an origin, whatever ready_after_s says.
+        return super().is_ready(t) and self.has_origin(t)
+
+    def has_home(self, t: float) -> bool:
+        return t - self.start_time >= ekf_times(self.core.config)[0]
+
+    def has_origin(self, t: float) -> bool:
+        return t - self.start_time >= ekf_times(self.core.config)[1]
 
     def set_mode(self, base_mode: float, custom: float, sub: float, t: float) -> int:
         if not int(base_mode) & 1 or not math.isfinite(custom):

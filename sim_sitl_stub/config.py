@@ -24,6 +24,11 @@ class StubConfig:
     with that probability in both directions. ``seed`` makes noise and loss reproducible.
     ``signing_key`` (32 bytes) turns on MAVLink 2 message signing: every vehicle signs what it
     sends and ignores frames that are unsigned or signed with another key.
+    ``home_after_s`` / ``origin_after_s`` (ArduPilot personality): when HOME_POSITION is first
+    sent and when the EKF has an origin (LOCAL_POSITION_NED is sent, arming allowed). Real
+    ArduCopter SITL: about 15 s and 37 s after boot, ready about 40 s. None: those proportions
+    of ``ready_after_s`` (0.4 and 0.9), so a test that sets only ``ready_after_s`` sees the same
+    order of events, shorter.
     """
 
     autopilot: AutopilotName = "px4"
@@ -41,6 +46,8 @@ class StubConfig:
     packet_loss: float = 0.0
     seed: int = 0
     signing_key: bytes | None = None
+    home_after_s: float | None = None
+    origin_after_s: float | None = None
 
     def __post_init__(self) -> None:
         if self.autopilot not in AUTOPILOTS:
@@ -58,6 +65,9 @@ class StubConfig:
             )
         _positive(self, "tau_s", "a_max", "v_max", "physics_hz", "time_scale")
         _non_negative(self, "spacing_m", "ready_after_s", "position_noise_m", "latency_s")
+        for name in ("home_after_s", "origin_after_s"):
+            if getattr(self, name) is not None:
+                _non_negative(self, name)
         if self.physics_hz < 100.0:
             raise StubConfigError(f"StubConfig.physics_hz={self.physics_hz}: must be >= 100")
         if not 0.0 <= self.packet_loss < 1.0:
@@ -82,3 +92,11 @@ def _non_negative(config: StubConfig, *names: str) -> None:
         value = getattr(config, name)
         if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
             raise StubConfigError(f"StubConfig.{name}={value!r}: must be a finite number >= 0")
+
+
+def ekf_times(config: StubConfig) -> tuple[float, float]:
+    """(home, origin) times after boot of the ArduPilot personality, simulated s."""
+    home = config.home_after_s if config.home_after_s is not None else 0.4 * config.ready_after_s
+    origin = (config.origin_after_s if config.origin_after_s is not None
+              else 0.9 * config.ready_after_s)
+    return home, origin

@@ -105,6 +105,13 @@ class StubFleet:
             raise IndexError(f"vehicle index {index} out of range 0..{len(self.vehicles) - 1}")
         self.vehicles[index].close()
 
+    def set_link(self, index: int, up: bool) -> None:
+        """Cut (``up=False``) or restore vehicle ``index``'s link; the vehicle keeps flying (and
+        its autopilot's link-loss rules apply) while no datagram gets through either way."""
+        if not 0 <= index < len(self.vehicles):
+            raise IndexError(f"vehicle index {index} out of range 0..{len(self.vehicles) - 1}")
+        self.vehicles[index].link_down = not up
+
     async def stop(self) -> None:
         task, self._task = self._task, None
         if task is not None:

@@ -129,6 +129,14 @@ class Autopilot(ABC):
     def is_ready(self, t: float) -> bool:
         return t - self.start_time >= self.core.config.ready_after_s
 
+    def has_home(self, t: float) -> bool:
+        """HOME_POSITION is set (ArduPilot: some time after boot)."""
+        return True
+
+    def has_origin(self, t: float) -> bool:
+        """The EKF has a local origin: LOCAL_POSITION_NED exists (ArduPilot: late)."""
+        return True
+
     def arm(self, t: float, force: bool = False) -> int:
         if self.armed:
             return ACCEPTED

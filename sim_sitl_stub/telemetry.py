@@ -151,6 +151,15 @@ class Telemetry:
         self._noise_time = -1.0
         self._noise = (0.0, 0.0, 0.0)
 
+    def available(self, msgid: int, t: float) -> bool:
+        """Whether the autopilot has this message to stream yet (no local position before an
+        EKF origin, no home before it is set)."""
+        if msgid == 32:
+            return self.v.autopilot.has_origin(t)
+        if msgid == 242:
+            return self.v.autopilot.has_home(t)
+        return True
+
     def _boot_ms(self, t: float) -> int:
         return int((t - self.v.start_time) * 1000.0) & 0xFFFFFFFF
 
@@ -237,7 +246,8 @@ class Telemetry:
         return self._ekf
 
     def home_position(self, t: float) -> mavlink.MAVLink_message:
-        lat, lon, alt = self.v.home
+        # Asked for before home is set: zeros, which a GCS reads as "no home yet".
+        lat, lon, alt = self.v.home if self.v.autopilot.has_home(t) else (0.0, 0.0, 0.0)
         return self.v.mav.home_position_encode(
             round(lat * 1e7),
             round(lon * 1e7),

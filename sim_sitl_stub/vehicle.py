@@ -128,6 +128,8 @@ class StubVehicle:
         self._next_heartbeat = self.start_time
         self._transport: asyncio.DatagramTransport | None = None
         self.running = False
+        # A radio out of range: the vehicle flies on, nothing gets through either way.
+        self.link_down = False
         self.packets_in = self.packets_out = self.send_errors = self.dropped = 0
         # (physics time from which it acts, setpoint) of each SET_POSITION_TARGET_LOCAL_NED
         # received for this vehicle in MAV_FRAME_LOCAL_NED, whether the autopilot follows it or
@@ -192,7 +194,9 @@ class StubVehicle:
         """File-like sink for pymavlink's ``MAVLink.send``: loss and latency, then the socket."""
         if self._transport is None:
             return
-        if self.config.packet_loss and self._link_rng.random() < self.config.packet_loss:
+        if self.link_down or (
+            self.config.packet_loss and self._link_rng.random() < self.config.packet_loss
+        ):
             self.dropped += 1
             return
         self.packets_out += 1
@@ -242,13 +246,16 @@ class StubVehicle:
             self.send(self.telemetry.heartbeat(now))
         builders = self.telemetry.builders
         for msgid in self.streams.due(now):
-            self.send(builders[msgid](now))
+            if self.telemetry.available(msgid, now):
+                self.send(builders[msgid](now))
 
     # ---- input ----------------------------------------------------------------------------
     def on_datagram(self, data: bytes, addr: tuple[str, int]) -> None:
         if not self.running:
             return
-        if self.config.packet_loss and self._link_rng.random() < self.config.packet_loss:
+        if self.link_down or (
+            self.config.packet_loss and self._link_rng.random() < self.config.packet_loss
+        ):
             self.dropped += 1
             return
         if self.config.latency_s:

@@ -188,3 +188,42 @@ async def test_rtl_climbs_returns_home_lands_and_disarms() -> None:
         s = fleet.vehicles[0].state
         assert s.landed and s.mode == "RTL"
         assert math.hypot(s.position[0], s.position[1]) < 0.3
+
+
+async def test_late_ekf_origin_home_first_then_local_position_then_arming() -> None:
+    """ArduCopter SITL: HOME_POSITION from ~15 s, LOCAL_POSITION_NED and arming only once the
+    EKF has an origin (~37 s); here 1 s and 3 s of simulated time."""
+    from sim_sitl_stub import StubConfig, free_udp_base_port
+
+    port = free_udp_base_port(1)
+    gcs = GcsLink(port)
+    config = StubConfig(autopilot="ardupilot", ready_after_s=0.0, home_after_s=1.0,
+                        origin_after_s=3.0, time_scale=4.0)
+    try:
+        async with StubFleet(1, config, base_port=port) as fleet:
+            await gcs.recv("HEARTBEAT")
+            for msgid in (GLOBAL_POSITION_INT, 32, 242):
+                gcs.set_message_interval(1, msgid, 100_000)
+            await gcs.recv("GLOBAL_POSITION_INT")
+            assert fleet.time < 1.0
+            mark = gcs.mark()
+            assert (await gcs.command(1, ARM, 1)).result == FAILED
+            text = await gcs.recv("STATUSTEXT", since=mark)
+            assert "EKF" in text.text
+            home = await gcs.recv("HOME_POSITION", timeout_s=5.0)
+            assert home.latitude != 0 and fleet.time >= 1.0
+            local = await gcs.recv("LOCAL_POSITION_NED", timeout_s=5.0)
+            assert local.time_boot_ms >= 3000
+            assert (await gcs.command(1, ARM, 1)).result == ACCEPTED
+    finally:
+        gcs.close()
+
+
+async def test_link_cut_silences_both_ways_and_comes_back() -> None:
+    async with copter() as (fleet, gcs):
+        fleet.set_link(0, up=False)
+        await fleet.sleep(0.3)
+        gcs.poll()
+        assert not await gcs.collect(0.5)      # 2 s simulated: not even a heartbeat
+        fleet.set_link(0, up=True)
+        await gcs.recv("HEARTBEAT", timeout_s=3.0)
