@@ -64,6 +64,12 @@ class ServiceConfig:
     goal_tolerance_m: float = 1.0
     settle_timeout_s: float = 15.0   # after the reference ends, wait this long for the fleet
     safety_separation_m: float | None = None   # None: 2 * r_drone
+    # Mission policies (docs/service.md, "Mission lifecycle"):
+    reengage: bool = True            # re-engage a vehicle back in reach while flying
+    min_vehicles: int = 2            # fewest vehicles a mission flies with (capped at the fleet)
+    join_speed: float = 1.0          # m/s speed limit while joining / spreading to land
+    land_descent_speed: float = 0.5  # m/s descent of the fleet under the controller
+    land_handover_m: float = 1.0     # height above ground where the autopilots take the landing
     extra: Mapping[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
@@ -73,8 +79,14 @@ class ServiceConfig:
             raise ServiceConfigError("stub_base_port", self.stub_base_port, "must be in 1..65000")
         for key in ("tick_hz", "time_scale", "heartbeat_timeout_s", "ready_timeout_s",
                     "arm_timeout_s", "takeoff_timeout_s", "altitude_m", "climb_speed",
-                    "goal_tolerance_m", "settle_timeout_s"):
+                    "goal_tolerance_m", "settle_timeout_s", "join_speed",
+                    "land_descent_speed", "land_handover_m"):
             _positive(key, getattr(self, key))
+        if isinstance(self.min_vehicles, bool) or not isinstance(self.min_vehicles, int) \
+                or self.min_vehicles < 1:
+            raise ServiceConfigError("min_vehicles", self.min_vehicles, "must be an integer >= 1")
+        if not isinstance(self.reengage, bool):
+            raise ServiceConfigError("reengage", self.reengage, "must be true or false")
         if not 0.05 <= self.deadline_fraction <= 1.0:
             raise ServiceConfigError("deadline_fraction", self.deadline_fraction,
                                      "must be in [0.05, 1.0]")
@@ -151,7 +163,7 @@ def _coerce(key: str, value: Any) -> Any:
                 isinstance(v, int | float) for v in value):
             raise ServiceConfigError(key, value, "must be [lat, lon, alt_amsl]")
         return tuple(float(v) for v in value)
-    if key in {"port", "stub", "stub_base_port"}:
+    if key in {"port", "stub", "stub_base_port", "min_vehicles"}:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ServiceConfigError(key, value, "must be an integer")
         return value
@@ -159,7 +171,7 @@ def _coerce(key: str, value: Any) -> Any:
         if value is not None and not isinstance(value, str):
             raise ServiceConfigError(key, value, "must be a string")
         return value
-    if key == "record":
+    if key in {"record", "reengage"}:
         if not isinstance(value, bool):
             raise ServiceConfigError(key, value, "must be true or false")
         return value

@@ -128,7 +128,7 @@ class Runtime:
         self.mission = MissionDriver(
             self.bridge, self.config, self._load_reference, now=self.loop.now, emit=self.emit,
             formation_error=lambda: self.loop.metrics.formation_error_m if self.loop else None,
-            expected_vehicles=self.expected_vehicles)
+            expected_vehicles=self.expected_vehicles, safety=self._safety)
         self.mission.on_mission_plan = self._on_mission_plan
         self.mission.on_plan = self._on_plan
         initial = self.initial_mission()
@@ -184,6 +184,11 @@ class Runtime:
             self.emit("error", f"internal task {task.get_name()} failed: {exc!r}", "error", None)
 
     # ---- mission -------------------------------------------------------------------------
+    def _safety(self) -> tuple[float, float]:
+        """(r_drone, margin) of the controller settings now: the size of a vehicle we avoid."""
+        p = self.settings.config.avoidance_params
+        return float(p.r_drone), float(p.margin)
+
     def initial_mission(self) -> MissionSpec | None:
         sc = self.scenario
         if sc is None:

@@ -25,6 +25,8 @@ class V:
     lost: bool = False
     mode: str = "LOITER"
     landed_state: str = "on_ground"
+    local_offset: tuple | None = (0.0, 0.0, 0.0)
+    last_position_time: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -213,6 +215,9 @@ async def test_reference_waits_for_a_lagging_fleet():
     drv.machine.state = S.FLYING
     drv.mission_plan = plan
     drv._set_plan(plan, 0.0)
+    for s in (1, 2):
+        bridge.v[s] = replace(bridge.v[s], mode="OFFBOARD", armed=True, landed_state="in_air")
+        drv.supervisor.engage(s, 0.0)
 
     def t_ref(t):
         clock[0] = t
@@ -232,3 +237,12 @@ async def test_reference_waits_for_a_lagging_fleet():
     before = drv.reference_delay_s
     drv.demand(5.0, bridge.snapshot())
     assert drv.reference_delay_s == before
+    # Nobody flown by the mission (both switched to LOITER): the reference does not move.
+    drv.machine.state = S.FLYING
+    err[0] = 0.2
+    t_before = t_ref(6.0)
+    for s in (1, 2):
+        bridge.v[s] = replace(bridge.v[s], mode="AUTO.LOITER")
+    assert t_ref(7.0) == pytest.approx(t_before)
+    assert t_ref(9.0) == pytest.approx(t_before)
+    assert drv.demand(9.0, bridge.snapshot()).controlled == frozenset()

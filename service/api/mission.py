@@ -19,7 +19,7 @@ def to_spec(m: MissionModel) -> MissionSpec:
         type=m.type, altitude_m=m.altitude_m,
         waypoints=tuple(Waypoint(tuple(w.position), w.speed) for w in m.waypoints),
         offsets=tuple(tuple(o) for o in m.formation.offsets) if m.formation.offsets else None,
-        spacing_m=m.formation.spacing_m, end=m.end)
+        spacing_m=m.formation.spacing_m, end=m.end, reengage=m.reengage)
 
 
 def to_model(spec: MissionSpec) -> MissionModel:
@@ -28,7 +28,7 @@ def to_model(spec: MissionSpec) -> MissionModel:
         waypoints=[WaypointModel(position=w.position, speed=w.speed) for w in spec.waypoints],
         formation=FormationModel(offsets=list(spec.offsets) if spec.offsets else None,
                                  spacing_m=spec.spacing_m),
-        end=spec.end)
+        end=spec.end, reengage=spec.reengage)
 
 
 def status(rt: Any) -> dict[str, Any]:
@@ -36,7 +36,10 @@ def status(rt: Any) -> dict[str, Any]:
     return {"state": drv.state.value, "mission": to_model(drv.spec) if drv.spec else None,
             "progress": drv.progress(), "elapsed_s": drv.elapsed(),
             "message": drv.machine.message, "allowed": drv.machine.allowed(),
-            "reference_delay_s": round(drv.reference_delay_s, 3)}
+            "reference_delay_s": round(drv.reference_delay_s, 3),
+            "controlled": sorted(drv.supervisor.engaged),
+            "released": {str(k): v for k, v in sorted(drv.supervisor.released.items())},
+            "excluded": {str(k): v for k, v in sorted(drv.supervisor.excluded.items())}}
 
 
 @router.get("", response_model=MissionStatus)

@@ -50,6 +50,9 @@ class MissionModel(BaseModel):
     waypoints: list[WaypointModel] = Field(default_factory=list)
     formation: FormationModel = Field(default_factory=FormationModel)
     end: Literal["hold", "land"] = "hold"
+    reengage: bool | None = Field(None, description="re-engage a vehicle that left OFFBOARD/"
+                                  "GUIDED or lost its link once it is back (null: the "
+                                  "service's reengage policy, default true)")
 
 
 MissionStateName = Literal["idle", "preparing", "taking_off", "flying", "paused", "holding",
@@ -65,6 +68,12 @@ class MissionStatus(BaseModel):
     allowed: list[str]
     reference_delay_s: float = Field(0.0, description="how far the reference governor has held "
                                      "the mission reference back while the fleet lagged, s")
+    controlled: list[int] = Field(default_factory=list, description="vehicles the mission "
+                                  "flies now (in OFFBOARD/GUIDED under our setpoints)")
+    released: dict[str, str] = Field(default_factory=dict, description="mission vehicles not "
+                                     "flown now (avoided as moving obstacles), and why")
+    excluded: dict[str, str] = Field(default_factory=dict, description="vehicles left out of "
+                                     "the mission at start, and why")
 
 
 class ObstacleIn(BaseModel):

@@ -53,6 +53,13 @@ class ControlDemand:
     t_ref: float = 0.0                         # reference time for step 0
     send: frozenset[int] = frozenset()         # vehicles whose accelerations go out
     hold: Mapping[int, Vec3] = field(default_factory=dict)   # position keep-alive setpoints
+    # Mission vehicles the controller flies now (None: every usable one of the plan); the
+    # others of the plan are planned around, not with.
+    controlled: frozenset[int] | None = None
+    obstacles: tuple[ObstacleRecord, ...] = ()   # vehicles not under our control, moving
+    watch: tuple[int, ...] = ()     # also scored for separation (foreign vehicles; all of the
+                                    # mission while the autopilots land and nothing is solved)
+    v_max: float | None = None      # a tighter speed limit for this phase (join, landing)
 
 
 IDLE = ControlDemand()
@@ -200,6 +207,20 @@ class ControlLoop:
         self._plan_ids = ()
         self._failures = 0
 
+    def _watch(self, demand: ControlDemand, snap: Mapping[int, Any],
+               obstacles_now: list[ObstacleRecord]) -> None:
+        """Separation of vehicles nobody solves for (the autopilots are landing them): still
+        counted, so a landing onto another vehicle is a collision in the metrics."""
+        ids = tuple(s for s in demand.watch if s in snap and snap[s].position is not None)
+        if len(ids) < 2:
+            return
+        positions = np.array([snap[s].position for s in ids], float)
+        scored = [rec.to_mpc() for rec in obstacles_now
+                  if rec.source not in ("lost_vehicle", "vehicle")]
+        self.metrics.update_safety(ids, positions, scored)
+        for what in self.metrics.new_collisions:
+            self.on_event("collision", what, "error", None)
+
     async def step(self) -> TickReport:
         """One control tick (also called directly by tests)."""
         t = self.now()
@@ -207,14 +228,22 @@ class ControlLoop:
         demand = self.demand(t, snap)
         if not self.shadow:
             for sysid, pos in demand.hold.items():
-                self.fleet.send_position_hold(sysid, pos)
+                try:
+                    self.fleet.send_position_hold(sysid, pos)
+                except Exception as exc:   # e.g. its local-frame offset is not known yet
+                    self.on_event("fallback", f"vehicle {sysid}: no position hold sent: {exc}",
+                                  "warning", sysid)
         plan = demand.plan
         mono = time.monotonic()
         cfg = replace(self.mpc_config(), dt=self.dt)
-        candidates = [s for s in (plan.sysids if plan else ()) if _vehicle_usable(snap.get(s))]
+        if demand.v_max is not None and demand.v_max < cfg.limits.v_max:
+            cfg = replace(cfg, limits=replace(cfg.limits, v_max=demand.v_max))
+        candidates = [s for s in (plan.sysids if plan else ()) if _vehicle_usable(snap.get(s))
+                      and (demand.controlled is None or s in demand.controlled)]
         sysids = tuple(s for s in candidates
                        if self._age(snap[s], mono) * self.time_scale <= self.stale_after_s)
         obstacles_now = self.obstacles.list(t)
+        obstacles_now.extend(rec.at(t) for rec in demand.obstacles)
         known_lost = self.obstacles.lost_sysids()
         for s in candidates:
             if s not in sysids and s not in known_lost:
@@ -225,6 +254,7 @@ class ControlLoop:
                             obstacles_now, None, [])
         if plan is None or not sysids:
             self._forget_plan()
+            self._watch(demand, snap, obstacles_now)
             self.metrics.ticks += 1
             self.on_tick(report)
             return report
@@ -304,7 +334,11 @@ class ControlLoop:
             if s in demand.send or self.shadow:
                 self._u_prev[s] = u
                 if not self.shadow:
-                    self.fleet.send_acceleration(s, (float(u[0]), float(u[1]), float(u[2])))
+                    try:
+                        self.fleet.send_acceleration(s, (float(u[0]), float(u[1]), float(u[2])))
+                    except Exception as exc:   # the vehicle vanished from the bridge
+                        self.on_event("fallback", f"vehicle {s}: no setpoint sent: {exc}",
+                                      "warning", s)
         plans: dict[int, list[list[float]]] = {}
         if decision.plan is not None:
             xs = np.asarray(decision.plan.x)
@@ -312,9 +346,10 @@ class ControlLoop:
                 plans[s] = xs[:, i, :3].round(3).tolist()
 
         positions = x0[:, :3]
-        silent = {s: tuple(snap[s].position) for s in (plan.sysids if plan else ())
+        silent = {s: tuple(snap[s].position) for s in (*plan.sysids, *demand.watch)
                   if s not in sysids and s in snap and snap[s].position is not None}
-        scored = [rec.to_mpc() for rec in obstacles_now if rec.source != "lost_vehicle"]
+        scored = [rec.to_mpc() for rec in obstacles_now
+                  if rec.source not in ("lost_vehicle", "vehicle")]
         warnings = self.metrics.update_safety(sysids, positions, scored, silent)
         for what in self.metrics.new_collisions:
             self.on_event("collision", what, "error", None)

@@ -16,7 +16,7 @@ from service.errors import InvalidField, NotFound
 from service.mpc import Cylinder, Prism
 
 ObstacleKind = Literal["cylinder", "prism"]
-ObstacleSource = Literal["scenario", "api", "lost_vehicle"]
+ObstacleSource = Literal["scenario", "api", "lost_vehicle", "vehicle"]
 
 
 class ObstacleNotFound(NotFound):
@@ -117,6 +117,27 @@ def lost_vehicle_record(sysid: int, position: tuple[float, float, float],
     centre = (position[0] + 0.5 * coast_s * vx, position[1] + 0.5 * coast_s * vy)
     return ObstacleRecord(f"lost-{sysid}", "cylinder", center=centre, radius=radius + half,
                           source="lost_vehicle", t_set=t_seen, sysid=sysid)
+
+
+def vehicle_record(sysid: int, position: tuple[float, float, float],
+                   velocity: tuple[float, float, float], radius: float, age_s: float,
+                   t: float, why: str = "uncontrolled") -> ObstacleRecord:
+    """A vehicle we hear from but do not fly (foreign, out of OFFBOARD/GUIDED): a moving
+    obstacle at its reported position and velocity, valid at service time ``t``.
+
+    ``radius`` is 2 r_drone + margin (two bodies and the margin); its position is ``age_s``
+    old, so it is moved on by that much, and the radius grows by the distance it could have
+    gone off that velocity meanwhile (1 m/s^2 of unmodelled acceleration) plus a 0.2 m floor
+    for GPS noise. Its vertical extent is the same radius above and below it: a vehicle below
+    or above the formation does not block the whole column of air.
+    """
+    vx, vy, vz = (float(c) for c in velocity)
+    age = max(0.0, float(age_s))
+    r = radius + 0.2 + 0.5 * age * age
+    x, y, z = position[0] + vx * age, position[1] + vy * age, position[2] + vz * age
+    return ObstacleRecord(f"{why}-{sysid}", "cylinder", center=(x, y), radius=r,
+                          velocity=(vx, vy), z_min=z - r, z_max=z + r, source="vehicle",
+                          t_set=t, sysid=sysid)
 
 
 class ObstacleStore:

@@ -1,9 +1,21 @@
 """The async side of the mission: drives the vehicles through the lifecycle of the machine.
 
+Preparing waits until every vehicle has what the control loop needs (a position, a velocity and
+the offset of its local frame, which ArduCopter has only once its EKF has an origin) and says
+what it waits for; a vehicle that cannot be prepared (mode or arming refused, never ready) is
+left out with an event as long as enough remain.
+
 Takeoff convention: ArduPilot vehicles take off with MAV_CMD_NAV_TAKEOFF in GUIDED (they ignore
 setpoints until airborne) and join the controller once above 90 % of the formation altitude; PX4
 vehicles climb in OFFBOARD under the controller, which flies a vertical reference from where the
 fleet stands (the formation during the climb is the fleet's layout on the ground).
+
+Then the fleet *joins* the formation in stages along synchronised straight lines
+(:mod:`service.mission.join`) at ``join_speed``, flies the mission, and lands formation-aware:
+spread to ground slots (nobody above anybody), descend together under the controller, and hand
+over to the autopilots' LAND near the ground; separation is scored until they are down.
+While flying, :class:`~service.mission.supervision.Supervisor` keeps track of which vehicles are
+still ours; the others are moving obstacles and are re-engaged when back (policy ``reengage``).
 """
 
 from __future__ import annotations
@@ -11,21 +23,32 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections.abc import Callable, Coroutine, Mapping
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
 
 from service.config import ServiceConfig
-from service.control.loop import IDLE, ControlDemand
-from service.mission.machine import MissionConflict, MissionMachine, MissionState, Transition
+from service.control.loop import ControlDemand
+from service.mission import join
+from service.mission.machine import (
+    ACTIVE,
+    MissionConflict,
+    MissionMachine,
+    MissionState,
+    Transition,
+)
 from service.mission.plan import (
     FlightPlan,
     ScenarioReferenceLoader,
+    _initial_rotation,
     build_hold_plan,
     build_mission_plan,
     build_takeoff_plan,
 )
 from service.mission.spec import MissionSpec
+from service.mission.supervision import Supervisor, frame_known, usable, waiting_for
+from service.reference import WaypointReference
 
 S = MissionState
 _CONTROLLED = (S.TAKING_OFF, S.FLYING, S.PAUSED, S.HOLDING, S.LANDING)
@@ -38,6 +61,12 @@ GOVERNOR_FULL_M = 1.0    # at or below this formation error: full speed
 GOVERNOR_SLOW_M = 2.5    # at or above: the slowest rate
 GOVERNOR_MIN_RATE = 0.2  # never stopped outright, so a vehicle stuck behind an obstacle cannot
                          # hold the whole fleet forever
+STAGE_TOLERANCE_M = 0.4  # a join / spread stage is reached when every vehicle is this close
+STAGE_TIMEOUT_S = 20.0   # ... or after this long (simulated s) plus the time its move takes
+REENGAGE_RETRY_S = 3.0   # a refused re-engagement is tried again after this (simulated s)
+REJOIN_S = 20.0          # a re-engaged vehicle flies at join speed this long at most
+DISARM_WAIT_S = 15.0     # after touchdown, separation is scored until disarm or this long
+DEFAULT_SAFETY = (0.3, 0.2)   # r_drone, margin when no controller settings are given
 
 
 def governor_rate(formation_error_m: float | None) -> float:
@@ -62,7 +91,8 @@ class MissionDriver:
     def __init__(self, bridge: Any, config: ServiceConfig, load_reference: ScenarioReferenceLoader,
                  *, now: Callable[[], float], emit: EventSink,
                  formation_error: Callable[[], float | None],
-                 expected_vehicles: int = 0) -> None:
+                 expected_vehicles: int = 0,
+                 safety: Callable[[], tuple[float, float]] = lambda: DEFAULT_SAFETY) -> None:
         self.bridge = bridge
         self.config = config
         self.load_reference = load_reference
@@ -70,7 +100,9 @@ class MissionDriver:
         self.emit = emit
         self.formation_error = formation_error
         self.expected_vehicles = expected_vehicles
+        self.safety = safety                          # (r_drone, margin), live
         self.machine = MissionMachine()
+        self.supervisor = Supervisor(emit)
         self.spec: MissionSpec | None = None
         self.plan: FlightPlan | None = None          # current phase
         self.mission_plan: FlightPlan | None = None  # the mission proper (for progress/display)
@@ -81,12 +113,20 @@ class MissionDriver:
         self._send: frozenset[int] = frozenset()
         self._hold: dict[int, tuple[float, float, float]] = {}
         self._task: asyncio.Task[None] | None = None
+        self._supervise_task: asyncio.Task[None] | None = None
         self._wake = asyncio.Event()
         self.on_plan: Callable[[FlightPlan, float], None] = lambda plan, t0: None
         self.on_mission_plan: Callable[[FlightPlan, float], None] = lambda plan, t0: None
         self._pause_plan: FlightPlan | None = None
         self._governed_t: float | None = None         # mission time of the last governor step
         self.reference_delay_s = 0.0                  # reference held back so far (this phase)
+        self._v_max: float | None = None              # phase speed limit (join, landing)
+        self._joining = False
+        self._watch_all = False                       # autopilots landing: score everyone
+        self._ground_z: dict[int, float] = {}         # fleet-NED z of each vehicle's ground
+        self._reengage_hold: dict[int, tuple[float, float, float]] = {}
+        self._rejoin_until: float | None = None
+        self._flown: frozenset[int] = frozenset()
 
     # ---- operator side -------------------------------------------------------------------
     @property
@@ -129,6 +169,7 @@ class MissionDriver:
         self._task = None
         tr = self.machine.event("handover", reason)
         self.plan = None
+        self.supervisor.release_all()
         self._announce(tr)
         self._wake.set()
         return tr
@@ -136,7 +177,8 @@ class MissionDriver:
     def progress(self) -> float:
         if self.state in (S.COMPLETED,) or (self.state == S.HOLDING and self.mission_plan):
             return 1.0
-        if self.mission_plan is None or self.plan is None or self.state not in (S.FLYING, S.PAUSED):
+        if (self.mission_plan is None or self.plan is None or self._joining
+                or self.state not in (S.FLYING, S.PAUSED)):
             return 0.0
         t = self._paused_ref_t if self.state == S.PAUSED else self.now() - self._phase_start
         return float(np.clip(t / max(self.mission_plan.duration, 1e-6), 0.0, 1.0))
@@ -144,23 +186,51 @@ class MissionDriver:
     def elapsed(self) -> float:
         return 0.0 if self._started_at is None else self.now() - self._started_at
 
+    @property
+    def reengage(self) -> bool:
+        if self.spec is not None and self.spec.reengage is not None:
+            return self.spec.reengage
+        return self.config.reengage
+
     # ---- control tick side ---------------------------------------------------------------
     def demand(self, t: float, snapshot: Mapping[int, Any]) -> ControlDemand:
+        flown = self.supervisor.update(snapshot, t) if self.state in ACTIVE else frozenset()
+        self._flown = flown
+        hold = {**self._hold, **self._reengage_hold}
         if self.state == S.PREPARING:
-            return ControlDemand(hold=dict(self._hold))
-        if self.plan is None or self.state not in _CONTROLLED:
-            return IDLE
+            return ControlDemand(hold=hold)
+        if self.state not in _CONTROLLED:
+            return ControlDemand()
+        r_drone, margin = self.safety()
+        obstacles = self.supervisor.obstacles(snapshot, flown, 2.0 * r_drone + margin, t,
+                                              self.config.time_scale)
+        others = tuple(s for s in snapshot if s not in flown)
+        if self.plan is None:
+            watch = tuple(snapshot) if self._watch_all else ()
+            return ControlDemand(hold=hold, watch=watch)
         self._govern(t)
+        v_max = self._v_max
+        if self._rejoin_until is not None:
+            err = self.formation_error()
+            if t > self._rejoin_until or (err is not None and err <= GOVERNOR_FULL_M):
+                self._rejoin_until = None
+            else:
+                v_max = self.config.join_speed if v_max is None else min(v_max,
+                                                                         self.config.join_speed)
         return ControlDemand(plan=self.plan, t_ref=max(0.0, t - self._phase_start),
-                             send=self._send)
+                             send=self._send & flown, hold=hold, controlled=flown,
+                             obstacles=obstacles, watch=others, v_max=v_max)
 
     def _govern(self, t: float) -> None:
-        """Hold the mission reference back (shift the phase start) while the fleet lags."""
+        """Hold the mission reference back (shift the phase start) while the fleet lags, and
+        stop it while no vehicle is under our control: the mission must not report progress
+        that nobody flies."""
         last, self._governed_t = self._governed_t, t
         if (self.state != S.FLYING or self.plan is not self.mission_plan or last is None
                 or t <= last):
             return
-        delay = (1.0 - governor_rate(self.formation_error())) * (t - last)
+        rate = governor_rate(self.formation_error()) if self._flown else 0.0
+        delay = (1.0 - rate) * (t - last)
         if delay > 0.0:
             self._phase_start += delay
             self.reference_delay_s += delay
@@ -173,6 +243,12 @@ class MissionDriver:
     def _event(self, name: str, message: str = "") -> None:
         with contextlib.suppress(MissionConflict):   # an operator command got there first
             self._announce(self.machine.event(name, message))
+
+    def _say(self, message: str, level: str = "info") -> None:
+        """The mission's state detail; an event when it changes."""
+        if message != self.machine.message:
+            self.machine.message = message
+            self.emit("mission_state", message, level, None)
 
     def _set_plan(self, plan: FlightPlan, phase_start: float) -> None:
         self.plan = plan
@@ -206,75 +282,128 @@ class MissionDriver:
                 await self._run_land(hold_first=True)
 
     async def close(self) -> None:
-        if self._task is not None:
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await self._task
+        for task in (self._task, self._supervise_task):
+            if task is not None:
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
 
     async def _sleep_sim(self, seconds: float) -> None:
         await asyncio.sleep(seconds / self.config.time_scale)
 
     def _usable(self) -> dict[int, Any]:
-        snap = self.bridge.snapshot()
-        return {s: v for s, v in snap.items() if not v.lost and v.position is not None
-                and v.velocity is not None}
+        return {s: v for s, v in self.bridge.snapshot().items() if usable(v)}
 
     def _positions(self, sysids: tuple[int, ...]) -> np.ndarray:
         snap = self.bridge.snapshot()
         return np.array([snap[s].position for s in sysids], float)
 
+    def _fewest(self, candidates: int) -> int:
+        return max(1, min(self.config.min_vehicles, candidates))
+
+    def _drop(self, sysids: tuple[int, ...], bad: Mapping[int, str], of: int) -> tuple[int, ...]:
+        """Leave the vehicles in ``bad`` out of the mission, unless too few would be left."""
+        keep = tuple(s for s in sysids if s not in bad)
+        if len(keep) < self._fewest(of):
+            raise MissionFailed("; ".join(f"vehicle {s}: {why}" for s, why in bad.items())
+                                + f" (only {len(keep)} vehicle(s) left, at least "
+                                f"{self._fewest(of)} needed)")
+        for s, why in bad.items():
+            self.supervisor.exclude(s, why)
+            self._hold.pop(s, None)
+        self.sysids = keep
+        return keep
+
     async def _wait_ready(self) -> tuple[int, ...]:
+        """Vehicles with everything the loop needs; says what it waits for meanwhile."""
         deadline = self.now() + self.config.ready_timeout_s
+        want = max(1, self.expected_vehicles)
         while True:
-            usable = self._usable()
-            enough = len(usable) >= max(1, self.expected_vehicles)
-            if enough:
-                return tuple(sorted(usable))
+            snap = self.bridge.snapshot()
+            heard = {s: v for s, v in snap.items() if not v.lost}
+            missing = {s: w for s, v in heard.items() if (w := waiting_for(v)) is not None}
+            ready = sorted(s for s in heard if s not in missing)
+            if len(ready) >= want and not missing:
+                return tuple(ready)
             if self.now() > deadline:
+                if len(ready) >= self._fewest(len(heard)) and len(ready) >= 1:
+                    for s, why in missing.items():
+                        self.supervisor.exclude(s, f"not ready after "
+                                                f"{self.config.ready_timeout_s:g} s: {why}")
+                    return tuple(ready)
                 raise MissionFailed(f"vehicles not ready after {self.config.ready_timeout_s} s: "
-                                    f"{len(usable)} of {max(1, self.expected_vehicles)} report a "
-                                    f"position")
+                                    f"{len(ready)} of {want} have what the controller needs"
+                                    + "".join(f"; vehicle {s}: {w}" for s, w in missing.items()))
+            if missing:
+                s, w = min(missing.items())
+                self._say(f"waiting for vehicle {s}: {w}")
+            else:
+                self._say(f"waiting for vehicles: {len(ready)} of {want} connected")
             await self._sleep_sim(0.2)
 
     async def _run_start(self) -> None:
         self._started_at = self.now()
         self.mission_plan = None
+        self.supervisor.reset()
+        self._watch_all = False
+        self._v_max = None
+        self._rejoin_until = None
+        self._reengage_hold = {}
         sysids = await self._wait_ready()
         self.sysids = sysids
         snap = self.bridge.snapshot()
         airborne = {s for s in sysids if -snap[s].position[2] > 0.5 * self.spec.altitude_m
                     and snap[s].armed}
+        self._ground_z = {s: float(snap[s].position[2]) for s in sysids if s not in airborne}
         self._hold = {s: tuple(snap[s].position) for s in sysids}
+        self._say(f"streaming setpoints to {len(sysids)} vehicles before the mode switch")
         await self._sleep_sim(STREAM_LEAD_S)
-        await self._switch_mode(sysids)
-        await self._arm(sysids)
+        sysids = await self._switch_mode(sysids)
+        sysids = await self._arm(sysids, airborne)
         self._event("ready", f"{len(sysids)} vehicles armed in offboard/guided")
+        self._start_supervision()
         await self._take_off(sysids, airborne)
         self._event("airborne", "formation altitude reached")
         await self._fly()
 
-    async def _switch_mode(self, sysids: tuple[int, ...]) -> None:
+    def _start_supervision(self) -> None:
+        old = self._supervise_task
+        if old is None or old.done():
+            self._supervise_task = asyncio.create_task(self._reengage_loop(), name="reengage")
+
+    async def _switch_mode(self, sysids: tuple[int, ...]) -> tuple[int, ...]:
         pending = list(sysids)
+        outcomes: Mapping[int, Any] = {}
         for _attempt in range(3):
             outcomes = await self.bridge.for_all("set_offboard", pending)
+            for s in pending:
+                if _ok(outcomes.get(s)):
+                    self.supervisor.engage(s, self.now())
             pending = [s for s in pending if not _ok(outcomes.get(s))]
             if not pending:
-                return
+                return sysids
             await self._sleep_sim(0.5)
-        raise MissionFailed("mode switch refused by vehicle(s) " + _details(outcomes, pending))
+        bad = {s: "mode switch refused: " + _details(outcomes, [s]) for s in pending}
+        return self._drop(sysids, bad, len(sysids))
 
-    async def _arm(self, sysids: tuple[int, ...]) -> None:
+    async def _arm(self, sysids: tuple[int, ...], airborne: set[int]) -> tuple[int, ...]:
         deadline = self.now() + self.config.arm_timeout_s
         pending = [s for s in sysids if not self.bridge.snapshot()[s].armed]
         while pending:
             outcomes = await self.bridge.for_all("arm", pending)
             pending = [s for s in pending if not _ok(outcomes.get(s))]
             if not pending:
-                return
-            self.machine.message = "arming refused, retrying: " + _details(outcomes, pending)
+                return sysids
+            self._say("arming refused, retrying: " + _details(outcomes, pending), "warning")
             if self.now() > deadline:
-                raise MissionFailed("arming refused: " + _details(outcomes, pending))
+                bad = {s: "arming refused: " + _details(outcomes, [s]) for s in pending}
+                keep = self._drop(sysids, bad, len(sysids))
+                # Armed on the ground for nothing: put the left-out ones back in their mode.
+                await self.bridge.for_all("disarm", [s for s in pending
+                                                     if s not in airborne])
+                return keep
             await self._sleep_sim(1.0)
+        return sysids
 
     async def _take_off(self, sysids: tuple[int, ...], airborne: set[int]) -> None:
         assert self.spec is not None
@@ -294,10 +423,11 @@ class MissionDriver:
         self.on_mission_plan(self.mission_plan, self.now())
         plan = build_takeoff_plan(sysids, self._positions(sysids), alt, self.config.climb_speed)
         self._set_plan(plan, self.now())
+        self._say(f"climbing to {alt:g} m")
         deadline = self.now() + self.config.takeoff_timeout_s
         while True:
-            usable = self._usable()
-            alts = {s: -usable[s].position[2] for s in sysids if s in usable}
+            usable_now = self._usable()
+            alts = {s: -usable_now[s].position[2] for s in sysids if s in usable_now}
             joined = {s for s in ardu if alts.get(s, 0.0) >= 0.9 * alt}
             self._send = frozenset(s for s in sysids if s not in ardu or s in joined)
             if alts and all(a >= 0.9 * alt for a in alts.values()):
@@ -307,16 +437,88 @@ class MissionDriver:
                                     f"{self.config.takeoff_timeout_s} s")
             await self._sleep_sim(0.1)
 
+    def _flown_ids(self) -> tuple[int, ...]:
+        usable_now = self._usable()
+        return tuple(s for s in self.sysids if s in self.supervisor.engaged and s in usable_now)
+
+    async def _fly_stages(self, goal_positions: np.ndarray, ids: tuple[int, ...],
+                          base: FlightPlan, point: np.ndarray, what: str) -> np.ndarray:
+        """Move ``ids`` to ``goal_positions`` (rows assigned by CAPT; returned in ``ids`` order)
+        in stages along synchronised straight lines, holding each under the controller."""
+        start = self._positions(ids)
+        order = join.assign(start, goal_positions)
+        goal = np.asarray(goal_positions, float)[order]
+        layouts = join.stages(start, goal)
+        others = tuple(s for s in base.sysids if s not in ids)
+        self._v_max = self.config.join_speed
+        try:
+            for k, layout in enumerate(layouts, 1):
+                offsets = np.vstack([layout - point, base.offsets_for(others)]) if others \
+                    else layout - point
+                stage = FlightPlan(WaypointReference(np.asarray(point, float)[None, :]),
+                                   (*ids, *others), offsets, base.waypoints,
+                                   base.obstacle_shift, np.asarray(point, float))
+                self._set_plan(stage, self.now())
+                self._say(f"{what}: stage {k} of {len(layouts)}")
+                step = float(np.linalg.norm(layout - start, axis=1).max())
+                deadline = self.now() + STAGE_TIMEOUT_S + step / self.config.join_speed
+                start = layout
+                while True:
+                    await self._sleep_sim(0.1)
+                    if self.state == S.PAUSED:
+                        deadline += 0.1
+                        continue
+                    flown = [s for s in self._flown_ids() if s in ids]
+                    if not flown:
+                        break
+                    here = self._positions(tuple(flown))
+                    there = layout[[ids.index(s) for s in flown]]
+                    if (np.linalg.norm(here - there, axis=1).max() <= STAGE_TOLERANCE_M
+                            or self.now() > deadline):
+                        break
+        finally:
+            self._v_max = None
+        return goal
+
+    async def _join(self, plan: FlightPlan) -> FlightPlan:
+        """Bring the fleet from where it is into the first slots of ``plan`` (re-assigned in
+        3-D, CAPT), in stages; returns the plan with that assignment."""
+        ids = self._flown_ids()
+        if len(ids) < 2:
+            return plan
+        point = plan.reference.sample(np.array([0.0]))[0][0]
+        rot = _initial_rotation(plan.reference)
+        slots = point + plan.offsets_for(ids) @ rot.T
+        order = join.assign(self._positions(ids), slots)
+        offsets = plan.offsets.copy()
+        index = {s: i for i, s in enumerate(plan.sysids)}
+        mine = plan.offsets_for(ids)
+        for i, s in enumerate(ids):
+            offsets[index[s]] = mine[order[i]]
+        plan = replace(plan, offsets=offsets)
+        if not join.stages(self._positions(ids), slots[order]):
+            return plan
+        self._joining = True
+        try:
+            await self._fly_stages(slots, ids, plan, point, "joining the formation")
+        finally:
+            self._joining = False
+        return plan
+
     async def _fly(self) -> None:
         assert self.spec is not None
-        usable = self._usable()
-        sysids = tuple(s for s in self.sysids if s in usable)
+        usable_now = self._usable()
+        sysids = tuple(s for s in self.sysids if s in usable_now)
         plan = build_mission_plan(self.spec, self.sysids, self._positions(sysids),
                                   self.load_reference)
-        self.mission_plan = plan
         self._send = frozenset(self.sysids)
+        plan = await self._join(plan)
+        if self.state != S.FLYING:
+            return
+        self.mission_plan = plan
         self.on_mission_plan(plan, self.now())
         self._set_plan(plan, self.now())
+        self._say("flying the mission")
         while True:
             await self._sleep_sim(0.1)
             if self.state == S.PAUSED:
@@ -325,6 +527,12 @@ class MissionDriver:
                 return
             if not self._usable().keys() & set(self.sysids):
                 raise MissionFailed("every vehicle of the mission is lost")
+            if not self._flown:
+                self._say("no vehicle under mission control: the reference waits "
+                          + "; ".join(f"vehicle {s} {w}"
+                                      for s, w in self.supervisor.released.items()), "warning")
+            else:
+                self._say("flying the mission")
             t = self.now() - self._phase_start
             if t < plan.duration:
                 continue
@@ -340,6 +548,46 @@ class MissionDriver:
         else:
             self._event("reached_hold", why)
 
+    # ---- mode and link awareness ---------------------------------------------------------
+    async def _reengage_loop(self) -> None:
+        """Vehicles released while flying are taken back once usable again (policy)."""
+        retry: dict[int, float] = {}
+        while True:
+            await self._sleep_sim(0.2)
+            if self.state not in (S.FLYING, S.PAUSED, S.HOLDING) or not self.reengage \
+                    or self.plan is None:
+                continue
+            snap = self.bridge.snapshot()
+            for s in list(self.supervisor.released):
+                st = snap.get(s)
+                if (s not in self.sysids or not usable(st) or not frame_known(st)
+                        or not st.armed or st.landed_state == "on_ground"
+                        or self.now() < retry.get(s, 0.0)):
+                    continue
+                await self._reengage(s, st)
+                if s in self.supervisor.released:
+                    retry[s] = self.now() + REENGAGE_RETRY_S
+
+    async def _reengage(self, sysid: int, state: Any) -> None:
+        """Setpoint stream first (PX4 needs one to accept OFFBOARD), then the mode."""
+        self.emit("vehicle_reengaging", f"vehicle {sysid} is back "
+                  f"({self.supervisor.released.get(sysid)}): re-engaging", "info", sysid)
+        self._reengage_hold[sysid] = tuple(state.position)
+        try:
+            await self._sleep_sim(STREAM_LEAD_S)
+            out = await self.bridge.set_offboard(sysid)
+        finally:
+            self._reengage_hold.pop(sysid, None)
+        if _ok(out):
+            self.supervisor.engage(sysid, self.now())
+            self._rejoin_until = self.now() + REJOIN_S
+            self.emit("vehicle_reengaged", f"vehicle {sysid} re-engaged: re-joining the "
+                      f"formation at {self.config.join_speed:g} m/s", "info", sysid)
+        else:
+            self.emit("command_failed", f"vehicle {sysid}: re-engagement refused: "
+                      f"{_details({sysid: out}, [sysid])}", "warning", sysid)
+
+    # ---- landing -------------------------------------------------------------------------
     async def _run_land(self, hold_first: bool) -> None:
         if hold_first and self.plan is not None:
             point = self.plan.reference.sample(
@@ -347,31 +595,115 @@ class MissionDriver:
             self._set_plan(build_hold_plan(self.plan, point), self.now())
             self._send = frozenset(self.sysids)
             await self._sleep_sim(ABORT_HOLD_S)
+        if self.plan is not None and self._flown_ids():
+            try:
+                await self._formation_descent()
+            except MissionFailed as exc:
+                self.emit("command_failed", f"formation landing: {exc}; the autopilots land "
+                          "where they are", "error", None)
+        await self._hand_over_landing()
+
+    async def _formation_descent(self) -> None:
+        """Spread to ground slots at the current altitude, then descend together."""
+        assert self.plan is not None
+        r_drone, margin = self.safety()
+        footprint = 2.0 * r_drone + margin
+        ids = self._flown_ids()
+        pos = self._positions(ids)
+        point = pos.mean(axis=0)
+        spacing = self.spec.spacing_m if self.spec is not None else 3.0
+        layout = join.ground_layout(pos - point, footprint, spacing)
+        ground = {s: self._ground_z.get(s, float(np.mean(list(self._ground_z.values()) or [0.0])))
+                  for s in ids}
+        g_mean = float(np.mean(list(ground.values())))
+        goal = point + layout
+        base = self.plan
+        if len(ids) >= 2 and join.horizontal_separation(pos) < footprint + 0.3 * spacing:
+            goal_assigned = await self._fly_stages(goal, ids, base, point, "landing: spreading "
+                                                   "to ground slots")
+        else:
+            goal_assigned = pos
+        # Descend together: ground slots at the height of each vehicle's own ground.
+        offsets = goal_assigned - point
+        offsets[:, 2] = [ground[s] - g_mean for s in ids]
+        top = np.array([point[0], point[1], point[2]])
+        bottom = np.array([point[0], point[1], g_mean - self.config.land_handover_m])
+        if top[2] >= bottom[2]:
+            return              # already at the handover height
+        ref = WaypointReference(np.stack([top, bottom]), self.config.land_descent_speed,
+                                accel=0.5)
+        plan = FlightPlan(ref, ids, offsets, base.waypoints, base.obstacle_shift, bottom)
+        self._send = frozenset(ids)
+        self._set_plan(plan, self.now())
+        self._v_max = self.config.join_speed
+        self._say(f"landing: descending together to {self.config.land_handover_m:g} m")
+        deadline = self.now() + plan.duration + STAGE_TIMEOUT_S
+        try:
+            while self.now() < deadline:
+                await self._sleep_sim(0.1)
+                if self.now() - self._phase_start < plan.duration:
+                    continue
+                flown = self._flown_ids()
+                if not flown:
+                    return
+                heights = [ground[s] - self._positions((s,))[0][2] for s in flown]
+                if max(heights) <= self.config.land_handover_m + 0.3:
+                    return
+        finally:
+            self._v_max = None
+
+    async def _hand_over_landing(self) -> None:
+        """The autopilots land (LAND mode) from where they are; separation is still scored."""
         self.plan = None
         self._send = frozenset()
+        self._watch_all = True
+        self.supervisor.release_all()
         sysids = tuple(s for s in self.sysids if s in self._usable())
+        self._say("landing: handed over to the autopilots' land")
         outcomes = await self.bridge.for_all("land", sysids)
         bad = [s for s in sysids if not _ok(outcomes.get(s))]
         if bad:
             self.emit("command_failed", "land refused: " + _details(outcomes, bad), "error", None)
         deadline = self.now() + self.config.takeoff_timeout_s
-        while True:
-            usable = self._usable()
-            flying = [s for s in sysids if s in usable and usable[s].armed
-                      and usable[s].landed_state != "on_ground"]
-            if not flying:
-                break
-            if self.now() > deadline:
-                raise MissionFailed(f"landing not confirmed by vehicle(s) {flying}")
-            await self._sleep_sim(0.2)
+        try:
+            while True:
+                usable_now = self._usable()
+                flying = [s for s in sysids if s in usable_now and usable_now[s].armed
+                          and usable_now[s].landed_state != "on_ground"]
+                if not flying:
+                    break
+                if self.now() > deadline:
+                    raise MissionFailed(f"landing not confirmed by vehicle(s) {flying}")
+                await self._sleep_sim(0.2)
+            # Scored until disarmed: a vehicle that touched down is still a body.
+            disarm_by = self.now() + DISARM_WAIT_S
+            while any(usable_now[s].armed for s in sysids if s in usable_now) \
+                    and self.now() < disarm_by:
+                await self._sleep_sim(0.2)
+                usable_now = self._usable()
+        finally:
+            self._watch_all = False
         self._event("landed", "all vehicles on the ground")
 
     async def _run_disarm(self) -> None:
+        """Stop preparing: disarm what is on the ground; never an airborne vehicle, which is
+        told to hold instead."""
         self._hold = {}
         self.plan = None
         self._send = frozenset()
-        if self.sysids:
-            await self.bridge.for_all("disarm", self.sysids)
+        self.supervisor.release_all()
+        if not self.sysids:
+            return
+        snap = self.bridge.snapshot()
+        aloft = [s for s in self.sysids if s in snap and snap[s].armed
+                 and snap[s].landed_state not in ("on_ground", "unknown")]
+        ground = [s for s in self.sysids if s not in aloft]
+        if ground:
+            await self.bridge.for_all("disarm", ground)
+        if aloft:
+            self.emit("mission_state", f"vehicle(s) {aloft} airborne: told to hold, not "
+                      "disarmed", "warning", None)
+            await self.bridge.for_all("hold", aloft)
 
 
 def _ok(outcome: Any) -> bool:

@@ -34,6 +34,7 @@ class MissionSpec:
     offsets: tuple[Vec3, ...] | None = None    # per vehicle (sorted system ids); None = ring
     spacing_m: float = 3.0                     # neighbour distance of the default ring formation
     end: MissionEnd = "hold"
+    reengage: bool | None = None               # None: the service's ``reengage`` policy
 
     def __post_init__(self) -> None:
         if self.type not in MISSION_TYPES:
