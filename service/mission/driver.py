@@ -632,7 +632,8 @@ class MissionDriver:
             return              # already at the handover height
         ref = WaypointReference(np.stack([top, bottom]), self.config.land_descent_speed,
                                 accel=0.5)
-        plan = FlightPlan(ref, ids, offsets, base.waypoints, base.obstacle_shift, bottom)
+        plan = FlightPlan(ref, ids, join.body_offsets_for_descent(offsets), base.waypoints,
+                          base.obstacle_shift, bottom)
         self._send = frozenset(ids)
         self._set_plan(plan, self.now())
         self._v_max = self.config.join_speed

@@ -18,6 +18,8 @@ import math
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from service.mpc.formation import rotations_along
+
 JOIN_STEP_M = 1.5      # longest move of any vehicle per stage, m
 JOIN_SKIP_M = 0.3      # already within this of its slot: no staged join needed
 
@@ -86,6 +88,20 @@ def ground_layout(offsets: np.ndarray, footprint_m: float, spacing_m: float) -> 
     radius = spacing / (2.0 * math.sin(math.pi / n))
     angles = math.pi / 4 + 2.0 * math.pi * np.arange(n) / n
     return np.stack([radius * np.cos(angles), radius * np.sin(angles), np.zeros(n)], axis=1)
+
+
+def body_offsets_for_descent(world: np.ndarray) -> np.ndarray:
+    """Formation offsets that put the vehicles at ``world`` offsets (fleet NED) while the
+    reference descends vertically.
+
+    Eq. 3 pitches the formation with the reference velocity (that is how case2's square stands
+    up while climbing); going straight down it would stand a ground layout on its edge, one
+    vehicle above the other. The controller uses R(v_ref) @ offset, so the body offsets are
+    R^T @ world for the rotation of a pure descent (heading 0: a new vehicle set or layout
+    starts without a held heading).
+    """
+    rot = rotations_along(np.array([[0.0, 0.0, 1.0]]))[0]
+    return np.asarray(world, float) @ rot
 
 
 def horizontal_separation(points: np.ndarray) -> float:
