@@ -90,8 +90,7 @@ async def test_link_loss_loiter_then_link_back_reengaged_and_rejoined(tmp_path: 
         assert (await c.put("/api/mission", json=mission)).status_code == 200
         assert (await c.post("/api/mission/start")).status_code == 200
         await wait_state(c, {"flying"}, 90)
-        while (await c.get("/api/mission")).json()["progress"] <= 0.0:
-            await asyncio.sleep(0.1)
+        await svc.fleet.wait_until(lambda: svc.runtime.mission.progress() > 0.0, 120.0)
         svc.fleet.set_link(3, up=False)                  # vehicle 4
         seen: list = []
 

@@ -42,6 +42,10 @@ class FakeBridge:
         self.v = {i + 1: V(i + 1, ap, (0.0, 5.0 * i, 0.0)) for i, ap in enumerate(autopilots)}
         self.calls: list[tuple[str, tuple]] = []
         self.arm_refusals = 2
+        self.refuse_mode: set[int] = set()
+
+    async def set_offboard(self, sysid):
+        return (await self.for_all("set_offboard", (sysid,)))[sysid]
 
     def snapshot(self):
         return dict(self.v)
@@ -53,6 +57,9 @@ class FakeBridge:
         for s in sysids:
             if op == "arm" and self.arm_refusals > 0:
                 out[s] = Outcome(False, "Arming denied: estimator not ready")
+                continue
+            if op == "set_offboard" and s in self.refuse_mode:
+                out[s] = Outcome(False, "DENIED (MAV_RESULT 2)")
                 continue
             out[s] = Outcome(True, "accepted")
             if op == "arm":
@@ -95,10 +102,11 @@ async def wait_for(pred, limit_s=5.0):
     raise AssertionError("condition not reached")
 
 
-def make(autopilots=("px4", "ardupilot")):
+def make(autopilots=("px4", "ardupilot"), **config):
     bridge = FakeBridge(autopilots)
     events = []
-    cfg = ServiceConfig(time_scale=SCALE, links=("udpin://127.0.0.1:1",), settle_timeout_s=2.0)
+    cfg = ServiceConfig(time_scale=SCALE, links=("udpin://127.0.0.1:1",), settle_timeout_s=2.0,
+                        **config)
     drv = MissionDriver(bridge, cfg, lambda name: None, now=Clock(),
                         emit=lambda kind, msg, level, v: events.append((kind, msg)),
                         formation_error=lambda: 0.1, expected_vehicles=len(autopilots))
@@ -246,3 +254,87 @@ async def test_reference_waits_for_a_lagging_fleet():
     assert t_ref(7.0) == pytest.approx(t_before)
     assert t_ref(9.0) == pytest.approx(t_before)
     assert drv.demand(9.0, bridge.snapshot()).controlled == frozenset()
+
+
+async def test_a_vehicle_whose_mode_cannot_be_set_is_left_out_not_the_mission():
+    """Issue 8: a foreign vehicle included at start refused its mode and the whole mission was
+    aborted, with disarm sent to airborne vehicles."""
+    drv, bridge, events = make(("px4", "px4", "px4"))
+    bridge.arm_refusals = 0
+    bridge.refuse_mode = {3}
+    drv.command("start")
+    await wait_for(lambda: drv.state == S.TAKING_OFF)
+    assert drv.sysids == (1, 2)
+    assert "mode switch refused" in drv.supervisor.excluded[3]
+    assert ("vehicle_excluded", "vehicle 3 left out of the mission: mode switch refused: "
+            "vehicle 3: DENIED (MAV_RESULT 2)") in events
+    assert not any(op == "arm" and 3 in ids for op, ids in bridge.calls)
+    assert 3 not in drv.demand(drv.now(), bridge.snapshot()).hold
+
+
+async def test_too_few_left_fails_and_never_disarms_an_airborne_vehicle():
+    drv, bridge, _events = make(("px4", "px4"))
+    bridge.arm_refusals = 0
+    bridge.refuse_mode = {2}
+    bridge.v[1] = replace(bridge.v[1], position=(0.0, 0.0, -10.0), armed=True,
+                          landed_state="in_air")          # already flying (a restart)
+    drv.command("start")
+    await wait_for(lambda: drv.state == S.ABORTED)
+    assert "at least 2 needed" in drv.machine.message
+    assert ("disarm", (2,)) in bridge.calls                # on the ground: fine
+    assert not any(op == "disarm" and 1 in ids for op, ids in bridge.calls)
+    assert ("hold", (1,)) in bridge.calls                  # airborne: told to hold
+
+
+async def test_preparing_waits_for_the_local_frame_and_says_so():
+    drv, bridge, _events = make(("ardupilot",))
+    bridge.arm_refusals = 0
+    bridge.v[1] = replace(bridge.v[1], local_offset=None)
+    drv.command("start")
+    await wait_for(lambda: "local frame origin" in drv.machine.message)
+    assert drv.state == S.PREPARING
+    assert drv.demand(drv.now(), bridge.snapshot()).hold == {}   # nothing it cannot take
+    assert not bridge.calls
+    bridge.v[1] = replace(bridge.v[1], local_offset=(0.0, 0.0, 0.0))
+    await wait_for(lambda: drv.state == S.TAKING_OFF)
+
+
+async def test_released_vehicle_is_an_obstacle_then_reengaged_with_a_stream_first():
+    drv, bridge, events = make(("px4", "px4"))
+    bridge.arm_refusals = 0
+    drv.command("start")
+    await wait_for(lambda: drv.state == S.TAKING_OFF)
+    bridge.climb(4.0)
+    await wait_for(lambda: drv.state == S.FLYING and drv.plan is drv.mission_plan, limit_s=10)
+    bridge.v[2] = replace(bridge.v[2], mode="AUTO.LOITER")     # a failsafe took it
+    drv.formation_error = lambda: 3.0                           # it drifted off its slot
+    d = drv.demand(drv.now(), bridge.snapshot())
+    assert d.controlled == {1} and d.send == {1}
+    assert [o.sysid for o in d.obstacles] == [2] and 2 in d.watch
+    assert "left OFFBOARD" in drv.supervisor.released[2]
+    calls = len(bridge.calls)
+    await wait_for(lambda: 2 in drv.demand(drv.now(), bridge.snapshot()).hold)
+    assert len(bridge.calls) == calls                           # stream before the mode
+    await wait_for(lambda: 2 in drv.supervisor.engaged)
+    assert bridge.calls[-1] == ("set_offboard", (2,))
+    assert any(k == "vehicle_reengaged" for k, _ in events)
+    d = drv.demand(drv.now(), bridge.snapshot())
+    assert d.controlled == {1, 2} and not d.obstacles
+    assert d.v_max == drv.config.join_speed                     # re-joins slowly
+    drv.formation_error = lambda: 0.2
+    assert drv.demand(drv.now(), bridge.snapshot()).v_max is None   # back in formation
+
+
+async def test_no_reengagement_when_the_mission_says_no():
+    drv, bridge, events = make(("px4", "px4"))
+    drv.set_mission(replace(drv.spec, reengage=False))
+    bridge.arm_refusals = 0
+    drv.command("start")
+    await wait_for(lambda: drv.state == S.TAKING_OFF)
+    bridge.climb(4.0)
+    await wait_for(lambda: drv.state == S.FLYING and drv.plan is drv.mission_plan, limit_s=10)
+    bridge.v[2] = replace(bridge.v[2], mode="AUTO.LOITER")
+    drv.demand(drv.now(), bridge.snapshot())
+    await asyncio.sleep(5.0 / SCALE * 2)
+    assert 2 in drv.supervisor.released
+    assert not any(k == "vehicle_reengaging" for k, _ in events)
