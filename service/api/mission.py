@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any, Literal
 
 from fastapi import APIRouter, Request
@@ -35,12 +36,14 @@ def to_spec(m: MissionIn, rt: Any) -> MissionSpec:
     offsets = tuple(tuple(o) for o in m.formation.offsets) if m.formation.offsets else None
     if m.plan is not None:
         plan = parse_plan(m.plan)
-        return plan_to_spec(plan, fleet_plane(rt), altitude_m=m.altitude_m, offsets=offsets,
+        spec = plan_to_spec(plan, fleet_plane(rt), altitude_m=m.altitude_m, offsets=offsets,
                             spacing_m=m.formation.spacing_m,
                             end=m.end if "end" in m.model_fields_set else None)
+        return replace(spec, reengage=m.reengage)
     assert m.altitude_m is not None
     return MissionSpec(type=m.type, altitude_m=m.altitude_m, waypoints=_waypoints(m, rt),
-                       offsets=offsets, spacing_m=m.formation.spacing_m, end=m.end)
+                       offsets=offsets, spacing_m=m.formation.spacing_m, end=m.end,
+                       reengage=m.reengage)
 
 
 def to_model(spec: MissionSpec) -> MissionModel:
@@ -49,7 +52,7 @@ def to_model(spec: MissionSpec) -> MissionModel:
         waypoints=[WaypointModel(position=w.position, speed=w.speed) for w in spec.waypoints],
         formation=FormationModel(offsets=list(spec.offsets) if spec.offsets else None,
                                  spacing_m=spec.spacing_m),
-        end=spec.end)
+        end=spec.end, reengage=spec.reengage)
 
 
 def status(rt: Any) -> dict[str, Any]:
@@ -57,7 +60,10 @@ def status(rt: Any) -> dict[str, Any]:
     return {"state": drv.state.value, "mission": to_model(drv.spec) if drv.spec else None,
             "progress": drv.progress(), "elapsed_s": drv.elapsed(),
             "message": drv.machine.message, "allowed": drv.machine.allowed(),
-            "reference_delay_s": round(drv.reference_delay_s, 3)}
+            "reference_delay_s": round(drv.reference_delay_s, 3),
+            "controlled": sorted(drv.supervisor.engaged),
+            "released": {str(k): v for k, v in sorted(drv.supervisor.released.items())},
+            "excluded": {str(k): v for k, v in sorted(drv.supervisor.excluded.items())}}
 
 
 @router.get("", response_model=MissionStatus)
