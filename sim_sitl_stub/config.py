@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from .errors import StubConfigError
+from .response import ResponseModel, preset
 
 AutopilotName = Literal["px4", "ardupilot"]
 AUTOPILOTS: tuple[str, ...] = ("px4", "ardupilot")
@@ -24,6 +25,13 @@ class StubConfig:
     with that probability in both directions. ``seed`` makes noise and loss reproducible.
     ``signing_key`` (32 bytes) turns on MAVLink 2 message signing: every vehicle signs what it
     sends and ignores frames that are unsigned or signed with another key.
+
+    How a vehicle answers acceleration setpoints (``response``, see ``sim_sitl_stub.response``):
+    by default each personality flies its autopilot's measured response (PX4: open loop against
+    drag, dead time, hold drift, noisy reported velocity; ArduPilot: jerk limit, dead time,
+    overshoot, keeps its velocity). ``response`` set: every vehicle flies that model instead.
+    ``ideal``: the first-order lag ``tau_s`` with gain 1 and nothing else (the stub before the
+    measurements; overrides ``response``).
     """
 
     autopilot: AutopilotName = "px4"
@@ -41,6 +49,14 @@ class StubConfig:
     packet_loss: float = 0.0
     seed: int = 0
     signing_key: bytes | None = None
+    ideal: bool = False
+    response: ResponseModel | None = None
+
+    def response_for(self, autopilot: str) -> ResponseModel | None:
+        """The response model a vehicle of ``autopilot`` flies (None: the ideal lag)."""
+        if self.ideal:
+            return None
+        return self.response if self.response is not None else preset(autopilot)
 
     def __post_init__(self) -> None:
         if self.autopilot not in AUTOPILOTS:
@@ -64,6 +80,12 @@ class StubConfig:
             raise StubConfigError(f"StubConfig.packet_loss={self.packet_loss}: must be in [0, 1)")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise StubConfigError(f"StubConfig.seed={self.seed!r}: must be an int")
+        if not isinstance(self.ideal, bool):
+            raise StubConfigError(f"StubConfig.ideal={self.ideal!r}: must be a bool")
+        if self.response is not None and not isinstance(self.response, ResponseModel):
+            raise StubConfigError(
+                f"StubConfig.response={self.response!r}: expected a ResponseModel or None"
+            )
         if self.signing_key is not None and (
             not isinstance(self.signing_key, bytes) or len(self.signing_key) != 32
         ):

@@ -204,11 +204,31 @@ class Autopilot(ABC):
         return LANDED_IN_AIR
 
     def command(self) -> Vec3:
-        """Net acceleration command for this physics step."""
+        """Net acceleration command for this physics step (both parts of ``command_split``)."""
+        own, ext = self.command_split()
+        return own[0] + ext[0], own[1] + ext[1], own[2] + ext[2]
+
+    def command_split(self) -> tuple[Vec3, Vec3]:
+        """(the autopilot's own closed-loop command, the GCS's open-loop acceleration setpoint).
+
+        An axis of a setpoint with only an acceleration is open loop: it goes through the
+        vehicle's response model (``PointMass``). Every other command is the autopilot's own
+        position/velocity control, which cancels its drag (integrators, hover thrust).
+        """
+        pm, b = self.pm, self.behaviour
         if not self.armed:
-            return (0.0, 0.0, 0.0) if self.pm.on_ground else (0.0, 0.0, GRAVITY)
-        a = self.behaviour.accel(self.pm.p, self.pm.v)
-        return clip_horizontal(a, self.horizontal_accel_limit())
+            return ((0.0, 0.0, 0.0) if pm.on_ground else (0.0, 0.0, GRAVITY)), (0.0, 0.0, 0.0)
+        a = clip_horizontal(b.accel(pm.p, pm.v), self.horizontal_accel_limit())
+        if pm.response is None:
+            return a, (0.0, 0.0, 0.0)
+        sp = b.setpoint if isinstance(b, FollowSetpoint) else None
+        own, ext = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
+        for i in range(3):
+            if sp is None or sp.position[i] is not None or sp.velocity[i] is not None:
+                own[i] = a[i] + pm.drag(i) * pm.v[i]
+            else:
+                ext[i] = a[i]
+        return (own[0], own[1], own[2]), (ext[0], ext[1], ext[2])
 
     def update(self, t: float) -> None:
         """Timers and behaviour transitions; called every physics step before ``command``."""

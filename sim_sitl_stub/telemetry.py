@@ -162,6 +162,11 @@ class Telemetry:
         p, n = self.v.pm.p, self._noise
         return p[0] + n[0], p[1] + n[1], p[2] + n[2]
 
+    def reported_velocity(self, t: float) -> tuple[float, float, float]:
+        """True velocity plus the estimator's error at ``t`` (PX4 response model; else exact)."""
+        v, n = self.v.pm.v, self.v.velocity_noise.sample(t)
+        return v[0] + n[0], v[1] + n[1], v[2] + n[2]
+
     def heartbeat(self, t: float) -> mavlink.MAVLink_message:
         ap, hb = self.v.autopilot, self._hb
         hb.base_mode = BASE_CUSTOM_MODE_ENABLED | (BASE_SAFETY_ARMED if ap.armed else 0)
@@ -172,7 +177,7 @@ class Telemetry:
     def global_position_int(self, t: float) -> mavlink.MAVLink_message:
         x, y, z = self.reported_position(t)
         lat, lon, alt = ned_to_geodetic(self.v.home, x, y, z)
-        v, m = self.v.pm.v, self._gpi
+        v, m = self.reported_velocity(t), self._gpi
         m.time_boot_ms = self._boot_ms(t)
         m.lat, m.lon = round(lat * 1e7), round(lon * 1e7)
         m.alt, m.relative_alt = round(alt * 1000.0), round(-z * 1000.0)
@@ -182,7 +187,7 @@ class Telemetry:
 
     def local_position_ned(self, t: float) -> mavlink.MAVLink_message:
         x, y, z = self.reported_position(t)
-        v, m = self.v.pm.v, self._lpn
+        v, m = self.reported_velocity(t), self._lpn
         m.time_boot_ms = self._boot_ms(t)
         m.x, m.y, m.z = x, y, z
         m.vx, m.vy, m.vz = v
@@ -190,7 +195,7 @@ class Telemetry:
 
     def attitude(self, t: float) -> mavlink.MAVLink_message:
         # A multicopter tilts to produce horizontal acceleration; yaw is held north.
-        a, m = self.v.pm.a, self._att
+        a, m = self.v.pm.thrust, self._att
         m.time_boot_ms = self._boot_ms(t)
         m.pitch = -math.atan2(a[0], 9.80665)
         m.roll = math.atan2(a[1], 9.80665)

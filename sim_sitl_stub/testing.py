@@ -138,12 +138,16 @@ class GcsLink:
 @contextlib.asynccontextmanager
 async def one_vehicle(
     autopilot: Literal["px4", "ardupilot"], *, ready_after_s: float = 0.0,
-    time_scale: float = 1.0
+    time_scale: float = 1.0, ideal: bool = False
 ) -> AsyncIterator[tuple[StubFleet, GcsLink]]:
-    """One stub vehicle on a free port and a pymavlink GCS that has seen its first heartbeat."""
+    """One stub vehicle on a free port and a pymavlink GCS that has seen its first heartbeat.
+
+    ``ideal``: the first-order-lag vehicle instead of the autopilot's measured response."""
     port = free_udp_base_port(1)
     gcs = GcsLink(port)
-    config = StubConfig(autopilot=autopilot, ready_after_s=ready_after_s, time_scale=time_scale)
+    config = StubConfig(
+        autopilot=autopilot, ready_after_s=ready_after_s, time_scale=time_scale, ideal=ideal
+    )
     try:
         async with StubFleet(1, config, base_port=port) as fleet:
             await gcs.recv("HEARTBEAT")

@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from .ardupilot import ArduCopter
 from .config import StubConfig
 from .control import Setpoint
-from .dynamics import DynamicsParams, PointMass, PositionNoise
+from .dynamics import DynamicsParams, PointMass, PositionNoise, VelocityNoise
 from .params import Param, ParamError
 from .personality import ACCEPTED, DENIED, FORCE_MAGIC, UNSUPPORTED, Autopilot
 from .px4 import PX4
@@ -114,10 +114,18 @@ class StubVehicle:
             signing.sign_outgoing = True
             signing.timestamp = int((time.time() - SIGNING_EPOCH) * 100_000)
         dt = 1.0 / config.physics_hz
+        response = config.response_for(autopilot)
         self.pm = PointMass(
-            DynamicsParams(config.tau_s, config.a_max, config.v_max, dt, config.wind_ned)
+            DynamicsParams(config.tau_s, config.a_max, config.v_max, dt, config.wind_ned),
+            response=response,
+            seed=config.seed * 1000 + 200 + self.sysid,
         )
         self.noise = PositionNoise(config.position_noise_m, config.seed * 1000 + self.sysid)
+        self.velocity_noise = VelocityNoise(
+            response.velocity_noise if response is not None else 0.0,
+            response.velocity_noise_tau_s if response is not None else 1.0,
+            config.seed * 1000 + 300 + self.sysid,
+        )
         self._link_rng = random.Random(config.seed * 1000 + 500 + self.sysid)
         self.battery = Battery()
         self.autopilot: Autopilot = PERSONALITIES[autopilot](self, self.start_time)
@@ -229,7 +237,8 @@ class StubVehicle:
         t = self.time
         for _ in range(steps):
             ap.update(t)
-            pm.step(ap.command())
+            own, ext = ap.command_split()
+            pm.step(own, ext)
             t += dt
         self.time = t
 

@@ -15,8 +15,8 @@ ACCEPTED, FAILED = 0, 4
 GLOBAL_POSITION_INT = 33
 
 
-def copter(ready_after_s: float = 0.0, time_scale: float = 4.0):
-    return one_vehicle("ardupilot", ready_after_s=ready_after_s, time_scale=time_scale)
+def copter(ready_after_s: float = 0.0, time_scale: float = 4.0, ideal: bool = False):
+    return one_vehicle("ardupilot", ready_after_s=ready_after_s, time_scale=time_scale, ideal=ideal)
 
 
 async def guided_airborne(fleet: StubFleet, gcs: GcsLink, altitude: float = 5.0) -> None:

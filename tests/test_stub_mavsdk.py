@@ -45,7 +45,7 @@ async def eventually(fleet: StubFleet, check, timeout_s: float, what: str):  # t
 
 async def test_mavsdk_connects_arms_takes_off_flies_offboard_and_lands() -> None:
     port = free_udp_base_port(1)
-    config = StubConfig(autopilot="px4", ready_after_s=1.0, time_scale=2.0)
+    config = StubConfig(autopilot="px4", ready_after_s=1.0, time_scale=2.0, ideal=True)
     home = config.home
     async with StubFleet(1, config, base_port=port) as fleet:
         mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))

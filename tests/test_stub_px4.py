@@ -21,8 +21,8 @@ ARM, SET_MODE, TAKEOFF, LAND = 400, 176, 22, 21
 ACCEPTED, TEMPORARILY_REJECTED, DENIED, UNSUPPORTED = 0, 1, 2, 3
 
 
-def px4(ready_after_s: float = 0.0, time_scale: float = 2.0):
-    return one_vehicle("px4", ready_after_s=ready_after_s, time_scale=time_scale)
+def px4(ready_after_s: float = 0.0, time_scale: float = 2.0, ideal: bool = False):
+    return one_vehicle("px4", ready_after_s=ready_after_s, time_scale=time_scale, ideal=ideal)
 
 
 @contextlib.asynccontextmanager
@@ -116,7 +116,8 @@ async def test_offboard_needs_a_setpoint_stream_and_falls_back_to_hold() -> None
 
 
 async def test_offboard_acceleration_moves_the_vehicle_by_the_lagged_double_integrator() -> None:
-    async with px4(time_scale=2.0) as (fleet, gcs):
+    # The --ideal vehicle (the honest one is held to the measured table in test_stub_response).
+    async with px4(time_scale=2.0, ideal=True) as (fleet, gcs):
         await gcs.command(1, ARM, 1)
         assert (
             await gcs.command(1, TAKEOFF, 0, 0, 0, math.nan, math.nan, math.nan, HOME[2] + 3.0)
