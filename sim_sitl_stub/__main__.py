@@ -11,6 +11,7 @@ from collections.abc import Sequence
 from .config import StubConfig
 from .errors import StubConfigError
 from .fleet import StubFleet
+from .response import PRESETS, parse_response
 
 
 def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
@@ -36,6 +37,13 @@ def _signing_key(text: str) -> bytes:
             f"--signing-key: {len(key)} bytes, expected 32 (64 hex digits)"
         )
     return key
+
+
+def _response(text: str) -> object:
+    try:
+        return parse_response(text)
+    except StubConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -99,6 +107,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--loss", type=float, default=0.0, metavar="P", help="packet loss probability each way"
     )
+    p.add_argument(
+        "--ideal",
+        action="store_true",
+        help="fly the ideal first-order lag (tau 0.15 s, gain 1) instead of the autopilot's "
+        "measured response",
+    )
+    p.add_argument(
+        "--response",
+        type=_response,
+        default=None,
+        metavar="SPEC",
+        help=f"every vehicle flies this response: a preset ({', '.join(PRESETS)}) or "
+        "[preset=NAME,]key=value,... with keys gain tau dead_time drag jerk damping "
+        "(h./v. prefix: one axis group) drift drift_period noise noise_tau; "
+        "default: each personality's measured response",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
         "--signing-key",
@@ -130,6 +154,8 @@ async def run(args: argparse.Namespace) -> None:
         packet_loss=args.loss,
         seed=args.seed,
         signing_key=args.signing_key,
+        ideal=args.ideal,
+        response=args.response,
     )
     fleet = StubFleet(
         args.count,

@@ -111,3 +111,15 @@ def test_parser_and_mixed_autopilots() -> None:
     for bad in ("zz", "00" * 31):
         with pytest.raises(SystemExit):
             build_parser().parse_args(["--signing-key", bad])
+
+
+def test_response_options_parse_and_bad_specs_name_the_key(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    args = build_parser().parse_args(["--response", "gain=1.1,drag=0.8,dead_time=0.12,jerk=6"])
+    assert args.response.horizontal.gain == 1.1 and args.response.vertical.jerk_max == 6.0
+    assert not args.ideal and build_parser().parse_args(["--ideal"]).ideal
+    assert build_parser().parse_args([]).response is None  # each personality's own
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["--response", "drag=fast"])
+    assert "drag='fast'" in capsys.readouterr().err
