@@ -16,7 +16,8 @@ documented by the shipped scenarios; in short::
     [initial]                      # optional; default: at rest on the formation at t = 0
     [[obstacles]]                  # kind = "cylinder" | "prism"
     [obstacle_field]               # optional seeded random cylinders (the forest)
-    [plant]                        # PlantConfig fields
+    [plant]                        # PlantConfig fields; response = "px4" | "ardupilot" | "ideal"
+                                   # flies the stub's measured autopilot response (default "lag")
 
 Overrides: ``load_scenario("case2", avoidance="explicit", formation="consensus", horizon=30)``
 (any MPCConfig field, or a Scenario field such as ``duration_s``), or ``dataclasses.replace``.

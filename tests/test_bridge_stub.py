@@ -42,7 +42,8 @@ RESIDUAL_VEL = 0.02
 
 
 def _cfg(**kw) -> StubConfig:
-    return StubConfig(time_scale=TIME_SCALE, ready_after_s=0.5, **kw)
+    # The ideal lag: this is a test of the link, the model below is the stub's --ideal one.
+    return StubConfig(time_scale=TIME_SCALE, ready_after_s=0.5, ideal=True, **kw)
 
 
 def _free_udp_port() -> int:
