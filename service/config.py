@@ -64,6 +64,8 @@ class ServiceConfig:
     goal_tolerance_m: float = 1.0
     settle_timeout_s: float = 15.0   # after the reference ends, wait this long for the fleet
     safety_separation_m: float | None = None   # None: 2 * r_drone
+    vehicle_model: bool = True       # invert each vehicle's identified gain and drag
+                                     # (service/control/identification.py); False: send as planned
     extra: Mapping[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
@@ -159,7 +161,7 @@ def _coerce(key: str, value: Any) -> Any:
         if value is not None and not isinstance(value, str):
             raise ServiceConfigError(key, value, "must be a string")
         return value
-    if key == "record":
+    if key in {"record", "vehicle_model"}:
         if not isinstance(value, bool):
             raise ServiceConfigError(key, value, "must be true or false")
         return value

@@ -22,6 +22,7 @@ import numpy as np
 
 from service.broadcast import Broadcast
 from service.config import ServiceConfig
+from service.control.identification import VehicleModels
 from service.control.loop import LOST_COAST_S, ControlDemand, ControlLoop, TickReport
 from service.control.obstacles import ObstacleStore
 from service.control.settings import ControllerSettings
@@ -94,9 +95,24 @@ class Runtime:
         self.loop: ControlLoop | None = None
         self.mission: MissionDriver | None = None
         self.worker: SolverWorker | None = None
+        # Each vehicle's response, identified in flight (shown in /api/fleet, used by the loop).
+        self.vehicle_models = VehicleModels(1.0 / self.config.tick_hz,
+                                            enabled=self.config.vehicle_model)
         self.replay: Any = None          # service.replay.ReplayController while one is active
         self.started_unix = time.time()
         self._switch_interval: float | None = None
+
+    def _loop_mpc_config(self) -> MPCConfig:
+        """The controller settings the loop plans with: never a jerk above what an autopilot of
+        the fleet flies (ArduCopter shapes its acceleration input with ~5 m/s³)."""
+        cfg = self.settings.config
+        bridge = self.bridge
+        snap = bridge.snapshot() if bridge is not None else {}
+        jerk = self.vehicle_models.planning_jerk(
+            {s: getattr(st, "autopilot", "unknown") for s, st in snap.items()})
+        if jerk is None or jerk >= cfg.limits.jerk_max:
+            return cfg
+        return replace(cfg, limits=replace(cfg.limits, jerk_max=jerk))
 
     # ---- lifecycle -----------------------------------------------------------------------
     async def start(self) -> None:
@@ -116,7 +132,8 @@ class Runtime:
         self.worker = SolverWorker(self._solver_factory)
         self.loop = ControlLoop(
             fleet=self.bridge, demand=self._demand, obstacles=self.obstacles,
-            mpc_config=lambda: self.settings.config, worker=self.worker,
+            mpc_config=self._loop_mpc_config, worker=self.worker,
+            models=self.vehicle_models,
             tick_hz=self.config.tick_hz, time_scale=self.config.time_scale,
             deadline_fraction=self.config.deadline_fraction, on_tick=self._on_tick,
             on_event=lambda kind, msg, level, vehicle: self.emit(kind, msg, level, vehicle),

@@ -56,6 +56,9 @@ def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="explicit | penalty-linear | log-barrier | polyhedral")
     p.add_argument("--formation", choices=("virtual", "consensus"), default=None)
     p.add_argument("--stub-base-port", type=int, default=None, dest="stub_base_port")
+    p.add_argument("--no-vehicle-model", action="store_const", const=False, default=None,
+                   dest="vehicle_model", help="send the planned accelerations unchanged instead "
+                   "of inverting each vehicle's identified gain and drag")
     p.set_defaults(func=serve_main)
     return p
 
@@ -74,7 +77,8 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 _SERVE_KEYS = ("host", "port", "token", "tick_hz", "stub", "autopilot", "links", "scenario",
-               "time_scale", "record_dir", "avoidance", "formation", "stub_base_port")
+               "time_scale", "record_dir", "avoidance", "formation", "stub_base_port",
+               "vehicle_model")
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:

@@ -1,6 +1,7 @@
 """sim_sitl_stub.response: each personality's response to acceleration setpoints against the
 measured table (/work/shared/PROTOCOL.md "Measured response", docs/vehicle-model.md)."""
 
+import itertools
 import math
 from dataclasses import replace
 
@@ -62,7 +63,7 @@ def test_px4_drifts_at_zero_command_like_the_measured_hold() -> None:
         pm.step((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
         if k * DT > 10.0:
             speeds.append(math.hypot(pm.v[0], pm.v[1]))
-    assert 0.10 <= min(speeds) and max(speeds) <= 0.23
+    assert min(speeds) >= 0.10 and max(speeds) <= 0.23
     assert abs(pm.v[2]) < 1e-9 and pm.p[2] == pytest.approx(-50.0)  # altitude held
 
 
@@ -134,5 +135,5 @@ def test_velocity_noise_is_correlated_with_the_configured_rms() -> None:
     xs = [noise.sample(k * 0.05)[0] for k in range(20000)]
     rms = math.sqrt(sum(x * x for x in xs) / len(xs))
     assert rms == pytest.approx(0.2, rel=0.15)
-    lag1 = sum(a * b for a, b in zip(xs, xs[1:], strict=False)) / sum(x * x for x in xs)
+    lag1 = sum(a * b for a, b in itertools.pairwise(xs)) / sum(x * x for x in xs)
     assert lag1 == pytest.approx(math.exp(-0.05 / 0.8), abs=0.05)  # not white

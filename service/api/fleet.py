@@ -24,7 +24,14 @@ async def get_fleet(request: Request) -> dict[str, Any]:
     bridge = rt.fleet_source()
     snap = bridge.snapshot()
     origin = getattr(bridge, "origin", None)
-    return {"vehicles": [vehicle_json(snap[s]) for s in sorted(snap)],
+    models = getattr(rt, "vehicle_models", None)
+    vehicles = []
+    for s in sorted(snap):
+        v = vehicle_json(snap[s])
+        if models is not None:
+            v["response_model"] = models.to_json(s, snap[s].autopilot)
+        vehicles.append(v)
+    return {"vehicles": vehicles,
             "origin": list(origin) if origin is not None else None}
 
 

@@ -18,6 +18,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from service.control.decision import decide
+from service.control.identification import VehicleModels
 from service.control.metrics import LoopMetrics
 from service.control.obstacles import ObstacleRecord, ObstacleStore, lost_vehicle_record
 from service.control.recovery import recover_start
@@ -105,8 +106,11 @@ class ControlLoop:
                  on_tick: Callable[[TickReport], None] = lambda r: None,
                  on_event: Callable[[str, str, str, int | None], None] = lambda *a: None,
                  shadow: bool = False, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], Awaitable[None]] = asyncio.sleep) -> None:
+                 sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+                 models: VehicleModels | None = None) -> None:
         self.fleet = fleet
+        # Each vehicle's identified response (None: send the planned accelerations as they are).
+        self.models = models
         self.demand = demand
         self.obstacles = obstacles
         self.mpc_config = mpc_config
@@ -225,6 +229,8 @@ class ControlLoop:
                             obstacles_now, None, [])
         if plan is None or not sysids:
             self._forget_plan()
+            if self.models is not None:
+                self.models.observe(t, snap, {})
             self.metrics.ticks += 1
             self.on_tick(report)
             return report
@@ -298,13 +304,21 @@ class ControlLoop:
         self._plan_ids = sysids if decision.plan is not None else ()
 
         inputs: dict[int, list[float]] = {}
+        sent: dict[int, Vec3] = {}
         for i, s in enumerate(sysids):
             u = decision.inputs[i]
             inputs[s] = [float(v) for v in u]
             if s in demand.send or self.shadow:
                 self._u_prev[s] = u
                 if not self.shadow:
-                    self.fleet.send_acceleration(s, (float(u[0]), float(u[1]), float(u[2])))
+                    a = (float(u[0]), float(u[1]), float(u[2]))
+                    if self.models is not None:
+                        a = self.models.command(s, a, snap[s].velocity, snap[s].autopilot,
+                                                2.0 * cfg.limits.a_max)
+                    self.fleet.send_acceleration(s, a)
+                    sent[s] = a
+        if self.models is not None:
+            self.models.observe(t, snap, sent)
         plans: dict[int, list[list[float]]] = {}
         if decision.plan is not None:
             xs = np.asarray(decision.plan.x)
