@@ -94,6 +94,8 @@ class ServiceConfig:
     join_speed: float = 1.0          # m/s speed limit while joining / spreading to land
     land_descent_speed: float = 0.5  # m/s descent of the fleet under the controller
     land_handover_m: float = 1.0     # height above ground where the autopilots take the landing
+    vehicle_model: bool = True       # invert each vehicle's identified gain and drag
+                                     # (service/control/identification.py); False: send as planned
     extra: Mapping[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
@@ -195,7 +197,7 @@ def _coerce(key: str, value: Any) -> Any:
         if value is not None and not isinstance(value, str):
             raise ServiceConfigError(key, value, "must be a string")
         return value
-    if key in {"record", "reengage"}:
+    if key in {"record", "reengage", "vehicle_model"}:
         if not isinstance(value, bool):
             raise ServiceConfigError(key, value, "must be true or false")
         return value

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 from .errors import StubConfigError
+from .response import ResponseModel, preset
 
 AutopilotName = Literal["px4", "ardupilot"]
 AUTOPILOTS: tuple[str, ...] = ("px4", "ardupilot")
@@ -29,6 +30,13 @@ class StubConfig:
     ArduCopter SITL: about 15 s and 37 s after boot, ready about 40 s. None: those proportions
     of ``ready_after_s`` (0.4 and 0.9), so a test that sets only ``ready_after_s`` sees the same
     order of events, shorter.
+
+    How a vehicle answers acceleration setpoints (``response``, see ``sim_sitl_stub.response``):
+    by default each personality flies its autopilot's measured response (PX4: open loop against
+    drag, dead time, hold drift, noisy reported velocity; ArduPilot: jerk limit, dead time,
+    overshoot, keeps its velocity). ``response`` set: every vehicle flies that model instead.
+    ``ideal``: the first-order lag ``tau_s`` with gain 1 and nothing else (the stub before the
+    measurements; overrides ``response``).
     """
 
     autopilot: AutopilotName = "px4"
@@ -48,6 +56,14 @@ class StubConfig:
     signing_key: bytes | None = None
     home_after_s: float | None = None
     origin_after_s: float | None = None
+    ideal: bool = False
+    response: ResponseModel | None = None
+
+    def response_for(self, autopilot: str) -> ResponseModel | None:
+        """The response model a vehicle of ``autopilot`` flies (None: the ideal lag)."""
+        if self.ideal:
+            return None
+        return self.response if self.response is not None else preset(autopilot)
 
     def __post_init__(self) -> None:
         if self.autopilot not in AUTOPILOTS:
@@ -74,6 +90,12 @@ class StubConfig:
             raise StubConfigError(f"StubConfig.packet_loss={self.packet_loss}: must be in [0, 1)")
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise StubConfigError(f"StubConfig.seed={self.seed!r}: must be an int")
+        if not isinstance(self.ideal, bool):
+            raise StubConfigError(f"StubConfig.ideal={self.ideal!r}: must be a bool")
+        if self.response is not None and not isinstance(self.response, ResponseModel):
+            raise StubConfigError(
+                f"StubConfig.response={self.response!r}: expected a ResponseModel or None"
+            )
         if self.signing_key is not None and (
             not isinstance(self.signing_key, bytes) or len(self.signing_key) != 32
         ):
