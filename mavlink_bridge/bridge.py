@@ -33,6 +33,7 @@ from .messages import (
     position_setpoint,
     request_message_params,
     set_message_interval_params,
+    timesync_request,
 )
 from .replay import ReplayTransport
 from .tlog import TlogWriter
@@ -69,8 +70,12 @@ class _LiveVehicles(Mapping[int, VehicleState]):
 class Bridge:
     """The ground side of the fleet's MAVLink traffic. Use ``async with Bridge(config) as b:``."""
 
-    def __init__(self, config: BridgeConfig) -> None:
+    def __init__(self, config: BridgeConfig, clock: Callable[[], float] | None = None) -> None:
         self.config = config
+        # Telemetry stamps and TIMESYNC are in the vehicles' time: with sped-up stubs that runs
+        # time_scale times faster than the wall clock.
+        self.clock: Callable[[], float] = clock or (
+            lambda: time.monotonic() * config.time_scale)
         self._frame = FleetFrame(config.origin)
         self._records: dict[int, VehicleRecord] = {}
         self._addr: dict[int, tuple[Link, Address]] = {}
@@ -127,6 +132,8 @@ class Bridge:
             raise
         self._spawn(self._heartbeat_loop(), "gcs heartbeat")
         self._spawn(self._housekeeping_loop(), "housekeeping")
+        if self.config.timesync_hz > 0:
+            self._spawn(self._timesync_loop(), "timesync")
 
     async def stop(self) -> None:
         tasks = list(self._tasks)
@@ -224,7 +231,7 @@ class Bridge:
         if rec is None:
             if msgid != HEARTBEAT_ID or msg is None or msg.type == MAV_TYPE_GCS:
                 return  # vehicles are found by their autopilot's heartbeat
-            rec = VehicleRecord(sysid, link.name, self._frame)
+            rec = VehicleRecord(sysid, link.name, self._frame, clock=self.clock)
             self._records[sysid] = rec
             self._addr[sysid] = (link, addr)
             rec.handle(msgid, msg)
@@ -286,10 +293,12 @@ class Bridge:
             now = time.monotonic()
             timeout = self.config.heartbeat_timeout_s
             for sysid, rec in self._records.items():
-                if not rec.lost and now - rec.last_heartbeat > timeout:
+                # Lost only when nothing at all is heard: on a 20 % lossy link three 1 Hz
+                # heartbeats in a row go missing every few minutes while positions stream on.
+                if not rec.lost and now - max(rec.last_heartbeat, rec.last_heard) > timeout:
                     rec.lost = True
-                    log.warning("vehicle %d lost: no heartbeat for %.1f s", sysid,
-                                now - rec.last_heartbeat)
+                    log.warning("vehicle %d lost: nothing heard for %.1f s", sysid,
+                                now - rec.last_heard)
                     self._publish("link_lost", sysid, heartbeat_age_s=now - rec.last_heartbeat,
                                   link=rec.link_name)
             if self._tlog is not None:
@@ -297,6 +306,19 @@ class Bridge:
             if now - last_rate_check >= RATE_CHECK_S:
                 last_rate_check = now
                 self._check_rates(now)
+
+    async def _timesync_loop(self) -> None:
+        """TIMESYNC requests to every vehicle: their round trips give the uplink latency and
+        the clock offset (mavlink_bridge.clock)."""
+        period = 1.0 / self.config.timesync_hz
+        while True:
+            await asyncio.sleep(period)
+            for rec in list(self._records.values()):
+                if rec.lost:
+                    continue
+                ts1 = int(self.clock() * 1e9)
+                if self._send(rec, timesync_request(ts1)):
+                    rec.note_timesync_request(ts1)
 
     def _check_rates(self, now: float) -> None:
         """Ask again for telemetry if a vehicle sends positions far below the requested rate."""

@@ -26,6 +26,8 @@ class BridgeConfig:
     tlog_path: Path | None = None
     command_timeout_s: float = 0.5
     command_retries: int = 3
+    time_scale: float = 1.0      # vehicle seconds per wall second (sped-up stubs); clock estimate
+    timesync_hz: float = 1.0     # TIMESYNC round trips per vehicle (uplink latency); 0: none
     parsed_links: tuple[LinkURL, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -46,7 +48,11 @@ class BridgeConfig:
             raise ValueError(f"gcs_system_id must be 1..255, got {self.gcs_system_id}")
         if not 0 <= self.gcs_component_id <= 255:
             raise ValueError(f"gcs_component_id must be 0..255, got {self.gcs_component_id}")
-        for name in ("heartbeat_timeout_s", "telemetry_rate_hz", "command_timeout_s"):
+        if not (isinstance(self.timesync_hz, int | float) and math.isfinite(self.timesync_hz)
+                and self.timesync_hz >= 0):
+            raise ValueError(f"timesync_hz must be a finite number >= 0, got {self.timesync_hz!r}")
+        for name in ("heartbeat_timeout_s", "telemetry_rate_hz", "command_timeout_s",
+                     "time_scale"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")

@@ -42,6 +42,12 @@ def gcs_heartbeat() -> mavlink.MAVLink_heartbeat_message:
                                              mavlink.MAV_STATE_ACTIVE, 3)
 
 
+def timesync_request(ts1_ns: int) -> mavlink.MAVLink_timesync_message:
+    """TIMESYNC request: ``tc1 = 0``, our clock in ``ts1`` (ns); the autopilot answers with its
+    own clock in ``tc1`` and ``ts1`` echoed."""
+    return mavlink.MAVLink_timesync_message(0, int(ts1_ns))
+
+
 def command_long(target_system: int, target_component: int, command: int,
                  params: Sequence[float] = (), confirmation: int = 0,
                  ) -> mavlink.MAVLink_command_long_message:

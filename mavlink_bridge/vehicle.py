@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from .autopilot import Autopilot
+from .clock import ClockSync
 from .codec import MSG_ID, Message
 from .frames import LocalTangentPlane
 
@@ -23,6 +24,7 @@ LandedState = Literal["unknown", "on_ground", "in_air", "takeoff", "landing"]
 LANDED_STATES: tuple[LandedState, ...] = ("unknown", "on_ground", "in_air", "takeoff", "landing")
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 SETPOINT_WINDOW_S = 1.0
+TIMESYNC_PENDING = 8   # requests whose reply we still accept (older ones count as foreign)
 
 
 @dataclass(frozen=True)
@@ -58,6 +60,13 @@ class VehicleState:
     local_offset: tuple[float, float, float] | None = None      # fleet NED of its LOCAL_NED origin
     home: tuple[float, float, float] | None = None              # lat, lon, alt AMSL
     attitude: tuple[float, float, float] | None = None          # roll, pitch, yaw (rad)
+    # Delay awareness, on the bridge clock (vehicle seconds: time.monotonic() * time_scale):
+    fix_time: float | None = None          # when ``position`` was sampled (its time_boot_ms)
+    fix_age_s: float | None = None         # bridge clock at this snapshot - fix_time
+    latency_s: float | None = None         # downlink: arrival - sample time of that fix
+    uplink_latency_s: float | None = None  # GCS -> vehicle, TIMESYNC RTT / 2
+    clock_offset_s: float | None = None    # bridge clock - vehicle boot clock
+    clock_source: str | None = None        # timesync | envelope | None (not known yet)
 
 
 class FleetFrame:
@@ -76,7 +85,8 @@ class FleetFrame:
 class VehicleRecord:
     """Mutable, live state of one vehicle (system id, component 1) on one link."""
 
-    def __init__(self, sysid: int, link_name: str, frame: FleetFrame) -> None:
+    def __init__(self, sysid: int, link_name: str, frame: FleetFrame,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.sysid = sysid
         self.link_name = link_name
         self.frame = frame
@@ -104,6 +114,7 @@ class VehicleRecord:
         self.battery_voltage: float | None = None
         self.battery_remaining: int | None = None
         self.last_heartbeat = time.monotonic()
+        self.last_heard = self.last_heartbeat   # any message: a lossy link still shows life
         self.lost = False
         self.last_position_time = 0.0
         self.no_fix_positions = 0   # GLOBAL_POSITION_INT ignored: lat/lon 0/0 or out of range
@@ -114,6 +125,10 @@ class VehicleRecord:
         self.drops = 0
         self.msg_counts: dict[int, int] = {}
         self.statustexts: deque[tuple[int, str]] = deque(maxlen=50)
+        self.clock = clock
+        self.clock_sync = ClockSync()
+        self.fix_arrival: float | None = None       # bridge clock when ``position`` arrived
+        self._timesync_sent: deque[int] = deque(maxlen=TIMESYNC_PENDING)
 
     # --- snapshot -------------------------------------------------------------------------------
     def setpoint_rate_hz(self, now: float | None = None) -> float:
@@ -128,8 +143,18 @@ class VehicleRecord:
         if len(self.setpoint_times) > 1000:  # bounded even if nobody reads the rate
             self.setpoint_rate_hz(now)
 
+    def note_timesync_request(self, ts1_ns: int) -> None:
+        """A TIMESYNC request (tc1 = 0) with our clock in ``ts1_ns`` went out."""
+        self._timesync_sent.append(ts1_ns)
+
     def state(self) -> VehicleState:
         now = time.monotonic()
+        sync = self.clock_sync.estimate()
+        fix_time = fix_age = latency = None
+        if self.fix_arrival is not None and sync.offset_s is not None:
+            fix_time = self.global_boot_ms * 1e-3 + sync.offset_s
+            fix_age = self.clock() - fix_time
+            latency = self.fix_arrival - fix_time
         return VehicleState(
             sysid=self.sysid, autopilot=self.autopilot.name, mode=self.mode,
             custom_mode=self.custom_mode, armed=self.armed, landed_state=self.landed_state,
@@ -141,7 +166,10 @@ class VehicleRecord:
             setpoint_rate_hz=self.setpoint_rate_hz(now), command_rtt_ms=self.command_rtt_ms,
             packets_in=self.packets_in, packets_out=self.packets_out, drops=self.drops,
             local_position=self.local_position, local_velocity=self.local_velocity,
-            local_offset=self.local_offset, home=self.home, attitude=self.attitude)
+            local_offset=self.local_offset, home=self.home, attitude=self.attitude,
+            fix_time=fix_time, fix_age_s=fix_age, latency_s=latency,
+            uplink_latency_s=sync.uplink_latency_s, clock_offset_s=sync.offset_s,
+            clock_source=sync.source)
 
     def home_alt_amsl(self) -> float | None:
         if self.home is not None:
@@ -161,6 +189,7 @@ class VehicleRecord:
     def handle(self, msgid: int, msg: Message) -> list[tuple[str, dict[str, Any]]]:
         """Apply ``msg``; returns (event kind, data) pairs. Unhandled ids are ignored."""
         self.msg_counts[msgid] = self.msg_counts.get(msgid, 0) + 1
+        self.last_heard = time.monotonic()
         handler = _HANDLERS.get(msgid)
         if handler is None:
             return []
@@ -196,8 +225,23 @@ class VehicleRecord:
         self.velocity = (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01)
         self.global_boot_ms = m.time_boot_ms
         self.last_position_time = time.monotonic()
+        self.fix_arrival = self._stamp(m.time_boot_ms)
+
+    def _stamp(self, time_boot_ms: int) -> float:
+        """Feed a telemetry stamp to the clock estimate; returns its arrival time."""
+        arrival = self.clock()
+        if self.clock_sync.on_sample(time_boot_ms * 1e-3, arrival):
+            self._timesync_sent.clear()
+        return arrival
+
+    def _handle_TIMESYNC(self, m: Message) -> None:
+        if m.tc1 == 0 or m.ts1 not in self._timesync_sent:
+            return  # a request from the vehicle, or a reply to another GCS
+        self._timesync_sent.remove(m.ts1)
+        self.clock_sync.on_timesync(m.ts1 * 1e-9, m.tc1 * 1e-9, self.clock())
 
     def _handle_LOCAL_POSITION_NED(self, m: Message) -> None:
+        self._stamp(m.time_boot_ms)
         self.local_position = (m.x, m.y, m.z)
         self.local_velocity = (m.vx, m.vy, m.vz)
         self.local_boot_ms = m.time_boot_ms
@@ -255,6 +299,7 @@ class VehicleRecord:
             self.battery_remaining = int(m.battery_remaining)
 
     def _handle_ATTITUDE(self, m: Message) -> None:
+        self._stamp(m.time_boot_ms)
         if math.isfinite(m.roll) and math.isfinite(m.pitch) and math.isfinite(m.yaw):
             self.attitude = (m.roll, m.pitch, m.yaw)
 

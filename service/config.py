@@ -64,6 +64,7 @@ class ServiceConfig:
     goal_tolerance_m: float = 1.0
     settle_timeout_s: float = 15.0   # after the reference ends, wait this long for the fleet
     safety_separation_m: float | None = None   # None: 2 * r_drone
+    delay_compensation: bool = True  # predict each fix over its link delay before solving
     extra: Mapping[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
@@ -159,7 +160,7 @@ def _coerce(key: str, value: Any) -> Any:
         if value is not None and not isinstance(value, str):
             raise ServiceConfigError(key, value, "must be a string")
         return value
-    if key == "record":
+    if key in {"record", "delay_compensation"}:
         if not isinstance(value, bool):
             raise ServiceConfigError(key, value, "must be true or false")
         return value

@@ -25,7 +25,18 @@ def vehicle_json(state: Any) -> dict[str, Any]:
                  "setpoint_rate_hz": float(state.setpoint_rate_hz),
                  "packets_in": state.packets_in, "packets_out": state.packets_out,
                  "drops": state.drops, "command_rtt_ms": state.command_rtt_ms},
+        "delay": delay_json(state),
     }
+
+
+def delay_json(state: Any) -> dict[str, Any]:
+    """What the delay compensation knows of one vehicle's link (seconds; None: not known)."""
+    offset = getattr(state, "clock_offset_s", None)
+    return {"latency_s": _finite(getattr(state, "latency_s", None)),
+            "uplink_latency_s": _finite(getattr(state, "uplink_latency_s", None)),
+            "fix_age_s": _finite(getattr(state, "fix_age_s", None)),
+            "clock_offset_known": offset is not None,
+            "clock_source": getattr(state, "clock_source", None)}
 
 
 def _finite(x: float | None) -> float | None:

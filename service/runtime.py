@@ -69,7 +69,8 @@ class Runtime:
         mpc = self.scenario.mpc if self.scenario else MPCConfig()
         if not self.scenario and (config.avoidance or config.formation):
             mpc = replace(mpc, **_scenario_overrides(config))
-        self.settings = ControllerSettings(mpc, config.tick_hz)
+        self.settings = ControllerSettings(mpc, config.tick_hz,
+                                           delay_compensation=config.delay_compensation)
         self.obstacles = ObstacleStore()
         if self.scenario:
             self.obstacles.load_scenario(self.scenario.obstacles)
@@ -111,7 +112,8 @@ class Runtime:
         self.bridge = factory(BridgeConfig(
             links=tuple(self.links), origin=self.config.origin,
             heartbeat_timeout_s=self.config.heartbeat_timeout_s,
-            tlog_path=self.paths.tlog if self.paths else None))
+            tlog_path=self.paths.tlog if self.paths else None,
+            time_scale=self.config.time_scale))
         await self.bridge.start()
         self.worker = SolverWorker(self._solver_factory)
         self.loop = ControlLoop(
@@ -120,7 +122,7 @@ class Runtime:
             tick_hz=self.config.tick_hz, time_scale=self.config.time_scale,
             deadline_fraction=self.config.deadline_fraction, on_tick=self._on_tick,
             on_event=lambda kind, msg, level, vehicle: self.emit(kind, msg, level, vehicle),
-            shadow=self.shadow)
+            shadow=self.shadow, delay_compensation=lambda: self.settings.delay_compensation)
         p = self.settings.config.avoidance_params
         self.loop.metrics.separation_limit_m = (self.config.safety_separation_m
                                                 or 2.0 * p.r_drone)

@@ -56,6 +56,9 @@ def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="explicit | penalty-linear | log-barrier | polyhedral")
     p.add_argument("--formation", choices=("virtual", "consensus"), default=None)
     p.add_argument("--stub-base-port", type=int, default=None, dest="stub_base_port")
+    p.add_argument("--no-delay-compensation", action="store_false", default=None,
+                   dest="delay_compensation",
+                   help="plan from the fixes as received, not predicted over the link delay")
     p.set_defaults(func=serve_main)
     return p
 
@@ -74,7 +77,8 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 _SERVE_KEYS = ("host", "port", "token", "tick_hz", "stub", "autopilot", "links", "scenario",
-               "time_scale", "record_dir", "avoidance", "formation", "stub_base_port")
+               "time_scale", "record_dir", "avoidance", "formation", "stub_base_port",
+               "delay_compensation")
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:

@@ -52,7 +52,9 @@ async def _close_fakes() -> AsyncIterator[None]:
 async def bridge() -> AsyncIterator[Bridge]:
     async with Bridge(BridgeConfig(links=("udpin://127.0.0.1:0",), origin=ORIGIN,
                                    heartbeat_timeout_s=0.6, command_timeout_s=0.1,
-                                   command_retries=0)) as b:
+                                   command_retries=0, timesync_hz=0)) as b:
+        # No TIMESYNC requests here: these tests count exactly what goes out (test_clock and
+        # test_bridge_stub cover the round trips).
         yield b
 
 
@@ -281,7 +283,7 @@ async def test_signing_two_endpoints_share_a_key_third_has_wrong_key() -> None:
 async def test_stop_cancels_tasks_and_closes_sockets() -> None:
     b = Bridge(BridgeConfig(links=("udpin://127.0.0.1:0", "udpout://127.0.0.1:9")))
     await b.start()
-    assert len(b._tasks) == 2
+    assert len(b._tasks) == 3   # GCS heartbeat, housekeeping, TIMESYNC
     await b.stop()
     assert not b._tasks
     assert all(not link.transport.connected for link in b.links)

@@ -137,6 +137,7 @@ class ControllerUpdate(BaseModel):
     weights: WeightsUpdate | None = None
     limits: LimitsUpdate | None = None
     avoidance_params: AvoidanceParamsUpdate | None = None
+    delay_compensation: bool | None = None
     dt: float | None = None
     tick_hz: float | None = None
     methods: list[str] | None = None

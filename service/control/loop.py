@@ -20,6 +20,13 @@ import numpy as np
 from service.control.decision import decide
 from service.control.metrics import LoopMetrics
 from service.control.obstacles import ObstacleRecord, ObstacleStore, lost_vehicle_record
+from service.control.prediction import (
+    DOUBLE_INTEGRATOR,
+    CommandLog,
+    ResponseModel,
+    VehicleDelay,
+    predict_fleet,
+)
 from service.control.recovery import recover_start
 from service.control.solver import SolveRequest, SolverWorker
 from service.mission.plan import FlightPlan
@@ -105,7 +112,8 @@ class ControlLoop:
                  on_tick: Callable[[TickReport], None] = lambda r: None,
                  on_event: Callable[[str, str, str, int | None], None] = lambda *a: None,
                  shadow: bool = False, clock: Callable[[], float] = time.monotonic,
-                 sleep: Callable[[float], Awaitable[None]] = asyncio.sleep) -> None:
+                 sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
+                 delay_compensation: Callable[[], bool] = lambda: True) -> None:
         self.fleet = fleet
         self.demand = demand
         self.obstacles = obstacles
@@ -134,6 +142,11 @@ class ControlLoop:
         self._hold_rot: np.ndarray | None = None
         self._hold_key: tuple[Any, ...] | None = None
         self._cuts: dict[str, Any] = {}      # obstacles cut back last tick (recovery), by id
+        self.delay_compensation = delay_compensation
+        self.commands = CommandLog()         # accelerations sent, by vehicle (service time)
+        # Identified per-vehicle responses (gain, drag, dead time); absent: double integrator.
+        self.response_models: dict[int, ResponseModel] = {}
+        self.lead_s = 0.0                    # last tick's prediction lead (0 when off)
 
     def now(self) -> float:
         """Service time, simulated seconds."""
@@ -194,6 +207,32 @@ class ControlLoop:
             self._plan_age = age
             self._plan_ids = sysids
 
+    def _predict(self, snap: Mapping[int, Any], sysids: tuple[int, ...], x0: np.ndarray,
+                 t: float, mono: float) -> tuple[np.ndarray, float]:
+        """Delay compensation: the measured states moved from their fixes' sample times to when
+        this tick's setpoints take effect (service.control.prediction); returns them and that
+        lead (s). Off, or nothing known about the delays: the fixes as they are, lead 0."""
+        if not self.delay_compensation():
+            self.lead_s = 0.0
+            return x0, 0.0
+        delays = []
+        for s in sysids:
+            st = snap[s]
+            age = getattr(st, "fix_age_s", None)
+            if age is None:   # clock offset not known yet: at least the time since arrival
+                age = self._age(st, mono) * self.time_scale
+            uplink = getattr(st, "uplink_latency_s", None)
+            if uplink is None:   # no TIMESYNC answers: assume a symmetric link
+                uplink = getattr(st, "latency_s", None) or 0.0
+            delays.append(VehicleDelay(max(0.0, age), max(0.0, uplink),
+                                       self.response_models.get(s, DOUBLE_INTEGRATOR)))
+        out, lead = predict_fleet(x0, t, delays, [self.commands.commands(s) for s in sysids])
+        if not np.all(np.isfinite(out)):
+            self.lead_s = 0.0
+            return x0, 0.0
+        self.lead_s = lead
+        return out, lead
+
     def _forget_plan(self) -> None:
         self._plan = None
         self._plan_age = 0
@@ -208,6 +247,7 @@ class ControlLoop:
         if not self.shadow:
             for sysid, pos in demand.hold.items():
                 self.fleet.send_position_hold(sysid, pos)
+                self.commands.forget(sysid)
         plan = demand.plan
         mono = time.monotonic()
         cfg = replace(self.mpc_config(), dt=self.dt)
@@ -230,15 +270,19 @@ class ControlLoop:
             return report
 
         x0 = np.array([[*snap[s].position, *snap[s].velocity] for s in sysids], float)
-        x0_solve = clip_speed(x0, cfg.limits.v_max)
+        # Plan from where the vehicles will be when this tick's setpoints act (measured x0 stays
+        # for the metrics); the reference and moving obstacles are taken at that time too.
+        x0_plan, lead = self._predict(snap, sysids, x0, t, mono)
+        x0_solve = clip_speed(x0_plan, cfg.limits.v_max)
         u_prev = np.array([self._u_prev.get(s, np.zeros(3)) for s in sysids], float)
-        ref_pos, ref_vel = reference_window(plan.reference, demand.t_ref, cfg.dt, cfg.horizon)
+        ref_pos, ref_vel = reference_window(plan.reference, demand.t_ref + lead, cfg.dt,
+                                            cfg.horizon)
         offsets = plan.offsets_for(sysids)
         formation = FormationSpec(offsets=offsets)
-        mpc_obstacles = [rec.to_mpc() for rec in obstacles_now]
-        visible_list = sensed(mpc_obstacles, x0[:, :3], cfg.avoidance_params.sensing_range)
+        mpc_obstacles = [(rec.at(t + lead) if lead else rec).to_mpc() for rec in obstacles_now]
+        visible_list = sensed(mpc_obstacles, x0_plan[:, :3], cfg.avoidance_params.sensing_range)
         cuts: dict[str, Any] = {}
-        recovered, notes = recover_start(list(visible_list), x0[:, :3],
+        recovered, notes = recover_start(list(visible_list), x0_plan[:, :3],
                                          cfg.avoidance_params.r_drone,
                                          cfg.avoidance_params.margin, self._cuts, cuts)
         self._cuts = cuts
@@ -283,7 +327,7 @@ class ControlLoop:
             self.on_event("solver_failure", f"solve failed: {why}", "warning", None)
         elif not late:
             self._failures = 0
-        decision = decide(result, late=late, error=error, previous=self._plan, x0=x0,
+        decision = decide(result, late=late, error=error, previous=self._plan, x0=x0_plan,
                           limits=cfg.limits, dt=cfg.dt, previous_age=self._plan_age,
                           max_age=cfg.control_horizon, obstacles=visible,
                           clear_m=cfg.avoidance_params.r_drone)
@@ -305,6 +349,7 @@ class ControlLoop:
                 self._u_prev[s] = u
                 if not self.shadow:
                     self.fleet.send_acceleration(s, (float(u[0]), float(u[1]), float(u[2])))
+                self.commands.record(s, self.now(), u)
         plans: dict[int, list[list[float]]] = {}
         if decision.plan is not None:
             xs = np.asarray(decision.plan.x)

@@ -24,8 +24,10 @@ class SettingsError(InvalidField):
 
 
 class ControllerSettings:
-    def __init__(self, config: MPCConfig, tick_hz: float) -> None:
+    def __init__(self, config: MPCConfig, tick_hz: float, delay_compensation: bool = True) -> None:
         self.tick_hz = tick_hz
+        # Predict each fix over its link delay before solving (service.control.prediction).
+        self.delay_compensation = delay_compensation
         self._config = replace(config, dt=1.0 / tick_hz)
         self.version = 0
 
@@ -36,10 +38,15 @@ class ControllerSettings:
     def update(self, changes: Mapping[str, Any]) -> MPCConfig:
         cfg = self._config
         top: dict[str, Any] = {}
+        delay_compensation = self.delay_compensation
         for key, value in changes.items():
             if value is None:
                 continue
-            if key in _GROUPS:
+            if key == "delay_compensation":
+                if not isinstance(value, bool):
+                    raise SettingsError(key, f"must be true or false, got {value!r}")
+                delay_compensation = value
+            elif key in _GROUPS:
                 group = getattr(cfg, key)
                 known = {f.name for f in fields(group)}
                 for sub in value:
@@ -64,6 +71,7 @@ class ControllerSettings:
             name = next((k for k in top if k in str(exc)), next(iter(top), "controller"))
             raise SettingsError(name, str(exc)) from exc
         self._config = new
+        self.delay_compensation = delay_compensation
         self.version += 1
         return new
 
@@ -81,4 +89,5 @@ class ControllerSettings:
             "avoidance_params": {k: (v if not isinstance(v, float) or math.isfinite(v) else None)
                                  for k, v in asdict(cfg.avoidance_params).items()},
             "methods": list(AVOIDANCE_METHODS),
+            "delay_compensation": self.delay_compensation,
         }
