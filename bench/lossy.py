@@ -34,7 +34,7 @@ class Flight:
     formation_rms_m: float | None
     late_solves: int
     brakes: int
-    solve_p99_ms: float | None
+    solve_p95_ms: float | None
     links_lost: int
 
 
@@ -89,7 +89,7 @@ async def fly(*, base_port: int, loss: float, latency: float, wind: tuple[float,
         await stubs.wait()
     rms = math.sqrt(sum(e * e for e in errors) / len(errors)) if errors else None
     return Flight(reached, met["collisions"], met["worst_separation_m"], met["worst_clearance_m"],
-                  rms, met["late_solves"], met["fallbacks"]["brake"], met["solve_ms"].get("p99"),
+                  rms, met["late_solves"], met["fallbacks"]["brake"], met["solve_ms"].get("p95"),
                   lost)
 
 
@@ -110,7 +110,7 @@ async def main_async(args: argparse.Namespace) -> None:
         print(f"run {i}: {f}", flush=True)
         flights.append(f)
     for key in ("collisions", "worst_separation_m", "worst_clearance_m", "formation_rms_m",
-                "late_solves", "brakes", "solve_p99_ms", "links_lost"):
+                "late_solves", "brakes", "solve_p95_ms", "links_lost"):
         print(_summary(key, [getattr(f, key) for f in flights]))
     print(f"reached goal: {sum(f.reached for f in flights)}/{len(flights)}")
 

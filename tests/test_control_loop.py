@@ -285,3 +285,35 @@ async def test_silent_vehicle_is_flown_around_after_half_a_second_of_vehicle_tim
     finally:
         release.set()
         worker.close()
+
+
+@dataclass(frozen=True)
+class DelayedState(State):
+    fix_age_s: float = 0.3            # the fix was sampled 0.3 s before the snapshot
+    uplink_latency_s: float = 0.2
+
+
+async def test_states_are_predicted_over_the_link_delay_before_the_solve():
+    loop, fleet, worker, release, _ = make_loop(["ok", "ok", "ok"])
+    now = [0.0]
+    loop.clock = lambda: loop._start + now[0]
+    fleet.states = {s: DelayedState(s, st.position, st.velocity)
+                    for s, st in fleet.states.items()}
+    try:
+        # No command sent yet: the fix coasts from its sample time (-0.3 s) to when this tick's
+        # setpoint acts (+0.2 s); the scripted solver's plan starts at the state it was given.
+        report = await loop.step()
+        assert loop.lead_s == pytest.approx(0.2)
+        assert report.plans[1][0][0] == pytest.approx(0.5 * 0.5, abs=1e-3)
+        # Next tick: tick 0's input (0.25 m/s² north and down) acts from 0.2 s, for 0.1 s.
+        now[0] = 0.1
+        report = await loop.step()
+        assert report.plans[1][0][0] == pytest.approx(0.25 + 0.5 * 0.25 * 0.1**2, abs=1e-3)
+        assert report.plans[2][0][2] == pytest.approx(-5.0 + 0.5 * 0.25 * 0.1**2, abs=1e-3)
+        loop.delay_compensation = lambda: False
+        now[0] = 0.2
+        report = await loop.step()
+        assert loop.lead_s == 0.0 and report.plans[1][0][0] == pytest.approx(0.0, abs=1e-3)
+    finally:
+        release.set()
+        worker.close()
