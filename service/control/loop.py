@@ -207,6 +207,18 @@ class ControlLoop:
             self._plan_age = age
             self._plan_ids = sysids
 
+    def _fix_ages(self, snap: Mapping[int, Any], sysids: tuple[int, ...],
+                  mono: float) -> list[float]:
+        """Simulated seconds since each fix was sampled (its autopilot time stamp on the bridge
+        clock; until the clock offset is known, at least the time since it arrived)."""
+        ages = []
+        for s in sysids:
+            age = getattr(snap[s], "fix_age_s", None)
+            if age is None:
+                age = self._age(snap[s], mono) * self.time_scale
+            ages.append(max(0.0, float(age)))
+        return ages
+
     def _predict(self, snap: Mapping[int, Any], sysids: tuple[int, ...], x0: np.ndarray,
                  t: float, mono: float) -> tuple[np.ndarray, float]:
         """Delay compensation: the measured states moved from their fixes' sample times to when
@@ -216,15 +228,12 @@ class ControlLoop:
             self.lead_s = 0.0
             return x0, 0.0
         delays = []
-        for s in sysids:
+        for s, age in zip(sysids, self._fix_ages(snap, sysids, mono), strict=True):
             st = snap[s]
-            age = getattr(st, "fix_age_s", None)
-            if age is None:   # clock offset not known yet: at least the time since arrival
-                age = self._age(st, mono) * self.time_scale
             uplink = getattr(st, "uplink_latency_s", None)
             if uplink is None:   # no TIMESYNC answers: assume a symmetric link
                 uplink = getattr(st, "latency_s", None) or 0.0
-            delays.append(VehicleDelay(max(0.0, age), max(0.0, uplink),
+            delays.append(VehicleDelay(age, max(0.0, uplink),
                                        self.response_models.get(s, DOUBLE_INTEGRATOR)))
         out, lead = predict_fleet(x0, t, delays, [self.commands.commands(s) for s in sysids])
         if not np.all(np.isfinite(out)):
@@ -367,7 +376,12 @@ class ControlLoop:
         if key != self._hold_key:
             self._hold_rot, self._hold_key = None, key
         rots = rotations_along(ref_vel, self._hold_rot)
-        desired = desired_states(formation, ref_pos[:1], ref_vel[:1], self._hold_rot)[0, :, :3]
+        # Formation error of what was measured, against the reference when it was measured: the
+        # fixes are a link delay old, the planning window starts a lead ahead of now.
+        ages = self._fix_ages(snap, sysids, mono)
+        ref_fix_pos, ref_fix_vel = reference_window(
+            plan.reference, demand.t_ref - float(np.mean(ages)), cfg.dt, 0)
+        desired = desired_states(formation, ref_fix_pos, ref_fix_vel, self._hold_rot)[0, :, :3]
         self._hold_rot = rots[min(1, len(rots) - 1)]
         self.metrics.formation_error_m = float(np.linalg.norm(positions - desired, axis=1).mean())
         self.metrics.ticks += 1
