@@ -96,6 +96,7 @@ class ServiceConfig:
     land_handover_m: float = 1.0     # height above ground where the autopilots take the landing
     vehicle_model: bool = True       # invert each vehicle's identified gain and drag
                                      # (service/control/identification.py); False: send as planned
+    delay_compensation: bool = True  # predict each fix over its link delay before solving
     extra: Mapping[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
@@ -197,7 +198,7 @@ def _coerce(key: str, value: Any) -> Any:
         if value is not None and not isinstance(value, str):
             raise ServiceConfigError(key, value, "must be a string")
         return value
-    if key in {"record", "reengage", "vehicle_model"}:
+    if key in {"record", "reengage", "vehicle_model", "delay_compensation"}:
         if not isinstance(value, bool):
             raise ServiceConfigError(key, value, "must be true or false")
         return value

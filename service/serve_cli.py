@@ -67,6 +67,9 @@ def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-vehicle-model", action="store_const", const=False, default=None,
                    dest="vehicle_model", help="send the planned accelerations unchanged instead "
                    "of inverting each vehicle's identified gain and drag")
+    p.add_argument("--no-delay-compensation", action="store_false", default=None,
+                   dest="delay_compensation",
+                   help="plan from the fixes as received, not predicted over the link delay")
     p.set_defaults(func=serve_main)
     return p
 
@@ -86,7 +89,7 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 _SERVE_KEYS = ("host", "port", "token", "tick_hz", "stub", "autopilot", "links", "scenario",
                "time_scale", "record_dir", "avoidance", "formation", "stub_base_port", "mission",
-               "vehicle_model")
+               "vehicle_model", "delay_compensation")
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:

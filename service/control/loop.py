@@ -21,6 +21,13 @@ from service.control.decision import decide
 from service.control.identification import VehicleModels
 from service.control.metrics import LoopMetrics
 from service.control.obstacles import ObstacleRecord, ObstacleStore, lost_vehicle_record
+from service.control.prediction import (
+    DOUBLE_INTEGRATOR,
+    CommandLog,
+    ResponseModel,
+    VehicleDelay,
+    predict_fleet,
+)
 from service.control.recovery import recover_start
 from service.control.solver import SolveRequest, SolverWorker
 from service.mission.plan import FlightPlan
@@ -114,7 +121,8 @@ class ControlLoop:
                  on_event: Callable[[str, str, str, int | None], None] = lambda *a: None,
                  shadow: bool = False, clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
-                 models: VehicleModels | None = None) -> None:
+                 models: VehicleModels | None = None,
+                 delay_compensation: Callable[[], bool] = lambda: True) -> None:
         self.fleet = fleet
         # Each vehicle's identified response (None: send the planned accelerations as they are).
         self.models = models
@@ -145,6 +153,11 @@ class ControlLoop:
         self._hold_rot: np.ndarray | None = None
         self._hold_key: tuple[Any, ...] | None = None
         self._cuts: dict[str, Any] = {}      # obstacles cut back last tick (recovery), by id
+        self.delay_compensation = delay_compensation
+        self.commands = CommandLog()         # accelerations sent, by vehicle (service time)
+        # Identified per-vehicle responses (gain, drag, dead time); absent: double integrator.
+        self.response_models: dict[int, ResponseModel] = {}
+        self.lead_s = 0.0                    # last tick's prediction lead (0 when off)
 
     def now(self) -> float:
         """Service time, simulated seconds."""
@@ -205,6 +218,41 @@ class ControlLoop:
             self._plan_age = age
             self._plan_ids = sysids
 
+    def _fix_ages(self, snap: Mapping[int, Any], sysids: tuple[int, ...],
+                  mono: float) -> list[float]:
+        """Simulated seconds since each fix was sampled (its autopilot time stamp on the bridge
+        clock; until the clock offset is known, at least the time since it arrived)."""
+        ages = []
+        for s in sysids:
+            age = getattr(snap[s], "fix_age_s", None)
+            if age is None:
+                age = self._age(snap[s], mono) * self.time_scale
+            ages.append(max(0.0, float(age)))
+        return ages
+
+    def _predict(self, snap: Mapping[int, Any], sysids: tuple[int, ...], x0: np.ndarray,
+                 t: float, mono: float) -> tuple[np.ndarray, float]:
+        """Delay compensation: the measured states moved from their fixes' sample times to when
+        this tick's setpoints take effect (service.control.prediction); returns them and that
+        lead (s). Off, or nothing known about the delays: the fixes as they are, lead 0."""
+        if not self.delay_compensation():
+            self.lead_s = 0.0
+            return x0, 0.0
+        delays = []
+        for s, age in zip(sysids, self._fix_ages(snap, sysids, mono), strict=True):
+            st = snap[s]
+            uplink = getattr(st, "uplink_latency_s", None)
+            if uplink is None:   # no TIMESYNC answers: assume a symmetric link
+                uplink = getattr(st, "latency_s", None) or 0.0
+            delays.append(VehicleDelay(age, max(0.0, uplink),
+                                       self.response_models.get(s, DOUBLE_INTEGRATOR)))
+        out, lead = predict_fleet(x0, t, delays, [self.commands.commands(s) for s in sysids])
+        if not np.all(np.isfinite(out)):
+            self.lead_s = 0.0
+            return x0, 0.0
+        self.lead_s = lead
+        return out, lead
+
     def _forget_plan(self) -> None:
         self._plan = None
         self._plan_age = 0
@@ -237,6 +285,7 @@ class ControlLoop:
                 except Exception as exc:   # e.g. its local-frame offset is not known yet
                     self.on_event("fallback", f"vehicle {sysid}: no position hold sent: {exc}",
                                   "warning", sysid)
+                self.commands.forget(sysid)
         plan = demand.plan
         mono = time.monotonic()
         cfg = replace(self.mpc_config(), dt=self.dt)
@@ -266,15 +315,19 @@ class ControlLoop:
             return report
 
         x0 = np.array([[*snap[s].position, *snap[s].velocity] for s in sysids], float)
-        x0_solve = clip_speed(x0, cfg.limits.v_max)
+        # Plan from where the vehicles will be when this tick's setpoints act (measured x0 stays
+        # for the metrics); the reference and moving obstacles are taken at that time too.
+        x0_plan, lead = self._predict(snap, sysids, x0, t, mono)
+        x0_solve = clip_speed(x0_plan, cfg.limits.v_max)
         u_prev = np.array([self._u_prev.get(s, np.zeros(3)) for s in sysids], float)
-        ref_pos, ref_vel = reference_window(plan.reference, demand.t_ref, cfg.dt, cfg.horizon)
+        ref_pos, ref_vel = reference_window(plan.reference, demand.t_ref + lead, cfg.dt,
+                                            cfg.horizon)
         offsets = plan.offsets_for(sysids)
         formation = FormationSpec(offsets=offsets)
-        mpc_obstacles = [rec.to_mpc() for rec in obstacles_now]
-        visible_list = sensed(mpc_obstacles, x0[:, :3], cfg.avoidance_params.sensing_range)
+        mpc_obstacles = [(rec.at(t + lead) if lead else rec).to_mpc() for rec in obstacles_now]
+        visible_list = sensed(mpc_obstacles, x0_plan[:, :3], cfg.avoidance_params.sensing_range)
         cuts: dict[str, Any] = {}
-        recovered, notes = recover_start(list(visible_list), x0[:, :3],
+        recovered, notes = recover_start(list(visible_list), x0_plan[:, :3],
                                          cfg.avoidance_params.r_drone,
                                          cfg.avoidance_params.margin, self._cuts, cuts)
         self._cuts = cuts
@@ -319,7 +372,7 @@ class ControlLoop:
             self.on_event("solver_failure", f"solve failed: {why}", "warning", None)
         elif not late:
             self._failures = 0
-        decision = decide(result, late=late, error=error, previous=self._plan, x0=x0,
+        decision = decide(result, late=late, error=error, previous=self._plan, x0=x0_plan,
                           limits=cfg.limits, dt=cfg.dt, previous_age=self._plan_age,
                           max_age=cfg.control_horizon, obstacles=visible,
                           clear_m=cfg.avoidance_params.r_drone)
@@ -352,6 +405,7 @@ class ControlLoop:
                                       "warning", s)
                         continue
                     sent[s] = a
+                self.commands.record(s, self.now(), u)
         if self.models is not None:
             self.models.observe(t, snap, sent)
         plans: dict[int, list[list[float]]] = {}
@@ -372,7 +426,12 @@ class ControlLoop:
         if key != self._hold_key:
             self._hold_rot, self._hold_key = None, key
         rots = rotations_along(ref_vel, self._hold_rot)
-        desired = desired_states(formation, ref_pos[:1], ref_vel[:1], self._hold_rot)[0, :, :3]
+        # Formation error of what was measured, against the reference when it was measured: the
+        # fixes are a link delay old, the planning window starts a lead ahead of now.
+        ages = self._fix_ages(snap, sysids, mono)
+        ref_fix_pos, ref_fix_vel = reference_window(
+            plan.reference, demand.t_ref - float(np.mean(ages)), cfg.dt, 0)
+        desired = desired_states(formation, ref_fix_pos, ref_fix_vel, self._hold_rot)[0, :, :3]
         self._hold_rot = rots[min(1, len(rots) - 1)]
         self.metrics.formation_error_m = float(np.linalg.norm(positions - desired, axis=1).mean())
         self.metrics.ticks += 1
