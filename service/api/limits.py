@@ -2,16 +2,28 @@
 
 ``Content-Length`` over the cap is refused at once; a chunked body is counted as it streams and
 refused as soon as it passes the cap, so neither memory nor parse time grows with what a client
-sends. With the cap at 1 MiB the largest body the API accepts parses and validates in a few
-milliseconds, short against the 100 ms control tick that shares the event loop.
+sends. The largest body within the cap parses and validates in a few milliseconds, short
+against the 100 ms control tick that shares the event loop (bench/api_parse.py).
+
+A flood of such bodies would still add up: one client sending them back to back kept the loop
+busy enough to slow the tick from 10 to 6.6 Hz. Large bodies are therefore handled one at a
+time, each followed by a pause of (1 / LARGE_SHARE - 1) times what it took, so that however many
+arrive, handling them takes at most LARGE_SHARE of the loop's time. (A thread would not help:
+``json.loads`` and pydantic hold the GIL while they run.)
 """
 
 from __future__ import annotations
 
+import asyncio
 import json
+import time
 from typing import Any
 
 from service.bounds import BODY_MAX_BYTES
+
+LARGE_BODY_BYTES = 16_384        # a mission of ~300 waypoints; smaller bodies pass straight on
+LARGE_SHARE = 0.25               # of the event loop's time, at most, for large bodies
+PAUSE_MAX_S = 0.5
 
 Scope = dict[str, Any]
 Message = dict[str, Any]
@@ -21,6 +33,7 @@ class BodyLimit:
     def __init__(self, app: Any, max_bytes: int = BODY_MAX_BYTES) -> None:
         self.app = app
         self.max_bytes = max_bytes
+        self._large = asyncio.Lock()
 
     async def _refuse(self, send: Any) -> None:
         body = json.dumps({"detail": f"request body larger than {self.max_bytes} bytes"}).encode()
@@ -68,4 +81,11 @@ class BodyLimit:
                 return {"type": "http.request", "body": body, "more_body": False}
             return await receive()
 
-        await self.app(scope, replay, send)
+        if size <= LARGE_BODY_BYTES:
+            await self.app(scope, replay, send)
+            return
+        async with self._large:
+            t0 = time.perf_counter()
+            await self.app(scope, replay, send)
+            spent = time.perf_counter() - t0
+            await asyncio.sleep(min(PAUSE_MAX_S, spent * (1.0 / LARGE_SHARE - 1.0)))
