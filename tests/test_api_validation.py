@@ -195,10 +195,13 @@ def test_counts_are_capped(http):
     assert r.status_code == 422 and ("body", "vertices") in locs(r)
 
 
-def test_deep_nesting_is_a_client_error(http):
-    for text in ("[" * 100_000 + "]" * 100_000, '{"a":' * 20_000 + "1" + "}" * 20_000):
+def test_deep_nesting_and_unreadable_bodies_are_client_errors(http):
+    for text in ("[" * 100_000 + "]" * 100_000, '{"a":' * 20_000 + "1" + "}" * 20_000,
+                 b"\xff\xfe{", b'{"altitude_m": 1' + b"0" * 5000 + b"}", b"\x00"):
         for path in ("/api/mission", "/api/controller"):
-            check(send(http, "PUT", path, text))
+            r = send(http, "PUT", path, text)
+            check(r)
+            assert 400 <= r.status_code < 500
 
 
 # ---- property tests: any JSON text to any route -----------------------------------------------
