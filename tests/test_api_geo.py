@@ -100,6 +100,8 @@ def test_put_mission_with_a_qgc_plan(http):
     r = http.put("/api/mission", json={"plan": SQUARE, "waypoints": [
         {"position": [0, 0, -5], "speed": 1}]})
     assert r.status_code == 422 and "not both" in r.text
+    r = http.put("/api/mission", json={"plan": SQUARE, "type": "case2"})
+    assert r.status_code == 422 and "waypoints mission" in r.text
 
 
 def test_serve_mission_plan_applied_once_the_origin_is_known(live, http):

@@ -119,6 +119,8 @@ class MissionIn(Input):
     def _plan_or_waypoints(self) -> MissionIn:
         if self.plan is not None and self.waypoints:
             raise ValueError("give either plan or waypoints, not both")
+        if self.plan is not None and self.type != "waypoints":
+            raise ValueError(f"a plan is a waypoints mission, not {self.type!r}")
         if self.plan is None and self.altitude_m is None:
             raise ValueError("altitude_m is required (unless a plan gives the path)")
         return self
