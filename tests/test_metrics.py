@@ -7,6 +7,7 @@ import pytest
 
 from service.mpc import Cylinder, Prism
 from service.simulation import Trajectory, clearance_report, fleet_metrics, separation_report
+from service.simulation.metrics import METRIC_KEYS, formation_report
 
 R = 0.3
 
@@ -128,3 +129,41 @@ def test_fleet_metrics_completion_and_time_to_goal() -> None:
         solve_times_s=[0.001], solver_failures=0, fallbacks={},
     )
     assert m_far["completed"] is False and m_far["time_to_goal_s"] is None
+
+
+def test_formation_error_ignores_a_common_translation_and_the_join_trip() -> None:
+    times = np.arange(6) * 1.0
+    slots = np.array([[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0]])
+    desired = np.tile(slots, (6, 1, 1))
+    # The whole formation lags 3 m behind: shape intact, so no formation error.
+    join, rms = formation_report(times, desired + np.array([3.0, 0.0, 0.0]), desired, 0.5)
+    assert join == 0.0 and rms == pytest.approx(0.0, abs=1e-12)
+    # Goal-offset start (crossing/swap): drones far from their slots, converging by tick 3, then
+    # one drone 0.3 m off its slot for the rest of the run.
+    positions = desired.copy()
+    positions[:3, 0] += [[10.0, 0.0, 0.0], [5.0, 0.0, 0.0], [1.0, 0.0, 0.0]]
+    positions[:3, 1] -= [[10.0, 0.0, 0.0], [5.0, 0.0, 0.0], [1.0, 0.0, 0.0]]
+    positions[3:, 2] += [0.3, 0.0, 0.0]
+    join, rms = formation_report(times, positions, desired, 0.5)
+    assert join == 3.0
+    # Drone 2 off by (0.3, 0, 0): after removing the mean (0.1, 0, 0) the errors are 0.1, 0.1,
+    # 0.2 m, at each of the 3 ticks from the join on.
+    assert rms == pytest.approx(math.sqrt((0.1**2 + 0.1**2 + 0.2**2) / 3))
+    never, none = formation_report(times, np.zeros_like(desired), desired, 0.5)  # all at one point
+    assert (never, none) == (None, None)
+
+
+def test_fleet_metrics_reports_shape_error_after_join_and_tracking_error_over_the_run() -> None:
+    h, n_seg = 0.1, 50
+    traj = _trajectory([[0.0, 0.0, 0.0]], [[0.0, 0.0, 0.0]], np.zeros((n_seg, 1, 3)), h)
+    desired = np.tile([1.0, 0.0, 0.0], (n_seg + 1, 1, 1))
+    m = fleet_metrics(
+        trajectory=traj, tick_times=traj.t, tick_states=traj.x, desired_positions=desired,
+        inputs=np.ones((n_seg, 1, 3)), dt=h, obstacles=[], r_drone=R, goal_tolerance_m=0.2,
+        solve_times_s=[0.001], solver_failures=0, fallbacks={},
+    )
+    # One drone is always its own formation: joined at once, no shape error; 1 m off its slot.
+    assert m["formation_join_s"] == 0.0 and m["formation_error_rms_m"] == 0.0
+    assert m["tracking_error_rms_m"] == pytest.approx(1.0)
+    for key in METRIC_KEYS:
+        assert key in m

@@ -3,8 +3,9 @@
 Each run is simulated once (module-scoped fixture) and must: complete (every drone within the goal
 tolerance of its final formation position), have zero collision events, keep clearance >= 0 and
 separation >= 2 R_drone in continuous time (between the samples too), end with a final formation
-error below FINAL_ERROR_M and keep the RMS formation error over the whole run below RMS_ERROR_M
-(the formation is broken only to avoid obstacles, as in the paper).
+error below FINAL_ERROR_M, start in formation (joined at t = 0) and keep the RMS shape error
+below RMS_ERROR_M, as well as the RMS tracking error (the formation is broken only to avoid
+obstacles, as in the paper).
 """
 
 import pytest
@@ -58,7 +59,9 @@ def test_formation_is_kept(run) -> None:
     _, result = run
     m = result.metrics
     assert m["formation_error_final_m"] < FINAL_ERROR_M, m
+    assert m["formation_join_s"] == 0.0, m  # both cases start on the formation
     assert m["formation_error_rms_m"] < RMS_ERROR_M, m
+    assert m["tracking_error_rms_m"] < RMS_ERROR_M, m
 
 
 def test_obstacles_were_actually_in_the_way(run) -> None:

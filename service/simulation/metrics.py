@@ -10,6 +10,21 @@ Definitions (all distances in metres, between centres unless stated):
 * a collision *event* is a maximal stretch of time during which one pair (or one drone and one
   obstacle) stays in collision; ``collisions`` counts events, not samples.
 
+Formation error (goal-offset scenarios such as ``crossing`` and ``swap`` start the drones far
+from their slots, so the distance to the slot measures the trip, not the formation):
+
+* shape error of drone i at a tick: its offset from its desired position (paper Eq. 3) after
+  removing the fleet's common offset, ``|(p_i - d_i) - mean_j (p_j - d_j)|``. A formation that is
+  translated as a whole (lagging or leading the reference) has no shape error.
+* the formation has *joined* at the first tick at which every drone's shape error is within
+  ``goal_tolerance_m`` (``formation_join_s``; 0 when the drones start in formation, None if the
+  formation never forms).
+* ``formation_error_rms_m``: RMS shape error over drones and the ticks from the join on (None if
+  never joined): how well the fleet holds its shape once it has it.
+* ``tracking_error_rms_m``: RMS of ``|p_i - d_i|`` over the whole run (what
+  ``formation_error_rms_m`` used to be: includes the common lag and the join trip).
+* ``formation_error_final_m``: the largest ``|p_i - d_i|`` at the last tick.
+
 The minima are taken over the exact piecewise-quadratic trajectory of the plant, not only at the
 samples. For each segment a Lipschitz lower bound of the distance is computed from its endpoint
 values and the largest relative speed on it, ``(d0 + d1 - L h) / 2`` (the speed is linear on a
@@ -35,6 +50,7 @@ __all__ = [
     "REFINE_POINTS",
     "clearance_report",
     "fleet_metrics",
+    "formation_report",
     "separation_report",
 ]
 
@@ -47,6 +63,8 @@ METRIC_KEYS = (
     "min_clearance_m",
     "formation_error_rms_m",
     "formation_error_final_m",
+    "formation_join_s",
+    "tracking_error_rms_m",
     "time_to_goal_s",
     "control_effort",
     "solve_ms_median",
@@ -150,6 +168,22 @@ def clearance_report(
     return _refine(traj, distance_end, speed_end, 0.0, distance_at)
 
 
+def formation_report(
+    tick_times: np.ndarray, positions: np.ndarray, desired: np.ndarray, join_tolerance_m: float
+) -> tuple[float | None, float | None]:
+    """(join time, RMS shape error from the join on), see the module docstring.
+
+    ``positions`` and ``desired`` are (T + 1, N, 3) at ``tick_times``.
+    """
+    offset = positions - desired
+    shape = np.linalg.norm(offset - offset.mean(axis=1, keepdims=True), axis=-1)  # (T + 1, N)
+    formed = np.nonzero(np.all(shape <= join_tolerance_m, axis=1))[0]
+    if formed.size == 0:
+        return None, None
+    first = int(formed[0])
+    return float(tick_times[first]), float(np.sqrt(np.mean(shape[first:] ** 2)))
+
+
 def fleet_metrics(
     *,
     trajectory: Trajectory,
@@ -183,6 +217,9 @@ def fleet_metrics(
         first = 0 if last_out.size == 0 else int(last_out[-1]) + 1
         time_to_goal = float(tick_times[first])
     collisions = sep_events + clear_events
+    join_s, shape_rms = formation_report(
+        tick_times, tick_states[..., :3], desired_positions, goal_tolerance_m
+    )
     solve_ms = np.asarray(solve_times_s, dtype=float) * 1e3
     return {
         "completed": bool(at_goal[-1] and collisions == 0),
@@ -191,8 +228,10 @@ def fleet_metrics(
         "obstacle_collisions": clear_events,
         "min_separation_m": min_sep,
         "min_clearance_m": min_clear,
-        "formation_error_rms_m": float(np.sqrt(np.mean(error**2))),
+        "formation_error_rms_m": shape_rms,
         "formation_error_final_m": float(error[-1].max()),
+        "formation_join_s": join_s,
+        "tracking_error_rms_m": float(np.sqrt(np.mean(error**2))),
         "time_to_goal_s": time_to_goal,
         "control_effort": float(np.sum(inputs**2) * dt),
         "solve_ms_median": float(np.median(solve_ms)) if solve_ms.size else math.nan,
