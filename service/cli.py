@@ -161,7 +161,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     if args.plot is not None:
         from service.plotting import save_plot
 
-        save_plot(result, args.plot)
+        save_plot(result, args.plot, r_drone=scenario.mpc.avoidance_params.r_drone)
     ok = bool(result.metrics["completed"]) and result.metrics["collisions"] == 0
     return EXIT_OK if ok else EXIT_FAILED
 
