@@ -115,11 +115,12 @@ async def stop_process(proc: asyncio.subprocess.Process | None) -> None:
 
 def startup_errors() -> tuple[type[Exception], ...]:
     """Errors that mean the command line or a file named on it is wrong: one line, exit 2."""
-    from mavlink_bridge.errors import LinkURLError
+    from mavlink_bridge.errors import LinkError, LinkURLError
     from service.mpc.errors import MPCError
     from service.scenario import ScenarioError
 
-    return (ServiceConfigError, ScenarioError, LinkURLError, MPCError)
+    # LinkError: a vehicle link that cannot be opened (UDP port in use, no such serial device).
+    return (ServiceConfigError, ScenarioError, LinkURLError, LinkError, MPCError)
 
 
 def check_serve_config(config: ServiceConfig) -> None:

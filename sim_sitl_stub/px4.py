@@ -159,7 +159,12 @@ class PX4(Autopilot):
             self.follow(self._last_setpoint)
             return ACCEPTED
         if name == "AUTO.MISSION":
-            self.core.statustext(SEV_CRITICAL, "Mission denied: no valid mission")
+            mission = getattr(self.core, "mission", None)
+            if mission is not None and mission.items():
+                # An uploaded mission is stored (sim_sitl_stub.mission) but not flown.
+                self.core.statustext(SEV_CRITICAL, "Mission denied: stub does not fly missions")
+            else:
+                self.core.statustext(SEV_CRITICAL, "Mission denied: no valid mission")
             return DENIED
         if name == "AUTO.TAKEOFF":
             return self.takeoff((math.nan,) * 7, t)

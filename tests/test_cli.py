@@ -183,3 +183,16 @@ def test_simulate_off_a_terminal_prints_no_progress_and_a_summary(capsys) -> Non
     err = capsys.readouterr().err
     assert "\r" not in err
     assert "case1: 360 ticks in " in err and "collisions" in err
+
+
+def test_serve_with_a_vehicle_port_in_use_is_one_line(tmp_path: Path) -> None:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as busy:
+        busy.bind(("127.0.0.1", 0))
+        port = busy.getsockname()[1]
+        [proc] = _run_all([["serve", "--connect", f"udpin://127.0.0.1:{port}", "--port",
+                            str(_free_tcp_port()), "--record-dir", str(tmp_path / "rec")]],
+                          tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and f"cannot listen on 127.0.0.1:{port}" in lines[0]
+    assert "Traceback" not in proc.stderr
