@@ -11,6 +11,8 @@ What PX4 (MavlinkMissionManager) and ArduPilot (MissionItemProtocol) answer, as 
 - MISSION_REQUEST_INT -> MISSION_ITEM_INT, MISSION_REQUEST (the float form MAVProxy still sends)
   -> MISSION_ITEM; an unknown seq gets MISSION_ACK INVALID_SEQUENCE.
 - MISSION_CLEAR_ALL -> MISSION_ACK (ACCEPTED); mission type ALL (255) clears every list.
+- During an upload only the GCS that sent MISSION_COUNT is heard; its MISSION_ACK with an error
+  (a cancel) ends the upload.
 
 The stub stores and returns items; it does not fly AUTO missions. Times are whatever clock the
 caller passes (the vehicle uses wall time: the handshake paces itself to the GCS, not to the
@@ -107,6 +109,7 @@ class MissionProtocol:
             "MISSION_REQUEST_INT": self._on_request,
             "MISSION_REQUEST": self._on_request,
             "MISSION_CLEAR_ALL": self._on_clear_all,
+            "MISSION_ACK": self._on_ack,
         }
 
     @property
@@ -171,7 +174,8 @@ class MissionProtocol:
 
     def _on_item(self, msg: Any, now: float) -> None:
         up = self.upload
-        if up is None or getattr(msg, "mission_type", MISSION) != up.mission_type:
+        if (up is None or getattr(msg, "mission_type", MISSION) != up.mission_type
+                or _sender(msg) != up.partner):  # only the GCS that started the upload
             return
         expected = len(up.items)
         if msg.seq != expected:
@@ -227,6 +231,13 @@ class MissionProtocol:
         if self.upload is not None and self.upload.mission_type in cleared:
             self.upload = None
         self._ack(partner, ACCEPTED, mission_type)
+
+    def _on_ack(self, msg: Any, now: float) -> None:
+        # A GCS ends a download with MISSION_ACK (nothing to do) and cancels an upload with a
+        # non-ACCEPTED one (MAVSDK cancel_mission_upload): the stored list stays as it was.
+        up = self.upload
+        if up is not None and _sender(msg) == up.partner and msg.type != ACCEPTED:
+            self.upload = None
 
     # ---- output ---------------------------------------------------------------------------
     def _request_next(self, up: _Upload, now: float) -> None:

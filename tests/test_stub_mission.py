@@ -163,6 +163,21 @@ def test_count_zero_clears_and_ardupilot_keeps_home_as_item_zero() -> None:
     assert wire.sent[-1].type == ACCEPTED and len(m.items()) == 1
 
 
+def test_upload_hears_only_its_gcs_and_a_cancel_ends_it() -> None:
+    wire = Wire()
+    m = wire.machine()
+    upload(wire, m, 1)
+    m.handle(wire.msg("mission_count", 1, 1, 2, MISSION), 0.0)
+    other = mavlink.MAVLink(None, srcSystem=200, srcComponent=1)
+    stray = other.mission_item_int_encode(1, 1, 0, 6, 16, 0, 1, 0, 0, 0, 0, 0, 0, 1.0)
+    m.handle(mavlink.MAVLink(None).decode(bytearray(stray.pack(other))), 0.1)
+    assert m.upload is not None and m.upload.items == []  # another GCS's item is not taken
+    m.handle(wire.msg("mission_ack", 1, 1, CANCELLED, MISSION), 0.2)
+    assert m.upload is None and len(m.items()) == 1  # cancelled: the old list stays
+    m.tick(100.0)
+    assert wire.sent[-1].get_type() == "MISSION_REQUEST_INT"  # nothing more after the cancel
+
+
 async def _download(gcs: GcsLink, mission_type: int = MISSION) -> list[Any]:
     mark = gcs.mark()
     gcs.conn.mav.mission_request_list_send(1, 1, mission_type)
