@@ -35,7 +35,7 @@ class ArduCopter(Autopilot):
     name = "ardupilot"
     mav_autopilot = 3  # MAV_AUTOPILOT_ARDUPILOTMEGA
     param_encoding = "c_cast"
-    mission_home_at_seq0 = True
+    mission_home_at_seq0 = True  # its home is mission item 0 (sim_sitl_stub.mission)
 
     def initial_mode(self) -> str:
         return "STABILIZE"

@@ -53,8 +53,6 @@ class Autopilot(ABC):
     name: ClassVar[str]
     mav_autopilot: ClassVar[int]
     param_encoding: ClassVar[Encoding]
-    mission_home_at_seq0: ClassVar[bool] = False
-    """ArduPilot keeps its home as mission item 0; PX4's mission starts with the first item."""
 
     def __init__(self, core: VehicleCore, start_time: float) -> None:
         self.core = core

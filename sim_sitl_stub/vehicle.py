@@ -138,7 +138,10 @@ class StubVehicle:
             self.mav,
             self.send,
             self.statustext,
-            (lambda: home_item(self.home)) if self.autopilot.mission_home_at_seq0 else None,
+            # ArduPilot keeps its home as mission item 0; PX4's mission starts with the first item.
+            (lambda: home_item(self.home))
+            if getattr(self.autopilot, "mission_home_at_seq0", False)
+            else None,
         )
         self._handlers = {
             "COMMAND_LONG": self._on_command_long,
