@@ -466,7 +466,9 @@ def _resolve(name_or_path: str | Path) -> tuple[str, str, str]:
         try:
             return path.stem, str(path), path.read_text(encoding="utf-8")
         except OSError as err:
-            raise ScenarioError(str(path), "<file>", str(path), err.strerror or str(err)) from None
+            why = err.strerror or str(err)
+            raise ScenarioError(str(path), "<file>", str(path), why,
+                                message=f"{path}: cannot read the scenario file ({why})") from None
     names = scenario_names()
     if str(name_or_path) not in names:
         known = ", ".join(names)
