@@ -40,8 +40,10 @@ _ROWS: tuple[tuple[str, str, str], ...] = (
     ("collisions", "collisions", "events"),
     ("min_separation_m", "min separation", "m"),
     ("min_clearance_m", "min clearance", "m"),
-    ("formation_error_rms_m", "formation error (RMS)", "m"),
+    ("formation_join_s", "formation joined at", "s"),
+    ("formation_error_rms_m", "formation error (RMS shape, joined)", "m"),
     ("formation_error_final_m", "formation error (final)", "m"),
+    ("tracking_error_rms_m", "tracking error (RMS)", "m"),
     ("time_to_goal_s", "time to goal", "s"),
     ("control_effort", "control effort", "m²/s³"),
     ("solve_ms_median", "solve time median", "ms"),
@@ -159,7 +161,7 @@ def run_simulate(args: argparse.Namespace) -> int:
     if args.plot is not None:
         from service.plotting import save_plot
 
-        save_plot(result, args.plot)
+        save_plot(result, args.plot, r_drone=scenario.mpc.avoidance_params.r_drone)
     ok = bool(result.metrics["completed"]) and result.metrics["collisions"] == 0
     return EXIT_OK if ok else EXIT_FAILED
 
