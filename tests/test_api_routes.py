@@ -34,8 +34,9 @@ async def test_mission_get_shape_and_initial_mission_from_scenario(client):
     assert body["mission"]["type"] == "case2" and body["mission"]["altitude_m"] == 10.0
     # docs/api.md's keys, plus the additions of docs/service.md
     assert set(body) == {"state", "mission", "progress", "elapsed_s", "message", "allowed",
-                         "reference_delay_s"}
+                         "reference_delay_s", "controlled", "released", "excluded"}
     assert body["reference_delay_s"] == 0.0
+    assert body["controlled"] == [] and body["released"] == {} == body["excluded"]
 
 
 async def test_put_mission_validation_names_the_field(client):
