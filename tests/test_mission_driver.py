@@ -338,3 +338,22 @@ async def test_no_reengagement_when_the_mission_says_no():
     await asyncio.sleep(5.0 / SCALE * 2)
     assert 2 in drv.supervisor.released
     assert not any(k == "vehicle_reengaging" for k, _ in events)
+
+
+async def test_a_foreign_vehicle_near_the_formation_is_avoided_and_scored():
+    """Issue 8: an unknown system id appearing mid-flight 1.5 m from vehicle 1 was neither
+    avoided nor counted in separation."""
+    drv, bridge, _ = make(("px4", "px4"))
+    bridge.arm_refusals = 0
+    drv.command("start")
+    await wait_for(lambda: drv.state == S.TAKING_OFF)
+    bridge.climb(4.0)
+    await wait_for(lambda: drv.state == S.FLYING and drv.plan is drv.mission_plan, limit_s=10)
+    p1 = bridge.v[1].position
+    bridge.v[77] = V(77, "px4", (p1[0] + 1.5, p1[1], p1[2]), (0.0, -0.5, 0.0), armed=True,
+                     mode="POSCTL", landed_state="in_air")
+    d = drv.demand(drv.now(), bridge.snapshot())
+    assert d.controlled == {1, 2} and 77 not in d.send
+    [obstacle] = [o for o in d.obstacles if o.sysid == 77]
+    assert obstacle.id == "vehicle-77" and obstacle.velocity == (0.0, -0.5)
+    assert 77 in d.watch

@@ -434,6 +434,8 @@ class MissionDriver(FormationMoves):
                                   self.load_reference)
         self._send = frozenset(self.sysids)
         plan = await self._join(plan)
+        while self.state == S.PAUSED:     # paused while joining: the mission starts on resume
+            await self._sleep_sim(0.1)
         if self.state != S.FLYING:
             return
         self.mission_plan = plan
@@ -519,7 +521,8 @@ class MissionDriver(FormationMoves):
             return
         snap = self.bridge.snapshot()
         aloft = [s for s in self.sysids if s in snap and snap[s].armed
-                 and snap[s].landed_state not in ("on_ground", "unknown")]
+                 and (snap[s].landed_state in ("in_air", "takeoff", "landing")
+                      or (getattr(snap[s], "relative_alt", None) or 0.0) > 1.0)]
         ground = [s for s in self.sysids if s not in aloft]
         if ground:
             await self.bridge.for_all("disarm", ground)
