@@ -113,6 +113,15 @@ def make(autopilots=("px4", "ardupilot"), **config):
     legs = (Waypoint((0, 2.5, -4), 2.0), Waypoint((6, 2.5, -4), 2.0))
     spec = MissionSpec("waypoints", 4.0, legs)
     drv.set_mission(spec)
+    drv.ticking = True                 # the test's stand-in for the control loop
+
+    async def tick():
+        while True:
+            if drv.ticking:
+                drv.demand(drv.now(), bridge.snapshot())
+            await asyncio.sleep(0.1 / SCALE)
+
+    drv.ticker = asyncio.get_running_loop().create_task(tick())
     return drv, bridge, events
 
 
@@ -357,3 +366,23 @@ async def test_a_foreign_vehicle_near_the_formation_is_avoided_and_scored():
     [obstacle] = [o for o in d.obstacles if o.sysid == 77]
     assert obstacle.id == "vehicle-77" and obstacle.velocity == (0.0, -0.5)
     assert 77 in d.watch
+
+
+async def test_progress_follows_what_the_loop_flies_not_the_clock():
+    """Issue 12: the loop had died, yet the mission reported flying with progress rising to 1
+    and then 'holding: reference ended'. Progress is the reference time last flown."""
+    drv, bridge, _ = make(("px4",))
+    bridge.arm_refusals = 0
+    drv.command("start")
+    await wait_for(lambda: drv.state == S.TAKING_OFF)
+    bridge.climb(4.0)
+    await wait_for(lambda: drv.plan is drv.mission_plan and drv.progress() > 0.0, limit_s=10)
+    drv.ticking = False                                  # the loop dies
+    await asyncio.sleep(0.01)
+    frozen = drv.progress()
+    await asyncio.sleep(15.0 / SCALE)                    # no tick for 15 simulated s
+    assert drv.progress() == frozen < 1.0 and drv.state == S.FLYING
+    assert "control loop is not ticking" in drv.machine.message
+    drv.ticking = True                                   # ticking again: it flies on
+    await wait_for(lambda: drv.state == S.HOLDING, limit_s=10)
+    assert drv.progress() == 1.0

@@ -58,6 +58,7 @@ GOVERNOR_SLOW_M = 2.5    # at or above: the slowest rate
 GOVERNOR_MIN_RATE = 0.2  # never stopped outright, so a vehicle stuck behind an obstacle cannot
                          # hold the whole fleet forever
 REENGAGE_RETRY_S = 3.0   # a refused re-engagement is tried again after this (simulated s)
+TICK_STALL_S = 1.0       # no tick for this long (simulated s): the mission says so
 REJOIN_S = 20.0          # a re-engaged vehicle flies at join speed this long at most
 DEFAULT_SAFETY = (0.3, 0.2)   # r_drone, margin when no controller settings are given
 
@@ -98,6 +99,10 @@ class MissionDriver(FormationMoves):
         self.sysids: tuple[int, ...] = ()
         self._phase_start = 0.0
         self._paused_ref_t = 0.0
+        # What the control tick last flew: the reference time and when. Progress and the end of
+        # the reference follow these, not the clock: a loop that stops ticking stops them too.
+        self._flown_ref_t = 0.0
+        self._last_tick_t: float | None = None
         self._started_at: float | None = None
         self._send: frozenset[int] = frozenset()
         self._hold: dict[int, tuple[float, float, float]] = {}
@@ -169,7 +174,7 @@ class MissionDriver(FormationMoves):
         if (self.mission_plan is None or self.plan is None or self._joining
                 or self.state not in (S.FLYING, S.PAUSED)):
             return 0.0
-        t = self._paused_ref_t if self.state == S.PAUSED else self.now() - self._phase_start
+        t = self._paused_ref_t if self.state == S.PAUSED else self._flown_ref_t
         return float(np.clip(t / max(self.mission_plan.duration, 1e-6), 0.0, 1.0))
 
     def elapsed(self) -> float:
@@ -206,7 +211,9 @@ class MissionDriver(FormationMoves):
             else:
                 v_max = self.config.join_speed if v_max is None else min(v_max,
                                                                          self.config.join_speed)
-        return ControlDemand(plan=self.plan, t_ref=max(0.0, t - self._phase_start),
+        t_ref = max(0.0, t - self._phase_start)
+        self._flown_ref_t, self._last_tick_t = t_ref, t
+        return ControlDemand(plan=self.plan, t_ref=t_ref,
                              send=self._send & flown, hold=hold, controlled=flown,
                              obstacles=obstacles, watch=others, v_max=v_max)
 
@@ -243,6 +250,7 @@ class MissionDriver(FormationMoves):
         self.plan = plan
         self._phase_start = phase_start
         self._governed_t = None
+        self._flown_ref_t = max(0.0, self.now() - phase_start)
         if plan is self.mission_plan and plan is not self._pause_plan:
             self.reference_delay_s = 0.0
         self.on_plan(plan, phase_start)
@@ -450,13 +458,15 @@ class MissionDriver(FormationMoves):
                 return
             if not self._usable().keys() & set(self.sysids):
                 raise MissionFailed("every vehicle of the mission is lost")
-            if not self._flown:
+            if self._last_tick_t is None or self.now() - self._last_tick_t > TICK_STALL_S:
+                self._say("the control loop is not ticking: the reference waits", "error")
+            elif not self._flown:
                 self._say("no vehicle under mission control: the reference waits "
                           + "; ".join(f"vehicle {s} {w}"
                                       for s, w in self.supervisor.released.items()), "warning")
             else:
                 self._say("flying the mission")
-            t = self.now() - self._phase_start
+            t = self._flown_ref_t
             if t < plan.duration:
                 continue
             err = self.formation_error()
