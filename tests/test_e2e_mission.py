@@ -138,9 +138,11 @@ async def test_join_from_a_wide_line_and_land_from_a_vertical_square(tmp_path: P
         await wait_state(c, {"completed"}, 200, seen)
         metrics = (await c.get("/api/metrics")).json()
         fleet = (await c.get("/api/fleet")).json()["vehicles"]
-    messages = [m["message"] for m in seen]
+        # The mission's own account (mission_state events): polling can miss a short stage.
+        messages = [msg for k, _, msg in kinds(svc.runtime) if k == "mission_state"]
     assert any("joining the formation" in m for m in messages), messages
     assert any("spreading to ground slots" in m for m in messages), messages
+    assert any("descending together" in m for m in messages), messages
     assert metrics["collisions"] == 0, metrics
     assert metrics["worst_separation_m"] >= SEPARATION_M, metrics
     ground = np.array([v["position"] for v in fleet])
