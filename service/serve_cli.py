@@ -56,6 +56,9 @@ def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="explicit | penalty-linear | log-barrier | polyhedral")
     p.add_argument("--formation", choices=("virtual", "consensus"), default=None)
     p.add_argument("--stub-base-port", type=int, default=None, dest="stub_base_port")
+    p.add_argument("--reengage", action=argparse.BooleanOptionalAction, default=None,
+                   help="re-engage a vehicle that left OFFBOARD/GUIDED or its link once it is "
+                        "back (default: yes; config key reengage)")
     p.set_defaults(func=serve_main)
     return p
 
@@ -75,10 +78,11 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 _SERVE_KEYS = ("host", "port", "token", "tick_hz", "stub", "autopilot", "links", "scenario",
                "time_scale", "record_dir", "avoidance", "formation", "stub_base_port")
+_MISSION_KEYS = ("reengage",)
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
-    overrides = {k: getattr(args, k) for k in _SERVE_KEYS if hasattr(args, k)}
+    overrides = {k: getattr(args, k) for k in (*_SERVE_KEYS, *_MISSION_KEYS) if hasattr(args, k)}
     if overrides.get("links"):
         overrides["links"] = tuple(overrides["links"])
     return load_config(getattr(args, "config", None), overrides)

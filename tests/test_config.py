@@ -67,3 +67,23 @@ def test_stub_and_links_are_exclusive():
 def test_loopback_detection():
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.10")
+
+
+def test_mission_policies_from_toml_and_cli(tmp_path: Path):
+    import argparse
+
+    from service.serve_cli import add_serve_parser, config_from_args
+
+    path = tmp_path / "gcs.toml"
+    path.write_text("[service]\nreengage = false\nmin_vehicles = 3\njoin_speed = 0.5\n")
+    cfg = load_config(path)
+    assert (cfg.reengage, cfg.min_vehicles, cfg.join_speed) == (False, 3, 0.5)
+    parser = argparse.ArgumentParser()
+    add_serve_parser(parser.add_subparsers())
+    assert config_from_args(parser.parse_args(["serve"])).reengage is True
+    args = parser.parse_args(["serve", "--config", str(path), "--reengage"])
+    assert config_from_args(args).reengage is True                 # the flag wins
+    with pytest.raises(ServiceConfigError, match="min_vehicles"):
+        build_config({"min_vehicles": 0})
+    with pytest.raises(ServiceConfigError, match="reengage"):
+        build_config({"reengage": "yes"})
