@@ -81,3 +81,48 @@ def test_descent_offsets_stay_horizontal_under_eq3():
     # Without the counter-rotation the ring would stand on its edge: vehicles above others.
     naive = desired_states(FormationSpec(offsets=world), np.zeros((21, 3)), vel)[10, :, :3]
     assert join.horizontal_separation(naive) < SAFE
+
+
+def _fly_staged(start: np.ndarray, goal: np.ndarray, staged: bool) -> float:
+    """Closed loop offline: the MPC (polyhedral, inter-vehicle constraints on) flies a lagging
+    plant (0.3 s actuator lag, twice the stubs') through the join; minimum separation over
+    continuous time."""
+    from dataclasses import replace
+
+    from service.mpc import FormationMPC, MPCConfig
+    from service.simulation.metrics import separation_report
+    from service.simulation.plant import Plant, PlantConfig
+
+    base = MPCConfig()
+    cfg = replace(base, avoidance="polyhedral",
+                  limits=replace(base.limits, v_max=1.0 if staged else base.limits.v_max))
+    point = goal.mean(axis=0)
+    x0 = np.hstack([start, np.zeros_like(start)])
+    plant = Plant(PlantConfig(actuator_tau=0.3), x0, cfg.dt)
+    layouts = join.stages(start, goal) if staged else [goal]
+    u = np.zeros((len(start), 3))
+    for layout in layouts:
+        ctrl = FormationMPC(cfg, FormationSpec(offsets=layout - point))
+        ref_pos = np.repeat(point[None, :], cfg.horizon + 1, axis=0)
+        ref_vel = np.zeros_like(ref_pos)
+        for _ in range(150):
+            x = plant.measure()
+            if np.linalg.norm(x[:, :3] - layout, axis=1).max() <= 0.4:
+                break
+            result = ctrl.solve(x, u, ref_pos, ref_vel)
+            u = result.u[0] if result.success else -x[:, 3:]      # brake on a failed solve
+            plant.step(u)
+    return separation_report(plant.trajectory(), R_DRONE)[0]
+
+
+@pytest.mark.parametrize("start", [
+    line(4, 9.0),                                                       # the ArduCopter line
+    np.array([[0.0, 0.0, -10.0], [1.2, 0.3, -10.0], [0.4, 1.1, -10.0], [1.0, 1.3, -9.0]]),
+])
+def test_mpc_flies_the_staged_join_with_the_separation_kept(start: np.ndarray):
+    goal = start.mean(axis=0) + ring_offsets(4, 2.0 * 2.0 * math.sin(math.pi / 4))  # case2
+    assigned = goal[join.assign(start, goal)]
+    assert _fly_staged(start, assigned, staged=True) >= SAFE
+    # The assignment is what keeps them apart: slots in index order collide on the way.
+    if start[0, 1] == 0.0 and start[1, 1] == 9.0:
+        assert _fly_staged(start, goal, staged=False) < SAFE
