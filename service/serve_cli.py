@@ -70,6 +70,9 @@ def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-delay-compensation", action="store_false", default=None,
                    dest="delay_compensation",
                    help="plan from the fixes as received, not predicted over the link delay")
+    p.add_argument("--reengage", action=argparse.BooleanOptionalAction, default=None,
+                   help="re-engage a vehicle that left OFFBOARD/GUIDED or its link once it is "
+                        "back (default: yes; config key reengage)")
     p.set_defaults(func=serve_main)
     return p
 
@@ -90,10 +93,11 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
 _SERVE_KEYS = ("host", "port", "token", "tick_hz", "stub", "autopilot", "links", "scenario",
                "time_scale", "record_dir", "avoidance", "formation", "stub_base_port", "mission",
                "vehicle_model", "delay_compensation")
+_MISSION_KEYS = ("reengage",)
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
-    overrides = {k: getattr(args, k) for k in _SERVE_KEYS if hasattr(args, k)}
+    overrides = {k: getattr(args, k) for k in (*_SERVE_KEYS, *_MISSION_KEYS) if hasattr(args, k)}
     if overrides.get("links"):
         overrides["links"] = tuple(overrides["links"])
     return load_config(getattr(args, "config", None), overrides)
