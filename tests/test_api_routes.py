@@ -109,6 +109,16 @@ async def test_controller_partial_update_validated(client):
     assert r.status_code == 200 and r.json()["avoidance_params"]["trust_region"] == 0.7
 
 
+async def test_delay_compensation_switched_at_run_time(client):
+    assert (await client.get("/api/controller")).json()["delay_compensation"] is True
+    r = await client.put("/api/controller", json={"delay_compensation": False})
+    assert r.status_code == 200 and r.json()["delay_compensation"] is False
+    assert r.json()["avoidance"] == "polyhedral"                      # nothing else changed
+    r = await client.put("/api/controller", json={"delay_compensation": "sometimes"})
+    assert r.status_code == 422 and field_of(r) == [("body", "delay_compensation")]
+    assert (await client.get("/api/controller")).json()["delay_compensation"] is False
+
+
 async def test_metrics_and_fleet_shapes(client):
     m = (await client.get("/api/metrics")).json()
     for key in ("ticks", "tick_hz", "tick_period_ms", "tick_jitter_ms", "solve_ms",

@@ -67,3 +67,19 @@ def test_stub_and_links_are_exclusive():
 def test_loopback_detection():
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.10")
+
+
+def test_delay_compensation_on_by_default_off_by_flag_or_key():
+    import argparse
+
+    from service.serve_cli import add_serve_parser, config_from_args
+
+    assert ServiceConfig().delay_compensation is True
+    assert build_config({"delay_compensation": False}).delay_compensation is False
+    with pytest.raises(ServiceConfigError, match="'delay_compensation' = 'no'"):
+        build_config({"delay_compensation": "no"})
+    parser = argparse.ArgumentParser()
+    add_serve_parser(parser.add_subparsers())
+    assert config_from_args(parser.parse_args(["serve"])).delay_compensation is True
+    args = parser.parse_args(["serve", "--no-delay-compensation"])
+    assert config_from_args(args).delay_compensation is False
