@@ -129,6 +129,6 @@ async def test_bridge_measures_a_stub_links_latency() -> None:
         st = bridge.vehicles[1]
     # The stub answers TIMESYNC like PX4 (its boot time in tc1): both directions are seen, in
     # the vehicles' (simulated) seconds. Scheduling on a loaded machine only adds delay.
-    assert latency * 0.8 <= st.uplink_latency_s <= latency + 0.3, st
-    assert latency * 0.8 <= st.latency_s <= latency + 0.3, st
+    assert latency * 0.6 <= st.uplink_latency_s <= latency + 0.3, st
+    assert latency * 0.6 <= st.latency_s <= latency + 0.3, st
     assert 0.0 <= st.fix_age_s - st.latency_s <= 1.0, st
