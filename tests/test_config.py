@@ -96,3 +96,19 @@ def test_mission_policies_from_toml_and_cli(tmp_path: Path):
         build_config({"min_vehicles": 0})
     with pytest.raises(ServiceConfigError, match="reengage"):
         build_config({"reengage": "yes"})
+
+
+def test_delay_compensation_on_by_default_off_by_flag_or_key():
+    import argparse
+
+    from service.serve_cli import add_serve_parser, config_from_args
+
+    assert ServiceConfig().delay_compensation is True
+    assert build_config({"delay_compensation": False}).delay_compensation is False
+    with pytest.raises(ServiceConfigError, match="'delay_compensation' = 'no'"):
+        build_config({"delay_compensation": "no"})
+    parser = argparse.ArgumentParser()
+    add_serve_parser(parser.add_subparsers())
+    assert config_from_args(parser.parse_args(["serve"])).delay_compensation is True
+    args = parser.parse_args(["serve", "--no-delay-compensation"])
+    assert config_from_args(args).delay_compensation is False
