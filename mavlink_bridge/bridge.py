@@ -13,8 +13,10 @@ import logging
 import math
 import time
 from collections.abc import Callable, Coroutine, Iterable, Iterator, Mapping, Sequence
+from dataclasses import replace
 from typing import Any
 
+from .admission import Admission
 from .autopilot import CommandSpec
 from .codec import MSG_ID, Encoder, Message
 from .commands import CommandOutcome, CommandSender
@@ -26,7 +28,6 @@ from .messages import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_REQUEST_MESSAGE,
     MAV_CMD_SET_MESSAGE_INTERVAL,
-    MAV_TYPE_GCS,
     acceleration_setpoint,
     arm_params,
     gcs_heartbeat,
@@ -34,6 +35,7 @@ from .messages import (
     request_message_params,
     set_message_interval_params,
 )
+from .plausibility import PlausibilityGate
 from .replay import ReplayTransport
 from .tlog import TlogWriter
 from .transport import Address
@@ -69,8 +71,10 @@ class _LiveVehicles(Mapping[int, VehicleState]):
 class Bridge:
     """The ground side of the fleet's MAVLink traffic. Use ``async with Bridge(config) as b:``."""
 
-    def __init__(self, config: BridgeConfig) -> None:
+    def __init__(self, config: BridgeConfig, *, clock: Callable[[], float] | None = None) -> None:
         self.config = config
+        # Admission time on live links, in vehicle seconds (tests pass a fake clock).
+        self._live_clock = clock or (lambda: time.monotonic() * config.time_scale)
         self._frame = FleetFrame(config.origin)
         self._records: dict[int, VehicleRecord] = {}
         self._addr: dict[int, tuple[Link, Address]] = {}
@@ -84,6 +88,9 @@ class Bridge:
         self._tlog: TlogWriter | None = None
         self._started = False
         self._rate_seen: dict[int, tuple[float, int, int]] = {}  # sysid -> (t, count, rerequests)
+        self.admission = Admission(config.admission)
+        self.inconsistent_heartbeats = 0
+        self._identity: dict[int, tuple[int, int]] = {}   # sysid -> (mav_type, autopilot)
         self._commands = CommandSender(self._transmit, timeout_s=config.command_timeout_s,
                                        retries=config.command_retries,
                                        gcs_system_id=config.gcs_system_id,
@@ -98,6 +105,12 @@ class Bridge:
                         wanted=wanted, signing_key=config.signing_key, transport_options=opts)
             link._on_gap = self._gap_handler(link)  # type: ignore[method-assign]
             self.links.append(link)
+
+    def _clock(self, link: Link) -> float:
+        """Vehicle seconds for admission: the recording's own time on a replay link."""
+        if isinstance(link.transport, ReplayTransport):
+            return link.transport.position_s
+        return self._live_clock()
 
     # --- lifecycle ------------------------------------------------------------------------------
     async def __aenter__(self) -> Bridge:
@@ -196,14 +209,21 @@ class Bridge:
         rows = [link.stats() for link in self.links]
         return BridgeStats(links={s.name: s for s in rows}, total=sum_stats(rows),
                            events_dropped=sum(self._bus.dropped.values()),
-                           tlog_records=self._tlog.records if self._tlog else 0)
+                           tlog_records=self._tlog.records if self._tlog else 0,
+                           unadmitted_frames=self.admission.frames,
+                           sources=self.admission.sources(),
+                           candidates=tuple(self.admission.candidates()),
+                           inconsistent_heartbeats=self.inconsistent_heartbeats)
 
     # --- inbound --------------------------------------------------------------------------------
-    def _gap_handler(self, link: Link) -> Callable[[int, int, int], None]:
-        def on_gap(sysid: int, compid: int, gap: int) -> None:
+    def _gap_handler(self, link: Link) -> Callable[[Address, int, int, int], bool]:
+        def on_gap(addr: Address, sysid: int, compid: int, gap: int) -> bool:
             rec = self._records.get(sysid)
-            if rec is not None and compid == AUTOPILOT_COMPONENT and self._addr[sysid][0] is link:
+            if rec is None or self._addr[sysid] != (link, addr):
+                return False  # not a fleet vehicle's stream: no drops of anyone
+            if compid == AUTOPILOT_COMPONENT:
                 rec.drops += gap
+            return True
         return on_gap
 
     def _publish(self, event_kind: str, sysid: int | None, **data: Any) -> None:
@@ -218,26 +238,17 @@ class Bridge:
                   raw: bytes, msg: Message | None) -> None:
         if self._tlog is not None:
             self._tlog.write(raw, time.time())
-        if sysid == self.config.gcs_system_id or compid != AUTOPILOT_COMPONENT:
+        if sysid == self.config.gcs_system_id:
             return
         rec = self._records.get(sysid)
         if rec is None:
-            if msgid != HEARTBEAT_ID or msg is None or msg.type == MAV_TYPE_GCS:
-                return  # vehicles are found by their autopilot's heartbeat
-            rec = VehicleRecord(sysid, link.name, self._frame)
-            self._records[sysid] = rec
-            self._addr[sysid] = (link, addr)
-            rec.handle(msgid, msg)
-            rec.packets_in += 1
-            self._publish("vehicle_found", sysid, link=link.name, address=str(addr),
-                          autopilot=rec.autopilot.name)
-            self._spawn(self._request_telemetry(sysid), f"telemetry request {sysid}")
-            for cb in self._listeners:
-                cb(sysid, msgid, msg)
+            self._admit(link, addr, msgid, sysid, compid, msg)
+            return
+        if compid != AUTOPILOT_COMPONENT:
             return
         owner_link, owner_addr = self._addr[sysid]
         if owner_link is not link or owner_addr != addr:
-            if rec.lost and msgid == HEARTBEAT_ID:
+            if rec.lost and self._takes_over(link, addr, msgid, sysid, compid, msg):
                 # The vehicle came back from elsewhere (rebooted: new port): it takes the id over.
                 log.warning("vehicle %d now heard on %s %s (was %s %s)", sysid, link.name, addr,
                             owner_link.name, owner_addr)
@@ -254,6 +265,12 @@ class Bridge:
                     self._publish("duplicate_sysid", sysid, link=link.name, address=str(addr),
                                   owner_link=owner_link.name, owner_address=str(owner_addr))
                 return
+        if msgid == HEARTBEAT_ID and msg is not None and (
+                (msg.type, msg.autopilot) != self._identity.get(sysid)):
+            # A vehicle does not turn into another kind of vehicle mid-flight: a heartbeat that
+            # says so is damage or forgery; it must not change the vehicle's mode or autopilot.
+            self.inconsistent_heartbeats += 1
+            return
         rec.packets_in += 1
         if msg is None:
             return
@@ -265,6 +282,45 @@ class Bridge:
         if msgid == HEARTBEAT_ID and rec.lost:
             rec.lost = False
             self._publish("link_regained", sysid, link=link.name)
+        for cb in self._listeners:
+            cb(sysid, msgid, msg)
+
+    def _takes_over(self, link: Link, addr: Address, msgid: int, sysid: int, compid: int,
+                    msg: Message | None) -> bool:
+        """A lost vehicle heard from a new address: it is the same vehicle only if the new
+        source passes admission with the same kind of vehicle and autopilot."""
+        if msgid != HEARTBEAT_ID or msg is None or (
+                (msg.type, msg.autopilot) != self._identity.get(sysid)):
+            return False
+        return self.admission.heartbeat((link.name, addr), sysid, compid, msg, self._clock(link))
+
+    def _admit(self, link: Link, addr: Address, msgid: int, sysid: int, compid: int,
+               msg: Message | None) -> None:
+        """Traffic of a system id that is not a fleet vehicle: counted per source address; a
+        vehicle joins after enough consistent heartbeats (admission.py)."""
+        source = (link.name, addr)
+        if msgid != HEARTBEAT_ID or msg is None:
+            self.admission.count(source, sysid)
+            return
+        if not self.admission.heartbeat(source, sysid, compid, msg, self._clock(link)):
+            return
+        rec = VehicleRecord(sysid, link.name, self._frame)
+        if self.config.plausibility is not None and not isinstance(link.transport,
+                                                                   ReplayTransport):
+            rec.gate = PlausibilityGate(replace(self.config.plausibility,
+                                                time_scale=self.config.time_scale))
+        rec.foreign = self.config.vehicles is not None and sysid not in self.config.vehicles
+        self._records[sysid] = rec
+        self._addr[sysid] = (link, addr)
+        self._identity[sysid] = (msg.type, msg.autopilot)
+        rec.handle(msgid, msg)
+        rec.packets_in += 1
+        self._publish("vehicle_found", sysid, link=link.name, address=str(addr),
+                      autopilot=rec.autopilot.name, foreign=rec.foreign)
+        if rec.foreign:
+            log.warning("vehicle %d on %s %s is not in the pinned fleet %s: reported as foreign, "
+                        "never flown", sysid, link.name, addr, list(self.config.vehicles or ()))
+        self._spawn(self._request_telemetry(sysid), f"telemetry request {sysid}")
         for cb in self._listeners:
             cb(sysid, msgid, msg)
 

@@ -5,10 +5,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
+from .admission import AdmissionPolicy
 from .codec import _check_key
 from .errors import LinkURLError
 from .link import LinkStats
+from .plausibility import PlausibilityLimits
 from .url import LinkURL, parse_link_url
 
 
@@ -26,6 +29,11 @@ class BridgeConfig:
     tlog_path: Path | None = None
     command_timeout_s: float = 0.5
     command_retries: int = 3
+    # Integrity (issue 8): who may join, which ids the mission may fly, what a fix may jump.
+    vehicles: tuple[int, ...] | None = None      # the pinned fleet; others are "foreign"
+    admission: AdmissionPolicy = field(default_factory=AdmissionPolicy)
+    plausibility: PlausibilityLimits | None = field(default_factory=PlausibilityLimits)
+    time_scale: float = 1.0                      # vehicle seconds per wall second (stubs)
     parsed_links: tuple[LinkURL, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
@@ -46,7 +54,16 @@ class BridgeConfig:
             raise ValueError(f"gcs_system_id must be 1..255, got {self.gcs_system_id}")
         if not 0 <= self.gcs_component_id <= 255:
             raise ValueError(f"gcs_component_id must be 0..255, got {self.gcs_component_id}")
-        for name in ("heartbeat_timeout_s", "telemetry_rate_hz", "command_timeout_s"):
+        if self.vehicles is not None:
+            ids = tuple(self.vehicles)
+            if not ids or not all(isinstance(v, int) and not isinstance(v, bool)
+                                  and 1 <= v <= 254 for v in ids):
+                raise ValueError(f"vehicles must be system ids in 1..254, got {self.vehicles!r}")
+            if len(set(ids)) != len(ids):
+                raise ValueError(f"vehicles: system id listed twice in {self.vehicles!r}")
+            object.__setattr__(self, "vehicles", ids)
+        for name in ("heartbeat_timeout_s", "telemetry_rate_hz", "command_timeout_s",
+                     "time_scale"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
@@ -66,3 +83,7 @@ class BridgeStats:
     total: LinkStats
     events_dropped: int = 0
     tlog_records: int = 0
+    unadmitted_frames: int = 0        # frames from sources that are not (yet) fleet vehicles
+    sources: dict[str, dict[str, Any]] = field(default_factory=dict)   # per source address
+    candidates: tuple[dict[str, Any], ...] = ()   # heard, not admitted yet
+    inconsistent_heartbeats: int = 0  # a vehicle's heartbeat naming another type/autopilot

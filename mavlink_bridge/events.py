@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 from typing import Any, Literal
 
 EventKind = Literal["vehicle_found", "link_lost", "link_regained", "mode_changed", "armed_changed",
-                    "command_failed", "statustext", "packet_error", "duplicate_sysid"]
+                    "command_failed", "statustext", "packet_error", "duplicate_sysid",
+                    "position_suspect", "position_trusted"]
 DEFAULT_QUEUE_SIZE = 1000
 
 

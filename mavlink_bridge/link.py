@@ -18,6 +18,7 @@ from .url import LinkURL
 log = logging.getLogger(__name__)
 # Bound on per-address parsers kept for udpin: spoofed sources cannot exhaust memory.
 MAX_PEERS = 4096
+MAX_SEQ_STREAMS = 16384   # (address, sysid, compid) sequence trackers kept
 
 # (link, addr, msgid, sysid, compid, raw frame, message or None)
 LinkFrameHandler = Callable[["Link", Address, int, int, int, bytes, "Message | None"], None]
@@ -125,20 +126,25 @@ class Link:
 
     def _frame(self, addr: Address, msgid: int, sysid: int, compid: int, seq: int, raw: bytes,
                msg: Message | None) -> None:
+        # Sequence numbers are per sender: a gap is counted per (address, sysid, compid), so
+        # frames of another source claiming the same ids cannot make drops out of thin air.
         key = (addr, sysid, compid)
         last = self._last_seq.get(key)
         if last is not None:
             gap = (seq - last - 1) & 0xFF
-            if gap:
+            if gap and self._on_gap(addr, sysid, compid, gap):
                 self.drops += gap
-                self._on_gap(sysid, compid, gap)
+        elif len(self._last_seq) >= MAX_SEQ_STREAMS:
+            self._last_seq.pop(next(iter(self._last_seq)))
         self._last_seq[key] = seq
         if addr not in self._valid_peers:
             self._valid_peers[addr] = None
         self._on_frame_cb(self, addr, msgid, sysid, compid, raw, msg)
 
-    def _on_gap(self, sysid: int, compid: int, gap: int) -> None:
-        """Hook for the bridge to attribute drops to a vehicle (set by the bridge)."""
+    def _on_gap(self, addr: Address, sysid: int, compid: int, gap: int) -> bool:
+        """Hook for the bridge to attribute drops to a vehicle (set by the bridge); returns
+        whether the gap counts as link drops (not for traffic of no known vehicle)."""
+        return True
 
     def _error(self, kind: str, detail: str) -> None:
         if kind not in self._logged:

@@ -17,6 +17,7 @@ from typing import Any, Literal
 from .autopilot import Autopilot
 from .codec import MSG_ID, Message
 from .frames import LocalTangentPlane
+from .plausibility import PlausibilityGate
 
 LandedState = Literal["unknown", "on_ground", "in_air", "takeoff", "landing"]
 # MAV_LANDED_STATE 0..4
@@ -58,6 +59,10 @@ class VehicleState:
     local_offset: tuple[float, float, float] | None = None      # fleet NED of its LOCAL_NED origin
     home: tuple[float, float, float] | None = None              # lat, lon, alt AMSL
     attitude: tuple[float, float, float] | None = None          # roll, pitch, yaw (rad)
+    # Integrity (issue 8): position/velocity above are the last *trusted* fix while suspect.
+    suspect: bool = False            # the latest fixes jumped beyond what the vehicle can fly
+    foreign: bool = False            # not in the pinned fleet (--vehicles): never in a mission
+    rejected_fixes: int = 0          # GLOBAL_POSITION_INT fixes the plausibility gate refused
 
 
 class FleetFrame:
@@ -114,6 +119,8 @@ class VehicleRecord:
         self.drops = 0
         self.msg_counts: dict[int, int] = {}
         self.statustexts: deque[tuple[int, str]] = deque(maxlen=50)
+        self.gate: PlausibilityGate | None = None   # set by the bridge
+        self.foreign = False
 
     # --- snapshot -------------------------------------------------------------------------------
     def setpoint_rate_hz(self, now: float | None = None) -> float:
@@ -141,7 +148,9 @@ class VehicleRecord:
             setpoint_rate_hz=self.setpoint_rate_hz(now), command_rtt_ms=self.command_rtt_ms,
             packets_in=self.packets_in, packets_out=self.packets_out, drops=self.drops,
             local_position=self.local_position, local_velocity=self.local_velocity,
-            local_offset=self.local_offset, home=self.home, attitude=self.attitude)
+            local_offset=self.local_offset, home=self.home, attitude=self.attitude,
+            suspect=self.gate.suspect if self.gate is not None else False, foreign=self.foreign,
+            rejected_fixes=self.gate.rejected if self.gate is not None else 0)
 
     def home_alt_amsl(self) -> float | None:
         if self.home is not None:
@@ -183,19 +192,31 @@ class VehicleRecord:
         self.armed = armed
         return events
 
-    def _handle_GLOBAL_POSITION_INT(self, m: Message) -> None:
+    def _handle_GLOBAL_POSITION_INT(self, m: Message) -> list[tuple[str, dict[str, Any]]]:
         if not _valid_fix(m.lat, m.lon):
             # ArduPilot streams zeros before its EKF has an origin: no position, and above all
             # no fleet origin at (0, 0).
             self.no_fix_positions += 1
-            return
+            return []
         lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3
-        self.lat, self.lon, self.alt_amsl, self.relative_alt = lat, lon, alt, m.relative_alt * 1e-3
         plane = self.frame.plane or self.frame.ensure(lat, lon, alt)
-        self.position = plane.to_ned(lat, lon, alt)
-        self.velocity = (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01)
+        position = plane.to_ned(lat, lon, alt)
+        velocity = (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01)
+        now = time.monotonic()
+        events: list[tuple[str, dict[str, Any]]] = []
+        if self.gate is not None:
+            verdict = self.gate.check(position, velocity, now)
+            if verdict.event is not None:
+                events.append((f"position_{verdict.event}",
+                               {"detail": verdict.detail, "reported": list(position)}))
+            if not verdict.trusted:
+                return events  # keep the last trusted fix; a forged one is never flown to
+        self.lat, self.lon, self.alt_amsl, self.relative_alt = lat, lon, alt, m.relative_alt * 1e-3
+        self.position = position
+        self.velocity = velocity
         self.global_boot_ms = m.time_boot_ms
-        self.last_position_time = time.monotonic()
+        self.last_position_time = now
+        return events
 
     def _handle_LOCAL_POSITION_NED(self, m: Message) -> None:
         self.local_position = (m.x, m.y, m.z)

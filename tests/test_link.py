@@ -13,7 +13,12 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge import Bridge, BridgeConfig, LinkError, TlogWriter
+from mavlink_bridge.admission import AdmissionPolicy
 from mavlink_bridge.tcp import TcpTransport
+
+# These tests check framing over each transport, with one heartbeat; admission is tested in
+# tests/test_admission.py.
+FIRST_HEARTBEAT = AdmissionPolicy(min_heartbeats=1, min_span_s=0.0)
 
 
 class Peer:
@@ -100,7 +105,8 @@ async def test_tcp_split_stream_and_reconnect() -> None:
     server = await asyncio.start_server(handle, "127.0.0.1", 0)
     port = server.sockets[0].getsockname()[1]
     try:
-        async with Bridge(BridgeConfig(links=(f"tcp://127.0.0.1:{port}",))) as b:
+        async with Bridge(BridgeConfig(links=(f"tcp://127.0.0.1:{port}",),
+                                       admission=FIRST_HEARTBEAT)) as b:
             await _until(lambda: b.vehicles.get(6) is not None
                          and b.vehicles[6].position is not None)
             assert b.vehicles[6].autopilot == "ardupilot"
@@ -132,7 +138,8 @@ async def test_serial_over_a_pty_pair() -> None:
     peer = Peer(9)
     os.set_blocking(master, False)
     try:
-        async with Bridge(BridgeConfig(links=(f"serial://{path}?baud=115200",))) as b:
+        async with Bridge(BridgeConfig(links=(f"serial://{path}?baud=115200",),
+                                       admission=FIRST_HEARTBEAT)) as b:
             data = peer.heartbeat() + peer.position(5)
             os.write(master, data[:7])
             await asyncio.sleep(0.05)
