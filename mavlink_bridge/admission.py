@@ -38,6 +38,9 @@ VALID_AUTOPILOTS: frozenset[int] = frozenset(
 AUTOPILOT_COMPONENT = 1
 MAX_SOURCES = 1024          # per-address counters kept; spoofed addresses cannot exhaust memory
 MAX_CANDIDATES = 1024
+# A replay link feeds what was recorded: nothing is flown from it, and the recorded session
+# already admitted its vehicles; the first valid vehicle heartbeat is enough there.
+REPLAY_POLICY_HEARTBEATS = 1
 
 
 @dataclass(frozen=True)
@@ -115,8 +118,10 @@ class Admission:
             s.sysids.add(sysid)
         return s
 
-    def heartbeat(self, source: Hashable, sysid: int, compid: int, msg: Any, t: float) -> bool:
-        """Count a HEARTBEAT from a not-yet-admitted ``sysid``; True once it is admitted."""
+    def heartbeat(self, source: Hashable, sysid: int, compid: int, msg: Any, t: float,
+                  policy: AdmissionPolicy | None = None) -> bool:
+        """Count a HEARTBEAT from a not-yet-admitted ``sysid``; True once it is admitted
+        (under ``policy`` if given, else this admission's own)."""
         s = self.count(source, sysid)
         s.heartbeats += 1
         why = heartbeat_problem(sysid, compid, msg)
@@ -134,7 +139,7 @@ class Admission:
         else:
             c.count += 1
             c.last_t = t
-        p = self.policy
+        p = policy or self.policy
         if c.count >= p.min_heartbeats and c.last_t - c.first_t >= p.min_span_s:
             # The source's frames so far are no longer "unadmitted" traffic of unknown origin,
             # but they were not charged to the vehicle either: counts stay as they were.

@@ -16,7 +16,7 @@ from collections.abc import Callable, Coroutine, Iterable, Iterator, Mapping, Se
 from dataclasses import replace
 from typing import Any
 
-from .admission import Admission
+from .admission import REPLAY_POLICY_HEARTBEATS, Admission, AdmissionPolicy
 from .autopilot import CommandSpec
 from .codec import MSG_ID, Encoder, Message
 from .commands import CommandOutcome, CommandSender
@@ -89,6 +89,7 @@ class Bridge:
         self._started = False
         self._rate_seen: dict[int, tuple[float, int, int]] = {}  # sysid -> (t, count, rerequests)
         self.admission = Admission(config.admission)
+        self._replay_policy = AdmissionPolicy(REPLAY_POLICY_HEARTBEATS, 0.0)
         self.inconsistent_heartbeats = 0
         self._identity: dict[int, tuple[int, int]] = {}   # sysid -> (mav_type, autopilot)
         self._commands = CommandSender(self._transmit, timeout_s=config.command_timeout_s,
@@ -105,6 +106,9 @@ class Bridge:
                         wanted=wanted, signing_key=config.signing_key, transport_options=opts)
             link._on_gap = self._gap_handler(link)  # type: ignore[method-assign]
             self.links.append(link)
+
+    def _policy(self, link: Link) -> AdmissionPolicy | None:
+        return self._replay_policy if isinstance(link.transport, ReplayTransport) else None
 
     def _clock(self, link: Link) -> float:
         """Vehicle seconds for admission: the recording's own time on a replay link."""
@@ -292,7 +296,8 @@ class Bridge:
         if msgid != HEARTBEAT_ID or msg is None or (
                 (msg.type, msg.autopilot) != self._identity.get(sysid)):
             return False
-        return self.admission.heartbeat((link.name, addr), sysid, compid, msg, self._clock(link))
+        return self.admission.heartbeat((link.name, addr), sysid, compid, msg, self._clock(link),
+                                        self._policy(link))
 
     def _admit(self, link: Link, addr: Address, msgid: int, sysid: int, compid: int,
                msg: Message | None) -> None:
@@ -302,7 +307,8 @@ class Bridge:
         if msgid != HEARTBEAT_ID or msg is None:
             self.admission.count(source, sysid)
             return
-        if not self.admission.heartbeat(source, sysid, compid, msg, self._clock(link)):
+        if not self.admission.heartbeat(source, sysid, compid, msg, self._clock(link),
+                                        self._policy(link)):
             return
         rec = VehicleRecord(sysid, link.name, self._frame)
         if self.config.plausibility is not None and not isinstance(link.transport,

@@ -88,6 +88,8 @@ class ParserCounters:
     parse_errors: int = 0        # garbage runs, truncated frames, bad flags, undecodable payloads
     unknown_ids: int = 0
     signature_rejected: int = 0  # unsigned or wrongly signed frames while signing is on
+    unsigned: int = 0            # ... of which unsigned
+    bad_signature: int = 0       # ... of which signed with another key or replayed (old stamp)
     bytes_in: int = 0
     bytes_ok: int = 0
     bytes_skipped: int = 0
@@ -242,6 +244,10 @@ class FrameParser:
                     text = str(exc)
                     if "signature" in text:
                         c.signature_rejected += 1
+                        if incompat & 1:
+                            c.bad_signature += 1
+                        else:
+                            c.unsigned += 1
                         c.bytes_skipped += flen
                         self._error("signature_rejected",
                                     f"message id {msgid} from {sysid}/{compid}: "

@@ -39,6 +39,8 @@ class LinkStats:
     parse_errors: int = 0
     unknown_ids: int = 0
     signature_rejected: int = 0
+    unsigned: int = 0             # signature_rejected because unsigned
+    bad_signature: int = 0        # signature_rejected because signed with another key / replayed
     send_errors: int = 0
     duplicate_sysid: int = 0      # frames from a second source claiming a known system id
     handler_errors: int = 0       # exceptions raised while handling a frame (bugs; logged once)
@@ -201,14 +203,15 @@ class Link:
             name=self.name, packets_in=c.frames_ok, packets_out=self.packets_out,
             bytes_in=c.bytes_in, bytes_out=self.bytes_out, drops=self.drops, bad_crc=c.bad_crc,
             parse_errors=c.parse_errors, unknown_ids=c.unknown_ids,
-            signature_rejected=c.signature_rejected, send_errors=self.transport.send_errors,
+            signature_rejected=c.signature_rejected, unsigned=c.unsigned,
+            bad_signature=c.bad_signature, send_errors=self.transport.send_errors,
             duplicate_sysid=self.duplicate_sysid, handler_errors=self.handler_errors,
             peers=len(self._valid_peers),
             connected=self.transport.connected)
 
 
 _COUNTER_FIELDS = ("frames_ok", "bad_crc", "parse_errors", "unknown_ids", "signature_rejected",
-                   "bytes_in", "bytes_ok", "bytes_skipped")
+                   "unsigned", "bad_signature", "bytes_in", "bytes_ok", "bytes_skipped")
 
 
 def _add_counters(into: ParserCounters, c: ParserCounters) -> None:
@@ -221,7 +224,8 @@ def _add_counters(into: ParserCounters, c: ParserCounters) -> None:
 def sum_stats(items: list[LinkStats]) -> LinkStats:
     """The "total" row: every count summed; connected if any link is."""
     fields = ("packets_in", "packets_out", "bytes_in", "bytes_out", "drops", "bad_crc",
-              "parse_errors", "unknown_ids", "signature_rejected", "send_errors",
+              "parse_errors", "unknown_ids", "signature_rejected", "unsigned", "bad_signature",
+              "send_errors",
               "duplicate_sysid", "handler_errors", "peers")
     totals = {f: sum(getattr(s, f) for s in items) for f in fields}
     return LinkStats(name="total", connected=any(s.connected for s in items), **totals)

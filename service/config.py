@@ -64,6 +64,8 @@ class ServiceConfig:
     goal_tolerance_m: float = 1.0
     settle_timeout_s: float = 15.0   # after the reference ends, wait this long for the fleet
     safety_separation_m: float | None = None   # None: 2 * r_drone
+    vehicles: tuple[int, ...] | None = None    # the pinned fleet (system ids); None: all admitted
+    signing_key_file: Path | None = None       # MAVLink 2 signing key (mavlink_bridge.signing)
     extra: Mapping[str, Any] = field(default_factory=dict, compare=False)
 
     def __post_init__(self) -> None:
@@ -95,6 +97,13 @@ class ServiceConfig:
                 raise ServiceConfigError("links", url, "must be a URL like udpin://0.0.0.0:14540")
         if self.stub and self.links:
             raise ServiceConfigError("links", self.links, "use either stub vehicles or --connect")
+        if self.vehicles is not None:
+            ids = self.vehicles
+            if (not ids or len(set(ids)) != len(ids)
+                    or not all(isinstance(v, int) and not isinstance(v, bool) and 1 <= v <= 254
+                               for v in ids)):
+                raise ServiceConfigError("vehicles", list(ids), "must be distinct system ids in "
+                                         "1..254, e.g. 1,2,3,4")
         if self.origin is not None and len(self.origin) != 3:
             raise ServiceConfigError("origin", self.origin, "must be [lat, lon, alt_amsl]")
 
@@ -135,8 +144,29 @@ _FIELD_NAMES = {f.name for f in fields(ServiceConfig)} - {"extra"}
 _TUPLE_KEYS = {"links", "cors_origins"}
 
 
+def parse_vehicles(value: Any) -> tuple[int, ...]:
+    """``"1,2,3,4"`` or ``[1, 2, 3, 4]`` -> (1, 2, 3, 4); errors name the key."""
+    items: list[Any]
+    if isinstance(value, str):
+        items = [v.strip() for v in value.split(",") if v.strip()]
+    elif isinstance(value, list | tuple):
+        items = list(value)
+    else:
+        raise ServiceConfigError("vehicles", value, "must be a list of system ids like 1,2,3,4")
+    out = []
+    for v in items:
+        if isinstance(v, str) and v.isdigit():
+            v = int(v)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ServiceConfigError("vehicles", value, f"{v!r} is not a system id (1..254)")
+        out.append(v)
+    return tuple(out)
+
+
 def _coerce(key: str, value: Any) -> Any:
-    if key == "record_dir":
+    if key == "vehicles":
+        return None if value is None else parse_vehicles(value)
+    if key == "record_dir" or (key == "signing_key_file" and value is not None):
         if not isinstance(value, str | Path):
             raise ServiceConfigError(key, value, "must be a path string")
         return Path(value)
@@ -163,7 +193,7 @@ def _coerce(key: str, value: Any) -> Any:
         if not isinstance(value, bool):
             raise ServiceConfigError(key, value, "must be true or false")
         return value
-    if value is None and key == "safety_separation_m":
+    if value is None and key in ("safety_separation_m", "signing_key_file"):
         return None
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ServiceConfigError(key, value, "must be a number")

@@ -25,6 +25,10 @@ def vehicle_json(state: Any) -> dict[str, Any]:
                  "setpoint_rate_hz": float(state.setpoint_rate_hz),
                  "packets_in": state.packets_in, "packets_out": state.packets_out,
                  "drops": state.drops, "command_rtt_ms": state.command_rtt_ms},
+        # Integrity (issue 8): a suspect vehicle's position is its last trusted fix.
+        "suspect": bool(getattr(state, "suspect", False)),
+        "foreign": bool(getattr(state, "foreign", False)),
+        "rejected_fixes": int(getattr(state, "rejected_fixes", 0)),
     }
 
 

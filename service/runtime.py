@@ -79,7 +79,10 @@ class Runtime:
         self.paths: SessionPaths | None = session_paths(config.record_dir) if self.record else None
         self.event_log = EventLog(self.paths.events if self.paths else None)
         self.links = links if links is not None else config.links
-        self.expected_vehicles = expected_vehicles if expected_vehicles is not None else config.stub
+        if expected_vehicles is None:
+            expected_vehicles = len(config.vehicles) if config.vehicles else config.stub
+        self.expected_vehicles = expected_vehicles
+        self.signing_key = _signing_key(config)
         self.shadow = shadow
         self._bridge_factory = bridge_factory
         self._solver_factory = solver_factory
@@ -111,7 +114,9 @@ class Runtime:
         self.bridge = factory(BridgeConfig(
             links=tuple(self.links), origin=self.config.origin,
             heartbeat_timeout_s=self.config.heartbeat_timeout_s,
-            tlog_path=self.paths.tlog if self.paths else None))
+            tlog_path=self.paths.tlog if self.paths else None,
+            vehicles=self.config.vehicles, signing_key=self.signing_key,
+            time_scale=self.config.time_scale))
         await self.bridge.start()
         self.worker = SolverWorker(self._solver_factory)
         self.loop = ControlLoop(
@@ -256,7 +261,8 @@ class Runtime:
     async def _pump_bridge_events(self, bridge: Any) -> None:
         queue = bridge.subscribe()
         levels = {"link_lost": "warning", "command_failed": "error", "link_regained": "info",
-                  "statustext": "info", "duplicate_sysid": "error"}
+                  "statustext": "info", "duplicate_sysid": "error",
+                  "position_suspect": "warning", "position_trusted": "info"}
         while True:
             ev = await queue.get()
             if ev.kind == "packet_error":
@@ -364,7 +370,7 @@ class Runtime:
     def check_ready_to_start(self) -> None:
         """Refuse (409) a start with no vehicles, or with vehicles not reporting a position."""
         snap = self.bridge.snapshot()
-        live = {s: v for s, v in snap.items() if not v.lost}
+        live = {s: v for s, v in snap.items() if not v.lost and not getattr(v, "foreign", False)}
         if not live:
             raise Conflict("cannot start: no vehicle is connected")
         waiting = sorted(s for s, v in live.items() if v.position is None or v.velocity is None)
@@ -411,7 +417,10 @@ class Runtime:
 
     def metrics(self) -> dict[str, Any]:
         assert self.loop is not None
-        return self.loop.metrics.as_dict()
+        out = self.loop.metrics.as_dict()
+        if self.bridge is not None and hasattr(self.bridge, "stats"):
+            out["mavlink"] = mavlink_integrity(self.bridge.stats())
+        return out
 
 
 def _describe(ev: Any) -> str:
@@ -429,9 +438,41 @@ def _describe(ev: Any) -> str:
         return f"{who}: link regained"
     if ev.kind == "vehicle_found":
         return f"{who} found ({d.get('autopilot', 'unknown')}) on {d.get('link', '?')}"
+    if ev.kind == "position_suspect":
+        return (f"{who}: position fix not trusted ({d.get('detail', '')}); flying on its last "
+                "trusted fix")
+    if ev.kind == "position_trusted":
+        return f"{who}: position fixes consistent again ({d.get('detail', '')})"
     if ev.kind == "command_failed":
         return f"{who}: {d.get('command', 'command')} failed: {d.get('detail', d)}"
     return f"{who}: {ev.kind} {d}" if d else f"{who}: {ev.kind}"
+
+
+def mavlink_integrity(stats: Any) -> dict[str, Any]:
+    """What /api/metrics says about the MAVLink traffic that was refused, and why."""
+    t = stats.total
+    return {"frames_in": t.packets_in, "bad_crc": t.bad_crc, "parse_errors": t.parse_errors,
+            "signature_rejected": {"total": t.signature_rejected,
+                                   "unsigned": getattr(t, "unsigned", 0),
+                                   "bad_signature": getattr(t, "bad_signature", 0)},
+            "duplicate_sysid": t.duplicate_sysid, "drops": t.drops,
+            "unadmitted_frames": getattr(stats, "unadmitted_frames", 0),
+            "unadmitted_sources": len(getattr(stats, "sources", {}) or {}),
+            "inconsistent_heartbeats": getattr(stats, "inconsistent_heartbeats", 0)}
+
+
+def _signing_key(config: ServiceConfig) -> bytes | None:
+    """The key of ``signing_key_file``, read once at start-up (errors name the config key)."""
+    if config.signing_key_file is None:
+        return None
+    from mavlink_bridge.signing import SigningKeyError, read_signing_key
+    from service.config import ServiceConfigError
+
+    try:
+        return read_signing_key(config.signing_key_file)
+    except SigningKeyError as exc:
+        raise ServiceConfigError("signing_key_file", str(config.signing_key_file),
+                                 str(exc)) from None
 
 
 def default_record_dir() -> Path:

@@ -56,6 +56,13 @@ def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
                    help="explicit | penalty-linear | log-barrier | polyhedral")
     p.add_argument("--formation", choices=("virtual", "consensus"), default=None)
     p.add_argument("--stub-base-port", type=int, default=None, dest="stub_base_port")
+    p.add_argument("--vehicles", default=None, metavar="IDS",
+                   help="pin the fleet the mission flies, e.g. 1,2,3,4; other vehicles are "
+                   "reported as foreign and never flown")
+    p.add_argument("--signing-key-file", type=Path, default=None, dest="signing_key_file",
+                   metavar="FILE", help="MAVLink 2 signing key (32 bytes, PX4's 40-byte "
+                   "mavlink-signing-key.bin, or 64 hex digits): unsigned or wrongly signed "
+                   "frames are rejected (docs/service.md)")
     p.set_defaults(func=serve_main)
     return p
 
@@ -74,7 +81,8 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 _SERVE_KEYS = ("host", "port", "token", "tick_hz", "stub", "autopilot", "links", "scenario",
-               "time_scale", "record_dir", "avoidance", "formation", "stub_base_port")
+               "time_scale", "record_dir", "avoidance", "formation", "stub_base_port", "vehicles",
+               "signing_key_file")
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
@@ -88,11 +96,13 @@ def stub_links(config: ServiceConfig) -> tuple[str, ...]:
     return tuple(f"udpin://127.0.0.1:{config.stub_base_port + i}" for i in range(config.stub))
 
 
-async def start_stub_process(config: ServiceConfig) -> asyncio.subprocess.Process:
+async def start_stub_process(config: ServiceConfig,
+                             signing_key: bytes | None = None) -> asyncio.subprocess.Process:
+    extra = ("--signing-key", signing_key.hex()) if signing_key is not None else ()
     return await asyncio.create_subprocess_exec(
         sys.executable, "-m", "sim_sitl_stub", "--count", str(config.stub),
         "--autopilot", config.autopilot, "--base-port", str(config.stub_base_port),
-        "--time-scale", repr(config.time_scale), stdout=asyncio.subprocess.DEVNULL)
+        "--time-scale", repr(config.time_scale), *extra, stdout=asyncio.subprocess.DEVNULL)
 
 
 async def stop_process(proc: asyncio.subprocess.Process | None) -> None:
@@ -141,7 +151,7 @@ async def run_serve(config: ServiceConfig) -> None:
     try:
         await runtime.start()
         if config.stub:
-            proc = await start_stub_process(config)
+            proc = await start_stub_process(config, runtime.signing_key)
         await _serve_http(runtime, config)
     finally:
         try:

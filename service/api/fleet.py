@@ -24,8 +24,15 @@ async def get_fleet(request: Request) -> dict[str, Any]:
     bridge = rt.fleet_source()
     snap = bridge.snapshot()
     origin = getattr(bridge, "origin", None)
-    return {"vehicles": [vehicle_json(snap[s]) for s in sorted(snap)],
-            "origin": list(origin) if origin is not None else None}
+    out: dict[str, Any] = {"vehicles": [vehicle_json(snap[s]) for s in sorted(snap)],
+                           "origin": list(origin) if origin is not None else None}
+    stats = bridge.stats() if hasattr(bridge, "stats") else None
+    if stats is not None and hasattr(stats, "candidates"):
+        # Heard but not (yet) admitted: not vehicles, shown so an operator sees who is talking.
+        out["candidates"] = list(stats.candidates)
+        out["unadmitted_frames"] = stats.unadmitted_frames
+        out["sources"] = stats.sources
+    return out
 
 
 @router.post("/{command}", dependencies=CONTROL, response_model=FleetCommandResult)

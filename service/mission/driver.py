@@ -216,8 +216,9 @@ class MissionDriver:
 
     def _usable(self) -> dict[int, Any]:
         snap = self.bridge.snapshot()
+        # A foreign vehicle (not in the pinned fleet, --vehicles) is never flown.
         return {s: v for s, v in snap.items() if not v.lost and v.position is not None
-                and v.velocity is not None}
+                and v.velocity is not None and not getattr(v, "foreign", False)}
 
     def _positions(self, sysids: tuple[int, ...]) -> np.ndarray:
         snap = self.bridge.snapshot()
