@@ -116,8 +116,10 @@ async def test_metrics_and_fleet_shapes(client):
                 "safety"):
         assert key in m
     assert m["deadline_ms"] == pytest.approx(80.0)
+    assert m["mavlink"]["signature_rejected"] == {"total": 0, "unsigned": 0, "bad_signature": 0}
     fleet = (await client.get("/api/fleet")).json()
-    assert fleet == {"vehicles": [], "origin": None}
+    assert fleet == {"vehicles": [], "origin": None, "candidates": [], "unadmitted_frames": 0,
+                     "sources": {}}
 
 
 async def test_recordings_list_and_download(client):
