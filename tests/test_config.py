@@ -67,3 +67,12 @@ def test_stub_and_links_are_exclusive():
 def test_loopback_detection():
     assert is_loopback("127.0.0.1") and is_loopback("::1") and is_loopback("localhost")
     assert not is_loopback("0.0.0.0") and not is_loopback("192.168.1.10")
+
+
+def test_vehicles_key_pins_the_fleet():
+    assert build_config({"vehicles": "1, 2,4"}).vehicles == (1, 2, 4)
+    assert build_config({"vehicles": [3]}).vehicles == (3,)
+    for bad in ("1,1", "0", "a,b", [255]):
+        with pytest.raises(ServiceConfigError, match="vehicles"):
+            build_config({"vehicles": bad})
+    assert build_config({"signing_key_file": "k.bin"}).signing_key_file.name == "k.bin"

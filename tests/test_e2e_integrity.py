@@ -152,3 +152,18 @@ async def test_serve_refuses_a_key_file_others_can_read(tmp_path: Path):
     key_file.chmod(0o644)
     with pytest.raises(ServiceConfigError, match=r"signing_key_file.*readable by other users"):
         Runtime(ServiceConfig(record_dir=tmp_path, signing_key_file=key_file, record=False))
+
+
+async def test_pinned_fleet_flies_only_the_listed_vehicles(tmp_path: Path):
+    cfg = ServiceConfig(time_scale=TIME_SCALE, record_dir=tmp_path, altitude_m=4.0,
+                        vehicles=(1,))
+    async with running_service(cfg, count=2) as svc, httpx.AsyncClient(
+            base_url=svc.base_url, timeout=10) as c:
+        fleet = await fleet_ready(c, 2)
+        assert {v["id"]: v["foreign"] for v in fleet} == {1: False, 2: True}
+        assert (await c.put("/api/mission", json=MISSION)).status_code == 200
+        assert (await c.post("/api/mission/start")).status_code == 200
+        await state_is(c, {"flying", "holding"}, 90)
+        assert svc.runtime.mission.sysids == (1,)
+        v2 = (await c.get("/api/fleet")).json()["vehicles"][1]
+        assert not v2["armed"]
