@@ -14,6 +14,7 @@ import math
 import time
 from collections.abc import Callable, Coroutine, Iterable, Iterator, Mapping, Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 from .admission import REPLAY_POLICY_HEARTBEATS, Admission, AdmissionPolicy
@@ -128,18 +129,17 @@ class Bridge:
         if self._started:
             raise BridgeError("bridge already started")
         self._started = True
-        if self.config.tlog_path is not None:
-            self._tlog = TlogWriter(self.config.tlog_path)
         opened: list[Link] = []
         try:
             for link in self.links:
                 await link.start()
                 opened.append(link)
+            # Only once every link is open: a failed start (port in use) leaves no empty .tlog.
+            if self.config.tlog_path is not None:
+                self._tlog = TlogWriter(self.config.tlog_path)
         except BaseException:
             for link in opened:
                 await link.stop()
-            if self._tlog is not None:
-                self._tlog.close()
             self._started = False
             raise
         self._spawn(self._heartbeat_loop(), "gcs heartbeat")
@@ -208,6 +208,12 @@ class Bridge:
             if len(ready) >= n or time.monotonic() >= deadline:
                 return ready
             await asyncio.sleep(0.05)
+
+    def tlog_snapshot(self) -> tuple[Path, int] | None:
+        """(path, size) of the .tlog being written, flushed up to a record boundary."""
+        if self._tlog is None:
+            return None
+        return self._tlog.path, self._tlog.snapshot()
 
     def stats(self) -> BridgeStats:
         rows = [link.stats() for link in self.links]
@@ -326,7 +332,8 @@ class Bridge:
         if rec.foreign:
             log.warning("vehicle %d on %s %s is not in the pinned fleet %s: reported as foreign, "
                         "never flown", sysid, link.name, addr, list(self.config.vehicles or ()))
-        self._spawn(self._request_telemetry(sysid), f"telemetry request {sysid}")
+        if not link.transport.read_only:  # a replay link has no one to ask
+            self._spawn(self._request_telemetry(sysid), f"telemetry request {sysid}")
         for cb in self._listeners:
             cb(sysid, msgid, msg)
 
@@ -348,6 +355,8 @@ class Bridge:
             now = time.monotonic()
             timeout = self.config.heartbeat_timeout_s
             for sysid, rec in self._records.items():
+                if self._replay_finished(sysid):
+                    continue  # the recording ended: silence is its end, not a lost vehicle
                 if not rec.lost and now - rec.last_heartbeat > timeout:
                     rec.lost = True
                     log.warning("vehicle %d lost: no heartbeat for %.1f s", sysid,
@@ -360,6 +369,11 @@ class Bridge:
                 last_rate_check = now
                 self._check_rates(now)
 
+    def _replay_finished(self, sysid: int) -> bool:
+        link = self._addr[sysid][0]
+        return isinstance(link.transport, ReplayTransport) and (
+            link.transport.finished.is_set() or link.transport.paused)
+
     def _check_rates(self, now: float) -> None:
         """Ask again for telemetry if a vehicle sends positions far below the requested rate."""
         want = self.config.telemetry_rate_hz
@@ -367,7 +381,8 @@ class Bridge:
             count = rec.msg_counts.get(POSITION_ID, 0)
             t_prev, c_prev, n_re = self._rate_seen.get(sysid, (now, count, 0))
             self._rate_seen[sysid] = (now, count, n_re)
-            if rec.lost or now - t_prev < RATE_CHECK_S * 0.9:
+            read_only = self._addr[sysid][0].transport.read_only
+            if rec.lost or read_only or now - t_prev < RATE_CHECK_S * 0.9:
                 continue
             rate = (count - c_prev) / (now - t_prev)
             if rate < 0.5 * want and n_re < MAX_RATE_REREQUESTS:

@@ -10,23 +10,27 @@ from __future__ import annotations
 import asyncio
 import bisect
 import contextlib
+import logging
 import time
 from pathlib import Path
 
 from .errors import LinkError
-from .tlog import TlogRecord, read_tlog
+from .tlog import TlogRecord, TlogReport, read_tlog
 from .transport import Address, TaskTransport
 from .url import LinkURL
 
+log = logging.getLogger(__name__)
 REPLAY_ADDRESS = ("replay", 0)
 _MAV_TYPE_GCS = 6
 
 
-def vehicle_records(path: str | Path, gcs_system_id: int = 255) -> list[TlogRecord]:
-    """The records of ``path`` sent by vehicles: not from ``gcs_system_id``, not GCS heartbeats."""
+def vehicle_records(path: str | Path, gcs_system_id: int = 255,
+                    report: TlogReport | None = None) -> list[TlogRecord]:
+    """The records of ``path`` sent by vehicles: not from ``gcs_system_id``, not GCS heartbeats.
+    Damage is skipped (see :func:`read_tlog`) and listed in ``report``."""
     out: list[TlogRecord] = []
     gcs_sysids = {gcs_system_id}
-    for rec in read_tlog(path):
+    for rec in read_tlog(path, report if report is not None else TlogReport()):
         src = rec.msg.get_srcSystem()
         if rec.msg.get_type() == "HEARTBEAT" and rec.msg.type == _MAV_TYPE_GCS:
             gcs_sysids.add(src)
@@ -56,6 +60,7 @@ class ReplayTransport(TaskTransport):
         self._changed = asyncio.Event()
         self.finished = asyncio.Event()
         self.dropped_writes = 0
+        self.report = TlogReport()     # what reading the file skipped
 
     async def open(self) -> None:
         assert self.url.path is not None
@@ -69,7 +74,17 @@ class ReplayTransport(TaskTransport):
     def _load(self, path: str) -> list[TlogRecord]:
         if not Path(path).is_file():
             raise LinkError(f"{self.url.url}: no such file {path}")
-        return vehicle_records(path, self._gcs_system_id)
+        records = vehicle_records(path, self._gcs_system_id, self.report)
+        if self.report.damage:
+            log.warning("%s; playing past the damage", self.report.summary(path))
+        if self.report.records == 0:
+            raise LinkError(f"{self.url.url}: not a .tlog or empty: no record could be read")
+        return records
+
+    @property
+    def first_t_unix(self) -> float | None:
+        """Recorded time of the first record played (None before open or for no records)."""
+        return self._records[0].t_unix if self._records else None
 
     @property
     def duration_s(self) -> float:

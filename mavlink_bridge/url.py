@@ -1,5 +1,5 @@
-"""Link URLs: ``udpin://H:P``, ``udpout://H:P``, ``tcp://H:P``, ``serial:///dev/X?baud=N``,
-``replay:///abs/path.tlog?speed=X``.
+"""Link URLs: ``udpin://H:P``, ``udpout://H:P``, ``tcp://H:P``, ``serial:///dev/X?baud=N``
+(or MAVSDK's ``serial:///dev/X:N``), ``replay:///abs/path.tlog?speed=X``.
 
 Parsing happens once, at the edge; every error names the part of the URL that was wrong.
 """
@@ -104,10 +104,19 @@ def parse_link_url(url: str) -> LinkURL:
     if not parts.path or parts.path == "/":
         raise LinkURLError(f"{url!r}: missing path after '{kind}://'")
     if kind == "serial":
+        path = parts.path
+        # MAVSDK writes the baud rate after the device: serial:///dev/ttyACM0:57600.
+        device, sep, tail = path.rpartition(":")
+        if sep and device and tail.isdigit():
+            if "baud" in query and query["baud"] != tail:
+                raise LinkURLError(f"{url!r}: baud given twice ({tail} after the device, "
+                                   f"{query['baud']} in ?baud=)")
+            path = device
+            query.setdefault("baud", tail)
         baud_text = query.get("baud", str(DEFAULT_BAUD))
         if not baud_text.isdigit() or int(baud_text) <= 0:
             raise LinkURLError(f"{url!r}: baud {baud_text!r} is not a positive integer")
-        return LinkURL(url=url, kind="serial", path=parts.path, baud=int(baud_text))
+        return LinkURL(url=url, kind="serial", path=path, baud=int(baud_text))
     speed_text = query.get("speed", "1")
     try:
         speed = float(speed_text)

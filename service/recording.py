@@ -8,8 +8,10 @@ a crash loses nothing), and lists what is on disk for the API.
 from __future__ import annotations
 
 import json
+import os
 import re
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
@@ -53,18 +55,22 @@ class EventLog:
     def __init__(self, path: Path | None) -> None:
         self.path = path
         self._file: IO[str] | None = None
-        if path is not None:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = path.open("a", encoding="utf-8")
+        self._closed = False
 
     def write(self, record: dict[str, Any]) -> None:
-        if self._file is None:
+        # The file is created by its first record, not before: a service that fails to start
+        # leaves no empty .events.jsonl behind.
+        if self.path is None or self._closed:
             return
+        if self._file is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = self.path.open("a", encoding="utf-8")
         line = json.dumps({"t_unix": time.time(), **record}, default=_jsonable, allow_nan=False)
         self._file.write(line + "\n")
         self._file.flush()
 
     def close(self) -> None:
+        self._closed = True
         if self._file is not None:
             self._file.close()
             self._file = None
@@ -102,21 +108,22 @@ def resolve(record_dir: Path, name: str) -> Path:
     return path
 
 
-def _tlog_duration(path: Path) -> float | None:
-    """Seconds between the first and last timestamp (8-byte big-endian µs headers)."""
-    from mavlink_bridge import read_tlog
+_SPANS: dict[Path, tuple[int, int, float | None]] = {}   # path -> (size, mtime_ns, duration)
 
-    first = last = None
-    try:
-        for rec in read_tlog(path):
-            if first is None:
-                first = rec.t_unix
-            last = rec.t_unix
-    except Exception:
-        return None
-    if first is None or last is None:
-        return None
-    return float(last - first)
+
+def _tlog_duration(path: Path, stat: os.stat_result) -> float | None:
+    """Seconds between the first and last record, from the two ends of the file only (a 60 MB
+    recording is not read through), remembered while the file does not change."""
+    from mavlink_bridge.tlog import tlog_time_span
+
+    key = (stat.st_size, stat.st_mtime_ns)
+    cached = _SPANS.get(path)
+    if cached is not None and cached[:2] == key:
+        return cached[2]
+    span = tlog_time_span(path)
+    duration = None if span is None else max(0.0, float(span[1] - span[0]))
+    _SPANS[path] = (*key, duration)
+    return duration
 
 
 def list_recordings(record_dir: Path, with_duration: bool = True) -> list[dict[str, Any]]:
@@ -130,6 +137,35 @@ def list_recordings(record_dir: Path, with_duration: bool = True) -> list[dict[s
             "name": path.name, "size_bytes": stat.st_size,
             "created": datetime.fromtimestamp(stat.st_mtime, UTC).isoformat(),
             "events": events.name if events.is_file() else None,
-            "duration_s": _tlog_duration(path) if with_duration else None,
+            "duration_s": _tlog_duration(path, stat) if with_duration else None,
         })
     return out
+
+
+def snapshot_size(path: Path, *, lines: bool = False, known_end: int | None = None) -> int:
+    """How many bytes of ``path`` to serve as a consistent snapshot of a file that may be
+    growing: ``known_end`` (the writer's position after a flush: a record boundary) if given and
+    within the file, else the size now; for a JSON-lines file cut after the last newline."""
+    size = path.stat().st_size
+    if known_end is not None and known_end <= size:
+        size = known_end
+    if lines and size:
+        with path.open("rb") as fh:
+            back = min(size, 1 << 20)
+            fh.seek(size - back)
+            chunk = fh.read(back)
+        cut = chunk.rfind(b"\n")
+        size = size - back + cut + 1 if cut >= 0 else (size if back < size else 0)
+    return size
+
+
+def iter_file(path: Path, size: int, chunk: int = 1 << 16) -> Iterator[bytes]:
+    """The first ``size`` bytes of ``path``, in chunks (what a snapshot download sends)."""
+    with path.open("rb") as fh:
+        left = size
+        while left > 0:
+            data = fh.read(min(chunk, left))
+            if not data:
+                return
+            left -= len(data)
+            yield data

@@ -99,6 +99,10 @@ class ReplayController:
         return ctl
 
     async def prepare(self) -> None:
+        player = self.bridge.replay
+        if player is not None and player.first_t_unix is not None:
+            self.t0_unix = player.first_t_unix  # read once, by the player
+            return
         from mavlink_bridge.replay import vehicle_records
 
         records = await asyncio.to_thread(vehicle_records, self.path)
@@ -113,7 +117,9 @@ class ReplayController:
 
     def status(self) -> dict[str, Any]:
         p = self.bridge.replay
-        return {"active": True, "name": self.name, "speed": p.speed if p else None,
+        # Played to the end: no longer active (a seek back starts it again).
+        active = p is not None and not p.finished.is_set()
+        return {"active": active, "name": self.name, "speed": p.speed if p else None,
                 "position_s": p.position_s if p else None,
                 "duration_s": p.duration_s if p else None,
                 "paused": p.paused if p else False, "shadow": self.shadow}

@@ -393,16 +393,27 @@ class Runtime:
         path = resolve(self.config.record_dir, name)
         if self.paths is not None and path.resolve() == self.paths.tlog.resolve():
             raise Conflict("cannot replay the recording of the running session")
+        await check_replayable(path)
         ctl = await ReplayController.open(path, speed, shadow)
         self.replay = ctl
         assert self.loop is not None
         self.loop.fleet = ctl.bridge
         self.loop.shadow = True
         self.spawn(self._pump_bridge_events(ctl.bridge), "replay-events")
+        self.spawn(self._end_replay_at_end_of_file(ctl), "replay-end")
         self.emit("replay", f"replay of {name} started (speed {speed}, shadow {shadow})", "info")
         return ctl.status()
 
-    async def stop_replay(self) -> None:
+    async def _end_replay_at_end_of_file(self, ctl: Any) -> None:
+        """A replay inside the service ends by itself once the whole file has been played."""
+        player = ctl.bridge.replay
+        if player is None:
+            return
+        await player.finished.wait()
+        if self.replay is ctl:
+            await self.stop_replay(f"replay of {ctl.name} finished: end of the recording")
+
+    async def stop_replay(self, why: str | None = None) -> None:
         ctl = self.replay
         if ctl is None:
             raise Conflict("no replay is running")
@@ -413,7 +424,7 @@ class Runtime:
         self.loop.fleet = self.bridge
         self.loop.shadow = self.shadow
         await ctl.stop()
-        self.emit("replay", f"replay of {ctl.name} stopped", "info")
+        self.emit("replay", why or f"replay of {ctl.name} stopped", "info")
 
     def metrics(self) -> dict[str, Any]:
         assert self.loop is not None
@@ -446,6 +457,18 @@ def _describe(ev: Any) -> str:
     if ev.kind == "command_failed":
         return f"{who}: {d.get('command', 'command')} failed: {d.get('detail', d)}"
     return f"{who}: {ev.kind} {d}" if d else f"{who}: {ev.kind}"
+
+
+async def check_replayable(path: Path) -> None:
+    """Refuse (422, naming why) a file that is empty or not a .tlog before opening a replay."""
+    from mavlink_bridge import TlogError
+    from mavlink_bridge.tlog import check_tlog
+    from service.errors import InvalidField
+
+    try:
+        await asyncio.to_thread(check_tlog, path)
+    except TlogError as exc:
+        raise InvalidField("name", str(exc)) from None
 
 
 def mavlink_integrity(stats: Any) -> dict[str, Any]:

@@ -15,6 +15,7 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import socket
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -128,7 +129,23 @@ def _announce(runtime: Any, config: ServiceConfig) -> None:
         print(f"formation-gcs: recording to {runtime.paths.tlog}", flush=True)
 
 
-async def _serve_http(runtime: Any, config: ServiceConfig) -> None:
+def bind_http(config: ServiceConfig) -> socket.socket:
+    """The HTTP socket, bound before anything else starts: a port in use is one clear error
+    and leaves no recording files behind."""
+    family = socket.AF_INET6 if ":" in config.host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((config.host, config.port))
+    except OSError as exc:
+        sock.close()
+        raise ServiceConfigError("port", config.port, f"cannot listen on {config.host}:"
+                                 f"{config.port}: {exc.strerror or exc}") from None
+    sock.set_inheritable(True)
+    return sock
+
+
+async def _serve_http(runtime: Any, config: ServiceConfig, sock: socket.socket) -> None:
     import uvicorn
 
     from service.app import create_app
@@ -137,7 +154,7 @@ async def _serve_http(runtime: Any, config: ServiceConfig) -> None:
     server = uvicorn.Server(uvicorn.Config(app, host=config.host, port=config.port,
                                            log_level="warning", lifespan="off"))
     _announce(runtime, config)
-    await server.serve()
+    await server.serve(sockets=[sock])
 
 
 async def run_serve(config: ServiceConfig) -> None:
@@ -148,34 +165,54 @@ async def run_serve(config: ServiceConfig) -> None:
         raise ServiceConfigError("links", (), "no vehicles: give --stub N or --connect URL")
     proc = None
     runtime = Runtime(config, links=links)
+    sock = bind_http(config)
     try:
         await runtime.start()
         if config.stub:
             proc = await start_stub_process(config, runtime.signing_key)
-        await _serve_http(runtime, config)
+        await _serve_http(runtime, config, sock)
     finally:
         try:
             await runtime.stop()
         finally:
+            sock.close()
             await stop_process(proc)
 
 
 async def run_replay(config: ServiceConfig, path: Path, speed: float, shadow: bool) -> None:
+    from mavlink_bridge import TlogError
+    from mavlink_bridge.tlog import check_tlog
     from service.replay import ReplayController, replay_url
     from service.runtime import Runtime
 
     if not await asyncio.to_thread(path.is_file):
         raise ServiceConfigError("file", str(path), "no such recording")
+    try:
+        await asyncio.to_thread(check_tlog, path)
+    except TlogError as exc:
+        raise ServiceConfigError("file", str(path), str(exc)) from None
     runtime = Runtime(config, links=(replay_url(path, speed),), shadow=True, record=False,
                       expected_vehicles=0)
+    sock = bind_http(config)
     try:
         await runtime.start()
         ctl = ReplayController(path, speed, shadow, runtime.bridge, owns_bridge=False)
         await ctl.prepare()
         runtime.replay = ctl
-        await _serve_http(runtime, config)
+        runtime.spawn(_report_end(ctl), "replay-end")
+        await _serve_http(runtime, config, sock)
     finally:
-        await runtime.stop()
+        try:
+            await runtime.stop()
+        finally:
+            sock.close()
+
+
+async def _report_end(ctl: Any) -> None:
+    player = ctl.bridge.replay
+    if player is not None:
+        await player.finished.wait()
+        log.info("replay of %s: end of the recording reached (seek to play it again)", ctl.name)
 
 
 def serve_main(args: argparse.Namespace) -> int:

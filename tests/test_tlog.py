@@ -16,6 +16,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge import Bridge, BridgeConfig, TlogDamaged, TlogWriter, read_tlog
+from mavlink_bridge.tlog import TlogReport
 
 MAVLOGDUMP = Path(sys.executable).parent / "mavlogdump.py"
 
@@ -79,26 +80,55 @@ def test_truncated_tail_read_up_to_damage(tmp_path: Path, cut: int) -> None:
     _write(tmp_path / "t.tlog", frames)
     data = (tmp_path / "t.tlog").read_bytes()
     (tmp_path / "t.tlog").write_bytes(data[:-(len(frames[-1]) + 8) + cut])
-    with pytest.warns(TlogDamaged, match=r"damaged at byte offset \d+ .*read 9 record") as w:
+    with pytest.warns(TlogDamaged, match=r"1 place.*9 record.*damaged at byte offset \d+") as w:
         recs = list(read_tlog(tmp_path / "t.tlog"))
     assert len(recs) == 9 and len(w) == 1
     assert str(sum(8 + len(f) for f in frames[:9])) in str(w[0].message)
 
 
-def test_corrupted_bytes_stop_reading_with_offset(tmp_path: Path) -> None:
+def test_corrupted_bytes_are_skipped_and_reported(tmp_path: Path) -> None:
     frames = _frames(10)
     _write(tmp_path / "c.tlog", frames)
     data = bytearray((tmp_path / "c.tlog").read_bytes())
     offset_5 = sum(8 + len(f) for f in frames[:5])
     data[offset_5 + 8 + 12] ^= 0xFF   # a payload byte of record 5: bad CRC
     (tmp_path / "c.tlog").write_bytes(bytes(data))
-    with pytest.warns(TlogDamaged, match=f"offset {offset_5 + 8} .*bad CRC.*read 5 record"):
-        recs = list(read_tlog(tmp_path / "c.tlog"))
-    assert len(recs) == 5
+    report = TlogReport()
+    recs = list(read_tlog(tmp_path / "c.tlog", report))
+    assert len(recs) == 9 and report.records == 9           # all but the damaged one
+    assert [r.msg.time_boot_ms for r in recs] == [i for i in range(10) if i != 5]
+    assert [(d.offset, d.skipped_bytes) for d in report.damage] == [
+        (offset_5 + 8, 8 + len(frames[5]))]
+    assert "bad CRC" in report.damage[0].why
     data[offset_5 + 8] = 0x42         # not a start byte any more
     (tmp_path / "c.tlog").write_bytes(bytes(data))
     with pytest.warns(TlogDamaged, match="not a MAVLink start byte"):
-        assert len(list(read_tlog(tmp_path / "c.tlog"))) == 5
+        assert len(list(read_tlog(tmp_path / "c.tlog"))) == 9
+
+
+def test_a_flipped_timestamp_byte_cannot_stall_a_replay(tmp_path: Path) -> None:
+    frames = _frames(10)
+    _write(tmp_path / "s.tlog", frames)
+    data = bytearray((tmp_path / "s.tlog").read_bytes())
+    offset_3 = sum(8 + len(f) for f in frames[:3])
+    data[offset_3 + 2] ^= 0x10        # the stamp of record 3 jumps ~8.9 years ahead
+    (tmp_path / "s.tlog").write_bytes(bytes(data))
+    report = TlogReport()
+    recs = list(read_tlog(tmp_path / "s.tlog", report))
+    assert len(recs) == 9 and "implausible timestamp" in report.damage[0].why
+    assert max(r.t_unix for r in recs) - min(r.t_unix for r in recs) < 60
+
+
+def test_one_flipped_byte_in_a_big_log_loses_one_record(tmp_path: Path) -> None:
+    """Issue 11: one byte flipped mid-file; pymavlink reads all but one record, so must we."""
+    frames = _frames(5000)
+    _write(tmp_path / "b.tlog", frames)
+    data = bytearray((tmp_path / "b.tlog").read_bytes())
+    data[len(data) // 2] ^= 0x5A
+    (tmp_path / "b.tlog").write_bytes(bytes(data))
+    report = TlogReport()
+    assert len(list(read_tlog(tmp_path / "b.tlog", report))) >= 4999
+    assert len(report.damage) == 1 and report.records >= 4999
 
 
 async def test_bridge_records_in_and_out_and_mavlogdump_reads_it(tmp_path: Path) -> None:

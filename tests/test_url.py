@@ -23,6 +23,15 @@ def test_serial_and_replay_urls() -> None:
     s = parse_link_url("serial:///dev/ttyACM0?baud=921600")
     assert (s.kind, s.path, s.baud) == ("serial", "/dev/ttyACM0", 921600)
     assert parse_link_url("serial:///dev/ttyUSB1").baud == 57600
+
+
+def test_mavsdk_serial_form_with_baud_after_the_device() -> None:
+    s = parse_link_url("serial:///dev/ttyACM0:57600")
+    assert (s.kind, s.path, s.baud) == ("serial", "/dev/ttyACM0", 57600)
+    s = parse_link_url("serial:///dev/serial/by-id/usb-3DR:115200?baud=115200")
+    assert (s.path, s.baud) == ("/dev/serial/by-id/usb-3DR", 115200)
+    with pytest.raises(LinkURLError, match="baud given twice"):
+        parse_link_url("serial:///dev/ttyACM0:57600?baud=921600")
     r = parse_link_url("replay:///tmp/flight.tlog?speed=4")
     assert (r.kind, r.path, r.speed) == ("replay", "/tmp/flight.tlog", 4.0)
     assert parse_link_url("replay:///tmp/x.tlog").speed == 1.0

@@ -35,8 +35,16 @@ def status(rt: Any) -> dict[str, Any]:
     drv = rt.mission
     return {"state": drv.state.value, "mission": to_model(drv.spec) if drv.spec else None,
             "progress": drv.progress(), "elapsed_s": drv.elapsed(),
-            "message": drv.machine.message, "allowed": drv.machine.allowed(),
+            "message": drv.machine.message, "allowed": _allowed(rt),
             "reference_delay_s": round(drv.reference_delay_s, 3)}
+
+
+def _allowed(rt: Any) -> list[str]:
+    allowed = list(rt.mission.machine.allowed())
+    if rt.replay is not None:
+        # A replay owns the display and no vehicle is ours to fly: start would answer 409.
+        allowed = [c for c in allowed if c != "start"]
+    return allowed
 
 
 @router.get("", response_model=MissionStatus)

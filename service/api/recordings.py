@@ -2,40 +2,61 @@
 
 from __future__ import annotations
 
+import asyncio
+from pathlib import Path
 from typing import Any, Literal
 
 from fastapi import APIRouter, Request
-from fastapi.responses import FileResponse
+from fastapi.responses import StreamingResponse
 
 from service.api.deps import CONTROL
 from service.api.models import ReplaySeek, ReplaySpeed, ReplayStart, ReplayStatus
 from service.errors import Conflict
-from service.recording import RecordingNotFound, events_path_for, list_recordings, resolve
+from service.recording import (
+    RecordingNotFound,
+    events_path_for,
+    iter_file,
+    list_recordings,
+    resolve,
+    snapshot_size,
+)
 
 router = APIRouter(tags=["recordings"])
 
 
 @router.get("/api/recordings")
 async def get_recordings(request: Request) -> dict[str, Any]:
-    import asyncio
-
     rt = request.app.state.runtime
     items = await asyncio.to_thread(list_recordings, rt.config.record_dir)
     return {"recordings": items}
 
 
+def _snapshot(path: Path, size: int, media_type: str, filename: str) -> StreamingResponse:
+    # The size is fixed before the first byte goes out: a file that grows meanwhile (the running
+    # session's) is served as it was, ending on a record (or line) boundary.
+    return StreamingResponse(iter_file(path, size), media_type=media_type, headers={
+        "Content-Length": str(size),
+        "Content-Disposition": f'attachment; filename="{filename}"'})
+
+
 @router.get("/api/recordings/{name}")
-async def download_recording(name: str, request: Request) -> FileResponse:
-    path = resolve(request.app.state.runtime.config.record_dir, name)
-    return FileResponse(path, media_type="application/octet-stream", filename=name)
+async def download_recording(name: str, request: Request) -> StreamingResponse:
+    rt = request.app.state.runtime
+    path = resolve(rt.config.record_dir, name)
+    live = rt.bridge.tlog_snapshot() if rt.bridge is not None and hasattr(
+        rt.bridge, "tlog_snapshot") else None
+    known_end = live[1] if live is not None and live[0].resolve() == path.resolve() else None
+    size = await asyncio.to_thread(snapshot_size, path, known_end=known_end)
+    return _snapshot(path, size, "application/octet-stream", name)
 
 
 @router.get("/api/recordings/{name}/events")
-async def download_events(name: str, request: Request) -> FileResponse:
+async def download_events(name: str, request: Request) -> StreamingResponse:
     path = events_path_for(resolve(request.app.state.runtime.config.record_dir, name))
     if not path.is_file():
         raise RecordingNotFound(f"recording {name!r} has no events log")
-    return FileResponse(path, media_type="application/x-ndjson", filename=path.name)
+    size = await asyncio.to_thread(snapshot_size, path, lines=True)
+    return _snapshot(path, size, "application/x-ndjson", path.name)
 
 
 def _status(rt: Any) -> dict[str, Any]:
