@@ -7,7 +7,8 @@
         state = bridge.snapshot()[ids[0]]                    # VehicleState, fleet NED
 
 Layers, one per module: url -> transport (udp, tcp, serial_port, replay) -> codec -> link ->
-vehicle / autopilot / commands / messages / frames -> bridge; tlog and events on the side.
+vehicle / autopilot / commands / messages / frames -> bridge; admission (who joins the fleet),
+plausibility (fixes that cannot be flown), signing (key files), tlog and events on the side.
 MAVLink 2 is forced before pymavlink is imported anywhere in this package.
 """
 
