@@ -137,7 +137,7 @@ async def run_bench(vehicles: int, rate: float, seconds: float, source: str = "s
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         port = probe.getsockname()[1]
-    lead_s = 1.5
+    lead_s = 2.5  # admission: 3 heartbeats (1 Hz) over >= 1 s before positions count
     config = BridgeConfig(links=(f"udpin://127.0.0.1:{port}",), telemetry_rate_hz=rate,
                           origin=(47.397742, 8.545594, 488.0))
     # (sysid, receive time - message stamp, ms) per position message, in arrival order.
@@ -260,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, default=DEFAULT_JSON)
     ap.add_argument("--sender", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--port", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--lead", type=float, default=1.5, help=argparse.SUPPRESS)
+    ap.add_argument("--lead", type=float, default=2.5, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.sender:
         run_sender(args.port, args.vehicles, args.rate, args.seconds, args.lead)
