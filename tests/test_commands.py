@@ -124,6 +124,10 @@ async def test_low_telemetry_rate_is_requested_again(monkeypatch) -> None:
         port = bridge.links[0].transport.local_address[1]
         fake = await FakeVehicle(3, ("127.0.0.1", port)).open()
         try:
+            for _ in range(100):   # admitted after 3 heartbeats over 1 s
+                if 3 in bridge.vehicles:
+                    break
+                await asyncio.sleep(0.05)
             # Positions at 2 Hz, far below the 20 Hz asked for.
             for i in range(12):
                 fake.global_position(47.0, 8.0, 500.0, t_ms=i * 500)
