@@ -71,3 +71,12 @@ def test_sub_commands_are_pluggable() -> None:
         assert "hello" in build_parser().format_help()
     finally:
         COMMANDS.remove(add_hello)
+
+
+@pytest.mark.parametrize("content, why", [(b"", "empty"), (b"hello\n" * 50, "not a .tlog")])
+def test_replay_of_a_file_that_is_no_tlog_exits_2(tmp_path, capsys, content, why) -> None:
+    path = tmp_path / "x.tlog"
+    path.write_bytes(content)
+    assert main(["replay", str(path), "--port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert why in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
