@@ -50,6 +50,7 @@ AUTOPILOT_COMPONENT = 1
 HOUSEKEEPING_HZ = 10.0
 RATE_CHECK_S = 5.0
 MAX_RATE_REREQUESTS = 5
+MAX_DUPLICATE_WARNINGS = 1024
 OPS = ("arm", "disarm", "set_offboard", "hold", "takeoff", "land")
 
 
@@ -267,7 +268,8 @@ class Bridge:
             else:
                 link.duplicate_sysid += 1
                 key = (sysid, link.name, addr)
-                if key not in self._dup_seen:
+                # One warning per claimant, bounded: spoofed addresses are counted, not listed.
+                if key not in self._dup_seen and len(self._dup_seen) < MAX_DUPLICATE_WARNINGS:
                     self._dup_seen.add(key)
                     log.warning("system id %d claimed by %s on %s, already used by %s on %s; "
                                 "ignoring the newcomer", sysid, addr, link.name, owner_addr,
