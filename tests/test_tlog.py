@@ -180,3 +180,27 @@ async def test_bridge_records_in_and_out_and_mavlogdump_reads_it(tmp_path: Path)
         assert ln.endswith(f" srcSystem={r.msg.get_srcSystem()} srcComponent="
                            f"{r.msg.get_srcComponent()} seq={r.msg.get_seq()}"), ln
     assert sum("type_mask : 3135" in ln for ln in lines) == 5
+
+
+async def test_replay_plays_past_damage(tmp_path: Path, caplog) -> None:
+    mav = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
+    frames = []
+    for i in range(200):
+        msg = (mavlink.MAVLink_heartbeat_message(2, 12, 1, 0, 4, 3) if i % 10 == 0 else
+               mavlink.MAVLink_global_position_int_message(i, 473977420 + 10 * i, 85455940,
+                                                           498000, 10000, 0, 0, 0, 0))
+        frames.append(bytes(msg.pack(mav)))
+        mav.seq = (mav.seq + 1) % 256
+    path = tmp_path / "d.tlog"
+    _write(path, frames, t0=1_700_000_000.0)
+    data = bytearray(path.read_bytes())
+    data[len(data) // 2] ^= 0x5A
+    path.write_bytes(bytes(data))
+    async with Bridge(BridgeConfig(links=(f"replay://{path}?speed=20",))) as b:
+        player = b.replay
+        await asyncio.wait_for(player.finished.wait(), 20)
+        await asyncio.sleep(0.05)
+        last = b.vehicles[3].lat
+    assert last == pytest.approx((473977420 + 10 * 199) * 1e-7)
+    assert player.report.records >= 199 and len(player.report.damage) == 1
+    assert "playing past the damage" in caplog.text
