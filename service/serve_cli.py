@@ -15,6 +15,7 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import signal
 import socket
 import sys
 from collections.abc import Sequence
@@ -215,6 +216,16 @@ async def _report_end(ctl: Any) -> None:
         log.info("replay of %s: end of the recording reached (seek to play it again)", ctl.name)
 
 
+def _terminate_as_interrupt() -> None:
+    """SIGTERM stops the service like Ctrl-C: the vehicles' stub process and the recording are
+    closed in ``finally``. (uvicorn re-raises the signal it captured after its shutdown; with
+    the default handler the process would die there, orphaning the stub process.)"""
+    def handler(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGTERM, handler)
+
+
 def serve_main(args: argparse.Namespace) -> int:
     try:
         config = config_from_args(args)
@@ -222,6 +233,7 @@ def serve_main(args: argparse.Namespace) -> int:
         print(f"formation-gcs serve: {exc}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    _terminate_as_interrupt()
     try:
         asyncio.run(run_serve(config))
     except ServiceConfigError as exc:
@@ -241,6 +253,7 @@ def replay_main(args: argparse.Namespace) -> int:
         print(f"formation-gcs replay: {exc}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    _terminate_as_interrupt()
     try:
         asyncio.run(run_replay(config, args.file, args.speed, args.shadow))
     except ServiceConfigError as exc:

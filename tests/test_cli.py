@@ -80,3 +80,43 @@ def test_replay_of_a_file_that_is_no_tlog_exits_2(tmp_path, capsys, content, why
     assert main(["replay", str(path), "--port", "0"]) == 2
     err = capsys.readouterr().err
     assert why in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_sigterm_stops_serve_and_its_stub_vehicles(tmp_path) -> None:
+    """SIGTERM is handled like Ctrl-C: the stub subprocess does not outlive the service."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import time
+
+    from sim_sitl_stub import free_udp_base_port
+
+    base = free_udp_base_port(1)
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        http_port = probe.getsockname()[1]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "service.cli", "serve", "--stub", "1", "--port", str(http_port),
+         "--stub-base-port", str(base), "--record-dir", str(tmp_path)],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.monotonic() + 60
+        for line in proc.stdout:
+            if "API and dashboard" in line or time.monotonic() > deadline:
+                break
+        time.sleep(1.0)                         # the stub subprocess is up and sending
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", base))             # where the stub vehicle sends
+        s.settimeout(2.0)
+        with pytest.raises(TimeoutError):
+            s.recvfrom(4096)                    # nothing: the stub process is gone
