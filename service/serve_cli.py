@@ -216,14 +216,14 @@ async def _report_end(ctl: Any) -> None:
         log.info("replay of %s: end of the recording reached (seek to play it again)", ctl.name)
 
 
-def _terminate_as_interrupt() -> None:
+def _terminate_as_interrupt() -> Any:
     """SIGTERM stops the service like Ctrl-C: the vehicles' stub process and the recording are
     closed in ``finally``. (uvicorn re-raises the signal it captured after its shutdown; with
     the default handler the process would die there, orphaning the stub process.)"""
     def handler(signum: int, frame: object) -> None:
         raise KeyboardInterrupt
 
-    signal.signal(signal.SIGTERM, handler)
+    return signal.signal(signal.SIGTERM, handler)
 
 
 def serve_main(args: argparse.Namespace) -> int:
@@ -233,7 +233,7 @@ def serve_main(args: argparse.Namespace) -> int:
         print(f"formation-gcs serve: {exc}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    _terminate_as_interrupt()
+    previous = _terminate_as_interrupt()
     try:
         asyncio.run(run_serve(config))
     except ServiceConfigError as exc:
@@ -241,6 +241,8 @@ def serve_main(args: argparse.Namespace) -> int:
         return 2
     except KeyboardInterrupt:
         pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return 0
 
 
@@ -253,7 +255,7 @@ def replay_main(args: argparse.Namespace) -> int:
         print(f"formation-gcs replay: {exc}", file=sys.stderr)
         return 2
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
-    _terminate_as_interrupt()
+    previous = _terminate_as_interrupt()
     try:
         asyncio.run(run_replay(config, args.file, args.speed, args.shadow))
     except ServiceConfigError as exc:
@@ -261,6 +263,8 @@ def replay_main(args: argparse.Namespace) -> int:
         return 2
     except KeyboardInterrupt:
         pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     return 0
 
 
