@@ -13,8 +13,11 @@ import logging
 import math
 import time
 from collections.abc import Callable, Coroutine, Iterable, Iterator, Mapping, Sequence
+from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
+from .admission import REPLAY_POLICY_HEARTBEATS, Admission, AdmissionPolicy
 from .autopilot import CommandSpec
 from .codec import MSG_ID, Encoder, Message
 from .commands import CommandOutcome, CommandSender
@@ -26,7 +29,6 @@ from .messages import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_REQUEST_MESSAGE,
     MAV_CMD_SET_MESSAGE_INTERVAL,
-    MAV_TYPE_GCS,
     acceleration_setpoint,
     arm_params,
     gcs_heartbeat,
@@ -35,6 +37,7 @@ from .messages import (
     set_message_interval_params,
     timesync_request,
 )
+from .plausibility import PlausibilityGate
 from .replay import ReplayTransport
 from .tlog import TlogWriter
 from .transport import Address
@@ -48,6 +51,7 @@ AUTOPILOT_COMPONENT = 1
 HOUSEKEEPING_HZ = 10.0
 RATE_CHECK_S = 5.0
 MAX_RATE_REREQUESTS = 5
+MAX_DUPLICATE_WARNINGS = 1024
 OPS = ("arm", "disarm", "set_offboard", "hold", "takeoff", "land")
 
 
@@ -72,10 +76,11 @@ class Bridge:
 
     def __init__(self, config: BridgeConfig, clock: Callable[[], float] | None = None) -> None:
         self.config = config
-        # Telemetry stamps and TIMESYNC are in the vehicles' time: with sped-up stubs that runs
-        # time_scale times faster than the wall clock.
+        # Telemetry stamps, TIMESYNC and admission are in the vehicles' time: with sped-up stubs
+        # that runs time_scale times faster than the wall clock (tests pass a fake clock).
         self.clock: Callable[[], float] = clock or (
             lambda: time.monotonic() * config.time_scale)
+        self._live_clock = self.clock
         self._frame = FleetFrame(config.origin)
         self._records: dict[int, VehicleRecord] = {}
         self._addr: dict[int, tuple[Link, Address]] = {}
@@ -89,6 +94,10 @@ class Bridge:
         self._tlog: TlogWriter | None = None
         self._started = False
         self._rate_seen: dict[int, tuple[float, int, int]] = {}  # sysid -> (t, count, rerequests)
+        self.admission = Admission(config.admission)
+        self._replay_policy = AdmissionPolicy(REPLAY_POLICY_HEARTBEATS, 0.0)
+        self.inconsistent_heartbeats = 0
+        self._identity: dict[int, tuple[int, int]] = {}   # sysid -> (mav_type, autopilot)
         self._commands = CommandSender(self._transmit, timeout_s=config.command_timeout_s,
                                        retries=config.command_retries,
                                        gcs_system_id=config.gcs_system_id,
@@ -104,6 +113,15 @@ class Bridge:
             link._on_gap = self._gap_handler(link)  # type: ignore[method-assign]
             self.links.append(link)
 
+    def _policy(self, link: Link) -> AdmissionPolicy | None:
+        return self._replay_policy if isinstance(link.transport, ReplayTransport) else None
+
+    def _clock(self, link: Link) -> float:
+        """Vehicle seconds for admission: the recording's own time on a replay link."""
+        if isinstance(link.transport, ReplayTransport):
+            return link.transport.position_s
+        return self._live_clock()
+
     # --- lifecycle ------------------------------------------------------------------------------
     async def __aenter__(self) -> Bridge:
         await self.start()
@@ -116,18 +134,17 @@ class Bridge:
         if self._started:
             raise BridgeError("bridge already started")
         self._started = True
-        if self.config.tlog_path is not None:
-            self._tlog = TlogWriter(self.config.tlog_path)
         opened: list[Link] = []
         try:
             for link in self.links:
                 await link.start()
                 opened.append(link)
+            # Only once every link is open: a failed start (port in use) leaves no empty .tlog.
+            if self.config.tlog_path is not None:
+                self._tlog = TlogWriter(self.config.tlog_path)
         except BaseException:
             for link in opened:
                 await link.stop()
-            if self._tlog is not None:
-                self._tlog.close()
             self._started = False
             raise
         self._spawn(self._heartbeat_loop(), "gcs heartbeat")
@@ -199,18 +216,31 @@ class Bridge:
                 return ready
             await asyncio.sleep(0.05)
 
+    def tlog_snapshot(self) -> tuple[Path, int] | None:
+        """(path, size) of the .tlog being written, flushed up to a record boundary."""
+        if self._tlog is None:
+            return None
+        return self._tlog.path, self._tlog.snapshot()
+
     def stats(self) -> BridgeStats:
         rows = [link.stats() for link in self.links]
         return BridgeStats(links={s.name: s for s in rows}, total=sum_stats(rows),
                            events_dropped=sum(self._bus.dropped.values()),
-                           tlog_records=self._tlog.records if self._tlog else 0)
+                           tlog_records=self._tlog.records if self._tlog else 0,
+                           unadmitted_frames=self.admission.frames,
+                           sources=self.admission.sources(),
+                           candidates=tuple(self.admission.candidates()),
+                           inconsistent_heartbeats=self.inconsistent_heartbeats)
 
     # --- inbound --------------------------------------------------------------------------------
-    def _gap_handler(self, link: Link) -> Callable[[int, int, int], None]:
-        def on_gap(sysid: int, compid: int, gap: int) -> None:
+    def _gap_handler(self, link: Link) -> Callable[[Address, int, int, int], bool]:
+        def on_gap(addr: Address, sysid: int, compid: int, gap: int) -> bool:
             rec = self._records.get(sysid)
-            if rec is not None and compid == AUTOPILOT_COMPONENT and self._addr[sysid][0] is link:
+            if rec is None or self._addr[sysid] != (link, addr):
+                return False  # not a fleet vehicle's stream: no drops of anyone
+            if compid == AUTOPILOT_COMPONENT:
                 rec.drops += gap
+            return True
         return on_gap
 
     def _publish(self, event_kind: str, sysid: int | None, **data: Any) -> None:
@@ -225,26 +255,17 @@ class Bridge:
                   raw: bytes, msg: Message | None) -> None:
         if self._tlog is not None:
             self._tlog.write(raw, time.time())
-        if sysid == self.config.gcs_system_id or compid != AUTOPILOT_COMPONENT:
+        if sysid == self.config.gcs_system_id:
             return
         rec = self._records.get(sysid)
         if rec is None:
-            if msgid != HEARTBEAT_ID or msg is None or msg.type == MAV_TYPE_GCS:
-                return  # vehicles are found by their autopilot's heartbeat
-            rec = VehicleRecord(sysid, link.name, self._frame, clock=self.clock)
-            self._records[sysid] = rec
-            self._addr[sysid] = (link, addr)
-            rec.handle(msgid, msg)
-            rec.packets_in += 1
-            self._publish("vehicle_found", sysid, link=link.name, address=str(addr),
-                          autopilot=rec.autopilot.name)
-            self._spawn(self._request_telemetry(sysid), f"telemetry request {sysid}")
-            for cb in self._listeners:
-                cb(sysid, msgid, msg)
+            self._admit(link, addr, msgid, sysid, compid, msg)
+            return
+        if compid != AUTOPILOT_COMPONENT:
             return
         owner_link, owner_addr = self._addr[sysid]
         if owner_link is not link or owner_addr != addr:
-            if rec.lost and msgid == HEARTBEAT_ID:
+            if rec.lost and self._takes_over(link, addr, msgid, sysid, compid, msg):
                 # The vehicle came back from elsewhere (rebooted: new port): it takes the id over.
                 log.warning("vehicle %d now heard on %s %s (was %s %s)", sysid, link.name, addr,
                             owner_link.name, owner_addr)
@@ -253,7 +274,8 @@ class Bridge:
             else:
                 link.duplicate_sysid += 1
                 key = (sysid, link.name, addr)
-                if key not in self._dup_seen:
+                # One warning per claimant, bounded: spoofed addresses are counted, not listed.
+                if key not in self._dup_seen and len(self._dup_seen) < MAX_DUPLICATE_WARNINGS:
                     self._dup_seen.add(key)
                     log.warning("system id %d claimed by %s on %s, already used by %s on %s; "
                                 "ignoring the newcomer", sysid, addr, link.name, owner_addr,
@@ -261,6 +283,12 @@ class Bridge:
                     self._publish("duplicate_sysid", sysid, link=link.name, address=str(addr),
                                   owner_link=owner_link.name, owner_address=str(owner_addr))
                 return
+        if msgid == HEARTBEAT_ID and msg is not None and (
+                (msg.type, msg.autopilot) != self._identity.get(sysid)):
+            # A vehicle does not turn into another kind of vehicle mid-flight: a heartbeat that
+            # says so is damage or forgery; it must not change the vehicle's mode or autopilot.
+            self.inconsistent_heartbeats += 1
+            return
         rec.packets_in += 1
         if msg is None:
             return
@@ -272,6 +300,48 @@ class Bridge:
         if msgid == HEARTBEAT_ID and rec.lost:
             rec.lost = False
             self._publish("link_regained", sysid, link=link.name)
+        for cb in self._listeners:
+            cb(sysid, msgid, msg)
+
+    def _takes_over(self, link: Link, addr: Address, msgid: int, sysid: int, compid: int,
+                    msg: Message | None) -> bool:
+        """A lost vehicle heard from a new address: it is the same vehicle only if the new
+        source passes admission with the same kind of vehicle and autopilot."""
+        if msgid != HEARTBEAT_ID or msg is None or (
+                (msg.type, msg.autopilot) != self._identity.get(sysid)):
+            return False
+        return self.admission.heartbeat((link.name, addr), sysid, compid, msg, self._clock(link),
+                                        self._policy(link))
+
+    def _admit(self, link: Link, addr: Address, msgid: int, sysid: int, compid: int,
+               msg: Message | None) -> None:
+        """Traffic of a system id that is not a fleet vehicle: counted per source address; a
+        vehicle joins after enough consistent heartbeats (admission.py)."""
+        source = (link.name, addr)
+        if msgid != HEARTBEAT_ID or msg is None:
+            self.admission.count(source, sysid)
+            return
+        if not self.admission.heartbeat(source, sysid, compid, msg, self._clock(link),
+                                        self._policy(link)):
+            return
+        rec = VehicleRecord(sysid, link.name, self._frame, clock=self.clock)
+        if self.config.plausibility is not None and not isinstance(link.transport,
+                                                                   ReplayTransport):
+            rec.gate = PlausibilityGate(replace(self.config.plausibility,
+                                                time_scale=self.config.time_scale))
+        rec.foreign = self.config.vehicles is not None and sysid not in self.config.vehicles
+        self._records[sysid] = rec
+        self._addr[sysid] = (link, addr)
+        self._identity[sysid] = (msg.type, msg.autopilot)
+        rec.handle(msgid, msg)
+        rec.packets_in += 1
+        self._publish("vehicle_found", sysid, link=link.name, address=str(addr),
+                      autopilot=rec.autopilot.name, foreign=rec.foreign)
+        if rec.foreign:
+            log.warning("vehicle %d on %s %s is not in the pinned fleet %s: reported as foreign, "
+                        "never flown", sysid, link.name, addr, list(self.config.vehicles or ()))
+        if not link.transport.read_only:  # a replay link has no one to ask
+            self._spawn(self._request_telemetry(sysid), f"telemetry request {sysid}")
         for cb in self._listeners:
             cb(sysid, msgid, msg)
 
@@ -293,6 +363,8 @@ class Bridge:
             now = time.monotonic()
             timeout = self.config.heartbeat_timeout_s
             for sysid, rec in self._records.items():
+                if self._replay_finished(sysid):
+                    continue  # the recording ended: silence is its end, not a lost vehicle
                 # Lost only when nothing at all is heard: on a 20 % lossy link three 1 Hz
                 # heartbeats in a row go missing every few minutes while positions stream on.
                 if not rec.lost and now - max(rec.last_heartbeat, rec.last_heard) > timeout:
@@ -320,6 +392,11 @@ class Bridge:
                 if self._send(rec, timesync_request(ts1)):
                     rec.note_timesync_request(ts1)
 
+    def _replay_finished(self, sysid: int) -> bool:
+        link = self._addr[sysid][0]
+        return isinstance(link.transport, ReplayTransport) and (
+            link.transport.finished.is_set() or link.transport.paused)
+
     def _check_rates(self, now: float) -> None:
         """Ask again for telemetry if a vehicle sends positions far below the requested rate."""
         want = self.config.telemetry_rate_hz
@@ -327,7 +404,8 @@ class Bridge:
             count = rec.msg_counts.get(POSITION_ID, 0)
             t_prev, c_prev, n_re = self._rate_seen.get(sysid, (now, count, 0))
             self._rate_seen[sysid] = (now, count, n_re)
-            if rec.lost or now - t_prev < RATE_CHECK_S * 0.9:
+            read_only = self._addr[sysid][0].transport.read_only
+            if rec.lost or read_only or now - t_prev < RATE_CHECK_S * 0.9:
                 continue
             rate = (count - c_prev) / (now - t_prev)
             if rate < 0.5 * want and n_re < MAX_RATE_REREQUESTS:

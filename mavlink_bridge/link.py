@@ -18,6 +18,7 @@ from .url import LinkURL
 log = logging.getLogger(__name__)
 # Bound on per-address parsers kept for udpin: spoofed sources cannot exhaust memory.
 MAX_PEERS = 4096
+MAX_SEQ_STREAMS = 16384   # (address, sysid, compid) sequence trackers kept
 
 # (link, addr, msgid, sysid, compid, raw frame, message or None)
 LinkFrameHandler = Callable[["Link", Address, int, int, int, bytes, "Message | None"], None]
@@ -38,6 +39,8 @@ class LinkStats:
     parse_errors: int = 0
     unknown_ids: int = 0
     signature_rejected: int = 0
+    unsigned: int = 0             # signature_rejected because unsigned
+    bad_signature: int = 0        # signature_rejected because signed with another key / replayed
     send_errors: int = 0
     duplicate_sysid: int = 0      # frames from a second source claiming a known system id
     handler_errors: int = 0       # exceptions raised while handling a frame (bugs; logged once)
@@ -125,20 +128,25 @@ class Link:
 
     def _frame(self, addr: Address, msgid: int, sysid: int, compid: int, seq: int, raw: bytes,
                msg: Message | None) -> None:
+        # Sequence numbers are per sender: a gap is counted per (address, sysid, compid), so
+        # frames of another source claiming the same ids cannot make drops out of thin air.
         key = (addr, sysid, compid)
         last = self._last_seq.get(key)
         if last is not None:
             gap = (seq - last - 1) & 0xFF
-            if gap:
+            if gap and self._on_gap(addr, sysid, compid, gap):
                 self.drops += gap
-                self._on_gap(sysid, compid, gap)
+        elif len(self._last_seq) >= MAX_SEQ_STREAMS:
+            self._last_seq.pop(next(iter(self._last_seq)))
         self._last_seq[key] = seq
         if addr not in self._valid_peers:
             self._valid_peers[addr] = None
         self._on_frame_cb(self, addr, msgid, sysid, compid, raw, msg)
 
-    def _on_gap(self, sysid: int, compid: int, gap: int) -> None:
-        """Hook for the bridge to attribute drops to a vehicle (set by the bridge)."""
+    def _on_gap(self, addr: Address, sysid: int, compid: int, gap: int) -> bool:
+        """Hook for the bridge to attribute drops to a vehicle (set by the bridge); returns
+        whether the gap counts as link drops (not for traffic of no known vehicle)."""
+        return True
 
     def _error(self, kind: str, detail: str) -> None:
         if kind not in self._logged:
@@ -195,14 +203,15 @@ class Link:
             name=self.name, packets_in=c.frames_ok, packets_out=self.packets_out,
             bytes_in=c.bytes_in, bytes_out=self.bytes_out, drops=self.drops, bad_crc=c.bad_crc,
             parse_errors=c.parse_errors, unknown_ids=c.unknown_ids,
-            signature_rejected=c.signature_rejected, send_errors=self.transport.send_errors,
+            signature_rejected=c.signature_rejected, unsigned=c.unsigned,
+            bad_signature=c.bad_signature, send_errors=self.transport.send_errors,
             duplicate_sysid=self.duplicate_sysid, handler_errors=self.handler_errors,
             peers=len(self._valid_peers),
             connected=self.transport.connected)
 
 
 _COUNTER_FIELDS = ("frames_ok", "bad_crc", "parse_errors", "unknown_ids", "signature_rejected",
-                   "bytes_in", "bytes_ok", "bytes_skipped")
+                   "unsigned", "bad_signature", "bytes_in", "bytes_ok", "bytes_skipped")
 
 
 def _add_counters(into: ParserCounters, c: ParserCounters) -> None:
@@ -215,7 +224,8 @@ def _add_counters(into: ParserCounters, c: ParserCounters) -> None:
 def sum_stats(items: list[LinkStats]) -> LinkStats:
     """The "total" row: every count summed; connected if any link is."""
     fields = ("packets_in", "packets_out", "bytes_in", "bytes_out", "drops", "bad_crc",
-              "parse_errors", "unknown_ids", "signature_rejected", "send_errors",
+              "parse_errors", "unknown_ids", "signature_rejected", "unsigned", "bad_signature",
+              "send_errors",
               "duplicate_sysid", "handler_errors", "peers")
     totals = {f: sum(getattr(s, f) for s in items) for f in fields}
     return LinkStats(name="total", connected=any(s.connected for s in items), **totals)

@@ -18,6 +18,7 @@ from .autopilot import Autopilot
 from .clock import ClockSync
 from .codec import MSG_ID, Message
 from .frames import LocalTangentPlane
+from .plausibility import PlausibilityGate
 
 LandedState = Literal["unknown", "on_ground", "in_air", "takeoff", "landing"]
 # MAV_LANDED_STATE 0..4
@@ -67,6 +68,10 @@ class VehicleState:
     uplink_latency_s: float | None = None  # GCS -> vehicle, TIMESYNC RTT / 2
     clock_offset_s: float | None = None    # bridge clock - vehicle boot clock
     clock_source: str | None = None        # timesync | envelope | None (not known yet)
+    # Integrity (issue 8): position/velocity above are the last *trusted* fix while suspect.
+    suspect: bool = False            # the latest fixes jumped beyond what the vehicle can fly
+    foreign: bool = False            # not in the pinned fleet (--vehicles): never in a mission
+    rejected_fixes: int = 0          # GLOBAL_POSITION_INT fixes the plausibility gate refused
 
 
 class FleetFrame:
@@ -129,6 +134,8 @@ class VehicleRecord:
         self.clock_sync = ClockSync()
         self.fix_arrival: float | None = None       # bridge clock when ``position`` arrived
         self._timesync_sent: deque[int] = deque(maxlen=TIMESYNC_PENDING)
+        self.gate: PlausibilityGate | None = None   # set by the bridge
+        self.foreign = False
 
     # --- snapshot -------------------------------------------------------------------------------
     def setpoint_rate_hz(self, now: float | None = None) -> float:
@@ -169,7 +176,9 @@ class VehicleRecord:
             local_offset=self.local_offset, home=self.home, attitude=self.attitude,
             fix_time=fix_time, fix_age_s=fix_age, latency_s=latency,
             uplink_latency_s=sync.uplink_latency_s, clock_offset_s=sync.offset_s,
-            clock_source=sync.source)
+            clock_source=sync.source,
+            suspect=self.gate.suspect if self.gate is not None else False, foreign=self.foreign,
+            rejected_fixes=self.gate.rejected if self.gate is not None else 0)
 
     def home_alt_amsl(self) -> float | None:
         if self.home is not None:
@@ -212,20 +221,32 @@ class VehicleRecord:
         self.armed = armed
         return events
 
-    def _handle_GLOBAL_POSITION_INT(self, m: Message) -> None:
+    def _handle_GLOBAL_POSITION_INT(self, m: Message) -> list[tuple[str, dict[str, Any]]]:
         if not _valid_fix(m.lat, m.lon):
             # ArduPilot streams zeros before its EKF has an origin: no position, and above all
             # no fleet origin at (0, 0).
             self.no_fix_positions += 1
-            return
+            return []
         lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3
-        self.lat, self.lon, self.alt_amsl, self.relative_alt = lat, lon, alt, m.relative_alt * 1e-3
         plane = self.frame.plane or self.frame.ensure(lat, lon, alt)
-        self.position = plane.to_ned(lat, lon, alt)
-        self.velocity = (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01)
+        position = plane.to_ned(lat, lon, alt)
+        velocity = (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01)
+        now = time.monotonic()
+        events: list[tuple[str, dict[str, Any]]] = []
+        if self.gate is not None:
+            verdict = self.gate.check(position, velocity, now)
+            if verdict.event is not None:
+                events.append((f"position_{verdict.event}",
+                               {"detail": verdict.detail, "reported": list(position)}))
+            if not verdict.trusted:
+                return events  # keep the last trusted fix; a forged one is never flown to
+        self.lat, self.lon, self.alt_amsl, self.relative_alt = lat, lon, alt, m.relative_alt * 1e-3
+        self.position = position
+        self.velocity = velocity
         self.global_boot_ms = m.time_boot_ms
-        self.last_position_time = time.monotonic()
+        self.last_position_time = now
         self.fix_arrival = self._stamp(m.time_boot_ms)
+        return events
 
     def _stamp(self, time_boot_ms: int) -> float:
         """Feed a telemetry stamp to the clock estimate; returns its arrival time."""

@@ -15,6 +15,7 @@ import argparse
 import asyncio
 import contextlib
 import logging
+import signal
 import socket
 import sys
 from collections.abc import Sequence
@@ -73,6 +74,13 @@ def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--reengage", action=argparse.BooleanOptionalAction, default=None,
                    help="re-engage a vehicle that left OFFBOARD/GUIDED or its link once it is "
                         "back (default: yes; config key reengage)")
+    p.add_argument("--vehicles", default=None, metavar="IDS",
+                   help="pin the fleet the mission flies, e.g. 1,2,3,4; other vehicles are "
+                   "reported as foreign and never flown")
+    p.add_argument("--signing-key-file", type=Path, default=None, dest="signing_key_file",
+                   metavar="FILE", help="MAVLink 2 signing key (32 bytes, PX4's 40-byte "
+                   "mavlink-signing-key.bin, or 64 hex digits): unsigned or wrongly signed "
+                   "frames are rejected (docs/service.md)")
     p.set_defaults(func=serve_main)
     return p
 
@@ -92,7 +100,8 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 _SERVE_KEYS = ("host", "port", "token", "tick_hz", "stub", "autopilot", "links", "scenario",
                "time_scale", "record_dir", "avoidance", "formation", "stub_base_port", "mission",
-               "vehicle_model", "delay_compensation")
+               "vehicle_model", "delay_compensation", "vehicles",
+               "signing_key_file")
 _MISSION_KEYS = ("reengage",)
 
 
@@ -107,11 +116,13 @@ def stub_links(config: ServiceConfig) -> tuple[str, ...]:
     return tuple(f"udpin://127.0.0.1:{config.stub_base_port + i}" for i in range(config.stub))
 
 
-async def start_stub_process(config: ServiceConfig) -> asyncio.subprocess.Process:
+async def start_stub_process(config: ServiceConfig,
+                             signing_key: bytes | None = None) -> asyncio.subprocess.Process:
+    extra = ("--signing-key", signing_key.hex()) if signing_key is not None else ()
     return await asyncio.create_subprocess_exec(
         sys.executable, "-m", "sim_sitl_stub", "--count", str(config.stub),
         "--autopilot", config.autopilot, "--base-port", str(config.stub_base_port),
-        "--time-scale", repr(config.time_scale), stdout=asyncio.subprocess.DEVNULL)
+        "--time-scale", repr(config.time_scale), *extra, stdout=asyncio.subprocess.DEVNULL)
 
 
 async def stop_process(proc: asyncio.subprocess.Process | None) -> None:
@@ -266,38 +277,70 @@ async def run_serve(config: ServiceConfig, sock: socket.socket | None = None) ->
     plan = read_mission_plan(config)
     proc = None
     runtime = Runtime(config, links=links)
+    if sock is None:
+        sock = bind_http(config.host, config.port)
     try:
         await runtime.start()
         if plan is not None:
             runtime.spawn(apply_mission_plan(runtime, plan), "mission-plan")
         runtime.spawn(report_status(runtime), "console-status")
         if config.stub:
-            proc = await start_stub_process(config)
+            proc = await start_stub_process(config, runtime.signing_key)
         await _serve_http(runtime, config, sock)
     finally:
         try:
             await runtime.stop()
         finally:
+            sock.close()
             await stop_process(proc)
 
 
 async def run_replay(config: ServiceConfig, path: Path, speed: float, shadow: bool,
                      sock: socket.socket | None = None) -> None:
+    from mavlink_bridge import TlogError
+    from mavlink_bridge.tlog import check_tlog
     from service.replay import ReplayController, replay_url
     from service.runtime import Runtime
 
     if not await asyncio.to_thread(path.is_file):
         raise ServiceConfigError("file", str(path), "no such recording")
+    try:
+        await asyncio.to_thread(check_tlog, path)
+    except TlogError as exc:
+        raise ServiceConfigError("file", str(path), str(exc)) from None
     runtime = Runtime(config, links=(replay_url(path, speed),), shadow=True, record=False,
                       expected_vehicles=0)
+    if sock is None:
+        sock = bind_http(config.host, config.port)
     try:
         await runtime.start()
         ctl = ReplayController(path, speed, shadow, runtime.bridge, owns_bridge=False)
         await ctl.prepare()
         runtime.replay = ctl
+        runtime.spawn(_report_end(ctl), "replay-end")
         await _serve_http(runtime, config, sock)
     finally:
-        await runtime.stop()
+        try:
+            await runtime.stop()
+        finally:
+            sock.close()
+
+
+async def _report_end(ctl: Any) -> None:
+    player = ctl.bridge.replay
+    if player is not None:
+        await player.finished.wait()
+        log.info("replay of %s: end of the recording reached (seek to play it again)", ctl.name)
+
+
+def _terminate_as_interrupt() -> Any:
+    """SIGTERM stops the service like Ctrl-C: the vehicles' stub process and the recording are
+    closed in ``finally``. (uvicorn re-raises the signal it captured after its shutdown; with
+    the default handler the process would die there, orphaning the stub process.)"""
+    def handler(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt
+
+    return signal.signal(signal.SIGTERM, handler)
 
 
 def serve_main(args: argparse.Namespace) -> int:
@@ -309,6 +352,7 @@ def serve_main(args: argparse.Namespace) -> int:
     except errors as exc:
         return _usage_error("serve", exc)
     configure_logging(getattr(args, "log_level", "info"))
+    previous = _terminate_as_interrupt()
     try:
         asyncio.run(run_serve(config, sock))
     except errors as exc:
@@ -317,6 +361,7 @@ def serve_main(args: argparse.Namespace) -> int:
         pass
     finally:
         sock.close()
+        signal.signal(signal.SIGTERM, previous)
     return 0
 
 
@@ -329,6 +374,7 @@ def replay_main(args: argparse.Namespace) -> int:
     except ServiceConfigError as exc:
         return _usage_error("replay", exc)
     configure_logging(getattr(args, "log_level", "info"))
+    previous = _terminate_as_interrupt()
     try:
         asyncio.run(run_replay(config, args.file, args.speed, args.shadow, sock))
     except startup_errors() as exc:
@@ -337,6 +383,7 @@ def replay_main(args: argparse.Namespace) -> int:
         pass
     finally:
         sock.close()
+        signal.signal(signal.SIGTERM, previous)
     return 0
 
 

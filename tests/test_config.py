@@ -112,3 +112,12 @@ def test_delay_compensation_on_by_default_off_by_flag_or_key():
     assert config_from_args(parser.parse_args(["serve"])).delay_compensation is True
     args = parser.parse_args(["serve", "--no-delay-compensation"])
     assert config_from_args(args).delay_compensation is False
+
+
+def test_vehicles_key_pins_the_fleet():
+    assert build_config({"vehicles": "1, 2,4"}).vehicles == (1, 2, 4)
+    assert build_config({"vehicles": [3]}).vehicles == (3,)
+    for bad in ("1,1", "0", "a,b", [255]):
+        with pytest.raises(ServiceConfigError, match="vehicles"):
+            build_config({"vehicles": bad})
+    assert build_config({"signing_key_file": "k.bin"}).signing_key_file.name == "k.bin"

@@ -289,7 +289,9 @@ class MissionDriver(FormationMoves):
         await asyncio.sleep(seconds / self.config.time_scale)
 
     def _usable(self) -> dict[int, Any]:
-        return {s: v for s, v in self.bridge.snapshot().items() if usable(v)}
+        # A foreign vehicle (not in the pinned fleet, --vehicles) is never flown.
+        return {s: v for s, v in self.bridge.snapshot().items()
+                if usable(v) and not getattr(v, "foreign", False)}
 
     def _positions(self, sysids: tuple[int, ...]) -> np.ndarray:
         snap = self.bridge.snapshot()
