@@ -9,7 +9,7 @@ from typing import Any
 from fastapi import FastAPI, Request
 from fastapi.staticfiles import StaticFiles
 
-from service.api import controller, errors, fleet, mission, obstacles, recordings, ws
+from service.api import controller, errors, fleet, health, mission, obstacles, recordings, ws
 from service.api.models import AuthInfo
 
 
@@ -32,7 +32,7 @@ def create_app(runtime: Any, *, serve_web: bool = True) -> FastAPI:
     async def auth(request: Request) -> Any:
         return {"required": bool(request.app.state.runtime.config.auth_required)}
 
-    for module in (fleet, mission, obstacles, controller, recordings, ws):
+    for module in (fleet, mission, obstacles, controller, recordings, health, ws):
         app.include_router(module.router)
     if runtime.config.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware

@@ -26,6 +26,7 @@ from service.control.loop import LOST_COAST_S, ControlDemand, ControlLoop, TickR
 from service.control.obstacles import ObstacleStore
 from service.control.settings import ControllerSettings
 from service.control.solver import SolverFactory, SolverWorker, default_solver_factory
+from service.control.watchdog import Watchdog
 from service.errors import Conflict
 from service.frames import obstacle_json
 from service.mission.driver import MissionDriver
@@ -40,6 +41,9 @@ log = logging.getLogger(__name__)
 PATH_EVERY_TICKS = 50
 SWITCH_INTERVAL_S = 0.0005
 THROTTLE_S = 0.5                  # per kind: at most one fallback/solver event per this (wall s)
+THROTTLED = ("fallback", "solver_failure", "loop_error")
+RESTART_S = 0.1                   # wall s before the control loop is restarted after it ended
+HEALTH_WINDOW_S = 10.0            # wall s: errors / failures this recent make the service degraded
 
 
 def _scenario_overrides(config: ServiceConfig) -> dict[str, Any]:
@@ -94,6 +98,8 @@ class Runtime:
         self.loop: ControlLoop | None = None
         self.mission: MissionDriver | None = None
         self.worker: SolverWorker | None = None
+        self.watchdog: Watchdog | None = None
+        self.loop_restarts = 0
         self.replay: Any = None          # service.replay.ReplayController while one is active
         self.started_unix = time.time()
         self._switch_interval: float | None = None
@@ -135,7 +141,11 @@ class Runtime:
         if initial is not None:
             self.mission.spec = initial
         self.spawn(self._pump_bridge_events(self.bridge), "bridge-events")
-        self.spawn(self.loop.run(), "control-loop")
+        self.watchdog = Watchdog(self.loop, on_stall=self._loop_stalled,
+                                 on_recover=lambda msg: self.emit("watchdog", msg, "info"),
+                                 last_error=self._recent_loop_error)
+        self.spawn(self._supervise_loop(self.loop), "control-loop")
+        self.spawn(self.watchdog.run(), "watchdog")
         self.emit("service", f"service started (tick {self.config.tick_hz} Hz, time scale "
                   f"{self.config.time_scale})", "info", None)
 
@@ -182,6 +192,32 @@ class Runtime:
             exc = task.exception()
             log.error("task %s failed: %r", task.get_name(), exc)
             self.emit("error", f"internal task {task.get_name()} failed: {exc!r}", "error", None)
+
+    async def _supervise_loop(self, loop: ControlLoop) -> None:
+        """Run the control loop; should it ever end (it catches what a tick raises, so only a
+        bug in its scheduling could), say so and start it again."""
+        while True:
+            try:
+                await loop.run()
+                why = "returned"
+            except Exception as exc:
+                why = f"failed: {exc!r}"
+                log.exception("control loop failed")
+            self.loop_restarts += 1
+            self.emit("error", f"control loop {why}; restarting it", "error")
+            await asyncio.sleep(RESTART_S)
+
+    def _recent_loop_error(self) -> str | None:
+        loop = self.loop
+        if loop is None or not loop.recent_errors(2.0 * (self.watchdog.stall_s
+                                                          if self.watchdog else 1.0)):
+            return None
+        return loop.metrics.last_error
+
+    def _loop_stalled(self, reason: str, held: list[int]) -> None:
+        self.emit("watchdog", f"{reason}: position hold sent to vehicle(s) {held}", "error")
+        if self.mission is not None and self.replay is None:
+            self.mission.loop_stalled(reason)
 
     # ---- mission -------------------------------------------------------------------------
     def initial_mission(self) -> MissionSpec | None:
@@ -244,7 +280,7 @@ class Runtime:
         event = {"type": "event", "t": round(self.now(), 3), "kind": kind, "vehicle": vehicle,
                  "message": message, "level": level}
         self.event_log.write({**event, **extra})
-        if kind in ("fallback", "solver_failure"):
+        if kind in THROTTLED:
             # Every one is in the log; the dashboard gets at most one per kind per THROTTLE_S.
             wall = time.monotonic()
             if wall - self._throttle.get(kind, -1e9) < THROTTLE_S:
@@ -411,7 +447,82 @@ class Runtime:
 
     def metrics(self) -> dict[str, Any]:
         assert self.loop is not None
-        return self.loop.metrics.as_dict()
+        out = self.loop.metrics.as_dict()
+        out["last_tick_age_s"] = self._last_tick_age()
+        out["loop_restarts"] = self.loop_restarts
+        out["watchdog_stalls"] = self.watchdog.stalls if self.watchdog else 0
+        return out
+
+    def _last_tick_age(self) -> float | None:
+        loop = self.loop
+        if loop is None or loop.last_good_tick_wall is None:
+            return None
+        return round(loop.clock() - loop.last_good_tick_wall, 3)
+
+    def health(self) -> dict[str, Any]:
+        """healthy / degraded / stopped, with the reasons (GET /api/health)."""
+        loop, dog = self.loop, self.watchdog
+        reasons: list[str] = []
+        status = "healthy"
+        age = self._last_tick_age()
+        ticking = bool(loop is not None and loop.running and dog is not None
+                       and not dog.stalled and age is not None and age <= dog.stall_s)
+        if loop is None or not loop.running:
+            status = "stopped"
+            reasons.append("control loop is not running")
+        elif dog is not None and dog.stalled:
+            status = "stopped"
+            reasons.append(dog.reason or "control loop stalled")
+        elif age is None:
+            status = "degraded"
+            reasons.append("control loop has not completed a tick yet")
+        elif dog is not None and age > dog.stall_s:
+            status = "stopped"
+            reasons.append(f"no tick completed for {age:.1f} s")
+        errors = loop.recent_errors(HEALTH_WINDOW_S) if loop else 0
+        failures = loop.recent_solver_failures(HEALTH_WINDOW_S) if loop else 0
+        consecutive = loop.consecutive_solver_failures if loop else 0
+        solver_failing = consecutive > 0
+        if errors:
+            reasons.append(f"{errors} control tick(s) failed in the last {HEALTH_WINDOW_S:g} s "
+                           f"(last: {loop.metrics.last_error if loop else None})")
+        if solver_failing:
+            reasons.append(f"solver failing: {consecutive} failed solve(s) in a row")
+        elif failures:
+            reasons.append(f"{failures} failed solve(s) in the last {HEALTH_WINDOW_S:g} s")
+        lost: list[int] = []
+        suspect: list[int] = []
+        if self.bridge is not None:
+            for sysid, st in sorted(self.fleet_source().snapshot().items()):
+                if getattr(st, "lost", False):
+                    lost.append(sysid)
+                if getattr(st, "suspect", False):
+                    suspect.append(sysid)
+        if lost:
+            reasons.append(f"vehicle(s) {lost} lost")
+        if suspect:
+            reasons.append(f"vehicle(s) {suspect} suspect (implausible position)")
+        if status == "healthy" and (errors or solver_failing or failures or lost or suspect):
+            status = "degraded"
+        m = loop.metrics if loop else None
+        return {
+            "status": status, "reasons": reasons,
+            "loop": {"running": bool(loop and loop.running), "ticking": ticking,
+                     "last_tick_age_s": age, "ticks": m.ticks if m else 0,
+                     "loop_errors": m.loop_errors if m else 0,
+                     "recent_errors": errors, "window_s": HEALTH_WINDOW_S,
+                     "last_error": m.last_error if m else None,
+                     "restarts": self.loop_restarts},
+            "watchdog": {"stalled": bool(dog and dog.stalled),
+                         "reason": dog.reason if dog else None,
+                         "stall_after_s": dog.stall_s if dog else None,
+                         "stalls": dog.stalls if dog else 0},
+            "solver": {"failing": solver_failing, "consecutive_failures": consecutive,
+                       "recent_failures": failures},
+            "vehicles": {"lost": lost, "suspect": suspect},
+            "mission": {"state": self.mission.state.value if self.mission else "idle",
+                        "message": self.mission.machine.message if self.mission else None},
+        }
 
 
 def _describe(ev: Any) -> str:

@@ -5,12 +5,19 @@ falls more than one period behind, the missed ticks are skipped and counted rath
 a burst. Time inside the loop is *service time* in simulated seconds
 (``(wall - start) * time_scale``), so the MPC step ``dt = 1 / tick_hz`` is the same at any
 time scale.
+
+Supervision: ``run`` never ends on an exception. A tick that raises is caught, counted
+(``loop_errors``, ``last_error``), reported as an event, and that tick flies the safe fallback:
+a position hold at where each controlled vehicle was when the trouble started (never NaN). The
+:class:`service.control.watchdog.Watchdog` covers the case where the loop cannot tick at all.
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
 import time
+from collections import deque
 from collections.abc import Awaitable, Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
@@ -60,6 +67,12 @@ STALE_AFTER_S = 0.5     # vehicle (simulated) s without a position update: plann
                         # not with (at --time-scale X that is 0.5 / X wall s)
 LOST_COAST_S = 1.0      # a vehicle gone silent may coast on this long (simulated s)
 SPEED_MARGIN = 0.002    # solver states are clipped to (1 - this) * v_max per axis
+RECENT_S = 10.0         # wall s: the window of "recent" loop errors / solver failures (health)
+ERROR_TEXT_MAX = 300    # characters of an exception message kept in last_error
+
+
+class TickError(RuntimeError):
+    """A tick computed something that must not be flown (e.g. a non-finite acceleration)."""
 
 
 @dataclass(frozen=True)
@@ -90,6 +103,20 @@ def clip_speed(x0: np.ndarray, v_max: float) -> np.ndarray:
     bound = v_max * (1.0 - SPEED_MARGIN)
     out[:, 3:] = np.clip(out[:, 3:], -bound, bound)
     return out
+
+
+def _finite3(p: Any) -> tuple[float, float, float] | None:
+    """``p`` as three finite floats, or None."""
+    try:
+        out = (float(p[0]), float(p[1]), float(p[2]))
+    except (TypeError, ValueError, IndexError):
+        return None
+    return out if all(math.isfinite(v) for v in out) else None
+
+
+def describe_error(exc: BaseException) -> str:
+    text = f"{type(exc).__name__}: {exc}"
+    return text if len(text) <= ERROR_TEXT_MAX else text[:ERROR_TEXT_MAX] + "..."
 
 
 def _vehicle_usable(state: Any) -> bool:
@@ -134,30 +161,138 @@ class ControlLoop:
         self._hold_rot: np.ndarray | None = None
         self._hold_key: tuple[Any, ...] | None = None
         self._cuts: dict[str, Any] = {}      # obstacles cut back last tick (recovery), by id
+        # Supervision (wall clock, self.clock): what the health report and the watchdog read.
+        self.tick_started_wall: float | None = None     # last tick attempted
+        self.last_good_tick_wall: float | None = None   # last tick that completed
+        self.error_walls: deque[float] = deque(maxlen=1000)
+        self.solver_failure_walls: deque[float] = deque(maxlen=1000)
+        self.running = False
+        self._last_demand: ControlDemand = IDLE
+        self._fallback_hold: dict[int, Vec3] | None = None   # latched while ticks fail
 
     def now(self) -> float:
         """Service time, simulated seconds."""
         return (self.clock() - self._start) * self.time_scale
 
     async def run(self) -> None:
-        k = 0
-        while True:
-            due = self._start + k * self.wall_period
-            delay = due - self.clock()
-            if delay > 0:
-                await self.sleep(delay)
-            wall = self.clock()
-            behind = int((wall - due) // self.wall_period)
-            if behind >= 1:
-                self.metrics.skipped_ticks += behind
-                k += behind
+        """Tick forever. An exception inside a tick never ends this loop (see ``tick``)."""
+        # Restarted (by the runtime's supervisor) after an unexpected end: resume at the next
+        # due tick instead of counting every tick since the start as skipped.
+        k = max(0, math.ceil((self.clock() - self._start) / self.wall_period))
+        self.running = True
+        try:
+            while True:
                 due = self._start + k * self.wall_period
-            self.metrics.jitter_ms.add(max(0.0, wall - due) * 1e3)
-            if self._last_tick_wall is not None:
-                self.metrics.period_ms.add((wall - self._last_tick_wall) * 1e3)
-            self._last_tick_wall = wall
-            await self.step()
-            k += 1
+                delay = due - self.clock()
+                if delay > 0:
+                    await self.sleep(delay)
+                wall = self.clock()
+                behind = int((wall - due) // self.wall_period)
+                if behind >= 1:
+                    self.metrics.skipped_ticks += behind
+                    k += behind
+                    due = self._start + k * self.wall_period
+                self.metrics.jitter_ms.add(max(0.0, wall - due) * 1e3)
+                if self._last_tick_wall is not None:
+                    self.metrics.period_ms.add((wall - self._last_tick_wall) * 1e3)
+                self._last_tick_wall = wall
+                await self.tick()
+                k += 1
+        finally:
+            self.running = False
+
+    async def tick(self) -> TickReport | None:
+        """One supervised tick: ``step``, with any exception caught, counted and flown safe."""
+        ticks_before = self.metrics.ticks
+        self.tick_started_wall = self.clock()
+        try:
+            report = await self.step()
+        except Exception as exc:  # no exception ends the loop: count it, say so, fly safe
+            if self.metrics.ticks == ticks_before:
+                self.metrics.ticks += 1
+            self._tick_failed(exc)
+            return None
+        self.last_good_tick_wall = self.clock()
+        self._fallback_hold = None
+        return report
+
+    def _tick_failed(self, exc: Exception) -> None:
+        wall = self.clock()
+        text = describe_error(exc)
+        self.metrics.loop_errors += 1
+        self.metrics.last_error = text
+        self.metrics.last_error_tick = self.metrics.ticks - 1
+        self.error_walls.append(wall)
+        held = self.hold_controlled()
+        what = f"position hold for vehicle(s) {held}" if held else "nothing to hold"
+        self._safe_event("loop_error", f"control tick {self.metrics.ticks - 1} failed ({text}); "
+                         f"this tick flies the fallback: {what}", "error")
+
+    def _safe_event(self, kind: str, message: str, level: str) -> None:
+        try:
+            self.on_event(kind, message, level, None)
+        except Exception:  # a broken event sink must not take the fallback down with it
+            self.metrics.loop_errors += 1
+
+    def controlled(self) -> dict[int, str]:
+        """Vehicles this loop is responsible for right now: sysid -> "send" | "hold"."""
+        if self.shadow:
+            return {}
+        demand = self._last_demand
+        out = dict.fromkeys(demand.hold, "hold")
+        out.update(dict.fromkeys(demand.send, "send"))
+        return out
+
+    def hold_controlled(self) -> list[int]:
+        """Position hold for every vehicle the loop controls, at where it was when the trouble
+        started (latched until a tick completes again); returns the vehicles held.
+
+        Used by a failed tick and by the watchdog. It touches nothing but the fleet's snapshot
+        and send_position_hold, each guarded, so it works when the rest of the tick does not.
+        """
+        controlled = self.controlled()
+        if not controlled:
+            return []
+        if self._fallback_hold is None:
+            self._fallback_hold = {}
+        latched = self._fallback_hold
+        try:
+            snap = self.fleet.snapshot()
+        except Exception:
+            snap = {}
+        for sysid in controlled:
+            if sysid in latched:
+                continue
+            target = self._last_demand.hold.get(sysid)
+            if target is None:
+                state = snap.get(sysid)
+                target = getattr(state, "position", None) if state is not None else None
+            pos = _finite3(target) if target is not None else None
+            if pos is not None:
+                latched[sysid] = pos
+        held = []
+        for sysid in sorted(controlled):
+            pos = latched.get(sysid)
+            if pos is None:
+                continue      # never reported a finite position: nothing safe to send
+            try:
+                self.fleet.send_position_hold(sysid, pos)
+                held.append(sysid)
+            except Exception:
+                self.metrics.loop_errors += 1
+        return held
+
+    def recent_errors(self, window_s: float = RECENT_S) -> int:
+        cutoff = self.clock() - window_s
+        return sum(1 for w in self.error_walls if w >= cutoff)
+
+    def recent_solver_failures(self, window_s: float = RECENT_S) -> int:
+        cutoff = self.clock() - window_s
+        return sum(1 for w in self.solver_failure_walls if w >= cutoff)
+
+    @property
+    def consecutive_solver_failures(self) -> int:
+        return self._failures
 
     @staticmethod
     def _age(state: Any, mono: float) -> float:
@@ -205,9 +340,13 @@ class ControlLoop:
         t = self.now()
         snap = self.fleet.snapshot()
         demand = self.demand(t, snap)
+        self._last_demand = demand
         if not self.shadow:
             for sysid, pos in demand.hold.items():
-                self.fleet.send_position_hold(sysid, pos)
+                hold = _finite3(pos)
+                if hold is None:
+                    raise TickError(f"non-finite hold position {pos} for vehicle {sysid}")
+                self.fleet.send_position_hold(sysid, hold)
         plan = demand.plan
         mono = time.monotonic()
         cfg = replace(self.mpc_config(), dt=self.dt)
@@ -278,6 +417,7 @@ class ControlLoop:
             self.metrics.late_solves += 1
         if failed:
             self.metrics.solver_failures += 1
+            self.solver_failure_walls.append(self.clock())
             self._failures += 1
             why = error or (result.status if result is not None else "no result")
             self.on_event("solver_failure", f"solve failed: {why}", "warning", None)
@@ -298,6 +438,11 @@ class ControlLoop:
         self._plan_ids = sysids if decision.plan is not None else ()
 
         inputs: dict[int, list[float]] = {}
+        bad = [s for i, s in enumerate(sysids) if not np.all(np.isfinite(decision.inputs[i]))]
+        if bad:
+            # Checked before anything goes out: no vehicle gets a partial tick.
+            raise TickError(f"non-finite acceleration computed for vehicle(s) {bad} "
+                            f"(source {decision.source})")
         for i, s in enumerate(sysids):
             u = decision.inputs[i]
             inputs[s] = [float(v) for v in u]

@@ -22,6 +22,9 @@ class LoopMetrics:
     shifted: int = 0
     brake: int = 0
     collisions: int = 0
+    loop_errors: int = 0               # ticks (and fallback steps) that raised; the loop went on
+    last_error: str | None = None
+    last_error_tick: int | None = None
     min_separation_m: float | None = None
     min_clearance_m: float | None = None
     formation_error_m: float | None = None
@@ -45,6 +48,8 @@ class LoopMetrics:
             "fallbacks": {"shifted": self.shifted, "brake": self.brake},
             "min_separation_m": self.min_separation_m, "min_clearance_m": self.min_clearance_m,
             "formation_error_m": self.formation_error_m, "collisions": self.collisions,
+            "loop_errors": self.loop_errors, "last_error": self.last_error,
+            "last_error_tick": self.last_error_tick,
             "worst_separation_m": self.worst_separation_m,
             "worst_clearance_m": self.worst_clearance_m,
             "safety": {"separation_m": self.separation_limit_m,

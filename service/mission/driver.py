@@ -87,6 +87,7 @@ class MissionDriver:
         self._pause_plan: FlightPlan | None = None
         self._governed_t: float | None = None         # mission time of the last governor step
         self.reference_delay_s = 0.0                  # reference held back so far (this phase)
+        self.stalled_progress: float | None = None    # progress when a loop stall stopped it
 
     # ---- operator side -------------------------------------------------------------------
     @property
@@ -133,7 +134,30 @@ class MissionDriver:
         self._wake.set()
         return tr
 
+    def loop_stalled(self, reason: str) -> Transition | None:
+        """The control loop stopped ticking (the watchdog holds the vehicles in place): the
+        mission stops where it is and says so; it does not resume by itself when ticks come
+        back (the operator starts again, lands or aborts). None when not flying."""
+        if self.state not in (S.TAKING_OFF, S.FLYING, S.PAUSED, S.HOLDING):
+            return None
+        if self.stalled_progress is None:
+            self.stalled_progress = self.progress()
+        old = self._task
+        if old is not None and not old.done():
+            old.cancel()        # a take-off or flight sequence must not carry on underneath
+        self._task = None
+        if self.plan is not None:
+            t = self._paused_ref_t if self.state == S.PAUSED else self.now() - self._phase_start
+            point = self.plan.reference.sample(np.array([max(0.0, t)]))[0][0]
+            self._set_plan(build_hold_plan(self.plan, point), self.now())
+        tr = self.machine.event("stalled", reason)
+        self._announce(tr)
+        self._wake.set()
+        return tr
+
     def progress(self) -> float:
+        if self.stalled_progress is not None and self.state == S.HOLDING:
+            return self.stalled_progress
         if self.state in (S.COMPLETED,) or (self.state == S.HOLDING and self.mission_plan):
             return 1.0
         if self.mission_plan is None or self.plan is None or self.state not in (S.FLYING, S.PAUSED):
@@ -238,6 +262,7 @@ class MissionDriver:
 
     async def _run_start(self) -> None:
         self._started_at = self.now()
+        self.stalled_progress = None
         self.mission_plan = None
         sysids = await self._wait_ready()
         self.sysids = sysids

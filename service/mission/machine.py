@@ -59,6 +59,8 @@ _EVENT_TABLE: dict[str, dict[MissionState, MissionState]] = {
                S.PAUSED: S.LANDING, S.HOLDING: S.LANDING, S.LANDING: S.ABORTED},
     # The operator commanded the autopilots directly (fleet hold/land): the mission lets go.
     "handover": dict.fromkeys(ACTIVE, S.ABORTED),
+    # The control loop could not tick: the watchdog holds the vehicles where they are.
+    "stalled": dict.fromkeys((S.TAKING_OFF, S.FLYING, S.PAUSED, S.HOLDING), S.HOLDING),
 }
 
 _WHY = {

@@ -1,0 +1,16 @@
+"""/api/health: is the control loop ticking, is anything wrong (healthy / degraded / stopped)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from fastapi import APIRouter, Request
+
+router = APIRouter(tags=["health"])
+
+
+@router.get("/api/health")
+async def get_health(request: Request) -> dict[str, Any]:
+    # Always 200: the status is in the body, so a dashboard polling it can tell "stopped"
+    # from "the service does not answer".
+    return request.app.state.runtime.health()
