@@ -141,7 +141,11 @@ class Runtime:
         if initial is not None:
             self.mission.spec = initial
         self.spawn(self._pump_bridge_events(self.bridge), "bridge-events")
+        # Holds must reach PX4 before COM_OF_LOSS_T (1 s of vehicle time) runs out, and not
+        # between two ticks that are merely a little late.
+        hold_after = max(3.0 * self.loop.wall_period, 0.3 / self.config.time_scale)
         self.watchdog = Watchdog(self.loop, on_stall=self._loop_stalled,
+                                 hold_after_s=hold_after, check_s=min(0.1, hold_after / 2),
                                  on_recover=lambda msg: self.emit("watchdog", msg, "info"),
                                  last_error=self._recent_loop_error)
         self.spawn(self._supervise_loop(self.loop), "control-loop")
@@ -208,11 +212,12 @@ class Runtime:
             await asyncio.sleep(RESTART_S)
 
     def _recent_loop_error(self) -> str | None:
+        """The loop's last error if it came after the last completed tick (failing, not stuck)."""
         loop = self.loop
-        if loop is None or not loop.recent_errors(2.0 * (self.watchdog.stall_s
-                                                          if self.watchdog else 1.0)):
+        if loop is None or not loop.error_walls:
             return None
-        return loop.metrics.last_error
+        good = loop.last_good_tick_wall
+        return loop.metrics.last_error if good is None or loop.error_walls[-1] > good else None
 
     def _loop_stalled(self, reason: str, held: list[int]) -> None:
         self.emit("watchdog", f"{reason}: position hold sent to vehicle(s) {held}", "error")

@@ -285,3 +285,115 @@ async def test_silent_vehicle_is_flown_around_after_half_a_second_of_vehicle_tim
     finally:
         release.set()
         worker.close()
+
+
+# ---- supervision: no exception ends the loop ------------------------------------------------
+
+def bad_obstacle(store: ObstacleStore) -> None:
+    """What POST /api/obstacles stored before validation: a speed that overflows to inf."""
+    from service.control.obstacles import ObstacleRecord
+
+    rec = ObstacleRecord("obs-bad", "cylinder", center=(700.0, 700.0), radius=1.0,
+                         velocity=(1e308, 0.0), source="api", t_set=0.0)
+    store._items[rec.id] = rec       # bypasses validation on purpose: the loop must cope
+
+
+async def test_a_faulty_obstacle_fails_the_tick_which_flies_a_position_hold():
+    loop, fleet, worker, release, events = make_loop(["ok"] * 10)
+    try:
+        assert await loop.tick() is not None
+        sent_before = len(fleet.sent)
+        bad_obstacle(loop.obstacles)
+        loop.obstacles.scenario_shift = (0.0, 0.0)
+        loop._start -= 5.0                   # 5 s on: the obstacle's centre is at inf now
+        for _ in range(3):
+            assert await loop.tick() is None
+        assert loop.metrics.loop_errors == 3
+        assert "obs-bad" in loop.metrics.last_error or "inf" in loop.metrics.last_error
+        assert loop.metrics.ticks == 4       # failed ticks are ticks: metrics are not frozen
+        assert len(fleet.sent) == sent_before          # no acceleration from a failed tick
+        held = fleet.holds[-6:]
+        assert {s for s, _ in held} == {1, 2}
+        assert all(np.all(np.isfinite(p)) for _, p in held)
+        # Latched: held where they were when the trouble began, not chased tick by tick.
+        assert held[0][1] == held[2][1] == fleet.states[1].position
+        assert sum(kind == "loop_error" for kind, _ in events) == 3
+        del loop.obstacles._items["obs-bad"]
+        assert await loop.tick() is not None            # back to flying the controller
+        assert len(fleet.sent) == sent_before + 2
+        assert loop.recent_errors() == 3
+    finally:
+        release.set()
+        worker.close()
+
+
+async def test_run_survives_a_fleet_that_raises():
+    class FlakyFleet(FakeFleet):
+        calls = 0
+
+        def snapshot(self):
+            FlakyFleet.calls += 1
+            if FlakyFleet.calls % 2 == 0:
+                raise ConnectionError("bridge snapshot failed")
+            return super().snapshot()
+
+    loop, _, worker, release, _events = make_loop(["ok"] * 50)
+    loop.fleet = FlakyFleet(2)
+    task = asyncio.ensure_future(loop.run())
+    try:
+        for _ in range(200):
+            if loop.metrics.loop_errors >= 3 and loop.last_good_tick_wall is not None:
+                break
+            await asyncio.sleep(0.02)
+        assert not task.done()
+        assert loop.running
+        assert loop.metrics.loop_errors >= 3
+        assert "ConnectionError: bridge snapshot failed" in loop.metrics.last_error
+    finally:
+        task.cancel()
+        release.set()
+        worker.close()
+    with pytest.raises(asyncio.CancelledError):
+        await task
+    assert not loop.running
+
+
+async def test_a_non_finite_acceleration_is_never_sent(monkeypatch):
+    import service.control.loop as loop_module
+
+    real = loop_module.decide
+
+    def poisoned(*args, **kwargs):
+        d = real(*args, **kwargs)
+        inputs = np.array(d.inputs, float)
+        inputs[1, 2] = np.inf
+        from dataclasses import replace as dc_replace
+        return dc_replace(d, inputs=inputs)
+
+    loop, fleet, worker, release, _events = make_loop(["ok"])
+    monkeypatch.setattr(loop_module, "decide", poisoned)
+    try:
+        assert await loop.tick() is None
+        assert fleet.sent == []              # not even the vehicle whose input was finite
+        assert "non-finite acceleration" in loop.metrics.last_error
+        assert {s for s, _ in fleet.holds} == {1, 2}
+    finally:
+        release.set()
+        worker.close()
+
+
+async def test_a_broken_event_sink_does_not_stop_the_fallback():
+    loop, fleet, worker, release, _ = make_loop(["ok"])
+
+    def sink(*a):
+        raise RuntimeError("sink down")
+
+    loop.on_event = sink
+    bad_obstacle(loop.obstacles)
+    loop._start -= 5.0
+    try:
+        assert await loop.tick() is None
+        assert {s for s, _ in fleet.holds} == {1, 2}
+    finally:
+        release.set()
+        worker.close()

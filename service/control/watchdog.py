@@ -2,9 +2,10 @@
 
 The loop itself catches every exception inside a tick (see ``ControlLoop.tick``); what it cannot
 catch is not ticking at all: its task gone, an await that does not come back, or every tick
-failing. When no tick has *completed* for more than ``stall_s`` wall seconds, the watchdog
-commands a position hold to every vehicle the loop controls (again at every check, so the
-autopilots keep their offboard/guided setpoint stream) and tells the mission, which goes to
+failing. Once no tick has *completed* for ``hold_after_s`` it streams a position hold to every
+vehicle the loop controls at every check (PX4 leaves OFFBOARD after COM_OF_LOSS_T = 1 s
+without setpoints, so waiting for the full second would be too late); when that lasts more
+than ``stall_s`` wall seconds it declares the loop stalled and tells the mission, which goes to
 ``holding`` with the reason; it says so once more when ticks complete again.
 
 It runs on the same event loop, so it cannot act while that loop is blocked; it tells such a
@@ -19,6 +20,7 @@ from collections.abc import Awaitable, Callable
 from typing import Protocol
 
 STALL_S = 1.0           # wall s without a completed tick: the loop is stalled
+HOLD_AFTER_S = 0.3      # wall s without a completed tick: position holds start streaming
 CHECK_S = 0.1           # wall s between checks (hold setpoints go out at this rate while stalled)
 FROZEN_S = 0.5          # a check this late means the whole event loop was frozen, not the tick
 
@@ -36,7 +38,8 @@ class Watchdog:
     def __init__(self, loop: Supervised, *, on_stall: Callable[[str, list[int]], None],
                  on_recover: Callable[[str], None],
                  last_error: Callable[[], str | None] = lambda: None,
-                 stall_s: float = STALL_S, check_s: float = CHECK_S,
+                 stall_s: float = STALL_S, hold_after_s: float = HOLD_AFTER_S,
+                 check_s: float = CHECK_S,
                  clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], Awaitable[None]] = asyncio.sleep) -> None:
         self.loop = loop
@@ -44,6 +47,8 @@ class Watchdog:
         self.on_recover = on_recover
         self.last_error = last_error      # the loop's recent error, None when there is none
         self.stall_s = stall_s
+        self.hold_after_s = min(hold_after_s, stall_s)
+        self.keepalive_holds = 0                  # checks that sent holds before a stall
         self.check_s = check_s
         self.clock = clock
         self.sleep = sleep
@@ -68,15 +73,18 @@ class Watchdog:
         frozen = self._last_check is not None and now - self._last_check > self.check_s + FROZEN_S
         self._last_check = now
         age = self.tick_age()
+        if frozen and not self.stalled:
+            # The event loop itself did not run (CPU starvation, a blocking call): the control
+            # loop had no chance either; it ticks at once now that the event loop runs again.
+            return
         if age <= self.stall_s:
             if self.stalled:
                 self.stalled_since = None
                 self.on_recover(f"control loop ticking again after {self.reason}")
                 self.reason = None
-            return
-        if frozen and not self.stalled:
-            # The event loop itself did not run (CPU starvation, a blocking call): the control
-            # loop had no chance either; it ticks at once now that the event loop runs again.
+            elif age > self.hold_after_s:
+                self.keepalive_holds += 1
+                self.loop.hold_controlled()
             return
         if not self.stalled:
             error = self.last_error()
