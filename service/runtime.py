@@ -148,6 +148,8 @@ class Runtime:
                                  hold_after_s=hold_after, check_s=min(0.1, hold_after / 2),
                                  on_recover=lambda msg: self.emit("watchdog", msg, "info"),
                                  last_error=self._recent_loop_error)
+        self.obstacles.rebuild(self.loop.now())
+        self.spawn(self.obstacles.maintain(self.loop.now), "obstacle-index")
         self.spawn(self._supervise_loop(self.loop), "control-loop")
         self.spawn(self.watchdog.run(), "watchdog")
         self.emit("service", f"service started (tick {self.config.tick_hz} Hz, time scale "
@@ -380,7 +382,11 @@ class Runtime:
             "type": "state", "t": round(report.t, 3), "tick": report.tick, "vehicles": vehicles,
             "reference": reference, "waypoints": waypoints,
             "plans": {str(k): v for k, v in report.plans.items()},
+            # Only what is near the fleet goes out every tick; the full list is GET
+            # /api/obstacles, fetched again when obstacles_version changes.
             "obstacles": [obstacle_json(o) for o in report.obstacles],
+            "obstacles_version": self.obstacles.version,
+            "obstacles_total": len(self.obstacles),
             "sensing_range_m": ap.sensing_range,
             "mission": {"state": self.mission.state.value if self.mission else "idle",
                         "progress": self.mission.progress() if self.mission else 0.0},

@@ -65,9 +65,9 @@ async def test_faulty_obstacle_and_stalled_solver_hold_the_fleet_and_say_so(tmp_
         await wait_for(c, lambda c: mission_in(c, {"flying"}), 60)
 
         # 1. Every tick fails: an obstacle whose speed overflows (stored behind the API's back).
-        rt.obstacles._items["obs-bad"] = ObstacleRecord(
+        rt.obstacles._store(ObstacleRecord(     # behind the API's validation, on purpose
             "obs-bad", "cylinder", center=(700.0, 700.0), radius=1.0, velocity=(1e308, 0.0),
-            t_set=rt.now() - 1.0)
+            t_set=rt.now() - 1.0))
         m = await wait_for(c, lambda c: mission_in(c, {"holding"}), 20)
         assert "control loop failing" in m["message"] and "ObstacleError" in m["message"], m
         assert m["progress"] < 1.0                   # it did not reach its goal: no claim it did
@@ -82,7 +82,7 @@ async def test_faulty_obstacle_and_stalled_solver_hold_the_fleet_and_say_so(tmp_
         assert all(v["mode"] == "OFFBOARD" for v in fleet), fleet   # hold stream kept them
 
         # Back to ticking: degraded (recent errors), the mission stays holding.
-        del rt.obstacles._items["obs-bad"]
+        rt.obstacles.delete("obs-bad")
         h = await wait_for(c, lambda c: _health_if(c, lambda h: not h["watchdog"]["stalled"]), 20)
         assert h["status"] == "degraded" and h["loop"]["recent_errors"] > 0, h
         assert (await c.get("/api/mission")).json()["state"] == "holding"

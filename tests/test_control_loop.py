@@ -295,7 +295,7 @@ def bad_obstacle(store: ObstacleStore) -> None:
 
     rec = ObstacleRecord("obs-bad", "cylinder", center=(700.0, 700.0), radius=1.0,
                          velocity=(1e308, 0.0), source="api", t_set=0.0)
-    store._items[rec.id] = rec       # bypasses validation on purpose: the loop must cope
+    store._store(rec)                # bypasses validation on purpose: the loop must cope
 
 
 async def test_a_faulty_obstacle_fails_the_tick_which_flies_a_position_hold():
@@ -304,7 +304,6 @@ async def test_a_faulty_obstacle_fails_the_tick_which_flies_a_position_hold():
         assert await loop.tick() is not None
         sent_before = len(fleet.sent)
         bad_obstacle(loop.obstacles)
-        loop.obstacles.scenario_shift = (0.0, 0.0)
         loop._start -= 5.0                   # 5 s on: the obstacle's centre is at inf now
         for _ in range(3):
             assert await loop.tick() is None
@@ -318,7 +317,7 @@ async def test_a_faulty_obstacle_fails_the_tick_which_flies_a_position_hold():
         # Latched: held where they were when the trouble began, not chased tick by tick.
         assert held[0][1] == held[2][1] == fleet.states[1].position
         assert sum(kind == "loop_error" for kind, _ in events) == 3
-        del loop.obstacles._items["obs-bad"]
+        loop.obstacles.delete("obs-bad")
         assert await loop.tick() is not None            # back to flying the controller
         assert len(fleet.sent) == sent_before + 2
         assert loop.recent_errors() == 3

@@ -67,6 +67,7 @@ STALE_AFTER_S = 0.5     # vehicle (simulated) s without a position update: plann
                         # not with (at --time-scale X that is 0.5 / X wall s)
 LOST_COAST_S = 1.0      # a vehicle gone silent may coast on this long (simulated s)
 SPEED_MARGIN = 0.002    # solver states are clipped to (1 - this) * v_max per axis
+NEARBY_MARGIN_M = 10.0  # obstacles this far beyond sensing range are in the frames (display)
 RECENT_S = 10.0         # wall s: the window of "recent" loop errors / solver failures (health)
 ERROR_TEXT_MAX = 300    # characters of an exception message kept in last_error
 
@@ -353,7 +354,13 @@ class ControlLoop:
         candidates = [s for s in (plan.sysids if plan else ()) if _vehicle_usable(snap.get(s))]
         sysids = tuple(s for s in candidates
                        if self._age(snap[s], mono) * self.time_scale <= self.stale_after_s)
-        obstacles_now = self.obstacles.list(t)
+        # What is near any vehicle (the spatial index: far obstacles cost nothing); the sensing
+        # filter below narrows it to the solve's vehicles and range.
+        fleet_xyz = [st.position for st in snap.values()
+                     if st is not None and getattr(st, "position", None) is not None]
+        obstacles_now = self.obstacles.near(
+            t, np.array(fleet_xyz, float).reshape(-1, 3),
+            cfg.avoidance_params.sensing_range + NEARBY_MARGIN_M)
         known_lost = self.obstacles.lost_sysids()
         for s in candidates:
             if s not in sysids and s not in known_lost:

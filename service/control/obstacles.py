@@ -3,20 +3,42 @@
 Positions are in fleet NED; an obstacle with a velocity moves (its position is advanced from
 the time it was last set). A lost vehicle is a static circle covering where it was last seen and
 where it could have coasted to (see :func:`lost_vehicle_record`).
+
+What the tick asks (:meth:`ObstacleStore.near`) costs what is *near*, not what is stored: a
+KD-tree over the obstacles' centres at the index's reference time, queried with the range plus
+the largest indexed obstacle's reach plus how far the fastest one can have moved since. The
+index is immutable and replaced whole (copy-on-write): it is rebuilt in a worker thread by
+:meth:`ObstacleStore.maintain` after changes, and the changes since the published index are an
+overlay the query checks one by one, so the tick never waits for a lock or a rebuild. A rare
+very large or very fast obstacle is kept out of the tree (it would widen every query) and
+checked at every query.
 """
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import itertools
 import math
-from dataclasses import dataclass, replace
-from typing import Literal
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal
+
+import numpy as np
+from scipy.spatial import cKDTree
 
 from service.errors import InvalidField, NotFound
-from service.mpc import Cylinder, Prism
+from service.mpc import Cylinder, Prism, clearance
 
 ObstacleKind = Literal["cylinder", "prism"]
 ObstacleSource = Literal["scenario", "api", "lost_vehicle"]
+
+BIG_REACH_M = 50.0       # obstacles reaching further than this from their centre: not indexed
+FAST_MPS = 30.0          # ... nor faster than this (both would widen every query)
+REBASE_M = 5.0           # rebuild once the fastest indexed obstacle may have moved this far
+MIN_REBUILD_S = 0.25     # wall s between rebuilds (coalesces bursts of API changes)
+MAINTAIN_CHECK_S = 0.5   # wall s between checks for a time-based rebase
 
 
 class ObstacleNotFound(NotFound):
@@ -119,13 +141,96 @@ def lost_vehicle_record(sysid: int, position: tuple[float, float, float],
                           source="lost_vehicle", t_set=t_seen, sysid=sysid)
 
 
+def _reach(rec: ObstacleRecord) -> tuple[float, float, float]:
+    """(x, y) of the centre (as stored, at ``t_set``) and the reach from it (m)."""
+    if rec.kind == "cylinder":
+        assert rec.center is not None
+        return float(rec.center[0]), float(rec.center[1]), float(rec.radius or 0.0)
+    v = np.asarray(rec.vertices, float).reshape(-1, 2)
+    c = v.mean(axis=0)
+    return float(c[0]), float(c[1]), float(np.max(np.linalg.norm(v - c, axis=1)))
+
+
+@dataclass(frozen=True)
+class ObstacleIndex:
+    """An immutable spatial index of the store as of ``version`` (positions at ``t_ref``)."""
+
+    version: int
+    t_ref: float
+    records: tuple[ObstacleRecord, ...]       # indexed, in tree order
+    tree: Any                                 # cKDTree over their centres at t_ref, or None
+    reach: float                              # the largest indexed reach (m)
+    speed: float                              # the largest indexed speed (m/s)
+    always: tuple[ObstacleRecord, ...] = ()   # not indexed (huge, fast or not finite): scanned
+    built_wall: float = field(default_factory=time.monotonic)
+
+
+EMPTY_INDEX = ObstacleIndex(0, 0.0, (), None, 0.0, 0.0)
+
+
+def build_index(records: Iterable[ObstacleRecord], version: int, t_ref: float,
+                scenario_shift: tuple[float, float]) -> ObstacleIndex:
+    """The index of ``records`` (run in a worker thread: it touches nothing shared)."""
+    indexed: list[ObstacleRecord] = []
+    always: list[ObstacleRecord] = []
+    xy: list[tuple[float, float]] = []
+    reach = speed = 0.0
+    for rec in records:
+        try:
+            x, y, r = _reach(rec)
+            v = math.hypot(*rec.velocity)
+            shift = scenario_shift if rec.source == "scenario" else (0.0, 0.0)
+            t_end = t_ref if rec.coast_until is None else min(t_ref, rec.coast_until)
+            dt = max(0.0, t_end - rec.t_set)
+            x += rec.velocity[0] * dt + shift[0]
+            y += rec.velocity[1] * dt + shift[1]
+        except (TypeError, ValueError, AssertionError, OverflowError):
+            always.append(rec)     # malformed: the query's exact check will say what is wrong
+            continue
+        if not all(math.isfinite(q) for q in (x, y, r, v)) or r > BIG_REACH_M or v > FAST_MPS:
+            always.append(rec)
+            continue
+        indexed.append(rec)
+        xy.append((x, y))
+        reach, speed = max(reach, r), max(speed, v)
+    tree = cKDTree(np.array(xy, float)) if xy else None
+    return ObstacleIndex(version, t_ref, tuple(indexed), tree, reach, speed, tuple(always))
+
+
 class ObstacleStore:
-    """All known obstacles by id. ``now`` is the service clock (simulated seconds)."""
+    """All known obstacles by id. ``now`` is the service clock (simulated seconds).
+
+    Mutations happen on the event loop (API handlers, the runtime); each bumps ``version`` and
+    is logged so that :meth:`near` can check what changed since the published index.
+    """
 
     def __init__(self) -> None:
         self._items: dict[str, ObstacleRecord] = {}
         self._ids = itertools.count(1)
         self.scenario_shift: tuple[float, float] = (0.0, 0.0)
+        self.version = 0
+        self._changes: dict[str, int] = {}      # id -> version of its last change
+        self._lost: dict[int, str] = {}         # sysid -> id of its lost-vehicle obstacle
+        self.index: ObstacleIndex = EMPTY_INDEX
+        self.rebuilds = 0
+        self.last_examined = 0                  # records checked exactly by the last near()
+        self._changed = asyncio.Event()
+
+    # ---- mutations ------------------------------------------------------------------------
+    def _touch(self, obstacle_id: str) -> None:
+        self.version += 1
+        self._changes[obstacle_id] = self.version
+        self._changed.set()
+
+    def _store(self, rec: ObstacleRecord) -> None:
+        self._items[rec.id] = rec
+        self._touch(rec.id)
+
+    def _remove(self, obstacle_id: str) -> ObstacleRecord | None:
+        rec = self._items.pop(obstacle_id, None)
+        if rec is not None:
+            self._touch(obstacle_id)
+        return rec
 
     def _shift(self, rec: ObstacleRecord) -> tuple[float, float]:
         return self.scenario_shift if rec.source == "scenario" else (0.0, 0.0)
@@ -134,14 +239,16 @@ class ObstacleStore:
                       shift: tuple[float, float] = (0.0, 0.0)) -> None:
         """Replace the scenario obstacles; ``t0`` is the service time of the scenario's t = 0."""
         for key in [k for k, v in self._items.items() if v.source == "scenario"]:
-            del self._items[key]
-        for obstacle in obstacles:
-            rec = replace(from_mpc(obstacle, "scenario"), t_set=t0)
-            self._items[rec.id] = rec
+            self._remove(key)
         self.scenario_shift = shift
+        for obstacle in obstacles:
+            self._store(replace(from_mpc(obstacle, "scenario"), t_set=t0))
 
     def list(self, now: float) -> list[ObstacleRecord]:
         return [rec.at(now, self._shift(rec)) for rec in self._items.values()]
+
+    def __len__(self) -> int:
+        return len(self._items)
 
     def get(self, obstacle_id: str, now: float) -> ObstacleRecord:
         rec = self._items.get(obstacle_id)
@@ -154,7 +261,7 @@ class ObstacleStore:
         while not record.id and new_id in self._items:
             new_id = f"obs-{next(self._ids)}"
         rec = validate(replace(record, id=new_id, t_set=now, source=record.source))
-        self._items[rec.id] = rec
+        self._store(rec)
         return rec
 
     def put(self, obstacle_id: str, record: ObstacleRecord, now: float) -> ObstacleRecord:
@@ -169,26 +276,105 @@ class ObstacleStore:
         if rec.vertices is not None:
             rec = replace(rec, vertices=tuple((x - shift[0], y - shift[1])
                                               for x, y in rec.vertices))
-        self._items[obstacle_id] = validate(rec)
+        self._store(validate(rec))
         return self.get(obstacle_id, now)
 
     def delete(self, obstacle_id: str) -> None:
-        if self._items.pop(obstacle_id, None) is None:
+        rec = self._remove(obstacle_id)
+        if rec is None:
             raise ObstacleNotFound(f"no obstacle with id {obstacle_id!r}")
+        if rec.sysid is not None:
+            self._lost.pop(rec.sysid, None)
 
     def add_lost_vehicle(self, sysid: int, position: tuple[float, float, float],
                          velocity: tuple[float, float, float], radius: float, t_seen: float,
                          coast_s: float) -> ObstacleRecord:
         rec = lost_vehicle_record(sysid, position, velocity, radius, t_seen, coast_s)
-        self._items[rec.id] = rec
+        self._store(rec)
+        self._lost[sysid] = rec.id
         return rec
 
     def remove_lost_vehicle(self, sysid: int) -> bool:
-        return self._items.pop(f"lost-{sysid}", None) is not None
+        self._lost.pop(sysid, None)
+        return self._remove(f"lost-{sysid}") is not None
 
     def lost_sysids(self) -> set[int]:
-        return {r.sysid for r in self._items.values()
-                if r.source == "lost_vehicle" and r.sysid is not None}
+        return set(self._lost)
 
     def for_solver(self, now: float) -> list[Cylinder | Prism]:
         return [rec.to_mpc() for rec in self.list(now)]
+
+    # ---- the sensing query ----------------------------------------------------------------
+    def near(self, now: float, positions: np.ndarray, range_m: float) -> list[ObstacleRecord]:
+        """Obstacles (at ``now``) whose surface is within ``range_m`` of any of ``positions``
+        (N, 3), in 3D as :func:`service.mpc.clearance` measures it.
+
+        Cost: the tree query plus an exact check of the candidates (``last_examined``), which
+        are the obstacles near the positions, those changed since the index was built, and
+        the few kept out of the tree. A malformed record raises here (the tick's supervision
+        turns that into a safe fallback), it is not silently skipped.
+        """
+        pos = np.asarray(positions, float).reshape(-1, 3)
+        pos = pos[np.all(np.isfinite(pos), axis=1)]
+        if len(pos) == 0 or not self._items:
+            self.last_examined = 0
+            return []
+        idx = self.index
+        changed = {i for i, v in self._changes.items() if v > idx.version}
+        candidates: list[ObstacleRecord] = []
+        if idx.tree is not None:
+            radius = range_m + idx.reach + idx.speed * abs(now - idx.t_ref)
+            hits = idx.tree.query_ball_point(pos[:, :2], radius)
+            found: set[int] = set()
+            for h in hits:
+                found.update(h)
+            candidates.extend(r for r in (idx.records[i] for i in sorted(found))
+                              if r.id not in changed)
+        candidates.extend(r for r in idx.always if r.id not in changed)
+        candidates.extend(self._items[i] for i in sorted(changed) if i in self._items)
+        self.last_examined = len(candidates)
+        out = []
+        for rec in candidates:
+            moved = rec.at(now, self._shift(rec))
+            if float(np.min(clearance(moved.to_mpc(), pos))) <= range_m:
+                out.append(moved)
+        return out
+
+    # ---- index maintenance ----------------------------------------------------------------
+    def needs_rebuild(self, now: float) -> bool:
+        idx = self.index
+        if self.version != idx.version:
+            return True
+        return idx.speed * abs(now - idx.t_ref) > REBASE_M
+
+    def publish(self, index: ObstacleIndex) -> bool:
+        """Swap in ``index`` unless a newer one is already published; forget the changes it
+        covers."""
+        if index.version < self.index.version:
+            return False
+        self.index = index
+        self.rebuilds += 1
+        self._changes = {i: v for i, v in self._changes.items() if v > index.version}
+        return True
+
+    def rebuild(self, now: float) -> ObstacleIndex:
+        """Build and publish the index here (start-up, tests); the service uses maintain()."""
+        idx = build_index(tuple(self._items.values()), self.version, now, self.scenario_shift)
+        self.publish(idx)
+        return idx
+
+    async def maintain(self, now: Callable[[], float]) -> None:
+        """Rebuild the index off the event loop after changes (at most every MIN_REBUILD_S)
+        and when moving obstacles have gone far from where they were indexed."""
+        while True:
+            self._changed.clear()
+            if not self.needs_rebuild(now()):
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._changed.wait(), MAINTAIN_CHECK_S)
+                continue
+            # A snapshot of the dict (cheap) is taken here; the records are immutable.
+            items, version, shift, t = (tuple(self._items.values()), self.version,
+                                        self.scenario_shift, now())
+            index = await asyncio.to_thread(build_index, items, version, t, shift)
+            self.publish(index)
+            await asyncio.sleep(MIN_REBUILD_S)
