@@ -8,7 +8,7 @@ import numpy as np
 
 
 class Rolling:
-    """The last ``size`` samples; summaries as median / p95 / max."""
+    """The last ``size`` samples; summaries as median / p95 / p99 / max."""
 
     def __init__(self, size: int = 600) -> None:
         self._values: deque[float] = deque(maxlen=size)
@@ -23,7 +23,7 @@ class Rolling:
 
     def summary(self) -> dict[str, float | None]:
         if not self._values:
-            return {"median": None, "p95": None, "max": None}
+            return {"median": None, "p95": None, "p99": None, "max": None}
         arr = np.fromiter(self._values, float)
         return {"median": float(np.median(arr)), "p95": float(np.percentile(arr, 95)),
-                "max": float(arr.max())}
+                "p99": float(np.percentile(arr, 99)), "max": float(arr.max())}
