@@ -6,6 +6,7 @@ import { AltitudeView } from "./altview.js";
 import { Controls } from "./controls.js";
 import { EventLog } from "./eventlog.js";
 import { FleetTable } from "./fleet.js";
+import { HealthBadge } from "./health.js";
 import { MapView } from "./mapview.js";
 import { Plots } from "./plots.js";
 import { ReplayPanel } from "./replay.js";
@@ -384,7 +385,15 @@ function frame(now) {
 
 // ---- start --------------------------------------------------------------------------------
 
-window.gcs = { store, map, alt, plots, controls, replay, fleet, log, socket, stats, auth };
+const health = new HealthBadge($("health"));
+// Frames carry only the obstacles near the fleet; the full list is fetched when it changed.
+let obstaclesFetch = 0;
+store.onObstaclesChanged = () => {
+  clearTimeout(obstaclesFetch);
+  obstaclesFetch = setTimeout(() => controls.refreshObstacles(), 500);
+};
+
+window.gcs = { store, health, map, alt, plots, controls, replay, fleet, log, socket, stats, auth };
 
 (async () => {
   const required = await loadAuth();
@@ -395,6 +404,7 @@ window.gcs = { store, map, alt, plots, controls, replay, fleet, log, socket, sta
   every(1000, pollMission);
   every(1000, () => replay.poll());
   every(5000, pollMetrics);
+  every(2000, () => health.poll());
   controls.loadController();
   replay.loadRecordings();
   controls.refreshObstacles();

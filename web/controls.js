@@ -287,6 +287,7 @@ export class Controls {
       const body = await get("/api/obstacles");
       if (Array.isArray(body?.obstacles)) {
         this.store.obstacles = body.obstacles;
+        this.store.storedObstacles = body.obstacles;
         this.store.version++;
       }
     } catch {

@@ -22,6 +22,9 @@ export class Store {
     this.waypoints = [];
     this.plans = {};
     this.obstacles = [];
+    this.storedObstacles = [];    // GET /api/obstacles: the full list (frames carry the near ones)
+    this.obstaclesVersion = null;
+    this.onObstaclesChanged = () => {};
     this.sensingRange = 0;
     this.mission = { state: "unknown", progress: 0 };
     this.metrics = {};
@@ -106,7 +109,18 @@ export class Store {
     }
     this.waypoints = Array.isArray(f.waypoints) ? f.waypoints : [];
     this.plans = f.plans || {};
-    this.obstacles = Array.isArray(f.obstacles) ? f.obstacles : [];
+    const near = Array.isArray(f.obstacles) ? f.obstacles : [];
+    if (typeof f.obstacles_version === "number" && f.obstacles_version !== this.obstaclesVersion) {
+      this.obstaclesVersion = f.obstacles_version;
+      this.onObstaclesChanged();
+    }
+    if (this.storedObstacles.length && typeof f.obstacles_total === "number" && f.obstacles_total > near.length) {
+      // near ones as predicted now, the others as of the last GET /api/obstacles
+      const ids = new Set(near.map((o) => o.id));
+      this.obstacles = near.concat(this.storedObstacles.filter((o) => !ids.has(o.id)));
+    } else {
+      this.obstacles = near;
+    }
     if (typeof f.sensing_range_m === "number") this.sensingRange = f.sensing_range_m;
     if (f.mission) this.mission = f.mission;
     this.metrics = f.metrics || {};
