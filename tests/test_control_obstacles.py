@@ -107,7 +107,7 @@ def test_index_records_moving_obstacles_where_they_are_at_its_reference_time():
     store = ObstacleStore()
     store.add(ObstacleRecord("m", "cylinder", center=(0.0, 0.0), radius=1.0,
                              velocity=(1.0, 0.0)), 0.0)
-    idx = build_index(store._items.values(), store.version, 10.0, (0.0, 0.0))
+    idx = build_index(store._entries(), store.version, 10.0, (0.0, 0.0))
     np.testing.assert_allclose(idx.tree.data[0], [10.0, 0.0])
 
 

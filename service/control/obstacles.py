@@ -36,7 +36,7 @@ ObstacleSource = Literal["scenario", "api", "lost_vehicle"]
 
 BIG_REACH_M = 50.0       # obstacles reaching further than this from their centre: not indexed
 FAST_MPS = 30.0          # ... nor faster than this (both would widen every query)
-REBASE_M = 5.0           # rebuild once the fastest indexed obstacle may have moved this far
+REBASE_M = 20.0          # rebuild once the fastest indexed obstacle may have moved this far
 MIN_REBUILD_S = 0.25     # wall s between rebuilds (coalesces bursts of API changes)
 MAINTAIN_CHECK_S = 0.5   # wall s between checks for a time-based rebase
 
@@ -141,14 +141,26 @@ def lost_vehicle_record(sysid: int, position: tuple[float, float, float],
                           source="lost_vehicle", t_set=t_seen, sysid=sysid)
 
 
-def _reach(rec: ObstacleRecord) -> tuple[float, float, float]:
-    """(x, y) of the centre (as stored, at ``t_set``) and the reach from it (m)."""
-    if rec.kind == "cylinder":
-        assert rec.center is not None
-        return float(rec.center[0]), float(rec.center[1]), float(rec.radius or 0.0)
-    v = np.asarray(rec.vertices, float).reshape(-1, 2)
-    c = v.mean(axis=0)
-    return float(c[0]), float(c[1]), float(np.max(np.linalg.norm(v - c, axis=1)))
+Geometry = tuple[float, float, float, float, float, float, float, bool]
+
+
+def geometry(rec: ObstacleRecord) -> Geometry | None:
+    """What the index needs of a record, computed once when it is stored: (x, y) of its centre
+    at ``t_set``, its reach from there (m), velocity, ``t_set``, coasting end (inf: none), and
+    whether the scenario shift applies. None when it cannot be computed (malformed record)."""
+    try:
+        if rec.kind == "cylinder":
+            assert rec.center is not None
+            x, y, r = float(rec.center[0]), float(rec.center[1]), float(rec.radius or 0.0)
+        else:
+            v = np.asarray(rec.vertices, float).reshape(-1, 2)
+            c = v.mean(axis=0)
+            x, y, r = float(c[0]), float(c[1]), float(np.max(np.linalg.norm(v - c, axis=1)))
+        vx, vy = float(rec.velocity[0]), float(rec.velocity[1])
+    except (TypeError, ValueError, AssertionError, OverflowError, IndexError):
+        return None
+    coast = math.inf if rec.coast_until is None else float(rec.coast_until)
+    return (x, y, r, vx, vy, float(rec.t_set), coast, rec.source == "scenario")
 
 
 @dataclass(frozen=True)
@@ -168,33 +180,30 @@ class ObstacleIndex:
 EMPTY_INDEX = ObstacleIndex(0, 0.0, (), None, 0.0, 0.0)
 
 
-def build_index(records: Iterable[ObstacleRecord], version: int, t_ref: float,
-                scenario_shift: tuple[float, float]) -> ObstacleIndex:
-    """The index of ``records`` (run in a worker thread: it touches nothing shared)."""
-    indexed: list[ObstacleRecord] = []
-    always: list[ObstacleRecord] = []
-    xy: list[tuple[float, float]] = []
-    reach = speed = 0.0
-    for rec in records:
-        try:
-            x, y, r = _reach(rec)
-            v = math.hypot(*rec.velocity)
-            shift = scenario_shift if rec.source == "scenario" else (0.0, 0.0)
-            t_end = t_ref if rec.coast_until is None else min(t_ref, rec.coast_until)
-            dt = max(0.0, t_end - rec.t_set)
-            x += rec.velocity[0] * dt + shift[0]
-            y += rec.velocity[1] * dt + shift[1]
-        except (TypeError, ValueError, AssertionError, OverflowError):
-            always.append(rec)     # malformed: the query's exact check will say what is wrong
-            continue
-        if not all(math.isfinite(q) for q in (x, y, r, v)) or r > BIG_REACH_M or v > FAST_MPS:
-            always.append(rec)
-            continue
-        indexed.append(rec)
-        xy.append((x, y))
-        reach, speed = max(reach, r), max(speed, v)
-    tree = cKDTree(np.array(xy, float)) if xy else None
-    return ObstacleIndex(version, t_ref, tuple(indexed), tree, reach, speed, tuple(always))
+def build_index(entries: Iterable[tuple[ObstacleRecord, Geometry | None]], version: int,
+                t_ref: float, scenario_shift: tuple[float, float]) -> ObstacleIndex:
+    """The index of ``entries`` (record, its geometry); vectorised, and run in a worker thread
+    (it touches nothing shared)."""
+    pairs = list(entries)
+    always = [rec for rec, g in pairs if g is None]
+    good = [(rec, g) for rec, g in pairs if g is not None]
+    if not good:
+        return ObstacleIndex(version, t_ref, (), None, 0.0, 0.0, tuple(always))
+    g = np.array([geom for _, geom in good], float)            # (M, 8)
+    with np.errstate(all="ignore"):
+        dt = np.maximum(0.0, np.minimum(t_ref, g[:, 6]) - g[:, 5])
+        x = g[:, 0] + g[:, 3] * dt + np.where(g[:, 7] > 0, scenario_shift[0], 0.0)
+        y = g[:, 1] + g[:, 4] * dt + np.where(g[:, 7] > 0, scenario_shift[1], 0.0)
+        speed = np.hypot(g[:, 3], g[:, 4])
+        ok = (np.isfinite(x) & np.isfinite(y) & np.isfinite(g[:, 2]) & np.isfinite(speed)
+              & (g[:, 2] <= BIG_REACH_M) & (speed <= FAST_MPS))
+    keep = np.flatnonzero(ok)
+    always.extend(good[i][0] for i in np.flatnonzero(~ok))
+    if not len(keep):
+        return ObstacleIndex(version, t_ref, (), None, 0.0, 0.0, tuple(always))
+    tree = cKDTree(np.column_stack([x[keep], y[keep]]))
+    return ObstacleIndex(version, t_ref, tuple(good[i][0] for i in keep), tree,
+                         float(g[keep, 2].max()), float(speed[keep].max()), tuple(always))
 
 
 class ObstacleStore:
@@ -206,6 +215,7 @@ class ObstacleStore:
 
     def __init__(self) -> None:
         self._items: dict[str, ObstacleRecord] = {}
+        self._geometry: dict[str, Geometry | None] = {}
         self._ids = itertools.count(1)
         self.scenario_shift: tuple[float, float] = (0.0, 0.0)
         self.version = 0
@@ -224,9 +234,14 @@ class ObstacleStore:
 
     def _store(self, rec: ObstacleRecord) -> None:
         self._items[rec.id] = rec
+        self._geometry[rec.id] = geometry(rec)
         self._touch(rec.id)
 
+    def _entries(self) -> list[tuple[ObstacleRecord, Geometry | None]]:
+        return [(rec, self._geometry.get(key)) for key, rec in self._items.items()]
+
     def _remove(self, obstacle_id: str) -> ObstacleRecord | None:
+        self._geometry.pop(obstacle_id, None)
         rec = self._items.pop(obstacle_id, None)
         if rec is not None:
             self._touch(obstacle_id)
@@ -359,7 +374,7 @@ class ObstacleStore:
 
     def rebuild(self, now: float) -> ObstacleIndex:
         """Build and publish the index here (start-up, tests); the service uses maintain()."""
-        idx = build_index(tuple(self._items.values()), self.version, now, self.scenario_shift)
+        idx = build_index(self._entries(), self.version, now, self.scenario_shift)
         self.publish(idx)
         return idx
 
@@ -372,9 +387,9 @@ class ObstacleStore:
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self._changed.wait(), MAINTAIN_CHECK_S)
                 continue
-            # A snapshot of the dict (cheap) is taken here; the records are immutable.
-            items, version, shift, t = (tuple(self._items.values()), self.version,
-                                        self.scenario_shift, now())
-            index = await asyncio.to_thread(build_index, items, version, t, shift)
+            # A snapshot of the entries (cheap) is taken here; the records are immutable.
+            entries, version, shift, t = (self._entries(), self.version, self.scenario_shift,
+                                          now())
+            index = await asyncio.to_thread(build_index, entries, version, t, shift)
             self.publish(index)
             await asyncio.sleep(MIN_REBUILD_S)
