@@ -147,7 +147,8 @@ class Runtime:
         self.watchdog = Watchdog(self.loop, on_stall=self._loop_stalled,
                                  hold_after_s=hold_after, check_s=min(0.1, hold_after / 2),
                                  on_recover=lambda msg: self.emit("watchdog", msg, "info"),
-                                 last_error=self._recent_loop_error)
+                                 last_error=self._recent_loop_error,
+                                 while_stalled=self._loop_still_stalled)
         self.obstacles.rebuild(self.loop.now())
         self.spawn(self.obstacles.maintain(self.loop.now), "obstacle-index")
         self.spawn(self._supervise_loop(self.loop), "control-loop")
@@ -225,6 +226,16 @@ class Runtime:
         self.emit("watchdog", f"{reason}: position hold sent to vehicle(s) {held}", "error")
         if self.mission is not None and self.replay is None:
             self.mission.loop_stalled(reason)
+
+    def _loop_still_stalled(self, reason: str) -> None:
+        # A mission that moved on meanwhile (a take-off begun by the start sequence) is stopped
+        # too: it must not claim to fly while the watchdog holds the vehicles.
+        from service.mission.machine import MissionState as S
+
+        mission = self.mission
+        if (mission is not None and self.replay is None
+                and mission.state in (S.TAKING_OFF, S.FLYING, S.PAUSED)):
+            mission.loop_stalled(reason)
 
     # ---- mission -------------------------------------------------------------------------
     def initial_mission(self) -> MissionSpec | None:

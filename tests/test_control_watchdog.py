@@ -107,3 +107,14 @@ async def test_run_checks_periodically():
         task.cancel()
     with pytest.raises(asyncio.CancelledError):
         await task
+
+
+def test_while_stalled_is_called_at_every_check_of_a_stall():
+    loop = FakeLoop()
+    clock = {"t": 0.0}
+    seen: list[str] = []
+    dog = Watchdog(loop, on_stall=lambda why, held: None, on_recover=lambda msg: None,
+                   while_stalled=seen.append, clock=lambda: clock["t"])
+    loop.last_good_tick_wall = 0.0
+    advance(dog, clock, 1.5)
+    assert len(seen) == 4 and all(s.startswith("control loop stalled") for s in seen)

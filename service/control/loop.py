@@ -163,7 +163,6 @@ class ControlLoop:
         self._hold_key: tuple[Any, ...] | None = None
         self._cuts: dict[str, Any] = {}      # obstacles cut back last tick (recovery), by id
         # Supervision (wall clock, self.clock): what the health report and the watchdog read.
-        self.tick_started_wall: float | None = None     # last tick attempted
         self.last_good_tick_wall: float | None = None   # last tick that completed
         self.error_walls: deque[float] = deque(maxlen=1000)
         self.solver_failure_walls: deque[float] = deque(maxlen=1000)
@@ -205,7 +204,6 @@ class ControlLoop:
     async def tick(self) -> TickReport | None:
         """One supervised tick: ``step``, with any exception caught, counted and flown safe."""
         ticks_before = self.metrics.ticks
-        self.tick_started_wall = self.clock()
         try:
             report = await self.step()
         except Exception as exc:  # no exception ends the loop: count it, say so, fly safe

@@ -38,6 +38,7 @@ class Watchdog:
     def __init__(self, loop: Supervised, *, on_stall: Callable[[str, list[int]], None],
                  on_recover: Callable[[str], None],
                  last_error: Callable[[], str | None] = lambda: None,
+                 while_stalled: Callable[[str], None] = lambda reason: None,
                  stall_s: float = STALL_S, hold_after_s: float = HOLD_AFTER_S,
                  check_s: float = CHECK_S,
                  clock: Callable[[], float] = time.monotonic,
@@ -46,6 +47,7 @@ class Watchdog:
         self.on_stall = on_stall
         self.on_recover = on_recover
         self.last_error = last_error      # the loop's recent error, None when there is none
+        self.while_stalled = while_stalled   # every check during a stall (after on_stall)
         self.stall_s = stall_s
         self.hold_after_s = min(hold_after_s, stall_s)
         self.keepalive_holds = 0                  # checks that sent holds before a stall
@@ -100,6 +102,8 @@ class Watchdog:
             self.on_stall(self.reason, self.loop.hold_controlled())
             return
         self.loop.hold_controlled()
+        assert self.reason is not None
+        self.while_stalled(self.reason)
 
     async def run(self) -> None:
         while True:
