@@ -62,8 +62,13 @@ class Runtime:
                  solver_factory: SolverFactory = default_solver_factory,
                  bridge_factory: Callable[[Any], Any] | None = None,
                  expected_vehicles: int | None = None, links: tuple[str, ...] | None = None,
-                 shadow: bool = False, record: bool | None = None) -> None:
+                 shadow: bool = False, record: bool | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.config = config
+        # The control loop's (and so the mission's) time base, wall seconds. Real vehicles: the
+        # monotonic clock. Simulated vehicles in this process (service.testing): their clock, so
+        # a CPU-starved process slows both alike (see service.testing.simulated_wall_clock).
+        self.clock = clock
         self.token = config.token or (secrets.token_urlsafe(24) if config.auth_required else None)
         self.scenario = None
         if config.scenario:
@@ -126,7 +131,7 @@ class Runtime:
             tick_hz=self.config.tick_hz, time_scale=self.config.time_scale,
             deadline_fraction=self.config.deadline_fraction, on_tick=self._on_tick,
             on_event=lambda kind, msg, level, vehicle: self.emit(kind, msg, level, vehicle),
-            shadow=self.shadow)
+            shadow=self.shadow, clock=self.clock)
         p = self.settings.config.avoidance_params
         self.loop.metrics.separation_limit_m = (self.config.safety_separation_m
                                                 or 2.0 * p.r_drone)
@@ -147,7 +152,7 @@ class Runtime:
         self.watchdog = Watchdog(self.loop, on_stall=self._loop_stalled,
                                  hold_after_s=hold_after, check_s=min(0.1, hold_after / 2),
                                  on_recover=lambda msg: self.emit("watchdog", msg, "info"),
-                                 last_error=self._recent_loop_error,
+                                 last_error=self._recent_loop_error, clock=self.clock,
                                  while_stalled=self._loop_still_stalled)
         self.obstacles.rebuild(self.loop.now())
         self.spawn(self.obstacles.maintain(self.loop.now), "obstacle-index")

@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import AsyncIterator, Sequence
+import time
+from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,37 @@ async def _start_http(app: Any, host: str) -> tuple[Any, asyncio.Task[None], int
     return server, task, port
 
 
+def simulated_wall_clock(fleet: Any) -> Callable[[], float]:
+    """Wall-equivalent seconds of the stub fleet's simulated clock, for the service's loop.
+
+    The stubs' clock slips after a stall (a scheduler tick advances at most
+    ``MAX_TICK_WALL_S``), so a CPU-starved or GIL-blocked process does not give the vehicles a
+    giant physics step. A service on the wall clock would, after the same stall, find its
+    mission reference ahead of vehicles that did not move, and fall further behind at every
+    stall: on a loaded machine the flight degrades and stretches (the reference governor slows
+    down) until a test's time budget runs out. On this clock both slip alike, like SITL lockstep.
+    Between the stubs' ticks it advances with the monotonic clock (capped the same way), so it
+    is continuous and never goes back.
+    """
+    from sim_sitl_stub.clock import MAX_TICK_WALL_S
+
+    clock = fleet.clock
+    scale = clock.time_scale
+    base = time.monotonic()
+    offset: list[float] = []      # wall s from here to the fleet's first tick, once known
+
+    def now() -> float:
+        last = clock._last_wall
+        if last is None:          # the stubs have not started: plain monotonic time
+            return time.monotonic() - base
+        if not offset:
+            offset.append(last - base)
+        extra = min(max(time.monotonic() - last, 0.0), MAX_TICK_WALL_S)
+        return offset[0] + clock.now / scale + extra
+
+    return now
+
+
 @contextlib.asynccontextmanager
 async def running_service(config: ServiceConfig, *, count: int = 4,
                           autopilots: Sequence[str] | None = None,
@@ -58,6 +90,8 @@ async def running_service(config: ServiceConfig, *, count: int = 4,
     else:
         links = config.links
     kwargs: dict[str, Any] = {"links": links}
+    if fleet is not None:
+        kwargs["clock"] = simulated_wall_clock(fleet)
     if solver_factory is not None:
         kwargs["solver_factory"] = solver_factory
     runtime = Runtime(config, **kwargs)
