@@ -396,3 +396,23 @@ async def test_a_broken_event_sink_does_not_stop_the_fallback():
     finally:
         release.set()
         worker.close()
+
+
+async def test_far_obstacles_are_neither_examined_nor_reported_by_the_tick():
+    from service.control.obstacles import ObstacleRecord
+
+    loop, _, worker, release, _events = make_loop(["ok"] * 3)
+    store = loop.obstacles
+    for i in range(3000):
+        a = 2 * np.pi * i / 3000
+        store.add(ObstacleRecord("", "cylinder", center=(1000 * np.cos(a), 1000 * np.sin(a)),
+                                 radius=2.0, velocity=(0.5, 0.0)), 0.0)
+    store.add(ObstacleRecord("near", "cylinder", center=(6.0, 2.5), radius=0.5), 0.0)
+    store.rebuild(0.0)
+    try:
+        report = await loop.tick()
+        assert [o.id for o in report.obstacles] == ["near"]     # what the frame carries
+        assert store.last_examined <= 5
+    finally:
+        release.set()
+        worker.close()
