@@ -37,11 +37,19 @@ async def wait_fleet(c: httpx.AsyncClient, n: int, timeout_s: float = 20.0) -> d
     raise AssertionError(f"fleet of {n} not ready: {fleet}")
 
 
+NO_PROGRESS_S = 45.0              # wall s without a state or progress change: stuck, say so
+
+
 async def fly_until(c: httpx.AsyncClient, states: set[str], timeout_s: float,
                     samples: list | None = None, on_sample=None) -> dict:
     deadline = time.monotonic() + timeout_s
+    seen, seen_at = None, time.monotonic()
     while time.monotonic() < deadline:
         m = (await c.get("/api/mission")).json()
+        if (m["state"], m["progress"]) != seen:
+            seen, seen_at = (m["state"], m["progress"]), time.monotonic()
+        # A mission that stopped moving fails here with its state, not at the suite timeout.
+        assert time.monotonic() - seen_at < NO_PROGRESS_S, f"no progress for {NO_PROGRESS_S} s: {m}"
         if samples is not None:
             fleet = (await c.get("/api/fleet")).json()
             samples.append((time.time(), {v["id"]: v["position"] for v in fleet["vehicles"]}))
@@ -167,9 +175,14 @@ async def check_replay(tlog: Path, samples: list, tmp_path: Path) -> None:
         await ctl.prepare()
         rt.replay = ctl
         start = time.monotonic()
+        moved_at, last_pos = start, -1.0
         while time.monotonic() - start < 40:
             await asyncio.sleep(0.05)
             player = rt.bridge.replay
+            if player.position_s != last_pos:
+                moved_at, last_pos = time.monotonic(), player.position_s
+            assert player.finished.is_set() or time.monotonic() - moved_at < 10.0, (
+                f"replay stuck at {player.position_s} of {player.duration_s} s")
             t_rec = ctl.t0_unix + player.position_s
             recorded = interpolate(samples, t_rec)
             if recorded:
