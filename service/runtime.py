@@ -28,6 +28,7 @@ from service.control.loop import LOST_COAST_S, ControlDemand, ControlLoop, TickR
 from service.control.obstacles import ObstacleStore
 from service.control.settings import ControllerSettings
 from service.control.solver import SolverFactory, SolverWorker, default_solver_factory
+from service.control.watchdog import Watchdog
 from service.errors import Conflict
 from service.frames import obstacle_json
 from service.mission.driver import MissionDriver
@@ -42,6 +43,9 @@ log = logging.getLogger(__name__)
 PATH_EVERY_TICKS = 50
 SWITCH_INTERVAL_S = 0.0005
 THROTTLE_S = 0.5                  # per kind: at most one fallback/solver event per this (wall s)
+THROTTLED = ("fallback", "solver_failure", "loop_error")
+RESTART_S = 0.1                   # wall s before the control loop is restarted after it ended
+HEALTH_WINDOW_S = 10.0            # wall s: errors / failures this recent make the service degraded
 
 
 def _scenario_overrides(config: ServiceConfig) -> dict[str, Any]:
@@ -60,8 +64,13 @@ class Runtime:
                  solver_factory: SolverFactory = default_solver_factory,
                  bridge_factory: Callable[[Any], Any] | None = None,
                  expected_vehicles: int | None = None, links: tuple[str, ...] | None = None,
-                 shadow: bool = False, record: bool | None = None) -> None:
+                 shadow: bool = False, record: bool | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
         self.config = config
+        # The control loop's (and so the mission's) time base, wall seconds. Real vehicles: the
+        # monotonic clock. Simulated vehicles in this process (service.testing): their clock, so
+        # a CPU-starved process slows both alike (see service.testing.simulated_wall_clock).
+        self.clock = clock
         self.token = config.token or (secrets.token_urlsafe(24) if config.auth_required else None)
         self.scenario = None
         if config.scenario:
@@ -103,6 +112,8 @@ class Runtime:
         # Each vehicle's response, identified in flight (shown in /api/fleet, used by the loop).
         self.vehicle_models = VehicleModels(1.0 / self.config.tick_hz,
                                             enabled=self.config.vehicle_model)
+        self.watchdog: Watchdog | None = None
+        self.loop_restarts = 0
         self.replay: Any = None          # service.replay.ReplayController while one is active
         self.started_unix = time.time()
         self._switch_interval: float | None = None
@@ -144,7 +155,8 @@ class Runtime:
             tick_hz=self.config.tick_hz, time_scale=self.config.time_scale,
             deadline_fraction=self.config.deadline_fraction, on_tick=self._on_tick,
             on_event=lambda kind, msg, level, vehicle: self.emit(kind, msg, level, vehicle),
-            shadow=self.shadow, delay_compensation=lambda: self.settings.delay_compensation)
+            shadow=self.shadow, delay_compensation=lambda: self.settings.delay_compensation,
+            clock=self.clock)
         p = self.settings.config.avoidance_params
         self.loop.metrics.separation_limit_m = (self.config.safety_separation_m
                                                 or 2.0 * p.r_drone)
@@ -159,7 +171,18 @@ class Runtime:
         if initial is not None:
             self.mission.spec = initial
         self.spawn(self._pump_bridge_events(self.bridge), "bridge-events")
-        self.spawn(self.loop.run(), "control-loop")
+        # Holds must reach PX4 before COM_OF_LOSS_T (1 s of vehicle time) runs out, and not
+        # between two ticks that are merely a little late.
+        hold_after = max(3.0 * self.loop.wall_period, 0.3 / self.config.time_scale)
+        self.watchdog = Watchdog(self.loop, on_stall=self._loop_stalled,
+                                 hold_after_s=hold_after, check_s=min(0.1, hold_after / 2),
+                                 on_recover=lambda msg: self.emit("watchdog", msg, "info"),
+                                 last_error=self._recent_loop_error, clock=self.clock,
+                                 while_stalled=self._loop_still_stalled)
+        self.obstacles.rebuild(self.loop.now())
+        self.spawn(self.obstacles.maintain(self.loop.now), "obstacle-index")
+        self.spawn(self._supervise_loop(self.loop), "control-loop")
+        self.spawn(self.watchdog.run(), "watchdog")
         self.emit("service", f"service started (tick {self.config.tick_hz} Hz, time scale "
                   f"{self.config.time_scale})", "info", None)
 
@@ -206,6 +229,43 @@ class Runtime:
             exc = task.exception()
             log.error("task %s failed: %r", task.get_name(), exc)
             self.emit("error", f"internal task {task.get_name()} failed: {exc!r}", "error", None)
+
+    async def _supervise_loop(self, loop: ControlLoop) -> None:
+        """Run the control loop; should it ever end (it catches what a tick raises, so only a
+        bug in its scheduling could), say so and start it again."""
+        while True:
+            try:
+                await loop.run()
+                why = "returned"
+            except Exception as exc:
+                why = f"failed: {exc!r}"
+                log.exception("control loop failed")
+            self.loop_restarts += 1
+            self.emit("error", f"control loop {why}; restarting it", "error")
+            await asyncio.sleep(RESTART_S)
+
+    def _recent_loop_error(self) -> str | None:
+        """The loop's last error if it came after the last completed tick (failing, not stuck)."""
+        loop = self.loop
+        if loop is None or not loop.error_walls:
+            return None
+        good = loop.last_good_tick_wall
+        return loop.metrics.last_error if good is None or loop.error_walls[-1] > good else None
+
+    def _loop_stalled(self, reason: str, held: list[int]) -> None:
+        self.emit("watchdog", f"{reason}: position hold sent to vehicle(s) {held}", "error")
+        if self.mission is not None and self.replay is None:
+            self.mission.loop_stalled(reason)
+
+    def _loop_still_stalled(self, reason: str) -> None:
+        # A mission that moved on meanwhile (a take-off begun by the start sequence) is stopped
+        # too: it must not claim to fly while the watchdog holds the vehicles.
+        from service.mission.machine import MissionState as S
+
+        mission = self.mission
+        if (mission is not None and self.replay is None
+                and mission.state in (S.TAKING_OFF, S.FLYING, S.PAUSED)):
+            mission.loop_stalled(reason)
 
     # ---- mission -------------------------------------------------------------------------
     def _safety(self) -> tuple[float, float]:
@@ -273,7 +333,7 @@ class Runtime:
         event = {"type": "event", "t": round(self.now(), 3), "kind": kind, "vehicle": vehicle,
                  "message": message, "level": level}
         self.event_log.write({**event, **extra})
-        if kind in ("fallback", "solver_failure"):
+        if kind in THROTTLED:
             # Every one is in the log; the dashboard gets at most one per kind per THROTTLE_S.
             wall = time.monotonic()
             if wall - self._throttle.get(kind, -1e9) < THROTTLE_S:
@@ -370,7 +430,11 @@ class Runtime:
             "type": "state", "t": round(report.t, 3), "tick": report.tick, "vehicles": vehicles,
             "reference": reference, "waypoints": waypoints,
             "plans": {str(k): v for k, v in report.plans.items()},
+            # Only what is near the fleet goes out every tick; the full list is GET
+            # /api/obstacles, fetched again when obstacles_version changes.
             "obstacles": [obstacle_json(o) for o in report.obstacles],
+            "obstacles_version": self.obstacles.version,
+            "obstacles_total": len(self.obstacles),
             "sensing_range_m": ap.sensing_range,
             "mission": {"state": self.mission.state.value if self.mission else "idle",
                         "progress": self.mission.progress() if self.mission else 0.0},
@@ -456,7 +520,81 @@ class Runtime:
         out = self.loop.metrics.as_dict()
         if self.bridge is not None and hasattr(self.bridge, "stats"):
             out["mavlink"] = mavlink_integrity(self.bridge.stats())
+        out["last_tick_age_s"] = self._last_tick_age()
+        out["loop_restarts"] = self.loop_restarts
+        out["watchdog_stalls"] = self.watchdog.stalls if self.watchdog else 0
         return out
+
+    def _last_tick_age(self) -> float | None:
+        loop = self.loop
+        if loop is None or loop.last_good_tick_wall is None:
+            return None
+        return round(loop.clock() - loop.last_good_tick_wall, 3)
+
+    def health(self) -> dict[str, Any]:
+        """healthy / degraded / stopped, with the reasons (GET /api/health)."""
+        loop, dog = self.loop, self.watchdog
+        reasons: list[str] = []
+        status = "healthy"
+        age = self._last_tick_age()
+        ticking = bool(loop is not None and loop.running and dog is not None
+                       and not dog.stalled and age is not None and age <= dog.stall_s)
+        if loop is None or not loop.running:
+            status = "stopped"
+            reasons.append("control loop is not running")
+        elif dog is not None and dog.stalled:
+            status = "stopped"
+            reasons.append(dog.reason or "control loop stalled")
+        elif age is None:
+            status = "degraded"
+            reasons.append("control loop has not completed a tick yet")
+        elif dog is not None and age > dog.stall_s:
+            status = "stopped"
+            reasons.append(f"no tick completed for {age:.1f} s")
+        errors = loop.recent_errors(HEALTH_WINDOW_S) if loop else 0
+        failures = loop.recent_solver_failures(HEALTH_WINDOW_S) if loop else 0
+        consecutive = loop.consecutive_solver_failures if loop else 0
+        solver_failing = consecutive > 0
+        if errors:
+            reasons.append(f"{errors} control tick(s) failed in the last {HEALTH_WINDOW_S:g} s "
+                           f"(last: {loop.metrics.last_error if loop else None})")
+        if solver_failing:
+            reasons.append(f"solver failing: {consecutive} failed solve(s) in a row")
+        elif failures:
+            reasons.append(f"{failures} failed solve(s) in the last {HEALTH_WINDOW_S:g} s")
+        lost: list[int] = []
+        suspect: list[int] = []
+        if self.bridge is not None:
+            for sysid, st in sorted(self.fleet_source().snapshot().items()):
+                if getattr(st, "lost", False):
+                    lost.append(sysid)
+                if getattr(st, "suspect", False):
+                    suspect.append(sysid)
+        if lost:
+            reasons.append(f"vehicle(s) {lost} lost")
+        if suspect:
+            reasons.append(f"vehicle(s) {suspect} suspect (implausible position)")
+        if status == "healthy" and (errors or solver_failing or failures or lost or suspect):
+            status = "degraded"
+        m = loop.metrics if loop else None
+        return {
+            "status": status, "reasons": reasons,
+            "loop": {"running": bool(loop and loop.running), "ticking": ticking,
+                     "last_tick_age_s": age, "ticks": m.ticks if m else 0,
+                     "loop_errors": m.loop_errors if m else 0,
+                     "recent_errors": errors, "window_s": HEALTH_WINDOW_S,
+                     "last_error": m.last_error if m else None,
+                     "restarts": self.loop_restarts},
+            "watchdog": {"stalled": bool(dog and dog.stalled),
+                         "reason": dog.reason if dog else None,
+                         "stall_after_s": dog.stall_s if dog else None,
+                         "stalls": dog.stalls if dog else 0},
+            "solver": {"failing": solver_failing, "consecutive_failures": consecutive,
+                       "recent_failures": failures},
+            "vehicles": {"lost": lost, "suspect": suspect},
+            "mission": {"state": self.mission.state.value if self.mission else "idle",
+                        "message": self.mission.machine.message if self.mission else None},
+        }
 
 
 def _describe(ev: Any) -> str:

@@ -121,6 +121,7 @@ class MissionDriver(FormationMoves):
         self._reengage_hold: dict[int, tuple[float, float, float]] = {}
         self._rejoin_until: float | None = None
         self._flown: frozenset[int] = frozenset()
+        self.stalled_progress: float | None = None    # progress when a loop stall stopped it
 
     # ---- operator side -------------------------------------------------------------------
     @property
@@ -168,7 +169,30 @@ class MissionDriver(FormationMoves):
         self._wake.set()
         return tr
 
+    def loop_stalled(self, reason: str) -> Transition | None:
+        """The control loop stopped ticking (the watchdog holds the vehicles in place): the
+        mission stops where it is and says so; it does not resume by itself when ticks come
+        back (the operator starts again, lands or aborts). None when not flying."""
+        if self.state not in (S.TAKING_OFF, S.FLYING, S.PAUSED, S.HOLDING):
+            return None
+        if self.stalled_progress is None:
+            self.stalled_progress = self.progress()
+        old = self._task
+        if old is not None and not old.done():
+            old.cancel()        # a take-off or flight sequence must not carry on underneath
+        self._task = None
+        if self.plan is not None:
+            t = self._paused_ref_t if self.state == S.PAUSED else self.now() - self._phase_start
+            point = self.plan.reference.sample(np.array([max(0.0, t)]))[0][0]
+            self._set_plan(build_hold_plan(self.plan, point), self.now())
+        tr = self.machine.event("stalled", reason)
+        self._announce(tr)
+        self._wake.set()
+        return tr
+
     def progress(self) -> float:
+        if self.stalled_progress is not None and self.state == S.HOLDING:
+            return self.stalled_progress
         if self.state in (S.COMPLETED,) or (self.state == S.HOLDING and self.mission_plan):
             return 1.0
         if (self.mission_plan is None or self.plan is None or self._joining
@@ -342,6 +366,7 @@ class MissionDriver(FormationMoves):
 
     async def _run_start(self) -> None:
         self._started_at = self.now()
+        self.stalled_progress = None
         self.mission_plan = None
         self.supervisor.reset()
         self._watch_all = False
