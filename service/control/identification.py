@@ -45,6 +45,7 @@ JERK_GRID = (3.0, 4.0, 5.0, 5.5, 6.0, 7.0, 9.0, math.inf)
 TAU_GRID = (0.02, 0.03, 0.04, 0.05, 0.07, 0.1, 0.15, 0.2)
 MAX_DEAD_TIME_S = 0.25
 BOUNDS = {"gain": (0.5, 2.0), "drag_per_s": (0.0, 3.0)}
+MAX_GAP_TICKS = 2.5             # a longer interval between two samples restarts the window
 BLEND = 0.5                     # weight of a new fit once an axis is identified
 
 
@@ -120,8 +121,11 @@ def _jerk_limited(u: np.ndarray, jerk_steps: np.ndarray) -> np.ndarray:
     return out
 
 
-def fit_axis(u: np.ndarray, v: np.ndarray, dt: float) -> AxisFitResult | None:
-    """Fit one axis from ``u`` (m, command held over tick k) and ``v`` (m + 1, at tick k).
+def fit_axis(u: np.ndarray, v: np.ndarray, dt: float,
+             t: np.ndarray | None = None) -> AxisFitResult | None:
+    """Fit one axis from ``u`` (m, command held from sample k to k + 1) and ``v`` (m + 1,
+    velocity at sample k), sampled at ``t`` (m + 1; default every ``dt``: the real ticks jitter,
+    and each command is held until the next one went out).
 
     None when the window carries too little excitation (the command barely varied).
     """
@@ -131,7 +135,11 @@ def fit_axis(u: np.ndarray, v: np.ndarray, dt: float) -> AxisFitResult | None:
     if float(np.std(u)) < MIN_COMMAND_STD:
         return None
     h = dt / FINE
-    u_fine = np.repeat(u, FINE)
+    t = np.arange(m + 1) * dt if t is None else np.asarray(t, dtype=float)
+    idx = np.round((t - t[0]) / h).astype(int)                       # fine index of sample k
+    if np.any(np.diff(idx) < 1):
+        return None
+    u_fine = np.repeat(u, np.diff(idx))
     jerks = np.array(JERK_GRID)
     shaped = _jerk_limited(u_fine, jerks * h)                        # (J, n)
     taus = np.array(TAU_GRID)
@@ -149,15 +157,16 @@ def fit_axis(u: np.ndarray, v: np.ndarray, dt: float) -> AxisFitResult | None:
     k0 = BURN_IN_TICKS
     ks = np.arange(k0, m)
     y_target = v[k0 + 1:] - v[k0:-1]                                 # (S,)
-    v_int = 0.5 * (v[k0 + 1:] + v[k0:-1]) * dt
-    # int over tick k of w(t - L): cum[(k + 1) FINE - d] - cum[k FINE - d]; before the window
+    spans = (idx[k0 + 1:] - idx[k0:-1]) * h                          # sample intervals, s
+    v_int = 0.5 * (v[k0 + 1:] + v[k0:-1]) * spans
+    # int over interval k of w(t - L): cum[idx[k + 1] - d] - cum[idx[k] - d]; before the window
     # the command is taken as its first value (the filters' start state).
-    hi = (ks + 1)[None, :] * FINE - delays[:, None]                  # (D, S)
-    lo = ks[None, :] * FINE - delays[:, None]
+    hi = idx[ks + 1][None, :] - delays[:, None]                      # (D, S)
+    lo = idx[ks][None, :] - delays[:, None]
     first = u[0]
     w_int = (cum[:, :, np.clip(hi, 0, None)] - cum[:, :, np.clip(lo, 0, None)]
              + first * h * (np.clip(-lo, 0, None) - np.clip(-hi, 0, None))[None, None])
-    # Batched least squares y = K w_int - D v_int + b dt over every (tau, J, delay): only the
+    # Batched least squares y = K w_int - D v_int + b span over every (tau, J, delay): only the
     # first regressor depends on the grid point, so the normal equations are matrix-vector work.
     x1 = w_int.reshape(-1, ks.size)                                  # (G, S)
     x2 = -v_int
@@ -166,15 +175,15 @@ def fit_axis(u: np.ndarray, v: np.ndarray, dt: float) -> AxisFitResult | None:
     gram = np.empty((g, 3, 3))
     gram[:, 0, 0] = np.einsum("gs,gs->g", x1, x1)
     gram[:, 0, 1] = gram[:, 1, 0] = x1 @ x2
-    gram[:, 0, 2] = gram[:, 2, 0] = x1.sum(axis=1) * dt
+    gram[:, 0, 2] = gram[:, 2, 0] = x1 @ spans
     gram[:, 1, 1] = x2 @ x2
-    gram[:, 1, 2] = gram[:, 2, 1] = x2.sum() * dt
-    gram[:, 2, 2] = n_s * dt * dt
+    gram[:, 1, 2] = gram[:, 2, 1] = x2 @ spans
+    gram[:, 2, 2] = spans @ spans
     gram += 1e-12 * np.eye(3)
     rhs = np.empty((g, 3))
     rhs[:, 0] = x1 @ y_target
     rhs[:, 1] = x2 @ y_target
-    rhs[:, 2] = y_target.sum() * dt
+    rhs[:, 2] = spans @ y_target
     theta = np.linalg.solve(gram, rhs[..., None])[..., 0]           # (G, 3)
     sse = np.maximum(float(y_target @ y_target) - np.einsum("gi,gi->g", theta, rhs), 0.0)
     best = int(np.argmin(sse))
@@ -244,8 +253,8 @@ class ResponseIdentifier:
         if velocity is None or sent is None:
             self._reset()
             return
-        if self._t and abs((t - self._t[-1]) - self.dt) > 0.5 * self.dt:
-            self._reset()       # a skipped or late tick: the command history has a hole
+        if self._t and not 0.3 * self.dt < t - self._t[-1] < MAX_GAP_TICKS * self.dt:
+            self._reset()       # skipped ticks: the command history has a hole
         self._t.append(t)
         self._v.append((float(velocity[0]), float(velocity[1]), float(velocity[2])))
         self._u.append((float(sent[0]), float(sent[1]), float(sent[2])))
@@ -269,7 +278,7 @@ class ResponseIdentifier:
             self._since_fit = 0
         v = np.array([x[i] for x in self._v])
         u = np.array([x[i] for x in self._u])[:-1]   # the last command has no velocity after it
-        result = fit_axis(u, v, self.dt)
+        result = fit_axis(u, v, self.dt, np.array(self._t))
         if accept(result):
             assert result is not None
             axes = list(self.model.axes)
