@@ -1,0 +1,76 @@
+"""End to end: the service flies honest PX4 stubs (drag, dead time, drift, noisy velocity) in
+formation, and the identified vehicle model keeps the cruise formation error small.
+
+A straight 18 m leg at 1.5 m/s with the case2 controller and formation (away from its obstacles),
+at real time: without the model the PX4-like vehicles trail their slots by ~0.8 m in cruise
+(open loop against 1 /s drag); with it the error is a few decimetres. The assertion is on the
+RMS over the cruise ticks with a generous bound and no timing: a loaded machine makes late
+solves (shifted plans), which cost accuracy but not this much.
+"""
+
+import asyncio
+import math
+import time
+
+import httpx
+import pytest
+
+from service.config import ServiceConfig
+from service.testing import running_service
+
+pytestmark = [pytest.mark.e2e, pytest.mark.timeout(150)]
+
+CRUISE_RMS_BOUND_M = 0.3
+ASSEMBLED_M = 0.5
+LEG = [{"position": [0.0, 7.5, -10.0], "speed": 1.5}, {"position": [-18.0, 7.5, -10.0],
+                                                       "speed": 1.5}]
+
+
+async def test_px4_cruise_formation_error_with_the_vehicle_model(tmp_path) -> None:
+    cfg = ServiceConfig(scenario="case2", time_scale=1.0, record=False, record_dir=tmp_path)
+    errors: list[float] = []
+    async with running_service(cfg, count=4, autopilots=["px4"] * 4) as svc, httpx.AsyncClient(
+            base_url=svc.base_url, timeout=10) as c:
+        rt = svc.runtime
+        original = rt.loop.on_tick
+
+        def on_tick(report) -> None:
+            original(report)
+            m = rt.loop.metrics
+            speed = math.sqrt(sum(x * x for x in report.ref_velocity or (0.0,)))
+            # Cruise: flying with the reference at its leg speed (not assembling or stopping).
+            if (rt.mission.state.value == "flying" and speed >= 1.35
+                    and m.formation_error_m is not None):
+                errors.append(m.formation_error_m)
+
+        rt.loop.on_tick = on_tick
+        deadline = time.monotonic() + 60.0
+        while True:
+            vs = (await c.get("/api/fleet")).json()["vehicles"]
+            if len(vs) == 4 and all(v["position"] is not None for v in vs):
+                break
+            assert time.monotonic() < deadline, vs
+            await asyncio.sleep(0.2)
+        r = await c.put("/api/mission", json={"type": "waypoints", "altitude_m": 10,
+                                               "waypoints": LEG})
+        assert r.status_code == 200, r.text
+        assert (await c.post("/api/mission/start")).status_code == 200
+        deadline = time.monotonic() + 100.0
+        while rt.mission.state.value != "holding":
+            assert rt.mission.state.value != "aborted"
+            assert time.monotonic() < deadline, rt.mission.state
+            await asyncio.sleep(0.2)
+        vehicles = (await c.get("/api/fleet")).json()["vehicles"]
+        metrics = (await c.get("/api/metrics")).json()
+    assert metrics["collisions"] == 0
+    # From a line 5 m apart the square assembles during the first seconds of the leg: cruise
+    # starts once it has (the error first under ASSEMBLED_M), which must happen early on.
+    start = next((i for i, e in enumerate(errors) if e < ASSEMBLED_M), len(errors))
+    assert start < 100, errors[:100]
+    cruise = errors[start:]
+    assert len(cruise) > 50
+    rms = math.sqrt(sum(e * e for e in cruise) / len(cruise))
+    assert rms <= CRUISE_RMS_BOUND_M, (rms, max(cruise), metrics.get("late_solves"))
+    model = vehicles[0]["response_model"]
+    assert model["autopilot"] == "px4" and model["used"] is True
+    assert model["axes"]["north"]["dead_time_s"] > 0.0
