@@ -2,10 +2,22 @@
 // rebuilding). Link/battery data from GET /api/fleet (~1 Hz); positions from the live store.
 import { droneColor } from "./store.js";
 
-const COLUMNS = ["id", "autopilot", "mode", "armed", "battery", "link", "heartbeat", "setpoints", "position"];
+const COLUMNS = ["id", "autopilot", "mode", "armed", "battery", "link", "heartbeat", "setpoints", "position", "model"];
 
 function fmt(v, digits = 1) {
   return typeof v === "number" && Number.isFinite(v) ? v.toFixed(digits) : "—";
+}
+
+/** [cell text, tooltip] of a response_model (GET /api/fleet): north axis in the cell, all in the tooltip. */
+function modelText(m) {
+  if (!m || !m.axes) return ["—", ""];
+  const n = m.axes.north || {};
+  const text = `K ${fmt(n.gain, 2)} D ${fmt(n.drag_per_s, 2)} L ${fmt(n.dead_time_s, 2)}${m.identified ? " *" : ""}`;
+  const title = Object.entries(m.axes).map(([axis, a]) =>
+    `${axis}: K ${fmt(a.gain, 3)}, D ${fmt(a.drag_per_s, 3)}/s, L ${fmt(a.dead_time_s, 3)} s, tau ${fmt(a.tau_s, 3)} s, ` +
+    `jerk ${a.jerk_max == null ? "none" : fmt(a.jerk_max, 1)}, ${a.identified ? `identified (R² ${fmt(a.fit_r2, 3)}, ${a.fits} fits)` : "default"}`,
+  ).join("\n") + (m.used ? "" : "\n(not used: --no-vehicle-model)");
+  return [text, title];
 }
 
 export class FleetTable {
@@ -67,6 +79,7 @@ export class FleetTable {
         (link.command_rtt_ms == null ? "" : ` / rtt ${fmt(link.command_rtt_ms, 0)} ms`));
       this.set(r, "heartbeat", `${fmt(link.heartbeat_age_s, 1)} s`);
       this.set(r, "setpoints", `${fmt(link.setpoint_rate_hz, 1)} Hz`);
+      this.set(r, "model", ...modelText(v.response_model));
       r.tr.classList.toggle("lost", Boolean(link.lost));
       if (r.text.position === undefined && v.position) this.setPosition(r, v.position);
     }
