@@ -174,3 +174,82 @@ def main() -> None:
 
 if __name__ == "__main__":
     main()
+
+
+def offline_compare(response: str = "px4") -> dict[str, dict[str, float]]:
+    """``formation-gcs simulate case2`` against the stub's response model (no service, no load):
+    (0) the double-integrator MPC as is, (a) inverting gain and drag in the setpoint mapping,
+    (b) the MPC's own (A, B) with the drag modelled. Cruise as in ``fly_case2``."""
+    from dataclasses import replace
+
+    import numpy as np
+
+    from service.control.identification import DEFAULTS
+    from service.mpc import FormationMPC
+    from service.mpc.model import double_integrator
+    from service.mpc.obstacles import at_time
+    from service.scenario import load_scenario
+    from service.simulation import closed_loop
+    from service.simulation.plant import Plant, PlantConfig
+
+    base = load_scenario("case2")
+    scenario = replace(base, plant=PlantConfig(response=response))
+    axes = DEFAULTS[response]
+    gain = np.array([a.gain for a in axes])
+    drag = np.array([a.drag_per_s for a in axes])
+    dt = scenario.mpc.dt
+
+    class InvertingPlant(Plant):
+        def step(self, u: np.ndarray) -> np.ndarray:
+            v = self.measure()[:, 3:]
+            return super().step((np.asarray(u) + drag * v) / gain)
+
+    def drag_model() -> tuple[np.ndarray, np.ndarray]:
+        a, b = double_integrator(dt)
+        for i in range(3):
+            d, k = drag[i], gain[i]
+            if d <= 0.0:
+                b[:, i] *= k
+                continue
+            e = math.exp(-d * dt)
+            a[i, 3 + i] = (1.0 - e) / d
+            a[3 + i, 3 + i] = e
+            b[i, i] = k * (dt - (1.0 - e) / d) / d
+            b[3 + i, i] = k * (1.0 - e) / d
+        return a, b
+
+    def cruise_rms(result: Any) -> tuple[float, float]:
+        err = np.linalg.norm(result.states[:, :, :3] - result.desired, axis=2).mean(axis=1)
+        ref_v = np.gradient(result.reference, dt, axis=0)
+        speed = np.linalg.norm(ref_v, axis=1)
+        keep = []
+        for k, t in enumerate(result.times):
+            clear = math.inf
+            for o in scenario.obstacles:
+                now = at_time(o, float(t))
+                center = getattr(now, "center", None)
+                if center is not None:
+                    d = math.hypot(*(np.asarray(result.reference[k][:2]) - np.asarray(center)[:2]))
+                    clear = min(clear, d - float(getattr(now, "radius", 0.0)))
+                else:
+                    verts = np.asarray(now.vertices)[:, :2]
+                    clear = min(clear, float(np.min(np.linalg.norm(
+                        verts - result.reference[k][:2], axis=1))))
+            keep.append(speed[k] >= CRUISE_SPEED_FRACTION * speed.max() and clear > CLEAR_M)
+        e = err[np.array(keep)]
+        return float(np.sqrt(np.mean(e * e))), float(result.metrics["formation_error_rms_m"])
+
+    out: dict[str, dict[str, float]] = {}
+    runs = {"none": (None, Plant), "(a) invert": (None, InvertingPlant),
+            "(b) drag in (A, B)": (drag_model(), Plant)}
+    for name, (model, plant_cls) in runs.items():
+        closed_loop.Plant = plant_cls  # type: ignore[misc]
+        try:
+            ctrl = FormationMPC(scenario.mpc, scenario.formation, model=model)
+            result = closed_loop.simulate(scenario, controller=ctrl)
+        finally:
+            closed_loop.Plant = Plant  # type: ignore[misc]
+        cruise, whole = cruise_rms(result)
+        out[name] = {"cruise_rms_m": cruise, "flight_rms_m": whole,
+                     "collisions": float(result.metrics.get("collisions", 0))}
+    return out
