@@ -1,7 +1,8 @@
 """Case 2 through the service against the honest stubs, with and without the vehicle model.
 
     python -m bench.vehicle_model [--autopilot px4|ardupilot] [--time-scale 2] [--runs 1]
-                                  [--model on|off|both] [--hold-s 10]
+                                  [--model on|off|both] [--hold-s 10] [--ideal] [--json]
+    python -m bench.vehicle_model --offline [--autopilot px4|ardupilot]
 
 Starts the stubs (their measured response by default: PX4 open loop against drag with dead
 time, drift and a noisy reported velocity; ArduCopter jerk-limited with overshoot) and the
@@ -156,7 +157,14 @@ def main() -> None:
     p.add_argument("--hold-s", type=float, default=10.0)
     p.add_argument("--ideal", action="store_true", help="stubs with the ideal lag")
     p.add_argument("--json", action="store_true", help="print the identified models too")
+    p.add_argument("--offline", action="store_true",
+                   help="instead: simulate case2 against the response model, (a) vs (b)")
     args = p.parse_args()
+    if args.offline:
+        for name, row in offline_compare(args.autopilot).items():
+            figures = " ".join(f"{k}={v:.3f}" for k, v in row.items())
+            print(f"{args.autopilot} {name:20s} {figures}")
+        return
     modes = {"on": [True], "off": [False], "both": [False, True]}[args.model]
     stub = {"ideal": True} if args.ideal else {}
     for model in modes:
