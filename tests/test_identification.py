@@ -145,7 +145,7 @@ async def test_identification_through_a_stub_vehicle_over_mavlink() -> None:
     velocities come back in LOCAL_POSITION_NED (what the service sees)."""
     port = free_udp_base_port(1)
     gcs = GcsLink(port)
-    config = StubConfig(ready_after_s=0.0, time_scale=4.0, response=parse_response(KNOWN))
+    config = StubConfig(ready_after_s=0.0, time_scale=2.0, response=parse_response(KNOWN))
     rng = random.Random(9)
     ident = ResponseIdentifier("px4", DT)
     try:
@@ -181,3 +181,11 @@ async def test_identification_through_a_stub_vehicle_over_mavlink() -> None:
         # sample (LOCAL_POSITION_NED at 20 Hz, read at the tick) and the setpoint's wait for
         # the next physics step: the vehicle's 0.12 s plus at most a telemetry period and a tick.
         assert 0.12 - 0.01 <= axis.dead_time_s <= 0.12 + 0.05 + DT
+
+
+def test_a_non_finite_velocity_never_becomes_a_nan_setpoint() -> None:
+    models = VehicleModels(DT)
+    assert models.command(1, (0.5, 0.0, 0.0), (math.nan, 0.0, 0.0), "px4") == (0.5, 0.0, 0.0)
+    v = np.linspace(0.0, 1.0, 101)
+    v[40] = math.inf
+    assert fit_axis(np.sin(np.arange(100)), v, DT) is None

@@ -184,15 +184,21 @@ def fit_axis(u: np.ndarray, v: np.ndarray, dt: float,
     rhs[:, 0] = x1 @ y_target
     rhs[:, 1] = x2 @ y_target
     rhs[:, 2] = spans @ y_target
-    theta = np.linalg.solve(gram, rhs[..., None])[..., 0]           # (G, 3)
+    try:
+        theta = np.linalg.solve(gram, rhs[..., None])[..., 0]       # (G, 3)
+    except np.linalg.LinAlgError:
+        return None             # degenerate window (e.g. a velocity that never changed)
     sse = np.maximum(float(y_target @ y_target) - np.einsum("gi,gi->g", theta, rhs), 0.0)
     best = int(np.argmin(sse))
     sst = float(np.sum((y_target - y_target.mean()) ** 2))
-    if sst <= 0.0:
+    if not sst > 0.0 or not np.all(np.isfinite(theta[best])):
         return None
     dof = max(1, n_s - 3)
     sigma2 = float(sse[best]) / dof
-    cov = sigma2 * np.linalg.inv(gram[best])
+    try:
+        cov = sigma2 * np.linalg.inv(gram[best])
+    except np.linalg.LinAlgError:
+        return None
     i_tau, i_j, i_d = np.unravel_index(best, (taus.size, jerks.size, delays.size))
     gain, drag, bias = (float(x) for x in theta[best])
     return AxisFitResult(gain=gain, drag_per_s=drag, bias=bias,
@@ -342,8 +348,11 @@ class VehicleModels:
         a = (float(accel[0]), float(accel[1]), float(accel[2]))
         if not self.enabled or velocity is None:
             return a
+        v = (float(velocity[0]), float(velocity[1]), float(velocity[2]))
+        if not all(math.isfinite(x) for x in v):
+            return a            # never turn a bad velocity into a NaN setpoint
         axes = self.model(sysid, autopilot).axes
-        out = [(a[i] + axes[i].drag_per_s * float(velocity[i])) / axes[i].gain for i in range(3)]
+        out = [(a[i] + axes[i].drag_per_s * v[i]) / axes[i].gain for i in range(3)]
         norm = math.sqrt(out[0] ** 2 + out[1] ** 2 + out[2] ** 2)
         if norm > limit:
             out = [x * limit / norm for x in out]
