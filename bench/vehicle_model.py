@@ -9,9 +9,10 @@ time, drift and a noisy reported velocity; ArduCopter jerk-limited with overshoo
 service in-process (service.testing.running_service), flies case2 by REST and samples every
 tick: the loop's formation error (mean distance to the slots) while ``flying`` from 3 s after
 the start (``flying``), and of those the ticks where the reference moves at its cruise speed
-and the formation centre is more than ``CLEAR_M`` from every obstacle's edge (``cruise``: not
-assembling, turning or stopping, and not deliberately deformed to pass an obstacle, which
-happens with any vehicle, ideal ones included), and the vehicles'
+(since 2 s and for 1 s more) and the formation centre is more than ``CLEAR_M`` from every
+obstacle's edge (``cruise``: not assembling, turning or stopping, and not deliberately
+deformed to pass an obstacle, which happens with any vehicle, ideal ones included), and the
+vehicles'
 *true* horizontal speed while ``holding`` from 3 s after the reference ended (hold drift).
 Prints RMS / median / p99 / max per run, the late solves, and the identified response models.
 """
@@ -35,6 +36,8 @@ from service.testing import running_service
 
 SETTLE_S = 3.0
 CRUISE_SPEED_FRACTION = 0.9
+STEADY_BEFORE_S = 2.0   # cruise: at cruise speed for this long already ...
+STEADY_AFTER_S = 1.0    # ... and for this long still (not joining, not braking for a corner)
 CLEAR_M = 4.5       # formation radius 2 m + 2.5 m: no drone of the square is avoiding anything
 
 
@@ -64,7 +67,7 @@ async def fly_case2(autopilot: str, model: bool, time_scale: float, hold_s: floa
     cfg = ServiceConfig(scenario="case2", time_scale=time_scale, vehicle_model=model,
                         record=False, record_dir=record_dir or Path(tempfile.mkdtemp()))
     flying: list[float] = []
-    candidates: list[tuple[float, float, float]] = []
+    candidates: list[tuple[float, float, float, float]] = []
     series: list[tuple[float, str, list[float] | None, float | None, str | None]] = []
     cruise: list[float] = []
     hold: list[float] = []
@@ -87,7 +90,7 @@ async def fly_case2(autopilot: str, model: bool, time_scale: float, hold_s: floa
                 if report.ref_position is not None and report.ref_velocity is not None:
                     speed = math.sqrt(sum(x * x for x in report.ref_velocity))
                     clear = obstacle_distance(report.ref_position, report.obstacles)
-                    candidates.append((speed, clear, m.formation_error_m))
+                    candidates.append((report.t, speed, clear, m.formation_error_m))
             elif state == "holding" and since >= SETTLE_S:
                 hold.extend(math.hypot(v.state.velocity[0], v.state.velocity[1])
                             for v in svc.fleet.vehicles)
@@ -118,14 +121,21 @@ async def fly_case2(autopilot: str, model: bool, time_scale: float, hold_s: floa
                 break
             if rt.mission.state.value in ("aborted", "idle") and "flying" in marks:
                 break
+            if "flying" in marks and now - marks["flying"] > 90.0:
+                break       # a flight that never reaches its goal (no model, ArduPilot)
         fleet = (await c.get("/api/fleet")).json()["vehicles"]
         metrics = (await c.get("/api/metrics")).json()
 
     # Cruise: the reference at its cruise speed (not starting, turning or stopping) and the
     # formation clear of every obstacle.
-    top = max((c[0] for c in candidates), default=0.0)
-    cruise.extend(e for speed, clear, e in candidates
-                  if speed >= CRUISE_SPEED_FRACTION * top and clear > CLEAR_M)
+    top = max((c[1] for c in candidates), default=0.0)
+    fast = [c[0] for c in candidates if c[1] >= CRUISE_SPEED_FRACTION * top]
+    slow = [c[0] for c in candidates if c[1] < CRUISE_SPEED_FRACTION * top]
+    for t, _, clear, e in candidates:
+        steady = (bool(fast) and t >= fast[0] + STEADY_BEFORE_S
+                  and not any(t - STEADY_BEFORE_S <= ts <= t + STEADY_AFTER_S for ts in slow))
+        if steady and clear > CLEAR_M:
+            cruise.append(e)
 
     def rms(xs: list[float]) -> float | None:
         return math.sqrt(statistics.fmean(x * x for x in xs)) if xs else None
