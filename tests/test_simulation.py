@@ -146,3 +146,29 @@ def test_a_refused_solve_is_a_failure_not_a_crash(short_case2) -> None:
     assert set(result.fallbacks) == {"braking"}
     assert all(s.startswith("refused") for s in result.statuses)
     assert result.metrics["collisions"] >= 1 and not result.metrics["completed"]
+
+
+def test_plant_flies_the_stub_response_models() -> None:
+    # PX4: open loop against 1 /s drag, a constant 1 m/s² settles at 1 m/s (not 10 m/s after 10 s).
+    x0 = np.zeros((1, 6))
+    px4 = Plant(PlantConfig(response="preset=px4,drift=0,noise=0"), x0, dt=0.1)
+    ideal = Plant(PlantConfig(response="lag"), x0, dt=0.1)
+    for _ in range(100):
+        px4.step(np.array([[1.0, 0.0, 0.0]]))
+        ideal.step(np.array([[1.0, 0.0, 0.0]]))
+    assert px4.x[0, 3] == pytest.approx(1.0, abs=0.01)
+    assert ideal.x[0, 3] == pytest.approx(10.0, abs=1e-9)
+    # ArduCopter: keeps its velocity at zero command; the trajectory joins its states exactly.
+    ardu = Plant(PlantConfig(response="ardupilot"), x0, dt=0.1)
+    for k in range(60):
+        ardu.step(np.array([[1.0 if k < 10 else 0.0, 0.0, 0.0]]))
+    assert ardu.x[0, 3] == pytest.approx(1.0, rel=0.1)
+    traj = ardu.trajectory()
+    end = traj.positions_at(np.array([len(traj.t) - 2]), np.array([1.0]))[0, 0, 0]
+    assert end == pytest.approx(traj.x[-1, 0, :3], abs=1e-9)
+
+
+@pytest.mark.parametrize("bad", ["betaflight", "gain=abc", 3])
+def test_plant_response_is_validated_naming_the_field(bad: object) -> None:
+    with pytest.raises(ValueError, match=r"PlantConfig\.response"):
+        PlantConfig(response=bad)  # type: ignore[arg-type]
