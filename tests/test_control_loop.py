@@ -3,6 +3,7 @@
 import asyncio
 import threading
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -445,6 +446,32 @@ async def test_far_obstacles_are_neither_examined_nor_reported_by_the_tick():
         report = await loop.tick()
         assert [o.id for o in report.obstacles] == ["near"]     # what the frame carries
         assert store.last_examined <= 5
+    finally:
+        release.set()
+        worker.close()
+
+
+def test_prediction_uses_the_vehicle_models_dead_time_net_of_the_link():
+    from service.control.identification import AxisModel, VehicleModel, VehicleModels
+
+    loop, _, worker, release, _ = make_loop(["ok"])
+    try:
+        assert loop._identified_response(1, State(1, (0, 0, 0), (0, 0, 0)), 0.0).dead_time_s == 0
+        models = VehicleModels(0.1)
+        loop.models = models
+        st = SimpleNamespace(autopilot="px4", latency_s=0.05)
+        # Not identified yet: PX4's measured default (0.1 s), as a pure vehicle delay; the
+        # mapping inverts gain and drag, so the prediction is a delayed double integrator.
+        m = loop._identified_response(1, st, 0.2)
+        assert (m.gain, m.drag, m.dead_time_s) == (1.0, 0.0, pytest.approx(0.1))
+        # Identified through the link (0.45 s seen): the link's 0.25 s is taken off.
+        ax = AxisModel(1.1, 0.9, 0.45, 0.07, None, identified=True)
+        models._ids[1] = type("Ident", (), {"model": VehicleModel("px4", (ax, ax, ax))})()
+        assert loop._identified_response(1, st, 0.2).dead_time_s == pytest.approx(0.2)
+        # Mapping off: the prediction integrates the vehicle's own gain and drag.
+        models.enabled = False
+        m = loop._identified_response(1, st, 0.2)
+        assert (m.gain, m.drag) == (1.1, 0.9)
     finally:
         release.set()
         worker.close()

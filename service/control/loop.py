@@ -81,6 +81,7 @@ IDLE = ControlDemand()
 STALE_AFTER_S = 0.5     # vehicle (simulated) s without a position update: planned around,
                         # not with (at --time-scale X that is 0.5 / X wall s)
 LOST_COAST_S = 1.0      # a vehicle gone silent may coast on this long (simulated s)
+MAX_DEAD_TIME_S = 0.3  # an identified autopilot dead time is trusted up to this (s)
 SPEED_MARGIN = 0.002    # solver states are clipped to (1 - this) * v_max per axis
 NEARBY_MARGIN_M = 10.0  # obstacles this far beyond sensing range are in the frames (display)
 RECENT_S = 10.0         # wall s: the window of "recent" loop errors / solver failures (health)
@@ -378,14 +379,30 @@ class ControlLoop:
             uplink = getattr(st, "uplink_latency_s", None)
             if uplink is None:   # no TIMESYNC answers: assume a symmetric link
                 uplink = getattr(st, "latency_s", None) or 0.0
-            delays.append(VehicleDelay(age, max(0.0, uplink),
-                                       self.response_models.get(s, DOUBLE_INTEGRATOR)))
+            model = self.response_models.get(s) or self._identified_response(s, st, uplink)
+            delays.append(VehicleDelay(age, max(0.0, uplink), model))
         out, lead = predict_fleet(x0, t, delays, [self.commands.commands(s) for s in sysids])
         if not np.all(np.isfinite(out)):
             self.lead_s = 0.0
             return x0, 0.0
         self.lead_s = lead
         return out, lead
+
+    def _identified_response(self, sysid: int, st: Any, uplink: float) -> ResponseModel:
+        """The vehicle's response for the prediction, from its identified model: its dead time
+        always; gain and drag only when the setpoint mapping does not already invert them.
+        An identified dead time is measured through the link, so the link's own delays (which
+        the prediction adds separately) are taken off it."""
+        if self.models is None:
+            return DOUBLE_INTEGRATOR
+        ax = self.models.model(sysid, getattr(st, "autopilot", "unknown") or "unknown").axes[0]
+        dead = ax.dead_time_s
+        if ax.identified:
+            dead -= (getattr(st, "latency_s", None) or 0.0) + uplink
+        dead = min(max(0.0, dead), MAX_DEAD_TIME_S)
+        if self.models.enabled:
+            return ResponseModel(1.0, 0.0, dead)
+        return ResponseModel(ax.gain, ax.drag_per_s, dead)
 
     def _forget_plan(self) -> None:
         self._plan = None
