@@ -109,7 +109,8 @@ def test_drone_starting_inside_an_obstacle_is_named():
 
 
 def test_warm_start_argument_is_checked_and_used():
-    cfg = MPCConfig(avoidance="polyhedral")
+    # No time budget: a cold solve may need more than the default 50 ms, and this compares plans.
+    cfg = MPCConfig(avoidance="polyhedral", time_budget_s=math.inf)
     mpc = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
     x = np.zeros((4, 6))
     x[:, :3] = SQUARE
@@ -168,7 +169,7 @@ def test_formation_and_config_types_are_checked():
 def test_warm_up_builds_ahead_and_forgets_its_plan(method):
     """warm_up() moves the construction out of the first tick: that tick builds nothing, and it
     plans as a fresh controller does (warm_up's plan is not used as a warm start)."""
-    cfg = MPCConfig(avoidance=method)
+    cfg = MPCConfig(avoidance=method, time_budget_s=math.inf)  # compares plans: no cut-off
     x = np.zeros((4, 6))
     x[:, :3] = SQUARE
     x[:, 2] = -10.0
@@ -185,5 +186,7 @@ def test_warm_up_builds_ahead_and_forgets_its_plan(method):
     assert first.build_time_s == 0.0
     assert first.success == cold.success
     assert first.n_obstacle_terms == cold.n_obstacle_terms > 0
-    # Same problem from the same start (zero duals, initial OSQP rho): the same plan.
-    np.testing.assert_allclose(first.u, cold.u, atol=1e-6)
+    assert first.n_pair_terms == cold.n_pair_terms
+    # Same problem from the same start (zero duals, initial OSQP rho): the same plan, to the
+    # solver's tolerance (warm_up reserves more, inactive, rows than a cold first solve needs).
+    np.testing.assert_allclose(first.u, cold.u, atol=1e-3)

@@ -12,6 +12,12 @@ from typing import Literal
 from .errors import ConfigError
 
 _INF = math.inf
+#: Default solve budget: this fraction of dt, minus BUDGET_MARGIN_S for what the caller does
+#: around the solve (the service's deadline is 0.8 dt, service/control/loop.py).
+BUDGET_FRACTION = 0.6
+BUDGET_MARGIN_S = 0.01
+#: Smallest default budget (s), for very short time steps.
+BUDGET_FLOOR_S = 0.005
 
 
 def _positive(owner: str, name: str, value: float) -> None:
@@ -87,6 +93,10 @@ class AvoidanceParams:
     #: Polyhedral method only: per-axis trust region (m) around the linearisation point, see
     #: avoidance/polyhedral.py. ``inf`` disables it.
     trust_region: float = 0.5
+    #: penalty-linear only: keep the polyhedral half-spaces (clearance R_drone + margin) as hard
+    #: rows under the penalty. The penalty alone (False, the paper's Eq. 9) lets drones collide
+    #: on crossing and forest; see avoidance/penalty_linear.py.
+    penalty_backstop: bool = True
 
     def __post_init__(self) -> None:
         _positive("AvoidanceParams", "r_drone", self.r_drone)
@@ -100,6 +110,9 @@ class AvoidanceParams:
             raise ConfigError(
                 f"AvoidanceParams.trust_region must be > 0 (inf: none), got {self.trust_region!r}"
             )
+        if not isinstance(self.penalty_backstop, bool):
+            raise ConfigError(f"AvoidanceParams.penalty_backstop must be true or false, got "
+                              f"{self.penalty_backstop!r}")
         if self.l_allowed > self.l_danger:
             raise ConfigError(
                 f"AvoidanceParams.l_allowed ({self.l_allowed}) must not exceed "
@@ -122,6 +135,18 @@ class MPCConfig:
     #: IPOPT iteration cap of the NLP methods (explicit, log-barrier); the OSQP methods use
     #: OSQP's own limit.
     max_iter: int = 100
+    #: Wall-clock budget (s) of one solve; the solvers stop at it and the best plan found so
+    #: far is checked and used (see controller.py). A solver construction extends it by its own
+    #: duration (FormationMPC.warm_up builds before flight, so none should happen in flight).
+    #: None: BUDGET_FRACTION * dt - BUDGET_MARGIN_S (50 ms at 10 Hz); ``inf``: no limit.
+    time_budget_s: float | None = None
+
+    @property
+    def solve_budget_s(self) -> float:
+        """The effective per-solve budget (s)."""
+        if self.time_budget_s is not None:
+            return float(self.time_budget_s)
+        return max(BUDGET_FRACTION * self.dt - BUDGET_MARGIN_S, BUDGET_FLOOR_S)
 
     def __post_init__(self) -> None:
         _positive("MPCConfig", "dt", self.dt)
@@ -149,6 +174,12 @@ class MPCConfig:
         mi = self.max_iter
         if isinstance(mi, bool) or not isinstance(mi, int) or mi < 0:
             raise ConfigError(f"MPCConfig.max_iter must be an integer >= 0, got {self.max_iter!r}")
+        tb = self.time_budget_s
+        if tb is not None and (isinstance(tb, bool) or not isinstance(tb, int | float)
+                               or math.isnan(tb) or tb <= 0):
+            raise ConfigError(
+                f"MPCConfig.time_budget_s must be a number > 0 (inf: no limit) or None, got {tb!r}"
+            )
         for name, cls in (("limits", Limits), ("weights", Weights),
                           ("avoidance_params", AvoidanceParams)):
             if not isinstance(getattr(self, name), cls):

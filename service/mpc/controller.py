@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -9,6 +10,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from .avoidance import get_method
+from .avoidance.selection import WARM_UP_SLOTS
 from .config import Limits, MPCConfig
 from .cost import TrackingCost
 from .errors import ConfigError, ObstacleError
@@ -24,6 +26,11 @@ from .terminal import stage_weights, terminal_weight
 
 #: Clearance (m) below which a plan counts as touching an obstacle or another drone.
 CONTACT_TOL = 1e-3
+#: A plan from a solve cut short by its time budget is used only if it keeps this fraction of
+#: the margin (hard methods) and stays within this fraction above v_max: the solver did not
+#: certify it, so the controller checks it.
+TRUNCATED_MARGIN_FRACTION = 0.5
+TRUNCATED_SPEED_TOL = 0.02
 
 
 class FormationMPC:
@@ -63,34 +70,68 @@ class FormationMPC:
         self._hold = None
         self.method.reset()
 
-    def warm_up(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
-                ref_vel: np.ndarray, obstacles: Sequence[Obstacle] = ()) -> MPCResult:
-        """Build the solver structure for this situation before the first control tick.
+    @property
+    def builds(self) -> int:
+        """Solver constructions so far (warm-up included); none should happen in flight."""
+        return self.method.build_count()
 
-        Runs one :meth:`solve` (same arguments) and then forgets its warm-start state (the plan,
-        the held heading and the duals) but keeps the built problem, so that the first real
-        tick does not pay the construction (for the NLP methods an IPOPT build takes 0.1-1 s).
-        Returns that solve's result; its ``build_time_s`` is the time moved out of the loop.
+    def warm_up(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
+                ref_vel: np.ndarray, obstacles: Sequence[Obstacle] = (), *,
+                obstacle_slots: int = WARM_UP_SLOTS) -> MPCResult:
+        """Build the solver structure for the worst case before the first control tick.
+
+        Sizes the method's problem for ``obstacle_slots`` obstacles per drone and every pair of
+        the fleet (selection.warm_up_pairs), runs one :meth:`solve` (same arguments, no time
+        budget) and then forgets its warm-start state (the plan, the held heading and the duals)
+        but keeps the built problem, so that no tick in flight pays a construction (an IPOPT
+        build takes 0.1-1 s). Returns that solve's result, ``build_time_s`` set to all the
+        construction time moved out of the loop.
         """
-        result = self.solve(x0, u_prev, ref_pos, ref_vel, obstacles)
+        if isinstance(obstacle_slots, bool) or not isinstance(obstacle_slots, int) \
+                or obstacle_slots < 0:
+            raise ConfigError(f"obstacle_slots must be an integer >= 0, got {obstacle_slots!r}")
+        tick = self._tick(x0, u_prev, ref_pos, ref_vel, obstacles, None, math.inf)
+        build_s = self.method.prepare(tick, obstacle_slots)
+        result = self.solve(x0, u_prev, ref_pos, ref_vel, obstacles, budget_s=math.inf)
         self._previous = None
         self._hold = None
         self.method.forget_duals()
-        return result
+        return dataclasses.replace(result, build_time_s=build_s + result.build_time_s)
 
     # ------------------------------------------------------------------ solve
     def solve(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
               ref_vel: np.ndarray, obstacles: Sequence[Obstacle] = (),
-              warm: MPCResult | None = None) -> MPCResult:
+              warm: MPCResult | None = None, *, budget_s: float | None = None) -> MPCResult:
         """Plan K steps from ``x0`` (N, 6) after ``u_prev`` (N, 3) toward the reference window
         ``ref_pos`` / ``ref_vel`` (K + 1, 3) around the obstacles as sensed now.
+
+        ``budget_s`` (default ``config.solve_budget_s``) bounds the wall time of the call: the
+        solvers stop at it, and a plan they had not finished is used only if it passes the
+        checks of :meth:`_finish` (``truncated`` in the result), else the fallback plan is.
 
         Raises ConfigError for malformed arrays and ObstacleError when a drone starts inside (or
         within R_drone of) an obstacle; a failed solve is a result with success=False.
         """
         t_start = time.perf_counter()
+        budget = self.config.solve_budget_s if budget_s is None else float(budget_s)
+        if math.isnan(budget) or budget <= 0:
+            raise ConfigError(f"budget_s must be > 0 (inf: no limit), got {budget_s!r}")
+        tick = self._tick(x0, u_prev, ref_pos, ref_vel, obstacles, warm, t_start + budget)
+        try:
+            out = self.method.solve(tick)
+        except (ArithmeticError, RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
+            out = MethodOutput(u_blocks=np.full(tick.guess_u.shape, np.nan), ok=False,
+                               status=f"solver error: {type(exc).__name__}: {exc}", iterations=0)
+        result = self._finish(tick, out, t_start)
+        self._previous = result
+        return result
+
+    def _tick(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
+              ref_vel: np.ndarray, obstacles: Sequence[Obstacle], warm: MPCResult | None,
+              deadline: float) -> Tick:
+        """Validate one solve's inputs and assemble its Tick (advances the held heading)."""
         cfg = self.config
-        n, k, c = self.n, cfg.horizon, cfg.control_horizon
+        n, k = self.n, cfg.horizon
         x0 = _array("x0", x0, (n, 6))
         u_prev = _array("u_prev", u_prev, (n, 3))
         ref_pos = _array("ref_pos", ref_pos, (k + 1, 3))
@@ -121,21 +162,13 @@ class FormationMPC:
         known = tuple(obstacles[m] for m in seen)
         guess_u, from_solution = self._guess(warm)
         guess_x = _propagate(self.problem, x0, guess_u)
-        tick = Tick(
+        return Tick(
             x0=x0, u_prev=u_prev, xd=xd, drel=drel, obstacles=known,
             obstacle_pairs=reachable_obstacles(x0, known, cfg, clearances=cl0[:, seen]),
             pairs=reachable_pairs(x0, cfg),
             guess_u=guess_u, guess_x=guess_x, warm_from_solution=from_solution,
-            q=self.problem.cost.gradient(xd, drel),
+            q=self.problem.cost.gradient(xd, drel), deadline=deadline,
         )
-        try:
-            out = self.method.solve(tick)
-        except (ArithmeticError, RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
-            out = MethodOutput(u_blocks=np.full((c, n, 3), np.nan), ok=False,
-                               status=f"solver error: {type(exc).__name__}: {exc}", iterations=0)
-        result = self._finish(tick, out, t_start)
-        self._previous = result
-        return result
 
     # ---------------------------------------------------------------- helpers
     def _check_start(self, x0: np.ndarray, obstacles: tuple[Obstacle, ...],
@@ -178,10 +211,14 @@ class FormationMPC:
             if not ok:
                 status = f"{status}; non-finite plan"
         min_cl, min_sep = math.inf, math.inf
+        truncated = bool(out.truncated)
         if ok:
             min_cl, min_sep = self._plan_clearance(tick, x)
             touching = min(min_cl, min_sep) <= (0.0 if self.method.name == "log-barrier"
                                                 else -CONTACT_TOL)
+            if truncated:
+                ok, status = self._check_truncated(x, min(min_cl, min_sep), status)
+                touching = touching and ok
             if touching and self.method.hard:
                 ok = False
                 status = (f"{status}; plan comes within R_drone of an obstacle or drone "
@@ -203,8 +240,23 @@ class FormationMPC:
             solve_time_s=elapsed, build_time_s=out.build_time_s, iterations=int(out.iterations),
             n_obstacle_terms=int(out.n_obstacle_terms), n_pair_terms=int(out.n_pair_terms),
             slack=float(out.slack), min_clearance_m=min_cl, min_separation_m=min_sep, dt=cfg.dt,
-            age=age,
+            age=age, truncated=truncated,
         )
+
+    def _check_truncated(self, x: np.ndarray, clearance_m: float,
+                         status: str) -> tuple[bool, str]:
+        """Accept the plan of a solve cut short only if it keeps the speed box (within
+        TRUNCATED_SPEED_TOL) and, for the hard methods, TRUNCATED_MARGIN_FRACTION of the margin
+        to every obstacle and drone in the problem."""
+        cfg = self.config
+        speed = float(np.max(np.abs(x[1:, :, 3:]), initial=0.0))
+        if speed > cfg.limits.v_max * (1.0 + TRUNCATED_SPEED_TOL):
+            return False, f"{status}; truncated plan exceeds v_max ({speed:.2f} m/s)"
+        need = TRUNCATED_MARGIN_FRACTION * cfg.avoidance_params.margin
+        if self.method.hard and clearance_m < need:
+            return False, (f"{status}; truncated plan too close (clearance {clearance_m:.3f} m "
+                           f"< {need:.3f} m)")
+        return True, f"{status}; truncated at the time budget, plan checked"
 
     def _fallback(self, tick: Tick) -> tuple[np.ndarray, np.ndarray, str, int]:
         """The previous plan shifted one step (re-propagated from x0) while it has steps left,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,6 +34,7 @@ class Tick:
     (drone, obstacle index) combinations and ``pairs`` the drone pairs (i < j) that can come
     within reach during the horizon. ``guess_u`` (C, N, 3) / ``guess_x`` (K + 1, N, 6) is the
     warm start (shifted previous plan, re-propagated from x0), also the linearisation point.
+    ``deadline`` is the time.perf_counter() value by which the method must have returned.
     """
 
     x0: np.ndarray
@@ -46,11 +48,16 @@ class Tick:
     guess_x: np.ndarray
     warm_from_solution: bool
     q: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    deadline: float = math.inf
 
 
 @dataclass
 class MethodOutput:
-    """A method's raw answer; the controller turns it into an MPCResult (or a fallback)."""
+    """A method's raw answer; the controller turns it into an MPCResult (or a fallback).
+
+    ``truncated``: the solver stopped at its time or iteration limit before converging, and
+    ``u_blocks`` is its last iterate; the controller accepts it only after checking it.
+    """
 
     u_blocks: np.ndarray
     ok: bool
@@ -61,3 +68,4 @@ class MethodOutput:
     n_pair_terms: int = 0
     slack: float = 0.0
     extra: dict[str, float] = field(default_factory=dict)
+    truncated: bool = False

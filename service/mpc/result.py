@@ -44,6 +44,9 @@ class MPCResult:
     dt: float | None = None
     #: Ticks since this plan was solved (0 = solved now; a shifted fallback plan ages by one).
     age: int = 0
+    #: The solver stopped at the time budget (or its iteration cap) before converging; with
+    #: success True its last iterate passed the controller's checks and is the plan.
+    truncated: bool = False
 
     @property
     def horizon(self) -> int:

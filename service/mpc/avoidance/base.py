@@ -22,10 +22,22 @@ class AvoidanceMethod(ABC):
 
     def __init__(self, problem: Problem) -> None:
         self.problem = problem
+        #: Solver (re)constructions so far, warm-up included (the control path should see none).
+        self.builds = 0
 
     @abstractmethod
     def solve(self, tick: Tick) -> MethodOutput:
         """Solve one tick; never raises for a failed solve (ok=False with a status instead)."""
+
+    def prepare(self, tick: Tick, obstacle_slots: int) -> float:
+        """Build the solver for the worst case before flight: ``obstacle_slots`` per drone and
+        the pairs of selection.warm_up_pairs, so that no tick in flight pays a (re)build.
+        Returns the seconds it took; the default has nothing to build."""
+        return 0.0
+
+    def build_count(self) -> int:
+        """Solver constructions of this method and of any helper method it owns."""
+        return self.builds
 
     def reset(self) -> None:  # noqa: B027 - optional hook
         """Forget solver warm-start state (duals)."""

@@ -18,7 +18,20 @@ clearance), and n_ij^T (p_j - p_i) - 2 R_drone for pairs. -a l then adds a const
 each tick is a convex QP (solved with OSQP, built once) that the next tick re-linearises. The
 exact -a ||.|| term is concave, and IPOPT needed its full iteration budget on it with 16 drones;
 the linearised one keeps the method's character (a constant push of a per step away from each
-obstacle in danger) at QP speed. Soft: a plan may still collide, which the result reports.
+obstacle in danger) at QP speed.
+
+The penalty alone is soft, and on the shipped scenarios it is not enough: with
+``penalty_backstop = false`` (the paper's method as printed) crossing ends with 4 collisions and
+forest with 76 (drones pushed into each other and into cylinders, a constant push of a per step
+is no match for the tracking cost of a goal on the far side). By default
+(AvoidanceParams.penalty_backstop) the QP therefore also keeps the polyhedral half-spaces of
+Eq. 15-16 (clearance R_drone + margin, the same rows and selection as the polyhedral method) as
+hard constraints: the penalty still shapes the path from l_allowed out, the half-spaces only bind
+where the penalty has not kept the drone clear. To keep the penalty QP's speed, the QP without
+rows is solved first and the backstop QP only when that plan comes within R_drone + margin of an
+obstacle or a drone in reach (or the first solve failed). The method is then hard (a plan
+inside R_drone is a failure, as for polyhedral); without the backstop it is soft and a plan may
+collide, which the result reports.
 """
 
 from __future__ import annotations
@@ -30,7 +43,7 @@ import numpy as np
 from ..obstacles import Cylinder, Obstacle, clearance
 from ..problem import MethodOutput, Problem, Tick
 from .base import AvoidanceMethod
-from .geometry import obstacle_halfspaces, pair_normals
+from .geometry import obstacle_halfspaces, pair_normals, predicted_clearance
 
 RAY_SAMPLES = 64
 
@@ -61,14 +74,60 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
         super().__init__(problem)
         from .polyhedral import PolyhedralAvoidance
 
-        # The tracking QP without avoidance rows; the penalty enters through q only.
+        self.backstop = bool(problem.config.avoidance_params.penalty_backstop)
+        # Instance attribute: hard only with the half-space backstop (module docstring).
+        self.hard = self.backstop  # type: ignore[misc]
+        # The tracking QP without avoidance rows (the penalty enters through q), and the same QP
+        # with the polyhedral half-spaces, solved only when the first plan is not clear.
         self._qp = PolyhedralAvoidance(problem)
+        self._guarded = PolyhedralAvoidance(problem) if self.backstop else None
+
+    def _helpers(self) -> list[AvoidanceMethod]:
+        return [m for m in (self._qp, self._guarded) if m is not None]
+
+    def build_count(self) -> int:
+        return sum(m.build_count() for m in self._helpers())
+
+    def prepare(self, tick: Tick, obstacle_slots: int) -> float:
+        free = dataclasses.replace(tick, obstacle_pairs=(), pairs=())
+        spent = self._qp.prepare(free, 0)
+        if self._guarded is not None:
+            spent += self._guarded.prepare(tick, obstacle_slots)
+        return spent
 
     def reset(self) -> None:
-        self._qp.reset()
+        for m in self._helpers():
+            m.reset()
 
     def forget_duals(self) -> None:
-        self._qp.forget_duals()
+        for m in self._helpers():
+            m.forget_duals()
+
+    def _clear(self, tick: Tick, u_blocks: np.ndarray) -> bool:
+        """Does the plan keep R_drone + margin (the backstop's clearance) from every obstacle
+        and drone that can come within reach, at every step?"""
+        prob = self.problem
+        lay = prob.layout
+        ap = prob.config.avoidance_params
+        if not np.all(np.isfinite(u_blocks)):
+            return False
+        x = np.empty((lay.k + 1, lay.n, 6))
+        x[0] = tick.x0
+        at, bt = lay.a.T, lay.b.T
+        for s in range(lay.k):
+            x[s + 1] = x[s] @ at + u_blocks[lay.hold[s]] @ bt
+        pos = x[1:, :, :3]
+        times = prob.config.dt * np.arange(1, lay.k + 1)
+        need = ap.r_drone + ap.margin
+        for i, o in tick.obstacle_pairs:
+            if np.min(predicted_clearance(tick.obstacles[o], pos[:, i], times)) < need:
+                return False
+        if tick.pairs:
+            ij = np.array(tick.pairs).T
+            d = np.linalg.norm(pos[:, ij[0]] - pos[:, ij[1]], axis=-1)
+            if np.min(d) < 2.0 * ap.r_drone + ap.margin:
+                return False
+        return True
 
     def active(self, tick: Tick) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
         """The (drone, obstacle) combinations and pairs in danger now (Eq. 9, 11, 13)."""
@@ -119,8 +178,15 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
     def solve(self, tick: Tick) -> MethodOutput:
         combos, pairs = self.active(tick)
         grad = self.penalty_gradient(tick, combos, pairs)
-        qp_tick = dataclasses.replace(tick, q=tick.q + grad, obstacle_pairs=(), pairs=())
-        out = self._qp.solve(qp_tick)
+        free = dataclasses.replace(tick, q=tick.q + grad, obstacle_pairs=(), pairs=())
+        out = self._qp.solve(free)
+        if self._guarded is not None and (not out.ok or not self._clear(tick, out.u_blocks)):
+            # The penalty did not keep the plan R_drone + margin clear: the backstop QP.
+            backed = self._guarded.solve(dataclasses.replace(tick, q=tick.q + grad))
+            backed.status = f"{backed.status} (half-space backstop; penalty plan: {out.status})"
+            backed.iterations += out.iterations
+            backed.build_time_s += out.build_time_s
+            out = backed
         out.n_obstacle_terms = len(combos)
         out.n_pair_terms = len(pairs)
         return out

@@ -19,8 +19,15 @@ linearisation point; only pairs and obstacles that can come into contact get row
 
 Structure: the matrices are built once; obstacle slots (the same count per drone) and the pair set
 are reserved, inactive rows get infinite bounds, and per tick only q, l, u and A's values change
-(``update(q=, l=, u=, Ax=)``). The problem is rebuilt only when more obstacle slots are needed
-(doubling) or a new pair enters reach (the pair set only grows).
+(``update(q=, l=, u=, Ax=)``). ``prepare`` (FormationMPC.warm_up) reserves selection.WARM_UP_SLOTS
+slots per drone and every pair of the fleet before flight, so that the structure does not change in
+flight; it is rebuilt only when more slots or a pair outside the reserve are needed (counted in
+``builds``).
+
+Deadline: OSQP stops at ``time_limit``, set each tick to what is left of the tick's deadline (OSQP
+counts the refactorisation of ``update(Ax=)`` in it). A solve stopped by its time or iteration
+limit returns its last iterate marked ``truncated``; the controller checks that plan before using
+it (controller.py).
 """
 
 from __future__ import annotations
@@ -40,9 +47,22 @@ from .geometry import (
     side_normal,
     support,
 )
-from .selection import close_pairs, grow_slots, reserved_pairs, select, slot_assignment
+from .selection import (
+    close_pairs,
+    grow_slots,
+    reserved_pairs,
+    select,
+    slot_assignment,
+    warm_up_pairs,
+)
 
 INF = 1e30
+#: Bound (m, m/s, m/s^2) standing for "none" in a large QP; never binding, but finite (see
+#: solve). Used from FINITE_BOUNDS_MIN_VARS variables on, where the KKT refactorisation it saves
+#: (15-45 ms at N = 16) outweighs the extra ADMM iterations it costs a small problem (measured:
+#: forest median 46 -> 22 ms, case2 p99 26 -> 40 ms).
+FAR_BOUND = 1e6
+FINITE_BOUNDS_MIN_VARS = 2000
 SLACK_WEIGHT = 1e4
 SLACK_QUAD = 1.0
 SLACK_TOL = 1e-2
@@ -55,6 +75,15 @@ OSQP_SETTINGS = dict(
     rho=OSQP_RHO, verbose=False, eps_abs=1e-4, eps_rel=1e-4, polishing=False, warm_starting=True,
     max_iter=4000, adaptive_rho=True, check_termination=10,
 )
+#: OSQP statuses of a solve stopped before convergence: its last iterate is a candidate plan.
+CUT_SHORT = ("run time limit reached", "maximum iterations reached")
+#: Seconds kept from the deadline for what follows the QP (plan checks, cost, result).
+POST_SOLVE_S = 0.002
+#: OSQP refuses time_limit <= 0; past the deadline it gets this and stops at once.
+MIN_TIME_LIMIT_S = 1e-6
+#: A half-space row keeps its previous normal while the fresh one is within this angle of it.
+NORMAL_KEEP_DEG = 20.0
+_KEEP_COS = float(np.cos(np.radians(NORMAL_KEEP_DEG)))
 
 
 class PolyhedralAvoidance(AvoidanceMethod):
@@ -74,12 +103,20 @@ class PolyhedralAvoidance(AvoidanceMethod):
         with the reserved slot and pair counts kept (they only grow)."""
         self._solver = None
 
+    def prepare(self, tick: Tick, obstacle_slots: int) -> float:
+        t0 = time.perf_counter()
+        pairs = tuple(sorted(set(warm_up_pairs(self.problem, tick)) | set(self._pairs)))
+        self._build(grow_slots(self._slots, obstacle_slots), pairs)
+        return time.perf_counter() - t0
+
     def forget_duals(self) -> None:
         """Keep the built OSQP problem; the next solve starts from zero duals."""
         self._zero_duals = True
 
     # ---------------------------------------------------------------- build
     def _build(self, slots: int, pairs: tuple[tuple[int, int], ...]) -> None:
+        self.builds += 1
+        self._zero_duals = False
         lay = self.problem.layout
         n, k, nz = lay.n, lay.k, lay.nz
         self._slots, self._pairs = slots, pairs
@@ -168,18 +205,24 @@ class PolyhedralAvoidance(AvoidanceMethod):
         n, k, nz = lay.n, lay.k, lay.nz
         rho, combos, pairs_now, vlo, vhi = select(prob, tick)
         guess = tick.guess_x
-        counts = np.bincount([i for i, _ in combos], minlength=n)
-        need = int(counts.max()) if combos else 0
+        extra = [p for p in pairs_now if p not in self._pair_pos]
+        counts = np.bincount([i for i, _ in combos] + [d for p in extra for d in p],
+                             minlength=n)
+        need = int(counts.max()) if len(counts) else 0
         build = 0.0
-        if (self._solver is None or need > self._slots
-                or not set(pairs_now) <= set(self._pair_pos)):
+        if self._solver is None or need > self._slots:
             t0 = time.perf_counter()
             reserve = close_pairs(prob, tick, rho, PAIR_HYSTERESIS)
             # The pair set only grows and one obstacle slot is reserved once anything is
             # in reach, so that rebuilds stay rare (inactive rows have l = -inf: no effect).
-            self._build(grow_slots(self._slots, max(need, int(bool(tick.obstacle_pairs)))),
+            c_need = np.bincount([i for i, _ in combos], minlength=n)
+            self._build(grow_slots(self._slots, max(int(c_need.max()) if combos else 0,
+                                                    int(bool(tick.obstacle_pairs)))),
                         reserved_pairs(tick, reserve, pairs_now, self._pairs))
             build = time.perf_counter() - t0
+            extra = []
+        # The budget is for solving: a construction (none in flight after warm_up) extends it.
+        deadline = tick.deadline + build
         assert self._solver is not None
         slots = self._slots
         lo = np.full(self._m, -INF)
@@ -196,13 +239,20 @@ class PolyhedralAvoidance(AvoidanceMethod):
         # Obstacle half-spaces. Only the rows of active slots are written: an inactive row has
         # l = -inf (never binding), so its coefficients are left as they were, and a tick whose
         # active rows did not move leaves A unchanged (no KKT refactorisation, see below).
+        # A half-space with ANY unit normal n, offset by the obstacle's support in direction n
+        # (or 2 R_drone + margin for a pair), is a valid separation: the freshly linearised
+        # normal is the least conservative one, not the only safe one. Writing new normals
+        # changes A, and OSQP then refactors its KKT system (the largest cost per tick, 15-30 ms
+        # at N = 16). So a row keeps last tick's horizontal normal while the fresh one is within
+        # NORMAL_KEEP_DEG of it (its offset recomputed for the kept normal); once any active row
+        # has turned further, all rows take their fresh normals and A is refactored.
+        keep = True
+        obstacle_rows = []
         if slots:
-            bounds = np.full((n, slots, k), -INF)
             times = cfg.dt * np.arange(1, k + 1)
-            by_obstacle = slot_assignment(combos, n)
             start = self._static_nnz
-            block = values[start: start + n * slots * k * 4].reshape(n, slots, k, 4)
-            for o, members in by_obstacle.items():
+            oblock = values[start: start + n * slots * k * 4].reshape(n, slots, k, 4)
+            for o, members in slot_assignment(combos, n).items():
                 di = np.array([m[0] for m in members])
                 sl = np.array([m[1] for m in members])
                 pts = guess[1:, di, :3].transpose(1, 0, 2).reshape(-1, 3)
@@ -216,13 +266,29 @@ class PolyhedralAvoidance(AvoidanceMethod):
                     side = np.repeat(sides, k, axis=0)
                     nrm[inside] = side[inside]
                     off[inside] = support(ob, side[inside], tt[inside])
-                block[di, sl, :, :3] = nrm.reshape(len(di), k, 3)
-                bounds[di, sl] = off.reshape(len(di), k) + ap.r_drone + ap.margin
-            lo[self._row_obs: self._row_pair] = bounds.ravel()
-        # Pair half-spaces (active pairs only, as for the obstacle rows).
+                old = oblock[di, sl, :, :3].reshape(-1, 3)
+                keep = keep and _close_normals(old, nrm, horizontal=True)
+                obstacle_rows.append((di, sl, ob, tt, nrm, off, old))
+        # A pair outside the reserved rows (the fleet spread out since warm-up) is kept apart
+        # by a plane through the midpoint of its linearisation points, one row per drone in a
+        # free obstacle slot (R_drone + margin / 2 each side): more conservative than a pair
+        # row, but no rebuild on the control path.
+        split_rows = []
+        if extra:
+            slot_of = np.bincount([i for i, _ in combos], minlength=n)
+            for i, j in extra:
+                gi, gj = guess[1:, i, :3], guess[1:, j, :3]
+                nij = pair_normals(gi, gj, np.tile(tick.x0[j, :3] - tick.x0[i, :3], (k, 1)))
+                mid = 0.5 * (gi + gj)
+                olds = [oblock[d, slot_of[d], :, :3].copy() for d in (i, j)]
+                keep = (keep and np.allclose(olds[0], -olds[1])
+                        and _close_normals(olds[1], nij, horizontal=False))
+                for d, sign, old in ((i, -1.0, olds[0]), (j, 1.0, olds[1])):
+                    split_rows.append((d, int(slot_of[d]), sign * nij, mid, old))
+                    slot_of[d] += 1
+        pairs_now = tuple(p for p in pairs_now if p in self._pair_pos)
         n_ps = len(self._pairs)
         if n_ps and pairs_now:
-            # n_ps here counts pairs; rows are n_ps * k.
             act = np.array([self._pair_pos[p] for p in pairs_now], dtype=np.intp)
             pi = self._pair_i[act]
             pj = self._pair_j[act]
@@ -230,17 +296,45 @@ class PolyhedralAvoidance(AvoidanceMethod):
             gi = guess[1:, pi, :3].transpose(1, 0, 2).reshape(-1, 3)
             gj = guess[1:, pj, :3].transpose(1, 0, 2).reshape(-1, 3)
             fb = np.repeat(tick.x0[pj, :3] - tick.x0[pi, :3], k, axis=0)
-            nrm = pair_normals(gi, gj, fb).reshape(n_act, k, 3)
+            pnrm = pair_normals(gi, gj, fb).reshape(n_act, k, 3)
             start = self._static_nnz + n * slots * k * 4
-            block = values[start: start + n_ps * k * 7].reshape(n_ps, k, 7)
-            block[act, :, :3] = -nrm
-            block[act, :, 3:6] = nrm
+            pblock = values[start: start + n_ps * k * 7].reshape(n_ps, k, 7)
+            keep = keep and _close_normals(pblock[act, :, 3:6].reshape(-1, 3),
+                                           pnrm.reshape(-1, 3), horizontal=False)
+        if slots:
+            bounds = np.full((n, slots, k), -INF)
+            for di, sl, ob, tt, nrm, off, old in obstacle_rows:
+                if keep:
+                    off = support(ob, old, tt)
+                else:
+                    oblock[di, sl, :, :3] = nrm.reshape(len(di), k, 3)
+                bounds[di, sl] = off.reshape(len(di), k) + ap.r_drone + ap.margin
+            for d, sl, nrm, mid, old in split_rows:
+                use = old if keep else nrm
+                if not keep:
+                    oblock[d, sl, :, :3] = nrm
+                bounds[d, sl] = np.einsum("sa,sa->s", use, mid) + ap.r_drone + 0.5 * ap.margin
+            lo[self._row_obs: self._row_pair] = bounds.ravel()
+        if n_ps and pairs_now:
+            if not keep:
+                pblock[act, :, :3] = -pnrm
+                pblock[act, :, 3:6] = pnrm
             pb = np.full((n_ps, k), -INF)
             pb[act] = 2.0 * ap.r_drone + ap.margin
             lo[self._row_pair: self._row_slack] = pb.ravel()
         lo[self._row_slack:] = 0.0
+        # OSQP gives each row a step size by type (equality, inequality, or free: both bounds
+        # infinite) and refactors when a bound update changes a type. Switching rows on and off
+        # (avoidance rows, the trust box) would do that every tick: far finite bounds instead.
+        if self._nvar >= FINITE_BOUNDS_MIN_VARS:
+            np.clip(lo, -FAR_BOUND, FAR_BOUND, out=lo)
+            np.clip(hi, -FAR_BOUND, FAR_BOUND, out=hi)
         q = np.concatenate([tick.q, self._q_slack])
         solver = self._solver
+        # Set before update(): OSQP counts the refactorisation an Ax update triggers in its limit.
+        solver.update_settings(
+            time_limit=max(deadline - time.perf_counter() - POST_SOLVE_S, MIN_TIME_LIMIT_S)
+            if np.isfinite(deadline) else 1e10)
         ax = values[self._perm]
         if self._last_ax is None or not np.array_equal(ax, self._last_ax):
             # Changing A refactors the KKT system: skip it when no normal moved.
@@ -259,18 +353,36 @@ class PolyhedralAvoidance(AvoidanceMethod):
             solver.warm_start(x=z0)
         res = solver.solve(raise_error=False)
         status = str(res.info.status)
-        ok = status in ("solved", "solved inaccurate")
+        truncated = status in CUT_SHORT
+        ok = status in ("solved", "solved inaccurate") or truncated
         z = np.asarray(res.x, dtype=float) if res.x is not None else np.full(self._nvar, np.nan)
         if not ok or not np.all(np.isfinite(z)):
             z = np.full(self._nvar, np.nan)
-            ok = False
+            ok = truncated = False
         slack = float(np.max(z[nz:], initial=0.0)) if ok else 0.0
-        if ok and slack > SLACK_TOL:
+        if truncated:
+            # The slacks of an unconverged iterate say little; the controller checks the plan's
+            # clearances themselves instead.
+            status = f"{status}, cut short after {int(res.info.iter)} iterations"
+        elif ok and slack > SLACK_TOL:
             ok = False
             status = f"{status}, avoidance constraints relaxed (max slack {slack:.3g} m)"
         u_blocks = z[: lay.nu].reshape(lay.c, n, 3)
         return MethodOutput(
             u_blocks=u_blocks, ok=ok, status=f"osqp: {status}", iterations=int(res.info.iter),
             build_time_s=build, n_obstacle_terms=len(combos),
-            n_pair_terms=len(pairs_now), slack=slack,
+            n_pair_terms=len(pairs_now), slack=slack, truncated=truncated,
         )
+
+
+def _close_normals(old: np.ndarray, new: np.ndarray, *, horizontal: bool) -> bool:
+    """Every previous normal (P, 3) a unit vector within NORMAL_KEEP_DEG of the fresh one (both
+    horizontal when ``horizontal``: the support offset of a kept obstacle normal is horizontal).
+    Rows never written hold the build's placeholder ones, which are not unit vectors."""
+    if old.size == 0:
+        return True
+    if not np.allclose(np.einsum("pa,pa->p", old, old), 1.0, atol=1e-9):
+        return False
+    if horizontal and (np.any(old[:, 2] != 0.0) or np.any(new[:, 2] != 0.0)):
+        return False
+    return bool(np.all(np.einsum("pa,pa->p", old, new) >= _KEEP_COS))

@@ -115,6 +115,29 @@ def reserved_pairs(tick: Tick, *groups: tuple[tuple[int, int], ...]) -> tuple[tu
     return tuple(sorted(out))
 
 
+#: Obstacle slots per drone reserved before flight (warm_up): the most (drone, obstacle)
+#: combinations one drone needed at once on the shipped scenarios is 4 (forest); more in flight
+#: means a rebuild on the control path (counted in AvoidanceMethod.builds).
+WARM_UP_SLOTS = 4
+#: Fleets up to this size get rows for every pair before flight (120 pairs at N = 16); larger
+#: fleets reserve the pairs closer than WARM_UP_PAIR_RANGE at warm-up.
+WARM_UP_ALL_PAIRS_MAX_N = 8
+WARM_UP_PAIR_RANGE = 4.0
+
+
+def warm_up_pairs(problem: Problem, tick: Tick) -> tuple[tuple[int, int], ...]:
+    """The pair rows to reserve before flight: every pair of a fleet of up to
+    WARM_UP_ALL_PAIRS_MAX_N drones (a crossing or a swap brings any two together), else those
+    within WARM_UP_PAIR_RANGE of each other now (formation neighbours)."""
+    n = problem.layout.n
+    everyone = tuple((i, j) for i in range(n) for j in range(i + 1, n))
+    if n <= WARM_UP_ALL_PAIRS_MAX_N:
+        return everyone
+    p = tick.x0[:, :3]
+    d = np.linalg.norm(p[:, None] - p[None], axis=-1)
+    return tuple((i, j) for i, j in everyone if d[i, j] <= WARM_UP_PAIR_RANGE)
+
+
 def grow_slots(current: int, need: int) -> int:
     """Reserved obstacle slots per drone: doubled until they fit ``need``."""
     slots = current
