@@ -15,6 +15,7 @@ least R_drone + margin away anyway.
 from __future__ import annotations
 
 import dataclasses
+import time
 
 import numpy as np
 
@@ -38,6 +39,20 @@ class LogBarrierAvoidance(NLPAvoidance):
     def __init__(self, problem: Problem) -> None:
         super().__init__(problem)
         self._repair: AvoidanceMethod | None = None
+
+    def build_count(self) -> int:
+        return super().build_count() + (self._repair.build_count() if self._repair else 0)
+
+    def prepare(self, tick: Tick, obstacle_slots: int) -> float:
+        t0 = time.perf_counter()
+        super().prepare(tick, obstacle_slots)
+        self._repair_method().prepare(tick, obstacle_slots)
+        return time.perf_counter() - t0
+
+    def forget_duals(self) -> None:
+        super().forget_duals()
+        if self._repair is not None:
+            self._repair.forget_duals()
 
     def select(self, tick: Tick) -> Selection:
         _, combos, pairs, lbx, ubx = select(self.problem, tick)
@@ -66,6 +81,10 @@ class LogBarrierAvoidance(NLPAvoidance):
         return u0
 
     def _repair_qp(self, tick: Tick) -> np.ndarray | None:
+        out = self._repair_method().solve(tick)
+        return out.u_blocks.ravel() if out.ok else None
+
+    def _repair_method(self) -> AvoidanceMethod:
         if self._repair is None:
             from .polyhedral import PolyhedralAvoidance
 
@@ -76,8 +95,7 @@ class LogBarrierAvoidance(NLPAvoidance):
             problem = dataclasses.replace(
                 self.problem, config=dataclasses.replace(cfg, avoidance_params=ap))
             self._repair = PolyhedralAvoidance(problem)
-        out = self._repair.solve(tick)
-        return out.u_blocks.ravel() if out.ok else None
+        return self._repair
 
     def _braking(self, tick: Tick) -> np.ndarray:
         cfg = self.problem.config

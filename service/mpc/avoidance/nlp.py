@@ -30,7 +30,7 @@ from ..config import AvoidanceParams
 from ..obstacles import Cylinder, Obstacle, Prism
 from ..problem import MethodOutput, Problem, Tick
 from .base import AvoidanceMethod
-from .selection import grow_slots, reserved_pairs, slot_assignment
+from .selection import grow_slots, reserved_pairs, slot_assignment, warm_up_pairs
 
 BETA = 20.0
 OFF = -1e3  # value of a disabled distance term
@@ -39,6 +39,61 @@ EPS = 1e-9
 #: Obstacle slot parameters: cx cy R vx vy zmin zmax shift weight, then (nx ny b) per edge.
 BASE_PARAMS = 9
 PAIR_HYSTERESIS = 0.25
+
+
+#: Share of the time left at the IPOPT call that IPOPT may use; the rest is kept for the
+#: polyhedral QP plan should IPOPT run out with an unusable iterate.
+NLP_SHARE = 0.7
+#: Least time (s) left for that QP to be worth starting.
+MIN_QP_S = 0.005
+#: A cut-short iterate is used if it keeps R_drone + this fraction of the margin (the
+#: controller's own check of truncated plans, controller.TRUNCATED_MARGIN_FRACTION).
+TRUNCATED_MARGIN_FRACTION = 0.5
+#: Edges per prism slot and obstacle slots per drone reserved before flight: every slot and face
+#: is evaluated at every IPOPT iteration, so fewer than the QP's (selection.WARM_UP_SLOTS); a
+#: tick that needs more flies the QP's plan.
+WARM_UP_EDGES = 4
+NLP_WARM_UP_SLOTS = 2
+#: IPOPT return statuses of a solve stopped before convergence (last iterate returned).
+CUT_SHORT = ("User_Requested_Stop", "Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
+             "Maximum_CpuTime_Exceeded")
+
+
+class _Deadline(ca.Callback):
+    """IPOPT's per-iteration callback: asks it to stop once ``deadline`` (perf_counter s) has
+    passed, so that one solve never runs past its budget (the options of a built nlpsol are
+    fixed; this is how a per-call limit reaches IPOPT)."""
+
+    def __init__(self, nx: int, ng: int) -> None:
+        ca.Callback.__init__(self)
+        self.nx, self.ng = nx, ng
+        self.deadline = math.inf
+        self.construct("mpc_deadline", {})
+
+    def get_n_in(self) -> int:
+        return ca.nlpsol_n_out()
+
+    def get_n_out(self) -> int:
+        return 1
+
+    def get_name_in(self, i: int) -> str:
+        return ca.nlpsol_out(i)
+
+    def get_name_out(self, i: int) -> str:
+        return "stop"
+
+    def get_sparsity_in(self, i: int) -> ca.Sparsity:
+        name = ca.nlpsol_out(i)
+        if name == "f":
+            return ca.Sparsity.scalar()
+        if name in ("x", "lam_x"):
+            return ca.Sparsity.dense(self.nx)
+        if name in ("g", "lam_g"):
+            return ca.Sparsity.dense(self.ng)
+        return ca.Sparsity(0, 0)
+
+    def eval(self, arg: list[ca.DM]) -> list[float]:
+        return [1.0 if time.perf_counter() > self.deadline else 0.0]
 
 
 #: (obstacle combos, pairs, weight per combo, weight per pair, lbx, ubx) of one tick.
@@ -101,9 +156,45 @@ class NLPAvoidance(AvoidanceMethod):
         self._duals: tuple[np.ndarray, np.ndarray] | None = None
         lay = problem.layout
         self._lin = sp.vstack([lay.dynamics, lay.jerk], format="csc")
+        self._stop: _Deadline | None = None
+        #: Set by prepare(): in flight a structure that does not fit flies the QP plan instead
+        #: of a rebuild (an IPOPT build takes 0.1-1 s).
+        self._prepared = False
+        self._qp: AvoidanceMethod | None = None
+
+    def build_count(self) -> int:
+        return self.builds + (self._qp.build_count() if self._qp is not None else 0)
+
+    def _fallback_qp(self) -> AvoidanceMethod:
+        if self._qp is None:
+            from .polyhedral import PolyhedralAvoidance
+
+            self._qp = PolyhedralAvoidance(self.problem)
+        return self._qp
+
+    def prepare(self, tick: Tick, obstacle_slots: int) -> float:
+        t0 = time.perf_counter()
+        old = self._structure or Structure(0, 0, False, ())
+        sensed_edges = max((len(o.vertices) for o in tick.obstacles if isinstance(o, Prism)),
+                           default=0)
+        pairs = tuple(sorted(set(warm_up_pairs(self.problem, tick)) | set(old.pairs)))
+        slots = min(obstacle_slots, NLP_WARM_UP_SLOTS)
+        self._build(Structure(grow_slots(old.slots, slots),
+                              max(old.edges, sensed_edges, WARM_UP_EDGES) if slots else 0,
+                              old.bounded or any(_bounded(o) for o in tick.obstacles), pairs))
+        self._fallback_qp().prepare(tick, obstacle_slots)
+        self._prepared = True
+        return time.perf_counter() - t0
 
     def reset(self) -> None:
         self._duals = None
+        if self._qp is not None:
+            self._qp.reset()
+
+    def forget_duals(self) -> None:
+        self._duals = None
+        if self._qp is not None:
+            self._qp.forget_duals()
 
     # ----------------------------------------------------------- subclass API
     def select(self, tick: Tick) -> Selection:
@@ -174,8 +265,11 @@ class NLPAvoidance(AvoidanceMethod):
                 f = _add_terms(f, expr)
         g_all = ca.vertcat(*g, *obstacle_g, *pair_g)
         nlp = {"x": w, "p": ca.vertcat(q, op, pp), "f": f, "g": g_all}
+        self.builds += 1
+        self._stop = _Deadline(lay.nz, int(g_all.numel()))
         self._solver = ca.nlpsol(f"mpc_{self.name.replace('-', '_')}", "ipopt", nlp,
-                                 ipopt_options(prob.config.max_iter))
+                                 {**ipopt_options(prob.config.max_iter),
+                                  "iteration_callback": self._stop})
         self._structure = st
         self._npar = npar
         self._duals = None
@@ -209,8 +303,15 @@ class NLPAvoidance(AvoidanceMethod):
         bounded = any(_bounded(tick.obstacles[o]) for _, o in combos)
         st = self._structure
         build = 0.0
-        if (st is None or need > st.slots or edges > st.edges or (bounded and not st.bounded)
-                or not set(pairs) <= set(st.pairs)):
+        misfit = (st is None or need > st.slots or edges > st.edges
+                  or (bounded and not st.bounded) or not set(pairs) <= set(st.pairs))
+        if misfit and self._prepared:
+            # Sized at warm-up and still too small: no rebuild on the control path.
+            out = self._fallback_qp().solve(tick)
+            out.status = (f"{out.status} (polyhedral QP plan: the {self.name} problem sized at "
+                          "warm-up has no room for this tick's obstacles / pairs)")
+            return out
+        if misfit:
             old = st or Structure(0, 0, False, ())
             # Reserve generously so that rebuilds (an IPOPT rebuild costs ticks) stay rare: the
             # pair set only grows, at least one obstacle slot once any obstacle is in reach, and the
@@ -240,23 +341,52 @@ class NLPAvoidance(AvoidanceMethod):
         )
         if self._duals is not None and tick.warm_from_solution:
             args["lam_x0"], args["lam_g0"] = self._duals
+        # The budget is for solving: a construction (none in flight after warm_up) extends it.
+        deadline = tick.deadline + build
+        assert self._stop is not None
+        now = time.perf_counter()
+        self._stop.deadline = now + NLP_SHARE * (deadline - now) if math.isfinite(deadline) \
+            else math.inf
         sol = self._solver(**args)
         stats = self._solver.stats()
         status = str(stats.get("return_status", "unknown"))
+        truncated = status in CUT_SHORT
         ok = bool(stats.get("success", False)) or status in (
             "Solve_Succeeded", "Solved_To_Acceptable_Level")
         z = np.asarray(sol["x"]).ravel()
         if np.all(np.isfinite(z)):
             self._duals = (np.asarray(sol["lam_x"]).ravel(), np.asarray(sol["lam_g"]).ravel())
         else:
-            ok = False
+            ok = truncated = False
             self._duals = None
-        if ok and self.kind == "barrier":
+        iterations = int(stats.get("iter_count", 0))
+        if truncated:
+            x = self.plan_states(tick, z[: lay.nu].reshape(lay.c, n, 3))
+            slack = (1.0 - TRUNCATED_MARGIN_FRACTION) * prob.config.avoidance_params.margin
+            if min_l(prob, tick, x, combos, pairs) >= -slack:
+                ok = True
+                status = f"{status}, cut short after {iterations} iterations"
+            elif deadline - time.perf_counter() < MIN_QP_S:
+                # One IPOPT iteration can outlast the share it was given: then no QP either, the
+                # controller's fallback flies.
+                ok = False
+                status = (f"{status} after {iterations} iterations, iterate unusable and no time "
+                          "left for the QP plan")
+            else:
+                # Out of time with an iterate too close to something: the QP's plan, in what
+                # is left of the budget.
+                out = self._fallback_qp().solve(tick)
+                out.status = (f"{out.status} (polyhedral QP plan: IPOPT {status} after "
+                              f"{iterations} iterations with an unusable iterate)")
+                out.iterations += iterations
+                out.build_time_s += build
+                return out
+        elif ok and self.kind == "barrier":
             ok, status = self._check_barrier(z, tick, combos, pairs, status)
         return MethodOutput(
             u_blocks=z[: lay.nu].reshape(lay.c, n, 3), ok=ok, status=f"ipopt: {status}",
-            iterations=int(stats.get("iter_count", 0)), build_time_s=build,
-            n_obstacle_terms=len(combos), n_pair_terms=len(pairs),
+            iterations=iterations, build_time_s=build,
+            n_obstacle_terms=len(combos), n_pair_terms=len(pairs), truncated=truncated,
         )
 
     def reserve_pairs(self, tick: Tick) -> tuple[tuple[int, int], ...]:
