@@ -2,12 +2,21 @@
 
 The FormationMPC object is created and used from that thread only (CasADi objects are not
 shared between threads). Rebuilding for a new vehicle set or a new configuration happens in the
-same job as the next solve, so a rebuild is subject to the same deadline as a solve.
+same job as the next solve, so a rebuild is subject to the same deadline as a solve; the rebuild
+runs the solver's ``warm_up`` (sized for the worst case, so later ticks never rebuild), and
+``prepare`` does the same ahead of time, off any deadline.
+
+Every solve gets a time budget below the tick's deadline (``SOLVE_SHARE`` of it, at most the
+configuration's own ``solve_budget_s``), so the solvers stop in time and hand back their best
+checked plan instead of a late one.
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
+import gc
+import math
 import os
 import signal
 import time
@@ -29,6 +38,18 @@ class Solver(Protocol):
 
 
 SolverFactory = Callable[[MPCConfig, FormationSpec], Solver]
+
+
+#: Share of the loop's deadline a solve may use (the rest covers the hand-over to the loop).
+SOLVE_SHARE = 0.75
+
+
+def solve_budget(config: MPCConfig, deadline_s: float) -> MPCConfig:
+    """``config`` with a time budget inside ``deadline_s`` unless it sets its own."""
+    if config.time_budget_s is not None or not math.isfinite(deadline_s) or deadline_s <= 0:
+        return config
+    return dataclasses.replace(config,
+                               time_budget_s=min(config.solve_budget_s, SOLVE_SHARE * deadline_s))
 
 
 def default_solver_factory(config: MPCConfig, formation: FormationSpec) -> Solver:
@@ -67,21 +88,52 @@ class SolverWorker:
         self._pending: Future[SolveOutcome] | None = None
         self.rebuilds = 0
         self._late: Future[SolveOutcome] | None = None
+        self._frozen = False
 
     @property
     def busy(self) -> bool:
         """A previous (late) job is still running in the thread."""
         return self._pending is not None and not self._pending.done()
 
-    def _run(self, req: SolveRequest) -> SolveOutcome:
+    def _ensure(self, req: SolveRequest, deadline_s: float) -> bool:
+        """Build (and warm up) the solver for ``req`` unless it is built; True if it was."""
+        if self._solver is not None and self._key == req.key:
+            return False
+        self._solver = self._factory(solve_budget(req.config, deadline_s), req.formation)
+        self._key = req.key
+        self.rebuilds += 1
+        warm_up = getattr(self._solver, "warm_up", None)
+        if warm_up is not None:
+            warm_up(req.x0, req.u_prev, req.ref_pos, req.ref_vel, req.obstacles)
+        if not self._frozen:
+            # What is alive now (the service's modules, the built solver) stays alive: freezing it
+            # keeps the collector's full passes from walking it during later solves.
+            gc.freeze()
+            self._frozen = True
+        return True
+
+    def _prepare(self, req: SolveRequest, deadline_s: float) -> str | None:
+        try:
+            self._ensure(req, deadline_s)
+        except Exception as exc:  # reported; the next solve retries the build
+            self._solver = None
+            self._key = None
+            return f"{type(exc).__name__}: {exc}"
+        return None
+
+    async def prepare(self, req: SolveRequest, deadline_s: float) -> str | None:
+        """Build and warm up the solver for ``req`` ahead of flight, off any deadline (e.g. while
+        a mission prepares); None when ready, else why not."""
+        loop = asyncio.get_running_loop()
+        return await asyncio.wrap_future(self._executor.submit(self._prepare, req, deadline_s),
+                                         loop=loop)
+
+    def _run(self, req: SolveRequest, deadline_s: float = math.inf) -> SolveOutcome:
         rebuilt = False
         t0 = time.perf_counter()
         try:
-            if self._solver is None or self._key != req.key:
-                self._solver = self._factory(req.config, req.formation)
-                self._key = req.key
-                self.rebuilds += 1
-                rebuilt = True
+            rebuilt = self._ensure(req, deadline_s)
+            assert self._solver is not None
             result = self._solver.solve(req.x0, req.u_prev, req.ref_pos, req.ref_vel,
                                         req.obstacles, None if rebuilt else req.warm)
             if "interrupt" in str(result.status).lower():
@@ -98,7 +150,7 @@ class SolverWorker:
     async def solve(self, req: SolveRequest, deadline_s: float) -> SolveOutcome | None:
         """Outcome, or None when the deadline passed (the job keeps running; see ``busy``)."""
         loop = asyncio.get_running_loop()
-        fut = self._executor.submit(self._run, req)
+        fut = self._executor.submit(self._run, req, deadline_s)
         self._pending = fut
         wrapped = asyncio.wrap_future(fut, loop=loop)
         try:
