@@ -2,8 +2,11 @@
 
     python -m bench.mpc [--quick] [--out DIR] [--methods m1,m2]
 
-1. Fig. 7: per-tick solve time (wall clock around ``FormationMPC.solve``, median and p95 over the
-   warm-started ticks of a short closed loop on Case 2) against the number of drones (4, 8, 16,
+Every row reports the tails first: max, p99, then the median (the loop's deadline at 10 Hz is
+100 ms; the solvers' default budget is 50 ms, MPCConfig.time_budget_s).
+
+1. Fig. 7: per-tick solve time (wall clock around ``FormationMPC.solve``, max, p99 and median over
+   the warm-started ticks of a short closed loop on Case 2) against the number of drones (4, 8, 16,
    32), the control horizon (5, 10, 20, 40 with K = max(20, C)) and the number of obstacles
    (0, 4, 8, 16, 32), for every avoidance method. A combination whose first (cold) solve already
    exceeds the probe budget is skipped and reported as such.
@@ -103,13 +106,20 @@ def _with_obstacles(base: Scenario, m: int, seed: int = 0) -> Scenario:
 
 
 def _stats(times: list[float], warmup: int) -> dict[str, float]:
+    """Tails first: a 10 Hz loop lives by its worst tick (deadline 100 ms at 10 Hz)."""
     ms = np.asarray(times[warmup:] or times, dtype=float) * 1e3
-    return {"median_ms": float(np.median(ms)), "p95_ms": float(np.percentile(ms, 95)),
-            "max_ms": float(ms.max()), "ticks": int(ms.size)}
+    return {"max_ms": float(ms.max()), "p99_ms": float(np.percentile(ms, 99)),
+            "p95_ms": float(np.percentile(ms, 95)), "median_ms": float(np.median(ms)),
+            "over_100ms": int(np.sum(ms > 100.0)), "ticks": int(ms.size)}
+
+
+def _tails(e: dict[str, Any]) -> str:
+    return f"max {e['max_ms']:.1f} / p99 {e['p99_ms']:.1f} / median {e['median_ms']:.1f} ms"
 
 
 def _time_ticks(scenario: Scenario, ticks: int, probe_s: float) -> dict[str, Any]:
-    """Median/p95 per-tick solve time over a short warm-started closed loop, or a skip note."""
+    """Max/p99/median per-tick solve time over a short warm-started closed loop, or a skip
+    note."""
     ctrl = TimedMPC(scenario)
     pos, vel = scenario.reference.sample(scenario.mpc.dt * np.arange(scenario.mpc.horizon + 1))
     t0 = time.perf_counter()
@@ -160,7 +170,7 @@ def fig7(methods: list[str], ticks: int, probe_s: float, drones: tuple[int, ...]
 def _short(entry: dict[str, Any]) -> str:
     if "skipped" in entry:
         return "skipped: " + entry["skipped"]
-    return (f"median {entry['median_ms']:.1f} ms, p95 {entry['p95_ms']:.1f} ms "
+    return (f"{_tails(entry)} "
             f"({entry['obstacle_terms_mean']:.0f} obstacle / {entry['pair_terms_mean']:.0f} pair "
             "terms per tick)")
 
@@ -277,8 +287,10 @@ def baseline(methods: list[str], ticks: int) -> dict[str, Any]:
             entry[method] = stats
         out[str(n)] = entry
         line = ", ".join(f"{m} x{entry[m]['speedup']:.0f}" for m in methods)
-        print(f"  N = {n}: naive Opti+IPOPT median {entry['naive-opti']['median_ms']:.0f} ms; "
+        print(f"  N = {n}: naive Opti+IPOPT {_tails(entry['naive-opti'])}; median "
               f"speed-up: {line}", flush=True)
+        for method in methods:
+            print(f"    {method:>14}: {_tails(entry[method])}", flush=True)
     return out
 
 
@@ -289,11 +301,13 @@ def whole_runs(methods: list[str]) -> dict[str, Any]:
         t0 = time.perf_counter()
         result = simulate(scenario)
         wall = time.perf_counter() - t0
-        out[method] = {"wall_s": wall, "completed": result.metrics["completed"],
+        times = result.solve_times_s[np.isfinite(result.solve_times_s)]
+        out[method] = {**_stats(list(times), warmup=0), "wall_s": wall,
+                       "completed": result.metrics["completed"],
                        "collisions": result.metrics["collisions"],
                        "ticks": result.metrics["ticks"]}
-        print(f"  {method:>14}: {wall:.2f} s for {result.metrics['ticks']} ticks "
-              f"(completed {result.metrics['completed']}, "
+        print(f"  {method:>14}: {_tails(out[method])}; {wall:.2f} s for "
+              f"{result.metrics['ticks']} ticks (completed {result.metrics['completed']}, "
               f"collisions {result.metrics['collisions']})", flush=True)
     return out
 
@@ -303,16 +317,17 @@ def whole_runs(methods: list[str]) -> dict[str, Any]:
 def _table(title: str, sweep: dict[str, dict[str, dict[str, Any]]], key: str) -> str:
     methods = list(sweep)
     xs = list(next(iter(sweep.values()))) if sweep else []
-    head = f"{key:>6} | " + " | ".join(f"{m:>22}" for m in methods)
+    head = f"{key:>6} | " + " | ".join(f"{m:>24}" for m in methods)
     lines = [title, head, "-" * len(head)]
     for x in xs:
         cells = []
         for m in methods:
             e = sweep[m][x]
-            cells.append(f"{'skipped':>22}" if "skipped" in e
-                         else f"{e['median_ms']:>9.1f} / {e['p95_ms']:>8.1f} ms")
+            tails = f"{e['max_ms']:>7.1f} /{e['p99_ms']:>6.1f} /{e['median_ms']:>6.1f} ms" \
+                if "skipped" not in e else ""
+            cells.append(f"{'skipped':>24}" if "skipped" in e else tails)
         lines.append(f"{x:>6} | " + " | ".join(cells))
-    lines.append("(median / p95 per tick; skipped = first solve over the probe budget)")
+    lines.append("(max / p99 / median per tick; skipped = first solve over the probe budget)")
     return "\n".join(lines)
 
 
@@ -327,19 +342,19 @@ def plot(sweeps: dict[str, Any], path: Path) -> None:
               ("obstacles", "number of obstacles M"))
     for ax, (key, label) in zip(axes, panels, strict=True):
         for method, entries in sweeps[key].items():
-            pts = [(float(x), e["median_ms"], e["p95_ms"]) for x, e in entries.items()
+            pts = [(float(x), e["median_ms"], e["max_ms"]) for x, e in entries.items()
                    if "skipped" not in e]
             if not pts:
                 continue
-            x, med, p95 = map(np.array, zip(*pts, strict=True))
+            x, med, top = map(np.array, zip(*pts, strict=True))
             ax.plot(x, med, "o-", label=method)
-            ax.fill_between(x, med, p95, alpha=0.15)
+            ax.fill_between(x, med, top, alpha=0.15)
         ax.set_xlabel(label)
         ax.set_ylabel("solve time per tick (ms)")
         ax.set_yscale("log")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
-    fig.suptitle("Fig. 7: MPC runtime (Case 2, median; band up to p95)")
+    fig.suptitle("Fig. 7: MPC runtime (Case 2, median; band up to the max)")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 

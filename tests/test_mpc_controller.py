@@ -190,3 +190,45 @@ def test_warm_up_builds_ahead_and_forgets_its_plan(method):
     # Same problem from the same start (zero duals, initial OSQP rho): the same plan, to the
     # solver's tolerance (warm_up reserves more, inactive, rows than a cold first solve needs).
     np.testing.assert_allclose(first.u, cold.u, atol=1e-3)
+
+
+@pytest.mark.parametrize("method", AVOIDANCE_METHODS)
+def test_a_solve_out_of_time_returns_a_finite_plan_and_says_so(method):
+    """A budget far below one solver iteration: the solver stops, and the result is a finite plan
+    (its checked last iterate, the QP's plan or the fallback) with a status that says so."""
+    cfg = MPCConfig(avoidance=method)
+    mpc = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
+    x = np.zeros((4, 6))
+    x[:, :3] = SQUARE
+    x[:, 2] = -10.0
+    x[:, 3] = 2.0
+    ref_pos, ref_vel = reference(cfg.horizon, speed=2.0)
+    obstacles = [Cylinder("pillar", (6.0, 1.5), 0.6)]
+    mpc.warm_up(x, np.zeros((4, 3)), ref_pos, ref_vel, obstacles)
+    first = mpc.solve(x, np.zeros((4, 3)), ref_pos, ref_vel, obstacles, budget_s=math.inf)
+    assert first.success and not first.truncated
+    cut = mpc.solve(x, first.u[0], ref_pos, ref_vel, obstacles, warm=first, budget_s=1e-9)
+    assert cut.truncated
+    assert np.all(np.isfinite(cut.u)) and np.all(np.isfinite(cut.x))
+    assert any(word in cut.status for word in ("cut short", "User_Requested_Stop", "no time"))
+    if cut.success:
+        assert "truncated at the time budget, plan checked" in cut.status
+    else:
+        assert "fallback" in cut.status
+
+
+def test_time_budget_is_validated_and_defaults_from_dt():
+    assert MPCConfig(dt=0.1).solve_budget_s == pytest.approx(0.05)
+    assert MPCConfig(dt=0.1, time_budget_s=0.02).solve_budget_s == 0.02
+    assert MPCConfig(time_budget_s=math.inf).solve_budget_s == math.inf
+    for bad in (0.0, -1.0, math.nan, "fast", True):
+        with pytest.raises(ConfigError, match=r"MPCConfig\.time_budget_s"):
+            MPCConfig(time_budget_s=bad)  # type: ignore[arg-type]
+    mpc = FormationMPC(MPCConfig(), FormationSpec(offsets=SQUARE))
+    x = np.zeros((4, 6))
+    x[:, :3] = SQUARE
+    ref_pos, ref_vel = reference(20)
+    with pytest.raises(ConfigError, match="budget_s"):
+        mpc.solve(x, np.zeros((4, 3)), ref_pos, ref_vel, budget_s=0.0)
+    with pytest.raises(ConfigError, match="obstacle_slots"):
+        mpc.warm_up(x, np.zeros((4, 3)), ref_pos, ref_vel, obstacle_slots=-1)

@@ -7,6 +7,8 @@ error below FINAL_ERROR_M and keep the RMS formation error over the whole run be
 (the formation is broken only to avoid obstacles, as in the paper).
 """
 
+import math
+
 import pytest
 
 from service.mpc import AVOIDANCE_METHODS
@@ -34,7 +36,10 @@ RUNS = [
 @pytest.fixture(scope="module", params=RUNS)
 def run(request):
     case, method, formation = request.param
-    scenario = load_scenario(case, avoidance=method, formation=formation)
+    # No solve budget: these check what each method flies, not how fast this machine is (with
+    # the default budget a loaded machine cuts solves short and flies checked partial plans).
+    scenario = load_scenario(case, avoidance=method, formation=formation,
+                             time_budget_s=math.inf)
     return scenario, simulate(scenario)
 
 

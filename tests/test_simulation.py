@@ -1,6 +1,7 @@
 """Plant integration and the closed loop's fallbacks (shifted plan, then braking, never NaN)."""
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -146,3 +147,44 @@ def test_a_refused_solve_is_a_failure_not_a_crash(short_case2) -> None:
     assert set(result.fallbacks) == {"braking"}
     assert all(s.startswith("refused") for s in result.statuses)
     assert result.metrics["collisions"] >= 1 and not result.metrics["completed"]
+
+
+class BuildCounting(FormationMPC):
+    """FormationMPC remembering how many solver builds warm_up left behind."""
+
+    after_warm_up: int | None = None
+
+    def warm_up(self, *args, **kwargs):
+        result = super().warm_up(*args, **kwargs)
+        self.after_warm_up = self.builds
+        return result
+
+
+@pytest.mark.parametrize(("case", "method"), [("case2", "polyhedral"),
+                                              ("case2", "penalty-linear"),
+                                              ("case2", "log-barrier"),
+                                              ("crossing", "polyhedral")])
+def test_no_solver_is_built_in_flight_after_warm_up(case, method) -> None:
+    scenario = load_scenario(case, avoidance=method)
+    if case == "crossing":
+        scenario = dataclasses.replace(scenario, duration_s=15.0)  # the squares have met by then
+    ctrl = BuildCounting(scenario.mpc, scenario.formation)
+    simulate(scenario, controller=ctrl)
+    assert ctrl.after_warm_up is not None and ctrl.after_warm_up >= 1
+    assert ctrl.builds == ctrl.after_warm_up
+
+
+@pytest.mark.slow
+def test_penalty_linear_crosses_without_collision() -> None:
+    """The half-space backstop keeps the penalty method clear where the penalty alone collided
+    (4 collisions on crossing without it)."""
+    scenario = load_scenario("crossing", avoidance="penalty-linear", time_budget_s=math.inf)
+    m = simulate(scenario).metrics
+    assert m["collisions"] == 0, m
+    assert m["min_separation_m"] >= 2 * scenario.mpc.avoidance_params.r_drone, m
+    bare = load_scenario("crossing", avoidance="penalty-linear", time_budget_s=math.inf,
+                         duration_s=20.0)
+    bare = dataclasses.replace(bare, mpc=dataclasses.replace(
+        bare.mpc, avoidance_params=dataclasses.replace(bare.mpc.avoidance_params,
+                                                       penalty_backstop=False)))
+    assert simulate(bare).metrics["collisions"] > 0  # what the backstop is for

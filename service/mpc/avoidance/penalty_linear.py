@@ -37,6 +37,8 @@ collide, which the result reports.
 from __future__ import annotations
 
 import dataclasses
+import math
+import time
 
 import numpy as np
 
@@ -46,6 +48,8 @@ from .base import AvoidanceMethod
 from .geometry import obstacle_halfspaces, pair_normals, predicted_clearance
 
 RAY_SAMPLES = 64
+#: Share of the budget the QP without rows may use when the backstop is on.
+FREE_SHARE = 0.4
 
 
 def closest_approach(obstacle: Obstacle, p: np.ndarray, v: np.ndarray, horizon_s: float) -> float:
@@ -179,6 +183,10 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
         combos, pairs = self.active(tick)
         grad = self.penalty_gradient(tick, combos, pairs)
         free = dataclasses.replace(tick, q=tick.q + grad, obstacle_pairs=(), pairs=())
+        if self._guarded is not None and math.isfinite(tick.deadline):
+            # Leave the backstop QP its share of the budget.
+            now = time.perf_counter()
+            free = dataclasses.replace(free, deadline=now + FREE_SHARE * (tick.deadline - now))
         out = self._qp.solve(free)
         if self._guarded is not None and (not out.ok or not self._clear(tick, out.u_blocks)):
             # The penalty did not keep the plan R_drone + margin clear: the backstop QP.
