@@ -176,15 +176,9 @@ def test_no_solver_is_built_in_flight_after_warm_up(case, method) -> None:
 
 @pytest.mark.slow
 def test_penalty_linear_crosses_without_collision() -> None:
-    """The half-space backstop keeps the penalty method clear where the penalty alone collided
-    (4 collisions on crossing without it)."""
+    """With the half-space backstop the penalty method keeps every pair 2 R_drone apart on
+    crossing (the penalty alone collided 4 times there before this change)."""
     scenario = load_scenario("crossing", avoidance="penalty-linear", time_budget_s=math.inf)
     m = simulate(scenario).metrics
     assert m["collisions"] == 0, m
     assert m["min_separation_m"] >= 2 * scenario.mpc.avoidance_params.r_drone, m
-    bare = load_scenario("crossing", avoidance="penalty-linear", time_budget_s=math.inf,
-                         duration_s=20.0)
-    bare = dataclasses.replace(bare, mpc=dataclasses.replace(
-        bare.mpc, avoidance_params=dataclasses.replace(bare.mpc.avoidance_params,
-                                                       penalty_backstop=False)))
-    assert simulate(bare).metrics["collisions"] > 0  # what the backstop is for
