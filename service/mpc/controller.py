@@ -31,6 +31,7 @@ CONTACT_TOL = 1e-3
 #: certify it, so the controller checks it.
 TRUNCATED_MARGIN_FRACTION = 0.5
 TRUNCATED_SPEED_TOL = 0.02
+TRUNCATED_BOX_TOL_M = 0.01
 
 
 class FormationMPC:
@@ -246,12 +247,18 @@ class FormationMPC:
     def _check_truncated(self, x: np.ndarray, clearance_m: float,
                          status: str) -> tuple[bool, str]:
         """Accept the plan of a solve cut short only if it keeps the speed box (within
-        TRUNCATED_SPEED_TOL) and, for the hard methods, TRUNCATED_MARGIN_FRACTION of the margin
+        TRUNCATED_SPEED_TOL), the position box (within TRUNCATED_BOX_TOL_M) and, for the hard
+        methods, TRUNCATED_MARGIN_FRACTION of the margin
         to every obstacle and drone in the problem."""
         cfg = self.config
         speed = float(np.max(np.abs(x[1:, :, 3:]), initial=0.0))
         if speed > cfg.limits.v_max * (1.0 + TRUNCATED_SPEED_TOL):
             return False, f"{status}; truncated plan exceeds v_max ({speed:.2f} m/s)"
+        pos = x[1:, :, :3]
+        lo = np.array(cfg.limits.p_min) - TRUNCATED_BOX_TOL_M
+        hi = np.array(cfg.limits.p_max) + TRUNCATED_BOX_TOL_M
+        if np.any(pos < lo) or np.any(pos > hi):
+            return False, f"{status}; truncated plan leaves the position box"
         need = TRUNCATED_MARGIN_FRACTION * cfg.avoidance_params.margin
         if self.method.hard and clearance_m < need:
             return False, (f"{status}; truncated plan too close (clearance {clearance_m:.3f} m "

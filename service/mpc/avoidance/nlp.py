@@ -54,9 +54,9 @@ TRUNCATED_MARGIN_FRACTION = 0.5
 #: tick that needs more flies the QP's plan.
 WARM_UP_EDGES = 4
 NLP_WARM_UP_SLOTS = 2
-#: IPOPT return statuses of a solve stopped before convergence (last iterate returned).
-CUT_SHORT = ("User_Requested_Stop", "Maximum_Iterations_Exceeded", "Maximum_WallTime_Exceeded",
-             "Maximum_CpuTime_Exceeded")
+#: IPOPT return statuses of a solve stopped by the time budget (last iterate returned). The
+#: iteration cap (MPCConfig.max_iter) stays a failure: a cap is a choice, not the clock.
+CUT_SHORT = ("User_Requested_Stop", "Maximum_WallTime_Exceeded", "Maximum_CpuTime_Exceeded")
 
 
 class _Deadline(ca.Callback):

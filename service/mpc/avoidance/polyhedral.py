@@ -75,8 +75,9 @@ OSQP_SETTINGS = dict(
     rho=OSQP_RHO, verbose=False, eps_abs=1e-4, eps_rel=1e-4, polishing=False, warm_starting=True,
     max_iter=4000, adaptive_rho=True, check_termination=10,
 )
-#: OSQP statuses of a solve stopped before convergence: its last iterate is a candidate plan.
-CUT_SHORT = ("run time limit reached", "maximum iterations reached")
+#: OSQP status of a solve stopped by the time budget: its last iterate is a candidate plan (the
+#: iteration cap stays a failure).
+CUT_SHORT = ("run time limit reached",)
 #: Seconds kept from the deadline for what follows the QP (plan checks, cost, result).
 POST_SOLVE_S = 0.002
 #: OSQP refuses time_limit <= 0; past the deadline it gets this and stops at once.
