@@ -15,6 +15,7 @@ least R_drone + margin away anyway.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import numpy as np
@@ -29,6 +30,8 @@ from .selection import close_pairs, select, trust_radii
 REPAIR_GAP = 1e-3
 #: Extra clearance (m) the repair QP keeps so that its plan is strictly inside the barrier.
 REPAIR_MARGIN = 0.15
+#: Share of the time left that the repair QP may use.
+REPAIR_SHARE = 0.3
 
 
 class LogBarrierAvoidance(NLPAvoidance):
@@ -81,6 +84,10 @@ class LogBarrierAvoidance(NLPAvoidance):
         return u0
 
     def _repair_qp(self, tick: Tick) -> np.ndarray | None:
+        if math.isfinite(tick.deadline):
+            # A share of the budget only: IPOPT still has to run from this guess.
+            now = time.perf_counter()
+            tick = dataclasses.replace(tick, deadline=now + REPAIR_SHARE * (tick.deadline - now))
         out = self._repair_method().solve(tick)
         return out.u_blocks.ravel() if out.ok else None
 
