@@ -232,3 +232,22 @@ def test_time_budget_is_validated_and_defaults_from_dt():
         mpc.solve(x, np.zeros((4, 3)), ref_pos, ref_vel, budget_s=0.0)
     with pytest.raises(ConfigError, match="obstacle_slots"):
         mpc.warm_up(x, np.zeros((4, 3)), ref_pos, ref_vel, obstacle_slots=-1)
+
+
+def test_set_formation_swaps_offsets_without_a_rebuild():
+    cfg = MPCConfig(avoidance="polyhedral", time_budget_s=math.inf)
+    mpc = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
+    x = np.zeros((4, 6))
+    x[:, :3] = SQUARE
+    ref_pos, ref_vel = reference(cfg.horizon)
+    mpc.warm_up(x, np.zeros((4, 3)), ref_pos, ref_vel)
+    builds = mpc.builds
+    wide = FormationSpec(offsets=2.0 * SQUARE)
+    mpc.set_formation(wide)
+    res = mpc.solve(x, np.zeros((4, 3)), ref_pos, ref_vel)
+    fresh = FormationMPC(cfg, wide).solve(x, np.zeros((4, 3)), ref_pos, ref_vel)
+    assert mpc.builds == builds
+    assert res.success and fresh.success
+    np.testing.assert_allclose(res.x[-1, :, :3], fresh.x[-1, :, :3], atol=1e-2)
+    with pytest.raises(ConfigError, match="same drone count"):
+        mpc.set_formation(FormationSpec(offsets=SQUARE[:3]))

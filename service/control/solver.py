@@ -27,7 +27,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from service.mpc import FormationMPC, FormationSpec, MPCConfig, MPCResult
+from service.mpc import ConfigError, FormationMPC, FormationSpec, MPCConfig, MPCResult
 
 
 class Solver(Protocol):
@@ -89,6 +89,7 @@ class SolverWorker:
         self.rebuilds = 0
         self._late: Future[SolveOutcome] | None = None
         self._frozen = False
+        self._config: MPCConfig | None = None
 
     @property
     def busy(self) -> bool:
@@ -99,8 +100,20 @@ class SolverWorker:
         """Build (and warm up) the solver for ``req`` unless it is built; True if it was."""
         if self._solver is not None and self._key == req.key:
             return False
+        swap = getattr(self._solver, "set_formation", None)
+        if swap is not None and req.config == self._config:
+            # Same configuration, new offsets (e.g. taking off -> flying): no rebuild needed,
+            # which would cost this tick its deadline.
+            try:
+                swap(req.formation)
+            except ConfigError:
+                pass
+            else:
+                self._key = req.key
+                return False
         self._solver = self._factory(solve_budget(req.config, deadline_s), req.formation)
         self._key = req.key
+        self._config = req.config
         self.rebuilds += 1
         warm_up = getattr(self._solver, "warm_up", None)
         if warm_up is not None:

@@ -71,6 +71,20 @@ class FormationMPC:
         self._hold = None
         self.method.reset()
 
+    def set_formation(self, formation: FormationSpec) -> None:
+        """Fly another formation of the same fleet without a rebuild: the offsets only enter the
+        per-tick targets, so the built problem stays valid when N and the consensus graph stay
+        the same (else ConfigError). The warm start is kept (same vehicles, same dynamics)."""
+        if not isinstance(formation, FormationSpec):
+            raise ConfigError(f"formation must be a FormationSpec, got {type(formation).__name__}")
+        if formation.n != self.formation.n or formation.edges != self.formation.edges:
+            raise ConfigError(
+                f"set_formation needs the same drone count and consensus graph (N = "
+                f"{self.formation.n}, edges {self.formation.edges}); got N = {formation.n}, "
+                f"edges {formation.edges}: build a new controller instead"
+            )
+        self.formation = formation
+
     @property
     def builds(self) -> int:
         """Solver constructions so far (warm-up included); none should happen in flight."""

@@ -1,0 +1,70 @@
+"""SolverWorker: the solve budget inside the tick deadline, warm-up on a build, no rebuild for
+new offsets of the same fleet."""
+
+import asyncio
+import math
+from typing import ClassVar
+
+import numpy as np
+
+from service.control.solver import SOLVE_SHARE, SolveRequest, SolverWorker, solve_budget
+from service.mpc import FormationMPC, FormationSpec, MPCConfig
+
+SQUARE = np.array([[1.5, 1.5, 0.0], [1.5, -1.5, 0.0], [-1.5, -1.5, 0.0], [-1.5, 1.5, 0.0]])
+
+
+def test_budget_fits_the_deadline_unless_the_config_sets_one() -> None:
+    cfg = MPCConfig()
+    assert solve_budget(cfg, 0.08).time_budget_s == min(cfg.solve_budget_s, SOLVE_SHARE * 0.08)
+    assert solve_budget(cfg, 0.02).time_budget_s == SOLVE_SHARE * 0.02
+    own = MPCConfig(time_budget_s=0.5)
+    assert solve_budget(own, 0.02) is own
+    assert solve_budget(cfg, math.inf) is cfg
+
+
+class Recording(FormationMPC):
+    made: ClassVar[list["Recording"]] = []
+
+    def __init__(self, config: MPCConfig, formation: FormationSpec) -> None:
+        super().__init__(config, formation)
+        self.warmed = 0
+        Recording.made.append(self)
+
+    def warm_up(self, *args, **kwargs):
+        self.warmed += 1
+        return super().warm_up(*args, **kwargs)
+
+
+def request(offsets: np.ndarray, cfg: MPCConfig) -> SolveRequest:
+    x0 = np.zeros((4, 6))
+    x0[:, :3] = SQUARE
+    ref_pos = np.zeros((cfg.horizon + 1, 3))
+    ref_pos[:, 0] = np.linspace(0.0, 2.0, cfg.horizon + 1)
+    ref_vel = np.tile([1.0, 0.0, 0.0], (cfg.horizon + 1, 1))
+    return SolveRequest((cfg, (1, 2, 3, 4), offsets.tobytes()), cfg, FormationSpec(offsets=offsets),
+                        x0, np.zeros((4, 3)), ref_pos, ref_vel, (), None)
+
+
+def test_a_build_warms_up_and_new_offsets_reuse_the_solver() -> None:
+    Recording.made = []
+    worker = SolverWorker(Recording)
+    cfg = MPCConfig()
+
+    async def fly() -> None:
+        assert await worker.prepare(request(SQUARE, cfg), 10.0) is None
+        first = await worker.solve(request(SQUARE, cfg), 10.0)
+        assert first is not None and first.result is not None and not first.rebuilt
+        wider = await worker.solve(request(2.0 * SQUARE, cfg), 10.0)
+        assert wider is not None and wider.result is not None and not wider.rebuilt
+        other = await worker.solve(request(SQUARE, MPCConfig(horizon=15, control_horizon=5)),
+                                   10.0)
+        assert other is not None and other.rebuilt
+
+    try:
+        asyncio.run(fly())
+    finally:
+        worker.close()
+    assert worker.rebuilds == 2
+    assert [m.warmed for m in Recording.made] == [1, 1]
+    # The first solver got a budget inside the 10 s deadline: the configuration's own 50 ms.
+    assert Recording.made[0].config.time_budget_s == cfg.solve_budget_s
