@@ -123,6 +123,8 @@ class AvoidanceParamsUpdate(BaseModel):
     sensing_range: float | None = Field(None, gt=0)
     trust_region: float | None = Field(None, gt=0, description="polyhedral method: per-axis "
                                        "trust region around the linearisation point, m")
+    penalty_backstop: bool | None = Field(None, description="penalty-linear: keep the polyhedral "
+                                          "half-spaces as hard rows under the penalty")
 
 
 class ControllerUpdate(BaseModel):
