@@ -116,6 +116,7 @@ def run_simulate(args: argparse.Namespace) -> int:
             formation=args.formation,
             horizon=args.horizon,
             control_horizon=args.control_horizon,
+            time_budget_s=None if args.time_budget is None else args.time_budget / 1e3,
         )
     except ScenarioError as err:
         if err.key == "name":
@@ -162,6 +163,16 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _budget_ms(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected milliseconds or inf, got {text!r}") from None
+    if not value > 0:  # also refuses nan
+        raise argparse.ArgumentTypeError(f"must be > 0 ms (inf: no limit), got {text}")
+    return value
+
+
 def add_simulate_parser(subparsers: SubParsers) -> None:
     p = subparsers.add_parser(
         "simulate",
@@ -174,6 +185,8 @@ def add_simulate_parser(subparsers: SubParsers) -> None:
     p.add_argument("--formation", choices=("virtual", "consensus"))
     p.add_argument("--horizon", type=_positive_int, metavar="K", help="prediction horizon K")
     p.add_argument("--control-horizon", type=_positive_int, metavar="C", help="control horizon C")
+    p.add_argument("--time-budget", type=_budget_ms, metavar="MS",
+                   help="wall-clock budget per solve in ms (default 0.6 dt - 10 ms; inf: none)")
     p.add_argument("--json", type=Path, metavar="OUT", help="write metrics and config as JSON")
     p.add_argument("--plot", type=Path, metavar="OUT.png", help="write top and side view PNG")
     p.add_argument("--quiet", action="store_true", help="print nothing; use the exit code")

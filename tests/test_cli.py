@@ -26,10 +26,11 @@ def test_simulate_writes_json_and_plot(tmp_path, capsys) -> None:
 def test_simulate_overrides_reach_the_config(tmp_path, capsys) -> None:
     out = tmp_path / "o.json"
     main(["simulate", "case1", "--formation", "virtual", "--horizon", "12",
-          "--control-horizon", "6", "--json", str(out), "--quiet"])
+          "--control-horizon", "6", "--time-budget", "40", "--json", str(out), "--quiet"])
     assert capsys.readouterr().out == ""
     cfg = json.loads(out.read_text())["config"]["mpc"]
     assert (cfg["formation"], cfg["horizon"], cfg["control_horizon"]) == ("virtual", 12, 6)
+    assert cfg["time_budget_s"] == 0.04
 
 
 @pytest.mark.parametrize(
@@ -40,6 +41,8 @@ def test_simulate_overrides_reach_the_config(tmp_path, capsys) -> None:
         (["simulate", "case2", "--formation", "blob"], "blob", "consensus"),
         (["simulate", "case2", "--horizon", "0"], "--horizon", ">= 1"),
         (["simulate", "case2", "--horizon", "5", "--control-horizon", "9"], "control_horizon", ""),
+        (["simulate", "case2", "--time-budget", "0"], "--time-budget", "> 0 ms"),
+        (["simulate", "case2", "--time-budget", "soon"], "--time-budget", "milliseconds"),
         (["launch"], "launch", "simulate"),
         ([], "required", "COMMAND"),
     ],
