@@ -20,14 +20,15 @@ linearisation point; only pairs and obstacles that can come into contact get row
 Structure: the matrices are built once; obstacle slots (the same count per drone) and the pair set
 are reserved, inactive rows get infinite bounds, and per tick only q, l, u and A's values change
 (``update(q=, l=, u=, Ax=)``). ``prepare`` (FormationMPC.warm_up) reserves selection.WARM_UP_SLOTS
-slots per drone and every pair of the fleet before flight, so that the structure does not change in
-flight; it is rebuilt only when more slots or a pair outside the reserve are needed (counted in
-``builds``).
+slots per drone and the pairs of selection.warm_up_pairs before flight, so that the structure does
+not change in flight. A pair outside the reserve is kept apart by a plane through its midpoint, one
+row per drone in free obstacle slots; the problem is rebuilt only when a drone needs more slots
+than reserved (counted in ``builds``). A row keeps its previous normal while the fresh one stays
+within NORMAL_KEEP_DEG (no change of A, so no KKT refactorisation), see solve.
 
 Deadline: OSQP stops at ``time_limit``, set each tick to what is left of the tick's deadline (OSQP
-counts the refactorisation of ``update(Ax=)`` in it). A solve stopped by its time or iteration
-limit returns its last iterate marked ``truncated``; the controller checks that plan before using
-it (controller.py).
+counts the refactorisation of ``update(Ax=)`` in it). A solve stopped by it returns its last
+iterate marked ``truncated``; the controller checks that plan before using it (controller.py).
 """
 
 from __future__ import annotations
