@@ -8,6 +8,8 @@ below RMS_ERROR_M, as well as the RMS tracking error (the formation is broken on
 obstacles, as in the paper).
 """
 
+import math
+
 import pytest
 
 from service.mpc import AVOIDANCE_METHODS
@@ -35,7 +37,10 @@ RUNS = [
 @pytest.fixture(scope="module", params=RUNS)
 def run(request):
     case, method, formation = request.param
-    scenario = load_scenario(case, avoidance=method, formation=formation)
+    # No solve budget: these check what each method flies, not how fast this machine is (with
+    # the default budget a loaded machine cuts solves short and flies checked partial plans).
+    scenario = load_scenario(case, avoidance=method, formation=formation,
+                             time_budget_s=math.inf)
     return scenario, simulate(scenario)
 
 

@@ -240,6 +240,8 @@ class AvoidanceParamsUpdate(Input):
     trust_region: float | None = Field(None, gt=0, le=B.DISTANCE_MAX_M,
                                        description="polyhedral method: per-axis "
                                        "trust region around the linearisation point, m")
+    penalty_backstop: bool | None = Field(None, description="penalty-linear: keep the polyhedral "
+                                          "half-spaces as hard rows under the penalty")
 
 
 class ControllerUpdate(Input):

@@ -15,6 +15,8 @@ least R_drone + margin away anyway.
 from __future__ import annotations
 
 import dataclasses
+import math
+import time
 
 import numpy as np
 
@@ -28,6 +30,8 @@ from .selection import close_pairs, select, trust_radii
 REPAIR_GAP = 1e-3
 #: Extra clearance (m) the repair QP keeps so that its plan is strictly inside the barrier.
 REPAIR_MARGIN = 0.15
+#: Share of the time left that the repair QP may use.
+REPAIR_SHARE = 0.3
 
 
 class LogBarrierAvoidance(NLPAvoidance):
@@ -38,6 +42,20 @@ class LogBarrierAvoidance(NLPAvoidance):
     def __init__(self, problem: Problem) -> None:
         super().__init__(problem)
         self._repair: AvoidanceMethod | None = None
+
+    def build_count(self) -> int:
+        return super().build_count() + (self._repair.build_count() if self._repair else 0)
+
+    def prepare(self, tick: Tick, obstacle_slots: int) -> float:
+        t0 = time.perf_counter()
+        super().prepare(tick, obstacle_slots)
+        self._repair_method().prepare(tick, obstacle_slots)
+        return time.perf_counter() - t0
+
+    def forget_duals(self) -> None:
+        super().forget_duals()
+        if self._repair is not None:
+            self._repair.forget_duals()
 
     def select(self, tick: Tick) -> Selection:
         _, combos, pairs, lbx, ubx = select(self.problem, tick)
@@ -66,6 +84,14 @@ class LogBarrierAvoidance(NLPAvoidance):
         return u0
 
     def _repair_qp(self, tick: Tick) -> np.ndarray | None:
+        if math.isfinite(tick.deadline):
+            # A share of the budget only: IPOPT still has to run from this guess.
+            now = time.perf_counter()
+            tick = dataclasses.replace(tick, deadline=now + REPAIR_SHARE * (tick.deadline - now))
+        out = self._repair_method().solve(tick)
+        return out.u_blocks.ravel() if out.ok else None
+
+    def _repair_method(self) -> AvoidanceMethod:
         if self._repair is None:
             from .polyhedral import PolyhedralAvoidance
 
@@ -76,8 +102,7 @@ class LogBarrierAvoidance(NLPAvoidance):
             problem = dataclasses.replace(
                 self.problem, config=dataclasses.replace(cfg, avoidance_params=ap))
             self._repair = PolyhedralAvoidance(problem)
-        out = self._repair.solve(tick)
-        return out.u_blocks.ravel() if out.ok else None
+        return self._repair
 
     def _braking(self, tick: Tick) -> np.ndarray:
         cfg = self.problem.config
