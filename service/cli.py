@@ -46,6 +46,7 @@ _ROWS: tuple[tuple[str, str, str], ...] = (
     ("solve_ms_median", "solve time median", "ms"),
     ("solve_ms_p95", "solve time p95", "ms"),
     ("solve_ms_max", "solve time max", "ms"),
+    ("agent_solve_ms_max_median", "slowest vehicle solve median", "ms"),
     ("solver_failures", "solver failures", "ticks"),
     ("fallbacks_shifted", "fallback: shifted plan", "ticks"),
     ("fallbacks_braking", "fallback: braking", "ticks"),
@@ -65,13 +66,15 @@ def _format(value: Any) -> str:
 
 def metrics_table(metrics: dict[str, Any]) -> str:
     """The metrics as an aligned two-column table with units."""
-    labels = [label for _, label, _ in _ROWS]
+    # Rows of the distributed controller only appear when its metrics are there.
+    rows = [r for r in _ROWS if r[0] != "agent_solve_ms_max_median" or r[0] in metrics]
+    labels = [label for _, label, _ in rows]
     width = max(map(len, labels))
-    values = [_format(metrics.get(key)) for key, _, _ in _ROWS]
+    values = [_format(metrics.get(key)) for key, _, _ in rows]
     value_width = max(map(len, values))
     return "\n".join(
         f"{label:<{width}}  {value:>{value_width}} {unit}".rstrip()
-        for (_, label, unit), value in zip(_ROWS, values, strict=True)
+        for (_, label, unit), value in zip(rows, values, strict=True)
     )
 
 
@@ -101,9 +104,9 @@ def _config_dict(scenario: Any) -> dict[str, Any]:
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    from service.mpc import AVOIDANCE_METHODS
+    from service.mpc import AVOIDANCE_METHODS, ConfigError
     from service.scenario import ScenarioError, load_scenario, scenario_names
-    from service.simulation import simulate
+    from service.simulation import make_controller, simulate
 
     if args.avoidance is not None and args.avoidance not in AVOIDANCE_METHODS:
         raise UsageError(
@@ -127,10 +130,14 @@ def run_simulate(args: argparse.Namespace) -> int:
             f"simulating {scenario.name}: {scenario.n_drones} drones, {len(scenario.obstacles)} "
             f"obstacles, {scenario.mpc.avoidance} avoidance, {scenario.mpc.formation} formation, "
             f"K = {scenario.mpc.horizon}, C = {scenario.mpc.control_horizon}, "
-            f"{scenario.duration_s:g} s",
+            f"{scenario.duration_s:g} s, {args.controller} controller",
             file=sys.stderr,
         )
-    result = simulate(scenario)
+    try:
+        controller = make_controller(scenario, args.controller)
+    except ConfigError as err:
+        raise UsageError(f"--controller {args.controller}: {err}") from None
+    result = simulate(scenario, controller=controller)
     if not args.quiet:
         print(metrics_table(result.metrics))
     if args.json is not None:
@@ -139,6 +146,7 @@ def run_simulate(args: argparse.Namespace) -> int:
             "description": scenario.description,
             "method": scenario.mpc.avoidance,
             "formation": scenario.mpc.formation,
+            "controller": args.controller,
             "config": _config_dict(scenario),
             "metrics": result.metrics,
             **result.metrics,
@@ -172,6 +180,8 @@ def add_simulate_parser(subparsers: SubParsers) -> None:
     p.add_argument("--avoidance", metavar="METHOD",
                    help="explicit | penalty-linear | log-barrier | polyhedral")
     p.add_argument("--formation", choices=("virtual", "consensus"))
+    p.add_argument("--controller", choices=("centralized", "distributed"), default="centralized",
+                   help="one fleet-wide MPC (default) or one QP per vehicle (docs/distributed.md)")
     p.add_argument("--horizon", type=_positive_int, metavar="K", help="prediction horizon K")
     p.add_argument("--control-horizon", type=_positive_int, metavar="C", help="control horizon C")
     p.add_argument("--json", type=Path, metavar="OUT", help="write metrics and config as JSON")

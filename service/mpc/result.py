@@ -44,6 +44,11 @@ class MPCResult:
     dt: float | None = None
     #: Ticks since this plan was solved (0 = solved now; a shifted fallback plan ages by one).
     age: int = 0
+    #: Distributed controller: each vehicle's own solve time (N,) in s (None: one fleet solve).
+    agent_solve_times_s: np.ndarray | None = None
+    #: Distributed controller: vehicles whose solve failed and whose rows of ``u`` / ``x`` are
+    #: their own braking fallback. The plan is still the one to fly (see :meth:`flyable`).
+    braked: tuple[int, ...] = ()
 
     @property
     def horizon(self) -> int:
@@ -52,6 +57,12 @@ class MPCResult:
     @property
     def n_vehicles(self) -> int:
         return int(self.u.shape[1])
+
+    @property
+    def flyable(self) -> bool:
+        """True when the plan may be applied: solved, or a distributed plan in which the failed
+        vehicles already brake in their own corridors while the others fly their solutions."""
+        return bool(self.success or self.braked)
 
     def first_input(self) -> np.ndarray:
         """The input to apply now, (N, 3)."""

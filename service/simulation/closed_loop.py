@@ -16,7 +16,10 @@ Every tick (paper Sec. II-C: ``x(k+1) = A x(k) + B u*(k)``, then solve again):
    counted.
 
 The controller can be replaced (``controller=``) by anything with the ``solve``/``reset``
-interface, which is how the tests inject a failing solver.
+interface, which is how the tests inject a failing solver; :func:`make_controller` builds the
+centralized or the distributed one by name. A distributed result whose failed vehicles already
+brake in their own corridors (``MPCResult.braked``) is flown as it is: only those vehicles brake
+(fallback kind ``agent-braking``), the others fly their solved plans.
 """
 
 from __future__ import annotations
@@ -47,7 +50,10 @@ from .plant import Plant, Trajectory
 if TYPE_CHECKING:
     from service.scenario import Scenario
 
-__all__ = ["Controller", "SimulationResult", "simulate"]
+__all__ = ["CONTROLLERS", "Controller", "SimulationResult", "make_controller", "simulate"]
+
+#: Controller kinds :func:`make_controller` builds.
+CONTROLLERS: tuple[str, ...] = ("centralized", "distributed")
 
 
 class Controller(Protocol):
@@ -86,6 +92,18 @@ class SimulationResult:
     metrics: dict[str, Any] = field(default_factory=dict)
 
 
+def make_controller(scenario: Scenario, kind: str = "centralized") -> Controller:
+    """The scenario's controller: ``centralized`` (one FormationMPC) or ``distributed``
+    (one QP per vehicle, :class:`service.mpc.distributed.DistributedMPC`, local engine)."""
+    if kind == "centralized":
+        return FormationMPC(scenario.mpc, scenario.formation)
+    if kind == "distributed":
+        from service.mpc.distributed import DistributedMPC
+
+        return DistributedMPC(scenario.mpc, scenario.formation)
+    raise ValueError(f"unknown controller {kind!r} (known: {', '.join(CONTROLLERS)})")
+
+
 def simulate(
     scenario: Scenario,
     *,
@@ -112,6 +130,8 @@ def simulate(
     statuses: list[str] = []
     failures = 0
     shifts = 0  # consecutive shifted-plan ticks
+    agent_max = np.full(ticks, np.nan)  # distributed: the slowest vehicle's solve per tick
+    braked_vehicles = 0  # distributed: vehicle-ticks flown on a vehicle's own braking plan
     for k in range(ticks):
         t = k * dt
         x_meas = plant.measure()
@@ -129,9 +149,16 @@ def simulate(
         if result is not None:
             solve_times[k] = result.solve_time_s
             statuses.append(result.status)
-        u = result.first_input() if result is not None and result.success else None
+            if result.agent_solve_times_s is not None and len(result.agent_solve_times_s):
+                agent_max[k] = float(np.max(result.agent_solve_times_s))
+        u = result.first_input() if result is not None and result.flyable else None
         if result is not None and u is not None and np.all(np.isfinite(u)):
             kind, backup, warm, shifts = "none", result, result, 0
+            if result.braked:
+                # Distributed: the failed vehicles brake inside their corridors, the rest fly.
+                failures += 1
+                kind = "agent-braking"
+                braked_vehicles += len(result.braked)
         else:
             failures += 1
             warm = None  # a failed solve is no warm start
@@ -179,6 +206,10 @@ def simulate(
         fallbacks=counts,
     )
     metrics["warm_up_ms"] = 1e3 * warm_up_s
+    if np.any(np.isfinite(agent_max)):
+        metrics["agent_solve_ms_max_median"] = 1e3 * float(np.nanmedian(agent_max))
+        metrics["fallbacks_agent_braking"] = int(counts.get("agent-braking", 0))
+        metrics["agent_braking_vehicle_ticks"] = braked_vehicles
     return SimulationResult(
         scenario=scenario.name,
         method=cfg.avoidance,

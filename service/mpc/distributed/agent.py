@@ -1,0 +1,322 @@
+"""One vehicle's problem in the distributed MPC: a small QP built once and updated in place.
+
+The vehicle's own Eq. 1 model (any per-vehicle (A, B)), the Eq. 5 input / speed / position box,
+the jerk limit (the first block against u_prev) and the control horizon C come from the shared
+:class:`~service.mpc.layout.Layout` (with N = 1); the tracking cost is the Eq. 6 cost of
+:class:`~service.mpc.cost.TrackingCost` toward the targets the coordinator hands in (the
+vehicle's own slot of the formation, or for consensus the targets its graph neighbours' plans
+imply, see controller.py).
+
+Avoidance rows are linear half-spaces a . p(s) + sigma >= lo on the position at step s = 1..K:
+
+* obstacles: the polyhedral method's half-space (Eq. 15-16), linearised at the vehicle's own
+  shared prediction, from :mod:`service.mpc.avoidance.geometry` exactly as the centralized QP
+  builds it (including its "pass on the side you are on" rule for a prediction inside the
+  inflated obstacle);
+* neighbours: the buffered-Voronoi half of :func:`.corridor.pair_halfspaces`.
+
+Both kinds share one pool of row slots (one slot = K rows), reserved by doubling and inactive with
+lo = -inf, so that per tick only q, l, u and the slot coefficients change (OSQP ``update``); a
+tick whose coefficients did not move skips the KKT refactorisation. Each row owns a slack with
+the centralized method's exact L1 weight; a solution leaning on more than SLACK_TOL of it is a
+failure (the last resort is reported, never hidden).
+
+A failed solve brakes *inside the corridor*: the same QP (same rows) re-solved toward the
+braking plan's states, so that the vehicle slows down without leaving its own half-spaces - which
+is what its neighbours rely on. Only if that fails too does it fly the plain braking plan.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from ..avoidance.geometry import obstacle_halfspaces, predicted_clearance, side_normal, support
+from ..avoidance.polyhedral import INF, OSQP_RHO, OSQP_SETTINGS, SLACK_QUAD, SLACK_TOL, SLACK_WEIGHT
+from ..avoidance.selection import grow_slots
+from ..config import MPCConfig
+from ..controller import project_inputs
+from ..cost import TrackingCost
+from ..fallback import braking_plan
+from ..layout import Layout
+from ..obstacles import Obstacle
+from ..terminal import stage_weights, terminal_weight
+from .corridor import pair_halfspaces
+
+__all__ = ["Agent", "AgentPlan", "AgentTick"]
+
+
+@dataclass(frozen=True, eq=False)
+class AgentTick:
+    """What one vehicle's solve receives (plain arrays: picklable for worker processes).
+
+    ``xd`` (K + 1, 6) are the tracking targets (row K for the terminal weight); ``guess_u``
+    (C, 3) / ``guess_x`` (K + 1, 6) the vehicle's shared prediction (its last plan shifted one
+    step, re-propagated from ``x0``): warm start and linearisation point. ``neighbours`` are the
+    indices of the vehicles within reach and ``neighbour_x`` (J, K + 1, 3) their shared predicted
+    positions (row 0: where they are now). ``obstacles`` are the sensed ones within reach.
+    ``inject_failure`` makes the primary solve fail (failure drills and tests).
+    """
+
+    index: int
+    x0: np.ndarray
+    u_prev: np.ndarray
+    xd: np.ndarray
+    guess_u: np.ndarray
+    guess_x: np.ndarray
+    separation: float
+    neighbours: tuple[int, ...] = ()
+    neighbour_x: np.ndarray = field(default_factory=lambda: np.zeros((0, 1, 3)))
+    obstacles: tuple[Obstacle, ...] = ()
+    inject_failure: bool = False
+
+
+@dataclass(frozen=True, eq=False)
+class AgentPlan:
+    """One vehicle's answer: inputs (K, 3) and states (K + 1, 6), always finite.
+
+    ``ok``: the primary solve succeeded; otherwise ``braked`` and the plan is the braking
+    fallback (inside the corridor when ``status`` says so). ``slack`` is the largest avoidance
+    slack (m) of the plan flown.
+    """
+
+    index: int
+    ok: bool
+    braked: bool
+    status: str
+    u: np.ndarray
+    x: np.ndarray
+    cost: float
+    solve_time_s: float
+    build_time_s: float
+    iterations: int
+    n_obstacle_terms: int
+    n_pair_terms: int
+    slack: float
+
+
+class Agent:
+    """The built QP of one vehicle; ``stage_scale`` multiplies the stage weight Q (consensus:
+    twice the vehicle's degree, the diagonal block of the centralized Eq. 7 Hessian)."""
+
+    def __init__(self, config: MPCConfig, a: np.ndarray, b: np.ndarray,
+                 stage_scale: float = 1.0) -> None:
+        self.config = config
+        self.a, self.b = a, b
+        q, r = stage_weights(config.weights)
+        w = terminal_weight(a, b, config.weights)
+        self.layout = Layout(1, config.horizon, config.control_horizon, a, b, config.dt)
+        self.cost = TrackingCost(self.layout, stage_scale * q, r, w, "virtual", ())
+        self._no_edges = np.zeros((config.horizon + 1, 0, 3))
+        self._slots = 0
+        self._solver: osqp.OSQP | None = None
+        self._zero_duals = False
+
+    def reset(self) -> None:
+        """Forget the solver state; the next solve sets OSQP up afresh (slots are kept)."""
+        self._solver = None
+
+    def forget_duals(self) -> None:
+        self._zero_duals = True
+
+    # ---------------------------------------------------------------- build
+    def _build(self, slots: int) -> None:
+        lay = self.layout
+        k, nz = lay.k, lay.nz
+        self._slots = slots
+        n_s = slots * k
+        self._nvar = nz + n_s
+        rows, cols, vals = [], [], []
+        r0 = 0
+        for block in (lay.dynamics, lay.jerk, sp.eye(nz, format="coo")):
+            coo = block.tocoo()
+            rows.append(coo.row + r0)
+            cols.append(coo.col)
+            vals.append(coo.data)
+            r0 += block.shape[0]
+        self._static_nnz = int(sum(len(v) for v in vals))
+        self._row_dyn = lay.dynamics.shape[0]
+        self._row_box = self._row_dyn + lay.nu
+        self._row_half = r0
+        if n_s:
+            pos = lay.pos_idx()[1:, 0]  # (K, 3)
+            half = r0 + np.arange(n_s).reshape(slots, k)
+            sig = nz + np.arange(n_s).reshape(slots, k, 1)
+            cc = np.concatenate([np.broadcast_to(pos, (slots, k, 3)), sig], axis=-1)
+            rows.append(np.repeat(half[..., None], 4, axis=-1).ravel())
+            cols.append(cc.ravel())
+            vals.append(np.ones(cc.size))
+            r0 += n_s
+            rows.append(r0 + np.arange(n_s))
+            cols.append(nz + np.arange(n_s))
+            vals.append(np.ones(n_s))
+            r0 += n_s
+        self._row_slack = self._row_half + n_s
+        self._m = r0
+        rows_a, cols_a = np.concatenate(rows), np.concatenate(cols)
+        self._values = np.concatenate(vals).astype(float)
+        order = sp.csc_matrix((np.arange(1, len(rows_a) + 1, dtype=float), (rows_a, cols_a)),
+                              shape=(r0, self._nvar))
+        self._perm = order.data.astype(np.int64) - 1
+        self._a_indices, self._a_indptr = order.indices.copy(), order.indptr.copy()
+        hess = (sp.block_diag([self.cost.hessian, SLACK_QUAD * sp.eye(n_s)], format="csc")
+                if n_s else self.cost.hessian)
+        a_mat = sp.csc_matrix((self._values[self._perm], self._a_indices, self._a_indptr),
+                              shape=(r0, self._nvar))
+        self._q_slack = np.full(n_s, SLACK_WEIGHT)
+        self._box_lo, self._box_hi = lay.variable_bounds(self.config.limits)
+        solver = osqp.OSQP()
+        solver.setup(P=sp.triu(hess, format="csc"), q=np.zeros(self._nvar), A=a_mat,
+                     l=np.full(r0, -INF), u=np.full(r0, INF), **OSQP_SETTINGS)
+        self._solver = solver
+        self._last_ax: np.ndarray | None = None
+
+    # ---------------------------------------------------------------- rows
+    def _rows(self, tick: AgentTick) -> tuple[np.ndarray, np.ndarray]:
+        """Coefficients (R, K, 3) and lower bounds (R, K) of the tick's half-space rows."""
+        cfg = self.config
+        ap = cfg.avoidance_params
+        k = cfg.horizon
+        times = cfg.dt * np.arange(1, k + 1)
+        pts = tick.guess_x[1:, :3]
+        coef, lows = [], []
+        for ob in tick.obstacles:
+            nrm, off = obstacle_halfspaces(ob, pts, times)
+            inside = predicted_clearance(ob, pts, times) < ap.r_drone + ap.margin
+            if np.any(inside):
+                side = np.broadcast_to(side_normal(ob, tick.x0), (k, 3))
+                nrm[inside] = side[inside]
+                off[inside] = support(ob, side[inside], times[inside])
+            coef.append(nrm)
+            lows.append(off + ap.r_drone + ap.margin)
+        for m, j in enumerate(tick.neighbours):
+            other = tick.neighbour_x[m]
+            first = tick.index < j
+            # From the lower index to the higher one, from the current positions.
+            fb = (other[0] - tick.x0[:3]) if first else (tick.x0[:3] - other[0])
+            n, h = pair_halfspaces(pts, other[1:], tick.separation, own_first=first,
+                                   fallback=fb)
+            coef.append(-n)  # n . p <= h  as  -n . p >= -h
+            lows.append(-h)
+        if not coef:
+            return np.zeros((0, k, 3)), np.zeros((0, k))
+        return np.stack(coef), np.stack(lows)
+
+    # ---------------------------------------------------------------- solve
+    def solve(self, tick: AgentTick) -> AgentPlan:
+        t_start = time.perf_counter()
+        cfg = self.config
+        lay = self.layout
+        k, nz = lay.k, lay.nz
+        coef, lows = self._rows(tick)
+        n_rows = coef.shape[0]
+        build = 0.0
+        if self._solver is None or n_rows > self._slots:
+            t0 = time.perf_counter()
+            self._build(grow_slots(self._slots, max(n_rows, 1)))
+            build = time.perf_counter() - t0
+        assert self._solver is not None
+        lo = np.full(self._m, -INF)
+        hi = np.full(self._m, INF)
+        x0 = tick.x0.reshape(1, 6)
+        u_prev = np.clip(tick.u_prev.reshape(1, 3), -cfg.limits.a_max, cfg.limits.a_max)
+        rhs = lay.dynamics_rhs(x0)
+        lo[: self._row_dyn] = rhs
+        hi[: self._row_dyn] = rhs
+        jl, jh = lay.jerk_bounds(u_prev, cfg.limits)
+        lo[self._row_dyn: self._row_box] = jl
+        hi[self._row_dyn: self._row_box] = jh
+        lo[self._row_box: self._row_half] = np.maximum(self._box_lo, -INF)
+        hi[self._row_box: self._row_half] = np.minimum(self._box_hi, INF)
+        values = self._values
+        if n_rows:
+            block = values[self._static_nnz: self._static_nnz + self._slots * k * 4]
+            block = block.reshape(self._slots, k, 4)
+            block[:n_rows, :, :3] = coef
+            bounds = np.full((self._slots, k), -INF)
+            bounds[:n_rows] = lows
+            lo[self._row_half: self._row_slack] = bounds.ravel()
+        lo[self._row_slack:] = 0.0
+        ax = values[self._perm]
+        solver = self._solver
+        if self._last_ax is None or not np.array_equal(ax, self._last_ax):
+            solver.update(l=lo, u=hi, Ax=ax)  # A changed: OSQP refactors the KKT system
+            self._last_ax = ax
+        else:
+            solver.update(l=lo, u=hi)
+        n_obs = len(tick.obstacles)
+        if tick.inject_failure:
+            ok, status, z, iters, slack = False, "injected failure", None, 0, 0.0
+        else:
+            z0 = np.concatenate([lay.pack(tick.guess_u.reshape(-1, 1, 3),
+                                          tick.guess_x.reshape(-1, 1, 6)),
+                                 np.zeros(self._nvar - nz)])
+            ok, status, z, iters, slack = self._run(tick.xd, z0)
+        braked = not ok
+        if braked:
+            u_b, x_b = braking_plan(x0, cfg.limits, cfg.dt, k)
+            z0 = np.concatenate([lay.pack(u_b[: lay.c], x_b), np.zeros(self._nvar - nz)])
+            _, b_status, b_z, b_iters, b_slack = self._run(x_b[:, 0], z0, brake=True)
+            iters += b_iters
+            if b_z is not None:
+                z, slack = b_z, b_slack
+                status = f"{status}; braking in its corridor ({b_status}, slack {b_slack:.3g} m)"
+            else:
+                z = None
+                status = f"{status}; braking plan ({b_status})"
+        if z is not None:
+            blocks = project_inputs(z[: lay.nu].reshape(lay.c, 1, 3), u_prev, cfg.limits,
+                                    cfg.dt)
+            u = blocks[lay.hold, 0]
+        else:
+            u = braking_plan(x0, cfg.limits, cfg.dt, k)[0][:, 0]
+            slack = math.nan
+        x = self._propagate(tick.x0, u)
+        cost = self.cost.value(x[:, None], u[:, None], tick.xd[:, None], self._no_edges)
+        return AgentPlan(
+            index=tick.index, ok=ok, braked=braked, status=status, u=u, x=x,
+            cost=float(cost) if math.isfinite(cost) else math.inf,
+            solve_time_s=time.perf_counter() - t_start, build_time_s=build, iterations=iters,
+            n_obstacle_terms=n_obs, n_pair_terms=len(tick.neighbours), slack=slack,
+        )
+
+    def _run(self, xd: np.ndarray, z0: np.ndarray,
+             brake: bool = False) -> tuple[bool, str, np.ndarray | None, int, float]:
+        """One OSQP solve toward targets ``xd`` (K + 1, 6) with the rows already set.
+
+        Returns (ok, status, z or None, iterations, max slack). A braking solve accepts any
+        finite solution (its slack is reported): it is the last resort before the plain braking
+        plan, which respects no corridor at all."""
+        solver = self._solver
+        assert solver is not None
+        q = np.concatenate([self.cost.gradient(xd[:, None], self._no_edges), self._q_slack])
+        solver.update(q=q)
+        if self._zero_duals:
+            solver.update_settings(rho=OSQP_RHO)
+            solver.warm_start(x=z0, y=np.zeros(self._m))
+            self._zero_duals = False
+        else:
+            solver.warm_start(x=z0)
+        res = solver.solve(raise_error=False)
+        status = f"osqp: {res.info.status}"
+        z = np.asarray(res.x, dtype=float) if res.x is not None else None
+        solved = str(res.info.status) in ("solved", "solved inaccurate")
+        if z is None or not np.all(np.isfinite(z)) or (not solved and not brake):
+            return False, status, None, int(res.info.iter), 0.0
+        slack = float(np.max(z[self.layout.nz:], initial=0.0))
+        if slack > SLACK_TOL and not brake:
+            return False, f"{status}, corridor relaxed (max slack {slack:.3g} m)", None, \
+                int(res.info.iter), slack
+        return True, status, z, int(res.info.iter), slack
+
+    def _propagate(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+        x = np.empty((u.shape[0] + 1, 6))
+        x[0] = x0
+        for s in range(u.shape[0]):
+            x[s + 1] = self.a @ x[s] + self.b @ u[s]
+        return x

@@ -1,0 +1,276 @@
+"""The distributed formation MPC: one small QP per vehicle, coordinated by shared predictions.
+
+Per tick (same call as :class:`~service.mpc.controller.FormationMPC`):
+
+1. every vehicle's *shared prediction* is its last plan shifted one step and re-propagated from
+   the current state with its own model (zero input on the first tick); every vehicle sees the
+   same predictions;
+2. neighbours are the pairs closer than :func:`.corridor.neighbour_radius` now (k-d tree), the
+   obstacles in reach per vehicle follow :func:`service.mpc.reach.reachable_obstacles`;
+3. each vehicle's tracking target is its own slot of the formation (Eq. 6, virtual reference)
+   or, for consensus (Eq. 7), the mean of the targets its graph neighbours' predictions imply,
+   x_j - D_ij, with the terminal weight on its own slot as in the centralized Eq. 7;
+4. the engine solves the vehicles' QPs (:mod:`.agent`) - independent of each other within a
+   tick, which is what lets them run in parallel - and the plans are stacked into one
+   :class:`~service.mpc.result.MPCResult`.
+
+A vehicle whose solve fails brakes inside its own corridor while the others fly their solved
+plans: the result then has ``success`` False and names the vehicles in ``braked``; its plan is
+still the one to fly (every vehicle's row is either solved or its braking fallback).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import MPCConfig
+from ..errors import ConfigError
+from ..formation import FormationSpec, desired_states, relative_targets, rotations_along
+from ..model import double_integrator, validate_model
+from ..obstacles import Cylinder, Obstacle, Prism, clearance
+from ..reach import reachable_obstacles
+from ..result import MPCResult
+from .agent import Agent, AgentPlan, AgentTick
+from .corridor import neighbour_pairs, neighbour_radius, required_separation
+from .engine import Engine, make_engine
+
+__all__ = ["AgentBuilder", "DistributedMPC"]
+
+Model = tuple[np.ndarray, np.ndarray]
+#: fault(vehicle, tick) -> True makes that vehicle's primary solve fail (drills and tests).
+FaultHook = Callable[[int, int], bool]
+
+
+@dataclass(frozen=True, eq=False)
+class AgentBuilder:
+    """Picklable recipe for vehicle i's agent, so that a worker process can build its own."""
+
+    config: MPCConfig
+    a: np.ndarray  # (N, 6, 6)
+    b: np.ndarray  # (N, 6, 3)
+    stage_scale: np.ndarray  # (N,)
+
+    def __call__(self, i: int) -> Agent:
+        return Agent(self.config, self.a[i], self.b[i], float(self.stage_scale[i]))
+
+
+class DistributedMPC:
+    """Distributed formation MPC for N vehicles with FormationMPC's interface.
+
+    ``model`` is one per-vehicle (A, B) for all, or a sequence of N of them (a mixed fleet).
+    ``engine`` names where the vehicle problems run (see engine.py); ``fault`` is an optional
+    failure-injection hook.
+    """
+
+    def __init__(self, config: MPCConfig, formation: FormationSpec, *,
+                 model: Model | Sequence[Model] | None = None, engine: str = "local",
+                 fault: FaultHook | None = None) -> None:
+        if not isinstance(config, MPCConfig):
+            raise ConfigError(f"config must be an MPCConfig, got {type(config).__name__}")
+        if not isinstance(formation, FormationSpec):
+            raise ConfigError(f"formation must be a FormationSpec, got {type(formation).__name__}")
+        if config.avoidance != "polyhedral":
+            raise ConfigError(
+                f"the distributed controller implements the polyhedral avoidance method only, "
+                f"got MPCConfig.avoidance = {config.avoidance!r}"
+            )
+        self.config = config
+        self.formation = formation
+        n = formation.n
+        self._a, self._b = _models(model, n, config.dt)
+        assert formation.edges is not None
+        self._edges = np.array(formation.edges, dtype=np.intp).reshape(-1, 2)
+        degree = np.bincount(self._edges.ravel(), minlength=n).astype(float)
+        self._consensus = config.formation == "consensus"
+        # Consensus: vehicle i's stage term sums over its deg_i edges; a vehicle without edges
+        # tracks its own slot instead.
+        scale = np.where(degree > 0, 2.0 * degree, 1.0) if self._consensus else np.ones(n)
+        self._degree = degree
+        self.engine_name = engine
+        self.engine: Engine = make_engine(engine, AgentBuilder(config, self._a, self._b, scale), n)
+        self.separation = required_separation(config)
+        self._fault = fault
+        self._ticks = 0
+        self._previous: MPCResult | None = None
+        self._hold: np.ndarray | None = None
+
+    @property
+    def n(self) -> int:
+        return self.formation.n
+
+    def reset(self) -> None:
+        """Forget the plans, the held heading and every vehicle's solver state."""
+        self._previous = None
+        self._hold = None
+        self._ticks = 0
+        self.engine.reset()
+
+    def warm_up(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
+                ref_vel: np.ndarray, obstacles: Sequence[Obstacle] = ()) -> MPCResult:
+        """Build every vehicle's QP with one solve, then forget its plans and duals."""
+        result = self.solve(x0, u_prev, ref_pos, ref_vel, obstacles)
+        self._previous = None
+        self._hold = None
+        self._ticks = 0
+        self.engine.forget_duals()
+        return result
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
+              ref_vel: np.ndarray, obstacles: Sequence[Obstacle] = (),
+              warm: MPCResult | None = None) -> MPCResult:
+        """Plan K steps for every vehicle; see the module docstring. Raises ConfigError for
+        malformed arrays. A vehicle starting within R_drone of an obstacle is not refused (as
+        the centralized controller must): its QP leans on slack, fails and it brakes alone."""
+        t_start = time.perf_counter()
+        cfg = self.config
+        n, k = self.n, cfg.horizon
+        x0 = _array("x0", x0, (n, 6))
+        u_prev = np.clip(_array("u_prev", u_prev, (n, 3)), -cfg.limits.a_max, cfg.limits.a_max)
+        ref_pos = _array("ref_pos", ref_pos, (k + 1, 3))
+        ref_vel = _array("ref_vel", ref_vel, (k + 1, 3))
+        obstacles = tuple(obstacles)
+        for o in obstacles:
+            if not isinstance(o, Cylinder | Prism):
+                raise ConfigError(f"obstacles must be Cylinder or Prism, got {type(o).__name__}")
+        rots = rotations_along(ref_vel, self._hold)
+        xd = desired_states(self.formation, ref_pos, ref_vel, rotations=rots)
+        targets = self._targets(xd, ref_vel, rots, self._predict(x0, warm))
+        self._hold = rots[min(1, k)]
+        guess_u, guess_x = self._guess_u, self._guess_x
+        cl0 = (np.stack([clearance(o, x0[:, :3]) for o in obstacles], axis=1) if obstacles
+               else np.zeros((n, 0)))
+        seen = [m for m in range(len(obstacles))
+                if float(np.min(cl0[:, m])) <= cfg.avoidance_params.sensing_range]
+        known = tuple(obstacles[m] for m in seen)
+        per_vehicle: list[list[Obstacle]] = [[] for _ in range(n)]
+        for i, o in reachable_obstacles(x0, known, cfg, clearances=cl0[:, seen]):
+            per_vehicle[i].append(known[o])
+        pairs = neighbour_pairs(x0[:, :3], neighbour_radius(cfg))
+        nbrs: list[list[int]] = [[] for _ in range(n)]
+        for i, j in pairs:
+            nbrs[i].append(int(j))
+            nbrs[j].append(int(i))
+        ticks = [
+            AgentTick(
+                index=i, x0=x0[i], u_prev=u_prev[i], xd=targets[:, i], guess_u=guess_u[:, i],
+                guess_x=guess_x[:, i], separation=self.separation, neighbours=tuple(nbrs[i]),
+                neighbour_x=guess_x[:, nbrs[i], :3].transpose(1, 0, 2),
+                obstacles=tuple(per_vehicle[i]),
+                inject_failure=bool(self._fault is not None and self._fault(i, self._ticks)),
+            )
+            for i in range(n)
+        ]
+        plans = self.engine.solve(ticks)
+        self._ticks += 1
+        result = self._assemble(plans, pairs, per_vehicle, t_start)
+        self._previous = result
+        return result
+
+    # ---------------------------------------------------------------- helpers
+    def _predict(self, x0: np.ndarray, warm: MPCResult | None) -> np.ndarray:
+        """Shared predictions (K + 1, N, 6): the last plan shifted one step (its last input
+        held) and re-propagated from x0; zero input without a usable plan. Also keeps the
+        shifted input blocks (C, N, 3) as every vehicle's warm start."""
+        n, k, c = self.n, self.config.horizon, self.config.control_horizon
+        source = warm if warm is not None else self._previous
+        u = np.zeros((k, n, 3))
+        if source is not None:
+            su = np.asarray(source.u, dtype=float)
+            if su.shape != (k, n, 3):
+                raise ConfigError(f"warm.u must be (K, N, 3) = ({k}, {n}, 3), got {su.shape}")
+            if np.all(np.isfinite(su)):
+                u = np.concatenate([su[1:], su[-1:]], axis=0)
+        x = np.empty((k + 1, n, 6))
+        x[0] = x0
+        for s in range(k):
+            x[s + 1] = (np.einsum("nij,nj->ni", self._a, x[s])
+                        + np.einsum("nij,nj->ni", self._b, u[s]))
+        self._guess_u, self._guess_x = u[:c].copy(), x
+        return x
+
+    def _targets(self, xd: np.ndarray, ref_vel: np.ndarray, rots: np.ndarray,
+                 predicted: np.ndarray) -> np.ndarray:
+        """Tracking targets (K + 1, N, 6): Eq. 6 slots, or Eq. 7's neighbour-implied ones
+        (terminal row: the own slot, as the centralized Eq. 7 anchors it)."""
+        if not self._consensus or not len(self._edges):
+            return xd
+        drel = relative_targets(self.formation, ref_vel, rotations=rots)  # (K + 1, E, 3)
+        d6 = np.zeros((*drel.shape[:2], 6))
+        d6[..., :3] = drel
+        a, b = self._edges[:, 0], self._edges[:, 1]
+        total = np.zeros_like(xd)
+        # D_ab = x_b^d - x_a^d: a aims at x_b - D_ab, b at x_a + D_ab.
+        np.add.at(total, (slice(None), a), predicted[:, b] - d6)
+        np.add.at(total, (slice(None), b), predicted[:, a] + d6)
+        out = xd.copy()
+        has = self._degree > 0
+        out[:-1, has] = total[:-1, has] / self._degree[has][None, :, None]
+        return out
+
+    def _assemble(self, plans: list[AgentPlan], pairs: np.ndarray,
+                  per_vehicle: list[list[Obstacle]], t_start: float) -> MPCResult:
+        cfg = self.config
+        ap = cfg.avoidance_params
+        n, k = self.n, cfg.horizon
+        u = np.empty((k, n, 3))
+        x = np.empty((k + 1, n, 6))
+        for p in sorted(plans, key=lambda p: p.index):
+            u[:, p.index] = p.u
+            x[:, p.index] = p.x
+        by_index = {p.index: p for p in plans}
+        braked = tuple(sorted(p.index for p in plans if p.braked))
+        min_sep = math.inf
+        if len(pairs):
+            d = x[1:, pairs[:, 0], :3] - x[1:, pairs[:, 1], :3]
+            min_sep = float(np.sqrt(np.min(np.einsum("spa,spa->sp", d, d)))) - 2.0 * ap.r_drone
+        min_cl = math.inf
+        times = cfg.dt * np.arange(1, k + 1)
+        for i, obs in enumerate(per_vehicle):
+            for ob in obs:
+                pts = x[1:, i, :3].copy()
+                pts[:, :2] -= np.outer(times, ob.velocity)
+                min_cl = min(min_cl, float(np.min(clearance(ob, pts))) - ap.r_drone)
+        status = f"distributed ({self.engine_name}): {n - len(braked)}/{n} vehicles solved"
+        if braked:
+            detail = "; ".join(f"vehicle {i}: {by_index[i].status}" for i in braked)
+            status = f"{status}; braked: {detail}"
+        agent_times = np.array([by_index[i].solve_time_s for i in range(n)])
+        slacks = [p.slack for p in plans if math.isfinite(p.slack)]
+        return MPCResult(
+            success=not braked, status=status, method="polyhedral (distributed)", u=u, x=x,
+            cost=float(sum(p.cost for p in plans)), solve_time_s=time.perf_counter() - t_start,
+            build_time_s=float(sum(p.build_time_s for p in plans)),
+            iterations=max((p.iterations for p in plans), default=0),
+            n_obstacle_terms=sum(p.n_obstacle_terms for p in plans), n_pair_terms=len(pairs),
+            slack=max(slacks, default=0.0), min_clearance_m=min_cl, min_separation_m=min_sep,
+            dt=cfg.dt, agent_solve_times_s=agent_times, braked=braked,
+        )
+
+
+def _models(model: Model | Sequence[Model] | None, n: int,
+            dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Stacked per-vehicle (A (N, 6, 6), B (N, 6, 3))."""
+    if model is None:
+        pairs: list[Model] = [double_integrator(dt)] * n
+    elif isinstance(model, tuple) and len(model) == 2 and np.ndim(model[0]) == 2:
+        pairs = [validate_model(*model)] * n
+    else:
+        pairs = [validate_model(*m) for m in model]
+        if len(pairs) != n:
+            raise ConfigError(f"model must give one (A, B) per vehicle: {n}, got {len(pairs)}")
+    return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
+
+
+def _array(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != shape:
+        raise ConfigError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ConfigError(f"{name} must be finite")
+    return arr

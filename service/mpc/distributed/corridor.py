@@ -1,0 +1,95 @@
+"""Inter-vehicle separation for the distributed MPC: neighbours and buffered-Voronoi half-spaces.
+
+Every vehicle i plans alone, against the plans its neighbours j published last tick, shifted one
+step and re-propagated from the current states (the *shared predictions* p_i(s), p_j(s): every
+vehicle computes them from the same data, so both ends of a pair see the same numbers). For each
+neighbour and step s = 1..K both vehicles build the same separating plane between the
+predictions, with unit normal and midpoint
+
+    n_ij(s) = (p_j(s) - p_i(s)) / |p_j(s) - p_i(s)|,   m_ij(s) = (p_i(s) + p_j(s)) / 2,
+
+and each keeps its own half of the required separation d on its own side:
+
+    i:  n_ij . x_i(s) <= n_ij . m_ij - d / 2,        j:  n_ji . x_j(s) <= n_ji . m_ji - d / 2.
+
+Since n_ji = -n_ij and m_ji = m_ij, the second reads n_ij . x_j(s) >= n_ij . m_ij + d / 2, and
+subtracting gives n_ij . (x_j(s) - x_i(s)) >= d, hence |x_j(s) - x_i(s)| >= d (|n_ij| = 1,
+Cauchy-Schwarz). Nothing about the plans each vehicle then chooses is assumed: only that each
+satisfies its own rows. See docs/distributed.md for the argument, its induction over ticks and its
+limits (samples only; the continuous-time margin of :func:`required_separation`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..config import MPCConfig
+
+__all__ = [
+    "neighbour_pairs",
+    "neighbour_radius",
+    "pair_halfspaces",
+    "required_separation",
+]
+
+
+def required_separation(config: MPCConfig) -> float:
+    """d = 2 R_drone + margin + v_max dt: the centre distance every pair keeps at the samples.
+
+    The v_max dt term covers the time between samples: two vehicles each at most v_max fast
+    close in on each other by at most 2 v_max dt / 2 = v_max dt within half a step of the nearer
+    sample (each vehicle's half of it is v_max dt / 2).
+    """
+    ap = config.avoidance_params
+    return 2.0 * ap.r_drone + ap.margin + config.limits.v_max * config.dt
+
+
+def neighbour_radius(config: MPCConfig) -> float:
+    """Two vehicles farther apart than 2 v_max K dt + d now cannot come within d in the horizon
+    (each moves at most v_max K dt), so only pairs within this radius are neighbours."""
+    return 2.0 * config.limits.v_max * config.horizon * config.dt + required_separation(config)
+
+
+def neighbour_pairs(positions: np.ndarray, radius: float) -> np.ndarray:
+    """Pairs (P, 2), i < j, of the positions (N, 3) closer than ``radius``: a k-d tree query,
+    O(N log N + P) instead of all N (N - 1) / 2 pairs."""
+    pos = np.asarray(positions, dtype=float).reshape(-1, 3)
+    if pos.shape[0] < 2:
+        return np.zeros((0, 2), dtype=np.intp)
+    pairs = cKDTree(pos).query_pairs(radius, output_type="ndarray")
+    return np.asarray(pairs, dtype=np.intp).reshape(-1, 2)
+
+
+def pair_halfspaces(own: np.ndarray, other: np.ndarray, separation: float, *,
+                    own_first: bool = True,
+                    fallback: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Vehicle i's half of the buffered-Voronoi corridor against one neighbour j.
+
+    ``own`` and ``other`` are the shared predicted positions of i and j, (S, 3). Returns unit
+    normals n (S, 3) from i toward j and offsets h (S,) of the rows n . x_i <= h with
+    h = n . (p_i + p_j) / 2 - separation / 2.
+
+    Both ends must get exactly opposite normals, also where the predictions coincide: the normal
+    is computed once from the viewpoint of the vehicle with the lower index (``own_first``:
+    i < j) and negated for the other. Where the predictions coincide it is ``fallback`` (S, 3)
+    from the lower to the higher index (e.g. the difference of the current positions), and the +x
+    axis where that vanishes too.
+    """
+    lo = np.asarray(own if own_first else other, dtype=float).reshape(-1, 3)
+    hi = np.asarray(other if own_first else own, dtype=float).reshape(-1, 3)
+    d = hi - lo
+    norm = np.linalg.norm(d, axis=1)
+    bad = norm < 1e-9
+    if np.any(bad):
+        fb = np.zeros_like(d) if fallback is None else np.asarray(fallback, dtype=float)
+        d = np.where(bad[:, None], np.broadcast_to(fb.reshape(-1, 3), d.shape), d)
+        norm = np.linalg.norm(d, axis=1)
+        still = norm < 1e-9
+        d[still] = np.array([1.0, 0.0, 0.0])
+        norm[still] = 1.0
+    n = d / norm[:, None]
+    if not own_first:
+        n = -n
+    h = np.einsum("sa,sa->s", n, 0.5 * (lo + hi)) - 0.5 * separation
+    return n, h

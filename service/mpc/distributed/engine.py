@@ -1,0 +1,66 @@
+"""Where the vehicles' problems live and run: engines behind one small interface.
+
+An engine holds the built :class:`~.agent.Agent` of every vehicle it owns and solves a tick's
+:class:`~.agent.AgentTick` batch into :class:`~.agent.AgentPlan` s. Only plain arrays cross
+that interface, so that an engine may keep its agents elsewhere: a ``process`` engine (a pool of
+worker processes, each holding a fixed set of vehicles, fed one pickled batch per tick) or a
+``ray`` engine (one actor per worker) implement the same three methods. ``local`` (in-process,
+one after the other) is the reference every other engine must reproduce.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from typing import Protocol
+
+from ..errors import ConfigError
+from .agent import Agent, AgentPlan, AgentTick
+
+__all__ = ["ENGINES", "Engine", "LocalEngine", "make_engine"]
+
+#: Builds vehicle i's agent; called once per vehicle, inside whatever process will own it.
+AgentFactory = Callable[[int], Agent]
+
+
+class Engine(Protocol):
+    """Solves batches of vehicle problems; plans come back in the order of the ticks."""
+
+    def solve(self, ticks: Sequence[AgentTick]) -> list[AgentPlan]: ...
+
+    def reset(self) -> None: ...
+
+    def forget_duals(self) -> None: ...
+
+
+class LocalEngine:
+    """Every agent in this process, solved in turn."""
+
+    name = "local"
+
+    def __init__(self, factory: AgentFactory, n: int) -> None:
+        self.agents = [factory(i) for i in range(n)]
+
+    def solve(self, ticks: Sequence[AgentTick]) -> list[AgentPlan]:
+        return [self.agents[t.index].solve(t) for t in ticks]
+
+    def reset(self) -> None:
+        for agent in self.agents:
+            agent.reset()
+
+    def forget_duals(self) -> None:
+        for agent in self.agents:
+            agent.forget_duals()
+
+
+ENGINES: dict[str, Callable[[AgentFactory, int], Engine]] = {"local": LocalEngine}
+
+
+def make_engine(name: str, factory: AgentFactory, n: int) -> Engine:
+    """The engine registered under ``name`` holding ``n`` agents built by ``factory``."""
+    try:
+        cls = ENGINES[name]
+    except KeyError:
+        raise ConfigError(
+            f"unknown distributed engine {name!r}; known engines: {', '.join(ENGINES)}"
+        ) from None
+    return cls(factory, n)
