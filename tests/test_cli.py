@@ -71,3 +71,21 @@ def test_sub_commands_are_pluggable() -> None:
         assert "hello" in build_parser().format_help()
     finally:
         COMMANDS.remove(add_hello)
+
+
+def test_simulate_with_the_distributed_controller(tmp_path, capsys) -> None:
+    out = tmp_path / "d.json"
+    code = main(["simulate", "case2", "--controller", "distributed", "--json", str(out)])
+    data = json.loads(out.read_text())
+    for key in METRIC_KEYS:
+        assert key in data, key
+    assert data["controller"] == "distributed" and code == 0
+    assert 0 < data["agent_solve_ms_max_median"] <= data["solve_ms_median"]
+    assert "slowest vehicle solve median" in capsys.readouterr().out
+
+
+def test_distributed_controller_refuses_other_avoidance_methods(capsys) -> None:
+    code = main(["simulate", "case2", "--controller", "distributed", "--avoidance", "explicit"])
+    assert code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith("error: --controller distributed") and "polyhedral" in last

@@ -1,0 +1,256 @@
+"""The distributed formation MPC (service.mpc.distributed): closed-loop outcomes on the paper
+cases and the forest, the pairwise-safety argument of its buffered-Voronoi half-spaces, and a
+vehicle whose solve fails braking alone while the others fly on."""
+
+import itertools
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from service.mpc import ConfigError, MPCConfig
+from service.mpc.distributed import (
+    DistributedMPC,
+    neighbour_pairs,
+    neighbour_radius,
+    pair_halfspaces,
+    required_separation,
+)
+from service.mpc.fallback import braking_input
+from service.reference import reference_window
+from service.scenario import load_scenario
+from service.simulation import simulate
+
+FINAL_ERROR_M = 0.5
+RMS_ERROR_M = 1.0
+
+
+# ------------------------------------------------------------------------ closed loop
+@pytest.fixture(scope="module", params=["case1", "case2", "forest"])
+def run(request):
+    scenario = load_scenario(request.param)
+    return scenario, simulate(scenario, controller=DistributedMPC(scenario.mpc,
+                                                                  scenario.formation))
+
+
+def test_completes_without_collision(run) -> None:
+    scenario, result = run
+    m = result.metrics
+    assert m["collisions"] == 0, m
+    assert m["completed"], m
+    assert m["time_to_goal_s"] is not None and m["time_to_goal_s"] <= scenario.duration_s
+
+
+def test_continuous_time_clearance_and_separation(run) -> None:
+    scenario, result = run
+    m = result.metrics
+    r_drone = scenario.mpc.avoidance_params.r_drone
+    assert m["min_clearance_m"] >= 0.0, m
+    assert m["min_separation_m"] >= 2 * r_drone, m
+
+
+def test_formation_is_kept(run) -> None:
+    _, result = run
+    m = result.metrics
+    assert m["formation_error_final_m"] < FINAL_ERROR_M, m
+    assert m["formation_error_rms_m"] < RMS_ERROR_M, m
+    assert result.metrics["min_clearance_m"] < 1.0  # the obstacles were in the way
+
+
+def test_reports_the_slowest_vehicle(run) -> None:
+    _, result = run
+    m = result.metrics
+    # The fleet's tick contains every vehicle's solve, so it is at least the slowest one.
+    assert 0.0 < m["agent_solve_ms_max_median"] <= m["solve_ms_median"]
+    assert m["fallbacks_agent_braking"] <= m["solver_failures"]
+
+
+# ------------------------------------------------------------------- pairwise safety
+def _project_inside(x: np.ndarray, n: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """x moved onto its half-space n . x <= h where it is outside (rows of S points)."""
+    excess = np.maximum(np.einsum("sa,sa->s", n, x) - h, 0.0)
+    return x - excess[:, None] * n
+
+
+coords = st.floats(-20.0, 20.0, allow_nan=False, allow_infinity=False)
+points = st.lists(st.tuples(coords, coords, coords), min_size=1, max_size=6)
+
+
+@settings(max_examples=300, deadline=None)
+@given(pred=points, data=st.data(), separation=st.floats(0.1, 5.0),
+       coincide=st.booleans())
+def test_each_satisfying_its_half_implies_the_pair_keeps_its_separation(
+        pred, data, separation, coincide) -> None:
+    p_i = np.array(pred)
+    s = len(pred)
+    p_j = p_i.copy() if coincide else np.array(
+        data.draw(st.lists(st.tuples(coords, coords, coords), min_size=s, max_size=s)))
+    x_i = np.array(data.draw(st.lists(st.tuples(coords, coords, coords), min_size=s,
+                                      max_size=s)))
+    x_j = np.array(data.draw(st.lists(st.tuples(coords, coords, coords), min_size=s,
+                                      max_size=s)))
+    fallback = np.array(data.draw(st.tuples(coords, coords, coords)))
+    # i < j: i computes its half from its own viewpoint, j from the other end.
+    n_i, h_i = pair_halfspaces(p_i, p_j, separation, own_first=True, fallback=fallback)
+    n_j, h_j = pair_halfspaces(p_j, p_i, separation, own_first=False, fallback=fallback)
+    np.testing.assert_allclose(n_j, -n_i)
+    np.testing.assert_allclose(np.linalg.norm(n_i, axis=1), 1.0)
+    x_i = _project_inside(x_i, n_i, h_i)
+    x_j = _project_inside(x_j, n_j, h_j)
+    assert np.all(np.einsum("sa,sa->s", n_i, x_i) <= h_i + 1e-9)
+    assert np.all(np.einsum("sa,sa->s", n_j, x_j) <= h_j + 1e-9)
+    gap = np.linalg.norm(x_j - x_i, axis=1)
+    assert np.all(gap >= separation - 1e-6), gap.min()
+
+
+def test_neighbours_are_every_pair_within_the_radius() -> None:
+    rng = np.random.default_rng(3)
+    pos = rng.uniform(-30, 30, size=(60, 3))
+    radius = 9.0
+    brute = {(i, j) for i, j in itertools.combinations(range(60), 2)
+             if np.linalg.norm(pos[i] - pos[j]) < radius}
+    assert {tuple(p) for p in neighbour_pairs(pos, radius).tolist()} == brute
+    assert neighbour_pairs(pos[:1], radius).shape == (0, 2)
+
+
+def test_separation_and_radius_follow_the_config() -> None:
+    cfg = MPCConfig()
+    ap, lim = cfg.avoidance_params, cfg.limits
+    d = required_separation(cfg)
+    assert d == pytest.approx(2 * ap.r_drone + ap.margin + lim.v_max * cfg.dt)
+    assert neighbour_radius(cfg) == pytest.approx(2 * lim.v_max * cfg.horizon * cfg.dt + d)
+
+
+def test_head_on_pair_plans_keep_the_separation() -> None:
+    """Two vehicles flying at each other: after a few ticks of the closed loop on the solved
+    plans, every planned sample of both keeps the required separation."""
+    from service.mpc import FormationSpec
+
+    cfg = MPCConfig(horizon=15, control_horizon=5)
+    spec = FormationSpec(offsets=np.array([[-6.0, 0.0, 0.0], [6.0, 0.0, 0.0]]))
+    ctrl = DistributedMPC(cfg, spec)
+    # Each vehicle's slot is on the other's side: they must pass each other.
+    x = np.zeros((2, 6))
+    x[0, :3], x[1, :3] = (6.0, 0.05, 0.0), (-6.0, -0.05, 0.0)
+    ref = np.zeros((cfg.horizon + 1, 3))
+    u = np.zeros((2, 3))
+    d = required_separation(cfg)
+    for _ in range(40):
+        result = ctrl.solve(x, u, ref, ref)
+        assert result.flyable
+        gap = np.linalg.norm(result.x[1:, 0, :3] - result.x[1:, 1, :3], axis=1)
+        assert gap.min() >= d - 1e-2, gap.min()
+        u = result.first_input()
+        x = result.x[1]
+    assert x[0, 0] < 0 < x[1, 0]  # they did pass
+
+
+# ----------------------------------------------------------------- per-vehicle failure
+def _lockstep(scenario, fault, ticks):
+    """Two controllers fed the same states: one with the fault hook, one without; returns
+    the last results of both."""
+    cfg = scenario.mpc
+    good = DistributedMPC(cfg, scenario.formation)
+    bad = DistributedMPC(cfg, scenario.formation, fault=fault)
+    x = scenario.initial_states.copy()
+    u = np.zeros_like(x[:, :3])
+    for k in range(ticks):
+        ref_pos, ref_vel = reference_window(scenario.reference, k * cfg.dt, cfg.dt, cfg.horizon)
+        a = good.solve(x, u, ref_pos, ref_vel)
+        b = bad.solve(x, u, ref_pos, ref_vel)
+        u = a.first_input()
+        x = a.x[1]
+    return a, b
+
+
+def test_a_failed_vehicle_brakes_while_the_others_fly_their_solutions() -> None:
+    scenario = load_scenario("case2")
+    ticks, failing = 25, 1
+    a, b = _lockstep(scenario, lambda i, t: i == failing and t == ticks - 1, ticks)
+    assert a.success and not a.braked
+    assert not b.success and b.braked == (failing,) and b.flyable
+    assert f"vehicle {failing}: injected failure" in b.status and "corridor" in b.status
+    others = [i for i in range(scenario.n_drones) if i != failing]
+    # Within a tick the vehicles' problems are independent: the others' plans are unchanged.
+    np.testing.assert_allclose(b.u[:, others], a.u[:, others], atol=1e-9)
+    np.testing.assert_allclose(b.x[:, others], a.x[:, others], atol=1e-9)
+    # The failed one brakes: never faster than now, nearly at rest at the end of its plan
+    # (the braking QP tracks the braking plan's states with the tracking weights, so not
+    # exactly at rest).
+    speed = np.linalg.norm(b.x[:, failing, 3:], axis=-1)
+    assert speed[0] > 0.5
+    assert np.max(speed) <= speed[0] + 0.05
+    assert speed[-1] < 0.2 * speed[0] and speed[-1] < np.linalg.norm(a.x[-1, failing, 3:])
+    assert np.all(np.isfinite(b.u)) and np.max(np.abs(b.u)) <= scenario.mpc.limits.a_max + 1e-6
+    assert b.agent_solve_times_s is not None and b.agent_solve_times_s.shape == (4,)
+
+
+def test_a_vehicle_that_keeps_failing_stops_and_the_rest_complete() -> None:
+    scenario = load_scenario("case2")
+    start, failing = 60, 2
+    ctrl = DistributedMPC(scenario.mpc, scenario.formation,
+                          fault=lambda i, t: i == failing and t >= start)
+    result = simulate(scenario, controller=ctrl)
+    m = result.metrics
+    assert m["collisions"] == 0, m
+    assert m["min_separation_m"] >= 2 * scenario.mpc.avoidance_params.r_drone
+    assert set(result.fallbacks[start:]) == {"agent-braking"}
+    assert m["agent_braking_vehicle_ticks"] >= len(result.fallbacks) - start
+    final = np.linalg.norm(result.states[-1, :, :3] - result.desired[-1], axis=1)
+    others = [i for i in range(scenario.n_drones) if i != failing]
+    assert np.all(final[others] <= scenario.goal_tolerance_m), final
+    assert final[failing] > scenario.goal_tolerance_m  # it stopped on the way
+    np.testing.assert_allclose(result.states[-1, failing, 3:], 0.0, atol=0.05)
+
+
+def test_braking_fallback_without_any_solution_is_finite() -> None:
+    scenario = load_scenario("case2")
+    ctrl = DistributedMPC(scenario.mpc, scenario.formation, fault=lambda i, t: True)
+    x = scenario.initial_states.copy()
+    x[:, 3] = 1.0
+    ref_pos, ref_vel = reference_window(scenario.reference, 0.0, scenario.mpc.dt,
+                                        scenario.mpc.horizon)
+    result = ctrl.solve(x, np.zeros((4, 3)), ref_pos, ref_vel)
+    assert result.braked == (0, 1, 2, 3) and not result.success
+    assert np.all(np.isfinite(result.x))
+    # Everyone decelerates from the first step on, as the plain braking input would.
+    assert np.all(np.sign(result.u[0, :, 0]) == np.sign(braking_input(x, scenario.mpc.limits,
+                                                                      scenario.mpc.dt)[:, 0]))
+
+
+# ------------------------------------------------------------------------ interface
+def test_rejects_what_it_does_not_implement() -> None:
+    scenario = load_scenario("case2")
+    with pytest.raises(ConfigError, match="polyhedral"):
+        DistributedMPC(load_scenario("case2", avoidance="explicit").mpc, scenario.formation)
+    with pytest.raises(ConfigError, match="one \\(A, B\\) per vehicle"):
+        DistributedMPC(scenario.mpc, scenario.formation,
+                       model=[(np.eye(6), np.zeros((6, 3)))] * 2)
+    with pytest.raises(ConfigError, match="engine"):
+        DistributedMPC(scenario.mpc, scenario.formation, engine="carrier-pigeon")
+    ctrl = DistributedMPC(scenario.mpc, scenario.formation)
+    with pytest.raises(ConfigError, match="x0"):
+        ctrl.solve(np.zeros((3, 6)), np.zeros((4, 3)), np.zeros((21, 3)), np.zeros((21, 3)))
+
+
+def test_each_vehicle_flies_its_own_model() -> None:
+    """A mixed fleet: vehicle 0 has half the control authority (B / 2); its plan follows its
+    own model exactly."""
+    from service.mpc import double_integrator
+
+    scenario = load_scenario("case2")
+    cfg = scenario.mpc
+    a, b = double_integrator(cfg.dt)
+    models = [(a, b / 2)] + [(a, b)] * (scenario.n_drones - 1)
+    ctrl = DistributedMPC(cfg, scenario.formation, model=models)
+    ref_pos, ref_vel = reference_window(scenario.reference, 0.0, cfg.dt, cfg.horizon)
+    result = ctrl.solve(scenario.initial_states, np.zeros((4, 3)), ref_pos, ref_vel)
+    assert result.success
+    for i, (ai, bi) in enumerate(models):
+        for s in range(cfg.horizon):
+            step = ai @ result.x[s, i] + bi @ result.u[s, i]
+            np.testing.assert_allclose(result.x[s + 1, i], step, atol=1e-9)
+    ctrl.reset()
+    warmed = ctrl.warm_up(scenario.initial_states, np.zeros((4, 3)), ref_pos, ref_vel)
+    assert warmed.success
