@@ -15,6 +15,9 @@ Avoidance rows are linear half-spaces a . p(s) + sigma >= lo on the position at 
   inflated obstacle);
 * neighbours: the buffered-Voronoi half of :func:`.corridor.pair_halfspaces`.
 
+Rows that no plan of the tick can violate are left out (:meth:`Agent._select`), mostly the
+early steps, where the plan cannot move far from the prediction.
+
 Both kinds share one pool of row slots (one slot = K rows), reserved by doubling and inactive with
 lo = -inf, so that per tick only q, l, u and the slot coefficients change (OSQP ``update``); a
 tick whose coefficients did not move skips the KKT refactorisation. Each row owns a slack with
@@ -49,6 +52,8 @@ from ..terminal import stage_weights, terminal_weight
 from .corridor import pair_halfspaces
 
 __all__ = ["Agent", "AgentPlan", "AgentTick"]
+
+ROOT3 = math.sqrt(3.0)
 
 
 @dataclass(frozen=True, eq=False)
@@ -194,26 +199,55 @@ class Agent:
                 off[inside] = support(ob, side[inside], times[inside])
             coef.append(nrm)
             lows.append(off + ap.r_drone + ap.margin)
-        for m, j in enumerate(tick.neighbours):
-            other = tick.neighbour_x[m]
-            first = tick.index < j
-            # From the lower index to the higher one, from the current positions.
-            fb = (other[0] - tick.x0[:3]) if first else (tick.x0[:3] - other[0])
-            n, h = pair_halfspaces(pts, other[1:], tick.separation, own_first=first,
-                                   fallback=fb)
-            coef.append(-n)  # n . p <= h  as  -n . p >= -h
-            lows.append(-h)
-        if not coef:
-            return np.zeros((0, k, 3)), np.zeros((0, k))
-        return np.stack(coef), np.stack(lows)
+        out_c = np.stack(coef) if coef else np.zeros((0, k, 3))
+        out_l = np.stack(lows) if lows else np.zeros((0, k))
+        n_j = len(tick.neighbours)
+        if n_j:
+            first = np.array(tick.neighbours) > tick.index
+            other = tick.neighbour_x  # (J, K + 1, 3)
+            # Fallback normal, lower index -> higher one: from the current positions.
+            fb = np.where(first[:, None], other[:, 0] - tick.x0[:3], tick.x0[:3] - other[:, 0])
+            n, h = pair_halfspaces(np.broadcast_to(pts, (n_j, k, 3)).reshape(-1, 3),
+                                   other[:, 1:].reshape(-1, 3), tick.separation,
+                                   own_first=np.repeat(first, k),
+                                   fallback=np.repeat(fb, k, axis=0))
+            # n . p <= h  as  -n . p >= -h
+            out_c = np.concatenate([out_c, -n.reshape(n_j, k, 3)])
+            out_l = np.concatenate([out_l, -h.reshape(n_j, k)])
+        return out_c, out_l
+
+    def _select(self, tick: AgentTick, coef: np.ndarray,
+                lows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Drop the rows that no plan of this tick can violate.
+
+        The prediction is itself a plan from x0 with inputs in the box, and any two such plans
+        differ per axis at t_s = s dt by at most dev_s = min(a_max t_s^2, 2 v_max t_s) (inputs
+        and speeds are boxed). A row a . p >= lo (|a| = 1) therefore holds for every plan once
+        a . guess - lo > sqrt(3) dev_s: its step needs no row (lo = -inf), and a row all of
+        whose steps pass is dropped. Nothing is confined (a trust region, as the centralized
+        selection.py uses, would drop more rows but slowed the consensus formation of case1
+        down to twice its formation error). Returns the kept rows.
+        """
+        if not coef.shape[0]:
+            return coef, lows
+        cfg = self.config
+        lim = cfg.limits
+        times = cfg.dt * np.arange(1, cfg.horizon + 1)
+        gap = np.einsum("rka,ka->rk", coef, tick.guess_x[1:, :3]) - lows  # >= 0: guess passes
+        dev = np.minimum(lim.a_max * times**2, 2.0 * lim.v_max * times)
+        keep = gap < ROOT3 * dev[None, :] + 1e-9
+        if np.all(keep):
+            return coef, lows
+        rows = np.any(keep, axis=1)
+        return coef[rows], np.where(keep, lows, -INF)[rows]
 
     # ---------------------------------------------------------------- solve
-    def solve(self, tick: AgentTick) -> AgentPlan:
-        t_start = time.perf_counter()
+    def _load(self, tick: AgentTick, coef: np.ndarray, lows: np.ndarray) -> float:
+        """Write the tick's bounds and rows into the OSQP problem (built or grown as needed);
+        returns the build time."""
         cfg = self.config
         lay = self.layout
-        k, nz = lay.k, lay.nz
-        coef, lows = self._rows(tick)
+        k = lay.k
         n_rows = coef.shape[0]
         build = 0.0
         if self._solver is None or n_rows > self._slots:
@@ -223,12 +257,10 @@ class Agent:
         assert self._solver is not None
         lo = np.full(self._m, -INF)
         hi = np.full(self._m, INF)
-        x0 = tick.x0.reshape(1, 6)
-        u_prev = np.clip(tick.u_prev.reshape(1, 3), -cfg.limits.a_max, cfg.limits.a_max)
-        rhs = lay.dynamics_rhs(x0)
+        rhs = lay.dynamics_rhs(tick.x0.reshape(1, 6))
         lo[: self._row_dyn] = rhs
         hi[: self._row_dyn] = rhs
-        jl, jh = lay.jerk_bounds(u_prev, cfg.limits)
+        jl, jh = lay.jerk_bounds(self._u_prev, cfg.limits)
         lo[self._row_dyn: self._row_box] = jl
         hi[self._row_dyn: self._row_box] = jh
         lo[self._row_box: self._row_half] = np.maximum(self._box_lo, -INF)
@@ -249,6 +281,18 @@ class Agent:
             self._last_ax = ax
         else:
             solver.update(l=lo, u=hi)
+        return build
+
+    def solve(self, tick: AgentTick) -> AgentPlan:
+        t_start = time.perf_counter()
+        cfg = self.config
+        lay = self.layout
+        k, nz = lay.k, lay.nz
+        x0 = tick.x0.reshape(1, 6)
+        u_prev = np.clip(tick.u_prev.reshape(1, 3), -cfg.limits.a_max, cfg.limits.a_max)
+        self._u_prev = u_prev
+        coef, lows = self._select(tick, *self._rows(tick))
+        build = self._load(tick, coef, lows)
         n_obs = len(tick.obstacles)
         if tick.inject_failure:
             ok, status, z, iters, slack = False, "injected failure", None, 0, 0.0
@@ -259,6 +303,7 @@ class Agent:
             ok, status, z, iters, slack = self._run(tick.xd, z0)
         braked = not ok
         if braked:
+            # Braking has other targets but the same feasible set: the same rows hold.
             u_b, x_b = braking_plan(x0, cfg.limits, cfg.dt, k)
             z0 = np.concatenate([lay.pack(u_b[: lay.c], x_b), np.zeros(self._nvar - nz)])
             _, b_status, b_z, b_iters, b_slack = self._run(x_b[:, 0], z0, brake=True)

@@ -62,34 +62,34 @@ def neighbour_pairs(positions: np.ndarray, radius: float) -> np.ndarray:
 
 
 def pair_halfspaces(own: np.ndarray, other: np.ndarray, separation: float, *,
-                    own_first: bool = True,
+                    own_first: bool | np.ndarray = True,
                     fallback: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Vehicle i's half of the buffered-Voronoi corridor against one neighbour j.
+    """Vehicle i's half of the buffered-Voronoi corridor against its neighbours.
 
-    ``own`` and ``other`` are the shared predicted positions of i and j, (S, 3). Returns unit
-    normals n (S, 3) from i toward j and offsets h (S,) of the rows n . x_i <= h with
+    ``own`` and ``other`` are the shared predicted positions of i and of the neighbour, (S, 3)
+    (several neighbours stacked along S are fine). Returns unit normals n (S, 3) from i toward
+    the neighbour and offsets h (S,) of the rows n . x_i <= h with
     h = n . (p_i + p_j) / 2 - separation / 2.
 
     Both ends must get exactly opposite normals, also where the predictions coincide: the normal
-    is computed once from the viewpoint of the vehicle with the lower index (``own_first``:
-    i < j) and negated for the other. Where the predictions coincide it is ``fallback`` (S, 3)
-    from the lower to the higher index (e.g. the difference of the current positions), and the +x
-    axis where that vanishes too.
+    is computed from the viewpoint of the vehicle with the lower index (``own_first``, a bool or
+    one per row: i < j) and negated for the other. Where the predictions coincide it is
+    ``fallback`` (S, 3) from the lower to the higher index (e.g. the difference of the current
+    positions), and the +x axis where that vanishes too.
     """
-    lo = np.asarray(own if own_first else other, dtype=float).reshape(-1, 3)
-    hi = np.asarray(other if own_first else own, dtype=float).reshape(-1, 3)
-    d = hi - lo
-    norm = np.linalg.norm(d, axis=1)
+    p_i = np.asarray(own, dtype=float).reshape(-1, 3)
+    p_j = np.asarray(other, dtype=float).reshape(-1, 3)
+    first = np.broadcast_to(np.asarray(own_first, dtype=bool), p_i.shape[:1])[:, None]
+    d = np.where(first, p_j - p_i, p_i - p_j)  # lower index -> higher index
+    norm = np.sqrt(np.einsum("sa,sa->s", d, d))
     bad = norm < 1e-9
     if np.any(bad):
         fb = np.zeros_like(d) if fallback is None else np.asarray(fallback, dtype=float)
         d = np.where(bad[:, None], np.broadcast_to(fb.reshape(-1, 3), d.shape), d)
-        norm = np.linalg.norm(d, axis=1)
+        norm = np.sqrt(np.einsum("sa,sa->s", d, d))
         still = norm < 1e-9
         d[still] = np.array([1.0, 0.0, 0.0])
         norm[still] = 1.0
-    n = d / norm[:, None]
-    if not own_first:
-        n = -n
-    h = np.einsum("sa,sa->s", n, 0.5 * (lo + hi)) - 0.5 * separation
+    n = np.where(first, 1.0, -1.0) * d / norm[:, None]
+    h = np.einsum("sa,sa->s", n, 0.5 * (p_i + p_j)) - 0.5 * separation
     return n, h
