@@ -118,6 +118,16 @@ class Agent:
         self.layout = Layout(1, config.horizon, config.control_horizon, a, b, config.dt)
         self.cost = TrackingCost(self.layout, stage_scale * q, r, w, "virtual", ())
         self._no_edges = np.zeros((config.horizon + 1, 0, 3))
+        # Prediction matrices: x_s = A^s x0 + sum_{t < s} A^(s-1-t) B u_t.
+        k = config.horizon
+        powers = [np.eye(6)]
+        for _ in range(k):
+            powers.append(a @ powers[-1])
+        self._phi = np.concatenate(powers)  # ((K + 1) 6, 6)
+        self._gamma = np.zeros(((k + 1) * 6, k * 3))
+        for s in range(1, k + 1):
+            for t in range(s):
+                self._gamma[6 * s: 6 * s + 6, 3 * t: 3 * t + 3] = powers[s - 1 - t] @ b
         self._slots = 0
         self._solver: osqp.OSQP | None = None
         self._zero_duals = False
@@ -360,8 +370,5 @@ class Agent:
         return True, status, z, int(res.info.iter), slack
 
     def _propagate(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
-        x = np.empty((u.shape[0] + 1, 6))
-        x[0] = x0
-        for s in range(u.shape[0]):
-            x[s + 1] = self.a @ x[s] + self.b @ u[s]
-        return x
+        """States (K + 1, 6) of inputs (K, 3) from x0: x = Phi x0 + Gamma u, one product."""
+        return (self._phi @ x0 + self._gamma @ u.ravel()).reshape(-1, 6)
