@@ -254,3 +254,37 @@ def test_each_vehicle_flies_its_own_model() -> None:
     ctrl.reset()
     warmed = ctrl.warm_up(scenario.initial_states, np.zeros((4, 3)), ref_pos, ref_vel)
     assert warmed.success
+
+
+def test_an_engine_from_outside_gets_picklable_ticks_and_gives_the_local_outcome() -> None:
+    """What a process or Ray engine relies on: the agent factory and every tick pickle, and an
+    engine built from the factory elsewhere reproduces the local engine's plans."""
+    import pickle
+
+    from service.mpc.distributed import LocalEngine
+
+    class PickledEngine:
+        name = "pickled"
+
+        def __init__(self, factory, n) -> None:
+            self.inner = LocalEngine(pickle.loads(pickle.dumps(factory)), n)
+            self.batches = 0
+
+        def solve(self, ticks):
+            self.batches += 1
+            plans = self.inner.solve(pickle.loads(pickle.dumps(list(ticks))))
+            return pickle.loads(pickle.dumps(plans))
+
+        def reset(self) -> None:
+            self.inner.reset()
+
+        def forget_duals(self) -> None:
+            self.inner.forget_duals()
+
+    scenario = load_scenario("case2", duration_s=3.0)
+    local = simulate(scenario, controller=DistributedMPC(scenario.mpc, scenario.formation))
+    ctrl = DistributedMPC(scenario.mpc, scenario.formation, engine=PickledEngine)
+    remote = simulate(scenario, controller=ctrl)
+    assert ctrl.engine.batches == len(remote.fallbacks) + 1  # + the warm-up
+    assert "(pickled)" in remote.statuses[0]
+    np.testing.assert_allclose(remote.inputs, local.inputs, atol=1e-12)

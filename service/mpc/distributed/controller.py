@@ -37,7 +37,7 @@ from ..reach import reachable_obstacles
 from ..result import MPCResult
 from .agent import Agent, AgentPlan, AgentTick
 from .corridor import neighbour_pairs, neighbour_radius, required_separation
-from .engine import Engine, make_engine
+from .engine import AgentFactory, Engine, make_engine
 
 __all__ = ["AgentBuilder", "DistributedMPC"]
 
@@ -63,12 +63,14 @@ class DistributedMPC:
     """Distributed formation MPC for N vehicles with FormationMPC's interface.
 
     ``model`` is one per-vehicle (A, B) for all, or a sequence of N of them (a mixed fleet).
-    ``engine`` names where the vehicle problems run (see engine.py); ``fault`` is an optional
-    failure-injection hook.
+    ``engine`` is where the vehicle problems run: a name registered in ``ENGINES`` or a callable
+    ``(agent factory, n) -> Engine`` (how engines living outside the pure core plug in, see
+    engine.py); ``fault`` is an optional failure-injection hook.
     """
 
     def __init__(self, config: MPCConfig, formation: FormationSpec, *,
-                 model: Model | Sequence[Model] | None = None, engine: str = "local",
+                 model: Model | Sequence[Model] | None = None,
+                 engine: str | Callable[[AgentFactory, int], Engine] = "local",
                  fault: FaultHook | None = None) -> None:
         if not isinstance(config, MPCConfig):
             raise ConfigError(f"config must be an MPCConfig, got {type(config).__name__}")
@@ -91,8 +93,13 @@ class DistributedMPC:
         # tracks its own slot instead.
         scale = np.where(degree > 0, 2.0 * degree, 1.0) if self._consensus else np.ones(n)
         self._degree = degree
-        self.engine_name = engine
-        self.engine: Engine = make_engine(engine, AgentBuilder(config, self._a, self._b, scale), n)
+        builder = AgentBuilder(config, self._a, self._b, scale)
+        if isinstance(engine, str):
+            self.engine: Engine = make_engine(engine, builder, n)
+            self.engine_name = engine
+        else:
+            self.engine = engine(builder, n)
+            self.engine_name = str(getattr(self.engine, "name", type(self.engine).__name__))
         self.separation = required_separation(config)
         self._fault = fault
         self._ticks = 0
@@ -140,9 +147,9 @@ class DistributedMPC:
                 raise ConfigError(f"obstacles must be Cylinder or Prism, got {type(o).__name__}")
         rots = rotations_along(ref_vel, self._hold)
         xd = desired_states(self.formation, ref_pos, ref_vel, rotations=rots)
-        targets = self._targets(xd, ref_vel, rots, self._predict(x0, warm))
+        guess_u, guess_x = self._predict(x0, warm)
+        targets = self._targets(xd, ref_vel, rots, guess_x)
         self._hold = rots[min(1, k)]
-        guess_u, guess_x = self._guess_u, self._guess_x
         cl0 = (np.stack([clearance(o, x0[:, :3]) for o in obstacles], axis=1) if obstacles
                else np.zeros((n, 0)))
         seen = [m for m in range(len(obstacles))
@@ -173,10 +180,10 @@ class DistributedMPC:
         return result
 
     # ---------------------------------------------------------------- helpers
-    def _predict(self, x0: np.ndarray, warm: MPCResult | None) -> np.ndarray:
-        """Shared predictions (K + 1, N, 6): the last plan shifted one step (its last input
-        held) and re-propagated from x0; zero input without a usable plan. Also keeps the
-        shifted input blocks (C, N, 3) as every vehicle's warm start."""
+    def _predict(self, x0: np.ndarray, warm: MPCResult | None) -> tuple[np.ndarray, np.ndarray]:
+        """Shared predictions: the last plan shifted one step (its last input held) and
+        re-propagated from x0, zero input without a usable plan. Returns the shifted input
+        blocks (C, N, 3), every vehicle's warm start, and the states (K + 1, N, 6)."""
         n, k, c = self.n, self.config.horizon, self.config.control_horizon
         source = warm if warm is not None else self._previous
         u = np.zeros((k, n, 3))
@@ -191,8 +198,7 @@ class DistributedMPC:
         for s in range(k):
             x[s + 1] = (np.einsum("nij,nj->ni", self._a, x[s])
                         + np.einsum("nij,nj->ni", self._b, u[s]))
-        self._guess_u, self._guess_x = u[:c].copy(), x
-        return x
+        return u[:c].copy(), x
 
     def _targets(self, xd: np.ndarray, ref_vel: np.ndarray, rots: np.ndarray,
                  predicted: np.ndarray) -> np.ndarray:

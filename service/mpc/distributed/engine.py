@@ -6,6 +6,11 @@ that interface, so that an engine may keep its agents elsewhere: a ``process`` e
 worker processes, each holding a fixed set of vehicles, fed one pickled batch per tick) or a
 ``ray`` engine (one actor per worker) implement the same three methods. ``local`` (in-process,
 one after the other) is the reference every other engine must reproduce.
+
+Engines that need processes, sockets or a cluster do not belong in the pure core: they live
+outside ``service/mpc`` and are handed to ``DistributedMPC(engine=...)`` as a callable
+``(factory, n) -> Engine``. The factory is a picklable :class:`~.controller.AgentBuilder`, so a
+worker builds the agents it owns itself.
 """
 
 from __future__ import annotations
@@ -16,7 +21,7 @@ from typing import Protocol
 from ..errors import ConfigError
 from .agent import Agent, AgentPlan, AgentTick
 
-__all__ = ["ENGINES", "Engine", "LocalEngine", "make_engine"]
+__all__ = ["ENGINES", "AgentFactory", "Engine", "LocalEngine", "make_engine"]
 
 #: Builds vehicle i's agent; called once per vehicle, inside whatever process will own it.
 AgentFactory = Callable[[int], Agent]
