@@ -134,10 +134,16 @@ def run_simulate(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
     try:
-        controller = make_controller(scenario, args.controller)
+        controller = make_controller(scenario, args.controller, engine=args.engine,
+                                     workers=args.workers)
     except ConfigError as err:
         raise UsageError(f"--controller {args.controller}: {err}") from None
-    result = simulate(scenario, controller=controller)
+    try:
+        result = simulate(scenario, controller=controller)
+    finally:
+        close = getattr(controller, "close", None)
+        if close is not None:  # a distributed engine's worker processes
+            close()
     if not args.quiet:
         print(metrics_table(result.metrics))
     if args.json is not None:
@@ -147,6 +153,7 @@ def run_simulate(args: argparse.Namespace) -> int:
             "method": scenario.mpc.avoidance,
             "formation": scenario.mpc.formation,
             "controller": args.controller,
+            "engine": args.engine if args.controller == "distributed" else None,
             "config": _config_dict(scenario),
             "metrics": result.metrics,
             **result.metrics,
@@ -182,6 +189,10 @@ def add_simulate_parser(subparsers: SubParsers) -> None:
     p.add_argument("--formation", choices=("virtual", "consensus"))
     p.add_argument("--controller", choices=("centralized", "distributed"), default="centralized",
                    help="one fleet-wide MPC (default) or one QP per vehicle (docs/distributed.md)")
+    p.add_argument("--engine", choices=("local", "process"), default="local",
+                   help="distributed only: where the vehicle QPs run (default: in-process)")
+    p.add_argument("--workers", type=_positive_int, metavar="W",
+                   help="distributed --engine process: worker processes (default 2)")
     p.add_argument("--horizon", type=_positive_int, metavar="K", help="prediction horizon K")
     p.add_argument("--control-horizon", type=_positive_int, metavar="C", help="control horizon C")
     p.add_argument("--json", type=Path, metavar="OUT", help="write metrics and config as JSON")

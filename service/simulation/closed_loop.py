@@ -92,15 +92,20 @@ class SimulationResult:
     metrics: dict[str, Any] = field(default_factory=dict)
 
 
-def make_controller(scenario: Scenario, kind: str = "centralized") -> Controller:
+def make_controller(scenario: Scenario, kind: str = "centralized", *, engine: str = "local",
+                    workers: int | None = None) -> Controller:
     """The scenario's controller: ``centralized`` (one FormationMPC) or ``distributed``
-    (one QP per vehicle, :class:`service.mpc.distributed.DistributedMPC`, local engine)."""
+    (one QP per vehicle, :class:`service.mpc.distributed.DistributedMPC`, on the ``engine``
+    ``local`` or ``process`` with ``workers`` processes, see service/engines.py). A
+    distributed controller holds its engine until its ``close()``."""
     if kind == "centralized":
         return FormationMPC(scenario.mpc, scenario.formation)
     if kind == "distributed":
+        from service.engines import engine_factory
         from service.mpc.distributed import DistributedMPC
 
-        return DistributedMPC(scenario.mpc, scenario.formation)
+        return DistributedMPC(scenario.mpc, scenario.formation,
+                              engine=engine_factory(engine, workers))
     raise ValueError(f"unknown controller {kind!r} (known: {', '.join(CONTROLLERS)})")
 
 

@@ -117,6 +117,10 @@ class DistributedMPC:
         self._ticks = 0
         self.engine.reset()
 
+    def close(self) -> None:
+        """Release the engine's resources (worker processes); the controller is done."""
+        self.engine.close()
+
     def warm_up(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
                 ref_vel: np.ndarray, obstacles: Sequence[Obstacle] = ()) -> MPCResult:
         """Build every vehicle's QP with one solve, then forget its plans and duals."""

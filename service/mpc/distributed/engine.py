@@ -5,7 +5,9 @@ An engine holds the built :class:`~.agent.Agent` of every vehicle it owns and so
 that interface, so that an engine may keep its agents elsewhere: a ``process`` engine (a pool of
 worker processes, each holding a fixed set of vehicles, fed one pickled batch per tick) or a
 ``ray`` engine (one actor per worker) implement the same three methods. ``local`` (in-process,
-one after the other) is the reference every other engine must reproduce.
+one after the other) is the reference every other engine must reproduce. ``close`` releases
+what an engine holds (workers); the controller's owner calls it through
+``DistributedMPC.close``.
 
 Engines that need processes, sockets or a cluster do not belong in the pure core: they live
 outside ``service/mpc`` and are handed to ``DistributedMPC(engine=...)`` as a callable
@@ -36,6 +38,8 @@ class Engine(Protocol):
 
     def forget_duals(self) -> None: ...
 
+    def close(self) -> None: ...
+
 
 class LocalEngine:
     """Every agent in this process, solved in turn."""
@@ -55,6 +59,9 @@ class LocalEngine:
     def forget_duals(self) -> None:
         for agent in self.agents:
             agent.forget_duals()
+
+    def close(self) -> None:
+        """Nothing to release in-process (engines with workers stop them here)."""
 
 
 ENGINES: dict[str, Callable[[AgentFactory, int], Engine]] = {"local": LocalEngine}

@@ -1,0 +1,152 @@
+"""Engines of the distributed MPC that run outside the calling process (docs/distributed.md).
+
+The pure core (``service.mpc.distributed``) only defines the engine interface and the in-process
+``local`` engine; anything with processes lives here and is handed to
+``DistributedMPC(engine=...)`` as a callable ``(agent factory, n) -> Engine``.
+
+``process``: a fixed pool of worker processes (spawned, so that no thread or lock of the parent
+is inherited), vehicle i owned by worker i mod W for the whole run. Each worker builds the
+agents it owns once, from the picklable factory, and keeps them - built OSQP problems and warm
+starts - between ticks. Per tick every worker gets one pickled batch of its vehicles'
+``AgentTick`` s and answers with their ``AgentPlan`` s; the vehicles' problems are independent
+within a tick, so the workers solve at the same time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+from collections.abc import Callable, Sequence
+from functools import partial
+from multiprocessing.connection import Connection
+from typing import Any
+
+from service.mpc.distributed import AgentPlan, AgentTick, Engine
+from service.mpc.distributed.engine import AgentFactory
+
+__all__ = ["ENGINE_NAMES", "ProcessEngine", "engine_factory"]
+
+#: Engines ``engine_factory`` knows: the core's local one and the ones here.
+ENGINE_NAMES: tuple[str, ...] = ("local", "process")
+#: Seconds a worker gets to exit on close before it is terminated.
+CLOSE_TIMEOUT_S = 5.0
+
+
+class EngineError(RuntimeError):
+    """A worker failed or died; names the worker and what happened."""
+
+
+def _serve(conn: Connection, factory: AgentFactory, indices: Sequence[int]) -> None:
+    """A worker's loop: build its agents, then answer solve / reset / forget_duals / close."""
+    agents = {i: factory(i) for i in indices}
+    conn.send(("ready", None))
+    while True:
+        try:
+            cmd, payload = conn.recv()
+        except EOFError:  # the parent went away
+            return
+        if cmd == "close":
+            return
+        try:
+            if cmd == "solve":
+                conn.send(("ok", [agents[t.index].solve(t) for t in payload]))
+            elif cmd in ("reset", "forget_duals"):
+                for agent in agents.values():
+                    getattr(agent, cmd)()
+                conn.send(("ok", None))
+            else:
+                conn.send(("error", f"unknown command {cmd!r}"))
+        except Exception as exc:  # reported to the parent; the worker lives on
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+
+
+class ProcessEngine:
+    """Vehicle problems spread over ``workers`` processes; see the module docstring."""
+
+    name = "process"
+
+    def __init__(self, factory: AgentFactory, n: int, workers: int = 2) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        workers = min(workers, n)
+        ctx = mp.get_context("spawn")
+        self._owner = [i % workers for i in range(n)]
+        self._conns: list[Connection] = []
+        self._procs: list[Any] = []
+        try:
+            for w in range(workers):
+                parent, child = ctx.Pipe()
+                owned = [i for i in range(n) if self._owner[i] == w]
+                proc = ctx.Process(target=_serve, args=(child, factory, owned),
+                                   name=f"mpc-worker-{w}", daemon=True)
+                proc.start()
+                child.close()
+                self._conns.append(parent)
+                self._procs.append(proc)
+            for w in range(workers):
+                self._receive(w)
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def workers(self) -> int:
+        return len(self._procs)
+
+    def _receive(self, w: int) -> Any:
+        try:
+            status, payload = self._conns[w].recv()
+        except EOFError:
+            raise EngineError(f"process engine: worker {w} died "
+                              f"(exit code {self._procs[w].exitcode})") from None
+        if status == "error":
+            raise EngineError(f"process engine: worker {w}: {payload}")
+        return payload
+
+    def solve(self, ticks: Sequence[AgentTick]) -> list[AgentPlan]:
+        batches: list[list[AgentTick]] = [[] for _ in self._conns]
+        for t in ticks:
+            batches[self._owner[t.index]].append(t)
+        busy = [w for w, batch in enumerate(batches) if batch]
+        for w in busy:  # all sent before any answer is awaited: the workers run together
+            self._conns[w].send(("solve", batches[w]))
+        plans: dict[int, AgentPlan] = {}
+        for w in busy:
+            plans.update({p.index: p for p in self._receive(w)})
+        return [plans[t.index] for t in ticks]
+
+    def _broadcast(self, cmd: str) -> None:
+        for conn in self._conns:
+            conn.send((cmd, None))
+        for w in range(len(self._conns)):
+            self._receive(w)
+
+    def reset(self) -> None:
+        self._broadcast("reset")
+
+    def forget_duals(self) -> None:
+        self._broadcast("forget_duals")
+
+    def close(self) -> None:
+        """Stop the workers (idempotent): ask, wait, then terminate what is left."""
+        for conn in self._conns:
+            with contextlib.suppress(BrokenPipeError, OSError):  # already gone: fine
+                conn.send(("close", None))
+        for proc in self._procs:
+            proc.join(CLOSE_TIMEOUT_S)
+            if proc.is_alive():
+                proc.terminate()
+                proc.join(CLOSE_TIMEOUT_S)
+        for conn in self._conns:
+            conn.close()
+        self._conns, self._procs = [], []
+
+
+def engine_factory(name: str, workers: int | None = None) -> str | Callable[[AgentFactory, int],
+                                                                             Engine]:
+    """What ``DistributedMPC(engine=...)`` takes for the engine ``name``."""
+    if name == "local":
+        return "local"
+    if name == "process":
+        return partial(ProcessEngine, workers=workers or 2)
+    raise ValueError(f"unknown engine {name!r} (known: {', '.join(ENGINE_NAMES)})")
