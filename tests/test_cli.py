@@ -84,6 +84,17 @@ def test_simulate_with_the_distributed_controller(tmp_path, capsys) -> None:
     assert "slowest vehicle solve median" in capsys.readouterr().out
 
 
+def test_simulate_on_the_process_engine_stops_its_workers(tmp_path, capsys) -> None:
+    import multiprocessing
+
+    out = tmp_path / "p.json"
+    code = main(["simulate", "case2", "--controller", "distributed", "--engine", "process",
+                 "--workers", "2", "--json", str(out), "--quiet"])
+    data = json.loads(out.read_text())
+    assert code == 0 and data["engine"] == "process" and data["collisions"] == 0
+    assert multiprocessing.active_children() == []
+
+
 def test_distributed_controller_refuses_other_avoidance_methods(capsys) -> None:
     code = main(["simulate", "case2", "--controller", "distributed", "--avoidance", "explicit"])
     assert code == 2

@@ -281,6 +281,9 @@ def test_an_engine_from_outside_gets_picklable_ticks_and_gives_the_local_outcome
         def forget_duals(self) -> None:
             self.inner.forget_duals()
 
+        def close(self) -> None:
+            self.inner.close()
+
     scenario = load_scenario("case2", duration_s=3.0)
     local = simulate(scenario, controller=DistributedMPC(scenario.mpc, scenario.formation))
     ctrl = DistributedMPC(scenario.mpc, scenario.formation, engine=PickledEngine)
