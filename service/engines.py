@@ -10,6 +10,9 @@ agents it owns once, from the picklable factory, and keeps them - built OSQP pro
 starts - between ticks. Per tick every worker gets one pickled batch of its vehicles'
 ``AgentTick`` s and answers with their ``AgentPlan`` s; the vehicles' problems are independent
 within a tick, so the workers solve at the same time.
+
+Spawned workers import the parent's ``__main__`` module: a script that builds a process engine
+must keep its work under ``if __name__ == "__main__":`` (the ``formation-gcs`` entry point does).
 """
 
 from __future__ import annotations
