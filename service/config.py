@@ -17,6 +17,7 @@ from typing import Any, Literal, get_args
 
 AutopilotChoice = Literal["px4", "ardupilot", "mixed"]
 FormationChoice = Literal["virtual", "consensus"]
+ControllerChoice = Literal["centralized", "distributed"]
 
 
 class ServiceConfigError(ValueError):
@@ -50,6 +51,7 @@ class ServiceConfig:
     scenario: str | None = None      # name or TOML path: mission, formation, obstacles, MPC
     avoidance: str | None = None     # overrides the scenario's avoidance method
     formation: FormationChoice | None = None
+    controller: ControllerChoice = "centralized"   # one fleet MPC, or one QP per vehicle
     links: tuple[str, ...] = ()      # mavlink_bridge link URLs (--connect)
     stub: int = 0                    # start this many stub vehicles (0 = none)
     autopilot: AutopilotChoice = "px4"
@@ -86,6 +88,9 @@ class ServiceConfig:
         if self.formation is not None and self.formation not in get_args(FormationChoice):
             raise ServiceConfigError("formation", self.formation,
                                      f"must be one of {get_args(FormationChoice)}")
+        if self.controller not in get_args(ControllerChoice):
+            raise ServiceConfigError("controller", self.controller,
+                                     f"must be one of {get_args(ControllerChoice)}")
         if self.token is not None and len(self.token) < 8:
             raise ServiceConfigError("token", "***", "must be at least 8 characters")
         if self.safety_separation_m is not None:

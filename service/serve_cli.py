@@ -55,6 +55,8 @@ def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--avoidance", default=None,
                    help="explicit | penalty-linear | log-barrier | polyhedral")
     p.add_argument("--formation", choices=("virtual", "consensus"), default=None)
+    p.add_argument("--controller", choices=("centralized", "distributed"), default=None,
+                   help="one fleet MPC (default) or one QP per vehicle (docs/distributed.md)")
     p.add_argument("--stub-base-port", type=int, default=None, dest="stub_base_port")
     p.set_defaults(func=serve_main)
     return p
@@ -74,7 +76,8 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 
 _SERVE_KEYS = ("host", "port", "token", "tick_hz", "stub", "autopilot", "links", "scenario",
-               "time_scale", "record_dir", "avoidance", "formation", "stub_base_port")
+               "time_scale", "record_dir", "avoidance", "formation", "stub_base_port",
+               "controller")
 
 
 def config_from_args(args: argparse.Namespace) -> ServiceConfig:
@@ -136,8 +139,10 @@ async def run_serve(config: ServiceConfig) -> None:
     links = stub_links(config) if config.stub else config.links
     if not links:
         raise ServiceConfigError("links", (), "no vehicles: give --stub N or --connect URL")
+    from service.control.solver import solver_factory
+
     proc = None
-    runtime = Runtime(config, links=links)
+    runtime = Runtime(config, links=links, solver_factory=solver_factory(config.controller))
     try:
         await runtime.start()
         if config.stub:

@@ -35,6 +35,20 @@ def default_solver_factory(config: MPCConfig, formation: FormationSpec) -> Solve
     return FormationMPC(config, formation)
 
 
+def distributed_solver_factory(config: MPCConfig, formation: FormationSpec) -> Solver:
+    """One QP per vehicle (service.mpc.distributed), in-process (local engine)."""
+    from service.mpc.distributed import DistributedMPC
+
+    return DistributedMPC(config, formation)
+
+
+def solver_factory(controller: str) -> SolverFactory:
+    """The factory of the ``controller`` config key: centralized or distributed."""
+    if controller == "distributed":
+        return distributed_solver_factory
+    return default_solver_factory
+
+
 @dataclass(frozen=True)
 class SolveRequest:
     key: tuple[Any, ...]          # (config, vehicle set, offsets): rebuild when it changes
