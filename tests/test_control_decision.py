@@ -103,3 +103,12 @@ def test_shifted_plan_into_an_obstacle_known_now_brakes_instead():
     coming = Cylinder("crosser", (float(path[-1, 0]), float(path[-1, 1]) - 3.0), 0.3,
                       velocity=(0.0, 3.0 / (DT * (K - 1))))
     assert decide(None, **kwargs, obstacles=[coming], clear_m=0.3).source == "brake"
+
+
+def test_a_distributed_plan_with_braking_vehicles_is_flown_whole() -> None:
+    import dataclasses
+
+    res = dataclasses.replace(result(0.5, success=False), braked=(1,))
+    d = call(res, previous=result(2.0))
+    assert d.source == "solve" and d.plan is res and "[1]" in d.reason
+    np.testing.assert_allclose(d.inputs, res.u[0])

@@ -100,10 +100,14 @@ def decide(result: MPCResult | None, *, late: bool, error: str | None, previous:
     only flown while its predicted positions keep ``clear_m`` from ``obstacles`` as known now,
     else the fleet brakes."""
     n = x0.shape[0]
-    if not late and error is None and result is not None and result.success:
+    if not late and error is None and result is not None and result.flyable:
         if _finite_plan(result, n):
+            # A distributed plan whose failed vehicles brake in their own corridors is flown
+            # whole: the others fly on (MPCResult.braked names those braking).
+            why = ("" if result.success
+                   else f"vehicles {list(result.braked)} brake in their corridors")
             return Decision(_clip(np.asarray(result.first_input(), float), limits), result,
-                            "solve", "")
+                            "solve", why)
         error = "solver returned a non-finite plan"
     if late:
         reason = "solve missed its deadline"

@@ -293,6 +293,8 @@ class ControlLoop:
             self.metrics.brake += 1
         if decision.source != "solve":
             self.on_event("fallback", f"{decision.source}: {decision.reason}", "warning", None)
+        elif decision.reason:  # distributed: some vehicles brake in their corridors
+            self.on_event("fallback", f"agent braking: {decision.reason}", "warning", None)
         self._plan = decision.plan
         self._plan_age = decision.age
         self._plan_ids = sysids if decision.plan is not None else ()
