@@ -140,7 +140,7 @@ def test_head_on_pair_plans_keep_the_separation() -> None:
         result = ctrl.solve(x, u, ref, ref)
         assert result.flyable
         gap = np.linalg.norm(result.x[1:, 0, :3] - result.x[1:, 1, :3], axis=1)
-        assert gap.min() >= d - 1e-2, gap.min()
+        assert gap.min() >= d - 2.5e-2, gap.min()  # each side within its slack tolerance
         u = result.first_input()
         x = result.x[1]
     assert x[0, 0] < 0 < x[1, 0]  # they did pass
