@@ -49,6 +49,7 @@ _ROWS: tuple[tuple[str, str, str], ...] = (
     ("solve_ms_median", "solve time median", "ms"),
     ("solve_ms_p95", "solve time p95", "ms"),
     ("solve_ms_max", "solve time max", "ms"),
+    ("agent_solve_ms_max_median", "slowest vehicle solve median", "ms"),
     ("solver_failures", "solver failures", "ticks"),
     ("fallbacks_shifted", "fallback: shifted plan", "ticks"),
     ("fallbacks_braking", "fallback: braking", "ticks"),
@@ -68,13 +69,15 @@ def _format(value: Any) -> str:
 
 def metrics_table(metrics: dict[str, Any]) -> str:
     """The metrics as an aligned two-column table with units."""
-    labels = [label for _, label, _ in _ROWS]
+    # Rows of the distributed controller only appear when its metrics are there.
+    rows = [r for r in _ROWS if r[0] != "agent_solve_ms_max_median" or r[0] in metrics]
+    labels = [label for _, label, _ in rows]
     width = max(map(len, labels))
-    values = [_format(metrics.get(key)) for key, _, _ in _ROWS]
+    values = [_format(metrics.get(key)) for key, _, _ in rows]
     value_width = max(map(len, values))
     return "\n".join(
         f"{label:<{width}}  {value:>{value_width}} {unit}".rstrip()
-        for (_, label, unit), value in zip(_ROWS, values, strict=True)
+        for (_, label, unit), value in zip(rows, values, strict=True)
     )
 
 
@@ -104,9 +107,9 @@ def _config_dict(scenario: Any) -> dict[str, Any]:
 
 
 def run_simulate(args: argparse.Namespace) -> int:
-    from service.mpc import AVOIDANCE_METHODS
+    from service.mpc import AVOIDANCE_METHODS, ConfigError
     from service.scenario import ScenarioError, load_scenario, scenario_names
-    from service.simulation import simulate
+    from service.simulation import make_controller, simulate
 
     if args.avoidance is not None and args.avoidance not in AVOIDANCE_METHODS:
         raise UsageError(
@@ -131,17 +134,25 @@ def run_simulate(args: argparse.Namespace) -> int:
             f"simulating {scenario.name}: {scenario.n_drones} drones, {len(scenario.obstacles)} "
             f"obstacles, {scenario.mpc.avoidance} avoidance, {scenario.mpc.formation} formation, "
             f"K = {scenario.mpc.horizon}, C = {scenario.mpc.control_horizon}, "
-            f"{scenario.duration_s:g} s",
+            f"{scenario.duration_s:g} s, {args.controller} controller",
             file=sys.stderr,
         )
+    try:
+        controller = make_controller(scenario, args.controller, engine=args.engine,
+                                     workers=args.workers)
+    except ConfigError as err:
+        raise UsageError(f"--controller {args.controller}: {err}") from None
     started = time.monotonic()
     meter = TerminalProgress(scenario.name, scenario.mpc.dt) if (
         not args.quiet and sys.stderr.isatty()) else None
     try:
-        result = simulate(scenario, progress=meter)
+        result = simulate(scenario, controller=controller, progress=meter)
     finally:
         if meter is not None:
             meter.clear()
+        close = getattr(controller, "close", None)
+        if close is not None:  # a distributed engine's worker processes
+            close()
     if not args.quiet:
         m = result.metrics
         print(f"{scenario.name}: {m.get('ticks')} ticks in {time.monotonic() - started:.1f} s "
@@ -154,6 +165,8 @@ def run_simulate(args: argparse.Namespace) -> int:
             "description": scenario.description,
             "method": scenario.mpc.avoidance,
             "formation": scenario.mpc.formation,
+            "controller": args.controller,
+            "engine": args.engine if args.controller == "distributed" else None,
             "config": _config_dict(scenario),
             "metrics": result.metrics,
             **result.metrics,
@@ -237,6 +250,12 @@ def add_simulate_parser(subparsers: SubParsers) -> None:
     p.add_argument("--avoidance", metavar="METHOD",
                    help="explicit | penalty-linear | log-barrier | polyhedral")
     p.add_argument("--formation", choices=("virtual", "consensus"))
+    p.add_argument("--controller", choices=("centralized", "distributed"), default="centralized",
+                   help="one fleet-wide MPC (default) or one QP per vehicle (docs/distributed.md)")
+    p.add_argument("--engine", choices=("local", "process"), default="local",
+                   help="distributed only: where the vehicle QPs run (default: in-process)")
+    p.add_argument("--workers", type=_positive_int, metavar="W",
+                   help="distributed --engine process: worker processes (default 2)")
     p.add_argument("--horizon", type=_positive_int, metavar="K", help="prediction horizon K")
     p.add_argument("--control-horizon", type=_positive_int, metavar="C", help="control horizon C")
     p.add_argument("--time-budget", type=_budget_ms, metavar="MS",

@@ -64,6 +64,8 @@ def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--avoidance", default=None,
                    help="explicit | penalty-linear | log-barrier | polyhedral")
     p.add_argument("--formation", choices=("virtual", "consensus"), default=None)
+    p.add_argument("--controller", choices=("centralized", "distributed"), default=None,
+                   help="one fleet MPC (default) or one QP per vehicle (docs/distributed.md)")
     p.add_argument("--stub-base-port", type=int, default=None, dest="stub_base_port")
     p.add_argument("--no-vehicle-model", action="store_const", const=False, default=None,
                    dest="vehicle_model", help="send the planned accelerations unchanged instead "
@@ -101,7 +103,7 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
 _SERVE_KEYS = ("host", "port", "token", "tick_hz", "stub", "autopilot", "links", "scenario",
                "time_scale", "record_dir", "avoidance", "formation", "stub_base_port", "mission",
                "vehicle_model", "delay_compensation", "vehicles",
-               "signing_key_file")
+               "signing_key_file", "controller")
 _MISSION_KEYS = ("reengage",)
 
 
@@ -274,9 +276,11 @@ async def run_serve(config: ServiceConfig, sock: socket.socket | None = None) ->
     links = stub_links(config) if config.stub else config.links
     if not links:
         raise ServiceConfigError("links", (), "no vehicles: give --stub N or --connect URL")
+    from service.control.solver import solver_factory
+
     plan = read_mission_plan(config)
     proc = None
-    runtime = Runtime(config, links=links)
+    runtime = Runtime(config, links=links, solver_factory=solver_factory(config.controller))
     if sock is None:
         sock = bind_http(config.host, config.port)
     try:

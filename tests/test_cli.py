@@ -248,3 +248,32 @@ def test_sigterm_stops_serve_and_its_stub_vehicles(tmp_path) -> None:
         s.settimeout(2.0)
         with pytest.raises(TimeoutError):
             s.recvfrom(4096)                    # nothing: the stub process is gone
+
+
+def test_simulate_with_the_distributed_controller(tmp_path, capsys) -> None:
+    out = tmp_path / "d.json"
+    code = main(["simulate", "case2", "--controller", "distributed", "--json", str(out)])
+    data = json.loads(out.read_text())
+    for key in METRIC_KEYS:
+        assert key in data, key
+    assert data["controller"] == "distributed" and code == 0
+    assert 0 < data["agent_solve_ms_max_median"] <= data["solve_ms_median"]
+    assert "slowest vehicle solve median" in capsys.readouterr().out
+
+
+def test_simulate_on_the_process_engine_stops_its_workers(tmp_path, capsys) -> None:
+    import multiprocessing
+
+    out = tmp_path / "p.json"
+    code = main(["simulate", "case2", "--controller", "distributed", "--engine", "process",
+                 "--workers", "2", "--json", str(out), "--quiet"])
+    data = json.loads(out.read_text())
+    assert code == 0 and data["engine"] == "process" and data["collisions"] == 0
+    assert multiprocessing.active_children() == []
+
+
+def test_distributed_controller_refuses_other_avoidance_methods(capsys) -> None:
+    code = main(["simulate", "case2", "--controller", "distributed", "--avoidance", "explicit"])
+    assert code == 2
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert last.startswith("error: --controller distributed") and "polyhedral" in last

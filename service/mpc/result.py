@@ -47,6 +47,11 @@ class MPCResult:
     #: The solver stopped at the time budget (or its iteration cap) before converging; with
     #: success True its last iterate passed the controller's checks and is the plan.
     truncated: bool = False
+    #: Distributed controller: each vehicle's own solve time (N,) in s (None: one fleet solve).
+    agent_solve_times_s: np.ndarray | None = None
+    #: Distributed controller: vehicles whose solve failed and whose rows of ``u`` / ``x`` are
+    #: their own braking fallback. The plan is still the one to fly (see :meth:`flyable`).
+    braked: tuple[int, ...] = ()
 
     @property
     def horizon(self) -> int:
@@ -55,6 +60,12 @@ class MPCResult:
     @property
     def n_vehicles(self) -> int:
         return int(self.u.shape[1])
+
+    @property
+    def flyable(self) -> bool:
+        """True when the plan may be applied: solved, or a distributed plan in which the failed
+        vehicles already brake in their own corridors while the others fly their solutions."""
+        return bool(self.success or self.braked)
 
     def first_input(self) -> np.ndarray:
         """The input to apply now, (N, 3)."""
