@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from mavlink_bridge import Bridge, BridgeConfig
 from mavlink_bridge.admission import Admission, AdmissionPolicy, heartbeat_problem
 from mavlink_bridge.codec import _FAST, CRC_EXTRA, _crc16
-from tests.fake_vehicle import FakeVehicle
+from fake_vehicle import FakeVehicle
 
 ORIGIN = (47.397742, 8.545594, 488.0)
 VEHICLE_ADDR = ("127.0.0.1", 40001)

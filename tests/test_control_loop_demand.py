@@ -11,7 +11,7 @@ from service.control.obstacles import ObstacleStore, vehicle_record
 from service.control.solver import SolverWorker
 from service.mission.plan import build_hold_plan, build_takeoff_plan
 from service.mpc import MPCConfig
-from tests.test_control_loop import FakeFleet, ScriptedSolver
+from test_control_loop import FakeFleet, ScriptedSolver
 
 
 class Recorder(ScriptedSolver):

@@ -9,7 +9,7 @@ import pytest
 from mavlink_bridge import Bridge, BridgeConfig
 from mavlink_bridge.frames import LocalTangentPlane
 from mavlink_bridge.plausibility import PlausibilityGate, PlausibilityLimits
-from tests.fake_vehicle import FakeVehicle
+from fake_vehicle import FakeVehicle
 
 ORIGIN = (47.397742, 8.545594, 488.0)
 DT = 0.05   # 20 Hz fixes
