@@ -10,12 +10,12 @@ import time
 os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
+from fake_vehicle import FakeVehicle
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge import Bridge, BridgeConfig
 from mavlink_bridge.admission import Admission, AdmissionPolicy, heartbeat_problem
 from mavlink_bridge.codec import _FAST, CRC_EXTRA, _crc16
-from fake_vehicle import FakeVehicle
 
 ORIGIN = (47.397742, 8.545594, 488.0)
 VEHICLE_ADDR = ("127.0.0.1", 40001)

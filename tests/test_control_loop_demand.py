@@ -5,13 +5,13 @@ from dataclasses import replace
 from typing import ClassVar
 
 import numpy as np
+from test_control_loop import FakeFleet, ScriptedSolver
 
 from service.control.loop import ControlDemand, ControlLoop
 from service.control.obstacles import ObstacleStore, vehicle_record
 from service.control.solver import SolverWorker
 from service.mission.plan import build_hold_plan, build_takeoff_plan
 from service.mpc import MPCConfig
-from test_control_loop import FakeFleet, ScriptedSolver
 
 
 class Recorder(ScriptedSolver):

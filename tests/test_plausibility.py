@@ -5,11 +5,11 @@ import asyncio
 import time
 
 import pytest
+from fake_vehicle import FakeVehicle
 
 from mavlink_bridge import Bridge, BridgeConfig
 from mavlink_bridge.frames import LocalTangentPlane
 from mavlink_bridge.plausibility import PlausibilityGate, PlausibilityLimits
-from fake_vehicle import FakeVehicle
 
 ORIGIN = (47.397742, 8.545594, 488.0)
 DT = 0.05   # 20 Hz fixes
