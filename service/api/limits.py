@@ -1,8 +1,12 @@
 """Request body cap (ASGI middleware): 413 before a byte over the cap is parsed.
 
-``Content-Length`` over the cap is refused at once; a chunked body is counted as it streams and
+``Content-Length`` over the cap is refused unparsed; a chunked body is counted as it streams and
 refused as soon as it passes the cap, so neither memory nor parse time grows with what a client
-sends. The largest body within the cap parses and validates in a few milliseconds, short
+sends. Before the 413 goes out, the rest of the body is read and thrown away (up to
+DRAIN_MAX_BYTES / DRAIN_MAX_S): a server that closes a connection with unread data resets it, and
+the client, still sending, then sees "connection reset" instead of the 413 (a 10 MB body did).
+A client that asked ``Expect: 100-continue`` has sent nothing yet and gets the 413 at once.
+The largest body within the cap parses and validates in a few milliseconds, short
 against the 100 ms control tick that shares the event loop (bench/api_parse.py).
 
 A flood of such bodies would still add up: one client sending them back to back kept the loop
@@ -15,6 +19,7 @@ arrive, handling them takes at most LARGE_SHARE of the loop's time. (A thread wo
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import time
 from typing import Any
@@ -24,6 +29,8 @@ from service.bounds import BODY_MAX_BYTES
 LARGE_BODY_BYTES = 16_384        # a mission of ~300 waypoints; smaller bodies pass straight on
 LARGE_SHARE = 0.25               # of the event loop's time, at most, for large bodies
 PAUSE_MAX_S = 0.5
+DRAIN_MAX_BYTES = 64 * 1024 * 1024   # past this (or DRAIN_MAX_S), refuse without reading on
+DRAIN_MAX_S = 5.0
 
 Scope = dict[str, Any]
 Message = dict[str, Any]
@@ -43,19 +50,38 @@ class BodyLimit:
                                 (b"connection", b"close")]})
         await send({"type": "http.response.body", "body": body})
 
+    @staticmethod
+    async def _drain(receive: Any, more: bool) -> None:
+        """Read and discard what is left of a refused body, bounded in bytes and time."""
+        async def discard() -> None:
+            left, going = DRAIN_MAX_BYTES, more
+            while going and left > 0:
+                message = await receive()
+                if message["type"] == "http.disconnect":
+                    return
+                left -= len(message.get("body", b""))
+                going = bool(message.get("more_body", False))
+
+        # A client trickling its body is refused after DRAIN_MAX_S; the connection closes anyway.
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(discard(), DRAIN_MAX_S)
+
     async def __call__(self, scope: Scope, receive: Any, send: Any) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        for name, value in scope.get("headers", ()):
-            if name == b"content-length":
-                try:
-                    declared = int(value)
-                except ValueError:
-                    declared = self.max_bytes + 1
-                if declared > self.max_bytes:
-                    await self._refuse(send)
-                    return
+        headers = dict(scope.get("headers", ()))
+        if b"content-length" in headers:
+            try:
+                declared = int(headers[b"content-length"])
+            except ValueError:
+                declared = self.max_bytes + 1
+            if declared > self.max_bytes:
+                expecting = headers.get(b"expect", b"").lower() == b"100-continue"
+                if not expecting and declared <= DRAIN_MAX_BYTES:
+                    await self._drain(receive, True)
+                await self._refuse(send)
+                return
         # Read the body here, counting, so that the app only ever sees a body within the cap.
         chunks: list[bytes] = []
         size = 0
@@ -66,6 +92,7 @@ class BodyLimit:
             chunk = message.get("body", b"")
             size += len(chunk)
             if size > self.max_bytes:
+                await self._drain(receive, bool(message.get("more_body", False)))
                 await self._refuse(send)
                 return
             chunks.append(chunk)
