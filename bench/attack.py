@@ -160,6 +160,11 @@ class Attack:
             await asyncio.sleep(0.3)
         return state
 
+    def cpu_s(self) -> float:
+        """CPU time of the service process (user + system), s."""
+        fields = Path(f"/proc/{self.pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
     def rss_kb(self) -> int:
         for line in Path(f"/proc/{self.pid}/status").read_text().splitlines():
             if line.startswith("VmRSS:"):
@@ -497,6 +502,7 @@ class Attack:
         f0 = await self.fleet()
         v1 = next(v for v in f0["vehicles"] if v["id"] == 1)
         lat, lon, alt = self.geo_of(f0, v1["position"], east_extra=1.5)
+        lat0, lon0, alt0 = f0["origin"]
 
         class Sink:
             def write(self, b: bytes) -> None:
@@ -514,6 +520,10 @@ class Attack:
                     sock.sendto(mavlink.MAVLink_heartbeat_message(
                         MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, 157, 393216, 4, 3).pack(mav),
                         ("127.0.0.1", self.vport))
+                    # and a home, so it looks ready to fly (it never answers a command)
+                    sock.sendto(mavlink.MAVLink_home_position_message(
+                        int(lat0 * 1e7), int(lon0 * 1e7), int(alt0 * 1e3), 0, 0, 0,
+                        [1, 0, 0, 0], 0, 0, 0).pack(mav), ("127.0.0.1", self.vport))
                 sock.sendto(mavlink.MAVLink_global_position_int_message(
                     int(time.monotonic() * 1e3) % 2**32, int(lat * 1e7), int(lon * 1e7),
                     int(alt * 1e3), int(-v1["position"][2] * 1e3), 0, 0, 0, 0).pack(mav),
@@ -534,7 +544,9 @@ class Attack:
             # a later mission start: wait for the flight to end, then start again
             end = await self.wait_state(("holding", "completed", "aborted"), 60.0)
             r = await self.c.post("/api/mission/start")
-            after = await self.wait_state(("taking_off", "flying", "aborted", "holding"), 60.0)
+            t_start = time.monotonic()
+            after = await self.wait_state(("taking_off", "flying", "aborted", "holding"), 90.0)
+            t_start = time.monotonic() - t_start
             body = (await self.c.get("/api/mission")).json()
             fr_all = self.m.since(w0)
         finally:
@@ -546,12 +558,13 @@ class Attack:
         states = list(dict.fromkeys(f["mission"] for f in fr_all))
         ok = (v9 is not None and vehicle_obstacle > 0 and "9" in excluded
               and after != "aborted")
-        return Row(7, "unknown sysid 9 (PX4 quad heartbeats + fixes at 10 Hz) 1.5 m east of "
-                   "vehicle 1 mid-flight, then a mission start",
+        return Row(7, "unknown sysid 9 (PX4 quad heartbeats, HOME_POSITION, fixes at 10 Hz; "
+                   "answers no command) 1.5 m east of vehicle 1 mid-flight, then a mission start",
                    "6 s watched + 1 start",
                    f"in /api/fleet {v9 is not None} (foreign {v9 and v9['foreign']}); "
                    f"frames with a 'vehicle' obstacle {vehicle_obstacle}/{len(fr)}; start from "
-                   f"{end}: {r.status_code} -> {after} (states {states}), excluded {excluded}, "
+                   f"{end}: {r.status_code} -> {after} after {t_start:.0f} s (states {states}), "
+                   f"excluded {excluded}, "
                    f"controlled {body.get('controlled')}",
                    f"min distance fleet - 9 {d_min:.2f} m (9 static, 1.5 m from vehicle 1 at "
                    f"its start)", ok)
@@ -639,6 +652,7 @@ class Attack:
 
         await asyncio.sleep(1.0)
         w0 = time.monotonic()
+        cpu0, own0 = self.cpu_s(), time.process_time()
         tick0 = (await self.c.get("/api/metrics")).json()["ticks"]
         pending: set[asyncio.Task[None]] = set()
         for k in range(int(duration_s * rps)):
@@ -648,6 +662,8 @@ class Attack:
             pending.add(t)
             t.add_done_callback(pending.discard)
         w1 = time.monotonic()
+        cpu = (self.cpu_s() - cpu0) / (w1 - w0)
+        own = (time.process_time() - own0) / (w1 - w0)
         tick1 = (await self.c.get("/api/metrics")).json()["ticks"]
         await asyncio.wait_for(asyncio.gather(*pending, return_exceptions=True), 30)
         stop.set()
@@ -667,7 +683,8 @@ class Attack:
                    f"for {duration_s:.0f} s", f"{sum(statuses.values()):,} requests",
                    f"statuses {dict(statuses)}; GET latency median/p99 {lq['median']:.0f}/"
                    f"{lq['p99']:.0f} ms; frames not all OFFBOARD {no}/{len(fr)}; skipped ticks "
-                   f"{m1['skipped_ticks'] - m0['skipped_ticks']}; tick period {fmt(p)}",
+                   f"{m1['skipped_ticks'] - m0['skipped_ticks']}; tick period {fmt(p)}; CPU: "
+                   f"service {cpu:.0%}, this load generator {own:.0%} of a core",
                    f"tick {hz:.1f} Hz; RSS {rss0 / 1024:.0f} -> {rss1 / 1024:.0f} MB", ok)
 
 
@@ -677,8 +694,8 @@ def _ids(ids: list[int]) -> str:
     return f"{len(ids)} ({', '.join(map(str, ids[:5]))}, ... {ids[-1]})"
 
 
-def env() -> dict[str, str]:
-    return {**os.environ, "PYTHONPATH": _ROOT + os.pathsep + os.environ.get("PYTHONPATH", "")}
+def env(root: str = _ROOT) -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": root + os.pathsep + os.environ.get("PYTHONPATH", "")}
 
 
 async def wait_fleet(c: httpx.AsyncClient, n: int, timeout_s: float = 60.0) -> None:
@@ -757,6 +774,8 @@ def main(argv: list[str] | None = None) -> int:
                     default=list(range(1, 10)), help="items to run, e.g. 1,2,5")
     ap.add_argument("--budget-s", type=float, default=600.0, help="the run stops after this")
     ap.add_argument("--json", type=Path, default=DEFAULT_JSON)
+    ap.add_argument("--service-root", default=_ROOT,
+                    help="checkout whose service is attacked (default: this one)")
     args = ap.parse_args(argv)
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory() as rec:
@@ -767,7 +786,8 @@ def main(argv: list[str] | None = None) -> int:
                "--time-scale", "1", "--record-dir", str(record_dir)]
         log_path = Path(rec) / "serve.log"
         with log_path.open("w") as log:
-            proc = subprocess.Popen(cmd, cwd=_ROOT, env=env(), stdout=log, stderr=log)
+            proc = subprocess.Popen(cmd, cwd=args.service_root, env=env(args.service_root),
+                                    stdout=log, stderr=log)
             try:
                 rows = asyncio.run(asyncio.wait_for(run(args, proc.pid, record_dir),
                                                     args.budget_s))
