@@ -41,6 +41,10 @@ MAX_CANDIDATES = 1024
 # A replay link feeds what was recorded: nothing is flown from it, and the recorded session
 # already admitted its vehicles; the first valid vehicle heartbeat is enough there.
 REPLAY_POLICY_HEARTBEATS = 1
+# PX4 and ArduPilot send HEARTBEAT at 1 Hz. A system id heartbeating many times faster is a
+# flood of forged frames, not an autopilot: its candidacy starts over (reason "rate"). Generous,
+# so that a router's duplicates or a burst after a stalled link never keep a real vehicle out.
+MAX_HEARTBEAT_HZ = 5.0
 
 
 @dataclass(frozen=True)
@@ -139,6 +143,10 @@ class Admission:
         else:
             c.count += 1
             c.last_t = t
+            if c.count > 2 and c.count > MAX_HEARTBEAT_HZ * (t - c.first_t) + 2:
+                s.rejected["rate"] = s.rejected.get("rate", 0) + 1
+                self._candidates[key] = _Candidate(msg.type, msg.autopilot, t, 1, t)
+                return False
         p = policy or self.policy
         if c.count >= p.min_heartbeats and c.last_t - c.first_t >= p.min_span_s:
             # The source's frames so far are no longer "unadmitted" traffic of unknown origin,

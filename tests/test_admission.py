@@ -85,6 +85,24 @@ def test_three_heartbeats_over_one_second_from_one_address() -> None:
     assert b.heartbeat("A", 2, 1, hb, 1.3)
 
 
+def test_a_heartbeat_flood_of_forged_vehicles_admits_none() -> None:
+    """Well-formed PX4 quadrotor heartbeats for every system id, 80 per id and second from one
+    address (what a forging script sends): faster than any autopilot heartbeats, so none joins;
+    the same ids at the autopilots' 1 Hz would (that is a router forwarding a real fleet)."""
+    a = Admission(AdmissionPolicy(3, 1.0))
+    hb = _heartbeat()
+    admitted = set()
+    for k in range(160):                         # 2 s of flood
+        for sysid in range(1, 255):
+            if a.heartbeat("A", sysid, 1, hb, k / 80.0):
+                admitted.add(sysid)
+    assert not admitted
+    assert a.sources()["A"]["rejected"]["rate"] > 0
+    real = Admission(AdmissionPolicy(3, 1.0))
+    assert [real.heartbeat("R", 7, 1, hb, t) for t in (10.0, 10.05, 11.0)] == [
+        False, False, True]                      # a duplicate on the way does not keep it out
+
+
 def test_a_change_of_vehicle_kind_starts_over() -> None:
     a = Admission(AdmissionPolicy(3, 1.0))
     assert not a.heartbeat("A", 1, 1, _heartbeat(2), 0.0)
