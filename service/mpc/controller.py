@@ -147,14 +147,8 @@ class FormationMPC:
         """Validate one solve's inputs and assemble its Tick (advances the held heading)."""
         cfg = self.config
         n, k = self.n, cfg.horizon
-        x0 = _array("x0", x0, (n, 6))
-        u_prev = _array("u_prev", u_prev, (n, 3))
-        ref_pos = _array("ref_pos", ref_pos, (k + 1, 3))
-        ref_vel = _array("ref_vel", ref_vel, (k + 1, 3))
-        obstacles = tuple(obstacles)
-        for o in obstacles:
-            if not isinstance(o, Cylinder | Prism):
-                raise ConfigError(f"obstacles must be Cylinder or Prism, got {type(o).__name__}")
+        x0, u_prev, ref_pos, ref_vel, obstacles = solve_inputs(
+            n, k, x0, u_prev, ref_pos, ref_vel, obstacles)
         # Clearance of every drone now to every given obstacle, (N, M): computed once for the
         # start check, the sensing range and the reach test.
         cl0 = (np.stack([clearance(o, x0[:, :3]) for o in obstacles], axis=1) if obstacles
@@ -368,6 +362,23 @@ def _propagate(problem: Problem, x0: np.ndarray, blocks: np.ndarray) -> np.ndarr
     for s in range(lay.k):
         x[s + 1] = x[s] @ at + blocks[lay.hold[s]] @ bt
     return x
+
+
+def solve_inputs(n: int, k: int, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
+                 ref_vel: np.ndarray, obstacles: Sequence[Obstacle],
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[Obstacle, ...]]:
+    """One solve's inputs checked (ConfigError naming the field) and as float arrays: x0 (N, 6),
+    u_prev (N, 3), ref_pos / ref_vel (K + 1, 3), obstacles a tuple of Cylinder / Prism. Shared by
+    the centralized and the distributed controller, which take the same inputs."""
+    x0 = _array("x0", x0, (n, 6))
+    u_prev = _array("u_prev", u_prev, (n, 3))
+    ref_pos = _array("ref_pos", ref_pos, (k + 1, 3))
+    ref_vel = _array("ref_vel", ref_vel, (k + 1, 3))
+    obstacles = tuple(obstacles)
+    for o in obstacles:
+        if not isinstance(o, Cylinder | Prism):
+            raise ConfigError(f"obstacles must be Cylinder or Prism, got {type(o).__name__}")
+    return x0, u_prev, ref_pos, ref_vel, obstacles
 
 
 def _array(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:

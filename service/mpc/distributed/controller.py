@@ -29,10 +29,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import MPCConfig
+from ..controller import solve_inputs
 from ..errors import ConfigError
 from ..formation import FormationSpec, desired_states, relative_targets, rotations_along
 from ..model import double_integrator, validate_model
-from ..obstacles import Cylinder, Obstacle, Prism, clearance
+from ..obstacles import Obstacle, clearance
 from ..reach import reachable_obstacles
 from ..result import MPCResult
 from .agent import Agent, AgentPlan, AgentTick
@@ -141,14 +142,9 @@ class DistributedMPC:
         t_start = time.perf_counter()
         cfg = self.config
         n, k = self.n, cfg.horizon
-        x0 = _array("x0", x0, (n, 6))
-        u_prev = np.clip(_array("u_prev", u_prev, (n, 3)), -cfg.limits.a_max, cfg.limits.a_max)
-        ref_pos = _array("ref_pos", ref_pos, (k + 1, 3))
-        ref_vel = _array("ref_vel", ref_vel, (k + 1, 3))
-        obstacles = tuple(obstacles)
-        for o in obstacles:
-            if not isinstance(o, Cylinder | Prism):
-                raise ConfigError(f"obstacles must be Cylinder or Prism, got {type(o).__name__}")
+        x0, u_prev, ref_pos, ref_vel, obstacles = solve_inputs(
+            n, k, x0, u_prev, ref_pos, ref_vel, obstacles)
+        u_prev = np.clip(u_prev, -cfg.limits.a_max, cfg.limits.a_max)
         rots = rotations_along(ref_vel, self._hold)
         xd = desired_states(self.formation, ref_pos, ref_vel, rotations=rots)
         guess_u, guess_x = self._predict(x0, warm)
@@ -275,12 +271,3 @@ def _models(model: Model | Sequence[Model] | None, n: int,
         if len(pairs) != n:
             raise ConfigError(f"model must give one (A, B) per vehicle: {n}, got {len(pairs)}")
     return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
-
-
-def _array(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
-    if arr.shape != shape:
-        raise ConfigError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{name} must be finite")
-    return arr
