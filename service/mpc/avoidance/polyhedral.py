@@ -39,6 +39,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from ..layout import Layout
 from ..problem import MethodOutput, Problem, Tick
 from .base import AvoidanceMethod
 from .geometry import (
@@ -88,6 +89,52 @@ NORMAL_KEEP_DEG = 20.0
 _KEEP_COS = float(np.cos(np.radians(NORMAL_KEEP_DEG)))
 
 
+# The helpers below are shared with the distributed agent's QP (distributed/agent.py), which has
+# the same static rows, the same CSC bookkeeping and the same OSQP update / warm-start policy.
+def static_entries(lay: Layout) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray],
+                                         int]:
+    """COO entries (row, column, value lists) of the rows every QP starts with: dynamics, jerk
+    (the first block against u_prev) and the variable box, and how many rows they take."""
+    rows, cols, vals = [], [], []
+    r0 = 0
+    for block in (lay.dynamics, lay.jerk, sp.eye(lay.nz, format="coo")):
+        coo = block.tocoo()
+        rows.append(coo.row + r0)
+        cols.append(coo.col)
+        vals.append(coo.data)
+        r0 += block.shape[0]
+    return rows, cols, vals, r0
+
+
+def csc_order(rows: np.ndarray, cols: np.ndarray,
+              shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Map the entry order of (rows, cols) to CSC storage order, so that Ax updates are one
+    gather: (perm, indices, indptr) with A.data = values[perm]."""
+    order = sp.csc_matrix((np.arange(1, len(rows) + 1, dtype=float), (rows, cols)), shape=shape)
+    return order.data.astype(np.int64) - 1, order.indices.copy(), order.indptr.copy()
+
+
+def update_rows(solver: osqp.OSQP, ax: np.ndarray, last_ax: np.ndarray | None,
+                **vectors: np.ndarray) -> np.ndarray:
+    """``solver.update(**vectors)``, with ``Ax=ax`` only when A's values moved since ``last_ax``
+    (changing A refactors the KKT system); returns the values now in the solver."""
+    if last_ax is None or not np.array_equal(ax, last_ax):
+        solver.update(Ax=ax, **vectors)
+        return ax
+    solver.update(**vectors)
+    return last_ax
+
+
+def warm_start(solver: osqp.OSQP, z0: np.ndarray, n_rows: int, zero_duals: bool) -> None:
+    """Warm-start the primal at ``z0``; with ``zero_duals`` start as freshly set up: initial rho
+    (adaptive rho may have moved it) and zero duals for the ``n_rows`` rows."""
+    if zero_duals:
+        solver.update_settings(rho=OSQP_RHO)
+        solver.warm_start(x=z0, y=np.zeros(n_rows))
+    else:
+        solver.warm_start(x=z0)
+
+
 class PolyhedralAvoidance(AvoidanceMethod):
     name = "polyhedral"
     hard = True
@@ -128,14 +175,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
         n_os, n_ps = n * slots * k, len(pairs) * k
         self._nvar = nz + n_os + n_ps
         nv = self._nvar
-        rows, cols, vals = [], [], []
-        r0 = 0
-        for block in (lay.dynamics, lay.jerk, sp.eye(nz, format="coo")):
-            coo = block.tocoo()
-            rows.append(coo.row + r0)
-            cols.append(coo.col)
-            vals.append(coo.data)
-            r0 += block.shape[0]
+        rows, cols, vals, r0 = static_entries(lay)
         self._static_nnz = int(sum(len(v) for v in vals))
         self._row_dyn = lay.dynamics.shape[0]
         self._row_jerk = self._row_dyn
@@ -179,12 +219,8 @@ class PolyhedralAvoidance(AvoidanceMethod):
         rows_a = np.concatenate(rows)
         cols_a = np.concatenate(cols)
         self._values = np.concatenate(vals).astype(float)
-        # Map our entry order to CSC storage order, so that Ax updates are one gather.
-        order = sp.csc_matrix((np.arange(1, len(rows_a) + 1, dtype=float), (rows_a, cols_a)),
-                              shape=(r0, nv))
-        self._perm = order.data.astype(np.int64) - 1
         self._a_shape = (r0, nv)
-        self._a_indices, self._a_indptr = order.indices.copy(), order.indptr.copy()
+        self._perm, self._a_indices, self._a_indptr = csc_order(rows_a, cols_a, self._a_shape)
         hess = sp.block_diag(
             [self.problem.cost.hessian, SLACK_QUAD * sp.eye(n_os + n_ps)], format="csc"
         ) if n_os + n_ps else self.problem.cost.hessian
@@ -337,22 +373,11 @@ class PolyhedralAvoidance(AvoidanceMethod):
         solver.update_settings(
             time_limit=max(deadline - time.perf_counter() - POST_SOLVE_S, MIN_TIME_LIMIT_S)
             if np.isfinite(deadline) else 1e10)
-        ax = values[self._perm]
-        if self._last_ax is None or not np.array_equal(ax, self._last_ax):
-            # Changing A refactors the KKT system: skip it when no normal moved.
-            solver.update(q=q, l=lo, u=hi, Ax=ax)
-            self._last_ax = ax
-        else:
-            solver.update(q=q, l=lo, u=hi)
+        self._last_ax = update_rows(solver, values[self._perm], self._last_ax, q=q, l=lo, u=hi)
         z0 = np.concatenate([lay.pack(tick.guess_u, tick.guess_x),
                              np.zeros(self._nvar - nz)])
-        if self._zero_duals:
-            # As freshly set up: initial rho (adaptive rho may have moved it) and zero duals.
-            solver.update_settings(rho=OSQP_RHO)
-            solver.warm_start(x=z0, y=np.zeros(self._m))
-            self._zero_duals = False
-        else:
-            solver.warm_start(x=z0)
+        warm_start(solver, z0, self._m, self._zero_duals)
+        self._zero_duals = False
         res = solver.solve(raise_error=False)
         status = str(res.info.status)
         truncated = status in CUT_SHORT

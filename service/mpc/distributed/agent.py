@@ -40,7 +40,17 @@ import osqp
 import scipy.sparse as sp
 
 from ..avoidance.geometry import obstacle_halfspaces, predicted_clearance, side_normal, support
-from ..avoidance.polyhedral import INF, OSQP_RHO, OSQP_SETTINGS, SLACK_QUAD, SLACK_TOL, SLACK_WEIGHT
+from ..avoidance.polyhedral import (
+    INF,
+    OSQP_SETTINGS,
+    SLACK_QUAD,
+    SLACK_TOL,
+    SLACK_WEIGHT,
+    csc_order,
+    static_entries,
+    update_rows,
+    warm_start,
+)
 from ..avoidance.selection import grow_slots
 from ..config import MPCConfig
 from ..controller import project_inputs
@@ -146,14 +156,7 @@ class Agent:
         self._slots = slots
         n_s = slots * k
         self._nvar = nz + n_s
-        rows, cols, vals = [], [], []
-        r0 = 0
-        for block in (lay.dynamics, lay.jerk, sp.eye(nz, format="coo")):
-            coo = block.tocoo()
-            rows.append(coo.row + r0)
-            cols.append(coo.col)
-            vals.append(coo.data)
-            r0 += block.shape[0]
+        rows, cols, vals, r0 = static_entries(lay)
         self._static_nnz = int(sum(len(v) for v in vals))
         self._row_dyn = lay.dynamics.shape[0]
         self._row_box = self._row_dyn + lay.nu
@@ -175,10 +178,7 @@ class Agent:
         self._m = r0
         rows_a, cols_a = np.concatenate(rows), np.concatenate(cols)
         self._values = np.concatenate(vals).astype(float)
-        order = sp.csc_matrix((np.arange(1, len(rows_a) + 1, dtype=float), (rows_a, cols_a)),
-                              shape=(r0, self._nvar))
-        self._perm = order.data.astype(np.int64) - 1
-        self._a_indices, self._a_indptr = order.indices.copy(), order.indptr.copy()
+        self._perm, self._a_indices, self._a_indptr = csc_order(rows_a, cols_a, (r0, self._nvar))
         hess = (sp.block_diag([self.cost.hessian, SLACK_QUAD * sp.eye(n_s)], format="csc")
                 if n_s else self.cost.hessian)
         a_mat = sp.csc_matrix((self._values[self._perm], self._a_indices, self._a_indptr),
@@ -284,13 +284,7 @@ class Agent:
             bounds[:n_rows] = lows
             lo[self._row_half: self._row_slack] = bounds.ravel()
         lo[self._row_slack:] = 0.0
-        ax = values[self._perm]
-        solver = self._solver
-        if self._last_ax is None or not np.array_equal(ax, self._last_ax):
-            solver.update(l=lo, u=hi, Ax=ax)  # A changed: OSQP refactors the KKT system
-            self._last_ax = ax
-        else:
-            solver.update(l=lo, u=hi)
+        self._last_ax = update_rows(self._solver, values[self._perm], self._last_ax, l=lo, u=hi)
         return build
 
     def solve(self, tick: AgentTick) -> AgentPlan:
@@ -351,12 +345,8 @@ class Agent:
         assert solver is not None
         q = np.concatenate([self.cost.gradient(xd[:, None], self._no_edges), self._q_slack])
         solver.update(q=q)
-        if self._zero_duals:
-            solver.update_settings(rho=OSQP_RHO)
-            solver.warm_start(x=z0, y=np.zeros(self._m))
-            self._zero_duals = False
-        else:
-            solver.warm_start(x=z0)
+        warm_start(solver, z0, self._m, self._zero_duals)
+        self._zero_duals = False
         res = solver.solve(raise_error=False)
         status = f"osqp: {res.info.status}"
         z = np.asarray(res.x, dtype=float) if res.x is not None else None
