@@ -188,6 +188,12 @@ class PointMass:
             p[i] += v[i] * h + (ci + d) * h * h * 0.5 + (ai - ci) * c2
             v[i] += (ci + d) * h + (ai - ci) * c1
             a[i] = ci + (ai - ci) * e
+        self._bound()
+
+    def _bound(self) -> bool:
+        """Cap the speed at v_max and keep the vehicle on or above the ground (NED: z <= 0, no
+        downward speed or acceleration on it); True when it is on the ground."""
+        p, v, a = self.p, self.v, self.a
         speed_sq = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
         v_max = self.params.v_max
         if speed_sq > v_max * v_max:
@@ -199,6 +205,8 @@ class PointMass:
             p[2] = 0.0
             v[2] = min(v[2], 0.0)
             a[2] = min(a[2], 0.0)
+            return True
+        return False
 
     def _step_response(self, own: Vec3, ext: Vec3, c: Vec3) -> None:
         p, v, a, filters, y_own = self.p, self.v, self.a, self._filters, self.thrust
@@ -226,20 +234,10 @@ class PointMass:
             v[i] = v1
             y_own[i] = filters[i].y + o1
             a[i] = y_own[i] + bias[i] - drag * v1
-        speed_sq = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
-        v_max = self.params.v_max
-        if speed_sq > v_max * v_max:
-            k = v_max / math.sqrt(speed_sq)
-            v[0] *= k
-            v[1] *= k
-            v[2] *= k
-        if p[2] >= 0.0:
-            p[2] = 0.0
-            v[2] = min(v[2], 0.0)
-            a[2] = min(a[2], 0.0)
-            if v[2] == 0.0 and c[2] >= 0.0:
-                filters[2].reset()
-                self._own[2] = 0.0
+        # _bound() first: it must run every step, the ground check only short-circuits after it.
+        if self._bound() and v[2] == 0.0 and c[2] >= 0.0:
+            filters[2].reset()
+            self._own[2] = 0.0
 
     def run(self, command: Vec3, duration: float) -> int:
         """Step with ``command`` held for ``duration`` (whole steps); returns the step count."""
