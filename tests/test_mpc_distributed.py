@@ -6,6 +6,11 @@ import itertools
 
 import numpy as np
 import pytest
+from conftest import (
+    assert_clear_in_continuous_time,
+    assert_completed_without_collision,
+    assert_formation_kept,
+)
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -22,9 +27,6 @@ from service.reference import reference_window
 from service.scenario import load_scenario
 from service.simulation import simulate
 
-FINAL_ERROR_M = 0.5
-RMS_ERROR_M = 1.0
-
 
 # ------------------------------------------------------------------------ closed loop
 @pytest.fixture(scope="module", params=["case1", "case2", "forest"])
@@ -36,25 +38,17 @@ def run(request):
 
 def test_completes_without_collision(run) -> None:
     scenario, result = run
-    m = result.metrics
-    assert m["collisions"] == 0, m
-    assert m["completed"], m
-    assert m["time_to_goal_s"] is not None and m["time_to_goal_s"] <= scenario.duration_s
+    assert_completed_without_collision(scenario, result.metrics)
 
 
 def test_continuous_time_clearance_and_separation(run) -> None:
     scenario, result = run
-    m = result.metrics
-    r_drone = scenario.mpc.avoidance_params.r_drone
-    assert m["min_clearance_m"] >= 0.0, m
-    assert m["min_separation_m"] >= 2 * r_drone, m
+    assert_clear_in_continuous_time(scenario, result.metrics)
 
 
 def test_formation_is_kept(run) -> None:
     _, result = run
-    m = result.metrics
-    assert m["formation_error_final_m"] < FINAL_ERROR_M, m
-    assert m["formation_error_rms_m"] < RMS_ERROR_M, m
+    assert_formation_kept(result.metrics)
     assert result.metrics["min_clearance_m"] < 1.0  # the obstacles were in the way
 
 

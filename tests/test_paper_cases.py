@@ -11,13 +11,16 @@ obstacles, as in the paper).
 import math
 
 import pytest
+from conftest import (
+    RMS_ERROR_M,
+    assert_clear_in_continuous_time,
+    assert_completed_without_collision,
+    assert_formation_kept,
+)
 
 from service.mpc import AVOIDANCE_METHODS
 from service.scenario import load_scenario
 from service.simulation import simulate
-
-FINAL_ERROR_M = 0.5
-RMS_ERROR_M = 1.0
 
 # The NLP methods (IPOPT) take tens of seconds per run: marked slow so that a quick local run
 # can deselect them (-m "not slow"); CI runs everything. Both formation methods are compared on
@@ -46,26 +49,19 @@ def run(request):
 
 def test_completes_without_collision(run) -> None:
     scenario, result = run
-    m = result.metrics
-    assert m["collisions"] == 0, m
-    assert m["completed"], m
-    assert m["time_to_goal_s"] is not None and m["time_to_goal_s"] <= scenario.duration_s
+    assert_completed_without_collision(scenario, result.metrics)
 
 
 def test_continuous_time_clearance_and_separation(run) -> None:
     scenario, result = run
-    m = result.metrics
-    r_drone = scenario.mpc.avoidance_params.r_drone
-    assert m["min_clearance_m"] >= 0.0, m
-    assert m["min_separation_m"] >= 2 * r_drone, m
+    assert_clear_in_continuous_time(scenario, result.metrics)
 
 
 def test_formation_is_kept(run) -> None:
     _, result = run
     m = result.metrics
-    assert m["formation_error_final_m"] < FINAL_ERROR_M, m
+    assert_formation_kept(m)
     assert m["formation_join_s"] == 0.0, m  # both cases start on the formation
-    assert m["formation_error_rms_m"] < RMS_ERROR_M, m
     assert m["tracking_error_rms_m"] < RMS_ERROR_M, m
 
 
