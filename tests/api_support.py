@@ -12,6 +12,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import httpx
+import pytest
+
 from service.config import ServiceConfig
 from service.testing import running_service
 
@@ -65,3 +68,27 @@ def live_service(record_dir: Path, *, origin: tuple[float, float, float] | None 
         if "live" in box:
             box["live"].loop.call_soon_threadsafe(box["stop"].set)
         thread.join(30)
+
+
+def live_fixture() -> Any:
+    """A module-scoped ``live`` fixture: one :func:`live_service` (own record dir) per test module.
+    Assign it to the name ``live`` in the module: ``live = live_fixture()``."""
+
+    @pytest.fixture(scope="module")
+    def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
+        with live_service(tmp_path_factory.mktemp("rec")) as svc:
+            yield svc
+
+    return live
+
+
+def http_fixture(timeout_s: float) -> Any:
+    """A module-scoped ``http`` fixture: a blocking httpx client on the module's ``live`` service
+    with ``timeout_s`` per request. Assign it to the name ``http``: ``http = http_fixture(10)``."""
+
+    @pytest.fixture(scope="module")
+    def http(live: Live) -> Iterator[httpx.Client]:
+        with httpx.Client(base_url=live.base_url, timeout=timeout_s) as c:
+            yield c
+
+    return http

@@ -12,15 +12,11 @@ from typing import Any
 import httpx
 import pytest
 import web_support as ws
-from api_support import Live, live_service
+from api_support import Live, live_fixture
 
 from service.api.docs import ASSETS_URL
 
-
-@pytest.fixture(scope="module")
-def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
-    with live_service(tmp_path_factory.mktemp("rec")) as svc:
-        yield svc
+live = live_fixture()
 
 
 def test_docs_pages_reference_only_local_assets(live: Live) -> None:

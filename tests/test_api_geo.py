@@ -5,11 +5,10 @@ while the fleet origin is unknown."""
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Iterator
 
 import httpx
 import pytest
-from api_support import ORIGIN, Live, live_service
+from api_support import ORIGIN, http_fixture, live_fixture, live_service
 from test_qgc_plan import SQUARE, item, plan
 
 from mavlink_bridge.frames import LocalTangentPlane
@@ -19,16 +18,8 @@ from service.serve_cli import apply_mission_plan
 PLANE = LocalTangentPlane.from_origin(ORIGIN)
 
 
-@pytest.fixture(scope="module")
-def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
-    with live_service(tmp_path_factory.mktemp("rec")) as svc:
-        yield svc
-
-
-@pytest.fixture(scope="module")
-def http(live: Live) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=live.base_url, timeout=10) as c:
-        yield c
+live = live_fixture()
+http = http_fixture(10)
 
 
 def test_mission_waypoints_in_lat_lon_relative_and_amsl(http):

@@ -16,7 +16,7 @@ from typing import Any
 
 import httpx
 import pytest
-from api_support import Live, live_service
+from api_support import Live, http_fixture, live_fixture
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -33,16 +33,8 @@ def _strict(text: str) -> Any:
     return json.loads(text, parse_constant=refuse)
 
 
-@pytest.fixture(scope="module")
-def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Live]:
-    with live_service(tmp_path_factory.mktemp("rec")) as svc:
-        yield svc
-
-
-@pytest.fixture(scope="module")
-def http(live: Live) -> Iterator[httpx.Client]:
-    with httpx.Client(base_url=live.base_url, timeout=30) as c:
-        yield c
+live = live_fixture()
+http = http_fixture(30)
 
 
 def send(http: httpx.Client, method: str, path: str, text: str | bytes) -> httpx.Response:
