@@ -143,10 +143,18 @@ class MissionProtocol:
             self._request_next(up, now)
 
     # ---- handlers -------------------------------------------------------------------------
-    def _on_request_list(self, msg: Any, now: float) -> None:
+    def _supported_type(self, msg: Any) -> int | None:
+        """The message's mission type (MISSION when the field is absent, MAVLink 1), or None
+        after answering MAV_MISSION_UNSUPPORTED for a type the stub does not store."""
         mission_type = getattr(msg, "mission_type", MISSION)
         if mission_type not in MISSION_TYPES:
             self._ack(_sender(msg), UNSUPPORTED, mission_type)
+            return None
+        return mission_type
+
+    def _on_request_list(self, msg: Any, now: float) -> None:
+        mission_type = self._supported_type(msg)
+        if mission_type is None:
             return
         self._send(
             self._mav.mission_count_encode(
@@ -155,11 +163,10 @@ class MissionProtocol:
         )
 
     def _on_count(self, msg: Any, now: float) -> None:
-        mission_type = getattr(msg, "mission_type", MISSION)
-        partner = _sender(msg)
-        if mission_type not in MISSION_TYPES:
-            self._ack(partner, UNSUPPORTED, mission_type)
+        mission_type = self._supported_type(msg)
+        if mission_type is None:
             return
+        partner = _sender(msg)
         if msg.count > MAX_ITEMS:
             self._ack(partner, NO_SPACE, mission_type)
             return
@@ -192,11 +199,10 @@ class MissionProtocol:
         self._ack(up.partner, ACCEPTED, up.mission_type)
 
     def _on_request(self, msg: Any, now: float) -> None:
-        mission_type = getattr(msg, "mission_type", MISSION)
-        partner = _sender(msg)
-        if mission_type not in MISSION_TYPES:
-            self._ack(partner, UNSUPPORTED, mission_type)
+        mission_type = self._supported_type(msg)
+        if mission_type is None:
             return
+        partner = _sender(msg)
         items = self.items(mission_type)
         if not 0 <= msg.seq < len(items):
             self._ack(partner, INVALID_SEQUENCE, mission_type)
