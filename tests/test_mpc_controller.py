@@ -34,6 +34,17 @@ def reference(k, t0=0.0, speed=3.0):
     return pos, np.tile([speed, 0.0, 0.0], (k + 1, 1))
 
 
+def square_states(down: float | None = None, north_speed: float = 0.0) -> np.ndarray:
+    """States (4, 6) of the fleet on SQUARE (at NED down ``down`` when given), moving north at
+    ``north_speed``."""
+    x = np.zeros((4, 6))
+    x[:, :3] = SQUARE
+    if down is not None:
+        x[:, 2] = down
+    x[:, 3] = north_speed
+    return x
+
+
 def check_residuals(res: MPCResult, cfg: MPCConfig, u_prev: np.ndarray) -> None:
     lim = cfg.limits
     step = lim.jerk_max * cfg.dt
@@ -56,8 +67,7 @@ def check_residuals(res: MPCResult, cfg: MPCConfig, u_prev: np.ndarray) -> None:
 def test_planned_inputs_respect_bounds_jerk_and_hold(method):
     cfg = MPCConfig(avoidance=method, limits=Limits(a_max=3.0, v_max=4.0, jerk_max=20.0))
     mpc = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
-    x = np.zeros((4, 6))
-    x[:, :3] = SQUARE + np.array([0.0, 0.0, -10.0])
+    x = square_states(-10.0)
     # The previous input points the wrong way: the jerk bound against it must bind.
     u_prev = np.tile([-3.0, 2.0, 0.0], (4, 1))
     obstacles = [Cylinder("pillar", (9.0, 0.0), 1.0), Prism("box", ((12, 3), (14, 3), (14, 5)))]
@@ -112,8 +122,7 @@ def test_warm_start_argument_is_checked_and_used():
     # No time budget: a cold solve may need more than the default 50 ms, and this compares plans.
     cfg = MPCConfig(avoidance="polyhedral", time_budget_s=math.inf)
     mpc = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
-    x = np.zeros((4, 6))
-    x[:, :3] = SQUARE
+    x = square_states()
     ref_pos, ref_vel = reference(cfg.horizon)
     first = mpc.solve(x, np.zeros((4, 3)), ref_pos, ref_vel)
     assert first.success
@@ -170,10 +179,7 @@ def test_warm_up_builds_ahead_and_forgets_its_plan(method):
     """warm_up() moves the construction out of the first tick: that tick builds nothing, and it
     plans as a fresh controller does (warm_up's plan is not used as a warm start)."""
     cfg = MPCConfig(avoidance=method, time_budget_s=math.inf)  # compares plans: no cut-off
-    x = np.zeros((4, 6))
-    x[:, :3] = SQUARE
-    x[:, 2] = -10.0
-    x[:, 3] = 3.0
+    x = square_states(-10.0, 3.0)
     ref_pos, ref_vel = reference(cfg.horizon)
     obstacles = [Cylinder("pillar", (6.0, 1.5), 0.6), Prism("box", ((5, -3), (7, -3), (6, -1)))]
     fresh = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
@@ -198,10 +204,7 @@ def test_a_solve_out_of_time_returns_a_finite_plan_and_says_so(method):
     (its checked last iterate, the QP's plan or the fallback) with a status that says so."""
     cfg = MPCConfig(avoidance=method)
     mpc = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
-    x = np.zeros((4, 6))
-    x[:, :3] = SQUARE
-    x[:, 2] = -10.0
-    x[:, 3] = 2.0
+    x = square_states(-10.0, 2.0)
     ref_pos, ref_vel = reference(cfg.horizon, speed=2.0)
     obstacles = [Cylinder("pillar", (6.0, 1.5), 0.6)]
     mpc.warm_up(x, np.zeros((4, 3)), ref_pos, ref_vel, obstacles)
@@ -225,8 +228,7 @@ def test_time_budget_is_validated_and_defaults_from_dt():
         with pytest.raises(ConfigError, match=r"MPCConfig\.time_budget_s"):
             MPCConfig(time_budget_s=bad)  # type: ignore[arg-type]
     mpc = FormationMPC(MPCConfig(), FormationSpec(offsets=SQUARE))
-    x = np.zeros((4, 6))
-    x[:, :3] = SQUARE
+    x = square_states()
     ref_pos, ref_vel = reference(20)
     with pytest.raises(ConfigError, match="budget_s"):
         mpc.solve(x, np.zeros((4, 3)), ref_pos, ref_vel, budget_s=0.0)
@@ -237,8 +239,7 @@ def test_time_budget_is_validated_and_defaults_from_dt():
 def test_set_formation_swaps_offsets_without_a_rebuild():
     cfg = MPCConfig(avoidance="polyhedral", time_budget_s=math.inf)
     mpc = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
-    x = np.zeros((4, 6))
-    x[:, :3] = SQUARE
+    x = square_states()
     ref_pos, ref_vel = reference(cfg.horizon)
     mpc.warm_up(x, np.zeros((4, 3)), ref_pos, ref_vel)
     builds = mpc.builds
