@@ -149,10 +149,7 @@ class FormationMPC:
         n, k = self.n, cfg.horizon
         x0, u_prev, ref_pos, ref_vel, obstacles = solve_inputs(
             n, k, x0, u_prev, ref_pos, ref_vel, obstacles)
-        # Clearance of every drone now to every given obstacle, (N, M): computed once for the
-        # start check, the sensing range and the reach test.
-        cl0 = (np.stack([clearance(o, x0[:, :3]) for o in obstacles], axis=1) if obstacles
-               else np.zeros((n, 0)))
+        cl0, seen, known = sensed_obstacles(x0, obstacles, cfg)
         self._check_start(x0, obstacles, cl0)
         lim = cfg.limits
         u_prev = np.clip(u_prev, -lim.a_max, lim.a_max)
@@ -165,10 +162,6 @@ class FormationMPC:
             drel = np.zeros((k + 1, 0, 3))
         self._hold = rots[min(1, k)]
 
-        # sensed(): the obstacles within sensing range of at least one drone.
-        seen = [m for m in range(len(obstacles))
-                if float(np.min(cl0[:, m])) <= cfg.avoidance_params.sensing_range]
-        known = tuple(obstacles[m] for m in seen)
         guess_u, from_solution = self._guess(warm)
         guess_x = _propagate(self.problem, x0, guess_u)
         return Tick(
@@ -379,6 +372,18 @@ def solve_inputs(n: int, k: int, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np
         if not isinstance(o, Cylinder | Prism):
             raise ConfigError(f"obstacles must be Cylinder or Prism, got {type(o).__name__}")
     return x0, u_prev, ref_pos, ref_vel, obstacles
+
+
+def sensed_obstacles(x0: np.ndarray, obstacles: tuple[Obstacle, ...], cfg: MPCConfig,
+                     ) -> tuple[np.ndarray, list[int], tuple[Obstacle, ...]]:
+    """Clearance (N, M) of every drone now to every given obstacle (computed once for the start
+    check, the sensing range and the reach test), and sensed(): the indices of the obstacles
+    within sensing range of at least one drone and those obstacles."""
+    cl0 = (np.stack([clearance(o, x0[:, :3]) for o in obstacles], axis=1) if obstacles
+           else np.zeros((x0.shape[0], 0)))
+    seen = [m for m in range(len(obstacles))
+            if float(np.min(cl0[:, m])) <= cfg.avoidance_params.sensing_range]
+    return cl0, seen, tuple(obstacles[m] for m in seen)
 
 
 def _array(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import MPCConfig
-from ..controller import solve_inputs
+from ..controller import sensed_obstacles, solve_inputs
 from ..errors import ConfigError
 from ..formation import FormationSpec, desired_states, relative_targets, rotations_along
 from ..model import double_integrator, validate_model
@@ -150,11 +150,7 @@ class DistributedMPC:
         guess_u, guess_x = self._predict(x0, warm)
         targets = self._targets(xd, ref_vel, rots, guess_x)
         self._hold = rots[min(1, k)]
-        cl0 = (np.stack([clearance(o, x0[:, :3]) for o in obstacles], axis=1) if obstacles
-               else np.zeros((n, 0)))
-        seen = [m for m in range(len(obstacles))
-                if float(np.min(cl0[:, m])) <= cfg.avoidance_params.sensing_range]
-        known = tuple(obstacles[m] for m in seen)
+        cl0, seen, known = sensed_obstacles(x0, obstacles, cfg)
         per_vehicle: list[list[Obstacle]] = [[] for _ in range(n)]
         for i, o in reachable_obstacles(x0, known, cfg, clearances=cl0[:, seen]):
             per_vehicle[i].append(known[o])
