@@ -190,14 +190,9 @@ class FormationMPC:
         """Input blocks (C, N, 3) of the shifted warm plan (or zeros); is it a solution?"""
         n, k, c = self.n, self.config.horizon, self.config.control_horizon
         source = warm if warm is not None else self._previous
-        if source is None:
+        shifted = shifted_plan(source, k, n)
+        if source is None or shifted is None:
             return np.zeros((c, n, 3)), False
-        u = np.asarray(source.u, dtype=float)
-        if u.shape != (k, n, 3):
-            raise ConfigError(f"warm.u must be (K, N, 3) = ({k}, {n}, 3), got {u.shape}")
-        if not np.all(np.isfinite(u)):
-            return np.zeros((c, n, 3)), False
-        shifted = np.concatenate([u[1:], u[-1:]], axis=0)
         return shifted[:c].copy(), bool(source.success)
 
     def _finish(self, tick: Tick, out: MethodOutput, t_start: float) -> MPCResult:
@@ -372,6 +367,19 @@ def solve_inputs(n: int, k: int, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np
         if not isinstance(o, Cylinder | Prism):
             raise ConfigError(f"obstacles must be Cylinder or Prism, got {type(o).__name__}")
     return x0, u_prev, ref_pos, ref_vel, obstacles
+
+
+def shifted_plan(source: MPCResult | None, k: int, n: int) -> np.ndarray | None:
+    """The inputs (K, N, 3) of the plan ``source`` shifted one step, its last input held; None
+    without a plan or with a non-finite one. ConfigError when its u is not (K, N, 3)."""
+    if source is None:
+        return None
+    u = np.asarray(source.u, dtype=float)
+    if u.shape != (k, n, 3):
+        raise ConfigError(f"warm.u must be (K, N, 3) = ({k}, {n}, 3), got {u.shape}")
+    if not np.all(np.isfinite(u)):
+        return None
+    return np.concatenate([u[1:], u[-1:]], axis=0)
 
 
 def sensed_obstacles(x0: np.ndarray, obstacles: tuple[Obstacle, ...], cfg: MPCConfig,

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import MPCConfig
-from ..controller import sensed_obstacles, solve_inputs
+from ..controller import sensed_obstacles, shifted_plan, solve_inputs
 from ..errors import ConfigError
 from ..formation import FormationSpec, desired_states, relative_targets, rotations_along
 from ..model import double_integrator, validate_model
@@ -181,14 +181,8 @@ class DistributedMPC:
         re-propagated from x0, zero input without a usable plan. Returns the shifted input
         blocks (C, N, 3), every vehicle's warm start, and the states (K + 1, N, 6)."""
         n, k, c = self.n, self.config.horizon, self.config.control_horizon
-        source = warm if warm is not None else self._previous
-        u = np.zeros((k, n, 3))
-        if source is not None:
-            su = np.asarray(source.u, dtype=float)
-            if su.shape != (k, n, 3):
-                raise ConfigError(f"warm.u must be (K, N, 3) = ({k}, {n}, 3), got {su.shape}")
-            if np.all(np.isfinite(su)):
-                u = np.concatenate([su[1:], su[-1:]], axis=0)
+        shifted = shifted_plan(warm if warm is not None else self._previous, k, n)
+        u = np.zeros((k, n, 3)) if shifted is None else shifted
         x = np.empty((k + 1, n, 6))
         x[0] = x0
         for s in range(k):
