@@ -290,31 +290,9 @@ class FormationMPC:
         """Smallest obstacle clearance and pair separation of the plan ``x`` over steps 1..,
         both minus the drone radii. One vectorised clearance call per obstacle: a moving
         obstacle at t is the t = 0 one shifted by v t, so the points are shifted back instead."""
-        ap = self.config.avoidance_params
-        min_cl = math.inf
-        if tick.obstacle_pairs:
-            groups: dict[int, list[int]] = {}
-            for i, o in tick.obstacle_pairs:
-                groups.setdefault(o, []).append(i)
-            steps = x.shape[0] - 1
-            for oi, drones in groups.items():
-                ob = tick.obstacles[oi]
-                pts = x[1:, drones, :3]
-                vx, vy = ob.velocity
-                if vx != 0.0 or vy != 0.0:
-                    t = self.config.dt * np.arange(1, steps + 1)
-                    pts = pts.copy()
-                    pts[..., 0] -= vx * t[:, None]
-                    pts[..., 1] -= vy * t[:, None]
-                cl = float(np.min(clearance(ob, pts))) - ap.r_drone
-                min_cl = min(min_cl, cl)
-        min_sep = math.inf
-        if tick.pairs:
-            ij = self._pair_index(tick.pairs)
-            d = x[1:, ij[0], :3] - x[1:, ij[1], :3]
-            min_sep = math.sqrt(float(np.min(np.einsum("spa,spa->sp", d, d)))) \
-                - 2.0 * ap.r_drone
-        return min_cl, min_sep
+        ij = (self._pair_index(tick.pairs) if tick.pairs
+              else np.zeros((2, 0), dtype=np.intp))
+        return plan_clearance(x, tick.obstacle_pairs, tick.obstacles, ij[0], ij[1], self.config)
 
     def _pair_index(self, pairs: tuple[tuple[int, int], ...]) -> np.ndarray:
         """(2, P) index arrays of ``pairs``, cached while the pair set stays the same."""
@@ -380,6 +358,39 @@ def shifted_plan(source: MPCResult | None, k: int, n: int) -> np.ndarray | None:
     if not np.all(np.isfinite(u)):
         return None
     return np.concatenate([u[1:], u[-1:]], axis=0)
+
+
+def plan_clearance(x: np.ndarray, obstacle_pairs: Sequence[tuple[int, int]],
+                   obstacles: Sequence[Obstacle], pair_i: np.ndarray, pair_j: np.ndarray,
+                   cfg: MPCConfig) -> tuple[float, float]:
+    """Smallest obstacle clearance of the (drone, obstacle index) combinations and smallest
+    separation of the drone pairs (pair_i[p], pair_j[p]) of the plan ``x`` (K + 1, N, 6) over
+    steps 1.., both minus the drone radii (inf where there are none). One vectorised clearance
+    call per obstacle: a moving obstacle at t is the t = 0 one shifted by v t, so the points are
+    shifted back instead. Shared by the centralized and the distributed controller."""
+    ap = cfg.avoidance_params
+    min_cl = math.inf
+    if obstacle_pairs:
+        groups: dict[int, list[int]] = {}
+        for i, o in obstacle_pairs:
+            groups.setdefault(o, []).append(i)
+        steps = x.shape[0] - 1
+        for oi, drones in groups.items():
+            ob = obstacles[oi]
+            pts = x[1:, drones, :3]
+            vx, vy = ob.velocity
+            if vx != 0.0 or vy != 0.0:
+                t = cfg.dt * np.arange(1, steps + 1)
+                pts = pts.copy()
+                pts[..., 0] -= vx * t[:, None]
+                pts[..., 1] -= vy * t[:, None]
+            cl = float(np.min(clearance(ob, pts))) - ap.r_drone
+            min_cl = min(min_cl, cl)
+    min_sep = math.inf
+    if len(pair_i):
+        d = x[1:, pair_i, :3] - x[1:, pair_j, :3]
+        min_sep = math.sqrt(float(np.min(np.einsum("spa,spa->sp", d, d)))) - 2.0 * ap.r_drone
+    return min_cl, min_sep
 
 
 def sensed_obstacles(x0: np.ndarray, obstacles: tuple[Obstacle, ...], cfg: MPCConfig,

@@ -29,11 +29,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import MPCConfig
-from ..controller import sensed_obstacles, shifted_plan, solve_inputs
+from ..controller import plan_clearance, sensed_obstacles, shifted_plan, solve_inputs
 from ..errors import ConfigError
 from ..formation import FormationSpec, desired_states, relative_targets, rotations_along
 from ..model import double_integrator, validate_model
-from ..obstacles import Obstacle, clearance
+from ..obstacles import Obstacle
 from ..reach import reachable_obstacles
 from ..result import MPCResult
 from .agent import Agent, AgentPlan, AgentTick
@@ -151,8 +151,9 @@ class DistributedMPC:
         targets = self._targets(xd, ref_vel, rots, guess_x)
         self._hold = rots[min(1, k)]
         cl0, seen, known = sensed_obstacles(x0, obstacles, cfg)
+        reach = reachable_obstacles(x0, known, cfg, clearances=cl0[:, seen])
         per_vehicle: list[list[Obstacle]] = [[] for _ in range(n)]
-        for i, o in reachable_obstacles(x0, known, cfg, clearances=cl0[:, seen]):
+        for i, o in reach:
             per_vehicle[i].append(known[o])
         pairs = neighbour_pairs(x0[:, :3], neighbour_radius(cfg))
         nbrs: list[list[int]] = [[] for _ in range(n)]
@@ -171,7 +172,7 @@ class DistributedMPC:
         ]
         plans = self.engine.solve(ticks)
         self._ticks += 1
-        result = self._assemble(plans, pairs, per_vehicle, t_start)
+        result = self._assemble(plans, pairs, reach, known, t_start)
         self._previous = result
         return result
 
@@ -210,9 +211,9 @@ class DistributedMPC:
         return out
 
     def _assemble(self, plans: list[AgentPlan], pairs: np.ndarray,
-                  per_vehicle: list[list[Obstacle]], t_start: float) -> MPCResult:
+                  reach: tuple[tuple[int, int], ...], known: tuple[Obstacle, ...],
+                  t_start: float) -> MPCResult:
         cfg = self.config
-        ap = cfg.avoidance_params
         n, k = self.n, cfg.horizon
         u = np.empty((k, n, 3))
         x = np.empty((k + 1, n, 6))
@@ -221,17 +222,7 @@ class DistributedMPC:
             x[:, p.index] = p.x
         by_index = {p.index: p for p in plans}
         braked = tuple(sorted(p.index for p in plans if p.braked))
-        min_sep = math.inf
-        if len(pairs):
-            d = x[1:, pairs[:, 0], :3] - x[1:, pairs[:, 1], :3]
-            min_sep = float(np.sqrt(np.min(np.einsum("spa,spa->sp", d, d)))) - 2.0 * ap.r_drone
-        min_cl = math.inf
-        times = cfg.dt * np.arange(1, k + 1)
-        for i, obs in enumerate(per_vehicle):
-            for ob in obs:
-                pts = x[1:, i, :3].copy()
-                pts[:, :2] -= np.outer(times, ob.velocity)
-                min_cl = min(min_cl, float(np.min(clearance(ob, pts))) - ap.r_drone)
+        min_cl, min_sep = plan_clearance(x, reach, known, pairs[:, 0], pairs[:, 1], cfg)
         status = f"distributed ({self.engine_name}): {n - len(braked)}/{n} vehicles solved"
         if braked:
             detail = "; ".join(f"vehicle {i}: {by_index[i].status}" for i in braked)
