@@ -146,10 +146,8 @@ class PointMass:
     def clip_command(self, command: Vec3) -> Vec3:
         """The command scaled down to ``|c| <= a_max`` (direction kept)."""
         cx, cy, cz = command
-        norm_sq = cx * cx + cy * cy + cz * cz
-        a_max = self.params.a_max
-        if norm_sq > a_max * a_max:
-            k = a_max / math.sqrt(norm_sq)
+        k = self._clip_scale(command)
+        if k != 1.0:
             return cx * k, cy * k, cz * k
         return cx, cy, cz
 
