@@ -147,18 +147,9 @@ class FormationMPC:
         """Validate one solve's inputs and assemble its Tick (advances the held heading)."""
         cfg = self.config
         n, k = self.n, cfg.horizon
-        x0 = _array("x0", x0, (n, 6))
-        u_prev = _array("u_prev", u_prev, (n, 3))
-        ref_pos = _array("ref_pos", ref_pos, (k + 1, 3))
-        ref_vel = _array("ref_vel", ref_vel, (k + 1, 3))
-        obstacles = tuple(obstacles)
-        for o in obstacles:
-            if not isinstance(o, Cylinder | Prism):
-                raise ConfigError(f"obstacles must be Cylinder or Prism, got {type(o).__name__}")
-        # Clearance of every drone now to every given obstacle, (N, M): computed once for the
-        # start check, the sensing range and the reach test.
-        cl0 = (np.stack([clearance(o, x0[:, :3]) for o in obstacles], axis=1) if obstacles
-               else np.zeros((n, 0)))
+        x0, u_prev, ref_pos, ref_vel, obstacles = solve_inputs(
+            n, k, x0, u_prev, ref_pos, ref_vel, obstacles)
+        cl0, seen, known = sensed_obstacles(x0, obstacles, cfg)
         self._check_start(x0, obstacles, cl0)
         lim = cfg.limits
         u_prev = np.clip(u_prev, -lim.a_max, lim.a_max)
@@ -171,10 +162,6 @@ class FormationMPC:
             drel = np.zeros((k + 1, 0, 3))
         self._hold = rots[min(1, k)]
 
-        # sensed(): the obstacles within sensing range of at least one drone.
-        seen = [m for m in range(len(obstacles))
-                if float(np.min(cl0[:, m])) <= cfg.avoidance_params.sensing_range]
-        known = tuple(obstacles[m] for m in seen)
         guess_u, from_solution = self._guess(warm)
         guess_x = _propagate(self.problem, x0, guess_u)
         return Tick(
@@ -203,14 +190,9 @@ class FormationMPC:
         """Input blocks (C, N, 3) of the shifted warm plan (or zeros); is it a solution?"""
         n, k, c = self.n, self.config.horizon, self.config.control_horizon
         source = warm if warm is not None else self._previous
-        if source is None:
+        shifted = shifted_plan(source, k, n)
+        if source is None or shifted is None:
             return np.zeros((c, n, 3)), False
-        u = np.asarray(source.u, dtype=float)
-        if u.shape != (k, n, 3):
-            raise ConfigError(f"warm.u must be (K, N, 3) = ({k}, {n}, 3), got {u.shape}")
-        if not np.all(np.isfinite(u)):
-            return np.zeros((c, n, 3)), False
-        shifted = np.concatenate([u[1:], u[-1:]], axis=0)
         return shifted[:c].copy(), bool(source.success)
 
     def _finish(self, tick: Tick, out: MethodOutput, t_start: float) -> MPCResult:
@@ -308,31 +290,9 @@ class FormationMPC:
         """Smallest obstacle clearance and pair separation of the plan ``x`` over steps 1..,
         both minus the drone radii. One vectorised clearance call per obstacle: a moving
         obstacle at t is the t = 0 one shifted by v t, so the points are shifted back instead."""
-        ap = self.config.avoidance_params
-        min_cl = math.inf
-        if tick.obstacle_pairs:
-            groups: dict[int, list[int]] = {}
-            for i, o in tick.obstacle_pairs:
-                groups.setdefault(o, []).append(i)
-            steps = x.shape[0] - 1
-            for oi, drones in groups.items():
-                ob = tick.obstacles[oi]
-                pts = x[1:, drones, :3]
-                vx, vy = ob.velocity
-                if vx != 0.0 or vy != 0.0:
-                    t = self.config.dt * np.arange(1, steps + 1)
-                    pts = pts.copy()
-                    pts[..., 0] -= vx * t[:, None]
-                    pts[..., 1] -= vy * t[:, None]
-                cl = float(np.min(clearance(ob, pts))) - ap.r_drone
-                min_cl = min(min_cl, cl)
-        min_sep = math.inf
-        if tick.pairs:
-            ij = self._pair_index(tick.pairs)
-            d = x[1:, ij[0], :3] - x[1:, ij[1], :3]
-            min_sep = math.sqrt(float(np.min(np.einsum("spa,spa->sp", d, d)))) \
-                - 2.0 * ap.r_drone
-        return min_cl, min_sep
+        ij = (self._pair_index(tick.pairs) if tick.pairs
+              else np.zeros((2, 0), dtype=np.intp))
+        return plan_clearance(x, tick.obstacle_pairs, tick.obstacles, ij[0], ij[1], self.config)
 
     def _pair_index(self, pairs: tuple[tuple[int, int], ...]) -> np.ndarray:
         """(2, P) index arrays of ``pairs``, cached while the pair set stays the same."""
@@ -368,6 +328,81 @@ def _propagate(problem: Problem, x0: np.ndarray, blocks: np.ndarray) -> np.ndarr
     for s in range(lay.k):
         x[s + 1] = x[s] @ at + blocks[lay.hold[s]] @ bt
     return x
+
+
+def solve_inputs(n: int, k: int, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
+                 ref_vel: np.ndarray, obstacles: Sequence[Obstacle],
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[Obstacle, ...]]:
+    """One solve's inputs checked (ConfigError naming the field) and as float arrays: x0 (N, 6),
+    u_prev (N, 3), ref_pos / ref_vel (K + 1, 3), obstacles a tuple of Cylinder / Prism. Shared by
+    the centralized and the distributed controller, which take the same inputs."""
+    x0 = _array("x0", x0, (n, 6))
+    u_prev = _array("u_prev", u_prev, (n, 3))
+    ref_pos = _array("ref_pos", ref_pos, (k + 1, 3))
+    ref_vel = _array("ref_vel", ref_vel, (k + 1, 3))
+    obstacles = tuple(obstacles)
+    for o in obstacles:
+        if not isinstance(o, Cylinder | Prism):
+            raise ConfigError(f"obstacles must be Cylinder or Prism, got {type(o).__name__}")
+    return x0, u_prev, ref_pos, ref_vel, obstacles
+
+
+def shifted_plan(source: MPCResult | None, k: int, n: int) -> np.ndarray | None:
+    """The inputs (K, N, 3) of the plan ``source`` shifted one step, its last input held; None
+    without a plan or with a non-finite one. ConfigError when its u is not (K, N, 3)."""
+    if source is None:
+        return None
+    u = np.asarray(source.u, dtype=float)
+    if u.shape != (k, n, 3):
+        raise ConfigError(f"warm.u must be (K, N, 3) = ({k}, {n}, 3), got {u.shape}")
+    if not np.all(np.isfinite(u)):
+        return None
+    return np.concatenate([u[1:], u[-1:]], axis=0)
+
+
+def plan_clearance(x: np.ndarray, obstacle_pairs: Sequence[tuple[int, int]],
+                   obstacles: Sequence[Obstacle], pair_i: np.ndarray, pair_j: np.ndarray,
+                   cfg: MPCConfig) -> tuple[float, float]:
+    """Smallest obstacle clearance of the (drone, obstacle index) combinations and smallest
+    separation of the drone pairs (pair_i[p], pair_j[p]) of the plan ``x`` (K + 1, N, 6) over
+    steps 1.., both minus the drone radii (inf where there are none). One vectorised clearance
+    call per obstacle: a moving obstacle at t is the t = 0 one shifted by v t, so the points are
+    shifted back instead. Shared by the centralized and the distributed controller."""
+    ap = cfg.avoidance_params
+    min_cl = math.inf
+    if obstacle_pairs:
+        groups: dict[int, list[int]] = {}
+        for i, o in obstacle_pairs:
+            groups.setdefault(o, []).append(i)
+        steps = x.shape[0] - 1
+        for oi, drones in groups.items():
+            ob = obstacles[oi]
+            pts = x[1:, drones, :3]
+            vx, vy = ob.velocity
+            if vx != 0.0 or vy != 0.0:
+                t = cfg.dt * np.arange(1, steps + 1)
+                pts = pts.copy()
+                pts[..., 0] -= vx * t[:, None]
+                pts[..., 1] -= vy * t[:, None]
+            cl = float(np.min(clearance(ob, pts))) - ap.r_drone
+            min_cl = min(min_cl, cl)
+    min_sep = math.inf
+    if len(pair_i):
+        d = x[1:, pair_i, :3] - x[1:, pair_j, :3]
+        min_sep = math.sqrt(float(np.min(np.einsum("spa,spa->sp", d, d)))) - 2.0 * ap.r_drone
+    return min_cl, min_sep
+
+
+def sensed_obstacles(x0: np.ndarray, obstacles: tuple[Obstacle, ...], cfg: MPCConfig,
+                     ) -> tuple[np.ndarray, list[int], tuple[Obstacle, ...]]:
+    """Clearance (N, M) of every drone now to every given obstacle (computed once for the start
+    check, the sensing range and the reach test), and sensed(): the indices of the obstacles
+    within sensing range of at least one drone and those obstacles."""
+    cl0 = (np.stack([clearance(o, x0[:, :3]) for o in obstacles], axis=1) if obstacles
+           else np.zeros((x0.shape[0], 0)))
+    seen = [m for m in range(len(obstacles))
+            if float(np.min(cl0[:, m])) <= cfg.avoidance_params.sensing_range]
+    return cl0, seen, tuple(obstacles[m] for m in seen)
 
 
 def _array(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:

@@ -29,10 +29,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import MPCConfig
+from ..controller import plan_clearance, sensed_obstacles, shifted_plan, solve_inputs
 from ..errors import ConfigError
 from ..formation import FormationSpec, desired_states, relative_targets, rotations_along
 from ..model import double_integrator, validate_model
-from ..obstacles import Cylinder, Obstacle, Prism, clearance
+from ..obstacles import Obstacle
 from ..reach import reachable_obstacles
 from ..result import MPCResult
 from .agent import Agent, AgentPlan, AgentTick
@@ -141,26 +142,18 @@ class DistributedMPC:
         t_start = time.perf_counter()
         cfg = self.config
         n, k = self.n, cfg.horizon
-        x0 = _array("x0", x0, (n, 6))
-        u_prev = np.clip(_array("u_prev", u_prev, (n, 3)), -cfg.limits.a_max, cfg.limits.a_max)
-        ref_pos = _array("ref_pos", ref_pos, (k + 1, 3))
-        ref_vel = _array("ref_vel", ref_vel, (k + 1, 3))
-        obstacles = tuple(obstacles)
-        for o in obstacles:
-            if not isinstance(o, Cylinder | Prism):
-                raise ConfigError(f"obstacles must be Cylinder or Prism, got {type(o).__name__}")
+        x0, u_prev, ref_pos, ref_vel, obstacles = solve_inputs(
+            n, k, x0, u_prev, ref_pos, ref_vel, obstacles)
+        u_prev = np.clip(u_prev, -cfg.limits.a_max, cfg.limits.a_max)
         rots = rotations_along(ref_vel, self._hold)
         xd = desired_states(self.formation, ref_pos, ref_vel, rotations=rots)
         guess_u, guess_x = self._predict(x0, warm)
         targets = self._targets(xd, ref_vel, rots, guess_x)
         self._hold = rots[min(1, k)]
-        cl0 = (np.stack([clearance(o, x0[:, :3]) for o in obstacles], axis=1) if obstacles
-               else np.zeros((n, 0)))
-        seen = [m for m in range(len(obstacles))
-                if float(np.min(cl0[:, m])) <= cfg.avoidance_params.sensing_range]
-        known = tuple(obstacles[m] for m in seen)
+        cl0, seen, known = sensed_obstacles(x0, obstacles, cfg)
+        reach = reachable_obstacles(x0, known, cfg, clearances=cl0[:, seen])
         per_vehicle: list[list[Obstacle]] = [[] for _ in range(n)]
-        for i, o in reachable_obstacles(x0, known, cfg, clearances=cl0[:, seen]):
+        for i, o in reach:
             per_vehicle[i].append(known[o])
         pairs = neighbour_pairs(x0[:, :3], neighbour_radius(cfg))
         nbrs: list[list[int]] = [[] for _ in range(n)]
@@ -179,7 +172,7 @@ class DistributedMPC:
         ]
         plans = self.engine.solve(ticks)
         self._ticks += 1
-        result = self._assemble(plans, pairs, per_vehicle, t_start)
+        result = self._assemble(plans, pairs, reach, known, t_start)
         self._previous = result
         return result
 
@@ -189,14 +182,8 @@ class DistributedMPC:
         re-propagated from x0, zero input without a usable plan. Returns the shifted input
         blocks (C, N, 3), every vehicle's warm start, and the states (K + 1, N, 6)."""
         n, k, c = self.n, self.config.horizon, self.config.control_horizon
-        source = warm if warm is not None else self._previous
-        u = np.zeros((k, n, 3))
-        if source is not None:
-            su = np.asarray(source.u, dtype=float)
-            if su.shape != (k, n, 3):
-                raise ConfigError(f"warm.u must be (K, N, 3) = ({k}, {n}, 3), got {su.shape}")
-            if np.all(np.isfinite(su)):
-                u = np.concatenate([su[1:], su[-1:]], axis=0)
+        shifted = shifted_plan(warm if warm is not None else self._previous, k, n)
+        u = np.zeros((k, n, 3)) if shifted is None else shifted
         x = np.empty((k + 1, n, 6))
         x[0] = x0
         for s in range(k):
@@ -224,9 +211,9 @@ class DistributedMPC:
         return out
 
     def _assemble(self, plans: list[AgentPlan], pairs: np.ndarray,
-                  per_vehicle: list[list[Obstacle]], t_start: float) -> MPCResult:
+                  reach: tuple[tuple[int, int], ...], known: tuple[Obstacle, ...],
+                  t_start: float) -> MPCResult:
         cfg = self.config
-        ap = cfg.avoidance_params
         n, k = self.n, cfg.horizon
         u = np.empty((k, n, 3))
         x = np.empty((k + 1, n, 6))
@@ -235,17 +222,7 @@ class DistributedMPC:
             x[:, p.index] = p.x
         by_index = {p.index: p for p in plans}
         braked = tuple(sorted(p.index for p in plans if p.braked))
-        min_sep = math.inf
-        if len(pairs):
-            d = x[1:, pairs[:, 0], :3] - x[1:, pairs[:, 1], :3]
-            min_sep = float(np.sqrt(np.min(np.einsum("spa,spa->sp", d, d)))) - 2.0 * ap.r_drone
-        min_cl = math.inf
-        times = cfg.dt * np.arange(1, k + 1)
-        for i, obs in enumerate(per_vehicle):
-            for ob in obs:
-                pts = x[1:, i, :3].copy()
-                pts[:, :2] -= np.outer(times, ob.velocity)
-                min_cl = min(min_cl, float(np.min(clearance(ob, pts))) - ap.r_drone)
+        min_cl, min_sep = plan_clearance(x, reach, known, pairs[:, 0], pairs[:, 1], cfg)
         status = f"distributed ({self.engine_name}): {n - len(braked)}/{n} vehicles solved"
         if braked:
             detail = "; ".join(f"vehicle {i}: {by_index[i].status}" for i in braked)
@@ -275,12 +252,3 @@ def _models(model: Model | Sequence[Model] | None, n: int,
         if len(pairs) != n:
             raise ConfigError(f"model must give one (A, B) per vehicle: {n}, got {len(pairs)}")
     return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
-
-
-def _array(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
-    arr = np.asarray(value, dtype=float)
-    if arr.shape != shape:
-        raise ConfigError(f"{name} must have shape {shape}, got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise ConfigError(f"{name} must be finite")
-    return arr
