@@ -178,6 +178,15 @@ def test_errors_never_echo_megabytes(http):
     assert r.status_code == 422 and len(r.content) < 8192
 
 
+def test_huge_integers_are_422_and_not_echoed(http):
+    # 10**400 is a valid JSON integer beyond any float: echoing it must not raise (float()
+    # overflows) nor send 400 digits back.
+    r = http.request("POST", "/api/obstacles", content='{"kind": "cylinder", "center": [0, 0], '
+                     '"radius": 1' + "0" * 400 + '}', headers={"content-type": "application/json"})
+    assert r.status_code == 422, r.text
+    assert len(r.content) < 2000 and "digits" in r.text
+
+
 def test_counts_are_capped(http):
     wp = {"position": [0, 0, -5], "speed": 1}
     r = http.put("/api/mission", json={**MISSION, "waypoints": [wp] * (B.WAYPOINTS_MAX + 1)})

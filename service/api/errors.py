@@ -32,7 +32,10 @@ def safe_value(value: Any) -> Any:
     if isinstance(value, float):
         return value if math.isfinite(value) else str(value)      # "nan", "inf", "-inf"
     if isinstance(value, int):
-        return value if abs(value) < 10**15 else _text(f"{value:.3e}")
+        if abs(value) < 10**15:
+            return value
+        # Neither float() nor str() of a huge int is safe (OverflowError, the 4300-digit limit).
+        return f"<integer of about {int(value.bit_length() * 0.30103) + 1} digits>"
     if isinstance(value, str):
         return _text(value)
     if isinstance(value, list | tuple | dict):
