@@ -167,6 +167,7 @@ class Runtime:
             expected_vehicles=self.expected_vehicles, safety=self._safety)
         self.mission.on_mission_plan = self._on_mission_plan
         self.mission.on_plan = self._on_plan
+        self.mission.prepare_controller = self.loop.prepare
         initial = self.initial_mission()
         if initial is not None:
             self.mission.spec = initial

@@ -475,3 +475,30 @@ def test_prediction_uses_the_vehicle_models_dead_time_net_of_the_link():
     finally:
         release.set()
         worker.close()
+
+
+async def test_a_prepared_solver_is_not_rebuilt_by_the_first_ticks():
+    loop, fleet, worker, release, _events = make_loop(["ok", "ok", "ok"])
+    demand = loop.demand(0.0, fleet.snapshot())
+    joining = ControlDemand(plan=demand.plan, send=demand.send, v_max=1.0)
+    try:
+        assert await loop.prepare([joining, demand]) is None
+        assert worker.rebuilds == 2
+        report = await loop.step()              # the take-off / flight settings
+        assert report.source == "solve" and loop.metrics.late_solves == 0
+        loop.demand = lambda t, s: joining      # the join's speed limit: built too
+        assert (await loop.step()).source == "solve"
+        assert worker.rebuilds == 2
+    finally:
+        release.set()
+        worker.close()
+
+
+async def test_prepare_says_when_there_is_nothing_to_build_for():
+    loop, _fleet, worker, release, _events = make_loop([])
+    try:
+        assert await loop.prepare([ControlDemand()]) is not None
+        assert worker.rebuilds == 0
+    finally:
+        release.set()
+        worker.close()

@@ -2,6 +2,7 @@
 new offsets of the same fleet."""
 
 import asyncio
+import dataclasses
 import math
 from typing import ClassVar
 
@@ -68,3 +69,27 @@ def test_a_build_warms_up_and_new_offsets_reuse_the_solver() -> None:
     assert [m.warmed for m in Recording.made] == [1, 1]
     # The first solver got a budget inside the 10 s deadline: the configuration's own 50 ms.
     assert Recording.made[0].config.time_budget_s == cfg.solve_budget_s
+
+
+def test_solvers_of_other_configurations_stay_built_and_forget_their_old_plan() -> None:
+    Recording.made = []
+    worker = SolverWorker(Recording)
+    cruise, join = MPCConfig(), MPCConfig(limits=dataclasses.replace(MPCConfig().limits,
+                                                                       v_max=1.0))
+
+    async def fly() -> list[bool]:
+        rebuilt = []
+        for cfg, offsets in ((cruise, SQUARE), (join, SQUARE), (cruise, 2.0 * SQUARE),
+                             (join, SQUARE)):
+            out = await worker.solve(request(offsets, cfg), 10.0)
+            assert out is not None and out.result is not None
+            rebuilt.append(out.rebuilt)
+        return rebuilt
+
+    try:
+        assert asyncio.run(fly()) == [True, True, False, False]
+    finally:
+        worker.close()
+    assert worker.rebuilds == 2
+    cruise_solver = Recording.made[0]
+    assert cruise_solver.formation.offsets[0, 0] == 3.0     # taken up with the new offsets

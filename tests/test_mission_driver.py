@@ -386,3 +386,43 @@ async def test_progress_follows_what_the_loop_flies_not_the_clock():
     drv.ticking = True                                   # ticking again: it flies on
     await wait_for(lambda: drv.state == S.HOLDING, limit_s=10)
     assert drv.progress() == 1.0
+
+
+async def test_the_controller_is_built_before_the_mode_switch_and_the_take_off():
+    drv, bridge, events = make()
+    bridge.arm_refusals = 0
+    asked = []
+    gate = asyncio.Event()
+
+    async def prepare(demands):
+        asked.append((list(demands), list(bridge.calls)))
+        await gate.wait()
+        return None
+
+    drv.prepare_controller = prepare
+    drv.command("start")
+    await wait_for(lambda: "building the controller" in drv.machine.message)
+    await asyncio.sleep(0.5 / SCALE * 10)
+    assert drv.state == S.PREPARING and not bridge.calls     # waits for the build
+    gate.set()
+    await wait_for(lambda: drv.state == S.TAKING_OFF)
+    (demands, calls_then), = asked
+    assert calls_then == []
+    # The take-off's vehicles and offsets, at the join's speed limit and the flight's own.
+    assert [d.v_max for d in demands] == [drv.config.join_speed, None]
+    assert all(d.plan.sysids == (1, 2) and d.controlled == {1, 2} for d in demands)
+    assert any("controller built for 2 vehicles" in m for _, m in events)
+
+
+async def test_a_controller_that_cannot_be_built_ahead_says_so_and_the_mission_goes_on():
+    drv, bridge, events = make()
+    bridge.arm_refusals = 0
+
+    async def prepare(demands):
+        return "ConfigError: horizon too long"
+
+    drv.prepare_controller = prepare
+    drv.command("start")
+    await wait_for(lambda: drv.state == S.TAKING_OFF)
+    assert any("not built ahead of flight (ConfigError: horizon too long)" in m
+               for _, m in events)

@@ -18,7 +18,7 @@ import asyncio
 import math
 import time
 from collections import deque
-from collections.abc import Awaitable, Callable, Mapping
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
@@ -86,6 +86,11 @@ SPEED_MARGIN = 0.002    # solver states are clipped to (1 - this) * v_max per ax
 NEARBY_MARGIN_M = 10.0  # obstacles this far beyond sensing range are in the frames (display)
 RECENT_S = 10.0         # wall s: the window of "recent" loop errors / solver failures (health)
 ERROR_TEXT_MAX = 300    # characters of an exception message kept in last_error
+
+
+def solve_key(cfg: MPCConfig, sysids: tuple[int, ...], offsets: np.ndarray) -> tuple[Any, ...]:
+    """What the solver is built for: a tick whose key differs needs another solver."""
+    return (cfg, sysids, np.asarray(offsets, float).tobytes())
 
 
 class TickError(RuntimeError):
@@ -424,6 +429,49 @@ class ControlLoop:
         for what in self.metrics.new_collisions:
             self.on_event("collision", what, "error", None)
 
+    def _tick_config(self, demand: ControlDemand) -> MPCConfig:
+        """The controller settings a tick flies ``demand`` with (its phase's speed limit)."""
+        cfg = replace(self.mpc_config(), dt=self.dt)
+        if demand.v_max is not None and demand.v_max < cfg.limits.v_max:
+            cfg = replace(cfg, limits=replace(cfg.limits, v_max=demand.v_max))
+        return cfg
+
+    def preparation_request(self, demand: ControlDemand) -> SolveRequest | None:
+        """The solve a tick would send for ``demand`` with the fleet as it is now: same key
+        (settings, vehicle set, offsets), so a solver built for it is the one the tick uses; no
+        obstacles (the warm-up sizes for the worst case anyway) and no previous plan. None when
+        the demand has nothing to solve (no plan, no usable vehicle of it)."""
+        plan = demand.plan
+        if plan is None:
+            return None
+        snap = self.fleet.snapshot()
+        sysids = tuple(s for s in plan.sysids if _vehicle_usable(snap.get(s))
+                       and (demand.controlled is None or s in demand.controlled))
+        if not sysids:
+            return None
+        cfg = self._tick_config(demand)
+        x0 = np.array([[*snap[s].position, *snap[s].velocity] for s in sysids], float)
+        ref_pos, ref_vel = reference_window(plan.reference, demand.t_ref, cfg.dt, cfg.horizon)
+        offsets = plan.offsets_for(sysids)
+        return SolveRequest(solve_key(cfg, sysids, offsets), cfg, FormationSpec(offsets=offsets),
+                            clip_speed(x0, cfg.limits.v_max), np.zeros((len(sysids), 3)),
+                            ref_pos, ref_vel, (), None)
+
+    async def prepare(self, demands: Sequence[ControlDemand]) -> str | None:
+        """Build and warm up the solver for each of ``demands`` (e.g. the take-off, then the
+        flight's speed limits) before the ticks that fly them, so no tick pays a construction;
+        the last one stays built. None when ready, else why not (the tick then builds)."""
+        problems = []
+        for demand in demands:
+            req = self.preparation_request(demand)
+            if req is None:
+                problems.append("no usable vehicle of the plan to prepare for")
+                continue
+            why = await self.worker.prepare(req, self.deadline_s)
+            if why is not None:
+                problems.append(why)
+        return "; ".join(problems) or None
+
     async def step(self) -> TickReport:
         """One control tick (also called directly by tests)."""
         t = self.now()
@@ -443,9 +491,7 @@ class ControlLoop:
                 self.commands.forget(sysid)
         plan = demand.plan
         mono = time.monotonic()
-        cfg = replace(self.mpc_config(), dt=self.dt)
-        if demand.v_max is not None and demand.v_max < cfg.limits.v_max:
-            cfg = replace(cfg, limits=replace(cfg.limits, v_max=demand.v_max))
+        cfg = self._tick_config(demand)
         candidates = [s for s in (plan.sysids if plan else ()) if _vehicle_usable(snap.get(s))
                       and (demand.controlled is None or s in demand.controlled)]
         sysids = tuple(s for s in candidates
@@ -498,7 +544,7 @@ class ControlLoop:
         if sysids != self._plan_ids:
             self._forget_plan()   # a plan for another vehicle set cannot be shifted onto this one
         self._adopt_late_result(sysids)
-        key = (cfg, sysids, offsets.tobytes())
+        key = solve_key(cfg, sysids, offsets)
         request = SolveRequest(key, cfg, formation, x0_solve, u_prev, ref_pos, ref_vel, visible,
                                self._plan)
         late = False

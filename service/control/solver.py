@@ -6,6 +6,10 @@ same job as the next solve, so a rebuild is subject to the same deadline as a so
 runs the solver's ``warm_up`` (sized for the worst case, so later ticks never rebuild), and
 ``prepare`` does the same ahead of time, off any deadline.
 
+Solvers built for other configurations are kept (``KEEP_BUILT``, least recently used out), so
+a mission whose phases fly different settings (the join's and the landing's speed limit) pays
+each build once, ahead of flight when prepared for each.
+
 Every solve gets a time budget below the tick's deadline (``SOLVE_SHARE`` of it, at most the
 configuration's own ``solve_budget_s``), so the solvers stop in time and hand back their best
 checked plan instead of a late one.
@@ -39,6 +43,10 @@ class Solver(Protocol):
 
 SolverFactory = Callable[[MPCConfig, FormationSpec], Solver]
 
+
+#: Solvers kept built, by configuration (take-off/cruise and join/landing speed limits, plus
+#: an operator's change or two): each holds a built problem of a few MB.
+KEEP_BUILT = 4
 
 #: Share of the loop's deadline a solve may use (the rest covers the hand-over to the loop).
 SOLVE_SHARE = 0.75
@@ -90,6 +98,8 @@ class SolverWorker:
         self._late: Future[SolveOutcome] | None = None
         self._frozen = False
         self._config: MPCConfig | None = None
+        # Built solvers by configuration (the current one included), oldest first.
+        self._built: dict[MPCConfig, tuple[Solver, tuple[Any, ...]]] = {}
 
     @property
     def busy(self) -> bool:
@@ -100,20 +110,13 @@ class SolverWorker:
         """Build (and warm up) the solver for ``req`` unless it is built; True if it was."""
         if self._solver is not None and self._key == req.key:
             return False
-        swap = getattr(self._solver, "set_formation", None)
-        if swap is not None and req.config == self._config:
-            # Same configuration, new offsets (e.g. taking off -> flying): no rebuild needed,
-            # which would cost this tick its deadline.
-            try:
-                swap(req.formation)
-            except ConfigError:
-                pass
-            else:
-                self._key = req.key
-                return False
+        kept = self._built.get(req.config)
+        if kept is not None and self._take_up(kept, req):
+            return False
         self._solver = self._factory(solve_budget(req.config, deadline_s), req.formation)
         self._key = req.key
         self._config = req.config
+        self._keep()
         self.rebuilds += 1
         warm_up = getattr(self._solver, "warm_up", None)
         if warm_up is not None:
@@ -125,14 +128,53 @@ class SolverWorker:
             self._frozen = True
         return True
 
+    def _take_up(self, kept: tuple[Solver, tuple[Any, ...]], req: SolveRequest) -> bool:
+        """Fly ``req`` with a solver built for its configuration: as it is for the same key,
+        else with the new offsets when it can swap them (e.g. taking off -> flying), which
+        costs no rebuild and so not this tick's deadline. False: it cannot."""
+        solver, key = kept
+        if key != req.key:
+            swap = getattr(solver, "set_formation", None)
+            if swap is None:
+                return False
+            try:
+                swap(req.formation)
+            except ConfigError:
+                return False
+        if solver is not self._solver:
+            # Its last plan and duals are from when it flew before, not the fleet's now.
+            forget = getattr(solver, "forget_warm_start", None)
+            if forget is not None:
+                forget()
+        self._solver = solver
+        self._key = req.key
+        self._config = req.config
+        self._keep()
+        return True
+
+    def _keep(self) -> None:
+        """Remember the current solver as the most recently used of its configuration."""
+        assert self._solver is not None and self._config is not None
+        self._built.pop(self._config, None)
+        self._built[self._config] = (self._solver, self._key or ())
+        while len(self._built) > KEEP_BUILT:
+            del self._built[next(iter(self._built))]
+
     def _prepare(self, req: SolveRequest, deadline_s: float) -> str | None:
         try:
             self._ensure(req, deadline_s)
         except Exception as exc:  # reported; the next solve retries the build
-            self._solver = None
-            self._key = None
+            self._drop()
             return f"{type(exc).__name__}: {exc}"
         return None
+
+    def _drop(self) -> None:
+        """Forget the current solver (it raised): the next solve builds a fresh one."""
+        if self._config is not None:
+            self._built.pop(self._config, None)
+        self._solver = None
+        self._key = None
+        self._config = None
 
     async def prepare(self, req: SolveRequest, deadline_s: float) -> str | None:
         """Build and warm up the solver for ``req`` ahead of flight, off any deadline (e.g. while
@@ -155,8 +197,7 @@ class SolverWorker:
                 os.kill(os.getpid(), signal.SIGINT)
             return SolveOutcome(result, None, rebuilt, time.perf_counter() - t0)
         except Exception as exc:  # a broken solve is data for the fallback logic, not a crash
-            self._solver = None
-            self._key = None
+            self._drop()
             return SolveOutcome(None, f"{type(exc).__name__}: {exc}", rebuilt,
                                 time.perf_counter() - t0)
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-from collections.abc import Callable, Coroutine, Mapping
+from collections.abc import Awaitable, Callable, Coroutine, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -111,6 +111,10 @@ class MissionDriver(FormationMoves):
         self._wake = asyncio.Event()
         self.on_plan: Callable[[FlightPlan, float], None] = lambda plan, t0: None
         self.on_mission_plan: Callable[[FlightPlan, float], None] = lambda plan, t0: None
+        # Builds the controller for demands ahead of the ticks that fly them (the control
+        # loop's ``prepare``): None when ready, else why not.
+        self.prepare_controller: (Callable[[Sequence[ControlDemand]], Awaitable[str | None]]
+                                  | None) = None
         self._pause_plan: FlightPlan | None = None
         self._governed_t: float | None = None         # mission time of the last governor step
         self.reference_delay_s = 0.0                  # reference held back so far (this phase)
@@ -380,6 +384,7 @@ class MissionDriver(FormationMoves):
                     and snap[s].armed}
         self._ground_z = {s: float(snap[s].position[2]) for s in sysids if s not in airborne}
         self._hold = {s: tuple(snap[s].position) for s in sysids}
+        await self._build_controller(sysids)
         self._say(f"streaming setpoints to {len(sysids)} vehicles before the mode switch")
         await self._sleep_sim(STREAM_LEAD_S)
         sysids = await self._switch_mode(sysids)
@@ -389,6 +394,26 @@ class MissionDriver(FormationMoves):
         await self._take_off(sysids, airborne)
         self._event("airborne", "formation altitude reached")
         await self._fly()
+
+    async def _build_controller(self, sysids: tuple[int, ...]) -> None:
+        """Build the solver for the take-off (which the flight then reuses with its offsets)
+        and for the join's and the landing's speed limit while still on the ground: a build
+        takes 0.1-0.3 s, more than a tick's deadline, so a tick that had to build flew late."""
+        if self.prepare_controller is None or self.spec is None:
+            return
+        self._say("building the controller")
+        plan = build_takeoff_plan(sysids, self._positions(sysids), self.spec.altitude_m,
+                                  self.config.climb_speed)
+        ids = frozenset(sysids)
+        why = await self.prepare_controller([
+            ControlDemand(plan=plan, controlled=ids, v_max=self.config.join_speed),
+            ControlDemand(plan=plan, controlled=ids)])
+        if why is not None:
+            self.emit("mission_state", f"controller not built ahead of flight ({why}): the "
+                      "first tick builds it", "warning", None)
+        else:
+            self.emit("mission_state", f"controller built for {len(sysids)} vehicles",
+                      "info", None)
 
     def _start_supervision(self) -> None:
         old = self._supervise_task

@@ -71,6 +71,14 @@ class FormationMPC:
         self._hold = None
         self.method.reset()
 
+    def forget_warm_start(self) -> None:
+        """Forget the plan, the held heading and the duals but keep the built problem (unlike
+        :meth:`reset`, which may drop the method's solver): for a controller taken up again
+        after another one flew (its last plan is no longer the fleet's)."""
+        self._previous = None
+        self._hold = None
+        self.method.forget_duals()
+
     def set_formation(self, formation: FormationSpec) -> None:
         """Fly another formation of the same fleet without a rebuild: the offsets only enter the
         per-tick targets, so the built problem stays valid when N and the consensus graph stay
@@ -108,9 +116,7 @@ class FormationMPC:
         tick = self._tick(x0, u_prev, ref_pos, ref_vel, obstacles, None, math.inf)
         build_s = self.method.prepare(tick, obstacle_slots)
         result = self.solve(x0, u_prev, ref_pos, ref_vel, obstacles, budget_s=math.inf)
-        self._previous = None
-        self._hold = None
-        self.method.forget_duals()
+        self.forget_warm_start()
         return dataclasses.replace(result, build_time_s=build_s + result.build_time_s)
 
     # ------------------------------------------------------------------ solve
