@@ -2,6 +2,7 @@
 
     python -m bench.vehicle_model [--autopilot px4|ardupilot] [--time-scale 2] [--runs 1]
                                   [--model on|off|both] [--hold-s 10] [--ideal] [--json]
+                                  [--no-state-estimation]
     python -m bench.vehicle_model --offline [--autopilot px4|ardupilot]
 
 Starts the stubs (their measured response by default: PX4 open loop against drag with dead
@@ -62,9 +63,10 @@ def _pct(xs: list[float], q: float) -> float:
 
 async def fly_case2(autopilot: str, model: bool, time_scale: float, hold_s: float,
                     stub: dict[str, Any] | None = None, record_dir: Path | None = None,
-                    cruise_s: float | None = None) -> dict[str, Any]:
+                    cruise_s: float | None = None, estimation: bool = True) -> dict[str, Any]:
     """Fly case2 once; ``cruise_s``: stop after this many cruise ticks' worth of seconds."""
     cfg = ServiceConfig(scenario="case2", time_scale=time_scale, vehicle_model=model,
+                        state_estimation=estimation,
                         record=False, record_dir=record_dir or Path(tempfile.mkdtemp()))
     flying: list[float] = []
     candidates: list[tuple[float, float, float, float]] = []
@@ -141,7 +143,8 @@ async def fly_case2(autopilot: str, model: bool, time_scale: float, hold_s: floa
         return math.sqrt(statistics.fmean(x * x for x in xs)) if xs else None
 
     return {
-        "autopilot": autopilot, "model": model, "time_scale": time_scale,
+        "autopilot": autopilot, "model": model, "estimation": estimation,
+        "time_scale": time_scale,
         "flying_rms_m": rms(flying), "flying_max_m": max(flying) if flying else None,
         "cruise_samples": len(cruise),
         "cruise_rms_m": rms(cruise),
@@ -166,6 +169,8 @@ def main() -> None:
     p.add_argument("--model", choices=("on", "off", "both"), default="both")
     p.add_argument("--hold-s", type=float, default=10.0)
     p.add_argument("--ideal", action="store_true", help="stubs with the ideal lag")
+    p.add_argument("--no-state-estimation", action="store_false", dest="estimation",
+                   help="plan from the reported velocities (service/control/estimation.py off)")
     p.add_argument("--json", action="store_true", help="print the identified models too")
     p.add_argument("--offline", action="store_true",
                    help="instead: simulate case2 against the response model, (a) vs (b)")
@@ -180,7 +185,7 @@ def main() -> None:
     for model in modes:
         for run in range(args.runs):
             out = asyncio.run(fly_case2(args.autopilot, model, args.time_scale, args.hold_s,
-                                        stub))
+                                        stub, estimation=args.estimation))
             models = out.pop("models")
             out.pop("series")
             print(f"run {run} " + " ".join(

@@ -97,6 +97,8 @@ class ServiceConfig:
     vehicle_model: bool = True       # invert each vehicle's identified gain and drag
                                      # (service/control/identification.py); False: send as planned
     delay_compensation: bool = True  # predict each fix over its link delay before solving
+    state_estimation: bool = True    # velocity from the fixes' motion, not as reported
+                                     # (service/control/estimation.py)
     vehicles: tuple[int, ...] | None = None    # the pinned fleet (system ids); None: all admitted
     signing_key_file: Path | None = None       # MAVLink 2 signing key (mavlink_bridge.signing)
     extra: Mapping[str, Any] = field(default_factory=dict, compare=False)
@@ -228,7 +230,8 @@ def _coerce(key: str, value: Any) -> Any:
         if value is not None and not isinstance(value, str):
             raise ServiceConfigError(key, value, "must be a string")
         return value
-    if key in {"record", "reengage", "vehicle_model", "delay_compensation"}:
+    if key in {"record", "reengage", "vehicle_model", "delay_compensation",
+               "state_estimation"}:
         if not isinstance(value, bool):
             raise ServiceConfigError(key, value, "must be true or false")
         return value

@@ -81,7 +81,8 @@ class Runtime:
         if not self.scenario and (config.avoidance or config.formation):
             mpc = replace(mpc, **_scenario_overrides(config))
         self.settings = ControllerSettings(mpc, config.tick_hz,
-                                           delay_compensation=config.delay_compensation)
+                                           delay_compensation=config.delay_compensation,
+                                           state_estimation=config.state_estimation)
         self.obstacles = ObstacleStore()
         if self.scenario:
             self.obstacles.load_scenario(self.scenario.obstacles)
@@ -156,6 +157,7 @@ class Runtime:
             deadline_fraction=self.config.deadline_fraction, on_tick=self._on_tick,
             on_event=lambda kind, msg, level, vehicle: self.emit(kind, msg, level, vehicle),
             shadow=self.shadow, delay_compensation=lambda: self.settings.delay_compensation,
+            state_estimation=lambda: self.settings.state_estimation,
             clock=self.clock)
         p = self.settings.config.avoidance_params
         self.loop.metrics.separation_limit_m = (self.config.safety_separation_m

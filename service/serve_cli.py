@@ -71,6 +71,10 @@ def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--no-delay-compensation", action="store_false", default=None,
                    dest="delay_compensation",
                    help="plan from the fixes as received, not predicted over the link delay")
+    p.add_argument("--no-state-estimation", action="store_false", default=None,
+                   dest="state_estimation",
+                   help="plan from the velocity the autopilots report instead of one estimated "
+                        "from how their positions move")
     p.add_argument("--reengage", action=argparse.BooleanOptionalAction, default=None,
                    help="re-engage a vehicle that left OFFBOARD/GUIDED or its link once it is "
                         "back (default: yes; config key reengage)")
@@ -100,7 +104,7 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
 
 _SERVE_KEYS = ("host", "port", "token", "tick_hz", "stub", "autopilot", "links", "scenario",
                "time_scale", "record_dir", "avoidance", "formation", "stub_base_port", "mission",
-               "vehicle_model", "delay_compensation", "vehicles",
+               "vehicle_model", "delay_compensation", "state_estimation", "vehicles",
                "signing_key_file")
 _MISSION_KEYS = ("reengage",)
 

@@ -120,6 +120,15 @@ async def test_delay_compensation_switched_at_run_time(client):
     assert (await client.get("/api/controller")).json()["delay_compensation"] is False
 
 
+async def test_state_estimation_switched_at_run_time(client):
+    assert (await client.get("/api/controller")).json()["state_estimation"] is True
+    r = await client.put("/api/controller", json={"state_estimation": False})
+    assert r.status_code == 200 and r.json()["state_estimation"] is False
+    assert r.json()["delay_compensation"] is True                     # nothing else changed
+    r = await client.put("/api/controller", json={"state_estimation": 3})
+    assert r.status_code == 422 and field_of(r) == [("body", "state_estimation")]
+
+
 async def test_metrics_and_fleet_shapes(client):
     m = (await client.get("/api/metrics")).json()
     for key in ("ticks", "tick_hz", "tick_period_ms", "tick_jitter_ms", "solve_ms",

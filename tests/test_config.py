@@ -121,3 +121,19 @@ def test_vehicles_key_pins_the_fleet():
         with pytest.raises(ServiceConfigError, match="vehicles"):
             build_config({"vehicles": bad})
     assert build_config({"signing_key_file": "k.bin"}).signing_key_file.name == "k.bin"
+
+
+def test_state_estimation_on_by_default_off_by_flag_or_key():
+    import argparse
+
+    from service.serve_cli import add_serve_parser, config_from_args
+
+    assert ServiceConfig().state_estimation is True
+    assert build_config({"state_estimation": False}).state_estimation is False
+    with pytest.raises(ServiceConfigError, match="'state_estimation' = 'no'"):
+        build_config({"state_estimation": "no"})
+    parser = argparse.ArgumentParser()
+    add_serve_parser(parser.add_subparsers())
+    assert config_from_args(parser.parse_args(["serve"])).state_estimation is True
+    args = parser.parse_args(["serve", "--no-state-estimation"])
+    assert config_from_args(args).state_estimation is False

@@ -28,7 +28,8 @@ FLY_UNTIL_PROGRESS = 0.35     # of case2's 36 s reference: the horizontal leg pa
 
 async def _flight(delay_compensation: bool, tmp_path) -> dict:
     cfg = ServiceConfig(scenario="case2", time_scale=TIME_SCALE, record=False,
-                        record_dir=tmp_path, delay_compensation=delay_compensation)
+                        record_dir=tmp_path, delay_compensation=delay_compensation,
+                        state_estimation=False)   # the comparison is of the prediction alone
     errors: list[float] = []
     async with running_service(cfg, count=4, stub_overrides=LINK) as svc, httpx.AsyncClient(
             base_url=svc.base_url, timeout=10) as c:

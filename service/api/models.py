@@ -256,6 +256,7 @@ class ControllerUpdate(Input):
     limits: LimitsUpdate | None = None
     avoidance_params: AvoidanceParamsUpdate | None = None
     delay_compensation: bool | None = None
+    state_estimation: bool | None = None
     dt: float | None = None
     tick_hz: float | None = None
     methods: list[str] | None = Field(None, max_length=32)

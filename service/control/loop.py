@@ -25,6 +25,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from service.control.decision import decide
+from service.control.estimation import StateEstimator
 from service.control.identification import VehicleModels
 from service.control.metrics import LoopMetrics
 from service.control.obstacles import ObstacleRecord, ObstacleStore, lost_vehicle_record
@@ -156,7 +157,8 @@ class ControlLoop:
                  shadow: bool = False, clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
                  models: VehicleModels | None = None,
-                 delay_compensation: Callable[[], bool] = lambda: True) -> None:
+                 delay_compensation: Callable[[], bool] = lambda: True,
+                 state_estimation: Callable[[], bool] = lambda: True) -> None:
         self.fleet = fleet
         # Each vehicle's identified response (None: send the planned accelerations as they are).
         self.models = models
@@ -188,6 +190,9 @@ class ControlLoop:
         self._hold_key: tuple[Any, ...] | None = None
         self._cuts: dict[str, Any] = {}      # obstacles cut back last tick (recovery), by id
         self.delay_compensation = delay_compensation
+        # Velocity from how the fixes move (service.control.estimation), not as reported.
+        self.state_estimation = state_estimation
+        self.estimator = StateEstimator()
         self.commands = CommandLog()         # accelerations sent, by vehicle (service time)
         # Identified per-vehicle responses (gain, drag, dead time); absent: double integrator.
         self.response_models: dict[int, ResponseModel] = {}
@@ -370,14 +375,9 @@ class ControlLoop:
             ages.append(max(0.0, float(age)))
         return ages
 
-    def _predict(self, snap: Mapping[int, Any], sysids: tuple[int, ...], x0: np.ndarray,
-                 t: float, mono: float) -> tuple[np.ndarray, float]:
-        """Delay compensation: the measured states moved from their fixes' sample times to when
-        this tick's setpoints take effect (service.control.prediction); returns them and that
-        lead (s). Off, or nothing known about the delays: the fixes as they are, lead 0."""
-        if not self.delay_compensation():
-            self.lead_s = 0.0
-            return x0, 0.0
+    def _delays(self, snap: Mapping[int, Any], sysids: tuple[int, ...],
+                mono: float) -> list[VehicleDelay]:
+        """Each vehicle's fix age, uplink and response, for the estimate and the prediction."""
         delays = []
         for s, age in zip(sysids, self._fix_ages(snap, sysids, mono), strict=True):
             st = snap[s]
@@ -386,6 +386,33 @@ class ControlLoop:
                 uplink = getattr(st, "latency_s", None) or 0.0
             model = self.response_models.get(s) or self._identified_response(s, st, uplink)
             delays.append(VehicleDelay(age, max(0.0, uplink), model))
+        return delays
+
+    def _estimate(self, sysids: tuple[int, ...], x0: np.ndarray, t: float,
+                  delays: list[VehicleDelay]) -> np.ndarray:
+        """The measured states with each velocity estimated from the fixes, the reported
+        velocity and the accelerations commanded (service.control.estimation), at the fixes'
+        sample times. Off: the fixes as they are."""
+        if not self.state_estimation():
+            return x0
+        out = np.array(x0, dtype=float, copy=True)
+        for i, (s, d) in enumerate(zip(sysids, delays, strict=True)):
+            est = self.estimator.update(s, t - d.fix_age_s, x0[i, :3], x0[i, 3:],
+                                        self.commands.commands(s), d.lead_s, d.model)
+            if np.all(np.isfinite(est)):
+                out[i] = est
+            else:
+                self.estimator.forget(s)
+        return out
+
+    def _predict(self, sysids: tuple[int, ...], x0: np.ndarray, t: float,
+                 delays: list[VehicleDelay]) -> tuple[np.ndarray, float]:
+        """Delay compensation: the measured states moved from their fixes' sample times to when
+        this tick's setpoints take effect (service.control.prediction); returns them and that
+        lead (s). Off, or nothing known about the delays: the fixes as they are, lead 0."""
+        if not self.delay_compensation():
+            self.lead_s = 0.0
+            return x0, 0.0
         out, lead = predict_fleet(x0, t, delays, [self.commands.commands(s) for s in sysids])
         if not np.all(np.isfinite(out)):
             self.lead_s = 0.0
@@ -489,6 +516,7 @@ class ControlLoop:
                     self.on_event("fallback", f"vehicle {sysid}: no position hold sent: {exc}",
                                   "warning", sysid)
                 self.commands.forget(sysid)
+                self.estimator.forget(sysid)   # the autopilot flies it: not our commands
         plan = demand.plan
         mono = time.monotonic()
         cfg = self._tick_config(demand)
@@ -524,7 +552,9 @@ class ControlLoop:
         x0 = np.array([[*snap[s].position, *snap[s].velocity] for s in sysids], float)
         # Plan from where the vehicles will be when this tick's setpoints act (measured x0 stays
         # for the metrics); the reference and moving obstacles are taken at that time too.
-        x0_plan, lead = self._predict(snap, sysids, x0, t, mono)
+        delays = self._delays(snap, sysids, mono)
+        x0_est = self._estimate(sysids, x0, t, delays)
+        x0_plan, lead = self._predict(sysids, x0_est, t, delays)
         x0_solve = clip_speed(x0_plan, cfg.limits.v_max)
         u_prev = np.array([self._u_prev.get(s, np.zeros(3)) for s in sysids], float)
         ref_pos, ref_vel = reference_window(plan.reference, demand.t_ref + lead, cfg.dt,
@@ -609,7 +639,9 @@ class ControlLoop:
                 if not self.shadow:
                     a = (float(u[0]), float(u[1]), float(u[2]))
                     if self.models is not None:
-                        a = self.models.command(s, a, snap[s].velocity, snap[s].autopilot,
+                        # The estimated velocity: the drag term of the mapping would
+                        # pass the reported velocity's error on as acceleration.
+                        a = self.models.command(s, a, tuple(x0_est[i, 3:]), snap[s].autopilot,
                                                 2.0 * cfg.limits.a_max)
                     try:
                         self.fleet.send_acceleration(s, a)

@@ -157,3 +157,10 @@ def predict_fleet(x0: np.ndarray, t_now: float, delays: Sequence[VehicleDelay],
         out[i] = predict_state(x0[i], t_now - d.fix_age_s, t_now + lead, cmds, d.uplink_s,
                                d.model)
     return out, lead
+
+
+def command_segments(commands: Iterable[tuple[float, np.ndarray]], delay_s: float, t0: float,
+                     t1: float) -> list[tuple[float, np.ndarray]]:
+    """(duration, acceleration) pieces acting over [t0, t1] (see ``_segments``), for the state
+    estimate's propagation between two fixes."""
+    return _segments(commands, delay_s, t0, t1)

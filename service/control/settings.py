@@ -24,10 +24,13 @@ class SettingsError(InvalidField):
 
 
 class ControllerSettings:
-    def __init__(self, config: MPCConfig, tick_hz: float, delay_compensation: bool = True) -> None:
+    def __init__(self, config: MPCConfig, tick_hz: float, delay_compensation: bool = True,
+                 state_estimation: bool = True) -> None:
         self.tick_hz = tick_hz
         # Predict each fix over its link delay before solving (service.control.prediction).
         self.delay_compensation = delay_compensation
+        # Estimate each velocity from the fixes' motion (service.control.estimation).
+        self.state_estimation = state_estimation
         self._config = replace(config, dt=1.0 / tick_hz)
         self.version = 0
 
@@ -38,14 +41,15 @@ class ControllerSettings:
     def update(self, changes: Mapping[str, Any]) -> MPCConfig:
         cfg = self._config
         top: dict[str, Any] = {}
-        delay_compensation = self.delay_compensation
+        switches = {"delay_compensation": self.delay_compensation,
+                    "state_estimation": self.state_estimation}
         for key, value in changes.items():
             if value is None:
                 continue
-            if key == "delay_compensation":
+            if key in switches:
                 if not isinstance(value, bool):
                     raise SettingsError(key, f"must be true or false, got {value!r}")
-                delay_compensation = value
+                switches[key] = value
             elif key in _GROUPS:
                 group = getattr(cfg, key)
                 known = {f.name for f in fields(group)}
@@ -71,7 +75,8 @@ class ControllerSettings:
             name = next((k for k in top if k in str(exc)), next(iter(top), "controller"))
             raise SettingsError(name, str(exc)) from exc
         self._config = new
-        self.delay_compensation = delay_compensation
+        self.delay_compensation = switches["delay_compensation"]
+        self.state_estimation = switches["state_estimation"]
         self.version += 1
         return new
 
@@ -90,4 +95,5 @@ class ControllerSettings:
                                  for k, v in asdict(cfg.avoidance_params).items()},
             "methods": list(AVOIDANCE_METHODS),
             "delay_compensation": self.delay_compensation,
+            "state_estimation": self.state_estimation,
         }
