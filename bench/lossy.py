@@ -36,6 +36,9 @@ class Flight:
     brakes: int
     solve_p95_ms: float | None
     links_lost: int
+    solve_median_ms: float | None = None
+    solve_p99_ms: float | None = None
+    solve_max_ms: float | None = None
 
 
 async def _start_stubs(count: int, base: int, loss: float, latency: float,
@@ -47,11 +50,13 @@ async def _start_stubs(count: int, base: int, loss: float, latency: float,
 
 
 async def fly(*, base_port: int, loss: float, latency: float, wind: tuple[float, float, float],
-              seed: int, delay_compensation: bool, timeout_s: float = 240.0) -> Flight:
+              seed: int, delay_compensation: bool, timeout_s: float = 240.0,
+              state_estimation: bool = True) -> Flight:
     count = 4
     stubs = await _start_stubs(count, base_port, loss, latency, wind, seed)
     links = tuple(f"udpin://127.0.0.1:{base_port + i}" for i in range(count))
     cfg = ServiceConfig(scenario="case2", links=links, record=False,
+                        state_estimation=state_estimation,
                         **({} if delay_compensation else {"delay_compensation": False}))
     errors: list[float] = []
     lost = 0
@@ -90,7 +95,8 @@ async def fly(*, base_port: int, loss: float, latency: float, wind: tuple[float,
     rms = math.sqrt(sum(e * e for e in errors) / len(errors)) if errors else None
     return Flight(reached, met["collisions"], met["worst_separation_m"], met["worst_clearance_m"],
                   rms, met["late_solves"], met["fallbacks"]["brake"], met["solve_ms"].get("p95"),
-                  lost)
+                  lost, met["solve_ms"].get("median"), met["solve_ms"].get("p99"),
+                  met["solve_ms"].get("max"))
 
 
 def _summary(name: str, values: list[Any]) -> str:
@@ -106,11 +112,13 @@ async def main_async(args: argparse.Namespace) -> None:
     for i in range(args.runs):
         f = await fly(base_port=args.base_port, loss=args.loss, latency=args.latency,
                       wind=(args.wind, 0.0, 0.0), seed=args.seed + i,
-                      delay_compensation=not args.no_delay_compensation)
+                      delay_compensation=not args.no_delay_compensation,
+                      state_estimation=not args.no_state_estimation)
         print(f"run {i}: {f}", flush=True)
         flights.append(f)
     for key in ("collisions", "worst_separation_m", "worst_clearance_m", "formation_rms_m",
-                "late_solves", "brakes", "solve_p95_ms", "links_lost"):
+                "late_solves", "brakes", "solve_median_ms", "solve_p95_ms", "solve_p99_ms",
+                "solve_max_ms", "links_lost"):
         print(_summary(key, [getattr(f, key) for f in flights]))
     print(f"reached goal: {sum(f.reached for f in flights)}/{len(flights)}")
 
@@ -124,6 +132,7 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--base-port", type=int, default=15200)
     p.add_argument("--no-delay-compensation", action="store_true")
+    p.add_argument("--no-state-estimation", action="store_true")
     asyncio.run(main_async(p.parse_args()))
 
 

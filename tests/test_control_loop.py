@@ -503,3 +503,40 @@ async def test_prepare_says_when_there_is_nothing_to_build_for():
     finally:
         release.set()
         worker.close()
+
+
+@dataclass(frozen=True)
+class AutopilotState(State):
+    autopilot: str = "px4"
+
+
+@pytest.mark.parametrize(("autopilot", "estimated"), [("px4", True), ("ardupilot", False)])
+async def test_px4_velocities_are_estimated_from_the_fixes(autopilot, estimated):
+    """Fixes that move 0.5 m/s while the autopilot reports 0.8 m/s: PX4's velocity is taken
+    from how the fixes move; ArduPilot's as reported."""
+    loop, fleet, worker, release, _ = make_loop(["ok"] * 12)
+    now = [0.0]
+    loop.clock = lambda: loop._start + now[0]
+    loop.delay_compensation = lambda: False
+    seen = []
+    solve = worker.solve
+
+    async def spy(req, deadline_s):
+        seen.append(np.array(req.x0))
+        return await solve(req, deadline_s)
+
+    worker.solve = spy
+    try:
+        for k in range(12):
+            now[0] = 0.1 * k
+            fleet.states = {s: AutopilotState(s, (0.05 * k, 5.0 * (s - 1), -5.0), (0.8, 0.0, 0.0),
+                                              autopilot=autopilot) for s in (1, 2)}
+            await loop.step()
+        v_north = seen[-1][:, 3]
+        if estimated:
+            assert np.all(v_north < 0.7), v_north
+        else:
+            np.testing.assert_allclose(v_north, 0.8)
+    finally:
+        release.set()
+        worker.close()

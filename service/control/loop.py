@@ -83,6 +83,10 @@ STALE_AFTER_S = 0.5     # vehicle (simulated) s without a position update: plann
                         # not with (at --time-scale X that is 0.5 / X wall s)
 LOST_COAST_S = 1.0      # a vehicle gone silent may coast on this long (simulated s)
 MAX_DEAD_TIME_S = 0.3  # an identified autopilot dead time is trusted up to this (s)
+# Autopilots whose reported velocity is estimated from the fixes instead: PX4's carries a
+# correlated error. ArduCopter's is clean, and its jerk-limited, overshooting response is not
+# the commanded acceleration the filter's model assumes, so its velocity is used as reported.
+ESTIMATED_AUTOPILOTS = frozenset({"px4"})
 SPEED_MARGIN = 0.002    # solver states are clipped to (1 - this) * v_max per axis
 NEARBY_MARGIN_M = 10.0  # obstacles this far beyond sensing range are in the frames (display)
 RECENT_S = 10.0         # wall s: the window of "recent" loop errors / solver failures (health)
@@ -388,8 +392,8 @@ class ControlLoop:
             delays.append(VehicleDelay(age, max(0.0, uplink), model))
         return delays
 
-    def _estimate(self, sysids: tuple[int, ...], x0: np.ndarray, t: float,
-                  delays: list[VehicleDelay]) -> np.ndarray:
+    def _estimate(self, snap: Mapping[int, Any], sysids: tuple[int, ...], x0: np.ndarray,
+                  t: float, delays: list[VehicleDelay]) -> np.ndarray:
         """The measured states with each velocity estimated from the fixes, the reported
         velocity and the accelerations commanded (service.control.estimation), at the fixes'
         sample times. Off: the fixes as they are."""
@@ -397,6 +401,8 @@ class ControlLoop:
             return x0
         out = np.array(x0, dtype=float, copy=True)
         for i, (s, d) in enumerate(zip(sysids, delays, strict=True)):
+            if getattr(snap[s], "autopilot", None) not in ESTIMATED_AUTOPILOTS:
+                continue
             est = self.estimator.update(s, t - d.fix_age_s, x0[i, :3], x0[i, 3:],
                                         self.commands.commands(s), d.lead_s, d.model)
             if np.all(np.isfinite(est)):
@@ -553,7 +559,7 @@ class ControlLoop:
         # Plan from where the vehicles will be when this tick's setpoints act (measured x0 stays
         # for the metrics); the reference and moving obstacles are taken at that time too.
         delays = self._delays(snap, sysids, mono)
-        x0_est = self._estimate(sysids, x0, t, delays)
+        x0_est = self._estimate(snap, sysids, x0, t, delays)
         x0_plan, lead = self._predict(sysids, x0_est, t, delays)
         x0_solve = clip_speed(x0_plan, cfg.limits.v_max)
         u_prev = np.array([self._u_prev.get(s, np.zeros(3)) for s in sysids], float)
