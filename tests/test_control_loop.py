@@ -296,6 +296,7 @@ class DelayedState(State):
 
 async def test_states_are_predicted_over_the_link_delay_before_the_solve():
     loop, fleet, worker, release, _ = make_loop(["ok", "ok", "ok"])
+    loop.state_estimation = lambda: False     # the fixes as given (the estimate has its tests)
     now = [0.0]
     loop.clock = lambda: loop._start + now[0]
     fleet.states = {s: DelayedState(s, st.position, st.velocity)
@@ -472,6 +473,70 @@ def test_prediction_uses_the_vehicle_models_dead_time_net_of_the_link():
         models.enabled = False
         m = loop._identified_response(1, st, 0.2)
         assert (m.gain, m.drag) == (1.1, 0.9)
+    finally:
+        release.set()
+        worker.close()
+
+
+async def test_a_prepared_solver_is_not_rebuilt_by_the_first_ticks():
+    loop, fleet, worker, release, _events = make_loop(["ok", "ok", "ok"])
+    demand = loop.demand(0.0, fleet.snapshot())
+    joining = ControlDemand(plan=demand.plan, send=demand.send, v_max=1.0)
+    try:
+        assert await loop.prepare([joining, demand]) is None
+        assert worker.rebuilds == 2
+        report = await loop.step()              # the take-off / flight settings
+        assert report.source == "solve" and loop.metrics.late_solves == 0
+        loop.demand = lambda t, s: joining      # the join's speed limit: built too
+        assert (await loop.step()).source == "solve"
+        assert worker.rebuilds == 2
+    finally:
+        release.set()
+        worker.close()
+
+
+async def test_prepare_says_when_there_is_nothing_to_build_for():
+    loop, _fleet, worker, release, _events = make_loop([])
+    try:
+        assert await loop.prepare([ControlDemand()]) is not None
+        assert worker.rebuilds == 0
+    finally:
+        release.set()
+        worker.close()
+
+
+@dataclass(frozen=True)
+class AutopilotState(State):
+    autopilot: str = "px4"
+
+
+@pytest.mark.parametrize(("autopilot", "estimated"), [("px4", True), ("ardupilot", False)])
+async def test_px4_velocities_are_estimated_from_the_fixes(autopilot, estimated):
+    """Fixes that move 0.5 m/s while the autopilot reports 0.8 m/s: PX4's velocity is taken
+    from how the fixes move; ArduPilot's as reported."""
+    loop, fleet, worker, release, _ = make_loop(["ok"] * 12)
+    now = [0.0]
+    loop.clock = lambda: loop._start + now[0]
+    loop.delay_compensation = lambda: False
+    seen = []
+    solve = worker.solve
+
+    async def spy(req, deadline_s):
+        seen.append(np.array(req.x0))
+        return await solve(req, deadline_s)
+
+    worker.solve = spy
+    try:
+        for k in range(12):
+            now[0] = 0.1 * k
+            fleet.states = {s: AutopilotState(s, (0.05 * k, 5.0 * (s - 1), -5.0), (0.8, 0.0, 0.0),
+                                              autopilot=autopilot) for s in (1, 2)}
+            await loop.step()
+        v_north = seen[-1][:, 3]
+        if estimated:
+            assert np.all(v_north < 0.7), v_north
+        else:
+            np.testing.assert_allclose(v_north, 0.8)
     finally:
         release.set()
         worker.close()

@@ -4,6 +4,7 @@ the tick deadline, warm-up on a build, no rebuild for new offsets of the same fl
 mission with the distributed one."""
 
 import asyncio
+import dataclasses
 import math
 import time
 from typing import ClassVar
@@ -131,3 +132,27 @@ async def test_service_flies_case2_with_the_distributed_controller(tmp_path) -> 
         assert isinstance(svc.runtime.worker._solver, DistributedMPC)
     assert metrics["collisions"] == 0, metrics
     assert metrics["worst_clearance_m"] >= metrics["safety"]["clearance_m"], metrics
+
+
+def test_solvers_of_other_configurations_stay_built_and_forget_their_old_plan() -> None:
+    Recording.made = []
+    worker = SolverWorker(Recording)
+    cruise, join = MPCConfig(), MPCConfig(limits=dataclasses.replace(MPCConfig().limits,
+                                                                       v_max=1.0))
+
+    async def fly() -> list[bool]:
+        rebuilt = []
+        for cfg, offsets in ((cruise, SQUARE), (join, SQUARE), (cruise, 2.0 * SQUARE),
+                             (join, SQUARE)):
+            out = await worker.solve(request(offsets, cfg), 10.0)
+            assert out is not None and out.result is not None
+            rebuilt.append(out.rebuilt)
+        return rebuilt
+
+    try:
+        assert asyncio.run(fly()) == [True, True, False, False]
+    finally:
+        worker.close()
+    assert worker.rebuilds == 2
+    cruise_solver = Recording.made[0]
+    assert cruise_solver.formation.offsets[0, 0] == 3.0     # taken up with the new offsets

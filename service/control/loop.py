@@ -18,13 +18,14 @@ import asyncio
 import math
 import time
 from collections import deque
-from collections.abc import Awaitable, Callable, Mapping
+from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
 
 from service.control.decision import decide
+from service.control.estimation import StateEstimator
 from service.control.identification import VehicleModels
 from service.control.metrics import LoopMetrics
 from service.control.obstacles import ObstacleRecord, ObstacleStore, lost_vehicle_record
@@ -82,10 +83,19 @@ STALE_AFTER_S = 0.5     # vehicle (simulated) s without a position update: plann
                         # not with (at --time-scale X that is 0.5 / X wall s)
 LOST_COAST_S = 1.0      # a vehicle gone silent may coast on this long (simulated s)
 MAX_DEAD_TIME_S = 0.3  # an identified autopilot dead time is trusted up to this (s)
+# Autopilots whose reported velocity is estimated from the fixes instead: PX4's carries a
+# correlated error. ArduCopter's is clean, and its jerk-limited, overshooting response is not
+# the commanded acceleration the filter's model assumes, so its velocity is used as reported.
+ESTIMATED_AUTOPILOTS = frozenset({"px4"})
 SPEED_MARGIN = 0.002    # solver states are clipped to (1 - this) * v_max per axis
 NEARBY_MARGIN_M = 10.0  # obstacles this far beyond sensing range are in the frames (display)
 RECENT_S = 10.0         # wall s: the window of "recent" loop errors / solver failures (health)
 ERROR_TEXT_MAX = 300    # characters of an exception message kept in last_error
+
+
+def solve_key(cfg: MPCConfig, sysids: tuple[int, ...], offsets: np.ndarray) -> tuple[Any, ...]:
+    """What the solver is built for: a tick whose key differs needs another solver."""
+    return (cfg, sysids, np.asarray(offsets, float).tobytes())
 
 
 class TickError(RuntimeError):
@@ -151,7 +161,8 @@ class ControlLoop:
                  shadow: bool = False, clock: Callable[[], float] = time.monotonic,
                  sleep: Callable[[float], Awaitable[None]] = asyncio.sleep,
                  models: VehicleModels | None = None,
-                 delay_compensation: Callable[[], bool] = lambda: True) -> None:
+                 delay_compensation: Callable[[], bool] = lambda: True,
+                 state_estimation: Callable[[], bool] = lambda: True) -> None:
         self.fleet = fleet
         # Each vehicle's identified response (None: send the planned accelerations as they are).
         self.models = models
@@ -183,6 +194,9 @@ class ControlLoop:
         self._hold_key: tuple[Any, ...] | None = None
         self._cuts: dict[str, Any] = {}      # obstacles cut back last tick (recovery), by id
         self.delay_compensation = delay_compensation
+        # Velocity from how the fixes move (service.control.estimation), not as reported.
+        self.state_estimation = state_estimation
+        self.estimator = StateEstimator()
         self.commands = CommandLog()         # accelerations sent, by vehicle (service time)
         # Identified per-vehicle responses (gain, drag, dead time); absent: double integrator.
         self.response_models: dict[int, ResponseModel] = {}
@@ -365,14 +379,9 @@ class ControlLoop:
             ages.append(max(0.0, float(age)))
         return ages
 
-    def _predict(self, snap: Mapping[int, Any], sysids: tuple[int, ...], x0: np.ndarray,
-                 t: float, mono: float) -> tuple[np.ndarray, float]:
-        """Delay compensation: the measured states moved from their fixes' sample times to when
-        this tick's setpoints take effect (service.control.prediction); returns them and that
-        lead (s). Off, or nothing known about the delays: the fixes as they are, lead 0."""
-        if not self.delay_compensation():
-            self.lead_s = 0.0
-            return x0, 0.0
+    def _delays(self, snap: Mapping[int, Any], sysids: tuple[int, ...],
+                mono: float) -> list[VehicleDelay]:
+        """Each vehicle's fix age, uplink and response, for the estimate and the prediction."""
         delays = []
         for s, age in zip(sysids, self._fix_ages(snap, sysids, mono), strict=True):
             st = snap[s]
@@ -381,6 +390,35 @@ class ControlLoop:
                 uplink = getattr(st, "latency_s", None) or 0.0
             model = self.response_models.get(s) or self._identified_response(s, st, uplink)
             delays.append(VehicleDelay(age, max(0.0, uplink), model))
+        return delays
+
+    def _estimate(self, snap: Mapping[int, Any], sysids: tuple[int, ...], x0: np.ndarray,
+                  t: float, delays: list[VehicleDelay]) -> np.ndarray:
+        """The measured states with each velocity estimated from the fixes, the reported
+        velocity and the accelerations commanded (service.control.estimation), at the fixes'
+        sample times. Off: the fixes as they are."""
+        if not self.state_estimation():
+            return x0
+        out = np.array(x0, dtype=float, copy=True)
+        for i, (s, d) in enumerate(zip(sysids, delays, strict=True)):
+            if getattr(snap[s], "autopilot", None) not in ESTIMATED_AUTOPILOTS:
+                continue
+            est = self.estimator.update(s, t - d.fix_age_s, x0[i, :3], x0[i, 3:],
+                                        self.commands.commands(s), d.lead_s, d.model)
+            if np.all(np.isfinite(est)):
+                out[i] = est
+            else:
+                self.estimator.forget(s)
+        return out
+
+    def _predict(self, sysids: tuple[int, ...], x0: np.ndarray, t: float,
+                 delays: list[VehicleDelay]) -> tuple[np.ndarray, float]:
+        """Delay compensation: the measured states moved from their fixes' sample times to when
+        this tick's setpoints take effect (service.control.prediction); returns them and that
+        lead (s). Off, or nothing known about the delays: the fixes as they are, lead 0."""
+        if not self.delay_compensation():
+            self.lead_s = 0.0
+            return x0, 0.0
         out, lead = predict_fleet(x0, t, delays, [self.commands.commands(s) for s in sysids])
         if not np.all(np.isfinite(out)):
             self.lead_s = 0.0
@@ -424,6 +462,49 @@ class ControlLoop:
         for what in self.metrics.new_collisions:
             self.on_event("collision", what, "error", None)
 
+    def _tick_config(self, demand: ControlDemand) -> MPCConfig:
+        """The controller settings a tick flies ``demand`` with (its phase's speed limit)."""
+        cfg = replace(self.mpc_config(), dt=self.dt)
+        if demand.v_max is not None and demand.v_max < cfg.limits.v_max:
+            cfg = replace(cfg, limits=replace(cfg.limits, v_max=demand.v_max))
+        return cfg
+
+    def preparation_request(self, demand: ControlDemand) -> SolveRequest | None:
+        """The solve a tick would send for ``demand`` with the fleet as it is now: same key
+        (settings, vehicle set, offsets), so a solver built for it is the one the tick uses; no
+        obstacles (the warm-up sizes for the worst case anyway) and no previous plan. None when
+        the demand has nothing to solve (no plan, no usable vehicle of it)."""
+        plan = demand.plan
+        if plan is None:
+            return None
+        snap = self.fleet.snapshot()
+        sysids = tuple(s for s in plan.sysids if _vehicle_usable(snap.get(s))
+                       and (demand.controlled is None or s in demand.controlled))
+        if not sysids:
+            return None
+        cfg = self._tick_config(demand)
+        x0 = np.array([[*snap[s].position, *snap[s].velocity] for s in sysids], float)
+        ref_pos, ref_vel = reference_window(plan.reference, demand.t_ref, cfg.dt, cfg.horizon)
+        offsets = plan.offsets_for(sysids)
+        return SolveRequest(solve_key(cfg, sysids, offsets), cfg, FormationSpec(offsets=offsets),
+                            clip_speed(x0, cfg.limits.v_max), np.zeros((len(sysids), 3)),
+                            ref_pos, ref_vel, (), None)
+
+    async def prepare(self, demands: Sequence[ControlDemand]) -> str | None:
+        """Build and warm up the solver for each of ``demands`` (e.g. the take-off, then the
+        flight's speed limits) before the ticks that fly them, so no tick pays a construction;
+        the last one stays built. None when ready, else why not (the tick then builds)."""
+        problems = []
+        for demand in demands:
+            req = self.preparation_request(demand)
+            if req is None:
+                problems.append("no usable vehicle of the plan to prepare for")
+                continue
+            why = await self.worker.prepare(req, self.deadline_s)
+            if why is not None:
+                problems.append(why)
+        return "; ".join(problems) or None
+
     async def step(self) -> TickReport:
         """One control tick (also called directly by tests)."""
         t = self.now()
@@ -441,11 +522,10 @@ class ControlLoop:
                     self.on_event("fallback", f"vehicle {sysid}: no position hold sent: {exc}",
                                   "warning", sysid)
                 self.commands.forget(sysid)
+                self.estimator.forget(sysid)   # the autopilot flies it: not our commands
         plan = demand.plan
         mono = time.monotonic()
-        cfg = replace(self.mpc_config(), dt=self.dt)
-        if demand.v_max is not None and demand.v_max < cfg.limits.v_max:
-            cfg = replace(cfg, limits=replace(cfg.limits, v_max=demand.v_max))
+        cfg = self._tick_config(demand)
         candidates = [s for s in (plan.sysids if plan else ()) if _vehicle_usable(snap.get(s))
                       and (demand.controlled is None or s in demand.controlled)]
         sysids = tuple(s for s in candidates
@@ -478,7 +558,9 @@ class ControlLoop:
         x0 = np.array([[*snap[s].position, *snap[s].velocity] for s in sysids], float)
         # Plan from where the vehicles will be when this tick's setpoints act (measured x0 stays
         # for the metrics); the reference and moving obstacles are taken at that time too.
-        x0_plan, lead = self._predict(snap, sysids, x0, t, mono)
+        delays = self._delays(snap, sysids, mono)
+        x0_est = self._estimate(snap, sysids, x0, t, delays)
+        x0_plan, lead = self._predict(sysids, x0_est, t, delays)
         x0_solve = clip_speed(x0_plan, cfg.limits.v_max)
         u_prev = np.array([self._u_prev.get(s, np.zeros(3)) for s in sysids], float)
         ref_pos, ref_vel = reference_window(plan.reference, demand.t_ref + lead, cfg.dt,
@@ -498,7 +580,7 @@ class ControlLoop:
         if sysids != self._plan_ids:
             self._forget_plan()   # a plan for another vehicle set cannot be shifted onto this one
         self._adopt_late_result(sysids)
-        key = (cfg, sysids, offsets.tobytes())
+        key = solve_key(cfg, sysids, offsets)
         request = SolveRequest(key, cfg, formation, x0_solve, u_prev, ref_pos, ref_vel, visible,
                                self._plan)
         late = False
@@ -565,7 +647,9 @@ class ControlLoop:
                 if not self.shadow:
                     a = (float(u[0]), float(u[1]), float(u[2]))
                     if self.models is not None:
-                        a = self.models.command(s, a, snap[s].velocity, snap[s].autopilot,
+                        # The estimated velocity: the drag term of the mapping would
+                        # pass the reported velocity's error on as acceleration.
+                        a = self.models.command(s, a, tuple(x0_est[i, 3:]), snap[s].autopilot,
                                                 2.0 * cfg.limits.a_max)
                     try:
                         self.fleet.send_acceleration(s, a)
