@@ -63,7 +63,13 @@ def test_collisions_are_marked_where_they_begin() -> None:
 
     from service.plotting import collision_points
 
-    run = simulate(load_scenario("crossing", avoidance="penalty-linear", duration_s=20.0))
+    from dataclasses import replace
+
+    # penalty-linear now flies crossing clear (its backstop): take both the backstop and
+    # the penalty away so the drones collide and the marks have something to show.
+    scenario = load_scenario("crossing", avoidance="penalty-linear", duration_s=20.0)
+    params = replace(scenario.mpc.avoidance_params, penalty_backstop=False, penalty_weight=1e-3)
+    run = simulate(replace(scenario, mpc=replace(scenario.mpc, avoidance_params=params)))
     hits = collision_points(run, r_drone=0.3)
     assert run.metrics["collisions"] > 0
     assert len(hits) == run.metrics["collisions"]  # one mark per collision event
