@@ -58,12 +58,12 @@ def test_shape_edges_follow_the_formation() -> None:
 
 
 def test_collisions_are_marked_where_they_begin() -> None:
+    from dataclasses import replace
+
     import matplotlib.pyplot as plt
     import numpy as np
 
     from service.plotting import collision_points
-
-    from dataclasses import replace
 
     # penalty-linear now flies crossing clear (its backstop): take both the backstop and
     # the penalty away so the drones collide and the marks have something to show.
