@@ -22,14 +22,19 @@ from service.testing import running_service
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(240)]
 
 TIME_SCALE = 2.0
-LINK = {"latency_s": 0.2, "packet_loss": 0.2, "wind_ned": (0.5, 0.0, 0.0), "seed": 5}
+# Vehicles with the ideal response (a first-order lag, exact velocity): the drag, dead time and
+# velocity noise of the honest stubs, and the service's answers to them (setpoint inversion,
+# state estimate), would blur what is compared here, the prediction over the link delay.
+LINK = {"latency_s": 0.2, "packet_loss": 0.2, "wind_ned": (0.5, 0.0, 0.0), "seed": 5,
+        "ideal": True}
 FLY_UNTIL_PROGRESS = 0.35     # of case2's 36 s reference: the horizontal leg past the pillars
 
 
 async def _flight(delay_compensation: bool, tmp_path) -> dict:
     cfg = ServiceConfig(scenario="case2", time_scale=TIME_SCALE, record=False,
                         record_dir=tmp_path, delay_compensation=delay_compensation,
-                        state_estimation=False)   # the comparison is of the prediction alone
+                        state_estimation=False,   # the comparison is of the prediction alone
+                        vehicle_model=False)
     errors: list[float] = []
     async with running_service(cfg, count=4, stub_overrides=LINK) as svc, httpx.AsyncClient(
             base_url=svc.base_url, timeout=10) as c:
