@@ -343,7 +343,9 @@ class MissionDriver(FormationMoves):
         want = max(1, self.expected_vehicles)
         while True:
             snap = self.bridge.snapshot()
-            heard = {s: v for s, v in snap.items() if not v.lost}
+            # A foreign vehicle (not in the pinned fleet, --vehicles) is never flown.
+            heard = {s: v for s, v in snap.items()
+                     if not v.lost and not getattr(v, "foreign", False)}
             missing = {s: w for s, v in heard.items() if (w := waiting_for(v)) is not None}
             ready = sorted(s for s in heard if s not in missing)
             if len(ready) >= want and not missing:
