@@ -186,6 +186,14 @@ def test_errors_never_echo_megabytes(http):
     assert r.status_code == 422 and len(r.content) < 8192
 
 
+def test_an_integer_beyond_a_float_is_422_not_500(http):
+    # The 422 says how big the number was; formatting it as a float used to raise (500).
+    for text in ("9" * 400, '{"type": "waypoints", "altitude_m": ' + "9" * 400 + "}"):
+        r = http.put("/api/mission", content=text, headers={"content-type": "application/json"})
+        assert r.status_code == 422, r.text
+        assert len(r.content) < 2000
+
+
 def test_counts_are_capped(http):
     wp = {"position": [0, 0, -5], "speed": 1}
     r = http.put("/api/mission", json={**MISSION, "waypoints": [wp] * (B.WAYPOINTS_MAX + 1)})

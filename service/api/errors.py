@@ -32,7 +32,12 @@ def safe_value(value: Any) -> Any:
     if isinstance(value, float):
         return value if math.isfinite(value) else str(value)      # "nan", "inf", "-inf"
     if isinstance(value, int):
-        return value if abs(value) < 10**15 else _text(f"{value:.3e}")
+        if abs(value) < 10**15:
+            return value
+        if abs(value) < 10**300:
+            return _text(f"{value:.3e}")
+        # Beyond a float (and Python's int-to-text digit limit): say how big, not what.
+        return f"<integer of about {int(value.bit_length() * math.log10(2)) + 1} digits>"
     if isinstance(value, str):
         return _text(value)
     if isinstance(value, list | tuple | dict):
