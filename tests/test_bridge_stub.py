@@ -278,7 +278,9 @@ async def test_link_loss_and_setpoint_loss_failsafes() -> None:
         # Marked lost once its heartbeat is 3 s old (not earlier), a housekeeping tick (0.1 s)
         # later (slack for a loaded machine); its last heartbeat came before the stop.
         assert 3.0 <= lost.data["heartbeat_age_s"] < 3.0 + 0.5
-        assert time.monotonic() - t_stop < 3.0 + 0.5
+        # Timed where the bridge published it: this test's own wake-up on a loaded machine is
+        # not the bridge's latency.
+        assert lost.t - t_stop < 3.0 + 0.5
         assert bridge.vehicles[1].lost and not bridge.vehicles[2].lost
         assert not streaming.done()
         before = {s: bridge.vehicles[s].last_position_time for s in (2, 3)}
