@@ -78,16 +78,18 @@ def test_query_matches_brute_force_over_time():
         z = (None, None) if rng.random() < 0.5 else (-12.0, -8.0 + 4 * rng.random())
         store.add(ObstacleRecord("", "cylinder", center=c, radius=float(rng.uniform(0.3, 6)),
                                  velocity=v, z_min=z[0], z_max=z[1]), 0.0)
-    # One huge and one very fast obstacle (kept out of the tree, still found).
+    # One huge and one very fast obstacle (kept out of the tree, still found). The dart flies
+    # at the store's speed bound (100 m/s) and meets the fleet at t = 10 s.
     store.add(ObstacleRecord("wall", "cylinder", center=(500.0, 0.0), radius=495.0), 0.0)
-    store.add(ObstacleRecord("dart", "cylinder", center=(-2000.0, 0.0), radius=1.0,
-                             velocity=(200.0, 0.0)), 0.0)
+    store.add(ObstacleRecord("dart", "cylinder", center=(-970.0, 0.0), radius=1.0,
+                             velocity=(100.0, 0.0)), 0.0)
     store.rebuild(0.0)
     assert {r.id for r in store.index.always} == {"wall", "dart"}
     for t in (0.0, 0.5, 3.0, 9.7, 10.0):
         pos = FLEET + np.array([3.0 * t, 0.0, 0.0])
         assert {r.id for r in store.near(t, pos, SENSING_M)} == brute_force(
             store, t, pos, SENSING_M)
+    assert "dart" in brute_force(store, 10.0, FLEET + np.array([30.0, 0.0, 0.0]), SENSING_M)
 
 
 def test_a_malformed_record_is_an_error_not_a_silent_skip():
