@@ -1,5 +1,7 @@
 """The Fig. 3-6 style plot is a valid PNG of sensible size with both views."""
 
+import dataclasses
+import math
 import struct
 
 import pytest
@@ -63,7 +65,14 @@ def test_collisions_are_marked_where_they_begin() -> None:
 
     from service.plotting import collision_points
 
-    run = simulate(load_scenario("crossing", avoidance="penalty-linear", duration_s=20.0))
+    # A run that collides: the penalty method with no half-space backstop and next to no
+    # weight on its penalty (with the backstop it crosses without collision).
+    sc = load_scenario("crossing", avoidance="penalty-linear", duration_s=20.0,
+                       time_budget_s=math.inf)
+    sc = dataclasses.replace(sc, mpc=dataclasses.replace(
+        sc.mpc, avoidance_params=dataclasses.replace(
+            sc.mpc.avoidance_params, penalty_backstop=False, penalty_weight=0.01)))
+    run = simulate(sc)
     hits = collision_points(run, r_drone=0.3)
     assert run.metrics["collisions"] > 0
     assert len(hits) == run.metrics["collisions"]  # one mark per collision event
