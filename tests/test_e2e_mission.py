@@ -79,7 +79,9 @@ async def test_link_loss_loiter_then_link_back_reengaged_and_rejoined(tmp_path: 
     """A PX4 vehicle's link drops mid-flight: the offboard stream stops, it falls back to
     AUTO.LOITER, the others fly on around it; once its link is back it is re-engaged (stream,
     then OFFBOARD) and flies back into its slot."""
-    cfg = ServiceConfig(time_scale=2.0, record_dir=tmp_path, altitude_m=5.0,
+    # Real time: at 2x a loaded machine skipped control ticks (the event loop hosts the stubs
+    # too) while vehicle 4 rejoined, and the fleet came within 0.78 m of it.
+    cfg = ServiceConfig(time_scale=1.0, record_dir=tmp_path, altitude_m=5.0,
                         heartbeat_timeout_s=2.0)
     async with running_service(cfg, count=4) as svc, httpx.AsyncClient(
             base_url=svc.base_url, timeout=10) as c:
