@@ -250,6 +250,9 @@ async def test_eight_vehicles_on_eight_links_mixed_autopilots() -> None:
             assert bridge.vehicles[s].link == f"udpin://127.0.0.1:{base + i}"
 
 
+LOST_SLACK_S = 1.5       # link loss declared within this long after the 3 s timeout
+
+
 @pytest.mark.timeout(120)
 async def test_link_loss_and_setpoint_loss_failsafes() -> None:
     port = _free_udp_port()
@@ -276,11 +279,12 @@ async def test_link_loss_and_setpoint_loss_failsafes() -> None:
                 lost = ev
         assert lost.sysid == 1
         # Marked lost once its heartbeat is 3 s old (not earlier), a housekeeping tick (0.1 s)
-        # later (slack for a loaded machine); its last heartbeat came before the stop.
-        assert 3.0 <= lost.data["heartbeat_age_s"] < 3.0 + 0.5
+        # later; its last heartbeat came before the stop. The slack is for a loaded machine
+        # (two suites at once on 2 cores delayed the housekeeping tick past 0.5 s).
+        assert 3.0 <= lost.data["heartbeat_age_s"] < 3.0 + LOST_SLACK_S
         # Timed where the bridge published it: this test's own wake-up on a loaded machine is
         # not the bridge's latency.
-        assert lost.t - t_stop < 3.0 + 0.5
+        assert lost.t - t_stop < 3.0 + LOST_SLACK_S
         assert bridge.vehicles[1].lost and not bridge.vehicles[2].lost
         assert not streaming.done()
         before = {s: bridge.vehicles[s].last_position_time for s in (2, 3)}
