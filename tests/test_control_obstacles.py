@@ -81,8 +81,8 @@ def test_query_matches_brute_force_over_time():
     # One huge and one very fast obstacle (kept out of the tree, still found). The dart flies
     # at the store's speed bound (100 m/s) and meets the fleet at t = 10 s.
     store.add(ObstacleRecord("wall", "cylinder", center=(500.0, 0.0), radius=495.0), 0.0)
-    store.add(ObstacleRecord("dart", "cylinder", center=(-900.0, 0.0), radius=1.0,
-                             velocity=(90.0, 0.0)), 0.0)
+    store.add(ObstacleRecord("dart", "cylinder", center=(-970.0, 0.0), radius=1.0,
+                             velocity=(100.0, 0.0)), 0.0)
     store.rebuild(0.0)
     assert {r.id for r in store.index.always} == {"wall", "dart"}
     for t in (0.0, 0.5, 3.0, 9.7, 10.0):
