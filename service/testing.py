@@ -56,7 +56,6 @@ def simulated_wall_clock(fleet: Any) -> Callable[[], float]:
     scale = clock.time_scale
     base = time.monotonic()
     offset: list[float] = []      # wall s from here to the fleet's first tick, once known
-    latest = [0.0]
 
     def now() -> float:
         last = clock._last_wall
@@ -65,55 +64,9 @@ def simulated_wall_clock(fleet: Any) -> Callable[[], float]:
         if not offset:
             offset.append(last - base)
         extra = min(max(time.monotonic() - last, 0.0), MAX_TICK_WALL_S)
-        # Held (lockstep) the stubs' time stops while the wall goes on: never go back.
-        value = max(offset[0] + clock.now / scale + extra, latest[0])
-        latest[0] = value
-        return value
+        return offset[0] + clock.now / scale + extra
 
     return now
-
-
-class _LockstepSolver:
-    """A solver that holds the stub vehicles while it computes, as SITL lockstep does.
-
-    On a loaded machine a solve can take far longer than its wall budget (the solver thread
-    gets no CPU). Free-running vehicles would meanwhile fly on fallback plans for as long as
-    the CPU is starved, seconds at worst, and a test would see the collisions or a stretched
-    flight of a machine too slow for the scenario rather than of the controller. Held, the
-    vehicles go at most one control period past the tick that asked for the solve; the
-    service's deadline handling is unchanged (a late solve is still late and falls back).
-    """
-
-    def __init__(self, solver: Any, clock: Any, hold_s: float) -> None:
-        self._solver = solver
-        self._clock = clock
-        self._hold_s = hold_s
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._solver, name)
-
-    def _held(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
-        self._clock.hold_at = self._clock.now + self._hold_s
-        try:
-            return fn(*args, **kwargs)
-        finally:
-            self._clock.hold_at = None
-
-    def solve(self, *args: Any, **kwargs: Any) -> Any:
-        return self._held(self._solver.solve, *args, **kwargs)
-
-    def warm_up(self, *args: Any, **kwargs: Any) -> Any:
-        return self._held(self._solver.warm_up, *args, **kwargs)
-
-
-def lockstep_solver_factory(factory: Any, clock: Any, tick_hz: float) -> Any:
-    """``factory``'s solvers, each holding ``clock`` (a SimClock) while it computes."""
-    hold_s = 1.5 / tick_hz        # simulated: the next tick stays reachable while held
-
-    def make(config: Any, formation: Any) -> Any:
-        return _LockstepSolver(factory(config, formation), clock, hold_s)
-
-    return make
 
 
 @contextlib.asynccontextmanager
@@ -121,8 +74,7 @@ async def running_service(config: ServiceConfig, *, count: int = 4,
                           autopilots: Sequence[str] | None = None,
                           stub_overrides: dict[str, Any] | None = None,
                           solver_factory: Any = None, record_dir: Path | None = None,
-                          lockstep: bool = True) -> AsyncIterator[RunningService]:
-    """``lockstep``: the stubs wait for a solve in progress (see ``_LockstepSolver``)."""
+                          ) -> AsyncIterator[RunningService]:
     from service.app import create_app
     from service.runtime import Runtime
     from sim_sitl_stub import StubConfig, StubFleet, free_udp_base_port
@@ -140,11 +92,6 @@ async def running_service(config: ServiceConfig, *, count: int = 4,
     kwargs: dict[str, Any] = {"links": links}
     if fleet is not None:
         kwargs["clock"] = simulated_wall_clock(fleet)
-    if fleet is not None and lockstep:
-        from service.control.solver import default_solver_factory
-
-        solver_factory = lockstep_solver_factory(solver_factory or default_solver_factory,
-                                                 fleet.clock, config.tick_hz)
     if solver_factory is not None:
         kwargs["solver_factory"] = solver_factory
     runtime = Runtime(config, **kwargs)

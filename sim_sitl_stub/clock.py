@@ -10,22 +10,17 @@ debugger) simulated time slips instead of jumping, so no vehicle sees a giant ph
 class SimClock:
     """``now`` is simulated seconds since the fleet was created; read it, never set it."""
 
-    __slots__ = ("_last_wall", "hold_at", "now", "time_scale")
+    __slots__ = ("_last_wall", "now", "time_scale")
 
     def __init__(self, time_scale: float) -> None:
         self.time_scale = time_scale
         self.now = 0.0
         self._last_wall: float | None = None
-        #: While set, ``now`` does not pass this simulated time: a harness holds the vehicles
-        #: for a controller that is still computing, like SITL lockstep (None: free running).
-        self.hold_at: float | None = None
 
     def tick(self, wall: float) -> float:
         """Advance to wall time ``wall`` (seconds, monotonic); returns the new ``now``."""
         if self._last_wall is not None:
             elapsed = min(max(wall - self._last_wall, 0.0), MAX_TICK_WALL_S)
-            now = self.now + elapsed * self.time_scale
-            hold = self.hold_at
-            self.now = now if hold is None else max(self.now, min(now, hold))
+            self.now += elapsed * self.time_scale
         self._last_wall = wall
         return self.now
