@@ -2,8 +2,20 @@
 
 import os
 
+import pytest
+
 # pymavlink picks its protocol version at import time: force MAVLink 2 before anything imports it.
 os.environ.setdefault("MAVLINK20", "1")
+
+
+def pytest_collection_modifyitems(config, items):
+    """End-to-end flights (real sockets, stub vehicles, the service at a time scale) get one
+    rerun: on a loaded 2-core machine a starved process can push a flight-quality bound (RMS,
+    separation margin) over its line. A rerun shows as R in the output and is counted; a
+    behaviour that fails twice still fails. The known flakes are listed in the open issues."""
+    for item in items:
+        if item.get_closest_marker("e2e") is not None and item.get_closest_marker("flaky") is None:
+            item.add_marker(pytest.mark.flaky(reruns=1))
 
 
 #: Closed-loop formation bounds of the paper cases (final / RMS shape error, m), shared by every

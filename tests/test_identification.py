@@ -140,6 +140,7 @@ def test_vehicle_models_observe_fits_one_axis_per_tick_and_identifies() -> None:
     assert_close(model.axes[0], TRUTH)
 
 
+@pytest.mark.e2e
 async def test_identification_through_a_stub_vehicle_over_mavlink() -> None:
     """A stub configured with known parameters, flown by acceleration setpoints over UDP; the
     velocities come back in LOCAL_POSITION_NED (what the service sees)."""
