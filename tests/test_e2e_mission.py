@@ -51,13 +51,15 @@ async def test_late_ekf_origin_start_waits_for_the_frame_then_flies(tmp_path: Pa
     late): a start as soon as the API allows waits, says for what, then flies under the
     controller. Before, the loop died at its first tick (offset not known)."""
     cfg = ServiceConfig(time_scale=4.0, record_dir=tmp_path, altitude_m=4.0)
-    stub = {"ready_after_s": 10.0, "home_after_s": 6.0, "origin_after_s": 9.0}
+    # Simulated seconds; wide enough that a cold or loaded start still sees positions (after
+    # the 1 s admission) well before the origin.
+    stub = {"ready_after_s": 20.0, "home_after_s": 12.0, "origin_after_s": 18.0}
     async with running_service(cfg, count=2, autopilots=["ardupilot"] * 2,
                                stub_overrides=stub) as svc, httpx.AsyncClient(
             base_url=svc.base_url, timeout=10) as c:
         await wait_positions(c, 2)
         fleet = (await c.get("/api/fleet")).json()["vehicles"]
-        assert svc.fleet.time < 6.0                       # positions, but no origin yet
+        assert svc.fleet.time < 12.0                      # positions, but no origin yet
         mission = {"type": "waypoints", "altitude_m": 4.0,
                    "waypoints": [{"position": [0.0, 2.5, -4.0], "speed": 1.5},
                                  {"position": [6.0, 2.5, -4.0], "speed": 1.5}]}
