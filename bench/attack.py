@@ -23,7 +23,6 @@ import math
 import os
 import random
 import socket
-import subprocess
 import sys
 import tempfile
 import time
@@ -40,6 +39,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from bench.obstacles import add_obstacles, summary
+from bench.serve_process import serve_process
 
 _ROOT = str(Path(__file__).resolve().parent.parent)
 DEFAULT_JSON = Path("artifacts/bench_attack.json")
@@ -785,22 +785,9 @@ def main(argv: list[str] | None = None) -> int:
                "--port", str(args.port), "--stub-base-port", str(args.stub_base_port),
                "--time-scale", "1", "--record-dir", str(record_dir)]
         log_path = Path(rec) / "serve.log"
-        with log_path.open("w") as log:
-            proc = subprocess.Popen(cmd, cwd=args.service_root, env=env(args.service_root),
-                                    stdout=log, stderr=log)
-            try:
-                rows = asyncio.run(asyncio.wait_for(run(args, proc.pid, record_dir),
-                                                    args.budget_s))
-            except BaseException:
-                print(log_path.read_text()[-3000:], file=sys.stderr)
-                raise
-            finally:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+        with serve_process(cmd, log_path, cwd=args.service_root,
+                           env=env(args.service_root)) as proc:
+            rows = asyncio.run(asyncio.wait_for(run(args, proc.pid, record_dir), args.budget_s))
     load1 = os.getloadavg()
     print(" ".join(cmd[2:]))
     print(table(rows))

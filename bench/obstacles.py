@@ -23,7 +23,6 @@ import json
 import math
 import os
 import secrets
-import subprocess
 import sys
 import tempfile
 import time
@@ -33,6 +32,8 @@ from typing import Any
 import httpx
 import numpy as np
 import websockets
+
+from bench.serve_process import serve_process
 
 DEFAULT_JSON = Path("artifacts/bench_obstacles.json")
 _ROOT = str(Path(__file__).resolve().parent.parent)
@@ -166,22 +167,10 @@ def main(argv: list[str] | None = None) -> int:
         env = {**os.environ, "PYTHONPATH": _ROOT + os.pathsep + os.environ.get("PYTHONPATH", "")}
         # The service's output goes to a file: a pipe nobody reads fills up and blocks it.
         log_path = Path(rec) / "serve.log"
-        with log_path.open("w") as log:
-            proc = subprocess.Popen(cmd, cwd=_ROOT, env=env, stdout=log, stderr=log)
-            try:
-                base = f"http://127.0.0.1:{args.port}"
-                out = asyncio.run(fly(base, f"ws://127.0.0.1:{args.port}/ws?token={token}",
-                                      token, args.obstacles, args.distance))
-            except BaseException:
-                print(log_path.read_text()[-3000:], file=sys.stderr)
-                raise
-            finally:
-                proc.terminate()
-                try:
-                    proc.wait(timeout=20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait()
+        with serve_process(cmd, log_path, cwd=_ROOT, env=env):
+            base = f"http://127.0.0.1:{args.port}"
+            out = asyncio.run(fly(base, f"ws://127.0.0.1:{args.port}/ws?token={token}",
+                                  token, args.obstacles, args.distance))
     out["loadavg"] = os.getloadavg()
     p = out["tick_period_ms"]
     print(f"{out['obstacles_stored']} obstacles stored (added in {out['add_s']} s), "
