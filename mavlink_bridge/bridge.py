@@ -52,6 +52,13 @@ HOUSEKEEPING_HZ = 10.0
 RATE_CHECK_S = 5.0
 MAX_RATE_REREQUESTS = 5
 MAX_DUPLICATE_WARNINGS = 1024
+# A vehicle sending positions below this fraction of the requested rate did not take the
+# SET_MESSAGE_INTERVAL (lost on a lossy link, or an autopilot that booted after it): ask again.
+# Half leaves room for the ordinary loss of a radio link, which must not trigger a re-request.
+REREQUEST_BELOW_FRACTION = 0.5
+# PX4 engages OFFBOARD only on a live setpoint stream, and its docs ask for more than this before
+# switching (PROTOCOL.md): a refused set_offboard at or below it names the rate, not just "denied".
+PX4_OFFBOARD_MIN_SETPOINT_HZ = 2.0
 OPS = ("arm", "disarm", "set_offboard", "hold", "takeoff", "land")
 
 
@@ -408,7 +415,7 @@ class Bridge:
             if rec.lost or read_only or now - t_prev < RATE_CHECK_S * 0.9:
                 continue
             rate = (count - c_prev) / (now - t_prev)
-            if rate < 0.5 * want and n_re < MAX_RATE_REREQUESTS:
+            if rate < REREQUEST_BELOW_FRACTION * want and n_re < MAX_RATE_REREQUESTS:
                 log.info("vehicle %d: GLOBAL_POSITION_INT at %.1f Hz, requested %.1f Hz; asking "
                          "again", sysid, rate, want)
                 self._rate_seen[sysid] = (now, count, n_re + 1)
@@ -532,10 +539,11 @@ class Bridge:
         rec = self._records.get(sysid)
         if not out.ok and rec is not None and rec.autopilot.name == "px4":
             rate = rec.setpoint_rate_hz()
-            if rate <= 2.0:
+            if rate <= PX4_OFFBOARD_MIN_SETPOINT_HZ:
                 return CommandOutcome(out.sysid, out.command, False, out.result,
                                       f"{out.detail}; PX4 enters OFFBOARD only while setpoints "
-                                      f"stream above 2 Hz (measured {rate:.1f} Hz)",
+                                      f"stream above {PX4_OFFBOARD_MIN_SETPOINT_HZ:g} Hz "
+                                      f"(measured {rate:.1f} Hz)",
                                       out.attempts, out.rtt_ms)
         return out
 

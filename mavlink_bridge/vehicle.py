@@ -26,6 +26,13 @@ LANDED_STATES: tuple[LandedState, ...] = ("unknown", "on_ground", "in_air", "tak
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 SETPOINT_WINDOW_S = 1.0
 TIMESYNC_PENDING = 8   # requests whose reply we still accept (older ones count as foreign)
+# The local origin is estimated only from a global and a local fix sampled at most this far
+# apart (autopilot boot time): the local fix is moved to the global one's time with its
+# velocity, and over longer gaps acceleration makes that extrapolation worse than the noise.
+OFFSET_FIX_WINDOW_S = 0.2
+# Low-pass gain of that estimate per fix pair: GPS-derived and local fixes each carry their own
+# noise (decimetres); 0.2 averages over ~5 pairs (0.1 s at 50 Hz) yet follows an EKF reset fast.
+OFFSET_GAIN = 0.2
 
 
 @dataclass(frozen=True)
@@ -276,7 +283,7 @@ class VehicleRecord:
         if p is None or lp is None or lv is None:
             return
         dt = (self.global_boot_ms - self.local_boot_ms) * 1e-3
-        if abs(dt) > 0.2:
+        if abs(dt) > OFFSET_FIX_WINDOW_S:
             return
         ex = p[0] - (lp[0] + lv[0] * dt)
         ey = p[1] - (lp[1] + lv[1] * dt)
@@ -284,9 +291,10 @@ class VehicleRecord:
         o = self.local_offset
         if o is None:
             self.local_offset = (ex, ey, ez)
-        else:  # low-pass: GPS-derived and local fixes each carry their own noise
-            self.local_offset = (o[0] + 0.2 * (ex - o[0]), o[1] + 0.2 * (ey - o[1]),
-                                 o[2] + 0.2 * (ez - o[2]))
+        else:
+            g = OFFSET_GAIN
+            self.local_offset = (o[0] + g * (ex - o[0]), o[1] + g * (ey - o[1]),
+                                 o[2] + g * (ez - o[2]))
 
     def _handle_HOME_POSITION(self, m: Message) -> None:
         if not _valid_fix(m.latitude, m.longitude):
