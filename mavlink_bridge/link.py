@@ -11,6 +11,8 @@ from collections.abc import Callable, Collection
 from dataclasses import dataclass
 from typing import Any
 
+# Each transport module registers its link kinds when imported (transport.register_transport).
+from . import replay, serial_port, tcp, udp  # noqa: F401
 from .codec import ERROR_KINDS, Encoder, FrameParser, Message, ParserCounters
 from .transport import Address, Transport, open_transport
 from .url import LinkURL

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from .errors import LinkError
 from .tlog import TlogRecord, TlogReport, read_tlog
-from .transport import Address, TaskTransport
+from .transport import Address, TaskTransport, register_transport
 from .url import LinkURL
 
 log = logging.getLogger(__name__)
@@ -41,6 +41,7 @@ def vehicle_records(path: str | Path, gcs_system_id: int = 255,
     return out
 
 
+@register_transport("replay")
 class ReplayTransport(TaskTransport):
     """Plays back recorded frames in (scaled) real time."""
 

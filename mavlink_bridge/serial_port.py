@@ -12,7 +12,7 @@ import os
 import serial
 
 from .errors import LinkError
-from .transport import Address, Transport
+from .transport import Address, Transport, register_transport
 from .url import LinkURL
 
 log = logging.getLogger(__name__)
@@ -20,6 +20,7 @@ READ_CHUNK = 4096
 MAX_PENDING = 64 * 1024  # bytes queued while the port is busy before outbound packets are dropped
 
 
+@register_transport("serial")
 class SerialTransport(Transport):
     """Non-blocking reads and writes on the port's file descriptor inside the event loop."""
 

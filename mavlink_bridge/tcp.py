@@ -6,7 +6,7 @@ import asyncio
 import contextlib
 import logging
 
-from .transport import Address, TaskTransport
+from .transport import Address, TaskTransport, register_transport
 from .url import LinkURL
 
 log = logging.getLogger(__name__)
@@ -15,6 +15,7 @@ BACKOFF_MAX_S = 8.0
 READ_CHUNK = 65536
 
 
+@register_transport("tcp")
 class TcpTransport(TaskTransport):
     """Connects to HOST:PORT; on failure or disconnect retries after 0.25, 0.5, 1, ... 8 s."""
 

@@ -1,8 +1,12 @@
-"""The transport interface every link kind implements, and the factory choosing one from a URL.
+"""The transport interface every link kind implements, and the registry choosing one from a URL.
 
 A transport moves bytes only; framing and MAVLink live in :mod:`.codec` and :mod:`.link`.
 ``datagram`` transports (UDP, replay) deliver whole datagrams; stream transports (TCP, serial)
 deliver arbitrary chunks and call ``on_reset`` when the byte stream restarts (reconnect).
+
+Each implementation registers itself for its link kinds with :func:`register_transport` (as
+skybrush-server registers its autopilots), so this base never imports its implementations;
+:mod:`.link`, which opens transports, imports them all.
 """
 
 from __future__ import annotations
@@ -11,8 +15,9 @@ import abc
 import asyncio
 import contextlib
 from collections.abc import Callable
-from typing import Any
+from typing import Any, TypeVar
 
+from .errors import LinkError
 from .url import LinkURL
 
 Address = Any  # (host, port) for UDP; a constant per-link key for stream transports
@@ -73,20 +78,27 @@ class TaskTransport(Transport):
         self.connected = False
 
 
+TransportFactory = Callable[..., Transport]   # (url, **options) -> a transport, not yet open
+_T = TypeVar("_T", bound=type[Transport])
+_REGISTRY: dict[str, TransportFactory] = {}
+
+
+def register_transport(*kinds: str) -> Callable[[_T], _T]:
+    """Class decorator: the decorated transport serves URLs of ``kinds`` (``udpin``, ...)."""
+    def register(cls: _T) -> _T:
+        for kind in kinds:
+            if kind in _REGISTRY:
+                raise ValueError(f"link kind {kind!r} already served by {_REGISTRY[kind]!r}")
+            _REGISTRY[kind] = cls
+        return cls
+    return register
+
+
 def open_transport(url: LinkURL, **options: Any) -> Transport:
-    """Create (not yet open) the transport for ``url``."""
-    if url.kind in ("udpin", "udpout"):
-        from .udp import UdpInTransport, UdpOutTransport
-
-        return UdpInTransport(url) if url.kind == "udpin" else UdpOutTransport(url)
-    if url.kind == "tcp":
-        from .tcp import TcpTransport
-
-        return TcpTransport(url)
-    if url.kind == "serial":
-        from .serial_port import SerialTransport
-
-        return SerialTransport(url)
-    from .replay import ReplayTransport
-
-    return ReplayTransport(url, **options)
+    """Create (not yet open) the transport registered for ``url``'s kind."""
+    factory = _REGISTRY.get(url.kind)
+    if factory is None:
+        known = ", ".join(sorted(_REGISTRY)) or "none"
+        raise LinkError(f"{url.url}: no transport registered for {url.kind!r} links "
+                        f"(registered: {known})")
+    return factory(url, **options)

@@ -8,7 +8,7 @@ import socket
 from typing import Any
 
 from .errors import LinkError
-from .transport import Address, Transport
+from .transport import Address, Transport, register_transport
 from .url import LinkURL
 
 log = logging.getLogger(__name__)
@@ -74,6 +74,7 @@ class _UdpBase(Transport):
         return self._transport.get_extra_info("sockname") if self._transport else None
 
 
+@register_transport("udpin")
 class UdpInTransport(_UdpBase):
     """Listen on HOST:PORT; replies go to each vehicle's own source address."""
 
@@ -95,6 +96,7 @@ class UdpInTransport(_UdpBase):
         return super().send(data, addr)
 
 
+@register_transport("udpout")
 class UdpOutTransport(_UdpBase):
     """Send to HOST:PORT from an ephemeral port; the vehicle replies to that port."""
 

@@ -17,9 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from service.control.loop import IDLE, ControlDemand
+from service.control.demand import IDLE, ControlDemand, FlightPlan
 from service.errors import Conflict
-from service.mission.plan import FlightPlan
 from service.recording import events_path_for, read_events
 
 _ENDS = ("-> landing", "-> completed", "-> aborted", "-> idle")

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from .dynamics import PointMass, PositionNoise, VelocityNoise
 from .geo import ned_to_geodetic
-
-if TYPE_CHECKING:
-    from .vehicle import StubVehicle
+from .personality import Autopilot
 
 MAV_TYPE_QUADROTOR = 2
 BASE_CUSTOM_MODE_ENABLED = 1
@@ -126,10 +125,25 @@ class StreamScheduler:
         return out
 
 
+class TelemetrySource(Protocol):
+    """What telemetry reads of a vehicle (:class:`sim_sitl_stub.vehicle.StubVehicle` is one):
+    named here so that telemetry does not import the vehicle that owns it."""
+
+    sysid: int
+    home: tuple[float, float, float]
+    start_time: float
+    mav: mavlink.MAVLink
+    autopilot: Autopilot
+    pm: PointMass
+    noise: PositionNoise
+    velocity_noise: VelocityNoise
+    battery: Battery
+
+
 class Telemetry:
     """Builds the messages of one vehicle from its state."""
 
-    def __init__(self, vehicle: StubVehicle) -> None:
+    def __init__(self, vehicle: TelemetrySource) -> None:
         self.v = vehicle
         mav = vehicle.mav
         autopilot = vehicle.autopilot.mav_autopilot

@@ -19,12 +19,13 @@ import math
 import time
 from collections import deque
 from collections.abc import Awaitable, Callable, Mapping, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
 
 from service.control.decision import decide
+from service.control.demand import IDLE, ControlDemand, Vec3
 from service.control.estimation import StateEstimator
 from service.control.identification import VehicleModels
 from service.control.metrics import LoopMetrics
@@ -38,7 +39,6 @@ from service.control.prediction import (
 )
 from service.control.recovery import recover_start
 from service.control.solver import SolveRequest, SolverWorker
-from service.mission.plan import FlightPlan
 from service.mpc import (
     FormationSpec,
     MPCConfig,
@@ -50,8 +50,6 @@ from service.mpc import (
 from service.mpc.formation import rotations_along
 from service.reference import reference_window
 
-Vec3 = tuple[float, float, float]
-
 
 class Fleet(Protocol):
     """What the loop needs of the bridge."""
@@ -61,24 +59,6 @@ class Fleet(Protocol):
     def send_position_hold(self, sysid: int, position_common_ned: Any) -> None: ...
 
 
-@dataclass(frozen=True)
-class ControlDemand:
-    """What the mission wants from this tick."""
-
-    plan: FlightPlan | None = None
-    t_ref: float = 0.0                         # reference time for step 0
-    send: frozenset[int] = frozenset()         # vehicles whose accelerations go out
-    hold: Mapping[int, Vec3] = field(default_factory=dict)   # position keep-alive setpoints
-    # Mission vehicles the controller flies now (None: every usable one of the plan); the
-    # others of the plan are planned around, not with.
-    controlled: frozenset[int] | None = None
-    obstacles: tuple[ObstacleRecord, ...] = ()   # vehicles not under our control, moving
-    watch: tuple[int, ...] = ()     # also scored for separation (foreign vehicles; all of the
-                                    # mission while the autopilots land and nothing is solved)
-    v_max: float | None = None      # a tighter speed limit for this phase (join, landing)
-
-
-IDLE = ControlDemand()
 STALE_AFTER_S = 0.5     # vehicle (simulated) s without a position update: planned around,
                         # not with (at --time-scale X that is 0.5 / X wall s)
 LOST_COAST_S = 1.0      # a vehicle gone silent may coast on this long (simulated s)

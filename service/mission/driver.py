@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from service.config import ServiceConfig
-from service.control.loop import ControlDemand
+from service.control.demand import ControlDemand
 from service.mission.machine import (
     ACTIVE,
     MissionConflict,

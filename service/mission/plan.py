@@ -19,11 +19,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from service.control.demand import FlightPlan
 from service.mission.spec import MissionSpec, MissionSpecError
 from service.mpc import rotation_from_velocity
 from service.reference import Reference, WaypointReference
@@ -40,30 +40,6 @@ class ShiftedReference:
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pos, vel = self.base.sample(t)
         return pos + self.shift, vel
-
-
-@dataclass(frozen=True)
-class FlightPlan:
-    """One phase of flight: a reference for the formation point and offsets per vehicle."""
-
-    reference: Reference
-    sysids: tuple[int, ...]
-    offsets: np.ndarray                   # (N, 3), row i for sysids[i]
-    waypoints: np.ndarray                 # (M, 3) for display
-    obstacle_shift: tuple[float, float]   # applied to scenario obstacles
-    goal: np.ndarray                      # (3,) reference end point
-
-    @property
-    def duration(self) -> float:
-        return float(self.reference.duration)
-
-    def path(self, points: int = 200) -> np.ndarray:
-        t = np.linspace(0.0, max(self.duration, 1e-6), points)
-        return self.reference.sample(t)[0]
-
-    def offsets_for(self, sysids: tuple[int, ...]) -> np.ndarray:
-        index = {s: i for i, s in enumerate(self.sysids)}
-        return self.offsets[[index[s] for s in sysids]]
 
 
 def ring_offsets(n: int, spacing_m: float) -> np.ndarray:

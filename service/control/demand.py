@@ -1,0 +1,62 @@
+"""What the mission asks of the control loop, tick by tick: the flight plan to track and which
+vehicles to fly, hold or watch.
+
+Control owns these types and the mission builds them, so the mission imports control and
+control never imports the mission (no import circle between the two).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from service.control.obstacles import ObstacleRecord
+from service.reference import Reference
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class FlightPlan:
+    """One phase of flight: a reference for the formation point and offsets per vehicle."""
+
+    reference: Reference
+    sysids: tuple[int, ...]
+    offsets: np.ndarray                   # (N, 3), row i for sysids[i]
+    waypoints: np.ndarray                 # (M, 3) for display
+    obstacle_shift: tuple[float, float]   # applied to scenario obstacles
+    goal: np.ndarray                      # (3,) reference end point
+
+    @property
+    def duration(self) -> float:
+        return float(self.reference.duration)
+
+    def path(self, points: int = 200) -> np.ndarray:
+        t = np.linspace(0.0, max(self.duration, 1e-6), points)
+        return self.reference.sample(t)[0]
+
+    def offsets_for(self, sysids: tuple[int, ...]) -> np.ndarray:
+        index = {s: i for i, s in enumerate(self.sysids)}
+        return self.offsets[[index[s] for s in sysids]]
+
+
+@dataclass(frozen=True)
+class ControlDemand:
+    """What the mission wants from this tick."""
+
+    plan: FlightPlan | None = None
+    t_ref: float = 0.0                         # reference time for step 0
+    send: frozenset[int] = frozenset()         # vehicles whose accelerations go out
+    hold: Mapping[int, Vec3] = field(default_factory=dict)   # position keep-alive setpoints
+    # Mission vehicles the controller flies now (None: every usable one of the plan); the
+    # others of the plan are planned around, not with.
+    controlled: frozenset[int] | None = None
+    obstacles: tuple[ObstacleRecord, ...] = ()   # vehicles not under our control, moving
+    watch: tuple[int, ...] = ()     # also scored for separation (foreign vehicles; all of the
+                                    # mission while the autopilots land and nothing is solved)
+    v_max: float | None = None      # a tighter speed limit for this phase (join, landing)
+
+
+IDLE = ControlDemand()
