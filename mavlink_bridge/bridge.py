@@ -19,6 +19,7 @@ from typing import Any
 
 from .admission import REPLAY_POLICY_HEARTBEATS, Admission, AdmissionPolicy
 from .autopilot import CommandSpec
+from .clock import MONOTONIC, Clock
 from .codec import MSG_ID, Encoder, Message
 from .commands import CommandOutcome, CommandSender
 from .config import BridgeConfig, BridgeStats
@@ -48,6 +49,7 @@ HEARTBEAT_ID = MSG_ID["HEARTBEAT"]
 COMMAND_ACK_ID = MSG_ID["COMMAND_ACK"]
 POSITION_ID = MSG_ID["GLOBAL_POSITION_INT"]
 AUTOPILOT_COMPONENT = 1
+GCS_HEARTBEAT_PERIOD_S = 1.0   # MAVLink's 1 Hz GCS heartbeat
 HOUSEKEEPING_HZ = 10.0
 RATE_CHECK_S = 5.0
 MAX_RATE_REREQUESTS = 5
@@ -81,13 +83,12 @@ class _LiveVehicles(Mapping[int, VehicleState]):
 class Bridge:
     """The ground side of the fleet's MAVLink traffic. Use ``async with Bridge(config) as b:``."""
 
-    def __init__(self, config: BridgeConfig, clock: Callable[[], float] | None = None) -> None:
+    def __init__(self, config: BridgeConfig, clock: Clock = MONOTONIC) -> None:
         self.config = config
-        # Telemetry stamps, TIMESYNC and admission are in the vehicles' time: with sped-up stubs
-        # that runs time_scale times faster than the wall clock (tests pass a fake clock).
-        self.clock: Callable[[], float] = clock or (
-            lambda: time.monotonic() * config.time_scale)
-        self._live_clock = self.clock
+        # Every wait and every reading of the time goes through this one clock (tests pass a
+        # ManualClock). Telemetry stamps, TIMESYNC and admission are in the vehicles' time: with
+        # sped-up stubs that runs time_scale times faster than this wall clock.
+        self.clock = clock
         self._frame = FleetFrame(config.origin)
         self._records: dict[int, VehicleRecord] = {}
         self._addr: dict[int, tuple[Link, Address]] = {}
@@ -97,7 +98,7 @@ class Bridge:
         self._listeners: list[Callable[[int, int, Message], None]] = []
         self._dup_seen: set[tuple[int, str, Any]] = set()
         self._error_events: set[tuple[str, str]] = set()
-        self._t0 = time.monotonic()
+        self._t0 = clock.now()
         self._tlog: TlogWriter | None = None
         self._started = False
         self._rate_seen: dict[int, tuple[float, int, int]] = {}  # sysid -> (t, count, rerequests)
@@ -108,7 +109,8 @@ class Bridge:
         self._commands = CommandSender(self._transmit, timeout_s=config.command_timeout_s,
                                        retries=config.command_retries,
                                        gcs_system_id=config.gcs_system_id,
-                                       gcs_component_id=config.gcs_component_id)
+                                       gcs_component_id=config.gcs_component_id,
+                                       clock=clock)
         wanted = HANDLED_IDS | {COMMAND_ACK_ID}
         self.links: list[Link] = []
         for i, url in enumerate(config.parsed_links):
@@ -127,7 +129,11 @@ class Bridge:
         """Vehicle seconds for admission: the recording's own time on a replay link."""
         if isinstance(link.transport, ReplayTransport):
             return link.transport.position_s
-        return self._live_clock()
+        return self.vehicle_time()
+
+    def vehicle_time(self) -> float:
+        """Now in vehicle seconds: the bridge clock times ``config.time_scale``."""
+        return self.clock.now() * self.config.time_scale
 
     # --- lifecycle ------------------------------------------------------------------------------
     async def __aenter__(self) -> Bridge:
@@ -148,7 +154,7 @@ class Bridge:
                 opened.append(link)
             # Only once every link is open: a failed start (port in use) leaves no empty .tlog.
             if self.config.tlog_path is not None:
-                self._tlog = TlogWriter(self.config.tlog_path)
+                self._tlog = TlogWriter(self.config.tlog_path, clock=self.clock)
         except BaseException:
             for link in opened:
                 await link.stop()
@@ -216,12 +222,12 @@ class Bridge:
     async def wait_for_vehicles(self, n: int, timeout_s: float) -> list[int]:
         """Wait until ``n`` vehicles have sent a heartbeat and a position; returns their sysids
         (sorted). On timeout returns those that did — check the length."""
-        deadline = time.monotonic() + timeout_s
+        deadline = self.clock.now() + timeout_s
         while True:
             ready = sorted(s for s, r in self._records.items() if r.position is not None)
-            if len(ready) >= n or time.monotonic() >= deadline:
+            if len(ready) >= n or self.clock.now() >= deadline:
                 return ready
-            await asyncio.sleep(0.05)
+            await self.clock.sleep(0.05)
 
     def tlog_snapshot(self) -> tuple[Path, int] | None:
         """(path, size) of the .tlog being written, flushed up to a record boundary."""
@@ -251,7 +257,7 @@ class Bridge:
         return on_gap
 
     def _publish(self, event_kind: str, sysid: int | None, **data: Any) -> None:
-        self._bus.publish(BridgeEvent(event_kind, sysid, data))  # type: ignore[arg-type]
+        self._bus.publish(BridgeEvent(event_kind, sysid, data, t=self.clock.now()))  # type: ignore[arg-type]
 
     def _on_link_error(self, link: Link, kind: str, detail: str) -> None:
         if (link.name, kind) not in self._error_events:  # one event per kind per link
@@ -331,7 +337,8 @@ class Bridge:
         if not self.admission.heartbeat(source, sysid, compid, msg, self._clock(link),
                                         self._policy(link)):
             return
-        rec = VehicleRecord(sysid, link.name, self._frame, clock=self.clock)
+        rec = VehicleRecord(sysid, link.name, self._frame, clock=self.clock,
+                            time_scale=self.config.time_scale)
         if self.config.plausibility is not None and not isinstance(link.transport,
                                                                    ReplayTransport):
             rec.gate = PlausibilityGate(replace(self.config.plausibility,
@@ -360,14 +367,14 @@ class Bridge:
                 raw, _ = link.broadcast(hb)
                 if raw is not None and self._tlog is not None:
                     self._tlog.write(raw, time.time())
-            await asyncio.sleep(1.0)
+            await self.clock.sleep(GCS_HEARTBEAT_PERIOD_S)
 
     async def _housekeeping_loop(self) -> None:
         period = 1.0 / HOUSEKEEPING_HZ
-        last_rate_check = time.monotonic()
+        last_rate_check = self.clock.now()
         while True:
-            await asyncio.sleep(period)
-            now = time.monotonic()
+            await self.clock.sleep(period)
+            now = self.clock.now()
             timeout = self.config.heartbeat_timeout_s
             for sysid, rec in self._records.items():
                 if self._replay_finished(sysid):
@@ -391,11 +398,11 @@ class Bridge:
         the clock offset (mavlink_bridge.clock)."""
         period = 1.0 / self.config.timesync_hz
         while True:
-            await asyncio.sleep(period)
+            await self.clock.sleep(period)
             for rec in list(self._records.values()):
                 if rec.lost:
                     continue
-                ts1 = int(self.clock() * 1e9)
+                ts1 = int(self.vehicle_time() * 1e9)
                 if self._send(rec, timesync_request(ts1)):
                     rec.note_timesync_request(ts1)
 
@@ -465,7 +472,7 @@ class Bridge:
 
     def time_boot_ms(self) -> int:
         """Milliseconds since the bridge was created (the GCS's "boot" for setpoint stamps)."""
-        return int((time.monotonic() - self._t0) * 1000.0)
+        return int((self.clock.now() - self._t0) * 1000.0)
 
     def send_acceleration(self, sysid: int, accel_ned: Sequence[float]) -> None:
         """Send an acceleration setpoint now (type_mask 3135, MAV_FRAME_LOCAL_NED). NED needs no
@@ -473,7 +480,7 @@ class Bridge:
         msg = acceleration_setpoint(sysid, self.time_boot_ms(), accel_ned)
         rec = self._record(sysid)
         if self._send(rec, msg):
-            rec.note_setpoint(time.monotonic())
+            rec.note_setpoint(self.clock.now())
 
     def send_position_hold(self, sysid: int, position_common_ned: Sequence[float]) -> None:
         """Send a position setpoint (type_mask 3576) for a fleet-NED point, converted to the
@@ -488,7 +495,7 @@ class Bridge:
             raise BridgeError(f"vehicle {sysid}: offset between its local frame and the fleet "
                               "frame not known yet (no HOME_POSITION / LOCAL_POSITION_NED)")
         if self._send(rec, position_setpoint(sysid, self.time_boot_ms(), local)):
-            rec.note_setpoint(time.monotonic())
+            rec.note_setpoint(self.clock.now())
 
     # --- commands -------------------------------------------------------------------------------
     async def command(self, sysid: int, spec: CommandSpec) -> CommandOutcome:

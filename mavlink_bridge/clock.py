@@ -1,4 +1,9 @@
-"""The offset between one vehicle's boot clock and the GCS clock, and its link latency (no I/O).
+"""The bridge's time: the :class:`Clock` it reads and sleeps on (injected; real by default), and
+the offset between one vehicle's boot clock and the GCS clock with its link latency (no I/O).
+
+A :class:`Clock` gives wall seconds (monotonic) and sleeps on them. The bridge, its vehicles and
+the tlog writer read time only from the one they are given, so a test drives them with a
+:class:`ManualClock` instead of sleeping, and vehicle time is that clock times ``time_scale``.
 
 Telemetry carries the autopilot's ``time_boot_ms``; the GCS knows only when a packet arrived.
 ``arrival - time_boot = offset + delay`` with ``delay >= 0``, so the minimum of that difference
@@ -14,17 +19,84 @@ A boot clock that goes backwards (reboot, or the 49-day wrap of ``time_boot_ms``
 far above the envelope (the vehicle rebooted while silent and came back with a later boot time)
 starts the estimate again.
 
-All times are seconds on one clock chosen by the caller (the bridge's, injected), never read here.
+:class:`ClockSync` takes all times as seconds on one clock chosen by the caller (the bridge's
+vehicle time), and never reads a clock itself.
 """
 
 from __future__ import annotations
 
+import asyncio
+import heapq
+import itertools
 import statistics
+import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Protocol
 
 ClockSource = Literal["timesync", "envelope"]
+
+class Clock(Protocol):
+    """Wall seconds, monotonic, and a way to wait on them."""
+
+    def now(self) -> float:
+        """Seconds on this clock (an arbitrary origin; never goes back)."""
+        ...
+
+    async def sleep(self, seconds: float) -> None:
+        """Return once ``seconds`` have passed on this clock."""
+        ...
+
+
+class MonotonicClock:
+    """The real clock: ``time.monotonic`` and ``asyncio.sleep`` (the product default)."""
+
+    def now(self) -> float:
+        return time.monotonic()
+
+    async def sleep(self, seconds: float) -> None:
+        await asyncio.sleep(seconds)
+
+
+MONOTONIC = MonotonicClock()
+
+
+class ManualClock:
+    """A clock that moves only when :meth:`advance` moves it: sleepers wake as their time comes,
+    in order, so a test runs an hour of timeouts and periodic loops without waiting for them."""
+
+    def __init__(self, start: float = 0.0) -> None:
+        self._now = float(start)
+        self._sleepers: list[tuple[float, int, asyncio.Future[None]]] = []
+        self._order = itertools.count()   # sleepers due at the same time wake in sleep order
+
+    def now(self) -> float:
+        return self._now
+
+    async def sleep(self, seconds: float) -> None:
+        if seconds <= 0:
+            await asyncio.sleep(0)   # still a point where other tasks run, as asyncio.sleep(0)
+            return
+        wake = asyncio.get_running_loop().create_future()
+        heapq.heappush(self._sleepers, (self._now + seconds, next(self._order), wake))
+        await wake
+
+    def advance(self, seconds: float) -> None:
+        """Move time on by ``seconds`` (>= 0) and wake every sleeper that is then due; they run
+        at the caller's next ``await``."""
+        if not seconds >= 0:
+            raise ValueError(f"a clock only moves forward: advance({seconds!r})")
+        self._now += seconds
+        while self._sleepers and self._sleepers[0][0] <= self._now:
+            wake = heapq.heappop(self._sleepers)[2]
+            if not wake.done():      # a cancelled sleeper's future is done already
+                wake.set_result(None)
+
+    @property
+    def sleepers(self) -> int:
+        """Sleeps still waiting (cancelled ones included until their time passes)."""
+        return len(self._sleepers)
+
 
 ENVELOPE_WINDOW_S = 5.0      # the floor is re-found this often (clock drift, route changes)
 REORDER_TOLERANCE_S = 0.5    # a boot time this far behind the newest is reordering, not a reboot

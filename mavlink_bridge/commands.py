@@ -9,10 +9,10 @@ exception, so fleet-wide commands can report one outcome per vehicle.
 from __future__ import annotations
 
 import asyncio
-import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+from .clock import MONOTONIC, Clock
 from .codec import Message
 from .messages import command_long
 
@@ -48,11 +48,13 @@ class CommandSender:
     """Sends commands through ``transmit(sysid, message)`` and resolves them from COMMAND_ACKs."""
 
     def __init__(self, transmit: Callable[[int, Message], bool], *, timeout_s: float = 0.5,
-                 retries: int = 3, gcs_system_id: int = 255, gcs_component_id: int = 190) -> None:
+                 retries: int = 3, gcs_system_id: int = 255, gcs_component_id: int = 190,
+                 clock: Clock = MONOTONIC) -> None:
         if timeout_s <= 0 or retries < 0:
             raise ValueError(f"command timeout_s must be > 0 and retries >= 0, got {timeout_s}, "
                              f"{retries}")
         self._transmit = transmit
+        self._clock = clock
         self.timeout_s = timeout_s
         self.retries = retries
         self._gcs = (gcs_system_id, gcs_component_id)
@@ -89,27 +91,27 @@ class CommandSender:
         pending = _Pending()
         self._pending[key] = pending
         attempts = 0
-        t_first = time.monotonic()
+        clock = self._clock
+        t_first = clock.now()
         in_progress_since: float | None = None
         try:
             while attempts <= retries:
                 msg = command_long(sysid, target_component, command, params, confirmation=attempts)
                 attempts += 1
-                t_sent = time.monotonic()
+                t_sent = clock.now()
                 if not self._transmit(sysid, msg):
                     return CommandOutcome(sysid, name, False, None,
                                           "could not send: the vehicle's link has no peer address",
                                           attempts, None)
                 deadline = t_sent + timeout_s
                 while True:
-                    remaining = deadline - time.monotonic()
+                    remaining = deadline - clock.now()
                     if remaining <= 0:
                         break
-                    try:
-                        ack = await asyncio.wait_for(pending.acks.get(), remaining)
-                    except TimeoutError:
+                    ack = await self._next_ack(pending, remaining)
+                    if ack is None:
                         break
-                    now = time.monotonic()
+                    now = clock.now()
                     if ack.result == MAV_RESULT_IN_PROGRESS:
                         in_progress_since = in_progress_since or now
                         if now - in_progress_since > IN_PROGRESS_LIMIT_S:
@@ -129,10 +131,24 @@ class CommandSender:
                     return CommandOutcome(sysid, name, False, MAV_RESULT_IN_PROGRESS,
                                           f"IN_PROGRESS, then no final ACK within {timeout_s} s",
                                           attempts, None)
-            waited = time.monotonic() - t_first
+            waited = clock.now() - t_first
             return CommandOutcome(sysid, name, False, None,
                                   f"no COMMAND_ACK after {attempts} attempt(s) of {timeout_s} s "
                                   f"({waited:.2f} s)", attempts, None)
         finally:
             if self._pending.get(key) is pending:
                 del self._pending[key]
+
+    async def _next_ack(self, pending: _Pending, timeout_s: float) -> Message | None:
+        """The next ACK for ``pending``, or None once ``timeout_s`` have passed on the clock."""
+        if not pending.acks.empty():
+            return pending.acks.get_nowait()
+        get = asyncio.ensure_future(pending.acks.get())
+        timer = asyncio.ensure_future(self._clock.sleep(timeout_s))
+        try:
+            await asyncio.wait((get, timer), return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            get.cancel()
+            timer.cancel()
+        # An ACK that arrived together with the timeout still counts (nothing is dropped).
+        return get.result() if get.done() and not get.cancelled() else None

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
+from .clock import MONOTONIC, Clock
 from .codec import CRC_EXTRA, HEADER_V1, HEADER_V2, SIGNATURE_LEN, STX_V1, STX_V2, Message, _crc16
 from .codec import mavlink as _mavlink
 from .errors import TlogDamaged, TlogError
@@ -46,11 +47,12 @@ class TlogWriter:
     most the last second): ``write`` flushes when due and the bridge calls :meth:`flush_if_due`
     from its 1 Hz housekeeping so a quiet link is flushed too."""
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, clock: Clock = MONOTONIC) -> None:
         self.path = Path(path)
+        self._clock = clock
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file: IO[bytes] | None = open(self.path, "ab")  # noqa: SIM115 - closed in close()
-        self._last_flush = time.monotonic()
+        self._last_flush = clock.now()
         self._dirty = False
         self.records = 0
 
@@ -66,7 +68,7 @@ class TlogWriter:
         self.flush_if_due()
 
     def flush_if_due(self) -> None:
-        now = time.monotonic()
+        now = self._clock.now()
         if self._dirty and self._file is not None and now - self._last_flush >= FLUSH_INTERVAL_S:
             self.flush()
 
@@ -74,7 +76,7 @@ class TlogWriter:
         if self._file is not None:
             self._file.flush()
             self._dirty = False
-            self._last_flush = time.monotonic()
+            self._last_flush = self._clock.now()
 
     def snapshot(self) -> int:
         """Flush and return the file's size: the end of the last whole record (a reader may

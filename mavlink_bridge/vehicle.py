@@ -8,14 +8,13 @@ may return events (mode or armed changes, status texts) for the bridge to publis
 from __future__ import annotations
 
 import math
-import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any, Literal
 
 from .autopilot import Autopilot
-from .clock import ClockSync
+from .clock import MONOTONIC, Clock, ClockSync
 from .codec import MSG_ID, Message
 from .frames import LocalTangentPlane
 from .plausibility import PlausibilityGate
@@ -55,7 +54,7 @@ class VehicleState:
     battery_remaining: int | None
     heartbeat_age_s: float
     lost: bool
-    last_position_time: float                        # time.monotonic() of the last position update
+    last_position_time: float                        # bridge clock (wall s) of the last fix
     link: str
     setpoint_rate_hz: float
     command_rtt_ms: float | None
@@ -68,7 +67,7 @@ class VehicleState:
     local_offset: tuple[float, float, float] | None = None      # fleet NED of its LOCAL_NED origin
     home: tuple[float, float, float] | None = None              # lat, lon, alt AMSL
     attitude: tuple[float, float, float] | None = None          # roll, pitch, yaw (rad)
-    # Delay awareness, on the bridge clock (vehicle seconds: time.monotonic() * time_scale):
+    # Delay awareness, in vehicle time (vehicle seconds: bridge clock * time_scale):
     fix_time: float | None = None          # when ``position`` was sampled (its time_boot_ms)
     fix_age_s: float | None = None         # bridge clock at this snapshot - fix_time
     latency_s: float | None = None         # downlink: arrival - sample time of that fix
@@ -98,7 +97,7 @@ class VehicleRecord:
     """Mutable, live state of one vehicle (system id, component 1) on one link."""
 
     def __init__(self, sysid: int, link_name: str, frame: FleetFrame,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Clock = MONOTONIC, time_scale: float = 1.0) -> None:
         self.sysid = sysid
         self.link_name = link_name
         self.frame = frame
@@ -125,7 +124,9 @@ class VehicleRecord:
         self.attitude: tuple[float, float, float] | None = None
         self.battery_voltage: float | None = None
         self.battery_remaining: int | None = None
-        self.last_heartbeat = time.monotonic()
+        self.clock = clock               # wall s: heartbeats, fixes, setpoint rates
+        self.time_scale = time_scale     # vehicle s per wall s: telemetry stamps, TIMESYNC
+        self.last_heartbeat = clock.now()
         self.last_heard = self.last_heartbeat   # any message: a lossy link still shows life
         self.lost = False
         self.last_position_time = 0.0
@@ -137,16 +138,19 @@ class VehicleRecord:
         self.drops = 0
         self.msg_counts: dict[int, int] = {}
         self.statustexts: deque[tuple[int, str]] = deque(maxlen=50)
-        self.clock = clock
         self.clock_sync = ClockSync()
-        self.fix_arrival: float | None = None       # bridge clock when ``position`` arrived
+        self.fix_arrival: float | None = None       # vehicle time when ``position`` arrived
         self._timesync_sent: deque[int] = deque(maxlen=TIMESYNC_PENDING)
         self.gate: PlausibilityGate | None = None   # set by the bridge
         self.foreign = False
 
+    def vehicle_time(self) -> float:
+        """Now in vehicle seconds (the clock the autopilot's stamps are compared with)."""
+        return self.clock.now() * self.time_scale
+
     # --- snapshot -------------------------------------------------------------------------------
     def setpoint_rate_hz(self, now: float | None = None) -> float:
-        now = time.monotonic() if now is None else now
+        now = self.clock.now() if now is None else now
         q = self.setpoint_times
         while q and now - q[0] > SETPOINT_WINDOW_S:
             q.popleft()
@@ -162,12 +166,12 @@ class VehicleRecord:
         self._timesync_sent.append(ts1_ns)
 
     def state(self) -> VehicleState:
-        now = time.monotonic()
+        now = self.clock.now()
         sync = self.clock_sync.estimate()
         fix_time = fix_age = latency = None
         if self.fix_arrival is not None and sync.offset_s is not None:
             fix_time = self.global_boot_ms * 1e-3 + sync.offset_s
-            fix_age = self.clock() - fix_time
+            fix_age = now * self.time_scale - fix_time
             latency = self.fix_arrival - fix_time
         return VehicleState(
             sysid=self.sysid, autopilot=self.autopilot.name, mode=self.mode,
@@ -205,7 +209,7 @@ class VehicleRecord:
     def handle(self, msgid: int, msg: Message) -> list[tuple[str, dict[str, Any]]]:
         """Apply ``msg``; returns (event kind, data) pairs. Unhandled ids are ignored."""
         self.msg_counts[msgid] = self.msg_counts.get(msgid, 0) + 1
-        self.last_heard = time.monotonic()
+        self.last_heard = self.clock.now()
         handler = _HANDLERS.get(msgid)
         if handler is None:
             return []
@@ -213,7 +217,7 @@ class VehicleRecord:
 
     def _handle_HEARTBEAT(self, m: Message) -> list[tuple[str, dict[str, Any]]]:
         events: list[tuple[str, dict[str, Any]]] = []
-        self.last_heartbeat = time.monotonic()
+        self.last_heartbeat = self.clock.now()
         if self.autopilot.name == "unknown" or self.mav_type != m.type:
             self.autopilot = Autopilot.from_heartbeat(m.autopilot)
             self.mav_type = m.type
@@ -238,7 +242,7 @@ class VehicleRecord:
         plane = self.frame.plane or self.frame.ensure(lat, lon, alt)
         position = plane.to_ned(lat, lon, alt)
         velocity = (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01)
-        now = time.monotonic()
+        now = self.clock.now()
         events: list[tuple[str, dict[str, Any]]] = []
         if self.gate is not None:
             verdict = self.gate.check(position, velocity, now)
@@ -257,7 +261,7 @@ class VehicleRecord:
 
     def _stamp(self, time_boot_ms: int) -> float:
         """Feed a telemetry stamp to the clock estimate; returns its arrival time."""
-        arrival = self.clock()
+        arrival = self.vehicle_time()
         if self.clock_sync.on_sample(time_boot_ms * 1e-3, arrival):
             self._timesync_sent.clear()
         return arrival
@@ -266,7 +270,7 @@ class VehicleRecord:
         if m.tc1 == 0 or m.ts1 not in self._timesync_sent:
             return  # a request from the vehicle, or a reply to another GCS
         self._timesync_sent.remove(m.ts1)
-        self.clock_sync.on_timesync(m.ts1 * 1e-9, m.tc1 * 1e-9, self.clock())
+        self.clock_sync.on_timesync(m.ts1 * 1e-9, m.tc1 * 1e-9, self.vehicle_time())
 
     def _handle_LOCAL_POSITION_NED(self, m: Message) -> None:
         self._stamp(m.time_boot_ms)

@@ -15,6 +15,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge import Bridge, BridgeConfig
 from mavlink_bridge.admission import Admission, AdmissionPolicy, heartbeat_problem
+from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.codec import _FAST, CRC_EXTRA, _crc16
 
 ORIGIN = (47.397742, 8.545594, 488.0)
@@ -60,14 +61,6 @@ def _vehicle_frames(sysid: int = 1):
 
 def _heartbeat(mav_type: int = mavlink.MAV_TYPE_QUADROTOR, autopilot: int = 12) -> object:
     return _HB(mav_type, autopilot, 0, 0, 3, 3)
-
-
-class Clock:
-    def __init__(self) -> None:
-        self.t = 0.0
-
-    def __call__(self) -> float:
-        return self.t
 
 
 # --- the policy --------------------------------------------------------------------------------
@@ -132,20 +125,20 @@ def test_non_vehicles_are_refused_with_a_reason(sysid, compid, hb, why) -> None:
 
 
 # --- the bridge ----------------------------------------------------------------------------------
-def _bridge(clock: Clock, **kw) -> Bridge:
+def _bridge(clock: ManualClock, **kw) -> Bridge:
     return Bridge(BridgeConfig(links=("udpin://127.0.0.1:0",), origin=ORIGIN, **kw), clock=clock)
 
 
-def _admit_vehicle(bridge: Bridge, clock: Clock, pack, addr=VEHICLE_ADDR) -> None:
+def _admit_vehicle(bridge: Bridge, clock: ManualClock, pack, addr=VEHICLE_ADDR) -> None:
     link = bridge.links[0]
     for _ in range(3):
         link._on_data(pack(_heartbeat()), addr)
-        clock.t += 0.5
+        clock.advance(0.5)
     assert 1 in bridge.vehicles
 
 
 async def test_one_heartbeat_does_not_make_a_vehicle() -> None:
-    clock = Clock()
+    clock = ManualClock()
     b = _bridge(clock)
     pack = _vehicle_frames(7)
     b.links[0]._on_data(pack(_heartbeat()), VEHICLE_ADDR)
@@ -159,7 +152,7 @@ async def test_one_heartbeat_does_not_make_a_vehicle() -> None:
 
 
 async def test_fuzz_1e5_frames_make_no_phantom_vehicle() -> None:
-    clock = Clock()
+    clock = ManualClock()
     b = _bridge(clock)
     events = b.subscribe(maxsize=100_000)
     pack = _vehicle_frames(1)
@@ -168,7 +161,7 @@ async def test_fuzz_1e5_frames_make_no_phantom_vehicle() -> None:
     frames = fuzz_frames(100_000)
     for i, raw in enumerate(frames):
         link._on_data(raw, FUZZ_ADDR)
-        clock.t += 0.001      # 100 s of fuzz: plenty of time for "3 heartbeats over 1 s"
+        clock.advance(0.001)     # 100 s of fuzz: plenty of time for "3 heartbeats over 1 s"
         if i % 1000 == 0:     # the real vehicle keeps talking, in sequence
             link._on_data(pack(_heartbeat()), VEHICLE_ADDR)
     assert list(b.vehicles) == [1]
@@ -190,7 +183,7 @@ async def test_fuzz_1e5_frames_make_no_phantom_vehicle() -> None:
 
 
 async def test_frames_claiming_a_vehicles_id_from_elsewhere_do_not_charge_it() -> None:
-    clock = Clock()
+    clock = ManualClock()
     b = _bridge(clock)
     pack = _vehicle_frames(1)
     _admit_vehicle(b, clock, pack)
@@ -206,7 +199,7 @@ async def test_frames_claiming_a_vehicles_id_from_elsewhere_do_not_charge_it() -
 
 
 async def test_heartbeat_naming_another_kind_of_vehicle_is_ignored() -> None:
-    clock = Clock()
+    clock = ManualClock()
     b = _bridge(clock)
     events = b.subscribe()
     pack = _vehicle_frames(1)
@@ -228,7 +221,7 @@ def _drain(q: asyncio.Queue) -> list:
 
 
 async def test_pinned_fleet_marks_others_foreign() -> None:
-    clock = Clock()
+    clock = ManualClock()
     b = _bridge(clock, vehicles=(2, 3))
     _admit_vehicle(b, clock, _vehicle_frames(1))
     assert b.vehicles[1].foreign

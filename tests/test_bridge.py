@@ -11,6 +11,7 @@ from collections.abc import AsyncIterator
 os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
+from fake_clock import JumpingClock
 from fake_vehicle import FakeVehicle
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -213,7 +214,19 @@ async def test_sequence_gaps_are_drops(bridge: Bridge) -> None:
     assert bridge.stats().total.drops >= 10
 
 
-async def test_setpoints_sent_now_and_rate_measured(bridge: Bridge) -> None:
+@pytest.fixture
+async def jumping() -> AsyncIterator[tuple[Bridge, JumpingClock]]:
+    """The ``bridge`` fixture's bridge, on a clock the test can move forward."""
+    clock = JumpingClock()
+    async with Bridge(BridgeConfig(links=("udpin://127.0.0.1:0",), origin=ORIGIN,
+                                   heartbeat_timeout_s=0.6, command_timeout_s=0.1,
+                                   command_retries=0, timesync_hz=0), clock=clock) as b:
+        yield b, clock
+
+
+async def test_setpoints_sent_now_and_rate_measured(
+        jumping: tuple[Bridge, JumpingClock]) -> None:
+    bridge, clock = jumping
     fake = await _fake(bridge, 8)
     # Let the telemetry requests (the last is REQUEST_MESSAGE) finish: then only setpoints go out.
     await _until(lambda: fake.of_type("COMMAND_LONG")
@@ -240,7 +253,7 @@ async def test_setpoints_sent_now_and_rate_measured(bridge: Bridge) -> None:
         bridge.send_acceleration(99, (0, 0, 0))
     await asyncio.sleep(0.05)
     assert len(fake.of_type("SET_POSITION_TARGET_LOCAL_NED")) == 10  # nothing else went out
-    await asyncio.sleep(1.1)
+    clock.jump(1.1)   # the rate window (1 s) passes without another setpoint
     assert bridge.vehicles[8].setpoint_rate_hz == 0.0  # no background re-sender
 
 
@@ -262,12 +275,19 @@ async def test_position_hold_in_vehicle_local_frame(bridge: Bridge) -> None:
 
 
 async def test_signing_two_endpoints_share_a_key_third_has_wrong_key() -> None:
-    async with Bridge(BridgeConfig(links=("udpin://127.0.0.1:0",), signing_key=KEY)) as b:
+    clock = JumpingClock()
+    async with Bridge(BridgeConfig(links=("udpin://127.0.0.1:0",), signing_key=KEY),
+                      clock=clock) as b:
         good = await _open(1, _port(b), signing_key=KEY)
         wrong = await _open(2, _port(b), signing_key=bytes(32))
         plain = await _open(3, _port(b))
         await _until(lambda: 1 in b.vehicles)
-        await asyncio.sleep(1.2)
+        # Heartbeats of the other two spanning more than admission's 1 s: they would have
+        # joined by now if their frames counted.
+        await _until(lambda: b.stats().total.signature_rejected >= 6)
+        clock.jump(1.0)
+        seen = b.stats().total.signature_rejected
+        await _until(lambda: b.stats().total.signature_rejected >= seen + 4)
         assert list(b.vehicles) == [1]
         assert b.stats().total.signature_rejected >= 6
         out = await b.arm(1)

@@ -11,11 +11,13 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
+from fake_clock import JumpingClock
 from fake_vehicle import FakeVehicle
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge import Bridge, BridgeConfig, TlogDamaged, TlogWriter, read_tlog
+from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.tlog import TlogReport
 
 MAVLOGDUMP = Path(sys.executable).parent / "mavlogdump.py"
@@ -65,9 +67,13 @@ def test_round_trip_and_pymavlink_reads_it(tmp_path: Path) -> None:
 
 
 def test_writer_flushes_within_a_second(tmp_path: Path) -> None:
-    w = TlogWriter(tmp_path / "f.tlog")
+    clock = ManualClock()
+    w = TlogWriter(tmp_path / "f.tlog", clock=clock)
     w.write(_frames(1)[0], time.time())
-    time.sleep(1.05)
+    clock.advance(0.5)
+    w.flush_if_due()
+    assert (tmp_path / "f.tlog").stat().st_size == 0   # buffered: not due yet
+    clock.advance(0.55)
     w.flush_if_due()
     # Another process (another reader) sees it before close.
     assert (tmp_path / "f.tlog").stat().st_size > 0
@@ -133,7 +139,9 @@ def test_one_flipped_byte_in_a_big_log_loses_one_record(tmp_path: Path) -> None:
 
 async def test_bridge_records_in_and_out_and_mavlogdump_reads_it(tmp_path: Path) -> None:
     path = tmp_path / "flight.tlog"
-    async with Bridge(BridgeConfig(links=("udpin://127.0.0.1:0",), tlog_path=path)) as b:
+    clock = JumpingClock()
+    async with Bridge(BridgeConfig(links=("udpin://127.0.0.1:0",), tlog_path=path),
+                      clock=clock) as b:
         port = b.links[0].transport.local_address[1]
         fake = await FakeVehicle(2, ("127.0.0.1", port)).open()
         try:
@@ -143,8 +151,11 @@ async def test_bridge_records_in_and_out_and_mavlogdump_reads_it(tmp_path: Path)
             await b.wait_for_vehicles(1, 2.0)
             for _ in range(5):
                 b.send_acceleration(2, (0.1, 0.0, 0.0))
-            await asyncio.sleep(1.1)
-            assert path.stat().st_size > 0  # flushed while running
+            clock.jump(1.1)   # the flush interval passes; housekeeping flushes (10 Hz)
+            deadline = time.monotonic() + 3.0
+            while path.stat().st_size == 0:   # flushed while running
+                assert time.monotonic() < deadline, "the running bridge never flushed"
+                await asyncio.sleep(0.02)
         finally:
             await fake.close()
     recs = list(read_tlog(path))

@@ -7,6 +7,7 @@ os.environ.setdefault("MAVLINK20", "1")
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from mavlink_bridge.clock import ManualClock
 from mavlink_bridge.codec import MSG_ID
 from mavlink_bridge.frames import LocalTangentPlane
 from mavlink_bridge.vehicle import FleetFrame, VehicleRecord
@@ -96,8 +97,8 @@ def test_state_copy_is_immutable_and_current() -> None:
 
 
 def test_fixes_stamped_with_their_sample_time_on_the_gcs_clock() -> None:
-    now = [100.0]
-    rec = VehicleRecord(1, "test", FleetFrame(ORIGIN), clock=lambda: now[0])
+    clock = ManualClock(100.0)
+    rec = VehicleRecord(1, "test", FleetFrame(ORIGIN), clock=clock)
     plane = LocalTangentPlane.from_origin(ORIGIN)
     lat, lon, alt = plane.to_geodetic(1.0, 2.0, -10.0)
 
@@ -109,16 +110,16 @@ def test_fixes_stamped_with_their_sample_time_on_the_gcs_clock() -> None:
     assert st.fix_time is None and not st.clock_source
     # Sampled at boot 5.000 s, arrived at GCS 100.25 s; one ATTITUDE came through faster.
     _apply(rec, mavlink.MAVLink_attitude_message(4900, 0.0, 0.0, 0.0, 0, 0, 0))  # at 100.0
-    now[0] = 100.25
+    clock.advance(0.25)
     _apply(rec, fix(5000))
-    now[0] = 100.3
+    clock.advance(0.05)
     st = rec.state()
     assert st.clock_source == "envelope" and st.clock_offset_s == pytest.approx(95.1)
     assert st.fix_time == pytest.approx(100.1) and st.latency_s == pytest.approx(0.15)
     assert st.fix_age_s == pytest.approx(0.2)
     # TIMESYNC: only the reply to a request we sent counts (ts1 echoed, tc1 = boot time, ns).
     rec.note_timesync_request(100_300_000_000)
-    now[0] = 100.5
+    clock.advance(0.2)
     _apply(rec, mavlink.MAVLink_timesync_message(5_100_000_000, 999))     # someone else's
     assert rec.state().clock_source == "envelope"
     _apply(rec, mavlink.MAVLink_timesync_message(5_300_000_000, 100_300_000_000))
@@ -126,6 +127,6 @@ def test_fixes_stamped_with_their_sample_time_on_the_gcs_clock() -> None:
     # RTT 0.2 s, stamped at boot 5.3 s half way: offset 95.1, uplink 0.1 s.
     assert st.clock_source == "timesync" and st.uplink_latency_s == pytest.approx(0.1)
     assert st.clock_offset_s == pytest.approx(95.1)
-    now[0] = 101.0                  # the same reply again, late (a duplicate): not a round trip
+    clock.advance(0.5)                  # the same reply again, late (a duplicate): not a round trip
     _apply(rec, mavlink.MAVLink_timesync_message(5_300_000_000, 100_300_000_000))
     assert rec.clock_sync.estimate().rtt_s == pytest.approx(0.2)
