@@ -1,4 +1,5 @@
-"""mavlink_bridge.clock: the vehicle-to-GCS clock offset from telemetry stamps (minimum-delay
+"""mavlink_bridge.clock: the injected clock (real, manual) the bridge reads and sleeps on; the
+vehicle-to-GCS clock offset from telemetry stamps (minimum-delay
 envelope) and TIMESYNC round trips, robust to jitter and reboots; and the bridge using it
 against a stub vehicle on a delayed link."""
 
@@ -9,7 +10,7 @@ import time
 import pytest
 
 from mavlink_bridge import Bridge, BridgeConfig
-from mavlink_bridge.clock import ENVELOPE_WINDOW_S, ClockSync
+from mavlink_bridge.clock import ENVELOPE_WINDOW_S, MONOTONIC, ClockSync, ManualClock
 
 OFFSET = 1234.5          # GCS clock = vehicle boot clock + this
 RATE_HZ = 20.0
@@ -24,6 +25,68 @@ def _stream(sync: ClockSync, rng: random.Random, boot0: float, seconds: float, *
         sync.on_sample(boot, boot + offset + floor + rng.expovariate(1.0 / jitter))
         boot += 1.0 / RATE_HZ
     return boot
+
+
+async def test_manual_clock_wakes_each_sleeper_when_its_time_comes() -> None:
+    clock = ManualClock(10.0)
+    woke: list[tuple[str, float]] = []
+
+    async def sleeper(name: str, seconds: float) -> None:
+        await clock.sleep(seconds)
+        woke.append((name, clock.now()))
+
+    tasks = [asyncio.create_task(sleeper(n, s)) for n, s in (("b", 2.0), ("a", 1.0), ("c", 2.0))]
+    cancelled = asyncio.create_task(sleeper("x", 1.5))
+    await asyncio.sleep(0)
+    assert clock.sleepers == 4
+    clock.advance(0.5)
+    await asyncio.sleep(0)
+    assert woke == []
+    cancelled.cancel()
+    clock.advance(2.5)   # one step past all of them: they wake in order of their deadlines
+    await asyncio.gather(*tasks)
+    assert woke == [("a", 13.0), ("b", 13.0), ("c", 13.0)] and clock.sleepers == 0
+    assert cancelled.cancelled()
+    await clock.sleep(0)   # no time to wait: returns at once, as asyncio.sleep(0)
+    with pytest.raises(ValueError, match="only moves forward"):
+        clock.advance(-1.0)
+
+
+async def test_monotonic_clock_is_the_real_one() -> None:
+    t0, m0 = MONOTONIC.now(), time.monotonic()
+    await MONOTONIC.sleep(0.01)
+    assert MONOTONIC.now() - t0 >= 0.01 and abs(t0 - m0) < 0.01
+
+
+async def test_bridge_loops_sleep_on_the_injected_clock() -> None:
+    """GCS heartbeats go out once per second of the bridge's clock, not of the wall clock."""
+    loop = asyncio.get_running_loop()
+    received: list[bytes] = []
+
+    class Sink(asyncio.DatagramProtocol):
+        def datagram_received(self, data: bytes, addr: object) -> None:
+            received.append(data)
+
+    sink, _ = await loop.create_datagram_endpoint(Sink, local_addr=("127.0.0.1", 0))
+    port = sink.get_extra_info("sockname")[1]
+    clock = ManualClock()
+    try:
+        async with Bridge(BridgeConfig(links=(f"udpout://127.0.0.1:{port}",), timesync_hz=0),
+                          clock=clock):
+            deadline = time.monotonic() + 3.0
+            while not received:   # the first heartbeat goes out as the loop starts
+                assert time.monotonic() < deadline
+                await asyncio.sleep(0.01)
+            await asyncio.sleep(0.1)
+            assert len(received) == 1         # 0.1 s of wall time is no time on this clock
+            for n in (2, 3, 4):
+                clock.advance(1.0)
+                while len(received) < n:
+                    assert time.monotonic() < deadline + n
+                    await asyncio.sleep(0.01)
+            assert len(received) == 4
+    finally:
+        sink.close()
 
 
 def test_envelope_ignores_jitter_and_keeps_the_delay_floor() -> None:

@@ -14,7 +14,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge import Bridge, BridgeConfig, LinkError, TlogWriter
 from mavlink_bridge.admission import AdmissionPolicy
+from mavlink_bridge.replay import ReplayTransport
+from mavlink_bridge.serial_port import SerialTransport
 from mavlink_bridge.tcp import TcpTransport
+from mavlink_bridge.transport import open_transport, register_transport
+from mavlink_bridge.udp import UdpInTransport, UdpOutTransport
+from mavlink_bridge.url import KINDS, LinkURL, parse_link_url
 
 # These tests check framing over each transport, with one heartbeat; admission is tested in
 # tests/test_admission.py.
@@ -50,6 +55,29 @@ async def _until(pred, timeout_s: float = 3.0) -> None:
     while not pred():
         assert time.monotonic() < deadline, "condition not reached in time"
         await asyncio.sleep(0.02)
+
+
+def test_every_link_kind_opens_the_transport_registered_for_it() -> None:
+    # mavlink_bridge.link imports every transport module: each registered its kinds.
+    urls = {"udpin": "udpin://127.0.0.1:0", "udpout": "udpout://127.0.0.1:9",
+            "tcp": "tcp://127.0.0.1:9", "serial": "serial:///dev/ttyUSB0",
+            "replay": "replay:///tmp/x.tlog"}
+    assert set(urls) == set(KINDS)
+    want = {"udpin": UdpInTransport, "udpout": UdpOutTransport, "tcp": TcpTransport,
+            "serial": SerialTransport, "replay": ReplayTransport}
+    for kind, url in urls.items():
+        assert type(open_transport(parse_link_url(url))) is want[kind]
+
+
+def test_a_link_kind_is_served_by_one_transport_only() -> None:
+    with pytest.raises(ValueError, match="'tcp' already served by"):
+        register_transport("tcp")(TcpTransport)
+
+
+def test_a_kind_without_a_transport_names_the_url_and_the_known_kinds() -> None:
+    url = LinkURL("carrier-pigeon://loft", "carrier-pigeon")  # type: ignore[arg-type]
+    with pytest.raises(LinkError, match=r"carrier-pigeon://loft: no transport .*udpin"):
+        open_transport(url)
 
 
 async def test_udpout_sends_to_the_vehicle_and_hears_its_replies() -> None:

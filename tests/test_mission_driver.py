@@ -6,6 +6,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import pytest
 
+from mavlink_bridge.clock import ManualClock
 from service.config import ServiceConfig
 from service.mission.driver import MissionDriver
 from service.mission.machine import MissionConflict, MissionState
@@ -426,3 +427,30 @@ async def test_a_controller_that_cannot_be_built_ahead_says_so_and_the_mission_g
     await wait_for(lambda: drv.state == S.TAKING_OFF)
     assert any("not built ahead of flight (ConfigError: horizon too long)" in m
                for _, m in events)
+
+
+async def test_the_mission_waits_on_the_injected_clock():
+    """At real time (time scale 1) the arming timeout passes in no wall time on a ManualClock:
+    every wait of the mission sleeps on the clock it is given."""
+    clock = ManualClock()
+    bridge = FakeBridge(("px4",))
+    bridge.arm_refusals = 10**6
+    cfg = ServiceConfig(links=("udpin://127.0.0.1:1",), settle_timeout_s=2.0)
+    drv = MissionDriver(bridge, cfg, lambda name: None, now=clock.now,
+                        emit=lambda kind, msg, level, v: None, formation_error=lambda: 0.1,
+                        expected_vehicles=1, clock=clock)
+    drv.set_mission(MissionSpec("waypoints", 4.0, (Waypoint((0, 2.5, -4), 2.0),
+                                                   Waypoint((6, 2.5, -4), 2.0))))
+    drv.command("start")
+    # A driver sleeping in real time would still be arming after these steps (they take no
+    # wall time), so the mission can end only on this clock.
+    for _ in range(round(3 * cfg.arm_timeout_s / 0.1)):
+        if drv.state == S.ABORTED:
+            break
+        drv.demand(clock.now(), bridge.snapshot())     # the control tick's stand-in
+        clock.advance(0.1)
+        for _ in range(3):
+            await asyncio.sleep(0)
+    assert drv.state == S.ABORTED and "estimator not ready" in drv.machine.message
+    assert clock.now() >= cfg.arm_timeout_s
+    await drv.close()

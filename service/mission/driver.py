@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from mavlink_bridge.clock import MONOTONIC, Clock
 from service.config import ServiceConfig
 from service.control.demand import ControlDemand
 from service.mission.machine import (
@@ -82,8 +83,10 @@ class MissionDriver(FormationMoves):
                  *, now: Callable[[], float], emit: EventSink,
                  formation_error: Callable[[], float | None],
                  expected_vehicles: int = 0,
-                 safety: Callable[[], tuple[float, float]] = lambda: DEFAULT_SAFETY) -> None:
+                 safety: Callable[[], tuple[float, float]] = lambda: DEFAULT_SAFETY,
+                 clock: Clock = MONOTONIC) -> None:
         self.bridge = bridge
+        self.clock = clock                            # what the mission's waits sleep on
         self.config = config
         self.load_reference = load_reference
         self.now = now
@@ -314,7 +317,7 @@ class MissionDriver(FormationMoves):
                     await task
 
     async def _sleep_sim(self, seconds: float) -> None:
-        await asyncio.sleep(seconds / self.config.time_scale)
+        await self.clock.sleep(seconds / self.config.time_scale)
 
     def _usable(self) -> dict[int, Any]:
         # A foreign vehicle (not in the pinned fleet, --vehicles) is never flown.
