@@ -17,9 +17,10 @@ import os
 os.environ.setdefault("MAVLINK20", "1")
 
 from .autopilot import PX4, ArduCopter, Autopilot, CommandSpec
-from .bridge import OPS, Bridge, BridgeConfig, BridgeStats
+from .bridge import OPS, Bridge
 from .codec import Encoder, FrameParser, ParserCounters
 from .commands import CommandOutcome
+from .config import BridgeConfig, BridgeStats
 from .errors import (
     BridgeError,
     LinkError,

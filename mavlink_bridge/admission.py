@@ -14,9 +14,9 @@ from __future__ import annotations
 
 from collections.abc import Hashable
 from dataclasses import dataclass, field
-from typing import Any
 
 from .codec import mavlink
+from .types import Heartbeat, JSONObject
 
 # Vehicles that can fly (or drive) a formation slot. Everything else a MAVLink network carries
 # (GCS, antenna tracker, gimbal, camera, companion computer, ADS-B, servo, battery, GPS...) is not.
@@ -69,7 +69,7 @@ class SourceCounts:
     rejected: dict[str, int] = field(default_factory=dict)   # reason -> heartbeats refused
     sysids: set[int] = field(default_factory=set)
 
-    def as_dict(self) -> dict[str, Any]:
+    def as_dict(self) -> JSONObject:
         return {"frames": self.frames, "heartbeats": self.heartbeats,
                 "rejected": dict(self.rejected), "sysids": len(self.sysids)}
 
@@ -83,7 +83,7 @@ class _Candidate:
     last_t: float = 0.0
 
 
-def heartbeat_problem(sysid: int, compid: int, msg: Any) -> str | None:
+def heartbeat_problem(sysid: int, compid: int, msg: Heartbeat) -> str | None:
     """Why this HEARTBEAT cannot come from a fleet vehicle, or None if it can."""
     if not 1 <= sysid <= 254:
         return "system_id"
@@ -122,7 +122,7 @@ class Admission:
             s.sysids.add(sysid)
         return s
 
-    def heartbeat(self, source: Hashable, sysid: int, compid: int, msg: Any, t: float,
+    def heartbeat(self, source: Hashable, sysid: int, compid: int, msg: Heartbeat, t: float,
                   policy: AdmissionPolicy | None = None) -> bool:
         """Count a HEARTBEAT from a not-yet-admitted ``sysid``; True once it is admitted
         (under ``policy`` if given, else this admission's own)."""
@@ -160,7 +160,7 @@ class Admission:
         for k in [k for k in self._candidates if k[1] == sysid]:
             del self._candidates[k]
 
-    def candidates(self) -> list[dict[str, Any]]:
+    def candidates(self) -> list[JSONObject]:
         """System ids heard with plausible heartbeats but not admitted yet."""
         return [{"sysid": sysid, "source": str(src), "heartbeats": c.count,
                  "span_s": round(c.last_t - c.first_t, 3), "mav_type": c.mav_type,
@@ -168,5 +168,5 @@ class Admission:
                 for (src, sysid), c in sorted(self._candidates.items(),
                                               key=lambda kv: (kv[0][1], str(kv[0][0])))]
 
-    def sources(self) -> dict[str, dict[str, Any]]:
+    def sources(self) -> dict[str, JSONObject]:
         return {str(src): s.as_dict() for src, s in self._sources.items()}

@@ -15,16 +15,16 @@ import time
 from collections.abc import Callable, Coroutine, Iterable, Iterator, Mapping, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import cast
 
 from .admission import REPLAY_POLICY_HEARTBEATS, Admission, AdmissionPolicy
 from .autopilot import CommandSpec
 from .clock import MONOTONIC, Clock
-from .codec import MSG_ID, Encoder, Message
+from .codec import MSG_ID, Encoder
 from .commands import CommandOutcome, CommandSender
 from .config import BridgeConfig, BridgeStats
 from .errors import BridgeError, UnknownVehicleError
-from .events import BridgeEvent, EventBus
+from .events import BridgeEvent, EventBus, EventKind
 from .link import Link, sum_stats
 from .messages import (
     MAV_CMD_COMPONENT_ARM_DISARM,
@@ -41,7 +41,8 @@ from .messages import (
 from .plausibility import PlausibilityGate
 from .replay import ReplayTransport
 from .tlog import TlogWriter
-from .transport import Address
+from .transport import TransportOptions
+from .types import Address, CommandAck, Heartbeat, JSONValue, Message
 from .vehicle import HANDLED_IDS, FleetFrame, VehicleRecord, VehicleState
 
 log = logging.getLogger(__name__)
@@ -62,6 +63,12 @@ REREQUEST_BELOW_FRACTION = 0.5
 # switching (PROTOCOL.md): a refused set_offboard at or below it names the rate, not just "denied".
 PX4_OFFBOARD_MIN_SETPOINT_HZ = 2.0
 OPS = ("arm", "disarm", "set_offboard", "hold", "takeoff", "land")
+
+
+def _identity(heartbeat: Message) -> tuple[int, int]:
+    """(MAV_TYPE, MAV_AUTOPILOT) of a HEARTBEAT: what kind of vehicle it says it is."""
+    hb = cast(Heartbeat, heartbeat)
+    return hb.type, hb.autopilot
 
 
 class _LiveVehicles(Mapping[int, VehicleState]):
@@ -94,9 +101,9 @@ class Bridge:
         self._addr: dict[int, tuple[Link, Address]] = {}
         self.vehicles: Mapping[int, VehicleState] = _LiveVehicles(self._records)
         self._bus = EventBus()
-        self._tasks: set[asyncio.Task[Any]] = set()
+        self._tasks: set[asyncio.Task[None]] = set()
         self._listeners: list[Callable[[int, int, Message], None]] = []
-        self._dup_seen: set[tuple[int, str, Any]] = set()
+        self._dup_seen: set[tuple[int, str, Address]] = set()
         self._error_events: set[tuple[str, str]] = set()
         self._t0 = clock.now()
         self._tlog: TlogWriter | None = None
@@ -116,10 +123,10 @@ class Bridge:
         for i, url in enumerate(config.parsed_links):
             enc = Encoder(config.gcs_system_id, config.gcs_component_id,
                           signing_key=config.signing_key, link_id=i)
-            opts = {"gcs_system_id": config.gcs_system_id} if url.kind == "replay" else None
+            opts = TransportOptions(gcs_system_id=config.gcs_system_id)
             link = Link(url, encoder=enc, on_frame=self._on_frame, on_error=self._on_link_error,
-                        wanted=wanted, signing_key=config.signing_key, transport_options=opts)
-            link._on_gap = self._gap_handler(link)  # type: ignore[method-assign]
+                        on_gap=self._on_gap, wanted=wanted, signing_key=config.signing_key,
+                        transport_options=opts)
             self.links.append(link)
 
     def _policy(self, link: Link) -> AdmissionPolicy | None:
@@ -180,13 +187,13 @@ class Bridge:
             self._tlog = None
         self._started = False
 
-    def _spawn(self, coro: Coroutine[Any, Any, Any], name: str) -> asyncio.Task[Any]:
+    def _spawn(self, coro: Coroutine[object, object, None], name: str) -> asyncio.Task[None]:
         task = asyncio.create_task(coro, name=name)
         self._tasks.add(task)
         task.add_done_callback(self._task_done)
         return task
 
-    def _task_done(self, task: asyncio.Task[Any]) -> None:
+    def _task_done(self, task: asyncio.Task[None]) -> None:
         self._tasks.discard(task)
         if not task.cancelled() and task.exception() is not None:
             log.error("bridge task %s failed", task.get_name(), exc_info=task.exception())
@@ -246,18 +253,16 @@ class Bridge:
                            inconsistent_heartbeats=self.inconsistent_heartbeats)
 
     # --- inbound --------------------------------------------------------------------------------
-    def _gap_handler(self, link: Link) -> Callable[[Address, int, int, int], bool]:
-        def on_gap(addr: Address, sysid: int, compid: int, gap: int) -> bool:
-            rec = self._records.get(sysid)
-            if rec is None or self._addr[sysid] != (link, addr):
-                return False  # not a fleet vehicle's stream: no drops of anyone
-            if compid == AUTOPILOT_COMPONENT:
-                rec.drops += gap
-            return True
-        return on_gap
+    def _on_gap(self, link: Link, addr: Address, sysid: int, compid: int, gap: int) -> bool:
+        rec = self._records.get(sysid)
+        if rec is None or self._addr[sysid] != (link, addr):
+            return False  # not a fleet vehicle's stream: no drops of anyone
+        if compid == AUTOPILOT_COMPONENT:
+            rec.drops += gap
+        return True
 
-    def _publish(self, event_kind: str, sysid: int | None, **data: Any) -> None:
-        self._bus.publish(BridgeEvent(event_kind, sysid, data, t=self.clock.now()))  # type: ignore[arg-type]
+    def _publish(self, event_kind: EventKind, sysid: int | None, **data: JSONValue) -> None:
+        self._bus.publish(BridgeEvent(event_kind, sysid, data, t=self.clock.now()))
 
     def _on_link_error(self, link: Link, kind: str, detail: str) -> None:
         if (link.name, kind) not in self._error_events:  # one event per kind per link
@@ -297,7 +302,7 @@ class Bridge:
                                   owner_link=owner_link.name, owner_address=str(owner_addr))
                 return
         if msgid == HEARTBEAT_ID and msg is not None and (
-                (msg.type, msg.autopilot) != self._identity.get(sysid)):
+                _identity(msg) != self._identity.get(sysid)):
             # A vehicle does not turn into another kind of vehicle mid-flight: a heartbeat that
             # says so is damage or forgery; it must not change the vehicle's mode or autopilot.
             self.inconsistent_heartbeats += 1
@@ -306,7 +311,7 @@ class Bridge:
         if msg is None:
             return
         if msgid == COMMAND_ACK_ID:
-            self._commands.on_ack(sysid, msg)
+            self._commands.on_ack(sysid, cast(CommandAck, msg))
             return
         for kind, data in rec.handle(msgid, msg):
             self._publish(kind, sysid, **data)
@@ -321,10 +326,10 @@ class Bridge:
         """A lost vehicle heard from a new address: it is the same vehicle only if the new
         source passes admission with the same kind of vehicle and autopilot."""
         if msgid != HEARTBEAT_ID or msg is None or (
-                (msg.type, msg.autopilot) != self._identity.get(sysid)):
+                _identity(msg) != self._identity.get(sysid)):
             return False
-        return self.admission.heartbeat((link.name, addr), sysid, compid, msg, self._clock(link),
-                                        self._policy(link))
+        return self.admission.heartbeat((link.name, addr), sysid, compid, cast(Heartbeat, msg),
+                                        self._clock(link), self._policy(link))
 
     def _admit(self, link: Link, addr: Address, msgid: int, sysid: int, compid: int,
                msg: Message | None) -> None:
@@ -334,8 +339,8 @@ class Bridge:
         if msgid != HEARTBEAT_ID or msg is None:
             self.admission.count(source, sysid)
             return
-        if not self.admission.heartbeat(source, sysid, compid, msg, self._clock(link),
-                                        self._policy(link)):
+        if not self.admission.heartbeat(source, sysid, compid, cast(Heartbeat, msg),
+                                        self._clock(link), self._policy(link)):
             return
         rec = VehicleRecord(sysid, link.name, self._frame, clock=self.clock,
                             time_scale=self.config.time_scale)
@@ -346,7 +351,7 @@ class Bridge:
         rec.foreign = self.config.vehicles is not None and sysid not in self.config.vehicles
         self._records[sysid] = rec
         self._addr[sysid] = (link, addr)
-        self._identity[sysid] = (msg.type, msg.autopilot)
+        self._identity[sysid] = _identity(msg)
         rec.handle(msgid, msg)
         rec.packets_in += 1
         self._publish("vehicle_found", sysid, link=link.name, address=str(addr),
@@ -490,7 +495,7 @@ class Bridge:
             raise ValueError("position_common_ned must be 3 finite numbers, got "
                              f"{position_common_ned!r}")
         rec = self._record(sysid)
-        local = rec.to_local(p)  # type: ignore[arg-type]
+        local = rec.to_local((p[0], p[1], p[2]))
         if local is None:
             raise BridgeError(f"vehicle {sysid}: offset between its local frame and the fleet "
                               "frame not known yet (no HOME_POSITION / LOCAL_POSITION_NED)")
@@ -568,7 +573,7 @@ class Bridge:
         return await self._run(sysid, "land", lambda r: r.autopilot.land())
 
     async def for_all(self, op: str, sysids: Iterable[int] | None = None,
-                      **kwargs: Any) -> dict[int, CommandOutcome]:
+                      **kwargs: float) -> dict[int, CommandOutcome]:
         """Run ``op`` (arm, disarm, set_offboard, hold, takeoff, land) on every vehicle in
         ``sysids`` (None: all known) concurrently; one outcome each, exceptions as outcomes."""
         if op not in OPS:

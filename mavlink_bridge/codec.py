@@ -19,18 +19,34 @@ import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from operator import itemgetter
+from typing import TYPE_CHECKING, Any, Protocol
 
-from pymavlink.dialects.v20 import ardupilotmega as mavlink
+from pymavlink.dialects.v20 import ardupilotmega as _dialect
+
+from .types import Message
+
+if TYPE_CHECKING:
+    from typing_extensions import Buffer
+
+# pymavlink's generated MAVLink 2 dialect. It is untyped: the rest of the bridge reads its
+# messages through the Protocols of mavlink_bridge.types, and only this module (the seam)
+# handles pymavlink's objects as they are.
+mavlink = _dialect
 
 try:  # pymavlink depends on fastcrc; fall back to its own (slow) CRC if it is missing.
     from fastcrc.crc16 import mcrf4xx as _crc16
 except ImportError:  # pragma: no cover
-    def _crc16(data: bytes, initial: int | None = None) -> int:
+    def _crc16(data: Buffer, initial: int | None = None) -> int:
         crc = mavlink.x25crc()
         if initial is not None:
             crc.crc = initial
         crc.accumulate(data)
-        return crc.crc
+        return int(crc.crc)
+
+
+def x25_crc(data: bytes | bytearray, initial: int | None = None) -> int:
+    """MAVLink's CRC-16/MCRF4XX of ``data``, continuing from ``initial`` (the frame checksum)."""
+    return _crc16(data, initial)
 
 STX_V2 = 0xFD
 STX_V1 = 0xFE
@@ -45,15 +61,29 @@ _SIGNING_EPOCH = 1420070400.0
 CRC_EXTRA: dict[int, int] = {mid: cls.crc_extra for mid, cls in mavlink.mavlink_map.items()}
 MSG_ID: dict[str, int] = {cls.msgname: mid for mid, cls in mavlink.mavlink_map.items()}
 
-Message = mavlink.MAVLink_message
 # (msgid, sysid, compid, seq, raw frame, decoded message or None when not wanted)
-FrameHandler = Callable[[int, int, int, int, bytes, "Message | None"], None]
+FrameHandler = Callable[[int, int, int, int, bytes, Message | None], None]
 ErrorHandler = Callable[[str, str], None]
 
 ERROR_KINDS = ("bad_crc", "parse_errors", "unknown_ids", "signature_rejected")
 
 
-def _fast_entry(cls: type) -> tuple[type, struct.Struct, itemgetter, int] | None:
+class _MessageClass(Protocol):
+    """A pymavlink message class: how its payload is laid out (for the fast decoder)."""
+
+    orders: list[int]
+    lengths: list[int]
+    fieldtypes: list[str]
+    unpacker: struct.Struct
+
+    def __call__(self, *fields: Any) -> Any: ...
+
+
+# (message class, payload unpacker, wire order -> field order, payload size)
+_FastEntry = tuple[_MessageClass, struct.Struct, Callable[[tuple[Any, ...]], tuple[Any, ...]], int]
+
+
+def _fast_entry(cls: _MessageClass) -> _FastEntry | None:
     """Decoding plan for messages of scalar fields only (no arrays, no strings), or None."""
     if len(cls.orders) < 2 or sum(cls.lengths) != len(cls.lengths):
         return None
@@ -224,19 +254,21 @@ class FrameParser:
                 continue
             frame = bytes(buf[i:i + flen])
             i += flen
-            msg = None
+            msg: Message | None = None
             fast = None if self.signing else _FAST.get(msgid)
             if fast is not None and (wanted is None or msgid in wanted):
                 cls, unpacker, getter, size = fast
                 payload = frame[hdr:hdr + plen]
                 if plen != size:  # MAVLink 2 drops trailing zeros; newer peers may add fields
                     payload = payload[:size] if plen > size else payload + bytes(size - plen)
-                msg = cls(*getter(unpacker.unpack(payload)))
-                msg._msgbuf = bytearray(frame)
-                msg._payload = payload
-                msg._crc = crc
-                msg._header = mavlink.MAVLink_header(
+                # pymavlink's own decoder fills these private fields too (re-packing, signing).
+                raw_msg = cls(*getter(unpacker.unpack(payload)))
+                raw_msg._msgbuf = bytearray(frame)
+                raw_msg._payload = payload
+                raw_msg._crc = crc
+                raw_msg._header = mavlink.MAVLink_header(
                     msgid, incompat if hdr == HEADER_V2 else 0, 0, plen, seq, sysid, compid)
+                msg = raw_msg
             elif wanted is None or msgid in wanted:
                 try:
                     msg = self._mav.decode(bytearray(frame))
@@ -319,6 +351,7 @@ class Encoder:
 def decode_frame(raw: bytes) -> Message:
     """Decode one complete raw frame (no signature check); raises ``ValueError`` if it is bad."""
     try:
-        return mavlink.MAVLink(None).decode(bytearray(raw))
+        msg: Message = mavlink.MAVLink(None).decode(bytearray(raw))
     except mavlink.MAVError as exc:
         raise ValueError(f"not a valid MAVLink frame: {exc}") from None
+    return msg

@@ -13,8 +13,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from .clock import MONOTONIC, Clock
-from .codec import Message
 from .messages import command_long
+from .types import CommandAck, Message
 
 MAV_RESULT_ACCEPTED = 0
 MAV_RESULT_IN_PROGRESS = 5
@@ -41,7 +41,7 @@ class _Pending:
     __slots__ = ("acks",)
 
     def __init__(self) -> None:
-        self.acks: asyncio.Queue[Message] = asyncio.Queue()
+        self.acks: asyncio.Queue[CommandAck] = asyncio.Queue()
 
 
 class CommandSender:
@@ -62,9 +62,9 @@ class CommandSender:
         self._locks: dict[tuple[int, int], asyncio.Lock] = {}
         self.unmatched_acks = 0
 
-    def on_ack(self, sysid: int, msg: Message) -> bool:
+    def on_ack(self, sysid: int, msg: CommandAck) -> bool:
         """Feed a COMMAND_ACK from ``sysid``; returns whether a pending command took it."""
-        tgt_sys = getattr(msg, "target_system", 0)
+        tgt_sys = getattr(msg, "target_system", 0)   # a MAVLink 1 ACK has no target fields
         if tgt_sys not in (0, self._gcs[0]):
             return False  # an ACK meant for another GCS on the same link
         p = self._pending.get((sysid, msg.command))
@@ -139,7 +139,7 @@ class CommandSender:
             if self._pending.get(key) is pending:
                 del self._pending[key]
 
-    async def _next_ack(self, pending: _Pending, timeout_s: float) -> Message | None:
+    async def _next_ack(self, pending: _Pending, timeout_s: float) -> CommandAck | None:
         """The next ACK for ``pending``, or None once ``timeout_s`` have passed on the clock."""
         if not pending.acks.empty():
             return pending.acks.get_nowait()

@@ -5,13 +5,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 from .admission import AdmissionPolicy
 from .codec import _check_key
 from .errors import LinkURLError
 from .link import LinkStats
 from .plausibility import PlausibilityLimits
+from .types import JSONObject
 from .url import LinkURL, parse_link_url
 
 
@@ -38,7 +38,8 @@ class BridgeConfig:
     parsed_links: tuple[LinkURL, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
-        if isinstance(self.links, str):
+        links: object = self.links   # checked at run time too: a lone string is a mistake
+        if isinstance(links, str):
             raise LinkURLError(f"links must be a tuple of URLs, got one string {self.links!r}")
         if not self.links:
             raise LinkURLError("links: at least one link URL is needed")
@@ -88,6 +89,6 @@ class BridgeStats:
     events_dropped: int = 0
     tlog_records: int = 0
     unadmitted_frames: int = 0        # frames from sources that are not (yet) fleet vehicles
-    sources: dict[str, dict[str, Any]] = field(default_factory=dict)   # per source address
-    candidates: tuple[dict[str, Any], ...] = ()   # heard, not admitted yet
+    sources: dict[str, JSONObject] = field(default_factory=dict)   # per source address
+    candidates: tuple[JSONObject, ...] = ()   # heard, not admitted yet
     inconsistent_heartbeats: int = 0  # a vehicle's heartbeat naming another type/autopilot

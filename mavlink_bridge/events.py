@@ -9,7 +9,9 @@ from __future__ import annotations
 import asyncio
 import time
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Literal
+
+from .types import JSONObject
 
 EventKind = Literal["vehicle_found", "link_lost", "link_regained", "mode_changed", "armed_changed",
                     "command_failed", "statustext", "packet_error", "duplicate_sysid",
@@ -23,7 +25,7 @@ class BridgeEvent:
 
     kind: EventKind
     sysid: int | None
-    data: dict[str, Any] = field(default_factory=dict)
+    data: JSONObject = field(default_factory=dict)
     t: float = field(default_factory=time.monotonic)
 
 

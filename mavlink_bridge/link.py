@@ -6,15 +6,16 @@ address from what it receives, so replies go where that vehicle listens.
 
 from __future__ import annotations
 
+import functools
 import logging
 from collections.abc import Callable, Collection
 from dataclasses import dataclass
-from typing import Any
 
 # Each transport module registers its link kinds when imported (transport.register_transport).
 from . import replay, serial_port, tcp, udp  # noqa: F401
-from .codec import ERROR_KINDS, Encoder, FrameParser, Message, ParserCounters
-from .transport import Address, Transport, open_transport
+from .codec import ERROR_KINDS, Encoder, FrameParser, ParserCounters
+from .transport import Transport, TransportOptions, open_transport
+from .types import Address, Message
 from .url import LinkURL
 
 log = logging.getLogger(__name__)
@@ -23,8 +24,10 @@ MAX_PEERS = 4096
 MAX_SEQ_STREAMS = 16384   # (address, sysid, compid) sequence trackers kept
 
 # (link, addr, msgid, sysid, compid, raw frame, message or None)
-LinkFrameHandler = Callable[["Link", Address, int, int, int, bytes, "Message | None"], None]
+LinkFrameHandler = Callable[["Link", Address, int, int, int, bytes, Message | None], None]
 LinkErrorHandler = Callable[["Link", str, str], None]
+# (link, addr, sysid, compid, frames missed): whether the gap counts as the link's drops
+GapHandler = Callable[["Link", Address, int, int, int], bool]
 
 
 @dataclass(frozen=True)
@@ -57,15 +60,17 @@ class Link:
     def __init__(self, url: LinkURL, *, encoder: Encoder, on_frame: LinkFrameHandler,
                  on_error: LinkErrorHandler | None = None, wanted: Collection[int] | None = None,
                  signing_key: bytes | None = None, transport: Transport | None = None,
-                 transport_options: dict[str, Any] | None = None) -> None:
+                 transport_options: TransportOptions | None = None,
+                 on_gap: GapHandler | None = None) -> None:
         self.url = url
         self.name = url.name
-        self.transport = transport or open_transport(url, **(transport_options or {}))
+        self.transport = transport or open_transport(url, transport_options)
         self.transport.on_data = self._on_data
         self.transport.on_reset = self._on_reset
         self._encoder = encoder
         self._on_frame_cb = on_frame
         self._on_error_cb = on_error
+        self._on_gap_cb = on_gap
         self._wanted = wanted
         self._signing_key = signing_key
         self._parsers: dict[Address, FrameParser] = {}
@@ -99,8 +104,7 @@ class Link:
                 old_addr = next(iter(self._parsers))
                 self._retire(self._parsers.pop(old_addr))
                 self._valid_peers.pop(old_addr, None)
-            p = FrameParser(lambda mid, s, c, q, raw, msg, a=addr:
-                            self._frame(a, mid, s, c, q, raw, msg),
+            p = FrameParser(functools.partial(self._frame, addr),
                             on_error=self._error, wanted=self._wanted,
                             signing_key=self._signing_key)
             self._parsers[addr] = p
@@ -136,7 +140,8 @@ class Link:
         last = self._last_seq.get(key)
         if last is not None:
             gap = (seq - last - 1) & 0xFF
-            if gap and self._on_gap(addr, sysid, compid, gap):
+            on_gap = self._on_gap_cb
+            if gap and (on_gap is None or on_gap(self, addr, sysid, compid, gap)):
                 self.drops += gap
         elif len(self._last_seq) >= MAX_SEQ_STREAMS:
             self._last_seq.pop(next(iter(self._last_seq)))
@@ -144,11 +149,6 @@ class Link:
         if addr not in self._valid_peers:
             self._valid_peers[addr] = None
         self._on_frame_cb(self, addr, msgid, sysid, compid, raw, msg)
-
-    def _on_gap(self, addr: Address, sysid: int, compid: int, gap: int) -> bool:
-        """Hook for the bridge to attribute drops to a vehicle (set by the bridge); returns
-        whether the gap counts as link drops (not for traffic of no known vehicle)."""
-        return True
 
     def _error(self, kind: str, detail: str) -> None:
         if kind not in self._logged:

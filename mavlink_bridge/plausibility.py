@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 Vec3 = tuple[float, float, float]
 
@@ -63,13 +64,13 @@ class PlausibilityLimits:
 class Fix:
     position: Vec3
     velocity: Vec3
-    t: float                     # wall seconds (time.monotonic())
+    t: float                     # wall seconds (the bridge clock)
 
 
 @dataclass(frozen=True)
 class Verdict:
     trusted: bool                # hand this fix on
-    event: str | None = None     # "suspect" | "trusted" (state changed) | None
+    event: Literal["suspect", "trusted"] | None = None   # the state changed to this
     detail: str = ""
 
 

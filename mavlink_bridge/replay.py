@@ -13,10 +13,12 @@ import contextlib
 import logging
 import time
 from pathlib import Path
+from typing import cast
 
 from .errors import LinkError
 from .tlog import TlogRecord, TlogReport, read_tlog
-from .transport import Address, TaskTransport, register_transport
+from .transport import TaskTransport, TransportOptions, register_transport
+from .types import Address, Heartbeat
 from .url import LinkURL
 
 log = logging.getLogger(__name__)
@@ -32,7 +34,7 @@ def vehicle_records(path: str | Path, gcs_system_id: int = 255,
     gcs_sysids = {gcs_system_id}
     for rec in read_tlog(path, report if report is not None else TlogReport()):
         src = rec.msg.get_srcSystem()
-        if rec.msg.get_type() == "HEARTBEAT" and rec.msg.type == _MAV_TYPE_GCS:
+        if rec.msg.get_type() == "HEARTBEAT" and cast(Heartbeat, rec.msg).type == _MAV_TYPE_GCS:
             gcs_sysids.add(src)
             continue
         if src in gcs_sysids:
@@ -47,6 +49,10 @@ class ReplayTransport(TaskTransport):
 
     datagram = True
     read_only = True
+
+    @classmethod
+    def from_url(cls, url: LinkURL, options: TransportOptions) -> ReplayTransport:
+        return cls(url, gcs_system_id=options.gcs_system_id)
 
     def __init__(self, url: LinkURL, *, gcs_system_id: int = 255) -> None:
         super().__init__(url)

@@ -12,7 +12,8 @@ import os
 import serial
 
 from .errors import LinkError
-from .transport import Address, Transport, register_transport
+from .transport import Transport, register_transport
+from .types import Address
 from .url import LinkURL
 
 log = logging.getLogger(__name__)
@@ -59,7 +60,7 @@ class SerialTransport(Transport):
             self._detach()
             return
         if data:
-            self.on_data(data, self.url.path)
+            self.on_data(data, self.url.path or self.url.url)
 
     def _writable(self) -> None:
         assert self._fd is not None and self._loop is not None

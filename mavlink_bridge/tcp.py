@@ -6,7 +6,8 @@ import asyncio
 import contextlib
 import logging
 
-from .transport import Address, TaskTransport, register_transport
+from .transport import TaskTransport, register_transport
+from .types import Address
 from .url import LinkURL
 
 log = logging.getLogger(__name__)
@@ -33,7 +34,7 @@ class TcpTransport(TaskTransport):
 
     async def _run(self) -> None:
         delay = BACKOFF_START_S
-        addr = (self.url.host, self.url.port)
+        addr = self.url.host_port
         while True:
             try:
                 reader, writer = await asyncio.open_connection(self.url.host, self.url.port)
@@ -73,4 +74,4 @@ class TcpTransport(TaskTransport):
 
     @property
     def default_address(self) -> Address | None:
-        return (self.url.host, self.url.port)
+        return self.url.host_port

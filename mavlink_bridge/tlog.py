@@ -18,9 +18,10 @@ from pathlib import Path
 from typing import IO
 
 from .clock import MONOTONIC, Clock
-from .codec import CRC_EXTRA, HEADER_V1, HEADER_V2, SIGNATURE_LEN, STX_V1, STX_V2, Message, _crc16
+from .codec import CRC_EXTRA, HEADER_V1, HEADER_V2, SIGNATURE_LEN, STX_V1, STX_V2, x25_crc
 from .codec import mavlink as _mavlink
 from .errors import TlogDamaged, TlogError
+from .types import Message
 
 _STAMP = struct.Struct(">Q")
 FLUSH_INTERVAL_S = 1.0
@@ -180,7 +181,7 @@ class _Reader:
         if extra is None and strict:
             return None, fpos, f"unknown message id {msgid}"
         body_end = hdr + raw[1]
-        if extra is not None and _crc16(bytes((extra,)), _crc16(raw[1:body_end])) != (
+        if extra is not None and x25_crc(bytes((extra,)), x25_crc(raw[1:body_end])) != (
                 raw[body_end] | (raw[body_end + 1] << 8)):
             return None, fpos, f"bad CRC on message id {msgid}"
         try:

@@ -15,14 +15,22 @@ import abc
 import asyncio
 import contextlib
 from collections.abc import Callable
-from typing import Any, TypeVar
+from dataclasses import dataclass
+from typing import Self, TypeVar
 
 from .errors import LinkError
+from .types import Address
 from .url import LinkURL
 
-Address = Any  # (host, port) for UDP; a constant per-link key for stream transports
 DataHandler = Callable[[bytes, Address], None]
 ResetHandler = Callable[[], None]
+
+
+@dataclass(frozen=True)
+class TransportOptions:
+    """What a transport may need of the bridge besides its URL."""
+
+    gcs_system_id: int = 255   # replay: the recording GCS's own packets are not played back
 
 
 class Transport(abc.ABC):
@@ -37,6 +45,11 @@ class Transport(abc.ABC):
         self.on_reset: ResetHandler = lambda: None
         self.send_errors = 0
         self.connected = False
+
+    @classmethod
+    def from_url(cls, url: LinkURL, options: TransportOptions) -> Self:
+        """The transport for ``url`` (not yet open); those that need an option override this."""
+        return cls(url)
 
     @abc.abstractmethod
     async def open(self) -> None:
@@ -56,7 +69,7 @@ class Transport(abc.ABC):
         return None
 
     @property
-    def local_address(self) -> Any:
+    def local_address(self) -> Address | None:
         """The bound local address (useful with port 0), or None."""
         return None
 
@@ -78,9 +91,8 @@ class TaskTransport(Transport):
         self.connected = False
 
 
-TransportFactory = Callable[..., Transport]   # (url, **options) -> a transport, not yet open
 _T = TypeVar("_T", bound=type[Transport])
-_REGISTRY: dict[str, TransportFactory] = {}
+_REGISTRY: dict[str, type[Transport]] = {}
 
 
 def register_transport(*kinds: str) -> Callable[[_T], _T]:
@@ -94,11 +106,11 @@ def register_transport(*kinds: str) -> Callable[[_T], _T]:
     return register
 
 
-def open_transport(url: LinkURL, **options: Any) -> Transport:
+def open_transport(url: LinkURL, options: TransportOptions | None = None) -> Transport:
     """Create (not yet open) the transport registered for ``url``'s kind."""
-    factory = _REGISTRY.get(url.kind)
-    if factory is None:
+    cls = _REGISTRY.get(url.kind)
+    if cls is None:
         known = ", ".join(sorted(_REGISTRY)) or "none"
         raise LinkError(f"{url.url}: no transport registered for {url.kind!r} links "
                         f"(registered: {known})")
-    return factory(url, **options)
+    return cls.from_url(url, options or TransportOptions())

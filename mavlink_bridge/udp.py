@@ -5,10 +5,10 @@ from __future__ import annotations
 import asyncio
 import logging
 import socket
-from typing import Any
 
 from .errors import LinkError
-from .transport import Address, Transport, register_transport
+from .transport import Transport, register_transport
+from .types import Address
 from .url import LinkURL
 
 log = logging.getLogger(__name__)
@@ -21,7 +21,7 @@ class _Protocol(asyncio.DatagramProtocol):
     def __init__(self, owner: _UdpBase) -> None:
         self._owner = owner
 
-    def datagram_received(self, data: bytes, addr: Any) -> None:
+    def datagram_received(self, data: bytes, addr: Address) -> None:
         self._owner.on_data(data, addr)
 
     def error_received(self, exc: Exception) -> None:
@@ -70,8 +70,11 @@ class _UdpBase(Transport):
             await asyncio.sleep(0)
 
     @property
-    def local_address(self) -> Any:
-        return self._transport.get_extra_info("sockname") if self._transport else None
+    def local_address(self) -> Address | None:
+        if self._transport is None:
+            return None
+        name: Address = self._transport.get_extra_info("sockname")
+        return name
 
 
 @register_transport("udpin")
@@ -82,7 +85,7 @@ class UdpInTransport(_UdpBase):
         loop = asyncio.get_running_loop()
         try:
             self._transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Protocol(self), local_addr=(self.url.host, self.url.port))
+                lambda: _Protocol(self), local_addr=self.url.host_port)
         except OSError as exc:
             raise LinkError(f"{self.url.url}: cannot listen on {self.url.host}:{self.url.port}: "
                             f"{exc.strerror or exc}") from exc
@@ -104,7 +107,7 @@ class UdpOutTransport(_UdpBase):
         loop = asyncio.get_running_loop()
         try:
             self._transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Protocol(self), remote_addr=(self.url.host, self.url.port))
+                lambda: _Protocol(self), remote_addr=self.url.host_port)
         except OSError as exc:
             raise LinkError(f"{self.url.url}: cannot open UDP to {self.url.host}:{self.url.port}: "
                             f"{exc.strerror or exc}") from exc
@@ -116,4 +119,4 @@ class UdpOutTransport(_UdpBase):
 
     @property
     def default_address(self) -> Address | None:
-        return (self.url.host, self.url.port)
+        return self.url.host_port

@@ -43,6 +43,13 @@ class LinkURL:
         """Short display name used in stats and vehicle state (the URL itself)."""
         return self.url
 
+    @property
+    def host_port(self) -> tuple[str, int]:
+        """(host, port) of a network link (udpin, udpout, tcp)."""
+        if self.host is None or self.port is None:
+            raise LinkURLError(f"{self.url!r}: a {self.kind} link has no host:port")
+        return self.host, self.port
+
 
 def _host_port(url: str, netloc: str) -> tuple[str, int]:
     if not netloc:

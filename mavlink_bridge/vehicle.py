@@ -11,14 +11,30 @@ import math
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Literal, cast
 
 from .autopilot import Autopilot
 from .clock import MONOTONIC, Clock, ClockSync
-from .codec import MSG_ID, Message
+from .codec import MSG_ID
+from .events import EventKind
 from .frames import LocalTangentPlane
 from .plausibility import PlausibilityGate
+from .types import (
+    Attitude,
+    BatteryStatus,
+    ExtendedSysState,
+    GlobalPositionInt,
+    Heartbeat,
+    HomePosition,
+    JSONObject,
+    LocalPositionNed,
+    Message,
+    Statustext,
+    SysStatus,
+    Timesync,
+)
 
+Events = list[tuple[EventKind, JSONObject]]   # what one message changed, for the bridge to publish
 LandedState = Literal["unknown", "on_ground", "in_air", "takeoff", "landing"]
 # MAV_LANDED_STATE 0..4
 LANDED_STATES: tuple[LandedState, ...] = ("unknown", "on_ground", "in_air", "takeoff", "landing")
@@ -206,7 +222,7 @@ class VehicleRecord:
         return (fleet_ned[0] - o[0], fleet_ned[1] - o[1], fleet_ned[2] - o[2])
 
     # --- handlers -------------------------------------------------------------------------------
-    def handle(self, msgid: int, msg: Message) -> list[tuple[str, dict[str, Any]]]:
+    def handle(self, msgid: int, msg: Message) -> Events:
         """Apply ``msg``; returns (event kind, data) pairs. Unhandled ids are ignored."""
         self.msg_counts[msgid] = self.msg_counts.get(msgid, 0) + 1
         self.last_heard = self.clock.now()
@@ -215,8 +231,8 @@ class VehicleRecord:
             return []
         return handler(self, msg) or []
 
-    def _handle_HEARTBEAT(self, m: Message) -> list[tuple[str, dict[str, Any]]]:
-        events: list[tuple[str, dict[str, Any]]] = []
+    def _handle_HEARTBEAT(self, m: Heartbeat) -> Events:
+        events: Events = []
         self.last_heartbeat = self.clock.now()
         if self.autopilot.name == "unknown" or self.mav_type != m.type:
             self.autopilot = Autopilot.from_heartbeat(m.autopilot)
@@ -232,7 +248,7 @@ class VehicleRecord:
         self.armed = armed
         return events
 
-    def _handle_GLOBAL_POSITION_INT(self, m: Message) -> list[tuple[str, dict[str, Any]]]:
+    def _handle_GLOBAL_POSITION_INT(self, m: GlobalPositionInt) -> Events:
         if not _valid_fix(m.lat, m.lon):
             # ArduPilot streams zeros before its EKF has an origin: no position, and above all
             # no fleet origin at (0, 0).
@@ -243,11 +259,13 @@ class VehicleRecord:
         position = plane.to_ned(lat, lon, alt)
         velocity = (m.vx * 0.01, m.vy * 0.01, m.vz * 0.01)
         now = self.clock.now()
-        events: list[tuple[str, dict[str, Any]]] = []
+        events: Events = []
         if self.gate is not None:
             verdict = self.gate.check(position, velocity, now)
             if verdict.event is not None:
-                events.append((f"position_{verdict.event}",
+                kind: EventKind = ("position_suspect" if verdict.event == "suspect"
+                                   else "position_trusted")
+                events.append((kind,
                                {"detail": verdict.detail, "reported": list(position)}))
             if not verdict.trusted:
                 return events  # keep the last trusted fix; a forged one is never flown to
@@ -266,13 +284,13 @@ class VehicleRecord:
             self._timesync_sent.clear()
         return arrival
 
-    def _handle_TIMESYNC(self, m: Message) -> None:
+    def _handle_TIMESYNC(self, m: Timesync) -> None:
         if m.tc1 == 0 or m.ts1 not in self._timesync_sent:
             return  # a request from the vehicle, or a reply to another GCS
         self._timesync_sent.remove(m.ts1)
         self.clock_sync.on_timesync(m.ts1 * 1e-9, m.tc1 * 1e-9, self.vehicle_time())
 
-    def _handle_LOCAL_POSITION_NED(self, m: Message) -> None:
+    def _handle_LOCAL_POSITION_NED(self, m: LocalPositionNed) -> None:
         self._stamp(m.time_boot_ms)
         self.local_position = (m.x, m.y, m.z)
         self.local_velocity = (m.vx, m.vy, m.vz)
@@ -300,7 +318,7 @@ class VehicleRecord:
             self.local_offset = (o[0] + g * (ex - o[0]), o[1] + g * (ey - o[1]),
                                  o[2] + g * (ez - o[2]))
 
-    def _handle_HOME_POSITION(self, m: Message) -> None:
+    def _handle_HOME_POSITION(self, m: HomePosition) -> None:
         if not _valid_fix(m.latitude, m.longitude):
             return  # home not set yet
         lat, lon, alt = m.latitude * 1e-7, m.longitude * 1e-7, m.altitude * 1e-3
@@ -311,17 +329,17 @@ class VehicleRecord:
         self.local_offset = (h[0] - m.x, h[1] - m.y, h[2] - m.z)
         self._offset_from_home = True
 
-    def _handle_EXTENDED_SYS_STATE(self, m: Message) -> None:
+    def _handle_EXTENDED_SYS_STATE(self, m: ExtendedSysState) -> None:
         s = m.landed_state
         self.landed_state = LANDED_STATES[s] if 0 <= s < len(LANDED_STATES) else "unknown"
 
-    def _handle_SYS_STATUS(self, m: Message) -> None:
+    def _handle_SYS_STATUS(self, m: SysStatus) -> None:
         if m.voltage_battery != 0xFFFF:
             self.battery_voltage = m.voltage_battery * 1e-3
         if m.battery_remaining >= 0:
             self.battery_remaining = int(m.battery_remaining)
 
-    def _handle_BATTERY_STATUS(self, m: Message) -> None:
+    def _handle_BATTERY_STATUS(self, m: BatteryStatus) -> None:
         if m.id != 0:
             return
         cells = [v for v in m.voltages if v != 0xFFFF]
@@ -331,12 +349,12 @@ class VehicleRecord:
         if m.battery_remaining >= 0:
             self.battery_remaining = int(m.battery_remaining)
 
-    def _handle_ATTITUDE(self, m: Message) -> None:
+    def _handle_ATTITUDE(self, m: Attitude) -> None:
         self._stamp(m.time_boot_ms)
         if math.isfinite(m.roll) and math.isfinite(m.pitch) and math.isfinite(m.yaw):
             self.attitude = (m.roll, m.pitch, m.yaw)
 
-    def _handle_STATUSTEXT(self, m: Message) -> list[tuple[str, dict[str, Any]]]:
+    def _handle_STATUSTEXT(self, m: Statustext) -> Events:
         text = m.text if isinstance(m.text, str) else bytes(m.text).decode("utf-8", "replace")
         self.statustexts.append((m.severity, text))
         return [("statustext", {"severity": m.severity, "text": text})]
@@ -348,8 +366,11 @@ def _valid_fix(lat_e7: int, lon_e7: int) -> bool:
             and (lat_e7, lon_e7) != (0, 0))
 
 
-_HANDLERS: dict[int, Callable[[VehicleRecord, Message], Any]] = {
-    MSG_ID[name[len("_handle_"):]]: fn
+# Each handler takes the message type its name says; the table is keyed by that message's id, so
+# a handler only ever sees its own type (hence the cast to the common signature).
+_Handler = Callable[[VehicleRecord, Message], Events | None]
+_HANDLERS: dict[int, _Handler] = {
+    MSG_ID[name[len("_handle_"):]]: cast(_Handler, fn)
     for name, fn in vars(VehicleRecord).items() if name.startswith("_handle_")
 }
 HANDLED_IDS = frozenset(_HANDLERS)
