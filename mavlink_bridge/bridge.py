@@ -132,7 +132,7 @@ class Bridge:
     def _policy(self, link: Link) -> AdmissionPolicy | None:
         return self._replay_policy if isinstance(link.transport, ReplayTransport) else None
 
-    def _clock(self, link: Link) -> float:
+    def _admission_time(self, link: Link) -> float:
         """Vehicle seconds for admission: the recording's own time on a replay link."""
         if isinstance(link.transport, ReplayTransport):
             return link.transport.position_s
@@ -329,7 +329,7 @@ class Bridge:
                 _identity(msg) != self._identity.get(sysid)):
             return False
         return self.admission.heartbeat((link.name, addr), sysid, compid, cast(Heartbeat, msg),
-                                        self._clock(link), self._policy(link))
+                                        self._admission_time(link), self._policy(link))
 
     def _admit(self, link: Link, addr: Address, msgid: int, sysid: int, compid: int,
                msg: Message | None) -> None:
@@ -340,7 +340,7 @@ class Bridge:
             self.admission.count(source, sysid)
             return
         if not self.admission.heartbeat(source, sysid, compid, cast(Heartbeat, msg),
-                                        self._clock(link), self._policy(link)):
+                                        self._admission_time(link), self._policy(link)):
             return
         rec = VehicleRecord(sysid, link.name, self._frame, clock=self.clock,
                             time_scale=self.config.time_scale)
