@@ -51,9 +51,11 @@ async def _close_fakes() -> AsyncIterator[None]:
 
 @pytest.fixture
 async def bridge() -> AsyncIterator[Bridge]:
+    # The real clock, which a test may jump forward (fake_clock.JumpingClock).
     async with Bridge(BridgeConfig(links=("udpin://127.0.0.1:0",), origin=ORIGIN,
                                    heartbeat_timeout_s=0.6, command_timeout_s=0.1,
-                                   command_retries=0, timesync_hz=0)) as b:
+                                   command_retries=0, timesync_hz=0),
+                      clock=JumpingClock()) as b:
         # No TIMESYNC requests here: these tests count exactly what goes out (test_clock and
         # test_bridge_stub cover the round trips).
         yield b
@@ -214,19 +216,9 @@ async def test_sequence_gaps_are_drops(bridge: Bridge) -> None:
     assert bridge.stats().total.drops >= 10
 
 
-@pytest.fixture
-async def jumping() -> AsyncIterator[tuple[Bridge, JumpingClock]]:
-    """The ``bridge`` fixture's bridge, on a clock the test can move forward."""
-    clock = JumpingClock()
-    async with Bridge(BridgeConfig(links=("udpin://127.0.0.1:0",), origin=ORIGIN,
-                                   heartbeat_timeout_s=0.6, command_timeout_s=0.1,
-                                   command_retries=0, timesync_hz=0), clock=clock) as b:
-        yield b, clock
-
-
-async def test_setpoints_sent_now_and_rate_measured(
-        jumping: tuple[Bridge, JumpingClock]) -> None:
-    bridge, clock = jumping
+async def test_setpoints_sent_now_and_rate_measured(bridge: Bridge) -> None:
+    clock = bridge.clock
+    assert isinstance(clock, JumpingClock)
     fake = await _fake(bridge, 8)
     # Let the telemetry requests (the last is REQUEST_MESSAGE) finish: then only setpoints go out.
     await _until(lambda: fake.of_type("COMMAND_LONG")
