@@ -314,11 +314,3 @@ class Encoder:
         raw = msg.pack(mav)
         mav.seq = (mav.seq + 1) & 0xFF
         return raw
-
-
-def decode_frame(raw: bytes) -> Message:
-    """Decode one complete raw frame (no signature check); raises ``ValueError`` if it is bad."""
-    try:
-        return mavlink.MAVLink(None).decode(bytearray(raw))
-    except mavlink.MAVError as exc:
-        raise ValueError(f"not a valid MAVLink frame: {exc}") from None

@@ -662,7 +662,3 @@ def _signing_key(config: ServiceConfig) -> bytes | None:
     except SigningKeyError as exc:
         raise ServiceConfigError("signing_key_file", str(config.signing_key_file),
                                  str(exc)) from None
-
-
-def default_record_dir() -> Path:
-    return Path("recordings")

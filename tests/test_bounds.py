@@ -46,7 +46,8 @@ def test_an_obstacle_at_the_bounds_stays_finite_for_a_long_time():
     store.add(cylinder(center=(B.HORIZONTAL_M, -B.HORIZONTAL_M),
                        velocity=(B.OBSTACLE_SPEED_MAX_MPS, 0.0),
                        radius=B.OBSTACLE_RADIUS_MAX_M), 0.0)
-    (moved,) = store.for_solver(10 * 365 * 86400.0)          # ten years on
+    (record,) = store.list(10 * 365 * 86400.0)               # ten years on
+    moved = record.to_mpc()
     assert all(math.isfinite(v) for v in (*moved.center, moved.radius))
     assert store.count("api") == 1
 

@@ -165,8 +165,10 @@ def test_plant_flies_the_stub_response_models() -> None:
         ardu.step(np.array([[1.0 if k < 10 else 0.0, 0.0, 0.0]]))
     assert ardu.x[0, 3] == pytest.approx(1.0, rel=0.1)
     traj = ardu.trajectory()
-    end = traj.positions_at(np.array([len(traj.t) - 2]), np.array([1.0]))[0, 0, 0]
-    assert end == pytest.approx(traj.x[-1, 0, :3], abs=1e-9)
+    # The last piece, p + v h + a h^2 / 2 over its length h, ends on the recorded last state.
+    h = traj.t[-1] - traj.t[-2]
+    p, v, a = traj.x[-2, 0, :3], traj.x[-2, 0, 3:], traj.a[-1, 0]
+    assert p + v * h + 0.5 * a * h * h == pytest.approx(traj.x[-1, 0, :3], abs=1e-9)
 
 
 @pytest.mark.parametrize("bad", ["betaflight", "gain=abc", 3])

@@ -360,9 +360,6 @@ class ObstacleStore:
     def lost_sysids(self) -> set[int]:
         return set(self._lost)
 
-    def for_solver(self, now: float) -> list[Cylinder | Prism]:
-        return [rec.to_mpc() for rec in self.list(now)]
-
     def count(self, source: ObstacleSource) -> int:
         """How many stored obstacles came from ``source`` (the API caps operator obstacles)."""
         return sum(1 for r in self._items.values() if r.source == source)

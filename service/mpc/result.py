@@ -58,10 +58,6 @@ class MPCResult:
         return int(self.u.shape[0])
 
     @property
-    def n_vehicles(self) -> int:
-        return int(self.u.shape[1])
-
-    @property
     def flyable(self) -> bool:
         """True when the plan may be applied: solved, or a distributed plan in which the failed
         vehicles already brake in their own corridors while the others fly their solutions."""

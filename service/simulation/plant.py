@@ -75,15 +75,6 @@ class Trajectory:
     x: np.ndarray
     a: np.ndarray
 
-    def positions_at(self, k: np.ndarray, s: np.ndarray) -> np.ndarray:
-        """Positions (len(k), len(s), N, 3) in segments ``k`` at fractions ``s`` (0..1) of them."""
-        h = (self.t[k + 1] - self.t[k])[:, None, None, None]
-        tau = h * np.asarray(s, dtype=float)[None, :, None, None]
-        p = self.x[k, :, :3][:, None]
-        v = self.x[k, :, 3:][:, None]
-        a = self.a[k][:, None]
-        return p + v * tau + 0.5 * a * tau * tau
-
 
 def _propagate(x: np.ndarray, a: np.ndarray, h: float) -> np.ndarray:
     p, v = x[:, :3], x[:, 3:]
