@@ -27,6 +27,10 @@ STAGE_TOLERANCE_M = 0.4  # a join / spread stage is reached when every vehicle i
 STAGE_TIMEOUT_S = 20.0   # ... or after this long (simulated s) plus the time its move takes
 ABORT_HOLD_S = 2.0       # hold before landing on abort, simulated s
 DISARM_WAIT_S = 15.0     # after touchdown, separation is scored until disarm or this long
+# Landing: the fleet first spreads to ground slots when two vehicles are closer than the safety
+# footprint plus this fraction of the formation spacing (vehicles this close would touch down
+# in each other's downwash); farther apart, they descend where they are.
+SPREAD_FRACTION = 0.3
 
 
 class MissionFailed(Exception):
@@ -153,14 +157,16 @@ class FormationMoves:
         ids = self._flown_ids()
         pos = self._positions(ids)
         point = pos.mean(axis=0)
-        spacing = self.spec.spacing_m if self.spec is not None else 3.0
+        spacing = self.spec.spacing_m if self.spec is not None else MissionSpec.spacing_m
         layout = join.ground_layout(pos - point, footprint, spacing)
         ground = {s: self._ground_z.get(s, float(np.mean(list(self._ground_z.values()) or [0.0])))
                   for s in ids}
         g_mean = float(np.mean(list(ground.values())))
         goal = point + layout
         base = self.plan
-        if len(ids) >= 2 and join.horizontal_separation(pos) < footprint + 0.3 * spacing:
+        crowded = len(ids) >= 2 and (
+            join.horizontal_separation(pos) < footprint + SPREAD_FRACTION * spacing)
+        if crowded:
             goal_assigned = await self._fly_stages(goal, ids, base, point, "landing: spreading "
                                                    "to ground slots")
         else:
