@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import signal
 import socket
@@ -376,8 +377,7 @@ def serve_main(args: argparse.Namespace) -> int:
 def replay_main(args: argparse.Namespace) -> int:
     try:
         config = config_from_args(args)
-        config = ServiceConfig(**{**{f: getattr(config, f) for f in config.__dataclass_fields__},
-                                  "record": False, "time_scale": 1.0})
+        config = dataclasses.replace(config, record=False, time_scale=1.0)
         sock = bind_http(config.host, config.port)
     except ServiceConfigError as exc:
         return _usage_error("replay", exc)

@@ -64,7 +64,7 @@ def test_misspelled_key_suggests_the_known_one(tmp_path: Path):
     path.write_text("[service]\ntick_hzz = 20\n")
     with pytest.raises(ServiceConfigError) as info:
         load_config(path)
-    assert str(info.value) == "unknown config key 'tick_hzz' (did you mean 'tick_hz'?)"
+    assert str(info.value) == f"{path}: unknown config key 'tick_hzz' (did you mean 'tick_hz'?)"
     assert info.value.key == "tick_hzz"
 
 
