@@ -60,6 +60,19 @@ Text = Annotated[str, Strict()]
 Positive = Annotated[float, Strict(), Field(gt=0, allow_inf_nan=False)]
 NonNegative = Annotated[float, Strict(), Field(ge=0, allow_inf_nan=False)]
 
+# ---------------------------------------------------------- geometry (API and scenario files)
+#: Fleet NED, m: north/east within 100 km of the origin, down within +-10 km.
+North = Annotated[float, Strict(), Field(ge=-B.HORIZONTAL_M, le=B.HORIZONTAL_M,
+                                         allow_inf_nan=False)]
+Down = Annotated[float, Strict(), Field(ge=B.DOWN_MIN_M, le=B.DOWN_MAX_M, allow_inf_nan=False)]
+OffsetCoord = Annotated[float, Strict(), Field(ge=-B.OFFSET_MAX_M, le=B.OFFSET_MAX_M,
+                                               allow_inf_nan=False)]
+ObstacleSpeed = Annotated[float, Strict(), Field(ge=-B.OBSTACLE_SPEED_MAX_MPS,
+                                                 le=B.OBSTACLE_SPEED_MAX_MPS,
+                                                 allow_inf_nan=False)]
+ObstacleRadius = Annotated[float, Strict(), Field(gt=0, le=B.OBSTACLE_RADIUS_MAX_M,
+                                                  allow_inf_nan=False)]
+
 # ------------------------------------------------------- controller fields (API and scenario)
 # The MPC's own lower bounds (service/mpc/config.py) and the physical upper bounds of
 # service/bounds.py. The REST API's update models use the same types.

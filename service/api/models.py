@@ -12,13 +12,28 @@ from typing import Annotated, Literal
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from service import bounds as B
+from service.schema import (
+    AccelMax,
+    Clearance,
+    Distance,
+    Down,
+    DroneRadius,
+    Horizon,
+    JerkMax,
+    MaxIter,
+    North,
+    ObstacleRadius,
+    ObstacleSpeed,
+    OffsetCoord,
+    PenaltyWeight,
+    SensingRange,
+    TrustRegion,
+    VelMax,
+    Weight,
+)
 
 # Inputs: finite and bounded. NaN, Infinity and 1e400 (which JSON parses to inf) are refused.
-North = Annotated[float, Field(ge=-B.HORIZONTAL_M, le=B.HORIZONTAL_M)]
-Down = Annotated[float, Field(ge=B.DOWN_MIN_M, le=B.DOWN_MAX_M)]
-OffsetCoord = Annotated[float, Field(ge=-B.OFFSET_MAX_M, le=B.OFFSET_MAX_M)]
-ObstacleSpeed = Annotated[float, Field(ge=-B.OBSTACLE_SPEED_MAX_MPS,
-                                       le=B.OBSTACLE_SPEED_MAX_MPS)]
+# The geometry and controller field types are shared with the scenario files (service/schema.py).
 Latitude = Annotated[float, Field(ge=-90, le=90)]
 Longitude = Annotated[float, Field(ge=-180, le=180)]
 AltitudeAMSL = Annotated[float, Field(ge=-1_000, le=B.DOWN_MAX_M)]
@@ -172,7 +187,7 @@ class ObstacleIn(Input):
     kind: Literal["cylinder", "prism"]
     center: Vec2In | None = None
     center_geo: GeoIn | None = None
-    radius: float | None = Field(None, gt=0, le=B.OBSTACLE_RADIUS_MAX_M)
+    radius: ObstacleRadius | None = None
     vertices: list[Vec2In] | None = Field(None, max_length=B.VERTICES_MAX)
     vertices_geo: list[GeoIn] | None = Field(None, max_length=B.VERTICES_MAX)
     velocity: tuple[ObstacleSpeed, ObstacleSpeed] = (0.0, 0.0)
@@ -215,31 +230,31 @@ class ObstacleList(BaseModel):
 
 
 class WeightsUpdate(Input):
-    q_pos: float | None = Field(None, ge=0, le=B.WEIGHT_MAX)
-    q_vel: float | None = Field(None, ge=0, le=B.WEIGHT_MAX)
-    r: float | None = Field(None, gt=0, le=B.WEIGHT_MAX)
+    q_pos: Weight | None = None
+    q_vel: Weight | None = None
+    r: Weight | None = None
     terminal: Literal["lqr", "qn"] | None = None
-    qn_scale: float | None = Field(None, gt=0, le=B.WEIGHT_MAX,
-                                   description="Qn = qn_scale * Q (terminal qn)")
+    qn_scale: Weight | None = Field(None, description="Qn = qn_scale * Q (terminal qn)")
 
 
 class LimitsUpdate(Input):
-    a_max: float | None = Field(None, gt=0, le=B.ACCEL_MAX_MPS2)
-    v_max: float | None = Field(None, gt=0, le=B.VEL_MAX_MPS)
-    jerk_max: float | None = Field(None, gt=0, le=B.JERK_MAX_MPS3)
+    a_max: AccelMax | None = None
+    v_max: VelMax | None = None
+    jerk_max: JerkMax | None = None
 
 
 class AvoidanceParamsUpdate(Input):
-    r_drone: float | None = Field(None, gt=0, le=B.DRONE_RADIUS_MAX_M)
-    margin: float | None = Field(None, ge=0, le=B.DISTANCE_MAX_M)
-    l_danger: float | None = Field(None, gt=0, le=B.DISTANCE_MAX_M)
-    l_allowed: float | None = Field(None, ge=0, le=B.DISTANCE_MAX_M)
-    penalty_weight: float | None = Field(None, ge=0, le=B.PENALTY_WEIGHT_MAX)
-    barrier_weight: float | None = Field(None, ge=0, le=B.PENALTY_WEIGHT_MAX)
-    sensing_range: float | None = Field(None, gt=0, le=B.SENSING_RANGE_MAX_M)
-    trust_region: float | None = Field(None, gt=0, le=B.DISTANCE_MAX_M,
-                                       description="polyhedral method: per-axis "
-                                       "trust region around the linearisation point, m")
+    r_drone: DroneRadius | None = None
+    margin: Clearance | None = None
+    l_danger: Distance | None = None
+    l_allowed: Distance | None = None
+    penalty_weight: PenaltyWeight | None = None
+    barrier_weight: PenaltyWeight | None = None
+    sensing_range: SensingRange | None = None
+    # The API keeps the trust region finite (a scenario file may switch it off with inf).
+    trust_region: Annotated[TrustRegion, Field(le=B.DISTANCE_MAX_M)] | None = Field(
+        None, description="polyhedral method: per-axis trust region around the "
+        "linearisation point, m")
     penalty_backstop: bool | None = Field(None, description="penalty-linear: keep the polyhedral "
                                           "half-spaces as hard rows under the penalty")
 
@@ -249,9 +264,11 @@ class ControllerUpdate(Input):
 
     formation: Literal["virtual", "consensus"] | None = None
     avoidance: str | None = Field(None, max_length=64)
-    horizon: int | None = Field(None, ge=2, le=B.HORIZON_MAX)
-    control_horizon: int | None = Field(None, ge=1, le=B.HORIZON_MAX)
-    max_iter: int | None = Field(None, ge=1, le=B.MAX_ITER_MAX)
+    # The live API has always refused a one-step horizon and max_iter 0 (scenario files take
+    # the MPC's own bounds, 1 and 0).
+    horizon: Annotated[Horizon, Field(ge=2)] | None = None
+    control_horizon: Horizon | None = None
+    max_iter: Annotated[MaxIter, Field(ge=1)] | None = None
     weights: WeightsUpdate | None = None
     limits: LimitsUpdate | None = None
     avoidance_params: AvoidanceParamsUpdate | None = None
