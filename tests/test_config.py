@@ -137,3 +137,65 @@ def test_state_estimation_on_by_default_off_by_flag_or_key():
     assert config_from_args(parser.parse_args(["serve"])).state_estimation is True
     args = parser.parse_args(["serve", "--no-state-estimation"])
     assert config_from_args(args).state_estimation is False
+
+
+@pytest.mark.parametrize(("line", "message"), [
+    ("tick_hz = -3", "tick_hz = -3: must be > 0"),
+    ('port = "80"', "port = '80': must be an integer"),
+    ("deadline_fraction = 0.01", "deadline_fraction = 0.01: must be >= 0.05"),
+    ('controller = "central"',
+     "controller = 'central': must be one of 'centralized' or 'distributed'"),
+    ("vehicles = [1, 300]", "vehicles = [1, 300]: must be <= 254"),
+    ('token = "short"', "token = '***': must be at least 8 characters"),
+    ("record = 1", "record = 1: must be true or false"),
+    ('links = ["udpin://0.0.0.0:14540", "nowhere"]',
+     "links = 'nowhere': must be a URL like udpin://0.0.0.0:14540"),
+    ("origin = [47.4, 8.5]", "origin = [47.4, 8.5]: must be [lat, lon, alt_amsl]"),
+])
+def test_file_errors_name_the_file_the_key_and_the_value(tmp_path: Path, line: str, message: str):
+    path = tmp_path / "gcs.toml"
+    path.write_text(f"[service]\n{line}\n")
+    with pytest.raises(ServiceConfigError) as info:
+        load_config(path)
+    assert str(info.value) == f"{path}: {message}"
+    assert info.value.source == str(path) and message.startswith(info.value.key)
+
+
+def test_a_bad_flag_is_not_blamed_on_the_file(tmp_path: Path):
+    path = tmp_path / "gcs.toml"
+    path.write_text("tick_hz = 20\nport = 8100\n")
+    with pytest.raises(ServiceConfigError) as info:
+        load_config(path, {"tick_hz": -1.0})
+    assert str(info.value) == "config key 'tick_hz' = -1.0: must be > 0"
+    assert info.value.source is None
+
+
+def test_a_config_is_frozen_and_replace_validates_again():
+    import dataclasses
+
+    cfg = ServiceConfig()
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        cfg.port = 1  # type: ignore[misc]
+    assert dataclasses.replace(cfg, stub=3).stub == 3
+    with pytest.raises(ServiceConfigError, match=r"'port' = -1: must be >= 0"):
+        dataclasses.replace(cfg, port=-1)
+
+
+def test_the_example_in_the_docs_loads(tmp_path: Path):
+    text = (Path(__file__).parents[1] / "docs" / "service.md").read_text(encoding="utf-8")
+    block = text.split("```toml\n", 1)[1].split("```", 1)[0]
+    path = tmp_path / "docs.toml"
+    path.write_text(block)
+    cfg = load_config(path)
+    assert cfg.vehicles == (1, 2, 3, 4) and len(cfg.links) == 2 and cfg.auth_required
+    assert cfg.signing_key_file == Path("/etc/formation-gcs/mavlink.key")
+
+
+def test_serve_reports_a_bad_config_file_in_one_line_with_exit_2(tmp_path: Path, capsys):
+    from service.cli import main
+
+    path = tmp_path / "gcs.toml"
+    path.write_text("[service]\nmin_vehicles = 0\n")
+    assert main(["serve", "--config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: formation-gcs serve: {path}: min_vehicles = 0: must be >= 1\n"

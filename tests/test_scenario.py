@@ -231,3 +231,80 @@ penalty_weight = 12.0
     with pytest.raises(ScenarioError) as info:
         load_scenario(typo, avoidance="explicit")
     assert info.value.key == "mpc.tuning.explicit.weights.q_poss"
+
+
+@pytest.mark.parametrize(
+    ("edit", "message"),
+    [
+        (("[formation]", "[mpc]\nhorizon = -3\n[formation]"), "mpc.horizon = -3: must be >= 1"),
+        (("[formation]", "[mpc.avoidance_params]\nr_drone = 20.0\n[formation]"),
+         "mpc.avoidance_params.r_drone = 20.0: must be <= 10"),
+        (("[formation]", "[mpc.tuning.explicit]\nmax_iter = true\n[formation]"),
+         "mpc.tuning.explicit.max_iter = True: must be an integer"),
+        (("[10, 0, -5]]", "[10, 0, 'x']]"), "reference.waypoints[1][2] = 'x': must be a number"),
+        (('shape = "polygon"', 'shape = "ring"'),
+         "formation.shape = 'ring': must be one of 'polygon', 'grid', 'offsets'"),
+        (("[reference]", "[[obstacles]]\nkind = 'cylinder'\ncenter = [1, 2]\nradius = -1.0\n"
+                         "[reference]"), "obstacles[0].radius = -1.0: must be > 0"),
+        (("[reference]", "[initial]\nshape = 'grid'\nrows = 0\ncols = 3\nspacing = 1.0\n"
+                         "[reference]"), "initial.rows = 0: must be >= 1"),
+        (("[reference]", "[plant]\nsubsteps = 2.5\n[reference]"),
+         "plant.substeps = 2.5: must be an integer"),
+    ],
+)
+def test_messages_name_the_file_the_dotted_key_and_the_value(tmp_path: Path, edit: tuple,
+                                                             message: str) -> None:
+    path = _write(tmp_path, MINIMAL.replace(*edit, 1))
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert str(info.value) == f"{path}: {message}"
+    assert info.value.key == message.split(" = ", 1)[0]
+
+
+def test_the_tables_hold_the_fields_of_the_configs_they_fill() -> None:
+    from service.mpc import AvoidanceParams, Limits, Weights
+    from service.scenario_file import (
+        AvoidanceParamsTable,
+        LimitsTable,
+        MPCSettings,
+        PlantTable,
+        WeightsTable,
+    )
+
+    def names(cls: type) -> set[str]:
+        return {f.name for f in dataclasses.fields(cls)}
+
+    for table, cls in ((LimitsTable, Limits), (WeightsTable, Weights),
+                       (AvoidanceParamsTable, AvoidanceParams), (PlantTable, PlantConfig)):
+        assert set(table.model_fields) == names(cls), cls.__name__
+        assert table().given() == {}
+        assert cls(**table().model_dump()) == cls()     # the same defaults
+    # time_budget_s is an override (the CLI's --time-budget), not a key of the file.
+    assert set(MPCSettings.model_fields) == names(MPCConfig) - {"time_budget_s"}
+
+
+def test_a_scenario_and_the_api_refuse_the_same_values(tmp_path: Path) -> None:
+    from pydantic import ValidationError
+
+    from service.api.models import AvoidanceParamsUpdate, LimitsUpdate
+
+    with pytest.raises(ValidationError):
+        LimitsUpdate(a_max=60.0)
+    with pytest.raises(ValidationError):
+        AvoidanceParamsUpdate(l_allowed=0.0)
+    for table, line in (("limits", "a_max = 60.0"), ("avoidance_params", "l_allowed = 0.0")):
+        path = _write(tmp_path, MINIMAL + f"[mpc.{table}]\n{line}\n")
+        with pytest.raises(ScenarioError) as info:
+            load_scenario(path)
+        assert info.value.key == f"mpc.{table}.{line.split()[0]}"
+    assert LimitsUpdate(a_max=50.0).a_max == 50.0
+    assert load_scenario(_write(tmp_path, MINIMAL + "[mpc.limits]\na_max = 50\n")
+                         ).mpc.limits.a_max == 50.0
+
+
+def test_simulate_reports_a_bad_scenario_in_one_line_with_exit_2(tmp_path: Path, capsys) -> None:
+    from service.cli import main
+
+    path = _write(tmp_path, MINIMAL.replace("count = 3", "count = 0"))
+    assert main(["simulate", str(path), "--quiet"]) == 2
+    assert capsys.readouterr().err == f"error: {path}: formation.count = 0: must be >= 1\n"
