@@ -1,5 +1,5 @@
 """The body cap (service/api/limits.py): a refused body is read to its end before the 413, so a
-client still sending gets the 413 and not a connection reset (bench/attack.py item 4)."""
+client still sending gets the 413 and not a connection reset (bench/attack/http.py, item 4)."""
 
 from __future__ import annotations
 

@@ -1,11 +1,12 @@
 // Top-down map of the fleet (north up, east right): grid, reference and its path, waypoints,
 // obstacles with their safety rings and velocities, sensing ranges, trails, MPC plans, drones,
-// and the warnings highlighted. Drawing happens in draw(), called from the rAF loop.
+// and the warnings highlighted. Drawing happens in draw(), called from the rAF loop; pointer and
+// wheel input (pan, zoom, editing obstacles and waypoints) is bound by mapinput.js.
 import { arrow, convexHull, obstacleClearance, traceGrownPolygon } from "./geometry.js";
+import { bindMapInput } from "./mapinput.js";
 import { drawGrid, drawOffscreen, drawPrismDraft, drawScale, drawStale } from "./maplayers.js";
 import { Viewport } from "./viewport.js";
 
-const CLICK_SLOP_PX = 4;
 const VELOCITY_ARROW_S = 2.0;   // a velocity arrow points where the thing will be in this many seconds
 
 export class MapView {
@@ -39,7 +40,7 @@ export class MapView {
     this.dpr = 1;
     new ResizeObserver(() => this.resize()).observe(canvas);
     this.resize();
-    this.bindInput();
+    bindMapInput(this);
   }
 
   resize() {
@@ -113,195 +114,6 @@ export class MapView {
   /** The operator took the view: stop re-fitting automatically. */
   takeView() {
     this.autoFit = false;
-  }
-
-  // ---- input -------------------------------------------------------------------------------
-
-  eventPos(ev) {
-    const r = this.canvas.getBoundingClientRect();
-    return [ev.clientX - r.left, ev.clientY - r.top];
-  }
-
-  /** The obstacle under screen point (sx, sy), with a few pixels of slack for thin ones. */
-  obstacleAt(sx, sy) {
-    const [x, y] = this.view.toWorld(sx, sy);
-    const slack = 6 / this.view.scale;
-    let best = null;
-    let bestD = Infinity;
-    for (const o of this.store.obstacles) {
-      const d = obstacleClearance(o, x, y);
-      if (d <= slack && d < bestD) {
-        best = o;
-        bestD = d;
-      }
-    }
-    return best;
-  }
-
-  draftPointAt(sx, sy) {
-    if (!this.draft) return -1;
-    const pts = this.draft.points;
-    for (let i = pts.length - 1; i >= 0; i--) {
-      const [px, py] = this.view.toScreen(pts[i][0], pts[i][1]);
-      if (Math.hypot(px - sx, py - sy) <= 8) return i;
-    }
-    return -1;
-  }
-
-  /** Index i of the draft leg (point i -> i + 1) within a few pixels of (sx, sy), else -1. */
-  draftLegAt(sx, sy) {
-    if (!this.draft) return -1;
-    const pts = this.draft.points;
-    let best = -1;
-    let bestD = 6;
-    for (let i = 0; i + 1 < pts.length; i++) {
-      const [ax, ay] = this.view.toScreen(pts[i][0], pts[i][1]);
-      const [bx, by] = this.view.toScreen(pts[i + 1][0], pts[i + 1][1]);
-      const len2 = (bx - ax) ** 2 + (by - ay) ** 2;
-      const u = len2 > 0 ? Math.max(0, Math.min(1, ((sx - ax) * (bx - ax) + (sy - ay) * (by - ay)) / len2)) : 0;
-      const d = Math.hypot(sx - (ax + u * (bx - ax)), sy - (ay + u * (by - ay)));
-      if (d < bestD && u > 0 && u < 1) {
-        best = i;
-        bestD = d;
-      }
-    }
-    return best;
-  }
-
-  bindInput() {
-    const c = this.canvas;
-    c.addEventListener("wheel", (ev) => {
-      ev.preventDefault();
-      const [sx, sy] = this.eventPos(ev);
-      this.view.zoomAt(sx, sy, Math.exp(-ev.deltaY * 0.0015));
-      this.takeView();
-      this.dirty = true;
-    }, { passive: false });
-
-    // The view never re-fits itself under the operator's pointer (a click would land elsewhere).
-    c.addEventListener("pointerenter", () => (this.hover = true));
-    c.addEventListener("pointerleave", () => (this.hover = false));
-    c.addEventListener("dblclick", () => {
-      if (this.tool === "prism") this.finishPrism();
-      else this.fit();
-    });
-
-    c.addEventListener("contextmenu", (ev) => {
-      if (this.tool !== "waypoints" || !this.draft) return;
-      ev.preventDefault();
-      const i = this.draftPointAt(...this.eventPos(ev));
-      if (i >= 0) {
-        this.draft.points.splice(i, 1);
-        this.draft.selected = -1;
-        this.hooks.onDraftChange();
-        this.dirty = true;
-      }
-    });
-
-    c.addEventListener("pointerdown", (ev) => {
-      if (ev.button !== 0) return;
-      const [sx, sy] = this.eventPos(ev);
-      c.setPointerCapture(ev.pointerId);
-      const d = { sx, sy, lastX: sx, lastY: sy, moved: false, kind: "pan", target: null };
-      if (this.tool === "select") {
-        const o = this.obstacleAt(sx, sy);
-        if (o) {
-          d.kind = "obstacle";
-          d.target = o;
-          this.moving = { id: o.id, dx: 0, dy: 0 };
-        }
-      } else if (this.tool === "waypoints" && this.draft) {
-        const i = this.draftPointAt(sx, sy);
-        if (i >= 0) {
-          d.kind = "waypoint";
-          d.target = i;
-          this.draft.selected = i;
-          this.hooks.onDraftChange();
-        } else {
-          d.kind = "click";
-        }
-      } else if (this.tool === "obstacle" || this.tool === "prism") {
-        d.kind = "click";
-      }
-      this.drag = d;
-    });
-
-    c.addEventListener("pointermove", (ev) => {
-      const [sx, sy] = this.eventPos(ev);
-      const [wx, wy] = this.view.toWorld(sx, sy);
-      this.hooks.onCursor(wx, wy);
-      const d = this.drag;
-      if (!d) return;
-      if (!d.moved && Math.hypot(sx - d.sx, sy - d.sy) > CLICK_SLOP_PX) {
-        d.moved = true;
-        if (d.kind === "click") d.kind = "pan";
-        c.classList.add("dragging");
-      }
-      if (!d.moved) return;
-      if (d.kind === "pan") {
-        this.view.panBy(sx - d.lastX, sy - d.lastY);
-        this.takeView();
-        if (this.show.follow) {
-          this.show.follow = false;
-          this.hooks.onFollowOff?.();
-        }
-      } else if (d.kind === "obstacle") {
-        const [x0, y0] = this.view.toWorld(d.sx, d.sy);
-        this.moving = { id: d.target.id, dx: wx - x0, dy: wy - y0 };
-      } else if (d.kind === "waypoint") {
-        const p = this.draft.points[d.target];
-        p[0] = wx;
-        p[1] = wy;
-        this.hooks.onDraftChange();
-      }
-      d.lastX = sx;
-      d.lastY = sy;
-      this.dirty = true;
-    });
-
-    const finish = (ev) => {
-      const d = this.drag;
-      this.drag = null;
-      c.classList.remove("dragging");
-      if (!d) return;
-      const [sx, sy] = this.eventPos(ev);
-      const [wx, wy] = this.view.toWorld(sx, sy);
-      if (d.kind === "obstacle") {
-        if (d.moved && this.moving) {
-          this.hooks.onMoveObstacle(d.target, this.moving.dx, this.moving.dy);
-        } else {
-          this.moving = null;
-          this.selectedObstacle = d.target.id;
-          this.hooks.onSelectObstacle(d.target);
-        }
-      } else if (d.kind === "click" && !d.moved && ev.type === "pointerup") {
-        if (this.tool === "obstacle") this.hooks.onAddObstacle(wx, wy);
-        else if (this.tool === "prism" && this.prism) {
-          // a double-click's second click lands on the last corner: not a new one
-          const last = this.prism[this.prism.length - 1];
-          if (!last || Math.hypot(...this.view.toScreen(last[0], last[1]).map((v, k) => v - [sx, sy][k])) > 4) {
-            this.prism.push([wx, wy]);
-            this.hooks.onPrismChange?.(this.prism.length);
-          }
-        }
-        else if (this.tool === "waypoints" && this.draft) {
-          const alt = this.hooks.draftAltitude ? this.hooks.draftAltitude() : 5;
-          // on a leg: insert between its ends (at their altitude); elsewhere: append
-          const leg = this.draftLegAt(sx, sy);
-          const at = leg >= 0 ? leg + 1 : this.draft.points.length;
-          const z = leg >= 0 ? (this.draft.points[leg][2] + this.draft.points[leg + 1][2]) / 2 : -alt;
-          this.draft.points.splice(at, 0, [wx, wy, Number.isFinite(z) ? z : -alt]);
-          this.draft.selected = at;
-          this.hooks.onDraftChange();
-        }
-      } else if (d.kind === "pan" && !d.moved && this.tool === "select") {
-        this.selectedObstacle = null;
-        this.hooks.onSelectObstacle(null);
-      }
-      this.dirty = true;
-    };
-    c.addEventListener("pointerup", finish);
-    c.addEventListener("pointercancel", finish);
   }
 
   // ---- drawing -----------------------------------------------------------------------------
