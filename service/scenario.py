@@ -133,6 +133,10 @@ def scenario_names() -> list[str]:
 
 # ---------------------------------------------------------------------------------------- mpc
 
+# Rejection sampling of the obstacle field gives up after this many tries per cylinder: a field
+# that does not fit by then is too dense for its min_gap (the error says how many fitted).
+PLACEMENT_TRIES_PER_CYLINDER = 200
+
 _SUBTABLES: dict[str, type] = {"limits": Limits, "weights": Weights,
                                "avoidance_params": AvoidanceParams}
 
@@ -304,7 +308,7 @@ def random_cylinders(source: str, table: ObstacleFieldTable,
     """
     count, min_gap = table.count, table.min_gap
     placed: list[tuple[float, float, float]] = []
-    for _ in range(200 * max(count, 1)):
+    for _ in range(PLACEMENT_TRIES_PER_CYLINDER * max(count, 1)):
         if len(placed) == count:
             break
         x, y = rng.uniform(*table.x_range), rng.uniform(*table.y_range)
