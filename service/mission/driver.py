@@ -29,6 +29,7 @@ import numpy as np
 
 from service.config import ServiceConfig
 from service.control.loop import ControlDemand
+from service.mission import pacing
 from service.mission.machine import (
     ACTIVE,
     MissionConflict,
@@ -61,27 +62,6 @@ REENGAGE_RETRY_S = 3.0   # a refused re-engagement is tried again after this (si
 TICK_STALL_S = 1.0       # no tick for this long (simulated s): the mission says so
 REJOIN_S = 20.0          # a re-engaged vehicle flies at join speed this long at most
 DEFAULT_SAFETY = (0.3, 0.2)   # r_drone, margin when no controller settings are given
-# A vehicle found armed above this fraction of the mission altitude at start is already flying:
-# it is not armed again nor climbed from the ground (half way up cannot be a vehicle on the ground
-# with a drifting barometer, and a vehicle that high is past any take-off transient).
-AIRBORNE_FRACTION = 0.5
-# The mode switch is asked this often, MODE_RETRY_S apart, before a vehicle is dropped: the
-# autopilots refuse OFFBOARD/GUIDED until they have seen the setpoint stream, which a lost
-# command or a slow first setpoint can delay by a fraction of a second.
-MODE_ATTEMPTS = 3
-MODE_RETRY_S = 0.5           # simulated s
-# Take-off is done once every vehicle is within 10 % of the altitude: the last metres of a climb
-# approach the setpoint asymptotically, and the formation controller takes the rest. An ArduCopter
-# vehicle (climbing on its own take-off command) joins the setpoint stream at the same height.
-TAKEOFF_REACHED_FRACTION = 0.9
-# How often (simulated s) the driver looks again while it waits on the fleet: a tenth of a
-# second is one control tick, so a phase never ends later than the tick that finished it.
-PHASE_POLL_S = 0.1           # climbing, paused, flying
-READY_POLL_S = 0.2           # vehicles connecting / reporting a position; re-engagement checks
-ARM_RETRY_S = 1.0            # a refused arm is asked again (the autopilot's pre-arm checks)
-# Shut-down: a vehicle more than this high above home (m) counts as still flying even when its
-# landed state is unknown, so it is not disarmed in the air.
-ALOFT_MIN_M = 1.0
 
 
 def governor_rate(formation_error_m: float | None) -> float:
@@ -389,7 +369,7 @@ class MissionDriver(FormationMoves):
                 self._say(f"waiting for vehicle {s}: {w}")
             else:
                 self._say(f"waiting for vehicles: {len(ready)} of {want} connected")
-            await self._sleep_sim(READY_POLL_S)
+            await self._sleep_sim(pacing.READY_POLL_S)
 
     async def _run_start(self) -> None:
         self._started_at = self.now()
@@ -403,7 +383,7 @@ class MissionDriver(FormationMoves):
         sysids = await self._wait_ready()
         self.sysids = sysids
         snap = self.bridge.snapshot()
-        high = AIRBORNE_FRACTION * self.spec.altitude_m
+        high = pacing.AIRBORNE_FRACTION * self.spec.altitude_m
         airborne = {s for s in sysids if -snap[s].position[2] > high and snap[s].armed}
         self._ground_z = {s: float(snap[s].position[2]) for s in sysids if s not in airborne}
         self._hold = {s: tuple(snap[s].position) for s in sysids}
@@ -446,7 +426,7 @@ class MissionDriver(FormationMoves):
     async def _switch_mode(self, sysids: tuple[int, ...]) -> tuple[int, ...]:
         pending = list(sysids)
         outcomes: Mapping[int, Any] = {}
-        for _attempt in range(MODE_ATTEMPTS):
+        for _attempt in range(pacing.MODE_ATTEMPTS):
             outcomes = await self.bridge.for_all("set_offboard", pending)
             for s in pending:
                 if _ok(outcomes.get(s)):
@@ -454,7 +434,7 @@ class MissionDriver(FormationMoves):
             pending = [s for s in pending if not _ok(outcomes.get(s))]
             if not pending:
                 return sysids
-            await self._sleep_sim(MODE_RETRY_S)
+            await self._sleep_sim(pacing.MODE_RETRY_S)
         bad = {s: "mode switch refused: " + _details(outcomes, [s]) for s in pending}
         return self._drop(sysids, bad, len(sysids))
 
@@ -474,7 +454,7 @@ class MissionDriver(FormationMoves):
                 await self.bridge.for_all("disarm", [s for s in pending
                                                      if s not in airborne])
                 return keep
-            await self._sleep_sim(ARM_RETRY_S)
+            await self._sleep_sim(pacing.ARM_RETRY_S)
         return sysids
 
     async def _take_off(self, sysids: tuple[int, ...], airborne: set[int]) -> None:
@@ -500,14 +480,14 @@ class MissionDriver(FormationMoves):
         while True:
             usable_now = self._usable()
             alts = {s: -usable_now[s].position[2] for s in sysids if s in usable_now}
-            joined = {s for s in ardu if alts.get(s, 0.0) >= TAKEOFF_REACHED_FRACTION * alt}
+            joined = {s for s in ardu if alts.get(s, 0.0) >= pacing.TAKEOFF_REACHED_FRACTION * alt}
             self._send = frozenset(s for s in sysids if s not in ardu or s in joined)
-            if alts and all(a >= TAKEOFF_REACHED_FRACTION * alt for a in alts.values()):
+            if alts and all(a >= pacing.TAKEOFF_REACHED_FRACTION * alt for a in alts.values()):
                 return
             if self.now() > deadline:
                 raise MissionFailed(f"takeoff: formation altitude {alt} m not reached in "
                                     f"{self.config.takeoff_timeout_s} s")
-            await self._sleep_sim(PHASE_POLL_S)
+            await self._sleep_sim(pacing.PHASE_POLL_S)
 
     async def _fly(self) -> None:
         assert self.spec is not None
@@ -518,7 +498,7 @@ class MissionDriver(FormationMoves):
         self._send = frozenset(self.sysids)
         plan = await self._join(plan)
         while self.state == S.PAUSED:     # paused while joining: the mission starts on resume
-            await self._sleep_sim(PHASE_POLL_S)
+            await self._sleep_sim(pacing.PHASE_POLL_S)
         if self.state != S.FLYING:
             return
         self.mission_plan = plan
@@ -526,7 +506,7 @@ class MissionDriver(FormationMoves):
         self._set_plan(plan, self.now())
         self._say("flying the mission")
         while True:
-            await self._sleep_sim(PHASE_POLL_S)
+            await self._sleep_sim(pacing.PHASE_POLL_S)
             if self.state == S.PAUSED:
                 continue
             if self.state != S.FLYING:
@@ -561,7 +541,7 @@ class MissionDriver(FormationMoves):
         """Vehicles released while flying are taken back once usable again (policy)."""
         retry: dict[int, float] = {}
         while True:
-            await self._sleep_sim(READY_POLL_S)
+            await self._sleep_sim(pacing.READY_POLL_S)
             if self.state not in (S.FLYING, S.PAUSED, S.HOLDING) or not self.reengage \
                     or self.plan is None:
                 continue
@@ -607,7 +587,7 @@ class MissionDriver(FormationMoves):
         snap = self.bridge.snapshot()
         aloft = [s for s in self.sysids if s in snap and snap[s].armed
                  and (snap[s].landed_state in ("in_air", "takeoff", "landing")
-                      or (getattr(snap[s], "relative_alt", None) or 0.0) > ALOFT_MIN_M)]
+                      or (getattr(snap[s], "relative_alt", None) or 0.0) > pacing.ALOFT_MIN_M)]
         ground = [s for s in self.sysids if s not in aloft]
         if ground:
             await self.bridge.for_all("disarm", ground)
