@@ -28,6 +28,16 @@ from service.mission.spec import MissionSpec, MissionSpecError
 from service.mpc import rotation_from_velocity
 from service.reference import Reference, WaypointReference
 
+# Below this speed (m/s) the reference counts as at rest: its heading, which turns the formation
+# (Eq. 3), is undefined; the first moving sample of HEADING_SAMPLES over the mission sets it.
+MOVING_SPEED_MPS = 0.05
+HEADING_SAMPLES = 50
+# A take-off shorter than this (m) is flown as a hold at the altitude (a two-point climb of no
+# length has no speed profile); otherwise the climb's reference speeds up and slows down at
+# CLIMB_ACCEL_MPS2 (m/s^2), well inside every scenario's a_max so the fleet climbs together.
+CLIMB_MIN_M = 0.05
+CLIMB_ACCEL_MPS2 = 1.0
+
 
 class ShiftedReference:
     """A reference translated by a constant offset (velocity unchanged)."""
@@ -124,9 +134,9 @@ def build_mission_plan(spec: MissionSpec, sysids: tuple[int, ...], positions: np
 
 def _initial_rotation(reference: Reference) -> np.ndarray:
     """Eq. 3 rotation of the formation once the reference starts moving."""
-    t = np.linspace(0.0, max(reference.duration, 1e-6), 50)
+    t = np.linspace(0.0, max(reference.duration, 1e-6), HEADING_SAMPLES)
     _, vel = reference.sample(t)
-    moving = np.flatnonzero(np.linalg.norm(vel, axis=1) > 0.05)
+    moving = np.flatnonzero(np.linalg.norm(vel, axis=1) > MOVING_SPEED_MPS)
     if not len(moving):
         return np.eye(3)
     return rotation_from_velocity(vel[moving[0]])
@@ -156,10 +166,11 @@ def build_takeoff_plan(sysids: tuple[int, ...], positions: np.ndarray, altitude_
     offsets[:, 2] = 0.0
     top = np.array([centroid[0], centroid[1], -altitude_m])
     bottom = np.array([centroid[0], centroid[1], centroid[2]])
-    if abs(top[2] - bottom[2]) < 0.05:
+    if abs(top[2] - bottom[2]) < CLIMB_MIN_M:
         reference = WaypointReference(top[None, :])
     else:
-        reference = WaypointReference(np.stack([bottom, top]), climb_speed, accel=1.0)
+        reference = WaypointReference(np.stack([bottom, top]), climb_speed,
+                                      accel=CLIMB_ACCEL_MPS2)
     return FlightPlan(reference, tuple(sysids), offsets, np.stack([top]), (0.0, 0.0), top)
 
 
