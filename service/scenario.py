@@ -156,6 +156,9 @@ def _mpc_config(source: str, table: MPCTable, overrides: Mapping[str, Any]) -> M
                                 f"unknown avoidance method (known: {', '.join(AVOIDANCE_METHODS)})")
     common = table.given()
     common.pop("tuning", None)
+    if common.get("avoidance", MPCConfig.avoidance) not in AVOIDANCE_METHODS:
+        raise ScenarioError(source, "mpc.avoidance", common["avoidance"],
+                            f"unknown avoidance method (known: {', '.join(AVOIDANCE_METHODS)})")
     method = overrides.get("avoidance") or common.get("avoidance") or MPCConfig.avoidance
     specific = table.tuning[method].given() if method in table.tuning else {}
     kwargs: dict[str, Any] = {**common, **specific}

@@ -18,6 +18,7 @@ from service.schema import (
     Bound,
     Clearance,
     Distance,
+    Down,
     DroneRadius,
     Flag,
     Horizon,
@@ -29,6 +30,7 @@ from service.schema import (
     Number,
     ObstacleRadius,
     ObstacleSpeed,
+    OffsetCoord,
     PenaltyWeight,
     Positive,
     SensingRange,
@@ -42,9 +44,11 @@ from service.simulation.plant import PlantConfig
 
 Count = Annotated[int, Field(strict=True, ge=1)]
 Vec2 = tuple[Number, Number]
-Vec3 = tuple[Number, Number, Number]
+Position = tuple[North, North, Down]           # fleet NED, within the API's bounds
+Offset = tuple[OffsetCoord, OffsetCoord, OffsetCoord]
 Box = tuple[Bound, Bound, Bound]
-Points3 = Annotated[list[Vec3], Field(min_length=1)]
+Positions = Annotated[list[Position], Field(min_length=1)]
+Offsets = Annotated[list[Offset], Field(min_length=1)]
 
 
 class LimitsTable(Table):
@@ -120,7 +124,7 @@ class OffsetsShape(Table):
     """An explicit list of [forward, right, down] offsets."""
 
     shape: Literal["offsets"]
-    offsets: Points3
+    offsets: Offsets
 
 
 class PolygonFormation(PolygonShape):
@@ -144,7 +148,7 @@ class InitialTable(Table):
     """Where the drones start: explicit ``positions``, a ``shape`` about the reference's start
     (the keys of a formation shape), or (neither) on the formation at t = 0; plus jitter."""
 
-    positions: Points3 | None = None
+    positions: Positions | None = None
     jitter_m: NonNegative = 0.0
     shape: Literal["polygon", "grid", "offsets"] | None = None
     count: Count | None = None
@@ -153,19 +157,19 @@ class InitialTable(Table):
     rows: Count | None = None
     cols: Count | None = None
     spacing: NonNegative | None = None
-    offsets: Points3 | None = None
+    offsets: Offsets | None = None
 
 
 # --------------------------------------------------------------------------------- reference
 
 class StaticReferenceTable(Table):
     kind: Literal["static"]
-    position: Vec3
+    position: Position
 
 
 class WaypointsReferenceTable(Table):
     kind: Literal["waypoints"]
-    waypoints: Points3
+    waypoints: Positions
     speed: Number | None = None              # every leg; or
     speeds: list[Number] | None = None       # one per leg
     start_time: NonNegative = 0.0
@@ -198,8 +202,8 @@ ReferenceTable = Annotated[
 class _ObstacleTable(Table):
     id: Text | None = None                   # default: kind + index
     velocity: tuple[ObstacleSpeed, ObstacleSpeed] = (0.0, 0.0)
-    z_min: Number | None = None              # default: unbounded
-    z_max: Number | None = None
+    z_min: Down | None = None                # default: unbounded
+    z_max: Down | None = None
 
 
 class CylinderTable(_ObstacleTable):

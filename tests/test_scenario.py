@@ -242,6 +242,8 @@ penalty_weight = 12.0
         (("[formation]", "[mpc.tuning.explicit]\nmax_iter = true\n[formation]"),
          "mpc.tuning.explicit.max_iter = True: must be an integer"),
         (("[10, 0, -5]]", "[10, 0, 'x']]"), "reference.waypoints[1][2] = 'x': must be a number"),
+        (("[10, 0, -5]]", "[1e6, 0, -5]]"),
+         "reference.waypoints[1][0] = 1000000.0: must be <= 100000"),
         (('shape = "polygon"', 'shape = "ring"'),
          "formation.shape = 'ring': must be one of 'polygon', 'grid', 'offsets'"),
         (("[reference]", "[[obstacles]]\nkind = 'cylinder'\ncenter = [1, 2]\nradius = -1.0\n"
@@ -308,3 +310,13 @@ def test_simulate_reports_a_bad_scenario_in_one_line_with_exit_2(tmp_path: Path,
     path = _write(tmp_path, MINIMAL.replace("count = 3", "count = 0"))
     assert main(["simulate", str(path), "--quiet"]) == 2
     assert capsys.readouterr().err == f"error: {path}: formation.count = 0: must be >= 1\n"
+
+
+def test_an_unknown_avoidance_method_is_named_with_the_known_ones(tmp_path: Path) -> None:
+    from service.mpc import AVOIDANCE_METHODS
+
+    path = _write(tmp_path, MINIMAL + "[mpc]\navoidance = 'teleport'\n")
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(path)
+    assert str(info.value) == (f"{path}: mpc.avoidance = 'teleport': unknown avoidance method "
+                               f"(known: {', '.join(AVOIDANCE_METHODS)})")
