@@ -65,7 +65,7 @@ class ServiceConfigError(ValueError):
             message = f"{source}: {message}"
         super().__init__(message)
         self.key = key
-        self.value = value
+        self.value = shown          # never the secret itself
         self.why = why
         self.source = source
 
