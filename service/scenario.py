@@ -50,6 +50,7 @@ from service.mpc import (
 )
 from service.reference import GaussianReference, Reference, ReferenceError, WaypointReference
 from service.scenario_file import (
+    SHAPE_KEYS,
     CylinderTable,
     GaussianReferenceTable,
     GridShape,
@@ -241,6 +242,10 @@ def _initial_states(source: str, table: InitialTable, raw: Any, spec: FormationS
             raise _invalid(source, exc, shape_keys, "initial") from None
         positions = pos0 + formation_offsets(shape)
     else:
+        given = [k for k in SHAPE_KEYS if k in raw]
+        if given:
+            raise ScenarioError(source, f"initial.{given[0]}", raw[given[0]],
+                                "needs a shape (polygon, grid or offsets)")
         # On the formation as it is oriented once the reference moves (at t = 0 it is at rest and
         # its heading undefined).
         probe = np.array([min(ref.duration, 1.0)])

@@ -8,7 +8,7 @@ fill (tests/test_scenario.py checks that they stay in step).
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import Field
 
@@ -151,13 +151,18 @@ class InitialTable(Table):
     positions: Positions | None = None
     jitter_m: NonNegative = 0.0
     shape: Literal["polygon", "grid", "offsets"] | None = None
-    count: Count | None = None
-    radius: NonNegative | None = None
-    angle_deg: Number | None = None
-    rows: Count | None = None
-    cols: Count | None = None
-    spacing: NonNegative | None = None
-    offsets: Offsets | None = None
+    # The keys of the shape: checked against the shape's model once ``shape`` is known
+    # (scenario._initial_states), so here they are only known names.
+    count: Any = None
+    radius: Any = None
+    angle_deg: Any = None
+    rows: Any = None
+    cols: Any = None
+    spacing: Any = None
+    offsets: Any = None
+
+
+SHAPE_KEYS = ("count", "radius", "angle_deg", "rows", "cols", "spacing", "offsets")
 
 
 # --------------------------------------------------------------------------------- reference

@@ -211,8 +211,10 @@ def describe(exc: ValidationError, data: Any = None) -> Described:
         table = dotted(loc, data)
         key = f"{table}.{ctx['key']}" if table else str(ctx["key"])
         return Described(key, ctx["value"], str(ctx["hint"]), unknown=True, table=table)
-    if err["type"] == "union_tag_invalid":
+    if err["type"] in ("union_tag_invalid", "union_tag_not_found"):
         key = dotted((*loc, ctx.get("discriminator", "kind").strip("'")), data)
+        if err["type"] == "union_tag_not_found":
+            return Described(key, None, "missing required key")
         return Described(key, ctx.get("tag"), _why(err))
     value = err.get("input")
     if err["type"] == "missing":

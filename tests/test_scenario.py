@@ -252,6 +252,12 @@ penalty_weight = 12.0
                          "[reference]"), "initial.rows = 0: must be >= 1"),
         (("[reference]", "[plant]\nsubsteps = 2.5\n[reference]"),
          "plant.substeps = 2.5: must be an integer"),
+        (("[reference]", "[initial]\nshape = 'offsets'\noffsets = [[0, 0, 'x']]\n[reference]"),
+         "initial.offsets[0][2] = 'x': must be a number"),
+        (("[reference]", "[initial]\noffsets = [[0, 0, 0]]\n[reference]"),
+         "initial.offsets = [[0, 0, 0]]: needs a shape (polygon, grid or offsets)"),
+        (("[reference]", "[[obstacles]]\nradius = 3\n[reference]"),
+         "obstacles[0].kind = None: missing required key"),
     ],
 )
 def test_messages_name_the_file_the_dotted_key_and_the_value(tmp_path: Path, edit: tuple,
