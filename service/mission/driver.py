@@ -30,6 +30,7 @@ import numpy as np
 from mavlink_bridge.clock import MONOTONIC, Clock
 from service.config import ServiceConfig
 from service.control.demand import ControlDemand
+from service.mission import pacing
 from service.mission.machine import (
     ACTIVE,
     MissionConflict,
@@ -371,7 +372,7 @@ class MissionDriver(FormationMoves):
                 self._say(f"waiting for vehicle {s}: {w}")
             else:
                 self._say(f"waiting for vehicles: {len(ready)} of {want} connected")
-            await self._sleep_sim(0.2)
+            await self._sleep_sim(pacing.READY_POLL_S)
 
     async def _run_start(self) -> None:
         self._started_at = self.now()
@@ -385,8 +386,8 @@ class MissionDriver(FormationMoves):
         sysids = await self._wait_ready()
         self.sysids = sysids
         snap = self.bridge.snapshot()
-        airborne = {s for s in sysids if -snap[s].position[2] > 0.5 * self.spec.altitude_m
-                    and snap[s].armed}
+        high = pacing.AIRBORNE_FRACTION * self.spec.altitude_m
+        airborne = {s for s in sysids if -snap[s].position[2] > high and snap[s].armed}
         self._ground_z = {s: float(snap[s].position[2]) for s in sysids if s not in airborne}
         self._hold = {s: tuple(snap[s].position) for s in sysids}
         await self._build_controller(sysids)
@@ -428,7 +429,7 @@ class MissionDriver(FormationMoves):
     async def _switch_mode(self, sysids: tuple[int, ...]) -> tuple[int, ...]:
         pending = list(sysids)
         outcomes: Mapping[int, Any] = {}
-        for _attempt in range(3):
+        for _attempt in range(pacing.MODE_ATTEMPTS):
             outcomes = await self.bridge.for_all("set_offboard", pending)
             for s in pending:
                 if _ok(outcomes.get(s)):
@@ -436,7 +437,7 @@ class MissionDriver(FormationMoves):
             pending = [s for s in pending if not _ok(outcomes.get(s))]
             if not pending:
                 return sysids
-            await self._sleep_sim(0.5)
+            await self._sleep_sim(pacing.MODE_RETRY_S)
         bad = {s: "mode switch refused: " + _details(outcomes, [s]) for s in pending}
         return self._drop(sysids, bad, len(sysids))
 
@@ -456,7 +457,7 @@ class MissionDriver(FormationMoves):
                 await self.bridge.for_all("disarm", [s for s in pending
                                                      if s not in airborne])
                 return keep
-            await self._sleep_sim(1.0)
+            await self._sleep_sim(pacing.ARM_RETRY_S)
         return sysids
 
     async def _take_off(self, sysids: tuple[int, ...], airborne: set[int]) -> None:
@@ -482,14 +483,14 @@ class MissionDriver(FormationMoves):
         while True:
             usable_now = self._usable()
             alts = {s: -usable_now[s].position[2] for s in sysids if s in usable_now}
-            joined = {s for s in ardu if alts.get(s, 0.0) >= 0.9 * alt}
+            joined = {s for s in ardu if alts.get(s, 0.0) >= pacing.TAKEOFF_REACHED_FRACTION * alt}
             self._send = frozenset(s for s in sysids if s not in ardu or s in joined)
-            if alts and all(a >= 0.9 * alt for a in alts.values()):
+            if alts and all(a >= pacing.TAKEOFF_REACHED_FRACTION * alt for a in alts.values()):
                 return
             if self.now() > deadline:
                 raise MissionFailed(f"takeoff: formation altitude {alt} m not reached in "
                                     f"{self.config.takeoff_timeout_s} s")
-            await self._sleep_sim(0.1)
+            await self._sleep_sim(pacing.PHASE_POLL_S)
 
     async def _fly(self) -> None:
         assert self.spec is not None
@@ -500,7 +501,7 @@ class MissionDriver(FormationMoves):
         self._send = frozenset(self.sysids)
         plan = await self._join(plan)
         while self.state == S.PAUSED:     # paused while joining: the mission starts on resume
-            await self._sleep_sim(0.1)
+            await self._sleep_sim(pacing.PHASE_POLL_S)
         if self.state != S.FLYING:
             return
         self.mission_plan = plan
@@ -508,7 +509,7 @@ class MissionDriver(FormationMoves):
         self._set_plan(plan, self.now())
         self._say("flying the mission")
         while True:
-            await self._sleep_sim(0.1)
+            await self._sleep_sim(pacing.PHASE_POLL_S)
             if self.state == S.PAUSED:
                 continue
             if self.state != S.FLYING:
@@ -543,7 +544,7 @@ class MissionDriver(FormationMoves):
         """Vehicles released while flying are taken back once usable again (policy)."""
         retry: dict[int, float] = {}
         while True:
-            await self._sleep_sim(0.2)
+            await self._sleep_sim(pacing.READY_POLL_S)
             if self.state not in (S.FLYING, S.PAUSED, S.HOLDING) or not self.reengage \
                     or self.plan is None:
                 continue
@@ -589,7 +590,7 @@ class MissionDriver(FormationMoves):
         snap = self.bridge.snapshot()
         aloft = [s for s in self.sysids if s in snap and snap[s].armed
                  and (snap[s].landed_state in ("in_air", "takeoff", "landing")
-                      or (getattr(snap[s], "relative_alt", None) or 0.0) > 1.0)]
+                      or (getattr(snap[s], "relative_alt", None) or 0.0) > pacing.ALOFT_MIN_M)]
         ground = [s for s in self.sysids if s not in aloft]
         if ground:
             await self.bridge.for_all("disarm", ground)
