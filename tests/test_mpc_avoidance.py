@@ -17,6 +17,7 @@ from service.mpc import (
     get_method,
 )
 from service.mpc.avoidance.base import AvoidanceMethod
+from service.mpc.avoidance.registry import register, registered
 
 SUBSTEPS = 20  # plant samples per tick (exact under the piecewise-constant input)
 R_DRONE = AvoidanceParams().r_drone
@@ -126,6 +127,26 @@ def test_registry():
         get_method("potential-field")
     with pytest.raises(ConfigError, match="avoidance"):
         MPCConfig(avoidance="potential-field")
+    # Every name a config accepts has registered itself (by decorator), and only those.
+    assert sorted(registered()) == sorted(AVOIDANCE_METHODS)
+
+
+def test_registry_refuses_a_method_under_an_unknown_or_taken_name():
+    class Stray(AvoidanceMethod):
+        name = "potential-field"
+
+        def solve(self, tick):
+            raise AssertionError("never solved")
+
+    with pytest.raises(TypeError, match="potential-field"):
+        register(Stray)
+
+    class Second(Stray):
+        name = "polyhedral"
+
+    with pytest.raises(TypeError, match="two avoidance methods named 'polyhedral'"):
+        register(Second)
+    assert get_method("polyhedral").__name__ == "PolyhedralAvoidance"
 
 
 @pytest.mark.parametrize("method", ["explicit", "log-barrier"])

@@ -4,7 +4,8 @@ import numpy as np
 import pytest
 
 from service.mpc import ConfigError, FormationMPC, FormationSpec, MPCConfig, double_integrator
-from service.mpc.model import fleet_matrices, validate_model
+from service.mpc.fallback import shifted_plan
+from service.mpc.model import fleet_matrices, rollout, shift_inputs, validate_model
 
 
 @pytest.mark.parametrize("dt", [1.0, 0.1])
@@ -81,3 +82,35 @@ def test_paper_time_step_one_second_solves():
     # Moves toward the target within the acceleration box.
     assert res.x[-1, 0, 0] > 3.0
     assert np.max(np.abs(res.u)) <= cfg.limits.a_max + 1e-9
+
+
+def test_rollout_steps_the_given_model_and_shift_holds_the_last_input():
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(6, 6)) * 0.3, rng.normal(size=(6, 3))
+    x0, u = rng.normal(size=(2, 6)), rng.normal(size=(4, 2, 3))
+    x = rollout(a, b, x0, u)
+    assert x.shape == (5, 2, 6)
+    np.testing.assert_array_equal(x[0], x0)
+    for s in range(4):
+        for i in range(2):
+            np.testing.assert_allclose(x[s + 1, i], a @ x[s, i] + b @ u[s, i], rtol=1e-12)
+    shifted = shift_inputs(u)
+    np.testing.assert_array_equal(shifted[:3], u[1:])
+    np.testing.assert_array_equal(shifted[3], u[3])
+
+
+def test_a_shifted_plan_of_a_custom_model_stays_on_that_model():
+    """shifted_plan re-predicts the last step with the (A, B) that made the plan, not Eq. 1."""
+    dt = 0.1
+    a, b = double_integrator(dt)
+    a = a.copy()
+    a[3:, 3:] *= 1.0 - 0.5 * dt  # linear drag 0.5 1/s
+    cfg = MPCConfig(dt=dt, horizon=10, control_horizon=5)
+    mpc = FormationMPC(cfg, FormationSpec(offsets=np.zeros((1, 3))), model=(a, b))
+    x0 = np.array([[0.0, 0.0, -5.0, 1.0, 0.0, 0.0]])
+    res = mpc.solve(x0, np.zeros((1, 3)), np.tile([2.0, 0.0, -5.0], (11, 1)), np.zeros((11, 3)))
+    assert res.success, res.status
+    shifted = shifted_plan(res)
+    assert shifted is not None and shifted.age == 1
+    np.testing.assert_allclose(shifted.x[:-1], res.x[1:], atol=1e-12)
+    np.testing.assert_allclose(shifted.x[-1, 0], a @ res.x[-1, 0] + b @ res.u[-1, 0], atol=1e-12)

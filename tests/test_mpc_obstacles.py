@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from service.mpc import Cylinder, ObstacleError, Prism, at_time, clearance, sensed
-from service.mpc.obstacles import separating_halfspaces
+from service.mpc.obstacles import separating_halfspaces, to_segments
 
 
 def test_prism_vertices_any_order_become_a_ccw_hull():
@@ -86,3 +86,14 @@ def test_separating_halfspaces_keep_the_obstacle_out():
 def test_bad_cylinders_are_rejected(kwargs):
     with pytest.raises(ObstacleError):
         Cylinder("bad", (0.0, 0.0), **kwargs)
+
+
+def test_to_segments_gives_the_offset_from_the_closest_point_of_each_segment():
+    starts = np.array([[0.0, 0.0], [2.0, 0.0], [5.0, 5.0]])
+    vectors = np.array([[2.0, 0.0], [0.0, 2.0], [0.0, 0.0]])  # the last one is a point
+    points = np.array([[1.0, 1.0], [-1.0, 0.0], [3.0, 3.0]])
+    d = to_segments(points, starts, vectors)
+    assert d.shape == (3, 3, 2)
+    np.testing.assert_allclose(d[0], [[0.0, 1.0], [-1.0, 0.0], [-4.0, -4.0]])  # interior
+    np.testing.assert_allclose(d[1, 0], [-1.0, 0.0])  # beyond the start: the start
+    np.testing.assert_allclose(d[2, 1], [1.0, 1.0])  # beyond the end: the end

@@ -31,6 +31,7 @@ from dataclasses import replace
 import numpy as np
 
 from service.mpc import Cylinder, Prism, clearance
+from service.mpc.obstacles import to_segments
 
 EPS_M = 0.05           # the recovered obstacle keeps the drone this much beyond r_drone + margin
 MIN_RADIUS_M = 0.05
@@ -56,13 +57,8 @@ def _cut_cylinder(obs: Cylinder, p: np.ndarray, need: float) -> Cylinder | None:
 
 
 def _nearest_on_polygon(verts: np.ndarray, p: np.ndarray) -> np.ndarray:
-    a = verts
-    b = np.roll(verts, -1, axis=0)
-    ab = b - a
-    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab),
-                                                                  1e-18), 0.0, 1.0)
-    q = a + t[:, None] * ab
-    return q[int(np.argmin(np.linalg.norm(q - p, axis=1)))]
+    d = to_segments(p[None], verts, np.roll(verts, -1, axis=0) - verts)[0]
+    return p - d[int(np.argmin(np.linalg.norm(d, axis=1)))]
 
 
 def _clip_halfplane(verts: np.ndarray, n: np.ndarray, offset: float) -> np.ndarray:

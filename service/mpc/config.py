@@ -7,9 +7,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 from .errors import ConfigError
+
+#: The avoidance methods of Section II-D by name; each is implemented in service.mpc.avoidance,
+#: registered under the same name (the registry refuses any other).
+AvoidanceName = Literal["explicit", "penalty-linear", "log-barrier", "polyhedral"]
+AVOIDANCE_METHODS: tuple[str, ...] = get_args(AvoidanceName)
 
 _INF = math.inf
 #: Default solve budget: this fraction of dt, minus BUDGET_MARGIN_S for what the caller does
@@ -163,9 +168,6 @@ class MPCConfig:
             raise ConfigError(
                 f"MPCConfig.formation must be 'virtual' or 'consensus', got {self.formation!r}"
             )
-        # Imported here: the registry imports the methods, which import this module.
-        from .avoidance import AVOIDANCE_METHODS
-
         if self.avoidance not in AVOIDANCE_METHODS:
             raise ConfigError(
                 f"MPCConfig.avoidance {self.avoidance!r} is unknown; known methods: "

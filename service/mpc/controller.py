@@ -17,15 +17,13 @@ from .errors import ConfigError, ObstacleError
 from .fallback import braking_plan
 from .formation import FormationSpec, desired_states, relative_targets, rotations_along
 from .layout import Layout
-from .model import double_integrator, validate_model
+from .model import double_integrator, rollout, shift_inputs, validate_model
 from .obstacles import Cylinder, Obstacle, Prism, clearance
 from .problem import MethodOutput, Problem, Tick
 from .reach import reachable_obstacles, reachable_pairs
 from .result import MPCResult
 from .terminal import stage_weights, terminal_weight
 
-#: Clearance (m) below which a plan counts as touching an obstacle or another drone.
-CONTACT_TOL = 1e-3
 #: A plan from a solve cut short by its time budget is used only if it keeps this fraction of
 #: the margin (hard methods) and stays within this fraction above v_max: the solver did not
 #: certify it, so the controller checks it.
@@ -169,7 +167,7 @@ class FormationMPC:
         self._hold = rots[min(1, k)]
 
         guess_u, from_solution = self._guess(warm)
-        guess_x = _propagate(self.problem, x0, guess_u)
+        guess_x = self.problem.plan_states(x0, guess_u)
         return Tick(
             x0=x0, u_prev=u_prev, xd=xd, drel=drel, obstacles=known,
             obstacle_pairs=reachable_obstacles(x0, known, cfg, clearances=cl0[:, seen]),
@@ -204,12 +202,12 @@ class FormationMPC:
     def _finish(self, tick: Tick, out: MethodOutput, t_start: float) -> MPCResult:
         cfg = self.config
         prob = self.problem
-        ok = bool(out.ok) and np.all(np.isfinite(out.u_blocks))
+        ok = bool(out.ok) and bool(np.all(np.isfinite(out.u_blocks)))
         status = out.status
         if ok:
             blocks = project_inputs(out.u_blocks, tick.u_prev, cfg.limits, cfg.dt)
             u = blocks[prob.layout.hold]
-            x = _propagate(prob, tick.x0, blocks)
+            x = prob.plan_states(tick.x0, blocks)
             ok = bool(np.all(np.isfinite(x)))
             if not ok:
                 status = f"{status}; non-finite plan"
@@ -217,8 +215,7 @@ class FormationMPC:
         truncated = bool(out.truncated)
         if ok:
             min_cl, min_sep = self._plan_clearance(tick, x)
-            touching = min(min_cl, min_sep) <= (0.0 if self.method.name == "log-barrier"
-                                                else -CONTACT_TOL)
+            touching = min(min_cl, min_sep) <= self.method.contact_clearance_m
             if truncated:
                 ok, status = self._check_truncated(x, min(min_cl, min_sep), status)
                 touching = touching and ok
@@ -243,7 +240,7 @@ class FormationMPC:
             solve_time_s=elapsed, build_time_s=out.build_time_s, iterations=int(out.iterations),
             n_obstacle_terms=int(out.n_obstacle_terms), n_pair_terms=int(out.n_pair_terms),
             slack=float(out.slack), min_clearance_m=min_cl, min_separation_m=min_sep, dt=cfg.dt,
-            age=age, truncated=truncated,
+            age=age, truncated=truncated, model=(prob.a, prob.b),
         )
 
     def _check_truncated(self, x: np.ndarray, clearance_m: float,
@@ -274,7 +271,7 @@ class FormationMPC:
         k = self.config.horizon
         v_max = self.config.limits.v_max
         if prev is not None and np.all(np.isfinite(prev.u)) and prev.age + 1 < k:
-            u = np.concatenate([prev.u[1:], prev.u[-1:]], axis=0)
+            u = shift_inputs(prev.u)
             x = self._propagate_full(tick.x0, u)
             if (np.all(np.isfinite(x)) and np.max(np.abs(x[1:, :, 3:])) <= v_max + 1e-6
                     and min(self._plan_clearance(tick, x)) > 0.0):
@@ -286,11 +283,7 @@ class FormationMPC:
         return u, x, "braking", 0
 
     def _propagate_full(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
-        x = np.empty((u.shape[0] + 1, *x0.shape))
-        x[0] = x0
-        for s in range(u.shape[0]):
-            x[s + 1] = x[s] @ self.problem.a.T + u[s] @ self.problem.b.T
-        return x
+        return rollout(self.problem.a, self.problem.b, x0, u)
 
     def _plan_clearance(self, tick: Tick, x: np.ndarray) -> tuple[float, float]:
         """Smallest obstacle clearance and pair separation of the plan ``x`` over steps 1..,
@@ -326,16 +319,6 @@ def project_inputs(blocks: np.ndarray, u_prev: np.ndarray, limits: Limits,
     return out
 
 
-def _propagate(problem: Problem, x0: np.ndarray, blocks: np.ndarray) -> np.ndarray:
-    lay = problem.layout
-    x = np.empty((lay.k + 1, *x0.shape))
-    x[0] = x0
-    at, bt = problem.a.T, problem.b.T
-    for s in range(lay.k):
-        x[s + 1] = x[s] @ at + blocks[lay.hold[s]] @ bt
-    return x
-
-
 def solve_inputs(n: int, k: int, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
                  ref_vel: np.ndarray, obstacles: Sequence[Obstacle],
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, tuple[Obstacle, ...]]:
@@ -363,7 +346,7 @@ def shifted_plan(source: MPCResult | None, k: int, n: int) -> np.ndarray | None:
         raise ConfigError(f"warm.u must be (K, N, 3) = ({k}, {n}, 3), got {u.shape}")
     if not np.all(np.isfinite(u)):
         return None
-    return np.concatenate([u[1:], u[-1:]], axis=0)
+    return shift_inputs(u)
 
 
 def plan_clearance(x: np.ndarray, obstacle_pairs: Sequence[tuple[int, int]],

@@ -57,8 +57,10 @@ class TrackingCost:
                 d6 = np.zeros((*drel.shape[:2], 6))
                 d6[..., :3] = drel
                 qd = 4.0 * d6[1:] @ self.q.T  # (K, E, 6)
-                np.add.at(gx, (slice(None), self.edges[:, 1]), -qd)
-                np.add.at(gx, (slice(None), self.edges[:, 0]), qd)
+                # Per-vehicle view (N, K, 6): np.add.at sums the edges sharing a vehicle.
+                per_vehicle = gx.swapaxes(0, 1)
+                np.add.at(per_vehicle, self.edges[:, 1], -qd.swapaxes(0, 1))
+                np.add.at(per_vehicle, self.edges[:, 0], qd.swapaxes(0, 1))
         else:
             gx[:-1] -= 2.0 * xd[1:-1] @ self.q.T
         gx[-1] -= 2.0 * xd[-1] @ self.w.T
@@ -84,4 +86,4 @@ class TrackingCost:
             return np.zeros(x.shape[0])
         rho = x[:, self.edges[:, 1]] - x[:, self.edges[:, 0]]
         rho[..., :3] -= drel
-        return 2.0 * np.einsum("sei,ij,sej->s", rho, self.q, rho)
+        return np.asarray(2.0 * np.einsum("sei,ij,sej->s", rho, self.q, rho))

@@ -7,6 +7,8 @@ import dataclasses
 import numpy as np
 
 from .config import Limits
+from .model import double_integrator, rollout, shift_inputs
+from .result import MPCResult
 
 
 def _step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
@@ -17,7 +19,7 @@ def _step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
     return out
 
 
-def shifted_plan(result, dt: float | None = None):
+def shifted_plan(result: MPCResult, dt: float | None = None) -> MPCResult | None:
     """The plan of ``result`` advanced by one step: inputs u[1:], last input repeated, states
     re-propagated from x[1] with the double integrator of Eq. 1 (time step from the result, or
     inferred from the plan, unless ``dt`` is given). None when the plan is exhausted: it has been
@@ -30,12 +32,10 @@ def shifted_plan(result, dt: float | None = None):
     if u.shape[0] <= 1 or x.shape[0] < 2 or age + 1 >= u.shape[0]:
         return None
     if dt is None:
-        dt = result.dt if getattr(result, "dt", None) else _infer_dt(x, u)
-    new_u = np.concatenate([u[1:], u[-1:]], axis=0)
-    new_x = np.empty_like(x)
-    new_x[0] = x[1]
-    for s in range(new_u.shape[0]):
-        new_x[s + 1] = _step(new_x[s], new_u[s], dt)
+        dt = result.dt or _infer_dt(x, u)
+    new_u = shift_inputs(u)
+    a, b = getattr(result, "model", None) or double_integrator(dt)
+    new_x = rollout(a, b, x[1], new_u)
     if not (np.all(np.isfinite(new_u)) and np.all(np.isfinite(new_x))):
         return None
     return dataclasses.replace(result, u=new_u, x=new_x, status=f"shifted: {result.status}",

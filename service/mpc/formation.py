@@ -75,7 +75,7 @@ class FormationSpec:
         i, j = np.array(self.edges).T
         if self.relative is not None:
             return np.array(self.relative[i, j])
-        return self.offsets[j] - self.offsets[i]
+        return np.asarray(self.offsets[j] - self.offsets[i])
 
 
 def default_edges(n: int) -> tuple[tuple[int, int], ...]:
@@ -157,7 +157,7 @@ def _rotation(psi: float, gamma: float) -> np.ndarray:
     cg, sg = math.cos(gamma), math.sin(gamma)
     yaw = np.array([[cp, -sp, 0.0], [sp, cp, 0.0], [0.0, 0.0, 1.0]])
     pitch = np.array([[cg, 0.0, sg], [0.0, 1.0, 0.0], [-sg, 0.0, cg]])
-    return yaw @ pitch
+    return np.asarray(yaw @ pitch)
 
 
 def rotations_along(ref_vel: np.ndarray, hold: np.ndarray | None = None) -> np.ndarray:
@@ -252,4 +252,4 @@ def relative_targets(spec: FormationSpec, ref_vel: np.ndarray,
     """D_ij(s) of Eq. 7 in NED per step and edge, (T, E, 3): the body-frame D rotated by Eq. 3."""
     rots = rotations_along(np.asarray(ref_vel, dtype=float), hold) if rotations is None \
         else rotations
-    return np.einsum("tab,eb->tea", rots, spec.edge_relative())
+    return np.asarray(np.einsum("tab,eb->tea", rots, spec.edge_relative()))

@@ -46,3 +46,20 @@ def fleet_matrices(n: int, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np
         raise ConfigError(f"the fleet needs at least one vehicle, got n = {n}")
     a, b = validate_model(a, b)
     return np.kron(np.eye(n), a), np.kron(np.eye(n), b)
+
+
+def rollout(a: np.ndarray, b: np.ndarray, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """States (S + 1, N, 6) of the per-vehicle model x+ = A x + B u from ``x0`` (N, 6) under
+    inputs ``u`` (S, N, 3); row 0 is x0. The one roll-out of the core: plans, warm starts,
+    checks and shifted fallback plans all predict with it, so any (A, B) is honoured alike."""
+    x = np.empty((u.shape[0] + 1, *np.shape(x0)))
+    x[0] = x0
+    at, bt = a.T, b.T
+    for s in range(u.shape[0]):
+        x[s + 1] = x[s] @ at + u[s] @ bt
+    return x
+
+
+def shift_inputs(u: np.ndarray) -> np.ndarray:
+    """The input sequence (S, ...) advanced one step: u[1:], the last input held once more."""
+    return np.concatenate([u[1:], u[-1:]], axis=0)

@@ -28,7 +28,7 @@ def _check_common(kind: str, oid: str, velocity: tuple[float, float], z_min: flo
         raise ObstacleError(f"{kind} {oid!r}: velocity must be two finite numbers: {velocity!r}")
     if math.isnan(z_min) or math.isnan(z_max) or z_min >= z_max:
         raise ObstacleError(f"{kind} {oid!r}: need z_min < z_max, got {z_min} and {z_max}")
-    return vel  # type: ignore[return-value]
+    return vel[0], vel[1]
 
 
 @dataclass(frozen=True)
@@ -93,12 +93,11 @@ class Prism:
         return self._edge_data
 
     @functools.cached_property
-    def _segments(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Boundary segments a -> a + ab as (1, E, 2) starts, (1, E, 2) vectors and (1, E)
-        squared lengths (cached like ``_edge_data``)."""
+    def _segments(self) -> tuple[np.ndarray, np.ndarray]:
+        """Boundary segments a -> a + ab as (E, 2) starts and (E, 2) vectors (cached like
+        ``_edge_data``)."""
         v = np.array(self.vertices)
-        ab = (np.roll(v, -1, axis=0) - v)[None]
-        return v[None], ab, np.einsum("pea,pea->pe", ab, ab)
+        return v, np.roll(v, -1, axis=0) - v
 
     @functools.cached_property
     def _edge_data(self) -> tuple[np.ndarray, np.ndarray]:
@@ -144,7 +143,7 @@ def _on_hull_boundary(points: np.ndarray, hull: np.ndarray) -> np.ndarray:
     d = np.roll(hull, -1, axis=0) - hull
     normals = np.stack([d[:, 1], -d[:, 0]], axis=1) / np.linalg.norm(d, axis=1)[:, None]
     gaps = np.einsum("ea,pa->pe", normals, points) - np.einsum("ea,ea->e", normals, hull)[None]
-    return np.max(gaps, axis=1) >= -1e-7
+    return np.asarray(np.max(gaps, axis=1) >= -1e-7)
 
 
 def at_time(obstacle: Obstacle, t: float) -> Obstacle:
@@ -158,21 +157,30 @@ def at_time(obstacle: Obstacle, t: float) -> Obstacle:
     return replace(obstacle, vertices=tuple((x + vx * t, y + vy * t) for x, y in obstacle.vertices))
 
 
+def to_segments(points: np.ndarray, starts: np.ndarray, vectors: np.ndarray) -> np.ndarray:
+    """Offsets (P, E, 2) from the closest point of each segment a -> a + ab (starts, vectors
+    (E, 2)) to each point (P, 2): ``points[:, None] - closest``. The one closest-point-on-segment
+    of the project; a degenerate segment (a point) is its start."""
+    ap = points[:, None, :] - starts[None]
+    ab2 = np.maximum(np.einsum("ea,ea->e", vectors, vectors), 1e-18)
+    t = np.clip(np.einsum("pea,ea->pe", ap, vectors) / ab2, 0.0, 1.0)
+    return np.asarray(ap - t[..., None] * vectors[None])
+
+
 def horizontal_distance(obstacle: Obstacle, p: np.ndarray) -> np.ndarray:
     """Signed horizontal distance of points (..., >=2) to the footprint's boundary (< 0 inside)."""
     pts = np.asarray(p, dtype=float)[..., :2]
     if isinstance(obstacle, Cylinder):
-        return np.linalg.norm(pts - np.array(obstacle.center), axis=-1) - obstacle.radius
-    a, ab, ab2 = obstacle._segments
+        return np.asarray(np.linalg.norm(pts - np.array(obstacle.center), axis=-1)
+                          - obstacle.radius)
+    a, ab = obstacle._segments
     normals, offsets = obstacle.edges()
     flat = pts.reshape(-1, 2)
     gaps = flat @ normals.T - offsets[None]
     inside = np.max(gaps, axis=1)
-    ap = flat[:, None, :] - a
-    tpar = np.clip(np.einsum("pea,pea->pe", ap, ab) / ab2, 0.0, 1.0)
-    seg = np.linalg.norm(ap - tpar[..., None] * ab, axis=-1).min(axis=1)
+    seg = np.linalg.norm(to_segments(flat, a, ab), axis=-1).min(axis=1)
     out = np.where(inside <= 0.0, inside, seg)
-    return out.reshape(pts.shape[:-1])
+    return np.asarray(out.reshape(pts.shape[:-1]))
 
 
 def clearance(obstacle: Obstacle, p: np.ndarray) -> np.ndarray:
@@ -188,7 +196,7 @@ def clearance(obstacle: Obstacle, p: np.ndarray) -> np.ndarray:
     z = pts[..., 2]
     v = np.maximum(obstacle.z_min - z, z - obstacle.z_max)
     outside = np.hypot(np.maximum(h, 0.0), np.maximum(v, 0.0))
-    return np.where((h <= 0.0) & (v <= 0.0), np.maximum(h, v), outside)
+    return np.asarray(np.where((h <= 0.0) & (v <= 0.0), np.maximum(h, v), outside))
 
 
 def sensed(obstacles: Iterable[Obstacle], positions: np.ndarray,
@@ -219,16 +227,12 @@ def separating_halfspaces(obstacle: Obstacle, p: np.ndarray) -> tuple[np.ndarray
         normals[~safe, 0] = 1.0
         offsets = normals[:, :2] @ c + obstacle.radius
     else:
-        v = np.array(obstacle.vertices)
+        v, ab = obstacle._segments
         en, eb = obstacle.edges()
         gaps = pts[:, :2] @ en.T - eb[None]
         inside = np.max(gaps, axis=1) <= 0.0
         # Closest point on the boundary for points outside.
-        a = v[None]
-        ab = (np.roll(v, -1, axis=0) - v)[None]
-        ap = pts[:, None, :2] - a
-        tpar = np.clip(np.einsum("pea,pea->pe", ap, ab) / np.einsum("pea,pea->pe", ab, ab), 0, 1)
-        diff = ap - tpar[..., None] * ab
+        diff = to_segments(pts[:, :2], v, ab)
         dist = np.linalg.norm(diff, axis=-1)
         k = np.argmin(dist, axis=1)
         closest = diff[np.arange(n_pts), k]

@@ -10,6 +10,7 @@ import numpy as np
 from .config import MPCConfig
 from .cost import TrackingCost
 from .layout import Layout
+from .model import rollout
 from .obstacles import Obstacle
 
 
@@ -26,6 +27,11 @@ class Problem:
     @property
     def n(self) -> int:
         return self.layout.n
+
+    def plan_states(self, x0: np.ndarray, u_blocks: np.ndarray) -> np.ndarray:
+        """States (K + 1, N, 6) from ``x0`` of input blocks (C, N, 3), block min(s, C - 1)
+        applied at step s."""
+        return rollout(self.a, self.b, x0, u_blocks[self.layout.hold])
 
 
 @dataclass(frozen=True, eq=False)

@@ -24,7 +24,8 @@ def reach_distances(x0: np.ndarray, config: MPCConfig) -> np.ndarray:
     lim = config.limits
     speed = np.linalg.norm(x0[:, 3:6], axis=1)
     root3 = math.sqrt(3.0)
-    return np.minimum(root3 * lim.v_max * t, speed * t + 0.5 * root3 * lim.a_max * t * t)
+    return np.asarray(np.minimum(root3 * lim.v_max * t,
+                                 speed * t + 0.5 * root3 * lim.a_max * t * t))
 
 
 def reachable_pairs(x0: np.ndarray, config: MPCConfig) -> tuple[tuple[int, int], ...]:

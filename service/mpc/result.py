@@ -52,6 +52,9 @@ class MPCResult:
     #: Distributed controller: vehicles whose solve failed and whose rows of ``u`` / ``x`` are
     #: their own braking fallback. The plan is still the one to fly (see :meth:`flyable`).
     braked: tuple[int, ...] = ()
+    #: The per-vehicle (A, B) that predicted ``x`` (None: the double integrator of Eq. 1 with
+    #: ``dt``), so that a shifted plan is re-predicted with the same model.
+    model: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def horizon(self) -> int:
@@ -69,4 +72,4 @@ class MPCResult:
 
     def first_input(self) -> np.ndarray:
         """The input to apply now, (N, 3)."""
-        return self.u[0].copy()
+        return np.array(self.u[0], dtype=float)

@@ -19,6 +19,9 @@ class AvoidanceMethod(ABC):
     #: True when avoidance rows are hard constraints (a solved plan is collision-free up to the
     #: method's slack / tolerance); False for the penalty methods.
     hard: ClassVar[bool] = True
+    #: A checked plan whose clearance minus the drone radii (m) is at or below this touches an
+    #: obstacle or drone (a failure for a hard method): solver tolerance allows a millimetre.
+    contact_clearance_m: ClassVar[float] = -1e-3
 
     def __init__(self, problem: Problem) -> None:
         self.problem = problem

@@ -9,15 +9,26 @@ inside the trust region (selection.py).
 
 from __future__ import annotations
 
+import casadi as ca
+
+from ..config import AvoidanceParams
 from ..problem import Tick
-from .nlp import PAIR_HYSTERESIS, NLPAvoidance, Selection
-from .selection import close_pairs, select, trust_radii
+from .nlp import NLPAvoidance, Selection
+from .registry import register
+from .selection import PAIR_HYSTERESIS, close_pairs, select, trust_radii
 
 
+@register
 class ExplicitAvoidance(NLPAvoidance):
     name = "explicit"
     hard = True
-    kind = "constraint"
+    rows = True
+
+    def obstacle_term(self, sd: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
+        return sd - (ap.r_drone + ap.margin)
+
+    def pair_term(self, dist2: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
+        return dist2 - (2.0 * ap.r_drone + ap.margin) ** 2
 
     def select(self, tick: Tick) -> Selection:
         _, combos, pairs, lbx, ubx = select(self.problem, tick)

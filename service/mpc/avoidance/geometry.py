@@ -50,9 +50,10 @@ def support(obstacle: Obstacle, normals: np.ndarray, times: np.ndarray) -> np.nd
     shift = np.outer(times, obstacle.velocity)
     if isinstance(obstacle, Cylinder):
         c = np.array(obstacle.center)[None] + shift
-        return np.einsum("pa,pa->p", normals[:, :2], c) + obstacle.radius
+        return np.asarray(np.einsum("pa,pa->p", normals[:, :2], c) + obstacle.radius)
     v = np.array(obstacle.vertices)
-    return np.max(normals[:, :2] @ v.T, axis=1) + np.einsum("pa,pa->p", normals[:, :2], shift)
+    return np.asarray(np.max(normals[:, :2] @ v.T, axis=1)
+                      + np.einsum("pa,pa->p", normals[:, :2], shift))
 
 
 def pair_normals(pi: np.ndarray, pj: np.ndarray, fallback: np.ndarray) -> np.ndarray:
@@ -66,7 +67,7 @@ def pair_normals(pi: np.ndarray, pj: np.ndarray, fallback: np.ndarray) -> np.nda
         still = norm < 1e-6
         d[still] = np.array([1.0, 0.0, 0.0])
         norm[still] = 1.0
-    return d / norm[:, None]
+    return np.asarray(d / norm[:, None])
 
 
 def predicted_clearance(obstacle: Obstacle, points: np.ndarray, times: np.ndarray) -> np.ndarray:

@@ -17,14 +17,18 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections.abc import Callable
 
+import casadi as ca
 import numpy as np
 
+from ..config import AvoidanceParams
 from ..fallback import braking_plan
 from ..problem import Problem, Tick
 from .base import AvoidanceMethod
-from .nlp import PAIR_HYSTERESIS, NLPAvoidance, Selection, min_l
-from .selection import close_pairs, select, trust_radii
+from .nlp import EPS, NLPAvoidance, Selection, min_l
+from .registry import register
+from .selection import PAIR_HYSTERESIS, close_pairs, select, trust_radii
 
 #: Smallest l (m) an initial guess must keep to count as strictly feasible.
 REPAIR_GAP = 1e-3
@@ -34,10 +38,13 @@ REPAIR_MARGIN = 0.15
 REPAIR_SHARE = 0.3
 
 
+@register
 class LogBarrierAvoidance(NLPAvoidance):
     name = "log-barrier"
     hard = True
-    kind = "barrier"
+    rows = False
+    #: Eq. 10 is undefined at l <= 0, so any contact at all fails the plan.
+    contact_clearance_m = 0.0
 
     def __init__(self, problem: Problem) -> None:
         super().__init__(problem)
@@ -62,6 +69,22 @@ class LogBarrierAvoidance(NLPAvoidance):
         a = self.problem.config.avoidance_params.barrier_weight
         return combos, pairs, dict.fromkeys(combos, a), dict.fromkeys(pairs, a), lbx, ubx
 
+    def obstacle_term(self, sd: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
+        return -weight * ca.log(sd - ap.r_drone - ap.margin)
+
+    def pair_term(self, dist2: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
+        return -weight * ca.log(ca.sqrt(dist2 + EPS) - 2.0 * ap.r_drone - ap.margin)
+
+    def check_plan(self, z: np.ndarray, tick: Tick, combos: list[tuple[int, int]],
+                   pairs: tuple[tuple[int, int], ...], status: str) -> tuple[bool, str]:
+        """A barrier plan with any l <= 0 (Eq. 10 undefined) is a failure, never clipped."""
+        lay = self.problem.layout
+        x = self.problem.plan_states(tick.x0, z[: lay.nu].reshape(lay.c, lay.n, 3))
+        lmin = min_l(self.problem, tick, x, combos, pairs)
+        if lmin <= 0.0:
+            return False, f"{status}, barrier argument l = {lmin:.3g} <= 0"
+        return True, status
+
     def reserve_pairs(self, tick: Tick) -> tuple[tuple[int, int], ...]:
         return close_pairs(self.problem, tick, trust_radii(self.problem), PAIR_HYSTERESIS)
 
@@ -71,14 +94,13 @@ class LogBarrierAvoidance(NLPAvoidance):
         polyhedral QP's plan (hard clearance R_drone + margin, i.e. l >= 0 up to its slack), else
         braking."""
         lay = self.problem.layout
-        candidates = [lambda: u0]
-        candidates.append(lambda: self._repair_qp(tick))
-        candidates.append(lambda: self._braking(tick))
+        candidates: list[Callable[[], np.ndarray | None]] = [
+            lambda: u0, lambda: self._repair_qp(tick), lambda: self._braking(tick)]
         for make in candidates:
             guess = make()
             if guess is None or not np.all(np.isfinite(guess)):
                 continue
-            x = self.plan_states(tick, guess.reshape(lay.c, lay.n, 3))
+            x = self.problem.plan_states(tick.x0, guess.reshape(lay.c, lay.n, 3))
             if min_l(self.problem, tick, x, combos, pairs) > REPAIR_GAP:
                 return guess.ravel()
         return u0

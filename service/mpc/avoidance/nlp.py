@@ -1,4 +1,8 @@
-"""Shared CasADi/IPOPT machinery of the three NLP methods (explicit, penalty-linear, log-barrier).
+"""Shared CasADi/IPOPT machinery of the two NLP methods (explicit, log-barrier).
+
+(penalty-linear, the third method of Eq. 8-10, is a QP: l is linearised at the warm start, see
+penalty_linear.py.) A subclass supplies its obstacle and pair terms (Eq. 8 as constraint rows,
+Eq. 10 as cost terms), which of them enter a tick, and any check of the returned plan.
 
 The NLP is built ONCE per structure (obstacle slots per drone, prism edge count, z-bounds, the
 reserved pair set) with every tick-varying quantity as a parameter or a bound: the tracking
@@ -20,6 +24,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import casadi as ca
@@ -36,9 +41,6 @@ BETA = 20.0
 OFF = -1e3  # value of a disabled distance term
 FAR = 1e3   # distance of a parked (unused) obstacle slot
 EPS = 1e-9
-#: Obstacle slot parameters: cx cy R vx vy zmin zmax shift weight, then (nx ny b) per edge.
-BASE_PARAMS = 9
-PAIR_HYSTERESIS = 0.25
 
 
 #: Share of the time left at the IPOPT call that IPOPT may use; the rest is kept for the
@@ -92,7 +94,7 @@ class _Deadline(ca.Callback):
             return ca.Sparsity.dense(self.ng)
         return ca.Sparsity(0, 0)
 
-    def eval(self, arg: list[ca.DM]) -> list[float]:
+    def eval(self, arg: Sequence[ca.DM]) -> list[float]:
         return [1.0 if time.perf_counter() > self.deadline else 0.0]
 
 
@@ -111,7 +113,32 @@ class Structure:
     pairs: tuple[tuple[int, int], ...]
 
 
-def ipopt_options(max_iter: int) -> dict[str, object]:
+class SlotParams:
+    """Named parameters of one obstacle slot (as do-mpc names its parameters): the base
+    quantities of the module docstring's distance, then (nx, ny, b) per prism face."""
+
+    BASE = ("cx", "cy", "radius", "vx", "vy", "z_min", "z_max", "shift", "weight")
+    EDGE = ("nx", "ny", "b")
+
+    def __init__(self, edges: int) -> None:
+        self.edges = edges
+        self.size = len(self.BASE) + len(self.EDGE) * edges
+        self._base = {name: m for m, name in enumerate(self.BASE)}
+
+    def __getitem__(self, name: str) -> int:
+        """Index of a base parameter."""
+        return self._base[name]
+
+    def edge(self, e: int, name: str) -> int:
+        """Index of parameter ``name`` (nx, ny, b) of face ``e``."""
+        return len(self.BASE) + len(self.EDGE) * e + self.EDGE.index(name)
+
+    def faces(self, name: str) -> slice:
+        """Indices of parameter ``name`` of every face."""
+        return slice(self.edge(0, name), None, len(self.EDGE))
+
+
+def ipopt_options(max_iter: int) -> dict[str, str | int | float | bool]:
     return {
         "expand": True,
         "print_time": False,
@@ -146,8 +173,8 @@ def ipopt_options(max_iter: int) -> dict[str, object]:
 class NLPAvoidance(AvoidanceMethod):
     """Base of the NLP methods: subclasses choose the terms and which combinations are active."""
 
-    #: "constraint" (Eq. 8), "linear" (Eq. 9) or "barrier" (Eq. 10)
-    kind: str = "constraint"
+    #: True: the terms are constraint rows term >= 0 (Eq. 8); False: they are added to the cost.
+    rows: bool = True
 
     def __init__(self, problem: Problem) -> None:
         super().__init__(problem)
@@ -206,6 +233,19 @@ class NLPAvoidance(AvoidanceMethod):
         """Initial guess of the inputs (flat); the warm start unless a method must repair it."""
         return u0
 
+    def obstacle_term(self, sd: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
+        """The obstacle rows / cost terms of smooth distance ``sd`` with slot weight ``weight``."""
+        raise NotImplementedError
+
+    def pair_term(self, dist2: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
+        """The pair rows / cost terms of squared centre distance ``dist2``."""
+        raise NotImplementedError
+
+    def check_plan(self, z: np.ndarray, tick: Tick, combos: list[tuple[int, int]],
+                   pairs: tuple[tuple[int, int], ...], status: str) -> tuple[bool, str]:
+        """A converged solution's own check (ok, status); the default accepts it."""
+        return True, status
+
     # ------------------------------------------------------------------ build
     def _build(self, st: Structure) -> float:
         t0 = time.perf_counter()
@@ -216,7 +256,8 @@ class NLPAvoidance(AvoidanceMethod):
         dt = prob.config.dt
         w = ca.SX.sym("z", lay.nz)
         q = ca.SX.sym("q", lay.nz)
-        npar = BASE_PARAMS + 3 * st.edges
+        slot = SlotParams(st.edges)
+        npar = slot.size
         op = ca.SX.sym("obs", n * st.slots * npar)
         pp = ca.SX.sym("pair", len(st.pairs))
         f = 0.5 * ca.dot(w, ca.mtimes(_dm(prob.cost.hessian), w)) + ca.dot(q, w)
@@ -234,19 +275,20 @@ class NLPAvoidance(AvoidanceMethod):
             def par(m: int) -> ca.SX:
                 return _take(op, base + m)
 
-            cx, cy, rad, vx, vy, zmin, zmax, shift, weight = (par(m) for m in range(BASE_PARAMS))
+            cx, cy, rad, vx, vy, zmin, zmax, shift, weight = (par(slot[name])
+                                                              for name in SlotParams.BASE)
             t = ca.DM(ss * dt)
             px, py, pz = (_take(w, pos_idx[ss, ii, a]) for a in range(3))
             dx, dy = px - cx - vx * t, py - cy - vy * t
             terms = [ca.sqrt(dx * dx + dy * dy + EPS) - rad]
             for e in range(st.edges):
-                nx, ny, b = (par(BASE_PARAMS + 3 * e + m) for m in range(3))
+                nx, ny, b = (par(slot.edge(e, name)) for name in SlotParams.EDGE)
                 terms.append(nx * px + ny * py - b - (nx * vx + ny * vy) * t)
             if st.bounded:
                 terms += [zmin - pz, pz - zmax]
             sd = terms[0] if len(terms) == 1 else _soft_max(terms) - shift
-            expr = self._obstacle_expr(sd, weight, ap)
-            if self.kind == "constraint":
+            expr = self.obstacle_term(sd, weight, ap)
+            if self.rows:
                 obstacle_g.append(expr)
             else:
                 f = _add_terms(f, expr)
@@ -258,8 +300,8 @@ class NLPAvoidance(AvoidanceMethod):
             d = [_take(w, pos_idx[ss, pj, a]) - _take(w, pos_idx[ss, pi, a])
                  for a in range(3)]
             dist2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-            expr = self._pair_expr(dist2, _take(pp, mm), ap)
-            if self.kind == "constraint":
+            expr = self.pair_term(dist2, _take(pp, mm), ap)
+            if self.rows:
                 pair_g.append(expr)
             else:
                 f = _add_terms(f, expr)
@@ -271,24 +313,9 @@ class NLPAvoidance(AvoidanceMethod):
                                  {**ipopt_options(prob.config.max_iter),
                                   "iteration_callback": self._stop})
         self._structure = st
-        self._npar = npar
+        self._slot = slot
         self._duals = None
         return time.perf_counter() - t0
-
-    def _obstacle_expr(self, sd: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
-        if self.kind == "constraint":
-            return sd - (ap.r_drone + ap.margin)
-        if self.kind == "linear":
-            return -weight * (sd - ap.r_drone - ap.l_allowed)
-        return -weight * ca.log(sd - ap.r_drone - ap.margin)
-
-    def _pair_expr(self, dist2: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
-        if self.kind == "constraint":
-            return dist2 - (2.0 * ap.r_drone + ap.margin) ** 2
-        dist = ca.sqrt(dist2 + EPS)
-        if self.kind == "linear":
-            return -weight * (dist - 2.0 * ap.r_drone - ap.l_allowed)
-        return -weight * ca.log(dist - 2.0 * ap.r_drone - ap.margin)
 
     # ------------------------------------------------------------------ solve
     def solve(self, tick: Tick) -> MethodOutput:
@@ -298,8 +325,8 @@ class NLPAvoidance(AvoidanceMethod):
         combos, pairs, wc, wp, lbx, ubx = self.select(tick)
         counts = np.bincount([i for i, _ in combos], minlength=n)
         need = int(counts.max()) if combos else 0
-        edges = max((len(tick.obstacles[o].vertices) for _, o in combos
-                     if isinstance(tick.obstacles[o], Prism)), default=0)
+        in_reach = [tick.obstacles[o] for _, o in combos]
+        edges = max((len(ob.vertices) for ob in in_reach if isinstance(ob, Prism)), default=0)
         bounded = any(_bounded(tick.obstacles[o]) for _, o in combos)
         st = self._structure
         build = 0.0
@@ -334,8 +361,8 @@ class NLPAvoidance(AvoidanceMethod):
             pair_par[pair_index[p]] = weight
         lbg, ubg = self._constraint_bounds(tick, combos, pairs, st)
         u0 = self.prepare_guess(tick, tick.guess_u.ravel(), combos, pairs)
-        z0 = lay.pack(u0, self.plan_states(tick, u0.reshape(lay.c, n, 3)))
-        args: dict[str, object] = dict(
+        z0 = lay.pack(u0, prob.plan_states(tick.x0, u0.reshape(lay.c, n, 3)))
+        args: dict[str, np.ndarray] = dict(
             x0=z0, p=np.concatenate([tick.q, obs_par, pair_par]), lbg=lbg, ubg=ubg,
             lbx=lbx, ubx=ubx,
         )
@@ -347,7 +374,7 @@ class NLPAvoidance(AvoidanceMethod):
         now = time.perf_counter()
         self._stop.deadline = now + NLP_SHARE * (deadline - now) if math.isfinite(deadline) \
             else math.inf
-        sol = self._solver(**args)
+        sol: dict[str, ca.DM] = self._solver(**args)
         stats = self._solver.stats()
         status = str(stats.get("return_status", "unknown"))
         truncated = status in CUT_SHORT
@@ -361,7 +388,7 @@ class NLPAvoidance(AvoidanceMethod):
             self._duals = None
         iterations = int(stats.get("iter_count", 0))
         if truncated:
-            x = self.plan_states(tick, z[: lay.nu].reshape(lay.c, n, 3))
+            x = prob.plan_states(tick.x0, z[: lay.nu].reshape(lay.c, n, 3))
             slack = (1.0 - TRUNCATED_MARGIN_FRACTION) * prob.config.avoidance_params.margin
             if min_l(prob, tick, x, combos, pairs) >= -slack:
                 ok = True
@@ -381,8 +408,8 @@ class NLPAvoidance(AvoidanceMethod):
                 out.iterations += iterations
                 out.build_time_s += build
                 return out
-        elif ok and self.kind == "barrier":
-            ok, status = self._check_barrier(z, tick, combos, pairs, status)
+        elif ok:
+            ok, status = self.check_plan(z, tick, combos, pairs, status)
         return MethodOutput(
             u_blocks=z[: lay.nu].reshape(lay.c, n, 3), ok=ok, status=f"ipopt: {status}",
             iterations=iterations, build_time_s=build,
@@ -391,26 +418,6 @@ class NLPAvoidance(AvoidanceMethod):
 
     def reserve_pairs(self, tick: Tick) -> tuple[tuple[int, int], ...]:
         return ()
-
-    def _check_barrier(self, z: np.ndarray, tick: Tick, combos: list[tuple[int, int]],
-                       pairs: tuple[tuple[int, int], ...], status: str) -> tuple[bool, str]:
-        """A barrier plan with any l <= 0 (Eq. 10 undefined) is a failure, never clipped."""
-        x = self.plan_states(tick, z[: self.problem.layout.nu].reshape(
-            self.problem.layout.c, -1, 3))
-        lmin = min_l(self.problem, tick, x, combos, pairs)
-        if lmin <= 0.0:
-            return False, f"{status}, barrier argument l = {lmin:.3g} <= 0"
-        return True, status
-
-    def plan_states(self, tick: Tick, u_blocks: np.ndarray) -> np.ndarray:
-        """States (K + 1, N, 6) of input blocks (C, N, 3) from x0."""
-        lay = self.problem.layout
-        x = np.empty((lay.k + 1, lay.n, 6))
-        x[0] = tick.x0
-        at, bt = lay.a.T, lay.b.T
-        for s in range(lay.k):
-            x[s + 1] = x[s] @ at + u_blocks[lay.hold[s]] @ bt
-        return x
 
     def _constraint_bounds(self, tick: Tick, combos: list[tuple[int, int]],
                            pairs: tuple[tuple[int, int], ...],
@@ -421,7 +428,7 @@ class NLPAvoidance(AvoidanceMethod):
         jl, jh = lay.jerk_bounds(tick.u_prev, self.problem.config.limits)
         lbg = [rhs, jl]
         ubg = [rhs, jh]
-        if self.kind == "constraint":
+        if self.rows:
             obs_lb = np.full((lay.n, st.slots, k), -np.inf)
             for members in slot_assignment(combos, lay.n).values():
                 for i, sl in members:
@@ -435,22 +442,21 @@ class NLPAvoidance(AvoidanceMethod):
     def _obstacle_params(self, tick: Tick, combos: list[tuple[int, int]],
                          weights: dict[tuple[int, int], float], st: Structure) -> np.ndarray:
         n = self.problem.layout.n
-        par = np.zeros((n, st.slots, self._npar))
+        slot = self._slot
+        par = np.zeros((n, st.slots, slot.size))
         # Parked slots: a small cylinder far away, weight 0, every other term disabled.
-        par[:, :, 0] = tick.x0[:, None, 0] + FAR
-        par[:, :, 1] = tick.x0[:, None, 1]
-        par[:, :, 2] = 1.0
-        par[:, :, 5] = -FAR
-        par[:, :, 6] = FAR
-        edge_b = par[:, :, BASE_PARAMS + 2::3]
-        edge_b[...] = -OFF
-        par[:, :, BASE_PARAMS + 2::3] = edge_b
+        par[:, :, slot["cx"]] = tick.x0[:, None, 0] + FAR
+        par[:, :, slot["cy"]] = tick.x0[:, None, 1]
+        par[:, :, slot["radius"]] = 1.0
+        par[:, :, slot["z_min"]] = -FAR
+        par[:, :, slot["z_max"]] = FAR
+        par[:, :, slot.faces("b")] = -OFF
         for o, members in slot_assignment(combos, n).items():
             obstacle = tick.obstacles[o]
-            row = _slot_row(obstacle, st, self._npar)
+            row = _slot_row(obstacle, st, slot)
             for i, sl in members:
                 par[i, sl] = row
-                par[i, sl, 8] = weights.get((i, o), 1.0)
+                par[i, sl, slot["weight"]] = weights.get((i, o), 1.0)
         return par.ravel()
 
 
@@ -458,26 +464,26 @@ def _bounded(o: Obstacle) -> bool:
     return not (math.isinf(o.z_min) and math.isinf(o.z_max))
 
 
-def _slot_row(o: Obstacle, st: Structure, npar: int) -> np.ndarray:
-    row = np.zeros(npar)
-    row[BASE_PARAMS + 2::3] = -OFF  # disabled faces: n = 0, b = 1e3 -> term = -1e3
+def _slot_row(o: Obstacle, st: Structure, slot: SlotParams) -> np.ndarray:
+    row = np.zeros(slot.size)
+    row[slot.faces("b")] = -OFF  # disabled faces: n = 0, b = 1e3 -> term = -1e3
     live = 1
     if isinstance(o, Cylinder):
-        row[0:3] = [o.center[0], o.center[1], o.radius]
+        cx, cy, radius = o.center[0], o.center[1], o.radius
     else:
         centroid = np.mean(np.array(o.vertices), axis=0)
-        row[0:3] = [centroid[0], centroid[1], FAR]  # circle term disabled (sd - 1e3)
+        cx, cy, radius = centroid[0], centroid[1], FAR  # circle term disabled (sd - 1e3)
         normals, offsets = o.edges()
         for e, (nv, b) in enumerate(zip(normals, offsets, strict=True)):
-            row[BASE_PARAMS + 3 * e: BASE_PARAMS + 3 * e + 3] = [nv[0], nv[1], b]
+            row[[slot.edge(e, "nx"), slot.edge(e, "ny"), slot.edge(e, "b")]] = [nv[0], nv[1], b]
         live = len(offsets)
-    row[3:5] = o.velocity
-    zmin = o.z_min if math.isfinite(o.z_min) else -FAR
-    zmax = o.z_max if math.isfinite(o.z_max) else FAR
-    row[5:7] = [zmin, zmax]
+    row[[slot["cx"], slot["cy"], slot["radius"]]] = [cx, cy, radius]
+    row[[slot["vx"], slot["vy"]]] = o.velocity
+    row[slot["z_min"]] = o.z_min if math.isfinite(o.z_min) else -FAR
+    row[slot["z_max"]] = o.z_max if math.isfinite(o.z_max) else FAR
     if st.bounded and _bounded(o):
         live += int(math.isfinite(o.z_min)) + int(math.isfinite(o.z_max))
-    row[7] = math.log(live) / BETA
+    row[slot["shift"]] = math.log(live) / BETA
     return row
 
 
@@ -499,7 +505,7 @@ def _soft_max(terms: list[ca.SX]) -> ca.SX:
     top = terms[0]
     for t in terms[1:]:
         top = ca.fmax(top, t)
-    total = 0
+    total = ca.SX(0.0)
     for t in terms:
         total = total + ca.exp(BETA * (t - top))
     return top + ca.log(total) / BETA
@@ -521,10 +527,10 @@ def smooth_distance(o: Obstacle, points: np.ndarray, times: np.ndarray) -> np.nd
             terms.append(points[:, 2] - o.z_max)
     t = np.array(terms)
     if len(t) == 1:
-        return t[0]
+        return np.asarray(t[0])
     top = np.max(t, axis=0)
     lse = top + np.log(np.sum(np.exp(BETA * (t - top)), axis=0)) / BETA
-    return lse - math.log(len(t)) / BETA
+    return np.asarray(lse - math.log(len(t)) / BETA)
 
 
 def _dm(matrix: sp.spmatrix) -> ca.DM:

@@ -46,6 +46,7 @@ from ..obstacles import Cylinder, Obstacle, clearance
 from ..problem import MethodOutput, Problem, Tick
 from .base import AvoidanceMethod
 from .geometry import obstacle_halfspaces, pair_normals, predicted_clearance
+from .registry import register
 
 RAY_SAMPLES = 64
 #: Share of the budget the QP without rows may use when the backstop is on.
@@ -70,6 +71,7 @@ def closest_approach(obstacle: Obstacle, p: np.ndarray, v: np.ndarray, horizon_s
     return float(np.min(clearance(obstacle, pts)))
 
 
+@register
 class LinearPenaltyAvoidance(AvoidanceMethod):
     name = "penalty-linear"
     hard = False
@@ -115,12 +117,7 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
         ap = prob.config.avoidance_params
         if not np.all(np.isfinite(u_blocks)):
             return False
-        x = np.empty((lay.k + 1, lay.n, 6))
-        x[0] = tick.x0
-        at, bt = lay.a.T, lay.b.T
-        for s in range(lay.k):
-            x[s + 1] = x[s] @ at + u_blocks[lay.hold[s]] @ bt
-        pos = x[1:, :, :3]
+        pos = prob.plan_states(tick.x0, u_blocks)[1:, :, :3]
         times = prob.config.dt * np.arange(1, lay.k + 1)
         need = ap.r_drone + ap.margin
         for i, o in tick.obstacle_pairs:

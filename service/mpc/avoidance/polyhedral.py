@@ -49,7 +49,9 @@ from .geometry import (
     side_normal,
     support,
 )
+from .registry import register
 from .selection import (
+    PAIR_HYSTERESIS,
     close_pairs,
     grow_slots,
     reserved_pairs,
@@ -68,9 +70,6 @@ FINITE_BOUNDS_MIN_VARS = 2000
 SLACK_WEIGHT = 1e4
 SLACK_QUAD = 1.0
 SLACK_TOL = 1e-2
-#: Extra distance (m) on the selection thresholds when a rebuild picks the reserved pair set, so
-#: that pairs hovering around the threshold do not force rebuild after rebuild.
-PAIR_HYSTERESIS = 0.25
 #: OSQP's initial ADMM step size (its default), restored by forget_duals.
 OSQP_RHO = 0.1
 OSQP_SETTINGS = dict(
@@ -135,6 +134,7 @@ def warm_start(solver: osqp.OSQP, z0: np.ndarray, n_rows: int, zero_duals: bool)
         solver.warm_start(x=z0)
 
 
+@register
 class PolyhedralAvoidance(AvoidanceMethod):
     name = "polyhedral"
     hard = True
@@ -347,11 +347,12 @@ class PolyhedralAvoidance(AvoidanceMethod):
                 else:
                     oblock[di, sl, :, :3] = nrm.reshape(len(di), k, 3)
                 bounds[di, sl] = off.reshape(len(di), k) + ap.r_drone + ap.margin
-            for d, sl, nrm, mid, old in split_rows:
+            for drone, drone_slot, nrm, mid, old in split_rows:
                 use = old if keep else nrm
                 if not keep:
-                    oblock[d, sl, :, :3] = nrm
-                bounds[d, sl] = np.einsum("sa,sa->s", use, mid) + ap.r_drone + 0.5 * ap.margin
+                    oblock[drone, drone_slot, :, :3] = nrm
+                bounds[drone, drone_slot] = (np.einsum("sa,sa->s", use, mid) + ap.r_drone
+                                             + 0.5 * ap.margin)
             lo[self._row_obs: self._row_pair] = bounds.ravel()
         if n_ps and pairs_now:
             if not keep:

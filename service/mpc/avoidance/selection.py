@@ -24,6 +24,9 @@ from ..problem import Problem, Tick
 from .geometry import predicted_clearance
 
 ROOT3 = math.sqrt(3.0)
+#: Extra distance (m) on the selection thresholds when a (re)build picks the reserved pair set,
+#: so that pairs hovering around the threshold do not force rebuild after rebuild.
+PAIR_HYSTERESIS = 0.25
 
 
 def trust_radii(problem: Problem, extra: np.ndarray | None = None) -> np.ndarray:
@@ -32,7 +35,7 @@ def trust_radii(problem: Problem, extra: np.ndarray | None = None) -> np.ndarray
     n = problem.layout.n
     times = cfg.dt * np.arange(1, cfg.horizon + 1)
     cap = cfg.avoidance_params.trust_region + (np.zeros(n) if extra is None else extra)
-    return np.minimum(cfg.limits.a_max * times[:, None] ** 2, cap[None, :])
+    return np.asarray(np.minimum(cfg.limits.a_max * times[:, None] ** 2, cap[None, :]))
 
 
 def trust_bounds(problem: Problem, tick: Tick, rho: np.ndarray,
@@ -65,7 +68,7 @@ def pair_gaps(tick: Tick, rho: np.ndarray) -> np.ndarray:
     ij = np.array(tick.pairs)
     c = tick.guess_x[1:, :, :3]
     d = np.linalg.norm(c[:, ij[:, 0]] - c[:, ij[:, 1]], axis=-1)  # (K, P)
-    return np.min(d - ROOT3 * (rho[:, ij[:, 0]] + rho[:, ij[:, 1]]), axis=0)
+    return np.asarray(np.min(d - ROOT3 * (rho[:, ij[:, 0]] + rho[:, ij[:, 1]]), axis=0))
 
 
 def close_pairs(problem: Problem, tick: Tick, rho: np.ndarray,
