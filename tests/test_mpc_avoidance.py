@@ -1,5 +1,7 @@
 """Each avoidance method in short closed loops with the exact model, sampled between ticks."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -17,6 +19,7 @@ from service.mpc import (
     get_method,
 )
 from service.mpc.avoidance.base import AvoidanceMethod
+from service.mpc.avoidance.polyhedral import PolyhedralAvoidance
 from service.mpc.avoidance.registry import register, registered
 
 SUBSTEPS = 20  # plant samples per tick (exact under the piecewise-constant input)
@@ -172,3 +175,49 @@ def test_barrier_initial_guess_is_repaired_when_an_obstacle_appears_on_the_plan(
                     [pillar])
     assert res.success, res.status
     assert res.min_clearance_m > 0.0
+
+
+class SlowRefactor(PolyhedralAvoidance):
+    """A QP whose KKT refactorisation would take 1000 s: no budget ever has the time for one."""
+
+    def refactor_s(self):
+        return 1e3
+
+
+def slow_refactor_mpc():
+    mpc = FormationMPC(MPCConfig(), FormationSpec(offsets=np.zeros((1, 3))))
+    mpc.method = SlowRefactor(mpc.problem)
+    return mpc
+
+
+def solve_near_pillar(mpc, p, v, budget_s):
+    pillar = Cylinder("pillar", (0.0, 0.0), 1.0)
+    x0 = np.array([[*p, -5.0, *v, 0.0]])
+    ref = np.tile([8.0, 1.6, -5.0], (21, 1))
+    return mpc.solve(x0, np.zeros((1, 3)), ref, np.zeros((21, 3)), [pillar], budget_s=budget_s)
+
+
+def test_a_qp_without_the_time_to_refactor_keeps_its_half_space_normals():
+    """New normals need a refactorisation that no time limit interrupts: with less time left
+    than it takes, the rows keep last tick's normals (still a valid separation) and A stays."""
+    mpc = slow_refactor_mpc()
+    first = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=math.inf)
+    assert first.success, first.status
+    a_before = mpc.method._last_ax
+    # A quarter turn around the pillar: every fresh normal is ~90 degrees from the kept one.
+    second = solve_near_pillar(mpc, (1.45, -1.0), (0.0, 1.0), budget_s=60.0)
+    assert "last tick's normals kept" in second.status
+    assert mpc.method._last_ax is a_before
+    assert np.all(np.isfinite(second.u)) and np.all(np.isfinite(second.x))
+    if second.success:
+        assert second.min_clearance_m > 0.0
+
+
+def test_a_qp_with_no_normals_to_keep_and_no_time_to_refactor_is_not_started():
+    mpc = slow_refactor_mpc()
+    out = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=60.0)
+    # The build's placeholder rows are no separation: no QP, the warm start as a cut-short plan,
+    # checked by the controller.
+    assert "not started, no time" in out.status and out.truncated
+    assert np.all(np.isfinite(out.u)) and np.all(np.isfinite(out.x))
+    assert out.success or "fallback" in out.status

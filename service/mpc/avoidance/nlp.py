@@ -372,6 +372,15 @@ class NLPAvoidance(AvoidanceMethod):
         deadline = tick.deadline + build
         assert self._stop is not None
         now = time.perf_counter()
+        if deadline - now < MIN_QP_S:
+            # The guess (a repair QP included) used the budget: IPOPT's first iteration alone
+            # would outlast it. Its iterate would be the guess: that, checked by the controller.
+            return MethodOutput(
+                u_blocks=u0.reshape(lay.c, n, 3), ok=True,
+                status=f"ipopt: not started, no time ({1e3 * max(deadline - now, 0.0):.1f} ms "
+                       "left of the budget); the initial guess is its iterate", iterations=0,
+                build_time_s=build, n_obstacle_terms=len(combos), n_pair_terms=len(pairs),
+                truncated=True)
         self._stop.deadline = now + NLP_SHARE * (deadline - now) if math.isfinite(deadline) \
             else math.inf
         sol: dict[str, ca.DM] = self._solver(**args)

@@ -53,22 +53,34 @@ RAY_SAMPLES = 64
 FREE_SHARE = 0.4
 
 
-def closest_approach(obstacle: Obstacle, p: np.ndarray, v: np.ndarray, horizon_s: float) -> float:
-    """Eq. 13: smallest clearance (m, surface) along the ray p + (v - v_obs) t, t >= 0."""
-    rel = np.array(v[:2], dtype=float) - np.array(obstacle.velocity)
-    speed2 = float(rel @ rel)
-    if speed2 < 1e-12:
-        return float(clearance(obstacle, p))
+def closest_approach(obstacle: Obstacle, p: np.ndarray, v: np.ndarray,
+                     horizon_s: float) -> np.ndarray:
+    """Eq. 13 for drones at p (D, 3) with velocities v (D, 3): the smallest clearance (m, surface)
+    of each along its ray p + (v - v_obs) t, t >= 0, (D,)."""
+    p = np.asarray(p, dtype=float).reshape(-1, 3)
+    rel = np.asarray(v, dtype=float).reshape(-1, 3)[:, :2] - np.array(obstacle.velocity)
+    speed2 = np.einsum("da,da->d", rel, rel)
+    out = np.empty(len(p))
+    still = speed2 < 1e-12
+    if np.any(still):
+        out[still] = clearance(obstacle, p[still])
+    go = ~still
+    if not np.any(go):
+        return out
+    pg, rg, s2 = p[go], rel[go], speed2[go]
     if isinstance(obstacle, Cylinder):
         c = np.array(obstacle.center)
-        t = max(0.0, float((c - p[:2]) @ rel) / speed2)
-        return float(np.linalg.norm(p[:2] + rel * t - c)) - obstacle.radius
-    reach = float(np.max(np.linalg.norm(np.array(obstacle.vertices) - p[:2], axis=1)))
-    t_end = max(horizon_s, reach / np.sqrt(speed2))
-    ts = np.linspace(0.0, t_end, RAY_SAMPLES)
-    pts = np.repeat(p[None, :], RAY_SAMPLES, axis=0)
-    pts[:, :2] += ts[:, None] * rel[None]
-    return float(np.min(clearance(obstacle, pts)))
+        t = np.maximum(0.0, np.einsum("da,da->d", c - pg[:, :2], rg) / s2)
+        out[go] = np.linalg.norm(pg[:, :2] + rg * t[:, None] - c, axis=1) - obstacle.radius
+        return out
+    verts = np.array(obstacle.vertices)
+    reach = np.max(np.linalg.norm(verts[None] - pg[:, None, :2], axis=-1), axis=1)
+    t_end = np.maximum(horizon_s, reach / np.sqrt(s2))
+    ts = np.linspace(0.0, t_end, RAY_SAMPLES, axis=-1)  # (D, RAY_SAMPLES)
+    pts = np.repeat(pg[:, None, :], RAY_SAMPLES, axis=1)
+    pts[..., :2] += ts[..., None] * rg[:, None]
+    out[go] = np.min(clearance(obstacle, pts), axis=1)
+    return out
 
 
 @register
@@ -131,28 +143,38 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
         return True
 
     def active(self, tick: Tick) -> tuple[list[tuple[int, int]], list[tuple[int, int]]]:
-        """The (drone, obstacle) combinations and pairs in danger now (Eq. 9, 11, 13)."""
+        """The (drone, obstacle) combinations and pairs in danger now (Eq. 9, 11, 13), computed
+        per obstacle and for all pairs at once (a Python loop per combination cost more than the
+        QP on the forest)."""
         prob = self.problem
         ap = prob.config.avoidance_params
         horizon_s = prob.config.horizon * prob.config.dt
-        combos = []
+        danger: set[tuple[int, int]] = set()
+        by_obstacle: dict[int, list[int]] = {}
         for i, o in tick.obstacle_pairs:
+            by_obstacle.setdefault(o, []).append(i)
+        for o, drones in by_obstacle.items():
             obstacle = tick.obstacles[o]
-            p, v = tick.x0[i, :3], tick.x0[i, 3:]
-            l_now = float(clearance(obstacle, p)) - ap.r_drone
+            p, v = tick.x0[drones, :3], tick.x0[drones, 3:]
+            l_now = clearance(obstacle, p) - ap.r_drone
             l_sp = closest_approach(obstacle, p, v, horizon_s) - ap.r_drone
-            if l_now < ap.l_danger and (l_sp < ap.l_allowed or l_now < ap.l_allowed):
-                combos.append((i, o))
-        pairs = []
-        for i, j in tick.pairs:
-            d0 = tick.x0[j, :3] - tick.x0[i, :3]
-            vr = tick.x0[j, 3:] - tick.x0[i, 3:]
-            l_now = float(np.linalg.norm(d0)) - 2.0 * ap.r_drone
-            speed2 = float(vr @ vr)
-            t = 0.0 if speed2 < 1e-12 else max(0.0, -float(d0 @ vr) / speed2)
-            l_sp = float(np.linalg.norm(d0 + vr * t)) - 2.0 * ap.r_drone
-            if l_now < ap.l_danger and (l_sp < ap.l_allowed or l_now < ap.l_allowed):
-                pairs.append((i, j))
+            hit = (l_now < ap.l_danger) & ((l_sp < ap.l_allowed) | (l_now < ap.l_allowed))
+            danger.update((i, o) for i, h in zip(drones, hit, strict=True) if h)
+        combos = [c for c in tick.obstacle_pairs if c in danger]
+        pairs: list[tuple[int, int]] = []
+        if tick.pairs:
+            ij = np.array(tick.pairs)
+            d0 = tick.x0[ij[:, 1], :3] - tick.x0[ij[:, 0], :3]
+            vr = tick.x0[ij[:, 1], 3:] - tick.x0[ij[:, 0], 3:]
+            l_now = np.linalg.norm(d0, axis=1) - 2.0 * ap.r_drone
+            speed2 = np.einsum("pa,pa->p", vr, vr)
+            moving = speed2 >= 1e-12
+            t = np.zeros(len(ij))
+            t[moving] = np.maximum(0.0, -np.einsum("pa,pa->p", d0[moving], vr[moving])
+                                   / speed2[moving])
+            l_sp = np.linalg.norm(d0 + vr * t[:, None], axis=1) - 2.0 * ap.r_drone
+            hit = (l_now < ap.l_danger) & ((l_sp < ap.l_allowed) | (l_now < ap.l_allowed))
+            pairs = [p for p, h in zip(tick.pairs, hit, strict=True) if h]
         return combos, pairs
 
     def penalty_gradient(self, tick: Tick, combos: list[tuple[int, int]],

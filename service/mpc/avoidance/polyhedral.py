@@ -29,11 +29,18 @@ within NORMAL_KEEP_DEG (no change of A, so no KKT refactorisation), see solve.
 Deadline: OSQP stops at ``time_limit``, set each tick to what is left of the tick's deadline (OSQP
 counts the refactorisation of ``update(Ax=)`` in it). A solve stopped by it returns its last
 iterate marked ``truncated``; the controller checks that plan before using it (controller.py).
+The refactorisation itself cannot be interrupted (15-45 ms of CPU at N = 16, several times that in
+wall time on a loaded machine), so the budget is made binding before it starts: when what is left
+is less than REFACTOR_HEADROOM times the recent refactorisations' median, the rows keep last tick's
+normals (a valid separation whatever the angle, see solve) and A is not touched; when they cannot
+(rows never written), or when less than MIN_START_S is left at all, no QP is started and the
+result is a failure that says so, for the controller's fallback plan.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
 
 import numpy as np
 import osqp
@@ -85,6 +92,14 @@ POST_SOLVE_S = 0.002
 MIN_TIME_LIMIT_S = 1e-6
 #: A half-space row keeps its previous normal while the fresh one is within this angle of it.
 NORMAL_KEEP_DEG = 20.0
+#: A refactorisation is started only with this many times its expected wall time left.
+REFACTOR_HEADROOM = 1.5
+#: The expected refactorisation time is the median wall time of this many recent ones (a median:
+#: one preempted refactorisation must not stop the next ones).
+REFACTOR_WINDOW = 8
+#: No QP is started with less than this (s) left before the deadline (its Python assembly alone
+#: takes about a millisecond).
+MIN_START_S = 0.002
 _KEEP_COS = float(np.cos(np.radians(NORMAL_KEEP_DEG)))
 
 
@@ -146,6 +161,8 @@ class PolyhedralAvoidance(AvoidanceMethod):
         self._pairs: tuple[tuple[int, int], ...] = ()
         self._pair_pos: dict[tuple[int, int], int] = {}
         self._zero_duals = False
+        #: Wall times (s) of the recent KKT refactorisations (updates with new A values).
+        self._refactors: deque[float] = deque(maxlen=REFACTOR_WINDOW)
 
     def reset(self) -> None:
         """Forget the solver state (duals, adapted rho): the next solve sets OSQP up afresh,
@@ -235,12 +252,28 @@ class PolyhedralAvoidance(AvoidanceMethod):
         self._last_ax: np.ndarray | None = None
 
     # ---------------------------------------------------------------- solve
+    def refactor_s(self) -> float:
+        """Expected wall time (s) of a KKT refactorisation: the median of the recent ones (0
+        before the first)."""
+        return float(np.median(self._refactors)) if self._refactors else 0.0
+
+    def _not_started(self, tick: Tick, why: str, build: float = 0.0) -> MethodOutput:
+        """No time for OSQP: its iterate would be the warm start, so that is the (truncated)
+        answer, for the controller to check like any cut-short plan."""
+        return MethodOutput(u_blocks=np.array(tick.guess_u, dtype=float), ok=True,
+                            status=f"osqp: not started, no time ({why}); the warm start is "
+                                   "its iterate", iterations=0, build_time_s=build,
+                            truncated=True)
+
     def solve(self, tick: Tick) -> MethodOutput:
         prob = self.problem
         lay = prob.layout
         cfg = prob.config
         ap = cfg.avoidance_params
         n, k, nz = lay.n, lay.k, lay.nz
+        left = tick.deadline - time.perf_counter()
+        if self._solver is not None and left < MIN_START_S:
+            return self._not_started(tick, f"{1e3 * max(left, 0.0):.1f} ms left of the budget")
         rho, combos, pairs_now, vlo, vhi = select(prob, tick)
         guess = tick.guess_x
         extra = [p for p in pairs_now if p not in self._pair_pos]
@@ -284,7 +317,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
         # at N = 16). So a row keeps last tick's horizontal normal while the fresh one is within
         # NORMAL_KEEP_DEG of it (its offset recomputed for the kept normal); once any active row
         # has turned further, all rows take their fresh normals and A is refactored.
-        keep = True
+        keep = usable = True
         obstacle_rows = []
         if slots:
             times = cfg.dt * np.arange(1, k + 1)
@@ -305,7 +338,8 @@ class PolyhedralAvoidance(AvoidanceMethod):
                     nrm[inside] = side[inside]
                     off[inside] = support(ob, side[inside], tt[inside])
                 old = oblock[di, sl, :, :3].reshape(-1, 3)
-                keep = keep and _close_normals(old, nrm, horizontal=True)
+                valid, close = _kept_normals(old, nrm, horizontal=True)
+                usable, keep = usable and valid, keep and close
                 obstacle_rows.append((di, sl, ob, tt, nrm, off, old))
         # A pair outside the reserved rows (the fleet spread out since warm-up) is kept apart
         # by a plane through the midpoint of its linearisation points, one row per drone in a
@@ -319,8 +353,9 @@ class PolyhedralAvoidance(AvoidanceMethod):
                 nij = pair_normals(gi, gj, np.tile(tick.x0[j, :3] - tick.x0[i, :3], (k, 1)))
                 mid = 0.5 * (gi + gj)
                 olds = [oblock[d, slot_of[d], :, :3].copy() for d in (i, j)]
-                keep = (keep and np.allclose(olds[0], -olds[1])
-                        and _close_normals(olds[1], nij, horizontal=False))
+                valid, close = _kept_normals(olds[1], nij, horizontal=False)
+                valid = valid and np.allclose(olds[0], -olds[1])
+                usable, keep = usable and valid, keep and valid and close
                 for d, sign, old in ((i, -1.0, olds[0]), (j, 1.0, olds[1])):
                     split_rows.append((d, int(slot_of[d]), sign * nij, mid, old))
                     slot_of[d] += 1
@@ -337,8 +372,22 @@ class PolyhedralAvoidance(AvoidanceMethod):
             pnrm = pair_normals(gi, gj, fb).reshape(n_act, k, 3)
             start = self._static_nnz + n * slots * k * 4
             pblock = values[start: start + n_ps * k * 7].reshape(n_ps, k, 7)
-            keep = keep and _close_normals(pblock[act, :, 3:6].reshape(-1, 3),
-                                           pnrm.reshape(-1, 3), horizontal=False)
+            valid, close = _kept_normals(pblock[act, :, 3:6].reshape(-1, 3),
+                                         pnrm.reshape(-1, 3), horizontal=False)
+            usable, keep = usable and valid, keep and close
+        # New normals mean a refactorisation, which runs to its end whatever the time limit:
+        # without the time for it, keep last tick's normals (valid, only more conservative) or,
+        # where there are none yet, start nothing.
+        forced = ""
+        left = deadline - time.perf_counter() - POST_SOLVE_S
+        refactor_s = self.refactor_s()
+        if not keep and np.isfinite(deadline) and left < REFACTOR_HEADROOM * refactor_s:
+            why = (f"{1e3 * max(left, 0.0):.1f} ms left, a refactorisation takes "
+                   f"{1e3 * refactor_s:.1f} ms")
+            if not usable:
+                return self._not_started(tick, f"{why}, no normals to keep", build)
+            keep = True
+            forced = f"; last tick's normals kept ({why})"
         if slots:
             bounds = np.full((n, slots, k), -INF)
             for di, sl, ob, tt, nrm, off, old in obstacle_rows:
@@ -374,7 +423,11 @@ class PolyhedralAvoidance(AvoidanceMethod):
         solver.update_settings(
             time_limit=max(deadline - time.perf_counter() - POST_SOLVE_S, MIN_TIME_LIMIT_S)
             if np.isfinite(deadline) else 1e10)
+        t_update = time.perf_counter()
+        before = self._last_ax
         self._last_ax = update_rows(solver, values[self._perm], self._last_ax, q=q, l=lo, u=hi)
+        if self._last_ax is not before:
+            self._refactors.append(time.perf_counter() - t_update)
         z0 = np.concatenate([lay.pack(tick.guess_u, tick.guess_x),
                              np.zeros(self._nvar - nz)])
         warm_start(solver, z0, self._m, self._zero_duals)
@@ -397,20 +450,25 @@ class PolyhedralAvoidance(AvoidanceMethod):
             status = f"{status}, avoidance constraints relaxed (max slack {slack:.3g} m)"
         u_blocks = z[: lay.nu].reshape(lay.c, n, 3)
         return MethodOutput(
-            u_blocks=u_blocks, ok=ok, status=f"osqp: {status}", iterations=int(res.info.iter),
+            u_blocks=u_blocks, ok=ok, status=f"osqp: {status}{forced}",
+            iterations=int(res.info.iter),
             build_time_s=build, n_obstacle_terms=len(combos),
             n_pair_terms=len(pairs_now), slack=slack, truncated=truncated,
         )
 
 
-def _close_normals(old: np.ndarray, new: np.ndarray, *, horizontal: bool) -> bool:
-    """Every previous normal (P, 3) a unit vector within NORMAL_KEEP_DEG of the fresh one (both
-    horizontal when ``horizontal``: the support offset of a kept obstacle normal is horizontal).
-    Rows never written hold the build's placeholder ones, which are not unit vectors."""
+def _kept_normals(old: np.ndarray, new: np.ndarray, *, horizontal: bool) -> tuple[bool, bool]:
+    """(valid, close) of the previous normals (P, 3) against the fresh ones: valid when each is a
+    unit vector (horizontal when ``horizontal``: the support offset of a kept obstacle normal is
+    horizontal), so that it still separates with its offset recomputed; close when also each is
+    within NORMAL_KEEP_DEG of the fresh one (and the fresh ones are horizontal too). Rows never
+    written hold the build's placeholder ones, which are not unit vectors."""
     if old.size == 0:
-        return True
+        return True, True
     if not np.allclose(np.einsum("pa,pa->p", old, old), 1.0, atol=1e-9):
-        return False
-    if horizontal and (np.any(old[:, 2] != 0.0) or np.any(new[:, 2] != 0.0)):
-        return False
-    return bool(np.all(np.einsum("pa,pa->p", old, new) >= _KEEP_COS))
+        return False, False
+    if horizontal and np.any(old[:, 2] != 0.0):
+        return False, False
+    if horizontal and np.any(new[:, 2] != 0.0):
+        return True, False
+    return True, bool(np.all(np.einsum("pa,pa->p", old, new) >= _KEEP_COS))
