@@ -213,11 +213,14 @@ def test_a_qp_without_the_time_to_refactor_keeps_its_half_space_normals():
         assert second.min_clearance_m > 0.0
 
 
-def test_a_qp_with_no_normals_to_keep_and_no_time_to_refactor_is_not_started():
+def test_the_rows_of_a_fresh_qp_are_separations_a_tick_short_of_time_may_keep():
+    """Never-written rows hold the build's +x normal, a unit vector: with its support offset a
+    valid (if poor) separation, so even the first tick keeps A when it has no time to refactor.
+    Its plan is checked like any other (here the drone is west of the pillar: no plan passes
+    x >= R + R_drone + margin, and the fallback flies)."""
     mpc = slow_refactor_mpc()
     out = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=60.0)
-    # The build's placeholder rows are no separation: no QP, the warm start as a cut-short plan,
-    # checked by the controller.
-    assert "not started, no time" in out.status and out.truncated
+    assert "last tick's normals kept" in out.status
+    assert mpc.method.builds == 1
     assert np.all(np.isfinite(out.u)) and np.all(np.isfinite(out.x))
     assert out.success or "fallback" in out.status

@@ -95,8 +95,11 @@ NORMAL_KEEP_DEG = 20.0
 #: A refactorisation is started only with this many times its expected wall time left.
 REFACTOR_HEADROOM = 1.5
 #: The expected refactorisation time is the median wall time of this many recent ones (a median:
-#: one preempted refactorisation must not stop the next ones).
+#: one preempted refactorisation must not stop the next ones) ...
 REFACTOR_WINDOW = 8
+#: ... shrunk by this factor for every tick that kept its normals for want of time, so that a slow
+#: spell that has passed is measured again (the normals then refresh within a few ticks).
+REFACTOR_DECAY = 0.8
 #: No QP is started with less than this (s) left before the deadline (its Python assembly alone
 #: takes about a millisecond).
 MIN_START_S = 0.002
@@ -161,8 +164,10 @@ class PolyhedralAvoidance(AvoidanceMethod):
         self._pairs: tuple[tuple[int, int], ...] = ()
         self._pair_pos: dict[tuple[int, int], int] = {}
         self._zero_duals = False
-        #: Wall times (s) of the recent KKT refactorisations (updates with new A values).
+        #: Wall times (s) of the recent KKT refactorisations (updates with new A values), and
+        #: the expected one (see REFACTOR_DECAY).
         self._refactors: deque[float] = deque(maxlen=REFACTOR_WINDOW)
+        self._refactor_s = 0.0
 
     def reset(self) -> None:
         """Forget the solver state (duals, adapted rho): the next solve sets OSQP up afresh,
@@ -189,6 +194,10 @@ class PolyhedralAvoidance(AvoidanceMethod):
         self._pair_pos = {p: m for m, p in enumerate(pairs)}
         self._pair_i = np.array([p[0] for p in pairs], dtype=np.intp)
         self._pair_j = np.array([p[1] for p in pairs], dtype=np.intp)
+        #: Rows written since the build: only those are kept while close to the fresh normal
+        #: (the build's +x is kept only by a tick short of time).
+        self._obs_written = np.zeros((n, slots), dtype=bool)
+        self._pair_written = np.zeros(len(pairs), dtype=bool)
         n_os, n_ps = n * slots * k, len(pairs) * k
         self._nvar = nz + n_os + n_ps
         nv = self._nvar
@@ -209,7 +218,9 @@ class PolyhedralAvoidance(AvoidanceMethod):
             cc = np.concatenate([pos[ll, ii], sig[..., None]], axis=-1)
             rows.append(rr.ravel())
             cols.append(cc.ravel())
-            vals.append(np.ones(rr.size))
+            # Until a row is written its normal is +x: a unit vector, so that with its support
+            # offset it is a valid separation that a tick short of time may keep (see solve).
+            vals.append(np.broadcast_to([1.0, 0.0, 0.0, 1.0], rr.shape).ravel())
         r0 += n * slots * k
         self._row_pair = r0
         if n_ps:
@@ -224,7 +235,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
             cc = np.concatenate([ci, cj, cs], axis=-1)
             rows.append(np.repeat(pr[..., None], 7, axis=-1).ravel())
             cols.append(cc.ravel())
-            vals.append(np.ones(cc.size))
+            vals.append(np.broadcast_to([-1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0], cc.shape).ravel())
         r0 += n_ps
         self._row_slack = r0
         if n_os + n_ps:
@@ -249,13 +260,14 @@ class PolyhedralAvoidance(AvoidanceMethod):
         solver.setup(P=self._p, q=np.zeros(nv), A=a, l=np.full(r0, -INF), u=np.full(r0, INF),
                      **OSQP_SETTINGS)
         self._solver = solver
-        self._last_ax: np.ndarray | None = None
+        #: The A values in the solver (those of the set-up): an update sends Ax only when they move.
+        self._last_ax: np.ndarray | None = self._values[self._perm].copy()
 
     # ---------------------------------------------------------------- solve
     def refactor_s(self) -> float:
         """Expected wall time (s) of a KKT refactorisation: the median of the recent ones (0
-        before the first)."""
-        return float(np.median(self._refactors)) if self._refactors else 0.0
+        before the first), shrunk while the normals are kept for want of time."""
+        return self._refactor_s
 
     def _not_started(self, tick: Tick, why: str, build: float = 0.0) -> MethodOutput:
         """No time for OSQP: its iterate would be the warm start, so that is the (truncated)
@@ -339,6 +351,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
                     off[inside] = support(ob, side[inside], tt[inside])
                 old = oblock[di, sl, :, :3].reshape(-1, 3)
                 valid, close = _kept_normals(old, nrm, horizontal=True)
+                close = close and bool(np.all(self._obs_written[di, sl]))
                 usable, keep = usable and valid, keep and close
                 obstacle_rows.append((di, sl, ob, tt, nrm, off, old))
         # A pair outside the reserved rows (the fleet spread out since warm-up) is kept apart
@@ -354,6 +367,8 @@ class PolyhedralAvoidance(AvoidanceMethod):
                 mid = 0.5 * (gi + gj)
                 olds = [oblock[d, slot_of[d], :, :3].copy() for d in (i, j)]
                 valid, close = _kept_normals(olds[1], nij, horizontal=False)
+                close = close and bool(self._obs_written[i, slot_of[i]]
+                                       and self._obs_written[j, slot_of[j]])
                 valid = valid and np.allclose(olds[0], -olds[1])
                 usable, keep = usable and valid, keep and valid and close
                 for d, sign, old in ((i, -1.0, olds[0]), (j, 1.0, olds[1])):
@@ -374,6 +389,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
             pblock = values[start: start + n_ps * k * 7].reshape(n_ps, k, 7)
             valid, close = _kept_normals(pblock[act, :, 3:6].reshape(-1, 3),
                                          pnrm.reshape(-1, 3), horizontal=False)
+            close = close and bool(np.all(self._pair_written[act]))
             usable, keep = usable and valid, keep and close
         # New normals mean a refactorisation, which runs to its end whatever the time limit:
         # without the time for it, keep last tick's normals (valid, only more conservative) or,
@@ -384,6 +400,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
         if not keep and np.isfinite(deadline) and left < REFACTOR_HEADROOM * refactor_s:
             why = (f"{1e3 * max(left, 0.0):.1f} ms left, a refactorisation takes "
                    f"{1e3 * refactor_s:.1f} ms")
+            self._refactor_s *= REFACTOR_DECAY
             if not usable:
                 return self._not_started(tick, f"{why}, no normals to keep", build)
             keep = True
@@ -395,17 +412,20 @@ class PolyhedralAvoidance(AvoidanceMethod):
                     off = support(ob, old, tt)
                 else:
                     oblock[di, sl, :, :3] = nrm.reshape(len(di), k, 3)
+                    self._obs_written[di, sl] = True
                 bounds[di, sl] = off.reshape(len(di), k) + ap.r_drone + ap.margin
             for drone, drone_slot, nrm, mid, old in split_rows:
                 use = old if keep else nrm
                 if not keep:
                     oblock[drone, drone_slot, :, :3] = nrm
+                    self._obs_written[drone, drone_slot] = True
                 bounds[drone, drone_slot] = (np.einsum("sa,sa->s", use, mid) + ap.r_drone
                                              + 0.5 * ap.margin)
             lo[self._row_obs: self._row_pair] = bounds.ravel()
         if n_ps and pairs_now:
             if not keep:
                 pblock[act, :, :3] = -pnrm
+                self._pair_written[act] = True
                 pblock[act, :, 3:6] = pnrm
             pb = np.full((n_ps, k), -INF)
             pb[act] = 2.0 * ap.r_drone + ap.margin
@@ -428,6 +448,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
         self._last_ax = update_rows(solver, values[self._perm], self._last_ax, q=q, l=lo, u=hi)
         if self._last_ax is not before:
             self._refactors.append(time.perf_counter() - t_update)
+            self._refactor_s = float(np.median(self._refactors))
         z0 = np.concatenate([lay.pack(tick.guess_u, tick.guess_x),
                              np.zeros(self._nvar - nz)])
         warm_start(solver, z0, self._m, self._zero_duals)
@@ -462,7 +483,8 @@ def _kept_normals(old: np.ndarray, new: np.ndarray, *, horizontal: bool) -> tupl
     unit vector (horizontal when ``horizontal``: the support offset of a kept obstacle normal is
     horizontal), so that it still separates with its offset recomputed; close when also each is
     within NORMAL_KEEP_DEG of the fresh one (and the fresh ones are horizontal too). Rows never
-    written hold the build's placeholder ones, which are not unit vectors."""
+    written hold the build's +x (obstacle and pair rows), also valid; a split pair is valid only
+    with opposite normals in its two rows, which the build's are not."""
     if old.size == 0:
         return True, True
     if not np.allclose(np.einsum("pa,pa->p", old, old), 1.0, atol=1e-9):
