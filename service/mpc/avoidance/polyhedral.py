@@ -260,8 +260,9 @@ class PolyhedralAvoidance(AvoidanceMethod):
         solver.setup(P=self._p, q=np.zeros(nv), A=a, l=np.full(r0, -INF), u=np.full(r0, INF),
                      **OSQP_SETTINGS)
         self._solver = solver
-        #: The A values in the solver (those of the set-up): an update sends Ax only when they move.
-        self._last_ax: np.ndarray | None = self._values[self._perm].copy()
+        #: The A values last sent (None: the set-up's; the first update sends them once more,
+        #: which refactors with the solver's current step sizes).
+        self._last_ax: np.ndarray | None = None
 
     # ---------------------------------------------------------------- solve
     def refactor_s(self) -> float:
@@ -443,6 +444,8 @@ class PolyhedralAvoidance(AvoidanceMethod):
         solver.update_settings(
             time_limit=max(deadline - time.perf_counter() - POST_SOLVE_S, MIN_TIME_LIMIT_S)
             if np.isfinite(deadline) else 1e10)
+        if forced and self._last_ax is None:
+            self._last_ax = values[self._perm]  # the set-up's values: nothing to send
         t_update = time.perf_counter()
         before = self._last_ax
         self._last_ax = update_rows(solver, values[self._perm], self._last_ax, q=q, l=lo, u=hi)
