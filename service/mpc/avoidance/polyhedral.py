@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from typing import Protocol
 
 import numpy as np
 import osqp
@@ -106,6 +107,34 @@ MIN_START_S = 0.002
 _KEEP_COS = float(np.cos(np.radians(NORMAL_KEEP_DEG)))
 
 
+class OSQPInfo(Protocol):
+    status: str
+    iter: int
+
+
+class OSQPResult(Protocol):
+    x: np.ndarray | None
+    info: OSQPInfo
+
+
+class OSQPSolver(Protocol):
+    """What the core uses of ``osqp.OSQP`` (which ships no types): the typed face of the solver
+    in every signature here and in distributed/agent.py."""
+
+    def setup(self, P: object, q: np.ndarray, A: object, l: np.ndarray,  # noqa: E741
+              u: np.ndarray, **settings: object) -> None: ...
+    def update(self, **data: np.ndarray) -> None: ...
+    def update_settings(self, **settings: float) -> None: ...
+    def warm_start(self, x: np.ndarray | None = None, y: np.ndarray | None = None) -> None: ...
+    def solve(self, raise_error: bool | None = None) -> OSQPResult: ...
+
+
+def new_osqp() -> OSQPSolver:
+    """A fresh OSQP solver, typed."""
+    solver: OSQPSolver = osqp.OSQP()
+    return solver
+
+
 # The helpers below are shared with the distributed agent's QP (distributed/agent.py), which has
 # the same static rows, the same CSC bookkeeping and the same OSQP update / warm-start policy.
 def static_entries(lay: Layout) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray],
@@ -131,7 +160,7 @@ def csc_order(rows: np.ndarray, cols: np.ndarray,
     return order.data.astype(np.int64) - 1, order.indices.copy(), order.indptr.copy()
 
 
-def update_rows(solver: osqp.OSQP, ax: np.ndarray, last_ax: np.ndarray | None,
+def update_rows(solver: OSQPSolver, ax: np.ndarray, last_ax: np.ndarray | None,
                 **vectors: np.ndarray) -> np.ndarray:
     """``solver.update(**vectors)``, with ``Ax=ax`` only when A's values moved since ``last_ax``
     (changing A refactors the KKT system); returns the values now in the solver."""
@@ -142,7 +171,7 @@ def update_rows(solver: osqp.OSQP, ax: np.ndarray, last_ax: np.ndarray | None,
     return last_ax
 
 
-def warm_start(solver: osqp.OSQP, z0: np.ndarray, n_rows: int, zero_duals: bool) -> None:
+def warm_start(solver: OSQPSolver, z0: np.ndarray, n_rows: int, zero_duals: bool) -> None:
     """Warm-start the primal at ``z0``; with ``zero_duals`` start as freshly set up: initial rho
     (adaptive rho may have moved it) and zero duals for the ``n_rows`` rows."""
     if zero_duals:
@@ -159,7 +188,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
 
     def __init__(self, problem: Problem) -> None:
         super().__init__(problem)
-        self._solver: osqp.OSQP | None = None
+        self._solver: OSQPSolver | None = None
         self._slots = 0
         self._pairs: tuple[tuple[int, int], ...] = ()
         self._pair_pos: dict[tuple[int, int], int] = {}
@@ -256,7 +285,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
         a = sp.csc_matrix((self._values[self._perm], self._a_indices, self._a_indptr),
                           shape=self._a_shape)
         self._q_slack = np.full(n_os + n_ps, SLACK_WEIGHT)
-        solver = osqp.OSQP()
+        solver = new_osqp()
         solver.setup(P=self._p, q=np.zeros(nv), A=a, l=np.full(r0, -INF), u=np.full(r0, INF),
                      **OSQP_SETTINGS)
         self._solver = solver
