@@ -19,6 +19,7 @@ from service.mpc import (
     get_method,
 )
 from service.mpc.avoidance.base import AvoidanceMethod
+from service.mpc.avoidance.penalty_linear import closest_approach
 from service.mpc.avoidance.polyhedral import PolyhedralAvoidance
 from service.mpc.avoidance.registry import register, registered
 
@@ -224,3 +225,20 @@ def test_the_rows_of_a_fresh_qp_are_separations_a_tick_short_of_time_may_keep():
     assert mpc.method.builds == 1
     assert np.all(np.isfinite(out.u)) and np.all(np.isfinite(out.x))
     assert out.success or "fallback" in out.status
+
+
+def test_closest_approach_is_the_smallest_clearance_along_each_velocity_ray():
+    """Eq. 13 for several drones at once, against the clearance sampled densely along each ray
+    (relative to the obstacle's own motion); a drone at rest relative to it keeps its distance."""
+    pillar = Cylinder("pillar", (5.0, 0.0), 1.0, velocity=(0.0, 0.5))
+    p = np.array([[0.0, 0.0, -5.0], [0.0, 3.0, -5.0], [8.0, 0.0, -5.0], [0.0, -2.0, -5.0]])
+    v = np.array([[2.0, 0.0, 0.0], [2.0, 0.5, 0.0], [2.0, 0.0, 0.0], [0.0, 0.5, 0.0]])
+    got = closest_approach(pillar, p, v, horizon_s=2.0)
+    ts = np.linspace(0.0, 20.0, 20001)
+    for i in range(len(p)):
+        rel = v[i, :2] - np.array(pillar.velocity)
+        ray = np.zeros((len(ts), 3))
+        ray[:, :2] = p[i, :2] + ts[:, None] * rel
+        assert got[i] == pytest.approx(float(np.min(clearance(pillar, ray))), abs=2e-3)
+    assert got[2] == pytest.approx(2.0)  # moving away: the distance now
+    assert got[3] == pytest.approx(np.hypot(5.0, 2.0) - 1.0)  # at rest relative to it
