@@ -21,8 +21,9 @@ def _step(x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
 
 def shifted_plan(result: MPCResult, dt: float | None = None) -> MPCResult | None:
     """The plan of ``result`` advanced by one step: inputs u[1:], last input repeated, states
-    re-propagated from x[1] with the double integrator of Eq. 1 (time step from the result, or
-    inferred from the plan, unless ``dt`` is given). None when the plan is exhausted: it has been
+    re-propagated from x[1] with the model that made the plan (``result.model``), else with the
+    double integrator of Eq. 1 (time step from the result, or inferred from the plan, unless
+    ``dt`` is given). None when the plan is exhausted: it has been
     shifted through its whole horizon already (``age`` + 1 >= K), so nothing of the solved plan
     would be left but the held last input.
     """
