@@ -1,5 +1,7 @@
 """Each avoidance method in short closed loops with the exact model, sampled between ticks."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -17,6 +19,9 @@ from service.mpc import (
     get_method,
 )
 from service.mpc.avoidance.base import AvoidanceMethod
+from service.mpc.avoidance.penalty_linear import closest_approach
+from service.mpc.avoidance.polyhedral import PolyhedralAvoidance
+from service.mpc.avoidance.registry import register, registered
 
 SUBSTEPS = 20  # plant samples per tick (exact under the piecewise-constant input)
 R_DRONE = AvoidanceParams().r_drone
@@ -126,6 +131,26 @@ def test_registry():
         get_method("potential-field")
     with pytest.raises(ConfigError, match="avoidance"):
         MPCConfig(avoidance="potential-field")
+    # Every name a config accepts has registered itself (by decorator), and only those.
+    assert sorted(registered()) == sorted(AVOIDANCE_METHODS)
+
+
+def test_registry_refuses_a_method_under_an_unknown_or_taken_name():
+    class Stray(AvoidanceMethod):
+        name = "potential-field"
+
+        def solve(self, tick):
+            raise AssertionError("never solved")
+
+    with pytest.raises(TypeError, match="potential-field"):
+        register(Stray)
+
+    class Second(Stray):
+        name = "polyhedral"
+
+    with pytest.raises(TypeError, match="two avoidance methods named 'polyhedral'"):
+        register(Second)
+    assert get_method("polyhedral").__name__ == "PolyhedralAvoidance"
 
 
 @pytest.mark.parametrize("method", ["explicit", "log-barrier"])
@@ -151,3 +176,69 @@ def test_barrier_initial_guess_is_repaired_when_an_obstacle_appears_on_the_plan(
                     [pillar])
     assert res.success, res.status
     assert res.min_clearance_m > 0.0
+
+
+class SlowRefactor(PolyhedralAvoidance):
+    """A QP whose KKT refactorisation would take 1000 s: no budget ever has the time for one."""
+
+    def refactor_s(self):
+        return 1e3
+
+
+def slow_refactor_mpc():
+    mpc = FormationMPC(MPCConfig(), FormationSpec(offsets=np.zeros((1, 3))))
+    mpc.method = SlowRefactor(mpc.problem)
+    return mpc
+
+
+def solve_near_pillar(mpc, p, v, budget_s):
+    pillar = Cylinder("pillar", (0.0, 0.0), 1.0)
+    x0 = np.array([[*p, -5.0, *v, 0.0]])
+    ref = np.tile([8.0, 1.6, -5.0], (21, 1))
+    return mpc.solve(x0, np.zeros((1, 3)), ref, np.zeros((21, 3)), [pillar], budget_s=budget_s)
+
+
+def test_a_qp_without_the_time_to_refactor_keeps_its_half_space_normals():
+    """New normals need a refactorisation that no time limit interrupts: with less time left
+    than it takes, the rows keep last tick's normals (still a valid separation) and A stays."""
+    mpc = slow_refactor_mpc()
+    first = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=math.inf)
+    assert first.success, first.status
+    a_before = mpc.method._last_ax
+    # A quarter turn around the pillar: every fresh normal is ~90 degrees from the kept one.
+    second = solve_near_pillar(mpc, (1.45, -1.0), (0.0, 1.0), budget_s=60.0)
+    assert "last tick's normals kept" in second.status
+    assert mpc.method._last_ax is a_before
+    assert np.all(np.isfinite(second.u)) and np.all(np.isfinite(second.x))
+    if second.success:
+        assert second.min_clearance_m > 0.0
+
+
+def test_the_rows_of_a_fresh_qp_are_separations_a_tick_short_of_time_may_keep():
+    """Never-written rows hold the build's +x normal, a unit vector: with its support offset a
+    valid (if poor) separation, so even the first tick keeps A when it has no time to refactor.
+    Its plan is checked like any other (here the drone is west of the pillar: no plan passes
+    x >= R + R_drone + margin, and the fallback flies)."""
+    mpc = slow_refactor_mpc()
+    out = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=60.0)
+    assert "last tick's normals kept" in out.status
+    assert mpc.method.builds == 1
+    assert np.all(np.isfinite(out.u)) and np.all(np.isfinite(out.x))
+    assert out.success or "fallback" in out.status
+
+
+def test_closest_approach_is_the_smallest_clearance_along_each_velocity_ray():
+    """Eq. 13 for several drones at once, against the clearance sampled densely along each ray
+    (relative to the obstacle's own motion); a drone at rest relative to it keeps its distance."""
+    pillar = Cylinder("pillar", (5.0, 0.0), 1.0, velocity=(0.0, 0.5))
+    p = np.array([[0.0, 0.0, -5.0], [0.0, 3.0, -5.0], [8.0, 0.0, -5.0], [0.0, -2.0, -5.0]])
+    v = np.array([[2.0, 0.0, 0.0], [2.0, 0.5, 0.0], [2.0, 0.0, 0.0], [0.0, 0.5, 0.0]])
+    got = closest_approach(pillar, p, v, horizon_s=2.0)
+    ts = np.linspace(0.0, 20.0, 20001)
+    for i in range(len(p)):
+        rel = v[i, :2] - np.array(pillar.velocity)
+        ray = np.zeros((len(ts), 3))
+        ray[:, :2] = p[i, :2] + ts[:, None] * rel
+        assert got[i] == pytest.approx(float(np.min(clearance(pillar, ray))), abs=2e-3)
+    assert got[2] == pytest.approx(2.0)  # moving away: the distance now
+    assert got[3] == pytest.approx(np.hypot(5.0, 2.0) - 1.0)  # at rest relative to it

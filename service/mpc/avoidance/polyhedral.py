@@ -29,11 +29,19 @@ within NORMAL_KEEP_DEG (no change of A, so no KKT refactorisation), see solve.
 Deadline: OSQP stops at ``time_limit``, set each tick to what is left of the tick's deadline (OSQP
 counts the refactorisation of ``update(Ax=)`` in it). A solve stopped by it returns its last
 iterate marked ``truncated``; the controller checks that plan before using it (controller.py).
+The refactorisation itself cannot be interrupted (15-45 ms of CPU at N = 16, several times that in
+wall time on a loaded machine), so the budget is made binding before it starts: when what is left
+is less than REFACTOR_HEADROOM times the recent refactorisations' median, the rows keep last tick's
+normals (a valid separation whatever the angle, see solve) and A is not touched; when they cannot
+(rows never written), or when less than MIN_START_S is left at all, no QP is started and the
+result is a failure that says so, for the controller's fallback plan.
 """
 
 from __future__ import annotations
 
 import time
+from collections import deque
+from typing import Protocol
 
 import numpy as np
 import osqp
@@ -49,7 +57,9 @@ from .geometry import (
     side_normal,
     support,
 )
+from .registry import register
 from .selection import (
+    PAIR_HYSTERESIS,
     close_pairs,
     grow_slots,
     reserved_pairs,
@@ -68,9 +78,6 @@ FINITE_BOUNDS_MIN_VARS = 2000
 SLACK_WEIGHT = 1e4
 SLACK_QUAD = 1.0
 SLACK_TOL = 1e-2
-#: Extra distance (m) on the selection thresholds when a rebuild picks the reserved pair set, so
-#: that pairs hovering around the threshold do not force rebuild after rebuild.
-PAIR_HYSTERESIS = 0.25
 #: OSQP's initial ADMM step size (its default), restored by forget_duals.
 OSQP_RHO = 0.1
 OSQP_SETTINGS = dict(
@@ -86,7 +93,46 @@ POST_SOLVE_S = 0.002
 MIN_TIME_LIMIT_S = 1e-6
 #: A half-space row keeps its previous normal while the fresh one is within this angle of it.
 NORMAL_KEEP_DEG = 20.0
+#: A refactorisation is started only with this many times its expected wall time left.
+REFACTOR_HEADROOM = 1.5
+#: The expected refactorisation time is the median wall time of this many recent ones (a median:
+#: one preempted refactorisation must not stop the next ones) ...
+REFACTOR_WINDOW = 8
+#: ... shrunk by this factor for every tick that kept its normals for want of time, so that a slow
+#: spell that has passed is measured again (the normals then refresh within a few ticks).
+REFACTOR_DECAY = 0.8
+#: No QP is started with less than this (s) left before the deadline (its Python assembly alone
+#: takes about a millisecond).
+MIN_START_S = 0.002
 _KEEP_COS = float(np.cos(np.radians(NORMAL_KEEP_DEG)))
+
+
+class OSQPInfo(Protocol):
+    status: str
+    iter: int
+
+
+class OSQPResult(Protocol):
+    x: np.ndarray | None
+    info: OSQPInfo
+
+
+class OSQPSolver(Protocol):
+    """What the core uses of ``osqp.OSQP`` (which ships no types): the typed face of the solver
+    in every signature here and in distributed/agent.py."""
+
+    def setup(self, P: object, q: np.ndarray, A: object, l: np.ndarray,  # noqa: E741
+              u: np.ndarray, **settings: object) -> None: ...
+    def update(self, **data: np.ndarray) -> None: ...
+    def update_settings(self, **settings: float) -> None: ...
+    def warm_start(self, x: np.ndarray | None = None, y: np.ndarray | None = None) -> None: ...
+    def solve(self, raise_error: bool | None = None) -> OSQPResult: ...
+
+
+def new_osqp() -> OSQPSolver:
+    """A fresh OSQP solver, typed."""
+    solver: OSQPSolver = osqp.OSQP()
+    return solver
 
 
 # The helpers below are shared with the distributed agent's QP (distributed/agent.py), which has
@@ -114,7 +160,7 @@ def csc_order(rows: np.ndarray, cols: np.ndarray,
     return order.data.astype(np.int64) - 1, order.indices.copy(), order.indptr.copy()
 
 
-def update_rows(solver: osqp.OSQP, ax: np.ndarray, last_ax: np.ndarray | None,
+def update_rows(solver: OSQPSolver, ax: np.ndarray, last_ax: np.ndarray | None,
                 **vectors: np.ndarray) -> np.ndarray:
     """``solver.update(**vectors)``, with ``Ax=ax`` only when A's values moved since ``last_ax``
     (changing A refactors the KKT system); returns the values now in the solver."""
@@ -125,7 +171,7 @@ def update_rows(solver: osqp.OSQP, ax: np.ndarray, last_ax: np.ndarray | None,
     return last_ax
 
 
-def warm_start(solver: osqp.OSQP, z0: np.ndarray, n_rows: int, zero_duals: bool) -> None:
+def warm_start(solver: OSQPSolver, z0: np.ndarray, n_rows: int, zero_duals: bool) -> None:
     """Warm-start the primal at ``z0``; with ``zero_duals`` start as freshly set up: initial rho
     (adaptive rho may have moved it) and zero duals for the ``n_rows`` rows."""
     if zero_duals:
@@ -135,17 +181,22 @@ def warm_start(solver: osqp.OSQP, z0: np.ndarray, n_rows: int, zero_duals: bool)
         solver.warm_start(x=z0)
 
 
+@register
 class PolyhedralAvoidance(AvoidanceMethod):
     name = "polyhedral"
     hard = True
 
     def __init__(self, problem: Problem) -> None:
         super().__init__(problem)
-        self._solver: osqp.OSQP | None = None
+        self._solver: OSQPSolver | None = None
         self._slots = 0
         self._pairs: tuple[tuple[int, int], ...] = ()
         self._pair_pos: dict[tuple[int, int], int] = {}
         self._zero_duals = False
+        #: Wall times (s) of the recent KKT refactorisations (updates with new A values), and
+        #: the expected one (see REFACTOR_DECAY).
+        self._refactors: deque[float] = deque(maxlen=REFACTOR_WINDOW)
+        self._refactor_s = 0.0
 
     def reset(self) -> None:
         """Forget the solver state (duals, adapted rho): the next solve sets OSQP up afresh,
@@ -172,6 +223,10 @@ class PolyhedralAvoidance(AvoidanceMethod):
         self._pair_pos = {p: m for m, p in enumerate(pairs)}
         self._pair_i = np.array([p[0] for p in pairs], dtype=np.intp)
         self._pair_j = np.array([p[1] for p in pairs], dtype=np.intp)
+        #: Rows written since the build: only those are kept while close to the fresh normal
+        #: (the build's +x is kept only by a tick short of time).
+        self._obs_written = np.zeros((n, slots), dtype=bool)
+        self._pair_written = np.zeros(len(pairs), dtype=bool)
         n_os, n_ps = n * slots * k, len(pairs) * k
         self._nvar = nz + n_os + n_ps
         nv = self._nvar
@@ -192,7 +247,9 @@ class PolyhedralAvoidance(AvoidanceMethod):
             cc = np.concatenate([pos[ll, ii], sig[..., None]], axis=-1)
             rows.append(rr.ravel())
             cols.append(cc.ravel())
-            vals.append(np.ones(rr.size))
+            # Until a row is written its normal is +x: a unit vector, so that with its support
+            # offset it is a valid separation that a tick short of time may keep (see solve).
+            vals.append(np.broadcast_to([1.0, 0.0, 0.0, 1.0], rr.shape).ravel())
         r0 += n * slots * k
         self._row_pair = r0
         if n_ps:
@@ -207,7 +264,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
             cc = np.concatenate([ci, cj, cs], axis=-1)
             rows.append(np.repeat(pr[..., None], 7, axis=-1).ravel())
             cols.append(cc.ravel())
-            vals.append(np.ones(cc.size))
+            vals.append(np.broadcast_to([-1.0, 0.0, 0.0, 1.0, 0.0, 0.0, 1.0], cc.shape).ravel())
         r0 += n_ps
         self._row_slack = r0
         if n_os + n_ps:
@@ -228,19 +285,37 @@ class PolyhedralAvoidance(AvoidanceMethod):
         a = sp.csc_matrix((self._values[self._perm], self._a_indices, self._a_indptr),
                           shape=self._a_shape)
         self._q_slack = np.full(n_os + n_ps, SLACK_WEIGHT)
-        solver = osqp.OSQP()
+        solver = new_osqp()
         solver.setup(P=self._p, q=np.zeros(nv), A=a, l=np.full(r0, -INF), u=np.full(r0, INF),
                      **OSQP_SETTINGS)
         self._solver = solver
+        #: The A values last sent (None: the set-up's; the first update sends them once more,
+        #: which refactors with the solver's current step sizes).
         self._last_ax: np.ndarray | None = None
 
     # ---------------------------------------------------------------- solve
+    def refactor_s(self) -> float:
+        """Expected wall time (s) of a KKT refactorisation: the median of the recent ones (0
+        before the first), shrunk while the normals are kept for want of time."""
+        return self._refactor_s
+
+    def _not_started(self, tick: Tick, why: str, build: float = 0.0) -> MethodOutput:
+        """No time for OSQP: its iterate would be the warm start, so that is the (truncated)
+        answer, for the controller to check like any cut-short plan."""
+        return MethodOutput(u_blocks=np.array(tick.guess_u, dtype=float), ok=True,
+                            status=f"osqp: not started, no time ({why}); the warm start is "
+                                   "its iterate", iterations=0, build_time_s=build,
+                            truncated=True)
+
     def solve(self, tick: Tick) -> MethodOutput:
         prob = self.problem
         lay = prob.layout
         cfg = prob.config
         ap = cfg.avoidance_params
         n, k, nz = lay.n, lay.k, lay.nz
+        left = tick.deadline - time.perf_counter()
+        if self._solver is not None and left < MIN_START_S:
+            return self._not_started(tick, f"{1e3 * max(left, 0.0):.1f} ms left of the budget")
         rho, combos, pairs_now, vlo, vhi = select(prob, tick)
         guess = tick.guess_x
         extra = [p for p in pairs_now if p not in self._pair_pos]
@@ -284,7 +359,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
         # at N = 16). So a row keeps last tick's horizontal normal while the fresh one is within
         # NORMAL_KEEP_DEG of it (its offset recomputed for the kept normal); once any active row
         # has turned further, all rows take their fresh normals and A is refactored.
-        keep = True
+        keep = usable = True
         obstacle_rows = []
         if slots:
             times = cfg.dt * np.arange(1, k + 1)
@@ -305,7 +380,9 @@ class PolyhedralAvoidance(AvoidanceMethod):
                     nrm[inside] = side[inside]
                     off[inside] = support(ob, side[inside], tt[inside])
                 old = oblock[di, sl, :, :3].reshape(-1, 3)
-                keep = keep and _close_normals(old, nrm, horizontal=True)
+                valid, close = _kept_normals(old, nrm, horizontal=True)
+                close = close and bool(np.all(self._obs_written[di, sl]))
+                usable, keep = usable and valid, keep and close
                 obstacle_rows.append((di, sl, ob, tt, nrm, off, old))
         # A pair outside the reserved rows (the fleet spread out since warm-up) is kept apart
         # by a plane through the midpoint of its linearisation points, one row per drone in a
@@ -319,8 +396,11 @@ class PolyhedralAvoidance(AvoidanceMethod):
                 nij = pair_normals(gi, gj, np.tile(tick.x0[j, :3] - tick.x0[i, :3], (k, 1)))
                 mid = 0.5 * (gi + gj)
                 olds = [oblock[d, slot_of[d], :, :3].copy() for d in (i, j)]
-                keep = (keep and np.allclose(olds[0], -olds[1])
-                        and _close_normals(olds[1], nij, horizontal=False))
+                valid, close = _kept_normals(olds[1], nij, horizontal=False)
+                close = close and bool(self._obs_written[i, slot_of[i]]
+                                       and self._obs_written[j, slot_of[j]])
+                valid = valid and np.allclose(olds[0], -olds[1])
+                usable, keep = usable and valid, keep and valid and close
                 for d, sign, old in ((i, -1.0, olds[0]), (j, 1.0, olds[1])):
                     split_rows.append((d, int(slot_of[d]), sign * nij, mid, old))
                     slot_of[d] += 1
@@ -337,8 +417,24 @@ class PolyhedralAvoidance(AvoidanceMethod):
             pnrm = pair_normals(gi, gj, fb).reshape(n_act, k, 3)
             start = self._static_nnz + n * slots * k * 4
             pblock = values[start: start + n_ps * k * 7].reshape(n_ps, k, 7)
-            keep = keep and _close_normals(pblock[act, :, 3:6].reshape(-1, 3),
-                                           pnrm.reshape(-1, 3), horizontal=False)
+            valid, close = _kept_normals(pblock[act, :, 3:6].reshape(-1, 3),
+                                         pnrm.reshape(-1, 3), horizontal=False)
+            close = close and bool(np.all(self._pair_written[act]))
+            usable, keep = usable and valid, keep and close
+        # New normals mean a refactorisation, which runs to its end whatever the time limit:
+        # without the time for it, keep last tick's normals (valid, only more conservative) or,
+        # where there are none yet, start nothing.
+        forced = ""
+        left = deadline - time.perf_counter() - POST_SOLVE_S
+        refactor_s = self.refactor_s()
+        if not keep and np.isfinite(deadline) and left < REFACTOR_HEADROOM * refactor_s:
+            why = (f"{1e3 * max(left, 0.0):.1f} ms left, a refactorisation takes "
+                   f"{1e3 * refactor_s:.1f} ms")
+            self._refactor_s *= REFACTOR_DECAY
+            if not usable:
+                return self._not_started(tick, f"{why}, no normals to keep", build)
+            keep = True
+            forced = f"; last tick's normals kept ({why})"
         if slots:
             bounds = np.full((n, slots, k), -INF)
             for di, sl, ob, tt, nrm, off, old in obstacle_rows:
@@ -346,16 +442,20 @@ class PolyhedralAvoidance(AvoidanceMethod):
                     off = support(ob, old, tt)
                 else:
                     oblock[di, sl, :, :3] = nrm.reshape(len(di), k, 3)
+                    self._obs_written[di, sl] = True
                 bounds[di, sl] = off.reshape(len(di), k) + ap.r_drone + ap.margin
-            for d, sl, nrm, mid, old in split_rows:
+            for drone, drone_slot, nrm, mid, old in split_rows:
                 use = old if keep else nrm
                 if not keep:
-                    oblock[d, sl, :, :3] = nrm
-                bounds[d, sl] = np.einsum("sa,sa->s", use, mid) + ap.r_drone + 0.5 * ap.margin
+                    oblock[drone, drone_slot, :, :3] = nrm
+                    self._obs_written[drone, drone_slot] = True
+                bounds[drone, drone_slot] = (np.einsum("sa,sa->s", use, mid) + ap.r_drone
+                                             + 0.5 * ap.margin)
             lo[self._row_obs: self._row_pair] = bounds.ravel()
         if n_ps and pairs_now:
             if not keep:
                 pblock[act, :, :3] = -pnrm
+                self._pair_written[act] = True
                 pblock[act, :, 3:6] = pnrm
             pb = np.full((n_ps, k), -INF)
             pb[act] = 2.0 * ap.r_drone + ap.margin
@@ -373,7 +473,14 @@ class PolyhedralAvoidance(AvoidanceMethod):
         solver.update_settings(
             time_limit=max(deadline - time.perf_counter() - POST_SOLVE_S, MIN_TIME_LIMIT_S)
             if np.isfinite(deadline) else 1e10)
+        if forced and self._last_ax is None:
+            self._last_ax = values[self._perm]  # the set-up's values: nothing to send
+        t_update = time.perf_counter()
+        before = self._last_ax
         self._last_ax = update_rows(solver, values[self._perm], self._last_ax, q=q, l=lo, u=hi)
+        if self._last_ax is not before:
+            self._refactors.append(time.perf_counter() - t_update)
+            self._refactor_s = float(np.median(self._refactors))
         z0 = np.concatenate([lay.pack(tick.guess_u, tick.guess_x),
                              np.zeros(self._nvar - nz)])
         warm_start(solver, z0, self._m, self._zero_duals)
@@ -396,20 +503,26 @@ class PolyhedralAvoidance(AvoidanceMethod):
             status = f"{status}, avoidance constraints relaxed (max slack {slack:.3g} m)"
         u_blocks = z[: lay.nu].reshape(lay.c, n, 3)
         return MethodOutput(
-            u_blocks=u_blocks, ok=ok, status=f"osqp: {status}", iterations=int(res.info.iter),
+            u_blocks=u_blocks, ok=ok, status=f"osqp: {status}{forced}",
+            iterations=int(res.info.iter),
             build_time_s=build, n_obstacle_terms=len(combos),
             n_pair_terms=len(pairs_now), slack=slack, truncated=truncated,
         )
 
 
-def _close_normals(old: np.ndarray, new: np.ndarray, *, horizontal: bool) -> bool:
-    """Every previous normal (P, 3) a unit vector within NORMAL_KEEP_DEG of the fresh one (both
-    horizontal when ``horizontal``: the support offset of a kept obstacle normal is horizontal).
-    Rows never written hold the build's placeholder ones, which are not unit vectors."""
+def _kept_normals(old: np.ndarray, new: np.ndarray, *, horizontal: bool) -> tuple[bool, bool]:
+    """(valid, close) of the previous normals (P, 3) against the fresh ones: valid when each is a
+    unit vector (horizontal when ``horizontal``: the support offset of a kept obstacle normal is
+    horizontal), so that it still separates with its offset recomputed; close when also each is
+    within NORMAL_KEEP_DEG of the fresh one (and the fresh ones are horizontal too). Rows never
+    written hold the build's +x (obstacle and pair rows), also valid; a split pair is valid only
+    with opposite normals in its two rows, which the build's are not."""
     if old.size == 0:
-        return True
+        return True, True
     if not np.allclose(np.einsum("pa,pa->p", old, old), 1.0, atol=1e-9):
-        return False
-    if horizontal and (np.any(old[:, 2] != 0.0) or np.any(new[:, 2] != 0.0)):
-        return False
-    return bool(np.all(np.einsum("pa,pa->p", old, new) >= _KEEP_COS))
+        return False, False
+    if horizontal and np.any(old[:, 2] != 0.0):
+        return False, False
+    if horizontal and np.any(new[:, 2] != 0.0):
+        return True, False
+    return True, bool(np.all(np.einsum("pa,pa->p", old, new) >= _KEEP_COS))
