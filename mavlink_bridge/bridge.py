@@ -1,14 +1,13 @@
 """The bridge facade: links from URLs, the fleet's vehicles in one NED frame, commands,
 setpoints, GCS heartbeats, link-loss events and .tlog recording.
 
-Every task the bridge starts is kept in one set and cancelled and awaited by :meth:`Bridge.stop`;
+Every task the bridge starts is in one TaskSupervisor, cancelled and awaited by :meth:`Bridge.stop`;
 every socket is closed there too. Nothing here blocks the event loop.
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import math
 import time
@@ -39,6 +38,7 @@ from .messages import (
 )
 from .plausibility import PlausibilityGate
 from .replay import ReplayTransport
+from .tasks import TaskSupervisor
 from .tlog import TlogWriter
 from .transport import Address
 from .vehicle import HANDLED_IDS, FleetFrame, VehicleRecord, VehicleState
@@ -86,7 +86,7 @@ class Bridge:
         self._addr: dict[int, tuple[Link, Address]] = {}
         self.vehicles: Mapping[int, VehicleState] = _LiveVehicles(self._records)
         self._bus = EventBus()
-        self._tasks: set[asyncio.Task[Any]] = set()
+        self._tasks = TaskSupervisor("bridge")
         self._listeners: list[Callable[[int, int, Message], None]] = []
         self._dup_seen: set[tuple[int, str, Any]] = set()
         self._error_events: set[tuple[str, str]] = set()
@@ -153,13 +153,7 @@ class Bridge:
             self._spawn(self._timesync_loop(), "timesync")
 
     async def stop(self) -> None:
-        tasks = list(self._tasks)
-        for t in tasks:
-            t.cancel()
-        for t in tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await t
-        self._tasks.clear()
+        await self._tasks.close()
         for link in self.links:
             await link.stop()
         if self._tlog is not None:
@@ -168,15 +162,7 @@ class Bridge:
         self._started = False
 
     def _spawn(self, coro: Coroutine[Any, Any, Any], name: str) -> asyncio.Task[Any]:
-        task = asyncio.create_task(coro, name=name)
-        self._tasks.add(task)
-        task.add_done_callback(self._task_done)
-        return task
-
-    def _task_done(self, task: asyncio.Task[Any]) -> None:
-        self._tasks.discard(task)
-        if not task.cancelled() and task.exception() is not None:
-            log.error("bridge task %s failed", task.get_name(), exc_info=task.exception())
+        return self._tasks.spawn(coro, name)
 
     # --- queries --------------------------------------------------------------------------------
     def snapshot(self) -> dict[int, VehicleState]:
