@@ -4,9 +4,8 @@ from __future__ import annotations
 
 from importlib import resources
 from pathlib import Path
-from typing import Any
 
-from fastapi import FastAPI, Request
+from fastapi import FastAPI
 from fastapi.staticfiles import StaticFiles
 
 from service.api import (
@@ -20,8 +19,10 @@ from service.api import (
     recordings,
     ws,
 )
+from service.api.deps import RuntimeDep
 from service.api.limits import BodyLimit
 from service.api.models import AuthInfo
+from service.station import Station
 
 
 def web_dir() -> Path | None:
@@ -32,25 +33,26 @@ def web_dir() -> Path | None:
     return path if path.is_dir() else None
 
 
-def create_app(runtime: Any, *, serve_web: bool = True) -> FastAPI:
+def create_app(station: Station, *, serve_web: bool = True) -> FastAPI:
+    """The app over ``station`` (a running service: ``Runtime.station``)."""
     app = FastAPI(title="formation-gcs", version="0.1.0",
                   description="MAVLink ground station flying a fleet in formation with one "
                               "centralized MPC. Positions in the fleet NED frame (m).",
                   docs_url=None, redoc_url=None)
-    app.state.runtime = runtime
+    app.state.station = station
     errors.install(app)
     docs.install(app)
 
     @app.get("/api/auth", response_model=AuthInfo, tags=["auth"])
-    async def auth(request: Request) -> Any:
-        return {"required": bool(request.app.state.runtime.config.auth_required)}
+    async def auth(rt: RuntimeDep) -> AuthInfo:
+        return AuthInfo(required=bool(rt.config.auth_required))
 
     for module in (fleet, mission, obstacles, controller, recordings, health, ws):
         app.include_router(module.router)
-    if runtime.config.cors_origins:
+    if station.config.cors_origins:
         from fastapi.middleware.cors import CORSMiddleware
 
-        app.add_middleware(CORSMiddleware, allow_origins=list(runtime.config.cors_origins),
+        app.add_middleware(CORSMiddleware, allow_origins=list(station.config.cors_origins),
                            allow_methods=["*"], allow_headers=["Authorization", "Content-Type"])
     # Outermost: an oversized body is refused before any other layer reads it.
     app.add_middleware(BodyLimit)

@@ -15,9 +15,14 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, TYPE_CHECKING, Any
+
+import numpy as np
 
 from service.errors import NotFound
+
+if TYPE_CHECKING:
+    from service.mission.plan import FlightPlan
 
 EVENTS_SUFFIX = ".events.jsonl"
 _NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*\.tlog$")
@@ -74,6 +79,17 @@ class EventLog:
         if self._file is not None:
             self._file.close()
             self._file = None
+
+
+def plan_record(plan: FlightPlan, t0: float, what: str, dt: float,
+                time_scale: float) -> dict[str, Any]:
+    """A flight plan as the events log keeps it: sampled every ``dt`` (what a replay in shadow
+    mode shows again)."""
+    t = np.arange(0.0, plan.duration + dt, dt)
+    pos, vel = plan.reference.sample(t)
+    return {"kind": "plan", "what": what, "t": t0, "time_scale": time_scale,
+            "sysids": list(plan.sysids), "offsets": plan.offsets.round(4).tolist(),
+            "dt": dt, "positions": pos.round(4).tolist(), "velocities": vel.round(4).tolist()}
 
 
 def _jsonable(value: Any) -> Any:

@@ -227,7 +227,7 @@ async def _serve_http(runtime: Any, config: ServiceConfig,
 
     from service.app import create_app
 
-    app = create_app(runtime)
+    app = create_app(runtime.station)
     server = uvicorn.Server(uvicorn.Config(app, host=config.host, port=config.port,
                                            log_level="warning", lifespan="off"))
     if sock is None:
@@ -324,7 +324,7 @@ async def run_replay(config: ServiceConfig, path: Path, speed: float, shadow: bo
         await runtime.start()
         ctl = ReplayController(path, speed, shadow, runtime.bridge, owns_bridge=False)
         await ctl.prepare()
-        runtime.replay = ctl
+        runtime.playback.attach(ctl)
         runtime.spawn(_report_end(ctl), "replay-end")
         await _serve_http(runtime, config, sock)
     finally:

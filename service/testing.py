@@ -101,7 +101,7 @@ async def running_service(config: ServiceConfig, *, count: int = 4,
         await runtime.start()
         if fleet is not None:
             await fleet.start()
-        app = create_app(runtime, serve_web=False)
+        app = create_app(runtime.station, serve_web=False)
         # Always loopback: a test of the off-loopback rules (config.host = 0.0.0.0) must not
         # open a port on every interface of the machine running it.
         server, task, port = await _start_http(app, "127.0.0.1")

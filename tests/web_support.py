@@ -719,7 +719,7 @@ def run_harness(port: int, options: dict[str, Any]) -> None:
         loop = asyncio.get_running_loop()
         silenced = asyncio.Event()
         loop.add_signal_handler(signal.SIGUSR1, silenced.set)
-        server = uvicorn.Server(uvicorn.Config(create_app(runtime), host="127.0.0.1", port=port,
+        server = uvicorn.Server(uvicorn.Config(create_app(runtime.station), host="127.0.0.1", port=port,
                                                log_level="warning", lifespan="off"))
         loop.add_signal_handler(signal.SIGTERM, lambda: setattr(server, "should_exit", True))
 

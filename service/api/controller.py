@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 
-from service.api.deps import CONTROL
+from service.api.deps import CONTROL, RuntimeDep
 from service.api.models import ControllerUpdate
 from service.control.settings import SettingsError
 
@@ -14,13 +14,12 @@ router = APIRouter(tags=["controller"])
 
 
 @router.get("/api/controller")
-async def get_controller(request: Request) -> dict[str, Any]:
-    return request.app.state.runtime.settings.as_dict()
+async def get_controller(rt: RuntimeDep) -> dict[str, Any]:
+    return rt.settings.as_dict()
 
 
 @router.put("/api/controller", dependencies=CONTROL)
-async def put_controller(body: ControllerUpdate, request: Request) -> dict[str, Any]:
-    rt = request.app.state.runtime
+async def put_controller(body: ControllerUpdate, rt: RuntimeDep) -> dict[str, Any]:
     current = rt.settings.as_dict()
     changes = body.model_dump(exclude_none=True)
     for key in ("dt", "tick_hz", "methods"):
@@ -35,5 +34,5 @@ async def put_controller(body: ControllerUpdate, request: Request) -> dict[str, 
 
 
 @router.get("/api/metrics")
-async def get_metrics(request: Request) -> dict[str, Any]:
-    return request.app.state.runtime.metrics()
+async def get_metrics(rt: RuntimeDep) -> dict[str, Any]:
+    return rt.metrics()

@@ -2,19 +2,20 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends
+from starlette.requests import HTTPConnection
 
 from service.api.security import require_control
-
-if TYPE_CHECKING:
-    from service.runtime import Runtime
+from service.station import Station
 
 
-def get_runtime(request: Request) -> Runtime:
-    return request.app.state.runtime
+def get_runtime(conn: HTTPConnection) -> Station:
+    """The service behind the app (``create_app``'s station), for HTTP routes and the WS."""
+    station: Station = conn.app.state.station
+    return station
 
 
-RuntimeDep = Annotated["Runtime", Depends(get_runtime)]
+RuntimeDep = Annotated[Station, Depends(get_runtime)]
 CONTROL = [Depends(require_control)]

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
+
+from service.api.deps import RuntimeDep
 
 router = APIRouter(tags=["health"])
 
 
 @router.get("/api/health")
-async def get_health(request: Request) -> dict[str, Any]:
+async def get_health(rt: RuntimeDep) -> dict[str, Any]:
     # Always 200: the status is in the body, so a dashboard polling it can tell "stopped"
     # from "the service does not answer".
-    return request.app.state.runtime.health()
+    return rt.health()

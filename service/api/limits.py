@@ -22,7 +22,8 @@ import asyncio
 import contextlib
 import json
 import time
-from typing import Any
+
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.bounds import BODY_MAX_BYTES
 
@@ -32,17 +33,15 @@ PAUSE_MAX_S = 0.5
 DRAIN_MAX_BYTES = 64 * 1024 * 1024   # past this (or DRAIN_MAX_S), refuse without reading on
 DRAIN_MAX_S = 5.0
 
-Scope = dict[str, Any]
-Message = dict[str, Any]
 
 
 class BodyLimit:
-    def __init__(self, app: Any, max_bytes: int = BODY_MAX_BYTES) -> None:
+    def __init__(self, app: ASGIApp, max_bytes: int = BODY_MAX_BYTES) -> None:
         self.app = app
         self.max_bytes = max_bytes
         self._large = asyncio.Lock()
 
-    async def _refuse(self, send: Any) -> None:
+    async def _refuse(self, send: Send) -> None:
         body = json.dumps({"detail": f"request body larger than {self.max_bytes} bytes"}).encode()
         await send({"type": "http.response.start", "status": 413,
                     "headers": [(b"content-type", b"application/json"),
@@ -51,7 +50,7 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
     @staticmethod
-    async def _drain(receive: Any, more: bool) -> None:
+    async def _drain(receive: Receive, more: bool) -> None:
         """Read and discard what is left of a refused body, bounded in bytes and time."""
         async def discard() -> None:
             left, going = DRAIN_MAX_BYTES, more
@@ -66,7 +65,7 @@ class BodyLimit:
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(discard(), DRAIN_MAX_S)
 
-    async def __call__(self, scope: Scope, receive: Any, send: Any) -> None:
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return

@@ -3,21 +3,21 @@
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Any, Literal
+from typing import Literal
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 
-from service.api.deps import CONTROL
+from service.api.deps import CONTROL, RuntimeDep
 from service.api.geo import fleet_plane
 from service.api.models import FormationModel, MissionIn, MissionModel, MissionStatus, WaypointModel
-from service.errors import Conflict
 from service.mission.qgc_plan import geo_to_ned, parse_plan, plan_to_spec
 from service.mission.spec import MissionSpec, Waypoint
+from service.station import Station
 
 router = APIRouter(prefix="/api/mission", tags=["mission"])
 
 
-def _waypoints(m: MissionIn, rt: Any) -> tuple[Waypoint, ...]:
+def _waypoints(m: MissionIn, rt: Station) -> tuple[Waypoint, ...]:
     plane = fleet_plane(rt) if any(w.geo for w in m.waypoints) else None
     out = []
     for i, w in enumerate(m.waypoints):
@@ -31,7 +31,7 @@ def _waypoints(m: MissionIn, rt: Any) -> tuple[Waypoint, ...]:
     return tuple(out)
 
 
-def to_spec(m: MissionIn, rt: Any) -> MissionSpec:
+def to_spec(m: MissionIn, rt: Station) -> MissionSpec:
     """The request -> a validated MissionSpec (nothing is changed until it is built)."""
     offsets = tuple(tuple(o) for o in m.formation.offsets) if m.formation.offsets else None
     if m.plan is not None:
@@ -55,44 +55,29 @@ def to_model(spec: MissionSpec) -> MissionModel:
         end=spec.end, reengage=spec.reengage)
 
 
-def status(rt: Any) -> dict[str, Any]:
-    drv = rt.mission
-    return {"state": drv.state.value, "mission": to_model(drv.spec) if drv.spec else None,
-            "progress": drv.progress(), "elapsed_s": drv.elapsed(),
-            "message": drv.machine.message, "allowed": _allowed(rt),
-            "reference_delay_s": round(drv.reference_delay_s, 3),
-            "controlled": sorted(drv.supervisor.engaged),
-            "released": {str(k): v for k, v in sorted(drv.supervisor.released.items())},
-            "excluded": {str(k): v for k, v in sorted(drv.supervisor.excluded.items())}}
-
-
-def _allowed(rt: Any) -> list[str]:
-    allowed = list(rt.mission.machine.allowed())
-    if rt.replay is not None:
-        # A replay owns the display and no vehicle is ours to fly: start would answer 409.
-        allowed = [c for c in allowed if c != "start"]
-    return allowed
+def status(rt: Station) -> MissionStatus:
+    r = rt.mission_status()
+    return MissionStatus(
+        state=r.state, mission=to_model(r.spec) if r.spec else None,
+        progress=r.progress, elapsed_s=r.elapsed_s, message=r.message, allowed=r.allowed,
+        reference_delay_s=r.reference_delay_s, controlled=r.controlled,
+        released={str(k): v for k, v in r.released.items()},
+        excluded={str(k): v for k, v in r.excluded.items()})
 
 
 @router.get("", response_model=MissionStatus)
-async def get_mission(request: Request) -> Any:
-    return status(request.app.state.runtime)
+async def get_mission(rt: RuntimeDep) -> MissionStatus:
+    return status(rt)
 
 
 @router.put("", dependencies=CONTROL, response_model=MissionStatus)
-async def put_mission(body: MissionIn, request: Request) -> Any:
-    rt = request.app.state.runtime
-    rt.mission.set_mission(to_spec(body, rt))
+async def put_mission(body: MissionIn, rt: RuntimeDep) -> MissionStatus:
+    rt.set_mission(to_spec(body, rt))
     return status(rt)
 
 
 @router.post("/{command}", dependencies=CONTROL, response_model=MissionStatus)
 async def mission_command(command: Literal["start", "pause", "resume", "abort", "land"],
-                          request: Request) -> Any:
-    rt = request.app.state.runtime
-    if command == "start":
-        if rt.replay is not None:
-            raise Conflict("cannot start a mission while a replay is running")
-        rt.check_ready_to_start()
-    rt.mission.command(command)
+                          rt: RuntimeDep) -> MissionStatus:
+    rt.mission_command(command)
     return status(rt)

@@ -6,14 +6,13 @@ import asyncio
 from pathlib import Path
 from typing import Any, Literal
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter
 from fastapi import Path as PathParam
 from fastapi.responses import StreamingResponse
 
-from service.api.deps import CONTROL
+from service.api.deps import CONTROL, RuntimeDep
 from service.api.models import ReplaySeek, ReplaySpeed, ReplayStart, ReplayStatus
 from service.bounds import RECORDING_NAME_MAX
-from service.errors import Conflict
 from service.recording import (
     RecordingNotFound,
     events_path_for,
@@ -29,8 +28,7 @@ NamePath = PathParam(max_length=RECORDING_NAME_MAX)
 
 
 @router.get("/api/recordings")
-async def get_recordings(request: Request) -> dict[str, Any]:
-    rt = request.app.state.runtime
+async def get_recordings(rt: RuntimeDep) -> dict[str, Any]:
     items = await asyncio.to_thread(list_recordings, rt.config.record_dir)
     return {"recordings": items}
 
@@ -44,67 +42,44 @@ def _snapshot(path: Path, size: int, media_type: str, filename: str) -> Streamin
 
 
 @router.get("/api/recordings/{name}")
-async def download_recording(request: Request, name: str = NamePath) -> StreamingResponse:
-    rt = request.app.state.runtime
+async def download_recording(rt: RuntimeDep, name: str = NamePath) -> StreamingResponse:
     path = resolve(rt.config.record_dir, name)
-    live = rt.bridge.tlog_snapshot() if rt.bridge is not None and hasattr(
-        rt.bridge, "tlog_snapshot") else None
+    live = rt.live_recording()
     known_end = live[1] if live is not None and live[0].resolve() == path.resolve() else None
     size = await asyncio.to_thread(snapshot_size, path, known_end=known_end)
     return _snapshot(path, size, "application/octet-stream", name)
 
 
 @router.get("/api/recordings/{name}/events")
-async def download_events(request: Request, name: str = NamePath) -> StreamingResponse:
-    path = events_path_for(resolve(request.app.state.runtime.config.record_dir, name))
+async def download_events(rt: RuntimeDep, name: str = NamePath) -> StreamingResponse:
+    path = events_path_for(resolve(rt.config.record_dir, name))
     if not path.is_file():
         raise RecordingNotFound(f"recording {name!r} has no events log")
     size = await asyncio.to_thread(snapshot_size, path, lines=True)
     return _snapshot(path, size, "application/x-ndjson", path.name)
 
 
-def _status(rt: Any) -> dict[str, Any]:
-    return rt.replay.status() if rt.replay is not None else {"active": False}
-
-
 @router.get("/api/replay", response_model=ReplayStatus)
-async def get_replay(request: Request) -> Any:
-    return _status(request.app.state.runtime)
+async def get_replay(rt: RuntimeDep) -> ReplayStatus:
+    return ReplayStatus.model_validate(rt.replay_status())
 
 
 @router.post("/api/replay", dependencies=CONTROL, response_model=ReplayStatus)
-async def start_replay(body: ReplayStart, request: Request) -> Any:
-    rt = request.app.state.runtime
-    return await rt.start_replay(body.name, body.speed, body.shadow)
+async def start_replay(body: ReplayStart, rt: RuntimeDep) -> ReplayStatus:
+    return ReplayStatus.model_validate(await rt.start_replay(body.name, body.speed, body.shadow))
 
 
 @router.put("/api/replay", dependencies=CONTROL, response_model=ReplayStatus)
-async def set_replay_speed(body: ReplaySpeed, request: Request) -> Any:
-    rt = request.app.state.runtime
-    if rt.replay is None:
-        raise Conflict("no replay is running")
-    rt.replay.set_speed(body.speed)
-    return _status(rt)
+async def set_replay_speed(body: ReplaySpeed, rt: RuntimeDep) -> ReplayStatus:
+    return ReplayStatus.model_validate(rt.set_replay_speed(body.speed))
 
 
 @router.post("/api/replay/seek", dependencies=CONTROL, response_model=ReplayStatus)
-async def seek_replay(body: ReplaySeek, request: Request) -> Any:
-    rt = request.app.state.runtime
-    if rt.replay is None:
-        raise Conflict("no replay is running")
-    rt.replay.seek(body.position_s)
-    return _status(rt)
+async def seek_replay(body: ReplaySeek, rt: RuntimeDep) -> ReplayStatus:
+    return ReplayStatus.model_validate(rt.seek_replay(body.position_s))
 
 
 @router.post("/api/replay/{command}", dependencies=CONTROL, response_model=ReplayStatus)
-async def replay_command(command: Literal["pause", "resume", "stop"], request: Request) -> Any:
-    rt = request.app.state.runtime
-    if rt.replay is None:
-        raise Conflict("no replay is running")
-    if command == "stop":
-        await rt.stop_replay()
-    elif command == "pause":
-        rt.replay.pause()
-    else:
-        rt.replay.resume()
-    return _status(rt)
+async def replay_command(command: Literal["pause", "resume", "stop"],
+                         rt: RuntimeDep) -> ReplayStatus:
+    return ReplayStatus.model_validate(await rt.replay_command(command))

@@ -11,8 +11,9 @@ _bearer = HTTPBearer(auto_error=False, description="required when not bound to l
 
 
 def _expected(request: Request | WebSocket) -> str | None:
-    runtime = request.app.state.runtime
-    return runtime.token if runtime.config.auth_required else None
+    station = request.app.state.station
+    token: str | None = station.token
+    return token if station.config.auth_required else None
 
 
 def token_ok(expected: str | None, given: str | None) -> bool:

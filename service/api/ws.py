@@ -10,6 +10,7 @@ from typing import Any
 
 from fastapi import APIRouter, WebSocket, WebSocketDisconnect, status
 
+from service.api.deps import get_runtime
 from service.api.security import websocket_allowed
 
 router = APIRouter()
@@ -39,8 +40,7 @@ async def websocket(ws: WebSocket) -> None:
         await ws.close(code=status.WS_1008_POLICY_VIOLATION, reason="bearer token required")
         return
     await ws.accept()
-    rt = ws.app.state.runtime
-    sub = rt.hub.subscribe()
+    sub = get_runtime(ws).hub.subscribe()
 
     async def drain_client() -> None:
         # Client messages are ignored; reading them is how a disconnect is noticed.

@@ -23,13 +23,13 @@ import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from service import bounds as B
-from service.errors import InvalidField, NotFound
+from service.errors import Conflict, InvalidField, NotFound
 from service.mpc import Cylinder, Prism, clearance
 
 ObstacleKind = Literal["cylinder", "prism"]
@@ -183,6 +183,61 @@ def vehicle_record(sysid: int, position: tuple[float, float, float],
     return ObstacleRecord(f"{why}-{sysid}", "cylinder", center=(x, y), radius=r,
                           velocity=(vx, vy), z_min=z - r, z_max=z + r, source="vehicle",
                           t_set=t, sysid=sysid)
+
+
+def vehicle_footprint(r_drone: float, margin: float) -> float:
+    """How far another vehicle's centre is kept from a vehicle's: two bodies and the margin
+    (the radius of a lost or uncontrolled vehicle as an obstacle)."""
+    return 2.0 * r_drone + margin
+
+
+class VehicleStateLike(Protocol):
+    position: tuple[float, float, float] | None
+    velocity: tuple[float, float, float] | None
+    last_position_time: float
+
+
+class LostVehicles:
+    """The lost-vehicle policy: a vehicle the mission flies whose link is lost becomes an
+    obstacle (:func:`lost_vehicle_record`, footprint :func:`vehicle_footprint`) until its link
+    is back; while the mission flies the fleet it cannot be removed by hand.
+
+    ``now`` is service time; positions were stamped by ``wall`` (the bridge's monotonic clock),
+    which runs ``time_scale`` times slower than service time with sped-up stubs.
+    """
+
+    def __init__(self, store: ObstacleStore, *, safety: Callable[[], tuple[float, float]],
+                 now: Callable[[], float], coast_s: float, time_scale: float = 1.0,
+                 wall: Callable[[], float] = time.monotonic) -> None:
+        self.store = store
+        self.safety = safety          # (r_drone, margin) of the controller settings now
+        self.now = now
+        self.coast_s = coast_s
+        self.time_scale = time_scale
+        self.wall = wall
+
+    def lost(self, sysid: int, state: VehicleStateLike | None) -> ObstacleRecord | None:
+        """Vehicle ``sysid`` of the mission is lost: the obstacle stored for it (None: it never
+        reported a position, so there is nothing to avoid)."""
+        if state is None or state.position is None:
+            return None
+        velocity = state.velocity or (0.0, 0.0, 0.0)
+        # Last seen when its last position arrived, not now: the link is declared lost only
+        # after the heartbeat timeout.
+        age = max(0.0, self.wall() - state.last_position_time) * self.time_scale
+        return self.store.add_lost_vehicle(sysid, state.position, velocity,
+                                           vehicle_footprint(*self.safety()),
+                                           self.now() - age, self.coast_s)
+
+    def regained(self, sysid: int) -> bool:
+        """Vehicle ``sysid`` is heard again: True if it was an obstacle and no longer is."""
+        return self.store.remove_lost_vehicle(sysid)
+
+    def check_removable(self, obstacle_id: str, flying: bool) -> None:
+        """Refuse (409) removing a lost vehicle while the mission flies the fleet."""
+        rec = self.store.get(obstacle_id, self.now())
+        if rec.source == "lost_vehicle" and flying:
+            raise Conflict(f"{obstacle_id} is a lost vehicle: it cannot be removed while flying")
 
 
 Geometry = tuple[float, float, float, float, float, float, float, bool]
