@@ -1,6 +1,7 @@
 """Dashboard behaviour that the loopback service cannot show, driven in headless Chromium against
-the contract fake of tests/web_support.py: the token prompt (auth required), API errors in words,
-the warning banner, map editing of waypoints and obstacles, and bounded buffers."""
+the real app over a fake service (tests/fake_station.py): the token prompt (auth required), API
+errors in words, the warning banner, map editing of waypoints and obstacles, and bounded
+buffers."""
 
 from __future__ import annotations
 
@@ -106,8 +107,11 @@ def test_controller_422_shown_and_valid_change_applied(page: Any, fake: ws.Serve
     page.fill("#ctrl-form input[name=control_horizon]", "30")
     page.click("#ctrl-apply")
     page.wait_for_function("document.querySelector('#ctrl-status').textContent.includes('horizon')")
-    assert page.inner_text("#ctrl-status") == "Field 'horizon': must be ≥ control horizon"
-    assert "Field 'horizon'" in page.inner_text("#error-banner")
+    # the service's own words, naming the field (the controller settings refuse C > K)
+    assert page.inner_text("#ctrl-status") == (
+        "Field 'control_horizon': MPCConfig.control_horizon C = 30 must not exceed "
+        "MPCConfig.horizon K = 20")
+    assert "Field 'control_horizon'" in page.inner_text("#error-banner")
     # the banner has its own strip: the map does not jump under the operator's cursor
     assert page.locator("#map").bounding_box() == map_before
     assert api(fake, "/api/controller")["control_horizon"] == 10
@@ -225,7 +229,10 @@ def test_start_needs_the_token_and_warnings_show(page: Any, fake: ws.Served) -> 
     disarm = page.locator("#mission-buttons [data-cmd=disarm]")
     assert "flying" in (disarm.get_attribute("title") or "")
     # 0.5 m spacing is below the 0.8 m separation line: banner, highlighted rows
-    page.wait_for_selector("#warning-banner:not([hidden])", timeout=5000)
+    # (the service warns from twice the line on, "getting close", while they close in)
+    page.wait_for_function(
+        "document.querySelector('#warning-banner').textContent.includes('closer than allowed')",
+        timeout=15000)
     banner = page.inner_text("#warning-banner")
     assert "Drones closer than allowed" in banner, banner
     assert " < 0.80 m allowed" in banner, banner  # the number is below the line it names
