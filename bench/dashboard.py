@@ -13,8 +13,8 @@ it measures what is retained) and the DOM node count, sampled every 30 s for --m
 report gives first vs last and the least-squares slope.
 
 Feed: ``--source service`` runs ``formation-gcs serve --stub N --scenario case2`` and starts the
-mission (plans and obstacles from the real controller); ``fake`` uses the contract-conformant
-synthetic feed of tests/web_support.py (N drones with MPC-length plans and three obstacles at
+mission (plans and obstacles from the real controller); ``fake`` serves the real app over the
+synthetic fleet of tests/fake_station.py (N drones with MPC-length plans and three obstacles at
 the tick rate); ``auto`` tries the service and falls back to the fake, saying so.
 """
 
@@ -118,7 +118,7 @@ def start_feed(source: str, drones: int, log_dir: Path) -> tuple[ws.Served, str]
     httpx.post(served.base_url + "/api/mission/start", timeout=10).raise_for_status()
     return (
         served,
-        f"synthetic contract-conformant feed (tests/web_support.py), {drones} drones, 10 Hz",
+        f"real app over a synthetic fleet (tests/fake_station.py), {drones} drones, 10 Hz",
     )
 
 
