@@ -20,8 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from mavlink_bridge import VehicleState
-from mavlink_bridge.codec import Encoder
-from mavlink_bridge.messages import gcs_heartbeat
+from mavlink_bridge.codec import Encoder, mavlink
 from mavlink_bridge.tlog import TlogWriter
 from service import frames
 from service.broadcast import Broadcast
@@ -60,14 +59,17 @@ SCENARIO_OBSTACLES = (
 
 
 def write_recording(record_dir: Path) -> Path:
-    """A real .tlog of RECORDING_S seconds (GCS heartbeats) for GET /api/recordings."""
+    """A real .tlog of RECORDING_S seconds (one PX4 quadrotor's heartbeats, once a second)."""
     path = record_dir / RECORDING
     record_dir.mkdir(parents=True, exist_ok=True)
-    enc = Encoder(255, 190)
+    enc = Encoder(1, 1)
+    beat = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR,
+                                             mavlink.MAV_AUTOPILOT_PX4, 0, 0,
+                                             mavlink.MAV_STATE_STANDBY, 3)
     t0 = time.time() - RECORDING_S
     with TlogWriter(path) as w:
         for k in range(RECORDING_S + 1):
-            w.write(enc.encode(gcs_heartbeat()), t0 + k)
+            w.write(enc.encode(beat), t0 + k)
     return path
 
 

@@ -5,7 +5,14 @@ import asyncio
 import numpy as np
 import pytest
 
-from service.control.obstacles import ObstacleRecord, ObstacleStore, build_index
+from service.control.obstacles import (
+    LostVehicles,
+    ObstacleRecord,
+    ObstacleStore,
+    build_index,
+    vehicle_footprint,
+)
+from service.errors import Conflict
 from service.mpc import ObstacleError, clearance
 
 FLEET = np.array([[0.0, 0.0, -10.0], [2.0, 0.0, -10.0], [0.0, 2.0, -10.0], [2.0, 2.0, -10.0]])
@@ -137,3 +144,49 @@ async def test_maintain_rebuilds_after_changes_and_rebases_moving_ones():
         task.cancel()
     with pytest.raises(asyncio.CancelledError):
         await task
+
+
+class Silent:
+    """The part of a VehicleState the lost-vehicle policy reads."""
+
+    def __init__(self, position, velocity, last_position_time) -> None:
+        self.position, self.velocity = position, velocity
+        self.last_position_time = last_position_time
+
+
+def lost_policy(store: ObstacleStore, wall: float = 100.0) -> LostVehicles:
+    return LostVehicles(store, safety=lambda: (0.3, 0.2), now=lambda: 50.0, coast_s=1.0,
+                        time_scale=2.0, wall=lambda: wall)
+
+
+def test_a_lost_vehicle_is_an_obstacle_from_when_it_was_last_seen_until_it_is_back() -> None:
+    store = ObstacleStore()
+    policy = lost_policy(store)
+    rec = policy.lost(3, Silent((10.0, 0.0, -5.0), (2.0, 0.0, 0.0), last_position_time=99.0))
+    assert rec is not None and rec.source == "lost_vehicle" and rec.sysid == 3
+    # seen 1 wall s ago at time scale 2: 2 service s before now
+    assert rec.t_set == pytest.approx(48.0)
+    # two bodies and the margin, plus half the coasting distance; centred halfway along it
+    assert vehicle_footprint(0.3, 0.2) == pytest.approx(0.8)
+    assert rec.radius == pytest.approx(0.8 + 0.5 * 1.0 * 2.0)
+    assert rec.center == pytest.approx((11.0, 0.0))
+    assert store.lost_sysids() == {3}
+    assert policy.regained(3) and not policy.regained(3)
+    assert len(store) == 0
+
+
+def test_a_vehicle_that_never_reported_a_position_is_not_an_obstacle() -> None:
+    store = ObstacleStore()
+    assert lost_policy(store).lost(4, Silent(None, None, 0.0)) is None
+    assert lost_policy(store).lost(4, None) is None
+    assert len(store) == 0
+
+
+def test_a_lost_vehicle_cannot_be_removed_while_the_mission_flies() -> None:
+    store = ObstacleStore()
+    policy = lost_policy(store)
+    rec = policy.lost(2, Silent((0.0, 0.0, -5.0), None, 100.0))
+    assert rec is not None
+    with pytest.raises(Conflict, match="lost vehicle: it cannot be removed while flying"):
+        policy.check_removable(rec.id, flying=True)
+    policy.check_removable(rec.id, flying=False)
