@@ -1,19 +1,24 @@
 """The runtime as the API sees it: :class:`RuntimeStation` implements :class:`Station` over the
-parts a :class:`service.runtime.Runtime` owns (read at each call: the app may be built before
-the runtime starts)."""
+parts a :class:`service.runtime.Runtime` owns (:class:`Parts`, read at each call: the app may
+be built before the runtime starts)."""
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
+from mavlink_bridge import Bridge
 from service import status
 from service.broadcast import Broadcast
 from service.config import ServiceConfig
-from service.control.obstacles import ObstacleRecord, ObstacleStore
+from service.control.loop import ControlLoop
+from service.control.obstacles import LostVehicles, ObstacleRecord, ObstacleStore
 from service.control.settings import ControllerSettings
+from service.control.watchdog import Watchdog
+from service.mission.driver import MissionDriver
 from service.mission.spec import MissionSpec
 from service.operations import Operations
+from service.playback import Playback
 from service.station import (
     CommandResult,
     FleetOp,
@@ -25,12 +30,32 @@ from service.station import (
     ReplayCommand,
 )
 
-if TYPE_CHECKING:
-    from service.runtime import Runtime
+
+class Parts(Protocol):
+    """What a running service holds (a :class:`service.runtime.Runtime`)."""
+
+    config: ServiceConfig
+    token: str | None
+    settings: ControllerSettings
+    obstacles: ObstacleStore
+    hub: Broadcast
+    bridge: Bridge | None
+    loop: ControlLoop | None
+    mission: MissionDriver | None
+    ops: Operations | None
+    watchdog: Watchdog | None
+    playback: Playback
+    lost: LostVehicles
+    loop_restarts: int
+
+    def now(self) -> float: ...
+
+    def emit(self, kind: str, message: str, level: str = "info", vehicle: int | None = None,
+             **extra: object) -> None: ...
 
 
 class RuntimeStation:
-    def __init__(self, runtime: Runtime) -> None:
+    def __init__(self, runtime: Parts) -> None:
         self._rt = runtime
         self.config: ServiceConfig = runtime.config
         self.token: str | None = runtime.token

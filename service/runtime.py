@@ -26,7 +26,7 @@ from service import startup, status
 from service.broadcast import Broadcast
 from service.config import ServiceConfig
 from service.control.identification import VehicleModels
-from service.control.loop import IDLE, LOST_COAST_S, ControlDemand, ControlLoop
+from service.control.loop import IDLE, LOST_COAST_S, ControlDemand, ControlLoop, TickReport
 from service.control.obstacles import LostVehicles, ObstacleStore
 from service.control.solver import SolverFactory, SolverWorker, default_solver_factory
 from service.control.watchdog import Watchdog
@@ -95,7 +95,7 @@ class Runtime:
         self.playback = Playback(config.record_dir, self.paths.tlog if self.paths else None,
                                  self._tasks, emit=self.emit, busy=self._replay_refused,
                                  on_switch=self._switch_fleet, watch=self._watch)
-        self.display = Display(self)
+        self.display: Display | None = None
         self.station = RuntimeStation(self)
         self.bridge: Bridge | None = None
         self.loop: ControlLoop | None = None
@@ -113,7 +113,7 @@ class Runtime:
 
     @property
     def last_frame(self) -> Json | None:
-        return self.display.last_frame
+        return self.display.last_frame if self.display is not None else None
 
     @property
     def replay(self) -> ReplayController | None:
@@ -148,7 +148,7 @@ class Runtime:
             fleet=bridge, demand=self._demand, obstacles=self.obstacles,
             mpc_config=self._loop_mpc_config, worker=self.worker, models=self.vehicle_models,
             tick_hz=cfg.tick_hz, time_scale=cfg.time_scale,
-            deadline_fraction=cfg.deadline_fraction, on_tick=self.display.on_tick,
+            deadline_fraction=cfg.deadline_fraction, on_tick=self._on_tick,
             on_event=lambda kind, msg, level, vehicle: self.emit(kind, msg, level, vehicle),
             shadow=self.shadow, delay_compensation=lambda: self.settings.delay_compensation,
             state_estimation=lambda: self.settings.state_estimation, clock=self.clock)
@@ -163,6 +163,8 @@ class Runtime:
         mission.on_plan = lambda plan, t0: self._record_plan(plan, t0, "phase")
         mission.prepare_controller = loop.prepare
         mission.spec = initial_mission(self.scenario, cfg.altitude_m) or mission.spec
+        self.display = Display(mission, self.playback, loop.metrics, self.obstacles,
+                               self.settings, self.hub, self.event_log)
         ops = self.ops = Operations(bridge, mission, self.playback, self.vehicle_models,
                                     self.lost, altitude_m=cfg.altitude_m,
                                     expected_vehicles=self.expected_vehicles, emit=self.emit)
@@ -248,6 +250,10 @@ class Runtime:
         if replayed is not None:
             return replayed
         return self.mission.demand(t, snapshot) if self.mission is not None else IDLE
+
+    def _on_tick(self, report: TickReport) -> None:
+        if self.display is not None:
+            self.display.on_tick(report)
 
     def _switch_fleet(self, replay: Bridge | None) -> None:
         """The loop reads a replay's fleet (in shadow mode) while one plays, else the live one."""
