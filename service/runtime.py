@@ -3,8 +3,9 @@
 One asyncio loop runs all of it (and the API); the only other thread is the solver's. The parts
 are small and owned here: the tasks (:class:`TaskSupervisor`), the events (:mod:`service.events`),
 the operator's commands (:mod:`service.operations`), the replay slot (:mod:`service.playback`),
-the lost-vehicle policy (:class:`LostVehicles`) and the status readings (:mod:`service.status`).
-The API sees this object as a :class:`service.station.Station`.
+the lost-vehicle policy (:class:`LostVehicles`), the tick display (:mod:`service.display`) and
+the status readings (:mod:`service.status`). The API sees it only as ``Runtime.station``, a
+:class:`service.station.Station` (:mod:`service.facade`).
 """
 
 from __future__ import annotations
@@ -41,9 +42,7 @@ from service.operations import Operations
 from service.playback import Playback
 from service.recording import EventLog, SessionPaths, plan_record, session_paths
 from service.reference import Reference
-from service.station import (
-    Json,
-)
+from service.station import Json
 
 if TYPE_CHECKING:
     from service.replay import ReplayController
@@ -54,7 +53,7 @@ BridgeFactory = Callable[[BridgeConfig], Bridge]
 
 
 class Runtime:
-    """Everything ``serve`` runs; the API talks to this object only."""
+    """Everything ``serve`` runs; the API talks to its ``station`` only."""
 
     def __init__(self, config: ServiceConfig, *,
                  solver_factory: SolverFactory = default_solver_factory,
