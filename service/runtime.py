@@ -261,6 +261,7 @@ class Runtime:
             self.loop.fleet = replay
             self.loop.shadow = True
         else:
+            assert self.bridge is not None
             self.loop.fleet = self.bridge
             self.loop.shadow = self.shadow
 

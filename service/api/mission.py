@@ -3,13 +3,20 @@
 from __future__ import annotations
 
 from dataclasses import replace
-from typing import Literal
+from typing import Literal, cast
 
 from fastapi import APIRouter
 
 from service.api.deps import CONTROL, RuntimeDep
 from service.api.geo import fleet_plane
-from service.api.models import FormationModel, MissionIn, MissionModel, MissionStatus, WaypointModel
+from service.api.models import (
+    FormationModel,
+    MissionIn,
+    MissionModel,
+    MissionStateName,
+    MissionStatus,
+    WaypointModel,
+)
 from service.mission.qgc_plan import geo_to_ned, parse_plan, plan_to_spec
 from service.mission.spec import MissionSpec, Waypoint
 from service.station import Station
@@ -58,7 +65,7 @@ def to_model(spec: MissionSpec) -> MissionModel:
 def status(rt: Station) -> MissionStatus:
     r = rt.mission_status()
     return MissionStatus(
-        state=r.state, mission=to_model(r.spec) if r.spec else None,
+        state=cast(MissionStateName, r.state), mission=to_model(r.spec) if r.spec else None,
         progress=r.progress, elapsed_s=r.elapsed_s, message=r.message, allowed=r.allowed,
         reference_delay_s=r.reference_delay_s, controlled=r.controlled,
         released={str(k): v for k, v in r.released.items()},

@@ -192,9 +192,16 @@ def vehicle_footprint(r_drone: float, margin: float) -> float:
 
 
 class VehicleStateLike(Protocol):
-    position: tuple[float, float, float] | None
-    velocity: tuple[float, float, float] | None
-    last_position_time: float
+    """What the policy reads of a vehicle's last state (a mavlink_bridge VehicleState)."""
+
+    @property
+    def position(self) -> tuple[float, float, float] | None: ...
+
+    @property
+    def velocity(self) -> tuple[float, float, float] | None: ...
+
+    @property
+    def last_position_time(self) -> float: ...
 
 
 class LostVehicles:
