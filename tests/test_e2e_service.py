@@ -173,7 +173,7 @@ async def check_replay(tlog: Path, samples: list, tmp_path: Path) -> None:
     try:
         ctl = ReplayController(tlog, speed, True, rt.bridge, owns_bridge=False)
         await ctl.prepare()
-        rt.replay = ctl
+        rt.playback.attach(ctl)
         start = time.monotonic()
         moved_at, last_pos = start, -1.0
         while time.monotonic() - start < 40:
