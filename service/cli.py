@@ -139,7 +139,7 @@ def run_simulate(args: argparse.Namespace) -> int:
         )
     try:
         controller = make_controller(scenario, args.controller, engine=args.engine,
-                                     workers=args.workers)
+                                     workers=args.workers, ray_address=args.ray_address)
     except ConfigError as err:
         raise UsageError(f"--controller {args.controller}: {err}") from None
     started = time.monotonic()
@@ -252,10 +252,12 @@ def add_simulate_parser(subparsers: SubParsers) -> None:
     p.add_argument("--formation", choices=("virtual", "consensus"))
     p.add_argument("--controller", choices=("centralized", "distributed"), default="centralized",
                    help="one fleet-wide MPC (default) or one QP per vehicle (docs/distributed.md)")
-    p.add_argument("--engine", choices=("local", "process"), default="local",
+    p.add_argument("--engine", choices=("local", "process", "ray"), default="local",
                    help="distributed only: where the vehicle QPs run (default: in-process)")
     p.add_argument("--workers", type=_positive_int, metavar="W",
-                   help="distributed --engine process: worker processes (default 2)")
+                   help="distributed --engine process|ray: worker processes / actors (default 2)")
+    p.add_argument("--ray-address", metavar="A", dest="ray_address",
+                   help="--engine ray: the Ray cluster to join (default: a local Ray instance)")
     p.add_argument("--horizon", type=_positive_int, metavar="K", help="prediction horizon K")
     p.add_argument("--control-horizon", type=_positive_int, metavar="C", help="control horizon C")
     p.add_argument("--time-budget", type=_budget_ms, metavar="MS",

@@ -20,6 +20,7 @@ from typing import Any, Literal, get_args
 AutopilotChoice = Literal["px4", "ardupilot", "mixed"]
 FormationChoice = Literal["virtual", "consensus"]
 ControllerChoice = Literal["centralized", "distributed"]
+EngineChoice = Literal["local", "process", "ray"]
 
 
 class ServiceConfigError(ValueError):
@@ -76,6 +77,9 @@ class ServiceConfig:
     avoidance: str | None = None     # overrides the scenario's avoidance method
     formation: FormationChoice | None = None
     controller: ControllerChoice = "centralized"   # one fleet MPC, or one QP per vehicle
+    engine: EngineChoice = "local"   # distributed: where the vehicle QPs run (service/engines.py)
+    workers: int = 2                 # distributed process / ray engine: workers
+    ray_address: str | None = None   # ray engine: cluster to join; None: a local Ray instance
     links: tuple[str, ...] = ()      # mavlink_bridge link URLs (--connect)
     stub: int = 0                    # start this many stub vehicles (0 = none)
     autopilot: AutopilotChoice = "px4"
@@ -123,8 +127,8 @@ class ServiceConfig:
         if not 0.05 <= self.deadline_fraction <= 1.0:
             raise ServiceConfigError("deadline_fraction", self.deadline_fraction,
                                      "must be in [0.05, 1.0]")
-        if not isinstance(self.stub, int) or not 0 <= self.stub <= 64:
-            raise ServiceConfigError("stub", self.stub, "must be an integer in 0..64")
+        if not isinstance(self.stub, int) or not 0 <= self.stub <= 128:
+            raise ServiceConfigError("stub", self.stub, "must be an integer in 0..128")
         if self.autopilot not in get_args(AutopilotChoice):
             raise ServiceConfigError("autopilot", self.autopilot,
                                      f"must be one of {get_args(AutopilotChoice)}")
@@ -134,6 +138,12 @@ class ServiceConfig:
         if self.controller not in get_args(ControllerChoice):
             raise ServiceConfigError("controller", self.controller,
                                      f"must be one of {get_args(ControllerChoice)}")
+        if self.engine not in get_args(EngineChoice):
+            raise ServiceConfigError("engine", self.engine,
+                                     f"must be one of {get_args(EngineChoice)}")
+        if isinstance(self.workers, bool) or not isinstance(self.workers, int) \
+                or not 1 <= self.workers <= 256:
+            raise ServiceConfigError("workers", self.workers, "must be an integer in 1..256")
         if self.token is not None and len(self.token) < 8:
             raise ServiceConfigError("token", "***", "must be at least 8 characters")
         if self.safety_separation_m is not None:

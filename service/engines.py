@@ -13,12 +13,19 @@ within a tick, so the workers solve at the same time.
 
 Spawned workers import the parent's ``__main__`` module: a script that builds a process engine
 must keep its work under ``if __name__ == "__main__":`` (the ``formation-gcs`` entry point does).
+
+``ray``: the same batches, to one Ray actor per worker (``pip install -e '.[cluster]'``). The
+actors may run on any machine of a Ray cluster (``ray.init(address=...)``; without an address,
+and with no Ray running in this process yet, a local Ray instance is started). Every batch is
+pickled here, so that what crosses the wire per tick is known exactly (``bytes_sent``,
+``bytes_received``, ``ticks``); Ray carries the bytes as they are.
 """
 
 from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import pickle
 from collections.abc import Callable, Sequence
 from functools import partial
 from multiprocessing.connection import Connection
@@ -27,10 +34,11 @@ from typing import Any
 from service.mpc.distributed import AgentPlan, AgentTick, Engine
 from service.mpc.distributed.engine import AgentFactory
 
-__all__ = ["ENGINE_NAMES", "ProcessEngine", "engine_factory"]
+__all__ = ["ENGINE_NAMES", "EngineError", "ProcessEngine", "RayEngine", "engine_factory",
+           "ray_available"]
 
 #: Engines ``engine_factory`` knows: the core's local one and the ones here.
-ENGINE_NAMES: tuple[str, ...] = ("local", "process")
+ENGINE_NAMES: tuple[str, ...] = ("local", "process", "ray")
 #: Seconds a worker gets to exit on close before it is terminated.
 CLOSE_TIMEOUT_S = 5.0
 
@@ -145,11 +153,131 @@ class ProcessEngine:
         self._conns, self._procs = [], []
 
 
-def engine_factory(name: str, workers: int | None = None) -> str | Callable[[AgentFactory, int],
-                                                                             Engine]:
+def ray_available() -> bool:
+    """Whether the optional ``ray`` package (the ``cluster`` extra) can be imported."""
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+class _RayWorker:
+    """What one Ray actor holds: the built agents of its vehicles, between ticks."""
+
+    def __init__(self, factory: AgentFactory, indices: Sequence[int]) -> None:
+        self._agents = {i: factory(i) for i in indices}
+
+    def ready(self) -> int:
+        return len(self._agents)
+
+    def solve(self, batch: bytes) -> bytes:
+        ticks: list[AgentTick] = pickle.loads(batch)
+        return pickle.dumps([self._agents[t.index].solve(t) for t in ticks],
+                            protocol=pickle.HIGHEST_PROTOCOL)
+
+    def call(self, cmd: str) -> None:
+        for agent in self._agents.values():
+            getattr(agent, cmd)()
+
+
+class RayEngine:
+    """Vehicle problems spread over ``workers`` Ray actors; see the module docstring.
+
+    ``address``: the Ray cluster to join (``ray.init(address=...)``, e.g. ``"auto"`` or
+    ``"ray://head:10001"``); None starts a local Ray instance unless this process already has
+    one (then that one is used as it is, e.g. a test's ``ray.init(num_cpus=2)``). Every actor
+    asks for ``num_cpus`` CPUs, so that a cluster spreads them over its machines.
+    """
+
+    name = "ray"
+
+    def __init__(self, factory: AgentFactory, n: int, workers: int = 2,
+                 address: str | None = None, num_cpus: float = 1.0) -> None:
+        if workers < 1:
+            raise ValueError(f"workers must be >= 1, got {workers}")
+        try:
+            import ray
+        except ImportError:
+            raise EngineError("ray engine: the ray package is not installed "
+                              "(pip install -e '.[cluster]')") from None
+        self._ray = ray
+        if not ray.is_initialized():
+            try:
+                ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                         configure_logging=False)
+            except Exception as exc:  # a wrong address, a cluster that is down
+                raise EngineError(f"ray engine: ray.init(address={address!r}) failed: "
+                                  f"{type(exc).__name__}: {exc}") from None
+        workers = min(workers, n)
+        cpus = float(ray.cluster_resources().get("CPU", 0.0))
+        if cpus < workers * num_cpus:
+            raise EngineError(f"ray engine: {workers} workers x {num_cpus:g} CPU need "
+                              f"{workers * num_cpus:g} CPUs, the Ray cluster has {cpus:g}")
+        self._owner = [i % workers for i in range(n)]
+        actor = ray.remote(num_cpus=num_cpus)(_RayWorker)
+        self._actors: list[Any] = []
+        try:
+            for w in range(workers):
+                owned = [i for i in range(n) if self._owner[i] == w]
+                self._actors.append(actor.remote(factory, owned))
+            self._get([a.ready.remote() for a in self._actors])
+        except BaseException:
+            self.close()
+            raise
+        self.ticks = 0
+        self.bytes_sent = 0       # pickled batches to the actors, summed over ticks
+        self.bytes_received = 0   # pickled plans back
+
+    @property
+    def workers(self) -> int:
+        return len(self._actors)
+
+    def _get(self, refs: list[Any]) -> list[Any]:
+        try:
+            return list(self._ray.get(refs))
+        except Exception as exc:  # RayActorError, RayTaskError: name what failed
+            raise EngineError(f"ray engine: {type(exc).__name__}: {exc}") from None
+
+    def solve(self, ticks: Sequence[AgentTick]) -> list[AgentPlan]:
+        batches: list[list[AgentTick]] = [[] for _ in self._actors]
+        for t in ticks:
+            batches[self._owner[t.index]].append(t)
+        refs = []
+        for w, batch in enumerate(batches):  # all submitted before any answer is awaited
+            if batch:
+                data = pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL)
+                self.bytes_sent += len(data)
+                refs.append(self._actors[w].solve.remote(data))
+        plans: dict[int, AgentPlan] = {}
+        for data in self._get(refs):
+            self.bytes_received += len(data)
+            plans.update({p.index: p for p in pickle.loads(data)})
+        self.ticks += 1
+        return [plans[t.index] for t in ticks]
+
+    def reset(self) -> None:
+        self._get([a.call.remote("reset") for a in self._actors])
+
+    def forget_duals(self) -> None:
+        self._get([a.call.remote("forget_duals") for a in self._actors])
+
+    def close(self) -> None:
+        """Stop the actors (idempotent); a Ray instance this engine started stays up for the
+        next engine of the process and ends with it."""
+        for a in self._actors:
+            with contextlib.suppress(Exception):  # already gone: fine
+                self._ray.kill(a)
+        self._actors = []
+
+
+def engine_factory(name: str, workers: int | None = None, ray_address: str | None = None
+                   ) -> str | Callable[[AgentFactory, int], Engine]:
     """What ``DistributedMPC(engine=...)`` takes for the engine ``name``."""
     if name == "local":
         return "local"
     if name == "process":
         return partial(ProcessEngine, workers=workers or 2)
+    if name == "ray":
+        return partial(RayEngine, workers=workers or 2, address=ray_address)
     raise ValueError(f"unknown engine {name!r} (known: {', '.join(ENGINE_NAMES)})")

@@ -66,6 +66,12 @@ def add_serve_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--formation", choices=("virtual", "consensus"), default=None)
     p.add_argument("--controller", choices=("centralized", "distributed"), default=None,
                    help="one fleet MPC (default) or one QP per vehicle (docs/distributed.md)")
+    p.add_argument("--engine", choices=("local", "process", "ray"), default=None,
+                   help="distributed only: where the vehicle QPs run (default local)")
+    p.add_argument("--workers", type=int, default=None, metavar="W",
+                   help="distributed --engine process|ray: workers (default 2)")
+    p.add_argument("--ray-address", default=None, dest="ray_address", metavar="A",
+                   help="--engine ray: the Ray cluster to join (default: a local Ray instance)")
     p.add_argument("--stub-base-port", type=int, default=None, dest="stub_base_port")
     p.add_argument("--no-vehicle-model", action="store_const", const=False, default=None,
                    dest="vehicle_model", help="send the planned accelerations unchanged instead "
@@ -107,7 +113,7 @@ def add_replay_parser(subparsers: Any) -> argparse.ArgumentParser:
 _SERVE_KEYS = ("host", "port", "token", "tick_hz", "stub", "autopilot", "links", "scenario",
                "time_scale", "record_dir", "avoidance", "formation", "stub_base_port", "mission",
                "vehicle_model", "delay_compensation", "state_estimation", "vehicles",
-               "signing_key_file", "controller")
+               "signing_key_file", "controller", "engine", "workers", "ray_address")
 _MISSION_KEYS = ("reengage",)
 
 
@@ -284,7 +290,8 @@ async def run_serve(config: ServiceConfig, sock: socket.socket | None = None) ->
 
     plan = read_mission_plan(config)
     proc = None
-    runtime = Runtime(config, links=links, solver_factory=solver_factory(config.controller))
+    runtime = Runtime(config, links=links, solver_factory=solver_factory(
+        config.controller, config.engine, config.workers, config.ray_address))
     if sock is None:
         sock = bind_http(config.host, config.port)
     try:

@@ -45,7 +45,7 @@ def test_a_failing_worker_is_named_and_lives_on(short_case2) -> None:
 
 
 def test_unknown_engine_and_bad_worker_count() -> None:
-    with pytest.raises(ValueError, match="known: local, process"):
+    with pytest.raises(ValueError, match="known: local, process, ray"):
         engine_factory("carrier-pigeon")
     with pytest.raises(ValueError, match="workers"):
         ProcessEngine(lambda i: None, 4, workers=0)

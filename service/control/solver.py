@@ -18,6 +18,7 @@ checked plan instead of a late one.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import gc
 import math
@@ -71,11 +72,23 @@ def distributed_solver_factory(config: MPCConfig, formation: FormationSpec) -> S
     return DistributedMPC(config, formation)
 
 
-def solver_factory(controller: str) -> SolverFactory:
-    """The factory of the ``controller`` config key: centralized or distributed."""
-    if controller == "distributed":
+def solver_factory(controller: str, engine: str = "local", workers: int | None = None,
+                   ray_address: str | None = None) -> SolverFactory:
+    """The factory of the ``controller`` / ``engine`` config keys: centralized, or distributed
+    on the local, process or ray engine (service/engines.py)."""
+    if controller != "distributed":
+        return default_solver_factory
+    if engine == "local":
         return distributed_solver_factory
-    return default_solver_factory
+    from service.engines import engine_factory
+    from service.mpc.distributed import DistributedMPC
+
+    make = engine_factory(engine, workers, ray_address)
+
+    def factory(config: MPCConfig, formation: FormationSpec) -> Solver:
+        return DistributedMPC(config, formation, engine=make)
+
+    return factory
 
 
 @dataclass(frozen=True)
@@ -114,6 +127,7 @@ class SolverWorker:
         self._config: MPCConfig | None = None
         # Built solvers by configuration (the current one included), oldest first.
         self._built: dict[MPCConfig, tuple[Solver, tuple[Any, ...]]] = {}
+        self._last: tuple[SolveRequest, float] | None = None  # the last solve's, for switch()
 
     @property
     def busy(self) -> bool:
@@ -199,6 +213,7 @@ class SolverWorker:
 
     def _run(self, req: SolveRequest, deadline_s: float = math.inf) -> SolveOutcome:
         rebuilt = False
+        self._last = (req, deadline_s)
         t0 = time.perf_counter()
         try:
             rebuilt = self._ensure(req, deadline_s)
@@ -252,5 +267,56 @@ class SolverWorker:
             return None
         return fut.result()
 
+    async def switch(self, factory: SolverFactory) -> None:
+        """Fly solvers of ``factory`` from the next solve on, without a build on the control
+        path: when a solve has run, the new solver is built and warmed up for its request in a
+        thread of its own (off the event loop and the solver thread, which keeps solving with the
+        old one meanwhile), then swapped in by a short job of the solver thread, i.e. between
+        two solves. Raises what the build raised (nothing is swapped then); the old solvers
+        are closed (their engines' workers stopped)."""
+        last = self._last
+        built: Solver | None = None
+        if last is not None:
+            req, deadline_s = last
+            built = await asyncio.to_thread(factory, solve_budget(req.config, deadline_s),
+                                            req.formation)
+            warm_up = getattr(built, "warm_up", None)
+            if warm_up is not None:
+                try:
+                    await asyncio.to_thread(warm_up, req.x0, req.u_prev, req.ref_pos,
+                                            req.ref_vel, req.obstacles)
+                except BaseException:
+                    _close_solver(built)
+                    raise
+        loop = asyncio.get_running_loop()
+        old = await asyncio.wrap_future(
+            self._executor.submit(self._swap, factory, built, last), loop=loop)
+        await asyncio.to_thread(lambda: [_close_solver(s) for s in old])
+
+    def _swap(self, factory: SolverFactory, built: Solver | None,
+              last: tuple[SolveRequest, float] | None) -> list[Solver]:
+        """In the solver thread: take up ``built`` (None: build at the next solve)."""
+        old = [s for s, _ in self._built.values()]
+        if self._solver is not None and self._solver not in old:
+            old.append(self._solver)
+        self._factory = factory
+        self._built = {}
+        self._solver, self._key, self._config = None, None, None
+        if built is not None and last is not None:
+            self._solver, self._key, self._config = built, last[0].key, last[0].config
+            self._keep()
+        return [s for s in old if s is not built]
+
     def close(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)
+        for solver, _ in self._built.values():
+            _close_solver(solver)
+        self._built = {}
+
+
+def _close_solver(solver: Solver) -> None:
+    """Release what a solver holds (a distributed engine's workers); never raises."""
+    close = getattr(solver, "close", None)
+    if close is not None:
+        with contextlib.suppress(Exception):  # already broken: nothing more to release
+            close()

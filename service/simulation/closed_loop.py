@@ -93,10 +93,11 @@ class SimulationResult:
 
 
 def make_controller(scenario: Scenario, kind: str = "centralized", *, engine: str = "local",
-                    workers: int | None = None) -> Controller:
+                    workers: int | None = None, ray_address: str | None = None) -> Controller:
     """The scenario's controller: ``centralized`` (one FormationMPC) or ``distributed``
     (one QP per vehicle, :class:`service.mpc.distributed.DistributedMPC`, on the ``engine``
-    ``local`` or ``process`` with ``workers`` processes, see service/engines.py). A
+    ``local``, ``process`` or ``ray`` with ``workers`` processes / actors, Ray at
+    ``ray_address``, see service/engines.py). A
     distributed controller holds its engine until its ``close()``."""
     if kind == "centralized":
         return FormationMPC(scenario.mpc, scenario.formation)
@@ -105,7 +106,7 @@ def make_controller(scenario: Scenario, kind: str = "centralized", *, engine: st
         from service.mpc.distributed import DistributedMPC
 
         return DistributedMPC(scenario.mpc, scenario.formation,
-                              engine=engine_factory(engine, workers))
+                              engine=engine_factory(engine, workers, ray_address))
     raise ValueError(f"unknown controller {kind!r} (known: {', '.join(CONTROLLERS)})")
 
 
