@@ -99,6 +99,8 @@ class Runtime:
         self.shadow = shadow
         self._bridge_factory = bridge_factory
         self._solver_factory = solver_factory
+        # What /api/controller reports and switches (switch_controller).
+        self.controller_kind, self.engine_kind = config.controller, config.engine
         self._tasks: set[asyncio.Task[Any]] = set()
         self._throttle: dict[str, float] = {}
         self._tick_count = 0
@@ -330,6 +332,17 @@ class Runtime:
     # ---- events --------------------------------------------------------------------------
     def now(self) -> float:
         return self.loop.now() if self.loop is not None else 0.0
+
+    async def switch_controller(self, controller: str, engine: str) -> None:
+        """Fly ``controller`` on ``engine`` from a coming tick: built off the control path, then
+        swapped between two ticks (SolverWorker.switch); raises what the build raised."""
+        from service.control.solver import solver_factory
+
+        factory = solver_factory(controller, engine, self.config.workers, self.config.ray_address)
+        if self.worker is not None:
+            await self.worker.switch(factory)
+        self._solver_factory = factory
+        self.controller_kind, self.engine_kind = controller, engine
 
     def emit(self, kind: str, message: str, level: str = "info", vehicle: int | None = None,
              **extra: Any) -> None:

@@ -1,4 +1,5 @@
-"""/api/controller (MPC settings, applied at the next tick) and /api/metrics."""
+"""/api/controller (MPC settings, applied at the next tick; the controller kind and engine,
+switched between two ticks) and /api/metrics."""
 
 from __future__ import annotations
 
@@ -13,25 +14,61 @@ from service.control.settings import SettingsError
 router = APIRouter(tags=["controller"])
 
 
+def _controller_state(rt: Any) -> dict[str, Any]:
+    from service.engines import ENGINE_NAMES, ray_available
+
+    engines = [e for e in ENGINE_NAMES if e != "ray" or ray_available()]
+    return {**rt.settings.as_dict(), "controller": rt.controller_kind, "engine": rt.engine_kind,
+            "controllers": ["centralized", "distributed"], "engines": engines}
+
+
+async def _switch(rt: Any, changes: dict[str, Any]) -> dict[str, Any]:
+    """Switch controller / engine if asked to; the changes actually made."""
+    from service.engines import ray_available
+
+    controller = changes.pop("controller", rt.controller_kind)
+    engine = changes.pop("engine", rt.engine_kind)
+    if (controller, engine) == (rt.controller_kind, rt.engine_kind):
+        return {}
+    if engine == "ray" and not ray_available():
+        raise SettingsError("engine", "ray is not installed (pip install -e '.[cluster]')")
+    avoidance = changes.get("avoidance", rt.settings.config.avoidance)
+    if controller == "distributed" and avoidance != "polyhedral":
+        raise SettingsError("controller", f"distributed implements the polyhedral avoidance "
+                                          f"method only, the controller flies {avoidance!r}")
+    try:
+        await rt.switch_controller(controller, engine)
+    except Exception as exc:  # the build failed: nothing was swapped
+        raise SettingsError("engine" if controller == "distributed" else "controller",
+                            f"could not build {controller} ({engine}): "
+                            f"{type(exc).__name__}: {exc}") from None
+    return {"controller": controller, "engine": engine}
+
+
 @router.get("/api/controller")
 async def get_controller(request: Request) -> dict[str, Any]:
-    return request.app.state.runtime.settings.as_dict()
+    return _controller_state(request.app.state.runtime)
 
 
 @router.put("/api/controller", dependencies=CONTROL)
 async def put_controller(body: ControllerUpdate, request: Request) -> dict[str, Any]:
     rt = request.app.state.runtime
-    current = rt.settings.as_dict()
+    current = _controller_state(rt)
     changes = body.model_dump(exclude_none=True)
-    for key in ("dt", "tick_hz", "methods"):
+    for key in ("dt", "tick_hz", "methods", "controllers", "engines"):
         if key in changes:
             value = changes.pop(key)
             if value != current[key]:
                 raise SettingsError(key, f"read-only (is {current[key]!r})")
-    rt.settings.update(changes)
-    rt.emit("controller", f"controller settings changed: {sorted(changes)}", "info", None,
-            changes=changes)
-    return rt.settings.as_dict()
+    switched = await _switch(rt, changes)
+    if changes:
+        rt.settings.update(changes)
+        rt.emit("controller", f"controller settings changed: {sorted(changes)}", "info", None,
+                changes=changes)
+    if switched:
+        rt.emit("controller", f"controller switched to {switched['controller']} "
+                f"({switched['engine']} engine)", "info", None, changes=switched)
+    return _controller_state(rt)
 
 
 @router.get("/api/metrics")

@@ -245,7 +245,8 @@ class AvoidanceParamsUpdate(Input):
 
 
 class ControllerUpdate(Input):
-    """Partial update; read-only fields (dt, tick_hz, methods) are accepted and must not change."""
+    """Partial update; read-only fields (dt, tick_hz, methods, controllers, engines) are accepted
+    and must not change."""
 
     formation: Literal["virtual", "consensus"] | None = None
     avoidance: str | None = Field(None, max_length=64)
@@ -260,6 +261,10 @@ class ControllerUpdate(Input):
     dt: float | None = None
     tick_hz: float | None = None
     methods: list[str] | None = Field(None, max_length=32)
+    controller: Literal["centralized", "distributed"] | None = None
+    engine: Literal["local", "process", "ray"] | None = None
+    controllers: list[str] | None = Field(None, max_length=8)   # read-only, as GET shows them
+    engines: list[str] | None = Field(None, max_length=8)
 
 
 RecordingName = Annotated[str, Field(min_length=1, max_length=B.RECORDING_NAME_MAX)]
