@@ -126,6 +126,26 @@ def test_invalid_controller_change_is_explained(page: Any, service: ws.Served) -
     assert page.console_errors == []
 
 
+def test_controller_kind_and_engine_shown_and_switched(page: Any, service: ws.Served) -> None:
+    before = api(service, "GET", "/api/controller")
+    page.click("#ctrl-reload")
+    sel = "#ctrl-form select[name={}] option"
+    page.wait_for_function(
+        f"document.querySelectorAll('{sel.format('engine')}').length === {len(before['engines'])}",
+        timeout=5000)
+    assert page.eval_on_selector_all(sel.format("controller"),
+                                     "os => os.map(o => o.value)") == before["controllers"]
+    assert page.input_value("#ctrl-form select[name=controller]") == before["controller"]
+    for kind in ("distributed", before["controller"]):  # there and back, for the tests after
+        page.select_option("#ctrl-form select[name=controller]", kind)
+        page.click("#ctrl-apply")
+        page.wait_for_function(
+            "document.querySelector('#ctrl-status').textContent === 'applied'", timeout=30000)
+        assert api(service, "GET", "/api/controller")["controller"] == kind
+        page.evaluate("document.querySelector('#ctrl-status').textContent = ''")
+    assert page.console_errors == []
+
+
 def test_start_flies_the_mission_and_plots_update(page: Any, service: ws.Served) -> None:
     start = page.locator("#mission-buttons [data-cmd=start]")
     page.wait_for_function(

@@ -162,10 +162,15 @@ export class Controls {
   fillController(c) {
     this.controller = c;
     const form = $("ctrl-form");
-    const sel = form.elements.namedItem("avoidance");
-    const methods = Array.isArray(c.methods) && c.methods.length ? c.methods : [c.avoidance];
-    if ([...sel.options].map((o) => o.value).join() !== methods.join()) {
-      sel.replaceChildren(...methods.map((m) => new Option(m, m)));
+    // The choices the service offers (the ray engine only where ray is installed).
+    for (const [name, list, value] of [["avoidance", c.methods, c.avoidance],
+                                       ["controller", c.controllers, c.controller],
+                                       ["engine", c.engines, c.engine]]) {
+      const sel = form.elements.namedItem(name);
+      const options = Array.isArray(list) && list.length ? list : value ? [value] : [];
+      if (sel && options.length && [...sel.options].map((o) => o.value).join() !== options.join()) {
+        sel.replaceChildren(...options.map((m) => new Option(m, m)));
+      }
     }
     for (const el of form.elements) {
       if (!el.name) continue;
@@ -187,6 +192,7 @@ export class Controls {
       if (!el.name) continue;
       const path = el.name.split(".");
       const old = path.reduce((o, k) => (o == null ? undefined : o[k]), this.controller);
+      if (old === undefined) continue;  // a field this service does not report, it does not take
       let value = el.value;
       if (el.type === "number") {
         if (value.trim() === "") continue;
