@@ -11,7 +11,7 @@ from service.reference import GaussianReference, WaypointReference
 from service.scenario import Scenario, ScenarioError, load_scenario, scenario_names
 from service.simulation import PlantConfig
 
-SHIPPED = ("case1", "case2", "crossing", "forest", "swap", "swarm64")
+SHIPPED = ("case1", "case2", "crossing", "forest", "swap", "swarm64", "swarm128")
 
 MINIMAL = """
 description = "a test scenario"
