@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from service.mpc import ConfigError, MPCConfig
 from service.mpc.distributed import (
     DistributedMPC,
+    cell_neighbours,
     neighbour_pairs,
     neighbour_radius,
     pair_halfspaces,
@@ -96,6 +97,29 @@ def test_each_satisfying_its_half_implies_the_pair_keeps_its_separation(
     assert np.all(np.einsum("sa,sa->s", n_j, x_j) <= h_j + 1e-9)
     gap = np.linalg.norm(x_j - x_i, axis=1)
     assert np.all(gap >= separation - 1e-6), gap.min()
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), n=st.integers(5, 24), flatness=st.sampled_from(
+    [1.0, 1e-3, 0.0]), separation=st.floats(0.1, 2.0))
+def test_the_cell_neighbours_rows_admit_exactly_what_all_rows_admit(
+        seed, n, flatness, separation) -> None:
+    """Leaving out the rows of non-Delaunay neighbours changes no buffered Voronoi cell: every
+    point that satisfies vehicle i's rows against its cell neighbours satisfies all its rows."""
+    rng = np.random.default_rng(seed)
+    pts = rng.uniform(-10.0, 10.0, (n, 3)) * np.array([1.0, 1.0, flatness])
+    cells = cell_neighbours(pts[None])[0]
+    assert np.array_equal(cells, cells.T)
+    probe = rng.uniform(-12.0, 12.0, (4000, 3)) * np.array([1.0, 1.0, max(flatness, 1e-3)])
+    for i in range(n):
+        others = [j for j in range(n) if j != i]
+        first = np.array(others) > i
+        nrm, h = pair_halfspaces(np.broadcast_to(pts[i], (n - 1, 3)), pts[others], separation,
+                                 own_first=first)
+        excess = np.max(probe @ nrm.T - h, axis=1)  # > 0: outside i's buffered cell
+        kept = cells[i, others]
+        kept_ok = np.all(probe @ nrm[kept].T <= h[kept], axis=1)
+        assert np.all(excess[kept_ok] <= 1e-6), (i, excess[kept_ok].max())
 
 
 def test_neighbours_are_every_pair_within_the_radius() -> None:

@@ -5,7 +5,13 @@ See docs/distributed.md. Pure like the rest of :mod:`service.mpc` (arrays in, MP
 
 from .agent import Agent, AgentPlan, AgentTick
 from .controller import AgentBuilder, DistributedMPC
-from .corridor import neighbour_pairs, neighbour_radius, pair_halfspaces, required_separation
+from .corridor import (
+    cell_neighbours,
+    neighbour_pairs,
+    neighbour_radius,
+    pair_halfspaces,
+    required_separation,
+)
 from .engine import ENGINES, Engine, LocalEngine, make_engine
 
 __all__ = [
@@ -17,6 +23,7 @@ __all__ = [
     "DistributedMPC",
     "Engine",
     "LocalEngine",
+    "cell_neighbours",
     "make_engine",
     "neighbour_pairs",
     "neighbour_radius",

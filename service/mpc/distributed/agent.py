@@ -89,6 +89,9 @@ class AgentTick:
     neighbour_x: np.ndarray = field(default_factory=lambda: np.zeros((0, 1, 3)))
     obstacles: tuple[Obstacle, ...] = ()
     inject_failure: bool = False
+    #: (J, K): False where neighbour j's row at step s + 1 is redundant (corridor.cell_neighbours);
+    #: None keeps every row.
+    neighbour_rows: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -245,11 +248,20 @@ class Agent:
         times = cfg.dt * np.arange(1, cfg.horizon + 1)
         gap = np.einsum("rka,ka->rk", coef, tick.guess_x[1:, :3]) - lows  # >= 0: guess passes
         dev = np.minimum(lim.a_max * times**2, 2.0 * lim.v_max * times)
-        keep = gap < ROOT3 * dev[None, :] + 1e-9
+        keep = self._cell_rows(tick, gap < ROOT3 * dev[None, :] + 1e-9)
         if np.all(keep):
             return coef, lows
         rows = np.any(keep, axis=1)
         return coef[rows], np.where(keep, lows, -INF)[rows]
+
+    @staticmethod
+    def _cell_rows(tick: AgentTick, keep: np.ndarray) -> np.ndarray:
+        """``keep`` (R, K) with the redundant neighbour rows (the last J) switched off."""
+        mask = tick.neighbour_rows
+        if mask is None or not len(tick.neighbours):
+            return keep
+        keep[-len(tick.neighbours):] &= mask
+        return keep
 
     # ---------------------------------------------------------------- solve
     def _load(self, tick: AgentTick, coef: np.ndarray, lows: np.ndarray) -> float:

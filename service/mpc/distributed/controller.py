@@ -37,7 +37,7 @@ from ..obstacles import Obstacle
 from ..reach import reachable_obstacles
 from ..result import MPCResult
 from .agent import Agent, AgentPlan, AgentTick
-from .corridor import neighbour_pairs, neighbour_radius, required_separation
+from .corridor import cell_neighbours, neighbour_pairs, neighbour_radius, required_separation
 from .engine import AgentFactory, Engine, make_engine
 
 __all__ = ["AgentBuilder", "DistributedMPC"]
@@ -66,13 +66,15 @@ class DistributedMPC:
     ``model`` is one per-vehicle (A, B) for all, or a sequence of N of them (a mixed fleet).
     ``engine`` is where the vehicle problems run: a name registered in ``ENGINES`` or a callable
     ``(agent factory, n) -> Engine`` (how engines living outside the pure core plug in, see
-    engine.py); ``fault`` is an optional failure-injection hook.
+    engine.py); ``fault`` is an optional failure-injection hook. ``thin_rows`` leaves out the
+    neighbour rows that shape no buffered Voronoi cell (corridor.cell_neighbours: the same
+    feasible set, fewer rows); False keeps every neighbour's rows (the reference).
     """
 
     def __init__(self, config: MPCConfig, formation: FormationSpec, *,
                  model: Model | Sequence[Model] | None = None,
                  engine: str | Callable[[AgentFactory, int], Engine] = "local",
-                 fault: FaultHook | None = None) -> None:
+                 fault: FaultHook | None = None, thin_rows: bool = True) -> None:
         if not isinstance(config, MPCConfig):
             raise ConfigError(f"config must be an MPCConfig, got {type(config).__name__}")
         if not isinstance(formation, FormationSpec):
@@ -103,6 +105,7 @@ class DistributedMPC:
             self.engine_name = str(getattr(self.engine, "name", type(self.engine).__name__))
         self.separation = required_separation(config)
         self._fault = fault
+        self._thin = thin_rows
         self._ticks = 0
         self._previous: MPCResult | None = None
         self._hold: np.ndarray | None = None
@@ -156,6 +159,11 @@ class DistributedMPC:
         for i, o in reach:
             per_vehicle[i].append(known[o])
         pairs = neighbour_pairs(x0[:, :3], neighbour_radius(cfg))
+        # Only the rows that shape a buffered Voronoi cell (corridor.cell_neighbours): a
+        # neighbour none of whose rows does is not sent at all.
+        cells = cell_neighbours(guess_x[1:, :, :3]) if self._thin else None
+        if cells is not None and len(pairs):
+            pairs = pairs[cells[:, pairs[:, 0], pairs[:, 1]].any(axis=0)]
         nbrs: list[list[int]] = [[] for _ in range(n)]
         for i, j in pairs:
             nbrs[i].append(int(j))
@@ -167,6 +175,7 @@ class DistributedMPC:
                 neighbour_x=guess_x[:, nbrs[i], :3].transpose(1, 0, 2),
                 obstacles=tuple(per_vehicle[i]),
                 inject_failure=bool(self._fault is not None and self._fault(i, self._ticks)),
+                neighbour_rows=None if cells is None else cells[:, i, nbrs[i]].T,
             )
             for i in range(n)
         ]

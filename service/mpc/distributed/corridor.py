@@ -22,11 +22,12 @@ limits (samples only; the continuous-time margin of :func:`required_separation`)
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial import cKDTree
+from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from ..config import MPCConfig
 
 __all__ = [
+    "cell_neighbours",
     "neighbour_pairs",
     "neighbour_radius",
     "pair_halfspaces",
@@ -59,6 +60,41 @@ def neighbour_pairs(positions: np.ndarray, radius: float) -> np.ndarray:
         return np.zeros((0, 2), dtype=np.intp)
     pairs = cKDTree(pos).query_pairs(radius, output_type="ndarray")
     return np.asarray(pairs, dtype=np.intp).reshape(-1, 2)
+
+
+def cell_neighbours(positions: np.ndarray) -> np.ndarray:
+    """Which half-spaces shape the buffered Voronoi cells of the points ``positions`` (S, N, 3):
+    a boolean (S, N, N), True where j is a Delaunay neighbour of i at step s.
+
+    The Voronoi cell of i is the intersection of its bisector half-spaces; those of vehicles
+    that are not its Delaunay neighbours contain the cell (they are redundant). The buffered cell
+    is the cell eroded by d / 2 (each half-space moved inward by d / 2) and erosion keeps that:
+    if H_j contains the intersection C of the others, H_j eroded contains C eroded, which is the
+    intersection of the others eroded. So a vehicle's rows against its Delaunay neighbours alone
+    admit exactly the positions all its rows admit, and the pairwise argument of the module
+    docstring holds as it is. A step whose triangulation is degenerate - all points in one plane
+    (then the 2-D triangulation of the horizontal plane is the exact one, the cells being prisms),
+    fewer than five points, coincident points, or a Qhull error - keeps every row (all True).
+    """
+    pos = np.asarray(positions, dtype=float)
+    s_n, n = pos.shape[:2]
+    out = np.ones((s_n, n, n), dtype=bool)
+    if n < 5:
+        return out
+    for s in range(s_n):
+        p = pos[s]
+        try:
+            flat = np.ptp(p[:, 2]) < 1e-9
+            tri = Delaunay(p[:, :2] if flat else p)
+        except (QhullError, ValueError):
+            continue
+        if len(tri.coplanar):  # a point that is no vertex (coincident): keep everything
+            continue
+        indptr, indices = tri.vertex_neighbor_vertices
+        adj = np.zeros((n, n), dtype=bool)
+        adj[np.repeat(np.arange(n), np.diff(indptr)), indices] = True
+        out[s] = adj | adj.T
+    return out
 
 
 def pair_halfspaces(own: np.ndarray, other: np.ndarray, separation: float, *,
