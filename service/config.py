@@ -237,11 +237,12 @@ def _coerce(key: str, value: Any) -> Any:
                 isinstance(v, int | float) for v in value):
             raise ServiceConfigError(key, value, "must be [lat, lon, alt_amsl]")
         return tuple(float(v) for v in value)
-    if key in {"port", "stub", "stub_base_port", "min_vehicles"}:
+    if key in {"port", "stub", "stub_base_port", "min_vehicles", "workers"}:
         if isinstance(value, bool) or not isinstance(value, int):
             raise ServiceConfigError(key, value, "must be an integer")
         return value
-    if key in {"host", "token", "scenario", "avoidance", "formation", "autopilot"}:
+    if key in {"host", "token", "scenario", "avoidance", "formation", "autopilot", "controller",
+               "engine", "ray_address"}:
         if value is not None and not isinstance(value, str):
             raise ServiceConfigError(key, value, "must be a string")
         return value

@@ -137,3 +137,14 @@ def test_state_estimation_on_by_default_off_by_flag_or_key():
     assert config_from_args(parser.parse_args(["serve"])).state_estimation is True
     args = parser.parse_args(["serve", "--no-state-estimation"])
     assert config_from_args(args).state_estimation is False
+
+
+def test_controller_engine_workers_and_ray_address_from_flags_or_file():
+    cfg = load_config(None, {"controller": "distributed", "engine": "ray", "workers": 4,
+                             "ray_address": "10.0.0.1:6379", "stub": 128})
+    assert (cfg.controller, cfg.engine, cfg.workers, cfg.ray_address, cfg.stub) == (
+        "distributed", "ray", 4, "10.0.0.1:6379", 128)
+    for key, value in (("engine", "carrier-pigeon"), ("workers", 0), ("workers", "2"),
+                       ("controller", 3), ("stub", 129)):
+        with pytest.raises(ServiceConfigError, match=key):
+            build_config({key: value})
