@@ -128,13 +128,30 @@ def stub_links(config: ServiceConfig) -> tuple[str, ...]:
     return tuple(f"udpin://127.0.0.1:{config.stub_base_port + i}" for i in range(config.stub))
 
 
+#: Stub vehicles per stub process: a larger --stub is split over several processes (one
+#: asyncio loop flying 64+ vehicles answers commands late on a loaded machine).
+STUBS_PER_PROCESS = 32
+
+
 async def start_stub_process(config: ServiceConfig,
                              signing_key: bytes | None = None) -> asyncio.subprocess.Process:
+    return (await start_stub_processes(config, signing_key))[0]
+
+
+async def start_stub_processes(config: ServiceConfig, signing_key: bytes | None = None
+                               ) -> list[asyncio.subprocess.Process]:
+    """``config.stub`` vehicles in shares of STUBS_PER_PROCESS, vehicle i on base port + i."""
     extra = ("--signing-key", signing_key.hex()) if signing_key is not None else ()
-    return await asyncio.create_subprocess_exec(
-        sys.executable, "-m", "sim_sitl_stub", "--count", str(config.stub),
-        "--autopilot", config.autopilot, "--base-port", str(config.stub_base_port),
-        "--time-scale", repr(config.time_scale), *extra, stdout=asyncio.subprocess.DEVNULL)
+    procs = []
+    for first in range(0, config.stub, STUBS_PER_PROCESS):
+        count = min(STUBS_PER_PROCESS, config.stub - first)
+        procs.append(await asyncio.create_subprocess_exec(
+            sys.executable, "-m", "sim_sitl_stub", "--count", str(count),
+            # (shares of an even size keep "mixed"'s fleet-wide px4, ardupilot alternation)
+            "--first-sysid", str(first + 1), "--autopilot", config.autopilot,
+            "--base-port", str(config.stub_base_port + first),
+            "--time-scale", repr(config.time_scale), *extra, stdout=asyncio.subprocess.DEVNULL))
+    return procs
 
 
 async def stop_process(proc: asyncio.subprocess.Process | None) -> None:
@@ -289,7 +306,7 @@ async def run_serve(config: ServiceConfig, sock: socket.socket | None = None) ->
     from service.control.solver import solver_factory
 
     plan = read_mission_plan(config)
-    proc = None
+    procs: list[asyncio.subprocess.Process] = []
     runtime = Runtime(config, links=links, solver_factory=solver_factory(
         config.controller, config.engine, config.workers, config.ray_address))
     if sock is None:
@@ -300,14 +317,15 @@ async def run_serve(config: ServiceConfig, sock: socket.socket | None = None) ->
             runtime.spawn(apply_mission_plan(runtime, plan), "mission-plan")
         runtime.spawn(report_status(runtime), "console-status")
         if config.stub:
-            proc = await start_stub_process(config, runtime.signing_key)
+            procs = await start_stub_processes(config, runtime.signing_key)
         await _serve_http(runtime, config, sock)
     finally:
         try:
             await runtime.stop()
         finally:
             sock.close()
-            await stop_process(proc)
+            for proc in procs:
+                await stop_process(proc)
 
 
 async def run_replay(config: ServiceConfig, path: Path, speed: float, shadow: bool,

@@ -73,6 +73,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--version", action="version", version=f"sim_sitl_stub {__version__}")
     p.add_argument("--count", type=_count, default=1, help="number of vehicles (default 1)")
+    p.add_argument("--first-sysid", type=_count, default=1, dest="first_sysid", metavar="ID",
+                   help="system id of the first vehicle (default 1): one share of a fleet split "
+                        "over several stub processes, each with its own --base-port")
     p.add_argument(
         "--autopilot",
         choices=("px4", "ardupilot", "mixed"),
@@ -199,6 +202,7 @@ async def run(args: argparse.Namespace) -> None:
         gcs_port=args.gcs_port,
         autopilots=names,
         host=args.host,
+        first_index=args.first_sysid - 1,
     )
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()

@@ -41,7 +41,12 @@ class StubFleet:
         gcs_port: int | None = None,
         autopilots: Sequence[str] | None = None,
         host: str = "127.0.0.1",
+        first_index: int = 0,
     ) -> None:
+        # first_index: this fleet is vehicles first_index.. of a larger one split over several
+        # processes (system id first_index + 1, home first_index spacings east).
+        if not isinstance(first_index, int) or not 0 <= first_index <= MAX_VEHICLES - count:
+            raise StubConfigError(f"first_index={first_index!r}: no room for {count} system ids")
         if not isinstance(count, int) or not 1 <= count <= MAX_VEHICLES:
             raise StubConfigError(f"count={count!r}: expected an int in 1..{MAX_VEHICLES}")
         if gcs_port is None and base_port is None:
@@ -63,8 +68,9 @@ class StubFleet:
         self.vehicles: list[StubVehicle] = []
         for i, name in enumerate(names):
             port = gcs_port if gcs_port is not None else (base_port or 0) + i
-            home = ned_to_geodetic(config.home, 0.0, i * config.spacing_m, 0.0)
-            self.vehicles.append(StubVehicle(i, config, name, home, (host, port), self.clock))
+            index = first_index + i
+            home = ned_to_geodetic(config.home, 0.0, index * config.spacing_m, 0.0)
+            self.vehicles.append(StubVehicle(index, config, name, home, (host, port), self.clock))
         self._task: asyncio.Task[None] | None = None
 
     @property

@@ -9,7 +9,7 @@ import pytest
 from test_qgc_plan import SQUARE
 
 from service.cli import main
-from service.config import load_config
+from service.config import ServiceConfig, load_config
 
 
 def test_mission_flag_and_config_key(tmp_path: Path):
@@ -36,3 +36,21 @@ def test_a_bad_plan_is_one_line_and_exit_2(tmp_path: Path, capsys, text, words):
     assert code == 2 and words in err and "m.plan" in err
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert list(tmp_path.glob("*.tlog")) == []          # nothing was started
+
+
+async def test_a_large_stub_fleet_is_split_over_stub_processes(monkeypatch):
+    from service import serve_cli
+
+    calls = []
+
+    async def fake_exec(*args, **kwargs):
+        calls.append(args)
+        return object()
+
+    monkeypatch.setattr(serve_cli.asyncio, "create_subprocess_exec", fake_exec)
+    cfg = ServiceConfig(stub=128 - 28, stub_base_port=15000)
+    procs = await serve_cli.start_stub_processes(cfg)
+    assert len(procs) == 4
+    shares = [(int(a[a.index("--first-sysid") + 1]), int(a[a.index("--count") + 1]),
+               int(a[a.index("--base-port") + 1])) for a in calls]
+    assert shares == [(1, 32, 15000), (33, 32, 15032), (65, 32, 15064), (97, 4, 15096)]

@@ -188,3 +188,22 @@ async def test_sixty_four_vehicles_in_one_process() -> None:
         assert all(seen[i + 1] == (12 if ap == "px4" else 3) for i, ap in enumerate(autopilots))
     finally:
         link.close()
+
+
+async def test_a_share_of_a_larger_fleet_keeps_its_system_ids_and_homes() -> None:
+    """Vehicles 33..34 of a fleet split over stub processes (serve --stub 64 and more)."""
+    base = free_udp_base_port(2)
+    links = [GcsLink(base + i) for i in range(2)]
+    config = StubConfig(spacing_m=2.0, time_scale=2.0)
+    try:
+        async with StubFleet(2, config, base_port=base, first_index=32):
+            for i, link in enumerate(links):
+                assert (await link.recv("HEARTBEAT")).get_srcSystem() == 33 + i
+                g = await link.recv("GLOBAL_POSITION_INT")
+                n, e, _ = geodetic_to_ned(config.home, g.lat / 1e7, g.lon / 1e7, g.alt / 1e3)
+                assert (n, e) == pytest.approx((0.0, 2.0 * (32 + i)), abs=0.02)
+    finally:
+        for link in links:
+            link.close()
+    with pytest.raises(StubConfigError, match="first_index"):
+        StubFleet(2, config, base_port=base, first_index=253)
