@@ -88,6 +88,41 @@ def test_a_build_warms_up_and_new_offsets_reuse_the_solver() -> None:
     assert Recording.made[0].config.time_budget_s == cfg.solve_budget_s
 
 
+def test_switch_builds_off_the_solver_thread_and_swaps_between_solves() -> None:
+    Recording.made = []
+    worker = SolverWorker(default_solver_factory)
+    cfg = MPCConfig()
+    closed: list[object] = []
+
+    class Closing(Recording):
+        def close(self) -> None:
+            closed.append(self)
+
+    async def fly() -> None:
+        await worker.switch(Closing)  # nothing built yet: only the factory changes
+        assert Recording.made == []
+        first = await worker.solve(request(SQUARE, cfg), 10.0)
+        assert first is not None and first.rebuilt and isinstance(worker._solver, Closing)
+        old = worker._solver
+        await worker.switch(Recording)  # built and warmed up for the last request, then swapped
+        assert type(worker._solver) is Recording and worker._solver.warmed == 1
+        assert closed == [old]
+        again = await worker.solve(request(SQUARE, cfg), 10.0)
+        assert again is not None and again.result is not None and not again.rebuilt
+
+        def broken(config: MPCConfig, formation: FormationSpec) -> FormationMPC:
+            raise ValueError("no such controller")
+
+        kept = worker._solver
+        with pytest.raises(ValueError, match="no such controller"):
+            await worker.switch(broken)
+        assert worker._solver is kept  # a failed build swaps nothing
+
+    try:
+        asyncio.run(fly())
+    finally:
+        worker.close()
+
 
 def test_the_controller_key_picks_the_factory() -> None:
     scenario = load_scenario("case2")
@@ -97,6 +132,11 @@ def test_the_controller_key_picks_the_factory() -> None:
                       FormationMPC)
     assert isinstance(solver_factory("distributed")(scenario.mpc, scenario.formation),
                       DistributedMPC)
+    on_process = solver_factory("distributed", "process", 2)(scenario.mpc, scenario.formation)
+    try:
+        assert on_process.engine_name == "process"
+    finally:
+        on_process.close()
     assert ServiceConfig(controller="distributed").controller == "distributed"
     with pytest.raises(ServiceConfigError, match="'controller'"):
         ServiceConfig(controller="anarchy")
