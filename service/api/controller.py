@@ -36,6 +36,9 @@ async def _switch(rt: Any, changes: dict[str, Any]) -> dict[str, Any]:
     if controller == "distributed" and avoidance != "polyhedral":
         raise SettingsError("controller", f"distributed implements the polyhedral avoidance "
                                           f"method only, the controller flies {avoidance!r}")
+    if controller == rt.controller_kind == "centralized":  # the engine is for distributed only
+        rt.engine_kind = engine
+        return {"controller": controller, "engine": engine}
     try:
         await rt.switch_controller(controller, engine)
     except Exception as exc:  # the build failed: nothing was swapped
