@@ -50,6 +50,7 @@ AutopilotChoice = Literal["px4", "ardupilot", "mixed"]
 FormationChoice = Literal["virtual", "consensus"]
 ControllerChoice = Literal["centralized", "distributed"]
 _SECRET = "***"   # a bad token is named, never shown
+EngineChoice = Literal["local", "process", "ray"]
 
 
 class ServiceConfigError(ValueError):
@@ -139,8 +140,12 @@ class ServiceConfig:
     avoidance: Text | None = None    # overrides the scenario's avoidance method
     formation: FormationChoice | None = None
     controller: ControllerChoice = "centralized"   # one fleet MPC, or one QP per vehicle
+    engine: EngineChoice = "local"   # distributed: where the vehicle QPs run (service/engines.py)
+    workers: Annotated[int, Field(strict=True, ge=1, le=256)] = 2
+                                     # distributed process / ray engine: workers
+    ray_address: Text | None = None  # ray engine: cluster to join; None: a local Ray instance
     links: Strings = ()              # mavlink_bridge link URLs (--connect)
-    stub: Annotated[int, Field(strict=True, ge=0, le=64)] = 0
+    stub: Annotated[int, Field(strict=True, ge=0, le=128)] = 0
                                      # start this many stub vehicles (0 = none)
     autopilot: AutopilotChoice = "px4"
     stub_base_port: Annotated[int, Field(strict=True, ge=1, le=65000)] = 14540

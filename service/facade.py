@@ -47,8 +47,12 @@ class Parts(Protocol):
     playback: Playback
     lost: LostVehicles
     loop_restarts: int
+    controller_kind: str
+    engine_kind: str
 
     def now(self) -> float: ...
+
+    async def switch_controller(self, controller: str, engine: str) -> None: ...
 
     def emit(self, kind: str, message: str, level: str = "info", vehicle: int | None = None,
              **extra: object) -> None: ...
@@ -135,6 +139,18 @@ class RuntimeStation:
         return self._rt.playback.seek(position_s)
 
     # ---- status --------------------------------------------------------------------------
+    # ---- controller kind and engine -----------------------------------------------------
+    @property
+    def controller_kind(self) -> str:
+        return self._rt.controller_kind
+
+    @property
+    def engine_kind(self) -> str:
+        return self._rt.engine_kind
+
+    async def switch_controller(self, controller: str, engine: str) -> None:
+        await self._rt.switch_controller(controller, engine)
+
     def metrics(self) -> Json:
         rt = self._rt
         assert rt.loop is not None, "the runtime is not started"

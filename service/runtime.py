@@ -86,6 +86,8 @@ class Runtime:
         self._bridge_factory: BridgeFactory = bridge_factory or Bridge
         self._solver_factory = solver_factory
         self._tasks = TaskSupervisor("runtime", on_failure=self._task_failed)
+        # What /api/controller reports and switches (switch_controller).
+        self.controller_kind, self.engine_kind = config.controller, config.engine
         # Each vehicle's response, identified in flight (shown in /api/fleet, used by the loop).
         self.vehicle_models = VehicleModels(1.0 / self.config.tick_hz,
                                             enabled=self.config.vehicle_model)
@@ -283,6 +285,20 @@ class Runtime:
     # ---- what the parts share ------------------------------------------------------------
     def now(self) -> float:
         return self.loop.now() if self.loop is not None else 0.0
+
+    async def switch_controller(self, controller: str, engine: str) -> None:
+        """Fly ``controller`` on ``engine`` from a coming tick: built off the control path, then
+        swapped between two ticks (SolverWorker.switch); raises what the build raised."""
+        from service.control.solver import solver_factory
+
+        if controller == self.controller_kind == "centralized":
+            self.engine_kind = engine     # the engine is for distributed only: nothing to build
+            return
+        factory = solver_factory(controller, engine, self.config.workers, self.config.ray_address)
+        if self.worker is not None:
+            await self.worker.switch(factory)
+        self._solver_factory = factory
+        self.controller_kind, self.engine_kind = controller, engine
 
     def emit(self, kind: str, message: str, level: str = "info", vehicle: int | None = None,
              **extra: object) -> None:

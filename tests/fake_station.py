@@ -348,6 +348,13 @@ class FakeStation:
         r["position_s"] = max(0.0, min(r["duration_s"], position_s))
         return self.replay_status()
 
+    # ---- Station: controller kind and engine ---------------------------------------------
+    controller_kind = "centralized"
+    engine_kind = "local"
+
+    async def switch_controller(self, controller: str, engine: str) -> None:
+        self.controller_kind, self.engine_kind = controller, engine
+
     # ---- Station: status -----------------------------------------------------------------
     def metrics(self) -> Json:
         return dict(self.loop_metrics.as_dict())

@@ -199,3 +199,14 @@ def test_serve_reports_a_bad_config_file_in_one_line_with_exit_2(tmp_path: Path,
     assert main(["serve", "--config", str(path)]) == 2
     err = capsys.readouterr().err
     assert err == f"error: formation-gcs serve: {path}: min_vehicles = 0: must be >= 1\n"
+
+
+def test_controller_engine_workers_and_ray_address_from_flags_or_file():
+    cfg = load_config(None, {"controller": "distributed", "engine": "ray", "workers": 4,
+                             "ray_address": "10.0.0.1:6379", "stub": 128})
+    assert (cfg.controller, cfg.engine, cfg.workers, cfg.ray_address, cfg.stub) == (
+        "distributed", "ray", 4, "10.0.0.1:6379", 128)
+    for key, value in (("engine", "carrier-pigeon"), ("workers", 0), ("workers", "2"),
+                       ("controller", 3), ("stub", 129)):
+        with pytest.raises(ServiceConfigError, match=key):
+            build_config({key: value})
