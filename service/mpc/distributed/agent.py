@@ -373,4 +373,5 @@ class Agent:
 
     def _propagate(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         """States (K + 1, 6) of inputs (K, 3) from x0: x = Phi x0 + Gamma u, one product."""
-        return (self._phi @ x0 + self._gamma @ u.ravel()).reshape(-1, 6)
+        states: np.ndarray = (self._phi @ x0 + self._gamma @ u.ravel()).reshape(-1, 6)
+        return states

@@ -212,8 +212,9 @@ class DistributedMPC:
         a, b = self._edges[:, 0], self._edges[:, 1]
         total = np.zeros_like(xd)
         # D_ab = x_b^d - x_a^d: a aims at x_b - D_ab, b at x_a + D_ab.
-        np.add.at(total, (slice(None), a), predicted[:, b] - d6)
-        np.add.at(total, (slice(None), b), predicted[:, a] + d6)
+        per_vehicle = total.swapaxes(0, 1)       # a view (N, K + 1, 6): add.at writes into total
+        np.add.at(per_vehicle, a, (predicted[:, b] - d6).swapaxes(0, 1))
+        np.add.at(per_vehicle, b, (predicted[:, a] + d6).swapaxes(0, 1))
         out = xd.copy()
         has = self._degree > 0
         out[:-1, has] = total[:-1, has] / self._degree[has][None, :, None]
