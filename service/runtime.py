@@ -24,7 +24,15 @@ from service.broadcast import Broadcast
 from service.config import ServiceConfig
 from service.console import log_event
 from service.control.identification import VehicleModels
-from service.control.loop import LOST_COAST_S, ControlDemand, ControlLoop, TickReport
+from service.control.loop import (
+    LOST_COAST_S,
+    ControlDemand,
+    ControlLoop,
+    LoopDeps,
+    LoopHooks,
+    LoopSettings,
+    TickReport,
+)
 from service.control.obstacles import ObstacleStore
 from service.control.settings import ControllerSettings
 from service.control.solver import SolverFactory, SolverWorker, default_solver_factory
@@ -150,15 +158,17 @@ class Runtime:
         await self.bridge.start()
         self.worker = SolverWorker(self._solver_factory)
         self.loop = ControlLoop(
-            fleet=self.bridge, demand=self._demand, obstacles=self.obstacles,
-            mpc_config=self._loop_mpc_config, worker=self.worker,
-            models=self.vehicle_models,
-            tick_hz=self.config.tick_hz, time_scale=self.config.time_scale,
-            deadline_fraction=self.config.deadline_fraction, on_tick=self._on_tick,
-            on_event=lambda kind, msg, level, vehicle: self.emit(kind, msg, level, vehicle),
-            shadow=self.shadow, delay_compensation=lambda: self.settings.delay_compensation,
-            state_estimation=lambda: self.settings.state_estimation,
-            clock=self.clock)
+            LoopDeps(fleet=self.bridge, demand=self._demand, obstacles=self.obstacles,
+                     mpc_config=self._loop_mpc_config, worker=self.worker,
+                     models=self.vehicle_models,
+                     delay_compensation=lambda: self.settings.delay_compensation,
+                     state_estimation=lambda: self.settings.state_estimation,
+                     clock=self.clock),
+            LoopSettings(tick_hz=self.config.tick_hz, time_scale=self.config.time_scale,
+                         deadline_fraction=self.config.deadline_fraction, shadow=self.shadow),
+            LoopHooks(on_tick=self._on_tick,
+                      on_event=lambda kind, msg, level, vehicle: self.emit(kind, msg, level,
+                                                                           vehicle)))
         p = self.settings.config.avoidance_params
         self.loop.metrics.separation_limit_m = (self.config.safety_separation_m
                                                 or 2.0 * p.r_drone)
@@ -489,8 +499,7 @@ class Runtime:
         ctl = await ReplayController.open(path, speed, shadow)
         self.replay = ctl
         assert self.loop is not None
-        self.loop.fleet = ctl.bridge
-        self.loop.shadow = True
+        self.loop.fly(ctl.bridge, shadow=True)
         self.spawn(self._pump_bridge_events(ctl.bridge), "replay-events")
         self.spawn(self._end_replay_at_end_of_file(ctl), "replay-end")
         self.emit("replay", f"replay of {name} started (speed {speed}, shadow {shadow})", "info")
@@ -513,8 +522,7 @@ class Runtime:
             raise Conflict("this service is a replay: stop the process instead")
         self.replay = None
         assert self.loop is not None
-        self.loop.fleet = self.bridge
-        self.loop.shadow = self.shadow
+        self.loop.fly(self.bridge, shadow=self.shadow)
         await ctl.stop()
         self.emit("replay", why or f"replay of {ctl.name} stopped", "info")
 

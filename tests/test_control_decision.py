@@ -112,3 +112,104 @@ def test_a_distributed_plan_with_braking_vehicles_is_flown_whole() -> None:
     d = call(res, previous=result(2.0))
     assert d.source == "solve" and d.plan is res and "[1]" in d.reason
     np.testing.assert_allclose(d.inputs, res.u[0])
+
+
+class Scripted:
+    """A solver flying a fixed, state-dependent plan; per call (script): ok | fail | nan |
+    refuse (ObstacleError). Records the states it was given (the tick's measured state)."""
+
+    def __init__(self, config, formation, script):
+        self.k, self.dt = config.horizon, config.dt
+        self.n = formation.offsets.shape[0]
+        self.script = script            # shared with the test, which feeds it
+        self.seen: list[np.ndarray] = []
+
+    def solve(self, x0, u_prev, ref_pos, ref_vel, obstacles=(), warm=None):
+        from service.mpc import ObstacleError
+
+        self.seen.append(np.array(x0, float))
+        what = self.script.pop(0) if self.script else "ok"
+        if what == "refuse":
+            raise ObstacleError("drone 0 starts inside obstacle 'x'")
+        u = np.zeros((self.k, self.n, 3))
+        for s in range(self.k):
+            u[s] = [0.3 - 0.05 * s, -0.2 + 0.04 * s, 0.1]   # steps told apart
+        u -= 0.5 * np.asarray(x0)[:, 3:][None] * 0.2       # and states
+        if what == "nan":
+            u[0, 0, 0] = np.nan
+        x = np.empty((self.k + 1, self.n, 6))
+        x[0] = x0
+        for s in range(self.k):
+            x[s + 1, :, :3] = x[s, :, :3] + self.dt * x[s, :, 3:] + 0.5 * self.dt**2 * u[s]
+            x[s + 1, :, 3:] = x[s, :, 3:] + self.dt * u[s]
+        return MPCResult(what != "fail", what, "scripted", u, x, 0.0, 0.001, 0.0, 1, 0, 0,
+                         dt=self.dt)
+
+    def reset(self):
+        pass
+
+
+SCRIPT = ["ok", "ok", "fail", "nan", "ok", "fail", "fail", "fail", "fail", "fail", "ok",
+          "refuse", "late", "ok", "late", "late", "fail", "late", "fail", "ok"]
+
+
+async def test_the_loop_and_simulate_fly_the_same_commands_for_the_same_failures():
+    """One policy: the same sequence of failed (and, live, late) solves gives the same
+    commands in ``formation-gcs simulate`` and in the live loop (a late solve falls back as a
+    failed one does), shifted plans and braking included."""
+    from dataclasses import replace
+
+    from test_control_loop import FakeFleet, State
+
+    from service.control.loop import ControlDemand, ControlLoop, LoopDeps, LoopSettings
+    from service.control.obstacles import ObstacleStore
+    from service.control.solver import SolverWorker
+    from service.mission.plan import build_hold_plan, build_takeoff_plan
+    from service.scenario import load_scenario
+    from service.simulation import simulate
+
+    base = load_scenario("case1")
+    cfg = replace(base.mpc, control_horizon=3)
+    ticks = len(SCRIPT)
+    scenario = replace(base, mpc=cfg, obstacles=(), duration_s=ticks * cfg.dt)
+    sim_script = ["fail" if w == "late" else w for w in SCRIPT]
+    offline = Scripted(cfg, scenario.formation, sim_script)
+    sim = simulate(scenario, controller=offline)
+    assert sim.fallbacks.count("shifted") >= 4 and sim.fallbacks.count("braking") >= 3
+
+    n = scenario.n_drones
+    fleet = FakeFleet(0)
+    live_script: list[str] = []
+    worker = SolverWorker(lambda c, f: Scripted(c, f, live_script))
+    sysids = tuple(range(1, n + 1))
+    plan = build_hold_plan(build_takeoff_plan(sysids, sim.states[0, :, :3], 5.0, 1.0),
+                           sim.states[0, :, :3].mean(axis=0))
+    demand = ControlDemand(plan=plan, send=frozenset(sysids))
+    # A slow wall clock (time scale 0.1): a deadline no loaded machine misses by accident.
+    loop = ControlLoop(LoopDeps(fleet=fleet, demand=lambda t, s: demand,
+                                obstacles=ObstacleStore(), mpc_config=lambda: cfg,
+                                worker=worker, delay_compensation=lambda: False,
+                                state_estimation=lambda: False),
+                       LoopSettings(tick_hz=1.0 / cfg.dt, time_scale=0.1))
+    solve = worker.solve
+
+    async def scripted_deadline(req, deadline_s):
+        if SCRIPT[k] == "late":
+            return None                       # missed its deadline (and nothing is running)
+        live_script[:] = [SCRIPT[k]]
+        return await solve(req, deadline_s)
+
+    worker.solve = scripted_deadline
+    sources = {"none": "solve", "shifted": "shifted", "braking": "brake"}
+    try:
+        for k in range(ticks):
+            x = offline.seen[k]                  # what simulate measured at tick k
+            fleet.states = {s: State(s, tuple(x[i, :3]), tuple(x[i, 3:]))
+                            for i, s in enumerate(sysids)}
+            fleet.sent.clear()
+            report = await loop.step()
+            assert report.source == sources[sim.fallbacks[k]], (k, SCRIPT[k])
+            sent = np.array([a for _, a in sorted(fleet.sent)])
+            np.testing.assert_allclose(sent, sim.inputs[k], atol=1e-12, err_msg=f"tick {k}")
+    finally:
+        worker.close()

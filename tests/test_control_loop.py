@@ -8,7 +8,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from service.control.loop import ControlDemand, ControlLoop
+from service.control.loop import ControlDemand, ControlLoop, LoopDeps, LoopHooks, LoopSettings
 from service.control.obstacles import ObstacleStore
 from service.control.solver import SolverWorker
 from service.mission.plan import build_hold_plan, build_takeoff_plan
@@ -69,7 +69,7 @@ class ScriptedSolver:
         pass
 
 
-def make_loop(script, n=2):
+def make_loop(script, n=2, time_scale=1.0):
     fleet = FakeFleet(n)
     release = threading.Event()
     worker = SolverWorker(lambda c, f: ScriptedSolver(c, f, script, release))
@@ -78,10 +78,11 @@ def make_loop(script, n=2):
                            np.array([0.0, 2.5, -5.0]))
     demand = ControlDemand(plan=plan, t_ref=0.0, send=frozenset(fleet.states))
     events = []
-    loop = ControlLoop(fleet=fleet, demand=lambda t, s: demand, obstacles=ObstacleStore(),
-                       mpc_config=lambda: MPCConfig(horizon=6, control_horizon=3),
-                       worker=worker, tick_hz=10.0, time_scale=1.0, deadline_fraction=0.3,
-                       on_event=lambda kind, msg, level, v: events.append((kind, msg)))
+    loop = ControlLoop(
+        LoopDeps(fleet=fleet, demand=lambda t, s: demand, obstacles=ObstacleStore(),
+                 mpc_config=lambda: MPCConfig(horizon=6, control_horizon=3), worker=worker),
+        LoopSettings(tick_hz=10.0, time_scale=time_scale, deadline_fraction=0.3),
+        LoopHooks(on_event=lambda kind, msg, level, v: events.append((kind, msg))))
     return loop, fleet, worker, release, events
 
 
@@ -273,8 +274,7 @@ async def test_silent_vehicle_is_flown_around_after_half_a_second_of_vehicle_tim
     before the bridge declares its link lost."""
     import time
 
-    loop, fleet, worker, release, _ = make_loop(["ok", "ok"], n=3)
-    loop.time_scale = time_scale
+    loop, fleet, worker, release, _ = make_loop(["ok", "ok"], n=3, time_scale=time_scale)
     now = time.monotonic()
     for s, st in list(fleet.states.items()):
         age = 0.3 if s == 2 else 0.0
@@ -296,7 +296,7 @@ class DelayedState(State):
 
 async def test_states_are_predicted_over_the_link_delay_before_the_solve():
     loop, fleet, worker, release, _ = make_loop(["ok", "ok", "ok"])
-    loop.state_estimation = lambda: False     # the fixes as given (the estimate has its tests)
+    loop.start_state.state_estimation = lambda: False  # the fixes as given (tested elsewhere)
     now = [0.0]
     loop.clock = lambda: loop._start + now[0]
     fleet.states = {s: DelayedState(s, st.position, st.velocity)
@@ -312,7 +312,7 @@ async def test_states_are_predicted_over_the_link_delay_before_the_solve():
         report = await loop.step()
         assert report.plans[1][0][0] == pytest.approx(0.25 + 0.5 * 0.25 * 0.1**2, abs=1e-3)
         assert report.plans[2][0][2] == pytest.approx(-5.0 + 0.5 * 0.25 * 0.1**2, abs=1e-3)
-        loop.delay_compensation = lambda: False
+        loop.start_state.delay_compensation = lambda: False
         now[0] = 0.2
         report = await loop.step()
         assert loop.lead_s == 0.0 and report.plans[1][0][0] == pytest.approx(0.0, abs=1e-3)
@@ -371,7 +371,7 @@ async def test_run_survives_a_fleet_that_raises():
             return super().snapshot()
 
     loop, _, worker, release, _events = make_loop(["ok"] * 50)
-    loop.fleet = FlakyFleet(2)
+    loop.fly(FlakyFleet(2), shadow=False)
     task = asyncio.ensure_future(loop.run())
     try:
         for _ in range(200):
@@ -394,7 +394,7 @@ async def test_run_survives_a_fleet_that_raises():
 async def test_a_non_finite_acceleration_is_never_sent(monkeypatch):
     import service.control.loop as loop_module
 
-    real = loop_module.decide
+    real = loop_module.decide_for
 
     def poisoned(*args, **kwargs):
         d = real(*args, **kwargs)
@@ -404,7 +404,7 @@ async def test_a_non_finite_acceleration_is_never_sent(monkeypatch):
         return dc_replace(d, inputs=inputs)
 
     loop, fleet, worker, release, _events = make_loop(["ok"])
-    monkeypatch.setattr(loop_module, "decide", poisoned)
+    monkeypatch.setattr(loop_module, "decide_for", poisoned)
     try:
         assert await loop.tick() is None
         assert fleet.sent == []              # not even the vehicle whose input was finite
@@ -454,24 +454,26 @@ async def test_far_obstacles_are_neither_examined_nor_reported_by_the_tick():
 
 def test_prediction_uses_the_vehicle_models_dead_time_net_of_the_link():
     from service.control.identification import AxisModel, VehicleModel, VehicleModels
+    from service.control.start import identified_response
 
     loop, _, worker, release, _ = make_loop(["ok"])
     try:
-        assert loop._identified_response(1, State(1, (0, 0, 0), (0, 0, 0)), 0.0).dead_time_s == 0
+        still = State(1, (0, 0, 0), (0, 0, 0))
+        assert identified_response(loop.models, 1, still, 0.0).dead_time_s == 0
         models = VehicleModels(0.1)
-        loop.models = models
+        loop.start_state.models = models
         st = SimpleNamespace(autopilot="px4", latency_s=0.05)
         # Not identified yet: PX4's measured default (0.1 s), as a pure vehicle delay; the
         # mapping inverts gain and drag, so the prediction is a delayed double integrator.
-        m = loop._identified_response(1, st, 0.2)
+        m = identified_response(loop.models, 1, st, 0.2)
         assert (m.gain, m.drag, m.dead_time_s) == (1.0, 0.0, pytest.approx(0.1))
         # Identified through the link (0.45 s seen): the link's 0.25 s is taken off.
         ax = AxisModel(1.1, 0.9, 0.45, 0.07, None, identified=True)
         models._ids[1] = type("Ident", (), {"model": VehicleModel("px4", (ax, ax, ax))})()
-        assert loop._identified_response(1, st, 0.2).dead_time_s == pytest.approx(0.2)
+        assert identified_response(loop.models, 1, st, 0.2).dead_time_s == pytest.approx(0.2)
         # Mapping off: the prediction integrates the vehicle's own gain and drag.
         models.enabled = False
-        m = loop._identified_response(1, st, 0.2)
+        m = identified_response(loop.models, 1, st, 0.2)
         assert (m.gain, m.drag) == (1.1, 0.9)
     finally:
         release.set()
@@ -517,7 +519,7 @@ async def test_px4_velocities_are_estimated_from_the_fixes(autopilot, estimated)
     loop, fleet, worker, release, _ = make_loop(["ok"] * 12)
     now = [0.0]
     loop.clock = lambda: loop._start + now[0]
-    loop.delay_compensation = lambda: False
+    loop.start_state.delay_compensation = lambda: False
     seen = []
     solve = worker.solve
 

@@ -7,7 +7,7 @@ from typing import ClassVar
 import numpy as np
 from test_control_loop import FakeFleet, ScriptedSolver
 
-from service.control.loop import ControlDemand, ControlLoop
+from service.control.loop import ControlDemand, ControlLoop, LoopDeps, LoopHooks, LoopSettings
 from service.control.obstacles import ObstacleStore, vehicle_record
 from service.control.solver import SolverWorker
 from service.mission.plan import build_hold_plan, build_takeoff_plan
@@ -35,10 +35,11 @@ def loop_with(demand_of, n=3, fleet=None):
 
     worker = SolverWorker(factory)
     events = []
-    loop = ControlLoop(fleet=fleet, demand=demand_of(fleet), obstacles=ObstacleStore(),
-                       mpc_config=lambda: MPCConfig(horizon=6, control_horizon=3),
-                       worker=worker, tick_hz=10.0, time_scale=1.0, deadline_fraction=0.5,
-                       on_event=lambda kind, msg, level, v: events.append((kind, msg)))
+    loop = ControlLoop(
+        LoopDeps(fleet=fleet, demand=demand_of(fleet), obstacles=ObstacleStore(),
+                 mpc_config=lambda: MPCConfig(horizon=6, control_horizon=3), worker=worker),
+        LoopSettings(tick_hz=10.0, time_scale=1.0, deadline_fraction=0.5),
+        LoopHooks(on_event=lambda kind, msg, level, v: events.append((kind, msg))))
     return loop, fleet, worker, events, configs
 
 

@@ -1,16 +1,30 @@
-"""What the tick sends: a fresh plan, the previous plan shifted, or braking.
+"""The one fallback policy: what a tick flies after its solve -- a fresh plan, the last good
+plan shifted, or braking. Used by the live loop (service.control.loop) and by the offline
+closed loop (``formation-gcs simulate``, service.simulation.closed_loop) alike.
 
-Pure functions of the solve outcome and the previous plan, so the policy is testable without a
-loop or a solver:
+It lives here, beside the loop, and not in service.mpc: the core hands back a result with
+``success`` and leaves the fallback to its caller (its own failed result only carries a finite
+braking plan so nothing downstream sees NaN), and the policy needs what only a caller knows --
+whether the solve was late, and the obstacles known *now* rather than when the plan was made.
 
-* fresh, successful, finite solve -> its first input;
-* late or failed solve -> the last good plan shifted by one more step (``shifted_plan``), for
-  at most ``max_age`` steps (the control horizon C: beyond it the plan only repeats its last
-  input, which nobody optimised for the obstacles now in view); then braking
-  (``braking_input``) until a solve succeeds. The same policy as the offline closed loop
-  (service.simulation), with one check the live loop needs on top: a shifted plan is flown
-  only while it stays clear of the obstacles known *now* (a vehicle lost since it was made).
-Every input is checked finite and clipped to the acceleration box before it leaves.
+The policy (docs/control.md, "Fallback policy"), a pure function of the solve's outcome and
+the previous plan:
+
+* a fresh, flyable, finite solve -> its first input (age 0);
+* a late or failed solve -> the last good plan shifted by one more step (``shifted_plan``) while
+  (a) it has been shifted at most ``max_age`` times (the control horizon C: the inputs flown are
+  then all optimised ones; beyond C a move-blocked plan only repeats its last input, which nobody
+  optimised for the obstacles now in view), (b) it still has a step of its own left (K - 1), and
+  (c) its predicted positions keep ``clear_m`` from every obstacle known now (one lost or
+  appeared since it was made);
+* otherwise braking (``braking_input``: per-axis deceleration toward rest within the
+  acceleration box, no overshoot past zero speed) until a solve succeeds again. At rest braking
+  sends zero, and since each tick brakes the velocity it measures, it damps any drift: the
+  vehicles stop and stay stopped where they are. (A tick that cannot run at all flies the
+  autopilot's position hold instead: ControlLoop.hold_controlled and the watchdog.)
+
+Success and finiteness are checked here and only here; every input leaves finite and clipped
+to the acceleration box.
 """
 
 from __future__ import annotations
@@ -24,6 +38,7 @@ import numpy as np
 from service.mpc import (
     Cylinder,
     Limits,
+    MPCConfig,
     MPCResult,
     Prism,
     at_time,
@@ -34,14 +49,30 @@ from service.mpc import (
 
 Source = Literal["solve", "shifted", "brake"]
 
+NON_FINITE = "solver returned a non-finite plan"
+LATE = "solve missed its deadline"
+
 
 @dataclass(frozen=True)
 class Decision:
     inputs: np.ndarray            # (N, 3), finite, within the acceleration box
     plan: MPCResult | None        # the plan the inputs came from (kept for the next tick)
     source: Source
-    reason: str                   # why a fallback was used ("" for a fresh solve)
+    reason: str                   # why a fallback was used ("" for a clean fresh solve)
     age: int = 0                  # steps the plan has been shifted since it was solved
+    # The solve came back and is not a clean success (raised, failed, non-finite, or a
+    # distributed plan with braking vehicles); a late solve is not a failure.
+    failed: bool = False
+    why: str = ""                 # what was wrong with the solve ("" when nothing was)
+
+    @property
+    def failure(self) -> str:
+        """The solve's failure in words, as events report it."""
+        return failure_text(self.why)
+
+
+def failure_text(why: str) -> str:
+    return f"solve failed: {why}"
 
 
 def _finite_plan(result: MPCResult | None, n: int) -> bool:
@@ -55,13 +86,6 @@ def _finite_plan(result: MPCResult | None, n: int) -> bool:
 
 def _clip(u: np.ndarray, limits: Limits) -> np.ndarray:
     return np.clip(u, -limits.a_max, limits.a_max)
-
-
-def _brake(x0: np.ndarray, limits: Limits, dt: float, reason: str) -> Decision:
-    u = np.asarray(braking_input(x0, limits, dt), dtype=float)
-    if not np.all(np.isfinite(u)):
-        u = np.zeros_like(x0[:, :3])
-    return Decision(_clip(u, limits), None, "brake", reason)
 
 
 def plan_clear(plan: MPCResult, obstacles: Sequence[Cylinder | Prism], clear_m: float,
@@ -90,34 +114,64 @@ def _shift(previous: MPCResult | None, n: int, age: int, max_age: int) -> MPCRes
     return shifted if _finite_plan(shifted, n) else None
 
 
+def solve_problem(result: MPCResult | None, error: str | None, n: int) -> str:
+    """What is wrong with a solve ("" for a clean success; a distributed plan with braking
+    vehicles is flown but still says what failed)."""
+    if error is not None:
+        return error
+    if result is None:
+        return "no result"
+    if not result.flyable:
+        return str(result.status)
+    if not _finite_plan(result, n):
+        return NON_FINITE
+    return "" if result.success else str(result.status)
+
+
 def decide(result: MPCResult | None, *, late: bool, error: str | None, previous: MPCResult | None,
            x0: np.ndarray, limits: Limits, dt: float, previous_age: int = 0,
            max_age: int = 10, obstacles: Sequence[Cylinder | Prism] = (),
            clear_m: float = 0.0) -> Decision:
     """Inputs for this tick (see the module docstring for the policy).
 
-    A shifted plan was made without the obstacles that have appeared (or moved) since; it is
-    only flown while its predicted positions keep ``clear_m`` from ``obstacles`` as known now,
-    else the fleet brakes."""
+    ``result``/``error``: this tick's solve (``error`` when it raised or was refused), ignored
+    when ``late``; ``previous``/``previous_age``: the plan flown last tick and its shifts."""
     n = x0.shape[0]
-    if not late and error is None and result is not None and result.flyable:
-        if _finite_plan(result, n):
-            # A distributed plan whose failed vehicles brake in their own corridors is flown
-            # whole: the others fly on (MPCResult.braked names those braking).
-            why = ("" if result.success
+    why = "" if late else solve_problem(result, error, n)
+    if (not late and error is None and result is not None and result.flyable
+            and _finite_plan(result, n)):
+        # A distributed plan whose failed vehicles brake in their own corridors is flown
+        # whole: the others fly on (MPCResult.braked names those braking).
+        braking = ("" if result.success
                    else f"vehicles {list(result.braked)} brake in their corridors")
-            return Decision(_clip(np.asarray(result.first_input(), float), limits), result,
-                            "solve", why)
-        error = "solver returned a non-finite plan"
-    if late:
-        reason = "solve missed its deadline"
-    else:
-        reason = error or f"solve failed ({result.status if result is not None else 'no result'})"
+        return Decision(_clip(np.asarray(result.first_input(), float), limits), result,
+                        "solve", braking, failed=not result.success, why=why)
+    failed = not late
+    reason = LATE if late else failure_text(why)
     shifted = _shift(previous, n, previous_age, max_age)
     if shifted is not None and obstacles and not plan_clear(shifted, obstacles, clear_m, dt):
         return _brake(x0, limits, dt, reason + "; the previous plan runs into an obstacle "
-                      "known now: braking")
+                      "known now: braking", failed, why)
     if shifted is not None:
         return Decision(_clip(np.asarray(shifted.first_input(), float), limits), shifted,
-                        "shifted", reason, previous_age + 1)
-    return _brake(x0, limits, dt, reason + "; no usable previous plan: braking")
+                        "shifted", reason, previous_age + 1, failed, why)
+    return _brake(x0, limits, dt, reason + "; no usable previous plan: braking", failed, why)
+
+
+def _brake(x0: np.ndarray, limits: Limits, dt: float, reason: str, failed: bool,
+           why: str) -> Decision:
+    u = np.asarray(braking_input(x0, limits, dt), dtype=float)
+    if not np.all(np.isfinite(u)):
+        u = np.zeros_like(x0[:, :3])
+    return Decision(_clip(u, limits), None, "brake", reason, failed=failed, why=why)
+
+
+def decide_for(cfg: MPCConfig, result: MPCResult | None, *, late: bool, error: str | None,
+               previous: MPCResult | None, previous_age: int, x0: np.ndarray,
+               obstacles: Sequence[Cylinder | Prism] = ()) -> Decision:
+    """:func:`decide` with the policy's parameters taken from the controller settings: a plan
+    is shifted at most C (``control_horizon``) times and must keep ``r_drone`` from the
+    obstacles known now. The live loop and ``simulate`` both call this."""
+    return decide(result, late=late, error=error, previous=previous, x0=x0, limits=cfg.limits,
+                  dt=cfg.dt, previous_age=previous_age, max_age=cfg.control_horizon,
+                  obstacles=obstacles, clear_m=cfg.avoidance_params.r_drone)

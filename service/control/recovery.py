@@ -134,6 +134,7 @@ def recover_start(obstacles: list[Obstacle], positions: np.ndarray,
                   r_drone: float, margin: float = 0.0,
                   previous: Mapping[str, Obstacle] | None = None,
                   cuts: dict[str, Obstacle] | None = None,
+                  clearances: np.ndarray | None = None,
                   ) -> tuple[list[Obstacle], list[str]]:
     """Obstacles adjusted so every drone starts at least ``r_drone + margin + EPS_M`` clear of
     them, for those some drone is closer to than ``r_drone + margin`` (see the module
@@ -143,14 +144,16 @@ def recover_start(obstacles: list[Obstacle], positions: np.ndarray,
     kept while it still leaves every drone ``r_drone + margin`` clear and is larger than a fresh
     one: a plan pressing inwards then meets the same face every tick instead of one re-cut
     ``EPS_M`` deeper each time, and the cut grows back as the drone moves away. ``cuts`` (if
-    given) receives this tick's cuts, to pass as ``previous`` next tick."""
+    given) receives this tick's cuts, to pass as ``previous`` next tick. ``clearances`` (N, M):
+    each drone's clearance to each obstacle when the caller has it already (sensing did)."""
     limit = r_drone + margin
     need = limit + EPS_M
     positions = np.asarray(positions, float)
     out: list[Obstacle] = []
     notes: list[str] = []
-    for obs in obstacles:
-        c0 = np.asarray(clearance(obs, positions), float)
+    for m, obs in enumerate(obstacles):
+        c0 = (np.asarray(clearance(obs, positions), float) if clearances is None
+              else clearances[:, m])
         if bool(np.all(c0 >= limit)):
             out.append(obs)
             continue

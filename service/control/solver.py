@@ -27,16 +27,32 @@ import time
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 
-from service.mpc import ConfigError, FormationMPC, FormationSpec, MPCConfig, MPCResult
+from service.mpc import (
+    ConfigError,
+    Cylinder,
+    FormationMPC,
+    FormationSpec,
+    MPCConfig,
+    MPCResult,
+    Prism,
+)
+
+Obstacle = Cylinder | Prism
+
+#: (config, vehicle set, offsets as bytes): a solver is built for one key.
+SolveKey = tuple[MPCConfig, tuple[int, ...], bytes]
 
 
 class Solver(Protocol):
+    """What flies a closed loop, live (SolverWorker) or offline (service.simulation):
+    FormationMPC, DistributedMPC, a test's scripted solver."""
+
     def solve(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray, ref_vel: np.ndarray,
-              obstacles: Sequence[Any] = (), warm: MPCResult | None = None) -> MPCResult: ...
+              obstacles: Sequence[Obstacle] = (), warm: MPCResult | None = None) -> MPCResult: ...
 
     def reset(self) -> None: ...
 
@@ -80,14 +96,14 @@ def solver_factory(controller: str) -> SolverFactory:
 
 @dataclass(frozen=True)
 class SolveRequest:
-    key: tuple[Any, ...]          # (config, vehicle set, offsets): rebuild when it changes
+    key: SolveKey                 # rebuild when it changes
     config: MPCConfig
     formation: FormationSpec
     x0: np.ndarray
     u_prev: np.ndarray
     ref_pos: np.ndarray
     ref_vel: np.ndarray
-    obstacles: tuple[Any, ...]
+    obstacles: tuple[Obstacle, ...]
     warm: MPCResult | None
 
 
@@ -106,14 +122,14 @@ class SolverWorker:
         self._factory = factory
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="mpc")
         self._solver: Solver | None = None
-        self._key: tuple[Any, ...] | None = None
+        self._key: SolveKey | None = None
         self._pending: Future[SolveOutcome] | None = None
         self.rebuilds = 0
         self._late: Future[SolveOutcome] | None = None
         self._frozen = False
         self._config: MPCConfig | None = None
         # Built solvers by configuration (the current one included), oldest first.
-        self._built: dict[MPCConfig, tuple[Solver, tuple[Any, ...]]] = {}
+        self._built: dict[MPCConfig, tuple[Solver, SolveKey]] = {}
 
     @property
     def busy(self) -> bool:
@@ -142,7 +158,7 @@ class SolverWorker:
             self._frozen = True
         return True
 
-    def _take_up(self, kept: tuple[Solver, tuple[Any, ...]], req: SolveRequest) -> bool:
+    def _take_up(self, kept: tuple[Solver, SolveKey], req: SolveRequest) -> bool:
         """Fly ``req`` with a solver built for its configuration: as it is for the same key,
         else with the new offsets when it can swap them (e.g. taking off -> flying), which
         costs no rebuild and so not this tick's deadline. False: it cannot."""
@@ -170,7 +186,8 @@ class SolverWorker:
         """Remember the current solver as the most recently used of its configuration."""
         assert self._solver is not None and self._config is not None
         self._built.pop(self._config, None)
-        self._built[self._config] = (self._solver, self._key or ())
+        assert self._key is not None
+        self._built[self._config] = (self._solver, self._key)
         while len(self._built) > KEEP_BUILT:
             del self._built[next(iter(self._built))]
 

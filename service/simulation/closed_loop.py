@@ -6,14 +6,13 @@ Every tick (paper Sec. II-C: ``x(k+1) = A x(k) + B u*(k)``, then solve again):
    range of at least one drone are handed to the controller (``sensed``) - no prior map;
 2. the reference window for steps 0..K starts at the current time;
 3. ``FormationMPC.solve`` is warm-started with the previous result;
-4. on success the first planned input is applied. A failed solve (``success`` False) falls back
-   to the last good plan shifted by one step (``shifted_plan``); after ``C`` consecutive shifts
-   the plan is exhausted (beyond the control horizon it only repeats its last input, which nobody
-   optimised for the obstacles now in view), and the fleet brakes (``braking_input``) until a
-   solve succeeds again. A non-finite input is treated as a failure, so
-   the plant never sees a NaN. A solve the core refuses (``ObstacleError``: a drone already
-   within its radius of an obstacle) counts as a failure too. Failures and fallbacks by kind are
-   counted.
+4. the fallback policy of the live loop decides what is applied
+   (:func:`service.control.decision.decide`, the one policy, docs/control.md): the first
+   planned input of a successful solve; after a failed one the last good plan shifted by one
+   step, for at most ``C`` consecutive shifts and only while it stays clear of the obstacles
+   sensed now; then braking until a solve succeeds again. The plant never sees a NaN. A solve
+   the core refuses (``ObstacleError``: a drone already within its radius of an obstacle)
+   counts as a failure too. Failures and fallbacks by kind are counted.
 
 The controller can be replaced (``controller=``) by anything with the ``solve``/``reset``
 interface, which is how the tests inject a failing solver; :func:`make_controller` builds the
@@ -26,21 +25,21 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from service.control.decision import decide_for
+from service.control.solver import Solver
 from service.mpc import (
     FormationMPC,
     MPCResult,
     ObstacleError,
     at_time,
-    braking_input,
     desired_states,
     sensed,
-    shifted_plan,
 )
 from service.reference import reference_window
 
@@ -56,18 +55,11 @@ __all__ = ["CONTROLLERS", "Controller", "SimulationResult", "make_controller", "
 CONTROLLERS: tuple[str, ...] = ("centralized", "distributed")
 
 
-class Controller(Protocol):
-    def solve(
-        self,
-        x0: np.ndarray,
-        u_prev: np.ndarray,
-        ref_pos: np.ndarray,
-        ref_vel: np.ndarray,
-        obstacles: Sequence[Any] = (),
-        warm: MPCResult | None = None,
-    ) -> MPCResult: ...
+#: What the closed loop flies: the live loop's solver interface (one Protocol for both).
+Controller = Solver
 
-    def reset(self) -> None: ...
+#: Fallback kind per tick in SimulationResult.fallbacks, by the decision's source.
+FALLBACK_KINDS = {"solve": "none", "shifted": "shifted", "brake": "braking"}
 
 
 @dataclass(frozen=True)
@@ -93,7 +85,7 @@ class SimulationResult:
 
 
 def make_controller(scenario: Scenario, kind: str = "centralized", *, engine: str = "local",
-                    workers: int | None = None) -> Controller:
+                    workers: int | None = None) -> Solver:
     """The scenario's controller: ``centralized`` (one FormationMPC) or ``distributed``
     (one QP per vehicle, :class:`service.mpc.distributed.DistributedMPC`, on the ``engine``
     ``local`` or ``process`` with ``workers`` processes, see service/engines.py). A
@@ -112,13 +104,13 @@ def make_controller(scenario: Scenario, kind: str = "centralized", *, engine: st
 def simulate(
     scenario: Scenario,
     *,
-    controller: Controller | None = None,
+    controller: Solver | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> SimulationResult:
     """Run ``scenario`` in closed loop for ``scenario.duration_s``; see the module docstring."""
     cfg = scenario.mpc
     dt, horizon = cfg.dt, cfg.horizon
-    ctrl: Controller = controller or FormationMPC(cfg, scenario.formation)
+    ctrl: Solver = controller or FormationMPC(cfg, scenario.formation)
     ctrl.reset()
     plant = Plant(scenario.plant, scenario.initial_states, dt, seed=scenario.seed)
     n = scenario.n_drones
@@ -134,7 +126,7 @@ def simulate(
     fallbacks: list[str] = []
     statuses: list[str] = []
     failures = 0
-    shifts = 0  # consecutive shifted-plan ticks
+    age = 0  # shifts of the plan in backup since it was solved
     agent_max = np.full(ticks, np.nan)  # distributed: the slowest vehicle's solve per tick
     braked_vehicles = 0  # distributed: vehicle-ticks flown on a vehicle's own braking plan
     for k in range(ticks):
@@ -143,39 +135,34 @@ def simulate(
         now = [at_time(o, t) for o in scenario.obstacles]
         visible = sensed(now, x_meas[:, :3], cfg.avoidance_params.sensing_range)
         ref_pos, ref_vel = reference_window(scenario.reference, t, dt, horizon)
+        error: str | None = None
         try:
             result: MPCResult | None = ctrl.solve(x_meas, u_prev, ref_pos, ref_vel, visible,
                                                   warm=warm)
         except ObstacleError as err:
             # The core refuses to plan from inside an obstacle's radius (a drone already in
             # contact): that tick fails and the fallback flies, the run goes on and is scored.
-            result = None
-            statuses.append(f"refused: {err}")
+            result, error = None, f"refused: {err}"
+            statuses.append(error)
         if result is not None:
             solve_times[k] = result.solve_time_s
             statuses.append(result.status)
             if result.agent_solve_times_s is not None and len(result.agent_solve_times_s):
                 agent_max[k] = float(np.max(result.agent_solve_times_s))
-        u = result.first_input() if result is not None and result.flyable else None
-        if result is not None and u is not None and np.all(np.isfinite(u)):
-            kind, backup, warm, shifts = "none", result, result, 0
-            if result.braked:
-                # Distributed: the failed vehicles brake inside their corridors, the rest fly.
-                failures += 1
-                kind = "agent-braking"
-                braked_vehicles += len(result.braked)
-        else:
+        decision = decide_for(cfg, result, late=False, error=error, previous=backup,
+                              previous_age=age, x0=x_meas, obstacles=visible)
+        kind = FALLBACK_KINDS[decision.source]
+        if decision.failed:
             failures += 1
-            warm = None  # a failed solve is no warm start
-            shifts += 1
-            exhausted = backup is None or shifts > cfg.control_horizon
-            backup = None if exhausted else shifted_plan(backup)
-            u = backup.first_input() if backup is not None else None
-            if u is not None and np.all(np.isfinite(u)):
-                kind = "shifted"
-            else:
-                kind, backup = "braking", None
-                u = braking_input(x_meas, cfg.limits, dt)
+        if decision.source == "solve" and result is not None and result.braked:
+            # Distributed: the failed vehicles brake inside their corridors, the rest fly.
+            kind = "agent-braking"
+            braked_vehicles += len(result.braked)
+        # The next solve is warm-started from the plan flown (a failed solve is none), as the
+        # live loop does.
+        warm = backup = decision.plan
+        age = decision.age
+        u = decision.inputs
         fallbacks.append(kind)
         plan = backup.x if backup is not None else None
         if plan is not None and plan.shape == plans.shape[1:]:
@@ -235,7 +222,7 @@ def simulate(
     )
 
 
-def _warm_up(ctrl: Controller, scenario: Scenario, x0: np.ndarray, u0: np.ndarray) -> float:
+def _warm_up(ctrl: Solver, scenario: Scenario, x0: np.ndarray, u0: np.ndarray) -> float:
     """Build the solver before the first tick, as the service does before it flies, so tick
     solve times are what a running controller spends; returns the seconds this took."""
     warm_up = getattr(ctrl, "warm_up", None)

@@ -1,0 +1,56 @@
+"""What the mission (or a replay) asks of one control tick, and what the loop needs of the
+fleet it flies: the seams between the control loop and the rest of the service."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+from service.control.obstacles import ObstacleRecord
+from service.mission.plan import FlightPlan
+
+Vec3 = tuple[float, float, float]
+
+
+class VehicleView(Protocol):
+    """What the loop reads of one vehicle's state (mavlink_bridge.VehicleState, a replayed
+    one); the timing fields (``last_position_time``, ``fix_age_s``, ``latency_s``,
+    ``uplink_latency_s``, ``autopilot``) are read when present."""
+
+    @property
+    def sysid(self) -> int: ...
+    @property
+    def position(self) -> Sequence[float] | None: ...
+    @property
+    def velocity(self) -> Sequence[float] | None: ...
+    @property
+    def lost(self) -> bool: ...
+
+
+class Fleet(Protocol):
+    """What the loop needs of the bridge (or of a replay's)."""
+
+    def snapshot(self) -> Mapping[int, VehicleView]: ...
+    def send_acceleration(self, sysid: int, accel_ned: Vec3) -> None: ...
+    def send_position_hold(self, sysid: int, position_common_ned: Vec3) -> None: ...
+
+
+@dataclass(frozen=True)
+class ControlDemand:
+    """What the mission wants from this tick."""
+
+    plan: FlightPlan | None = None
+    t_ref: float = 0.0                         # reference time for step 0
+    send: frozenset[int] = frozenset()         # vehicles whose accelerations go out
+    hold: Mapping[int, Vec3] = field(default_factory=dict)   # position keep-alive setpoints
+    # Mission vehicles the controller flies now (None: every usable one of the plan); the
+    # others of the plan are planned around, not with.
+    controlled: frozenset[int] | None = None
+    obstacles: tuple[ObstacleRecord, ...] = ()   # vehicles not under our control, moving
+    watch: tuple[int, ...] = ()     # also scored for separation (foreign vehicles; all of the
+                                    # mission while the autopilots land and nothing is solved)
+    v_max: float | None = None      # a tighter speed limit for this phase (join, landing)
+
+
+IDLE = ControlDemand()
