@@ -542,3 +542,21 @@ async def test_px4_velocities_are_estimated_from_the_fixes(autopilot, estimated)
     finally:
         release.set()
         worker.close()
+
+
+async def test_fly_switches_the_fleet_and_shadow_mode_and_forgets_the_old_plan():
+    loop, fleet, worker, release, _ = make_loop(["ok", "ok", "ok"])
+    try:
+        await loop.step()
+        assert loop.memory.plan is not None and len(fleet.sent) == 2
+        replayed = FakeFleet(2)
+        loop.fly(replayed, shadow=True)
+        assert loop.memory.plan is None and loop.controlled() == {}
+        report = await loop.step()
+        assert report.source == "solve" and replayed.sent == [] and len(fleet.sent) == 2
+        loop.fly(fleet, shadow=False)
+        await loop.step()
+        assert len(fleet.sent) == 4 and replayed.sent == []
+    finally:
+        release.set()
+        worker.close()

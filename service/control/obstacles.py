@@ -23,7 +23,7 @@ import math
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal
+from typing import Literal
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -214,7 +214,7 @@ class ObstacleIndex:
     version: int
     t_ref: float
     records: tuple[ObstacleRecord, ...]       # indexed, in tree order
-    tree: Any                                 # cKDTree over their centres at t_ref, or None
+    tree: cKDTree | None                      # over their centres at t_ref
     reach: float                              # the largest indexed reach (m)
     speed: float                              # the largest indexed speed (m/s)
     always: tuple[ObstacleRecord, ...] = ()   # not indexed (huge, fast or not finite): scanned

@@ -53,7 +53,7 @@ class CommandLog:
         self.keep_s = keep_s
         self._log: dict[int, deque[tuple[float, np.ndarray]]] = {}
 
-    def record(self, sysid: int, t: float, accel: Sequence[float]) -> None:
+    def record(self, sysid: int, t: float, accel: Sequence[float] | np.ndarray) -> None:
         q = self._log.setdefault(sysid, deque())
         q.append((t, np.asarray(accel, dtype=float).reshape(3)))
         while len(q) > 1 and q[1][0] < t - self.keep_s:
@@ -108,7 +108,7 @@ def _advance(p: np.ndarray, v: np.ndarray, u: np.ndarray, h: float,
 
 
 def predict_state(x: Sequence[float], t_fix: float, t_target: float,
-                  commands: Iterable[tuple[float, Sequence[float]]], uplink_s: float,
+                  commands: Iterable[tuple[float, Sequence[float] | np.ndarray]], uplink_s: float,
                   model: ResponseModel = DOUBLE_INTEGRATOR) -> np.ndarray:
     """The state ``[p, v]`` (6,) at ``t_target`` from the fix ``x`` sampled at ``t_fix``.
 
@@ -143,7 +143,7 @@ class VehicleDelay:
 
 
 def predict_fleet(x0: np.ndarray, t_now: float, delays: Sequence[VehicleDelay],
-                  commands: Sequence[Iterable[tuple[float, Sequence[float]]]],
+                  commands: Sequence[Iterable[tuple[float, Sequence[float] | np.ndarray]]],
                   ) -> tuple[np.ndarray, float]:
     """Every row of ``x0`` (N, 6) moved to one common time, ``t_now`` plus the largest lead
     (the plan's step 0 is one instant for the whole fleet, so the separation constraints compare

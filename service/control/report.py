@@ -12,6 +12,7 @@ from service.control.demand import ControlDemand, VehicleView
 from service.control.metrics import LoopMetrics
 from service.control.obstacles import ObstacleRecord
 from service.control.request import Setup
+from service.control.snapshot import xyz
 from service.control.solver import Obstacle, SolveKey
 from service.mission.plan import FlightPlan
 from service.mpc import desired_states
@@ -40,8 +41,7 @@ def silent_positions(demand: ControlDemand, states: Mapping[int, VehicleView],
                      sysids: tuple[int, ...]) -> dict[int, tuple[float, float, float]]:
     """Vehicles of the plan (and those watched) left out of the solve, where they are."""
     plan_ids = demand.plan.sysids if demand.plan is not None else ()
-    return {s: tuple(states[s].position)  # type: ignore[misc]
-            for s in (*plan_ids, *demand.watch)
+    return {s: xyz(states[s].position) for s in (*plan_ids, *demand.watch)
             if s not in sysids and s in states and states[s].position is not None}
 
 

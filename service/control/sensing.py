@@ -18,7 +18,7 @@ import numpy as np
 from service.control.demand import ControlDemand
 from service.control.obstacles import ObstacleRecord, ObstacleStore, lost_vehicle_record
 from service.control.recovery import recover_start
-from service.control.snapshot import Selection, Snapshot
+from service.control.snapshot import Selection, Snapshot, xyz
 from service.mpc import AvoidanceParams, Cylinder, Prism, clearance
 
 Obstacle = Cylinder | Prism
@@ -34,8 +34,7 @@ def stale_obstacle(snap: Snapshot, sysid: int, params: AvoidanceParams) -> Obsta
     be now (coasting on from its last fix)."""
     state = snap.states[sysid]
     t_seen = snap.t - snap.wall_age(sysid) * snap.time_scale
-    rec = lost_vehicle_record(state.sysid, tuple(state.position),  # type: ignore[arg-type]
-                              tuple(state.velocity),  # type: ignore[arg-type]
+    rec = lost_vehicle_record(state.sysid, xyz(state.position), xyz(state.velocity),
                               2.0 * params.r_drone + params.margin, t_seen, LOST_COAST_S)
     return rec.at(snap.t)
 
@@ -43,7 +42,8 @@ def stale_obstacle(snap: Snapshot, sysid: int, params: AvoidanceParams) -> Obsta
 def gather(store: ObstacleStore, demand: ControlDemand, snap: Snapshot, selection: Selection,
            params: AvoidanceParams) -> list[ObstacleRecord]:
     """Every obstacle of this tick at its time: near the fleet, the demand's, the stale."""
-    out = store.near(snap.t, snap.positions(), params.sensing_range + NEARBY_MARGIN_M)
+    out: list[ObstacleRecord] = [
+        *store.near(snap.t, snap.positions(), params.sensing_range + NEARBY_MARGIN_M)]
     out.extend(rec.at(snap.t) for rec in demand.obstacles)
     known_lost = store.lost_sysids()
     # Telemetry stopped but the link is not yet declared lost: fly around where it must be

@@ -8,7 +8,7 @@ loop: which vehicles are usable, which have gone stale (a position older than
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,9 +40,9 @@ class Snapshot:
         return np.array(xyz, float).reshape(-1, 3)
 
     def states_of(self, sysids: tuple[int, ...]) -> np.ndarray:
-        """(N, 6) measured positions and velocities."""
-        return np.array([[*self.states[s].position, *self.states[s].velocity]  # type: ignore[misc]
-                         for s in sysids], float)
+        """(N, 6) measured positions and velocities (of usable vehicles: both known)."""
+        return np.array([[*xyz(self.states[s].position), *xyz(self.states[s].velocity)]
+                         for s in sysids], float).reshape(-1, 6)
 
     def fix_ages(self, sysids: tuple[int, ...]) -> list[float]:
         """Simulated seconds since each fix was sampled (its autopilot time stamp on the bridge
@@ -56,10 +56,17 @@ class Snapshot:
         return ages
 
 
+def xyz(p: Sequence[float] | None) -> Vec3:
+    """A known position or velocity as three floats."""
+    if p is None:
+        raise ValueError("no position or velocity known")
+    return (float(p[0]), float(p[1]), float(p[2]))
+
+
 def finite3(p: object) -> Vec3 | None:
     """``p`` as three finite floats, or None."""
     try:
-        out = (float(p[0]), float(p[1]), float(p[2]))  # type: ignore[index]
+        out = xyz(p)  # type: ignore[arg-type]  # anything indexable; the except sorts it out
     except (TypeError, ValueError, IndexError, KeyError):
         return None
     return out if all(math.isfinite(v) for v in out) else None

@@ -1,0 +1,46 @@
+"""service.control.request: settings and formation built once per change, the solve request."""
+
+from dataclasses import replace
+
+import numpy as np
+
+from service.control.request import SetupCache, clip_speed, solve_request
+from service.mission.plan import build_hold_plan, build_takeoff_plan
+from service.mpc import MPCConfig
+
+
+def plan_for(ids):
+    pos = np.array([[0.0, 3.0 * i, -5.0] for i in range(len(ids))])
+    return build_hold_plan(build_takeoff_plan(tuple(ids), pos, 5.0, 1.0), pos.mean(axis=0))
+
+
+def test_settings_and_formation_are_rebuilt_only_when_their_inputs_change():
+    cache = SetupCache(0.1)
+    base = MPCConfig(horizon=6, control_horizon=3)
+    cfg = cache.config(base, None)
+    assert cfg.dt == 0.1 and cache.config(base, None) is cfg
+    assert cache.config(replace(base), None) is cfg           # equal settings: same object
+    slow = cache.config(base, 1.0)
+    assert slow.limits.v_max == 1.0 and slow is not cfg
+    assert cache.config(base, 99.0).limits.v_max == base.limits.v_max   # only ever tighter
+    plan = plan_for([1, 2, 3])
+    cfg = cache.config(base, None)
+    setup = cache.setup(cfg, plan, (1, 2, 3))
+    assert cache.setup(cfg, plan, (1, 2, 3)) is setup
+    assert setup.formation.offsets.shape == (3, 3) and setup.key[1] == (1, 2, 3)
+    fewer = cache.setup(cfg, plan, (1, 3))
+    assert fewer is not setup and fewer.formation.offsets.shape == (2, 3)
+    assert cache.setup(cfg, plan_for([1, 3]), (1, 3)) is not fewer    # another plan
+
+
+def test_the_request_starts_inside_the_speed_box_and_carries_the_window():
+    cache = SetupCache(0.1)
+    cfg = cache.config(MPCConfig(horizon=6, control_horizon=3), None)
+    plan = plan_for([1, 2])
+    x0 = np.zeros((2, 6))
+    x0[0, 3] = 10.0 * cfg.limits.v_max
+    req, ref_pos, ref_vel = solve_request(cache.setup(cfg, plan, (1, 2)), plan, 0.0, x0,
+                                          np.zeros((2, 3)), (), None)
+    assert ref_pos.shape == ref_vel.shape == (7, 3)
+    assert req.x0[0, 3] < cfg.limits.v_max and x0[0, 3] == 10.0 * cfg.limits.v_max
+    np.testing.assert_array_equal(clip_speed(x0, 2.0)[1], x0[1])
