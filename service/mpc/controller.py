@@ -268,15 +268,24 @@ class FormationMPC:
         return True, f"{status}; truncated at the time budget, plan checked"
 
     def _fallback(self, tick: Tick) -> tuple[np.ndarray, np.ndarray, str, int]:
-        """The plan a failed result carries: braking to rest from x0, so that a failed result
-        is finite throughout. It is no policy of its own: what is flown after a failed solve
-        (the previous plan shifted, or braking) is the caller's choice, made once in
-        service.control.decision.decide for the service and the offline closed loop alike."""
+        """The plan a failed result carries, so that it is finite throughout and the next solve
+        has a warm start: the previous plan shifted one step (re-propagated from x0) while it has
+        steps left, keeps the speed box and stays clear of the known obstacles and drones; else
+        braking. It is no flight policy: what is flown after a failed solve is decided once, by
+        the caller (service.control.decision.decide_for, for the service and simulate alike)."""
+        prev = self._previous
         k = self.config.horizon
+        v_max = self.config.limits.v_max
+        if prev is not None and np.all(np.isfinite(prev.u)) and prev.age + 1 < k:
+            u = np.concatenate([prev.u[1:], prev.u[-1:]], axis=0)
+            x = self._propagate_full(tick.x0, u)
+            if (np.all(np.isfinite(x)) and np.max(np.abs(x[1:, :, 3:])) <= v_max + 1e-6
+                    and min(self._plan_clearance(tick, x)) > 0.0):
+                return u, x, "shifted previous plan", prev.age + 1
         u, x = braking_plan(tick.x0, self.config.limits, self.config.dt, k)
-        x_model = self._propagate_full(tick.x0, u)
-        if np.all(np.isfinite(x_model)):
-            x = x_model
+        x = self._propagate_full(tick.x0, u)
+        if not np.all(np.isfinite(x)):
+            u, x = braking_plan(tick.x0, self.config.limits, self.config.dt, k)
         return u, x, "braking", 0
 
     def _propagate_full(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
