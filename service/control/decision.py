@@ -3,9 +3,10 @@ plan shifted, or braking. Used by the live loop (service.control.loop) and by th
 closed loop (``formation-gcs simulate``, service.simulation.closed_loop) alike.
 
 It lives here, beside the loop, and not in service.mpc: the core hands back a result with
-``success`` and leaves the fallback to its caller (its own failed result only carries a finite
-braking plan so nothing downstream sees NaN), and the policy needs what only a caller knows --
-whether the solve was late, and the obstacles known *now* rather than when the plan was made.
+``success`` and leaves the fallback to its caller (a failed result still carries a finite plan,
+its previous one shifted or braking, as the next solve's warm start; it is never flown as
+such), and the policy needs what only a caller knows -- whether the solve was late, and the
+obstacles known *now* rather than when the plan was made.
 
 The policy (docs/control.md, "Fallback policy"), a pure function of the solve's outcome and
 the previous plan:
