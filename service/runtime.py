@@ -27,7 +27,16 @@ from service import startup, status
 from service.broadcast import Broadcast
 from service.config import ServiceConfig
 from service.control.identification import VehicleModels
-from service.control.loop import IDLE, LOST_COAST_S, ControlDemand, ControlLoop, TickReport
+from service.control.loop import (
+    IDLE,
+    LOST_COAST_S,
+    ControlDemand,
+    ControlLoop,
+    LoopDeps,
+    LoopHooks,
+    LoopSettings,
+    TickReport,
+)
 from service.control.obstacles import LostVehicles, ObstacleStore
 from service.control.solver import SolverFactory, SolverWorker, default_solver_factory
 from service.control.watchdog import Watchdog
@@ -146,13 +155,17 @@ class Runtime:
         await bridge.start()
         self.worker = SolverWorker(self._solver_factory)
         loop = self.loop = ControlLoop(
-            fleet=bridge, demand=self._demand, obstacles=self.obstacles,
-            mpc_config=self._loop_mpc_config, worker=self.worker, models=self.vehicle_models,
-            tick_hz=cfg.tick_hz, time_scale=cfg.time_scale,
-            deadline_fraction=cfg.deadline_fraction, on_tick=self._on_tick,
-            on_event=lambda kind, msg, level, vehicle: self.emit(kind, msg, level, vehicle),
-            shadow=self.shadow, delay_compensation=lambda: self.settings.delay_compensation,
-            state_estimation=lambda: self.settings.state_estimation, clock=self.clock)
+            LoopDeps(fleet=bridge, demand=self._demand, obstacles=self.obstacles,
+                     mpc_config=self._loop_mpc_config, worker=self.worker,
+                     models=self.vehicle_models,
+                     delay_compensation=lambda: self.settings.delay_compensation,
+                     state_estimation=lambda: self.settings.state_estimation,
+                     clock=self.clock),
+            LoopSettings(tick_hz=cfg.tick_hz, time_scale=cfg.time_scale,
+                         deadline_fraction=cfg.deadline_fraction, shadow=self.shadow),
+            LoopHooks(on_tick=self._on_tick,
+                      on_event=lambda kind, msg, level, vehicle: self.emit(kind, msg, level,
+                                                                           vehicle)))
         p = self.settings.config.avoidance_params
         loop.metrics.separation_limit_m = cfg.safety_separation_m or 2.0 * p.r_drone
         loop.metrics.clearance_limit_m = p.r_drone
@@ -260,12 +273,10 @@ class Runtime:
         """The loop reads a replay's fleet (in shadow mode) while one plays, else the live one."""
         assert self.loop is not None
         if replay is not None:
-            self.loop.fleet = replay
-            self.loop.shadow = True
+            self.loop.fly(replay, shadow=True)
         else:
             assert self.bridge is not None
-            self.loop.fleet = self.bridge
-            self.loop.shadow = self.shadow
+            self.loop.fly(self.bridge, shadow=self.shadow)
 
     def _ops(self) -> Operations:
         assert self.ops is not None, "the runtime is not started"

@@ -7,8 +7,9 @@ control never imports the mission (no import circle between the two).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -40,6 +41,29 @@ class FlightPlan:
     def offsets_for(self, sysids: tuple[int, ...]) -> np.ndarray:
         index = {s: i for i, s in enumerate(self.sysids)}
         return self.offsets[[index[s] for s in sysids]]
+
+
+class VehicleView(Protocol):
+    """What the loop reads of one vehicle's state (mavlink_bridge.VehicleState, a replayed
+    one); the timing fields (``last_position_time``, ``fix_age_s``, ``latency_s``,
+    ``uplink_latency_s``, ``autopilot``) are read when present."""
+
+    @property
+    def sysid(self) -> int: ...
+    @property
+    def position(self) -> Sequence[float] | None: ...
+    @property
+    def velocity(self) -> Sequence[float] | None: ...
+    @property
+    def lost(self) -> bool: ...
+
+
+class Fleet(Protocol):
+    """What the loop needs of the bridge (or of a replay's)."""
+
+    def snapshot(self) -> Mapping[int, VehicleView]: ...
+    def send_acceleration(self, sysid: int, accel_ned: Vec3) -> None: ...
+    def send_position_hold(self, sysid: int, position_common_ned: Vec3) -> None: ...
 
 
 @dataclass(frozen=True)

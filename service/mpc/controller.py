@@ -265,8 +265,11 @@ class FormationMPC:
         return True, f"{status}; truncated at the time budget, plan checked"
 
     def _fallback(self, tick: Tick) -> tuple[np.ndarray, np.ndarray, str, int]:
-        """The previous plan shifted one step (re-propagated from x0) while it has steps left,
-        keeps the speed box and stays clear of the known obstacles and drones; else braking."""
+        """The plan a failed result carries, so that it is finite throughout and the next solve
+        has a warm start: the previous plan shifted one step (re-propagated from x0) while it has
+        steps left, keeps the speed box and stays clear of the known obstacles and drones; else
+        braking. It is no flight policy: what is flown after a failed solve is decided once, by
+        the caller (service.control.decision.decide_for, for the service and simulate alike)."""
         prev = self._previous
         k = self.config.horizon
         v_max = self.config.limits.v_max
