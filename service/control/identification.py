@@ -14,9 +14,22 @@ are small, the fit explains the motion) and inside the bounds; until then it kee
 per-autopilot default from the measured table (``DEFAULTS``) and says ``identified: false``.
 
 ``VehicleModels`` keeps one identifier per vehicle, is fed once per tick by the control loop
-(``observe``), fits at most one vehicle per tick (a few ms), and maps a planned acceleration to
-the setpoint that makes the vehicle fly it (``command``: ``(a_plan + D v) / K``, inverting gain
-and drag; the dead time is exposed, ``dead_time_s``, for the delay compensation).
+(``observe``), fits one axis of at most one vehicle at a time in its own worker thread (a fit
+is ~11 ms of numpy: it is submitted in one tick and its result applied in a later one, never
+waited for), and maps a planned acceleration to the setpoint that makes the vehicle fly it
+(``command``: ``(a_plan + D v) / K``, inverting gain and drag; the dead time is exposed,
+``dead_time_s``, for the delay compensation).
+
+Safety of the inversion (:class:`ModelCheck`): inverting a drag the vehicle does not have is
+positive velocity feedback (``v' = a_plan + (D_model - D_true) v``), and once ``D v`` exceeds
+the braking acceleration the vehicle can no longer be stopped (an ideal vehicle flown with
+PX4's default 1 /s diverged by kilometres). So each axis's model is *checked* online against
+the plain hypothesis "the vehicle flies the command" (K 1, D 0) on the last 3 s of commands
+and velocities; the inversion is applied in part (half) until the model explains the motion
+clearly better than the plain hypothesis, in full once it has, and not at all (an event says
+so) once the plain hypothesis explains it clearly better. Whatever the model, the drag term is
+at most two thirds of ``a_max`` and the setpoint at most ``a_max``: full planned braking stays
+braking.
 """
 
 from __future__ import annotations
@@ -24,6 +37,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -47,6 +61,19 @@ MAX_DEAD_TIME_S = 0.25
 BOUNDS = {"gain": (0.5, 2.0), "drag_per_s": (0.0, 3.0)}
 MAX_GAP_TICKS = 2.5             # a longer interval between two samples restarts the window
 BLEND = 0.5                     # weight of a new fit once an axis is identified
+# The online check of the model in use (ModelCheck).
+CHECK_TICKS = 30                # window: the last 3 s of contiguous commanded ticks
+CHECK_MAX_GAP_S = 0.5           # a setpoint older than this has timed out (PX4 offboard)
+CHUNK_TICKS = 10                # residuals summed over 1 s: the velocity noise averages out
+MIN_SEPARATION = 0.3            # m/s: RMS per chunk by which the two hypotheses must differ
+SCORE_MARGIN = 0.3              # the score (+1: model, -1: plain) must pass +-this to count
+CONFIRM_TICKS = 3               # consecutive ticks of evidence to apply the model in full
+REJECT_TICKS = 4                # ... to stop applying it (faster: it is the unsafe direction)
+READMIT_TICKS = 20              # ... to apply a rejected model again (hysteresis)
+CAUTIOUS_FRACTION = 0.5         # how much of an unchecked model's drag and gain is inverted
+HARMLESS_DRAG = 0.2             # a model this close to "flies the command" needs no check
+HARMLESS_GAIN = 0.15
+DRAG_TERM_MAX = 2.0 / 3.0       # of a_max: the most the drag compensation may add
 
 
 @dataclass(frozen=True)
@@ -238,33 +265,223 @@ def updated(axis: AxisModel, fit: AxisFitResult) -> AxisModel:
                    tau_s=mix(axis.tau_s, new.tau_s), jerk_max=mixed_jerk)
 
 
+Status = str     # "checking" | "confirmed" | "rejected"
+FRACTION = {"checking": CAUTIOUS_FRACTION, "confirmed": 1.0, "rejected": 0.0}
+
+
+@dataclass(frozen=True)
+class CheckScore:
+    """One axis's evidence this tick: residual RMS per 1 s chunk (m/s) of the model and of the
+    plain hypothesis, how far apart their predictions are, and the score (+1 model, -1 plain)."""
+
+    model_rms: float
+    plain_rms: float
+    separation: float
+    score: float
+
+
+def check_axis(t: np.ndarray, u: np.ndarray, v: np.ndarray, gain: float, drag: float,
+               dead_time_s: float, p: np.ndarray | None = None) -> CheckScore | None:
+    """Which explains the velocities ``v`` (m + 1, at times ``t``) better under the commands
+    ``u`` (m, held from sample k to k + 1): the model ``v' = gain u(t - dead_time) - drag v`` or
+    the plain ``v' = u(t - dead_time)``. None when the window is too short.
+
+    The drag term integrates the velocity over each interval: from the positions ``p`` (m + 1)
+    when given, which is the true distance flown. PX4's reported velocity carries an error of
+    ~0.2 m/s correlated over a second; integrated, that error looks like motion that met no
+    drag, and near hover it made the plain hypothesis win on a vehicle with 1 /s of drag.
+
+    Per interval the residual is the measured velocity increment minus the predicted one; they
+    are summed over 1 s chunks (a reported velocity's error is correlated over ~1 s: differenced
+    per tick it is ~1 m/s² of noise, summed over a chunk it is the difference of two samples).
+    The score is ``(SSE_plain - SSE_model) / sum(delta^2)`` with ``delta`` the chunk difference
+    of the two predictions: +1 when the model is right, -1 when the plain one is, noise about
+    ``2 sigma / sqrt(sum delta^2)``.
+    """
+    m = u.size
+    n_chunks = m // CHUNK_TICKS
+    if n_chunks < 2 or v.size != m + 1 or t.size != m + 1:
+        return None
+    if not (np.all(np.isfinite(u)) and np.all(np.isfinite(v)) and np.all(np.isfinite(t))):
+        return None
+    span = np.diff(t)
+    # The command acting in interval k is the one sent a dead time before its start.
+    j = np.clip(np.searchsorted(t, t[:-1] - dead_time_s, side="right") - 1, 0, m - 1)
+    acting = u[j] * span
+    if p is not None and p.size == m + 1 and np.all(np.isfinite(p)):
+        v_int = np.diff(p)
+    else:
+        v_int = 0.5 * (v[1:] + v[:-1]) * span
+    measured = np.diff(v)
+    r_model = measured - (gain * acting - drag * v_int)
+    r_plain = measured - acting
+    cut = m - n_chunks * CHUNK_TICKS          # the newest samples are kept whole
+    rm = r_model[cut:].reshape(n_chunks, CHUNK_TICKS).sum(axis=1)
+    rp = r_plain[cut:].reshape(n_chunks, CHUNK_TICKS).sum(axis=1)
+    delta = rp - rm
+    sep2 = float(delta @ delta)
+    sse_m, sse_p = float(rm @ rm), float(rp @ rp)
+    score = (sse_p - sse_m) / sep2 if sep2 > 1e-12 else 0.0
+    return CheckScore(math.sqrt(sse_m / n_chunks), math.sqrt(sse_p / n_chunks),
+                      math.sqrt(sep2 / n_chunks), score)
+
+
+def harmless(axis: AxisModel) -> bool:
+    """A model so close to "flies the command" that inverting it cannot destabilise."""
+    return axis.drag_per_s <= HARMLESS_DRAG and abs(axis.gain - 1.0) <= HARMLESS_GAIN
+
+
+class ModelCheck:
+    """One vehicle's online check of its model, per axis: ``checking`` (the model is inverted in
+    part, :data:`CAUTIOUS_FRACTION`), ``confirmed`` (in full) or ``rejected`` (not at all)."""
+
+    def __init__(self) -> None:
+        self.status: list[Status] = ["checking"] * 3
+        self.last: list[CheckScore | None] = [None] * 3
+        self._run = [0, 0, 0]          # consecutive ticks: > 0 for the model, < 0 against it
+
+    def fraction(self, i: int, axis: AxisModel) -> float:
+        return 1.0 if harmless(axis) else FRACTION[self.status[i]]
+
+    def update(self, i: int, axis: AxisModel, score: CheckScore | None) -> str | None:
+        """Fold this tick's evidence for axis ``i`` in; returns a note when its status changes."""
+        self.last[i] = score
+        if score is None or score.separation < MIN_SEPARATION:
+            return None                 # nothing moved enough to tell the hypotheses apart
+        if score.score > SCORE_MARGIN:
+            self._run[i] = max(0, self._run[i]) + 1
+        elif score.score < -SCORE_MARGIN:
+            self._run[i] = min(0, self._run[i]) - 1
+        else:
+            self._run[i] = 0
+        old = self.status[i]
+        new = old
+        need = READMIT_TICKS if old == "rejected" else CONFIRM_TICKS
+        if old != "confirmed" and self._run[i] >= need:
+            new = "confirmed"
+        elif old != "rejected" and self._run[i] <= -REJECT_TICKS and not harmless(axis):
+            new = "rejected"
+        if new == old:
+            return None
+        self.status[i] = new
+        what = (f"{AXES[i]} axis: response model (gain {axis.gain:.2f}, drag "
+                f"{axis.drag_per_s:.2f} /s) ")
+        evidence = (f"velocity residual {score.model_rms:.2f} m/s per s against "
+                    f"{score.plain_rms:.2f} for the plain command")
+        if new == "rejected":
+            return what + f"rejected ({evidence}): setpoints sent without inversion"
+        return what + f"confirmed ({evidence}): inverted in full"
+
+    def reset(self, i: int) -> None:
+        """A new model for axis ``i`` (a fit was accepted): its evidence starts again, but a
+        rejection stands until the new model earns its way back."""
+        self._run[i] = 0
+        if self.status[i] == "confirmed":
+            self.status[i] = "checking"
+
+    def to_json(self, i: int, axis: AxisModel) -> dict[str, Any]:
+        sc = self.last[i]
+        return {"check": "confirmed" if harmless(axis) else self.status[i],
+                "inverted_fraction": self.fraction(i, axis),
+                "check_residual_m_s": None if sc is None else round(sc.model_rms, 4),
+                "check_plain_residual_m_s": None if sc is None else round(sc.plain_rms, 4)}
+
+
 class ResponseIdentifier:
-    """One vehicle: a window of (t, command sent, velocity) and its current model."""
+    """One vehicle: a window of (t, command sent, velocity), its current model and its check."""
 
     def __init__(self, autopilot: str, dt: float) -> None:
         self.dt = dt
         self.model = VehicleModel(autopilot, DEFAULTS.get(autopilot, DEFAULTS["unknown"]))
+        self.check = ModelCheck()
         self._t: deque[float] = deque(maxlen=WINDOW_TICKS + 1)
         self._v: deque[tuple[float, float, float]] = deque(maxlen=WINDOW_TICKS + 1)
         self._u: deque[tuple[float, float, float]] = deque(maxlen=WINDOW_TICKS + 1)
         self._since_fit = 0
         self._axis = 0
+        # The check's own window: a late tick is no hole for it (the autopilot keeps the last
+        # setpoint, and the residuals use the real intervals), only a setpoint stream that
+        # stopped is.
+        self._check_t: deque[float] = deque(maxlen=CHECK_TICKS + 1)
+        self._check_v: deque[tuple[float, float, float]] = deque(maxlen=CHECK_TICKS + 1)
+        self._check_u: deque[tuple[float, float, float]] = deque(maxlen=CHECK_TICKS + 1)
+        self._check_p: deque[tuple[float, float, float] | None] = deque(maxlen=CHECK_TICKS + 1)
 
     def set_autopilot(self, autopilot: str) -> None:
         if autopilot != self.model.autopilot and not any(a.identified for a in self.model.axes):
             self.model = VehicleModel(autopilot, DEFAULTS.get(autopilot, DEFAULTS["unknown"]))
+            self.check = ModelCheck()
 
-    def observe(self, t: float, velocity: Any, sent: Any) -> None:
-        """Velocity seen at tick ``t`` and the command sent at it (None: none was)."""
+    def observe(self, t: float, velocity: Any, sent: Any, position: Any = None) -> list[str]:
+        """Velocity (and position) seen at tick ``t`` and the command sent at it (None: none
+        was); checks the model in use on the window and returns a note per axis whose check
+        changed."""
         if velocity is None or sent is None:
             self._reset()
-            return
+            self._reset_check()
+            return []
+        vel = (float(velocity[0]), float(velocity[1]), float(velocity[2]))
+        cmd = (float(sent[0]), float(sent[1]), float(sent[2]))
         if self._t and not 0.3 * self.dt < t - self._t[-1] < MAX_GAP_TICKS * self.dt:
             self._reset()       # skipped ticks: the command history has a hole
         self._t.append(t)
-        self._v.append((float(velocity[0]), float(velocity[1]), float(velocity[2])))
-        self._u.append((float(sent[0]), float(sent[1]), float(sent[2])))
+        self._v.append(vel)
+        self._u.append(cmd)
         self._since_fit += 1
+        if self._check_t and not 0.3 * self.dt < t - self._check_t[-1] < CHECK_MAX_GAP_S:
+            self._reset_check()
+        self._check_t.append(t)
+        self._check_v.append(vel)
+        self._check_u.append(cmd)
+        pos = None
+        if position is not None:
+            pos = (float(position[0]), float(position[1]), float(position[2]))
+        self._check_p.append(pos)
+        return self._check()
+
+    def _reset_check(self) -> None:
+        self._check_t.clear()
+        self._check_v.clear()
+        self._check_u.clear()
+        self._check_p.clear()
+
+    def _check(self) -> list[str]:
+        if len(self._check_t) < 2 * CHUNK_TICKS + 1:
+            return []
+        t = np.array(self._check_t)
+        v = np.array(self._check_v)
+        u = np.array(self._check_u)[:-1]   # the newest command has no velocity after it yet
+        p = None if any(x is None for x in self._check_p) else np.array(self._check_p)
+        notes = []
+        for i, axis in enumerate(self.model.axes):
+            if harmless(axis):
+                continue
+            score = check_axis(t, u[:, i], v[:, i], axis.gain, axis.drag_per_s,
+                               axis.dead_time_s, None if p is None else p[:, i])
+            note = self.check.update(i, axis, score)
+            if note is not None:
+                notes.append(note)
+        notes.extend(self._share_confirmation())
+        return notes
+
+    def _share_confirmation(self) -> list[str]:
+        """An autopilot's default model confirmed on one axis (the take-off climb shows it
+        first) is the same airframe's on the others: they are inverted in full at once instead
+        of after their own first seconds of motion. Their check goes on and still rejects."""
+        axes = self.model.axes
+        source = next((i for i in range(3) if self.check.status[i] == "confirmed"
+                       and not axes[i].identified), None)
+        if source is None:
+            return []
+        notes = []
+        for j in range(3):
+            if (self.check.status[j] == "checking" and not axes[j].identified
+                    and axes[j].gain == axes[source].gain
+                    and axes[j].drag_per_s == axes[source].drag_per_s):
+                self.check.status[j] = "confirmed"
+                notes.append(f"{AXES[j]} axis: default response model confirmed on the "
+                             f"{AXES[source]} axis: inverted in full")
+        return notes
 
     def _reset(self) -> None:
         self._t.clear()
@@ -275,22 +492,31 @@ class ResponseIdentifier:
     def due(self) -> bool:
         return len(self._t) >= MIN_TICKS + 1 and self._since_fit >= FIT_EVERY_TICKS
 
-    def fit_axis(self) -> VehicleModel:
-        """Refit the next axis from the window (one axis per call: a few ms); an axis without an
-        acceptable fit keeps its model."""
+    def fit_job(self) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
+        """The next axis to refit and copies of its window (u, v, t), for ``fit_axis`` to run
+        anywhere (it touches nothing shared); ``apply_fit`` takes the result."""
         i = self._axis
         self._axis = (i + 1) % 3
         if self._axis == 0:
             self._since_fit = 0
         v = np.array([x[i] for x in self._v])
         u = np.array([x[i] for x in self._u])[:-1]   # the last command has no velocity after it
-        result = fit_axis(u, v, self.dt, np.array(self._t))
+        return i, u, v, np.array(self._t)
+
+    def apply_fit(self, i: int, result: AxisFitResult | None) -> VehicleModel:
+        """Take a fit of axis ``i`` if it is acceptable; an axis without one keeps its model."""
         if accept(result):
             assert result is not None
             axes = list(self.model.axes)
             axes[i] = updated(axes[i], result)
             self.model = VehicleModel(self.model.autopilot, (axes[0], axes[1], axes[2]))
+            self.check.reset(i)
         return self.model
+
+    def fit_axis(self) -> VehicleModel:
+        """Refit the next axis from the window now (one axis per call: a few ms)."""
+        i, u, v, t = self.fit_job()
+        return self.apply_fit(i, fit_axis(u, v, self.dt, t))
 
     def fit(self) -> VehicleModel:
         """Refit all three axes now."""
@@ -300,14 +526,24 @@ class ResponseIdentifier:
 
 
 class VehicleModels:
-    """The fleet's response models; the control loop's one call per tick is ``observe``."""
+    """The fleet's response models; the control loop's one call per tick is ``observe``.
 
-    def __init__(self, dt: float, enabled: bool = True) -> None:
+    ``background`` (the service): the fits run in a single worker thread owned here, created
+    on first use and shut down by :meth:`close` (the control loop closes it when it stops; a
+    later ``observe`` starts a new one). Off (tests, offline tools): each fit runs inside
+    ``observe``.
+    """
+
+    def __init__(self, dt: float, enabled: bool = True, background: bool = True) -> None:
         self.dt = dt
         self.enabled = enabled      # False: the models are kept and shown but not used
+        self.background = background
         self._ids: dict[int, ResponseIdentifier] = {}
         self._next = 0
         self._fitting: int | None = None
+        self._executor: ThreadPoolExecutor | None = None
+        self._pending: tuple[int, int, Future[AxisFitResult | None]] | None = None
+        self.fits_applied = 0
 
     def _get(self, sysid: int, autopilot: str) -> ResponseIdentifier:
         ident = self._ids.get(sysid)
@@ -318,22 +554,69 @@ class VehicleModels:
         return ident
 
     def observe(self, t: float, snapshot: Mapping[int, Any],
-                sent: Mapping[int, Any]) -> None:
-        """Record this tick (``sent``: the setpoints that went out, by sysid) and refit one axis
-        of at most one vehicle whose window is due (a vehicle keeps its turn for its 3 axes)."""
+                sent: Mapping[int, Any]) -> list[tuple[int, str]]:
+        """Record this tick (``sent``: the setpoints that went out, by sysid), check each model
+        in use, apply a fit that finished since the last tick and start the next one (one axis
+        of at most one vehicle whose window is due; a vehicle keeps its turn for its 3 axes).
+        Returns (sysid, note) for each model check that changed its verdict."""
+        notes: list[tuple[int, str]] = []
         for sysid, state in snapshot.items():
             ident = self._get(sysid, getattr(state, "autopilot", "unknown") or "unknown")
-            ident.observe(t, getattr(state, "velocity", None), sent.get(sysid))
+            for note in ident.observe(t, getattr(state, "velocity", None), sent.get(sysid),
+                                      getattr(state, "position", None)):
+                notes.append((sysid, note))
+        if not self._collect():
+            return notes                # a fit is still running: nothing new to start
         current = self._ids.get(self._fitting) if self._fitting is not None else None
         if current is None or not current.due:
             due = [s for s in sorted(self._ids) if self._ids[s].due]
             self._fitting = None
             if not due:
-                return
+                return notes
             self._next += 1
             self._fitting = due[self._next % len(due)]
             current = self._ids[self._fitting]
-        current.fit_axis()
+        assert self._fitting is not None
+        i, u, v, times = current.fit_job()
+        if not self.background:
+            current.apply_fit(i, fit_axis(u, v, self.dt, times))
+            self.fits_applied += 1
+            return notes
+        if self._executor is None:
+            self._executor = ThreadPoolExecutor(max_workers=1,
+                                                thread_name_prefix="vehicle-model-fit")
+        self._pending = (self._fitting, i, self._executor.submit(fit_axis, u, v, self.dt, times))
+        return notes
+
+    def _collect(self) -> bool:
+        """Apply the background fit if it has finished; False while one is still running."""
+        if self._pending is None:
+            return True
+        sysid, i, future = self._pending
+        if not future.done():
+            return False
+        self._pending = None
+        ident = self._ids.get(sysid)
+        try:
+            result = future.result()
+        except Exception:  # a fit that raised is no fit: the model stays what it was
+            result = None
+        if ident is not None:
+            ident.apply_fit(i, result)
+            self.fits_applied += 1
+        return True
+
+    @property
+    def fitting(self) -> bool:
+        """A background fit is running."""
+        return self._pending is not None and not self._pending[2].done()
+
+    def close(self) -> None:
+        """Stop the worker thread (a running fit finishes on its own and is dropped)."""
+        executor, self._executor = self._executor, None
+        self._pending = None
+        if executor is not None:
+            executor.shutdown(wait=False, cancel_futures=True)
 
     def model(self, sysid: int, autopilot: str = "unknown") -> VehicleModel:
         ident = self._ids.get(sysid)
@@ -341,10 +624,16 @@ class VehicleModels:
             return VehicleModel(autopilot, DEFAULTS.get(autopilot, DEFAULTS["unknown"]))
         return ident.model
 
+    def _check(self, sysid: int) -> ModelCheck:
+        ident = self._ids.get(sysid)
+        return ident.check if ident is not None else ModelCheck()
+
     def command(self, sysid: int, accel: Any, velocity: Any, autopilot: str = "unknown",
                 limit: float = math.inf) -> tuple[float, float, float]:
-        """The setpoint that makes the vehicle fly ``accel``: ``(a + D v) / K`` per axis, its
-        norm at most ``limit``. Unchanged when disabled or without a velocity."""
+        """The setpoint that makes the vehicle fly ``accel``: ``(a + D v) / K`` per axis with
+        the part of K - 1 and D its check allows; the drag term at most ``DRAG_TERM_MAX *
+        limit`` per axis and the norm at most ``limit`` (the loop passes a_max). Unchanged
+        when disabled or without a velocity."""
         a = (float(accel[0]), float(accel[1]), float(accel[2]))
         if not self.enabled or velocity is None:
             return a
@@ -352,7 +641,14 @@ class VehicleModels:
         if not all(math.isfinite(x) for x in v):
             return a            # never turn a bad velocity into a NaN setpoint
         axes = self.model(sysid, autopilot).axes
-        out = [(a[i] + axes[i].drag_per_s * v[i]) / axes[i].gain for i in range(3)]
+        check = self._check(sysid)
+        drag_cap = DRAG_TERM_MAX * limit
+        out = []
+        for i in range(3):
+            f = check.fraction(i, axes[i])
+            gain = 1.0 + f * (axes[i].gain - 1.0)
+            drag_term = min(max(f * axes[i].drag_per_s * v[i], -drag_cap), drag_cap)
+            out.append((a[i] + drag_term) / gain)
         norm = math.sqrt(out[0] ** 2 + out[1] ** 2 + out[2] ** 2)
         if norm > limit:
             out = [x * limit / norm for x in out]
@@ -366,6 +662,10 @@ class VehicleModels:
         return min(finite) if finite and self.enabled else None
 
     def to_json(self, sysid: int, autopilot: str = "unknown") -> dict[str, Any]:
-        out = self.model(sysid, autopilot).to_json()
+        model = self.model(sysid, autopilot)
+        out = model.to_json()
+        check = self._check(sysid)
+        for i, name in enumerate(AXES):
+            out["axes"][name].update(check.to_json(i, model.axes[i]))
         out["used"] = self.enabled
         return out

@@ -239,6 +239,8 @@ class ControlLoop:
                 k += 1
         finally:
             self.running = False
+            if self.models is not None:
+                self.models.close()     # its fit thread lives as long as the loop runs
 
     async def tick(self) -> TickReport | None:
         """One supervised tick: ``step``, with any exception caught, counted and flown safe."""
@@ -442,6 +444,15 @@ class ControlLoop:
             return ResponseModel(1.0, 0.0, dead)
         return ResponseModel(ax.gain, ax.drag_per_s, dead)
 
+    def _observe_models(self, t: float, snap: Mapping[int, Any], sent: Mapping[int, Vec3],
+                        ) -> None:
+        """Feed the response models this tick (their fits run in their own thread) and say
+        when a model's online check starts or stops inverting it."""
+        assert self.models is not None
+        for sysid, note in self.models.observe(t, snap, sent):
+            level = "warning" if "rejected" in note else "info"
+            self.on_event("vehicle_model", f"vehicle {sysid}: {note}", level, sysid)
+
     def _forget_plan(self) -> None:
         self._plan = None
         self._plan_age = 0
@@ -550,7 +561,7 @@ class ControlLoop:
             self._forget_plan()
             self._watch(demand, snap, obstacles_now)
             if self.models is not None:
-                self.models.observe(t, snap, {})
+                self._observe_models(t, snap, {})
             self.metrics.ticks += 1
             self.on_tick(report)
             return report
@@ -650,7 +661,7 @@ class ControlLoop:
                         # The estimated velocity: the drag term of the mapping would
                         # pass the reported velocity's error on as acceleration.
                         a = self.models.command(s, a, tuple(x0_est[i, 3:]), snap[s].autopilot,
-                                                2.0 * cfg.limits.a_max)
+                                                cfg.limits.a_max)
                     try:
                         self.fleet.send_acceleration(s, a)
                     except Exception as exc:   # the vehicle vanished from the bridge
@@ -660,7 +671,7 @@ class ControlLoop:
                     sent[s] = a
                 self.commands.record(s, self.now(), u)
         if self.models is not None:
-            self.models.observe(t, snap, sent)
+            self._observe_models(t, snap, sent)
         plans: dict[int, list[list[float]]] = {}
         if decision.plan is not None:
             xs = np.asarray(decision.plan.x)
