@@ -1,5 +1,6 @@
 """service.control.identification: the response model recovered from commands and velocities."""
 
+import asyncio
 import math
 import random
 
@@ -110,12 +111,23 @@ def test_a_hole_in_the_command_history_restarts_the_window() -> None:
 
 def test_vehicle_models_invert_gain_and_drag_and_plan_ardupilot_jerk() -> None:
     models = VehicleModels(DT)
+    # PX4's default (D 1 /s) is unchecked: half of its drag is inverted until confirmed.
+    a = models.command(1, (0.5, 0.0, -0.2), (1.5, 0.0, 0.0), "px4")
+    assert a == pytest.approx((0.5 + 0.5 * 1.0 * 1.5, 0.0, -0.2))
+    models._get(1, "px4").check.status = ["confirmed"] * 3
     a = models.command(1, (0.5, 0.0, -0.2), (1.5, 0.0, 0.0), "px4")
     assert a == pytest.approx(((0.5 + 1.0 * 1.5) / 1.0, 0.0, -0.2))
     a = models.command(2, (1.05, 0.0, 0.0), (1.0, 0.0, 0.0), "ardupilot")
-    assert a == pytest.approx((1.0, 0.0, 0.0))           # K 1.05, no drag
+    assert a == pytest.approx((1.0, 0.0, 0.0))           # K 1.05, no drag: nothing to check
+    # Bounded by a_max (the loop's limit): the setpoint's norm, and the drag term to 2/3 of it
+    # so that full planned braking stays braking whatever the model says.
     assert math.hypot(*models.command(1, (3.0, 3.0, 0.0), (2.0, 2.0, 0.0), "px4", 4.0)) == (
         pytest.approx(4.0))
+    brake = models.command(1, (-3.0, 0.0, 0.0), (5.0, 0.0, 0.0), "px4", 3.0)
+    assert brake[0] == pytest.approx(-1.0)
+    models._get(1, "px4").check.status = ["rejected"] * 3
+    assert models.command(1, (0.5, 0.0, -0.2), (1.5, 0.0, 0.0), "px4") == (
+        pytest.approx((0.5, 0.0, -0.2)))
     assert models.planning_jerk({1: "px4", 2: "ardupilot"}) == 5.0
     assert models.planning_jerk({1: "px4"}) is None
     off = VehicleModels(DT, enabled=False)
@@ -131,13 +143,44 @@ class _State:
 
 
 def test_vehicle_models_observe_fits_one_axis_per_tick_and_identifies() -> None:
-    models = VehicleModels(DT)
+    models = VehicleModels(DT, background=False)
     t, u, v = flown(KNOWN)
     for k in range(len(t)):
         models.observe(float(t[k]), {7: _State(tuple(v[k]))}, {7: tuple(u[k])})
     model = models.model(7)
     assert model.identified
     assert_close(model.axes[0], TRUTH)
+
+
+async def test_the_fits_run_in_the_identifiers_own_thread_and_land_between_ticks() -> None:
+    import threading
+
+    models = VehicleModels(DT)          # background: the service's way
+    t, u, v = flown(KNOWN)
+    seen: set[str] = set()
+    real_fit = fit_axis
+
+    def spy(*args):
+        seen.add(threading.current_thread().name)
+        return real_fit(*args)
+
+    import service.control.identification as ident_module
+    ident_module.fit_axis, saved = spy, ident_module.fit_axis
+    try:
+        for k in range(len(t)):
+            models.observe(float(t[k]), {7: _State(tuple(v[k]))}, {7: tuple(u[k])})
+        for _ in range(200):            # the last fits finish in their thread; drain them
+            if not models.fitting and models.model(7).identified:
+                break
+            await asyncio.sleep(0.02)
+            models.observe(float(t[-1]) + 0.1, {}, {})
+    finally:
+        ident_module.fit_axis = saved
+        models.close()
+    assert seen and all(name.startswith("vehicle-model-fit") for name in seen), seen
+    assert models.fits_applied >= 3 and models.model(7).identified
+    assert_close(models.model(7).axes[0], TRUTH)
+    models.close()                      # idempotent; a later observe would start a new thread
 
 
 @pytest.mark.e2e
@@ -190,3 +233,72 @@ def test_a_non_finite_velocity_never_becomes_a_nan_setpoint() -> None:
     v = np.linspace(0.0, 1.0, 101)
     v[40] = math.inf
     assert fit_axis(np.sin(np.arange(100)), v, DT) is None
+
+
+class _Seen:
+    def __init__(self, p, v, autopilot: str = "px4") -> None:
+        self.position, self.velocity, self.autopilot = tuple(p), tuple(v), autopilot
+
+
+def closed_loop(spec: str, seconds: float = 30.0, noise: float = 0.0, kd: float = 0.8,
+                background: bool = False):
+    """A PD controller (damping ``kd`` per s, less than PX4's default 1 /s of drag) flying a
+    stub point mass through ``VehicleModels.command`` as the loop does, a_max 3: hover, climb
+    3 m at 1 m/s, then north at 1.5 m/s. Returns (models, max true speed, final error)."""
+    from sim_sitl_stub.dynamics import VelocityNoise
+
+    pm = PointMass(DynamicsParams(), position=(0.0, 0.0, -50.0), response=parse_response(spec))
+    err = VelocityNoise(noise, 0.8, 3)
+    models = VehicleModels(DT, background=background)
+    t, top = 0.0, 0.0
+    ref = [0.0, 0.0, -50.0]
+    for k in range(round(seconds / DT)):
+        v_ref = [1.5 if t >= 6.0 else 0.0, 0.0, -1.0 if 2.0 <= t < 5.0 else 0.0]
+        ref = [ref[i] + v_ref[i] * DT for i in range(3)]
+        v_seen = [x + e for x, e in zip(pm.v, err.sample(t), strict=True)]
+        a = [1.0 * (ref[i] - pm.p[i]) + kd * (v_ref[i] - v_seen[i]) for i in range(3)]
+        norm = math.sqrt(sum(x * x for x in a))
+        a = [x * min(1.0, 3.0 / norm) for x in a] if norm > 0 else a
+        cmd = models.command(1, a, v_seen, "px4", 3.0)
+        assert math.sqrt(sum(x * x for x in cmd)) <= 3.0 + 1e-9
+        models.observe(t, {1: _Seen(pm.p, v_seen)}, {1: cmd})
+        for _ in range(20):
+            pm.step((0.0, 0.0, 0.0), cmd)
+        t += DT
+        top = max(top, math.sqrt(sum(x * x for x in pm.v)))
+        assert top < 50.0, (k, pm.v)
+    final = math.sqrt(sum((ref[i] - pm.p[i]) ** 2 for i in range(3)))
+    return models, top, final
+
+
+def test_a_vehicle_without_the_default_drag_is_caught_and_flown_without_inversion() -> None:
+    # An ideal vehicle (no drag) reporting itself as PX4: inverting PX4's default 1 /s is
+    # positive velocity feedback, which this controller's damping cannot beat (it diverged
+    # by kilometres in the service). The check rejects the moving axes and the flight is sane.
+    models, top, final = closed_loop("ideal")
+    ident = models._ids[1]
+    assert ident.check.status[0] == "rejected" and ident.check.status[2] == "rejected"
+    # No drag compensation any more (or an identified drag near 0, which is the same).
+    assert math.hypot(*models.command(1, (0.0, 0.0, 0.0), (1.5, 0.0, 1.0), "px4", 3.0)) < 0.4
+    body = models.to_json(1, "px4")["axes"]["down"]
+    assert body["check"] in ("rejected", "confirmed") and "check_residual_m_s" in body
+    assert top < 3.0 and final < 0.5, (top, final)
+
+
+def test_the_default_model_of_an_honest_px4_is_confirmed_and_never_rejected() -> None:
+    for seed_noise in (0.0, 0.2):
+        models, top, final = closed_loop("preset=px4", noise=seed_noise)
+        status = models._ids[1].check.status
+        assert "rejected" not in status and status[0] == status[2] == "confirmed", status
+        assert final < 0.5 and top < 2.5, (seed_noise, top, final)
+
+
+def test_without_the_check_the_ideal_vehicle_overshoots_past_v_max(monkeypatch) -> None:
+    # What the check prevents: the same flight with the default inverted in full regardless
+    # overshoots past the 3 m/s speed limit (the a_max bounds alone keep it from running away).
+    from service.control import identification
+
+    monkeypatch.setitem(identification.FRACTION, "checking", 1.0)
+    monkeypatch.setattr(identification, "MIN_SEPARATION", math.inf)   # never decides
+    _, top, _ = closed_loop("ideal")
+    assert top > 3.5

@@ -373,11 +373,10 @@ class ModelCheck:
         return what + f"confirmed ({evidence}): inverted in full"
 
     def reset(self, i: int) -> None:
-        """A new model for axis ``i`` (a fit was accepted): its evidence starts again, but a
-        rejection stands until the new model earns its way back."""
+        """A new model for axis ``i`` (a fit was accepted, itself evidence from an excited
+        window): its evidence count starts again and its status stands (a rejection until the
+        new model earns its way back); the check goes on with the new model."""
         self._run[i] = 0
-        if self.status[i] == "confirmed":
-            self.status[i] = "checking"
 
     def to_json(self, i: int, axis: AxisModel) -> dict[str, Any]:
         sc = self.last[i]
