@@ -28,12 +28,18 @@ from service.control.decision import decide
 from service.control.estimation import StateEstimator
 from service.control.identification import VehicleModels
 from service.control.metrics import LoopMetrics
-from service.control.obstacles import ObstacleRecord, ObstacleStore, lost_vehicle_record
+from service.control.obstacles import (
+    ObstacleRecord,
+    ObstacleStore,
+    inflated,
+    lost_vehicle_record,
+)
 from service.control.prediction import (
     DOUBLE_INTEGRATOR,
     CommandLog,
     ResponseModel,
     VehicleDelay,
+    position_uncertainty_m,
     predict_fleet,
 )
 from service.control.recovery import recover_start
@@ -578,7 +584,10 @@ class ControlLoop:
                                             cfg.horizon)
         offsets = plan.offsets_for(sysids)
         formation = FormationSpec(offsets=offsets)
-        mpc_obstacles = [(rec.at(t + lead) if lead else rec).to_mpc() for rec in obstacles_now]
+        # Grown by how far off its prediction the least certain vehicle may be (old fixes).
+        grow = max((position_uncertainty_m(d.fix_age_s + lead) for d in delays), default=0.0)
+        mpc_obstacles = [inflated((rec.at(t + lead) if lead else rec).to_mpc(), grow)
+                         for rec in obstacles_now]
         visible_list = sensed(mpc_obstacles, x0_plan[:, :3], cfg.avoidance_params.sensing_range)
         cuts: dict[str, Any] = {}
         recovered, notes = recover_start(list(visible_list), x0_plan[:, :3],

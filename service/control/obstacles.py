@@ -441,3 +441,39 @@ class ObstacleStore:
             index = await asyncio.to_thread(build_index, entries, version, t, shift)
             self.publish(index)
             await asyncio.sleep(MIN_REBUILD_S)
+
+
+# ---- uncertainty of the vehicles' positions (issue 12: lossy, delayed links) -----------------
+MITER_MIN = 0.25        # 1 + cos(turn) below this (corners sharper than ~100°): bevelled
+
+
+def inflated(obstacle: Cylinder | Prism, by_m: float) -> Cylinder | Prism:
+    """``obstacle`` grown by ``by_m`` all round (the solve's copy; what is stored and scored
+    does not change): a cylinder's radius, a prism's edges pushed out along their normals
+    (mitred corners, a superset of the true offset; very sharp ones bevelled) and either's
+    vertical extent. Used to keep the plan clear of obstacles by the uncertainty of where a
+    vehicle is when its last fix is old (``service.control.prediction.position_uncertainty_m``).
+    """
+    d = float(by_m)
+    if not (math.isfinite(d) and d > 0.0):
+        return obstacle
+    z_min = obstacle.z_min - d if math.isfinite(obstacle.z_min) else obstacle.z_min
+    z_max = obstacle.z_max + d if math.isfinite(obstacle.z_max) else obstacle.z_max
+    if isinstance(obstacle, Cylinder):
+        return replace(obstacle, radius=obstacle.radius + d, z_min=z_min, z_max=z_max)
+    v = np.asarray(obstacle.vertices, float)           # counter-clockwise (Prism stores so)
+    edges = np.roll(v, -1, axis=0) - v
+    normals = np.column_stack([edges[:, 1], -edges[:, 0]])
+    normals /= np.linalg.norm(normals, axis=1)[:, None]
+    out: list[tuple[float, float]] = []
+    for i in range(len(v)):
+        n1, n2 = normals[i - 1], normals[i]             # the edges into and out of vertex i
+        c = 1.0 + float(n1 @ n2)
+        if c >= MITER_MIN:
+            p = v[i] + d * (n1 + n2) / c
+            out.append((float(p[0]), float(p[1])))
+        else:
+            for n in (n1, n2):
+                p = v[i] + d * n
+                out.append((float(p[0]), float(p[1])))
+    return replace(obstacle, vertices=tuple(out), z_min=z_min, z_max=z_max)

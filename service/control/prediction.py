@@ -164,3 +164,21 @@ def command_segments(commands: Iterable[tuple[float, np.ndarray]], delay_s: floa
     """(duration, acceleration) pieces acting over [t0, t1] (see ``_segments``), for the state
     estimate's propagation between two fixes."""
     return _segments(commands, delay_s, t0, t1)
+
+
+UNMODELLED_ACCEL = 1.0       # m/s²: what the prediction does not know (wind, drift, model error)
+VELOCITY_ERROR = 0.15        # m/s: of the velocity it starts from (PX4's, filtered)
+MAX_UNCERTAINTY_M = 0.3      # an older fix than this covers is a stale vehicle (planned around)
+
+
+def position_uncertainty_m(horizon_s: float) -> float:
+    """How far a vehicle may be from where it was predicted ``horizon_s`` (its fix's age plus
+    the lead) ahead: ``VELOCITY_ERROR h + UNMODELLED_ACCEL h² / 2``, at most
+    :data:`MAX_UNCERTAINTY_M`. 0.2 s links each way make it ~0.25 m, a fix a few lost packets
+    old the cap; a nearby link (h ~0.2 s) a few centimetres. The loop grows the obstacles of
+    the solve by it: the plan keeps r_drone + margin from an obstacle for where the vehicle
+    may be, not only for where the prediction put it."""
+    h = float(horizon_s)
+    if not (math.isfinite(h) and h > 0.0):
+        return 0.0
+    return min(MAX_UNCERTAINTY_M, VELOCITY_ERROR * h + 0.5 * UNMODELLED_ACCEL * h * h)
