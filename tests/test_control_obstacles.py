@@ -137,3 +137,23 @@ async def test_maintain_rebuilds_after_changes_and_rebases_moving_ones():
         task.cancel()
     with pytest.raises(asyncio.CancelledError):
         await task
+
+
+def test_inflated_grows_cylinders_and_prisms_by_the_margin_all_round() -> None:
+    from service.control.obstacles import inflated
+    from service.mpc import Cylinder, Prism
+
+    square = Prism(id="p", vertices=((0.0, 0.0), (2.0, 0.0), (2.0, 1.0), (0.0, 1.0)),
+                   z_max=-2.0)
+    grown = inflated(square, 0.3)
+    probes = np.array([[3.0, 0.5, -5.0], [1.0, -0.5, -5.0], [2.5, 1.5, -5.0]])
+    before = np.asarray(clearance(square, probes), float)
+    after = np.asarray(clearance(grown, probes), float)
+    # Edges move out by exactly the margin; a mitred corner by at least it.
+    assert after[:2] == pytest.approx(before[:2] - 0.3)
+    assert after[2] <= before[2] - 0.3 + 1e-9
+    assert grown.z_max == pytest.approx(-1.7)
+    assert np.asarray(clearance(grown, np.array([[1.0, 0.5, -1.8]])), float)[0] < 0.0
+    c = inflated(Cylinder(id="c", center=(1.0, 1.0), radius=0.5), 0.2)
+    assert c.radius == pytest.approx(0.7) and c.center == (1.0, 1.0)
+    assert inflated(square, 0.0) is square and inflated(square, float("nan")) is square

@@ -74,3 +74,55 @@ async def test_px4_cruise_formation_error_with_the_vehicle_model(tmp_path) -> No
     model = vehicles[0]["response_model"]
     assert model["autopilot"] == "px4" and model["used"] is True
     assert model["axes"]["north"]["dead_time_s"] > 0.0
+
+
+async def test_a_vehicle_without_px4_drag_flown_as_px4_stays_stable(tmp_path) -> None:
+    """Ideal stubs (no drag) reporting PX4: inverting PX4's default 1 /s of drag is positive
+    velocity feedback (before the online check this flight climbed to 2.9 km). The check rejects
+    the default on the axes that move, says so, and the leg is flown to its end."""
+    cfg = ServiceConfig(scenario="case2", time_scale=2.0, record=False, record_dir=tmp_path)
+    top_speed = 0.0
+    worst_altitude_error = 0.0
+    async with running_service(cfg, count=4, autopilots=["px4"] * 4,
+                               stub_overrides={"ideal": True}) as svc, httpx.AsyncClient(
+            base_url=svc.base_url, timeout=10) as c:
+        rt = svc.runtime
+        original = rt.loop.on_tick
+
+        def on_tick(report) -> None:
+            nonlocal top_speed, worst_altitude_error
+            original(report)
+            for st in report.snapshot.values():
+                if st.velocity is not None:
+                    top_speed = max(top_speed, math.sqrt(sum(x * x for x in st.velocity)))
+                if st.position is not None and rt.mission.state.value == "flying":
+                    worst_altitude_error = max(worst_altitude_error, abs(st.position[2] + 10.0))
+
+        rt.loop.on_tick = on_tick
+        deadline = time.monotonic() + 60.0
+        while True:
+            vs = (await c.get("/api/fleet")).json()["vehicles"]
+            if len(vs) == 4 and all(v["position"] is not None for v in vs):
+                break
+            assert time.monotonic() < deadline, vs
+            await asyncio.sleep(0.2)
+        r = await c.put("/api/mission", json={"type": "waypoints", "altitude_m": 10,
+                                               "waypoints": LEG})
+        assert r.status_code == 200, r.text
+        assert (await c.post("/api/mission/start")).status_code == 200
+        deadline = time.monotonic() + 100.0
+        while rt.mission.state.value != "holding":
+            assert rt.mission.state.value != "aborted"
+            assert time.monotonic() < deadline, rt.mission.state
+            await asyncio.sleep(0.2)
+        vehicles = (await c.get("/api/fleet")).json()["vehicles"]
+        metrics = (await c.get("/api/metrics")).json()
+        rejected = {e.get("vehicle") for e in rt.recent_events
+                    if e.get("kind") == "vehicle_model" and "rejected" in e.get("message", "")}
+    assert metrics["collisions"] == 0
+    assert rejected == {1, 2, 3, 4}
+    assert top_speed < 5.0 and worst_altitude_error < 3.0, (top_speed, worst_altitude_error)
+    for v in vehicles:
+        north = v["response_model"]["axes"]["north"]
+        # Rejected, or identified near "flies the command" (which inverts nothing either).
+        assert north["check"] == "rejected" or north["drag_per_s"] <= 0.2, north

@@ -111,9 +111,9 @@ def test_a_hole_in_the_command_history_restarts_the_window() -> None:
 
 def test_vehicle_models_invert_gain_and_drag_and_plan_ardupilot_jerk() -> None:
     models = VehicleModels(DT)
-    # PX4's default (D 1 /s) is unchecked: half of its drag is inverted until confirmed.
+    # PX4's default (D 1 /s) is unchecked: none of it is inverted until confirmed.
     a = models.command(1, (0.5, 0.0, -0.2), (1.5, 0.0, 0.0), "px4")
-    assert a == pytest.approx((0.5 + 0.5 * 1.0 * 1.5, 0.0, -0.2))
+    assert a == pytest.approx((0.5, 0.0, -0.2))
     models._get(1, "px4").check.status = ["confirmed"] * 3
     a = models.command(1, (0.5, 0.0, -0.2), (1.5, 0.0, 0.0), "px4")
     assert a == pytest.approx(((0.5 + 1.0 * 1.5) / 1.0, 0.0, -0.2))

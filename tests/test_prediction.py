@@ -114,3 +114,14 @@ def test_response_model_names_a_bad_field() -> None:
         ResponseModel(drag=-1.0)
     with pytest.raises(ValueError, match="dead_time_s"):
         ResponseModel(dead_time_s=math.nan)
+
+
+def test_position_uncertainty_grows_with_the_age_of_the_fix_and_is_bounded() -> None:
+    from service.control.prediction import MAX_UNCERTAINTY_M, position_uncertainty_m
+
+    near = position_uncertainty_m(0.15)      # a local link: a few centimetres
+    lossy = position_uncertainty_m(0.55)     # 0.2 s each way, a 0.1 s dead time
+    assert 0.0 < near < 0.06 < lossy < MAX_UNCERTAINTY_M
+    assert position_uncertainty_m(0.7) > lossy
+    assert position_uncertainty_m(5.0) == MAX_UNCERTAINTY_M
+    assert position_uncertainty_m(-1.0) == 0.0 and position_uncertainty_m(float("nan")) == 0.0
