@@ -3,6 +3,7 @@
 import asyncio
 import math
 import random
+import time
 
 import numpy as np
 import pytest
@@ -169,10 +170,10 @@ async def test_the_fits_run_in_the_identifiers_own_thread_and_land_between_ticks
     try:
         for k in range(len(t)):
             models.observe(float(t[k]), {7: _State(tuple(v[k]))}, {7: tuple(u[k])})
-        for _ in range(200):            # the last fits finish in their thread; drain them
-            if not models.fitting and models.model(7).identified:
-                break
-            await asyncio.sleep(0.02)
+        deadline = time.monotonic() + 60.0     # generous: a loaded machine
+        while not (models.model(7).identified and not models.fitting):
+            assert time.monotonic() < deadline, models.fits_applied
+            await asyncio.sleep(0.02)           # the fits finish in their thread meanwhile
             models.observe(float(t[-1]) + 0.1, {}, {})
     finally:
         ident_module.fit_axis = saved

@@ -138,13 +138,24 @@ class AxisFitResult:
     drag_se: float
 
 
-def _jerk_limited(u: np.ndarray, jerk_steps: np.ndarray) -> np.ndarray:
-    """(len(jerk_steps), n): ``u`` (n,) through rate limits of ``jerk_steps`` per sample."""
-    out = np.empty((jerk_steps.size, u.size))
-    s = np.full(jerk_steps.size, u[0])
-    for n, x in enumerate(u):
-        s = s + np.minimum(np.maximum(x - s, -jerk_steps), jerk_steps)
-        out[:, n] = s
+def _jerk_limited(u: np.ndarray, counts: np.ndarray, jerk_steps: np.ndarray) -> np.ndarray:
+    """(len(jerk_steps), sum(counts)): ``u`` (m,), each value held for ``counts`` fine samples,
+    through rate limits of ``jerk_steps`` per sample (``s += clip(x - s, +-j)`` per sample).
+
+    Within a held value the limiter ramps linearly to it, so each tick is one vector step
+    rather than a Python loop over its fine samples: the fit runs in a thread beside the
+    solver's, and what it holds the GIL for is what the solver waits.
+    """
+    out = np.empty((jerk_steps.size, int(counts.sum())))
+    s = np.full(jerk_steps.size, float(u[0]))
+    pos = 0
+    k_all = np.arange(1, int(counts.max()) + 1, dtype=float)
+    for x, c in zip(u, counts, strict=True):
+        gap = x - s
+        ramp = np.minimum(np.abs(gap)[:, None], jerk_steps[:, None] * k_all[None, :c])
+        out[:, pos:pos + c] = s[:, None] + np.sign(gap)[:, None] * ramp
+        s = out[:, pos + c - 1]
+        pos += c
     return out
 
 
@@ -166,9 +177,10 @@ def fit_axis(u: np.ndarray, v: np.ndarray, dt: float,
     idx = np.round((t - t[0]) / h).astype(int)                       # fine index of sample k
     if np.any(np.diff(idx) < 1):
         return None
-    u_fine = np.repeat(u, np.diff(idx))
+    counts = np.diff(idx)
+    u_fine = np.repeat(u, counts)
     jerks = np.array(JERK_GRID)
-    shaped = _jerk_limited(u_fine, jerks * h)                        # (J, n)
+    shaped = _jerk_limited(u, counts, jerks * h)                     # (J, n)
     taus = np.array(TAU_GRID)
     e = np.exp(-h / taus)                                            # (T,)
     lagged = np.empty((taus.size, jerks.size, u_fine.size))
@@ -564,8 +576,11 @@ class VehicleModels:
             for note in ident.observe(t, getattr(state, "velocity", None), sent.get(sysid),
                                       getattr(state, "position", None)):
                 notes.append((sysid, note))
-        if not self._collect():
-            return notes                # a fit is still running: nothing new to start
+        if self._pending is not None:
+            # A fit landed (applied now) or is still running: the next starts a tick later at
+            # the earliest, so the fit thread takes at most every other tick from the solver's.
+            self._collect()
+            return notes
         current = self._ids.get(self._fitting) if self._fitting is not None else None
         if current is None or not current.due:
             due = [s for s in sorted(self._ids) if self._ids[s].due]
@@ -587,13 +602,13 @@ class VehicleModels:
         self._pending = (self._fitting, i, self._executor.submit(fit_axis, u, v, self.dt, times))
         return notes
 
-    def _collect(self) -> bool:
-        """Apply the background fit if it has finished; False while one is still running."""
+    def _collect(self) -> None:
+        """Apply the background fit if it has finished."""
         if self._pending is None:
-            return True
+            return
         sysid, i, future = self._pending
         if not future.done():
-            return False
+            return
         self._pending = None
         ident = self._ids.get(sysid)
         try:
@@ -603,7 +618,6 @@ class VehicleModels:
         if ident is not None:
             ident.apply_fit(i, result)
             self.fits_applied += 1
-        return True
 
     @property
     def fitting(self) -> bool:
