@@ -67,6 +67,8 @@ CHECK_MAX_GAP_S = 0.5           # a setpoint older than this has timed out (PX4 
 CHUNK_TICKS = 10                # residuals summed over 1 s: the velocity noise averages out
 MIN_SEPARATION = 0.3            # m/s: RMS per chunk by which the two hypotheses must differ
 SCORE_MARGIN = 0.3              # the score (+1: model, -1: plain) must pass +-this to count
+CONFIRM_RATIO = 1.5             # the other's residual this many times larger: evidence
+REJECT_RATIO = 2.0              # (measured: a wrong drag 4-20x, a manoeuvre 1.2-1.7x)
 CONFIRM_TICKS = 3               # consecutive ticks of evidence to apply the model in full
 REJECT_TICKS = 4                # ... to stop applying it (faster: it is the unsafe direction)
 READMIT_TICKS = 20              # ... to apply a rejected model again (hysteresis)
@@ -360,9 +362,12 @@ class ModelCheck:
         self.last[i] = score
         if score is None or score.separation < MIN_SEPARATION:
             return None                 # nothing moved enough to tell the hypotheses apart
-        if score.score > SCORE_MARGIN:
+        # Evidence needs the score and a clear ratio of the residuals: in a quick manoeuvre the
+        # lag and the link's delay (modelled by neither) leave both hypotheses residuals of the
+        # same size, which a small separation turns into a large score either way.
+        if score.score > SCORE_MARGIN and score.plain_rms >= CONFIRM_RATIO * score.model_rms:
             self._run[i] = max(0, self._run[i]) + 1
-        elif score.score < -SCORE_MARGIN:
+        elif score.score < -SCORE_MARGIN and score.model_rms >= REJECT_RATIO * score.plain_rms:
             self._run[i] = min(0, self._run[i]) - 1
         else:
             self._run[i] = 0
