@@ -66,6 +66,7 @@ CHECK_TICKS = 30                # window: the last 3 s of contiguous commanded t
 CHECK_MAX_GAP_S = 0.5           # a setpoint older than this has timed out (PX4 offboard)
 CHUNK_TICKS = 10                # residuals summed over 1 s: the velocity noise averages out
 MIN_SEPARATION = 0.3            # m/s: RMS per chunk by which the two hypotheses must differ
+REJECT_SEPARATION = 0.5         # ... to reject (a drag the vehicle lacks: ~speed x 1 s)
 SCORE_MARGIN = 0.3              # the score (+1: model, -1: plain) must pass +-this to count
 CONFIRM_RATIO = 1.5             # the other's residual this many times larger: evidence
 REJECT_RATIO = 2.0              # (measured: a wrong drag 4-20x, a manoeuvre 1.2-1.7x)
@@ -367,7 +368,8 @@ class ModelCheck:
         # same size, which a small separation turns into a large score either way.
         if score.score > SCORE_MARGIN and score.plain_rms >= CONFIRM_RATIO * score.model_rms:
             self._run[i] = max(0, self._run[i]) + 1
-        elif score.score < -SCORE_MARGIN and score.model_rms >= REJECT_RATIO * score.plain_rms:
+        elif (score.score < -SCORE_MARGIN and score.model_rms >= REJECT_RATIO * score.plain_rms
+              and score.separation >= REJECT_SEPARATION):
             self._run[i] = min(0, self._run[i]) - 1
         else:
             self._run[i] = 0
