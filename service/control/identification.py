@@ -674,6 +674,21 @@ class VehicleModels:
             out = [x * limit / norm for x in out]
         return out[0], out[1], out[2]
 
+    def uncompensated(self, sysid: int, autopilot: str = "unknown",
+                      axis: int = 0) -> tuple[float, float]:
+        """(gain, drag) of the response the setpoint mapping leaves to the vehicle on ``axis``,
+        for the prediction over the delay: (1, 0) when inverted in full or rejected (the model
+        is not believed), the model itself while it is being checked (believed, not yet
+        inverted); the model when the mapping is off."""
+        ax = self.model(sysid, autopilot).axes[axis]
+        if not self.enabled:
+            return ax.gain, ax.drag_per_s
+        f = self._check(sysid).fraction(axis, ax)
+        if self._check(sysid).status[axis] == "rejected" and not harmless(ax):
+            return 1.0, 0.0
+        gain = ax.gain / (1.0 + f * (ax.gain - 1.0))
+        return max(gain, 1e-3), max(0.0, (1.0 - f) * ax.drag_per_s)
+
     def planning_jerk(self, autopilots: Mapping[int, str]) -> float | None:
         """The lowest jerk limit an autopilot of the fleet applies (ArduCopter's ~5 m/s³), by
         the per-autopilot table (stable: a change rebuilds the MPC problem), None if none."""

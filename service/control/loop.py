@@ -446,9 +446,10 @@ class ControlLoop:
         if ax.identified:
             dead -= (getattr(st, "latency_s", None) or 0.0) + uplink
         dead = min(max(0.0, dead), MAX_DEAD_TIME_S)
-        if self.models.enabled:
-            return ResponseModel(1.0, 0.0, dead)
-        return ResponseModel(ax.gain, ax.drag_per_s, dead)
+        # What the setpoint mapping leaves uninverted (all of it while the model is checked).
+        gain, drag = self.models.uncompensated(
+            sysid, getattr(st, "autopilot", "unknown") or "unknown")
+        return ResponseModel(gain, drag, dead)
 
     def _observe_models(self, t: float, snap: Mapping[int, Any], sent: Mapping[int, Vec3],
                         ) -> None:
