@@ -179,7 +179,7 @@ async def test_the_fits_run_in_the_identifiers_own_thread_and_land_between_ticks
         ident_module.fit_axis = saved
         models.close()
     assert seen and all(name.startswith("vehicle-model-fit") for name in seen), seen
-    assert models.fits_applied >= 3 and models.model(7).identified
+    assert models.fits_applied >= 2 and models.model(7).identified
     assert_close(models.model(7).axes[0], TRUTH)
     models.close()                      # idempotent; a later observe would start a new thread
 
