@@ -461,13 +461,17 @@ def test_prediction_uses_the_vehicle_models_dead_time_net_of_the_link():
         models = VehicleModels(0.1)
         loop.models = models
         st = SimpleNamespace(autopilot="px4", latency_s=0.05)
-        # Not identified yet: PX4's measured default (0.1 s), as a pure vehicle delay; the
-        # mapping inverts gain and drag, so the prediction is a delayed double integrator.
+        # Not identified yet: PX4's measured default (0.1 s), as a pure vehicle delay; while
+        # the online check has not confirmed it the mapping inverts nothing, so the prediction
+        # integrates its drag; once confirmed (inverted) it is a delayed double integrator.
+        m = loop._identified_response(1, st, 0.2)
+        assert (m.gain, m.drag, m.dead_time_s) == (1.0, 1.0, pytest.approx(0.1))
+        models._get(1, "px4").check.status = ["confirmed"] * 3
         m = loop._identified_response(1, st, 0.2)
         assert (m.gain, m.drag, m.dead_time_s) == (1.0, 0.0, pytest.approx(0.1))
         # Identified through the link (0.45 s seen): the link's 0.25 s is taken off.
         ax = AxisModel(1.1, 0.9, 0.45, 0.07, None, identified=True)
-        models._ids[1] = type("Ident", (), {"model": VehicleModel("px4", (ax, ax, ax))})()
+        models._get(1, "px4").model = VehicleModel("px4", (ax, ax, ax))
         assert loop._identified_response(1, st, 0.2).dead_time_s == pytest.approx(0.2)
         # Mapping off: the prediction integrates the vehicle's own gain and drag.
         models.enabled = False
