@@ -25,9 +25,10 @@ positive velocity feedback (``v' = a_plan + (D_model - D_true) v``), and once ``
 the braking acceleration the vehicle can no longer be stopped (an ideal vehicle flown with
 PX4's default 1 /s diverged by kilometres). So each axis's model is *checked* online against
 the plain hypothesis "the vehicle flies the command" (K 1, D 0) on the last 3 s of commands
-and velocities; the inversion is applied in part (half) until the model explains the motion
-clearly better than the plain hypothesis, in full once it has, and not at all (an event says
-so) once the plain hypothesis explains it clearly better. Whatever the model, the drag term is
+and velocities (:func:`check_axis`); the inversion is not applied until the model explains the
+motion clearly better than the plain hypothesis (the take-off climb usually shows it within
+seconds), in full once it has, and not at all again (an event says so) once the plain
+hypothesis explains it clearly better. Whatever the model, the drag term is
 at most two thirds of ``a_max`` and the setpoint at most ``a_max``: full planned braking stays
 braking.
 """
@@ -347,8 +348,8 @@ def harmless(axis: AxisModel) -> bool:
 
 
 class ModelCheck:
-    """One vehicle's online check of its model, per axis: ``checking`` (the model is inverted in
-    part, :data:`CAUTIOUS_FRACTION`), ``confirmed`` (in full) or ``rejected`` (not at all)."""
+    """One vehicle's online check of its model, per axis: ``checking`` (the model is inverted by
+    :data:`CAUTIOUS_FRACTION`, none of it), ``confirmed`` (in full) or ``rejected`` (not at all)."""
 
     def __init__(self) -> None:
         self.status: list[Status] = ["checking"] * 3
