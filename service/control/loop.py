@@ -38,6 +38,7 @@ from service.control.identification import VehicleModels
 from service.control.memory import PlanMemory
 from service.control.metrics import LoopMetrics
 from service.control.obstacles import ObstacleStore
+from service.control.prediction import position_uncertainty_m
 from service.control.report import (
     FormationError,
     TickReport,
@@ -250,6 +251,8 @@ class ControlLoop:
                 k += 1
         finally:
             self.running = False
+            if self.models is not None:
+                self.models.close()     # its fit thread lives as long as the loop runs
 
     async def tick(self) -> TickReport | None:
         """One supervised tick: ``step``, with any exception caught, counted and flown safe."""
@@ -400,8 +403,11 @@ class ControlLoop:
         # Plan from where the vehicles will be when this tick's setpoints act (measured x0 stays
         # for the metrics); the reference and moving obstacles are taken at that time too.
         start = self.start_state.start(snap, sysids)
+        # Grown by how far off its prediction the least certain vehicle may be (old fixes).
+        grow = max((position_uncertainty_m(age + start.lead_s) for age in start.fix_ages),
+                   default=0.0)
         seen = for_solve(records, geometry, snap.t, start.lead_s, start.x0_plan[:, :3],
-                         cfg.avoidance_params, self.memory.cuts)
+                         cfg.avoidance_params, self.memory.cuts, grow_m=grow)
         self.memory.cuts = dict(seen.cuts)
         for note in seen.notes:
             self.on_event("fallback", note, "warning", None)
@@ -421,11 +427,11 @@ class ControlLoop:
 
         out = send_inputs(self.fleet, decision, sysids, demand, shadow=self.shadow, snap=snap,
                           start=start, models=self.models,
-                          a_command_max=2.0 * cfg.limits.a_max, on_event=self.on_event,
+                          a_command_max=cfg.limits.a_max, on_event=self.on_event,
                           record=self._record)
         self.memory.u_prev.update(out.flown)
         if self.models is not None:
-            self.models.observe(snap.t, snap.states, out.sent)
+            self._observe_models(snap.t, snap.states, out.sent)
 
         positions = start.x0[:, :3]
         warnings = score_safety(self.metrics, sysids, positions, scored(records, geometry),
@@ -439,6 +445,15 @@ class ControlLoop:
         self.on_tick(report)
         return report
 
+    def _observe_models(self, t: float, states: Mapping[int, VehicleView],
+                        sent: Mapping[int, Vec3]) -> None:
+        """Feed the response models this tick (their fits run in their own thread) and say
+        when a model's online check starts or stops inverting it."""
+        assert self.models is not None
+        for sysid, note in self.models.observe(t, states, sent):
+            level = "warning" if "rejected" in note else "info"
+            self.on_event("vehicle_model", f"vehicle {sysid}: {note}", level, sysid)
+
     def _record(self, sysid: int, u: np.ndarray) -> None:
         self.start_state.commands.record(sysid, self.now(), u)
 
@@ -450,7 +465,7 @@ class ControlLoop:
         if len(ids) >= 2:
             score_safety(self.metrics, ids, positions, scored_now, None, self._collision)
         if self.models is not None:
-            self.models.observe(snap.t, snap.states, {})
+            self._observe_models(snap.t, snap.states, {})
         self.metrics.ticks += 1
         self.on_tick(report)
         return report

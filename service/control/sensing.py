@@ -16,7 +16,12 @@ from dataclasses import dataclass
 import numpy as np
 
 from service.control.demand import ControlDemand
-from service.control.obstacles import ObstacleRecord, ObstacleStore, lost_vehicle_record
+from service.control.obstacles import (
+    ObstacleRecord,
+    ObstacleStore,
+    inflated,
+    lost_vehicle_record,
+)
 from service.control.recovery import recover_start
 from service.control.snapshot import Selection, Snapshot, xyz
 from service.mpc import AvoidanceParams, Cylinder, Prism, clearance
@@ -72,9 +77,12 @@ class SolveObstacles:
 
 def for_solve(records: Sequence[ObstacleRecord], geometry: Sequence[Obstacle], t: float,
               lead: float, positions: np.ndarray, params: AvoidanceParams,
-              previous_cuts: Mapping[str, Obstacle]) -> SolveObstacles:
-    """The obstacles a solve from ``positions`` (N, 3) sees, ``lead`` s after ``t``."""
+              previous_cuts: Mapping[str, Obstacle], grow_m: float = 0.0) -> SolveObstacles:
+    """The obstacles a solve from ``positions`` (N, 3) sees, ``lead`` s after ``t``, each
+    grown by ``grow_m`` (how far the vehicles may be off their predicted start)."""
     moved = list(geometry) if not lead else converted([rec.at(t + lead) for rec in records])
+    if grow_m > 0.0:
+        moved = [inflated(o, grow_m) for o in moved]
     n = positions.shape[0]
     cl = (np.stack([np.asarray(clearance(o, positions), float) for o in moved], axis=1)
           if moved else np.zeros((n, 0)))

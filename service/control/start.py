@@ -54,9 +54,9 @@ def identified_response(models: VehicleModels | None, sysid: int, st: VehicleVie
     if ax.identified:
         dead -= (getattr(st, "latency_s", None) or 0.0) + uplink
     dead = min(max(0.0, dead), MAX_DEAD_TIME_S)
-    if models.enabled:
-        return ResponseModel(1.0, 0.0, dead)
-    return ResponseModel(ax.gain, ax.drag_per_s, dead)
+    # What the setpoint mapping leaves uninverted (all of it while the model is checked).
+    gain, drag = models.uncompensated(sysid, getattr(st, "autopilot", "unknown") or "unknown")
+    return ResponseModel(gain, drag, dead)
 
 
 class StartState:
