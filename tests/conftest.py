@@ -1,6 +1,15 @@
 """Shared pytest configuration and the closed-loop flight checks several test files share."""
 
+import asyncio
+import contextlib
+import faulthandler
+import gc
 import os
+import sys
+import tempfile
+import threading
+import traceback
+from pathlib import Path
 
 import pytest
 
@@ -16,6 +25,49 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if item.get_closest_marker("e2e") is not None and item.get_closest_marker("flaky") is None:
             item.add_marker(pytest.mark.flaky(reruns=1))
+
+
+#: A test still running this long before its timeout prints where every thread and asyncio task
+#: waits, so a hang on a loaded machine leaves a trace of its cause in the report.
+HANG_REPORT_LEAD_S = 20.0
+
+
+def _dump_hang(nodeid: str) -> None:
+    """Thread stacks and asyncio task stacks, to stderr (shown with the failure) and to a file
+    in HANG_REPORT_DIR (default: the temp dir), which a rerun that passes does not hide."""
+    folder = Path(os.environ.get("HANG_REPORT_DIR") or tempfile.gettempdir())
+    name = "hang-" + "".join(c if c.isalnum() else "_" for c in nodeid)[-120:] + ".txt"
+    with contextlib.suppress(OSError), open(folder / name, "w") as f:
+        for out in (f, sys.__stderr__):
+            print(f"\n=== {nodeid}: close to its timeout; threads and asyncio tasks ===",
+                  file=out)
+            faulthandler.dump_traceback(file=out, all_threads=True)
+            try:      # read from another thread while the loop runs: best effort
+                loops = [o for o in gc.get_objects()
+                         if isinstance(o, asyncio.AbstractEventLoop) and o.is_running()]
+                for loop in loops:
+                    for task in list(asyncio.all_tasks(loop)):
+                        print(f"--- {task!r}", file=out)
+                        task.print_stack(limit=12, file=out)
+            except Exception:
+                traceback.print_exc(file=out)
+            out.flush()
+
+
+@pytest.fixture(autouse=True)
+def _hang_report(request):
+    marker = request.node.get_closest_marker("timeout")
+    timeout = marker.args[0] if marker is not None and marker.args else None
+    if not timeout or timeout <= 2 * HANG_REPORT_LEAD_S:
+        yield
+        return
+    timer = threading.Timer(timeout - HANG_REPORT_LEAD_S, _dump_hang, (request.node.nodeid,))
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
 
 
 #: Closed-loop formation bounds of the paper cases (final / RMS shape error, m), shared by every

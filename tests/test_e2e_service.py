@@ -22,7 +22,7 @@ pytestmark = [pytest.mark.e2e, pytest.mark.timeout(240)]
 
 TIME_SCALE = 1.0
 FORMATION_ERROR_BOUND_M = 1.0     # mean distance to the formation slots once holding at the goal
-FRAME_RATE_TOLERANCE = 0.25       # WS state frames per second within 25 % of tick_hz * scale
+FRAME_WINDOW_TICKS = 20           # consecutive WS state frames checked for one per tick
 REPLAY_TOLERANCE_M = 0.5          # 90th percentile of replayed vs recorded position
 
 
@@ -125,12 +125,13 @@ async def test_case2_flown_to_completion_then_replayed(tmp_path: Path):
         assert r.status_code == 200 and r.json()["state"] == "preparing"
         await fly_until(c, {"flying"}, 40)
 
-        # WebSocket: one state frame per tick (tick_hz * time_scale per wall second).
+        # WebSocket: one state frame per control tick, none dropped. Counted in ticks, not per
+        # wall second: on a loaded machine the simulated clock (and so the loop) slows down, and
+        # a rate per wall second failed there (4.5 frames/s) though no frame was missing.
         n0 = len(ws.frames)
-        await asyncio.sleep(2.0)
-        rate = (len(ws.frames) - n0) / 2.0
-        expected = cfg.tick_hz * TIME_SCALE
-        assert abs(rate - expected) <= FRAME_RATE_TOLERANCE * expected, rate
+        await svc.fleet.wait_until(lambda: len(ws.frames) >= n0 + FRAME_WINDOW_TICKS, 30.0)
+        ticks = [f["tick"] for _, f in ws.frames[n0:n0 + FRAME_WINDOW_TICKS]]
+        assert ticks == list(range(ticks[0], ticks[0] + FRAME_WINDOW_TICKS)), ticks
 
         final = await fly_until(c, {"holding"}, 90, samples)
         assert final["progress"] == 1.0
