@@ -3,7 +3,6 @@
 import asyncio
 import contextlib
 import faulthandler
-import gc
 import os
 import sys
 import tempfile
@@ -32,6 +31,33 @@ def pytest_collection_modifyitems(config, items):
 HANG_REPORT_LEAD_S = 20.0
 
 
+def _running_loops() -> list[asyncio.AbstractEventLoop]:
+    """The event loops running in any thread, found on the threads' stacks (gc.get_objects
+    misses them once the solver worker has gc.freeze()d what was alive)."""
+    loops: dict[int, asyncio.AbstractEventLoop] = {}
+    for frame in sys._current_frames().values():
+        while frame is not None:
+            obj = frame.f_locals.get("self")
+            if isinstance(obj, asyncio.AbstractEventLoop) and obj.is_running():
+                loops[id(obj)] = obj
+            frame = frame.f_back
+    return list(loops.values())
+
+
+def _await_chain(coro: object) -> list[str]:
+    """Where a suspended coroutine waits, down the chain of awaits (a task's own stack shows
+    only its outermost frame)."""
+    lines = []
+    while coro is not None:
+        frame = getattr(coro, "cr_frame", None) or getattr(coro, "gi_frame", None)
+        if frame is None:
+            lines.append(f"awaiting {coro!r}"[:300])
+            break
+        lines.append(f"{frame.f_code.co_filename}:{frame.f_lineno} in {frame.f_code.co_name}")
+        coro = getattr(coro, "cr_await", None) or getattr(coro, "gi_yieldfrom", None)
+    return lines
+
+
 def _dump_hang(nodeid: str) -> None:
     """Thread stacks and asyncio task stacks, to stderr (shown with the failure) and to a file
     in HANG_REPORT_DIR (default: the temp dir), which a rerun that passes does not hide."""
@@ -43,12 +69,12 @@ def _dump_hang(nodeid: str) -> None:
                   file=out)
             faulthandler.dump_traceback(file=out, all_threads=True)
             try:      # read from another thread while the loop runs: best effort
-                loops = [o for o in gc.get_objects()
-                         if isinstance(o, asyncio.AbstractEventLoop) and o.is_running()]
+                loops = _running_loops()
                 for loop in loops:
                     for task in list(asyncio.all_tasks(loop)):
-                        print(f"--- {task!r}", file=out)
-                        task.print_stack(limit=12, file=out)
+                        print(f"--- {task.get_name()}", file=out)
+                        for line in _await_chain(task.get_coro()):
+                            print(f"    {line}", file=out)
             except Exception:
                 traceback.print_exc(file=out)
             out.flush()

@@ -177,7 +177,9 @@ async def check_replay(tlog: Path, samples: list, tmp_path: Path) -> None:
         rt.replay = ctl
         start = time.monotonic()
         moved_at, last_pos = start, -1.0
-        while time.monotonic() - start < 40:
+        # The recording is as long as the flight took: on a loaded machine longer than alone.
+        budget_s = 20.0 + 3.0 * rt.bridge.replay.duration_s / speed
+        while time.monotonic() - start < budget_s:
             await asyncio.sleep(0.05)
             player = rt.bridge.replay
             if player.position_s != last_pos:
