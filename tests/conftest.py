@@ -96,6 +96,19 @@ def _hang_report(request):
         timer.cancel()
 
 
+def pytest_runtest_logreport(report):
+    """With HANG_REPORT_DIR set, what failed in an attempt that was rerun goes there too: the
+    terminal shows only the R of it, and a flake's cause is in this report."""
+    folder = os.environ.get("HANG_REPORT_DIR")
+    if folder and report.outcome == "rerun":
+        name = "rerun-" + "".join(c if c.isalnum() else "_" for c in report.nodeid)[-120:]
+        with contextlib.suppress(OSError), open(Path(folder) / f"{name}.txt", "a") as f:
+            print(f"=== {report.nodeid} ({report.when}, {report.duration:.1f} s)", file=f)
+            print(report.longreprtext, file=f)
+            for title, text in report.sections:
+                print(f"--- {title}\n{text[-20000:]}", file=f)
+
+
 #: Closed-loop formation bounds of the paper cases (final / RMS shape error, m), shared by every
 #: controller flown on them.
 FINAL_ERROR_M = 0.5

@@ -46,8 +46,9 @@ async def fly_until(c: httpx.AsyncClient, states: set[str], timeout_s: float,
     seen, seen_at = None, time.monotonic()
     while time.monotonic() < deadline:
         m = (await c.get("/api/mission")).json()
-        if (m["state"], m["progress"]) != seen:
-            seen, seen_at = (m["state"], m["progress"]), time.monotonic()
+        # The join's stages show in the message while progress stays 0.
+        if (m["state"], m["progress"], m["message"]) != seen:
+            seen, seen_at = (m["state"], m["progress"], m["message"]), time.monotonic()
         # A mission that stopped moving fails here with its state, not at the suite timeout.
         assert time.monotonic() - seen_at < NO_PROGRESS_S, f"no progress for {NO_PROGRESS_S} s: {m}"
         if samples is not None:
