@@ -21,9 +21,15 @@ def pytest_collection_modifyitems(config, items):
     rerun: on a loaded 2-core machine a starved process can push a flight-quality bound (RMS,
     separation margin) over its line. A rerun shows as R in the output and is counted; a
     behaviour that fails twice still fails. The known flakes are listed in the open issues."""
+    grouped = config.pluginmanager.hasplugin("xdist")
     for item in items:
-        if item.get_closest_marker("e2e") is not None and item.get_closest_marker("flaky") is None:
-            item.add_marker(pytest.mark.flaky(reruns=1))
+        if item.get_closest_marker("e2e") is not None:
+            if item.get_closest_marker("flaky") is None:
+                item.add_marker(pytest.mark.flaky(reruns=1))
+            # pytest-xdist (`pytest -n 2 --dist loadgroup`): every flight on one worker, one
+            # at a time as in a serial run, while the other worker takes the rest of the suite.
+            if grouped:
+                item.add_marker(pytest.mark.xdist_group("e2e"))
 
 
 #: A test still running this long before its timeout prints where every thread and asyncio task

@@ -426,3 +426,30 @@ async def test_a_controller_that_cannot_be_built_ahead_says_so_and_the_mission_g
     await wait_for(lambda: drv.state == S.TAKING_OFF)
     assert any("not built ahead of flight (ConfigError: horizon too long)" in m
                for _, m in events)
+
+
+async def test_close_while_a_new_sequence_waits_for_the_old_one_ends_both():
+    """close() during the hand-over from a cancelled sequence to the next ends the next one
+    too: the cancel is not swallowed by the wait for the old sequence to wind down."""
+    drv, bridge, _ = make()
+    release = asyncio.Event()
+
+    async def winding_down():
+        try:
+            await asyncio.sleep(3600)
+        except asyncio.CancelledError:
+            await release.wait()      # e.g. commands still finishing
+            raise
+
+    old = asyncio.create_task(winding_down())
+    await asyncio.sleep(0)
+    drv._task = old
+    drv.command("start")             # cancels old; the new sequence waits for it
+    await asyncio.sleep(0.05)
+    closing = asyncio.create_task(drv.close())
+    await asyncio.sleep(0.05)
+    release.set()
+    await asyncio.wait_for(closing, 5.0)
+    assert drv._task.done() and old.done()
+    assert drv.state == S.PREPARING and bridge.calls == []   # the start sequence never ran
+    drv.ticker.cancel()

@@ -291,8 +291,16 @@ class MissionDriver(FormationMoves):
 
     async def _guard(self, coro: Coroutine[Any, Any, None], old: asyncio.Task[None] | None) -> None:
         if old is not None:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await old
+            # Let the cancelled sequence wind down first. asyncio.wait, not a suppressed await:
+            # that also swallowed a cancel of this task (close() meanwhile), which then flew
+            # the new sequence to its end while close() waited for it.
+            try:
+                await asyncio.wait([old])
+            except asyncio.CancelledError:
+                coro.close()         # never started: nothing to unwind
+                raise
+            if not old.cancelled():
+                old.exception()      # retrieved: it ended before its cancel took
         try:
             await coro
         except MissionFailed as exc:
