@@ -7,7 +7,6 @@ the runtime starts is tracked and cancelled/awaited in ``stop()``.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import secrets
 import sys
@@ -37,6 +36,7 @@ from service.mission.spec import MissionSpec, Waypoint
 from service.mpc import MPCConfig
 from service.recording import EventLog, SessionPaths, session_paths
 from service.reference import Reference, WaypointReference
+from service.tasks import cancel_and_wait
 
 log = logging.getLogger(__name__)
 
@@ -196,11 +196,7 @@ class Runtime:
             if self.mission is not None:
                 await self.mission.close()
         finally:
-            for task in list(self._tasks):
-                task.cancel()
-            for task in list(self._tasks):
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await task
+            await cancel_and_wait(list(self._tasks))
             self._tasks.clear()
             try:
                 if self.bridge is not None:

@@ -46,6 +46,7 @@ from service.mission.plan import (
 )
 from service.mission.spec import MissionSpec
 from service.mission.supervision import Supervisor, frame_known, usable, waiting_for
+from service.tasks import cancel_and_wait
 
 S = MissionState
 _CONTROLLED = (S.TAKING_OFF, S.FLYING, S.PAUSED, S.HOLDING, S.LANDING)
@@ -315,11 +316,7 @@ class MissionDriver(FormationMoves):
                 await self._run_land(hold_first=True)
 
     async def close(self) -> None:
-        for task in (self._task, self._supervise_task):
-            if task is not None:
-                task.cancel()
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await task
+        await cancel_and_wait((self._task, self._supervise_task))
 
     async def _sleep_sim(self, seconds: float) -> None:
         await asyncio.sleep(seconds / self.config.time_scale)
