@@ -37,20 +37,24 @@ async def wait_fleet(c: httpx.AsyncClient, n: int, timeout_s: float = 20.0) -> d
     raise AssertionError(f"fleet of {n} not ready: {fleet}")
 
 
-NO_PROGRESS_S = 45.0              # wall s without a state or progress change: stuck, say so
+NO_PROGRESS_S = 45.0              # simulated s without a state or progress change: stuck
 
 
 async def fly_until(c: httpx.AsyncClient, states: set[str], timeout_s: float,
-                    samples: list | None = None, on_sample=None) -> dict:
-    deadline = time.monotonic() + timeout_s
-    seen, seen_at = None, time.monotonic()
-    while time.monotonic() < deadline:
+                    sim_now, samples: list | None = None, on_sample=None) -> dict:
+    """Poll the mission until it is in ``states``. ``timeout_s`` and the stuck check are in
+    the stub fleet's simulated seconds (``sim_now``): a loaded machine slows the flight and its
+    clock alike, so only a flight that stops moving fails here; the test timeout bounds the
+    wall time."""
+    deadline = sim_now() + timeout_s
+    seen, seen_at = None, sim_now()
+    while sim_now() < deadline:
         m = (await c.get("/api/mission")).json()
         # The join's stages show in the message while progress stays 0.
         if (m["state"], m["progress"], m["message"]) != seen:
-            seen, seen_at = (m["state"], m["progress"], m["message"]), time.monotonic()
+            seen, seen_at = (m["state"], m["progress"], m["message"]), sim_now()
         # A mission that stopped moving fails here with its state, not at the suite timeout.
-        assert time.monotonic() - seen_at < NO_PROGRESS_S, f"no progress for {NO_PROGRESS_S} s: {m}"
+        assert sim_now() - seen_at < NO_PROGRESS_S, f"no progress for {NO_PROGRESS_S} s: {m}"
         if samples is not None:
             fleet = (await c.get("/api/fleet")).json()
             samples.append((time.time(), {v["id"]: v["position"] for v in fleet["vehicles"]}))
@@ -124,7 +128,7 @@ async def test_case2_flown_to_completion_then_replayed(tmp_path: Path):
         assert ctl["avoidance_params"]["margin"] == 0.2
         r = await c.post("/api/mission/start")
         assert r.status_code == 200 and r.json()["state"] == "preparing"
-        await fly_until(c, {"flying"}, 40)
+        await fly_until(c, {"flying"}, 40, lambda: svc.fleet.time)
 
         # WebSocket: one state frame per control tick, none dropped. Counted in ticks, not per
         # wall second: on a loaded machine the simulated clock (and so the loop) slows down, and
@@ -134,7 +138,7 @@ async def test_case2_flown_to_completion_then_replayed(tmp_path: Path):
         ticks = [f["tick"] for _, f in ws.frames[n0:n0 + FRAME_WINDOW_TICKS]]
         assert ticks == list(range(ticks[0], ticks[0] + FRAME_WINDOW_TICKS)), ticks
 
-        final = await fly_until(c, {"holding"}, 90, samples)
+        final = await fly_until(c, {"holding"}, 90, lambda: svc.fleet.time, samples)
         assert final["progress"] == 1.0
         metrics = (await c.get("/api/metrics")).json()
         tlog = svc.runtime.paths.tlog
