@@ -1,5 +1,12 @@
 """Owned asyncio tasks: started by name, failures reported, all cancelled and awaited at close.
 
+Cancelling is done for sure (:func:`cancel_and_wait`): Python 3.11's ``asyncio.wait_for``
+swallows a cancel that arrives while the future it waits on is already done (it returns that
+result instead; fixed in 3.12). The control tick waits on its solve that way, so a single
+``cancel()`` of the control-loop task was lost whenever it landed with a solve's result, and
+``await task`` then waited for ever while the loop ticked on: the hang of an end-to-end test's
+teardown on a loaded machine (where results and cancels meet in one iteration far more often).
+
 One object of this kind holds every task the bridge starts, and another every task the service's
 runtime starts, so neither can leave a task running after its ``stop()``. A task that must not
 end (the control loop) runs under :meth:`TaskSupervisor.supervise`, which starts it again.
@@ -10,11 +17,29 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-from collections.abc import Awaitable, Callable, Coroutine, Iterator
+from collections.abc import Awaitable, Callable, Coroutine, Iterable, Iterator
 
 log = logging.getLogger(__name__)
 
+#: How long to wait for a cancelled task before cancelling it again.
+RECANCEL_S = 0.5
+
 FailureHandler = Callable[[asyncio.Task[None], BaseException], None]
+
+
+async def cancel_and_wait(tasks: Iterable[asyncio.Task[None] | None]) -> None:
+    """Cancel every task and wait until each has ended, cancelling again any that carries on
+    (its cancel swallowed); what the tasks raised is not propagated (it is logged where they
+    are owned)."""
+    pending = [t for t in tasks if t is not None]
+    for task in pending:
+        task.cancel()
+    for task in pending:
+        while not task.done():
+            await asyncio.wait([task], timeout=RECANCEL_S)
+            task.cancel()
+        with contextlib.suppress(asyncio.CancelledError, Exception):
+            await task
 
 
 class TaskSupervisor:
@@ -66,11 +91,6 @@ class TaskSupervisor:
         return self.spawn(forever(), name)
 
     async def close(self) -> None:
-        """Cancel every task and wait for each to finish (what they raise is already logged)."""
-        tasks = list(self._tasks)
-        for task in tasks:
-            task.cancel()
-        for task in tasks:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await task
+        """Cancel every task and wait for each to end (what they raise is already logged)."""
+        await cancel_and_wait(list(self._tasks))
         self._tasks.clear()

@@ -1,6 +1,14 @@
 """Shared pytest configuration and the closed-loop flight checks several test files share."""
 
+import asyncio
+import contextlib
+import faulthandler
 import os
+import sys
+import tempfile
+import threading
+import traceback
+from pathlib import Path
 
 import pytest
 
@@ -13,9 +21,98 @@ def pytest_collection_modifyitems(config, items):
     rerun: on a loaded 2-core machine a starved process can push a flight-quality bound (RMS,
     separation margin) over its line. A rerun shows as R in the output and is counted; a
     behaviour that fails twice still fails. The known flakes are listed in the open issues."""
+    grouped = config.pluginmanager.hasplugin("xdist")
     for item in items:
-        if item.get_closest_marker("e2e") is not None and item.get_closest_marker("flaky") is None:
-            item.add_marker(pytest.mark.flaky(reruns=1))
+        if item.get_closest_marker("e2e") is not None:
+            if item.get_closest_marker("flaky") is None:
+                item.add_marker(pytest.mark.flaky(reruns=1))
+            # pytest-xdist (`pytest -n 2 --dist loadgroup`): every flight on one worker, one
+            # at a time as in a serial run, while the other worker takes the rest of the suite.
+            if grouped:
+                item.add_marker(pytest.mark.xdist_group("e2e"))
+
+
+#: A test still running this long before its timeout prints where every thread and asyncio task
+#: waits, so a hang on a loaded machine leaves a trace of its cause in the report.
+HANG_REPORT_LEAD_S = 20.0
+
+
+def _running_loops() -> list[asyncio.AbstractEventLoop]:
+    """The event loops running in any thread, found on the threads' stacks (gc.get_objects
+    misses them once the solver worker has gc.freeze()d what was alive)."""
+    loops: dict[int, asyncio.AbstractEventLoop] = {}
+    for frame in sys._current_frames().values():
+        while frame is not None:
+            obj = frame.f_locals.get("self")
+            if isinstance(obj, asyncio.AbstractEventLoop) and obj.is_running():
+                loops[id(obj)] = obj
+            frame = frame.f_back
+    return list(loops.values())
+
+
+def _await_chain(coro: object) -> list[str]:
+    """Where a suspended coroutine waits, down the chain of awaits (a task's own stack shows
+    only its outermost frame)."""
+    lines = []
+    while coro is not None:
+        frame = getattr(coro, "cr_frame", None) or getattr(coro, "gi_frame", None)
+        if frame is None:
+            lines.append(f"awaiting {coro!r}"[:300])
+            break
+        lines.append(f"{frame.f_code.co_filename}:{frame.f_lineno} in {frame.f_code.co_name}")
+        coro = getattr(coro, "cr_await", None) or getattr(coro, "gi_yieldfrom", None)
+    return lines
+
+
+def _dump_hang(nodeid: str) -> None:
+    """Thread stacks and asyncio task stacks, to stderr (shown with the failure) and to a file
+    in HANG_REPORT_DIR (default: the temp dir), which a rerun that passes does not hide."""
+    folder = Path(os.environ.get("HANG_REPORT_DIR") or tempfile.gettempdir())
+    name = "hang-" + "".join(c if c.isalnum() else "_" for c in nodeid)[-120:] + ".txt"
+    with contextlib.suppress(OSError), open(folder / name, "w") as f:
+        for out in (f, sys.__stderr__):
+            print(f"\n=== {nodeid}: close to its timeout; threads and asyncio tasks ===",
+                  file=out)
+            faulthandler.dump_traceback(file=out, all_threads=True)
+            try:      # read from another thread while the loop runs: best effort
+                loops = _running_loops()
+                for loop in loops:
+                    for task in list(asyncio.all_tasks(loop)):
+                        print(f"--- {task.get_name()}", file=out)
+                        for line in _await_chain(task.get_coro()):
+                            print(f"    {line}", file=out)
+            except Exception:
+                traceback.print_exc(file=out)
+            out.flush()
+
+
+@pytest.fixture(autouse=True)
+def _hang_report(request):
+    marker = request.node.get_closest_marker("timeout")
+    timeout = marker.args[0] if marker is not None and marker.args else None
+    if not timeout or timeout <= 2 * HANG_REPORT_LEAD_S:
+        yield
+        return
+    timer = threading.Timer(timeout - HANG_REPORT_LEAD_S, _dump_hang, (request.node.nodeid,))
+    timer.daemon = True
+    timer.start()
+    try:
+        yield
+    finally:
+        timer.cancel()
+
+
+def pytest_runtest_logreport(report):
+    """With HANG_REPORT_DIR set, what failed in an attempt that was rerun goes there too: the
+    terminal shows only the R of it, and a flake's cause is in this report."""
+    folder = os.environ.get("HANG_REPORT_DIR")
+    if folder and report.outcome == "rerun":
+        name = "rerun-" + "".join(c if c.isalnum() else "_" for c in report.nodeid)[-120:]
+        with contextlib.suppress(OSError), open(Path(folder) / f"{name}.txt", "a") as f:
+            print(f"=== {report.nodeid} ({report.when}, {report.duration:.1f} s)", file=f)
+            print(report.longreprtext, file=f)
+            for title, text in report.sections:
+                print(f"--- {title}\n{text[-20000:]}", file=f)
 
 
 #: Closed-loop formation bounds of the paper cases (final / RMS shape error, m), shared by every

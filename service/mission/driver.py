@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from mavlink_bridge.clock import MONOTONIC, Clock
+from mavlink_bridge.tasks import cancel_and_wait
 from service.config import ServiceConfig
 from service.control.demand import ControlDemand
 from service.mission import pacing
@@ -295,8 +296,16 @@ class MissionDriver(FormationMoves):
 
     async def _guard(self, coro: Coroutine[Any, Any, None], old: asyncio.Task[None] | None) -> None:
         if old is not None:
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await old
+            # Let the cancelled sequence wind down first. asyncio.wait, not a suppressed await:
+            # that also swallowed a cancel of this task (close() meanwhile), which then flew
+            # the new sequence to its end while close() waited for it.
+            try:
+                await asyncio.wait([old])
+            except asyncio.CancelledError:
+                coro.close()         # never started: nothing to unwind
+                raise
+            if not old.cancelled():
+                old.exception()      # retrieved: it ended before its cancel took
         try:
             await coro
         except MissionFailed as exc:
@@ -311,11 +320,7 @@ class MissionDriver(FormationMoves):
                 await self._run_land(hold_first=True)
 
     async def close(self) -> None:
-        for task in (self._task, self._supervise_task):
-            if task is not None:
-                task.cancel()
-                with contextlib.suppress(asyncio.CancelledError, Exception):
-                    await task
+        await cancel_and_wait((self._task, self._supervise_task))
 
     async def _sleep_sim(self, seconds: float) -> None:
         await self.clock.sleep(seconds / self.config.time_scale)
