@@ -297,9 +297,9 @@ def test_the_default_model_of_an_honest_px4_is_confirmed_and_never_rejected() ->
 def test_without_the_check_the_ideal_vehicle_overshoots_past_v_max(monkeypatch) -> None:
     # What the check prevents: the same flight with the default inverted in full regardless
     # overshoots past the 3 m/s speed limit (the a_max bounds alone keep it from running away).
-    from service.control import identification
+    from service.control import model_check
 
-    monkeypatch.setitem(identification.FRACTION, "checking", 1.0)
-    monkeypatch.setattr(identification, "MIN_SEPARATION", math.inf)   # never decides
+    monkeypatch.setitem(model_check.FRACTION, "checking", 1.0)
+    monkeypatch.setattr(model_check, "MIN_SEPARATION", math.inf)   # never decides
     _, top, _ = closed_loop("ideal")
     assert top > 3.5

@@ -203,8 +203,8 @@ async def test_arming_timeout_aborts_with_the_reason():
 
 
 def test_governor_rate_slows_with_the_formation_error_but_never_stops():
-    from service.mission.driver import GOVERNOR_FULL_M, GOVERNOR_MIN_RATE, GOVERNOR_SLOW_M
-    from service.mission.driver import governor_rate as rate
+    from service.mission.pacing import GOVERNOR_FULL_M, GOVERNOR_MIN_RATE, GOVERNOR_SLOW_M
+    from service.mission.pacing import governor_rate as rate
 
     assert rate(None) == 1.0 and rate(0.0) == 1.0 and rate(GOVERNOR_FULL_M) == 1.0
     mid = rate(0.5 * (GOVERNOR_FULL_M + GOVERNOR_SLOW_M))
@@ -215,7 +215,7 @@ def test_governor_rate_slows_with_the_formation_error_but_never_stops():
 async def test_reference_waits_for_a_lagging_fleet():
     """While flying, the reference time advances at the governor's rate: a fleet far from its
     slots (it braked, or detoured) is not left chasing a reference that ran ahead."""
-    from service.mission.driver import GOVERNOR_MIN_RATE
+    from service.mission.pacing import GOVERNOR_MIN_RATE
     from service.mission.plan import build_mission_plan
 
     bridge = FakeBridge(("px4", "px4"))

@@ -40,6 +40,7 @@ from service.mission.machine import (
     Transition,
 )
 from service.mission.moves import FormationMoves, MissionFailed, _details, _ok
+from service.mission.pacing import GOVERNOR_FULL_M, governor_rate
 from service.mission.plan import (
     FlightPlan,
     ScenarioReferenceLoader,
@@ -54,28 +55,10 @@ S = MissionState
 _CONTROLLED = (S.TAKING_OFF, S.FLYING, S.PAUSED, S.HOLDING, S.LANDING)
 EventSink = Callable[[str, str, str, int | None], None]
 STREAM_LEAD_S = 1.2      # setpoint stream before the OFFBOARD switch (PX4 wants > 1 s), simulated s
-# Reference governor while flying: the reference point slows down when the fleet lags behind
-# its formation slots (mean distance, m) and runs at full speed again once it has caught up.
-GOVERNOR_FULL_M = 1.0    # at or below this formation error: full speed
-GOVERNOR_SLOW_M = 2.5    # at or above: the slowest rate
-GOVERNOR_MIN_RATE = 0.2  # never stopped outright, so a vehicle stuck behind an obstacle cannot
-                         # hold the whole fleet forever
 REENGAGE_RETRY_S = 3.0   # a refused re-engagement is tried again after this (simulated s)
 TICK_STALL_S = 1.0       # no tick for this long (simulated s): the mission says so
 REJOIN_S = 20.0          # a re-engaged vehicle flies at join speed this long at most
 DEFAULT_SAFETY = (0.3, 0.2)   # r_drone, margin when no controller settings are given
-
-
-def governor_rate(formation_error_m: float | None) -> float:
-    """Reference time advanced per unit of mission time, from the fleet's formation error.
-
-    Without it, a fleet that had to brake (a failed solve) or detour finds its reference far
-    ahead and chases it at the speed limit, where the avoidance constraints are hardest to meet.
-    """
-    if formation_error_m is None or formation_error_m <= GOVERNOR_FULL_M:
-        return 1.0
-    frac = (formation_error_m - GOVERNOR_FULL_M) / (GOVERNOR_SLOW_M - GOVERNOR_FULL_M)
-    return float(max(GOVERNOR_MIN_RATE, 1.0 - (1.0 - GOVERNOR_MIN_RATE) * min(frac, 1.0)))
 
 
 class MissionDriver(FormationMoves):

@@ -27,3 +27,22 @@ ARM_RETRY_S = 1.0            # a refused arm is asked again (the autopilot's pre
 # Shut-down: a vehicle more than this high above home (m) counts as still flying even when its
 # landed state is unknown, so it is not disarmed in the air.
 ALOFT_MIN_M = 1.0
+
+# Reference governor while flying: the reference point slows down when the fleet lags behind
+# its formation slots (mean distance, m) and runs at full speed again once it has caught up.
+GOVERNOR_FULL_M = 1.0    # at or below this formation error: full speed
+GOVERNOR_SLOW_M = 2.5    # at or above: the slowest rate
+GOVERNOR_MIN_RATE = 0.2  # never stopped outright, so a vehicle stuck behind an obstacle cannot
+                         # hold the whole fleet forever
+
+
+def governor_rate(formation_error_m: float | None) -> float:
+    """Reference time advanced per unit of mission time, from the fleet's formation error.
+
+    Without it, a fleet that had to brake (a failed solve) or detour finds its reference far
+    ahead and chases it at the speed limit, where the avoidance constraints are hardest to meet.
+    """
+    if formation_error_m is None or formation_error_m <= GOVERNOR_FULL_M:
+        return 1.0
+    frac = (formation_error_m - GOVERNOR_FULL_M) / (GOVERNOR_SLOW_M - GOVERNOR_FULL_M)
+    return float(max(GOVERNOR_MIN_RATE, 1.0 - (1.0 - GOVERNOR_MIN_RATE) * min(frac, 1.0)))
