@@ -21,14 +21,18 @@ from service.testing import running_service
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(150)]
 
 CRUISE_RMS_BOUND_M = 0.3
-ASSEMBLED_M = 0.5
+# The leg starts from the hover after the join: for its first seconds the reference speeds up
+# to 1.5 m/s and the square turns to the leg's heading (Eq. 3), which moves every slot; that is
+# not cruise (measured: up to ~1 m of slot error for ~2.5 s, on main as on this branch).
+TURN_S = 3.0
+TURN_BOUND_M = 1.5
 LEG = [{"position": [0.0, 7.5, -10.0], "speed": 1.5}, {"position": [-18.0, 7.5, -10.0],
                                                        "speed": 1.5}]
 
 
 async def test_px4_cruise_formation_error_with_the_vehicle_model(tmp_path) -> None:
     cfg = ServiceConfig(scenario="case2", time_scale=1.0, record=False, record_dir=tmp_path)
-    errors: list[float] = []
+    errors: list[tuple[float, float]] = []     # (service s, formation error) at leg speed
     async with running_service(cfg, count=4, autopilots=["px4"] * 4) as svc, httpx.AsyncClient(
             base_url=svc.base_url, timeout=10) as c:
         rt = svc.runtime
@@ -38,10 +42,10 @@ async def test_px4_cruise_formation_error_with_the_vehicle_model(tmp_path) -> No
             original(report)
             m = rt.loop.metrics
             speed = math.sqrt(sum(x * x for x in report.ref_velocity or (0.0,)))
-            # Cruise: flying with the reference at its leg speed (not assembling or stopping).
+            # At leg speed: flying with the reference at 1.5 m/s (not joining or stopping).
             if (rt.mission.state.value == "flying" and speed >= 1.35
                     and m.formation_error_m is not None):
-                errors.append(m.formation_error_m)
+                errors.append((report.t, m.formation_error_m))
 
         rt.loop.on_tick = on_tick
         deadline = time.monotonic() + 60.0
@@ -63,11 +67,11 @@ async def test_px4_cruise_formation_error_with_the_vehicle_model(tmp_path) -> No
         vehicles = (await c.get("/api/fleet")).json()["vehicles"]
         metrics = (await c.get("/api/metrics")).json()
     assert metrics["collisions"] == 0
-    # From a line 5 m apart the square assembles during the first seconds of the leg: cruise
-    # starts once it has (the error first under ASSEMBLED_M), which must happen early on.
-    start = next((i for i, e in enumerate(errors) if e < ASSEMBLED_M), len(errors))
-    assert start < 100, errors[:100]
-    cruise = errors[start:]
+    assert errors, "the reference never reached its leg speed"
+    t0 = errors[0][0]
+    turn = [e for t, e in errors if t - t0 < TURN_S]
+    cruise = [e for t, e in errors if t - t0 >= TURN_S]
+    assert max(turn) <= TURN_BOUND_M, turn
     assert len(cruise) > 50
     rms = math.sqrt(sum(e * e for e in cruise) / len(cruise))
     assert rms <= CRUISE_RMS_BOUND_M, (rms, max(cruise), metrics.get("late_solves"))

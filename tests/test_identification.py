@@ -120,10 +120,10 @@ def test_vehicle_models_invert_gain_and_drag_and_plan_ardupilot_jerk() -> None:
     assert a == pytest.approx(((0.5 + 1.0 * 1.5) / 1.0, 0.0, -0.2))
     a = models.command(2, (1.05, 0.0, 0.0), (1.0, 0.0, 0.0), "ardupilot")
     assert a == pytest.approx((1.0, 0.0, 0.0))           # K 1.05, no drag: nothing to check
-    # Bounded by a_max (the loop's limit): the setpoint's norm, and the drag term to 2/3 of it
-    # so that full planned braking stays braking whatever the model says.
+    # Bounded by a_max (the loop's limit): the drag term to 2/3 of it so that full planned
+    # braking stays braking whatever the model says, the setpoint's norm to a_max plus that.
     assert math.hypot(*models.command(1, (3.0, 3.0, 0.0), (2.0, 2.0, 0.0), "px4", 4.0)) == (
-        pytest.approx(4.0))
+        pytest.approx(4.0 * 5.0 / 3.0))
     brake = models.command(1, (-3.0, 0.0, 0.0), (5.0, 0.0, 0.0), "px4", 3.0)
     assert brake[0] == pytest.approx(-1.0)
     models._get(1, "px4").check.status = ["rejected"] * 3

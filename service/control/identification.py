@@ -29,8 +29,8 @@ and velocities (:func:`check_axis`); the inversion is not applied until the mode
 motion clearly better than the plain hypothesis (the take-off climb usually shows it within
 seconds), in full once it has, and not at all again (an event says so) once the plain
 hypothesis explains it clearly better. Whatever the model, the drag term is
-at most two thirds of ``a_max`` and the setpoint at most ``a_max``: full planned braking stays
-braking.
+at most two thirds of ``a_max`` (full planned braking stays braking) and the setpoint at most
+``a_max`` plus that.
 """
 
 from __future__ import annotations
@@ -523,7 +523,8 @@ class VehicleModels:
                 limit: float = math.inf) -> tuple[float, float, float]:
         """The setpoint that makes the vehicle fly ``accel``: ``(a + D v) / K`` per axis with
         the part of K - 1 and D its check allows; the drag term at most ``DRAG_TERM_MAX *
-        limit`` per axis and the norm at most ``limit`` (the loop passes a_max). Unchanged
+        limit`` per axis and the norm at most ``(1 + DRAG_TERM_MAX) * limit`` (the loop passes
+        a_max). Unchanged
         when disabled or without a velocity."""
         a = (float(accel[0]), float(accel[1]), float(accel[2]))
         if not self.enabled or velocity is None:
@@ -540,9 +541,13 @@ class VehicleModels:
             gain = 1.0 + f * (axes[i].gain - 1.0)
             drag_term = min(max(f * axes[i].drag_per_s * v[i], -drag_cap), drag_cap)
             out.append((a[i] + drag_term) / gain)
+        # The plan's own acceleration (at most a_max) plus the bounded drag term: capping the sum
+        # at a_max would leave a vehicle with real drag unable to fly the plan it was given (the
+        # PX4 fleet trailed its slots by ~1 m whenever the reference sped up).
+        cap = (1.0 + DRAG_TERM_MAX) * limit
         norm = math.sqrt(out[0] ** 2 + out[1] ** 2 + out[2] ** 2)
-        if norm > limit:
-            out = [x * limit / norm for x in out]
+        if norm > cap:
+            out = [x * cap / norm for x in out]
         return out[0], out[1], out[2]
 
     def uncompensated(self, sysid: int, autopilot: str = "unknown",
