@@ -30,6 +30,27 @@ LEG = [{"position": [0.0, 7.5, -10.0], "speed": 1.5}, {"position": [-18.0, 7.5, 
                                                        "speed": 1.5}]
 
 
+async def fly_the_leg(c: httpx.AsyncClient, rt) -> tuple[list[dict], dict]:
+    """Wait for the four positions, fly LEG to its hold; the fleet and metrics at the end."""
+    deadline = time.monotonic() + 60.0
+    while True:
+        vs = (await c.get("/api/fleet")).json()["vehicles"]
+        if len(vs) == 4 and all(v["position"] is not None for v in vs):
+            break
+        assert time.monotonic() < deadline, vs
+        await asyncio.sleep(0.2)
+    r = await c.put("/api/mission", json={"type": "waypoints", "altitude_m": 10,
+                                           "waypoints": LEG})
+    assert r.status_code == 200, r.text
+    assert (await c.post("/api/mission/start")).status_code == 200
+    deadline = time.monotonic() + 100.0
+    while rt.mission.state.value != "holding":
+        assert rt.mission.state.value != "aborted"
+        assert time.monotonic() < deadline, rt.mission.state
+        await asyncio.sleep(0.2)
+    return (await c.get("/api/fleet")).json()["vehicles"], (await c.get("/api/metrics")).json()
+
+
 async def test_px4_cruise_formation_error_with_the_vehicle_model(tmp_path) -> None:
     cfg = ServiceConfig(scenario="case2", time_scale=1.0, record=False, record_dir=tmp_path)
     errors: list[tuple[float, float]] = []     # (service s, formation error) at leg speed
@@ -48,24 +69,7 @@ async def test_px4_cruise_formation_error_with_the_vehicle_model(tmp_path) -> No
                 errors.append((report.t, m.formation_error_m))
 
         rt.loop.on_tick = on_tick
-        deadline = time.monotonic() + 60.0
-        while True:
-            vs = (await c.get("/api/fleet")).json()["vehicles"]
-            if len(vs) == 4 and all(v["position"] is not None for v in vs):
-                break
-            assert time.monotonic() < deadline, vs
-            await asyncio.sleep(0.2)
-        r = await c.put("/api/mission", json={"type": "waypoints", "altitude_m": 10,
-                                               "waypoints": LEG})
-        assert r.status_code == 200, r.text
-        assert (await c.post("/api/mission/start")).status_code == 200
-        deadline = time.monotonic() + 100.0
-        while rt.mission.state.value != "holding":
-            assert rt.mission.state.value != "aborted"
-            assert time.monotonic() < deadline, rt.mission.state
-            await asyncio.sleep(0.2)
-        vehicles = (await c.get("/api/fleet")).json()["vehicles"]
-        metrics = (await c.get("/api/metrics")).json()
+        vehicles, metrics = await fly_the_leg(c, rt)
     assert metrics["collisions"] == 0
     assert errors, "the reference never reached its leg speed"
     t0 = errors[0][0]
@@ -103,24 +107,7 @@ async def test_a_vehicle_without_px4_drag_flown_as_px4_stays_stable(tmp_path) ->
                     worst_altitude_error = max(worst_altitude_error, abs(st.position[2] + 10.0))
 
         rt.loop.on_tick = on_tick
-        deadline = time.monotonic() + 60.0
-        while True:
-            vs = (await c.get("/api/fleet")).json()["vehicles"]
-            if len(vs) == 4 and all(v["position"] is not None for v in vs):
-                break
-            assert time.monotonic() < deadline, vs
-            await asyncio.sleep(0.2)
-        r = await c.put("/api/mission", json={"type": "waypoints", "altitude_m": 10,
-                                               "waypoints": LEG})
-        assert r.status_code == 200, r.text
-        assert (await c.post("/api/mission/start")).status_code == 200
-        deadline = time.monotonic() + 100.0
-        while rt.mission.state.value != "holding":
-            assert rt.mission.state.value != "aborted"
-            assert time.monotonic() < deadline, rt.mission.state
-            await asyncio.sleep(0.2)
-        vehicles = (await c.get("/api/fleet")).json()["vehicles"]
-        metrics = (await c.get("/api/metrics")).json()
+        vehicles, metrics = await fly_the_leg(c, rt)
         rejected = {e.get("vehicle") for e in rt.recent_events
                     if e.get("kind") == "vehicle_model" and "rejected" in e.get("message", "")}
     assert metrics["collisions"] == 0
