@@ -30,6 +30,11 @@ def pytest_collection_modifyitems(config, items):
             # at a time as in a serial run, while the other worker takes the rest of the suite.
             if grouped:
                 item.add_marker(pytest.mark.xdist_group("e2e"))
+        elif grouped:
+            # The rest by module, in file order: modules share a served app, a browser page or
+            # a built solver in module fixtures, and some tests build on the one before (the
+            # token entered, the fleet armed); split over two workers they saw other states.
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::", 1)[0]))
 
 
 #: A test still running this long before its timeout prints where every thread and asyncio task

@@ -10,6 +10,7 @@ import pytest
 
 from service.control.identification import (
     DEFAULTS,
+    DRAG_TERM_MAX,
     ResponseIdentifier,
     VehicleModels,
     accept,
@@ -261,7 +262,8 @@ def closed_loop(spec: str, seconds: float = 30.0, noise: float = 0.0, kd: float 
         norm = math.sqrt(sum(x * x for x in a))
         a = [x * min(1.0, 3.0 / norm) for x in a] if norm > 0 else a
         cmd = models.command(1, a, v_seen, "px4", 3.0)
-        assert math.sqrt(sum(x * x for x in cmd)) <= 3.0 + 1e-9
+        # the plan's a_max plus the drag term, itself at most DRAG_TERM_MAX * a_max
+        assert math.sqrt(sum(x * x for x in cmd)) <= (1.0 + DRAG_TERM_MAX) * 3.0 + 1e-9
         models.observe(t, {1: _Seen(pm.p, v_seen)}, {1: cmd})
         for _ in range(20):
             pm.step((0.0, 0.0, 0.0), cmd)
