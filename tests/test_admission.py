@@ -132,7 +132,7 @@ def _bridge(clock: ManualClock, **kw) -> Bridge:
 def _admit_vehicle(bridge: Bridge, clock: ManualClock, pack, addr=VEHICLE_ADDR) -> None:
     link = bridge.links[0]
     for _ in range(3):
-        link._on_data(pack(_heartbeat()), addr)
+        link.transport.on_data(pack(_heartbeat()), addr)
         clock.advance(0.5)
     assert 1 in bridge.vehicles
 
@@ -141,8 +141,9 @@ async def test_one_heartbeat_does_not_make_a_vehicle() -> None:
     clock = ManualClock()
     b = _bridge(clock)
     pack = _vehicle_frames(7)
-    b.links[0]._on_data(pack(_heartbeat()), VEHICLE_ADDR)
-    b.links[0]._on_data(pack(mavlink.MAVLink_statustext_message(2, b"spoofed")), VEHICLE_ADDR)
+    deliver = b.links[0].transport.on_data       # a datagram from VEHICLE_ADDR
+    deliver(pack(_heartbeat()), VEHICLE_ADDR)
+    deliver(pack(mavlink.MAVLink_statustext_message(2, b"spoofed")), VEHICLE_ADDR)
     assert 7 not in b.vehicles
     st = b.stats()
     assert st.unadmitted_frames == 2
@@ -160,10 +161,10 @@ async def test_fuzz_1e5_frames_make_no_phantom_vehicle() -> None:
     link = b.links[0]
     frames = fuzz_frames(100_000)
     for i, raw in enumerate(frames):
-        link._on_data(raw, FUZZ_ADDR)
+        link.transport.on_data(raw, FUZZ_ADDR)
         clock.advance(0.001)     # 100 s of fuzz: plenty of time for "3 heartbeats over 1 s"
         if i % 1000 == 0:     # the real vehicle keeps talking, in sequence
-            link._on_data(pack(_heartbeat()), VEHICLE_ADDR)
+            link.transport.on_data(pack(_heartbeat()), VEHICLE_ADDR)
     assert list(b.vehicles) == [1]
     v1 = b.vehicles[1]
     assert v1.drops == 0
@@ -191,7 +192,7 @@ async def test_frames_claiming_a_vehicles_id_from_elsewhere_do_not_charge_it() -
     for i in range(2000):
         spoof(_heartbeat())
         if i % 2:   # every other sequence number skipped: 1000 "drops" if charged to vehicle 1
-            b.links[0]._on_data(spoof(_heartbeat()), FUZZ_ADDR)
+            b.links[0].transport.on_data(spoof(_heartbeat()), FUZZ_ADDR)
     assert b.vehicles[1].drops == 0
     assert b.vehicles[1].packets_in == 1   # the admitting heartbeat; candidates' not charged
     assert b.stats().total.duplicate_sysid == 1000
@@ -205,7 +206,8 @@ async def test_heartbeat_naming_another_kind_of_vehicle_is_ignored() -> None:
     pack = _vehicle_frames(1)
     _admit_vehicle(b, clock, pack)
     mode = b.vehicles[1].mode
-    b.links[0]._on_data(pack(_HB(mavlink.MAV_TYPE_HEXAROTOR, 3, 209, 4, 3, 3)), VEHICLE_ADDR)
+    hexarotor = _HB(mavlink.MAV_TYPE_HEXAROTOR, 3, 209, 4, 3, 3)
+    b.links[0].transport.on_data(pack(hexarotor), VEHICLE_ADDR)
     assert b.vehicles[1].autopilot == "px4" and b.vehicles[1].mode == mode
     assert not b.vehicles[1].armed
     assert b.stats().inconsistent_heartbeats == 1

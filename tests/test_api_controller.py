@@ -74,7 +74,7 @@ async def test_switched_to_distributed_in_flight_between_ticks(tmp_path):
         r = await c.put("/api/controller", json={"controller": "distributed"})
         assert r.status_code == 200, r.text
         worker = svc.runtime.worker
-        assert type(worker._solver).__name__ == "DistributedMPC"
+        assert type(worker.solver).__name__ == "DistributedMPC"
         # The loop flies on with it: more ticks, the distributed status, the mission goes on.
         while True:
             m = (await c.get("/api/mission")).json()
@@ -85,5 +85,5 @@ async def test_switched_to_distributed_in_flight_between_ticks(tmp_path):
             assert time.monotonic() < deadline, metrics
             await asyncio.sleep(0.2)
         assert metrics["collisions"] == 0
-        assert type(worker._solver).__name__ == "DistributedMPC"
+        assert type(worker.solver).__name__ == "DistributedMPC"
         assert m["state"] != "aborted"

@@ -95,18 +95,25 @@ async def test_download_of_the_growing_session_recording_is_a_consistent_snapsho
     name = rt.paths.tlog.name
     stop = asyncio.Event()
 
-    async def grow():   # the recorder writes all the while
-        mav = mavlink.MAVLink(None, srcSystem=9, srcComponent=1)
+    # The recorder writes all the while: heartbeats of a second ground station (recorded, else
+    # ignored) arrive on the link from a socket of this test's (where the bridge's go).
+    peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    peer.bind(("127.0.0.1", 0))
+    receive = rt.bridge.links[0].transport.on_data
+
+    async def grow():
+        mav = mavlink.MAVLink(None, srcSystem=rt.bridge.config.gcs_system_id, srcComponent=190)
         while not stop.is_set():
             for _ in range(200):
-                rt.bridge._tlog.write(bytes(mavlink.MAVLink_heartbeat_message(
-                    2, 12, 0, 0, 3, 3).pack(mav)))
+                receive(bytes(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(mav)),
+                        peer.getsockname())
             await asyncio.sleep(0)
 
     task = asyncio.create_task(grow())
     try:
         async with httpx.AsyncClient(base_url=svc.base_url, timeout=10) as c:
             for _ in range(3):
+                written = rt.bridge.stats().tlog_records
                 r = await c.get(f"/api/recordings/{name}")
                 assert r.status_code == 200
                 assert int(r.headers["content-length"]) == len(r.content) > 0
@@ -117,9 +124,11 @@ async def test_download_of_the_growing_session_recording_is_a_consistent_snapsho
                 p.unlink()
                 r = await c.get(f"/api/recordings/{name}/events")
                 assert r.status_code == 200 and r.content.endswith(b"\n")
+                assert rt.bridge.stats().tlog_records > written      # it grew meanwhile
     finally:
         stop.set()
         await task
+        peer.close()
 
 
 def test_snapshot_of_a_file_being_written_ends_on_a_record(tmp_path: Path):
@@ -130,7 +139,8 @@ def test_snapshot_of_a_file_being_written_ends_on_a_record(tmp_path: Path):
     for _ in range(100):
         w.write(frame)
     size = snapshot_size(path, known_end=w.snapshot())
-    w._file.write(b"\x00\x00\x01")          # a record half written after the snapshot
+    with open(path, "ab") as tail:            # a record half written after the snapshot
+        tail.write(b"\x00\x00\x01")
     w.write(frame)
     data = b"".join(iter_file(path, size))
     w.close()

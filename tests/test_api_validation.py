@@ -58,7 +58,8 @@ def locs(r: httpx.Response) -> list[tuple[Any, ...]]:
 
 
 def loop_alive(live: Live) -> bool:
-    return any(t.get_name() == "control-loop" and not t.done() for t in live.runtime._tasks)
+    """The control loop's run() is ticking (not ended, nor waiting for its supervisor's restart)."""
+    return bool(live.runtime.loop.running)
 
 
 # ---- the observations of issue 8, one by one ---------------------------------------------------

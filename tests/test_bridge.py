@@ -286,7 +286,7 @@ async def test_signing_two_endpoints_share_a_key_third_has_wrong_key() -> None:
         assert out.ok
         # What the bridge sent is signed and verifies with the shared key.
         assert good.rx_errors == 0 and good.of_type("HEARTBEAT")
-        assert all(m._signed for m in good.received)
+        assert all(m.get_signed() for m in good.received)
         assert not wrong.of_type("COMMAND_LONG")  # nothing sent to an unverified peer
         # Heartbeats go only to peers that sent at least one valid (here: verified) frame.
         assert not plain.of_type("HEARTBEAT") and not wrong.of_type("HEARTBEAT")
@@ -294,10 +294,15 @@ async def test_signing_two_endpoints_share_a_key_third_has_wrong_key() -> None:
 
 async def test_stop_cancels_tasks_and_closes_sockets() -> None:
     b = Bridge(BridgeConfig(links=("udpin://127.0.0.1:0", "udpout://127.0.0.1:9")))
+
+    def running() -> list[str]:
+        return sorted(t.get_name() for t in asyncio.all_tasks() if not t.done()
+                      and t.get_name() in {"gcs heartbeat", "housekeeping", "timesync"})
+
     await b.start()
-    assert len(b._tasks) == 3   # GCS heartbeat, housekeeping, TIMESYNC
+    assert running() == ["gcs heartbeat", "housekeeping", "timesync"]
     await b.stop()
-    assert not b._tasks
+    assert running() == []
     assert all(not link.transport.connected for link in b.links)
     assert b.links[0].transport.local_address is None
 

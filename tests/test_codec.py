@@ -99,7 +99,7 @@ def test_signing_accepts_key_rejects_unsigned_and_wrong_key() -> None:
     c = Collect()
     p = FrameParser(c.frame, on_error=c.error, signing_key=KEY)
     p.feed(b"".join(_frames(2, key=KEY)), datagram=True)
-    assert len(c.frames) == 2 and c.frames[0][5]._signed
+    assert len(c.frames) == 2 and c.frames[0][5].get_signed()
     p.feed(b"".join(_frames(2)), datagram=True)                        # unsigned
     p.feed(b"".join(_frames(2, sysid=3, key=bytes(32))), datagram=True)  # wrong key
     assert len(c.frames) == 2
@@ -118,7 +118,7 @@ def test_encoder_signs_and_peer_with_key_verifies() -> None:
     assert raw[2] & 1 and len(raw) == 10 + raw[1] + 2 + 13
     good = mavlink.MAVLink(None)
     good.signing.secret_key = KEY
-    assert good.decode(bytearray(raw))._signed
+    assert good.decode(bytearray(raw)).get_signed()
     wrong = mavlink.MAVLink(None)
     wrong.signing.secret_key = bytes(32)
     with pytest.raises(mavlink.MAVError, match="signature"):

@@ -2,6 +2,7 @@
 
 import asyncio
 import threading
+import time
 from dataclasses import dataclass
 from types import SimpleNamespace
 
@@ -69,10 +70,13 @@ class ScriptedSolver:
         pass
 
 
-def make_loop(script, n=2, time_scale=1.0):
+def make_loop(script, n=2, time_scale=1.0, clock=time.monotonic, solver=None):
+    """A loop on a FakeFleet; ``solver`` (a ScriptedSolver subclass) replaces ScriptedSolver,
+    ``clock`` the loop's clock (the service time starts at its reading here)."""
     fleet = FakeFleet(n)
     release = threading.Event()
-    worker = SolverWorker(lambda c, f: ScriptedSolver(c, f, script, release))
+    make = solver or ScriptedSolver
+    worker = SolverWorker(lambda c, f: make(c, f, script, release))
     positions = np.array([s.position for s in fleet.states.values()])
     plan = build_hold_plan(build_takeoff_plan(tuple(fleet.states), positions, 5.0, 1.0),
                            np.array([0.0, 2.5, -5.0]))
@@ -80,7 +84,8 @@ def make_loop(script, n=2, time_scale=1.0):
     events = []
     loop = ControlLoop(
         LoopDeps(fleet=fleet, demand=lambda t, s: demand, obstacles=ObstacleStore(),
-                 mpc_config=lambda: MPCConfig(horizon=6, control_horizon=3), worker=worker),
+                 mpc_config=lambda: MPCConfig(horizon=6, control_horizon=3), worker=worker,
+                 clock=clock),
         LoopSettings(tick_hz=10.0, time_scale=time_scale, deadline_fraction=0.3),
         LoopHooks(on_event=lambda kind, msg, level, v: events.append((kind, msg))))
     return loop, fleet, worker, release, events
@@ -159,10 +164,8 @@ async def test_schedule_is_drift_free_and_counts_skips():
         clock["t"] += delay
         await asyncio.sleep(0)
 
-    loop, _, worker, release, _ = make_loop([])
-    loop.clock = lambda: clock["t"]
+    loop, _, worker, release, _ = make_loop([], clock=lambda: clock["t"])
     loop.sleep = fake_sleep
-    loop._start = 0.0
 
     enough = asyncio.Event()
 
@@ -214,8 +217,7 @@ async def test_solver_sees_velocities_inside_the_speed_box():
             seen.append(np.array(x0))
             return super().solve(x0, *args, **kwargs)
 
-    loop, fleet, worker, release, _events = make_loop([])
-    worker._factory = lambda c, f: Recording(c, f, ["ok"], release)
+    loop, fleet, worker, release, _events = make_loop(["ok"], solver=Recording)
     v_max = MPCConfig().limits.v_max
     fleet.states[1] = State(1, (0.0, 0.0, -5.0), (v_max + 0.4, -(v_max + 1.0), 0.1))
     try:
@@ -242,8 +244,7 @@ async def test_vehicle_inside_an_obstacle_is_planned_against_its_cut_back_part()
             got.append(tuple(obstacles))
             return super().solve(x0, u_prev, ref_pos, ref_vel, obstacles, warm)
 
-    loop, fleet, worker, release, events = make_loop([])
-    worker._factory = lambda c, f: Recording(c, f, ["ok"], release)
+    loop, fleet, worker, release, events = make_loop(["ok"], solver=Recording)
     from service.control.obstacles import ObstacleRecord
     from service.mpc import clearance
     loop.obstacles.add(ObstacleRecord("box", "prism", vertices=((-0.5, -1.0), (3.0, -1.0),
@@ -272,7 +273,6 @@ async def test_silent_vehicle_is_flown_around_after_half_a_second_of_vehicle_tim
     """0.3 s (wall) without a position: fresh at real time, but 0.6 s of vehicle time at
     --time-scale 2, so that vehicle leaves the solve and becomes a lost-vehicle obstacle
     before the bridge declares its link lost."""
-    import time
 
     loop, fleet, worker, release, _ = make_loop(["ok", "ok"], n=3, time_scale=time_scale)
     now = time.monotonic()
@@ -295,10 +295,9 @@ class DelayedState(State):
 
 
 async def test_states_are_predicted_over_the_link_delay_before_the_solve():
-    loop, fleet, worker, release, _ = make_loop(["ok", "ok", "ok"])
-    loop.start_state.state_estimation = lambda: False  # the fixes as given (tested elsewhere)
     now = [0.0]
-    loop.clock = lambda: loop._start + now[0]
+    loop, fleet, worker, release, _ = make_loop(["ok", "ok", "ok"], clock=lambda: now[0])
+    loop.start_state.state_estimation = lambda: False  # the fixes as given (tested elsewhere)
     fleet.states = {s: DelayedState(s, st.position, st.velocity)
                     for s, st in fleet.states.items()}
     try:
@@ -333,12 +332,14 @@ def bad_obstacle(store: ObstacleStore) -> None:
 
 
 async def test_a_faulty_obstacle_fails_the_tick_which_flies_a_position_hold():
-    loop, fleet, worker, release, events = make_loop(["ok"] * 10)
+    later = [0.0]
+    loop, fleet, worker, release, events = make_loop(
+        ["ok"] * 10, clock=lambda: time.monotonic() + later[0])
     try:
         assert await loop.tick() is not None
         sent_before = len(fleet.sent)
         bad_obstacle(loop.obstacles)
-        loop._start -= 5.0                   # 5 s on: the obstacle's centre is at inf now
+        later[0] = 5.0                       # 5 s on: the obstacle's centre is at inf now
         for _ in range(3):
             assert await loop.tick() is None
         assert loop.metrics.loop_errors == 3
@@ -416,14 +417,15 @@ async def test_a_non_finite_acceleration_is_never_sent(monkeypatch):
 
 
 async def test_a_broken_event_sink_does_not_stop_the_fallback():
-    loop, fleet, worker, release, _ = make_loop(["ok"])
+    later = [0.0]
+    loop, fleet, worker, release, _ = make_loop(["ok"], clock=lambda: time.monotonic() + later[0])
 
     def sink(*a):
         raise RuntimeError("sink down")
 
     loop.on_event = sink
     bad_obstacle(loop.obstacles)
-    loop._start -= 5.0
+    later[0] = 5.0
     try:
         assert await loop.tick() is None
         assert {s for s, _ in fleet.holds} == {1, 2}
@@ -520,9 +522,8 @@ class AutopilotState(State):
 async def test_px4_velocities_are_estimated_from_the_fixes(autopilot, estimated):
     """Fixes that move 0.5 m/s while the autopilot reports 0.8 m/s: PX4's velocity is taken
     from how the fixes move; ArduPilot's as reported."""
-    loop, fleet, worker, release, _ = make_loop(["ok"] * 12)
     now = [0.0]
-    loop.clock = lambda: loop._start + now[0]
+    loop, fleet, worker, release, _ = make_loop(["ok"] * 12, clock=lambda: now[0])
     loop.start_state.delay_compensation = lambda: False
     seen = []
     solve = worker.solve

@@ -9,7 +9,6 @@ from service.control.obstacles import (
     LostVehicles,
     ObstacleRecord,
     ObstacleStore,
-    build_index,
     vehicle_footprint,
 )
 from service.errors import Conflict
@@ -116,7 +115,7 @@ def test_index_records_moving_obstacles_where_they_are_at_its_reference_time():
     store = ObstacleStore()
     store.add(ObstacleRecord("m", "cylinder", center=(0.0, 0.0), radius=1.0,
                              velocity=(1.0, 0.0)), 0.0)
-    idx = build_index(store._entries(), store.version, 10.0, (0.0, 0.0))
+    idx = store.rebuild(10.0)
     np.testing.assert_allclose(idx.tree.data[0], [10.0, 0.0])
 
 

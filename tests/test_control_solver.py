@@ -102,10 +102,10 @@ def test_switch_builds_off_the_solver_thread_and_swaps_between_solves() -> None:
         await worker.switch(Closing)  # nothing built yet: only the factory changes
         assert Recording.made == []
         first = await worker.solve(request(SQUARE, cfg), 10.0)
-        assert first is not None and first.rebuilt and isinstance(worker._solver, Closing)
-        old = worker._solver
+        assert first is not None and first.rebuilt and isinstance(worker.solver, Closing)
+        old = worker.solver
         await worker.switch(Recording)  # built and warmed up for the last request, then swapped
-        assert type(worker._solver) is Recording and worker._solver.warmed == 1
+        assert type(worker.solver) is Recording and worker.solver.warmed == 1
         assert closed == [old]
         again = await worker.solve(request(SQUARE, cfg), 10.0)
         assert again is not None and again.result is not None and not again.rebuilt
@@ -113,10 +113,10 @@ def test_switch_builds_off_the_solver_thread_and_swaps_between_solves() -> None:
         def broken(config: MPCConfig, formation: FormationSpec) -> FormationMPC:
             raise ValueError("no such controller")
 
-        kept = worker._solver
+        kept = worker.solver
         with pytest.raises(ValueError, match="no such controller"):
             await worker.switch(broken)
-        assert worker._solver is kept  # a failed build swaps nothing
+        assert worker.solver is kept  # a failed build swaps nothing
 
     try:
         asyncio.run(fly())
@@ -169,7 +169,7 @@ async def test_service_flies_case2_with_the_distributed_controller(tmp_path) -> 
             await asyncio.sleep(0.2)
         assert m["state"] == "holding", m
         metrics = (await c.get("/api/metrics")).json()
-        assert isinstance(svc.runtime.worker._solver, DistributedMPC)
+        assert isinstance(svc.runtime.worker.solver, DistributedMPC)
     assert metrics["collisions"] == 0, metrics
     assert metrics["worst_clearance_m"] >= metrics["safety"]["clearance_m"], metrics
 

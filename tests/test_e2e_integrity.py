@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from mavlink_bridge.frames import LocalTangentPlane
 from service.config import ServiceConfig
 from service.testing import running_service
 
@@ -51,11 +52,18 @@ async def state_is(c: httpx.AsyncClient, states: set[str], timeout_s: float) -> 
     return await wait_for(check, timeout_s, f"mission state {states}")
 
 
+def vehicle_address(bridge, sysid: int):
+    """The link ``sysid`` is heard on and its address there (each stub has a link of its own)."""
+    (link,) = [lk for lk in bridge.links if lk.name == bridge.vehicles[sysid].link]
+    (addr,) = link.peers
+    return link, addr
+
+
 def forged_position(bridge, sysid: int, north_m: float, seq: int,
                     key: bytes | None = None) -> bytes:
     """GLOBAL_POSITION_INT for ``sysid`` ``north_m`` north of where the bridge has it."""
     st = bridge.vehicles[sysid]
-    plane = bridge._frame.plane
+    plane = LocalTangentPlane.from_origin(bridge.origin)
     lat, lon, alt = plane.to_geodetic(st.position[0] + north_m, st.position[1], st.position[2])
     mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
     mav.seq = seq & 0xFF
@@ -91,10 +99,10 @@ async def test_forged_fix_from_the_vehicles_address_is_flagged_and_not_chased(tm
 
         rt.loop.on_tick = on_tick
         await asyncio.sleep(2.0 / TIME_SCALE)            # a baseline of normal ticks
-        link, addr = rt.bridge._addr[1]
+        link, addr = vehicle_address(rt.bridge, 1)
         forging = True
         for k in range(20):                              # 1 s of forgeries at 20 Hz
-            link._on_data(forged_position(rt.bridge, 1, 128.0, k), addr)
+            link.transport.on_data(forged_position(rt.bridge, 1, 128.0, k), addr)
             await asyncio.sleep(0.05 / TIME_SCALE)
         suspect_events = [e for e in rt.recent_events if e["kind"] == "position_suspect"]
         forging = False
@@ -126,10 +134,11 @@ async def test_signed_fleet_flies_and_unsigned_frames_are_rejected(tmp_path: Pat
             httpx.AsyncClient(base_url=svc.base_url, timeout=10) as c:
         await fleet_ready(c, 1)
         rt = svc.runtime
-        link, addr = rt.bridge._addr[1]
+        link, addr = vehicle_address(rt.bridge, 1)
         before = rt.bridge.vehicles[1].position
-        link._on_data(forged_position(rt.bridge, 1, 128.0, 1), addr)              # unsigned
-        link._on_data(forged_position(rt.bridge, 1, 128.0, 2, bytes(32 * [9])), addr)  # bad key
+        deliver = link.transport.on_data        # as if the datagram came from the vehicle
+        deliver(forged_position(rt.bridge, 1, 128.0, 1), addr)                      # unsigned
+        deliver(forged_position(rt.bridge, 1, 128.0, 2, bytes(32 * [9])), addr)     # bad key
         metrics = (await c.get("/api/metrics")).json()["mavlink"]
         after = rt.bridge.vehicles[1]
         assert metrics["signature_rejected"]["unsigned"] >= 1

@@ -1,6 +1,8 @@
 """Engines of the distributed MPC outside the core (service.engines): the process engine gives
 the local engine's outcome, reports a failing worker by name and leaves no process behind."""
 
+import multiprocessing
+
 import numpy as np
 import pytest
 
@@ -17,11 +19,13 @@ def short_case2():
 
 def test_process_engine_reproduces_the_local_engine(short_case2) -> None:
     local = simulate(short_case2, controller=make_controller(short_case2, "distributed"))
+    before = set(multiprocessing.active_children())
     ctrl = make_controller(short_case2, "distributed", engine="process", workers=2)
     try:
         assert isinstance(ctrl.engine, ProcessEngine) and ctrl.engine.workers == 2
         remote = simulate(short_case2, controller=ctrl)
-        procs = list(ctrl.engine._procs)
+        procs = [p for p in multiprocessing.active_children() if p not in before]
+        assert sorted(p.name for p in procs) == ["mpc-worker-0", "mpc-worker-1"]
     finally:
         ctrl.close()
     assert "(process)" in remote.statuses[0]

@@ -277,8 +277,8 @@ def test_a_vehicle_without_the_default_drag_is_caught_and_flown_without_inversio
     # positive velocity feedback, which this controller's damping cannot beat (it diverged
     # by kilometres in the service). The check rejects the moving axes and the flight is sane.
     models, top, final = closed_loop("ideal")
-    ident = models._ids[1]
-    assert ident.check.status[0] == "rejected" and ident.check.status[2] == "rejected"
+    status = models.check_status(1)
+    assert status[0] == "rejected" and status[2] == "rejected"
     # No drag compensation any more (or an identified drag near 0, which is the same).
     assert math.hypot(*models.command(1, (0.0, 0.0, 0.0), (1.5, 0.0, 1.0), "px4", 3.0)) < 0.4
     body = models.to_json(1, "px4")["axes"]["down"]
@@ -289,7 +289,7 @@ def test_a_vehicle_without_the_default_drag_is_caught_and_flown_without_inversio
 def test_the_default_model_of_an_honest_px4_is_confirmed_and_never_rejected() -> None:
     for seed_noise in (0.0, 0.2):
         models, top, final = closed_loop("preset=px4", noise=seed_noise)
-        status = models._ids[1].check.status
+        status = models.check_status(1)
         assert "rejected" not in status and status[0] == status[2] == "confirmed", status
         assert final < 0.5 and top < 2.5, (seed_noise, top, final)
 

@@ -60,7 +60,7 @@ def test_round_trip_and_pymavlink_reads_it(tmp_path: Path) -> None:
     conn = mavutil.mavlink_connection(str(tmp_path / "a.tlog"))
     got = []
     while (m := conn.recv_match()) is not None:
-        got.append((m._timestamp, m.time_boot_ms))
+        got.append((conn.timestamp, m.time_boot_ms))
     conn.close()
     assert [g[1] for g in got] == list(range(50))
     assert [g[0] for g in got] == pytest.approx(times, abs=1e-5)
@@ -171,7 +171,7 @@ async def test_bridge_records_in_and_out_and_mavlogdump_reads_it(tmp_path: Path)
     conn = mavutil.mavlink_connection(str(path))
     theirs = []
     while (m := conn.recv_match()) is not None:
-        theirs.append((m.get_type(), m._timestamp, bytes(m.get_msgbuf())))
+        theirs.append((m.get_type(), conn.timestamp, bytes(m.get_msgbuf())))
     conn.close()
     assert [t[0] for t in theirs] == kinds
     assert [t[1] for t in theirs] == pytest.approx(ts, abs=1e-5)

@@ -51,6 +51,7 @@ from service.control.model_check import (
     CHECK_TICKS,
     CHUNK_TICKS,
     ModelCheck,
+    Status,
     check_axis,
     harmless,
 )
@@ -514,6 +515,10 @@ class VehicleModels:
         if ident is None:
             return VehicleModel(autopilot, DEFAULTS.get(autopilot, DEFAULTS["unknown"]))
         return ident.model
+
+    def check_status(self, sysid: int) -> tuple[Status, ...]:
+        """Each axis's model check (``checking`` / ``confirmed`` / ``rejected``), as shown."""
+        return tuple(self._check(sysid).status)
 
     def _check(self, sysid: int) -> ModelCheck:
         ident = self._ids.get(sysid)

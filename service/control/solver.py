@@ -150,6 +150,12 @@ class SolverWorker:
         """A previous (late) job is still running in the thread."""
         return self._pending is not None and not self._pending.done()
 
+    @property
+    def solver(self) -> Solver | None:
+        """The solver the next solve runs on (None until the first build), e.g. to tell which
+        controller is in use."""
+        return self._solver
+
     def _ensure(self, req: SolveRequest, deadline_s: float) -> bool:
         """Build (and warm up) the solver for ``req`` unless it is built; True if it was."""
         if self._solver is not None and self._key == req.key:
