@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import socket
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -14,6 +13,7 @@ from typing import Any
 
 import httpx
 import pytest
+from conftest import free_udp_port
 
 from service.config import ServiceConfig
 from service.testing import running_service
@@ -26,12 +26,6 @@ class Live:
     base_url: str
     runtime: Any
     loop: asyncio.AbstractEventLoop
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @contextlib.contextmanager

@@ -4,6 +4,7 @@ import asyncio
 import contextlib
 import faulthandler
 import os
+import socket
 import sys
 import tempfile
 import threading
@@ -14,6 +15,19 @@ import pytest
 
 # pymavlink picks its protocol version at import time: force MAVLink 2 before anything imports it.
 os.environ.setdefault("MAVLINK20", "1")
+
+
+def free_udp_port() -> int:
+    """A UDP port on loopback that nothing was bound to a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def idle_link() -> str:
+    """A ``udpin://`` link on a free loopback port, for a service no vehicle talks to."""
+    return f"udpin://127.0.0.1:{free_udp_port()}"
 
 
 def pytest_collection_modifyitems(config, items):

@@ -2,7 +2,6 @@
 (422 naming the field) and switched at run time - before a flight and in one, between ticks."""
 
 import asyncio
-import socket
 import time
 
 import httpx
@@ -12,18 +11,12 @@ from service.config import ServiceConfig
 from service.testing import running_service
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def field_of(response) -> list:
     return [tuple(e["loc"]) for e in response.json()["detail"]]
 
 
-async def test_controller_and_engine_shown_validated_and_switched(tmp_path):
-    cfg = ServiceConfig(links=(f"udpin://127.0.0.1:{free_udp_port()}",), scenario="case2",
+async def test_controller_and_engine_shown_validated_and_switched(tmp_path, idle_link):
+    cfg = ServiceConfig(links=(idle_link,), scenario="case2",
                         record_dir=tmp_path)
     async with running_service(cfg, count=0) as svc, httpx.AsyncClient(
             base_url=svc.base_url, timeout=10) as c:

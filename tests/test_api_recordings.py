@@ -23,12 +23,6 @@ from service.testing import running_service
 ORIGIN = (47.397742, 8.545594, 488.0)
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 def write_flight(path: Path, seconds: float, hz: float = 20.0, t0: float = 1.7e9) -> int:
     """A recording of vehicle 1 (PX4, heartbeat 1 Hz, positions at ``hz``) ``seconds`` long."""
     mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
@@ -49,8 +43,8 @@ def write_flight(path: Path, seconds: float, hz: float = 20.0, t0: float = 1.7e9
 
 
 @pytest.fixture
-async def svc(tmp_path):
-    cfg = ServiceConfig(links=(f"udpin://127.0.0.1:{free_udp_port()}",), record_dir=tmp_path)
+async def svc(tmp_path, idle_link):
+    cfg = ServiceConfig(links=(idle_link,), record_dir=tmp_path)
     async with running_service(cfg, count=0) as s:
         yield s
 
@@ -166,14 +160,14 @@ def test_listing_reads_only_the_ends_of_each_recording(tmp_path: Path, monkeypat
     assert rec["duration_s"] == pytest.approx(401.0, abs=1e-3)
 
 
-async def test_http_port_in_use_leaves_no_recording_files(tmp_path: Path):
+async def test_http_port_in_use_leaves_no_recording_files(tmp_path: Path, idle_link: str):
     from service.serve_cli import run_serve
 
     with socket.socket() as busy:
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        cfg = ServiceConfig(port=port, links=(f"udpin://127.0.0.1:{free_udp_port()}",),
+        cfg = ServiceConfig(port=port, links=(idle_link,),
                             record_dir=tmp_path / "rec")
         with pytest.raises(ServiceConfigError, match="cannot listen"):
             await run_serve(cfg)

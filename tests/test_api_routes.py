@@ -1,6 +1,5 @@
 """REST contract (docs/api.md): shapes, 422 naming the field, 409 saying why, 404."""
 
-import socket
 
 import httpx
 import pytest
@@ -9,15 +8,9 @@ from service.config import ServiceConfig
 from service.testing import running_service
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.fixture
-async def client(tmp_path):
-    cfg = ServiceConfig(links=(f"udpin://127.0.0.1:{free_udp_port()}",), scenario="case2",
+async def client(tmp_path, idle_link):
+    cfg = ServiceConfig(links=(idle_link,), scenario="case2",
                         record_dir=tmp_path)
     async with running_service(cfg, count=0) as svc, httpx.AsyncClient(
             base_url=svc.base_url, timeout=5) as c:

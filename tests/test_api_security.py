@@ -1,6 +1,5 @@
 """Bearer tokens off loopback: control endpoints and /ws refuse without the token."""
 
-import socket
 
 import httpx
 import pytest
@@ -12,19 +11,13 @@ from service.testing import running_service
 TOKEN = "test-token-0123456789"
 
 
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+def config(link: str, **kw) -> ServiceConfig:
+    return ServiceConfig(links=(link,), record=False, **kw)
 
 
-def config(**kw) -> ServiceConfig:
-    return ServiceConfig(links=(f"udpin://127.0.0.1:{free_udp_port()}",), record=False, **kw)
-
-
-async def test_off_loopback_requires_the_token_for_control_and_ws():
+async def test_off_loopback_requires_the_token_for_control_and_ws(idle_link):
     # Configured for 0.0.0.0 (the auth decision); the test harness itself listens on loopback.
-    async with running_service(config(host="0.0.0.0", token=TOKEN), count=0) as svc:
+    async with running_service(config(idle_link, host="0.0.0.0", token=TOKEN), count=0) as svc:
         async with httpx.AsyncClient(base_url=svc.base_url, timeout=5) as c:
             assert (await c.get("/api/auth")).json() == {"required": True}
             assert (await c.get("/api/fleet")).status_code == 200        # GETs stay open
@@ -47,8 +40,8 @@ async def test_off_loopback_requires_the_token_for_control_and_ws():
             assert '"type"' in await ws.recv()
 
 
-async def test_generated_token_when_none_is_configured():
-    async with running_service(config(host="0.0.0.0"), count=0) as svc:
+async def test_generated_token_when_none_is_configured(idle_link):
+    async with running_service(config(idle_link, host="0.0.0.0"), count=0) as svc:
         token = svc.runtime.token
         assert token and len(token) >= 24
         async with httpx.AsyncClient(base_url=svc.base_url, timeout=5) as c:
@@ -58,8 +51,8 @@ async def test_generated_token_when_none_is_configured():
             assert r.status_code == 200 and r.json()["horizon"] == 15
 
 
-async def test_loopback_needs_no_token_and_has_no_cors():
-    async with running_service(config(), count=0) as svc:
+async def test_loopback_needs_no_token_and_has_no_cors(idle_link):
+    async with running_service(config(idle_link), count=0) as svc:
         async with httpx.AsyncClient(base_url=svc.base_url, timeout=5) as c:
             assert (await c.get("/api/auth")).json() == {"required": False}
             r = await c.put("/api/controller", json={"horizon": 12},
@@ -70,10 +63,10 @@ async def test_loopback_needs_no_token_and_has_no_cors():
             assert '"type"' in await ws.recv()
 
 
-async def test_every_control_endpoint_refuses_without_the_token():
+async def test_every_control_endpoint_refuses_without_the_token(idle_link):
     """Walks the service's own OpenAPI schema, so an endpoint added without the dependency
     fails here: every non-GET route under /api but /api/auth answers 401 without a token."""
-    async with running_service(config(host="0.0.0.0", token=TOKEN), count=0) as svc, \
+    async with running_service(config(idle_link, host="0.0.0.0", token=TOKEN), count=0) as svc, \
             httpx.AsyncClient(base_url=svc.base_url, timeout=5) as c:
         paths = (await c.get("/openapi.json")).json()["paths"]
         control = [(m.upper(), p) for p, ops in paths.items() for m in ops

@@ -323,12 +323,12 @@ async def test_states_are_predicted_over_the_link_delay_before_the_solve():
 # ---- supervision: no exception ends the loop ------------------------------------------------
 
 def bad_obstacle(store: ObstacleStore) -> None:
-    """What POST /api/obstacles stored before validation: a speed that overflows to inf."""
-    from service.control.obstacles import ObstacleRecord
+    """What POST /api/obstacles stored before validation: a speed that overflows to inf (a
+    scenario's obstacles are stored as given: the way past validation, on purpose)."""
+    from service.mpc import Cylinder
 
-    rec = ObstacleRecord("obs-bad", "cylinder", center=(700.0, 700.0), radius=1.0,
-                         velocity=(1e308, 0.0), source="api", t_set=0.0)
-    store._store(rec)                # bypasses validation on purpose: the loop must cope
+    store.load_scenario((Cylinder(id="obs-bad", center=(700.0, 700.0), radius=1.0,
+                                  velocity=(1e308, 0.0)),), t0=0.0)
 
 
 async def test_a_faulty_obstacle_fails_the_tick_which_flies_a_position_hold():

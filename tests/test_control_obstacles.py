@@ -12,7 +12,7 @@ from service.control.obstacles import (
     vehicle_footprint,
 )
 from service.errors import Conflict
-from service.mpc import ObstacleError, clearance
+from service.mpc import Cylinder, ObstacleError, clearance
 
 FLEET = np.array([[0.0, 0.0, -10.0], [2.0, 0.0, -10.0], [0.0, 2.0, -10.0], [2.0, 2.0, -10.0]])
 SENSING_M = 12.0
@@ -100,13 +100,13 @@ def test_query_matches_brute_force_over_time():
 
 def test_a_malformed_record_is_an_error_not_a_silent_skip():
     store = far_store(100)
-    bad = ObstacleRecord("obs-bad", "cylinder", center=(700.0, 700.0), radius=1.0,
-                         velocity=(1e308, 0.0))
-    store._store(bad)                           # what a store without edge validation held
+    # What a store without edge validation held (a scenario's obstacles are stored as given).
+    store.load_scenario((Cylinder(id="obs-bad", center=(700.0, 700.0), radius=1.0,
+                                  velocity=(1e308, 0.0)),))
     with pytest.raises(ObstacleError):
         store.near(5.0, FLEET, SENSING_M)
     store.rebuild(5.0)
-    assert bad in store.index.always            # not finite: never in the tree
+    assert "obs-bad" in {r.id for r in store.index.always}      # not finite: never in the tree
     with pytest.raises(ObstacleError):
         store.near(5.0, FLEET, SENSING_M)
 
