@@ -23,6 +23,7 @@ from mavlink_bridge import (
     LocalTangentPlane,
     UnknownVehicleError,
 )
+from mavlink_bridge.clock import ManualClock
 
 ORIGIN = (47.397742, 8.545594, 488.0)
 KEY = bytes(range(1, 33))
@@ -307,9 +308,21 @@ async def test_stop_cancels_tasks_and_closes_sockets() -> None:
     assert b.links[0].transport.local_address is None
 
 
-async def test_slow_subscriber_loses_oldest_without_blocking(bridge: Bridge) -> None:
+async def test_slow_subscriber_loses_oldest_without_blocking() -> None:
+    clock = ManualClock()
+    bridge = Bridge(BridgeConfig(links=("udpin://127.0.0.1:0",), origin=ORIGIN), clock=clock)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+
+    def receive(msg) -> None:         # a datagram from vehicle 1, handed to the link
+        bridge.links[0].transport.on_data(bytes(msg.pack(mav)), ("127.0.0.1", 40001))
+        mav.seq = (mav.seq + 1) & 0xFF
+
+    for _ in range(3):
+        receive(mavlink.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3))
+        clock.advance(0.5)
+    assert 1 in bridge.vehicles
     q = bridge.subscribe(maxsize=2)
     for i in range(5):
-        bridge._publish("statustext", 1, text=str(i))
+        receive(mavlink.MAVLink_statustext_message(6, str(i).encode()))
     assert [e.data["text"] for e in _drain(q)] == ["3", "4"]
     assert bridge.stats().events_dropped == 3
