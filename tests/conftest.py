@@ -8,6 +8,7 @@ import socket
 import sys
 import tempfile
 import threading
+import time
 import traceback
 from pathlib import Path
 
@@ -22,6 +23,17 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+async def until(pred, timeout_s: float = 3.0, what: str = "condition",
+                period: float = 0.02) -> None:
+    """Poll ``pred()`` every ``period`` s until it holds; an AssertionError naming ``what`` when it
+    has not within ``timeout_s`` (wall clock)."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(period)
 
 
 @pytest.fixture

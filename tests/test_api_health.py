@@ -9,7 +9,7 @@ import httpx
 import pytest
 
 from service.config import ServiceConfig
-from service.control.obstacles import ObstacleRecord
+from service.mpc import Cylinder
 from service.testing import running_service
 
 pytestmark = [pytest.mark.e2e, pytest.mark.timeout(180)]
@@ -65,9 +65,9 @@ async def test_faulty_obstacle_and_stalled_solver_hold_the_fleet_and_say_so(tmp_
         await wait_for(c, lambda c: mission_in(c, {"flying"}), 60)
 
         # 1. Every tick fails: an obstacle whose speed overflows (stored behind the API's back).
-        rt.obstacles._store(ObstacleRecord(     # behind the API's validation, on purpose
-            "obs-bad", "cylinder", center=(700.0, 700.0), radius=1.0, velocity=(1e308, 0.0),
-            t_set=rt.now() - 1.0))
+        # A scenario's obstacles are stored as given (no scenario here: nothing else replaced).
+        rt.obstacles.load_scenario((Cylinder(id="obs-bad", center=(700.0, 700.0), radius=1.0,
+                                             velocity=(1e308, 0.0)),), t0=rt.now() - 1.0)
         m = await wait_for(c, lambda c: mission_in(c, {"holding"}), 20)
         assert "control loop failing" in m["message"] and "ObstacleError" in m["message"], m
         assert m["progress"] < 1.0                   # it did not reach its goal: no claim it did

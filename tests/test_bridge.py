@@ -11,6 +11,7 @@ from collections.abc import AsyncIterator
 os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
+from conftest import until
 from fake_clock import JumpingClock
 from fake_vehicle import FakeVehicle
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -27,13 +28,6 @@ from mavlink_bridge.clock import ManualClock
 
 ORIGIN = (47.397742, 8.545594, 488.0)
 KEY = bytes(range(1, 33))
-
-
-async def _until(pred, timeout_s: float = 3.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        await asyncio.sleep(0.02)
 
 
 def _port(bridge: Bridge, i: int = 0) -> int:
@@ -70,7 +64,7 @@ async def _open(sysid: int, port: int, **kw) -> FakeVehicle:
 
 async def _fake(bridge: Bridge, sysid: int, **kw) -> FakeVehicle:
     fake = await _open(sysid, _port(bridge), **kw)
-    await _until(lambda: sysid in bridge.vehicles)
+    await until(lambda: sysid in bridge.vehicles)
     return fake
 
 
@@ -98,7 +92,7 @@ async def test_vehicle_state_in_fleet_frame(bridge: Bridge) -> None:
     fake.send(mavlink.MAVLink_sys_status_message(0, 0, 0, 0, 15800, 0, 77, 0, 0, 0, 0, 0, 0))
     fake.custom_mode = 6 << 16
     fake.base_mode |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
-    await _until(lambda: bridge.vehicles[4].armed and bridge.vehicles[4].battery_voltage)
+    await until(lambda: bridge.vehicles[4].armed and bridge.vehicles[4].battery_voltage)
     st = bridge.vehicles[4]
     assert st.position == pytest.approx((12.0, -7.5, -20.0), abs=0.01)
     assert st.velocity == pytest.approx((1.5, -0.5, 0.25))
@@ -117,7 +111,7 @@ async def test_vehicle_state_in_fleet_frame(bridge: Bridge) -> None:
     fake.send(mavlink.MAVLink_home_position_message(round(hlat * 1e7), round(hlon * 1e7),
                                                     round(halt * 1000), 0.0, 0.0, 0.0,
                                                     [1, 0, 0, 0], 0, 0, 0))
-    await _until(lambda: bridge.vehicles[4].home is not None)
+    await until(lambda: bridge.vehicles[4].home is not None)
     assert bridge.vehicles[4].local_offset == pytest.approx((30.0, 40.0, 0.0), abs=0.01)
     snap = bridge.snapshot()
     with pytest.raises(AttributeError):
@@ -128,14 +122,14 @@ async def test_origin_from_first_position_when_not_configured() -> None:
     async with Bridge(BridgeConfig(links=("udpin://127.0.0.1:0",))) as b:
         fake = await _fake(b, 1)
         fake.global_position(46.0, 7.0, 400.0)
-        await _until(lambda: b.vehicles[1].position is not None)
+        await until(lambda: b.vehicles[1].position is not None)
         assert b.origin == pytest.approx((46.0, 7.0, 400.0))
         assert b.vehicles[1].position == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
 
 
 async def test_gcs_heartbeat_reaches_every_peer_at_1hz(bridge: Bridge) -> None:
     fakes = [await _fake(bridge, s) for s in (1, 2)]
-    await _until(lambda: all(len(f.of_type("HEARTBEAT")) >= 3 for f in fakes), 4.0)
+    await until(lambda: all(len(f.of_type("HEARTBEAT")) >= 3 for f in fakes), 4.0)
     for f in fakes:
         hbs = f.of_type("HEARTBEAT")
         assert (hbs[0].type, hbs[0].autopilot) == (6, 8)
@@ -167,7 +161,7 @@ async def test_duplicate_system_id_first_keeps_it(bridge: Bridge, caplog) -> Non
     await _fake(bridge, 5)
     events = bridge.subscribe()
     await _open(5, _port(bridge), autopilot=3)
-    await _until(lambda: bridge.stats().total.duplicate_sysid >= 3)
+    await until(lambda: bridge.stats().total.duplicate_sysid >= 3)
     assert bridge.vehicles[5].autopilot == "px4"  # the first (PX4) keeps the id
     dup = [e for e in _drain(events) if e.kind == "duplicate_sysid"]
     assert len(dup) == 1 and dup[0].sysid == 5
@@ -194,7 +188,7 @@ async def test_damaged_packets_counted_logged_once(bridge: Bridge, caplog) -> No
         unknown[7:10] = (55555).to_bytes(3, "little")
         fake.send_raw(bytes(unknown))
     fake.send_raw(good)
-    await _until(lambda: bridge.stats().total.unknown_ids == 5)
+    await until(lambda: bridge.stats().total.unknown_ids == 5)
     await asyncio.sleep(0.05)
     total = bridge.stats().total
     assert (total.bad_crc, total.parse_errors, total.unknown_ids) == (5, 5, 5)
@@ -213,7 +207,7 @@ async def test_sequence_gaps_are_drops(bridge: Bridge) -> None:
     before = bridge.vehicles[7].drops
     fake.mav.seq = (fake.mav.seq + 10) % 256  # ten packets "lost"
     fake.heartbeat()
-    await _until(lambda: bridge.vehicles[7].drops == before + 10)
+    await until(lambda: bridge.vehicles[7].drops == before + 10)
     assert bridge.stats().total.drops >= 10
 
 
@@ -222,14 +216,14 @@ async def test_setpoints_sent_now_and_rate_measured(bridge: Bridge) -> None:
     assert isinstance(clock, JumpingClock)
     fake = await _fake(bridge, 8)
     # Let the telemetry requests (the last is REQUEST_MESSAGE) finish: then only setpoints go out.
-    await _until(lambda: fake.of_type("COMMAND_LONG")
+    await until(lambda: fake.of_type("COMMAND_LONG")
                  and fake.of_type("COMMAND_LONG")[-1].command == 512)
     await asyncio.sleep(0.05)
     out_before, link_out_before = bridge.vehicles[8].packets_out, bridge.stats().total.packets_out
     for _ in range(10):
         bridge.send_acceleration(8, (0.5, -0.25, 0.0))
         await asyncio.sleep(0.02)
-    await _until(lambda: len(fake.of_type("SET_POSITION_TARGET_LOCAL_NED")) == 10)
+    await until(lambda: len(fake.of_type("SET_POSITION_TARGET_LOCAL_NED")) == 10)
     sp = fake.of_type("SET_POSITION_TARGET_LOCAL_NED")[-1]
     assert (sp.type_mask, sp.coordinate_frame, sp.target_system, sp.target_component) == (
         3135, 1, 8, 1)
@@ -258,9 +252,9 @@ async def test_position_hold_in_vehicle_local_frame(bridge: Bridge) -> None:
     lat, lon, alt = plane.to_geodetic(100.0, 50.0, -5.0)
     fake.global_position(lat, lon, alt, t_ms=500)
     fake.send(mavlink.MAVLink_local_position_ned_message(500, 0.0, 0.0, -5.0, 0, 0, 0))
-    await _until(lambda: bridge.vehicles[9].local_offset is not None)
+    await until(lambda: bridge.vehicles[9].local_offset is not None)
     bridge.send_position_hold(9, (101.0, 52.0, -6.0))
-    await _until(lambda: fake.of_type("SET_POSITION_TARGET_LOCAL_NED"))
+    await until(lambda: fake.of_type("SET_POSITION_TARGET_LOCAL_NED"))
     sp = fake.of_type("SET_POSITION_TARGET_LOCAL_NED")[0]
     assert sp.type_mask == 3576
     # Its local origin sits at fleet (100, 50, 0): the fleet point is (1, 2, -6) locally.
@@ -274,13 +268,13 @@ async def test_signing_two_endpoints_share_a_key_third_has_wrong_key() -> None:
         good = await _open(1, _port(b), signing_key=KEY)
         wrong = await _open(2, _port(b), signing_key=bytes(32))
         plain = await _open(3, _port(b))
-        await _until(lambda: 1 in b.vehicles)
+        await until(lambda: 1 in b.vehicles)
         # Heartbeats of the other two spanning more than admission's 1 s: they would have
         # joined by now if their frames counted.
-        await _until(lambda: b.stats().total.signature_rejected >= 6)
+        await until(lambda: b.stats().total.signature_rejected >= 6)
         clock.jump(1.0)
         seen = b.stats().total.signature_rejected
-        await _until(lambda: b.stats().total.signature_rejected >= seen + 4)
+        await until(lambda: b.stats().total.signature_rejected >= seen + 4)
         assert list(b.vehicles) == [1]
         assert b.stats().total.signature_rejected >= 6
         out = await b.arm(1)

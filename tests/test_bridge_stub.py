@@ -22,6 +22,7 @@ import time
 os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
+from conftest import until
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge import Bridge, BridgeConfig, BridgeEvent
@@ -50,14 +51,6 @@ def _free_udp_port() -> int:
     return free_udp_base_port(1)
 
 
-async def _until(pred, timeout_s: float, what: str, period: float = 0.05) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        if time.monotonic() > deadline:
-            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-        await asyncio.sleep(period)
-
-
 async def _arm_all(bridge: Bridge, ids: list[int]) -> None:
     # The stubs refuse arming until their simulated estimator is ready: retry what was refused.
     pending = list(ids)
@@ -79,7 +72,7 @@ async def _take_off(bridge: Bridge, fleet: StubFleet, ids: list[int]) -> None:
     await _arm_all(bridge, ids)
     outs = await bridge.for_all("takeoff", ids, altitude_m=ALT_M)
     assert all(o.ok for o in outs.values()), outs
-    await _until(lambda: all(bridge.vehicles[s].relative_alt is not None
+    await until(lambda: all(bridge.vehicles[s].relative_alt is not None
                              and bridge.vehicles[s].relative_alt > ALT_M - 0.3 for s in ids),
                  40 / TIME_SCALE + 10, "the climb to take-off altitude")
     await fleet.sleep(1.0)
@@ -188,7 +181,7 @@ async def _fly_profile(bridge: Bridge, fleet: StubFleet, ids: list[int]) -> None
 async def _land(bridge: Bridge, ids: list[int]) -> None:
     outs = await bridge.for_all("land", ids)
     assert all(o.ok for o in outs.values()), outs
-    await _until(lambda: all(bridge.vehicles[s].landed_state == "on_ground"
+    await until(lambda: all(bridge.vehicles[s].landed_state == "on_ground"
                              and not bridge.vehicles[s].armed for s in ids),
                  30 / TIME_SCALE + 10, "landing and disarm")
 
@@ -298,7 +291,7 @@ async def test_link_loss_and_setpoint_loss_failsafes() -> None:
         # Setpoints stop: PX4 falls back to Hold after COM_OF_LOSS_T (1 s); ArduPilot drops the
         # acceleration target after GUID_TIMEOUT (3 s) and hovers.
         t_quiet = fleet.time
-        await _until(lambda: bridge.vehicles[2].mode == "AUTO.LOITER", 3.0,
+        await until(lambda: bridge.vehicles[2].mode == "AUTO.LOITER", 3.0,
                      "PX4 leaving OFFBOARD")
         assert fleet.time - t_quiet >= 1.0 - 0.2
         await fleet.sleep(3.0 + 2.0)

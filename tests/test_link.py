@@ -10,6 +10,7 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 
 import pytest
+from conftest import until
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from mavlink_bridge import Bridge, BridgeConfig, LinkError, TlogWriter
@@ -48,13 +49,6 @@ class Peer:
 
     def parse(self, data: bytes) -> list:
         return self.rx.parse_buffer(data) or []
-
-
-async def _until(pred, timeout_s: float = 3.0) -> None:
-    deadline = time.monotonic() + timeout_s
-    while not pred():
-        assert time.monotonic() < deadline, "condition not reached in time"
-        await asyncio.sleep(0.02)
 
 
 def test_every_link_kind_opens_the_transport_registered_for_it() -> None:
@@ -98,7 +92,7 @@ async def test_udpout_sends_to_the_vehicle_and_hears_its_replies() -> None:
     try:
         async with Bridge(BridgeConfig(links=(f"udpout://127.0.0.1:{port}",))) as b:
             # The GCS speaks first (its heartbeat), the vehicle answers.
-            await _until(lambda: 4 in b.vehicles)
+            await until(lambda: 4 in b.vehicles)
             assert any(m.get_type() == "HEARTBEAT" and m.type == 6 for m in got)
             assert b.vehicles[4].autopilot == "px4"
     finally:
@@ -135,15 +129,15 @@ async def test_tcp_split_stream_and_reconnect() -> None:
     try:
         async with Bridge(BridgeConfig(links=(f"tcp://127.0.0.1:{port}",),
                                        admission=FIRST_HEARTBEAT)) as b:
-            await _until(lambda: b.vehicles.get(6) is not None
+            await until(lambda: b.vehicles.get(6) is not None
                          and b.vehicles[6].position is not None)
             assert b.vehicles[6].autopilot == "ardupilot"
-            await _until(lambda: any(m.get_type() == "COMMAND_LONG"
+            await until(lambda: any(m.get_type() == "COMMAND_LONG"
                                      for m in Peer().parse(bytes(received))))
             transport = b.links[0].transport
             assert isinstance(transport, TcpTransport) and transport.connections == 1
             connections[0].close()  # the vehicle side drops the connection
-            await _until(lambda: transport.connections == 2, timeout_s=5.0)
+            await until(lambda: transport.connections == 2, timeout_s=5.0)
             assert b.stats().total.parse_errors == 0
     finally:
         server.close()
@@ -172,7 +166,7 @@ async def test_serial_over_a_pty_pair() -> None:
             os.write(master, data[:7])
             await asyncio.sleep(0.05)
             os.write(master, data[7:])
-            await _until(lambda: 9 in b.vehicles and b.vehicles[9].position is not None)
+            await until(lambda: 9 in b.vehicles and b.vehicles[9].position is not None)
             out = bytearray()
 
             def sent(kind: str) -> list:
@@ -180,9 +174,9 @@ async def test_serial_over_a_pty_pair() -> None:
                     out.extend(os.read(master, 65536))
                 return [m for m in Peer().parse(bytes(out)) if m.get_type() == kind]
 
-            await _until(lambda: sent("COMMAND_LONG"))  # telemetry requests came out
+            await until(lambda: sent("COMMAND_LONG"))  # telemetry requests came out
             b.send_acceleration(9, (0.0, 2.0, 0.0))
-            await _until(lambda: [m for m in sent("SET_POSITION_TARGET_LOCAL_NED")
+            await until(lambda: [m for m in sent("SET_POSITION_TARGET_LOCAL_NED")
                                   if m.afy == 2.0 and m.type_mask == 3135])
     finally:
         os.close(master)
