@@ -4,9 +4,11 @@ import asyncio
 import contextlib
 import faulthandler
 import os
+import socket
 import sys
 import tempfile
 import threading
+import time
 import traceback
 from pathlib import Path
 
@@ -14,6 +16,30 @@ import pytest
 
 # pymavlink picks its protocol version at import time: force MAVLink 2 before anything imports it.
 os.environ.setdefault("MAVLINK20", "1")
+
+
+def free_udp_port() -> int:
+    """A UDP port on loopback that nothing was bound to a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+async def until(pred, timeout_s: float = 3.0, what: str = "condition",
+                period: float = 0.02) -> None:
+    """Poll ``pred()`` every ``period`` s until it holds; an AssertionError naming ``what`` when it
+    has not within ``timeout_s`` (wall clock)."""
+    deadline = time.monotonic() + timeout_s
+    while not pred():
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(period)
+
+
+@pytest.fixture
+def idle_link() -> str:
+    """A ``udpin://`` link on a free loopback port, for a service no vehicle talks to."""
+    return f"udpin://127.0.0.1:{free_udp_port()}"
 
 
 def pytest_collection_modifyitems(config, items):
