@@ -48,6 +48,7 @@ _ROWS: tuple[tuple[str, str, str], ...] = (
     ("control_effort", "control effort", "m²/s³"),
     ("solve_ms_median", "solve time median", "ms"),
     ("solve_ms_p95", "solve time p95", "ms"),
+    ("solve_ms_p99", "solve time p99", "ms"),
     ("solve_ms_max", "solve time max", "ms"),
     ("agent_solve_ms_max_median", "slowest vehicle solve median", "ms"),
     ("solver_failures", "solver failures", "ticks"),
