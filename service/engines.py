@@ -233,6 +233,12 @@ class RayEngine:
     def workers(self) -> int:
         return len(self._actors)
 
+    @property
+    def actors(self) -> tuple[Any, ...]:
+        """The workers' Ray actor handles (a copy: empty once closed), e.g. to check that
+        :meth:`close` stopped them."""
+        return tuple(self._actors)
+
     def _get(self, refs: list[Any]) -> list[Any]:
         try:
             return list(self._ray.get(refs))

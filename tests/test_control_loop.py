@@ -470,12 +470,12 @@ def test_prediction_uses_the_vehicle_models_dead_time_net_of_the_link():
         # integrates its drag; once confirmed (inverted) it is a delayed double integrator.
         m = identified_response(loop.models, 1, st, 0.2)
         assert (m.gain, m.drag, m.dead_time_s) == (1.0, 1.0, pytest.approx(0.1))
-        models._get(1, "px4").check.status = ["confirmed"] * 3
+        models.seed(1, "px4", status=["confirmed"] * 3)
         m = identified_response(loop.models, 1, st, 0.2)
         assert (m.gain, m.drag, m.dead_time_s) == (1.0, 0.0, pytest.approx(0.1))
         # Identified through the link (0.45 s seen): the link's 0.25 s is taken off.
         ax = AxisModel(1.1, 0.9, 0.45, 0.07, None, identified=True)
-        models._get(1, "px4").model = VehicleModel("px4", (ax, ax, ax))
+        models.seed(1, "px4", model=VehicleModel("px4", (ax, ax, ax)))
         assert identified_response(loop.models, 1, st, 0.2).dead_time_s == pytest.approx(0.2)
         # Mapping off: the prediction integrates the vehicle's own gain and drag.
         models.enabled = False

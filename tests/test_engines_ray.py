@@ -44,7 +44,7 @@ def test_ray_engine_reproduces_the_local_engine(ray_local, short_case2) -> None:
         remote = simulate(short_case2, controller=ctrl)
         engine = ctrl.engine
         assert engine.ticks > 0 and engine.bytes_sent > 0 and engine.bytes_received > 0
-        actors = list(engine._actors)
+        actors = engine.actors
     finally:
         ctrl.close()
     assert "(ray)" in remote.statuses[0]

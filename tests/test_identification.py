@@ -11,7 +11,9 @@ import pytest
 from service.control.identification import (
     DEFAULTS,
     DRAG_TERM_MAX,
+    AxisModel,
     ResponseIdentifier,
+    VehicleModel,
     VehicleModels,
     accept,
     fit_axis,
@@ -116,7 +118,7 @@ def test_vehicle_models_invert_gain_and_drag_and_plan_ardupilot_jerk() -> None:
     # PX4's default (D 1 /s) is unchecked: none of it is inverted until confirmed.
     a = models.command(1, (0.5, 0.0, -0.2), (1.5, 0.0, 0.0), "px4")
     assert a == pytest.approx((0.5, 0.0, -0.2))
-    models._get(1, "px4").check.status = ["confirmed"] * 3
+    models.seed(1, "px4", status=["confirmed"] * 3)
     a = models.command(1, (0.5, 0.0, -0.2), (1.5, 0.0, 0.0), "px4")
     assert a == pytest.approx(((0.5 + 1.0 * 1.5) / 1.0, 0.0, -0.2))
     a = models.command(2, (1.05, 0.0, 0.0), (1.0, 0.0, 0.0), "ardupilot")
@@ -127,7 +129,7 @@ def test_vehicle_models_invert_gain_and_drag_and_plan_ardupilot_jerk() -> None:
         pytest.approx(4.0 * 5.0 / 3.0))
     brake = models.command(1, (-3.0, 0.0, 0.0), (5.0, 0.0, 0.0), "px4", 3.0)
     assert brake[0] == pytest.approx(-1.0)
-    models._get(1, "px4").check.status = ["rejected"] * 3
+    models.seed(1, "px4", status=["rejected"] * 3)
     assert models.command(1, (0.5, 0.0, -0.2), (1.5, 0.0, 0.0), "px4") == (
         pytest.approx((0.5, 0.0, -0.2)))
     assert models.planning_jerk({1: "px4", 2: "ardupilot"}) == 5.0
@@ -142,6 +144,31 @@ def test_vehicle_models_invert_gain_and_drag_and_plan_ardupilot_jerk() -> None:
 class _State:
     def __init__(self, v: tuple[float, float, float], autopilot: str = "px4") -> None:
         self.velocity, self.autopilot = v, autopilot
+
+
+def test_a_seeded_vehicle_model_and_verdict_are_flown_and_stand_until_evidence() -> None:
+    """``seed``: a model known from an earlier flight and its check verdicts are used at once
+    (an identified axis is not reset to the default by the next observe); a seed that does not
+    fit says which vehicle and what is wrong."""
+    models = VehicleModels(DT, background=False)
+    ax = AxisModel(1.2, 0.5, 0.1, 0.05, None, identified=True)
+    models.seed(3, "px4", model=VehicleModel("px4", (ax, ax, ax)), status=["confirmed"] * 3)
+    assert models.check_status(3) == ("confirmed",) * 3
+    models.observe(0.0, {3: _State((1.0, 0.0, 0.0))}, {})
+    assert models.model(3, "px4").axes[0].gain == 1.2
+    assert models.command(3, (0.6, 0.0, 0.0), (1.0, 0.0, 0.0), "px4")[0] == (
+        pytest.approx((0.6 + 0.5 * 1.0) / 1.2))
+    models.seed(3, "px4", status=("rejected", "checking", "confirmed"))
+    assert models.check_status(3) == ("rejected", "checking", "confirmed")
+    assert models.model(3, "px4").axes[0].gain == 1.2              # the model stays
+    with pytest.raises(ValueError, match=r"vehicle 3: model for autopilot 'px4', seeded as "
+                                         r"'ardupilot'"):
+        models.seed(3, "ardupilot", model=VehicleModel("px4", (ax, ax, ax)))
+    with pytest.raises(ValueError, match=r"vehicle 4: status .* got \['confirmed'\]"):
+        models.seed(4, "px4", status=["confirmed"])
+    with pytest.raises(ValueError, match=r"vehicle 4: status .* got \['ok', 'ok', 'ok'\]"):
+        models.seed(4, "px4", status=["ok"] * 3)
+    assert models.check_status(4) == ("checking",) * 3               # nothing half-seeded
 
 
 def test_vehicle_models_observe_fits_one_axis_per_tick_and_identifies() -> None:

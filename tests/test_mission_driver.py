@@ -232,7 +232,7 @@ async def test_reference_waits_for_a_lagging_fleet():
     plan = build_mission_plan(spec, (1, 2), positions, lambda name: None)
     drv.machine.state = S.FLYING
     drv.mission_plan = plan
-    drv._set_plan(plan, 0.0)
+    drv.set_plan(plan, 0.0)
     for s in (1, 2):
         bridge.v[s] = replace(bridge.v[s], mode="OFFBOARD", armed=True, landed_state="in_air")
         drv.supervisor.engage(s, 0.0)
@@ -461,23 +461,28 @@ async def test_close_while_a_new_sequence_waits_for_the_old_one_ends_both():
     too: the cancel is not swallowed by the wait for the old sequence to wind down."""
     drv, bridge, _ = make()
     release = asyncio.Event()
+    switching = asyncio.Event()
+    obey = bridge.for_all
 
-    async def winding_down():
+    async def mode_switch_winding_down(op, sysids, **kw):
+        if op != "set_offboard":
+            return await obey(op, sysids, **kw)
+        switching.set()
         try:
-            await asyncio.sleep(3600)
+            await asyncio.sleep(3600)   # no answer from the autopilot yet
         except asyncio.CancelledError:
-            await release.wait()      # e.g. commands still finishing
+            await release.wait()        # e.g. the command's retries still finishing
             raise
 
-    old = asyncio.create_task(winding_down())
-    await asyncio.sleep(0)
-    drv._task = old
-    drv.command("start")             # cancels old; the new sequence waits for it
+    bridge.for_all = mode_switch_winding_down
+    drv.command("start")
+    await asyncio.wait_for(switching.wait(), 5.0)   # the start sequence is in its mode switch
+    drv.command("abort")             # cancels it; the disarm sequence waits for it
     await asyncio.sleep(0.05)
     closing = asyncio.create_task(drv.close())
     await asyncio.sleep(0.05)
     release.set()
     await asyncio.wait_for(closing, 5.0)
-    assert drv._task.done() and old.done()
-    assert drv.state == S.PREPARING and bridge.calls == []   # the start sequence never ran
+    assert not [t for t in asyncio.all_tasks() if t.get_name() == "mission"]   # none running
+    assert drv.state == S.ABORTED and bridge.calls == []   # the disarm sequence never ran
     drv.ticker.cancel()

@@ -204,11 +204,12 @@ def test_a_qp_without_the_time_to_refactor_keeps_its_half_space_normals():
     mpc = slow_refactor_mpc()
     first = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=math.inf)
     assert first.success, first.status
-    a_before = mpc.method._last_ax
+    refactorisations = mpc.method.refactorisations
+    assert refactorisations >= 1                       # the first tick sent its normals
     # A quarter turn around the pillar: every fresh normal is ~90 degrees from the kept one.
     second = solve_near_pillar(mpc, (1.45, -1.0), (0.0, 1.0), budget_s=60.0)
     assert "last tick's normals kept" in second.status
-    assert mpc.method._last_ax is a_before
+    assert mpc.method.refactorisations == refactorisations   # A was not sent again
     assert np.all(np.isfinite(second.u)) and np.all(np.isfinite(second.x))
     if second.success:
         assert second.min_clearance_m > 0.0
@@ -222,7 +223,7 @@ def test_the_rows_of_a_fresh_qp_are_separations_a_tick_short_of_time_may_keep():
     mpc = slow_refactor_mpc()
     out = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=60.0)
     assert "last tick's normals kept" in out.status
-    assert mpc.method.builds == 1
+    assert mpc.method.builds == 1 and mpc.method.refactorisations == 0
     assert np.all(np.isfinite(out.u)) and np.all(np.isfinite(out.x))
     assert out.success or "fallback" in out.status
 

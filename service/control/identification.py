@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Any
@@ -50,6 +50,7 @@ from service.control.model_check import (
     CHECK_MAX_GAP_S,
     CHECK_TICKS,
     CHUNK_TICKS,
+    FRACTION,
     ModelCheck,
     Status,
     check_axis,
@@ -509,6 +510,30 @@ class VehicleModels:
         self._pending = None
         if executor is not None:
             executor.shutdown(wait=False, cancel_futures=True)
+
+    def seed(self, sysid: int, autopilot: str, *, model: VehicleModel | None = None,
+             status: Sequence[Status] | None = None) -> None:
+        """Start vehicle ``sysid`` from what is already known instead of the autopilot's
+        default: ``model`` (e.g. identified on an earlier flight of the airframe) and/or each
+        axis's check verdict ``status`` (``checking`` / ``confirmed`` / ``rejected``). The
+        online identification and check go on from there as after a fit: a seeded verdict
+        stands until the evidence changes it."""
+        if model is not None and model.autopilot != autopilot:
+            raise ValueError(f"vehicle {sysid}: model for autopilot {model.autopilot!r}, "
+                             f"seeded as {autopilot!r}")
+        if status is not None:
+            bad = [x for x in status if x not in FRACTION]
+            if len(status) != 3 or bad:
+                raise ValueError(f"vehicle {sysid}: status needs one of {sorted(FRACTION)} "
+                                 f"for each of the 3 axes, got {list(status)!r}")
+        ident = self._get(sysid, autopilot)
+        if model is not None:
+            ident.model = model
+        if status is not None:
+            ident.check.status = list(status)
+        if model is not None or status is not None:
+            for i in range(3):
+                ident.check.reset(i)
 
     def model(self, sysid: int, autopilot: str = "unknown") -> VehicleModel:
         ident = self._ids.get(sysid)

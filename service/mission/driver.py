@@ -135,10 +135,10 @@ class MissionDriver(FormationMoves):
             assert self.plan is not None
             point = self.plan.reference.sample(np.array([self._paused_ref_t]))[0][0]
             self._pause_plan = self.plan
-            self._set_plan(build_hold_plan(self.plan, point), 0.0)
+            self.set_plan(build_hold_plan(self.plan, point), 0.0)
         elif name == "resume":
             assert self._pause_plan is not None
-            self._set_plan(self._pause_plan, self.now() - self._paused_ref_t)
+            self.set_plan(self._pause_plan, self.now() - self._paused_ref_t)
         elif name in ("abort", "land"):
             if tr.before == S.PREPARING:
                 self._restart_task(self._run_disarm())
@@ -176,7 +176,7 @@ class MissionDriver(FormationMoves):
         if self.plan is not None:
             t = self._paused_ref_t if self.state == S.PAUSED else self.now() - self._phase_start
             point = self.plan.reference.sample(np.array([max(0.0, t)]))[0][0]
-            self._set_plan(build_hold_plan(self.plan, point), self.now())
+            self.set_plan(build_hold_plan(self.plan, point), self.now())
         tr = self.machine.event("stalled", reason)
         self._announce(tr)
         self._wake.set()
@@ -247,6 +247,18 @@ class MissionDriver(FormationMoves):
             self._phase_start += delay
             self.reference_delay_s += delay
 
+    def set_plan(self, plan: FlightPlan, phase_start: float) -> None:
+        """Fly ``plan`` from now on, its reference time 0 at ``phase_start`` (the driver's
+        clock): the phase's sequences call it, and a test or tool that puts the driver in a
+        phase directly."""
+        self.plan = plan
+        self._phase_start = phase_start
+        self._governed_t = None
+        self._flown_ref_t = max(0.0, self.now() - phase_start)
+        if plan is self.mission_plan and plan is not self._pause_plan:
+            self.reference_delay_s = 0.0
+        self.on_plan(plan, phase_start)
+
     # ---- internals -----------------------------------------------------------------------
     def _announce(self, tr: Transition) -> None:
         self.emit("mission_state", f"{tr.before.value} -> {tr.after.value}: {tr.message}",
@@ -261,15 +273,6 @@ class MissionDriver(FormationMoves):
         if message != self.machine.message:
             self.machine.message = message
             self.emit("mission_state", message, level, None)
-
-    def _set_plan(self, plan: FlightPlan, phase_start: float) -> None:
-        self.plan = plan
-        self._phase_start = phase_start
-        self._governed_t = None
-        self._flown_ref_t = max(0.0, self.now() - phase_start)
-        if plan is self.mission_plan and plan is not self._pause_plan:
-            self.reference_delay_s = 0.0
-        self.on_plan(plan, phase_start)
 
     def _restart_task(self, coro: Coroutine[Any, Any, None]) -> None:
         old = self._task
@@ -465,7 +468,7 @@ class MissionDriver(FormationMoves):
                                                self.load_reference)
         self.on_mission_plan(self.mission_plan, self.now())
         plan = build_takeoff_plan(sysids, self._positions(sysids), alt, self.config.climb_speed)
-        self._set_plan(plan, self.now())
+        self.set_plan(plan, self.now())
         self._say(f"climbing to {alt:g} m")
         deadline = self.now() + self.config.takeoff_timeout_s
         while True:
@@ -494,7 +497,7 @@ class MissionDriver(FormationMoves):
             return
         self.mission_plan = plan
         self.on_mission_plan(plan, self.now())
-        self._set_plan(plan, self.now())
+        self.set_plan(plan, self.now())
         self._say("flying the mission")
         while True:
             await self._sleep_sim(pacing.PHASE_POLL_S)
@@ -520,7 +523,7 @@ class MissionDriver(FormationMoves):
             if settled or t > plan.duration + self.config.settle_timeout_s:
                 break
         why = "goal reached" if settled else f"reference ended; formation error {err} m"
-        self._set_plan(build_hold_plan(plan, plan.goal), self.now())
+        self.set_plan(build_hold_plan(plan, plan.goal), self.now())
         if self.spec.end == "land":
             self._event("reached_land", why)
             await self._run_land(hold_first=False)

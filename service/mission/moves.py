@@ -60,7 +60,7 @@ class FormationMoves:
     def now(self) -> float: ...  # pragma: no cover
     def _say(self, message: str, level: str = "info") -> None: ...  # pragma: no cover
     def _event(self, name: str, message: str = "") -> None: ...  # pragma: no cover
-    def _set_plan(self, plan: FlightPlan, phase_start: float) -> None: ...  # pragma: no cover
+    def set_plan(self, plan: FlightPlan, phase_start: float) -> None: ...  # pragma: no cover
     async def _sleep_sim(self, seconds: float) -> None: ...  # pragma: no cover
     def _usable(self) -> dict[int, Any]: ...  # pragma: no cover
     def _positions(self, sysids: tuple[int, ...]) -> np.ndarray: ...  # pragma: no cover
@@ -86,7 +86,7 @@ class FormationMoves:
                 stage = FlightPlan(WaypointReference(np.asarray(point, float)[None, :]),
                                    (*ids, *others), offsets, base.waypoints,
                                    base.obstacle_shift, np.asarray(point, float))
-                self._set_plan(stage, self.now())
+                self.set_plan(stage, self.now())
                 self._say(f"{what}: stage {k} of {len(layouts)}")
                 step = float(np.linalg.norm(layout - start, axis=1).max())
                 deadline = self.now() + STAGE_TIMEOUT_S + step / self.config.join_speed
@@ -138,7 +138,7 @@ class FormationMoves:
         if hold_first and self.plan is not None:
             point = self.plan.reference.sample(
                 np.array([max(0.0, self.now() - self._phase_start)]))[0][0]
-            self._set_plan(build_hold_plan(self.plan, point), self.now())
+            self.set_plan(build_hold_plan(self.plan, point), self.now())
             self._send = frozenset(self.sysids)
             await self._sleep_sim(ABORT_HOLD_S)
         if self.plan is not None and self._flown_ids():
@@ -183,7 +183,7 @@ class FormationMoves:
         plan = FlightPlan(ref, ids, join.body_offsets_for_descent(offsets), base.waypoints,
                           base.obstacle_shift, bottom)
         self._send = frozenset(ids)
-        self._set_plan(plan, self.now())
+        self.set_plan(plan, self.now())
         self._v_max = self.config.join_speed
         self._say(f"landing: descending together to {self.config.land_handover_m:g} m")
         deadline = self.now() + plan.duration + STAGE_TIMEOUT_S

@@ -197,6 +197,9 @@ class PolyhedralAvoidance(AvoidanceMethod):
         #: the expected one (see REFACTOR_DECAY).
         self._refactors: deque[float] = deque(maxlen=REFACTOR_WINDOW)
         self._refactor_s = 0.0
+        #: Solves that sent new A values (each a KKT refactorisation), counted like ``builds``:
+        #: a tick that kept last tick's normals for want of time leaves it unchanged.
+        self.refactorisations = 0
 
     def reset(self) -> None:
         """Forget the solver state (duals, adapted rho): the next solve sets OSQP up afresh,
@@ -479,6 +482,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
         before = self._last_ax
         self._last_ax = update_rows(solver, values[self._perm], self._last_ax, q=q, l=lo, u=hi)
         if self._last_ax is not before:
+            self.refactorisations += 1
             self._refactors.append(time.perf_counter() - t_update)
             self._refactor_s = float(np.median(self._refactors))
         z0 = np.concatenate([lay.pack(tick.guess_u, tick.guess_x),
