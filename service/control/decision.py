@@ -86,7 +86,7 @@ def _finite_plan(result: MPCResult | None, n: int) -> bool:
 
 
 def _clip(u: np.ndarray, limits: Limits) -> np.ndarray:
-    return np.clip(u, -limits.a_max, limits.a_max)
+    return np.asarray(np.clip(u, -limits.a_max, limits.a_max))
 
 
 def plan_clear(plan: MPCResult, obstacles: Sequence[Cylinder | Prism], clear_m: float,

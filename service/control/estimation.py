@@ -24,10 +24,11 @@ setpoint acts.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.linalg import expm
 
 from service.control.prediction import DOUBLE_INTEGRATOR, ResponseModel, command_segments
@@ -133,9 +134,8 @@ class StateEstimator:
     def forget(self, sysid: int) -> None:
         self._tracks.pop(sysid, None)
 
-    def update(self, sysid: int, t_fix: float, position: Sequence[float],
-               velocity: Sequence[float],
-               commands: Iterable[tuple[float, Sequence[float]]] = (),
+    def update(self, sysid: int, t_fix: float, position: ArrayLike, velocity: ArrayLike,
+               commands: Iterable[tuple[float, ArrayLike]] = (),
                delay_s: float = 0.0, model: ResponseModel = DOUBLE_INTEGRATOR) -> np.ndarray:
         """The state ``[p, v]`` (6,) at ``t_fix`` after filtering the fix sampled then (the
         position as fixed: the filter's own differs by millimetres and would only add lag).

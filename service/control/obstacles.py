@@ -17,6 +17,7 @@ checked at every query.
 from __future__ import annotations
 
 import asyncio
+import builtins
 import contextlib
 import itertools
 import math
@@ -138,7 +139,8 @@ def from_mpc(obstacle: Cylinder | Prism, source: ObstacleSource = "scenario") ->
     z_max = None if math.isinf(obstacle.z_max) else float(obstacle.z_max)
     velocity = (float(obstacle.velocity[0]), float(obstacle.velocity[1]))
     if isinstance(obstacle, Cylinder):
-        return ObstacleRecord(obstacle.id, "cylinder", center=tuple(map(float, obstacle.center)),
+        center = (float(obstacle.center[0]), float(obstacle.center[1]))
+        return ObstacleRecord(obstacle.id, "cylinder", center=center,
                               radius=float(obstacle.radius), velocity=velocity, z_min=z_min,
                               z_max=z_max, source=source)
     vertices = tuple((float(x), float(y)) for x, y in obstacle.vertices)
@@ -427,7 +429,8 @@ class ObstacleStore:
         return sum(1 for r in self._items.values() if r.source == source)
 
     # ---- the sensing query ----------------------------------------------------------------
-    def near(self, now: float, positions: np.ndarray, range_m: float) -> list[ObstacleRecord]:
+    def near(self, now: float, positions: np.ndarray,
+             range_m: float) -> builtins.list[ObstacleRecord]:  # here `list` is the method
         """Obstacles (at ``now``) whose surface is within ``range_m`` of any of ``positions``
         (N, 3), in 3D as :func:`service.mpc.clearance` measures it.
 

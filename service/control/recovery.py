@@ -58,7 +58,7 @@ def _cut_cylinder(obs: Cylinder, p: np.ndarray, need: float) -> Cylinder | None:
 
 def _nearest_on_polygon(verts: np.ndarray, p: np.ndarray) -> np.ndarray:
     d = to_segments(p[None], verts, np.roll(verts, -1, axis=0) - verts)[0]
-    return p - d[int(np.argmin(np.linalg.norm(d, axis=1)))]
+    return np.asarray(p - d[int(np.argmin(np.linalg.norm(d, axis=1)))])
 
 
 def _clip_halfplane(verts: np.ndarray, n: np.ndarray, offset: float) -> np.ndarray:

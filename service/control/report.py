@@ -8,13 +8,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.control.demand import ControlDemand, VehicleView
+from service.control.demand import ControlDemand, FlightPlan, VehicleView
 from service.control.metrics import LoopMetrics
 from service.control.obstacles import ObstacleRecord
 from service.control.request import Setup
 from service.control.snapshot import xyz
 from service.control.solver import Obstacle, SolveKey
-from service.mission.plan import FlightPlan
 from service.mpc import desired_states
 from service.mpc.formation import rotations_along
 from service.reference import reference_window

@@ -11,8 +11,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from service.control.demand import FlightPlan
 from service.control.solver import Obstacle, SolveKey, SolveRequest
-from service.mission.plan import FlightPlan
 from service.mpc import FormationSpec, MPCConfig, MPCResult
 from service.reference import reference_window
 

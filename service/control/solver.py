@@ -314,7 +314,12 @@ class SolverWorker:
         loop = asyncio.get_running_loop()
         old = await asyncio.wrap_future(
             self._executor.submit(self._swap, factory, built, last), loop=loop)
-        await asyncio.to_thread(lambda: [_close_solver(s) for s in old])
+
+        def close_old() -> None:
+            for s in old:
+                _close_solver(s)
+
+        await asyncio.to_thread(close_old)
 
     def _swap(self, factory: SolverFactory, built: Solver | None,
               last: tuple[SolveRequest, float] | None) -> list[Solver]:

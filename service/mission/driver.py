@@ -30,7 +30,7 @@ import numpy as np
 from mavlink_bridge.clock import MONOTONIC, Clock
 from mavlink_bridge.tasks import cancel_and_wait
 from service.config import ServiceConfig
-from service.control.demand import ControlDemand
+from service.control.demand import ControlDemand, FlightPlan
 from service.mission import pacing
 from service.mission.machine import (
     ACTIVE,
@@ -42,7 +42,6 @@ from service.mission.machine import (
 from service.mission.moves import FormationMoves, MissionFailed, _details, _ok
 from service.mission.pacing import GOVERNOR_FULL_M, governor_rate
 from service.mission.plan import (
-    FlightPlan,
     ScenarioReferenceLoader,
     build_hold_plan,
     build_mission_plan,
@@ -377,6 +376,7 @@ class MissionDriver(FormationMoves):
         sysids = await self._wait_ready()
         self.sysids = sysids
         snap = self.bridge.snapshot()
+        assert self.spec is not None     # "start" needs a mission (the machine refuses it)
         high = pacing.AIRBORNE_FRACTION * self.spec.altitude_m
         airborne = {s for s in sysids if -snap[s].position[2] > high and snap[s].armed}
         self._ground_z = {s: float(snap[s].position[2]) for s in sysids if s not in airborne}
@@ -501,9 +501,12 @@ class MissionDriver(FormationMoves):
         self._say("flying the mission")
         while True:
             await self._sleep_sim(pacing.PHASE_POLL_S)
-            if self.state == S.PAUSED:
+            # The machine's, read afresh: an operator command may have changed it meanwhile
+            # (mypy would keep ``self.state`` narrowed to FLYING across the await).
+            state = self.machine.state
+            if state == S.PAUSED:
                 continue
-            if self.state != S.FLYING:
+            if state != S.FLYING:
                 return
             if not self._usable().keys() & set(self.sysids):
                 raise MissionFailed("every vehicle of the mission is lost")

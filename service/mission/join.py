@@ -101,7 +101,7 @@ def body_offsets_for_descent(world: np.ndarray) -> np.ndarray:
     starts without a held heading).
     """
     rot = rotations_along(np.array([[0.0, 0.0, 1.0]]))[0]
-    return np.asarray(world, float) @ rot
+    return np.asarray(np.asarray(world, float) @ rot)
 
 
 def horizontal_separation(points: np.ndarray) -> float:

@@ -8,6 +8,7 @@ machine, supervisor, bridge) and is not meant to be used alone.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import replace
 from typing import Any
@@ -15,9 +16,10 @@ from typing import Any
 import numpy as np
 
 from service.config import ServiceConfig
+from service.control.demand import FlightPlan
 from service.mission import join
 from service.mission.machine import MissionMachine, MissionState
-from service.mission.plan import FlightPlan, _initial_rotation, build_hold_plan
+from service.mission.plan import _initial_rotation, build_hold_plan
 from service.mission.spec import MissionSpec
 from service.mission.supervision import Supervisor
 from service.reference import WaypointReference
@@ -37,10 +39,11 @@ class MissionFailed(Exception):
     """A vehicle could not be prepared or flown (the mission goes to landing/aborted)."""
 
 
-class FormationMoves:
+class FormationMoves(ABC):
     """Join and landing, flown as sequences of plans handed to the control tick."""
 
     bridge: Any
+    now: Callable[[], float]
     config: ServiceConfig
     machine: MissionMachine
     supervisor: Supervisor
@@ -57,12 +60,20 @@ class FormationMoves:
     _phase_start: float
 
     # Provided by the driver.
-    def now(self) -> float: ...  # pragma: no cover
+    @property
+    @abstractmethod
+    def state(self) -> MissionState: ...  # pragma: no cover
+    @abstractmethod
     def _say(self, message: str, level: str = "info") -> None: ...  # pragma: no cover
+    @abstractmethod
     def _event(self, name: str, message: str = "") -> None: ...  # pragma: no cover
+    @abstractmethod
     def set_plan(self, plan: FlightPlan, phase_start: float) -> None: ...  # pragma: no cover
+    @abstractmethod
     async def _sleep_sim(self, seconds: float) -> None: ...  # pragma: no cover
+    @abstractmethod
     def _usable(self) -> dict[int, Any]: ...  # pragma: no cover
+    @abstractmethod
     def _positions(self, sysids: tuple[int, ...]) -> np.ndarray: ...  # pragma: no cover
 
     def _flown_ids(self) -> tuple[int, ...]:
@@ -75,7 +86,7 @@ class FormationMoves:
         in stages along synchronised straight lines, holding each under the controller."""
         start = self._positions(ids)
         order = join.assign(start, goal_positions)
-        goal = np.asarray(goal_positions, float)[order]
+        goal: np.ndarray = np.asarray(goal_positions, float)[order]
         layouts = join.stages(start, goal)
         others = tuple(s for s in base.sysids if s not in ids)
         self._v_max = self.config.join_speed
