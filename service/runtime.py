@@ -55,6 +55,7 @@ from service.station import Json
 
 if TYPE_CHECKING:
     from service.replay import ReplayController
+    from service.scenario import Scenario
 
 SWITCH_INTERVAL_S = 0.0005
 RESTART_S = 0.1                   # wall s before the control loop is restarted after it ended
@@ -64,7 +65,7 @@ BridgeFactory = Callable[[BridgeConfig], Bridge]
 class Runtime:
     """Everything ``serve`` runs; the API talks to its ``station`` only."""
 
-    def __init__(self, config: ServiceConfig, *,
+    def __init__(self, config: ServiceConfig, *, scenario: Scenario | None = None,
                  solver_factory: SolverFactory = default_solver_factory,
                  bridge_factory: BridgeFactory | None = None,
                  expected_vehicles: int | None = None, links: tuple[str, ...] | None = None,
@@ -76,7 +77,12 @@ class Runtime:
         # a CPU-starved process slows both alike (see service.testing.simulated_wall_clock).
         self.clock = clock
         self.token = config.token or (secrets.token_urlsafe(24) if config.auth_required else None)
-        self.scenario = startup.configured_scenario(config)
+        # Parsed at the edge (serve_cli.check_serve_config, startup.configured_scenario): the
+        # runtime reads no scenario file of its own (missions by name: _load_reference).
+        if config.scenario and scenario is None:
+            raise ValueError(f"config.scenario {config.scenario!r} names a scenario: give the "
+                             "Runtime it parsed (service.startup.configured_scenario)")
+        self.scenario = scenario
         self.settings = startup.controller_settings(config, self.scenario)
         self.obstacles = ObstacleStore()
         if self.scenario:

@@ -21,9 +21,12 @@ import socket
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from service.config import ServiceConfig, ServiceConfigError, load_config
+
+if TYPE_CHECKING:
+    from service.scenario import Scenario
 
 log = logging.getLogger("formation_gcs")
 
@@ -178,30 +181,30 @@ def startup_errors() -> tuple[type[Exception], ...]:
     return (ServiceConfigError, ScenarioError, LinkURLError, LinkError, MPCError)
 
 
-def check_serve_config(config: ServiceConfig) -> None:
+def check_serve_config(config: ServiceConfig) -> Scenario | None:
     """What would otherwise fail half-way through start-up, checked before anything starts:
-    the avoidance method, the scenario (name, keys, values), the link URLs."""
+    the avoidance method, the scenario (name, keys, values), the link URLs. Returns the parsed
+    scenario (None without one), which the Runtime is given: the file is read once, here."""
     from mavlink_bridge.url import parse_link_url
     from service.mpc import AVOIDANCE_METHODS
-    from service.scenario import ScenarioError, load_scenario, scenario_names
+    from service.scenario import ScenarioError, scenario_names
+    from service.startup import configured_scenario
 
     if config.avoidance is not None and config.avoidance not in AVOIDANCE_METHODS:
         raise ServiceConfigError("avoidance", config.avoidance, "unknown avoidance method",
                                  message=f"unknown avoidance method {config.avoidance!r} "
                                  f"(known: {', '.join(AVOIDANCE_METHODS)})")
-    if config.scenario:
-        overrides = {k: v for k, v in (("avoidance", config.avoidance),
-                                       ("formation", config.formation)) if v}
-        try:
-            load_scenario(config.scenario, **overrides)
-        except ScenarioError as err:
-            if err.key == "name":
-                raise ServiceConfigError("scenario", config.scenario, "unknown scenario",
-                                         message=f"unknown scenario {config.scenario!r} (known: "
-                                         f"{', '.join(scenario_names())})") from None
-            raise
+    try:
+        scenario = configured_scenario(config)
+    except ScenarioError as err:
+        if err.key == "name":
+            raise ServiceConfigError("scenario", config.scenario, "unknown scenario",
+                                     message=f"unknown scenario {config.scenario!r} (known: "
+                                     f"{', '.join(scenario_names())})") from None
+        raise
     for url in config.links:
         parse_link_url(url)
+    return scenario
 
 
 def bind_http(host: str, port: int) -> socket.socket:
@@ -297,7 +300,9 @@ async def apply_mission_plan(runtime: Any, plan: Any, poll_s: float = 0.2) -> No
     log.info("mission from %s: %d waypoints", runtime.config.mission, len(spec.waypoints))
 
 
-async def run_serve(config: ServiceConfig, sock: socket.socket | None = None) -> None:
+async def run_serve(config: ServiceConfig, sock: socket.socket | None = None,
+                    scenario: Scenario | None = None) -> None:
+    """``scenario``: ``config.scenario`` parsed (check_serve_config), None without one."""
     from service.console import report_status
     from service.runtime import Runtime
 
@@ -308,7 +313,7 @@ async def run_serve(config: ServiceConfig, sock: socket.socket | None = None) ->
 
     plan = read_mission_plan(config)
     procs: list[asyncio.subprocess.Process] = []
-    runtime = Runtime(config, links=links, solver_factory=solver_factory(
+    runtime = Runtime(config, scenario=scenario, links=links, solver_factory=solver_factory(
         config.controller, config.engine, config.workers, config.ray_address))
     if sock is None:
         sock = bind_http(config.host, config.port)
@@ -330,7 +335,7 @@ async def run_serve(config: ServiceConfig, sock: socket.socket | None = None) ->
 
 
 async def run_replay(config: ServiceConfig, path: Path, speed: float, shadow: bool,
-                     sock: socket.socket | None = None) -> None:
+                     sock: socket.socket | None = None, scenario: Scenario | None = None) -> None:
     from mavlink_bridge import TlogError
     from mavlink_bridge.tlog import check_tlog
     from service.replay import ReplayController, replay_url
@@ -342,8 +347,8 @@ async def run_replay(config: ServiceConfig, path: Path, speed: float, shadow: bo
         await asyncio.to_thread(check_tlog, path)
     except TlogError as exc:
         raise ServiceConfigError("file", str(path), str(exc)) from None
-    runtime = Runtime(config, links=(replay_url(path, speed),), shadow=True, record=False,
-                      expected_vehicles=0)
+    runtime = Runtime(config, scenario=scenario, links=(replay_url(path, speed),), shadow=True,
+                      record=False, expected_vehicles=0)
     if sock is None:
         sock = bind_http(config.host, config.port)
     try:
@@ -381,14 +386,14 @@ def serve_main(args: argparse.Namespace) -> int:
     errors = startup_errors()
     try:
         config = config_from_args(args)
-        check_serve_config(config)
+        scenario = check_serve_config(config)
         sock = bind_http(config.host, config.port)
     except errors as exc:
         return _usage_error("serve", exc)
     configure_logging(getattr(args, "log_level", "info"))
     previous = _terminate_as_interrupt()
     try:
-        asyncio.run(run_serve(config, sock))
+        asyncio.run(run_serve(config, sock, scenario))
     except errors as exc:
         return _usage_error("serve", exc)
     except KeyboardInterrupt:
@@ -400,16 +405,19 @@ def serve_main(args: argparse.Namespace) -> int:
 
 
 def replay_main(args: argparse.Namespace) -> int:
+    from service.startup import configured_scenario
+
     try:
         config = config_from_args(args)
         config = dataclasses.replace(config, record=False, time_scale=1.0)
+        scenario = configured_scenario(config)     # a config file may name one: read it once
         sock = bind_http(config.host, config.port)
-    except ServiceConfigError as exc:
+    except startup_errors() as exc:
         return _usage_error("replay", exc)
     configure_logging(getattr(args, "log_level", "info"))
     previous = _terminate_as_interrupt()
     try:
-        asyncio.run(run_replay(config, args.file, args.speed, args.shadow, sock))
+        asyncio.run(run_replay(config, args.file, args.speed, args.shadow, sock, scenario))
     except startup_errors() as exc:
         return _usage_error("replay", exc)
     except KeyboardInterrupt:

@@ -1,5 +1,6 @@
-"""What the runtime reads once from its config, before anything starts: the scenario, the
-controller settings it starts with, and the MAVLink signing key (errors name the config key)."""
+"""What is read once from the config before anything starts: the scenario (parsed at the edge
+and handed to the Runtime), the controller settings it starts with, and the MAVLink signing key
+(errors name the config key)."""
 
 from __future__ import annotations
 
@@ -24,6 +25,9 @@ def scenario_overrides(config: ServiceConfig) -> dict[str, Any]:
 
 
 def configured_scenario(config: ServiceConfig) -> Scenario | None:
+    """``config.scenario`` (a name or a file) parsed with the config's avoidance and formation,
+    None without one: done once, at the edge (serve, replay, service.testing), and handed to
+    the Runtime."""
     if not config.scenario:
         return None
     from service.scenario import load_scenario

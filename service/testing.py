@@ -77,6 +77,7 @@ async def running_service(config: ServiceConfig, *, count: int = 4,
                           ) -> AsyncIterator[RunningService]:
     from service.app import create_app
     from service.runtime import Runtime
+    from service.startup import configured_scenario
     from sim_sitl_stub import StubConfig, StubFleet, free_udp_base_port
 
     fleet = None
@@ -89,7 +90,7 @@ async def running_service(config: ServiceConfig, *, count: int = 4,
         fleet = StubFleet(count, stub_cfg, base_port=base, autopilots=autopilots)
     else:
         links = config.links
-    kwargs: dict[str, Any] = {"links": links}
+    kwargs: dict[str, Any] = {"links": links, "scenario": configured_scenario(config)}
     if fleet is not None:
         kwargs["clock"] = simulated_wall_clock(fleet)
     if solver_factory is not None:

@@ -54,3 +54,43 @@ async def test_a_large_stub_fleet_is_split_over_stub_processes(monkeypatch):
     shares = [(int(a[a.index("--first-sysid") + 1]), int(a[a.index("--count") + 1]),
                int(a[a.index("--base-port") + 1])) for a in calls]
     assert shares == [(1, 32, 15000), (33, 32, 15032), (65, 32, 15064), (97, 4, 15096)]
+
+
+def test_serve_reads_the_scenario_file_once_and_hands_it_to_the_runtime(tmp_path: Path,
+                                                                        monkeypatch):
+    """check_serve_config parses the scenario (its errors are usage errors); the Runtime
+    flies that parsed scenario and reads no file of its own."""
+    import service.scenario
+    from service.runtime import Runtime
+
+    loads = []
+    load = service.scenario.load_scenario
+
+    def counted(name, **overrides):
+        loads.append(name)
+        return load(name, **overrides)
+
+    started = []
+
+    async def start(self):
+        started.append(self)
+        raise KeyboardInterrupt       # the operator's Ctrl-C, before anything is opened
+
+    monkeypatch.setattr(service.scenario, "load_scenario", counted)
+    monkeypatch.setattr(Runtime, "start", start)
+    code = main(["serve", "--connect", "udpin://127.0.0.1:1", "--port", "0",
+                 "--record-dir", str(tmp_path), "--scenario", "forest",
+                 "--avoidance", "log-barrier"])
+    assert code == 0 and loads == ["forest"]
+    (runtime,) = started
+    assert runtime.scenario.name == "forest"
+    assert runtime.settings.config.avoidance == "log-barrier"      # the override, parsed once
+    assert runtime.obstacles.count("scenario") == len(runtime.scenario.obstacles) > 0
+
+
+def test_a_runtime_is_not_started_without_the_scenario_its_config_names():
+    from service.runtime import Runtime
+
+    with pytest.raises(ValueError, match="config.scenario 'case2' names a scenario: give the "
+                                         "Runtime it parsed"):
+        Runtime(ServiceConfig(scenario="case2", record=False))

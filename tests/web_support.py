@@ -93,6 +93,7 @@ def run_harness(port: int, options: dict[str, Any]) -> None:
         from service.app import create_app
         from service.config import load_config
         from service.runtime import Runtime
+        from service.startup import configured_scenario
         from sim_sitl_stub import StubConfig, StubFleet, free_udp_base_port
 
         count = int(options.get("count", 4))
@@ -103,7 +104,7 @@ def run_harness(port: int, options: dict[str, Any]) -> None:
             "stub_base_port": base, "record_dir": options.get("record_dir"),
         })  # fmt: skip
         links = tuple(f"udpin://127.0.0.1:{base + i}" for i in range(count))
-        runtime = Runtime(config, links=links)
+        runtime = Runtime(config, scenario=configured_scenario(config), links=links)
         fleet = StubFleet(count, StubConfig(time_scale=config.time_scale), base_port=base)
         loop = asyncio.get_running_loop()
         silenced = asyncio.Event()
