@@ -91,6 +91,6 @@ def test_serve_reads_the_scenario_file_once_and_hands_it_to_the_runtime(tmp_path
 def test_a_runtime_is_not_started_without_the_scenario_its_config_names():
     from service.runtime import Runtime
 
-    with pytest.raises(ValueError, match="config.scenario 'case2' names a scenario: give the "
-                                         "Runtime it parsed"):
+    with pytest.raises(ValueError, match=r"config\.scenario 'case2' names a scenario: give "
+                                         r"the Runtime it parsed"):
         Runtime(ServiceConfig(scenario="case2", record=False))
