@@ -16,6 +16,12 @@ Every row reports the tails first: max, p99, then the median (the loop's deadlin
    loop; the speed-up of each method is baseline median / method median.
 3. A whole ``case2`` closed-loop run per method (wall clock, including metrics); the paper
    reports 22-30 s per run.
+4. Solve tails (issue 12: every tick inside the deadline): whole closed-loop runs as
+   ``formation-gcs simulate`` flies them (warm-up before the first tick, the default time budget)
+   for case2 polyhedral and penalty-linear, forest polyhedral, case1 explicit and case2 log-barrier:
+   median, p95, p99 and max of the wall time per solve, the p99 and max of its CPU time
+   (``time.process_time``; on a loaded machine the wall figures include time spent waiting for a
+   core, the CPU ones do not), the ticks over the budget and the solver failures.
 
 Writes ``mpc.json`` and ``mpc.png`` (three panels like Fig. 7) into ``--out``. Not a test.
 """
@@ -105,6 +111,63 @@ def _with_obstacles(base: Scenario, m: int, seed: int = 0) -> Scenario:
     return dataclasses.replace(base, obstacles=tuple(obstacles))
 
 
+class TailMPC(TimedMPC):
+    """TimedMPC built before flight like the service and simulate do (``warm_up``), with the CPU
+    time of every solve beside its wall time."""
+
+    def __init__(self, scenario: Scenario) -> None:
+        super().__init__(scenario)
+        self.cpu_times: list[float] = []
+
+    def warm_up(self, *args: Any, **kwargs: Any) -> Any:
+        return self.inner.warm_up(*args, **kwargs)
+
+    def solve(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
+              ref_vel: np.ndarray, obstacles: Sequence[Any] = (), warm: Any = None) -> Any:
+        c0 = time.process_time()
+        result = super().solve(x0, u_prev, ref_pos, ref_vel, obstacles, warm=warm)
+        self.cpu_times.append(time.process_time() - c0)
+        return result
+
+
+#: (scenario, method) of the solve-tail runs (issue 12 item 3).
+TAIL_RUNS = (("case2", "polyhedral"), ("case2", "penalty-linear"), ("forest", "polyhedral"),
+             ("case1", "explicit"), ("case2", "log-barrier"))
+
+
+def _load() -> str:
+    try:
+        return " ".join(Path("/proc/loadavg").read_text(encoding="utf-8").split()[:3])
+    except OSError:
+        return "unknown"
+
+
+def tails(runs: Sequence[tuple[str, str]]) -> dict[str, Any]:
+    """Whole closed-loop runs: wall median / p95 / p99 / max and CPU p99 / max per solve."""
+    out: dict[str, Any] = {}
+    for name, method in runs:
+        scenario = load_scenario(name, avoidance=method)
+        load = _load()
+        ctrl = TailMPC(scenario)
+        result = simulate(scenario, controller=ctrl)
+        wall = _stats(ctrl.times, warmup=0)
+        cpu = np.asarray(ctrl.cpu_times) * 1e3
+        budget_ms = 1e3 * scenario.mpc.solve_budget_s
+        entry = {**wall, "cpu_p99_ms": float(np.percentile(cpu, 99)),
+                 "cpu_max_ms": float(cpu.max()), "budget_ms": budget_ms,
+                 "over_budget": int(np.sum(np.asarray(ctrl.times) * 1e3 > budget_ms)),
+                 "failures": ctrl.failures, "completed": result.metrics["completed"],
+                 "collisions": result.metrics["collisions"], "load_before": load,
+                 "load_after": _load()}
+        out[f"{name} {method}"] = entry
+        print(f"  {name:>7} {method:>14}: median {entry['median_ms']:.1f} / p95 "
+              f"{entry['p95_ms']:.1f} / p99 {entry['p99_ms']:.1f} / max {entry['max_ms']:.1f} ms "
+              f"wall, p99 {entry['cpu_p99_ms']:.1f} / max {entry['cpu_max_ms']:.1f} ms CPU; "
+              f"{entry['over_budget']} over the {budget_ms:.0f} ms budget, "
+              f"{entry['failures']} failures (load {load})", flush=True)
+    return out
+
+
 def _stats(times: list[float], warmup: int) -> dict[str, float]:
     """Tails first: a 10 Hz loop lives by its worst tick (deadline 100 ms at 10 Hz)."""
     ms = np.asarray(times[warmup:] or times, dtype=float) * 1e3
@@ -114,7 +177,8 @@ def _stats(times: list[float], warmup: int) -> dict[str, float]:
 
 
 def _tails(e: dict[str, Any]) -> str:
-    return f"max {e['max_ms']:.1f} / p99 {e['p99_ms']:.1f} / median {e['median_ms']:.1f} ms"
+    return (f"max {e['max_ms']:.1f} / p99 {e['p99_ms']:.1f} / p95 {e['p95_ms']:.1f} / median "
+            f"{e['median_ms']:.1f} ms")
 
 
 def _time_ticks(scenario: Scenario, ticks: int, probe_s: float) -> dict[str, Any]:
@@ -388,13 +452,19 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  (--quick: only {', '.join(whole) or 'none'}; the NLP methods take "
               "tens of seconds per run - see the full benchmark)")
     runs = whole_runs(whole)
+    print("\nsolve tails, whole runs with warm-up and the default time budget:", flush=True)
+    tail_runs = [r for r in TAIL_RUNS if r[1] in methods]
+    if args.quick:
+        tail_runs = [r for r in tail_runs if r[0] == "case2" and r[1] != "log-barrier"]
+        print("  (--quick: case2 QP methods only)")
+    tail = tails(tail_runs)
     print()
     print(_table("solve time vs number of drones (Fig. 7a)", sweeps["drones"], "N"))
     print(_table("\nsolve time vs control horizon, K = max(20, C) (Fig. 7b)",
                  sweeps["control_horizon"], "C"))
     print(_table("\nsolve time vs number of obstacles (Fig. 7c)", sweeps["obstacles"], "M"))
     report = {"quick": args.quick, "ticks": ticks, "probe_budget_s": probe_s, "fig7": sweeps,
-              "baseline": base, "case2_runs": runs,
+              "baseline": base, "case2_runs": runs, "tails": tail,
               "elapsed_s": time.perf_counter() - t_start}
     (args.out / "mpc.json").write_text(json.dumps(report, indent=2), encoding="utf-8")
     plot(sweeps, args.out / "mpc.png")

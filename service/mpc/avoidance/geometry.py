@@ -45,6 +45,22 @@ def side_normal(obstacle: Obstacle, x0: np.ndarray) -> np.ndarray:
     return out
 
 
+def linearised_halfspaces(obstacle: Obstacle, points: np.ndarray, times: np.ndarray,
+                          x0s: np.ndarray, inflated: float) -> tuple[np.ndarray, np.ndarray]:
+    """The hard methods' half-spaces n^T p >= h (h without the inflation) for the points (D K, 3)
+    of D drones (drone-major, K steps each, at times (D K,)) whose states now are x0s (D, 6):
+    the closest-point normal (obstacle_halfspaces), except where a point lies within
+    ``inflated`` (R_drone + margin) of the obstacle, where it is the drone's side_normal."""
+    nrm, off = obstacle_halfspaces(obstacle, points, times)
+    inside = predicted_clearance(obstacle, points, times) < inflated
+    if np.any(inside):
+        k = len(points) // len(x0s)
+        side = np.repeat(np.stack([side_normal(obstacle, x) for x in x0s]), k, axis=0)
+        nrm[inside] = side[inside]
+        off[inside] = support(obstacle, side[inside], times[inside])
+    return nrm, off
+
+
 def support(obstacle: Obstacle, normals: np.ndarray, times: np.ndarray) -> np.ndarray:
     """max over the obstacle (predicted at times (P,)) of n^T w for horizontal normals (P, 3)."""
     shift = np.outer(times, obstacle.velocity)

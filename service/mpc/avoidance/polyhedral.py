@@ -23,8 +23,10 @@ are reserved, inactive rows get infinite bounds, and per tick only q, l, u and A
 slots per drone and the pairs of selection.warm_up_pairs before flight, so that the structure does
 not change in flight. A pair outside the reserve is kept apart by a plane through its midpoint, one
 row per drone in free obstacle slots; the problem is rebuilt only when a drone needs more slots
-than reserved (counted in ``builds``). A row keeps its previous normal while the fresh one stays
-within NORMAL_KEEP_DEG (no change of A, so no KKT refactorisation), see solve.
+than reserved (counted in ``builds``). Where a KKT refactorisation is dear
+(KEEP_NORMALS_MIN_REFACTOR_S and up: forest), a row keeps its previous normal while the fresh one
+stays within NORMAL_KEEP_DEG (no change of A, so no refactorisation); cheaper ones are paid every
+tick, since a stale linearisation costs ADMM more than the refactorisation saves (see solve).
 
 Deadline: OSQP stops at ``time_limit``, set each tick to what is left of the tick's deadline (OSQP
 counts the refactorisation of ``update(Ax=)`` in it). A solve stopped by it returns its last
@@ -50,13 +52,7 @@ import scipy.sparse as sp
 from ..layout import Layout
 from ..problem import MethodOutput, Problem, Tick
 from .base import AvoidanceMethod
-from .geometry import (
-    obstacle_halfspaces,
-    pair_normals,
-    predicted_clearance,
-    side_normal,
-    support,
-)
+from .geometry import linearised_halfspaces, pair_normals, support
 from .registry import register
 from .selection import (
     PAIR_HYSTERESIS,
@@ -83,6 +79,11 @@ OSQP_RHO = 0.1
 OSQP_SETTINGS = dict(
     rho=OSQP_RHO, verbose=False, eps_abs=1e-4, eps_rel=1e-4, polishing=False, warm_starting=True,
     max_iter=4000, adaptive_rho=True, check_termination=10,
+    # OSQP 1.x also stops on a relative duality gap by default; against this objective (a
+    # constant of ~2e4 from the absolute positions) it is the last test met, and on the hard
+    # ticks it kept ADMM going for hundreds of iterations after the primal and dual residuals
+    # had met eps (case2: the slowest tick 680 -> 390 iterations, ticks over 300 from 8 to 3).
+    check_dualgap=False,
 )
 #: OSQP status of a solve stopped by the time budget: its last iterate is a candidate plan (the
 #: iteration cap stays a failure).
@@ -93,6 +94,9 @@ POST_SOLVE_S = 0.002
 MIN_TIME_LIMIT_S = 1e-6
 #: A half-space row keeps its previous normal while the fresh one is within this angle of it.
 NORMAL_KEEP_DEG = 20.0
+#: Rows keep their normals (above) only when the expected refactorisation takes at least this
+#: long (s); cheaper ones are always paid (see solve).
+KEEP_NORMALS_MIN_REFACTOR_S = 0.01
 #: A refactorisation is started only with this many times its expected wall time left.
 REFACTOR_HEADROOM = 1.5
 #: The expected refactorisation time is the median wall time of this many recent ones (a median:
@@ -371,14 +375,8 @@ class PolyhedralAvoidance(AvoidanceMethod):
                 pts = guess[1:, di, :3].transpose(1, 0, 2).reshape(-1, 3)
                 tt = np.tile(times, len(di))
                 ob = tick.obstacles[o]
-                nrm, off = obstacle_halfspaces(ob, pts, tt)
                 # Linearisation points inside the inflated obstacle: pass on the near side.
-                inside = predicted_clearance(ob, pts, tt) < ap.r_drone + ap.margin
-                if np.any(inside):
-                    sides = np.stack([side_normal(ob, tick.x0[i]) for i in di])
-                    side = np.repeat(sides, k, axis=0)
-                    nrm[inside] = side[inside]
-                    off[inside] = support(ob, side[inside], tt[inside])
+                nrm, off = linearised_halfspaces(ob, pts, tt, tick.x0[di], ap.r_drone + ap.margin)
                 old = oblock[di, sl, :, :3].reshape(-1, 3)
                 valid, close = _kept_normals(old, nrm, horizontal=True)
                 close = close and bool(np.all(self._obs_written[di, sl]))
@@ -421,6 +419,14 @@ class PolyhedralAvoidance(AvoidanceMethod):
                                          pnrm.reshape(-1, 3), horizontal=False)
             close = close and bool(np.all(self._pair_written[act]))
             usable, keep = usable and valid, keep and close
+        # Kept normals are a linearisation about an older point: valid, but the longer they are
+        # kept the further the QP's optimum moves from the warm start (and the nearer the rows
+        # come to conflicting with the trust box and the dynamics), which costs ADMM hundreds
+        # of iterations when the normals finally refresh (case2: ticks of 500-4000 iterations,
+        # the whole solve-time tail). Worth it only where a refactorisation is dear (forest
+        # N = 16: 15-45 ms); below KEEP_NORMALS_MIN_REFACTOR_S the rows always take fresh ones.
+        if keep and self.refactor_s() < KEEP_NORMALS_MIN_REFACTOR_S:
+            keep = False
         # New normals mean a refactorisation, which runs to its end whatever the time limit:
         # without the time for it, keep last tick's normals (valid, only more conservative) or,
         # where there are none yet, start nothing.

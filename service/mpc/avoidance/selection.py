@@ -21,7 +21,7 @@ import math
 import numpy as np
 
 from ..problem import Problem, Tick
-from .geometry import predicted_clearance
+from .geometry import linearised_halfspaces, predicted_clearance
 
 ROOT3 = math.sqrt(3.0)
 #: Extra distance (m) on the selection thresholds when a (re)build picks the reserved pair set,
@@ -38,6 +38,18 @@ def trust_radii(problem: Problem, extra: np.ndarray | None = None) -> np.ndarray
     return np.asarray(np.minimum(cfg.limits.a_max * times[:, None] ** 2, cap[None, :]))
 
 
+def confined_drones(tick: Tick, combos: list[tuple[int, int]],
+                    pairs: tuple[tuple[int, int], ...]) -> np.ndarray:
+    """(N,) bool: the drones with a reachable pair or obstacle left out of the problem (they get
+    the trust box)."""
+    confined = np.zeros(tick.x0.shape[0], dtype=bool)
+    for i, j in set(tick.pairs) - set(pairs):
+        confined[i] = confined[j] = True
+    for i, _ in set(tick.obstacle_pairs) - set(combos):
+        confined[i] = True
+    return confined
+
+
 def trust_bounds(problem: Problem, tick: Tick, rho: np.ndarray,
                  combos: list[tuple[int, int]],
                  pairs: tuple[tuple[int, int], ...]) -> tuple[np.ndarray, np.ndarray]:
@@ -45,11 +57,7 @@ def trust_bounds(problem: Problem, tick: Tick, rho: np.ndarray,
     drones that have an omitted pair or obstacle."""
     lay = problem.layout
     lo, hi = lay.variable_bounds(problem.config.limits)
-    confined = np.zeros(lay.n, dtype=bool)
-    for i, j in set(tick.pairs) - set(pairs):
-        confined[i] = confined[j] = True
-    for i, _ in set(tick.obstacle_pairs) - set(combos):
-        confined[i] = True
+    confined = confined_drones(tick, combos, pairs)
     if not np.any(confined):
         return lo, hi
     pos = lay.pos_idx()[1:, confined]
@@ -172,17 +180,40 @@ def select(problem: Problem, tick: Tick) -> tuple[
     n = problem.layout.n
     rho = trust_radii(problem)
     combos = close_obstacles(problem, tick, rho)
+    extra = np.zeros(n)
+    need = np.zeros_like(rho)  # (K, N)
     if combos:
         k = rho.shape[0]
         times = problem.config.dt * np.arange(1, k + 1)
-        extra = np.zeros(n)
+        inflated = ap.r_drone + ap.margin
         for i, o in combos:
-            cl = predicted_clearance(tick.obstacles[o], tick.guess_x[1:, i, :3], times)
-            short = ap.r_drone + ap.margin + ap.trust_region - float(np.min(cl))
+            ob = tick.obstacles[o]
+            pts = tick.guess_x[1:, i, :3]
+            cl = predicted_clearance(ob, pts, times)
+            short = inflated + ap.trust_region - float(np.min(cl))
             extra[i] = max(extra[i], short)
+            nrm, off = linearised_halfspaces(ob, pts, times, tick.x0[i:i + 1], inflated)
+            need[:, i] = np.maximum(need[:, i],
+                                    off + inflated - np.einsum("sa,sa->s", nrm, pts))
         if np.any(extra > 0):
             rho = trust_radii(problem, np.maximum(extra, 0.0))
             combos = close_obstacles(problem, tick, rho)
     pairs = close_pairs(problem, tick, rho)
+    # A row's half-space may ask for a larger move than the clearance says: where the warm start
+    # is inside the inflated obstacle the normal is the drone's side of it (geometry.side_normal),
+    # and a crossing obstacle pushes that plane along with it. A confined drone whose trust box
+    # is narrower than that move makes the QP infeasible (the slack takes it, the plan is a
+    # failure, and ADMM crawls for hundreds of iterations on that tick and the next: case2's
+    # slowest ticks): at the steps where it is, its box grows to the move plus the margin (no
+    # further than a_max t^2, which bounds every plan anyway), and the selection is made again
+    # with it. Only confined drones: a larger radius elsewhere would only select more
+    # (conservative) rows.
+    confined = confined_drones(tick, combos, pairs)
+    short_of = confined[None, :] & (need > rho)
+    if np.any(short_of):
+        cap = trust_radii(problem, np.full(n, math.inf))
+        rho = np.where(short_of, np.minimum(cap, need + ap.margin), rho)
+        combos = close_obstacles(problem, tick, rho)
+        pairs = close_pairs(problem, tick, rho)
     lbx, ubx = trust_bounds(problem, tick, rho, combos, pairs)
     return rho, combos, pairs, lbx, ubx
