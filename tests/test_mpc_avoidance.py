@@ -242,3 +242,41 @@ def test_closest_approach_is_the_smallest_clearance_along_each_velocity_ray():
         assert got[i] == pytest.approx(float(np.min(clearance(pillar, ray))), abs=2e-3)
     assert got[2] == pytest.approx(2.0)  # moving away: the distance now
     assert got[3] == pytest.approx(np.hypot(5.0, 2.0) - 1.0)  # at rest relative to it
+
+
+def test_a_confined_drones_trust_box_holds_the_move_its_half_space_asks_for():
+    """A warm start through the far side of a pillar gets the half-space of the drone's own side
+    (side_normal), which asks for a larger move than the clearance says; the trust box of a drone
+    that has a pair left out of the problem must hold that move, else the QP is infeasible (its
+    slack takes it and the tick fails, after hundreds of ADMM iterations)."""
+    from service.mpc.avoidance.geometry import linearised_halfspaces
+    from service.mpc.avoidance.selection import select
+    from service.mpc.problem import Tick
+
+    cfg = MPCConfig()
+    mpc = FormationMPC(cfg, FormationSpec(offsets=np.array([[0.0, 0.0, 0.0], [0.0, 30.0, 0.0]])))
+    prob, k, ap = mpc.problem, cfg.horizon, cfg.avoidance_params
+    x0 = np.array([[0.0, 0.3, -5.0, 3.0, 0.0, 0.0], [0.0, 30.0, -5.0, 3.0, 0.0, 0.0]])
+    guess_u = np.zeros((cfg.control_horizon, 2, 3))
+    guess_u[:, 0, 1] = -0.6  # the old plan veers to the pillar's far (-y) side
+    pillar = Cylinder("pillar", (5.0, 0.0), 0.5)
+    tick = Tick(x0=x0, u_prev=np.zeros((2, 3)), xd=np.zeros((k + 1, 2, 6)),
+                drel=np.zeros((k + 1, 0, 3)), obstacles=(pillar,), obstacle_pairs=((0, 0),),
+                pairs=((0, 1),), guess_u=guess_u, guess_x=prob.plan_states(x0, guess_u),
+                warm_from_solution=True)
+    rho, combos, pairs, _, ubx = select(prob, tick)
+    assert combos == [(0, 0)] and pairs == ()  # drone 0 is confined (its pair is left out)
+    times = cfg.dt * np.arange(1, k + 1)
+    pts = tick.guess_x[1:, 0, :3]
+    inflated = ap.r_drone + ap.margin
+    nrm, off = linearised_halfspaces(pillar, pts, times, x0[:1], inflated)
+    need = off + inflated - np.einsum("sa,sa->s", nrm, pts)
+    assert np.max(need) > 1.5  # more than the clearance-based growth gives here
+    reach = cfg.limits.a_max * times ** 2
+    assert np.all(rho[:, 0] >= np.minimum(reach, need) - 1e-9)
+    # The box itself admits a point on the half-space at every step.
+    y = prob.layout.pos_idx()[1:, 0, 1]
+    bound = off + inflated
+    assert np.all((nrm[:, 1] <= 0.0) | (ubx[y] * nrm[:, 1] >= bound - 1e-9)
+                  | (need > reach))
+

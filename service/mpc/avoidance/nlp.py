@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -48,6 +49,13 @@ EPS = 1e-9
 NLP_SHARE = 0.7
 #: Least time (s) left for that QP to be worth starting.
 MIN_QP_S = 0.005
+#: IPOPT is started only when its share of the time left holds this many expected iterations
+#: (see iteration_s), the expectation being the median of the last ITERATION_WINDOW solves' time
+#: per iteration, shrunk by ITERATION_DECAY for every tick that skipped IPOPT for want of time
+#: (so that a slow spell that has passed is measured again).
+ITERATION_HEADROOM = 1.5
+ITERATION_WINDOW = 8
+ITERATION_DECAY = 0.8
 #: A cut-short iterate is used if it keeps R_drone + this fraction of the margin (the
 #: controller's own check of truncated plans, controller.TRUNCATED_MARGIN_FRACTION).
 TRUNCATED_MARGIN_FRACTION = 0.5
@@ -188,6 +196,14 @@ class NLPAvoidance(AvoidanceMethod):
         #: of a rebuild (an IPOPT build takes 0.1-1 s).
         self._prepared = False
         self._qp: AvoidanceMethod | None = None
+        #: Wall time (s) per IPOPT iteration of the recent solves (the first iteration, with
+        #: IPOPT's initialisation, is the one that must fit: see solve).
+        self._iterations_s: deque[float] = deque(maxlen=ITERATION_WINDOW)
+
+    def iteration_s(self) -> float:
+        """Expected wall time (s) of one IPOPT iteration: the median of the recent solves' (0
+        before the first), shrunk while IPOPT is skipped for want of time."""
+        return float(np.median(self._iterations_s)) if self._iterations_s else 0.0
 
     def build_count(self) -> int:
         return self.builds + (self._qp.build_count() if self._qp is not None else 0)
@@ -381,9 +397,24 @@ class NLPAvoidance(AvoidanceMethod):
                        "left of the budget); the initial guess is its iterate", iterations=0,
                 build_time_s=build, n_obstacle_terms=len(combos), n_pair_terms=len(pairs),
                 truncated=True)
+        iteration_s = self.iteration_s()
+        if math.isfinite(deadline) and NLP_SHARE * (deadline - now) < ITERATION_HEADROOM \
+                * iteration_s and deadline - now >= MIN_QP_S:
+            # IPOPT checks its stop only between iterations: one that does not fit in its share
+            # would run past the deadline (case2 log-barrier: 40-60 ms for a single iteration
+            # on a loaded machine, budget 50 ms). The QP plan in the time there is instead.
+            self._iterations_s.append(self._iterations_s[-1] * ITERATION_DECAY)
+            out = self._fallback_qp().solve(tick)
+            out.status = (f"{out.status} (polyhedral QP plan: IPOPT not started, "
+                          f"{1e3 * (deadline - now):.1f} ms left and an iteration takes "
+                          f"{1e3 * iteration_s:.1f} ms)")
+            out.build_time_s += build
+            return out
         self._stop.deadline = now + NLP_SHARE * (deadline - now) if math.isfinite(deadline) \
             else math.inf
         sol: dict[str, ca.DM] = self._solver(**args)
+        self._iterations_s.append((time.perf_counter() - now)
+                                  / max(1, int(self._solver.stats().get("iter_count", 0))))
         stats = self._solver.stats()
         status = str(stats.get("return_status", "unknown"))
         truncated = status in CUT_SHORT
