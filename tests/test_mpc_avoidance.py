@@ -280,3 +280,26 @@ def test_a_confined_drones_trust_box_holds_the_move_its_half_space_asks_for():
     assert np.all((nrm[:, 1] <= 0.0) | (ubx[y] * nrm[:, 1] >= bound - 1e-9)
                   | (need > reach))
 
+
+
+def test_an_nlp_without_the_time_for_an_iteration_flies_the_qp_plan():
+    """IPOPT checks its stop only between iterations: when its share of the time left does not
+    hold the iterations it is expected to take, it is not started and the polyhedral QP's plan
+    is solved instead, a checked plan like any other."""
+    from service.mpc.avoidance.explicit import ExplicitAvoidance
+
+    class SlowIpopt(ExplicitAvoidance):
+        def iteration_s(self):
+            return 1e3
+
+    mpc = FormationMPC(MPCConfig(avoidance="explicit"), FormationSpec(offsets=np.zeros((1, 3))))
+    mpc.method = SlowIpopt(mpc.problem)
+    out = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=60.0)
+    assert "IPOPT not started" in out.status and "polyhedral QP plan" in out.status
+    assert np.all(np.isfinite(out.u)) and np.all(np.isfinite(out.x))
+    assert out.success, out.status
+    assert out.min_clearance_m > 0.0
+    # With the time for it, IPOPT runs.
+    mpc.method = ExplicitAvoidance(mpc.problem)
+    ran = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=60.0)
+    assert ran.status.startswith("ipopt"), ran.status

@@ -403,7 +403,7 @@ class NLPAvoidance(AvoidanceMethod):
             # IPOPT checks its stop only between iterations: one that does not fit in its share
             # would run past the deadline (case2 log-barrier: 40-60 ms for a single iteration
             # on a loaded machine, budget 50 ms). The QP plan in the time there is instead.
-            self._iterations_s.append(self._iterations_s[-1] * ITERATION_DECAY)
+            self._iterations_s.append(iteration_s * ITERATION_DECAY)
             out = self._fallback_qp().solve(tick)
             out.status = (f"{out.status} (polyhedral QP plan: IPOPT not started, "
                           f"{1e3 * (deadline - now):.1f} ms left and an iteration takes "
