@@ -126,7 +126,10 @@ def test_failure_without_any_plan_brakes_at_once(short_case2) -> None:
     np.testing.assert_allclose(result.states[-1, :, 3:], 0.0, atol=1e-9)
 
 
-def test_closed_loop_result_shapes_and_sensing(short_case2) -> None:
+def test_closed_loop_result_shapes_and_sensing() -> None:
+    # No wall-clock budget: on a loaded machine a budgeted tick can be cut short, and this test
+    # is about shapes and sensing, not speed.
+    short_case2 = load_scenario("case2", duration_s=4.0, time_budget_s=float("inf"))
     result = simulate(short_case2)
     t = len(result.times) - 1
     n, k = short_case2.n_drones, short_case2.mpc.horizon
