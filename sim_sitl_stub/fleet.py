@@ -168,6 +168,18 @@ class StubFleet:
         await self.stop()
 
 
+#: Where ``free_udp_base_port`` gets its ports when set (``use_port_source``): the test suite's
+#: allocator, which keeps parallel test workers out of each other's ports.
+_port_source: Callable[[int, str], int] | None = None
+
+
+def use_port_source(source: Callable[[int, str], int] | None) -> None:
+    """``free_udp_base_port(count, host)`` returns ``source(count, host)`` from now on (None: its
+    own probe of the ephemeral range again)."""
+    global _port_source
+    _port_source = source
+
+
 def free_udp_base_port(count: int, host: str = "127.0.0.1", attempts: int = 200) -> int:
     """A base port with ``count`` consecutive UDP ports free on ``host`` (checked by binding).
 
@@ -175,6 +187,8 @@ def free_udp_base_port(count: int, host: str = "127.0.0.1", attempts: int = 200)
     """
     if count < 1:
         raise StubConfigError(f"free_udp_base_port: count={count} must be >= 1")
+    if _port_source is not None:
+        return _port_source(count, host)
     for _ in range(attempts):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
             probe.bind((host, 0))

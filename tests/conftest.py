@@ -4,7 +4,6 @@ import asyncio
 import contextlib
 import faulthandler
 import os
-import socket
 import sys
 import tempfile
 import threading
@@ -18,11 +17,19 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 
 
+# Every port a test picks comes from tests/ports.py (this worker's block, below the ephemeral
+# range), the stub's free_udp_base_port included: probing port 0 raced across xdist workers.
+import ports
+from ports import free_port
+
+from sim_sitl_stub import fleet as _stub_fleet
+
+_stub_fleet.use_port_source(ports.free_udp_base_port)
+
+
 def free_udp_port() -> int:
-    """A UDP port on loopback that nothing was bound to a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A loopback port (UDP and TCP free) that no other test of this run is handed."""
+    return free_port()
 
 
 async def until(pred, timeout_s: float = 3.0, what: str = "condition",

@@ -8,6 +8,7 @@ from importlib import resources
 from pathlib import Path
 
 import pytest
+from ports import free_port
 
 from service.cli import COMMANDS, build_parser, main
 from service.simulation import METRIC_KEYS
@@ -158,9 +159,7 @@ def test_version(capsys) -> None:
 
 
 def _free_tcp_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    return free_port()
 
 
 def test_terminal_progress_updates_one_line_and_clears_it() -> None:
@@ -222,9 +221,7 @@ def test_sigterm_stops_serve_and_its_stub_vehicles(tmp_path) -> None:
     from sim_sitl_stub import free_udp_base_port
 
     base = free_udp_base_port(1)
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        http_port = probe.getsockname()[1]
+    http_port = free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "service.cli", "serve", "--stub", "1", "--port", str(http_port),
          "--stub-base-port", str(base), "--record-dir", str(tmp_path)],

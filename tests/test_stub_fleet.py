@@ -26,6 +26,21 @@ def test_free_udp_base_port_gives_bindable_consecutive_ports() -> None:
         free_udp_base_port(0)
 
 
+def test_free_udp_base_port_asks_the_port_source_when_one_is_set() -> None:
+    from sim_sitl_stub import fleet
+
+    installed = fleet._port_source          # the test suite's allocator (conftest.py)
+    asked: list[tuple[int, str]] = []
+    fleet.use_port_source(lambda count, host: asked.append((count, host)) or 23_456)
+    try:
+        assert free_udp_base_port(3) == 23_456 and asked == [(3, "127.0.0.1")]
+        fleet.use_port_source(None)         # its own probe of the ephemeral range
+        base = free_udp_base_port(2)
+        assert asked == [(3, "127.0.0.1")] and 1024 <= base <= 65534
+    finally:
+        fleet.use_port_source(installed)
+
+
 @pytest.mark.parametrize(
     ("kwargs", "field"),
     [

@@ -15,7 +15,6 @@ import contextlib
 import os
 import secrets
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -25,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 import httpx
+import ports
 
 REPO = Path(__file__).resolve().parents[1]
 WEB_DIR = REPO / "web"
@@ -42,10 +42,8 @@ SCREENSHOTS = REPO / "artifacts" / "screenshots"
 
 
 def free_port() -> int:
-    """An ephemeral TCP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    """A TCP (and UDP) port on 127.0.0.1 from this test worker's block (tests/ports.py)."""
+    return ports.free_port()
 
 
 # ---- the real app on a fake service ---------------------------------------------------------
@@ -93,10 +91,10 @@ def run_harness(port: int, options: dict[str, Any]) -> None:
         from service.app import create_app
         from service.config import load_config
         from service.runtime import Runtime
-        from sim_sitl_stub import StubConfig, StubFleet, free_udp_base_port
+        from sim_sitl_stub import StubConfig, StubFleet
 
         count = int(options.get("count", 4))
-        base = free_udp_base_port(count)
+        base = int(options["stub_base_port"])   # picked by the test process: see start_harness
         config = load_config(None, {
             "port": port, "scenario": options.get("scenario", "case2"),
             "time_scale": float(options.get("time_scale", 3.0)), "stub": count,
@@ -200,7 +198,9 @@ def start_harness(log_dir: Path, **options: Any) -> Served:
     `silence_last_vehicle(served)` then cuts the last one off."""
     port = free_port()
     count = int(options.get("count", 4))
-    options = {**options, "record_dir": str(options.get("record_dir") or log_dir / "recordings")}
+    # The stub ports too come from this worker's allocator: the subprocess has none of its own.
+    options = {**options, "record_dir": str(options.get("record_dir") or log_dir / "recordings"),
+               "stub_base_port": ports.free_ports(count)}
     code = (
         f"import sys; sys.path.insert(0, {str(Path(__file__).parent)!r}); import web_support; "
         f"web_support.run_harness({port}, {options!r})"
