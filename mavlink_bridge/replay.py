@@ -164,8 +164,12 @@ class ReplayTransport(TaskTransport):
 
     async def _wait_change(self, wait_s: float | None) -> None:
         self._changed.clear()
+        # asyncio.timeout, not wait_for: Python 3.11's wait_for returns the inner result and
+        # drops a cancel that lands with it (a seek/pause just before close()), and the player
+        # would then run on while close() awaited it.
         with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(self._changed.wait(), wait_s)
+            async with asyncio.timeout(wait_s):
+                await self._changed.wait()
 
     def send(self, data: bytes, addr: Address | None) -> bool:
         self.dropped_writes += 1

@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import abc
 import asyncio
-import contextlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Self, TypeVar
 
 from .errors import LinkError
+from .tasks import cancel_and_wait
 from .types import Address
 from .url import LinkURL
 
@@ -85,9 +85,9 @@ class TaskTransport(Transport):
     async def close(self) -> None:
         task, self._task = self._task, None
         if task is not None:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            await cancel_and_wait([task])     # cancelled again if a cancel is swallowed (tasks.py)
+            if not task.cancelled() and (exc := task.exception()) is not None:
+                raise exc                     # it had failed: say so, as awaiting it would
         self.connected = False
 
 

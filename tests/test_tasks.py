@@ -3,6 +3,8 @@ and all cancelled and awaited by close(), even when a cancel is swallowed on the
 
 import asyncio
 
+import pytest
+
 from mavlink_bridge.tasks import TaskSupervisor, cancel_and_wait
 
 
@@ -89,3 +91,72 @@ async def test_none_entries_and_failed_tasks_are_fine():
     sleeper = asyncio.create_task(asyncio.sleep(3600))
     await cancel_and_wait([None, failed, sleeper])
     assert failed.done() and sleeper.cancelled()
+
+
+async def _cancel_as_it_is_woken(waiting: asyncio.Task, wake) -> None:
+    """``wake()`` (the result lands) and ``waiting.cancel()`` in one loop iteration: the
+    collision Python 3.11's wait_for resolves by returning the result and dropping the cancel."""
+    for _ in range(5):
+        await asyncio.sleep(0)          # the task is parked on its wait
+    wake()
+    waiting.cancel()
+    await asyncio.wait([waiting], timeout=5.0)
+
+
+async def test_asyncio_timeout_keeps_a_cancel_that_lands_with_the_result():
+    """The shape the bridge uses instead of wait_for (Python >= 3.11, pyproject's minimum)."""
+    event = asyncio.Event()
+
+    async def waits() -> None:
+        async with asyncio.timeout(60):
+            await event.wait()
+
+    task = asyncio.create_task(waits())
+    await _cancel_as_it_is_woken(task, event.set)
+    assert task.cancelled()
+
+
+async def test_the_replay_player_wait_ends_on_a_cancel_that_lands_with_a_change():
+    """mavlink_bridge/replay.py: a seek/pause (the change event set) just before close()."""
+    from mavlink_bridge.replay import ReplayTransport
+    from mavlink_bridge.url import parse_link_url
+
+    player = ReplayTransport(parse_link_url("replay:///tmp/none.tlog"))
+    for wait_s in (None, 60.0):
+        task = asyncio.create_task(player._wait_change(wait_s))
+        await _cancel_as_it_is_woken(task, player._changed.set)
+        assert task.cancelled(), wait_s
+
+
+async def test_a_task_transport_closes_even_when_its_task_swallows_one_cancel():
+    from mavlink_bridge.replay import ReplayTransport
+    from mavlink_bridge.url import parse_link_url
+
+    swallowed = []
+
+    async def stubborn() -> None:
+        try:
+            await asyncio.Event().wait()
+        except asyncio.CancelledError:
+            swallowed.append(1)     # as wait_for did on 3.11: carry on
+        await asyncio.Event().wait()
+
+    transport = ReplayTransport(parse_link_url("replay:///tmp/none.tlog"))
+    transport._task = asyncio.create_task(stubborn())
+    await asyncio.sleep(0)
+    await asyncio.wait_for(transport.close(), 10.0)
+    assert swallowed == [1] and transport._task is None and not transport.connected
+
+
+async def test_a_task_transport_close_reports_that_its_task_had_failed():
+    from mavlink_bridge.replay import ReplayTransport
+    from mavlink_bridge.url import parse_link_url
+
+    async def fails() -> None:
+        raise OSError("serial port unplugged")
+
+    transport = ReplayTransport(parse_link_url("replay:///tmp/none.tlog"))
+    transport._task = asyncio.create_task(fails())
+    await asyncio.sleep(0)
+    with pytest.raises(OSError, match="unplugged"):
+        await transport.close()
