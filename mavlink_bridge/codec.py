@@ -15,7 +15,6 @@ import os
 os.environ.setdefault("MAVLINK20", "1")
 
 import struct
-import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from operator import itemgetter
@@ -23,6 +22,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 from pymavlink.dialects.v20 import ardupilotmega as _dialect
 
+from .signature import SignatureCheck, Verdict, signing_timestamp
 from .types import Message
 
 if TYPE_CHECKING:
@@ -55,8 +55,6 @@ HEADER_V2 = 10
 HEADER_V1 = 6
 SIGNATURE_LEN = 13
 MAX_FRAME = HEADER_V2 + 255 + 2 + SIGNATURE_LEN
-# Signing timestamps count 10 µs units since 2015-01-01 00:00 UTC (MAVLink 2 signing spec).
-_SIGNING_EPOCH = 1420070400.0
 
 CRC_EXTRA: dict[int, int] = {mid: cls.crc_extra for mid, cls in mavlink.mavlink_map.items()}
 MSG_ID: dict[str, int] = {cls.msgname: mid for mid, cls in mavlink.mavlink_map.items()}
@@ -97,11 +95,6 @@ def _fast_entry(cls: _MessageClass) -> _FastEntry | None:
 _FAST = {mid: e for mid, cls in mavlink.mavlink_map.items() if (e := _fast_entry(cls)) is not None}
 
 
-def signing_timestamp(t_unix: float | None = None) -> int:
-    """MAVLink 2 signing timestamp (10 µs units since 2015-01-01) of ``t_unix`` (default now)."""
-    return int(((time.time() if t_unix is None else t_unix) - _SIGNING_EPOCH) * 100_000)
-
-
 def _check_key(key: bytes) -> bytes:
     if not isinstance(key, bytes | bytearray) or len(key) != 32:
         raise ValueError(f"signing_key must be 32 bytes, got {type(key).__name__} of length "
@@ -130,26 +123,29 @@ class FrameParser:
     """Splits a byte stream (or datagrams) into checked MAVLink frames.
 
     ``wanted`` limits decoding to those message ids (others are still checked, counted and passed
-    on raw with ``msg=None``); ``None`` decodes everything. With a ``signing_key`` every frame is
-    decoded, because pymavlink's decoder is what verifies signatures.
+    on raw with ``msg=None``); ``None`` decodes everything. With a ``signing_key`` (or a link's
+    shared ``signature`` state) only correctly signed frames with a fresh timestamp pass
+    (:mod:`.signature`; pymavlink's own check is not used: a forged frame could lock a stream
+    out). ``on_stale`` is told of a correctly signed frame whose timestamp was refused (the
+    sender's clock is behind: it may catch up from the bridge's own signed frames).
     """
 
     def __init__(self, on_frame: FrameHandler, *, on_error: ErrorHandler | None = None,
-                 wanted: Collection[int] | None = None, signing_key: bytes | None = None) -> None:
+                 wanted: Collection[int] | None = None, signing_key: bytes | None = None,
+                 signature: SignatureCheck | None = None,
+                 on_stale: Callable[[Verdict, float], None] | None = None) -> None:
         self._on_frame = on_frame
         self._on_error = on_error
+        self._on_stale = on_stale
         self._wanted = frozenset(wanted) if wanted is not None else None
         self._buf = bytearray()
         self.counters = ParserCounters()
         self._mav = mavlink.MAVLink(None)
         self._mav.robust_parsing = False
-        if signing_key is not None:
-            self._mav.signing.secret_key = _check_key(signing_key)
-            # Accept new streams only if signed within the last minute (replay protection).
-            self._mav.signing.timestamp = signing_timestamp()
-            self._mav.signing.allow_unsigned_callback = None
-            self._wanted = None
-        self.signing = signing_key is not None
+        if signature is None and signing_key is not None:
+            signature = SignatureCheck(_check_key(signing_key))
+        self._signature = signature
+        self.signing = signature is not None
 
     @property
     def buffered(self) -> int:
@@ -254,8 +250,10 @@ class FrameParser:
                 continue
             frame = bytes(buf[i:i + flen])
             i += flen
+            if self._signature is not None and not self._signed_ok(frame, msgid, sysid, compid):
+                continue
             msg: Message | None = None
-            fast = None if self.signing else _FAST.get(msgid)
+            fast = _FAST.get(msgid)
             if fast is not None and (wanted is None or msgid in wanted):
                 cls, unpacker, getter, size = fast
                 payload = frame[hdr:hdr + plen]
@@ -273,22 +271,15 @@ class FrameParser:
                 try:
                     msg = self._mav.decode(bytearray(frame))
                 except mavlink.MAVError as exc:
-                    text = str(exc)
-                    if "signature" in text:
-                        c.signature_rejected += 1
-                        if incompat & 1:
-                            c.bad_signature += 1
-                        else:
-                            c.unsigned += 1
-                        c.bytes_skipped += flen
-                        self._error("signature_rejected",
-                                    f"message id {msgid} from {sysid}/{compid}: "
-                                    f"{'unsigned' if not incompat & 1 else 'bad signature'}")
-                    else:
-                        c.parse_errors += 1
-                        c.bytes_skipped += flen
-                        self._error("parse_errors", f"message id {msgid}: {text}")
+                    c.parse_errors += 1
+                    c.bytes_skipped += flen
+                    self._error("parse_errors", f"message id {msgid}: {exc}")
                     continue
+            if msg is not None and self._signature is not None:
+                # What pymavlink's decoder records after its own check (not used: see above).
+                signed: Any = msg
+                signed._signed = True
+                signed._link_id = frame[-13]
             c.frames_ok += 1
             c.bytes_ok += flen
             c.by_msgid[msgid] = c.by_msgid.get(msgid, 0) + 1
@@ -299,6 +290,28 @@ class FrameParser:
         elif self._buf:
             self._buf = bytearray()
         return found
+
+    def _signed_ok(self, frame: bytes, msgid: int, sysid: int, compid: int) -> bool:
+        """Whether ``frame`` passes the link's signature check; counts and reports it if not."""
+        assert self._signature is not None
+        verdict = self._signature.check(frame, sysid, compid)
+        if verdict is Verdict.ACCEPTED:
+            return True
+        c = self.counters
+        c.signature_rejected += 1
+        c.bytes_skipped += len(frame)
+        detail = verdict.value
+        if verdict is Verdict.UNSIGNED:
+            c.unsigned += 1
+        else:
+            c.bad_signature += 1
+        if verdict in (Verdict.REPLAYED, Verdict.BEHIND):
+            behind_s = self._signature.behind_s(self._signature.last_timestamp)
+            detail = f"{detail}: timestamp {behind_s:.1f} s behind the link's"
+            if self._on_stale is not None:
+                self._on_stale(verdict, behind_s)
+        self._error("signature_rejected", f"message id {msgid} from {sysid}/{compid}: {detail}")
+        return False
 
     def _resync(self, buf: bytes | bytearray, i: int, flen: int) -> int:
         """After a rejected frame at ``i``: continue at the next start byte inside it (the one at
@@ -323,6 +336,7 @@ class Encoder:
 
     def __init__(self, system_id: int, component_id: int, *, signing_key: bytes | None = None,
                  link_id: int = 0) -> None:
+        self._floor = 0
         if not (1 <= system_id <= 255 and 0 <= component_id <= 255):
             raise ValueError(f"bad source ids {system_id}/{component_id}")
         self._mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
@@ -337,12 +351,18 @@ class Encoder:
     def signing(self) -> bool:
         return bool(self._mav.signing.sign_outgoing)
 
+    def follow(self, timestamp: int) -> None:
+        """Sign what is sent from now on with timestamps after ``timestamp``."""
+        self._floor = max(self._floor, timestamp + 1)
+
     def encode(self, msg: Message) -> bytes:
         """Frame ``msg`` (MAVLink 2) with the next sequence number; returns the raw bytes."""
         mav = self._mav
         if mav.signing.sign_outgoing:
-            # Keep the signing clock at least at wall time so a restarted GCS is not "in the past".
-            mav.signing.timestamp = max(mav.signing.timestamp, signing_timestamp())
+            # Keep the signing clock at least at wall time so a restarted GCS is not "in the past",
+            # and after the newest good frame received (the spec's rule: a vehicle whose clock is
+            # ahead of ours still accepts us, one behind takes ours and catches up).
+            mav.signing.timestamp = max(mav.signing.timestamp, signing_timestamp(), self._floor)
         raw = msg.pack(mav)
         mav.seq = (mav.seq + 1) & 0xFF
         return raw

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 # Each transport module registers its link kinds when imported (transport.register_transport).
 from . import replay, serial_port, tcp, udp  # noqa: F401
 from .codec import ERROR_KINDS, Encoder, FrameParser, ParserCounters
+from .signature import SignatureCheck, Verdict
 from .transport import Transport, TransportOptions, open_transport
 from .types import Address, Message
 from .url import LinkURL
@@ -73,6 +74,12 @@ class Link:
         self._on_gap_cb = on_gap
         self._wanted = wanted
         self._signing_key = signing_key
+        # One signing state per link, shared by its peers' parsers: a frame replayed from another
+        # address is as old as from the vehicle's own (see mavlink_bridge.signature).
+        self._signature = SignatureCheck(signing_key) if signing_key is not None else None
+        # Senders of correctly signed frames whose timestamps were refused (a clock behind the
+        # link's): they are sent the bridge's signed heartbeat too, to catch up from it.
+        self._catching_up: dict[Address, None] = {}
         self._parsers: dict[Address, FrameParser] = {}
         self._retired = ParserCounters()
         self._last_seq: dict[tuple[Address, int, int], int] = {}
@@ -106,7 +113,8 @@ class Link:
                 self._valid_peers.pop(old_addr, None)
             p = FrameParser(functools.partial(self._frame, addr),
                             on_error=self._error, wanted=self._wanted,
-                            signing_key=self._signing_key)
+                            signature=self._signature,
+                            on_stale=functools.partial(self._stale, addr))
             self._parsers[addr] = p
         return p
 
@@ -131,6 +139,7 @@ class Link:
         self._parsers.clear()
         self._last_seq.clear()
         self._valid_peers.clear()
+        self._catching_up.clear()
 
     def _frame(self, addr: Address, msgid: int, sysid: int, compid: int, seq: int, raw: bytes,
                msg: Message | None) -> None:
@@ -148,7 +157,23 @@ class Link:
         self._last_seq[key] = seq
         if addr not in self._valid_peers:
             self._valid_peers[addr] = None
+            self._catching_up.pop(addr, None)
         self._on_frame_cb(self, addr, msgid, sysid, compid, raw, msg)
+
+    def _stale(self, addr: Address, verdict: Verdict, behind_s: float) -> None:
+        if addr in self._valid_peers or addr in self._catching_up:
+            return
+        if len(self._catching_up) >= MAX_PEERS:
+            self._catching_up.pop(next(iter(self._catching_up)))
+        self._catching_up[addr] = None
+        if "stale" in self._logged:
+            return
+        self._logged.add("stale")
+        log.warning("%s: correctly signed frames from %s are refused (%s, timestamp %.1f s behind "
+                    "the link's): sending it the bridge's signed heartbeat, from which a vehicle "
+                    "following the MAVLink signing spec takes the newer time; if it does not join, "
+                    "set its clock (further ones not logged)",
+                    self.name, addr, verdict.value, behind_s)
 
     def _error(self, kind: str, detail: str) -> None:
         if kind not in self._logged:
@@ -166,7 +191,7 @@ class Link:
         if self.transport.read_only:
             return None
         target = addr if addr is not None else self.transport.default_address
-        raw = self._encoder.encode(msg)
+        raw = self._encode(msg)
         if not self.transport.send(raw, target):
             return None
         self.packets_out += 1
@@ -177,12 +202,14 @@ class Link:
         """Send one encoding of ``msg`` to every known peer (or the default one); (raw, count)."""
         if self.transport.read_only:
             return None, 0
-        targets: list[Address | None] = list(self._valid_peers) if self.transport.datagram else []
+        targets: list[Address | None] = []
+        if self.transport.datagram:
+            targets = [*self._valid_peers, *self._catching_up]
         if not targets and self.transport.default_address is not None:
             targets = [None]
         if not targets:
             return None, 0
-        raw = self._encoder.encode(msg)
+        raw = self._encode(msg)
         sent = 0
         for t in targets:
             if self.transport.send(raw, t):
@@ -190,6 +217,11 @@ class Link:
         self.packets_out += sent
         self.bytes_out += sent * len(raw)
         return (raw if sent else None), sent
+
+    def _encode(self, msg: Message) -> bytes:
+        if self._signature is not None:
+            self._encoder.follow(self._signature.newest)
+        return self._encoder.encode(msg)
 
     # --- stats ----------------------------------------------------------------------------------
     def counters(self) -> ParserCounters:
