@@ -343,3 +343,22 @@ async def test_signed_link_between_bridge_and_stubs() -> None:
         assert good.vehicles[0].state.armed and not wrong.vehicles[0].state.armed
         assert good.vehicles[0].gcs_address == bridge.links[0].transport.local_address[:2]
         assert wrong.vehicles[0].gcs_address == ("127.0.0.1", base + 1)
+
+
+async def test_a_signed_vehicle_whose_clock_is_five_minutes_behind_joins() -> None:
+    """Its first frames are refused (a new stream more than a minute behind: the spec's replay
+    protection); the bridge sends it its signed heartbeat anyway, the stub takes the newer
+    timestamp from it as the spec says (pymavlink does), and then joins."""
+    from mavlink_bridge.signature import signing_timestamp
+
+    key = bytes(range(7, 39))
+    port = _free_udp_port()
+    late = StubFleet(1, _cfg(signing_key=key), base_port=port)
+    late.vehicles[0].mav.signing.timestamp = signing_timestamp() - 5 * 60 * 100_000
+    async with late, Bridge(BridgeConfig(links=(f"udpin://127.0.0.1:{port}",),
+                                         signing_key=key)) as bridge:
+        assert await bridge.wait_for_vehicles(1, timeout_s=20) == [1]
+        stats = bridge.stats().links[f"udpin://127.0.0.1:{port}"]
+        assert stats.bad_signature > 0          # it was behind at first
+        await _arm_all(bridge, [1])             # and now accepts the bridge's signed commands
+        assert late.vehicles[0].state.armed
