@@ -63,6 +63,11 @@ def pytest_collection_modifyitems(config, items):
             # at a time as in a serial run, while the other worker takes the rest of the suite.
             if grouped:
                 item.add_marker(pytest.mark.xdist_group("e2e"))
+        elif grouped and item.get_closest_marker("flight") is not None:
+            # A browser test flying a real service: beside an e2e flight on a loaded 2-core
+            # machine both starved (takeoffs timed out); with them it waits its turn. Its
+            # module's tests stay together and in order (collection order within a group).
+            item.add_marker(pytest.mark.xdist_group("e2e"))
         elif grouped:
             # The rest by module, in file order: modules share a served app, a browser page or
             # a built solver in module fixtures, and some tests build on the one before (the

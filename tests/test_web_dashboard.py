@@ -20,6 +20,7 @@ import web_support as ws
 
 pytestmark = [
     pytest.mark.browser,
+    pytest.mark.flight,
     pytest.mark.skipif(
         not ws.CHROMIUM.exists(), reason="Debian chromium is not installed at /usr/bin/chromium"
     ),
