@@ -91,10 +91,11 @@ def run_harness(port: int, options: dict[str, Any]) -> None:
         from service.app import create_app
         from service.config import load_config
         from service.runtime import Runtime
-        from sim_sitl_stub import StubConfig, StubFleet
+        from sim_sitl_stub import StubConfig, StubFleet, free_udp_base_port
 
         count = int(options.get("count", 4))
-        base = int(options["stub_base_port"])   # picked by the test process: see start_harness
+        # Picked by the test process (start_harness): this one has no test port allocator.
+        base = int(options.get("stub_base_port") or free_udp_base_port(count))
         config = load_config(None, {
             "port": port, "scenario": options.get("scenario", "case2"),
             "time_scale": float(options.get("time_scale", 3.0)), "stub": count,
