@@ -403,9 +403,11 @@ class ControlLoop:
         # Plan from where the vehicles will be when this tick's setpoints act (measured x0 stays
         # for the metrics); the reference and moving obstacles are taken at that time too.
         start = self.start_state.start(snap, sysids)
-        # Grown by how far off its prediction the least certain vehicle may be (old fixes).
-        grow = max((position_uncertainty_m(age + start.lead_s) for age in start.fix_ages),
-                   default=0.0)
+        # Grown by how far off its prediction the least certain vehicle may be (old fixes);
+        # each pair's separation by both of its vehicles' (the solve's pair_grow).
+        uncertainty = np.array([position_uncertainty_m(age + start.lead_s)
+                                for age in start.fix_ages])
+        grow = float(uncertainty.max()) if len(uncertainty) else 0.0
         seen = for_solve(records, geometry, snap.t, start.lead_s, start.x0_plan[:, :3],
                          cfg.avoidance_params, self.memory.cuts, grow_m=grow)
         self.memory.cuts = dict(seen.cuts)
@@ -416,7 +418,7 @@ class ControlLoop:
         setup = self.setups.setup(cfg, plan, sysids)
         request, ref_pos, ref_vel = solve_request(
             setup, plan, demand.t_ref + start.lead_s, start.x0_plan,
-            self.memory.inputs_before(sysids), seen.visible, self.memory.plan)
+            self.memory.inputs_before(sysids), seen.visible, self.memory.plan, uncertainty)
         late, outcome = await self._solve(request, sysids)
         decision = decide_for(cfg, outcome.result if outcome else None, late=late,
                               error=outcome.error if outcome else None,

@@ -77,8 +77,15 @@ class FormationError:
         if setup.key != self._key:
             self._hold, self._key = None, setup.key
         cfg = setup.config
-        fix_pos, fix_vel = reference_window(plan.reference, t_ref - float(np.mean(ages)),
-                                            cfg.dt, 0)
+        t_fix = t_ref - float(np.mean(ages))
+        fix_pos, fix_vel = reference_window(plan.reference, t_fix, cfg.dt, 0)
+        if setup.heading is not None:
+            # The heading the core flies (turn-limited), at the fix time; the next hold
+            # mirrors the core's after a window of these.
+            rot = setup.heading.rotations(np.array([t_fix, t_ref + cfg.dt]))
+            desired = desired_states(setup.formation, fix_pos, fix_vel, rotations=rot[:1])
+            self._hold = rot[1]
+            return float(np.linalg.norm(positions - desired[0, :, :3], axis=1).mean())
         # One heading computation: the fix time first, then the window (whose step 1 is the
         # heading the core holds next).
         rots = rotations_along(np.vstack([fix_vel, ref_vel]), self._hold)

@@ -12,9 +12,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from service.control.solver import Obstacle, SolveKey, SolveRequest
+from service.heading import HeadingProfile, heading_profile
 from service.mission.plan import FlightPlan
 from service.mpc import FormationSpec, MPCConfig, MPCResult
-from service.reference import reference_window
+from service.reference import Reference, reference_window
 
 SPEED_MARGIN = 0.002    # solver states are clipped to (1 - this) * v_max per axis
 
@@ -47,6 +48,11 @@ class Setup:
     sysids: tuple[int, ...]
     formation: FormationSpec
     key: SolveKey
+    heading: HeadingProfile | None = None   # the plan's turn-limited heading (service.heading)
+
+
+#: Heading profiles kept (one per reference and a_max: the phases of a mission and a change).
+KEEP_HEADINGS = 4
 
 
 class SetupCache:
@@ -56,6 +62,9 @@ class SetupCache:
         self.dt = dt
         self._config: tuple[MPCConfig, float | None, MPCConfig] | None = None
         self._setup: tuple[MPCConfig, FlightPlan, Setup] | None = None
+        # By (reference, a_max): a profile is a pure function of both, and extending one from
+        # the start again after a settings change (the rejoin's speed limit) is work wasted.
+        self._headings: list[tuple[Reference, float, HeadingProfile | None]] = []
 
     def config(self, base: MPCConfig, v_max: float | None) -> MPCConfig:
         """``base`` at the tick's dt with the phase's speed limit ``v_max`` (if tighter)."""
@@ -74,18 +83,33 @@ class SetupCache:
                 and cached[2].sysids == sysids):
             return cached[2]
         offsets = plan.offsets_for(sysids)
-        setup = Setup(cfg, sysids, FormationSpec(offsets=offsets), solve_key(cfg, sysids, offsets))
+        setup = Setup(cfg, sysids, FormationSpec(offsets=offsets), solve_key(cfg, sysids, offsets),
+                      self.heading(plan, cfg.limits.a_max))
         self._setup = (cfg, plan, setup)
         return setup
+
+    def heading(self, plan: FlightPlan, a_max: float) -> HeadingProfile | None:
+        """The turn-limited heading of ``plan`` for vehicles of ``a_max`` (all of its offsets
+        count: the limit does not change as vehicles leave and come back)."""
+        for ref, acc, profile in self._headings:
+            if ref is plan.reference and acc == a_max:
+                return profile
+        profile = heading_profile(plan.reference, plan.offsets, a_max)
+        self._headings = [*self._headings[-(KEEP_HEADINGS - 1):], (plan.reference, a_max, profile)]
+        return profile
 
 
 def solve_request(setup: Setup, plan: FlightPlan, t_ref: float, x0: np.ndarray,
                   u_prev: np.ndarray, obstacles: tuple[Obstacle, ...],
-                  warm: MPCResult | None) -> tuple[SolveRequest, np.ndarray, np.ndarray]:
+                  warm: MPCResult | None, pair_grow: np.ndarray | None = None,
+                  ) -> tuple[SolveRequest, np.ndarray, np.ndarray]:
     """The request for a solve from ``x0`` toward ``plan``'s reference from ``t_ref`` on, and
-    that reference window (positions, velocities)."""
+    that reference window (positions, velocities); the formation turns with the setup's
+    heading profile, the pair separations grow by ``pair_grow`` (N,)."""
     cfg = setup.config
     ref_pos, ref_vel = reference_window(plan.reference, t_ref, cfg.dt, cfg.horizon)
+    rotations = (None if setup.heading is None else
+                 setup.heading.rotations(t_ref + cfg.dt * np.arange(cfg.horizon + 1)))
     request = SolveRequest(setup.key, cfg, setup.formation, clip_speed(x0, cfg.limits.v_max),
-                           u_prev, ref_pos, ref_vel, obstacles, warm)
+                           u_prev, ref_pos, ref_vel, obstacles, warm, rotations, pair_grow)
     return request, ref_pos, ref_vel

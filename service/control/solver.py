@@ -21,6 +21,7 @@ import asyncio
 import contextlib
 import dataclasses
 import gc
+import inspect
 import math
 import os
 import signal
@@ -118,6 +119,32 @@ class SolveRequest:
     ref_vel: np.ndarray
     obstacles: tuple[Obstacle, ...]
     warm: MPCResult | None
+    # The formation's heading per step (K + 1, 3, 3), turn-limited (service.heading); None:
+    # Eq. 3's from ref_vel.
+    rotations: np.ndarray | None = None
+    # Position uncertainty per vehicle (N,), m: the pair separations grow by it (solvers that
+    # take it: FormationMPC); None: no growth.
+    pair_grow: np.ndarray | None = None
+
+
+def solve_options(solver: Solver, req: SolveRequest) -> dict[str, np.ndarray]:
+    """The optional per-tick inputs of ``req`` that ``solver`` takes (a test's scripted solver
+    or the distributed controller may take fewer)."""
+    out: dict[str, np.ndarray] = {}
+    for name in ("rotations", "pair_grow"):
+        value = getattr(req, name)
+        if value is not None and takes_option(solver, name):
+            out[name] = value
+    return out
+
+
+def takes_option(solver: Solver, name: str) -> bool:
+    """Does ``solver.solve`` take the keyword ``name``?"""
+    try:
+        params = inspect.signature(solver.solve).parameters
+    except (TypeError, ValueError):
+        return False
+    return name in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
 
 
 @dataclass(frozen=True)
@@ -242,7 +269,8 @@ class SolverWorker:
             rebuilt = self._ensure(req, deadline_s)
             assert self._solver is not None
             result = self._solver.solve(req.x0, req.u_prev, req.ref_pos, req.ref_vel,
-                                        req.obstacles, None if rebuilt else req.warm)
+                                        req.obstacles, None if rebuilt else req.warm,
+                                        **solve_options(self._solver, req))
             if "interrupt" in str(result.status).lower():
                 # OSQP installs its own SIGINT handler while it solves: an operator's Ctrl-C
                 # that lands then only stops that solve. Hand it on to the process.

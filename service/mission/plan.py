@@ -3,7 +3,9 @@
 Conventions (documented in docs/service.md):
 
 * ``waypoints`` missions: the reference starts above the fleet's horizontal centroid at the
-  formation altitude, then visits the given waypoints (fleet NED, absolute) at the given speeds.
+  formation altitude, then visits the given waypoints (fleet NED, absolute) at the given speeds;
+  a waypoint within ``MIN_LEG_M`` of the point before replaces it (a first one next to the
+  centroid: the mission starts there).
 * ``case1`` / ``case2``: the paper's references (from the shipped scenario of that name) translated
   so that their start lies above the fleet's centroid at the formation altitude. The scenario's
   obstacles are moved by the same horizontal shift (they stay where the paper put them relative
@@ -37,6 +39,12 @@ HEADING_SAMPLES = 50
 # CLIMB_ACCEL_MPS2 (m/s^2), well inside every scenario's a_max so the fleet climbs together.
 CLIMB_MIN_M = 0.05
 CLIMB_ACCEL_MPS2 = 1.0
+# Waypoints closer than this (m) to the point before are the same point for a formation spaced
+# metres apart: the later one replaces the earlier. A first waypoint next to the fleet's
+# centroid made a first leg of centimetres, whose blends the reference must shorten to fit: the
+# reference jumped from rest to leg speed in one tick (9 ms for 1.5 m/s, 160 m/s^2) and the
+# vehicles trailed their slots by ~1 m for 2-3 s.
+MIN_LEG_M = 0.5
 
 
 class ShiftedReference:
@@ -50,6 +58,23 @@ class ShiftedReference:
     def sample(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         pos, vel = self.base.sample(t)
         return pos + self.shift, vel
+
+
+def merged_waypoints(points: np.ndarray, speeds: np.ndarray,
+                     min_leg_m: float = MIN_LEG_M) -> tuple[np.ndarray, np.ndarray]:
+    """``points`` (M, 3) (the start, then the waypoints; ``speeds[i]`` for the leg to point
+    i + 1) without legs shorter than ``min_leg_m``: a point that close to the one kept before
+    replaces it (the operator's waypoint wins over the start above the centroid, the last over
+    the one before), the leg to it keeps its speed."""
+    kept = [np.asarray(points[0], float)]
+    kept_speeds: list[float] = []
+    for point, speed in zip(points[1:], speeds, strict=True):
+        if float(np.linalg.norm(point - kept[-1])) > min_leg_m:
+            kept.append(np.asarray(point, float))
+            kept_speeds.append(float(speed))
+        else:
+            kept[-1] = np.asarray(point, float)
+    return np.array(kept), np.array(kept_speeds)
 
 
 def ring_offsets(n: int, spacing_m: float) -> np.ndarray:
@@ -85,10 +110,10 @@ def build_mission_plan(spec: MissionSpec, sysids: tuple[int, ...], positions: np
     start = np.array([centroid[0], centroid[1], -spec.altitude_m])
     scenario_offsets: np.ndarray | None = None
     if spec.type == "waypoints":
-        points = np.vstack([start] + [np.asarray(w.position, float) for w in spec.waypoints])
-        speeds = np.array([w.speed for w in spec.waypoints])
-        keep = np.concatenate([[True], np.linalg.norm(np.diff(points, axis=0), axis=1) > 1e-6])
-        points, speeds = points[keep], speeds[keep[1:]]
+        points, speeds = merged_waypoints(
+            np.vstack([start] + [np.asarray(w.position, float) for w in spec.waypoints]),
+            np.array([w.speed for w in spec.waypoints]))
+        start = points[0]
         reference: Reference = (WaypointReference(points, speeds, accel=corner_accel)
                                 if len(points) >= 2 else WaypointReference(points[:1]))
         waypoints = points

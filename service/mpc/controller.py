@@ -22,6 +22,7 @@ from .obstacles import Cylinder, Obstacle, Prism, clearance
 from .problem import MethodOutput, Problem, Tick
 from .reach import reachable_obstacles, reachable_pairs
 from .result import MPCResult
+from .separation import checked_pair_grow
 from .terminal import stage_weights, terminal_weight
 
 #: A plan from a solve cut short by its time budget is used only if it keeps this fraction of
@@ -120,13 +121,19 @@ class FormationMPC:
     # ------------------------------------------------------------------ solve
     def solve(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
               ref_vel: np.ndarray, obstacles: Sequence[Obstacle] = (),
-              warm: MPCResult | None = None, *, budget_s: float | None = None) -> MPCResult:
+              warm: MPCResult | None = None, *, budget_s: float | None = None,
+              rotations: np.ndarray | None = None,
+              pair_grow: np.ndarray | None = None) -> MPCResult:
         """Plan K steps from ``x0`` (N, 6) after ``u_prev`` (N, 3) toward the reference window
         ``ref_pos`` / ``ref_vel`` (K + 1, 3) around the obstacles as sensed now.
 
         ``budget_s`` (default ``config.solve_budget_s``) bounds the wall time of the call: the
         solvers stop at it, and a plan they had not finished is used only if it passes the
         checks of :meth:`_finish` (``truncated`` in the result), else the fallback plan is.
+        ``rotations`` (K + 1, 3, 3), when given, is the formation's heading per step (a
+        turn-limited one, service.heading) instead of Eq. 3's from ``ref_vel``. ``pair_grow``
+        (N,) grows the separation every pair must keep by the sum of the two drones' entries
+        (position uncertainty, m): a per-tick parameter of the built problem, no rebuild.
 
         Raises ConfigError for malformed arrays and ObstacleError when a drone starts inside (or
         within R_drone of) an obstacle; a failed solve is a result with success=False.
@@ -135,7 +142,8 @@ class FormationMPC:
         budget = self.config.solve_budget_s if budget_s is None else float(budget_s)
         if math.isnan(budget) or budget <= 0:
             raise ConfigError(f"budget_s must be > 0 (inf: no limit), got {budget_s!r}")
-        tick = self._tick(x0, u_prev, ref_pos, ref_vel, obstacles, warm, t_start + budget)
+        tick = self._tick(x0, u_prev, ref_pos, ref_vel, obstacles, warm, t_start + budget,
+                          rotations, pair_grow)
         try:
             out = self.method.solve(tick)
         except (ArithmeticError, RuntimeError, np.linalg.LinAlgError, ValueError) as exc:
@@ -147,7 +155,8 @@ class FormationMPC:
 
     def _tick(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
               ref_vel: np.ndarray, obstacles: Sequence[Obstacle], warm: MPCResult | None,
-              deadline: float) -> Tick:
+              deadline: float, rotations: np.ndarray | None = None,
+              pair_grow: np.ndarray | None = None) -> Tick:
         """Validate one solve's inputs and assemble its Tick (advances the held heading)."""
         cfg = self.config
         n, k = self.n, cfg.horizon
@@ -158,7 +167,8 @@ class FormationMPC:
         lim = cfg.limits
         u_prev = np.clip(u_prev, -lim.a_max, lim.a_max)
 
-        rots = rotations_along(ref_vel, self._hold)
+        rots = rotations_along(ref_vel, self._hold) if rotations is None \
+            else checked_rotations(rotations, k)
         xd = desired_states(self.formation, ref_pos, ref_vel, rotations=rots)
         if cfg.formation == "consensus":
             drel = relative_targets(self.formation, ref_vel, rotations=rots)
@@ -166,14 +176,15 @@ class FormationMPC:
             drel = np.zeros((k + 1, 0, 3))
         self._hold = rots[min(1, k)]
 
+        grow = checked_pair_grow(pair_grow, n)
         guess_u, from_solution = self._guess(warm)
         guess_x = self.problem.plan_states(x0, guess_u)
         return Tick(
             x0=x0, u_prev=u_prev, xd=xd, drel=drel, obstacles=known,
             obstacle_pairs=reachable_obstacles(x0, known, cfg, clearances=cl0[:, seen]),
-            pairs=reachable_pairs(x0, cfg),
+            pairs=reachable_pairs(x0, cfg, grow),
             guess_u=guess_u, guess_x=guess_x, warm_from_solution=from_solution,
-            q=self.problem.cost.gradient(xd, drel), deadline=deadline,
+            q=self.problem.cost.gradient(xd, drel), deadline=deadline, pair_grow=grow,
         )
 
     # ---------------------------------------------------------------- helpers
@@ -395,6 +406,11 @@ def sensed_obstacles(x0: np.ndarray, obstacles: tuple[Obstacle, ...], cfg: MPCCo
     seen = [m for m in range(len(obstacles))
             if float(np.min(cl0[:, m])) <= cfg.avoidance_params.sensing_range]
     return cl0, seen, tuple(obstacles[m] for m in seen)
+
+
+def checked_rotations(rotations: np.ndarray, k: int) -> np.ndarray:
+    """A caller's heading per step (K + 1, 3, 3), checked (ConfigError naming the field)."""
+    return _array("rotations", rotations, (k + 1, 3, 3))
 
 
 def _array(name: str, value: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:

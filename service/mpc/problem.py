@@ -55,6 +55,9 @@ class Tick:
     warm_from_solution: bool
     q: np.ndarray = field(default_factory=lambda: np.zeros(0))
     deadline: float = math.inf
+    # (N,) position uncertainty per drone (m): each pair keeps 2 R_drone + margin + the sum
+    # (capped; service.mpc.separation). Empty: no growth.
+    pair_grow: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 @dataclass

@@ -28,7 +28,8 @@ def reach_distances(x0: np.ndarray, config: MPCConfig) -> np.ndarray:
                                  speed * t + 0.5 * root3 * lim.a_max * t * t))
 
 
-def reachable_pairs(x0: np.ndarray, config: MPCConfig) -> tuple[tuple[int, int], ...]:
+def reachable_pairs(x0: np.ndarray, config: MPCConfig,
+                    grow: np.ndarray | None = None) -> tuple[tuple[int, int], ...]:
     n = x0.shape[0]
     if n < 2:
         return ()
@@ -37,6 +38,8 @@ def reachable_pairs(x0: np.ndarray, config: MPCConfig) -> tuple[tuple[int, int],
     pos = x0[:, :3]
     dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
     limit = reach[:, None] + reach[None] + 2.0 * ap.r_drone + ap.margin
+    if grow is not None and len(grow):
+        limit = limit + grow[:, None] + grow[None]      # the pair's grown separation
     i, j = np.nonzero(np.triu(dist < limit, k=1))
     return tuple((int(a), int(b)) for a, b in zip(i, j, strict=True))
 

@@ -32,7 +32,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from service.control.decision import decide_for
-from service.control.solver import Solver
+from service.control.solver import Solver, takes_option
+from service.heading import heading_profile
 from service.mpc import (
     FormationMPC,
     MPCResult,
@@ -117,6 +118,11 @@ def simulate(
     n = scenario.n_drones
     warm_up_s = _warm_up(ctrl, scenario, plant.measure(), np.zeros((n, 3)))
     ticks = round(scenario.duration_s / dt)
+    # The formation turns as the service turns it (service.heading), for the solves and the
+    # metrics alike, so offline runs and flights stay comparable.
+    heading = heading_profile(scenario.reference, scenario.formation.offsets, cfg.limits.a_max)
+    if heading is not None and not takes_option(ctrl, "rotations"):
+        heading = None
     u_prev = np.zeros((n, 3))
     warm: MPCResult | None = None
     backup: MPCResult | None = None  # the plan to shift when a solve fails
@@ -137,9 +143,11 @@ def simulate(
         visible = sensed(now, x_meas[:, :3], cfg.avoidance_params.sensing_range)
         ref_pos, ref_vel = reference_window(scenario.reference, t, dt, horizon)
         error: str | None = None
+        options = ({} if heading is None else
+                   {"rotations": heading.rotations(t + dt * np.arange(horizon + 1))})
         try:
             result: MPCResult | None = ctrl.solve(x_meas, u_prev, ref_pos, ref_vel, visible,
-                                                  warm=warm)
+                                                  warm=warm, **options)
         except ObstacleError as err:
             # The core refuses to plan from inside an obstacle's radius (a drone already in
             # contact): that tick fails and the fallback flies, the run goes on and is scored.
@@ -180,7 +188,8 @@ def simulate(
     times = dt * np.arange(ticks + 1)
     ref_pos, ref_vel = scenario.reference.sample(times)
     # One call over the whole run, so rests keep the last heading exactly as the MPC holds it.
-    desired = desired_states(scenario.formation, ref_pos, ref_vel)[..., :3]
+    rotations = None if heading is None else heading.rotations(times)
+    desired = desired_states(scenario.formation, ref_pos, ref_vel, rotations=rotations)[..., :3]
     trajectory = plant.trajectory()
     state_array = np.array(states)
     counts = Counter(fallbacks)

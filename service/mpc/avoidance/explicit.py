@@ -27,8 +27,9 @@ class ExplicitAvoidance(NLPAvoidance):
     def obstacle_term(self, sd: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
         return sd - (ap.r_drone + ap.margin)
 
-    def pair_term(self, dist2: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
-        return dist2 - (2.0 * ap.r_drone + ap.margin) ** 2
+    def pair_term(self, dist2: ca.SX, weight: ca.SX, ap: AvoidanceParams,
+                  separation: ca.SX) -> ca.SX:
+        return dist2 - separation ** 2
 
     def select(self, tick: Tick) -> Selection:
         _, combos, pairs, lbx, ubx = select(self.problem, tick)

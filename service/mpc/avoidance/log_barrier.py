@@ -72,8 +72,9 @@ class LogBarrierAvoidance(NLPAvoidance):
     def obstacle_term(self, sd: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
         return -weight * ca.log(sd - ap.r_drone - ap.margin)
 
-    def pair_term(self, dist2: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
-        return -weight * ca.log(ca.sqrt(dist2 + EPS) - 2.0 * ap.r_drone - ap.margin)
+    def pair_term(self, dist2: ca.SX, weight: ca.SX, ap: AvoidanceParams,
+                  separation: ca.SX) -> ca.SX:
+        return -weight * ca.log(ca.sqrt(dist2 + EPS) - separation)
 
     def check_plan(self, z: np.ndarray, tick: Tick, combos: list[tuple[int, int]],
                    pairs: tuple[tuple[int, int], ...], status: str) -> tuple[bool, str]:

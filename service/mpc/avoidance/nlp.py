@@ -34,6 +34,7 @@ import scipy.sparse as sp
 from ..config import AvoidanceParams
 from ..obstacles import Cylinder, Obstacle, Prism
 from ..problem import MethodOutput, Problem, Tick
+from ..separation import pair_separation
 from .base import AvoidanceMethod
 from .selection import grow_slots, reserved_pairs, slot_assignment, warm_up_pairs
 
@@ -179,6 +180,8 @@ class NLPAvoidance(AvoidanceMethod):
     def __init__(self, problem: Problem) -> None:
         super().__init__(problem)
         self._structure: Structure | None = None
+        self._pair_i = np.zeros(0, dtype=np.intp)     # the structure's pairs, as index arrays
+        self._pair_j = np.zeros(0, dtype=np.intp)
         self._solver: ca.Function | None = None
         self._duals: tuple[np.ndarray, np.ndarray] | None = None
         lay = problem.layout
@@ -237,8 +240,11 @@ class NLPAvoidance(AvoidanceMethod):
         """The obstacle rows / cost terms of smooth distance ``sd`` with slot weight ``weight``."""
         raise NotImplementedError
 
-    def pair_term(self, dist2: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
-        """The pair rows / cost terms of squared centre distance ``dist2``."""
+    def pair_term(self, dist2: ca.SX, weight: ca.SX, ap: AvoidanceParams,
+                  separation: ca.SX) -> ca.SX:
+        """The pair rows / cost terms of squared centre distance ``dist2``; ``separation`` is
+        the centre distance the pair must keep this tick (a parameter: 2 R_drone + margin,
+        grown by the pair's position uncertainty, service.mpc.separation)."""
         raise NotImplementedError
 
     def check_plan(self, z: np.ndarray, tick: Tick, combos: list[tuple[int, int]],
@@ -260,6 +266,7 @@ class NLPAvoidance(AvoidanceMethod):
         npar = slot.size
         op = ca.SX.sym("obs", n * st.slots * npar)
         pp = ca.SX.sym("pair", len(st.pairs))
+        ps = ca.SX.sym("separation", len(st.pairs))
         f = 0.5 * ca.dot(w, ca.mtimes(_dm(prob.cost.hessian), w)) + ca.dot(q, w)
         pos_idx = lay.pos_idx()
         g = [ca.mtimes(_dm(self._lin), w)]
@@ -300,19 +307,21 @@ class NLPAvoidance(AvoidanceMethod):
             d = [_take(w, pos_idx[ss, pj, a]) - _take(w, pos_idx[ss, pi, a])
                  for a in range(3)]
             dist2 = d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-            expr = self.pair_term(dist2, _take(pp, mm), ap)
+            expr = self.pair_term(dist2, _take(pp, mm), ap, _take(ps, mm))
             if self.rows:
                 pair_g.append(expr)
             else:
                 f = _add_terms(f, expr)
         g_all = ca.vertcat(*g, *obstacle_g, *pair_g)
-        nlp = {"x": w, "p": ca.vertcat(q, op, pp), "f": f, "g": g_all}
+        nlp = {"x": w, "p": ca.vertcat(q, op, pp, ps), "f": f, "g": g_all}
         self.builds += 1
         self._stop = _Deadline(lay.nz, int(g_all.numel()))
         self._solver = ca.nlpsol(f"mpc_{self.name.replace('-', '_')}", "ipopt", nlp,
                                  {**ipopt_options(prob.config.max_iter),
                                   "iteration_callback": self._stop})
         self._structure = st
+        self._pair_i = np.array([p[0] for p in st.pairs], dtype=np.intp)
+        self._pair_j = np.array([p[1] for p in st.pairs], dtype=np.intp)
         self._slot = slot
         self._duals = None
         return time.perf_counter() - t0
@@ -359,11 +368,13 @@ class NLPAvoidance(AvoidanceMethod):
         pair_par = np.zeros(len(st.pairs))
         for p, weight in wp.items():
             pair_par[pair_index[p]] = weight
+        pair_sep = pair_separation(prob.config.avoidance_params, tick.pair_grow,
+                                   self._pair_i, self._pair_j)
         lbg, ubg = self._constraint_bounds(tick, combos, pairs, st)
         u0 = self.prepare_guess(tick, tick.guess_u.ravel(), combos, pairs)
         z0 = lay.pack(u0, prob.plan_states(tick.x0, u0.reshape(lay.c, n, 3)))
         args: dict[str, np.ndarray] = dict(
-            x0=z0, p=np.concatenate([tick.q, obs_par, pair_par]), lbg=lbg, ubg=ubg,
+            x0=z0, p=np.concatenate([tick.q, obs_par, pair_par, pair_sep]), lbg=lbg, ubg=ubg,
             lbx=lbx, ubx=ubx,
         )
         if self._duals is not None and tick.warm_from_solution:
@@ -561,5 +572,6 @@ def min_l(problem: Problem, tick: Tick, x: np.ndarray, combos: list[tuple[int, i
         lmin = min(lmin, float(np.min(cl)) - ap.r_drone - ap.margin)
     for i, j in pairs:
         d = np.linalg.norm(x[1:, i, :3] - x[1:, j, :3], axis=-1)
-        lmin = min(lmin, float(np.min(d)) - 2.0 * ap.r_drone - ap.margin)
+        need = float(pair_separation(ap, tick.pair_grow, np.array([i]), np.array([j]))[0])
+        lmin = min(lmin, float(np.min(d)) - need)
     return lmin

@@ -44,6 +44,7 @@ import numpy as np
 
 from ..obstacles import Cylinder, Obstacle, clearance
 from ..problem import MethodOutput, Problem, Tick
+from ..separation import pair_growth, pair_separation
 from .base import AvoidanceMethod
 from .geometry import obstacle_halfspaces, pair_normals, predicted_clearance
 from .registry import register
@@ -138,7 +139,7 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
         if tick.pairs:
             ij = np.array(tick.pairs).T
             d = np.linalg.norm(pos[:, ij[0]] - pos[:, ij[1]], axis=-1)
-            if np.min(d) < 2.0 * ap.r_drone + ap.margin:
+            if np.any(d < pair_separation(ap, tick.pair_grow, ij[0], ij[1])):
                 return False
         return True
 
@@ -166,13 +167,15 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
             ij = np.array(tick.pairs)
             d0 = tick.x0[ij[:, 1], :3] - tick.x0[ij[:, 0], :3]
             vr = tick.x0[ij[:, 1], 3:] - tick.x0[ij[:, 0], 3:]
-            l_now = np.linalg.norm(d0, axis=1) - 2.0 * ap.r_drone
+            # The pair's position uncertainty counts against it (service.mpc.separation).
+            body = 2.0 * ap.r_drone + pair_growth(tick.pair_grow, ij[:, 0], ij[:, 1])
+            l_now = np.linalg.norm(d0, axis=1) - body
             speed2 = np.einsum("pa,pa->p", vr, vr)
             moving = speed2 >= 1e-12
             t = np.zeros(len(ij))
             t[moving] = np.maximum(0.0, -np.einsum("pa,pa->p", d0[moving], vr[moving])
                                    / speed2[moving])
-            l_sp = np.linalg.norm(d0 + vr * t[:, None], axis=1) - 2.0 * ap.r_drone
+            l_sp = np.linalg.norm(d0 + vr * t[:, None], axis=1) - body
             hit = (l_now < ap.l_danger) & ((l_sp < ap.l_allowed) | (l_now < ap.l_allowed))
             pairs = [p for p, h in zip(tick.pairs, hit, strict=True) if h]
         return combos, pairs

@@ -49,6 +49,7 @@ import scipy.sparse as sp
 
 from ..layout import Layout
 from ..problem import MethodOutput, Problem, Tick
+from ..separation import pair_growth, pair_separation
 from .base import AvoidanceMethod
 from .geometry import (
     obstacle_halfspaces,
@@ -401,8 +402,9 @@ class PolyhedralAvoidance(AvoidanceMethod):
                                        and self._obs_written[j, slot_of[j]])
                 valid = valid and np.allclose(olds[0], -olds[1])
                 usable, keep = usable and valid, keep and valid and close
+                half = 0.5 * float(pair_growth(tick.pair_grow, np.array([i]), np.array([j]))[0])
                 for d, sign, old in ((i, -1.0, olds[0]), (j, 1.0, olds[1])):
-                    split_rows.append((d, int(slot_of[d]), sign * nij, mid, old))
+                    split_rows.append((d, int(slot_of[d]), sign * nij, mid, old, half))
                     slot_of[d] += 1
         pairs_now = tuple(p for p in pairs_now if p in self._pair_pos)
         n_ps = len(self._pairs)
@@ -444,13 +446,13 @@ class PolyhedralAvoidance(AvoidanceMethod):
                     oblock[di, sl, :, :3] = nrm.reshape(len(di), k, 3)
                     self._obs_written[di, sl] = True
                 bounds[di, sl] = off.reshape(len(di), k) + ap.r_drone + ap.margin
-            for drone, drone_slot, nrm, mid, old in split_rows:
+            for drone, drone_slot, nrm, mid, old, half in split_rows:
                 use = old if keep else nrm
                 if not keep:
                     oblock[drone, drone_slot, :, :3] = nrm
                     self._obs_written[drone, drone_slot] = True
                 bounds[drone, drone_slot] = (np.einsum("sa,sa->s", use, mid) + ap.r_drone
-                                             + 0.5 * ap.margin)
+                                             + 0.5 * ap.margin + half)
             lo[self._row_obs: self._row_pair] = bounds.ravel()
         if n_ps and pairs_now:
             if not keep:
@@ -458,7 +460,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
                 self._pair_written[act] = True
                 pblock[act, :, 3:6] = pnrm
             pb = np.full((n_ps, k), -INF)
-            pb[act] = 2.0 * ap.r_drone + ap.margin
+            pb[act] = pair_separation(ap, tick.pair_grow, pi, pj)[:, None]
             lo[self._row_pair: self._row_slack] = pb.ravel()
         lo[self._row_slack:] = 0.0
         # OSQP gives each row a step size by type (equality, inequality, or free: both bounds

@@ -29,7 +29,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..config import MPCConfig
-from ..controller import plan_clearance, sensed_obstacles, shifted_plan, solve_inputs
+from ..controller import (
+    checked_rotations,
+    plan_clearance,
+    sensed_obstacles,
+    shifted_plan,
+    solve_inputs,
+)
 from ..errors import ConfigError
 from ..formation import FormationSpec, desired_states, relative_targets, rotations_along
 from ..model import double_integrator, validate_model
@@ -138,17 +144,20 @@ class DistributedMPC:
     # ------------------------------------------------------------------ solve
     def solve(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
               ref_vel: np.ndarray, obstacles: Sequence[Obstacle] = (),
-              warm: MPCResult | None = None) -> MPCResult:
+              warm: MPCResult | None = None, *,
+              rotations: np.ndarray | None = None) -> MPCResult:
         """Plan K steps for every vehicle; see the module docstring. Raises ConfigError for
         malformed arrays. A vehicle starting within R_drone of an obstacle is not refused (as
-        the centralized controller must): its QP leans on slack, fails and it brakes alone."""
+        the centralized controller must): its QP leans on slack, fails and it brakes alone.
+        ``rotations`` (K + 1, 3, 3): the formation's heading per step, as for FormationMPC."""
         t_start = time.perf_counter()
         cfg = self.config
         n, k = self.n, cfg.horizon
         x0, u_prev, ref_pos, ref_vel, obstacles = solve_inputs(
             n, k, x0, u_prev, ref_pos, ref_vel, obstacles)
         u_prev = np.clip(u_prev, -cfg.limits.a_max, cfg.limits.a_max)
-        rots = rotations_along(ref_vel, self._hold)
+        rots = rotations_along(ref_vel, self._hold) if rotations is None \
+            else checked_rotations(rotations, k)
         xd = desired_states(self.formation, ref_pos, ref_vel, rotations=rots)
         guess_u, guess_x = self._predict(x0, warm)
         targets = self._targets(xd, ref_vel, rots, guess_x)

@@ -1,0 +1,172 @@
+"""The formation's heading along a reference, turned within what the vehicles can fly.
+
+Eq. 3 rotates the formation offsets by the heading psi and the flight-path angle gamma of the
+reference velocity. Taken literally, the square turns as fast as the velocity's direction does:
+at a blended corner of a waypoint leg (1.5 m/s through 90 deg in 1.5 s, peak 1.3 rad/s) a slot
+2 m out is asked for r w^2 = 3.6 m/s^2 of centripetal acceleration alone, more than a case2
+vehicle's a_max, and the slots run away from the vehicles.
+
+A :class:`HeadingProfile` follows the velocity's (psi, gamma) with a bounded angular rate
+``w_max`` and angular acceleration ``alpha_max`` per angle (a rate-limited tracker that brakes
+in time: it arrives without overshoot). :func:`turn_limits` picks them so that every slot's
+implied acceleration stays within a fraction of a_max: for the slot farthest out (radius r),
+``r w_max^2 = r alpha_max = TURN_ACCEL_FRACTION * a_max``, i.e. centripetal and tangential each
+at most that fraction, together at most sqrt(2) times it; the rest of a_max is left for the
+reference's own acceleration and the tracking.
+
+The profile is a pure function of the reference time, computed once on a fixed grid (extended as
+time goes on, so a long mission never pays its whole length at once): the live loop, the
+formation-error metric and the offline simulation all see the same heading for the same time.
+While the reference rests the heading is held; it starts at the first moving heading (the join
+has assembled the formation at it, so a mission starts without a turn).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from service.reference import Reference
+
+__all__ = ["TURN_ACCEL_FRACTION", "HeadingProfile", "heading_profile", "turn_limits"]
+
+#: Share of a_max a slot may need for the turn, centripetal and tangential each.
+TURN_ACCEL_FRACTION = 0.2
+#: Grid of the profile, s (the tracker's step; rotations in between are interpolated).
+GRID_S = 0.02
+#: Below this reference speed (m/s) the heading is undefined and held.
+REST_SPEED = 1e-6
+#: Slots closer than this (m) to the reference point need no turn limit.
+MIN_RADIUS_M = 1e-3
+#: Samples of the reference searched for its first moving heading.
+FIRST_HEADING_SAMPLES = 200
+
+
+def turn_limits(offsets: np.ndarray, a_max: float,
+                fraction: float = TURN_ACCEL_FRACTION) -> tuple[float, float]:
+    """(w_max rad/s, alpha_max rad/s^2) keeping every slot's turn within ``fraction * a_max``
+    (centripetal r w^2 and tangential r alpha each); (inf, inf) for a formation of no size."""
+    if not a_max > 0.0 or not 0.0 < fraction <= 1.0:
+        raise ValueError(f"need a_max > 0 and 0 < fraction <= 1, got {a_max}, {fraction}")
+    off = np.asarray(offsets, float).reshape(-1, 3)
+    radius = float(np.linalg.norm(off, axis=1).max()) if len(off) else 0.0
+    if radius < MIN_RADIUS_M:
+        return math.inf, math.inf
+    a = fraction * a_max
+    return math.sqrt(a / radius), a / radius
+
+
+def _angles(vel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """psi, gamma of each velocity, and whether psi / the whole heading is defined."""
+    horiz = np.hypot(vel[:, 0], vel[:, 1])
+    speed = np.linalg.norm(vel, axis=1)
+    psi = np.arctan2(vel[:, 1], vel[:, 0])
+    gamma = np.arctan2(-vel[:, 2], horiz)
+    return psi, gamma, horiz >= REST_SPEED, speed >= REST_SPEED
+
+
+def rotations_of(psi: np.ndarray, gamma: np.ndarray) -> np.ndarray:
+    """Eq. 3 rotations (T, 3, 3) for yaw ``psi`` and pitch ``gamma`` (as service.mpc.formation:
+    yaw about NED z, then pitch about the formation's own y axis)."""
+    cp, sp, cg, sg = np.cos(psi), np.sin(psi), np.cos(gamma), np.sin(gamma)
+    zero = np.zeros_like(psi)
+    return np.stack([
+        np.stack([cp * cg, -sp, cp * sg], axis=-1),
+        np.stack([sp * cg, cp, sp * sg], axis=-1),
+        np.stack([-sg, zero, cg], axis=-1),
+    ], axis=1)
+
+
+def _step(angle: float, rate: float, target: float, w_max: float, alpha_max: float,
+          dt: float) -> tuple[float, float]:
+    """One step of the rate- and acceleration-limited tracker of ``target``."""
+    error = target - angle
+    # The rate that still stops on the target at alpha_max (v^2 = 2 a d), capped at w_max.
+    want = math.copysign(min(w_max, math.sqrt(2.0 * alpha_max * abs(error))), error)
+    rate += max(-alpha_max * dt, min(alpha_max * dt, want - rate))
+    new = angle + rate * dt
+    if (target - new) * error <= 0.0 and abs(rate) <= alpha_max * dt * 1.5:
+        return target, 0.0       # arrived: no chatter about the target
+    return new, rate
+
+
+class HeadingProfile:
+    """(psi, gamma) of the formation at any reference time, rate- and acceleration-limited."""
+
+    def __init__(self, reference: Reference, w_max: float, alpha_max: float,
+                 grid_s: float = GRID_S) -> None:
+        if not (w_max > 0.0 and alpha_max > 0.0 and grid_s > 0.0):
+            raise ValueError(f"need w_max, alpha_max, grid_s > 0, got {w_max}, {alpha_max}, "
+                             f"{grid_s}")
+        self.reference = reference
+        self.w_max, self.alpha_max, self.grid_s = float(w_max), float(alpha_max), float(grid_s)
+        psi0, gamma0 = self._first_heading()
+        self._psi = [psi0]
+        self._gamma = [gamma0]
+        self._rates = (0.0, 0.0)
+        self._target = (psi0, gamma0)   # last defined target (held while it is undefined)
+
+    def _first_heading(self) -> tuple[float, float]:
+        duration = max(float(self.reference.duration), self.grid_s)
+        _, vel = self.reference.sample(np.linspace(0.0, duration, FIRST_HEADING_SAMPLES))
+        psi, gamma, psi_ok, moving = _angles(vel)
+        first = np.flatnonzero(moving)
+        if not len(first):
+            return 0.0, 0.0
+        k = int(first[0])
+        with_psi = np.flatnonzero(psi_ok)
+        return (float(psi[with_psi[0]]) if len(with_psi) else 0.0), float(gamma[k])
+
+    def _extend(self, t_max: float) -> None:
+        """Run the tracker on the grid up to ``t_max`` (at most the reference's end + a turn)."""
+        have = len(self._psi) - 1
+        need = math.ceil(t_max / self.grid_s)
+        if need <= have:
+            return
+        steps = np.arange(have + 1, need + 1)
+        _, vel = self.reference.sample(steps * self.grid_s)
+        tpsi, tgamma, psi_ok, moving = _angles(vel)
+        psi, gamma = self._psi[-1], self._gamma[-1]
+        wp, wg = self._rates
+        target_psi, target_gamma = self._target
+        for m in range(len(steps)):
+            if moving[m]:
+                target_gamma = float(tgamma[m])
+                if psi_ok[m]:
+                    # Unwrapped next to the current heading: turn the short way round.
+                    target_psi = psi + math.remainder(float(tpsi[m]) - psi, math.tau)
+            psi, wp = _step(psi, wp, target_psi, self.w_max, self.alpha_max, self.grid_s)
+            gamma, wg = _step(gamma, wg, target_gamma, self.w_max, self.alpha_max, self.grid_s)
+            self._psi.append(psi)
+            self._gamma.append(gamma)
+        self._rates = (wp, wg)
+        self._target = (target_psi, target_gamma)
+
+    def angles(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """psi, gamma (rad) at reference times ``t`` (before 0: the first heading)."""
+        t = np.clip(np.atleast_1d(np.asarray(t, float)), 0.0, None)
+        if len(t):
+            self._extend(float(t.max()) + self.grid_s)
+        grid = self.grid_s * np.arange(len(self._psi))
+        return np.interp(t, grid, self._psi), np.interp(t, grid, self._gamma)
+
+    def rotations(self, t: np.ndarray) -> np.ndarray:
+        """Eq. 3 rotations (T, 3, 3) at reference times ``t``."""
+        psi, gamma = self.angles(t)
+        return rotations_of(psi, gamma)
+
+
+def heading_profile(reference: Reference, offsets: np.ndarray,
+                    a_max: float) -> HeadingProfile | None:
+    """The turn-limited heading of ``offsets`` along ``reference`` for vehicles of ``a_max``;
+    None when there is nothing to limit (a static reference, whose heading the controller
+    holds, or a formation of no size)."""
+    w_max, alpha_max = turn_limits(offsets, a_max)
+    if not math.isfinite(w_max):
+        return None
+    duration = max(float(reference.duration), GRID_S)
+    _, vel = reference.sample(np.linspace(0.0, duration, FIRST_HEADING_SAMPLES))
+    if not np.any(np.linalg.norm(vel, axis=1) >= REST_SPEED):
+        return None
+    return HeadingProfile(reference, w_max, alpha_max)
