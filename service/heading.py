@@ -31,8 +31,12 @@ from service.reference import Reference
 
 __all__ = ["TURN_ACCEL_FRACTION", "HeadingProfile", "heading_profile", "turn_limits"]
 
-#: Share of a_max a slot may need for the turn, centripetal and tangential each.
-TURN_ACCEL_FRACTION = 0.2
+#: Share of a_max a slot may need for the turn, centripetal and tangential each. Chosen by
+#: measurement (``formation-gcs simulate``, polyhedral, no time budget): at 0.2 case1's
+#: formation lagged its curve (formation RMS 0.0716 -> 0.0758 m), at 0.5 it keeps it (0.0719)
+#: and case2's improves (0.2029 -> 0.1937; its climb corner no longer stands the square up in
+#: 1.5 s).
+TURN_ACCEL_FRACTION = 0.5
 #: Grid of the profile, s (the tracker's step; rotations in between are interpolated).
 GRID_S = 0.02
 #: Below this reference speed (m/s) the heading is undefined and held.
@@ -86,7 +90,7 @@ def _step(angle: float, rate: float, target: float, w_max: float, alpha_max: flo
     want = math.copysign(min(w_max, math.sqrt(2.0 * alpha_max * abs(error))), error)
     rate += max(-alpha_max * dt, min(alpha_max * dt, want - rate))
     new = angle + rate * dt
-    if (target - new) * error <= 0.0 and abs(rate) <= alpha_max * dt * 1.5:
+    if (target - new) * error <= 0.0 and abs(rate) <= alpha_max * dt:
         return target, 0.0       # arrived: no chatter about the target
     return new, rate
 

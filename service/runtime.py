@@ -172,7 +172,8 @@ class Runtime:
         mission = self.mission = MissionDriver(
             bridge, cfg, self._load_reference, now=loop.now, emit=self.emit,
             formation_error=lambda: loop.metrics.formation_error_m,
-            expected_vehicles=self.expected_vehicles, safety=self._safety)
+            expected_vehicles=self.expected_vehicles, safety=self._safety,
+            slot_error=loop.formation_error.slot_error)
         mission.on_mission_plan = self._on_mission_plan
         mission.on_plan = lambda plan, t0: self._record_plan(plan, t0, "phase")
         mission.prepare_controller = loop.prepare

@@ -22,10 +22,16 @@ pytestmark = [pytest.mark.e2e, pytest.mark.timeout(150)]
 
 CRUISE_RMS_BOUND_M = 0.3
 ASSEMBLED_M = 0.5
-# Once the square has assembled, the first seconds at leg speed are not cruise: the square turns
-# to the leg's heading (Eq. 3) as the reference speeds up, which moves every slot (measured: up
-# to ~1 m for ~2.5 s, on the previous main as on this one).
-TURN_S = 3.0
+# The leg's start: the reference leaves the hover and speeds up within its acceleration, the
+# square already on the leg's heading (the join assembled it there; service.heading turns it
+# within the vehicles' limits). Before, the first waypoint next to the fleet's centroid made a
+# centimetre leg and the reference jumped to leg speed in one tick: 2.6 m of formation error
+# at the start, ~0.9 m for 2.5 s (measured); now 0.33 m at most in the first 3 s.
+START_WINDOW_S = 3.0
+START_BOUND_M = 0.6
+# Cruise: from this long after the square has assembled at leg speed (the vehicles' own lag
+# after the reference's acceleration; was 3 s while the start jumped).
+CRUISE_AFTER_S = 1.0
 LEG = [{"position": [0.0, 7.5, -10.0], "speed": 1.5}, {"position": [-18.0, 7.5, -10.0],
                                                        "speed": 1.5}]
 
@@ -54,6 +60,7 @@ async def fly_the_leg(c: httpx.AsyncClient, rt) -> tuple[list[dict], dict]:
 async def test_px4_cruise_formation_error_with_the_vehicle_model(tmp_path) -> None:
     cfg = ServiceConfig(scenario="case2", time_scale=1.0, record=False, record_dir=tmp_path)
     errors: list[tuple[float, float]] = []     # (service s, formation error) at leg speed
+    start: list[tuple[float, float]] = []      # the same from the reference leaving the hover
     async with running_service(cfg, count=4, autopilots=["px4"] * 4) as svc, httpx.AsyncClient(
             base_url=svc.base_url, timeout=10) as c:
         rt = svc.runtime
@@ -64,9 +71,14 @@ async def test_px4_cruise_formation_error_with_the_vehicle_model(tmp_path) -> No
             m = rt.loop.metrics
             speed = math.sqrt(sum(x * x for x in report.ref_velocity or (0.0,)))
             # At leg speed: flying with the reference at 1.5 m/s (not joining or stopping).
-            if (rt.mission.state.value == "flying" and speed >= 1.35
-                    and m.formation_error_m is not None):
+            # Flying the mission proper (not a join stage).
+            flying = (rt.mission.state.value == "flying"
+                      and rt.mission.plan is rt.mission.mission_plan
+                      and m.formation_error_m is not None)
+            if flying and speed >= 1.35:
                 errors.append((report.t, m.formation_error_m))
+            if flying and (start or speed > 0.05):
+                start.append((report.t, m.formation_error_m))
 
         rt.loop.on_tick = on_tick
         vehicles, metrics = await fly_the_leg(c, rt)
@@ -75,7 +87,10 @@ async def test_px4_cruise_formation_error_with_the_vehicle_model(tmp_path) -> No
     t0 = errors[0][0]
     t_assembled = next((t for t, e in errors if e < ASSEMBLED_M), None)
     assert t_assembled is not None and t_assembled - t0 < 10.0, errors[:100]
-    cruise = [e for t, e in errors if t >= t_assembled + TURN_S]
+    leg_start = start[0][0]
+    window = [e for t, e in start if t < leg_start + START_WINDOW_S]
+    assert max(window) <= START_BOUND_M, [round(e, 2) for e in window]
+    cruise = [e for t, e in errors if t >= t_assembled + CRUISE_AFTER_S]
     assert len(cruise) > 50
     rms = math.sqrt(sum(e * e for e in cruise) / len(cruise))
     assert rms <= CRUISE_RMS_BOUND_M, (rms, max(cruise), metrics.get("late_solves"))

@@ -8,7 +8,7 @@ import pytest
 
 from mavlink_bridge.clock import ManualClock
 from service.config import ServiceConfig
-from service.mission.driver import MissionDriver
+from service.mission.driver import REJOIN_UNCERTAINTY_M, MissionDriver
 from service.mission.machine import MissionConflict, MissionState
 from service.mission.spec import MissionSpec, Waypoint
 
@@ -333,6 +333,33 @@ async def test_released_vehicle_is_an_obstacle_then_reengaged_with_a_stream_firs
     assert d.v_max == drv.config.join_speed                     # re-joins slowly
     drv.formation_error = lambda: 0.2
     assert drv.demand(drv.now(), bridge.snapshot()).v_max is None   # back in formation
+
+
+async def test_a_rejoin_lasts_until_the_vehicle_itself_is_back_in_its_slot():
+    """The fleet's mean formation error hid a vehicle still metres off (the other three in
+    their slots): the join speed ended while it crossed the formation. Now its own slot error
+    ends the rejoin, and until then its pairs keep a grown separation."""
+    drv, bridge, _events = make(("px4", "px4"))
+    errors: dict[int, float] = {}
+    drv.slot_error = errors.get
+    bridge.arm_refusals = 0
+    drv.command("start")
+    await wait_for(lambda: drv.state == S.TAKING_OFF)
+    bridge.climb(4.0)
+    await wait_for(lambda: drv.state == S.FLYING and drv.plan is drv.mission_plan, limit_s=10)
+    bridge.v[2] = replace(bridge.v[2], mode="AUTO.LOITER")
+    drv.demand(drv.now(), bridge.snapshot())
+    await wait_for(lambda: 2 in drv.supervisor.engaged)
+    drv.formation_error = lambda: 0.2                 # the mean says "in formation" ...
+    d = drv.demand(drv.now(), bridge.snapshot())      # ... but 2 is not in a solve yet
+    assert d.v_max == drv.config.join_speed
+    assert d.uncertainty == {2: REJOIN_UNCERTAINTY_M}
+    errors.update({1: 0.05, 2: 2.5})                  # in the solve, 2.5 m off its slot
+    d = drv.demand(drv.now(), bridge.snapshot())
+    assert d.v_max == drv.config.join_speed and d.uncertainty == {2: REJOIN_UNCERTAINTY_M}
+    errors[2] = 0.3                                   # back in its slot
+    d = drv.demand(drv.now(), bridge.snapshot())
+    assert d.v_max is None and d.uncertainty == {}
 
 
 async def test_no_reengagement_when_the_mission_says_no():

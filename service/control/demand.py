@@ -81,6 +81,9 @@ class ControlDemand:
     watch: tuple[int, ...] = ()     # also scored for separation (foreign vehicles; all of the
                                     # mission while the autopilots land and nothing is solved)
     v_max: float | None = None      # a tighter speed limit for this phase (join, landing)
+    # Position uncertainty (m) of a vehicle beyond its fix's age, e.g. one re-joining after its
+    # link came back: the separation of its pairs grows by it (the solve's pair_grow).
+    uncertainty: Mapping[int, float] = field(default_factory=dict)
 
 
 IDLE = ControlDemand()

@@ -408,6 +408,9 @@ class ControlLoop:
         uncertainty = np.array([position_uncertainty_m(age + start.lead_s)
                                 for age in start.fix_ages])
         grow = float(uncertainty.max()) if len(uncertainty) else 0.0
+        if demand.uncertainty:
+            uncertainty = uncertainty + np.array([demand.uncertainty.get(s, 0.0)
+                                                  for s in sysids])
         seen = for_solve(records, geometry, snap.t, start.lead_s, start.x0_plan[:, :3],
                          cfg.avoidance_params, self.memory.cuts, grow_m=grow)
         self.memory.cuts = dict(seen.cuts)

@@ -71,6 +71,17 @@ class FormationError:
     def __init__(self) -> None:
         self._hold: np.ndarray | None = None
         self._key: SolveKey | None = None
+        #: Each solved vehicle's distance from its slot at the last update, m.
+        self.slot_errors: dict[int, float] = {}
+
+    def slot_error(self, sysid: int) -> float | None:
+        """``sysid``'s distance from its slot at the last update (None: not in that solve)."""
+        return self.slot_errors.get(sysid)
+
+    def _mean(self, setup: Setup, positions: np.ndarray, desired: np.ndarray) -> float:
+        errors = np.linalg.norm(positions - desired, axis=1)
+        self.slot_errors = dict(zip(setup.sysids, errors.tolist(), strict=True))
+        return float(errors.mean())
 
     def update(self, setup: Setup, plan: FlightPlan, t_ref: float, ref_vel: np.ndarray,
                ages: list[float], positions: np.ndarray) -> float:
@@ -85,11 +96,11 @@ class FormationError:
             rot = setup.heading.rotations(np.array([t_fix, t_ref + cfg.dt]))
             desired = desired_states(setup.formation, fix_pos, fix_vel, rotations=rot[:1])
             self._hold = rot[1]
-            return float(np.linalg.norm(positions - desired[0, :, :3], axis=1).mean())
+            return self._mean(setup, positions, desired[0, :, :3])
         # One heading computation: the fix time first, then the window (whose step 1 is the
         # heading the core holds next).
         rots = rotations_along(np.vstack([fix_vel, ref_vel]), self._hold)
         desired = desired_states(setup.formation, fix_pos, fix_vel, rotations=rots[:1])[0, :, :3]
         self._hold = rots[min(2, len(rots) - 1)]
-        return float(np.linalg.norm(positions - desired, axis=1).mean())
+        return self._mean(setup, positions, desired)
 

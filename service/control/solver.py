@@ -139,12 +139,13 @@ def solve_options(solver: Solver, req: SolveRequest) -> dict[str, np.ndarray]:
 
 
 def takes_option(solver: Solver, name: str) -> bool:
-    """Does ``solver.solve`` take the keyword ``name``?"""
+    """Does ``solver.solve`` name the keyword ``name``? (Not merely ``**kwargs``: a wrapper
+    forwarding those to a solver without it would fail every solve.)"""
     try:
         params = inspect.signature(solver.solve).parameters
     except (TypeError, ValueError):
         return False
-    return name in params or any(p.kind is p.VAR_KEYWORD for p in params.values())
+    return name in params
 
 
 @dataclass(frozen=True)

@@ -58,6 +58,12 @@ STREAM_LEAD_S = 1.2      # setpoint stream before the OFFBOARD switch (PX4 wants
 REENGAGE_RETRY_S = 3.0   # a refused re-engagement is tried again after this (simulated s)
 TICK_STALL_S = 1.0       # no tick for this long (simulated s): the mission says so
 REJOIN_S = 20.0          # a re-engaged vehicle flies at join speed this long at most
+REJOINED_M = 0.5         # ... or until it is this close to its slot
+# A vehicle re-joining is planned as this much less certain of its position (m): its state
+# estimate and response model restart after the gap and it crosses the formation at join speed,
+# where the honest PX4 response's tracking error ate the planning margin (0.75-0.78 m kept of
+# 0.8). Its pairs keep 2 r_drone + margin + this (service.mpc.separation).
+REJOIN_UNCERTAINTY_M = 0.25
 DEFAULT_SAFETY = (0.3, 0.2)   # r_drone, margin when no controller settings are given
 
 
@@ -69,7 +75,8 @@ class MissionDriver(FormationMoves):
                  formation_error: Callable[[], float | None],
                  expected_vehicles: int = 0,
                  safety: Callable[[], tuple[float, float]] = lambda: DEFAULT_SAFETY,
-                 clock: Clock = MONOTONIC) -> None:
+                 clock: Clock = MONOTONIC,
+                 slot_error: Callable[[int], float | None] | None = None) -> None:
         self.bridge = bridge
         self.clock = clock                            # what the mission's waits sleep on
         self.config = config
@@ -77,6 +84,7 @@ class MissionDriver(FormationMoves):
         self.now = now
         self.emit = emit
         self.formation_error = formation_error
+        self.slot_error = slot_error                  # one vehicle's distance from its slot
         self.expected_vehicles = expected_vehicles
         self.safety = safety                          # (r_drone, margin), live
         self.machine = MissionMachine()
@@ -111,7 +119,7 @@ class MissionDriver(FormationMoves):
         self._watch_all = False                       # autopilots landing: score everyone
         self._ground_z: dict[int, float] = {}         # fleet-NED z of each vehicle's ground
         self._reengage_hold: dict[int, tuple[float, float, float]] = {}
-        self._rejoin_until: float | None = None
+        self._rejoining: dict[int, float] = {}       # re-engaged vehicle -> re-join deadline
         self._flown: frozenset[int] = frozenset()
         self.stalled_progress: float | None = None    # progress when a loop stall stopped it
 
@@ -220,18 +228,28 @@ class MissionDriver(FormationMoves):
             return ControlDemand(hold=hold, watch=watch)
         self._govern(t)
         v_max = self._v_max
-        if self._rejoin_until is not None:
-            err = self.formation_error()
-            if t > self._rejoin_until or (err is not None and err <= GOVERNOR_FULL_M):
-                self._rejoin_until = None
-            else:
-                v_max = self.config.join_speed if v_max is None else min(v_max,
-                                                                         self.config.join_speed)
+        for sysid, until in list(self._rejoining.items()):
+            if t > until or self._rejoined(sysid):
+                del self._rejoining[sysid]
+        if self._rejoining:
+            v_max = self.config.join_speed if v_max is None else min(v_max,
+                                                                     self.config.join_speed)
         t_ref = max(0.0, t - self._phase_start)
         self._flown_ref_t, self._last_tick_t = t_ref, t
         return ControlDemand(plan=self.plan, t_ref=t_ref,
                              send=self._send & flown, hold=hold, controlled=flown,
-                             obstacles=obstacles, watch=others, v_max=v_max)
+                             obstacles=obstacles, watch=others, v_max=v_max,
+                             uncertainty=dict.fromkeys(self._rejoining, REJOIN_UNCERTAINTY_M))
+
+    def _rejoined(self, sysid: int) -> bool:
+        """Back in its slot: the vehicle's own slot error when the loop reports one (the
+        fleet's mean hid a vehicle still metres off: the speed limit ended while it crossed
+        the formation), else (no per-vehicle errors wired) the formation's."""
+        if self.slot_error is not None:
+            own = self.slot_error(sysid)     # None: not in the last solve yet
+            return own is not None and own <= REJOINED_M
+        err = self.formation_error()
+        return err is not None and err <= GOVERNOR_FULL_M
 
     def _govern(self, t: float) -> None:
         """Hold the mission reference back (shift the phase start) while the fleet lags, and
@@ -369,7 +387,7 @@ class MissionDriver(FormationMoves):
         self.supervisor.reset()
         self._watch_all = False
         self._v_max = None
-        self._rejoin_until = None
+        self._rejoining = {}
         self._reengage_hold = {}
         sysids = await self._wait_ready()
         self.sysids = sysids
@@ -559,7 +577,7 @@ class MissionDriver(FormationMoves):
             self._reengage_hold.pop(sysid, None)
         if _ok(out):
             self.supervisor.engage(sysid, self.now())
-            self._rejoin_until = self.now() + REJOIN_S
+            self._rejoining[sysid] = self.now() + REJOIN_S
             self.emit("vehicle_reengaged", f"vehicle {sysid} re-engaged: re-joining the "
                       f"formation at {self.config.join_speed:g} m/s", "info", sysid)
         else:
