@@ -3,7 +3,7 @@
 import asyncio
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -257,6 +257,28 @@ async def test_vehicle_inside_an_obstacle_is_planned_against_its_cut_back_part()
         assert clearance(cut, p)[0] >= cfg.r_drone + cfg.margin
         assert min(x for x, _ in cut.vertices) > 0.0      # the part east of the drone remains
         assert any(k == "fallback" and "box cut back" in m for k, m in events), events
+    finally:
+        release.set()
+        worker.close()
+
+
+async def test_each_vehicles_uncertainty_reaches_the_solve_as_its_pair_growth():
+    """The separation of a pair grows by both vehicles' position uncertainty: the fix ages'
+    (none here) plus what the mission says (a vehicle re-joining)."""
+    got: list[np.ndarray | None] = []
+
+    class Recording(ScriptedSolver):
+        def solve(self, x0, u_prev, ref_pos, ref_vel, obstacles=(), warm=None, pair_grow=None):
+            got.append(pair_grow)
+            return super().solve(x0, u_prev, ref_pos, ref_vel, obstacles, warm)
+
+    loop, _fleet, worker, release, _ = make_loop(["ok"], solver=Recording)
+    plain = loop.demand
+    loop.demand = lambda t, s: replace(plain(t, s), uncertainty={2: 0.25})
+    try:
+        report = await loop.step()
+        assert report.source == "solve"
+        np.testing.assert_allclose(got[-1], [0.0, 0.25])
     finally:
         release.set()
         worker.close()

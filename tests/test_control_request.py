@@ -44,3 +44,23 @@ def test_the_request_starts_inside_the_speed_box_and_carries_the_window():
     assert ref_pos.shape == ref_vel.shape == (7, 3)
     assert req.x0[0, 3] < cfg.limits.v_max and x0[0, 3] == 10.0 * cfg.limits.v_max
     np.testing.assert_array_equal(clip_speed(x0, 2.0)[1], x0[1])
+
+
+def test_a_moving_plan_is_flown_on_its_turn_limited_heading_kept_per_reference():
+    cache = SetupCache(0.1)
+    cfg = cache.config(MPCConfig(horizon=6, control_horizon=3), None)
+    ids = (1, 2, 3)
+    pos = np.array([[0.0, 3.0 * i, -5.0] for i in range(3)])
+    plan = build_takeoff_plan(ids, pos, 10.0, 1.0)            # a climb: the reference moves
+    setup = cache.setup(cfg, plan, ids)
+    assert setup.heading is not None
+    req, _, _ = solve_request(setup, plan, 2.0, np.zeros((3, 6)), np.zeros((3, 3)), (), None,
+                              np.array([0.0, 0.1, 0.2]))
+    np.testing.assert_array_equal(req.rotations,
+                                  setup.heading.rotations(2.0 + 0.1 * np.arange(7)))
+    np.testing.assert_array_equal(req.pair_grow, [0.0, 0.1, 0.2])
+    # One profile per reference and a_max: a phase's speed limit (another setup) reuses it.
+    slow = cache.setup(cache.config(MPCConfig(horizon=6, control_horizon=3), 0.5), plan, ids)
+    assert slow is not setup and slow.heading is setup.heading
+    # A static plan has none: the core holds its last heading.
+    assert cache.setup(cfg, plan_for([1, 2, 3]), ids).heading is None

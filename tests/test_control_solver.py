@@ -21,7 +21,9 @@ from service.control.solver import (
     default_solver_factory,
     distributed_solver_factory,
     solve_budget,
+    solve_options,
     solver_factory,
+    takes_option,
 )
 from service.mpc import FormationMPC, FormationSpec, MPCConfig
 from service.mpc.distributed import DistributedMPC
@@ -196,3 +198,24 @@ def test_solvers_of_other_configurations_stay_built_and_forget_their_old_plan() 
     assert worker.rebuilds == 2
     cruise_solver = Recording.made[0]
     assert cruise_solver.formation.offsets[0, 0] == 3.0     # taken up with the new offsets
+
+
+def test_the_heading_and_the_pair_growth_reach_the_solvers_that_take_them() -> None:
+    class Plain:
+        def solve(self, x0, u_prev, ref_pos, ref_vel, obstacles=(), warm=None):
+            raise AssertionError("not called")
+
+        def reset(self) -> None: ...
+
+    class Forwarding(Plain):
+        def solve(self, x0, *args, **kwargs):
+            raise AssertionError("not called")
+
+    cfg = MPCConfig(horizon=4, control_horizon=2)
+    req = dataclasses.replace(request(SQUARE, cfg), rotations=np.tile(np.eye(3), (5, 1, 1)),
+                              pair_grow=np.full(4, 0.1))
+    mpc = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
+    assert set(solve_options(mpc, req)) == {"rotations", "pair_grow"}
+    assert solve_options(Plain(), req) == {} and solve_options(Forwarding(), req) == {}
+    assert takes_option(DistributedMPC(cfg, FormationSpec(offsets=SQUARE)), "rotations")
+    assert solve_options(mpc, request(SQUARE, cfg)) == {}         # none given: none passed

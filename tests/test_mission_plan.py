@@ -9,6 +9,7 @@ from service.mission.plan import (
     build_hold_plan,
     build_mission_plan,
     build_takeoff_plan,
+    merged_waypoints,
     ring_offsets,
 )
 from service.mission.spec import MissionSpec, MissionSpecError, Waypoint
@@ -34,6 +35,23 @@ def test_waypoint_mission_starts_above_the_centroid():
     np.testing.assert_allclose(plan.waypoints[0], [0, 7.5, -5])
     np.testing.assert_allclose(plan.goal, [20, 20, -5])
     np.testing.assert_allclose(plan.reference.sample(np.array([0.0]))[0][0], [0, 7.5, -5])
+
+
+def test_a_first_waypoint_next_to_the_centroid_is_the_start_not_a_centimetre_leg():
+    """The stubs' homes are 5.0095 m apart (geodesy), so a first waypoint at (0, 7.5) was
+    1.4 cm from the centroid: that leg's blends were cut to 9 ms and the reference jumped from
+    rest to 1.5 m/s in one tick."""
+    homes = LINE * 1.0019
+    legs = (Waypoint((0, 7.5, -10), 1.5), Waypoint((-18, 7.5, -10), 1.5),
+            Waypoint((-18.2, 7.5, -10), 1.0))
+    plan = build_mission_plan(MissionSpec("waypoints", 10.0, legs), (1, 2, 3, 4), homes,
+                              lambda name: None)
+    np.testing.assert_allclose(plan.waypoints, [[0, 7.5, -10], [-18.2, 7.5, -10]])
+    t = np.arange(0.0, plan.duration, 0.01)
+    _, vel = plan.reference.sample(t)
+    accel = np.abs(np.diff(vel, axis=0)) / 0.01
+    assert accel.max() <= 1.0 + 1e-6                  # the corner accel, from rest to 1.5 m/s
+    assert merged_waypoints(np.zeros((1, 3)), np.zeros(0))[0].shape == (1, 3)
 
 
 def test_default_slots_do_not_cross_the_line():
