@@ -119,9 +119,12 @@ async def test_link_loss_loiter_then_link_back_reengaged_and_rejoined(tmp_path: 
     assert any(k == "vehicle_reengaged" and v == 4 for k, v, _ in events), events
     assert final["controlled"] == [1, 2, 3, 4] and not final["released"], final
     assert fleet[4]["mode"] == "OFFBOARD"
-    # The rejoin keeps the bodies apart (2 r_drone, no collision) but, with the honest PX4
-    # response, not always the planning margin on top (0.75-0.78 m measured): issue 12, open.
-    assert metrics["collisions"] == 0 and metrics["worst_separation_m"] >= 2 * 0.3, metrics
+    # The rejoin keeps 2 r_drone + the planning margin. Before, the fleet's mean formation
+    # error ended it while vehicle 4 was still crossing the formation, planned with the plain
+    # 0.8 m, and the honest PX4 response ate the margin (0.75-0.80 m measured); now it lasts
+    # until vehicle 4 is in its slot and its pairs keep 0.25 m more (0.90-1.03 m measured).
+    assert metrics["collisions"] == 0, metrics
+    assert metrics["worst_separation_m"] >= SEPARATION_M, metrics
     assert metrics["formation_error_m"] <= 1.0, metrics        # back in its slot
 
 
