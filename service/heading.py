@@ -29,7 +29,8 @@ import numpy as np
 
 from service.reference import Reference
 
-__all__ = ["TURN_ACCEL_FRACTION", "HeadingProfile", "heading_profile", "turn_limits"]
+__all__ = ["TURN_ACCEL_FRACTION", "HeadingProfile", "first_heading", "first_rotation",
+           "heading_profile", "rotations_of", "turn_limits"]
 
 #: Share of a_max a slot may need for the turn, centripetal and tangential each. Chosen by
 #: measurement (``formation-gcs simulate``, polyhedral, no time budget): at 0.2 case1's
@@ -43,7 +44,11 @@ GRID_S = 0.02
 REST_SPEED = 1e-6
 #: Slots closer than this (m) to the reference point need no turn limit.
 MIN_RADIUS_M = 1e-3
-#: Samples of the reference searched for its first moving heading.
+#: The first moving heading is searched every FIRST_HEADING_STEP_S over the first
+#: FIRST_HEADING_SPAN_S (a short first leg is not stepped over), then at FIRST_HEADING_SAMPLES
+#: points over the whole reference.
+FIRST_HEADING_STEP_S = 0.02
+FIRST_HEADING_SPAN_S = 60.0
 FIRST_HEADING_SAMPLES = 200
 
 
@@ -68,6 +73,33 @@ def _angles(vel: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.nda
     psi = np.arctan2(vel[:, 1], vel[:, 0])
     gamma = np.arctan2(-vel[:, 2], horiz)
     return psi, gamma, horiz >= REST_SPEED, speed >= REST_SPEED
+
+
+def _search_times(reference: Reference) -> np.ndarray:
+    duration = max(float(reference.duration), GRID_S)
+    fine = np.arange(0.0, min(duration, FIRST_HEADING_SPAN_S), FIRST_HEADING_STEP_S)
+    return np.concatenate([fine, np.linspace(0.0, duration, FIRST_HEADING_SAMPLES)])
+
+
+def first_heading(reference: Reference) -> tuple[float, float] | None:
+    """(psi, gamma) of the reference's first motion (psi 0 for a pure climb or descent, as
+    service.mpc.formation holds it without a previous heading); None if it never moves."""
+    _, vel = reference.sample(np.sort(_search_times(reference)))
+    psi, gamma, psi_ok, moving = _angles(vel)
+    first = np.flatnonzero(moving)
+    if not len(first):
+        return None
+    k = int(first[0])
+    return (float(psi[k]) if psi_ok[k] else 0.0), float(gamma[k])
+
+
+def first_rotation(reference: Reference) -> np.ndarray:
+    """Eq. 3 rotation of the formation once ``reference`` moves (identity if it never does):
+    where the join assembles it, and where a :class:`HeadingProfile` starts."""
+    first = first_heading(reference)
+    if first is None:
+        return np.eye(3)
+    return rotations_of(np.array([first[0]]), np.array([first[1]]))[0]
 
 
 def rotations_of(psi: np.ndarray, gamma: np.ndarray) -> np.ndarray:
@@ -105,33 +137,29 @@ class HeadingProfile:
                              f"{grid_s}")
         self.reference = reference
         self.w_max, self.alpha_max, self.grid_s = float(w_max), float(alpha_max), float(grid_s)
-        psi0, gamma0 = self._first_heading()
-        self._psi = [psi0]
-        self._gamma = [gamma0]
+        psi0, gamma0 = first_heading(reference) or (0.0, 0.0)
+        # The grid so far: (psi, gamma) per row, rows [0, _size) filled; grown by doubling.
+        self._grid = np.empty((64, 2))
+        self._grid[0] = psi0, gamma0
+        self._size = 1
         self._rates = (0.0, 0.0)
         self._target = (psi0, gamma0)   # last defined target (held while it is undefined)
 
-    def _first_heading(self) -> tuple[float, float]:
-        duration = max(float(self.reference.duration), self.grid_s)
-        _, vel = self.reference.sample(np.linspace(0.0, duration, FIRST_HEADING_SAMPLES))
-        psi, gamma, psi_ok, moving = _angles(vel)
-        first = np.flatnonzero(moving)
-        if not len(first):
-            return 0.0, 0.0
-        k = int(first[0])
-        with_psi = np.flatnonzero(psi_ok)
-        return (float(psi[with_psi[0]]) if len(with_psi) else 0.0), float(gamma[k])
-
     def _extend(self, t_max: float) -> None:
         """Run the tracker on the grid up to ``t_max`` (at most the reference's end + a turn)."""
-        have = len(self._psi) - 1
+        have = self._size - 1
         need = math.ceil(t_max / self.grid_s)
         if need <= have:
             return
+        if need + 1 > len(self._grid):
+            grown = np.empty((max(2 * len(self._grid), need + 1), 2))
+            grown[: self._size] = self._grid[: self._size]
+            self._grid = grown
         steps = np.arange(have + 1, need + 1)
         _, vel = self.reference.sample(steps * self.grid_s)
         tpsi, tgamma, psi_ok, moving = _angles(vel)
-        psi, gamma = self._psi[-1], self._gamma[-1]
+        psi, gamma = (float(v) for v in self._grid[have])
+        out = self._grid[have + 1: need + 1]
         wp, wg = self._rates
         target_psi, target_gamma = self._target
         for m in range(len(steps)):
@@ -142,18 +170,24 @@ class HeadingProfile:
                     target_psi = psi + math.remainder(float(tpsi[m]) - psi, math.tau)
             psi, wp = _step(psi, wp, target_psi, self.w_max, self.alpha_max, self.grid_s)
             gamma, wg = _step(gamma, wg, target_gamma, self.w_max, self.alpha_max, self.grid_s)
-            self._psi.append(psi)
-            self._gamma.append(gamma)
+            out[m] = psi, gamma
+        self._size = need + 1
         self._rates = (wp, wg)
         self._target = (target_psi, target_gamma)
 
     def angles(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """psi, gamma (rad) at reference times ``t`` (before 0: the first heading)."""
         t = np.clip(np.atleast_1d(np.asarray(t, float)), 0.0, None)
-        if len(t):
-            self._extend(float(t.max()) + self.grid_s)
-        grid = self.grid_s * np.arange(len(self._psi))
-        return np.interp(t, grid, self._psi), np.interp(t, grid, self._gamma)
+        if not len(t):
+            return np.zeros(0), np.zeros(0)
+        self._extend(float(t.max()) + self.grid_s)
+        # Linear between the grid's rows (only the rows asked for are read: a tick's cost does
+        # not grow with the mission's length).
+        x = t / self.grid_s
+        i = np.minimum(np.floor(x).astype(np.intp), self._size - 2)
+        f = (x - i)[:, None]
+        rows = self._grid[i] * (1.0 - f) + self._grid[i + 1] * f
+        return rows[:, 0], rows[:, 1]
 
     def rotations(self, t: np.ndarray) -> np.ndarray:
         """Eq. 3 rotations (T, 3, 3) at reference times ``t``."""
@@ -169,8 +203,6 @@ def heading_profile(reference: Reference, offsets: np.ndarray,
     w_max, alpha_max = turn_limits(offsets, a_max)
     if not math.isfinite(w_max):
         return None
-    duration = max(float(reference.duration), GRID_S)
-    _, vel = reference.sample(np.linspace(0.0, duration, FIRST_HEADING_SAMPLES))
-    if not np.any(np.linalg.norm(vel, axis=1) >= REST_SPEED):
+    if first_heading(reference) is None:
         return None
     return HeadingProfile(reference, w_max, alpha_max)

@@ -9,6 +9,7 @@ import pytest
 from service.heading import (
     TURN_ACCEL_FRACTION,
     HeadingProfile,
+    first_rotation,
     heading_profile,
     rotations_of,
     turn_limits,
@@ -99,3 +100,17 @@ def test_a_climb_pitches_the_formation_up_gradually_keeping_its_yaw() -> None:
     assert np.max(np.abs(np.diff(gamma))) <= profile.w_max * 0.02 * 1.001
     np.testing.assert_allclose(profile.rotations(t[-1:])[0],
                                rotations_of(np.array([math.pi / 2]), np.array([math.pi / 2]))[0])
+
+
+def test_the_first_heading_of_a_long_mission_is_its_first_legs_even_a_short_one() -> None:
+    """The join assembles the formation where the profile starts (first_rotation): a short
+    first leg of a long mission must not be stepped over by a coarse search."""
+    ref = WaypointReference(np.array([[0.0, 0.0, -10.0], [0.6, 0.0, -10.0],
+                                      [0.6, 600.0, -10.0]]), 1.5)
+    assert ref.duration > 300.0
+    np.testing.assert_allclose(first_rotation(ref), np.eye(3), atol=1e-9)    # north
+    profile = heading_profile(ref, SQUARE, A_MAX)
+    assert profile is not None
+    np.testing.assert_allclose(profile.rotations(np.array([0.0]))[0], first_rotation(ref))
+    assert first_rotation(WaypointReference(np.array([[1.0, 2.0, -3.0]]))).tolist() == \
+        np.eye(3).tolist()

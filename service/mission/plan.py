@@ -26,14 +26,10 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 
 from service.control.demand import FlightPlan
+from service.heading import first_rotation
 from service.mission.spec import MissionSpec, MissionSpecError
-from service.mpc import rotation_from_velocity
 from service.reference import Reference, WaypointReference
 
-# Below this speed (m/s) the reference counts as at rest: its heading, which turns the formation
-# (Eq. 3), is undefined; the first moving sample of HEADING_SAMPLES over the mission sets it.
-MOVING_SPEED_MPS = 0.05
-HEADING_SAMPLES = 50
 # A take-off shorter than this (m) is flown as a hold at the altitude (a two-point climb of no
 # length has no speed profile); otherwise the climb's reference speeds up and slows down at
 # CLIMB_ACCEL_MPS2 (m/s^2), well inside every scenario's a_max so the fleet climbs together.
@@ -134,13 +130,9 @@ def build_mission_plan(spec: MissionSpec, sysids: tuple[int, ...], positions: np
 
 
 def _initial_rotation(reference: Reference) -> np.ndarray:
-    """Eq. 3 rotation of the formation once the reference starts moving."""
-    t = np.linspace(0.0, max(reference.duration, 1e-6), HEADING_SAMPLES)
-    _, vel = reference.sample(t)
-    moving = np.flatnonzero(np.linalg.norm(vel, axis=1) > MOVING_SPEED_MPS)
-    if not len(moving):
-        return np.eye(3)
-    return rotation_from_velocity(vel[moving[0]])
+    """Eq. 3 rotation of the formation once the reference starts moving: the heading the
+    flight starts on (service.heading), so the join leaves no turn for the start."""
+    return first_rotation(reference)
 
 
 def assign_slots(offsets: np.ndarray, positions: np.ndarray, reference: Reference,
