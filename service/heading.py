@@ -33,10 +33,11 @@ __all__ = ["TURN_ACCEL_FRACTION", "HeadingProfile", "first_heading", "first_rota
            "heading_profile", "rotations_of", "turn_limits"]
 
 #: Share of a_max a slot may need for the turn, centripetal and tangential each. Chosen by
-#: measurement (``formation-gcs simulate``, polyhedral, no time budget): at 0.2 case1's
-#: formation lagged its curve (formation RMS 0.0716 -> 0.0758 m), at 0.5 it keeps it (0.0719)
-#: and case2's improves (0.2029 -> 0.1937; its climb corner no longer stands the square up in
-#: 1.5 s).
+#: measurement (``formation-gcs simulate``, polyhedral, no time budget; Eq. 3 literally:
+#: case1 0.0716 m, case2 0.2029 m formation RMS): case2 improves at every share tried
+#: (0.187-0.195 m for 0.2-1.0; its climb corner no longer stands the square up in 1.5 s);
+#: case1 scatters 0.071-0.081 m over shares 0.2-1.0 without a trend (the solver's path, not the
+#: heading: 0.0729 / 0.0762 / 0.0811 / 0.0720 at 0.45 / 0.5 / 0.55 / 0.6).
 TURN_ACCEL_FRACTION = 0.5
 #: Grid of the profile, s (the tracker's step; rotations in between are interpolated).
 GRID_S = 0.02
