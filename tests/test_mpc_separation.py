@@ -87,3 +87,19 @@ def test_a_growth_of_the_wrong_shape_is_refused() -> None:
     with pytest.raises(ConfigError, match="pair_grow"):
         mpc.solve(x, np.zeros((2, 3)), np.zeros((K + 1, 3)), np.zeros((K + 1, 3)),
                   pair_grow=np.zeros(3))
+
+
+def test_the_log_barrier_pushes_the_pair_apart_by_its_growth_without_a_rebuild() -> None:
+    """A barrier, not a constraint: the pair settles where the barrier balances the tracking
+    cost, farther out when the separation it is measured from grows."""
+    plain, _ = fly_together("log-barrier", None, 25)
+    grown, mpc = fly_together("log-barrier", np.array([0.15, 0.05]), 25)
+    assert grown > plain + 0.05 and grown > 1.0, (plain, grown)
+    builds = mpc.builds
+    x = np.zeros((2, 6))
+    x[:, 1] = [-1.0, 1.0]
+    x[:, 2] = -10.0
+    for g in (np.zeros(2), np.array([0.2, 0.2])):
+        mpc.solve(x, np.zeros((2, 3)), np.tile([0.0, 0.0, -10.0], (K + 1, 1)),
+                  np.zeros((K + 1, 3)), pair_grow=g)
+    assert mpc.builds == builds
