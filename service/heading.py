@@ -35,7 +35,7 @@ __all__ = ["TURN_ACCEL_FRACTION", "HeadingProfile", "first_heading", "first_rota
 #: Share of a_max a slot may need for the turn, centripetal and tangential each. Chosen by
 #: measurement (``formation-gcs simulate``, polyhedral, no time budget; Eq. 3 literally:
 #: case1 0.0716 m, case2 0.2029 m formation RMS): case2 improves at every share tried
-#: (0.187-0.195 m for 0.2-1.0; its climb corner no longer stands the square up in 1.5 s);
+#: (0.187-0.200 m for 0.2-1.0; its climb corner no longer stands the square up in 1.5 s);
 #: case1 scatters 0.071-0.081 m over shares 0.2-1.0 without a trend (the solver's path, not the
 #: heading: 0.0729 / 0.0762 / 0.0811 / 0.0720 at 0.45 / 0.5 / 0.55 / 0.6).
 TURN_ACCEL_FRACTION = 0.5
