@@ -272,13 +272,18 @@ async def test_each_vehicles_uncertainty_reaches_the_solve_as_its_pair_growth():
             got.append(pair_grow)
             return super().solve(x0, u_prev, ref_pos, ref_vel, obstacles, warm)
 
-    loop, _fleet, worker, release, _ = make_loop(["ok"], solver=Recording)
+    loop, _fleet, worker, release, _ = make_loop(["ok", "ok"], solver=Recording)
     plain = loop.demand
-    loop.demand = lambda t, s: replace(plain(t, s), uncertainty={2: 0.25})
+    extra = {2: 0.25}
+    loop.demand = lambda t, s: replace(plain(t, s), uncertainty=dict(extra))
     try:
         report = await loop.step()
         assert report.source == "solve"
         np.testing.assert_allclose(got[-1], [0.0, 0.25])
+        extra[1] = 0.1                                # another tick, another growth ...
+        assert (await loop.step()).source == "solve"
+        np.testing.assert_allclose(got[-1], [0.1, 0.25])
+        assert worker.rebuilds == 1                   # ... the same built solver
     finally:
         release.set()
         worker.close()
