@@ -122,7 +122,7 @@ async def test_link_loss_loiter_then_link_back_reengaged_and_rejoined(tmp_path: 
     # The rejoin keeps 2 r_drone + the planning margin. Before, the fleet's mean formation
     # error ended it while vehicle 4 was still crossing the formation, planned with the plain
     # 0.8 m, and the honest PX4 response ate the margin (0.75-0.80 m measured); now it lasts
-    # until vehicle 4 is in its slot and its pairs keep 0.25 m more (0.90-1.03 m measured).
+    # until vehicle 4 is in its slot and its pairs keep 0.3 m more (0.96-1.06 m measured).
     assert metrics["collisions"] == 0, metrics
     assert metrics["worst_separation_m"] >= SEPARATION_M, metrics
     assert metrics["formation_error_m"] <= 1.0, metrics        # back in its slot

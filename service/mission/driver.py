@@ -61,8 +61,8 @@ REJOIN_S = 20.0          # a re-engaged vehicle flies at join speed this long at
 REJOINED_M = 0.5         # ... or until it is this close to its slot
 # A vehicle re-joining is planned as this much less certain of its position (m): its state
 # estimate and response model restart after the gap and it crosses the formation at join speed,
-# where the honest PX4 response's tracking error ate the planning margin (0.75-0.78 m kept of
-# 0.8). Its pairs keep 2 r_drone + margin + this (service.mpc.separation).
+# where the honest PX4 response's tracking error ate the planning margin (0.75-0.80 m kept of
+# 0.8; with this 0.96-1.06 m). Its pairs keep 2 r_drone + margin + this (service.mpc.separation).
 REJOIN_UNCERTAINTY_M = 0.3
 DEFAULT_SAFETY = (0.3, 0.2)   # r_drone, margin when no controller settings are given
 
