@@ -164,6 +164,41 @@ def test_head_on_pair_plans_keep_the_separation() -> None:
     assert x[0, 0] < 0 < x[1, 0]  # they did pass
 
 
+def test_another_speed_limit_and_offsets_fly_the_built_problems() -> None:
+    """A join stage (other offsets) and a phase's speed limit need no new problems: the
+    retuned controller plans what one built for that limit plans, and builds nothing."""
+    import dataclasses
+
+    from service.mpc import FormationSpec
+
+    cruise = MPCConfig(horizon=15, control_horizon=5)
+    slow = dataclasses.replace(cruise, limits=dataclasses.replace(cruise.limits, v_max=1.0))
+    square = np.array([[2.0, 2.0, 0.0], [2.0, -2.0, 0.0], [-2.0, -2.0, 0.0], [-2.0, 2.0, 0.0]])
+    x = np.zeros((4, 6))
+    x[:, :3] = square
+    ref_pos = np.zeros((cruise.horizon + 1, 3))
+    ref_pos[:, 0] = np.linspace(0.0, 6.0, cruise.horizon + 1)
+    ref_vel = np.tile([4.0, 0.0, 0.0], (cruise.horizon + 1, 1))
+    ctrl = DistributedMPC(cruise, FormationSpec(offsets=square))
+    fast = ctrl.solve(x, np.zeros((4, 3)), ref_pos, ref_vel)
+    built = ctrl.builds
+    assert built == 4 and np.abs(fast.x[..., 3:]).max() > 1.5
+    ctrl.set_config(slow)
+    ctrl.set_formation(FormationSpec(offsets=1.5 * square))
+    ctrl.forget_warm_start()
+    retuned = ctrl.solve(x, np.zeros((4, 3)), ref_pos, ref_vel)
+    reference = DistributedMPC(slow, FormationSpec(offsets=1.5 * square)).solve(
+        x, np.zeros((4, 3)), ref_pos, ref_vel)
+    assert ctrl.builds == built
+    assert np.abs(retuned.x[..., 3:]).max() <= 1.0
+    # Same problem up to the solver state (its adapted step size): equal to its tolerance.
+    np.testing.assert_allclose(retuned.u, reference.u, atol=1e-2)
+    with pytest.raises(ConfigError, match="horizon"):
+        ctrl.set_config(MPCConfig(horizon=10, control_horizon=5))
+    with pytest.raises(ConfigError, match="drone count"):
+        ctrl.set_formation(FormationSpec(offsets=square[:3]))
+
+
 # ----------------------------------------------------------------- per-vehicle failure
 def _lockstep(scenario, fault, ticks):
     """Two controllers fed the same states: one with the fault hook, one without; returns

@@ -160,8 +160,8 @@ class SolverWorker:
         """Build (and warm up) the solver for ``req`` unless it is built; True if it was."""
         if self._solver is not None and self._key == req.key:
             return False
-        kept = self._built.get(req.config)
-        if kept is not None and self._take_up(kept, req):
+        kept = self._built.get(req.config) or self._retunable(req)
+        if kept is not None and self._take_up(kept, req, deadline_s):
             return False
         self._solver = self._factory(solve_budget(req.config, deadline_s), req.formation)
         self._key = req.key
@@ -178,11 +178,27 @@ class SolverWorker:
             self._frozen = True
         return True
 
-    def _take_up(self, kept: tuple[Solver, SolveKey], req: SolveRequest) -> bool:
+    def _retunable(self, req: SolveRequest) -> tuple[Solver, SolveKey] | None:
+        """A built solver that takes ``req``'s configuration at run time (``set_config``: the
+        distributed MPC takes another speed limit on the same problems and worker processes),
+        the most recently used first; None if there is none."""
+        for solver, key in reversed(list(self._built.values())):
+            if getattr(solver, "set_config", None) is not None:
+                return solver, key
+        return None
+
+    def _take_up(self, kept: tuple[Solver, SolveKey], req: SolveRequest,
+                 deadline_s: float = math.inf) -> bool:
         """Fly ``req`` with a solver built for its configuration: as it is for the same key,
         else with the new offsets when it can swap them (e.g. taking off -> flying), which
         costs no rebuild and so not this tick's deadline. False: it cannot."""
         solver, key = kept
+        retune = getattr(solver, "set_config", None)
+        if retune is not None:
+            try:
+                retune(solve_budget(req.config, deadline_s))
+            except ConfigError:
+                return False
         if key != req.key:
             swap = getattr(solver, "set_formation", None)
             if swap is None:
@@ -205,11 +221,19 @@ class SolverWorker:
     def _keep(self) -> None:
         """Remember the current solver as the most recently used of its configuration."""
         assert self._solver is not None and self._config is not None
-        self._built.pop(self._config, None)
+        replaced = self._built.pop(self._config, None)
         assert self._key is not None
         self._built[self._config] = (self._solver, self._key)
+        if replaced is not None:
+            self._release(replaced[0])
         while len(self._built) > KEEP_BUILT:
-            del self._built[next(iter(self._built))]
+            old, _ = self._built.pop(next(iter(self._built)))
+            self._release(old)
+
+    def _release(self, solver: Solver) -> None:
+        """Close a solver nothing refers to any more (a distributed engine's workers stop)."""
+        if solver is not self._solver and all(s is not solver for s, _ in self._built.values()):
+            _close_solver(solver)
 
     def _prepare(self, req: SolveRequest, deadline_s: float) -> str | None:
         try:
@@ -221,11 +245,16 @@ class SolverWorker:
 
     def _drop(self) -> None:
         """Forget the current solver (it raised): the next solve builds a fresh one."""
+        dropped = self._solver
         if self._config is not None:
             self._built.pop(self._config, None)
+        if dropped is not None:  # also where it served other configurations (set_config)
+            self._built = {c: e for c, e in self._built.items() if e[0] is not dropped}
         self._solver = None
         self._key = None
         self._config = None
+        if dropped is not None:
+            self._release(dropped)
 
     async def prepare(self, req: SolveRequest, deadline_s: float) -> str | None:
         """Build and warm up the solver for ``req`` ahead of flight, off any deadline (e.g. while

@@ -52,7 +52,7 @@ from ..avoidance.polyhedral import (
     warm_start,
 )
 from ..avoidance.selection import grow_slots
-from ..config import MPCConfig
+from ..config import Limits, MPCConfig
 from ..controller import project_inputs
 from ..cost import TrackingCost
 from ..fallback import braking_plan
@@ -92,6 +92,9 @@ class AgentTick:
     #: (J, K): False where neighbour j's row at step s + 1 is redundant (corridor.cell_neighbours);
     #: None keeps every row.
     neighbour_rows: np.ndarray | None = None
+    #: The Eq. 5 limits of this tick (a phase's speed limit); None: the agent's config's. They
+    #: enter only the bounds l / u, so another phase flies the same built problem.
+    limits: Limits | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,6 +147,10 @@ class Agent:
         self._slots = 0
         self._solver: osqp.OSQP | None = None
         self._zero_duals = False
+        #: OSQP setups so far (a grown slot pool or a reset): none should happen in flight.
+        self.builds = 0
+        self.limits = config.limits
+        self._box_lo, self._box_hi = self.layout.variable_bounds(config.limits)
 
     def reset(self) -> None:
         """Forget the solver state; the next solve sets OSQP up afresh (slots are kept)."""
@@ -187,7 +194,7 @@ class Agent:
         a_mat = sp.csc_matrix((self._values[self._perm], self._a_indices, self._a_indptr),
                               shape=(r0, self._nvar))
         self._q_slack = np.full(n_s, SLACK_WEIGHT)
-        self._box_lo, self._box_hi = lay.variable_bounds(self.config.limits)
+        self.builds += 1
         solver = osqp.OSQP()
         solver.setup(P=sp.triu(hess, format="csc"), q=np.zeros(self._nvar), A=a_mat,
                      l=np.full(r0, -INF), u=np.full(r0, INF), **OSQP_SETTINGS)
@@ -244,7 +251,7 @@ class Agent:
         if not coef.shape[0]:
             return coef, lows
         cfg = self.config
-        lim = cfg.limits
+        lim = self.limits
         times = cfg.dt * np.arange(1, cfg.horizon + 1)
         gap = np.einsum("rka,ka->rk", coef, tick.guess_x[1:, :3]) - lows  # >= 0: guess passes
         dev = np.minimum(lim.a_max * times**2, 2.0 * lim.v_max * times)
@@ -267,7 +274,6 @@ class Agent:
     def _load(self, tick: AgentTick, coef: np.ndarray, lows: np.ndarray) -> float:
         """Write the tick's bounds and rows into the OSQP problem (built or grown as needed);
         returns the build time."""
-        cfg = self.config
         lay = self.layout
         k = lay.k
         n_rows = coef.shape[0]
@@ -282,7 +288,7 @@ class Agent:
         rhs = lay.dynamics_rhs(tick.x0.reshape(1, 6))
         lo[: self._row_dyn] = rhs
         hi[: self._row_dyn] = rhs
-        jl, jh = lay.jerk_bounds(self._u_prev, cfg.limits)
+        jl, jh = lay.jerk_bounds(self._u_prev, self.limits)
         lo[self._row_dyn: self._row_box] = jl
         hi[self._row_dyn: self._row_box] = jh
         lo[self._row_box: self._row_half] = np.maximum(self._box_lo, -INF)
@@ -299,13 +305,22 @@ class Agent:
         self._last_ax = update_rows(self._solver, values[self._perm], self._last_ax, l=lo, u=hi)
         return build
 
+    def _set_limits(self, limits: Limits | None) -> Limits:
+        """The tick's limits (the box bounds recomputed only when they change)."""
+        lim = self.config.limits if limits is None else limits
+        if lim != self.limits:
+            self.limits = lim
+            self._box_lo, self._box_hi = self.layout.variable_bounds(lim)
+        return lim
+
     def solve(self, tick: AgentTick) -> AgentPlan:
         t_start = time.perf_counter()
         cfg = self.config
         lay = self.layout
         k, nz = lay.k, lay.nz
+        lim = self._set_limits(tick.limits)
         x0 = tick.x0.reshape(1, 6)
-        u_prev = np.clip(tick.u_prev.reshape(1, 3), -cfg.limits.a_max, cfg.limits.a_max)
+        u_prev = np.clip(tick.u_prev.reshape(1, 3), -lim.a_max, lim.a_max)
         self._u_prev = u_prev
         coef, lows = self._select(tick, *self._rows(tick))
         build = self._load(tick, coef, lows)
@@ -320,7 +335,7 @@ class Agent:
         braked = not ok
         if braked:
             # Braking has other targets but the same feasible set: the same rows hold.
-            u_b, x_b = braking_plan(x0, cfg.limits, cfg.dt, k)
+            u_b, x_b = braking_plan(x0, lim, cfg.dt, k)
             z0 = np.concatenate([lay.pack(u_b[: lay.c], x_b), np.zeros(self._nvar - nz)])
             _, b_status, b_z, b_iters, b_slack = self._run(x_b[:, 0], z0, brake=True)
             iters += b_iters
@@ -331,11 +346,10 @@ class Agent:
                 z = None
                 status = f"{status}; braking plan ({b_status})"
         if z is not None:
-            blocks = project_inputs(z[: lay.nu].reshape(lay.c, 1, 3), u_prev, cfg.limits,
-                                    cfg.dt)
+            blocks = project_inputs(z[: lay.nu].reshape(lay.c, 1, 3), u_prev, lim, cfg.dt)
             u = blocks[lay.hold, 0]
         else:
-            u = braking_plan(x0, cfg.limits, cfg.dt, k)[0][:, 0]
+            u = braking_plan(x0, lim, cfg.dt, k)[0][:, 0]
             slack = math.nan
         x = self._propagate(tick.x0, u)
         cost = self.cost.value(x[:, None], u[:, None], tick.xd[:, None], self._no_edges)

@@ -21,6 +21,7 @@ still the one to fly (every vehicle's row is either solved or its braking fallba
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -97,6 +98,7 @@ class DistributedMPC:
         scale = np.where(degree > 0, 2.0 * degree, 1.0) if self._consensus else np.ones(n)
         self._degree = degree
         builder = AgentBuilder(config, self._a, self._b, scale)
+        self._built_config = config  # what the agents were built with (set_config changes limits)
         if isinstance(engine, str):
             self.engine: Engine = make_engine(engine, builder, n)
             self.engine_name = engine
@@ -124,6 +126,51 @@ class DistributedMPC:
     def close(self) -> None:
         """Release the engine's resources (worker processes); the controller is done."""
         self.engine.close()
+
+    def forget_warm_start(self) -> None:
+        """Forget the plans, the held heading and the duals but keep every built problem (and
+        the engine's workers): for a controller taken up again after another one flew."""
+        self._previous = None
+        self._hold = None
+        self.engine.forget_duals()
+
+    def set_formation(self, formation: FormationSpec) -> None:
+        """Fly other offsets of the same fleet (a join stage, take-off -> mission) without a
+        rebuild: the offsets only enter the per-tick targets. Needs the same drone count and
+        consensus graph (else ConfigError: the degrees weight the built problems)."""
+        if not isinstance(formation, FormationSpec):
+            raise ConfigError(f"formation must be a FormationSpec, got {type(formation).__name__}")
+        if formation.n != self.formation.n or formation.edges != self.formation.edges:
+            raise ConfigError(
+                f"set_formation needs the same drone count and consensus graph (N = "
+                f"{self.formation.n}, edges {self.formation.edges}); got N = {formation.n}, "
+                f"edges {formation.edges}: build a new controller instead"
+            )
+        self.formation = formation
+
+    def set_config(self, config: MPCConfig) -> None:
+        """Fly another phase's limits (the join's or the landing's speed limit, a solve budget)
+        on the same built problems and workers: the Eq. 5 limits enter only the bounds l / u
+        and the required separation, both sent per tick. Any other difference (horizon, dt,
+        weights, avoidance) changes the problems: ConfigError, build a new controller."""
+        if not isinstance(config, MPCConfig):
+            raise ConfigError(f"config must be an MPCConfig, got {type(config).__name__}")
+        base = self._built_config
+        if dataclasses.replace(config, limits=base.limits,
+                               time_budget_s=base.time_budget_s) != base:
+            raise ConfigError(
+                "set_config takes other limits or solve budget only; this configuration differs "
+                "in the problem itself (horizon, dt, weights, avoidance): build a new controller"
+            )
+        self.config = config
+        self.separation = required_separation(config)
+
+    @property
+    def builds(self) -> int | None:
+        """OSQP setups of the vehicles' problems so far (None for an engine whose agents live
+        elsewhere): none should happen in flight after warm_up."""
+        agents = getattr(self.engine, "agents", None)
+        return None if agents is None else sum(int(a.builds) for a in agents)
 
     def warm_up(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
                 ref_vel: np.ndarray, obstacles: Sequence[Obstacle] = ()) -> MPCResult:
@@ -168,6 +215,8 @@ class DistributedMPC:
         for i, j in pairs:
             nbrs[i].append(int(j))
             nbrs[j].append(int(i))
+        # Limits travel only when a phase flies other ones than the agents were built with.
+        limits = None if cfg.limits == self._built_config.limits else cfg.limits
         ticks = [
             AgentTick(
                 index=i, x0=x0[i], u_prev=u_prev[i], xd=targets[:, i], guess_u=guess_u[:, i],
@@ -176,6 +225,7 @@ class DistributedMPC:
                 obstacles=tuple(per_vehicle[i]),
                 inject_failure=bool(self._fault is not None and self._fault(i, self._ticks)),
                 neighbour_rows=None if cells is None else cells[:, i, nbrs[i]].T,
+                limits=limits,
             )
             for i in range(n)
         ]
