@@ -95,6 +95,10 @@ class AgentTick:
     #: The Eq. 5 limits of this tick (a phase's speed limit); None: the agent's config's. They
     #: enter only the bounds l / u, so another phase flies the same built problem.
     limits: Limits | None = None
+    #: Stable ids of ``obstacles`` (the coordinator's index in the obstacle list), so that an
+    #: obstacle's rows keep their slot - and the solver its duals - from tick to tick; empty:
+    #: their positions.
+    obstacle_keys: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True, eq=False)
@@ -145,6 +149,13 @@ class Agent:
             for t in range(s):
                 self._gamma[6 * s: 6 * s + 6, 3 * t: 3 * t + 3] = powers[s - 1 - t] @ b
         self._slots = 0
+        # Which row (obstacle id o >= 0, neighbour j as -1 - j) holds which slot, and the
+        # tick each slot last served: a row keeps its slot while it is in the tick (and comes
+        # back to it after a pause), so its coefficients and duals stay in place.
+        self._slot_of: dict[int, int] = {}
+        self._key_of: list[int | None] = []
+        self._used = np.zeros(0, dtype=np.int64)
+        self._clock = 0
         self._solver: osqp.OSQP | None = None
         self._zero_duals = False
         #: OSQP setups so far (a grown slot pool or a reset): none should happen in flight.
@@ -163,8 +174,13 @@ class Agent:
     def _build(self, slots: int) -> None:
         lay = self.layout
         k, nz = lay.k, lay.nz
+        if slots > self._slots:
+            self._key_of.extend([None] * (slots - self._slots))
+            self._used = np.concatenate([self._used, np.zeros(slots - self._slots, np.int64)])
         self._slots = slots
-        n_s = slots * k
+        # One slack per slot (row), shared by its K steps: an L-infinity relaxation of the row,
+        # which keeps the penalty exact with a smaller KKT system than one slack per step.
+        n_s = slots
         self._nvar = nz + n_s
         rows, cols, vals, r0 = static_entries(lay)
         self._static_nnz = int(sum(len(v) for v in vals))
@@ -173,18 +189,18 @@ class Agent:
         self._row_half = r0
         if n_s:
             pos = lay.pos_idx()[1:, 0]  # (K, 3)
-            half = r0 + np.arange(n_s).reshape(slots, k)
-            sig = nz + np.arange(n_s).reshape(slots, k, 1)
+            half = r0 + np.arange(slots * k).reshape(slots, k)
+            sig = np.broadcast_to(nz + np.arange(slots)[:, None, None], (slots, k, 1))
             cc = np.concatenate([np.broadcast_to(pos, (slots, k, 3)), sig], axis=-1)
             rows.append(np.repeat(half[..., None], 4, axis=-1).ravel())
             cols.append(cc.ravel())
             vals.append(np.ones(cc.size))
-            r0 += n_s
+            r0 += slots * k
             rows.append(r0 + np.arange(n_s))
             cols.append(nz + np.arange(n_s))
             vals.append(np.ones(n_s))
             r0 += n_s
-        self._row_slack = self._row_half + n_s
+        self._row_slack = self._row_half + slots * k
         self._m = r0
         rows_a, cols_a = np.concatenate(rows), np.concatenate(cols)
         self._values = np.concatenate(vals).astype(float)
@@ -236,8 +252,49 @@ class Agent:
             out_l = np.concatenate([out_l, -h.reshape(n_j, k)])
         return out_c, out_l
 
+    @staticmethod
+    def _keys(tick: AgentTick) -> np.ndarray:
+        """Ids (R,) of the rows of :meth:`_rows`: obstacle ids, then -1 - j per neighbour j."""
+        okeys = tick.obstacle_keys or tuple(range(len(tick.obstacles)))
+        return np.array([*okeys, *(-1 - j for j in tick.neighbours)], dtype=np.int64)
+
+    def _assign(self, keys: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Slots (R,) of the rows ``keys`` and whether the pool had to grow (a rebuild)."""
+        self._clock += 1
+        out = np.empty(len(keys), dtype=np.intp)
+        missing: list[int] = []
+        for r, key in enumerate(keys.tolist()):
+            slot = self._slot_of.get(key)
+            if slot is None:
+                missing.append(r)
+            else:
+                out[r] = slot
+                self._used[slot] = self._clock
+        grown = False
+        if missing:
+            need = len(keys)
+            if need > self._slots:
+                grown = True
+                new = grow_slots(self._slots, need)
+                self._key_of.extend([None] * (new - self._slots))
+                self._used = np.concatenate([self._used, np.zeros(new - self._slots, np.int64)])
+                self._slots = new
+            # The slots not serving this tick, longest unused first.
+            free = np.flatnonzero(self._used != self._clock)
+            free = free[np.argsort(self._used[free], kind="stable")]
+            for r, slot in zip(missing, free.tolist(), strict=False):
+                old = self._key_of[slot]
+                if old is not None:
+                    del self._slot_of[old]
+                key = int(keys[r])
+                self._key_of[slot] = key
+                self._slot_of[key] = slot
+                self._used[slot] = self._clock
+                out[r] = slot
+        return out, grown
+
     def _select(self, tick: AgentTick, coef: np.ndarray,
-                lows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                lows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Drop the rows that no plan of this tick can violate.
 
         The prediction is itself a plan from x0 with inputs in the box, and any two such plans
@@ -248,8 +305,9 @@ class Agent:
         selection.py uses, would drop more rows but slowed the consensus formation of case1
         down to twice its formation error). Returns the kept rows.
         """
+        keys = self._keys(tick)
         if not coef.shape[0]:
-            return coef, lows
+            return coef, lows, keys
         cfg = self.config
         lim = self.limits
         times = cfg.dt * np.arange(1, cfg.horizon + 1)
@@ -257,9 +315,9 @@ class Agent:
         dev = np.minimum(lim.a_max * times**2, 2.0 * lim.v_max * times)
         keep = self._cell_rows(tick, gap < ROOT3 * dev[None, :] + 1e-9)
         if np.all(keep):
-            return coef, lows
+            return coef, lows, keys
         rows = np.any(keep, axis=1)
-        return coef[rows], np.where(keep, lows, -INF)[rows]
+        return coef[rows], np.where(keep, lows, -INF)[rows], keys[rows]
 
     @staticmethod
     def _cell_rows(tick: AgentTick, keep: np.ndarray) -> np.ndarray:
@@ -271,16 +329,18 @@ class Agent:
         return keep
 
     # ---------------------------------------------------------------- solve
-    def _load(self, tick: AgentTick, coef: np.ndarray, lows: np.ndarray) -> float:
+    def _load(self, tick: AgentTick, coef: np.ndarray, lows: np.ndarray,
+              keys: np.ndarray) -> float:
         """Write the tick's bounds and rows into the OSQP problem (built or grown as needed);
         returns the build time."""
         lay = self.layout
         k = lay.k
         n_rows = coef.shape[0]
+        slots, grown = self._assign(keys)
         build = 0.0
-        if self._solver is None or n_rows > self._slots:
+        if self._solver is None or grown:
             t0 = time.perf_counter()
-            self._build(grow_slots(self._slots, max(n_rows, 1)))
+            self._build(max(self._slots, 1))
             build = time.perf_counter() - t0
         assert self._solver is not None
         lo = np.full(self._m, -INF)
@@ -297,9 +357,10 @@ class Agent:
         if n_rows:
             block = values[self._static_nnz: self._static_nnz + self._slots * k * 4]
             block = block.reshape(self._slots, k, 4)
-            block[:n_rows, :, :3] = coef
+            # The slots no row of this tick uses keep their coefficients (inactive).
+            block[slots, :, :3] = coef
             bounds = np.full((self._slots, k), -INF)
-            bounds[:n_rows] = lows
+            bounds[slots] = lows
             lo[self._row_half: self._row_slack] = bounds.ravel()
         lo[self._row_slack:] = 0.0
         self._last_ax = update_rows(self._solver, values[self._perm], self._last_ax, l=lo, u=hi)
@@ -322,8 +383,8 @@ class Agent:
         x0 = tick.x0.reshape(1, 6)
         u_prev = np.clip(tick.u_prev.reshape(1, 3), -lim.a_max, lim.a_max)
         self._u_prev = u_prev
-        coef, lows = self._select(tick, *self._rows(tick))
-        build = self._load(tick, coef, lows)
+        coef, lows, keys = self._select(tick, *self._rows(tick))
+        build = self._load(tick, coef, lows, keys)
         n_obs = len(tick.obstacles)
         if tick.inject_failure:
             ok, status, z, iters, slack = False, "injected failure", None, 0, 0.0

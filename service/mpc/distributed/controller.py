@@ -203,8 +203,10 @@ class DistributedMPC:
         cl0, seen, known = sensed_obstacles(x0, obstacles, cfg)
         reach = reachable_obstacles(x0, known, cfg, clearances=cl0[:, seen])
         per_vehicle: list[list[Obstacle]] = [[] for _ in range(n)]
+        keys: list[list[int]] = [[] for _ in range(n)]
         for i, o in reach:
             per_vehicle[i].append(known[o])
+            keys[i].append(seen[o])  # its index in ``obstacles``: stable from tick to tick
         pairs = neighbour_pairs(x0[:, :3], neighbour_radius(cfg))
         # Only the rows that shape a buffered Voronoi cell (corridor.cell_neighbours): a
         # neighbour none of whose rows does is not sent at all.
@@ -222,7 +224,7 @@ class DistributedMPC:
                 index=i, x0=x0[i], u_prev=u_prev[i], xd=targets[:, i], guess_u=guess_u[:, i],
                 guess_x=guess_x[:, i], separation=self.separation, neighbours=tuple(nbrs[i]),
                 neighbour_x=guess_x[:, nbrs[i], :3].transpose(1, 0, 2),
-                obstacles=tuple(per_vehicle[i]),
+                obstacles=tuple(per_vehicle[i]), obstacle_keys=tuple(keys[i]),
                 inject_failure=bool(self._fault is not None and self._fault(i, self._ticks)),
                 neighbour_rows=None if cells is None else cells[:, i, nbrs[i]].T,
                 limits=limits,
