@@ -64,6 +64,8 @@ from .corridor import pair_halfspaces
 __all__ = ["Agent", "AgentPlan", "AgentTick"]
 
 ROOT3 = math.sqrt(3.0)
+#: An obstacle row keeps last tick's normals while the fresh ones are within this angle.
+KEEP_OBSTACLE_DEG = 15.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -99,6 +101,10 @@ class AgentTick:
     #: obstacle's rows keep their slot - and the solver its duals - from tick to tick; empty:
     #: their positions.
     obstacle_keys: tuple[int, ...] = ()
+    #: (J, K, 3) unit normals from this vehicle toward neighbour j at steps 1..K, as the
+    #: coordinator keeps them for the pair (the other end gets exactly the opposite ones);
+    #: None: computed here from the predictions (corridor.pair_halfspaces).
+    neighbour_n: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,6 +162,7 @@ class Agent:
         self._key_of: list[int | None] = []
         self._used = np.zeros(0, dtype=np.int64)
         self._clock = 0
+        self._obstacle_normals: dict[int, np.ndarray] = {}  # last tick's, by obstacle id
         self._solver: osqp.OSQP | None = None
         self._zero_duals = False
         #: OSQP setups so far (a grown slot pool or a reset): none should happen in flight.
@@ -234,11 +241,22 @@ class Agent:
                 nrm[inside] = side[inside]
                 off[inside] = support(ob, side[inside], times[inside])
             coef.append(nrm)
-            lows.append(off + ap.r_drone + ap.margin)
+            lows.append(off)
+        if coef:
+            self._keep_normals(tick, coef, lows, times)
+        lows = [off + ap.r_drone + ap.margin for off in lows]
         out_c = np.stack(coef) if coef else np.zeros((0, k, 3))
         out_l = np.stack(lows) if lows else np.zeros((0, k))
         n_j = len(tick.neighbours)
-        if n_j:
+        if n_j and tick.neighbour_n is not None:
+            # i: n . x_i <= n . (p_i + p_j) / 2 - d / 2 with the pair's kept normal; j computes
+            # exactly the negated row (p_i + p_j is the same sum at both ends).
+            nn = tick.neighbour_n
+            h = 0.5 * np.einsum("jka,jka->jk", nn, pts[None] + tick.neighbour_x[:, 1:]) \
+                - 0.5 * tick.separation
+            out_c = np.concatenate([out_c, -nn])
+            out_l = np.concatenate([out_l, -h])
+        elif n_j:
             first = np.array(tick.neighbours) > tick.index
             other = tick.neighbour_x  # (J, K + 1, 3)
             # Fallback normal, lower index -> higher one: from the current positions.
@@ -251,6 +269,28 @@ class Agent:
             out_c = np.concatenate([out_c, -n.reshape(n_j, k, 3)])
             out_l = np.concatenate([out_l, -h.reshape(n_j, k)])
         return out_c, out_l
+
+    def _keep_normals(self, tick: AgentTick, coef: list[np.ndarray], offs: list[np.ndarray],
+                      times: np.ndarray) -> None:
+        """Fly last tick's obstacle normals (in place of ``coef`` / ``offs``) while every fresh
+        one is within KEEP_OBSTACLE_DEG of them, so that the rows' coefficients, and with the
+        kept pair normals the whole A, stay as they were and OSQP skips the refactorisation.
+        Any half-space n . p >= max over the obstacle of n . w keeps it out, so a kept normal
+        is as safe as a fresh one (a little more conservative). All or none: once one must
+        turn, the refactorisation is paid anyway and every row takes its fresh normal."""
+        keys = tick.obstacle_keys or tuple(range(len(tick.obstacles)))
+        cos_keep = math.cos(math.radians(KEEP_OBSTACLE_DEG))
+        kept = self._obstacle_normals
+        prev = [kept.get(key) for key in keys]
+        if any(p is not None for p in prev) and all(
+                p is None or (not np.any(p[:, 2]) and not np.any(c[:, 2])
+                              and bool(np.all(np.einsum("ka,ka->k", p, c) >= cos_keep)))
+                for p, c in zip(prev, coef, strict=True)):
+            for r, (p, ob) in enumerate(zip(prev, tick.obstacles, strict=True)):
+                if p is not None:
+                    coef[r] = p
+                    offs[r] = support(ob, p, times)
+        self._obstacle_normals = dict(zip(keys, coef, strict=True))
 
     @staticmethod
     def _keys(tick: AgentTick) -> np.ndarray:

@@ -44,6 +44,8 @@ from .engine import AgentFactory, Engine, make_engine
 __all__ = ["AgentBuilder", "DistributedMPC"]
 
 Model = tuple[np.ndarray, np.ndarray]
+#: A neighbour pair keeps last tick's separating normals while the fresh ones are this close.
+KEEP_PAIR_DEG = 8.0
 #: fault(vehicle, tick) -> True makes that vehicle's primary solve fail (drills and tests).
 FaultHook = Callable[[int, int], bool]
 
@@ -111,6 +113,8 @@ class DistributedMPC:
         self._ticks = 0
         self._previous: MPCResult | None = None
         self._hold: np.ndarray | None = None
+        #: Last tick's pair normals (K, 3), lower -> higher index, by pair (_pair_normals).
+        self._pair_n: dict[tuple[int, ...], np.ndarray] = {}
 
     @property
     def n(self) -> int:
@@ -121,6 +125,7 @@ class DistributedMPC:
         self._previous = None
         self._hold = None
         self._ticks = 0
+        self._pair_n = {}
         self.engine.reset()
 
     def close(self) -> None:
@@ -213,10 +218,17 @@ class DistributedMPC:
         cells = cell_neighbours(guess_x[1:, :, :3]) if self._thin else None
         if cells is not None and len(pairs):
             pairs = pairs[cells[:, pairs[:, 0], pairs[:, 1]].any(axis=0)]
+        normals = self._pair_normals(x0, guess_x, pairs)
         nbrs: list[list[int]] = [[] for _ in range(n)]
-        for i, j in pairs:
-            nbrs[i].append(int(j))
-            nbrs[j].append(int(i))
+        via: list[list[int]] = [[] for _ in range(n)]  # the pair of each neighbour
+        sign: list[list[float]] = [[] for _ in range(n)]
+        for p, (i, j) in enumerate(pairs.tolist()):
+            nbrs[i].append(j)
+            nbrs[j].append(i)
+            via[i].append(p)
+            via[j].append(p)
+            sign[i].append(1.0)
+            sign[j].append(-1.0)
         # Limits travel only when a phase flies other ones than the agents were built with.
         limits = None if cfg.limits == self._built_config.limits else cfg.limits
         ticks = [
@@ -228,6 +240,7 @@ class DistributedMPC:
                 inject_failure=bool(self._fault is not None and self._fault(i, self._ticks)),
                 neighbour_rows=None if cells is None else cells[:, i, nbrs[i]].T,
                 limits=limits,
+                neighbour_n=normals[via[i]] * np.array(sign[i])[:, None, None],
             )
             for i in range(n)
         ]
@@ -238,6 +251,40 @@ class DistributedMPC:
         return result
 
     # ---------------------------------------------------------------- helpers
+    def _pair_normals(self, x0: np.ndarray, guess_x: np.ndarray,
+                      pairs: np.ndarray) -> np.ndarray:
+        """Unit normals (P, K, 3) from the lower index of each pair toward the higher one at
+        steps 1..K, between the shared predictions (corridor.pair_halfspaces' rule, the current
+        positions where they coincide, else +x), except that a pair keeps last tick's normals
+        while every fresh one is within KEEP_PAIR_DEG of them: its rows' coefficients stay as
+        they were, so that OSQP need not refactor. Any unit normal both ends share separates
+        them (docs/distributed.md), so this costs no safety; the margin it costs the warm
+        start is 1 - cos(KEEP_PAIR_DEG) of the distance."""
+        k = self.config.horizon
+        if not len(pairs):
+            self._pair_n = {}
+            return np.zeros((0, k, 3))
+        a, b = pairs[:, 0], pairs[:, 1]
+        d = (guess_x[1:, b, :3] - guess_x[1:, a, :3]).swapaxes(0, 1)  # (P, K, 3)
+        norm = np.linalg.norm(d, axis=-1)
+        bad = norm < 1e-9
+        if np.any(bad):
+            fb = np.broadcast_to((x0[b, :3] - x0[a, :3])[:, None], d.shape)
+            d = np.where(bad[..., None], fb, d)
+            norm = np.linalg.norm(d, axis=-1)
+            still = norm < 1e-9
+            d[still] = (1.0, 0.0, 0.0)
+            norm[still] = 1.0
+        fresh: np.ndarray = d / norm[..., None]
+        cos_keep = math.cos(math.radians(KEEP_PAIR_DEG))
+        keys = list(map(tuple, pairs.tolist()))
+        for p, key in enumerate(keys):
+            prev = self._pair_n.get(key)
+            if prev is not None and np.all(np.einsum("ka,ka->k", prev, fresh[p]) >= cos_keep):
+                fresh[p] = prev
+        self._pair_n = {key: fresh[p] for p, key in enumerate(keys)}
+        return fresh
+
     def _predict(self, x0: np.ndarray, warm: MPCResult | None) -> tuple[np.ndarray, np.ndarray]:
         """Shared predictions: the last plan shifted one step (its last input held) and
         re-propagated from x0, zero input without a usable plan. Returns the shifted input
