@@ -64,6 +64,10 @@ from .corridor import pair_halfspaces
 __all__ = ["Agent", "AgentPlan", "AgentTick"]
 
 ROOT3 = math.sqrt(3.0)
+#: The centralized method's OSQP settings, but checking for convergence every 5 iterations
+#: rather than 10: a vehicle's warm-started QP converges in a few tens of iterations, and a
+#: check costs little next to the iterations it saves (swarm64: OSQP solve time -20 %).
+AGENT_OSQP_SETTINGS = {**OSQP_SETTINGS, "check_termination": 5}
 #: An obstacle row keeps last tick's normals while the fresh ones are within this angle.
 KEEP_OBSTACLE_DEG = 15.0
 
@@ -220,7 +224,7 @@ class Agent:
         self.builds += 1
         solver = osqp.OSQP()
         solver.setup(P=sp.triu(hess, format="csc"), q=np.zeros(self._nvar), A=a_mat,
-                     l=np.full(r0, -INF), u=np.full(r0, INF), **OSQP_SETTINGS)
+                     l=np.full(r0, -INF), u=np.full(r0, INF), **AGENT_OSQP_SETTINGS)
         self._solver = solver
         self._last_ax: np.ndarray | None = None
 
@@ -299,8 +303,11 @@ class Agent:
         return np.array([*okeys, *(-1 - j for j in tick.neighbours)], dtype=np.int64)
 
     def _assign(self, keys: np.ndarray) -> tuple[np.ndarray, bool]:
-        """Slots (R,) of the rows ``keys`` and whether the pool had to grow (a rebuild)."""
+        """Slots (R,) of the rows ``keys`` and whether the pool changed size (a rebuild).
+
+        The pool grows (doubling) when the rows outnumber it."""
         self._clock += 1
+        resized = False
         out = np.empty(len(keys), dtype=np.intp)
         missing: list[int] = []
         for r, key in enumerate(keys.tolist()):
@@ -310,11 +317,10 @@ class Agent:
             else:
                 out[r] = slot
                 self._used[slot] = self._clock
-        grown = False
         if missing:
             need = len(keys)
             if need > self._slots:
-                grown = True
+                resized = True
                 new = grow_slots(self._slots, need)
                 self._key_of.extend([None] * (new - self._slots))
                 self._used = np.concatenate([self._used, np.zeros(new - self._slots, np.int64)])
@@ -331,7 +337,7 @@ class Agent:
                 self._slot_of[key] = slot
                 self._used[slot] = self._clock
                 out[r] = slot
-        return out, grown
+        return out, resized
 
     def _select(self, tick: AgentTick, coef: np.ndarray,
                 lows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -403,7 +409,9 @@ class Agent:
             bounds[slots] = lows
             lo[self._row_half: self._row_slack] = bounds.ravel()
         lo[self._row_slack:] = 0.0
-        self._last_ax = update_rows(self._solver, values[self._perm], self._last_ax, l=lo, u=hi)
+        q = np.concatenate([self.cost.gradient(tick.xd[:, None], self._no_edges), self._q_slack])
+        self._last_ax = update_rows(self._solver, values[self._perm], self._last_ax, l=lo, u=hi,
+                                    q=q)
         return build
 
     def _set_limits(self, limits: Limits | None) -> Limits:
@@ -432,7 +440,7 @@ class Agent:
             z0 = np.concatenate([lay.pack(tick.guess_u.reshape(-1, 1, 3),
                                           tick.guess_x.reshape(-1, 1, 6)),
                                  np.zeros(self._nvar - nz)])
-            ok, status, z, iters, slack = self._run(tick.xd, z0)
+            ok, status, z, iters, slack = self._run(None, z0)  # q set by _load
         braked = not ok
         if braked:
             # Braking has other targets but the same feasible set: the same rows hold.
@@ -461,17 +469,20 @@ class Agent:
             n_obstacle_terms=n_obs, n_pair_terms=len(tick.neighbours), slack=slack,
         )
 
-    def _run(self, xd: np.ndarray, z0: np.ndarray,
+    def _run(self, xd: np.ndarray | None, z0: np.ndarray,
              brake: bool = False) -> tuple[bool, str, np.ndarray | None, int, float]:
-        """One OSQP solve toward targets ``xd`` (K + 1, 6) with the rows already set.
+        """One OSQP solve toward targets ``xd`` (K + 1, 6; None: the tick's, which _load has
+        set with the rows) with the rows already set.
 
         Returns (ok, status, z or None, iterations, max slack). A braking solve accepts any
         finite solution (its slack is reported): it is the last resort before the plain braking
         plan, which respects no corridor at all."""
         solver = self._solver
         assert solver is not None
-        q = np.concatenate([self.cost.gradient(xd[:, None], self._no_edges), self._q_slack])
-        solver.update(q=q)
+        if xd is not None:
+            q = np.concatenate([self.cost.gradient(xd[:, None], self._no_edges),
+                                self._q_slack])
+            solver.update(q=q)
         warm_start(solver, z0, self._m, self._zero_duals)
         self._zero_duals = False
         res = solver.solve(raise_error=False)

@@ -137,6 +137,7 @@ class DistributedMPC:
         the engine's workers): for a controller taken up again after another one flew."""
         self._previous = None
         self._hold = None
+        self._pair_n = {}
         self.engine.forget_duals()
 
     def set_formation(self, formation: FormationSpec) -> None:
@@ -184,6 +185,7 @@ class DistributedMPC:
         self._previous = None
         self._hold = None
         self._ticks = 0
+        self._pair_n = {}
         self.engine.forget_duals()
         return result
 
