@@ -344,3 +344,44 @@ def test_an_engine_from_outside_gets_picklable_ticks_and_gives_the_local_outcome
     assert ctrl.engine.batches == len(remote.fallbacks) + 1  # + the warm-up
     assert "(pickled)" in remote.statuses[0]
     np.testing.assert_allclose(remote.inputs, local.inputs, atol=1e-12)
+
+
+def test_both_ends_of_a_pair_get_exactly_opposite_rows_also_with_kept_normals() -> None:
+    """The coordinator keeps a pair's normals while they turn little (so that OSQP need not
+    refactor); whatever it sends, vehicle i's row against j and j's against i must be the same
+    plane with opposite normals, d apart - the pairwise-safety argument's premise."""
+    from service.mpc.distributed import LocalEngine
+
+    seen: list[list] = []
+
+    class Recording(LocalEngine):
+        def solve(self, ticks):
+            seen.append(list(ticks))
+            return super().solve(ticks)
+
+    scenario = load_scenario("forest", duration_s=4.0)
+    ctrl = DistributedMPC(scenario.mpc, scenario.formation, engine=Recording)
+    simulate(scenario, controller=ctrl)
+    d = required_separation(scenario.mpc)
+    kept = checked = 0
+    last: dict[tuple[int, int], np.ndarray] = {}
+    for ticks in seen[1:]:
+        by_index = {t.index: t for t in ticks}
+        for t in ticks:
+            for j, n_ij, x_j in zip(t.neighbours, t.neighbour_n, t.neighbour_x, strict=True):
+                other = by_index[j]
+                n_ji = other.neighbour_n[other.neighbours.index(t.index)]
+                assert np.array_equal(n_ji, -n_ij)
+                np.testing.assert_allclose(np.linalg.norm(n_ij, axis=1), 1.0, atol=1e-12)
+                # i: n . x_i <= n . m - d/2, j: -n . x_j <= -n . m - d/2 (agent._rows' h)
+                h_i = 0.5 * np.einsum("ka,ka->k", n_ij, t.guess_x[1:, :3] + x_j[1:]) - 0.5 * d
+                x_i = other.neighbour_x[other.neighbours.index(t.index)]
+                h_j = 0.5 * np.einsum("ka,ka->k", n_ji, other.guess_x[1:, :3] + x_i[1:]) \
+                    - 0.5 * d
+                np.testing.assert_allclose(h_i + h_j, -d, atol=1e-9)
+                checked += 1
+                if t.index < j:
+                    key = (t.index, j)
+                    kept += int(key in last and np.array_equal(last[key], n_ij))
+                    last[key] = n_ij
+    assert checked > 100 and kept > 0

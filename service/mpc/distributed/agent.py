@@ -20,9 +20,16 @@ early steps, where the plan cannot move far from the prediction.
 
 Both kinds share one pool of row slots (one slot = K rows), reserved by doubling and inactive with
 lo = -inf, so that per tick only q, l, u and the slot coefficients change (OSQP ``update``); a
-tick whose coefficients did not move skips the KKT refactorisation. Each row owns a slack with
-the centralized method's exact L1 weight; a solution leaning on more than SLACK_TOL of it is a
-failure (the last resort is reported, never hidden).
+tick whose coefficients did not move skips the KKT refactorisation. To make that the common
+case, a row keeps its slot from tick to tick (by obstacle id / neighbour index), a pair keeps
+its separating normals while they turn less than KEEP_PAIR_DEG (the coordinator's choice, so
+that both ends agree, controller.py) and the obstacle rows theirs while all turn less than
+KEEP_OBSTACLE_DEG. Each slot owns one slack (shared by its K steps: the L-infinity violation of
+the row) with the centralized method's exact L1 weight; a solution leaning on more than
+SLACK_TOL of it is a failure (the last resort is reported, never hidden).
+
+The Eq. 5 limits may differ per tick (``AgentTick.limits``: a phase's speed limit): they enter
+only the bounds, so one built problem serves every phase of a mission.
 
 A failed solve brakes *inside the corridor*: the same QP (same rows) re-solved toward the
 braking plan's states, so that the vehicle slows down without leaving its own half-spaces - which
