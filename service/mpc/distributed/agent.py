@@ -64,7 +64,7 @@ from ..controller import project_inputs
 from ..cost import TrackingCost
 from ..fallback import braking_plan
 from ..layout import Layout
-from ..obstacles import Obstacle
+from ..obstacles import Cylinder, Obstacle
 from ..terminal import stage_weights, terminal_weight
 from .corridor import pair_halfspaces
 
@@ -243,8 +243,14 @@ class Agent:
         k = cfg.horizon
         times = cfg.dt * np.arange(1, k + 1)
         pts = tick.guess_x[1:, :3]
-        coef, lows = [], []
-        for ob in tick.obstacles:
+        fast_c, fast_o = self._cylinder_rows(tick, pts, times)
+        coef: list[np.ndarray] = []
+        offs: list[np.ndarray] = []
+        for ob, fc, fo in zip(tick.obstacles, fast_c, fast_o, strict=True):
+            if fc is not None and fo is not None:
+                coef.append(fc)
+                offs.append(fo)
+                continue
             nrm, off = obstacle_halfspaces(ob, pts, times)
             inside = predicted_clearance(ob, pts, times) < ap.r_drone + ap.margin
             if np.any(inside):
@@ -252,12 +258,11 @@ class Agent:
                 nrm[inside] = side[inside]
                 off[inside] = support(ob, side[inside], times[inside])
             coef.append(nrm)
-            lows.append(off)
+            offs.append(off)
         if coef:
-            self._keep_normals(tick, coef, lows, times)
-        lows = [off + ap.r_drone + ap.margin for off in lows]
+            self._keep_normals(tick, coef, offs, times)
         out_c = np.stack(coef) if coef else np.zeros((0, k, 3))
-        out_l = np.stack(lows) if lows else np.zeros((0, k))
+        out_l = np.stack(offs) + (ap.r_drone + ap.margin) if offs else np.zeros((0, k))
         n_j = len(tick.neighbours)
         if n_j and tick.neighbour_n is not None:
             # i: n . x_i <= n . (p_i + p_j) / 2 - d / 2 with the pair's kept normal; j computes
@@ -280,6 +285,42 @@ class Agent:
             out_c = np.concatenate([out_c, -n.reshape(n_j, k, 3)])
             out_l = np.concatenate([out_l, -h.reshape(n_j, k)])
         return out_c, out_l
+
+    def _cylinder_rows(self, tick: AgentTick, pts: np.ndarray, times: np.ndarray,
+                       ) -> tuple[list[np.ndarray | None], list[np.ndarray | None]]:
+        """The rows of the vertically unbounded cylinders among the tick's obstacles (most of a
+        forest), all at once: the same normals and offsets as obstacle_halfspaces and the same
+        "inside" rule as the loop in _rows, without a Python call per obstacle. Returns the
+        lists of coefficients (K, 3) and offsets (K,) by obstacle, None for the others."""
+        obs = tick.obstacles
+        coef: list[np.ndarray | None] = [None] * len(obs)
+        offs: list[np.ndarray | None] = [None] * len(obs)
+        fast = [r for r, ob in enumerate(obs) if isinstance(ob, Cylinder)
+                and math.isinf(ob.z_min) and math.isinf(ob.z_max)]
+        if not fast:
+            return coef, offs
+        cyl = [ob for ob in obs if isinstance(ob, Cylinder)
+               and math.isinf(ob.z_min) and math.isinf(ob.z_max)]
+        ap = self.config.avoidance_params
+        centre = np.array([c.center for c in cyl])[:, None, :] \
+            + np.array([c.velocity for c in cyl])[:, None, :] * times[None, :, None]  # (F, K, 2)
+        radius = np.array([c.radius for c in cyl])[:, None]
+        d = pts[None, :, :2] - centre
+        dist = np.sqrt(np.einsum("fka,fka->fk", d, d))
+        safe = dist > 1e-9
+        nrm = np.zeros((*d.shape[:2], 3))
+        nrm[..., :2] = d / np.where(safe, dist, 1.0)[..., None]
+        nrm[~safe] = (1.0, 0.0, 0.0)
+        off = np.einsum("fka,fka->fk", nrm[..., :2], centre) + radius
+        inside = dist - radius < ap.r_drone + ap.margin
+        for f in np.flatnonzero(inside.any(axis=1)).tolist():
+            side = side_normal(cyl[f], tick.x0)
+            nrm[f, inside[f]] = side
+            off[f, inside[f]] = np.einsum("a,ka->k", side[:2], centre[f, inside[f]]) \
+                + radius[f]
+        for f, r in enumerate(fast):
+            coef[r], offs[r] = nrm[f], off[f]
+        return coef, offs
 
     def _keep_normals(self, tick: AgentTick, coef: list[np.ndarray], offs: list[np.ndarray],
                       times: np.ndarray) -> None:
