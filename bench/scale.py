@@ -17,8 +17,11 @@ crossing obstacles) it flies ``--duration`` simulated seconds in closed loop
   (``ray.init(num_cpus=W)``; skipped, saying so, where ray is not installed).
 
 Per run: tick wall time median / p95 / p99 / max (ms), slowest vehicle per tick (median),
-formation error RMS, continuous-time minimum separation, collisions, solver failures, and for
-ray the bytes pickled to the actors per tick (and back). A JSON (artifacts/bench_scale.json) and
+formation error RMS, continuous-time minimum separation, collisions, solver failures, for
+ray the bytes pickled to the actors per tick (and back), and the CPU time of a tick: this
+process's (``cpu``, median; the local engine's whole tick, the coordinator's otherwise) and the
+process engine's workers' (``wcpu``, summed over them, mean per tick) - on a shared machine the
+CPU time is the figure the others' load does not inflate. A JSON (artifacts/bench_scale.json) and
 a plot of tick time and bytes against N (artifacts/bench_scale.png, ``--plot``) are written.
 
 ``--live``: ``formation-gcs serve --stub 64 --scenario swarm64 --controller distributed`` (engine
@@ -137,6 +140,22 @@ def pct(values: np.ndarray, q: float) -> float:
     return float(np.percentile(values, q)) if values.size else math.nan
 
 
+def _children_cpu_s() -> dict[int, float]:
+    """CPU seconds (user + system) of this process's worker processes (the process engine's),
+    from /proc; empty where there is none or no /proc. Ray's actors are not children."""
+    import multiprocessing
+
+    out: dict[int, float] = {}
+    for child in multiprocessing.active_children():
+        try:
+            with open(f"/proc/{child.pid}/stat") as f:
+                fields = f.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        out[int(child.pid or 0)] = (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return out
+
+
 def fly(scenario: Any, run: str, workers: int) -> dict[str, Any]:
     """One closed-loop run; the figures of the module docstring."""
     from service.simulation import make_controller, simulate
@@ -148,10 +167,14 @@ def fly(scenario: Any, run: str, workers: int) -> dict[str, Any]:
         ctrl = make_controller(scenario, "distributed", engine=run, workers=workers)
     build_s = time.perf_counter() - t_build
     agent_max: list[float] = []
+    cpu: list[float] = []
     solve = ctrl.solve
+    workers_now = _children_cpu_s()
 
     def timed(*args: Any, **kwargs: Any) -> Any:  # the slowest vehicle of every tick
+        c0 = time.process_time()
         result = solve(*args, **kwargs)
+        cpu.append(time.process_time() - c0)
         times = getattr(result, "agent_solve_times_s", None)
         if times is not None and len(times):
             agent_max.append(float(np.max(times)))
@@ -165,6 +188,7 @@ def fly(scenario: Any, run: str, workers: int) -> dict[str, Any]:
         sent = getattr(engine, "bytes_sent", None)
         received = getattr(engine, "bytes_received", None)
         ticks = getattr(engine, "ticks", 0)
+        worker_cpu = {pid: c - workers_now.get(pid, 0.0) for pid, c in _children_cpu_s().items()}
     finally:
         close = getattr(ctrl, "close", None)
         if close is not None:
@@ -178,6 +202,10 @@ def fly(scenario: Any, run: str, workers: int) -> dict[str, Any]:
         "tick_ms_median": pct(ms, 50), "tick_ms_p95": pct(ms, 95), "tick_ms_p99": pct(ms, 99),
         "tick_ms_max": pct(ms, 100),
         "agent_ms_max_median": (1e3 * float(np.median(agent_max))) if agent_max else None,
+        # CPU time: what the load of other work on the machine does not inflate (much).
+        "tick_cpu_ms_median": pct(1e3 * np.array(cpu), 50),
+        "worker_cpu_ms_per_tick": (1e3 * sum(worker_cpu.values()) / len(cpu)
+                                   if worker_cpu and cpu else None),
         "formation_rms_m": m["formation_error_rms_m"], "min_separation_m": m["min_separation_m"],
         "min_clearance_m": m["min_clearance_m"], "collisions": m["collisions"],
         "solver_failures": m["solver_failures"], "completed": m["completed"],
@@ -301,7 +329,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}; "
           f"{args.duration:g} s per run", flush=True)
     print(f"{'N':>4} {'run':<12} {'median':>7} {'p95':>7} {'p99':>7} {'max':>7} {'agent':>6} "
-          f"{'rms':>6} {'minsep':>6} {'coll':>4} {'fail':>4} {'kB/tick':>8}", flush=True)
+          f"{'rms':>6} {'minsep':>6} {'coll':>4} {'fail':>4} {'kB/tick':>8} {'cpu':>6} "
+          f"{'wcpu':>6}", flush=True)
     for n in sizes if not args.live_only else []:
         scenario = load(n, args.duration, workdir)
         for run in runs:
@@ -321,7 +350,8 @@ def main(argv: list[str] | None = None) -> int:
                   f"{(agent if agent is not None else math.nan):6.1f} "
                   f"{row['formation_rms_m']:6.3f} {row['min_separation_m']:6.2f} "
                   f"{row['collisions']:>4} {row['solver_failures']:>4} "
-                  f"{(kb / 1e3 if kb else math.nan):8.1f}", flush=True)
+                  f"{(kb / 1e3 if kb else math.nan):8.1f} {row['tick_cpu_ms_median']:6.1f} "
+                  f"{row['worker_cpu_ms_per_tick'] or math.nan:6.1f}", flush=True)
     if args.live or args.live_only:
         report["live"] = live(args.live_engine, args.live_seconds, workdir)
         lv = report["live"]
