@@ -207,8 +207,10 @@ class SolverWorker:
                 swap(req.formation)
             except ConfigError:
                 return False
-        if solver is not self._solver:
-            # Its last plan and duals are from when it flew before, not the fleet's now.
+        if solver is not self._solver or (retune is not None and req.config != self._config):
+            # Its last plan and duals are from when it flew before, not the fleet's now; a
+            # retuned one starts the new phase as a solver prepared for it would (its held
+            # heading, e.g. the take-off climb's, must not turn the join's offsets).
             forget = getattr(solver, "forget_warm_start", None)
             if forget is not None:
                 forget()
