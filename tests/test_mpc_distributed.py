@@ -164,6 +164,41 @@ def test_head_on_pair_plans_keep_the_separation() -> None:
     assert x[0, 0] < 0 < x[1, 0]  # they did pass
 
 
+def test_another_speed_limit_and_offsets_fly_the_built_problems() -> None:
+    """A join stage (other offsets) and a phase's speed limit need no new problems: the
+    retuned controller plans what one built for that limit plans, and builds nothing."""
+    import dataclasses
+
+    from service.mpc import FormationSpec
+
+    cruise = MPCConfig(horizon=15, control_horizon=5)
+    slow = dataclasses.replace(cruise, limits=dataclasses.replace(cruise.limits, v_max=1.0))
+    square = np.array([[2.0, 2.0, 0.0], [2.0, -2.0, 0.0], [-2.0, -2.0, 0.0], [-2.0, 2.0, 0.0]])
+    x = np.zeros((4, 6))
+    x[:, :3] = square
+    ref_pos = np.zeros((cruise.horizon + 1, 3))
+    ref_pos[:, 0] = np.linspace(0.0, 6.0, cruise.horizon + 1)
+    ref_vel = np.tile([4.0, 0.0, 0.0], (cruise.horizon + 1, 1))
+    ctrl = DistributedMPC(cruise, FormationSpec(offsets=square))
+    fast = ctrl.solve(x, np.zeros((4, 3)), ref_pos, ref_vel)
+    built = ctrl.builds
+    assert built == 4 and np.abs(fast.x[..., 3:]).max() > 1.5
+    ctrl.set_config(slow)
+    ctrl.set_formation(FormationSpec(offsets=1.5 * square))
+    ctrl.forget_warm_start()
+    retuned = ctrl.solve(x, np.zeros((4, 3)), ref_pos, ref_vel)
+    reference = DistributedMPC(slow, FormationSpec(offsets=1.5 * square)).solve(
+        x, np.zeros((4, 3)), ref_pos, ref_vel)
+    assert ctrl.builds == built
+    assert np.abs(retuned.x[..., 3:]).max() <= 1.0
+    # Same problem up to the solver state (its adapted step size): equal to its tolerance.
+    np.testing.assert_allclose(retuned.u, reference.u, atol=1e-2)
+    with pytest.raises(ConfigError, match="horizon"):
+        ctrl.set_config(MPCConfig(horizon=10, control_horizon=5))
+    with pytest.raises(ConfigError, match="drone count"):
+        ctrl.set_formation(FormationSpec(offsets=square[:3]))
+
+
 # ----------------------------------------------------------------- per-vehicle failure
 def _lockstep(scenario, fault, ticks):
     """Two controllers fed the same states: one with the fault hook, one without; returns
@@ -309,3 +344,74 @@ def test_an_engine_from_outside_gets_picklable_ticks_and_gives_the_local_outcome
     assert ctrl.engine.batches == len(remote.fallbacks) + 1  # + the warm-up
     assert "(pickled)" in remote.statuses[0]
     np.testing.assert_allclose(remote.inputs, local.inputs, atol=1e-12)
+
+
+def test_both_ends_of_a_pair_get_exactly_opposite_rows_also_with_kept_normals() -> None:
+    """The coordinator keeps a pair's normals while they turn little (so that OSQP need not
+    refactor); whatever it sends, vehicle i's row against j and j's against i must be the same
+    plane with opposite normals, d apart - the pairwise-safety argument's premise."""
+    from service.mpc.distributed import LocalEngine
+
+    seen: list[list] = []
+
+    class Recording(LocalEngine):
+        def solve(self, ticks):
+            seen.append(list(ticks))
+            return super().solve(ticks)
+
+    scenario = load_scenario("forest", duration_s=4.0)
+    ctrl = DistributedMPC(scenario.mpc, scenario.formation, engine=Recording)
+    simulate(scenario, controller=ctrl)
+    d = required_separation(scenario.mpc)
+    kept = checked = 0
+    last: dict[tuple[int, int], np.ndarray] = {}
+    for ticks in seen[1:]:
+        by_index = {t.index: t for t in ticks}
+        for t in ticks:
+            for j, n_ij, x_j in zip(t.neighbours, t.neighbour_n, t.neighbour_x, strict=True):
+                other = by_index[j]
+                n_ji = other.neighbour_n[other.neighbours.index(t.index)]
+                assert np.array_equal(n_ji, -n_ij)
+                np.testing.assert_allclose(np.linalg.norm(n_ij, axis=1), 1.0, atol=1e-12)
+                # i: n . x_i <= n . m - d/2, j: -n . x_j <= -n . m - d/2 (agent._rows' h)
+                h_i = 0.5 * np.einsum("ka,ka->k", n_ij, t.guess_x[1:, :3] + x_j[1:]) - 0.5 * d
+                x_i = other.neighbour_x[other.neighbours.index(t.index)]
+                h_j = 0.5 * np.einsum("ka,ka->k", n_ji, other.guess_x[1:, :3] + x_i[1:]) \
+                    - 0.5 * d
+                np.testing.assert_allclose(h_i + h_j, -d, atol=1e-9)
+                checked += 1
+                if t.index < j:
+                    key = (t.index, j)
+                    kept += int(key in last and np.array_equal(last[key], n_ij))
+                    last[key] = n_ij
+    assert checked > 100 and kept > 0
+
+
+def test_the_batched_cylinder_rows_are_the_generic_ones() -> None:
+    """Agent._cylinder_rows (all unbounded cylinders at once) gives the rows the generic
+    per-obstacle path (geometry.obstacle_halfspaces and the "inside" rule) gives."""
+    from service.mpc import Cylinder, Prism
+    from service.mpc.distributed import Agent, AgentTick
+    from service.mpc.model import double_integrator
+
+    cfg = MPCConfig(horizon=12, control_horizon=4)
+    k = cfg.horizon
+    x0 = np.array([0.0, 0.0, 5.0, 1.5, 0.2, 0.0])
+    guess_x = np.zeros((k + 1, 6))
+    guess_x[:, :3] = x0[:3] + np.outer(cfg.dt * np.arange(k + 1), x0[3:])
+    obstacles = (
+        Cylinder("far", (6.0, 3.0), 1.0),
+        Cylinder("crossing", (2.0, -4.0), 0.8, velocity=(0.0, 2.0)),
+        Cylinder("on the path", (1.2, 0.15), 0.6),    # the prediction runs inside it
+        Cylinder("bounded", (4.0, -1.0), 0.5, z_max=3.0),   # generic path
+        Prism("box", ((3.0, 2.0), (4.0, 2.0), (4.0, 3.0), (3.0, 3.0))),
+    )
+    tick = AgentTick(index=0, x0=x0, u_prev=np.zeros(3), xd=guess_x, guess_u=np.zeros((4, 3)),
+                     guess_x=guess_x, separation=1.0, obstacles=obstacles)
+    a, b = double_integrator(cfg.dt)
+    fast_c, fast_l = Agent(cfg, a, b)._rows(tick)
+    generic = Agent(cfg, a, b)
+    generic._cylinder_rows = lambda t, p, s: ([None] * len(obstacles), [None] * len(obstacles))
+    slow_c, slow_l = generic._rows(tick)
+    np.testing.assert_allclose(fast_c, slow_c, atol=1e-12)
+    np.testing.assert_allclose(fast_l, slow_l, atol=1e-12)

@@ -20,9 +20,16 @@ early steps, where the plan cannot move far from the prediction.
 
 Both kinds share one pool of row slots (one slot = K rows), reserved by doubling and inactive with
 lo = -inf, so that per tick only q, l, u and the slot coefficients change (OSQP ``update``); a
-tick whose coefficients did not move skips the KKT refactorisation. Each row owns a slack with
-the centralized method's exact L1 weight; a solution leaning on more than SLACK_TOL of it is a
-failure (the last resort is reported, never hidden).
+tick whose coefficients did not move skips the KKT refactorisation. To make that the common
+case, a row keeps its slot from tick to tick (by obstacle id / neighbour index), a pair keeps
+its separating normals while they turn less than KEEP_PAIR_DEG (the coordinator's choice, so
+that both ends agree, controller.py) and the obstacle rows theirs while all turn less than
+KEEP_OBSTACLE_DEG. Each slot owns one slack (shared by its K steps: the L-infinity violation of
+the row) with the centralized method's exact L1 weight; a solution leaning on more than
+SLACK_TOL of it is a failure (the last resort is reported, never hidden).
+
+The Eq. 5 limits may differ per tick (``AgentTick.limits``: a phase's speed limit): they enter
+only the bounds, so one built problem serves every phase of a mission.
 
 A failed solve brakes *inside the corridor*: the same QP (same rows) re-solved toward the
 braking plan's states, so that the vehicle slows down without leaving its own half-spaces - which
@@ -52,18 +59,24 @@ from ..avoidance.polyhedral import (
     warm_start,
 )
 from ..avoidance.selection import grow_slots
-from ..config import MPCConfig
+from ..config import Limits, MPCConfig
 from ..controller import project_inputs
 from ..cost import TrackingCost
 from ..fallback import braking_plan
 from ..layout import Layout
-from ..obstacles import Obstacle
+from ..obstacles import Cylinder, Obstacle
 from ..terminal import stage_weights, terminal_weight
 from .corridor import pair_halfspaces
 
 __all__ = ["Agent", "AgentPlan", "AgentTick"]
 
 ROOT3 = math.sqrt(3.0)
+#: The centralized method's OSQP settings, but checking for convergence every 5 iterations
+#: rather than 10: a vehicle's warm-started QP converges in a few tens of iterations, and a
+#: check costs little next to the iterations it saves (swarm64: OSQP solve time -20 %).
+AGENT_OSQP_SETTINGS = {**OSQP_SETTINGS, "check_termination": 5}
+#: An obstacle row keeps last tick's normals while the fresh ones are within this angle.
+KEEP_OBSTACLE_DEG = 15.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -92,6 +105,17 @@ class AgentTick:
     #: (J, K): False where neighbour j's row at step s + 1 is redundant (corridor.cell_neighbours);
     #: None keeps every row.
     neighbour_rows: np.ndarray | None = None
+    #: The Eq. 5 limits of this tick (a phase's speed limit); None: the agent's config's. They
+    #: enter only the bounds l / u, so another phase flies the same built problem.
+    limits: Limits | None = None
+    #: Stable ids of ``obstacles`` (the coordinator's index in the obstacle list), so that an
+    #: obstacle's rows keep their slot - and the solver its duals - from tick to tick; empty:
+    #: their positions.
+    obstacle_keys: tuple[int, ...] = ()
+    #: (J, K, 3) unit normals from this vehicle toward neighbour j at steps 1..K, as the
+    #: coordinator keeps them for the pair (the other end gets exactly the opposite ones);
+    #: None: computed here from the predictions (corridor.pair_halfspaces).
+    neighbour_n: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,8 +166,20 @@ class Agent:
             for t in range(s):
                 self._gamma[6 * s: 6 * s + 6, 3 * t: 3 * t + 3] = powers[s - 1 - t] @ b
         self._slots = 0
+        # Which row (obstacle id o >= 0, neighbour j as -1 - j) holds which slot, and the
+        # tick each slot last served: a row keeps its slot while it is in the tick (and comes
+        # back to it after a pause), so its coefficients and duals stay in place.
+        self._slot_of: dict[int, int] = {}
+        self._key_of: list[int | None] = []
+        self._used = np.zeros(0, dtype=np.int64)
+        self._clock = 0
+        self._obstacle_normals: dict[int, np.ndarray] = {}  # last tick's, by obstacle id
         self._solver: osqp.OSQP | None = None
         self._zero_duals = False
+        #: OSQP setups so far (a grown slot pool or a reset): none should happen in flight.
+        self.builds = 0
+        self.limits = config.limits
+        self._box_lo, self._box_hi = self.layout.variable_bounds(config.limits)
 
     def reset(self) -> None:
         """Forget the solver state; the next solve sets OSQP up afresh (slots are kept)."""
@@ -156,8 +192,13 @@ class Agent:
     def _build(self, slots: int) -> None:
         lay = self.layout
         k, nz = lay.k, lay.nz
+        if slots > self._slots:
+            self._key_of.extend([None] * (slots - self._slots))
+            self._used = np.concatenate([self._used, np.zeros(slots - self._slots, np.int64)])
         self._slots = slots
-        n_s = slots * k
+        # One slack per slot (row), shared by its K steps: an L-infinity relaxation of the row,
+        # which keeps the penalty exact with a smaller KKT system than one slack per step.
+        n_s = slots
         self._nvar = nz + n_s
         rows, cols, vals, r0 = static_entries(lay)
         self._static_nnz = int(sum(len(v) for v in vals))
@@ -166,18 +207,18 @@ class Agent:
         self._row_half = r0
         if n_s:
             pos = lay.pos_idx()[1:, 0]  # (K, 3)
-            half = r0 + np.arange(n_s).reshape(slots, k)
-            sig = nz + np.arange(n_s).reshape(slots, k, 1)
+            half = r0 + np.arange(slots * k).reshape(slots, k)
+            sig = np.broadcast_to(nz + np.arange(slots)[:, None, None], (slots, k, 1))
             cc = np.concatenate([np.broadcast_to(pos, (slots, k, 3)), sig], axis=-1)
             rows.append(np.repeat(half[..., None], 4, axis=-1).ravel())
             cols.append(cc.ravel())
             vals.append(np.ones(cc.size))
-            r0 += n_s
+            r0 += slots * k
             rows.append(r0 + np.arange(n_s))
             cols.append(nz + np.arange(n_s))
             vals.append(np.ones(n_s))
             r0 += n_s
-        self._row_slack = self._row_half + n_s
+        self._row_slack = self._row_half + slots * k
         self._m = r0
         rows_a, cols_a = np.concatenate(rows), np.concatenate(cols)
         self._values = np.concatenate(vals).astype(float)
@@ -187,10 +228,10 @@ class Agent:
         a_mat = sp.csc_matrix((self._values[self._perm], self._a_indices, self._a_indptr),
                               shape=(r0, self._nvar))
         self._q_slack = np.full(n_s, SLACK_WEIGHT)
-        self._box_lo, self._box_hi = lay.variable_bounds(self.config.limits)
+        self.builds += 1
         solver = osqp.OSQP()
         solver.setup(P=sp.triu(hess, format="csc"), q=np.zeros(self._nvar), A=a_mat,
-                     l=np.full(r0, -INF), u=np.full(r0, INF), **OSQP_SETTINGS)
+                     l=np.full(r0, -INF), u=np.full(r0, INF), **AGENT_OSQP_SETTINGS)
         self._solver = solver
         self._last_ax: np.ndarray | None = None
 
@@ -202,8 +243,14 @@ class Agent:
         k = cfg.horizon
         times = cfg.dt * np.arange(1, k + 1)
         pts = tick.guess_x[1:, :3]
-        coef, lows = [], []
-        for ob in tick.obstacles:
+        fast_c, fast_o = self._cylinder_rows(tick, pts, times)
+        coef: list[np.ndarray] = []
+        offs: list[np.ndarray] = []
+        for ob, fc, fo in zip(tick.obstacles, fast_c, fast_o, strict=True):
+            if fc is not None and fo is not None:
+                coef.append(fc)
+                offs.append(fo)
+                continue
             nrm, off = obstacle_halfspaces(ob, pts, times)
             inside = predicted_clearance(ob, pts, times) < ap.r_drone + ap.margin
             if np.any(inside):
@@ -211,11 +258,21 @@ class Agent:
                 nrm[inside] = side[inside]
                 off[inside] = support(ob, side[inside], times[inside])
             coef.append(nrm)
-            lows.append(off + ap.r_drone + ap.margin)
+            offs.append(off)
+        if coef:
+            self._keep_normals(tick, coef, offs, times)
         out_c = np.stack(coef) if coef else np.zeros((0, k, 3))
-        out_l = np.stack(lows) if lows else np.zeros((0, k))
+        out_l = np.stack(offs) + (ap.r_drone + ap.margin) if offs else np.zeros((0, k))
         n_j = len(tick.neighbours)
-        if n_j:
+        if n_j and tick.neighbour_n is not None:
+            # i: n . x_i <= n . (p_i + p_j) / 2 - d / 2 with the pair's kept normal; j computes
+            # exactly the negated row (p_i + p_j is the same sum at both ends).
+            nn = tick.neighbour_n
+            h = 0.5 * np.einsum("jka,jka->jk", nn, pts[None] + tick.neighbour_x[:, 1:]) \
+                - 0.5 * tick.separation
+            out_c = np.concatenate([out_c, -nn])
+            out_l = np.concatenate([out_l, -h])
+        elif n_j:
             first = np.array(tick.neighbours) > tick.index
             other = tick.neighbour_x  # (J, K + 1, 3)
             # Fallback normal, lower index -> higher one: from the current positions.
@@ -229,8 +286,109 @@ class Agent:
             out_l = np.concatenate([out_l, -h.reshape(n_j, k)])
         return out_c, out_l
 
+    def _cylinder_rows(self, tick: AgentTick, pts: np.ndarray, times: np.ndarray,
+                       ) -> tuple[list[np.ndarray | None], list[np.ndarray | None]]:
+        """The rows of the vertically unbounded cylinders among the tick's obstacles (most of a
+        forest), all at once: the same normals and offsets as obstacle_halfspaces and the same
+        "inside" rule as the loop in _rows, without a Python call per obstacle. Returns the
+        lists of coefficients (K, 3) and offsets (K,) by obstacle, None for the others."""
+        obs = tick.obstacles
+        coef: list[np.ndarray | None] = [None] * len(obs)
+        offs: list[np.ndarray | None] = [None] * len(obs)
+        fast = [r for r, ob in enumerate(obs) if isinstance(ob, Cylinder)
+                and math.isinf(ob.z_min) and math.isinf(ob.z_max)]
+        if not fast:
+            return coef, offs
+        cyl = [ob for ob in obs if isinstance(ob, Cylinder)
+               and math.isinf(ob.z_min) and math.isinf(ob.z_max)]
+        ap = self.config.avoidance_params
+        centre = np.array([c.center for c in cyl])[:, None, :] \
+            + np.array([c.velocity for c in cyl])[:, None, :] * times[None, :, None]  # (F, K, 2)
+        radius = np.array([c.radius for c in cyl])[:, None]
+        d = pts[None, :, :2] - centre
+        dist = np.sqrt(np.einsum("fka,fka->fk", d, d))
+        safe = dist > 1e-9
+        nrm = np.zeros((*d.shape[:2], 3))
+        nrm[..., :2] = d / np.where(safe, dist, 1.0)[..., None]
+        nrm[~safe] = (1.0, 0.0, 0.0)
+        off = np.einsum("fka,fka->fk", nrm[..., :2], centre) + radius
+        inside = dist - radius < ap.r_drone + ap.margin
+        for f in np.flatnonzero(inside.any(axis=1)).tolist():
+            side = side_normal(cyl[f], tick.x0)
+            nrm[f, inside[f]] = side
+            off[f, inside[f]] = np.einsum("a,ka->k", side[:2], centre[f, inside[f]]) \
+                + radius[f]
+        for f, r in enumerate(fast):
+            coef[r], offs[r] = nrm[f], off[f]
+        return coef, offs
+
+    def _keep_normals(self, tick: AgentTick, coef: list[np.ndarray], offs: list[np.ndarray],
+                      times: np.ndarray) -> None:
+        """Fly last tick's obstacle normals (in place of ``coef`` / ``offs``) while every fresh
+        one is within KEEP_OBSTACLE_DEG of them, so that the rows' coefficients, and with the
+        kept pair normals the whole A, stay as they were and OSQP skips the refactorisation.
+        Any half-space n . p >= max over the obstacle of n . w keeps it out, so a kept normal
+        is as safe as a fresh one (a little more conservative). All or none: once one must
+        turn, the refactorisation is paid anyway and every row takes its fresh normal."""
+        keys = tick.obstacle_keys or tuple(range(len(tick.obstacles)))
+        cos_keep = math.cos(math.radians(KEEP_OBSTACLE_DEG))
+        kept = self._obstacle_normals
+        prev = [kept.get(key) for key in keys]
+        if any(p is not None for p in prev) and all(
+                p is None or (not np.any(p[:, 2]) and not np.any(c[:, 2])
+                              and bool(np.all(np.einsum("ka,ka->k", p, c) >= cos_keep)))
+                for p, c in zip(prev, coef, strict=True)):
+            for r, (p, ob) in enumerate(zip(prev, tick.obstacles, strict=True)):
+                if p is not None:
+                    coef[r] = p
+                    offs[r] = support(ob, p, times)
+        self._obstacle_normals = dict(zip(keys, coef, strict=True))
+
+    @staticmethod
+    def _keys(tick: AgentTick) -> np.ndarray:
+        """Ids (R,) of the rows of :meth:`_rows`: obstacle ids, then -1 - j per neighbour j."""
+        okeys = tick.obstacle_keys or tuple(range(len(tick.obstacles)))
+        return np.array([*okeys, *(-1 - j for j in tick.neighbours)], dtype=np.int64)
+
+    def _assign(self, keys: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Slots (R,) of the rows ``keys`` and whether the pool changed size (a rebuild).
+
+        The pool grows (doubling) when the rows outnumber it."""
+        self._clock += 1
+        resized = False
+        out = np.empty(len(keys), dtype=np.intp)
+        missing: list[int] = []
+        for r, key in enumerate(keys.tolist()):
+            slot = self._slot_of.get(key)
+            if slot is None:
+                missing.append(r)
+            else:
+                out[r] = slot
+                self._used[slot] = self._clock
+        if missing:
+            need = len(keys)
+            if need > self._slots:
+                resized = True
+                new = grow_slots(self._slots, need)
+                self._key_of.extend([None] * (new - self._slots))
+                self._used = np.concatenate([self._used, np.zeros(new - self._slots, np.int64)])
+                self._slots = new
+            # The slots not serving this tick, longest unused first.
+            free = np.flatnonzero(self._used != self._clock)
+            free = free[np.argsort(self._used[free], kind="stable")]
+            for r, slot in zip(missing, free.tolist(), strict=False):
+                old = self._key_of[slot]
+                if old is not None:
+                    del self._slot_of[old]
+                key = int(keys[r])
+                self._key_of[slot] = key
+                self._slot_of[key] = slot
+                self._used[slot] = self._clock
+                out[r] = slot
+        return out, resized
+
     def _select(self, tick: AgentTick, coef: np.ndarray,
-                lows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                lows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Drop the rows that no plan of this tick can violate.
 
         The prediction is itself a plan from x0 with inputs in the box, and any two such plans
@@ -241,18 +399,19 @@ class Agent:
         selection.py uses, would drop more rows but slowed the consensus formation of case1
         down to twice its formation error). Returns the kept rows.
         """
+        keys = self._keys(tick)
         if not coef.shape[0]:
-            return coef, lows
+            return coef, lows, keys
         cfg = self.config
-        lim = cfg.limits
+        lim = self.limits
         times = cfg.dt * np.arange(1, cfg.horizon + 1)
         gap = np.einsum("rka,ka->rk", coef, tick.guess_x[1:, :3]) - lows  # >= 0: guess passes
         dev = np.minimum(lim.a_max * times**2, 2.0 * lim.v_max * times)
         keep = self._cell_rows(tick, gap < ROOT3 * dev[None, :] + 1e-9)
         if np.all(keep):
-            return coef, lows
+            return coef, lows, keys
         rows = np.any(keep, axis=1)
-        return coef[rows], np.where(keep, lows, -INF)[rows]
+        return coef[rows], np.where(keep, lows, -INF)[rows], keys[rows]
 
     @staticmethod
     def _cell_rows(tick: AgentTick, keep: np.ndarray) -> np.ndarray:
@@ -264,17 +423,18 @@ class Agent:
         return keep
 
     # ---------------------------------------------------------------- solve
-    def _load(self, tick: AgentTick, coef: np.ndarray, lows: np.ndarray) -> float:
+    def _load(self, tick: AgentTick, coef: np.ndarray, lows: np.ndarray,
+              keys: np.ndarray) -> float:
         """Write the tick's bounds and rows into the OSQP problem (built or grown as needed);
         returns the build time."""
-        cfg = self.config
         lay = self.layout
         k = lay.k
         n_rows = coef.shape[0]
+        slots, grown = self._assign(keys)
         build = 0.0
-        if self._solver is None or n_rows > self._slots:
+        if self._solver is None or grown:
             t0 = time.perf_counter()
-            self._build(grow_slots(self._slots, max(n_rows, 1)))
+            self._build(max(self._slots, 1))
             build = time.perf_counter() - t0
         assert self._solver is not None
         lo = np.full(self._m, -INF)
@@ -282,7 +442,7 @@ class Agent:
         rhs = lay.dynamics_rhs(tick.x0.reshape(1, 6))
         lo[: self._row_dyn] = rhs
         hi[: self._row_dyn] = rhs
-        jl, jh = lay.jerk_bounds(self._u_prev, cfg.limits)
+        jl, jh = lay.jerk_bounds(self._u_prev, self.limits)
         lo[self._row_dyn: self._row_box] = jl
         hi[self._row_dyn: self._row_box] = jh
         lo[self._row_box: self._row_half] = np.maximum(self._box_lo, -INF)
@@ -291,24 +451,36 @@ class Agent:
         if n_rows:
             block = values[self._static_nnz: self._static_nnz + self._slots * k * 4]
             block = block.reshape(self._slots, k, 4)
-            block[:n_rows, :, :3] = coef
+            # The slots no row of this tick uses keep their coefficients (inactive).
+            block[slots, :, :3] = coef
             bounds = np.full((self._slots, k), -INF)
-            bounds[:n_rows] = lows
+            bounds[slots] = lows
             lo[self._row_half: self._row_slack] = bounds.ravel()
         lo[self._row_slack:] = 0.0
-        self._last_ax = update_rows(self._solver, values[self._perm], self._last_ax, l=lo, u=hi)
+        q = np.concatenate([self.cost.gradient(tick.xd[:, None], self._no_edges), self._q_slack])
+        self._last_ax = update_rows(self._solver, values[self._perm], self._last_ax, l=lo, u=hi,
+                                    q=q)
         return build
+
+    def _set_limits(self, limits: Limits | None) -> Limits:
+        """The tick's limits (the box bounds recomputed only when they change)."""
+        lim = self.config.limits if limits is None else limits
+        if lim != self.limits:
+            self.limits = lim
+            self._box_lo, self._box_hi = self.layout.variable_bounds(lim)
+        return lim
 
     def solve(self, tick: AgentTick) -> AgentPlan:
         t_start = time.perf_counter()
         cfg = self.config
         lay = self.layout
         k, nz = lay.k, lay.nz
+        lim = self._set_limits(tick.limits)
         x0 = tick.x0.reshape(1, 6)
-        u_prev = np.clip(tick.u_prev.reshape(1, 3), -cfg.limits.a_max, cfg.limits.a_max)
+        u_prev = np.clip(tick.u_prev.reshape(1, 3), -lim.a_max, lim.a_max)
         self._u_prev = u_prev
-        coef, lows = self._select(tick, *self._rows(tick))
-        build = self._load(tick, coef, lows)
+        coef, lows, keys = self._select(tick, *self._rows(tick))
+        build = self._load(tick, coef, lows, keys)
         n_obs = len(tick.obstacles)
         if tick.inject_failure:
             ok, status, z, iters, slack = False, "injected failure", None, 0, 0.0
@@ -316,11 +488,11 @@ class Agent:
             z0 = np.concatenate([lay.pack(tick.guess_u.reshape(-1, 1, 3),
                                           tick.guess_x.reshape(-1, 1, 6)),
                                  np.zeros(self._nvar - nz)])
-            ok, status, z, iters, slack = self._run(tick.xd, z0)
+            ok, status, z, iters, slack = self._run(None, z0)  # q set by _load
         braked = not ok
         if braked:
             # Braking has other targets but the same feasible set: the same rows hold.
-            u_b, x_b = braking_plan(x0, cfg.limits, cfg.dt, k)
+            u_b, x_b = braking_plan(x0, lim, cfg.dt, k)
             z0 = np.concatenate([lay.pack(u_b[: lay.c], x_b), np.zeros(self._nvar - nz)])
             _, b_status, b_z, b_iters, b_slack = self._run(x_b[:, 0], z0, brake=True)
             iters += b_iters
@@ -331,11 +503,10 @@ class Agent:
                 z = None
                 status = f"{status}; braking plan ({b_status})"
         if z is not None:
-            blocks = project_inputs(z[: lay.nu].reshape(lay.c, 1, 3), u_prev, cfg.limits,
-                                    cfg.dt)
+            blocks = project_inputs(z[: lay.nu].reshape(lay.c, 1, 3), u_prev, lim, cfg.dt)
             u = blocks[lay.hold, 0]
         else:
-            u = braking_plan(x0, cfg.limits, cfg.dt, k)[0][:, 0]
+            u = braking_plan(x0, lim, cfg.dt, k)[0][:, 0]
             slack = math.nan
         x = self._propagate(tick.x0, u)
         cost = self.cost.value(x[:, None], u[:, None], tick.xd[:, None], self._no_edges)
@@ -346,17 +517,20 @@ class Agent:
             n_obstacle_terms=n_obs, n_pair_terms=len(tick.neighbours), slack=slack,
         )
 
-    def _run(self, xd: np.ndarray, z0: np.ndarray,
+    def _run(self, xd: np.ndarray | None, z0: np.ndarray,
              brake: bool = False) -> tuple[bool, str, np.ndarray | None, int, float]:
-        """One OSQP solve toward targets ``xd`` (K + 1, 6) with the rows already set.
+        """One OSQP solve toward targets ``xd`` (K + 1, 6; None: the tick's, which _load has
+        set with the rows) with the rows already set.
 
         Returns (ok, status, z or None, iterations, max slack). A braking solve accepts any
         finite solution (its slack is reported): it is the last resort before the plain braking
         plan, which respects no corridor at all."""
         solver = self._solver
         assert solver is not None
-        q = np.concatenate([self.cost.gradient(xd[:, None], self._no_edges), self._q_slack])
-        solver.update(q=q)
+        if xd is not None:
+            q = np.concatenate([self.cost.gradient(xd[:, None], self._no_edges),
+                                self._q_slack])
+            solver.update(q=q)
         warm_start(solver, z0, self._m, self._zero_duals)
         self._zero_duals = False
         res = solver.solve(raise_error=False)

@@ -21,6 +21,7 @@ still the one to fly (every vehicle's row is either solved or its braking fallba
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -49,6 +50,8 @@ from .engine import AgentFactory, Engine, make_engine
 __all__ = ["AgentBuilder", "DistributedMPC"]
 
 Model = tuple[np.ndarray, np.ndarray]
+#: A neighbour pair keeps last tick's separating normals while the fresh ones are this close.
+KEEP_PAIR_DEG = 8.0
 #: fault(vehicle, tick) -> True makes that vehicle's primary solve fail (drills and tests).
 FaultHook = Callable[[int, int], bool]
 
@@ -103,6 +106,7 @@ class DistributedMPC:
         scale = np.where(degree > 0, 2.0 * degree, 1.0) if self._consensus else np.ones(n)
         self._degree = degree
         builder = AgentBuilder(config, self._a, self._b, scale)
+        self._built_config = config  # what the agents were built with (set_config changes limits)
         if isinstance(engine, str):
             self.engine: Engine = make_engine(engine, builder, n)
             self.engine_name = engine
@@ -115,6 +119,8 @@ class DistributedMPC:
         self._ticks = 0
         self._previous: MPCResult | None = None
         self._hold: np.ndarray | None = None
+        #: Last tick's pair normals (K, 3), lower -> higher index, by pair (_pair_normals).
+        self._pair_n: dict[tuple[int, ...], np.ndarray] = {}
 
     @property
     def n(self) -> int:
@@ -125,11 +131,58 @@ class DistributedMPC:
         self._previous = None
         self._hold = None
         self._ticks = 0
+        self._pair_n = {}
         self.engine.reset()
 
     def close(self) -> None:
         """Release the engine's resources (worker processes); the controller is done."""
         self.engine.close()
+
+    def forget_warm_start(self) -> None:
+        """Forget the plans, the held heading and the duals but keep every built problem (and
+        the engine's workers): for a controller taken up again after another one flew."""
+        self._previous = None
+        self._hold = None
+        self._pair_n = {}
+        self.engine.forget_duals()
+
+    def set_formation(self, formation: FormationSpec) -> None:
+        """Fly other offsets of the same fleet (a join stage, take-off -> mission) without a
+        rebuild: the offsets only enter the per-tick targets. Needs the same drone count and
+        consensus graph (else ConfigError: the degrees weight the built problems)."""
+        if not isinstance(formation, FormationSpec):
+            raise ConfigError(f"formation must be a FormationSpec, got {type(formation).__name__}")
+        if formation.n != self.formation.n or formation.edges != self.formation.edges:
+            raise ConfigError(
+                f"set_formation needs the same drone count and consensus graph (N = "
+                f"{self.formation.n}, edges {self.formation.edges}); got N = {formation.n}, "
+                f"edges {formation.edges}: build a new controller instead"
+            )
+        self.formation = formation
+
+    def set_config(self, config: MPCConfig) -> None:
+        """Fly another phase's limits (the join's or the landing's speed limit, a solve budget)
+        on the same built problems and workers: the Eq. 5 limits enter only the bounds l / u
+        and the required separation, both sent per tick. Any other difference (horizon, dt,
+        weights, avoidance) changes the problems: ConfigError, build a new controller."""
+        if not isinstance(config, MPCConfig):
+            raise ConfigError(f"config must be an MPCConfig, got {type(config).__name__}")
+        base = self._built_config
+        if dataclasses.replace(config, limits=base.limits,
+                               time_budget_s=base.time_budget_s) != base:
+            raise ConfigError(
+                "set_config takes other limits or solve budget only; this configuration differs "
+                "in the problem itself (horizon, dt, weights, avoidance): build a new controller"
+            )
+        self.config = config
+        self.separation = required_separation(config)
+
+    @property
+    def builds(self) -> int | None:
+        """OSQP setups of the vehicles' problems so far (None for an engine whose agents live
+        elsewhere): none should happen in flight after warm_up."""
+        agents = getattr(self.engine, "agents", None)
+        return None if agents is None else sum(int(a.builds) for a in agents)
 
     def warm_up(self, x0: np.ndarray, u_prev: np.ndarray, ref_pos: np.ndarray,
                 ref_vel: np.ndarray, obstacles: Sequence[Obstacle] = ()) -> MPCResult:
@@ -138,6 +191,7 @@ class DistributedMPC:
         self._previous = None
         self._hold = None
         self._ticks = 0
+        self._pair_n = {}
         self.engine.forget_duals()
         return result
 
@@ -165,26 +219,39 @@ class DistributedMPC:
         cl0, seen, known = sensed_obstacles(x0, obstacles, cfg)
         reach = reachable_obstacles(x0, known, cfg, clearances=cl0[:, seen])
         per_vehicle: list[list[Obstacle]] = [[] for _ in range(n)]
+        keys: list[list[int]] = [[] for _ in range(n)]
         for i, o in reach:
             per_vehicle[i].append(known[o])
+            keys[i].append(seen[o])  # its index in ``obstacles``: stable from tick to tick
         pairs = neighbour_pairs(x0[:, :3], neighbour_radius(cfg))
         # Only the rows that shape a buffered Voronoi cell (corridor.cell_neighbours): a
         # neighbour none of whose rows does is not sent at all.
         cells = cell_neighbours(guess_x[1:, :, :3]) if self._thin else None
         if cells is not None and len(pairs):
             pairs = pairs[cells[:, pairs[:, 0], pairs[:, 1]].any(axis=0)]
+        normals = self._pair_normals(x0, guess_x, pairs)
         nbrs: list[list[int]] = [[] for _ in range(n)]
-        for i, j in pairs:
-            nbrs[i].append(int(j))
-            nbrs[j].append(int(i))
+        via: list[list[int]] = [[] for _ in range(n)]  # the pair of each neighbour
+        sign: list[list[float]] = [[] for _ in range(n)]
+        for p, (i, j) in enumerate(pairs.tolist()):
+            nbrs[i].append(j)
+            nbrs[j].append(i)
+            via[i].append(p)
+            via[j].append(p)
+            sign[i].append(1.0)
+            sign[j].append(-1.0)
+        # Limits travel only when a phase flies other ones than the agents were built with.
+        limits = None if cfg.limits == self._built_config.limits else cfg.limits
         ticks = [
             AgentTick(
                 index=i, x0=x0[i], u_prev=u_prev[i], xd=targets[:, i], guess_u=guess_u[:, i],
                 guess_x=guess_x[:, i], separation=self.separation, neighbours=tuple(nbrs[i]),
                 neighbour_x=guess_x[:, nbrs[i], :3].transpose(1, 0, 2),
-                obstacles=tuple(per_vehicle[i]),
+                obstacles=tuple(per_vehicle[i]), obstacle_keys=tuple(keys[i]),
                 inject_failure=bool(self._fault is not None and self._fault(i, self._ticks)),
                 neighbour_rows=None if cells is None else cells[:, i, nbrs[i]].T,
+                limits=limits,
+                neighbour_n=normals[via[i]] * np.array(sign[i])[:, None, None],
             )
             for i in range(n)
         ]
@@ -195,6 +262,40 @@ class DistributedMPC:
         return result
 
     # ---------------------------------------------------------------- helpers
+    def _pair_normals(self, x0: np.ndarray, guess_x: np.ndarray,
+                      pairs: np.ndarray) -> np.ndarray:
+        """Unit normals (P, K, 3) from the lower index of each pair toward the higher one at
+        steps 1..K, between the shared predictions (corridor.pair_halfspaces' rule, the current
+        positions where they coincide, else +x), except that a pair keeps last tick's normals
+        while every fresh one is within KEEP_PAIR_DEG of them: its rows' coefficients stay as
+        they were, so that OSQP need not refactor. Any unit normal both ends share separates
+        them (docs/distributed.md), so this costs no safety; the margin it costs the warm
+        start is 1 - cos(KEEP_PAIR_DEG) of the distance."""
+        k = self.config.horizon
+        if not len(pairs):
+            self._pair_n = {}
+            return np.zeros((0, k, 3))
+        a, b = pairs[:, 0], pairs[:, 1]
+        d = (guess_x[1:, b, :3] - guess_x[1:, a, :3]).swapaxes(0, 1)  # (P, K, 3)
+        norm = np.linalg.norm(d, axis=-1)
+        bad = norm < 1e-9
+        if np.any(bad):
+            fb = np.broadcast_to((x0[b, :3] - x0[a, :3])[:, None], d.shape)
+            d = np.where(bad[..., None], fb, d)
+            norm = np.linalg.norm(d, axis=-1)
+            still = norm < 1e-9
+            d[still] = (1.0, 0.0, 0.0)
+            norm[still] = 1.0
+        fresh: np.ndarray = d / norm[..., None]
+        cos_keep = math.cos(math.radians(KEEP_PAIR_DEG))
+        keys = list(map(tuple, pairs.tolist()))
+        for p, key in enumerate(keys):
+            prev = self._pair_n.get(key)
+            if prev is not None and np.all(np.einsum("ka,ka->k", prev, fresh[p]) >= cos_keep):
+                fresh[p] = prev
+        self._pair_n = {key: fresh[p] for p, key in enumerate(keys)}
+        return fresh
+
     def _predict(self, x0: np.ndarray, warm: MPCResult | None) -> tuple[np.ndarray, np.ndarray]:
         """Shared predictions: the last plan shifted one step (its last input held) and
         re-propagated from x0, zero input without a usable plan. Returns the shifted input
