@@ -27,6 +27,7 @@ import math
 
 import numpy as np
 
+from service.mpc.formation import rotations_of
 from service.reference import Reference
 
 __all__ = ["TURN_ACCEL_FRACTION", "HeadingProfile", "first_heading", "first_rotation",
@@ -102,18 +103,6 @@ def first_rotation(reference: Reference) -> np.ndarray:
         return np.eye(3)
     rotation: np.ndarray = rotations_of(np.array([first[0]]), np.array([first[1]]))[0]
     return rotation
-
-
-def rotations_of(psi: np.ndarray, gamma: np.ndarray) -> np.ndarray:
-    """Eq. 3 rotations (T, 3, 3) for yaw ``psi`` and pitch ``gamma`` (as service.mpc.formation:
-    yaw about NED z, then pitch about the formation's own y axis)."""
-    cp, sp, cg, sg = np.cos(psi), np.sin(psi), np.cos(gamma), np.sin(gamma)
-    zero = np.zeros_like(psi)
-    return np.stack([
-        np.stack([cp * cg, -sp, cp * sg], axis=-1),
-        np.stack([sp * cg, cp, sp * sg], axis=-1),
-        np.stack([-sg, zero, cg], axis=-1),
-    ], axis=1)
 
 
 def _step(angle: float, rate: float, target: float, w_max: float, alpha_max: float,

@@ -15,7 +15,13 @@ from .config import Limits, MPCConfig
 from .cost import TrackingCost
 from .errors import ConfigError, ObstacleError
 from .fallback import braking_plan
-from .formation import FormationSpec, desired_states, relative_targets, rotations_along
+from .formation import (
+    FormationSpec,
+    desired_states,
+    relative_targets,
+    rotations_along,
+    same_fleet,
+)
 from .layout import Layout
 from .model import double_integrator, rollout, shift_inputs, validate_model
 from .obstacles import Cylinder, Obstacle, Prism, clearance
@@ -82,15 +88,7 @@ class FormationMPC:
         """Fly another formation of the same fleet without a rebuild: the offsets only enter the
         per-tick targets, so the built problem stays valid when N and the consensus graph stay
         the same (else ConfigError). The warm start is kept (same vehicles, same dynamics)."""
-        if not isinstance(formation, FormationSpec):
-            raise ConfigError(f"formation must be a FormationSpec, got {type(formation).__name__}")
-        if formation.n != self.formation.n or formation.edges != self.formation.edges:
-            raise ConfigError(
-                f"set_formation needs the same drone count and consensus graph (N = "
-                f"{self.formation.n}, edges {self.formation.edges}); got N = {formation.n}, "
-                f"edges {formation.edges}: build a new controller instead"
-            )
-        self.formation = formation
+        self.formation = same_fleet(self.formation, formation)
 
     @property
     def builds(self) -> int:

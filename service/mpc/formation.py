@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .errors import FormationError
+from .errors import ConfigError, FormationError
 
 #: Below this reference speed (m/s) the heading is undefined and the last one is held.
 REST_SPEED = 1e-6
@@ -76,6 +76,21 @@ class FormationSpec:
         if self.relative is not None:
             return np.array(self.relative[i, j])
         return np.asarray(self.offsets[j] - self.offsets[i])
+
+
+def same_fleet(built: FormationSpec, formation: object) -> FormationSpec:
+    """``formation`` if a controller built for ``built`` can fly it without a rebuild (the
+    offsets only enter the per-tick targets; the drone count and the consensus graph's degrees
+    are in the built problem), else ConfigError naming what differs."""
+    if not isinstance(formation, FormationSpec):
+        raise ConfigError(f"formation must be a FormationSpec, got {type(formation).__name__}")
+    if formation.n != built.n or formation.edges != built.edges:
+        raise ConfigError(
+            f"set_formation needs the same drone count and consensus graph (N = "
+            f"{built.n}, edges {built.edges}); got N = {formation.n}, "
+            f"edges {formation.edges}: build a new controller instead"
+        )
+    return formation
 
 
 def default_edges(n: int) -> tuple[tuple[int, int], ...]:
@@ -160,6 +175,18 @@ def _rotation(psi: float, gamma: float) -> np.ndarray:
     return np.asarray(yaw @ pitch)
 
 
+def rotations_of(psi: np.ndarray, gamma: np.ndarray) -> np.ndarray:
+    """Eq. 3 rotations (T, 3, 3) for yaw ``psi`` (T,) and flight-path angle ``gamma`` (T,): yaw
+    about NED z, then pitch about the formation's own y axis."""
+    cp, sp, cg, sg = np.cos(psi), np.sin(psi), np.cos(gamma), np.sin(gamma)
+    zero = np.zeros_like(psi)
+    return np.stack([
+        np.stack([cp * cg, -sp, cp * sg], axis=-1),
+        np.stack([sp * cg, cp, sp * sg], axis=-1),
+        np.stack([-sg, zero, cg], axis=-1),
+    ], axis=1)
+
+
 def rotations_along(ref_vel: np.ndarray, hold: np.ndarray | None = None) -> np.ndarray:
     """Eq. 3 rotation at every step, (T, 3, 3), holding the last one while the reference rests.
 
@@ -172,15 +199,7 @@ def rotations_along(ref_vel: np.ndarray, hold: np.ndarray | None = None) -> np.n
     horiz = np.hypot(vel[:, 0], vel[:, 1])
     if vel.shape[0] and np.all(horiz >= REST_SPEED):
         # Common case, vectorised: always moving with a defined heading.
-        psi = np.arctan2(vel[:, 1], vel[:, 0])
-        gamma = np.arctan2(-vel[:, 2], horiz)
-        cp, sp, cg, sg = np.cos(psi), np.sin(psi), np.cos(gamma), np.sin(gamma)
-        zero = np.zeros_like(psi)
-        return np.stack([
-            np.stack([cp * cg, -sp, cp * sg], axis=-1),
-            np.stack([sp * cg, cp, sp * sg], axis=-1),
-            np.stack([-sg, zero, cg], axis=-1),
-        ], axis=1)
+        return rotations_of(np.arctan2(vel[:, 1], vel[:, 0]), np.arctan2(-vel[:, 2], horiz))
     rots = np.empty((vel.shape[0], 3, 3))
     last = None if hold is None else np.asarray(hold, dtype=float)
     last_psi = None

@@ -38,7 +38,13 @@ from ..controller import (
     solve_inputs,
 )
 from ..errors import ConfigError
-from ..formation import FormationSpec, desired_states, relative_targets, rotations_along
+from ..formation import (
+    FormationSpec,
+    desired_states,
+    relative_targets,
+    rotations_along,
+    same_fleet,
+)
 from ..model import double_integrator, validate_model
 from ..obstacles import Obstacle
 from ..reach import reachable_obstacles
@@ -150,15 +156,7 @@ class DistributedMPC:
         """Fly other offsets of the same fleet (a join stage, take-off -> mission) without a
         rebuild: the offsets only enter the per-tick targets. Needs the same drone count and
         consensus graph (else ConfigError: the degrees weight the built problems)."""
-        if not isinstance(formation, FormationSpec):
-            raise ConfigError(f"formation must be a FormationSpec, got {type(formation).__name__}")
-        if formation.n != self.formation.n or formation.edges != self.formation.edges:
-            raise ConfigError(
-                f"set_formation needs the same drone count and consensus graph (N = "
-                f"{self.formation.n}, edges {self.formation.edges}); got N = {formation.n}, "
-                f"edges {formation.edges}: build a new controller instead"
-            )
-        self.formation = formation
+        self.formation = same_fleet(self.formation, formation)
 
     def set_config(self, config: MPCConfig) -> None:
         """Fly another phase's limits (the join's or the landing's speed limit, a solve budget)
