@@ -1,5 +1,6 @@
 """Each avoidance method in short closed loops with the exact model, sampled between ticks."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -18,6 +19,7 @@ from service.mpc import (
     clearance,
     get_method,
 )
+from service.mpc.avoidance import polyhedral
 from service.mpc.avoidance.base import AvoidanceMethod
 from service.mpc.avoidance.penalty_linear import closest_approach
 from service.mpc.avoidance.polyhedral import PolyhedralAvoidance
@@ -304,3 +306,33 @@ def test_an_nlp_without_the_time_for_an_iteration_flies_the_qp_plan():
     mpc.method = ExplicitAvoidance(mpc.problem)
     ran = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=60.0)
     assert ran.status.startswith("ipopt"), ran.status
+
+
+def test_penalty_linear_qp_without_rows_reserves_no_pair_rows(monkeypatch):
+    # Three drones in a line: the backstop QP reserves every pair before flight, the QP without
+    # rows none (it never gets avoidance rows). Reserved rows would not only cost every ADMM
+    # iteration: their slacks' weight (SLACK_WEIGHT in q) loosens OSQP's relative dual
+    # tolerance, and the QP stopped "solved" up to 0.8 m/s^2 from its optimum.
+    x0 = np.array([[0.0, 3.0 * k, -5.0, 1.0, 0.0, 0.0] for k in range(3)])
+    offsets = x0[:, :3] - x0[:, :3].mean(axis=0)
+    cfg = MPCConfig(avoidance="penalty-linear")
+    mpc = FormationMPC(cfg, FormationSpec(offsets=offsets))
+    k = cfg.horizon
+    vel = np.array([2.0, 0.0, 0.0])
+    ref = x0[:, :3].mean(axis=0) + cfg.dt * np.arange(k + 1)[:, None] * vel
+    mpc.warm_up(x0, np.zeros((3, 3)), ref, np.tile(vel, (k + 1, 1)))
+    method = mpc.method
+    assert method._guarded is not None and len(method._guarded._pairs) == 3
+    assert method._qp._pairs == ()
+    tick = mpc._tick(x0, np.zeros((3, 3)), ref, np.tile(vel, (k + 1, 1)), (), None, math.inf)
+    free = dataclasses.replace(tick, obstacle_pairs=(), pairs=())
+    plan = method._qp.solve(free)
+    assert plan.ok
+    monkeypatch.setitem(polyhedral.OSQP_SETTINGS, "eps_abs", 1e-8)
+    monkeypatch.setitem(polyhedral.OSQP_SETTINGS, "eps_rel", 1e-8)
+    monkeypatch.setitem(polyhedral.OSQP_SETTINGS, "max_iter", 100000)
+    accurate = PolyhedralAvoidance(mpc.problem, reserve_pairs=False)
+    accurate.prepare(free, 0)
+    exact = accurate.solve(free)
+    assert exact.ok
+    np.testing.assert_allclose(plan.u_blocks, exact.u_blocks, atol=1e-2)

@@ -98,7 +98,7 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
         self.hard = self.backstop  # type: ignore[misc]
         # The tracking QP without avoidance rows (the penalty enters through q), and the same QP
         # with the polyhedral half-spaces, solved only when the first plan is not clear.
-        self._qp = PolyhedralAvoidance(problem)
+        self._qp = PolyhedralAvoidance(problem, reserve_pairs=False)
         self._guarded = PolyhedralAvoidance(problem) if self.backstop else None
 
     def _helpers(self) -> list[AvoidanceMethod]:

@@ -191,8 +191,12 @@ class PolyhedralAvoidance(AvoidanceMethod):
     name = "polyhedral"
     hard = True
 
-    def __init__(self, problem: Problem) -> None:
+    def __init__(self, problem: Problem, reserve_pairs: bool = True) -> None:
         super().__init__(problem)
+        #: Reserve the warm-up pair rows (selection.warm_up_pairs) before flight. Off for a QP
+        #: that never gets avoidance rows (penalty-linear's QP without rows), where they would
+        #: only add inactive rows and slack variables to every ADMM iteration.
+        self._reserve_pairs = reserve_pairs
         self._solver: OSQPSolver | None = None
         self._slots = 0
         self._pairs: tuple[tuple[int, int], ...] = ()
@@ -213,7 +217,8 @@ class PolyhedralAvoidance(AvoidanceMethod):
 
     def prepare(self, tick: Tick, obstacle_slots: int) -> float:
         t0 = time.perf_counter()
-        pairs = tuple(sorted(set(warm_up_pairs(self.problem, tick)) | set(self._pairs)))
+        warm = warm_up_pairs(self.problem, tick) if self._reserve_pairs else ()
+        pairs = tuple(sorted(set(warm) | set(self._pairs)))
         self._build(grow_slots(self._slots, obstacle_slots), pairs)
         return time.perf_counter() - t0
 
