@@ -29,9 +29,12 @@ Eq. 15-16 (clearance R_drone + margin, the same rows and selection as the polyhe
 hard constraints: the penalty still shapes the path from l_allowed out, the half-spaces only bind
 where the penalty has not kept the drone clear. To keep the penalty QP's speed, the QP without
 rows is solved first and the backstop QP only when that plan comes within R_drone + margin of an
-obstacle or a drone in reach (or the first solve failed). The method is then hard (a plan
-inside R_drone is a failure, as for polyhedral); without the backstop it is soft and a plan may
-collide, which the result reports.
+obstacle or a drone in reach (or the first solve failed). The QP without rows reserves none
+(no pair rows, no obstacle slots, no slacks): the reserved pairs' rows, though inactive, and
+their slacks (held at their bound by the slack weight) cost it up to 4x the ADMM iterations and
+let it stop "solved" up to 0.8 m/s^2 from its optimum (docs/benchmarks.md, fourth pass). With
+the backstop the method is hard (a plan inside R_drone is a failure, as for polyhedral); without
+it it is soft and a plan may collide, which the result reports.
 """
 
 from __future__ import annotations
