@@ -145,6 +145,19 @@ async def test_maintain_rebuilds_after_changes_and_rebases_moving_ones():
         await task
 
 
+async def test_maintain_ends_on_a_cancel_that_lands_with_a_change():
+    """The service stops while an obstacle is being added: one cancel ends the maintainer
+    (Python 3.11's wait_for dropped a cancel that landed with the change event)."""
+    store = ObstacleStore()
+    task = asyncio.ensure_future(store.maintain(lambda: 0.0))
+    for _ in range(5):
+        await asyncio.sleep(0)          # parked on its wait for a change
+    store.add(ObstacleRecord("late", "cylinder", center=(0.0, 0.0), radius=1.0), 0.0)
+    task.cancel()
+    await asyncio.wait([task], timeout=5.0)
+    assert task.cancelled()
+
+
 class Silent:
     """The part of a VehicleState the lost-vehicle policy reads."""
 

@@ -494,8 +494,11 @@ class ObstacleStore:
         while True:
             self._changed.clear()
             if not self.needs_rebuild(now()):
+                # asyncio.timeout, not wait_for: 3.11's wait_for drops a cancel that lands with
+                # the event, and this task is cancelled when the service stops.
                 with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(self._changed.wait(), MAINTAIN_CHECK_S)
+                    async with asyncio.timeout(MAINTAIN_CHECK_S):
+                        await self._changed.wait()
                 continue
             # A snapshot of the entries (cheap) is taken here; the records are immutable.
             entries, version, shift, t = (self._entries(), self.version, self.scenario_shift,
