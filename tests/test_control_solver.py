@@ -12,11 +12,11 @@ from typing import ClassVar
 import httpx
 import numpy as np
 import pytest
+from solve_requests import SQUARE, request
 
 from service.config import ServiceConfig, ServiceConfigError
 from service.control.solver import (
     SOLVE_SHARE,
-    SolveRequest,
     SolverWorker,
     default_solver_factory,
     distributed_solver_factory,
@@ -29,8 +29,6 @@ from service.mpc import FormationMPC, FormationSpec, MPCConfig
 from service.mpc.distributed import DistributedMPC
 from service.scenario import load_scenario
 from service.testing import running_service
-
-SQUARE = np.array([[1.5, 1.5, 0.0], [1.5, -1.5, 0.0], [-1.5, -1.5, 0.0], [-1.5, 1.5, 0.0]])
 
 
 def test_budget_fits_the_deadline_unless_the_config_sets_one() -> None:
@@ -55,14 +53,6 @@ class Recording(FormationMPC):
         return super().warm_up(*args, **kwargs)
 
 
-def request(offsets: np.ndarray, cfg: MPCConfig) -> SolveRequest:
-    x0 = np.zeros((4, 6))
-    x0[:, :3] = SQUARE
-    ref_pos = np.zeros((cfg.horizon + 1, 3))
-    ref_pos[:, 0] = np.linspace(0.0, 2.0, cfg.horizon + 1)
-    ref_vel = np.tile([1.0, 0.0, 0.0], (cfg.horizon + 1, 1))
-    return SolveRequest((cfg, (1, 2, 3, 4), offsets.tobytes()), cfg, FormationSpec(offsets=offsets),
-                        x0, np.zeros((4, 3)), ref_pos, ref_vel, (), None)
 
 
 def test_a_build_warms_up_and_new_offsets_reuse_the_solver() -> None:

@@ -7,15 +7,14 @@ import multiprocessing
 
 import numpy as np
 import pytest
+from solve_requests import SQUARE, request
 
-from service.control.solver import SolveRequest, SolverWorker, solver_factory
+from service.control.solver import SolverWorker, solver_factory
 from service.engines import EngineError, ProcessEngine, engine_factory
-from service.mpc import FormationSpec, MPCConfig
+from service.mpc import MPCConfig
 from service.mpc.distributed import AgentTick, DistributedMPC
 from service.scenario import load_scenario
 from service.simulation import make_controller, simulate
-
-SQUARE = np.array([[1.5, 1.5, 0.0], [1.5, -1.5, 0.0], [-1.5, -1.5, 0.0], [-1.5, 1.5, 0.0]])
 
 
 @pytest.fixture(scope="module")
@@ -61,14 +60,6 @@ def test_unknown_engine_and_bad_worker_count() -> None:
         ProcessEngine(lambda i: None, 4, workers=0)
 
 
-def _request(offsets: np.ndarray, cfg: MPCConfig) -> SolveRequest:
-    x0 = np.zeros((4, 6))
-    x0[:, :3] = SQUARE
-    ref_pos = np.zeros((cfg.horizon + 1, 3))
-    ref_pos[:, 0] = np.linspace(0.0, 2.0, cfg.horizon + 1)
-    ref_vel = np.tile([1.0, 0.0, 0.0], (cfg.horizon + 1, 1))
-    return SolveRequest((cfg, (1, 2, 3, 4), offsets.tobytes()), cfg, FormationSpec(offsets=offsets),
-                        x0, np.zeros((4, 3)), ref_pos, ref_vel, (), None)
 
 
 def test_join_stages_and_speed_limits_fly_the_same_worker_processes() -> None:
@@ -80,17 +71,17 @@ def test_join_stages_and_speed_limits_fly_the_same_worker_processes() -> None:
     before = set(multiprocessing.active_children())
 
     async def fly() -> list[object]:
-        assert await worker.prepare(_request(SQUARE, join), 10.0) is None
-        assert await worker.prepare(_request(SQUARE, cruise), 10.0) is None
+        assert await worker.prepare(request(SQUARE, join), 10.0) is None
+        assert await worker.prepare(request(SQUARE, cruise), 10.0) is None
         ctrl = worker.solver
         assert isinstance(ctrl, DistributedMPC) and isinstance(ctrl.engine, ProcessEngine)
         pids = [p.pid for p in multiprocessing.active_children() if p not in before]
         speeds = []
         for stage in (1.0, 1.2, 1.4, 1.6):  # the join's stages
-            out = await worker.solve(_request(stage * SQUARE, join), 10.0)
+            out = await worker.solve(request(stage * SQUARE, join), 10.0)
             assert out is not None and out.result is not None and not out.rebuilt
             speeds.append(np.abs(out.result.x[..., 3:]).max())
-        out = await worker.solve(_request(SQUARE, cruise), 10.0)  # the mission
+        out = await worker.solve(request(SQUARE, cruise), 10.0)  # the mission
         assert out is not None and out.result is not None and not out.rebuilt
         assert worker.solver is ctrl
         assert max(speeds) <= 1.0 + 1e-6  # the join's limit reached the workers' problems

@@ -309,14 +309,19 @@ async def test_preparing_waits_for_the_local_frame_and_says_so():
     await wait_for(lambda: drv.state == S.TAKING_OFF)
 
 
-async def test_released_vehicle_is_an_obstacle_then_reengaged_with_a_stream_first():
-    drv, bridge, events = make(("px4", "px4"))
+async def fly_until_a_failsafe_takes_2(drv, bridge) -> None:
+    """Start, climb, fly the mission; then vehicle 2 leaves OFFBOARD for LOITER (a failsafe)."""
     bridge.arm_refusals = 0
     drv.command("start")
     await wait_for(lambda: drv.state == S.TAKING_OFF)
     bridge.climb(4.0)
     await wait_for(lambda: drv.state == S.FLYING and drv.plan is drv.mission_plan, limit_s=10)
-    bridge.v[2] = replace(bridge.v[2], mode="AUTO.LOITER")     # a failsafe took it
+    bridge.v[2] = replace(bridge.v[2], mode="AUTO.LOITER")
+
+
+async def test_released_vehicle_is_an_obstacle_then_reengaged_with_a_stream_first():
+    drv, bridge, events = make(("px4", "px4"))
+    await fly_until_a_failsafe_takes_2(drv, bridge)
     drv.formation_error = lambda: 3.0                           # it drifted off its slot
     d = drv.demand(drv.now(), bridge.snapshot())
     assert d.controlled == {1} and d.send == {1}
@@ -342,12 +347,7 @@ async def test_a_rejoin_lasts_until_the_vehicle_itself_is_back_in_its_slot():
     drv, bridge, _events = make(("px4", "px4"))
     errors: dict[int, float] = {}
     drv.slot_error = errors.get
-    bridge.arm_refusals = 0
-    drv.command("start")
-    await wait_for(lambda: drv.state == S.TAKING_OFF)
-    bridge.climb(4.0)
-    await wait_for(lambda: drv.state == S.FLYING and drv.plan is drv.mission_plan, limit_s=10)
-    bridge.v[2] = replace(bridge.v[2], mode="AUTO.LOITER")
+    await fly_until_a_failsafe_takes_2(drv, bridge)
     drv.demand(drv.now(), bridge.snapshot())
     await wait_for(lambda: 2 in drv.supervisor.engaged)
     drv.formation_error = lambda: 0.2                 # the mean says "in formation" ...
@@ -365,12 +365,7 @@ async def test_a_rejoin_lasts_until_the_vehicle_itself_is_back_in_its_slot():
 async def test_no_reengagement_when_the_mission_says_no():
     drv, bridge, events = make(("px4", "px4"))
     drv.set_mission(replace(drv.spec, reengage=False))
-    bridge.arm_refusals = 0
-    drv.command("start")
-    await wait_for(lambda: drv.state == S.TAKING_OFF)
-    bridge.climb(4.0)
-    await wait_for(lambda: drv.state == S.FLYING and drv.plan is drv.mission_plan, limit_s=10)
-    bridge.v[2] = replace(bridge.v[2], mode="AUTO.LOITER")
+    await fly_until_a_failsafe_takes_2(drv, bridge)
     drv.demand(drv.now(), bridge.snapshot())
     await asyncio.sleep(5.0 / SCALE * 2)
     assert 2 in drv.supervisor.released
