@@ -23,6 +23,7 @@ has assembled the formation at it, so a mission starts without a turn).
 
 from __future__ import annotations
 
+import copy
 import math
 
 import numpy as np
@@ -136,6 +137,18 @@ class HeadingProfile:
         self._rates = (0.0, 0.0)
         self._target = (psi0, gamma0)   # last defined target (held while it is undefined)
 
+    def continued(self, w_max: float, alpha_max: float) -> HeadingProfile:
+        """This profile with other limits from where it has been computed to on: the rows so
+        far (flown or planned with the old limits) are kept, so the heading does not jump
+        when a_max changes mid-flight, and nothing is recomputed from the mission's start
+        (late in a long mission that took ~0.5 s on the control path)."""
+        if not (w_max > 0.0 and alpha_max > 0.0):
+            raise ValueError(f"need w_max, alpha_max > 0, got {w_max}, {alpha_max}")
+        out = copy.copy(self)
+        out.w_max, out.alpha_max = float(w_max), float(alpha_max)
+        out._grid = self._grid.copy()
+        return out
+
     def _extend(self, t_max: float) -> None:
         """Run the tracker on the grid up to ``t_max`` (at most the reference's end + a turn)."""
         have = self._size - 1
@@ -186,14 +199,17 @@ class HeadingProfile:
         return rotations_of(psi, gamma)
 
 
-def heading_profile(reference: Reference, offsets: np.ndarray,
-                    a_max: float) -> HeadingProfile | None:
+def heading_profile(reference: Reference, offsets: np.ndarray, a_max: float,
+                    previous: HeadingProfile | None = None) -> HeadingProfile | None:
     """The turn-limited heading of ``offsets`` along ``reference`` for vehicles of ``a_max``;
     None when there is nothing to limit (a static reference, whose heading the controller
-    holds, or a formation of no size)."""
+    holds, or a formation of no size). ``previous``: the profile flown so far along the same
+    reference (other limits), continued from where it has got to."""
     w_max, alpha_max = turn_limits(offsets, a_max)
     if not math.isfinite(w_max):
         return None
+    if previous is not None and previous.reference is reference:
+        return previous.continued(w_max, alpha_max)
     if first_heading(reference) is None:
         return None
     return HeadingProfile(reference, w_max, alpha_max)

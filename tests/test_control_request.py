@@ -64,3 +64,22 @@ def test_a_moving_plan_is_flown_on_its_turn_limited_heading_kept_per_reference()
     assert slow is not setup and slow.heading is setup.heading
     # A static plan has none: the core holds its last heading.
     assert cache.setup(cfg, plan_for([1, 2, 3]), ids).heading is None
+
+
+def test_another_a_max_continues_the_heading_being_flown() -> None:
+    cache = SetupCache(0.1)
+    ids = (1, 2, 3)
+    pos = np.array([[0.0, 3.0 * i, -5.0] for i in range(3)])
+    plan = build_takeoff_plan(ids, pos, 10.0, 1.0)
+    base = MPCConfig(horizon=6, control_horizon=3)
+    first = cache.setup(cache.config(base, None), plan, ids).heading
+    assert first is not None
+    first.angles(np.array([3.0]))
+    slower = replace(base, limits=replace(base.limits, a_max=base.limits.a_max / 2.0))
+    second = cache.setup(cache.config(slower, None), plan, ids).heading
+    assert second is not None and second is not first and second.w_max < first.w_max
+    np.testing.assert_array_equal(second.angles(np.arange(0.0, 3.0, 0.1)),
+                                  first.angles(np.arange(0.0, 3.0, 0.1)))
+    # Back to the first a_max: the newest profile (the one flown) is continued, not the old one.
+    third = cache.setup(cache.config(base, None), plan, ids).heading
+    assert third is not None and third is not first and third.w_max == first.w_max

@@ -114,3 +114,43 @@ def test_the_first_heading_of_a_long_mission_is_its_first_legs_even_a_short_one(
     np.testing.assert_allclose(profile.rotations(np.array([0.0]))[0], first_rotation(ref))
     assert first_rotation(WaypointReference(np.array([[1.0, 2.0, -3.0]]))).tolist() == \
         np.eye(3).tolist()
+
+
+class CountingReference:
+    """CORNER, counting the reference times the profile samples."""
+
+    def __init__(self) -> None:
+        self.sampled = 0
+
+    def __getattr__(self, name: str):
+        return getattr(CORNER, name)
+
+    def sample(self, t: np.ndarray):
+        self.sampled += len(np.atleast_1d(t))
+        return CORNER.sample(t)
+
+
+def test_another_a_max_mid_flight_continues_the_heading_flown_so_far() -> None:
+    """An operator's new a_max mid-turn: the heading already flown and planned is kept (no
+    jump back to a profile computed afresh), the new limits apply from there, and nothing is
+    recomputed from the mission's start (late in a long mission that stalled a tick ~0.5 s)."""
+    ref = CountingReference()
+    fast = heading_profile(ref, SQUARE, A_MAX)  # type: ignore[arg-type]
+    assert fast is not None
+    t_switch = 11.0                               # inside the corner's turn
+    psi_fast, _ = fast.angles(np.arange(0.0, t_switch, 0.02))
+    sampled = ref.sampled
+    slow = heading_profile(ref, SQUARE, A_MAX / 4.0, previous=fast)  # type: ignore[arg-type]
+    assert slow is not None and slow.w_max < fast.w_max
+    assert ref.sampled == sampled                 # nothing recomputed
+    t = np.arange(0.0, CORNER.duration + 20.0, 0.02)
+    psi, _ = slow.angles(t)
+    np.testing.assert_array_equal(psi[: len(psi_fast)], psi_fast)
+    rate = np.diff(psi) / 0.02
+    assert np.max(np.abs(rate[len(psi_fast) + 5:])) <= slow.w_max * 1.001
+    assert psi[-1] == pytest.approx(math.pi / 2)
+    # Afresh, the slow profile would be somewhere else at the switch: a jump of the formation.
+    afresh = heading_profile(CORNER, SQUARE, A_MAX / 4.0)
+    assert afresh is not None
+    jump = abs(float(afresh.angles(np.array([t_switch]))[0][0]) - float(psi[len(psi_fast)]))
+    assert jump > 0.05, jump

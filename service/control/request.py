@@ -91,10 +91,13 @@ class SetupCache:
     def heading(self, plan: FlightPlan, a_max: float) -> HeadingProfile | None:
         """The turn-limited heading of ``plan`` for vehicles of ``a_max`` (all of its offsets
         count: the limit does not change as vehicles leave and come back)."""
-        for ref, acc, profile in self._headings:
-            if ref is plan.reference and acc == a_max:
-                return profile
-        profile = heading_profile(plan.reference, plan.offsets, a_max)
+        # Only the newest profile of this reference is what is being flown: another a_max
+        # continues it (an older one of the same a_max would jump back to its own heading).
+        latest = [(acc, profile) for ref, acc, profile in self._headings if ref is plan.reference]
+        if latest and latest[-1][0] == a_max:
+            return latest[-1][1]
+        previous = latest[-1][1] if latest else None
+        profile = heading_profile(plan.reference, plan.offsets, a_max, previous)
         self._headings = [*self._headings[-(KEEP_HEADINGS - 1):], (plan.reference, a_max, profile)]
         return profile
 
