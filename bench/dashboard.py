@@ -12,7 +12,8 @@ Memory: CDP ``Performance.getMetrics`` JSHeapUsedSize (after ``HeapProfiler.coll
 it measures what is retained) and the DOM node count, sampled every 30 s for --minutes; the
 report gives first vs last and the least-squares slope.
 
-Feed: ``--source service`` runs ``formation-gcs serve --stub N --scenario case2`` and starts the
+Feed: ``--source service`` runs ``formation-gcs serve --stub N --scenario S`` (``--scenario``,
+default case2; ``--controller`` / ``--engine`` / ``--workers`` are passed on) and starts the
 mission (plans and obstacles from the real controller); ``fake`` serves the real app over the
 synthetic fleet of tests/fake_station.py (N drones with MPC-length plans and three obstacles at
 the tick rate); ``auto`` tries the service and falls back to the fake, saying so.
@@ -95,19 +96,24 @@ def theil_sen_per_minute(samples: list[tuple[float, float]]) -> float:
     return 60.0 * statistics.median(slopes) if slopes else 0.0
 
 
-def start_feed(source: str, drones: int, log_dir: Path) -> tuple[ws.Served, str]:
+def start_feed(source: str, drones: int, log_dir: Path, scenario: str = "case2",
+               serve_args: list[str] | None = None) -> tuple[ws.Served, str]:
     if source in ("auto", "service"):
         why = ws.service_has_serve()
         if why is None:
             try:
-                served = ws.start_service(log_dir, stubs=drones, time_scale=1.0, timeout_s=180.0)
+                served = ws.start_service(log_dir, stubs=drones, scenario=scenario,
+                                          time_scale=1.0, extra=serve_args,
+                                          timeout_s=180.0 + 2.0 * drones)
                 r = httpx.post(served.base_url + "/api/mission/start", timeout=10)
                 note = (
                     ""
                     if r.status_code == 200
                     else f" (mission start: HTTP {r.status_code} {r.text[:120]})"
                 )
-                return served, f"real service, {drones} stub vehicles, scenario case2{note}"
+                how = " ".join(serve_args or [])
+                return served, (f"real service, {drones} stub vehicles, scenario {scenario}"
+                                f"{' ' + how if how else ''}{note}")
             except RuntimeError as exc:
                 why = str(exc)[-400:]
         if source == "service":
@@ -213,6 +219,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fps-seconds", type=float, default=20.0)
     p.add_argument("--drones", type=int, default=32)
     p.add_argument("--source", choices=["auto", "service", "fake"], default="auto")
+    p.add_argument("--scenario", default="case2",
+                   help="--source service: the scenario flown (default case2; swarm64 with "
+                        "--drones 64 --controller distributed for the scale target)")
+    p.add_argument("--controller", choices=["centralized", "distributed"], default=None)
+    p.add_argument("--engine", choices=["local", "process", "ray"], default=None)
+    p.add_argument("--workers", type=int, default=None)
     p.add_argument("--out", type=Path, default=REPO / "bench" / "results" / "dashboard.json")
     args = p.parse_args(argv)
     minutes = 1.0 if args.quick else args.minutes
@@ -222,7 +234,12 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     with tempfile.TemporaryDirectory(prefix="bench-dashboard-") as tmp:
-        served, feed = start_feed(args.source, args.drones, Path(tmp))
+        serve_args = [
+            *(["--controller", args.controller] if args.controller else []),
+            *(["--engine", args.engine] if args.engine else []),
+            *(["--workers", str(args.workers)] if args.workers else []),
+        ]
+        served, feed = start_feed(args.source, args.drones, Path(tmp), args.scenario, serve_args)
         try:
             print(f"feed: {feed}")
             with ws.chromium_browser() as browser:
