@@ -90,10 +90,11 @@ class LogBarrierAvoidance(NLPAvoidance):
         return close_pairs(self.problem, tick, trust_radii(self.problem), PAIR_HYSTERESIS)
 
     def prepare_guess(self, tick: Tick, u0: np.ndarray, combos: list[tuple[int, int]],
-                      pairs: tuple[tuple[int, int], ...]) -> np.ndarray:
+                      pairs: tuple[tuple[int, int], ...]) -> np.ndarray | None:
         """A strictly feasible initial guess: the warm start if every l > 0 along it, else the
         polyhedral QP's plan (hard clearance R_drone + margin, i.e. l >= 0 up to its slack), else
-        braking."""
+        braking; None when none is (Eq. 10 is undefined at the start: IPOPT would stop on
+        Invalid_Number_Detected)."""
         lay = self.problem.layout
         candidates: list[Callable[[], np.ndarray | None]] = [
             lambda: u0, lambda: self._repair_qp(tick), lambda: self._braking(tick)]
@@ -104,7 +105,7 @@ class LogBarrierAvoidance(NLPAvoidance):
             x = self.problem.plan_states(tick.x0, guess.reshape(lay.c, lay.n, 3))
             if min_l(self.problem, tick, x, combos, pairs) > REPAIR_GAP:
                 return guess.ravel()
-        return u0
+        return None
 
     def _repair_qp(self, tick: Tick) -> np.ndarray | None:
         if math.isfinite(tick.deadline):

@@ -50,11 +50,13 @@ EPS = 1e-9
 NLP_SHARE = 0.7
 #: Least time (s) left for that QP to be worth starting.
 MIN_QP_S = 0.005
-#: IPOPT is started only when its share of the time left holds this many expected iterations
-#: (see iteration_s), the expectation being the median of the last ITERATION_WINDOW solves' time
-#: per iteration, shrunk by ITERATION_DECAY for every tick that skipped IPOPT for want of time
-#: (so that a slow spell that has passed is measured again).
-ITERATION_HEADROOM = 1.5
+#: IPOPT is started only when its share of the time left holds its initialisation and this many
+#: iterations, each sized by its tail: the longest of the last ITERATION_WINDOW initialisations
+#: and iterations (timed between the iteration callback's calls: forest log-barrier iterations
+#: took 25-120 ms where the median said 25, and none can be interrupted), each shrunk by
+#: ITERATION_DECAY for every tick that skipped IPOPT for want of time (so that a slow spell
+#: that has passed ages out).
+ITERATION_HEADROOM = 1.0
 ITERATION_WINDOW = 8
 ITERATION_DECAY = 0.8
 #: A cut-short iterate is used if it keeps R_drone + this fraction of the margin (the
@@ -79,6 +81,11 @@ class _Deadline(ca.Callback):
         ca.Callback.__init__(self)
         self.nx, self.ng = nx, ng
         self.deadline = math.inf
+        #: perf_counter at each call (IPOPT calls it after its initialisation and after every
+        #: iteration), and the expected wall time of one iteration: the stop is asked for when
+        #: the next iteration would end past ``deadline``, since none can be interrupted.
+        self.stamps: list[float] = []
+        self.next_iteration_s = 0.0
         self.construct("mpc_deadline", {})
 
     def get_n_in(self) -> int:
@@ -104,7 +111,9 @@ class _Deadline(ca.Callback):
         return ca.Sparsity(0, 0)
 
     def eval(self, arg: Sequence[ca.DM]) -> list[float]:
-        return [1.0 if time.perf_counter() > self.deadline else 0.0]
+        now = time.perf_counter()
+        self.stamps.append(now)
+        return [1.0 if now + self.next_iteration_s > self.deadline else 0.0]
 
 
 #: (obstacle combos, pairs, weight per combo, weight per pair, lbx, ubx) of one tick.
@@ -199,14 +208,33 @@ class NLPAvoidance(AvoidanceMethod):
         #: of a rebuild (an IPOPT build takes 0.1-1 s).
         self._prepared = False
         self._qp: AvoidanceMethod | None = None
-        #: Wall time (s) per IPOPT iteration of the recent solves (the first iteration, with
-        #: IPOPT's initialisation, is the one that must fit: see solve).
+        #: Wall times (s) of the recent IPOPT initialisations (call to first callback) and
+        #: iterations (between callbacks).
+        self._inits_s: deque[float] = deque(maxlen=ITERATION_WINDOW)
         self._iterations_s: deque[float] = deque(maxlen=ITERATION_WINDOW)
 
     def iteration_s(self) -> float:
-        """Expected wall time (s) of one IPOPT iteration: the median of the recent solves' (0
+        """Expected wall time (s) of one IPOPT iteration: the longest of the recent ones (0
         before the first), shrunk while IPOPT is skipped for want of time."""
-        return float(np.median(self._iterations_s)) if self._iterations_s else 0.0
+        return max(self._iterations_s, default=0.0)
+
+    def init_s(self) -> float:
+        """Expected wall time (s) of IPOPT's initialisation, likewise."""
+        return max(self._inits_s, default=0.0)
+
+    def _record(self, started: float) -> None:
+        """Time the call that started at ``started`` from its callback stamps."""
+        assert self._stop is not None
+        stamps = self._stop.stamps
+        if stamps:
+            self._inits_s.append(stamps[0] - started)
+            self._iterations_s.extend(np.diff(stamps).tolist())
+
+    def _age_timings(self) -> None:
+        self._inits_s = deque((ITERATION_DECAY * v for v in self._inits_s),
+                              maxlen=ITERATION_WINDOW)
+        self._iterations_s = deque((ITERATION_DECAY * v for v in self._iterations_s),
+                                   maxlen=ITERATION_WINDOW)
 
     def build_count(self) -> int:
         return self.builds + (self._qp.build_count() if self._qp is not None else 0)
@@ -248,8 +276,9 @@ class NLPAvoidance(AvoidanceMethod):
         raise NotImplementedError
 
     def prepare_guess(self, tick: Tick, u0: np.ndarray, combos: list[tuple[int, int]],
-                      pairs: tuple[tuple[int, int], ...]) -> np.ndarray:
-        """Initial guess of the inputs (flat); the warm start unless a method must repair it."""
+                      pairs: tuple[tuple[int, int], ...]) -> np.ndarray | None:
+        """Initial guess of the inputs (flat); the warm start unless a method must repair it;
+        None when the method has no usable one (the QP's plan is flown instead)."""
         return u0
 
     def obstacle_term(self, sd: ca.SX, weight: ca.SX, ap: AvoidanceParams) -> ca.SX:
@@ -387,7 +416,16 @@ class NLPAvoidance(AvoidanceMethod):
         pair_sep = pair_separation(prob.config.avoidance_params, tick.pair_grow,
                                    self._pair_i, self._pair_j)
         lbg, ubg = self._constraint_bounds(tick, combos, pairs, st)
-        u0 = self.prepare_guess(tick, tick.guess_u.ravel(), combos, pairs)
+        guess = self.prepare_guess(tick, tick.guess_u.ravel(), combos, pairs)
+        if guess is None:
+            # IPOPT would stop at once on it (Invalid_Number_Detected): the QP plan instead, in
+            # the time there is.
+            out = self._fallback_qp().solve(tick)
+            out.status = (f"{out.status} (polyhedral QP plan: no initial guess inside the "
+                          f"{self.name} domain)")
+            out.build_time_s += build
+            return out
+        u0 = guess
         z0 = lay.pack(u0, prob.plan_states(tick.x0, u0.reshape(lay.c, n, 3)))
         args: dict[str, np.ndarray] = dict(
             x0=z0, p=np.concatenate([tick.q, obs_par, pair_par, pair_sep]), lbg=lbg, ubg=ubg,
@@ -409,23 +447,26 @@ class NLPAvoidance(AvoidanceMethod):
                 build_time_s=build, n_obstacle_terms=len(combos), n_pair_terms=len(pairs),
                 truncated=True)
         iteration_s = self.iteration_s()
-        if math.isfinite(deadline) and NLP_SHARE * (deadline - now) < ITERATION_HEADROOM \
-                * iteration_s and deadline - now >= MIN_QP_S:
+        expected_s = self.init_s() + ITERATION_HEADROOM * iteration_s
+        if math.isfinite(deadline) and NLP_SHARE * (deadline - now) < expected_s \
+                and deadline - now >= MIN_QP_S:
             # IPOPT checks its stop only between iterations: one that does not fit in its share
             # would run past the deadline (case2 log-barrier: 40-60 ms for a single iteration
             # on a loaded machine, budget 50 ms). The QP plan in the time there is instead.
-            self._iterations_s.append(iteration_s * ITERATION_DECAY)
+            self._age_timings()
             out = self._fallback_qp().solve(tick)
             out.status = (f"{out.status} (polyhedral QP plan: IPOPT not started, "
-                          f"{1e3 * (deadline - now):.1f} ms left and an iteration takes "
-                          f"{1e3 * iteration_s:.1f} ms)")
+                          f"{1e3 * (deadline - now):.1f} ms left and its start and an iteration "
+                          f"take {1e3 * expected_s:.1f} ms)")
             out.build_time_s += build
             return out
         self._stop.deadline = now + NLP_SHARE * (deadline - now) if math.isfinite(deadline) \
             else math.inf
+        self._stop.stamps = []
+        self._stop.next_iteration_s = iteration_s
+        started = time.perf_counter()
         sol: dict[str, ca.DM] = self._solver(**args)
-        self._iterations_s.append((time.perf_counter() - now)
-                                  / max(1, int(self._solver.stats().get("iter_count", 0))))
+        self._record(started)
         stats = self._solver.stats()
         status = str(stats.get("return_status", "unknown"))
         truncated = status in CUT_SHORT
@@ -441,10 +482,12 @@ class NLPAvoidance(AvoidanceMethod):
         if truncated:
             x = prob.plan_states(tick.x0, z[: lay.nu].reshape(lay.c, n, 3))
             slack = (1.0 - TRUNCATED_MARGIN_FRACTION) * prob.config.avoidance_params.margin
-            if min_l(prob, tick, x, combos, pairs) >= -slack:
+            # Stopped before its first iteration, IPOPT's iterate is only the initial guess: the
+            # QP's plan is a fresh one where there is the time for it.
+            if iterations > 0 and min_l(prob, tick, x, combos, pairs) >= -slack:
                 ok = True
                 status = f"{status}, cut short after {iterations} iterations"
-            elif deadline - time.perf_counter() < MIN_QP_S:
+            elif iterations > 0 and deadline - time.perf_counter() < MIN_QP_S:
                 # One IPOPT iteration can outlast the share it was given: then no QP either, the
                 # controller's fallback flies.
                 ok = False
@@ -454,8 +497,9 @@ class NLPAvoidance(AvoidanceMethod):
                 # Out of time with an iterate too close to something: the QP's plan, in what
                 # is left of the budget.
                 out = self._fallback_qp().solve(tick)
+                what = "with an unusable iterate" if iterations else "before its first one"
                 out.status = (f"{out.status} (polyhedral QP plan: IPOPT {status} after "
-                              f"{iterations} iterations with an unusable iterate)")
+                              f"{iterations} iterations {what})")
                 out.iterations += iterations
                 out.build_time_s += build
                 return out

@@ -22,8 +22,12 @@ are reserved, inactive rows get infinite bounds, and per tick only q, l, u and A
 (``update(q=, l=, u=, Ax=)``). ``prepare`` (FormationMPC.warm_up) reserves selection.WARM_UP_SLOTS
 slots per drone and the pairs of selection.warm_up_pairs before flight, so that the structure does
 not change in flight. A pair outside the reserve is kept apart by a plane through its midpoint, one
-row per drone in free obstacle slots; the problem is rebuilt only when a drone needs more slots
-than reserved (counted in ``builds``). Where a KKT refactorisation is dear
+row per drone in free obstacle slots. A drone that needs more rows than reserved would mean a
+rebuild (40-75 ms of OSQP set-up at N = 16, more than the budget); after ``prepare`` there is
+none on the control path: the terms over the slots are kept apart by bounds on one coordinate
+per step instead (axis_bounds: a valid, more conservative separation that changes only the
+variable box, no row). Before ``prepare`` (a controller never warmed up) the problem is rebuilt
+(counted in ``builds``). Where a KKT refactorisation is dear
 (KEEP_NORMALS_MIN_REFACTOR_S and up: forest), a row keeps its previous normal while the fresh one
 stays within NORMAL_KEEP_DEG (no change of A, so no refactorisation); cheaper ones are paid every
 tick, since a stale linearisation costs ADMM more than the refactorisation saves (see solve).
@@ -33,7 +37,8 @@ counts the refactorisation of ``update(Ax=)`` in it). A solve stopped by it retu
 iterate marked ``truncated``; the controller checks that plan before using it (controller.py).
 The refactorisation itself cannot be interrupted (15-45 ms of CPU at N = 16, several times that in
 wall time on a loaded machine), so the budget is made binding before it starts: when what is left
-is less than REFACTOR_HEADROOM times the recent refactorisations' median, the rows keep last tick's
+is less than REFACTOR_HEADROOM times the longest recent refactorisation (its tail is what must
+fit; ``prepare`` times two to start from), the rows keep last tick's
 normals (a valid separation whatever the angle, see solve) and A is not touched; when they cannot
 (rows never written), or when less than MIN_START_S is left at all, no QP is started and the
 result is a failure that says so, for the controller's fallback plan.
@@ -99,16 +104,23 @@ NORMAL_KEEP_DEG = 20.0
 #: long (s); cheaper ones are always paid (see solve).
 KEEP_NORMALS_MIN_REFACTOR_S = 0.01
 #: A refactorisation is started only with this many times its expected wall time left.
-REFACTOR_HEADROOM = 1.5
-#: The expected refactorisation time is the median wall time of this many recent ones (a median:
-#: one preempted refactorisation must not stop the next ones) ...
+REFACTOR_HEADROOM = 1.2
+#: The expected refactorisation time is the longest wall time of this many recent ones (the
+#: refactorisation cannot be interrupted, so it is sized by its tail: forest took 38-49 ms where
+#: the median said 17-29 and was started with ~29 ms left, docs/benchmarks.md fifth pass) ...
 REFACTOR_WINDOW = 8
-#: ... shrunk by this factor for every tick that kept its normals for want of time, so that a slow
-#: spell that has passed is measured again (the normals then refresh within a few ticks).
+#: ... each shrunk by this factor for every tick that kept its normals for want of time, so that
+#: one preempted refactorisation or a slow spell that has passed ages out (the normals then
+#: refresh within a few ticks).
 REFACTOR_DECAY = 0.8
+#: Refactorisations timed by prepare() to seed the estimate.
+PREPARE_REFACTORS = 2
 #: No QP is started with less than this (s) left before the deadline (its Python assembly alone
 #: takes about a millisecond).
 MIN_START_S = 0.002
+#: Narrowest variable box (m) an axis bound may leave (axis_bounds): OSQP turns a row with
+#: l = u into an equality, a change of row type that refactors its KKT system.
+MIN_BOX_WIDTH = 1e-3
 _KEEP_COS = float(np.cos(np.radians(NORMAL_KEEP_DEG)))
 
 
@@ -205,7 +217,12 @@ class PolyhedralAvoidance(AvoidanceMethod):
         #: Wall times (s) of the recent KKT refactorisations (updates with new A values), and
         #: the expected one (see REFACTOR_DECAY).
         self._refactors: deque[float] = deque(maxlen=REFACTOR_WINDOW)
-        self._refactor_s = 0.0
+        #: The A values last sent (None: the set-up's; the first update sends them once more,
+        #: which refactors with the solver's current step sizes).
+        self._last_ax: np.ndarray | None = None
+        #: Set by prepare(): from then on a tick needing more rows than reserved is not a
+        #: rebuild on the control path (40-75 ms of set-up at N = 16) but axis bounds (solve).
+        self._prepared = False
         #: Solves that sent new A values (each a KKT refactorisation), counted like ``builds``:
         #: a tick that kept last tick's normals for want of time leaves it unchanged.
         self.refactorisations = 0
@@ -220,6 +237,15 @@ class PolyhedralAvoidance(AvoidanceMethod):
         warm = warm_up_pairs(self.problem, tick) if self._reserve_pairs else ()
         pairs = tuple(sorted(set(warm) | set(self._pairs)))
         self._build(grow_slots(self._slots, obstacle_slots), pairs)
+        self._prepared = True
+        # Measure the refactorisation before flight, so that the first ticks do not start one
+        # on no estimate (an Ax update with the set-up's values refactors all the same).
+        assert self._solver is not None
+        self._last_ax = self._values[self._perm]
+        for _ in range(PREPARE_REFACTORS):
+            t_update = time.perf_counter()
+            self._solver.update(Ax=self._last_ax)
+            self._refactors.append(time.perf_counter() - t_update)
         return time.perf_counter() - t0
 
     def forget_duals(self) -> None:
@@ -302,21 +328,32 @@ class PolyhedralAvoidance(AvoidanceMethod):
         solver.setup(P=self._p, q=np.zeros(nv), A=a, l=np.full(r0, -INF), u=np.full(r0, INF),
                      **OSQP_SETTINGS)
         self._solver = solver
-        #: The A values last sent (None: the set-up's; the first update sends them once more,
-        #: which refactors with the solver's current step sizes).
-        self._last_ax: np.ndarray | None = None
+        self._last_ax = None
 
     # ---------------------------------------------------------------- solve
     def refactor_s(self) -> float:
-        """Expected wall time (s) of a KKT refactorisation: the median of the recent ones (0
-        before the first), shrunk while the normals are kept for want of time."""
-        return self._refactor_s
+        """Expected wall time (s) of a KKT refactorisation: the longest of the recent ones (0
+        before the first), each shrunk while the normals are kept for want of time."""
+        return max(self._refactors, default=0.0)
 
-    def _not_started(self, tick: Tick, why: str, build: float = 0.0) -> MethodOutput:
-        """No time for OSQP: its iterate would be the warm start, so that is the (truncated)
-        answer, for the controller to check like any cut-short plan."""
+    def typical_refactor_s(self) -> float:
+        """Median of the recent refactorisation times (0 before the first): whether keeping
+        normals is worth it at all depends on the typical cost, not on one preempted one."""
+        return float(np.median(self._refactors)) if self._refactors else 0.0
+
+    def _age_refactors(self) -> None:
+        """A tick kept its normals for want of time: shrink the recent refactorisation times
+        (REFACTOR_DECAY) so that an outlier does not keep the normals for ever."""
+        self._refactors = deque((REFACTOR_DECAY * v for v in self._refactors),
+                                maxlen=REFACTOR_WINDOW)
+
+    def _not_started(self, tick: Tick, why: str, build: float = 0.0,
+                     reason: str = "no time") -> MethodOutput:
+        """No QP this tick (no time for OSQP, or no consistent bounds): its iterate would be the
+        warm start, so that is the (truncated) answer, for the controller to check like any
+        cut-short plan."""
         return MethodOutput(u_blocks=np.array(tick.guess_u, dtype=float), ok=True,
-                            status=f"osqp: not started, no time ({why}); the warm start is "
+                            status=f"osqp: not started, {reason} ({why}); the warm start is "
                                    "its iterate", iterations=0, build_time_s=build,
                             truncated=True)
 
@@ -336,6 +373,20 @@ class PolyhedralAvoidance(AvoidanceMethod):
                              minlength=n)
         need = int(counts.max()) if len(counts) else 0
         build = 0.0
+        boxed = ""
+        if self._solver is not None and need > self._slots and self._prepared:
+            # Sized at warm-up and still too small: no rebuild on the control path. The terms
+            # that fit no row are held by bounds on single coordinates (axis_bounds).
+            combos, extra, over_obs, over_pairs = fit_slots(combos, extra, self._slots, n)
+            vlo, vhi = axis_bounds(prob, tick, over_obs, over_pairs, vlo, vhi)
+            if np.any(vhi - vlo < MIN_BOX_WIDTH):
+                return self._not_started(
+                    tick, f"{len(over_obs)} obstacle and {len(over_pairs)} pair terms over the "
+                    f"{self._slots} reserved slots, their axis bounds conflict with the box",
+                    reason="no consistent bounds")
+            boxed = (f"; {len(over_obs)} obstacle and {len(over_pairs)} pair terms over the "
+                     f"{self._slots} reserved slots held by axis bounds")
+            need = self._slots
         if self._solver is None or need > self._slots:
             t0 = time.perf_counter()
             reserve = close_pairs(prob, tick, rho, PAIR_HYSTERESIS)
@@ -435,7 +486,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
         # of iterations when the normals finally refresh (case2: ticks of 500-4000 iterations,
         # the whole solve-time tail). Worth it only where a refactorisation is dear (forest
         # N = 16: 15-45 ms); below KEEP_NORMALS_MIN_REFACTOR_S the rows always take fresh ones.
-        if keep and self.refactor_s() < KEEP_NORMALS_MIN_REFACTOR_S:
+        if keep and self.typical_refactor_s() < KEEP_NORMALS_MIN_REFACTOR_S:
             keep = False
         # New normals mean a refactorisation, which runs to its end whatever the time limit:
         # without the time for it, keep last tick's normals (valid, only more conservative) or,
@@ -446,7 +497,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
         if not keep and np.isfinite(deadline) and left < REFACTOR_HEADROOM * refactor_s:
             why = (f"{1e3 * max(left, 0.0):.1f} ms left, a refactorisation takes "
                    f"{1e3 * refactor_s:.1f} ms")
-            self._refactor_s *= REFACTOR_DECAY
+            self._age_refactors()
             if not usable:
                 return self._not_started(tick, f"{why}, no normals to keep", build)
             keep = True
@@ -497,12 +548,12 @@ class PolyhedralAvoidance(AvoidanceMethod):
         if self._last_ax is not before:
             self.refactorisations += 1
             self._refactors.append(time.perf_counter() - t_update)
-            self._refactor_s = float(np.median(self._refactors))
         z0 = np.concatenate([lay.pack(tick.guess_u, tick.guess_x),
                              np.zeros(self._nvar - nz)])
         warm_start(solver, z0, self._m, self._zero_duals)
         self._zero_duals = False
         res = solver.solve(raise_error=False)
+        iterations = int(res.info.iter)
         status = str(res.info.status)
         truncated = status in CUT_SHORT
         ok = status in ("solved", "solved inaccurate") or truncated
@@ -514,17 +565,93 @@ class PolyhedralAvoidance(AvoidanceMethod):
         if truncated:
             # The slacks of an unconverged iterate say little; the controller checks the plan's
             # clearances themselves instead.
-            status = f"{status}, cut short after {int(res.info.iter)} iterations"
+            status = f"{status}, cut short after {iterations} iterations"
         elif ok and slack > SLACK_TOL:
             ok = False
             status = f"{status}, avoidance constraints relaxed (max slack {slack:.3g} m)"
         u_blocks = z[: lay.nu].reshape(lay.c, n, 3)
         return MethodOutput(
-            u_blocks=u_blocks, ok=ok, status=f"osqp: {status}{forced}",
-            iterations=int(res.info.iter),
+            u_blocks=u_blocks, ok=ok, status=f"osqp: {status}{forced}{boxed}",
+            iterations=iterations,
             build_time_s=build, n_obstacle_terms=len(combos),
             n_pair_terms=len(pairs_now), slack=slack, truncated=truncated,
         )
+
+
+def fit_slots(combos: list[tuple[int, int]], extra: list[tuple[int, int]], slots: int,
+              n: int) -> tuple[list[tuple[int, int]], list[tuple[int, int]],
+                               list[tuple[int, int]], list[tuple[int, int]]]:
+    """Split a tick's obstacle combinations and unreserved pairs into those that fit ``slots``
+    rows per drone (obstacles first, in order; a pair needs a free slot in both drones) and
+    those over: (combos, extra pairs, combos over, pairs over)."""
+    used = np.zeros(n, dtype=int)
+    fit, over = [], []
+    for i, o in combos:
+        if used[i] < slots:
+            fit.append((i, o))
+            used[i] += 1
+        else:
+            over.append((i, o))
+    fit_pairs, over_pairs = [], []
+    for i, j in extra:
+        if used[i] < slots and used[j] < slots:
+            fit_pairs.append((i, j))
+            used[i] += 1
+            used[j] += 1
+        else:
+            over_pairs.append((i, j))
+    return fit, fit_pairs, over, over_pairs
+
+
+def axis_bounds(problem: Problem, tick: Tick, combos: list[tuple[int, int]],
+                pairs: list[tuple[int, int]], lbx: np.ndarray,
+                ubx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Variable bounds (copies of lbx / ubx) that keep the drones of ``combos`` and ``pairs``
+    apart with a plane normal to one coordinate axis per step: a row-free separation (the
+    variable box rows exist in every QP, and changing their bounds refactors nothing) for the
+    terms that fit no reserved row.
+
+    Obstacle (i, o) at step s: the horizontal axis closest to the linearised normal (toward the
+    drone's side), p_i,a >= the obstacle's support along it + R_drone + margin (<= for the
+    negative axis). Pair (i, j): the axis along which the linearisation points are furthest
+    apart, each drone on its side of their midpoint by half the pair's separation. Each is a
+    valid separation whatever the axis; it is only more conservative than the fresh normal (by
+    up to sqrt(2) for obstacles, sqrt(3) for pairs)."""
+    cfg = problem.config
+    ap = cfg.avoidance_params
+    k = problem.layout.k
+    lo, hi = lbx.copy(), ubx.copy()
+    pos = problem.layout.pos_idx()[1:]  # (K, N, 3)
+    steps = np.arange(k)
+    times = cfg.dt * np.arange(1, k + 1)
+    inflated = ap.r_drone + ap.margin
+    guess = tick.guess_x[1:, :, :3]
+
+    def bound(idx: np.ndarray, value: np.ndarray, above: np.ndarray) -> None:
+        # p[idx] >= value where above, p[idx] <= value elsewhere.
+        lo[idx[above]] = np.maximum(lo[idx[above]], value[above])
+        hi[idx[~above]] = np.minimum(hi[idx[~above]], value[~above])
+
+    for i, o in combos:
+        ob = tick.obstacles[o]
+        nrm, _ = linearised_halfspaces(ob, guess[:, i], times, tick.x0[i:i + 1], inflated)
+        axis = np.argmax(np.abs(nrm[:, :2]), axis=1)
+        sign = np.where(nrm[steps, axis] < 0.0, -1.0, 1.0)
+        e = np.zeros((k, 3))
+        e[steps, axis] = sign
+        reach = support(ob, e, times) + inflated  # sign * p_a >= reach
+        bound(pos[steps, i, axis], sign * reach, sign > 0)
+    for i, j in pairs:
+        d = pair_normals(guess[:, i], guess[:, j], np.tile(tick.x0[j, :3] - tick.x0[i, :3],
+                                                            (k, 1)))
+        axis = np.argmax(np.abs(d), axis=1)
+        sign = np.where(d[steps, axis] < 0.0, -1.0, 1.0)
+        mid = 0.5 * (guess[steps, i, axis] + guess[steps, j, axis])
+        half = 0.5 * float(pair_separation(ap, tick.pair_grow, np.array([i]),
+                                           np.array([j]))[0])
+        bound(pos[steps, j, axis], mid + sign * half, sign > 0)
+        bound(pos[steps, i, axis], mid - sign * half, sign < 0)
+    return lo, hi
 
 
 def _kept_normals(old: np.ndarray, new: np.ndarray, *, horizontal: bool) -> tuple[bool, bool]:
