@@ -336,3 +336,152 @@ def test_penalty_linear_qp_without_rows_reserves_no_pair_rows(monkeypatch):
     exact = accurate.solve(free)
     assert exact.ok
     np.testing.assert_allclose(plan.u_blocks, exact.u_blocks, atol=1e-2)
+
+
+def between_two_pillars(method, obstacle_slots):
+    """A drone flying between two pillars, warmed up with ``obstacle_slots`` slots per drone;
+    returns (mpc, solve arguments)."""
+    cfg = MPCConfig(avoidance=method)
+    mpc = FormationMPC(cfg, FormationSpec(offsets=np.zeros((1, 3))))
+    k = cfg.horizon
+    x0 = np.array([[0.0, 0.0, -5.0, 2.0, 0.0, 0.0]])
+    vel = np.array([2.0, 0.0, 0.0])
+    ref = x0[0, :3] + cfg.dt * np.arange(k + 1)[:, None] * vel
+    pillars = [Cylinder("north", (3.0, 1.6), 0.6), Cylinder("south", (3.0, -1.6), 0.6)]
+    args = (x0, np.zeros((1, 3)), ref, np.tile(vel, (k + 1, 1)), pillars)
+    mpc.warm_up(*args, obstacle_slots=obstacle_slots)
+    return mpc, args
+
+
+def test_a_tick_needing_more_rows_than_reserved_holds_the_rest_by_axis_bounds():
+    """After warm-up no tick rebuilds the QP (40-75 ms of set-up at N = 16): terms that fit no
+    reserved row are kept apart by bounds on one coordinate instead, and the plan stays clear."""
+    mpc, args = between_two_pillars("polyhedral", obstacle_slots=1)
+    builds = mpc.builds
+    out = mpc.solve(*args, budget_s=60.0)
+    assert mpc.builds == builds
+    assert "1 obstacle and 0 pair terms over the 1 reserved slots held by axis bounds" \
+        in out.status
+    assert out.success, out.status
+    assert out.min_clearance_m > 0.0
+    for pillar in args[4]:
+        assert np.min(clearance(pillar, out.x[1:, 0, :3])) > R_DRONE
+
+
+def test_axis_bounds_separate_along_one_coordinate():
+    from service.mpc.avoidance.polyhedral import axis_bounds
+    from service.mpc.avoidance.selection import select
+
+    mpc, (x0, u_prev, ref, vel, pillars) = between_two_pillars("polyhedral", 2)
+    tick = mpc._tick(x0, u_prev, ref, vel, pillars, None, math.inf)
+    _, combos, _, lbx, ubx = select(mpc.problem, tick)
+    assert len(combos) == 2
+    lo, hi = axis_bounds(mpc.problem, tick, combos, [], lbx, ubx)
+    pos = mpc.problem.layout.pos_idx()[1:, 0]  # (K, 3)
+    ap = mpc.config.avoidance_params
+    need = 0.6 + ap.r_drone + ap.margin
+    # At every step each pillar is excluded by one bound: some coordinate kept beyond the
+    # pillar's extent along it plus R_drone + margin (x while the pillars are ahead, y beside).
+    for s in range(mpc.config.horizon):
+        for c in ((3.0, 1.6), (3.0, -1.6)):
+            assert any(lo[pos[s, a]] >= c[a] + need - 1e-9 or hi[pos[s, a]] <= c[a] - need + 1e-9
+                       for a in range(2)), (s, c)
+    assert np.all(lo >= lbx) and np.all(hi <= ubx)
+    vertical = pos[:, 2]
+    assert np.array_equal(lo[vertical], lbx[vertical]) and np.array_equal(hi[vertical],
+                                                                          ubx[vertical])
+
+
+def test_the_refactorisation_is_sized_by_its_recent_maximum_and_that_ages_out():
+    """One slow refactorisation among fast ones stops a refresh that would not fit (the median
+    would have started it), and each tick that keeps its normals shrinks it until one fits."""
+    from collections import deque
+
+    mpc = FormationMPC(MPCConfig(), FormationSpec(offsets=np.zeros((1, 3))))
+    first = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=math.inf)
+    assert first.success, first.status
+    method = mpc.method
+    method._refactors = deque([1e-3] * 7 + [100.0], maxlen=polyhedral.REFACTOR_WINDOW)
+    assert method.typical_refactor_s() == pytest.approx(1e-3)
+    assert method.refactor_s() == 100.0
+    done = method.refactorisations
+    second = solve_near_pillar(mpc, (1.45, -1.0), (0.0, 1.0), budget_s=60.0)
+    assert "last tick's normals kept" in second.status
+    assert method.refactorisations == done
+    assert method.refactor_s() == pytest.approx(100.0 * polyhedral.REFACTOR_DECAY)
+    for _ in range(10):
+        solve_near_pillar(mpc, (1.45, -1.0), (0.0, 1.0), budget_s=60.0)
+    assert method.refactorisations > done  # aged below 60 s / REFACTOR_HEADROOM: refreshed
+
+
+def test_prepare_times_the_refactorisation_before_flight():
+    mpc, (x0, u_prev, ref, vel, pillars) = between_two_pillars("polyhedral", obstacle_slots=2)
+    fresh = PolyhedralAvoidance(mpc.problem)
+    assert fresh.refactor_s() == 0.0
+    fresh.prepare(mpc._tick(x0, u_prev, ref, vel, pillars, None, math.inf), 2)
+    assert len(fresh._refactors) == polyhedral.PREPARE_REFACTORS
+    assert fresh.refactor_s() > 0.0 and fresh.refactorisations == 0
+
+
+def test_ipopts_stop_asks_before_an_iteration_that_would_end_past_the_deadline():
+    import time
+
+    from service.mpc.avoidance.nlp import _Deadline
+
+    stop = _Deadline(3, 2)
+    stop.deadline = time.perf_counter() + 10.0
+    assert stop.eval([]) == [0.0]
+    stop.next_iteration_s = 20.0  # the next iteration would end 10 s past the deadline
+    assert stop.eval([]) == [1.0]
+    assert len(stop.stamps) == 2 and stop.stamps[0] <= stop.stamps[1]
+
+
+def test_an_nlp_times_its_initialisation_and_iterations_from_the_callback():
+    mpc = FormationMPC(MPCConfig(avoidance="explicit"), FormationSpec(offsets=np.zeros((1, 3))))
+    out = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=60.0)
+    assert out.status.startswith("ipopt"), out.status
+    method = mpc.method
+    assert method.init_s() > 0.0 and method.iteration_s() > 0.0
+    assert len(method._iterations_s) == min(out.iterations, 8)
+
+
+def test_a_barrier_without_a_strictly_feasible_guess_flies_the_qp_plan():
+    """IPOPT would stop at once on a guess where Eq. 10 is undefined (Invalid_Number_Detected):
+    the polyhedral QP's plan is solved instead and the status says why."""
+    from service.mpc.avoidance.log_barrier import LogBarrierAvoidance
+
+    class NoGuess(LogBarrierAvoidance):
+        def prepare_guess(self, tick, u0, combos, pairs):
+            return None
+
+    mpc = FormationMPC(MPCConfig(avoidance="log-barrier"),
+                       FormationSpec(offsets=np.zeros((1, 3))))
+    mpc.method = NoGuess(mpc.problem)
+    out = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=60.0)
+    assert out.status.startswith("osqp") and "no initial guess inside" in out.status
+    assert out.success, out.status
+    assert np.all(np.isfinite(out.u)) and out.min_clearance_m > 0.0
+
+
+def test_penalty_linear_skips_its_plan_without_rows_while_it_is_dear_and_useless():
+    """Where the penalty plan needed the backstop on FREE_SKIP_AFTER ticks running and its QP
+    is dear, the backstop QP gets the whole budget (the QP without rows is tried again every
+    FREE_RETRY_EVERY-th tick); a cheap one (case2: ~1 ms) is never skipped."""
+    from collections import deque
+
+    from service.mpc.avoidance import penalty_linear
+
+    mpc, args = between_two_pillars("penalty-linear", obstacle_slots=2)
+    method = mpc.method
+    method._backstop_run = penalty_linear.FREE_SKIP_AFTER
+    method._free_s = deque([1e-3])
+    assert not method.skips_free()
+    method._free_s = deque([1.0])
+    statuses = []
+    for _ in range(penalty_linear.FREE_RETRY_EVERY):
+        method._backstop_run = max(method._backstop_run, penalty_linear.FREE_SKIP_AFTER)
+        method._free_s = deque([1.0])
+        out = mpc.solve(*args, budget_s=60.0)
+        assert np.all(np.isfinite(out.u))
+        statuses.append("penalty plan not solved" in out.status)
+    assert statuses == [True] * (penalty_linear.FREE_RETRY_EVERY - 1) + [False]

@@ -185,6 +185,11 @@ def ipopt_options(max_iter: int) -> dict[str, str | int | float | bool]:
         # 15-25 % less time per solve (measured on case2 with N = 4 and N = 16).
         "ipopt.mumps_scaling": 0,
         "ipopt.mumps_permuting_scaling": 0,
+        # An iteration whose KKT system has the wrong inertia refactors it with a growing
+        # Hessian perturbation until it has the right one, and no stop interrupts that: by 8x
+        # steps (IPOPT's default) reaching 100 took 8 factorisations and 300 ms on forest
+        # log-barrier (one iteration is ~25 ms). 100x steps reach it in 5.
+        "ipopt.perturb_inc_fact": 100.0,
     }
 
 

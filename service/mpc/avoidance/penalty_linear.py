@@ -42,6 +42,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
+from collections import deque
 
 import numpy as np
 
@@ -55,6 +56,16 @@ from .registry import register
 RAY_SAMPLES = 64
 #: Share of the budget the QP without rows may use when the backstop is on.
 FREE_SHARE = 0.4
+#: After this many consecutive ticks whose penalty plan needed the backstop, the QP without rows
+#: is skipped (the backstop QP gets the whole budget) while it is dear: its median wall time over
+#: the last FREE_WINDOW solves at least FREE_SKIP_MIN_S. Forest (N = 16): the backstop was needed
+#: on 409 of 450 ticks and the QP without rows took 17 ms of the 50 ms there, leaving the backstop
+#: too little for its refactorisation (docs/benchmarks.md, fifth pass); case2's takes ~1 ms and is
+#: never skipped. It is tried again every FREE_RETRY_EVERY-th tick.
+FREE_SKIP_AFTER = 3
+FREE_SKIP_MIN_S = 0.005
+FREE_RETRY_EVERY = 5
+FREE_WINDOW = 8
 
 
 def closest_approach(obstacle: Obstacle, p: np.ndarray, v: np.ndarray,
@@ -103,6 +114,11 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
         # with the polyhedral half-spaces, solved only when the first plan is not clear.
         self._qp = PolyhedralAvoidance(problem, reserve_pairs=False)
         self._guarded = PolyhedralAvoidance(problem) if self.backstop else None
+        #: Consecutive ticks whose penalty plan needed the backstop, ticks since the QP without
+        #: rows last ran, and its recent wall times (s).
+        self._backstop_run = 0
+        self._since_free = 0
+        self._free_s: deque[float] = deque(maxlen=FREE_WINDOW)
 
     def _helpers(self) -> list[AvoidanceMethod]:
         return [m for m in (self._qp, self._guarded) if m is not None]
@@ -118,6 +134,7 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
         return spent
 
     def reset(self) -> None:
+        self._backstop_run = self._since_free = 0
         for m in self._helpers():
             m.reset()
 
@@ -204,16 +221,38 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
             np.add.at(grad, pos[:, i].ravel(), a * n.ravel())
         return grad
 
+    def skips_free(self) -> bool:
+        """Is the QP without rows skipped this tick (see FREE_SKIP_AFTER)?"""
+        return (self._guarded is not None and self._backstop_run >= FREE_SKIP_AFTER
+                and len(self._free_s) > 0
+                and float(np.median(self._free_s)) >= FREE_SKIP_MIN_S
+                and self._since_free + 1 < FREE_RETRY_EVERY)
+
     def solve(self, tick: Tick) -> MethodOutput:
         combos, pairs = self.active(tick)
         grad = self.penalty_gradient(tick, combos, pairs)
+        if self.skips_free():
+            assert self._guarded is not None
+            self._since_free += 1
+            out = self._guarded.solve(dataclasses.replace(tick, q=tick.q + grad))
+            out.status = (f"{out.status} (half-space backstop; penalty plan not solved: it "
+                          f"needed the backstop on the last {self._backstop_run} ticks)")
+            out.n_obstacle_terms = len(combos)
+            out.n_pair_terms = len(pairs)
+            return out
+        self._since_free = 0
         free = dataclasses.replace(tick, q=tick.q + grad, obstacle_pairs=(), pairs=())
         if self._guarded is not None and math.isfinite(tick.deadline):
             # Leave the backstop QP its share of the budget.
             now = time.perf_counter()
             free = dataclasses.replace(free, deadline=now + FREE_SHARE * (tick.deadline - now))
+        t_free = time.perf_counter()
         out = self._qp.solve(free)
-        if self._guarded is not None and (not out.ok or not self._clear(tick, out.u_blocks)):
+        self._free_s.append(time.perf_counter() - t_free)
+        needed = self._guarded is not None and (not out.ok or not self._clear(tick, out.u_blocks))
+        self._backstop_run = self._backstop_run + 1 if needed else 0
+        if needed:
+            assert self._guarded is not None
             # The penalty did not keep the plan R_drone + margin clear: the backstop QP.
             backed = self._guarded.solve(dataclasses.replace(tick, q=tick.q + grad))
             backed.status = f"{backed.status} (half-space backstop; penalty plan: {out.status})"

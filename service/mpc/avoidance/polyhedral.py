@@ -423,7 +423,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
         # at N = 16). So a row keeps last tick's horizontal normal while the fresh one is within
         # NORMAL_KEEP_DEG of it (its offset recomputed for the kept normal); once any active row
         # has turned further, all rows take their fresh normals and A is refactored.
-        keep = usable = True
+        keep = usable = pairs_valid = True
         obstacle_rows = []
         if slots:
             times = cfg.dt * np.arange(1, k + 1)
@@ -441,7 +441,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
                 valid, close = _kept_normals(old, nrm, horizontal=True)
                 close = close and bool(np.all(self._obs_written[di, sl]))
                 usable, keep = usable and valid, keep and close
-                obstacle_rows.append((di, sl, ob, tt, nrm, off, old))
+                obstacle_rows.append((di, sl, ob, tt, nrm, off, old, valid, o))
         # A pair outside the reserved rows (the fleet spread out since warm-up) is kept apart
         # by a plane through the midpoint of its linearisation points, one row per drone in a
         # free obstacle slot (R_drone + margin / 2 each side): more conservative than a pair
@@ -461,7 +461,8 @@ class PolyhedralAvoidance(AvoidanceMethod):
                 usable, keep = usable and valid, keep and valid and close
                 half = 0.5 * float(pair_growth(tick.pair_grow, np.array([i]), np.array([j]))[0])
                 for d, sign, old in ((i, -1.0, olds[0]), (j, 1.0, olds[1])):
-                    split_rows.append((d, int(slot_of[d]), sign * nij, mid, old, half))
+                    split_rows.append((d, int(slot_of[d]), sign * nij, mid, old, half, valid,
+                                       (i, j)))
                     slot_of[d] += 1
         pairs_now = tuple(p for p in pairs_now if p in self._pair_pos)
         n_ps = len(self._pairs)
@@ -480,6 +481,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
                                          pnrm.reshape(-1, 3), horizontal=False)
             close = close and bool(np.all(self._pair_written[act]))
             usable, keep = usable and valid, keep and close
+            pairs_valid = valid
         # Kept normals are a linearisation about an older point: valid, but the longer they are
         # kept the further the QP's optimum moves from the warm start (and the nearer the rows
         # come to conflicting with the trust box and the dynamics), which costs ADMM hundreds
@@ -498,20 +500,36 @@ class PolyhedralAvoidance(AvoidanceMethod):
             why = (f"{1e3 * max(left, 0.0):.1f} ms left, a refactorisation takes "
                    f"{1e3 * refactor_s:.1f} ms")
             self._age_refactors()
-            if not usable:
-                return self._not_started(tick, f"{why}, no normals to keep", build)
             keep = True
             forced = f"; last tick's normals kept ({why})"
+            if not usable:
+                # Rows whose normals cannot be kept (a split pair's rows that held another
+                # term): their terms are held by axis bounds this tick, no A change either.
+                bad_obs = [(int(i), o) for di, *_, valid, o in obstacle_rows if not valid
+                           for i in di]
+                bad_pairs = sorted({r[7] for r in split_rows if not r[6]})
+                if n_ps and pairs_now and not pairs_valid:
+                    bad_pairs += list(pairs_now)
+                box = slice(self._row_box, self._row_obs)
+                lo[box], hi[box] = axis_bounds(prob, tick, bad_obs, bad_pairs, lo[box], hi[box])
+                if np.any(hi[box] - lo[box] < MIN_BOX_WIDTH):
+                    return self._not_started(tick, f"{why}, no normals to keep", build)
+                obstacle_rows = [r for r in obstacle_rows if r[7]]
+                split_rows = [r for r in split_rows if r[6]]
+                if not pairs_valid:
+                    pairs_now = ()
+                forced += (f"; {len(bad_obs)} obstacle and {len(bad_pairs)} pair terms without "
+                           "normals to keep held by axis bounds")
         if slots:
             bounds = np.full((n, slots, k), -INF)
-            for di, sl, ob, tt, nrm, off, old in obstacle_rows:
+            for di, sl, ob, tt, nrm, off, old, _, _ in obstacle_rows:
                 if keep:
                     off = support(ob, old, tt)
                 else:
                     oblock[di, sl, :, :3] = nrm.reshape(len(di), k, 3)
                     self._obs_written[di, sl] = True
                 bounds[di, sl] = off.reshape(len(di), k) + ap.r_drone + ap.margin
-            for drone, drone_slot, nrm, mid, old, half in split_rows:
+            for drone, drone_slot, nrm, mid, old, half, _, _ in split_rows:
                 use = old if keep else nrm
                 if not keep:
                     oblock[drone, drone_slot, :, :3] = nrm
