@@ -437,12 +437,14 @@ def test_ipopts_stop_asks_before_an_iteration_that_would_end_past_the_deadline()
 
 
 def test_an_nlp_times_its_initialisation_and_iterations_from_the_callback():
+    from service.mpc.avoidance import nlp
+
     mpc = FormationMPC(MPCConfig(avoidance="explicit"), FormationSpec(offsets=np.zeros((1, 3))))
     out = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=60.0)
     assert out.status.startswith("ipopt"), out.status
     method = mpc.method
     assert method.init_s() > 0.0 and method.iteration_s() > 0.0
-    assert len(method._iterations_s) == min(out.iterations, 8)
+    assert len(method._iterations_s) == min(out.iterations, nlp.ITERATION_WINDOW)
 
 
 def test_a_barrier_without_a_strictly_feasible_guess_flies_the_qp_plan():
@@ -467,6 +469,7 @@ def test_penalty_linear_skips_its_plan_without_rows_while_it_is_dear_and_useless
     """Where the penalty plan needed the backstop on FREE_SKIP_AFTER ticks running and its QP
     is dear, the backstop QP gets the whole budget (the QP without rows is tried again every
     FREE_RETRY_EVERY-th tick); a cheap one (case2: ~1 ms) is never skipped."""
+    import time
     from collections import deque
 
     from service.mpc.avoidance import penalty_linear
@@ -474,9 +477,12 @@ def test_penalty_linear_skips_its_plan_without_rows_while_it_is_dear_and_useless
     mpc, args = between_two_pillars("penalty-linear", obstacle_slots=2)
     method = mpc.method
     method._backstop_run = penalty_linear.FREE_SKIP_AFTER
+    tick = mpc._tick(*args, None, time.perf_counter() + 60.0)
     method._free_s = deque([1e-3])
-    assert not method.skips_free()
+    assert not method.skips_free(tick)
     method._free_s = deque([1.0])
+    assert method.skips_free(tick)
+    assert not method.skips_free(dataclasses.replace(tick, deadline=math.inf))
     statuses = []
     for _ in range(penalty_linear.FREE_RETRY_EVERY):
         method._backstop_run = max(method._backstop_run, penalty_linear.FREE_SKIP_AFTER)

@@ -52,12 +52,13 @@ NLP_SHARE = 0.7
 MIN_QP_S = 0.005
 #: IPOPT is started only when its share of the time left holds its initialisation and this many
 #: iterations, each sized by its tail: the longest of the last ITERATION_WINDOW initialisations
-#: and iterations (timed between the iteration callback's calls: forest log-barrier iterations
-#: took 25-120 ms where the median said 25, and none can be interrupted), each shrunk by
+#: and iterations, timed between the iteration callback's calls (forest log-barrier: iterations
+#: of 25-130 ms of CPU where the median said 25, the slow ones an inertia correction's repeated
+#: factorisations, none interruptible; the window spans a few solves), each shrunk by
 #: ITERATION_DECAY for every tick that skipped IPOPT for want of time (so that a slow spell
 #: that has passed ages out).
 ITERATION_HEADROOM = 1.0
-ITERATION_WINDOW = 8
+ITERATION_WINDOW = 24
 ITERATION_DECAY = 0.8
 #: A cut-short iterate is used if it keeps R_drone + this fraction of the margin (the
 #: controller's own check of truncated plans, controller.TRUNCATED_MARGIN_FRACTION).

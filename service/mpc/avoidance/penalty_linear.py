@@ -221,9 +221,11 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
             np.add.at(grad, pos[:, i].ravel(), a * n.ravel())
         return grad
 
-    def skips_free(self) -> bool:
-        """Is the QP without rows skipped this tick (see FREE_SKIP_AFTER)?"""
-        return (self._guarded is not None and self._backstop_run >= FREE_SKIP_AFTER
+    def skips_free(self, tick: Tick) -> bool:
+        """Is the QP without rows skipped this tick (see FREE_SKIP_AFTER)? Never without a
+        budget (there the outcome must not depend on the clock)."""
+        return (self._guarded is not None and math.isfinite(tick.deadline)
+                and self._backstop_run >= FREE_SKIP_AFTER
                 and len(self._free_s) > 0
                 and float(np.median(self._free_s)) >= FREE_SKIP_MIN_S
                 and self._since_free + 1 < FREE_RETRY_EVERY)
@@ -231,7 +233,7 @@ class LinearPenaltyAvoidance(AvoidanceMethod):
     def solve(self, tick: Tick) -> MethodOutput:
         combos, pairs = self.active(tick)
         grad = self.penalty_gradient(tick, combos, pairs)
-        if self.skips_free():
+        if self.skips_free(tick):
             assert self._guarded is not None
             self._since_free += 1
             out = self._guarded.solve(dataclasses.replace(tick, q=tick.q + grad))

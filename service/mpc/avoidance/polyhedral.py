@@ -241,10 +241,9 @@ class PolyhedralAvoidance(AvoidanceMethod):
         # Measure the refactorisation before flight, so that the first ticks do not start one
         # on no estimate (an Ax update with the set-up's values refactors all the same).
         assert self._solver is not None
-        self._last_ax = self._values[self._perm]
         for _ in range(PREPARE_REFACTORS):
             t_update = time.perf_counter()
-            self._solver.update(Ax=self._last_ax)
+            self._solver.update(Ax=self._values[self._perm])
             self._refactors.append(time.perf_counter() - t_update)
         return time.perf_counter() - t0
 
