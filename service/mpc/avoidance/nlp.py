@@ -188,9 +188,12 @@ def ipopt_options(max_iter: int) -> dict[str, str | int | float | bool]:
         "ipopt.mumps_permuting_scaling": 0,
         # An iteration whose KKT system has the wrong inertia refactors it with a growing
         # Hessian perturbation until it has the right one, and no stop interrupts that: by 8x
-        # steps (IPOPT's default) reaching 100 took 8 factorisations and 300 ms on forest
-        # log-barrier (one iteration is ~25 ms). 100x steps reach it in 5.
+        # steps from 1e-4 (IPOPT's defaults) reaching 100 took 8 factorisations and 300 ms on forest
+        # log-barrier (one iteration is ~25 ms). Starting at 1 (IPOPT: 1e-4) in 100x steps
+        # reaches it in 3 (forest log-barrier CPU p99 per tick 90-100 -> 65 ms); the larger
+        # first perturbation only shortens those iterations' steps.
         "ipopt.perturb_inc_fact": 100.0,
+        "ipopt.first_hessian_perturbation": 1.0,
     }
 
 
