@@ -491,3 +491,22 @@ def test_penalty_linear_skips_its_plan_without_rows_while_it_is_dear_and_useless
         assert np.all(np.isfinite(out.u))
         statuses.append("penalty plan not solved" in out.status)
     assert statuses == [True] * (penalty_linear.FREE_RETRY_EVERY - 1) + [False]
+
+
+def test_rows_whose_normals_cannot_be_kept_are_held_by_axis_bounds():
+    """A tick without the time to refactor keeps last tick's normals, but a vertical one (the
+    top of a box the drone flies over) is no valid horizontal separation to keep: that term is
+    held by a bound on the drone's altitude instead of no QP at all."""
+    mpc = slow_refactor_mpc()
+    box = Prism("box", ((1.0, -2.0), (4.0, -2.0), (4.0, 2.0), (1.0, 2.0)), z_min=-2.0, z_max=0.0)
+    x0 = np.array([[0.0, 0.0, -2.9, 1.5, 0.0, 0.0]])
+    ref = np.tile([8.0, 0.0, -2.9], (21, 1))
+    first = mpc.solve(x0, np.zeros((1, 3)), ref, np.zeros((21, 3)), [box], budget_s=math.inf)
+    assert first.success, first.status
+    second = mpc.solve(first.x[1], first.first_input(), ref, np.zeros((21, 3)), [box],
+                       budget_s=60.0)
+    assert "last tick's normals kept" in second.status
+    assert "1 obstacle and 0 pair terms without normals to keep held by axis bounds" \
+        in second.status
+    assert second.success, second.status
+    assert np.min(clearance(box, second.x[1:, 0, :3])) > R_DRONE

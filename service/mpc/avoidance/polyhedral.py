@@ -46,6 +46,7 @@ result is a failure that says so, for the controller's fallback plan.
 
 from __future__ import annotations
 
+import math
 import time
 from collections import deque
 from typing import Protocol
@@ -628,10 +629,11 @@ def axis_bounds(problem: Problem, tick: Tick, combos: list[tuple[int, int]],
     variable box rows exist in every QP, and changing their bounds refactors nothing) for the
     terms that fit no reserved row.
 
-    Obstacle (i, o) at step s: the horizontal axis closest to the linearised normal (toward the
-    drone's side), p_i,a >= the obstacle's support along it + R_drone + margin (<= for the
-    negative axis). Pair (i, j): the axis along which the linearisation points are furthest
-    apart, each drone on its side of their midpoint by half the pair's separation. Each is a
+    Obstacle (i, o) at step s: the axis closest to the linearised normal (toward the drone's
+    side; vertical only for an obstacle bounded in z), p_i,a >= the obstacle's support along it
+    + R_drone + margin (<= for the negative axis). Pair (i, j): the axis along which the
+    linearisation points are furthest apart, each drone on its side of their midpoint by half
+    the pair's separation. Each is a
     valid separation whatever the axis; it is only more conservative than the fresh normal (by
     up to sqrt(2) for obstacles, sqrt(3) for pairs)."""
     cfg = problem.config
@@ -652,11 +654,17 @@ def axis_bounds(problem: Problem, tick: Tick, combos: list[tuple[int, int]],
     for i, o in combos:
         ob = tick.obstacles[o]
         nrm, _ = linearised_halfspaces(ob, guess[:, i], times, tick.x0[i:i + 1], inflated)
-        axis = np.argmax(np.abs(nrm[:, :2]), axis=1)
+        weight = np.abs(nrm)
+        if not (math.isfinite(ob.z_min) and math.isfinite(ob.z_max)):
+            weight[:, 2] = -1.0  # no vertical extent to pass over or under
+        axis = np.argmax(weight, axis=1)
         sign = np.where(nrm[steps, axis] < 0.0, -1.0, 1.0)
+        flat = axis < 2
         e = np.zeros((k, 3))
         e[steps, axis] = sign
-        reach = support(ob, e, times) + inflated  # sign * p_a >= reach
+        reach = np.empty(k)  # sign * p_a >= reach
+        reach[flat] = support(ob, e[flat], times[flat]) + inflated
+        reach[~flat] = np.where(sign[~flat] > 0, ob.z_max, -ob.z_min) + inflated
         bound(pos[steps, i, axis], sign * reach, sign > 0)
     for i, j in pairs:
         d = pair_normals(guess[:, i], guess[:, j], np.tile(tick.x0[j, :3] - tick.x0[i, :3],
