@@ -3,18 +3,19 @@
 import numpy as np
 import pytest
 
-from service.control.decision import decide
+from service.control.decision import BRAKING_PATH, HOLDING_STOP, decide, plan_check
 from service.mpc import Limits, MPCResult
+from service.mpc.fallback import BrakingPlan
 
-K, N, DT = 5, 2, 0.1
+K, N, DT = 10, 2, 0.1
 LIM = Limits(a_max=3.0)
-X0 = np.array([[0, 0, -5, 1.0, 0, 0], [3, 0, -5, -2.0, 0.5, 0]], float)
+X0 = np.array([[0, 0, -5, 1.0, 0, 0], [3, 0, -5, -1.0, 0.5, 0]], float)
 
 
 def result(u0: float = 1.0, success: bool = True, nan: bool = False) -> MPCResult:
     u = np.zeros((K, N, 3))
     for s in range(K):
-        u[s, :, 0] = u0 + s          # distinguishable steps
+        u[s, :, 0] = 0.1 * (u0 + s)          # distinguishable steps
     if nan:
         u[0, 0, 0] = np.nan
     x = np.zeros((K + 1, N, 6))
@@ -26,24 +27,26 @@ def result(u0: float = 1.0, success: bool = True, nan: bool = False) -> MPCResul
                      3, 0, 1, dt=DT)
 
 
-def call(res, *, late=False, error=None, previous=None, age=0, max_age=3):
+def call(res, *, late=False, error=None, previous=None, age=0, max_age=3, tracking=(0.0, 0.0)):
+    # No feedback toward the plan's states unless a test asks for it: the inputs are then the
+    # plan's own.
     return decide(res, late=late, error=error, previous=previous, x0=X0, limits=LIM, dt=DT,
-                  previous_age=age, max_age=max_age)
+                  previous_age=age, max_age=max_age, tracking=tracking)
 
 
 def test_fresh_solve_sends_its_first_input():
     d = call(result(1.0))
     assert d.source == "solve" and d.age == 0
-    np.testing.assert_allclose(d.inputs[:, 0], [1.0, 1.0])
+    np.testing.assert_allclose(d.inputs[:, 0], [0.1, 0.1])
 
 
 def test_late_solve_uses_previous_plan_shifted_one_step():
     prev = result(1.0)
     d = call(None, late=True, previous=prev)
     assert d.source == "shifted" and d.age == 1
-    np.testing.assert_allclose(d.inputs[:, 0], [2.0, 2.0])   # step 1 of the previous plan
+    np.testing.assert_allclose(d.inputs[:, 0], [0.2, 0.2])   # step 1 of the previous plan
     d2 = call(None, late=True, previous=d.plan, age=d.age)
-    np.testing.assert_allclose(d2.inputs[:, 0], [3.0, 3.0])  # clipped at a_max = 3
+    np.testing.assert_allclose(d2.inputs[:, 0], [0.3, 0.3])
 
 
 def test_late_without_previous_plan_brakes():
@@ -58,14 +61,15 @@ def test_plan_is_never_shifted_beyond_max_age_or_its_horizon():
     assert call(None, late=True, previous=result(), age=K - 1, max_age=50).source == "brake"
 
 
-def test_failures_shift_the_last_good_plan_then_brake():
+def test_failures_shift_the_last_good_plan_then_brake_along_its_path():
     d = call(result(success=False), previous=result(0.5))
     sources = [d.source]
     while d.source == "shifted":
         d = call(result(success=False), previous=d.plan, age=d.age)
         sources.append(d.source)
     assert sources == ["shifted"] * 3 + ["brake"]
-    assert "braking" in d.reason and "infeasible" in d.reason
+    assert BRAKING_PATH in d.reason and "infeasible" in d.reason
+    assert isinstance(d.plan, BrakingPlan)
 
 
 def test_exception_from_solver_brakes_without_previous():
@@ -98,7 +102,13 @@ def test_shifted_plan_into_an_obstacle_known_now_brakes_instead():
     kwargs = dict(late=True, error=None, previous=prev, x0=X0, limits=LIM, dt=DT, max_age=3)
     assert decide(None, **kwargs, obstacles=[far], clear_m=0.3).source == "shifted"
     d = decide(None, **kwargs, obstacles=[far, ahead], clear_m=0.3)
-    assert d.source == "brake" and "obstacle known now" in d.reason
+    # Braking along the path stops short of it (half the plan's remaining time)...
+    assert d.source == "brake" and BRAKING_PATH in d.reason
+    assert isinstance(d.plan, BrakingPlan)
+    # ... one right ahead leaves nothing of the plan to fly.
+    right = Cylinder("lost-8", (float(path[0, 0]) + 0.2, float(path[0, 1])), 0.3)
+    d = decide(None, **kwargs, obstacles=[far, right], clear_m=0.3)
+    assert d.source == "brake" and "obstacle known now" in d.reason and d.plan is None
     # A moving obstacle is checked where it will be, not where it is.
     coming = Cylinder("crosser", (float(path[-1, 0]), float(path[-1, 1]) - 3.0), 0.3,
                       velocity=(0.0, 3.0 / (DT * (K - 1))))
@@ -213,3 +223,228 @@ async def test_the_loop_and_simulate_fly_the_same_commands_for_the_same_failures
             np.testing.assert_allclose(sent, sim.inputs[k], atol=1e-12, err_msg=f"tick {k}")
     finally:
         worker.close()
+
+
+def test_braking_along_the_path_goes_on_to_rest_and_holds_the_stopping_point():
+    d = call(result(success=False), previous=result(0.5), age=3)      # past max_age: brake
+    assert d.source == "brake" and isinstance(d.plan, BrakingPlan) and BRAKING_PATH in d.reason
+    seen = [d]
+    for _ in range(2 * K):
+        d = call(None, late=True, previous=d.plan, age=d.age)
+        seen.append(d)
+    assert all(s.source == "brake" and isinstance(s.plan, BrakingPlan) for s in seen)
+    assert HOLDING_STOP in seen[-1].reason
+    assert all(np.all(np.isfinite(s.inputs)) and np.all(np.abs(s.inputs) <= LIM.a_max)
+               for s in seen)
+    np.testing.assert_array_equal(seen[-1].inputs, 0.0)
+    np.testing.assert_array_equal(seen[-1].plan.x[0, :, 3:], 0.0)
+
+
+def test_a_fresh_solve_ends_braking_along_the_path():
+    d = call(None, late=True, previous=result(0.5), age=3)
+    assert isinstance(d.plan, BrakingPlan)
+    fresh = call(result(1.0), previous=d.plan, age=d.age)
+    assert fresh.source == "solve" and fresh.age == 0 and not isinstance(fresh.plan, BrakingPlan)
+
+
+def test_shifting_stops_while_braking_along_the_path_still_fits_the_box():
+    """Fast plans: the shifted plan is flown only while braking along its path from the next
+    tick would still need at most BRAKING_SHARE of a_max; after that the fleet brakes."""
+    from service.control.decision import BRAKING_SHARE
+    from service.mpc.fallback import braking_peak, path_braking_plan
+
+    fast = np.array(X0)
+    fast[:, 3] = [2.0, -2.0]
+    prev = result(0.0)
+    u = np.zeros_like(prev.u)
+    x = np.zeros_like(prev.x)
+    x[0] = fast
+    for s in range(K):
+        x[s + 1, :, :3] = x[s, :, :3] + x[s, :, 3:] * DT
+        x[s + 1, :, 3:] = x[s, :, 3:]
+    prev = MPCResult(True, "ok", "test", u, x, 0.0, 0.01, 0.0, 3, 0, 1, dt=DT)
+    d = decide(None, late=True, error=None, previous=prev, x0=fast, limits=LIM, dt=DT,
+               max_age=K, tracking=(0.0, 0.0))
+    ages = []
+    while d.source == "shifted":
+        ages.append(d.age)
+        d = decide(None, late=True, error=None, previous=d.plan, previous_age=d.age,
+                   x0=fast, limits=LIM, dt=DT, max_age=K, tracking=(0.0, 0.0))
+    assert d.source == "brake" and isinstance(d.plan, BrakingPlan)
+    assert 0 < len(ages) < K - 2
+    assert braking_peak(d.plan) <= LIM.a_max
+    later = path_braking_plan(prev, start=len(ages) + 2, solved_steps=K)
+    assert later is None or braking_peak(later) > BRAKING_SHARE * LIM.a_max
+
+
+def test_tracking_pulls_the_vehicles_onto_the_fallback_plans_states():
+    prev = result(0.0)
+    plan_now = np.asarray(prev.x)[1]
+    off = np.array(plan_now)
+    off[:, 0] -= 0.2                                   # both 0.2 m behind their plan
+    d = decide(None, late=True, error=None, previous=prev, x0=off, limits=LIM, dt=DT)
+    assert d.source == "shifted"
+    assert np.all(d.inputs[:, 0] > np.asarray(d.plan.u)[0, :, 0])   # accelerate to catch up
+    on = decide(None, late=True, error=None, previous=prev, x0=plan_now, limits=LIM, dt=DT)
+    np.testing.assert_allclose(on.inputs, np.asarray(on.plan.u)[0], atol=1e-12)
+
+
+def _cut_short(separation: float, success: bool = True) -> MPCResult:
+    """A plan the solver ran out of time on: two drones ``separation`` apart at step 3."""
+    import dataclasses
+
+    res = result(1.0)
+    x = np.array(res.x)
+    x[3, 1, :3] = x[3, 0, :3] + [separation, 0.0, 0.0]
+    return dataclasses.replace(res, x=x, truncated=True, success=success,
+                               status="run time limit reached; truncated plan")
+
+
+def test_a_cut_short_plan_flies_only_when_it_passes_the_plan_check():
+    kwargs = dict(late=False, error=None, previous=result(0.5), x0=X0, limits=LIM, dt=DT,
+                  r_drone=0.3, margin=0.2, tracking=(0.0, 0.0))
+    ok = decide(_cut_short(1.0), **kwargs)
+    assert ok.source == "solve" and not ok.failed
+    bad = decide(_cut_short(0.55), **kwargs)
+    assert bad.source != "solve" and bad.failed
+    assert "drones 0 and 1 within 0.55 m at step 3" in bad.why
+    # Without r_drone nothing is checked (the caller's choice; decide_for always checks).
+    assert decide(_cut_short(0.55), **{**kwargs, "r_drone": None}).source == "solve"
+
+
+def test_plan_check_names_what_is_wrong():
+    import dataclasses
+
+    from service.mpc import Cylinder
+
+    res = result(1.0)
+    assert plan_check(res, LIM, 0.3, 0.2, (), DT) == ""
+    fast = np.array(res.x)
+    fast[2, 0, 3] = 9.0
+    assert "v_max" in plan_check(dataclasses.replace(res, x=fast), LIM, 0.3, 0.2, (), DT)
+    boxed = Limits(a_max=3.0, p_min=(-1.0, -10.0, -10.0), p_max=(1.0, 10.0, 10.0))
+    assert "position box" in plan_check(res, boxed, 0.3, 0.2, (), DT)
+    path = np.asarray(res.x)[4, 0, :2]
+    wall = Cylinder("w", (float(path[0]), float(path[1]) + 0.45), 0.1)
+    assert "obstacle" in plan_check(res, LIM, 0.3, 0.2, [wall], DT)
+    nan = np.array(res.x)
+    nan[1, 0, 0] = np.nan
+    assert plan_check(dataclasses.replace(res, x=nan), LIM, 0.3, 0.2, (), DT)
+
+
+class Starved:
+    """The centralized controller starved of CPU (the loop on a loaded machine): of every
+    ``every`` solves all but one run out of time with no usable iterate (a failed result), and
+    every ``bad``-th solve hands back its best iterate cut short by the budget with one drone
+    sent at a_max toward its nearest neighbour (success, ``truncated``: only a plan check can
+    tell). Failures are injected by count, never by timing."""
+
+    def __init__(self, inner, every: int = 6, bad: int = 4):
+        self.inner, self.every, self.bad = inner, every, bad
+        self.calls = 0
+        self.solves = 0
+
+    def warm_up(self, *args, **kwargs):
+        return self.inner.warm_up(*args, **kwargs)
+
+    def reset(self):
+        self.inner.reset()
+
+    def solve(self, x0, u_prev, ref_pos, ref_vel, obstacles=(), warm=None, rotations=None):
+        import dataclasses
+
+        from service.mpc.model import double_integrator, rollout
+
+        self.calls += 1
+        cfg = self.inner.config
+        x0 = np.asarray(x0, float)
+        if self.calls % self.every:
+            k, n = cfg.horizon, x0.shape[0]
+            return MPCResult(False, "time budget reached, no usable iterate", "starved",
+                             np.zeros((k, n, 3)), np.repeat(x0[None], k + 1, axis=0),
+                             float("inf"), cfg.solve_budget_s, 0.0, 0, 0, 0, dt=cfg.dt)
+        res = self.inner.solve(x0, u_prev, ref_pos, ref_vel, obstacles, warm,
+                               rotations=rotations)
+        self.solves += 1
+        if self.solves % self.bad or not res.success:
+            return res
+        p = x0[:, :3]
+        d = np.linalg.norm(p[:, None] - p[None], axis=-1) + np.eye(len(p)) * 1e9
+        i, j = np.unravel_index(int(np.argmin(d)), d.shape)
+        u = np.array(res.u)
+        u[:, i] = np.clip(3.0 * (p[j] - p[i]), -cfg.limits.a_max, cfg.limits.a_max)
+        x = rollout(*double_integrator(cfg.dt), x0, u)
+        return dataclasses.replace(res, u=u, x=x, truncated=True,
+                                   status=f"{res.status}; run time limit reached, best iterate")
+
+
+def starved_swap(decide_for=None, every: int = 6, bad: int = 4):
+    """Eight drones swapping through the centre under a wind-like drift (0.5 m/s^2, the
+    plant's own), flown by the starved controller; returns the run and its decisions. The
+    solver itself has no time budget, so that the run does not depend on the machine."""
+    from dataclasses import replace
+
+    import service.simulation.closed_loop as closed_loop
+    from service.mpc import FormationMPC
+    from service.scenario import load_scenario
+    from service.simulation import simulate
+
+    base = load_scenario("swap")
+    scenario = replace(base, duration_s=16.0, plant=replace(base.plant, response="drift=0.5"),
+                       mpc=replace(base.mpc, time_budget_s=float("inf")))
+    decisions = []
+    policy = decide_for or closed_loop.decide_for
+
+    def spy(*args, **kwargs):
+        decision = policy(*args, **kwargs)
+        decisions.append(decision)
+        return decision
+
+    original = closed_loop.decide_for
+    closed_loop.decide_for = spy
+    try:
+        sim = simulate(scenario, controller=Starved(FormationMPC(scenario.mpc,
+                                                                 scenario.formation),
+                                                    every, bad))
+    finally:
+        closed_loop.decide_for = original
+    return scenario, sim, decisions
+
+
+@pytest.mark.parametrize("bad", [4, 10**6], ids=["cut-short-iterates", "failures-only"])
+def test_a_starved_controller_keeps_every_pair_apart(bad):
+    """Most solves fail and some hand back unchecked best iterates, tick after tick, while
+    drones head for each other: the fleet flies shifted plans and brakes along the last good
+    plan's path, every pair stays >= 2 r_drone apart (continuous time), nothing non-finite or
+    outside the box is sent, and every fallback flies toward the last good plan's own points
+    at one plan time (no stale plan, nothing for another solve). The fallback before this one
+    (shift C steps open loop, then per-axis braking; cut-short plans flown unchecked) came to
+    0.07 m here with the cut-short iterates and 0.24 m with failures only (docs/service.md,
+    "When solves fail")."""
+    from service.mpc.fallback import BrakingPlan, path_point
+
+    scenario, sim, decisions = starved_swap(every=6, bad=bad)
+    r = scenario.mpc.avoidance_params.r_drone
+    m = sim.metrics
+    kinds = {k: sim.fallbacks.count(k) for k in set(sim.fallbacks)}
+    assert kinds.get("none", 0) < 0.3 * len(sim.fallbacks)          # starved indeed
+    assert kinds.get("braking", 0) > 10 and kinds.get("shifted", 0) > 10
+    assert any("cut-short" in d.why for d in decisions) == (bad < 100)
+    assert m["drone_collisions"] == 0
+    assert m["min_separation_m"] >= 2 * r, m["min_separation_m"]
+    assert np.all(np.isfinite(sim.inputs))
+    assert np.all(np.abs(sim.inputs) <= scenario.mpc.limits.a_max + 1e-12)
+    good = None
+    for d in decisions:
+        if d.source == "solve":
+            good = d.plan
+            continue
+        if d.plan is None:
+            continue
+        assert good is not None
+        target = np.asarray(d.plan.x)[0, :, :3]
+        taus = np.arange(0.0, scenario.mpc.horizon + 1e-9, 0.02)
+        off = min(float(np.max(np.linalg.norm(path_point(good.x, t, good.dt)[0] - target,
+                                              axis=1))) for t in taus)
+        assert off < 0.01, (d.reason, off)
+        assert isinstance(d.plan, BrakingPlan) or d.age <= scenario.mpc.control_horizon

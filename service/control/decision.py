@@ -47,11 +47,27 @@ from service.mpc import (
     clearance,
     shifted_plan,
 )
+from service.mpc.fallback import BrakingPlan, braking_peak, path_braking_plan
 
 Source = Literal["solve", "shifted", "brake"]
 
 NON_FINITE = "solver returned a non-finite plan"
 LATE = "solve missed its deadline"
+BRAKING_PATH = "braking along the last good plan's path"
+HOLDING_STOP = "holding the last good plan's stopping point"
+
+#: Feedback (kp 1/s^2, kv 1/s) pulling a fallback plan's vehicles onto its states, and the
+#: share of a_max the correction may take.
+TRACKING = (4.0, 4.0)
+TRACKING_SHARE = 0.5
+#: Braking along the path starts while its feed-forward needs at most this share of a_max,
+#: leaving the rest to the feedback (wind, lag).
+BRAKING_SHARE = 0.75
+
+#: The plan check of a solve cut short by its budget (mirrors the core's own, controller.py).
+TRUNCATED_MARGIN_SHARE = 0.5
+TRUNCATED_SPEED_TOL = 0.02
+TRUNCATED_BOX_TOL_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -115,6 +131,58 @@ def _shift(previous: MPCResult | None, n: int, age: int, max_age: int) -> MPCRes
     return shifted if _finite_plan(shifted, n) else None
 
 
+def tracked(plan: MPCResult, x0: np.ndarray, limits: Limits,
+            gains: tuple[float, float] = TRACKING) -> np.ndarray:
+    """The first input of a fallback ``plan`` with a feedback toward its state for now
+    (``plan.x[0]``): ``u0 + kp (p_plan - p) + kv (v_plan - v)``, the correction within
+    ``TRACKING_SHARE`` of ``a_max``. Flown open loop, a plan drifts with wind, drag and lag;
+    pulled back onto its own states, the vehicles stay where the verified plan has them."""
+    u0 = np.asarray(plan.first_input(), float)
+    kp, kv = gains
+    if kp == 0.0 and kv == 0.0:
+        return u0
+    target = np.asarray(plan.x, float)[0]
+    state = np.where(np.isfinite(x0), x0, target)
+    fix = kp * (target[:, :3] - state[:, :3]) + kv * (target[:, 3:6] - state[:, 3:6])
+    cap = TRACKING_SHARE * limits.a_max
+    return np.asarray(u0 + np.clip(fix, -cap, cap))
+
+
+def plan_check(result: MPCResult, limits: Limits, r_drone: float, margin: float,
+               obstacles: Sequence[Cylinder | Prism], dt: float) -> str:
+    """What keeps a plan the solver did not finish (``truncated``) from being flown ("" when
+    nothing does): every pair's centres at least ``2 r_drone + TRUNCATED_MARGIN_SHARE * margin``
+    apart and every drone ``r_drone`` + that share of the margin clear of every obstacle known
+    now at each step 1..K, the speed box (within ``TRUNCATED_SPEED_TOL``) and the position
+    box. The solver checks its own pairs and obstacles (the reachable ones); this one checks
+    them all, against the obstacles as known when the plan is flown."""
+    x = np.asarray(result.x, float)
+    if not np.all(np.isfinite(x)) or not np.all(np.isfinite(np.asarray(result.u, float))):
+        return NON_FINITE
+    steps = x[1:]
+    speed = float(np.max(np.abs(steps[:, :, 3:6]), initial=0.0))
+    if speed > limits.v_max * (1.0 + TRUNCATED_SPEED_TOL):
+        return f"cut-short plan exceeds v_max ({speed:.2f} m/s > {limits.v_max:.2f})"
+    lo = np.asarray(limits.p_min) - TRUNCATED_BOX_TOL_M
+    hi = np.asarray(limits.p_max) + TRUNCATED_BOX_TOL_M
+    if np.any(steps[:, :, :3] < lo) or np.any(steps[:, :, :3] > hi):
+        return "cut-short plan leaves the position box"
+    keep = TRUNCATED_MARGIN_SHARE * margin
+    n = x.shape[1]
+    if n >= 2:
+        i, j = np.triu_indices(n, 1)
+        d = np.linalg.norm(steps[:, i, :3] - steps[:, j, :3], axis=-1)
+        worst = int(np.argmin(d))
+        s, p = np.unravel_index(worst, d.shape)
+        if float(d[s, p]) < 2.0 * r_drone + keep:
+            return (f"cut-short plan brings drones {int(i[p])} and {int(j[p])} within "
+                    f"{float(d[s, p]):.2f} m at step {int(s) + 1} (< 2 r_drone + "
+                    f"{keep:.2f} m = {2.0 * r_drone + keep:.2f})")
+    if obstacles and not plan_clear(result, obstacles, r_drone + keep, dt):
+        return f"cut-short plan comes within r_drone + {keep:.2f} m of an obstacle known now"
+    return ""
+
+
 def solve_problem(result: MPCResult | None, error: str | None, n: int) -> str:
     """What is wrong with a solve ("" for a clean success; a distributed plan with braking
     vehicles is flown but still says what failed)."""
@@ -132,14 +200,22 @@ def solve_problem(result: MPCResult | None, error: str | None, n: int) -> str:
 def decide(result: MPCResult | None, *, late: bool, error: str | None, previous: MPCResult | None,
            x0: np.ndarray, limits: Limits, dt: float, previous_age: int = 0,
            max_age: int = 10, obstacles: Sequence[Cylinder | Prism] = (),
-           clear_m: float = 0.0) -> Decision:
+           clear_m: float = 0.0, r_drone: float | None = None, margin: float = 0.0,
+           tracking: tuple[float, float] = TRACKING) -> Decision:
     """Inputs for this tick (see the module docstring for the policy).
 
     ``result``/``error``: this tick's solve (``error`` when it raised or was refused), ignored
-    when ``late``; ``previous``/``previous_age``: the plan flown last tick and its shifts."""
+    when ``late``; ``previous``/``previous_age``: the plan flown last tick and its shifts.
+    ``r_drone``/``margin``: the plan check of a cut-short plan (``plan_check``; None: none);
+    ``tracking``: the fallback plans' feedback gains (kp, kv)."""
     n = x0.shape[0]
     why = "" if late else solve_problem(result, error, n)
-    if (not late and error is None and result is not None and result.flyable
+    cut = ""
+    if (not why and not late and result is not None and result.truncated
+            and r_drone is not None):
+        # The solver ran out of time: its best iterate flies only if it passes the check.
+        cut = why = plan_check(result, limits, r_drone, margin, obstacles, dt)
+    if (not late and not cut and error is None and result is not None and result.flyable
             and _finite_plan(result, n)):
         # A distributed plan whose failed vehicles brake in their own corridors is flown
         # whole: the others fly on (MPCResult.braked names those braking).
@@ -149,18 +225,55 @@ def decide(result: MPCResult | None, *, late: bool, error: str | None, previous:
                         "solve", braking, failed=not result.success, why=why)
     failed = not late
     reason = LATE if late else failure_text(why)
-    shifted = _shift(previous, n, previous_age, max_age)
-    if shifted is not None and obstacles and not plan_clear(shifted, obstacles, clear_m, dt):
-        return _brake(x0, limits, dt, reason + "; the previous plan runs into an obstacle "
-                      "known now: braking", failed, why)
-    if shifted is not None:
-        return Decision(_clip(np.asarray(shifted.first_input(), float), limits), shifted,
-                        "shifted", reason, previous_age + 1, failed, why)
-    return _brake(x0, limits, dt, reason + "; no usable previous plan: braking", failed, why)
+    fly = _fallback_plan(previous, n, previous_age, max_age, limits, dt, obstacles, clear_m)
+    if isinstance(fly, str):
+        return _brake(x0, limits, dt, f"{reason}; {fly}", failed, why)
+    plan, how = fly
+    inputs = _clip(tracked(plan, x0, limits, tracking), limits)
+    if isinstance(plan, BrakingPlan):
+        return Decision(inputs, plan, "brake", f"{reason}; {how}", plan.age, failed, why)
+    return Decision(inputs, plan, "shifted", reason, previous_age + 1, failed, why)
+
+
+def _fallback_plan(previous: MPCResult | None, n: int, age: int, max_age: int, limits: Limits,
+                   dt: float, obstacles: Sequence[Cylinder | Prism], clear_m: float
+                   ) -> tuple[MPCResult, str] | str:
+    """The plan a failed or late tick flies, and how; or why there is none (then: per-axis
+    braking). Every plan returned keeps the whole fleet on one solve's plan at one common plan
+    time: the shifted plan (while braking along its path is still possible from the next
+    tick), else braking along that path, else (already braking) the braking plan advanced."""
+    if previous is None or not _finite_plan(previous, n):
+        return "no usable previous plan: braking"
+
+    def clear(plan: MPCResult) -> bool:
+        return not obstacles or plan_clear(plan, obstacles, clear_m, dt)
+
+    if isinstance(previous, BrakingPlan):
+        on = shifted_plan(previous)
+        if on is None or not _finite_plan(on, n):
+            return "the braking plan is not finite: braking"
+        if not clear(on):
+            return "the braking path runs into an obstacle known now: braking"
+        assert isinstance(on, BrakingPlan)
+        return on, (BRAKING_PATH if on.stop_step > 0 else HOLDING_STOP)
+    shifted = _shift(previous, n, age, max_age)
+    if shifted is not None and clear(shifted):
+        # Shift only while braking along the path can still start next tick within the box.
+        later = path_braking_plan(previous, start=2, dt=dt)
+        if later is not None and braking_peak(later) <= BRAKING_SHARE * limits.a_max:
+            return shifted, "shifted"
+    now = path_braking_plan(previous, start=1, dt=dt)
+    if now is None or not _finite_plan(now, n):
+        return "no solved step of the previous plan left: braking"
+    if not clear(now):
+        return "the previous plan runs into an obstacle known now: braking"
+    return now, BRAKING_PATH
 
 
 def _brake(x0: np.ndarray, limits: Limits, dt: float, reason: str, failed: bool,
            why: str) -> Decision:
+    # The last resort, not safe by construction (each vehicle brakes along its own velocity):
+    # only without a finite plan of a solve to brake along.
     u = np.asarray(braking_input(x0, limits, dt), dtype=float)
     if not np.all(np.isfinite(u)):
         u = np.zeros_like(x0[:, :3])
@@ -173,6 +286,8 @@ def decide_for(cfg: MPCConfig, result: MPCResult | None, *, late: bool, error: s
     """:func:`decide` with the policy's parameters taken from the controller settings: a plan
     is shifted at most C (``control_horizon``) times and must keep ``r_drone`` from the
     obstacles known now. The live loop and ``simulate`` both call this."""
+    ap = cfg.avoidance_params
     return decide(result, late=late, error=error, previous=previous, x0=x0, limits=cfg.limits,
                   dt=cfg.dt, previous_age=previous_age, max_age=cfg.control_horizon,
-                  obstacles=obstacles, clear_m=cfg.avoidance_params.r_drone)
+                  obstacles=obstacles, clear_m=ap.r_drone, r_drone=ap.r_drone,
+                  margin=ap.margin)

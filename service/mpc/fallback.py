@@ -1,8 +1,11 @@
-"""What to fly when a solve fails or is late: the shifted previous plan, else braking."""
+"""What to fly when a solve fails or is late: the shifted previous plan, braking along its
+path (a common time scaling of one solve's plan, safe for every pair by construction), else
+per-axis braking."""
 
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -25,8 +28,11 @@ def shifted_plan(result: MPCResult, dt: float | None = None) -> MPCResult | None
     double integrator of Eq. 1 (time step from the result, or inferred from the plan, unless
     ``dt`` is given). None when the plan is exhausted: it has been
     shifted through its whole horizon already (``age`` + 1 >= K), so nothing of the solved plan
-    would be left but the held last input.
+    would be left but the held last input. A :class:`BrakingPlan` is advanced along its stored
+    path points instead and never runs out (it ends at rest).
     """
+    if isinstance(result, BrakingPlan):
+        return _advance_braking(result)
     u = np.asarray(result.u)
     x = np.asarray(result.x)
     age = int(getattr(result, "age", 0))
@@ -79,3 +85,112 @@ def braking_plan(x0: np.ndarray, limits: Limits, dt: float,
         u[s] = braking_input(x[s], limits, dt)
         x[s + 1] = _step(x[s], u[s], dt)
     return u, x
+
+
+# ---- braking along the last good plan's path -------------------------------------------------
+#
+# Per-axis braking (``braking_input``) is not safe by construction: two vehicles flying toward
+# each other on a plan that swerves both brake straight along their current velocities and may
+# still meet. A common time scaling of one solve's plan is: every vehicle is flown at the
+# position its plan has at the *same* plan time tau(t), with tau' = sigma(t) decreasing from 1
+# to 0, so at every instant the fleet's positions are the plan's positions at one plan time and
+# every pair is exactly as far apart as the plan (checked by the solve) had them then. Once
+# sigma = 0 the fleet holds the plan's positions at the final tau: still one plan instant. A
+# per-vehicle scaling would not do: vehicle i at tau_i and j at tau_j != tau_i are at plan
+# points the solve never compared. tau stays within the plan's own (solved) steps, so nothing
+# flown is an extrapolation. See docs/service.md, "When solves fail".
+
+
+@dataclass(frozen=True)
+class BrakingPlan(MPCResult):
+    """A plan that flies the path of a solved one under a common time scaling down to rest
+    (``path_braking_plan``), then holds its stopping point. Its states are the path's own
+    points (not a roll-out), so it is advanced by dropping its first step
+    (``shifted_plan``), and it never runs out: its tail is the stopping point at rest."""
+
+    #: The step of this plan from which it is at rest at its stopping point (0: holding it).
+    stop_step: int = 0
+
+
+def path_point(x: np.ndarray, tau: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Positions (N, 3) and velocities d p / d tau (N, 3) of the plan states ``x`` (S + 1, N, 6)
+    at plan time ``tau`` (in steps, 0 <= tau <= S), by cubic Hermite interpolation of the
+    samples' positions and velocities: exact for the double integrator's constant-input pieces
+    (quadratics), and never off the samples themselves."""
+    last = x.shape[0] - 1
+    tau = min(max(float(tau), 0.0), float(last))
+    s = min(int(np.floor(tau)), last - 1) if last >= 1 else 0
+    if last < 1:
+        return np.array(x[0, :, :3]), np.array(x[0, :, 3:6])
+    w = tau - s
+    p0, v0 = x[s, :, :3], x[s, :, 3:6]
+    p1, v1 = x[s + 1, :, :3], x[s + 1, :, 3:6]
+    w2, w3 = w * w, w * w * w
+    pos = ((2 * w3 - 3 * w2 + 1) * p0 + (w3 - 2 * w2 + w) * dt * v0
+           + (-2 * w3 + 3 * w2) * p1 + (w3 - w2) * dt * v1)
+    vel = ((6 * w2 - 6 * w) * p0 / dt + (3 * w2 - 4 * w + 1) * v0
+           + (-6 * w2 + 6 * w) * p1 / dt + (3 * w2 - 2 * w) * v1)
+    return np.asarray(pos), np.asarray(vel)
+
+
+def path_braking_plan(plan: MPCResult, *, start: int = 1, solved_steps: int | None = None,
+                      dt: float | None = None) -> BrakingPlan | None:
+    """Brake along ``plan``'s path from its step ``start`` (this tick: 1 for the plan flown
+    last tick) to rest: a common time scaling whose rate sigma falls linearly from 1 to 0 over
+    J ticks, J as long as the horizon allows (at most K ticks, the plan's length, and at most
+    twice the solved steps left, since braking covers J / 2 steps of plan time), then the
+    stopping point held. ``solved_steps``: the last step of ``plan`` that its solve checked
+    (K - age for a plan shifted ``age`` times; default K - age). None when no solved step is
+    left beyond ``start`` or the plan is not finite.
+
+    The inputs are the feed-forward accelerations between the braking states ((v_{j+1} - v_j)
+    / dt); they may exceed the acceleration box when braking starts late (see
+    ``braking_peak``)."""
+    u = np.asarray(plan.u, float)
+    x = np.asarray(plan.x, float)
+    if u.ndim != 3 or x.ndim != 3 or x.shape[0] != u.shape[0] + 1:
+        return None
+    k, n = u.shape[0], u.shape[1]
+    age = int(getattr(plan, "age", 0))
+    solved = min(k - age if solved_steps is None else int(solved_steps), k)
+    left = solved - start
+    if left <= 0 or not (np.all(np.isfinite(u)) and np.all(np.isfinite(x))):
+        return None
+    if dt is None:
+        dt = plan.dt or _infer_dt(x, u)
+    ticks = max(1, min(k, int(np.floor(2 * left))))
+    xb = np.empty((k + 1, n, 6))
+    for j in range(k + 1):
+        jj = min(j, ticks)
+        sigma = 1.0 - jj / ticks
+        tau = start + jj - jj * jj / (2.0 * ticks)      # integral of the linear rate
+        pos, vel = path_point(x, tau, dt)
+        xb[j, :, :3] = pos
+        xb[j, :, 3:] = vel * sigma
+    ub = np.diff(xb[:, :, 3:], axis=0) / dt
+    if not (np.all(np.isfinite(xb)) and np.all(np.isfinite(ub))):
+        return None
+    base = {f.name: getattr(plan, f.name) for f in dataclasses.fields(MPCResult)}
+    base.update(u=ub, x=xb, success=False, model=None, dt=dt, braked=(),
+                status=f"braking along the path of the plan solved {age} step(s) ago",
+                age=age + start)
+    return BrakingPlan(**base, stop_step=ticks)
+
+
+def braking_peak(plan: MPCResult) -> float:
+    """The largest per-axis input of ``plan`` (m/s^2), to compare with the acceleration box."""
+    u = np.asarray(plan.u, float)
+    return float(np.max(np.abs(u), initial=0.0))
+
+
+def _advance_braking(plan: BrakingPlan) -> BrakingPlan:
+    """One step on along a braking plan: its states are the path's points, so they are taken
+    as they are (no roll-out); the stopping point at rest is repeated at the end."""
+    x = np.asarray(plan.x, float)
+    u = np.asarray(plan.u, float)
+    rest = x[-1:].copy()
+    rest[:, :, 3:] = 0.0
+    new_x = np.concatenate([x[1:], rest], axis=0)
+    new_u = np.concatenate([u[1:], np.zeros_like(u[-1:])], axis=0)
+    return dataclasses.replace(plan, u=new_u, x=new_x, age=plan.age + 1,
+                               stop_step=max(0, plan.stop_step - 1))
