@@ -108,7 +108,10 @@ async def test_fresh_solves_are_sent():
         worker.close()
 
 
-async def test_overrun_uses_shifted_plan_and_is_counted():
+async def test_overrun_uses_shifted_plan_and_is_counted(monkeypatch):
+    # The plan's own inputs, step by step: no feedback toward its (scripted, inconsistent)
+    # states.
+    monkeypatch.setattr("service.control.decision.TRACKING", (0.0, 0.0))
     loop, fleet, worker, release, events = make_loop(["ok", "slow", "ok"])
     try:
         await loop.step()
@@ -193,7 +196,10 @@ async def test_schedule_is_drift_free_and_counts_skips():
     assert loop.metrics.jitter_ms.summary()["max"] == pytest.approx(50.0)
 
 
-async def test_failure_after_a_good_plan_flies_it_shifted():
+async def test_failure_after_a_good_plan_flies_it_shifted(monkeypatch):
+    # The plan's own inputs, step by step: no feedback toward its (scripted, inconsistent)
+    # states.
+    monkeypatch.setattr("service.control.decision.TRACKING", (0.0, 0.0))
     loop, fleet, worker, release, _ = make_loop(["ok", "fail", "raise"])
     try:
         await loop.step()

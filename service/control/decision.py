@@ -290,4 +290,4 @@ def decide_for(cfg: MPCConfig, result: MPCResult | None, *, late: bool, error: s
     return decide(result, late=late, error=error, previous=previous, x0=x0, limits=cfg.limits,
                   dt=cfg.dt, previous_age=previous_age, max_age=cfg.control_horizon,
                   obstacles=obstacles, clear_m=ap.r_drone, r_drone=ap.r_drone,
-                  margin=ap.margin)
+                  margin=ap.margin, tracking=TRACKING)
