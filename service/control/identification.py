@@ -297,13 +297,18 @@ class ResponseIdentifier:
         self._check_v: deque[tuple[float, float, float]] = deque(maxlen=CHECK_TICKS + 1)
         self._check_u: deque[tuple[float, float, float]] = deque(maxlen=CHECK_TICKS + 1)
         self._check_p: deque[tuple[float, float, float] | None] = deque(maxlen=CHECK_TICKS + 1)
+        # Each fix's age at its tick and the link's uplink latency: the check places the fixes
+        # at their sample times (model_check.check_axis).
+        self._check_age: deque[float | None] = deque(maxlen=CHECK_TICKS + 1)
+        self._uplink_s = 0.0
 
     def set_autopilot(self, autopilot: str) -> None:
         if autopilot != self.model.autopilot and not any(a.identified for a in self.model.axes):
             self.model = VehicleModel(autopilot, DEFAULTS.get(autopilot, DEFAULTS["unknown"]))
             self.check = ModelCheck()
 
-    def observe(self, t: float, velocity: Any, sent: Any, position: Any = None) -> list[str]:
+    def observe(self, t: float, velocity: Any, sent: Any, position: Any = None,
+                age: float | None = None, uplink_s: float | None = None) -> list[str]:
         """Velocity (and position) seen at tick ``t`` and the command sent at it (None: none
         was); checks the model in use on the window and returns a note per axis whose check
         changed."""
@@ -328,6 +333,9 @@ class ResponseIdentifier:
         if position is not None:
             pos = (float(position[0]), float(position[1]), float(position[2]))
         self._check_p.append(pos)
+        self._check_age.append(None if age is None else float(age))
+        if uplink_s is not None and math.isfinite(uplink_s):
+            self._uplink_s = max(0.0, float(uplink_s))
         return self._check()
 
     def _reset_check(self) -> None:
@@ -335,6 +343,7 @@ class ResponseIdentifier:
         self._check_v.clear()
         self._check_u.clear()
         self._check_p.clear()
+        self._check_age.clear()
 
     def _check(self) -> list[str]:
         if len(self._check_t) < 2 * CHUNK_TICKS + 1:
@@ -343,12 +352,17 @@ class ResponseIdentifier:
         v = np.array(self._check_v)
         u = np.array(self._check_u)[:-1]   # the newest command has no velocity after it yet
         p = None if any(x is None for x in self._check_p) else np.array(self._check_p)
+        ages = (None if any(a is None for a in self._check_age)
+                else np.array(self._check_age, float))
         notes = []
         for i, axis in enumerate(self.model.axes):
             if harmless(axis):
                 continue
+            # An identified dead time was fitted on tick times, so it holds the link's delays
+            # already; a default one is the autopilot's own: the fixes go to their sample times.
             score = check_axis(t, u[:, i], v[:, i], axis.gain, axis.drag_per_s,
-                               axis.dead_time_s, None if p is None else p[:, i])
+                               axis.dead_time_s, None if p is None else p[:, i],
+                               None if axis.identified else ages, self._uplink_s)
             note = self.check.update(i, axis, score)
             if note is not None:
                 notes.append(note)
@@ -454,7 +468,9 @@ class VehicleModels:
         for sysid, state in snapshot.items():
             ident = self._get(sysid, getattr(state, "autopilot", "unknown") or "unknown")
             for note in ident.observe(t, getattr(state, "velocity", None), sent.get(sysid),
-                                      getattr(state, "position", None)):
+                                      getattr(state, "position", None),
+                                      getattr(state, "fix_age_s", None),
+                                      getattr(state, "uplink_latency_s", None)):
                 notes.append((sysid, note))
         if self._pending is not None:
             # A fit landed (applied now) or is still running: the next starts a tick later at

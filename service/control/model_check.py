@@ -58,7 +58,8 @@ class CheckScore:
 
 
 def check_axis(t: np.ndarray, u: np.ndarray, v: np.ndarray, gain: float, drag: float,
-               dead_time_s: float, p: np.ndarray | None = None) -> CheckScore | None:
+               dead_time_s: float, p: np.ndarray | None = None,
+               ages: np.ndarray | None = None, uplink_s: float = 0.0) -> CheckScore | None:
     """Which explains the velocities ``v`` (m + 1, at times ``t``) better under the commands
     ``u`` (m, held from sample k to k + 1): the model ``v' = gain u(t - dead_time) - drag v`` or
     the plain ``v' = u(t - dead_time)``. None when the window is too short.
@@ -74,6 +75,15 @@ def check_axis(t: np.ndarray, u: np.ndarray, v: np.ndarray, gain: float, drag: f
     The score is ``(SSE_plain - SSE_model) / sum(delta^2)`` with ``delta`` the chunk difference
     of the two predictions: +1 when the model is right, -1 when the plain one is, noise about
     ``2 sigma / sqrt(sum delta^2)``.
+
+    ``ages`` (m + 1): how old each tick's fix was (s, its autopilot time stamp), and
+    ``uplink_s`` the setpoints' way to the vehicle. With them each velocity is placed at its
+    sample time and each command acts from its send time plus the uplink and the dead time
+    (:func:`acting_integral`): on a lossy, delayed link a tick often sees the same fix as the
+    last one (no motion in that interval, then all of it in the next) or one 0.2-0.4 s old,
+    and compared with the commands of the tick intervals those fixes made a correct model's
+    residual 3x the plain one's (a PX4 model rejected in flight). A repeated fix then spans no
+    time and adds nothing; a gap is one longer interval.
     """
     m = u.size
     n_chunks = m // CHUNK_TICKS
@@ -81,10 +91,16 @@ def check_axis(t: np.ndarray, u: np.ndarray, v: np.ndarray, gain: float, drag: f
         return None
     if not (np.all(np.isfinite(u)) and np.all(np.isfinite(v)) and np.all(np.isfinite(t))):
         return None
-    span = np.diff(t)
-    # The command acting in interval k is the one sent a dead time before its start.
-    j = np.clip(np.searchsorted(t, t[:-1] - dead_time_s, side="right") - 1, 0, m - 1)
-    acting = u[j] * span
+    if ages is not None and ages.size == m + 1 and np.all(np.isfinite(ages)):
+        # Sample times, never going back (a fix older than one already seen adds nothing).
+        s = np.maximum.accumulate(t - np.maximum(ages, 0.0))
+        span = np.diff(s)
+        acting = np.diff(acting_integral(t, u, s, dead_time_s + max(0.0, uplink_s)))
+    else:
+        span = np.diff(t)
+        # The command acting in interval k is the one sent a dead time before its start.
+        j = np.clip(np.searchsorted(t, t[:-1] - dead_time_s, side="right") - 1, 0, m - 1)
+        acting = u[j] * span
     if p is not None and p.size == m + 1 and np.all(np.isfinite(p)):
         v_int = np.diff(p)
     else:
@@ -101,6 +117,18 @@ def check_axis(t: np.ndarray, u: np.ndarray, v: np.ndarray, gain: float, drag: f
     score = (sse_p - sse_m) / sep2 if sep2 > 1e-12 else 0.0
     return CheckScore(math.sqrt(sse_m / n_chunks), math.sqrt(sse_p / n_chunks),
                       math.sqrt(sep2 / n_chunks), score)
+
+
+def acting_integral(t: np.ndarray, u: np.ndarray, at: np.ndarray, delay_s: float) -> np.ndarray:
+    """The integral of the acting command from ``t[0] + delay_s`` to each time of ``at``: the
+    command ``u[j]`` (m,) is sent at ``t[j]`` (m + 1 times) and acts from ``t[j] + delay_s``
+    until the next one does; before the first (and after the last) the nearest is taken."""
+    breaks = t + delay_s
+    cum = np.concatenate([[0.0], np.cumsum(u * np.diff(t))])
+    out = np.interp(at, breaks, cum)
+    out = out + np.where(at < breaks[0], (at - breaks[0]) * u[0], 0.0)
+    out = out + np.where(at > breaks[-1], (at - breaks[-1]) * u[-1], 0.0)
+    return np.asarray(out)
 
 
 def harmless(axis: AxisLike) -> bool:
