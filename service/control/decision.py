@@ -12,17 +12,26 @@ The policy (docs/control.md, "Fallback policy"), a pure function of the solve's 
 the previous plan:
 
 * a fresh, flyable, finite solve -> its first input (age 0);
+* a solve cut short by its time budget (``truncated``) counts as fresh only if it passes
+  :func:`plan_check` (every pair, every obstacle known now, finite, the boxes); else it failed;
 * a late or failed solve -> the last good plan shifted by one more step (``shifted_plan``) while
   (a) it has been shifted at most ``max_age`` times (the control horizon C: the inputs flown are
   then all optimised ones; beyond C a move-blocked plan only repeats its last input, which nobody
-  optimised for the obstacles now in view), (b) it still has a step of its own left (K - 1), and
+  optimised for the obstacles now in view), (b) it still has a step of its own left (K - 1),
   (c) its predicted positions keep ``clear_m`` from every obstacle known now (one lost or
-  appeared since it was made);
-* otherwise braking (``braking_input``: per-axis deceleration toward rest within the
-  acceleration box, no overshoot past zero speed) until a solve succeeds again. At rest braking
-  sends zero, and since each tick brakes the velocity it measures, it damps any drift: the
-  vehicles stop and stay stopped where they are. (A tick that cannot run at all flies the
-  autopilot's position hold instead: ControlLoop.hold_controlled and the watchdog.)
+  appeared since it was made), and (d) braking along its path from the next tick would still
+  need at most ``BRAKING_SHARE`` of the acceleration box;
+* otherwise braking along the last good plan's path (``path_braking_plan``: one time scaling
+  of the one solve's plan for the whole fleet down to rest, then its stopping point held; every
+  pair stays as far apart as the plan had it, docs/service.md "When solves fail") until a solve
+  succeeds again;
+* only without any finite plan to brake along: per-axis braking (``braking_input``:
+  deceleration toward rest within the acceleration box, no overshoot past zero speed; not safe
+  by construction, each vehicle brakes along its own velocity). (A tick that cannot run at all
+  flies the autopilot's position hold instead: ControlLoop.hold_controlled and the watchdog.)
+
+The shifted and the braking plans are flown with a feedback toward their own states
+(:func:`tracked`), so wind and lag do not carry the vehicles off the plan's positions.
 
 Success and finiteness are checked here and only here; every input leaves finite and clipped
 to the acceleration box.
