@@ -192,3 +192,21 @@ def test_braking_along_the_path_keeps_every_pair_as_far_apart_as_the_plan(seed, 
     got = float(_pair_distances(brake.x[:, :, :3]).min())
     # The grid of _path_min can miss the exact minimum by (relative speed) x (grid step).
     assert got >= kept - 0.05
+
+
+def test_path_point_is_exact_on_the_double_integrators_steps():
+    from service.mpc.fallback import path_point
+
+    rng = np.random.default_rng(7)
+    x0 = np.zeros((2, 6))
+    x0[:, 3:] = rng.uniform(-1, 1, (2, 3))
+    u = rng.uniform(-2, 2, (5, 2, 3))
+    plan = _plan(x0, u, dt=0.1)
+    for tau in (0.0, 0.3, 2.5, 4.99, 5.0):
+        s = min(int(tau), 4)
+        h = (tau - s) * 0.1
+        p = plan.x[s, :, :3] + plan.x[s, :, 3:] * h + 0.5 * u[s] * h * h
+        v = plan.x[s, :, 3:] + u[s] * h
+        pos, vel = path_point(plan.x, tau, 0.1)
+        np.testing.assert_allclose(pos, p, atol=1e-12)
+        np.testing.assert_allclose(vel, v, atol=1e-12)

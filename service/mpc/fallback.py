@@ -113,15 +113,15 @@ class BrakingPlan(MPCResult):
 
 
 def path_point(x: np.ndarray, tau: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Positions (N, 3) and velocities d p / d tau (N, 3) of the plan states ``x`` (S + 1, N, 6)
-    at plan time ``tau`` (in steps, 0 <= tau <= S), by cubic Hermite interpolation of the
-    samples' positions and velocities: exact for the double integrator's constant-input pieces
-    (quadratics), and never off the samples themselves."""
+    """Positions (N, 3) and velocities (N, 3, m/s of plan time) of the plan states ``x``
+    (S + 1, N, 6) at plan time ``tau`` (in steps of ``dt``, clipped to 0..S), by cubic Hermite
+    interpolation of the samples' positions and velocities: exact for the double integrator's
+    constant-input pieces (quadratics), and the samples themselves at whole steps."""
     last = x.shape[0] - 1
-    tau = min(max(float(tau), 0.0), float(last))
-    s = min(int(np.floor(tau)), last - 1) if last >= 1 else 0
     if last < 1:
         return np.array(x[0, :, :3]), np.array(x[0, :, 3:6])
+    tau = min(max(float(tau), 0.0), float(last))
+    s = min(int(np.floor(tau)), last - 1)
     w = tau - s
     p0, v0 = x[s, :, :3], x[s, :, 3:6]
     p1, v1 = x[s + 1, :, :3], x[s + 1, :, 3:6]
