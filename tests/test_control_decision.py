@@ -249,7 +249,7 @@ def test_a_fresh_solve_ends_braking_along_the_path():
 
 def test_shifting_stops_while_braking_along_the_path_still_fits_the_box():
     """Fast plans: the shifted plan is flown only while braking along its path from the next
-    tick would still need at most BRAKING_SHARE of a_max; after that the fleet brakes."""
+    tick would add at most BRAKING_SHARE of a_max; after that the fleet brakes."""
     from service.control.decision import BRAKING_SHARE
     from service.mpc.fallback import braking_peak, path_braking_plan
 
@@ -274,7 +274,7 @@ def test_shifting_stops_while_braking_along_the_path_still_fits_the_box():
     assert 0 < len(ages) < K - 2
     assert braking_peak(d.plan) <= LIM.a_max
     later = path_braking_plan(prev, start=len(ages) + 2, solved_steps=K)
-    assert later is None or braking_peak(later) > BRAKING_SHARE * LIM.a_max
+    assert later is None or later.decel_m_s2 > BRAKING_SHARE * LIM.a_max
 
 
 def test_tracking_pulls_the_vehicles_onto_the_fallback_plans_states():
@@ -419,8 +419,9 @@ def test_a_starved_controller_keeps_every_pair_apart(bad):
     outside the box is sent, and every fallback flies toward the last good plan's own points
     at one plan time (no stale plan, nothing for another solve). The fallback before this one
     (shift C steps open loop, then per-axis braking; cut-short plans flown unchecked) came to
-    0.07 m here with the cut-short iterates and 0.24 m with failures only (docs/service.md,
-    "When solves fail")."""
+    0.07 m here with the cut-short iterates and 0.24 m with failures only; this one to 0.78 m
+    and 0.79 m (docs/service.md, "When solves fail"; a few cm vary between runs: OSQP times
+    its adaptive rho)."""
     from service.mpc.fallback import BrakingPlan, path_point
 
     scenario, sim, decisions = starved_swap(every=6, bad=bad)
@@ -428,7 +429,7 @@ def test_a_starved_controller_keeps_every_pair_apart(bad):
     m = sim.metrics
     kinds = {k: sim.fallbacks.count(k) for k in set(sim.fallbacks)}
     assert kinds.get("none", 0) < 0.3 * len(sim.fallbacks)          # starved indeed
-    assert kinds.get("braking", 0) > 10 and kinds.get("shifted", 0) > 10
+    assert kinds.get("braking", 0) >= 3 and kinds.get("shifted", 0) > 10
     assert any("cut-short" in d.why for d in decisions) == (bad < 100)
     assert m["drone_collisions"] == 0
     assert m["min_separation_m"] >= 2 * r, m["min_separation_m"]

@@ -19,8 +19,8 @@ the previous plan:
   then all optimised ones; beyond C a move-blocked plan only repeats its last input, which nobody
   optimised for the obstacles now in view), (b) it still has a step of its own left (K - 1),
   (c) its predicted positions keep ``clear_m`` from every obstacle known now (one lost or
-  appeared since it was made), and (d) braking along its path from the next tick would still
-  need at most ``BRAKING_SHARE`` of the acceleration box;
+  appeared since it was made), and (d) braking along its path from the next tick would add a
+  deceleration of at most ``BRAKING_SHARE`` of the acceleration box;
 * otherwise braking along the last good plan's path (``path_braking_plan``: one time scaling
   of the one solve's plan for the whole fleet down to rest, then its stopping point held; every
   pair stays as far apart as the plan had it, docs/service.md "When solves fail") until a solve
@@ -56,7 +56,7 @@ from service.mpc import (
     clearance,
     shifted_plan,
 )
-from service.mpc.fallback import BrakingPlan, braking_peak, path_braking_plan
+from service.mpc.fallback import BrakingPlan, path_braking_plan
 
 Source = Literal["solve", "shifted", "brake"]
 
@@ -69,8 +69,8 @@ HOLDING_STOP = "holding the last good plan's stopping point"
 #: share of a_max the correction may take.
 TRACKING = (4.0, 4.0)
 TRACKING_SHARE = 0.5
-#: Braking along the path starts while its feed-forward needs at most this share of a_max,
-#: leaving the rest to the feedback (wind, lag).
+#: The fleet shifts its plan only while braking along the path from the next tick would add a
+#: deceleration of at most this share of a_max (the rest: the feedback, against wind and lag).
 BRAKING_SHARE = 0.75
 
 #: The plan check of a solve cut short by its budget (mirrors the core's own, controller.py).
@@ -267,9 +267,11 @@ def _fallback_plan(previous: MPCResult | None, n: int, age: int, max_age: int, l
         return on, (BRAKING_PATH if on.stop_step > 0 else HOLDING_STOP)
     shifted = _shift(previous, n, age, max_age)
     if shifted is not None and clear(shifted):
-        # Shift only while braking along the path can still start next tick within the box.
+        # Shift only while braking along the path can still start next tick with a
+        # deceleration the box leaves room for (beyond the plan's own accelerations, which
+        # the fleet flies anyway).
         later = path_braking_plan(previous, start=2, dt=dt)
-        if later is not None and braking_peak(later) <= BRAKING_SHARE * limits.a_max:
+        if later is not None and later.decel_m_s2 <= BRAKING_SHARE * limits.a_max:
             return shifted, "shifted"
     now = path_braking_plan(previous, start=1, dt=dt)
     if now is None or not _finite_plan(now, n):

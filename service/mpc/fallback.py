@@ -110,6 +110,9 @@ class BrakingPlan(MPCResult):
 
     #: The step of this plan from which it is at rest at its stopping point (0: holding it).
     stop_step: int = 0
+    #: The deceleration the time scaling adds to the plan's own accelerations, at most (per
+    #: axis, m/s^2): the path's speed times the rate's fall per second.
+    decel_m_s2: float = 0.0
 
 
 def path_point(x: np.ndarray, tau: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -144,7 +147,8 @@ def path_braking_plan(plan: MPCResult, *, start: int = 1, solved_steps: int | No
     left beyond ``start`` or the plan is not finite.
 
     The inputs are the feed-forward accelerations between the braking states ((v_{j+1} - v_j)
-    / dt); they may exceed the acceleration box when braking starts late (see
+    / dt): the plan's own, scaled by sigma^2, plus the deceleration of the scaling
+    (``decel_m_s2``); they may exceed the acceleration box when braking starts late (see
     ``braking_peak``)."""
     u = np.asarray(plan.u, float)
     x = np.asarray(plan.x, float)
@@ -160,6 +164,7 @@ def path_braking_plan(plan: MPCResult, *, start: int = 1, solved_steps: int | No
         dt = plan.dt or _infer_dt(x, u)
     ticks = max(1, min(k, int(np.floor(2 * left))))
     xb = np.empty((k + 1, n, 6))
+    speed = 0.0
     for j in range(k + 1):
         jj = min(j, ticks)
         sigma = 1.0 - jj / ticks
@@ -167,6 +172,8 @@ def path_braking_plan(plan: MPCResult, *, start: int = 1, solved_steps: int | No
         pos, vel = path_point(x, tau, dt)
         xb[j, :, :3] = pos
         xb[j, :, 3:] = vel * sigma
+        if jj < ticks:
+            speed = max(speed, float(np.max(np.abs(vel), initial=0.0)))
     ub = np.diff(xb[:, :, 3:], axis=0) / dt
     if not (np.all(np.isfinite(xb)) and np.all(np.isfinite(ub))):
         return None
@@ -174,7 +181,7 @@ def path_braking_plan(plan: MPCResult, *, start: int = 1, solved_steps: int | No
     base.update(u=ub, x=xb, success=False, model=None, dt=dt, braked=(),
                 status=f"braking along the path of the plan solved {age} step(s) ago",
                 age=age + start)
-    return BrakingPlan(**base, stop_step=ticks)
+    return BrakingPlan(**base, stop_step=ticks, decel_m_s2=speed / (ticks * dt))
 
 
 def braking_peak(plan: MPCResult) -> float:
