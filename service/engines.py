@@ -32,6 +32,7 @@ from multiprocessing.connection import Connection
 from typing import Any
 
 from service.mpc.distributed import AgentPlan, AgentTick, Engine
+from service.mpc.distributed.agent import solve_batch
 from service.mpc.distributed.engine import AgentFactory
 
 __all__ = ["ENGINE_NAMES", "EngineError", "ProcessEngine", "RayEngine", "engine_factory",
@@ -60,7 +61,7 @@ def _serve(conn: Connection, factory: AgentFactory, indices: Sequence[int]) -> N
             return
         try:
             if cmd == "solve":
-                conn.send(("ok", [agents[t.index].solve(t) for t in payload]))
+                conn.send(("ok", solve_batch([agents[t.index] for t in payload], payload)))
             elif cmd in ("reset", "forget_duals"):
                 for agent in agents.values():
                     getattr(agent, cmd)()
@@ -173,7 +174,7 @@ class _RayWorker:
 
     def solve(self, batch: bytes) -> bytes:
         ticks: list[AgentTick] = pickle.loads(batch)
-        return pickle.dumps([self._agents[t.index].solve(t) for t in ticks],
+        return pickle.dumps(solve_batch([self._agents[t.index] for t in ticks], ticks),
                             protocol=pickle.HIGHEST_PROTOCOL)
 
     def call(self, cmd: str) -> None:

@@ -15,8 +15,13 @@ Avoidance rows are linear half-spaces a . p(s) + sigma >= lo on the position at 
   inflated obstacle);
 * neighbours: the buffered-Voronoi half of :func:`.corridor.pair_halfspaces`.
 
-Rows that no plan of the tick can violate are left out (:meth:`Agent._select`), mostly the
+Rows that no plan of the tick can violate are left out (:func:`solve_batch`), mostly the
 early steps, where the plan cannot move far from the prediction.
+
+An engine solves its vehicles as one batch (:func:`solve_batch`): everything but the OSQP
+calls and the slot bookkeeping - the rows, leaving rows out, the gradients, projecting the
+inputs, propagating and scoring the plans - runs for all of them at once in numpy, so that the
+Python cost of a tick no longer grows by a fixed ~0.5 ms per vehicle.
 
 Both kinds share one pool of row slots (one slot = K rows), reserved by doubling and inactive with
 lo = -inf, so that per tick only q, l, u and the slot coefficients change (OSQP ``update``); a
@@ -40,7 +45,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import osqp
@@ -55,7 +62,6 @@ from ..avoidance.polyhedral import (
     SLACK_WEIGHT,
     csc_order,
     static_entries,
-    update_rows,
     warm_start,
 )
 from ..avoidance.selection import grow_slots
@@ -68,7 +74,7 @@ from ..obstacles import Cylinder, Obstacle
 from ..terminal import stage_weights, terminal_weight
 from .corridor import pair_halfspaces
 
-__all__ = ["Agent", "AgentPlan", "AgentTick"]
+__all__ = ["Agent", "AgentPlan", "AgentTick", "obstacle_rows", "solve_batch", "tick_rows"]
 
 ROOT3 = math.sqrt(3.0)
 #: The centralized method's OSQP settings, but checking for convergence every 5 iterations
@@ -144,7 +150,10 @@ class AgentPlan:
 
 class Agent:
     """The built QP of one vehicle; ``stage_scale`` multiplies the stage weight Q (consensus:
-    twice the vehicle's degree, the diagonal block of the centralized Eq. 7 Hessian)."""
+    twice the vehicle's degree, the diagonal block of the centralized Eq. 7 Hessian).
+
+    ``solve(tick)`` solves one vehicle; engines hand a whole batch to :func:`solve_batch`, which
+    does everything but the OSQP calls for all its vehicles at once."""
 
     def __init__(self, config: MPCConfig, a: np.ndarray, b: np.ndarray,
                  stage_scale: float = 1.0) -> None:
@@ -165,6 +174,10 @@ class Agent:
         for s in range(1, k + 1):
             for t in range(s):
                 self._gamma[6 * s: 6 * s + 6, 3 * t: 3 * t + 3] = powers[s - 1 - t] @ b
+        #: Vehicles with equal keys share one model and weights: a batch of them propagates
+        #: and scores its plans in one product (solve_batch).
+        self.model_key = hash((np.asarray(a, float).tobytes(), np.asarray(b, float).tobytes(),
+                               float(stage_scale)))
         self._slots = 0
         # Which row (obstacle id o >= 0, neighbour j as -1 - j) holds which slot, and the
         # tick each slot last served: a row keeps its slot while it is in the tick (and comes
@@ -175,6 +188,7 @@ class Agent:
         self._clock = 0
         self._obstacle_normals: dict[int, np.ndarray] = {}  # last tick's, by obstacle id
         self._solver: osqp.OSQP | None = None
+        self._ext: Any = None
         self._zero_duals = False
         #: OSQP setups so far (a grown slot pool or a reset): none should happen in flight.
         self.builds = 0
@@ -184,9 +198,14 @@ class Agent:
     def reset(self) -> None:
         """Forget the solver state; the next solve sets OSQP up afresh (slots are kept)."""
         self._solver = None
+        self._ext = None
 
     def forget_duals(self) -> None:
         self._zero_duals = True
+
+    def solve(self, tick: AgentTick) -> AgentPlan:
+        """This vehicle's plan for ``tick`` (a batch of one)."""
+        return solve_batch([self], [tick])[0]
 
     # ---------------------------------------------------------------- build
     def _build(self, slots: int) -> None:
@@ -228,143 +247,68 @@ class Agent:
         a_mat = sp.csc_matrix((self._values[self._perm], self._a_indices, self._a_indptr),
                               shape=(r0, self._nvar))
         self._q_slack = np.full(n_s, SLACK_WEIGHT)
+        # The bound and gradient vectors live with the problem; a tick writes only the entries
+        # that move (the first dynamics block, the first jerk block, the avoidance rows, the
+        # state targets), everything else is set here and when the limits change.
+        self._lo = np.full(r0, -INF)
+        self._hi = np.full(r0, INF)
+        self._lo[: self._row_dyn] = 0.0
+        self._hi[: self._row_dyn] = 0.0
+        self._lo[self._row_slack:] = 0.0
+        self._fill_limits()
+        self._q = np.zeros(self._nvar)
+        self._q[nz:] = self._q_slack
+        self._z0 = np.zeros(self._nvar)
         self.builds += 1
         solver = osqp.OSQP()
-        solver.setup(P=sp.triu(hess, format="csc"), q=np.zeros(self._nvar), A=a_mat,
-                     l=np.full(r0, -INF), u=np.full(r0, INF), **AGENT_OSQP_SETTINGS)
+        solver.setup(P=sp.triu(hess, format="csc"), q=self._q, A=a_mat,
+                     l=self._lo, u=self._hi, **AGENT_OSQP_SETTINGS)
         self._solver = solver
+        # The extension object behind osqp's Python wrapper: its update / solve skip the
+        # wrapper's copies, clipping and result namespace (~40 us a vehicle a tick). Where a
+        # future osqp hides it, the public calls are used.
+        ext = getattr(solver, "_solver", None)
+        self._ext = ext if all(hasattr(ext, f) for f in _EXT_CALLS) else None
         self._last_ax: np.ndarray | None = None
 
-    # ---------------------------------------------------------------- rows
-    def _rows(self, tick: AgentTick) -> tuple[np.ndarray, np.ndarray]:
-        """Coefficients (R, K, 3) and lower bounds (R, K) of the tick's half-space rows."""
-        cfg = self.config
-        ap = cfg.avoidance_params
-        k = cfg.horizon
-        times = cfg.dt * np.arange(1, k + 1)
-        pts = tick.guess_x[1:, :3]
-        fast_c, fast_o = self._cylinder_rows(tick, pts, times)
-        coef: list[np.ndarray] = []
-        offs: list[np.ndarray] = []
-        for ob, fc, fo in zip(tick.obstacles, fast_c, fast_o, strict=True):
-            if fc is not None and fo is not None:
-                coef.append(fc)
-                offs.append(fo)
-                continue
-            nrm, off = obstacle_halfspaces(ob, pts, times)
-            inside = predicted_clearance(ob, pts, times) < ap.r_drone + ap.margin
-            if np.any(inside):
-                side = np.broadcast_to(side_normal(ob, tick.x0), (k, 3))
-                nrm[inside] = side[inside]
-                off[inside] = support(ob, side[inside], times[inside])
-            coef.append(nrm)
-            offs.append(off)
-        if coef:
-            self._keep_normals(tick, coef, offs, times)
-        out_c = np.stack(coef) if coef else np.zeros((0, k, 3))
-        out_l = np.stack(offs) + (ap.r_drone + ap.margin) if offs else np.zeros((0, k))
-        n_j = len(tick.neighbours)
-        if n_j and tick.neighbour_n is not None:
-            # i: n . x_i <= n . (p_i + p_j) / 2 - d / 2 with the pair's kept normal; j computes
-            # exactly the negated row (p_i + p_j is the same sum at both ends).
-            nn = tick.neighbour_n
-            h = 0.5 * np.einsum("jka,jka->jk", nn, pts[None] + tick.neighbour_x[:, 1:]) \
-                - 0.5 * tick.separation
-            out_c = np.concatenate([out_c, -nn])
-            out_l = np.concatenate([out_l, -h])
-        elif n_j:
-            first = np.array(tick.neighbours) > tick.index
-            other = tick.neighbour_x  # (J, K + 1, 3)
-            # Fallback normal, lower index -> higher one: from the current positions.
-            fb = np.where(first[:, None], other[:, 0] - tick.x0[:3], tick.x0[:3] - other[:, 0])
-            n, h = pair_halfspaces(np.broadcast_to(pts, (n_j, k, 3)).reshape(-1, 3),
-                                   other[:, 1:].reshape(-1, 3), tick.separation,
-                                   own_first=np.repeat(first, k),
-                                   fallback=np.repeat(fb, k, axis=0))
-            # n . p <= h  as  -n . p >= -h
-            out_c = np.concatenate([out_c, -n.reshape(n_j, k, 3)])
-            out_l = np.concatenate([out_l, -h.reshape(n_j, k)])
-        return out_c, out_l
+    def _fill_limits(self) -> None:
+        """The rows of the problem's bound vectors that depend only on the limits."""
+        step = self.limits.jerk_max * self.config.dt
+        self._jerk_step = step
+        self._lo[self._row_dyn: self._row_box] = -step
+        self._hi[self._row_dyn: self._row_box] = step
+        self._lo[self._row_box: self._row_half] = np.maximum(self._box_lo, -INF)
+        self._hi[self._row_box: self._row_half] = np.minimum(self._box_hi, INF)
 
-    def _cylinder_rows(self, tick: AgentTick, pts: np.ndarray, times: np.ndarray,
-                       ) -> tuple[list[np.ndarray | None], list[np.ndarray | None]]:
-        """The rows of the vertically unbounded cylinders among the tick's obstacles (most of a
-        forest), all at once: the same normals and offsets as obstacle_halfspaces and the same
-        "inside" rule as the loop in _rows, without a Python call per obstacle. Returns the
-        lists of coefficients (K, 3) and offsets (K,) by obstacle, None for the others."""
-        obs = tick.obstacles
-        coef: list[np.ndarray | None] = [None] * len(obs)
-        offs: list[np.ndarray | None] = [None] * len(obs)
-        fast = [r for r, ob in enumerate(obs) if isinstance(ob, Cylinder)
-                and math.isinf(ob.z_min) and math.isinf(ob.z_max)]
-        if not fast:
-            return coef, offs
-        cyl = [ob for ob in obs if isinstance(ob, Cylinder)
-               and math.isinf(ob.z_min) and math.isinf(ob.z_max)]
-        ap = self.config.avoidance_params
-        centre = np.array([c.center for c in cyl])[:, None, :] \
-            + np.array([c.velocity for c in cyl])[:, None, :] * times[None, :, None]  # (F, K, 2)
-        radius = np.array([c.radius for c in cyl])[:, None]
-        d = pts[None, :, :2] - centre
-        dist = np.sqrt(np.einsum("fka,fka->fk", d, d))
-        safe = dist > 1e-9
-        nrm = np.zeros((*d.shape[:2], 3))
-        nrm[..., :2] = d / np.where(safe, dist, 1.0)[..., None]
-        nrm[~safe] = (1.0, 0.0, 0.0)
-        off = np.einsum("fka,fka->fk", nrm[..., :2], centre) + radius
-        inside = dist - radius < ap.r_drone + ap.margin
-        for f in np.flatnonzero(inside.any(axis=1)).tolist():
-            side = side_normal(cyl[f], tick.x0)
-            nrm[f, inside[f]] = side
-            off[f, inside[f]] = np.einsum("a,ka->k", side[:2], centre[f, inside[f]]) \
-                + radius[f]
-        for f, r in enumerate(fast):
-            coef[r], offs[r] = nrm[f], off[f]
-        return coef, offs
+    def _set_limits(self, limits: Limits | None) -> Limits:
+        """The tick's limits (the box bounds recomputed only when they change)."""
+        lim = self.config.limits if limits is None else limits
+        if lim != self.limits:
+            self.limits = lim
+            self._box_lo, self._box_hi = self.layout.variable_bounds(lim)
+            if self._solver is not None:
+                self._fill_limits()
+        return lim
 
-    def _keep_normals(self, tick: AgentTick, coef: list[np.ndarray], offs: list[np.ndarray],
-                      times: np.ndarray) -> None:
-        """Fly last tick's obstacle normals (in place of ``coef`` / ``offs``) while every fresh
-        one is within KEEP_OBSTACLE_DEG of them, so that the rows' coefficients, and with the
-        kept pair normals the whole A, stay as they were and OSQP skips the refactorisation.
-        Any half-space n . p >= max over the obstacle of n . w keeps it out, so a kept normal
-        is as safe as a fresh one (a little more conservative). All or none: once one must
-        turn, the refactorisation is paid anyway and every row takes its fresh normal."""
-        keys = tick.obstacle_keys or tuple(range(len(tick.obstacles)))
-        cos_keep = math.cos(math.radians(KEEP_OBSTACLE_DEG))
-        kept = self._obstacle_normals
-        prev = [kept.get(key) for key in keys]
-        if any(p is not None for p in prev) and all(
-                p is None or (not np.any(p[:, 2]) and not np.any(c[:, 2])
-                              and bool(np.all(np.einsum("ka,ka->k", p, c) >= cos_keep)))
-                for p, c in zip(prev, coef, strict=True)):
-            for r, (p, ob) in enumerate(zip(prev, tick.obstacles, strict=True)):
-                if p is not None:
-                    coef[r] = p
-                    offs[r] = support(ob, p, times)
-        self._obstacle_normals = dict(zip(keys, coef, strict=True))
-
-    @staticmethod
-    def _keys(tick: AgentTick) -> np.ndarray:
-        """Ids (R,) of the rows of :meth:`_rows`: obstacle ids, then -1 - j per neighbour j."""
-        okeys = tick.obstacle_keys or tuple(range(len(tick.obstacles)))
-        return np.array([*okeys, *(-1 - j for j in tick.neighbours)], dtype=np.int64)
-
+    # ---------------------------------------------------------------- slots
     def _assign(self, keys: np.ndarray) -> tuple[np.ndarray, bool]:
         """Slots (R,) of the rows ``keys`` and whether the pool changed size (a rebuild).
 
         The pool grows (doubling) when the rows outnumber it."""
         self._clock += 1
+        clock = self._clock
         resized = False
         out = np.empty(len(keys), dtype=np.intp)
         missing: list[int] = []
+        slot_of = self._slot_of
+        used = self._used
         for r, key in enumerate(keys.tolist()):
-            slot = self._slot_of.get(key)
+            slot = slot_of.get(key)
             if slot is None:
                 missing.append(r)
             else:
                 out[r] = slot
-                self._used[slot] = self._clock
+                used[slot] = clock
         if missing:
             need = len(keys)
             if need > self._slots:
@@ -374,148 +318,65 @@ class Agent:
                 self._used = np.concatenate([self._used, np.zeros(new - self._slots, np.int64)])
                 self._slots = new
             # The slots not serving this tick, longest unused first.
-            free = np.flatnonzero(self._used != self._clock)
+            free = np.flatnonzero(self._used != clock)
             free = free[np.argsort(self._used[free], kind="stable")]
             for r, slot in zip(missing, free.tolist(), strict=False):
                 old = self._key_of[slot]
                 if old is not None:
-                    del self._slot_of[old]
+                    del slot_of[old]
                 key = int(keys[r])
                 self._key_of[slot] = key
-                self._slot_of[key] = slot
-                self._used[slot] = self._clock
+                slot_of[key] = slot
+                self._used[slot] = clock
                 out[r] = slot
         return out, resized
 
-    def _select(self, tick: AgentTick, coef: np.ndarray,
-                lows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Drop the rows that no plan of this tick can violate.
-
-        The prediction is itself a plan from x0 with inputs in the box, and any two such plans
-        differ per axis at t_s = s dt by at most dev_s = min(a_max t_s^2, 2 v_max t_s) (inputs
-        and speeds are boxed). A row a . p >= lo (|a| = 1) therefore holds for every plan once
-        a . guess - lo > sqrt(3) dev_s: its step needs no row (lo = -inf), and a row all of
-        whose steps pass is dropped. Nothing is confined (a trust region, as the centralized
-        selection.py uses, would drop more rows but slowed the consensus formation of case1
-        down to twice its formation error). Returns the kept rows.
-        """
-        keys = self._keys(tick)
-        if not coef.shape[0]:
-            return coef, lows, keys
-        cfg = self.config
-        lim = self.limits
-        times = cfg.dt * np.arange(1, cfg.horizon + 1)
-        gap = np.einsum("rka,ka->rk", coef, tick.guess_x[1:, :3]) - lows  # >= 0: guess passes
-        dev = np.minimum(lim.a_max * times**2, 2.0 * lim.v_max * times)
-        keep = self._cell_rows(tick, gap < ROOT3 * dev[None, :] + 1e-9)
-        if np.all(keep):
-            return coef, lows, keys
-        rows = np.any(keep, axis=1)
-        return coef[rows], np.where(keep, lows, -INF)[rows], keys[rows]
-
-    @staticmethod
-    def _cell_rows(tick: AgentTick, keep: np.ndarray) -> np.ndarray:
-        """``keep`` (R, K) with the redundant neighbour rows (the last J) switched off."""
-        mask = tick.neighbour_rows
-        if mask is None or not len(tick.neighbours):
-            return keep
-        keep[-len(tick.neighbours):] &= mask
-        return keep
-
     # ---------------------------------------------------------------- solve
-    def _load(self, tick: AgentTick, coef: np.ndarray, lows: np.ndarray,
-              keys: np.ndarray) -> float:
-        """Write the tick's bounds and rows into the OSQP problem (built or grown as needed);
-        returns the build time."""
+    def _load(self, coef: np.ndarray, lows: np.ndarray, keys: np.ndarray, grad_x: np.ndarray,
+              ax0: np.ndarray, u_prev: np.ndarray) -> float:
+        """Write the tick's rows (R, K, 3) / (R, K), state gradient ``grad_x`` (K 6,), first
+        dynamics right-hand side A x0 and first jerk block (against ``u_prev``) into the OSQP
+        problem (built or grown as needed); returns the build time."""
         lay = self.layout
         k = lay.k
-        n_rows = coef.shape[0]
         slots, grown = self._assign(keys)
         build = 0.0
         if self._solver is None or grown:
             t0 = time.perf_counter()
             self._build(max(self._slots, 1))
             build = time.perf_counter() - t0
-        assert self._solver is not None
-        lo = np.full(self._m, -INF)
-        hi = np.full(self._m, INF)
-        rhs = lay.dynamics_rhs(tick.x0.reshape(1, 6))
-        lo[: self._row_dyn] = rhs
-        hi[: self._row_dyn] = rhs
-        jl, jh = lay.jerk_bounds(self._u_prev, self.limits)
-        lo[self._row_dyn: self._row_box] = jl
-        hi[self._row_dyn: self._row_box] = jh
-        lo[self._row_box: self._row_half] = np.maximum(self._box_lo, -INF)
-        hi[self._row_box: self._row_half] = np.minimum(self._box_hi, INF)
+        lo, hi = self._lo, self._hi
+        lo[:6] = ax0
+        hi[:6] = ax0
+        r = self._row_dyn
+        lo[r: r + 3] = u_prev - self._jerk_step
+        hi[r: r + 3] = u_prev + self._jerk_step
+        half = lo[self._row_half: self._row_slack].reshape(self._slots, k)
+        half.fill(-INF)
         values = self._values
-        if n_rows:
+        if coef.shape[0]:
             block = values[self._static_nnz: self._static_nnz + self._slots * k * 4]
-            block = block.reshape(self._slots, k, 4)
             # The slots no row of this tick uses keep their coefficients (inactive).
-            block[slots, :, :3] = coef
-            bounds = np.full((self._slots, k), -INF)
-            bounds[slots] = lows
-            lo[self._row_half: self._row_slack] = bounds.ravel()
-        lo[self._row_slack:] = 0.0
-        q = np.concatenate([self.cost.gradient(tick.xd[:, None], self._no_edges), self._q_slack])
-        self._last_ax = update_rows(self._solver, values[self._perm], self._last_ax, l=lo, u=hi,
-                                    q=q)
-        return build
-
-    def _set_limits(self, limits: Limits | None) -> Limits:
-        """The tick's limits (the box bounds recomputed only when they change)."""
-        lim = self.config.limits if limits is None else limits
-        if lim != self.limits:
-            self.limits = lim
-            self._box_lo, self._box_hi = self.layout.variable_bounds(lim)
-        return lim
-
-    def solve(self, tick: AgentTick) -> AgentPlan:
-        t_start = time.perf_counter()
-        cfg = self.config
-        lay = self.layout
-        k, nz = lay.k, lay.nz
-        lim = self._set_limits(tick.limits)
-        x0 = tick.x0.reshape(1, 6)
-        u_prev = np.clip(tick.u_prev.reshape(1, 3), -lim.a_max, lim.a_max)
-        self._u_prev = u_prev
-        coef, lows, keys = self._select(tick, *self._rows(tick))
-        build = self._load(tick, coef, lows, keys)
-        n_obs = len(tick.obstacles)
-        if tick.inject_failure:
-            ok, status, z, iters, slack = False, "injected failure", None, 0, 0.0
+            block.reshape(self._slots, k, 4)[slots, :, :3] = coef
+            half[slots] = lows
+        q = self._q
+        q[lay.nu: lay.nz] = grad_x
+        ax = values[self._perm]
+        moved = self._last_ax is None or not np.array_equal(ax, self._last_ax)
+        ext = self._ext
+        if ext is not None:
+            ext.update_data_vec(q=q, l=lo, u=hi)
+            if moved:
+                ext.update_data_mat(P_x=None, P_i=None, A_x=ax, A_i=None)
         else:
-            z0 = np.concatenate([lay.pack(tick.guess_u.reshape(-1, 1, 3),
-                                          tick.guess_x.reshape(-1, 1, 6)),
-                                 np.zeros(self._nvar - nz)])
-            ok, status, z, iters, slack = self._run(None, z0)  # q set by _load
-        braked = not ok
-        if braked:
-            # Braking has other targets but the same feasible set: the same rows hold.
-            u_b, x_b = braking_plan(x0, lim, cfg.dt, k)
-            z0 = np.concatenate([lay.pack(u_b[: lay.c], x_b), np.zeros(self._nvar - nz)])
-            _, b_status, b_z, b_iters, b_slack = self._run(x_b[:, 0], z0, brake=True)
-            iters += b_iters
-            if b_z is not None:
-                z, slack = b_z, b_slack
-                status = f"{status}; braking in its corridor ({b_status}, slack {b_slack:.3g} m)"
+            assert self._solver is not None
+            if moved:
+                self._solver.update(Ax=ax, q=q, l=lo, u=hi)
             else:
-                z = None
-                status = f"{status}; braking plan ({b_status})"
-        if z is not None:
-            blocks = project_inputs(z[: lay.nu].reshape(lay.c, 1, 3), u_prev, lim, cfg.dt)
-            u = blocks[lay.hold, 0]
-        else:
-            u = braking_plan(x0, lim, cfg.dt, k)[0][:, 0]
-            slack = math.nan
-        x = self._propagate(tick.x0, u)
-        cost = self.cost.value(x[:, None], u[:, None], tick.xd[:, None], self._no_edges)
-        return AgentPlan(
-            index=tick.index, ok=ok, braked=braked, status=status, u=u, x=x,
-            cost=float(cost) if math.isfinite(cost) else math.inf,
-            solve_time_s=time.perf_counter() - t_start, build_time_s=build, iterations=iters,
-            n_obstacle_terms=n_obs, n_pair_terms=len(tick.neighbours), slack=slack,
-        )
+                self._solver.update(q=q, l=lo, u=hi)
+        if moved:
+            self._last_ax = ax
+        return build
 
     def _run(self, xd: np.ndarray | None, z0: np.ndarray,
              brake: bool = False) -> tuple[bool, str, np.ndarray | None, int, float]:
@@ -531,21 +392,342 @@ class Agent:
             q = np.concatenate([self.cost.gradient(xd[:, None], self._no_edges),
                                 self._q_slack])
             solver.update(q=q)
-        warm_start(solver, z0, self._m, self._zero_duals)
+        ext = self._ext
+        if ext is not None and not self._zero_duals:
+            ext.warm_start(z0, None)
+            ext.solve()
+            info = ext.info
+            status_val, iters = str(info.status), int(info.iter)
+            x = ext.solution.x
+        else:
+            warm_start(solver, z0, self._m, self._zero_duals)
+            res = solver.solve(raise_error=False)
+            status_val, iters, x = str(res.info.status), int(res.info.iter), res.x
         self._zero_duals = False
-        res = solver.solve(raise_error=False)
-        status = f"osqp: {res.info.status}"
-        z = np.asarray(res.x, dtype=float) if res.x is not None else None
-        solved = str(res.info.status) in ("solved", "solved inaccurate")
+        status = f"osqp: {status_val}"
+        z = np.array(x, dtype=float) if x is not None else None
+        solved = status_val in ("solved", "solved inaccurate")
         if z is None or not np.all(np.isfinite(z)) or (not solved and not brake):
-            return False, status, None, int(res.info.iter), 0.0
+            return False, status, None, iters, 0.0
         slack = float(np.max(z[self.layout.nz:], initial=0.0))
         if slack > SLACK_TOL and not brake:
             return False, f"{status}, corridor relaxed (max slack {slack:.3g} m)", None, \
-                int(res.info.iter), slack
-        return True, status, z, int(res.info.iter), slack
+                iters, slack
+        return True, status, z, iters, slack
 
     def _propagate(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         """States (K + 1, 6) of inputs (K, 3) from x0: x = Phi x0 + Gamma u, one product."""
         states: np.ndarray = (self._phi @ x0 + self._gamma @ u.ravel()).reshape(-1, 6)
         return states
+
+
+#: What Agent uses of osqp's extension object (Agent._build).
+_EXT_CALLS = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info", "solution")
+
+
+def _stacked(name: str, arrays: Sequence[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:
+    """The ticks' arrays ``name`` stacked (V, *shape); ValueError naming the field otherwise."""
+    out = np.asarray([np.asarray(a, dtype=float) for a in arrays]) if arrays else None
+    if out is None or out.shape[1:] != shape or out.dtype == object:
+        got = sorted({np.shape(a) for a in arrays})
+        raise ValueError(f"AgentTick.{name} must be {shape}, got {got}")
+    return out
+
+
+def _unbounded_cylinder(ob: Obstacle) -> bool:
+    return isinstance(ob, Cylinder) and math.isinf(ob.z_min) and math.isinf(ob.z_max)
+
+
+def obstacle_rows(obstacles: Sequence[Obstacle], owner: np.ndarray, pts: np.ndarray,
+                  x0: np.ndarray, times: np.ndarray, inflated: float, *,
+                  fast: bool = True) -> tuple[np.ndarray, np.ndarray, dict[int, int],
+                                              np.ndarray, np.ndarray]:
+    """The polyhedral method's half-spaces n . p >= h (h without the inflation) of the rows
+    ``obstacles`` (R) of vehicles ``owner`` (R,) with shared predicted positions ``pts``
+    (V, K, 3) and states ``x0`` (V, 6): the closest-point normal (geometry.obstacle_halfspaces),
+    except at the steps where the prediction is within ``inflated`` of the obstacle, which take
+    the vehicle's side_normal (the centralized QP's rule). The vertically unbounded cylinders
+    (most of a forest) are computed for all rows of all vehicles at once (``fast``; False: the
+    generic per-obstacle path for every row). Returns normals (R, K, 3), offsets (R, K), and for
+    the batched rows their index ``{row: f}`` in the centres (F, K, 2) / radii (F,) returned."""
+    n_rows, k = len(obstacles), times.shape[0]
+    nrm = np.empty((n_rows, k, 3))
+    off = np.empty((n_rows, k))
+    quick = [r for r, ob in enumerate(obstacles) if fast and _unbounded_cylinder(ob)]
+    where = {r: f for f, r in enumerate(quick)}
+    centre = np.zeros((0, k, 2))
+    radius = np.zeros(0)
+    if quick:
+        cyl = [ob for r in quick if isinstance(ob := obstacles[r], Cylinder)]
+        rows = np.array(quick)
+        centre = np.array([c.center for c in cyl])[:, None, :] \
+            + np.array([c.velocity for c in cyl])[:, None, :] * times[None, :, None]  # (F, K, 2)
+        radius = np.array([c.radius for c in cyl])
+        d = pts[owner[rows], :, :2] - centre
+        dist = np.sqrt(np.einsum("fka,fka->fk", d, d))
+        safe = dist > 1e-9
+        fn = np.zeros((*d.shape[:2], 3))
+        fn[..., :2] = d / np.where(safe, dist, 1.0)[..., None]
+        fn[~safe] = (1.0, 0.0, 0.0)
+        fo = np.einsum("fka,fka->fk", fn[..., :2], centre) + radius[:, None]
+        inside = dist - radius[:, None] < inflated
+        for f in np.flatnonzero(inside.any(axis=1)).tolist():
+            side = side_normal(cyl[f], x0[owner[quick[f]]])
+            fn[f, inside[f]] = side
+            fo[f, inside[f]] = np.einsum("a,ka->k", side[:2], centre[f, inside[f]]) + radius[f]
+        nrm[rows] = fn
+        off[rows] = fo
+    for r, ob in enumerate(obstacles):
+        if r in where:
+            continue
+        p = pts[owner[r]]
+        n_r, o_r = obstacle_halfspaces(ob, p, times)
+        inside = predicted_clearance(ob, p, times) < inflated
+        if np.any(inside):
+            side = np.broadcast_to(side_normal(ob, x0[owner[r]]), (k, 3))
+            n_r[inside] = side[inside]
+            o_r[inside] = support(ob, side[inside], times[inside])
+        nrm[r] = n_r
+        off[r] = o_r
+    return nrm, off, where, centre, radius
+
+
+def _keep_obstacle_normals(agents: Sequence[Agent], obstacles: Sequence[Obstacle],
+                           owner: np.ndarray, keys: Sequence[int], nrm: np.ndarray,
+                           off: np.ndarray, times: np.ndarray, where: dict[int, int],
+                           centre: np.ndarray, radius: np.ndarray) -> None:
+    """Fly last tick's obstacle normals (in place in ``nrm`` / ``off``) for every vehicle all
+    of whose fresh ones are within KEEP_OBSTACLE_DEG of them, so that its rows' coefficients,
+    and with the kept pair normals its whole A, stay as they were and OSQP skips the
+    refactorisation. Any half-space n . p >= max over the obstacle of n . w keeps it out, so a
+    kept normal is as safe as a fresh one (a little more conservative). All or none per
+    vehicle: once one must turn, the refactorisation is paid anyway and every row takes its
+    fresh normal. Then every vehicle remembers the normals it flies."""
+    n_rows = len(obstacles)
+    v_n = len(agents)
+    if n_rows:
+        prev = [agents[v]._obstacle_normals.get(key)
+                for v, key in zip(owner.tolist(), keys, strict=True)]
+        has = np.array([p is not None for p in prev])
+        if np.any(has):
+            old = np.zeros_like(nrm)
+            old[has] = np.stack([p for p in prev if p is not None])
+            cos_keep = math.cos(math.radians(KEEP_OBSTACLE_DEG))
+            close = (~np.any(old[..., 2], axis=1) & ~np.any(nrm[..., 2], axis=1)
+                     & np.all(np.einsum("rka,rka->rk", old, nrm) >= cos_keep, axis=1))
+            turned = np.bincount(owner[has & ~close], minlength=v_n)
+            known = np.bincount(owner[has], minlength=v_n)
+            use = has & ((known > 0) & (turned == 0))[owner]
+            if np.any(use):
+                nrm[use] = old[use]
+                for r in np.flatnonzero(use).tolist():
+                    f = where.get(r)
+                    if f is not None:  # support of an unbounded cylinder: n . c(t) + radius
+                        off[r] = np.einsum("ka,ka->k", old[r, :, :2], centre[f]) + radius[f]
+                    else:
+                        off[r] = support(obstacles[r], old[r], times)
+    starts = np.searchsorted(owner, np.arange(v_n + 1))
+    for v, agent in enumerate(agents):
+        lo, hi = int(starts[v]), int(starts[v + 1])
+        agent._obstacle_normals = dict(zip(keys[lo:hi], nrm[lo:hi], strict=True))
+
+
+def _neighbour_rows(tick: AgentTick, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vehicle ``tick.index``'s buffered-Voronoi rows a . p >= lo (J, K, 3) / (J, K) against its
+    neighbours: n . x_i <= n . (p_i + p_j) / 2 - d / 2 with the pair's normal n, as -n . x_i >=
+    -h. With the coordinator's kept normals (``neighbour_n``) the other end computes exactly
+    the negated row (p_i + p_j is the same sum at both ends); without, the normals come from
+    the predictions (corridor.pair_halfspaces)."""
+    n_j, k = len(tick.neighbours), pts.shape[0]
+    other = tick.neighbour_x  # (J, K + 1, 3)
+    if tick.neighbour_n is not None:
+        nn = tick.neighbour_n
+        h = 0.5 * np.einsum("jka,jka->jk", nn, pts[None] + other[:, 1:]) - 0.5 * tick.separation
+        return -nn, -h
+    first = np.array(tick.neighbours) > tick.index
+    # Fallback normal, lower index -> higher one: from the current positions.
+    fb = np.where(first[:, None], other[:, 0] - tick.x0[:3], tick.x0[:3] - other[:, 0])
+    n, h = pair_halfspaces(np.broadcast_to(pts, (n_j, k, 3)).reshape(-1, 3),
+                           other[:, 1:].reshape(-1, 3), tick.separation,
+                           own_first=np.repeat(first, k), fallback=np.repeat(fb, k, axis=0))
+    return -n.reshape(n_j, k, 3), -h.reshape(n_j, k)
+
+
+def tick_rows(agents: Sequence[Agent], ticks: Sequence[AgentTick], pts: np.ndarray,
+              x0: np.ndarray, times: np.ndarray, inflated: float,
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every vehicle's avoidance rows a . p(s) >= lo of the batch, vehicle by vehicle (its
+    obstacles in tick order, then its neighbours): coefficients (R, K, 3), lower bounds (R, K),
+    owner (R,) (position in the batch), row keys (R,) (obstacle id, -1 - j for neighbour j) and
+    the cell mask (R, K) (False where a neighbour row shapes no buffered Voronoi cell)."""
+    k = times.shape[0]
+    obstacles: list[Obstacle] = []
+    o_owner: list[int] = []
+    o_keys: list[int] = []
+    for v, t in enumerate(ticks):
+        obstacles.extend(t.obstacles)
+        o_owner.extend([v] * len(t.obstacles))
+        o_keys.extend(t.obstacle_keys or range(len(t.obstacles)))
+    owner_o = np.array(o_owner, dtype=np.intp)
+    nrm, off, where, centre, radius = obstacle_rows(obstacles, owner_o, pts, x0, times, inflated)
+    if obstacles or any(a._obstacle_normals for a in agents):
+        _keep_obstacle_normals(agents, obstacles, owner_o, o_keys, nrm, off, times, where,
+                               centre, radius)
+    n_coef: list[np.ndarray] = []
+    n_low: list[np.ndarray] = []
+    n_mask: list[np.ndarray] = []
+    n_owner: list[int] = []
+    n_keys: list[int] = []
+    for v, t in enumerate(ticks):
+        if not t.neighbours:
+            continue
+        c, lo = _neighbour_rows(t, pts[v])
+        n_coef.append(c)
+        n_low.append(lo)
+        n_mask.append(np.ones((len(t.neighbours), k), dtype=bool) if t.neighbour_rows is None
+                      else np.asarray(t.neighbour_rows, dtype=bool))
+        n_owner.extend([v] * len(t.neighbours))
+        n_keys.extend(-1 - j for j in t.neighbours)
+    coef = np.concatenate([nrm, *n_coef]) if n_coef else nrm
+    lows = np.concatenate([off + inflated, *n_low]) if n_low else off + inflated
+    mask = np.concatenate([np.ones((len(obstacles), k), dtype=bool), *n_mask])
+    owner = np.concatenate([owner_o, np.array(n_owner, dtype=np.intp)])
+    keys = np.array([*o_keys, *n_keys], dtype=np.int64)
+    order = np.argsort(owner, kind="stable")  # per vehicle: its obstacles, then its neighbours
+    return coef[order], lows[order], owner[order], keys[order], mask[order]
+
+
+def solve_batch(agents: Sequence[Agent], ticks: Sequence[AgentTick]) -> list[AgentPlan]:
+    """The plans of ``ticks`` (one per agent, in order), every vehicle's QP solved on its own.
+
+    Only the OSQP calls and the slot bookkeeping run vehicle by vehicle; the rows (obstacles,
+    neighbours), leaving out the rows no plan can violate, the gradients, the projection of the
+    inputs, the propagation and the costs run for the whole batch at once. A vehicle's
+    ``solve_time_s`` is its own part plus its share of the batch's common part.
+
+    Rows that no plan of this tick can violate are dropped: the prediction is itself a plan
+    from x0 with inputs in the box, and any two such plans differ per axis at t_s = s dt by at
+    most dev_s = min(a_max t_s^2, 2 v_max t_s) (inputs and speeds are boxed). A row a . p >= lo
+    (|a| = 1) therefore holds for every plan once a . guess - lo > sqrt(3) dev_s: its step needs
+    no row (lo = -inf), and a row all of whose steps pass is dropped. Nothing is confined (a
+    trust region, as the centralized selection.py uses, would drop more rows but slowed the
+    consensus formation of case1 down to twice its formation error).
+    """
+    if len(agents) != len(ticks):
+        raise ValueError(f"solve_batch: {len(agents)} agents for {len(ticks)} ticks")
+    v_n = len(ticks)
+    if not v_n:
+        return []
+    t_start = time.perf_counter()
+    cfg = agents[0].config
+    lay = agents[0].layout
+    k, c, nu, nz = lay.k, lay.c, lay.nu, lay.nz
+    x0 = _stacked("x0", [t.x0 for t in ticks], (6,))
+    u_prev = _stacked("u_prev", [t.u_prev for t in ticks], (3,))
+    xd = _stacked("xd", [t.xd for t in ticks], (k + 1, 6))
+    guess_u = _stacked("guess_u", [t.guess_u for t in ticks], (c, 3))
+    guess_x = _stacked("guess_x", [t.guess_x for t in ticks], (k + 1, 6))
+    lims = [a._set_limits(t.limits) for a, t in zip(agents, ticks, strict=True)]
+    a_max = np.array([lim.a_max for lim in lims])
+    v_max = np.array([lim.v_max for lim in lims])
+    u_prev = np.clip(u_prev, -a_max[:, None], a_max[:, None])
+    ap = cfg.avoidance_params
+    times = cfg.dt * np.arange(1, k + 1)
+    pts = guess_x[:, 1:, :3]
+    coef, lows, owner, keys, mask = tick_rows(agents, ticks, pts, x0, times,
+                                              ap.r_drone + ap.margin)
+    if coef.shape[0]:
+        gap = np.einsum("rka,rka->rk", coef, pts[owner]) - lows  # >= 0: the guess passes
+        dev = np.minimum(a_max[:, None] * times**2, 2.0 * v_max[:, None] * times)
+        keep = (gap < ROOT3 * dev[owner] + 1e-9) & mask
+        rows = np.any(keep, axis=1)
+        coef, lows = coef[rows], np.where(keep, lows, -INF)[rows]
+        owner, keys = owner[rows], keys[rows]
+    starts = np.searchsorted(owner, np.arange(v_n + 1)).tolist()
+    # Gradients of the tracking cost (Eq. 6 toward xd) and A x0, for all at once.
+    same = all(a.model_key == agents[0].model_key for a in agents)
+    q_st = np.stack([a.cost.q for a in agents])
+    w_t = np.stack([a.cost.w for a in agents])
+    grad = np.empty((v_n, k, 6))
+    grad[:, :-1] = -2.0 * np.einsum("vsj,vij->vsi", xd[:, 1:-1], q_st)
+    grad[:, -1] = -2.0 * np.einsum("vj,vij->vi", xd[:, -1], w_t)
+    grad_x = grad.reshape(v_n, -1)
+    ax0 = np.einsum("vij,vj->vi", np.stack([a.a for a in agents]), x0)
+    common = time.perf_counter() - t_start
+    own = np.zeros(v_n)
+    solutions: list[np.ndarray | None] = []
+    outcome: list[tuple[bool, str, int, float, float]] = []
+    for v, (agent, tick) in enumerate(zip(agents, ticks, strict=True)):
+        t0 = time.perf_counter()
+        lo, hi = starts[v], starts[v + 1]
+        build = agent._load(coef[lo:hi], lows[lo:hi], keys[lo:hi], grad_x[v], ax0[v],
+                            u_prev[v])
+        z0 = agent._z0
+        if tick.inject_failure:
+            ok, status, z, iters, slack = False, "injected failure", None, 0, 0.0
+        else:
+            z0[:nu] = guess_u[v].ravel()
+            z0[nu:nz] = guess_x[v, 1:].ravel()
+            z0[nz:] = 0.0
+            ok, status, z, iters, slack = agent._run(None, z0)  # q set by _load
+        if not ok:
+            # Braking has other targets but the same feasible set: the same rows hold.
+            u_b, x_b = braking_plan(x0[v:v + 1], lims[v], cfg.dt, k)
+            z0 = np.concatenate([lay.pack(u_b[:c], x_b), np.zeros(agent._nvar - nz)])
+            _, b_status, b_z, b_iters, b_slack = agent._run(x_b[:, 0], z0, brake=True)
+            iters += b_iters
+            if b_z is not None:
+                z, slack = b_z, b_slack
+                status = f"{status}; braking in its corridor ({b_status}, slack {b_slack:.3g} m)"
+            else:
+                z = None
+                status = f"{status}; braking plan ({b_status})"
+        solutions.append(z)
+        outcome.append((ok, status, iters, slack, build))
+        own[v] = time.perf_counter() - t0
+    t_post = time.perf_counter()
+    u = _inputs(solutions, u_prev, lims, x0, cfg.dt, lay)  # (V, K, 3)
+    if same:
+        a0 = agents[0]
+        x = (x0 @ a0._phi.T + u.reshape(v_n, -1) @ a0._gamma.T).reshape(v_n, k + 1, 6)
+    else:
+        x = np.stack([a._propagate(x0[v], u[v]) for v, a in enumerate(agents)])
+    err = x - xd
+    cost = (np.einsum("vsi,vij,vsj->v", err[:, :-1], q_st, err[:, :-1])
+            + np.einsum("vi,vij,vj->v", err[:, -1], w_t, err[:, -1])
+            + np.einsum("vsi,vij,vsj->v", u, np.stack([a.cost.r for a in agents]), u))
+    share = (common + time.perf_counter() - t_post) / v_n
+    plans = []
+    for v, tick in enumerate(ticks):
+        ok, status, iters, slack, build = outcome[v]
+        cv = float(cost[v])
+        plans.append(AgentPlan(
+            index=tick.index, ok=ok, braked=not ok, status=status, u=u[v], x=x[v],
+            cost=cv if math.isfinite(cv) else math.inf, solve_time_s=float(own[v] + share),
+            build_time_s=build, iterations=iters, n_obstacle_terms=len(tick.obstacles),
+            n_pair_terms=len(tick.neighbours),
+            slack=slack if solutions[v] is not None else math.nan,
+        ))
+    return plans
+
+
+def _inputs(solutions: Sequence[np.ndarray | None], u_prev: np.ndarray, lims: Sequence[Limits],
+            x0: np.ndarray, dt: float, lay: Layout) -> np.ndarray:
+    """Applied inputs (V, K, 3): each solution's input blocks projected into the box and the
+    jerk limit (solver tolerance), held after C; the plain braking plan without a solution."""
+    v_n = len(solutions)
+    out = np.empty((v_n, lay.k, 3))
+    solved = [v for v, z in enumerate(solutions) if z is not None]
+    if solved:
+        blocks = np.stack([solutions[v][: lay.nu].reshape(lay.c, 3)  # type: ignore[index]
+                           for v in solved], axis=1)  # (C, S, 3)
+        if all(lims[v] == lims[solved[0]] for v in solved):
+            proj = project_inputs(blocks, u_prev[solved], lims[solved[0]], dt)
+        else:
+            proj = np.stack([project_inputs(blocks[:, s: s + 1], u_prev[v: v + 1], lims[v], dt)
+                             [:, 0] for s, v in enumerate(solved)], axis=1)
+        out[solved] = proj[lay.hold].swapaxes(0, 1)
+    for v, z in enumerate(solutions):
+        if z is None:
+            out[v] = braking_plan(x0[v: v + 1], lims[v], dt, lay.k)[0][:, 0]
+    return out

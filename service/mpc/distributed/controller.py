@@ -58,6 +58,7 @@ __all__ = ["AgentBuilder", "DistributedMPC"]
 Model = tuple[np.ndarray, np.ndarray]
 #: A neighbour pair keeps last tick's separating normals while the fresh ones are this close.
 KEEP_PAIR_DEG = 8.0
+_NO_PAIRS: tuple[np.ndarray, np.ndarray] = (np.zeros(0, dtype=np.int64), np.zeros((0, 1, 3)))
 #: fault(vehicle, tick) -> True makes that vehicle's primary solve fail (drills and tests).
 FaultHook = Callable[[int, int], bool]
 
@@ -125,8 +126,9 @@ class DistributedMPC:
         self._ticks = 0
         self._previous: MPCResult | None = None
         self._hold: np.ndarray | None = None
-        #: Last tick's pair normals (K, 3), lower -> higher index, by pair (_pair_normals).
-        self._pair_n: dict[tuple[int, ...], np.ndarray] = {}
+        #: Last tick's pair normals (P, K, 3), lower -> higher index, by pair code i N + j
+        #: (sorted codes, _pair_normals).
+        self._pair_n = _NO_PAIRS
 
     @property
     def n(self) -> int:
@@ -137,7 +139,7 @@ class DistributedMPC:
         self._previous = None
         self._hold = None
         self._ticks = 0
-        self._pair_n = {}
+        self._pair_n = _NO_PAIRS
         self.engine.reset()
 
     def close(self) -> None:
@@ -149,7 +151,7 @@ class DistributedMPC:
         the engine's workers): for a controller taken up again after another one flew."""
         self._previous = None
         self._hold = None
-        self._pair_n = {}
+        self._pair_n = _NO_PAIRS
         self.engine.forget_duals()
 
     def set_formation(self, formation: FormationSpec) -> None:
@@ -189,7 +191,7 @@ class DistributedMPC:
         self._previous = None
         self._hold = None
         self._ticks = 0
-        self._pair_n = {}
+        self._pair_n = _NO_PAIRS
         self.engine.forget_duals()
         return result
 
@@ -228,28 +230,33 @@ class DistributedMPC:
         if cells is not None and len(pairs):
             pairs = pairs[cells[:, pairs[:, 0], pairs[:, 1]].any(axis=0)]
         normals = self._pair_normals(x0, guess_x, pairs)
-        nbrs: list[list[int]] = [[] for _ in range(n)]
-        via: list[list[int]] = [[] for _ in range(n)]  # the pair of each neighbour
-        sign: list[list[float]] = [[] for _ in range(n)]
-        for p, (i, j) in enumerate(pairs.tolist()):
-            nbrs[i].append(j)
-            nbrs[j].append(i)
-            via[i].append(p)
-            via[j].append(p)
-            sign[i].append(1.0)
-            sign[j].append(-1.0)
+        # Both ends of every pair, by vehicle and then by pair (each vehicle's neighbours in
+        # pair order), with the pair's normal from that end: +n for the lower index, -n else.
+        n_p = len(pairs)
+        owner = np.concatenate([pairs[:, 0], pairs[:, 1]])
+        other = np.concatenate([pairs[:, 1], pairs[:, 0]])
+        via = np.concatenate([np.arange(n_p), np.arange(n_p)])
+        order = np.lexsort((via, owner))
+        owner, other, via = owner[order], other[order], via[order]
+        sign = np.where(order < n_p, 1.0, -1.0)
+        starts = np.searchsorted(owner, np.arange(n + 1)).tolist()
+        nbr_x = guess_x[:, other, :3].transpose(1, 0, 2)  # (2 P, K + 1, 3)
+        nbr_n = normals[via] * sign[:, None, None]
+        nbr_rows = None if cells is None else cells[:, owner, other].T  # (2 P, K)
+        nbr_list = other.tolist()
         # Limits travel only when a phase flies other ones than the agents were built with.
         limits = None if cfg.limits == self._built_config.limits else cfg.limits
         ticks = [
             AgentTick(
                 index=i, x0=x0[i], u_prev=u_prev[i], xd=targets[:, i], guess_u=guess_u[:, i],
-                guess_x=guess_x[:, i], separation=self.separation, neighbours=tuple(nbrs[i]),
-                neighbour_x=guess_x[:, nbrs[i], :3].transpose(1, 0, 2),
+                guess_x=guess_x[:, i], separation=self.separation,
+                neighbours=tuple(nbr_list[starts[i]: starts[i + 1]]),
+                neighbour_x=nbr_x[starts[i]: starts[i + 1]],
                 obstacles=tuple(per_vehicle[i]), obstacle_keys=tuple(keys[i]),
                 inject_failure=bool(self._fault is not None and self._fault(i, self._ticks)),
-                neighbour_rows=None if cells is None else cells[:, i, nbrs[i]].T,
+                neighbour_rows=None if nbr_rows is None else nbr_rows[starts[i]: starts[i + 1]],
                 limits=limits,
-                neighbour_n=normals[via[i]] * np.array(sign[i])[:, None, None],
+                neighbour_n=nbr_n[starts[i]: starts[i + 1]],
             )
             for i in range(n)
         ]
@@ -271,7 +278,7 @@ class DistributedMPC:
         start is 1 - cos(KEEP_PAIR_DEG) of the distance."""
         k = self.config.horizon
         if not len(pairs):
-            self._pair_n = {}
+            self._pair_n = _NO_PAIRS
             return np.zeros((0, k, 3))
         a, b = pairs[:, 0], pairs[:, 1]
         d = (guess_x[1:, b, :3] - guess_x[1:, a, :3]).swapaxes(0, 1)  # (P, K, 3)
@@ -286,12 +293,17 @@ class DistributedMPC:
             norm[still] = 1.0
         fresh: np.ndarray = d / norm[..., None]
         cos_keep = math.cos(math.radians(KEEP_PAIR_DEG))
-        keys = list(map(tuple, pairs.tolist()))
-        for p, key in enumerate(keys):
-            prev = self._pair_n.get(key)
-            if prev is not None and np.all(np.einsum("ka,ka->k", prev, fresh[p]) >= cos_keep):
-                fresh[p] = prev
-        self._pair_n = {key: fresh[p] for p, key in enumerate(keys)}
+        codes = a.astype(np.int64) * self.n + b
+        prev_codes, prev_n = self._pair_n
+        if prev_codes.size:
+            at = np.minimum(np.searchsorted(prev_codes, codes), prev_codes.size - 1)
+            found = np.flatnonzero(prev_codes[at] == codes)
+            if found.size:
+                old = prev_n[at[found]]
+                close = np.all(np.einsum("pka,pka->pk", old, fresh[found]) >= cos_keep, axis=1)
+                fresh[found[close]] = old[close]
+        order = np.argsort(codes)
+        self._pair_n = (codes[order], fresh[order])
         return fresh
 
     def _predict(self, x0: np.ndarray, warm: MPCResult | None) -> tuple[np.ndarray, np.ndarray]:

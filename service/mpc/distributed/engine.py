@@ -21,7 +21,7 @@ from collections.abc import Callable, Sequence
 from typing import Protocol
 
 from ..errors import ConfigError
-from .agent import Agent, AgentPlan, AgentTick
+from .agent import Agent, AgentPlan, AgentTick, solve_batch
 
 __all__ = ["ENGINES", "AgentFactory", "Engine", "LocalEngine", "make_engine"]
 
@@ -50,7 +50,7 @@ class LocalEngine:
         self.agents = [factory(i) for i in range(n)]
 
     def solve(self, ticks: Sequence[AgentTick]) -> list[AgentPlan]:
-        return [self.agents[t.index].solve(t) for t in ticks]
+        return solve_batch([self.agents[t.index] for t in ticks], ticks)
 
     def reset(self) -> None:
         for agent in self.agents:
