@@ -100,14 +100,20 @@ class ProcessEngine:
         except BaseException:
             self.close()
             raise
+        self.ticks = 0
+        self.bytes_sent = 0       # pickled batches to the workers, summed over ticks
+        self.bytes_received = 0   # pickled plans back
 
     @property
     def workers(self) -> int:
         return len(self._procs)
 
-    def _receive(self, w: int) -> Any:
+    def _receive(self, w: int, count: bool = False) -> Any:
         try:
-            status, payload = self._conns[w].recv()
+            data = self._conns[w].recv_bytes()
+            if count:
+                self.bytes_received += len(data)
+            status, payload = pickle.loads(data)
         except EOFError:
             raise EngineError(f"process engine: worker {w} died "
                               f"(exit code {self._procs[w].exitcode})") from None
@@ -121,10 +127,14 @@ class ProcessEngine:
             batches[self._owner[t.index]].append(t)
         busy = [w for w, batch in enumerate(batches) if batch]
         for w in busy:  # all sent before any answer is awaited: the workers run together
-            self._conns[w].send(("solve", batches[w]))
+            # Pickled here (what Connection.send would do) so that the bytes are counted.
+            data = pickle.dumps(("solve", batches[w]), protocol=pickle.HIGHEST_PROTOCOL)
+            self.bytes_sent += len(data)
+            self._conns[w].send_bytes(data)
         plans: dict[int, AgentPlan] = {}
         for w in busy:
-            plans.update({p.index: p for p in self._receive(w)})
+            plans.update({p.index: p for p in self._receive(w, count=True)})
+        self.ticks += 1
         return [plans[t.index] for t in ticks]
 
     def _broadcast(self, cmd: str) -> None:
