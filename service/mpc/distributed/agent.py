@@ -55,6 +55,7 @@ import scipy.sparse as sp
 
 from ..avoidance.geometry import obstacle_halfspaces, predicted_clearance, side_normal, support
 from ..avoidance.polyhedral import (
+    FAR_BOUND,
     INF,
     OSQP_SETTINGS,
     SLACK_QUAD,
@@ -641,7 +642,13 @@ def solve_batch(agents: Sequence[Agent], ticks: Sequence[AgentTick]) -> list[Age
         dev = np.minimum(a_max[:, None] * times**2, 2.0 * v_max[:, None] * times)
         keep = (gap < ROOT3 * dev[owner] + 1e-9) & mask
         rows = np.any(keep, axis=1)
-        coef, lows = coef[rows], np.where(keep, lows, -INF)[rows]
+        # A step of a kept row that needs no constraint gets a bound that never binds rather
+        # than -inf: OSQP gives loose rows (both bounds infinite) another step size than
+        # inequalities, and a row that changes kind refactors the KKT system - which the
+        # steps leaving and entering this selection did on 93 % of the vehicle ticks
+        # (swarm64). Slots without a row stay loose (-inf), so a vehicle's problem keeps the
+        # shape a fresh build for the same rows has.
+        coef, lows = coef[rows], np.where(keep, lows, -FAR_BOUND)[rows]
         owner, keys = owner[rows], keys[rows]
     starts = np.searchsorted(owner, np.arange(v_n + 1)).tolist()
     # Gradients of the tracking cost (Eq. 6 toward xd) and A x0, for all at once.
