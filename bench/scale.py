@@ -2,6 +2,7 @@
 
     python -m bench.scale [--quick] [--sizes 4,16,32,64,128] [--runs centralized,local,process,ray]
                           [--duration S] [--workers W] [--centralized-max N] [--live]
+    python -m bench.scale --scenario swarm64,forest [--runs ...] [--duration S] [--repeat R]
 
 For N = 4, 16, 32, 64, 128 drones (grids of 2x2, 4x4, 4x8, 8x8, 8x16 at 3 m, the swarm64 recipe:
 a seeded cylinder field as dense as swarm64's, scaled with the formation's width, and four
@@ -23,6 +24,11 @@ process's (``cpu``, median; the local engine's whole tick, the coordinator's oth
 process engine's workers' (``wcpu``, summed over them, mean per tick) - on a shared machine the
 CPU time is the figure the others' load does not inflate. A JSON (artifacts/bench_scale.json) and
 a plot of tick time and bytes against N (artifacts/bench_scale.png, ``--plot``) are written.
+
+``--scenario NAME[,NAME]``: fly the named scenarios (swarm64, swarm128, forest, ...) as
+``formation-gcs simulate NAME --controller ... --engine ...`` does, for their whole duration
+unless ``--duration`` is given, each run ``--repeat`` times in turn (centralized, local, ...,
+centralized, local, ...), so that a comparison is made back to back under the same load.
 
 ``--live``: ``formation-gcs serve --stub 64 --scenario swarm64 --controller distributed`` (engine
 ``--live-engine``, default local) with the mission started, and the dashboard's frame rate in
@@ -284,12 +290,28 @@ def live(engine: str, seconds: float, workdir: Path) -> dict[str, Any]:
                                                     "min_separation_m", "tick_period_ms")}}
 
 
+def _print_row(label: str, row: dict[str, Any]) -> None:
+    kb = row.get("bytes_per_tick_sent")
+    agent = row["agent_ms_max_median"]
+    print(f"{label:>12} {row['run']:<12} {row['tick_ms_median']:7.1f} {row['tick_ms_p95']:7.1f} "
+          f"{row['tick_ms_p99']:7.1f} {row['tick_ms_max']:7.1f} "
+          f"{(agent if agent is not None else math.nan):6.1f} "
+          f"{row['formation_rms_m']:6.3f} {row['min_separation_m']:6.2f} "
+          f"{row['collisions']:>4} {row['solver_failures']:>4} "
+          f"{(kb / 1e3 if kb else math.nan):8.1f} {row['tick_cpu_ms_median']:6.1f} "
+          f"{row['worker_cpu_ms_per_tick'] or math.nan:6.1f} {row['load']:5.1f}", flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--sizes", default="4,16,32,64,128",
                    help="comma-separated N (of 4,16,32,64,128)")
     p.add_argument("--runs", default=",".join(RUNS), help=f"comma-separated of {', '.join(RUNS)}")
-    p.add_argument("--duration", type=float, default=20.0, help="simulated seconds per run")
+    p.add_argument("--duration", type=float, default=None,
+                   help="simulated seconds per run (default 20; a --scenario's own)")
+    p.add_argument("--scenario", default="",
+                   help="comma-separated scenario names to fly instead of the --sizes grid")
+    p.add_argument("--repeat", type=int, default=1, help="--scenario: rounds of the runs")
     p.add_argument("--quick", action="store_true", help="N = 4, 16, 64 for 6 s each")
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--centralized-max", type=int, default=64, dest="centralized_max")
@@ -303,6 +325,11 @@ def main(argv: list[str] | None = None) -> int:
     sizes = [int(s) for s in args.sizes.split(",") if s]
     if args.quick:
         sizes, args.duration = [4, 16, 64], 6.0
+    named = [name for name in args.scenario.split(",") if name]
+    if named:
+        sizes = []
+    elif args.duration is None:
+        args.duration = 20.0
     runs = [r for r in args.runs.split(",") if r]
     for n in sizes:
         if n not in GRIDS:
@@ -326,11 +353,23 @@ def main(argv: list[str] | None = None) -> int:
             runs.remove("ray")
             report["skipped"].append({"run": "ray", "why": "ray is not installed "
                                       "(pip install -e '.[cluster]')"})
+    per_run = "the scenario's duration" if args.duration is None else f"{args.duration:g} s"
     print(f"{os.cpu_count()} cores, load average {os.getloadavg()[0]:.1f}; "
-          f"{args.duration:g} s per run", flush=True)
-    print(f"{'N':>4} {'run':<12} {'median':>7} {'p95':>7} {'p99':>7} {'max':>7} {'agent':>6} "
+          f"{per_run} per run", flush=True)
+    print(f"{'N':>12} {'run':<12} {'median':>7} {'p95':>7} {'p99':>7} {'max':>7} {'agent':>6} "
           f"{'rms':>6} {'minsep':>6} {'coll':>4} {'fail':>4} {'kB/tick':>8} {'cpu':>6} "
-          f"{'wcpu':>6}", flush=True)
+          f"{'wcpu':>6} {'load':>5}", flush=True)
+    for name in named if not args.live_only else []:
+        from service.scenario import load_scenario
+
+        scenario = (load_scenario(name) if args.duration is None
+                    else load_scenario(name, duration_s=args.duration))
+        for round_ in range(args.repeat):
+            for run in runs:
+                row = fly(scenario, run, args.workers)
+                row.update(scenario=name, round=round_ + 1, load=os.getloadavg()[0])
+                report["rows"].append(row)
+                _print_row(f"{name}:{row['n']}", row)
     for n in sizes if not args.live_only else []:
         scenario = load(n, args.duration, workdir)
         for run in runs:
@@ -343,15 +382,7 @@ def main(argv: list[str] | None = None) -> int:
             row = fly(scenario, run, args.workers)
             row["load"] = os.getloadavg()[0]
             report["rows"].append(row)
-            kb = row.get("bytes_per_tick_sent")
-            agent = row["agent_ms_max_median"]
-            print(f"{n:>4} {run:<12} {row['tick_ms_median']:7.1f} {row['tick_ms_p95']:7.1f} "
-                  f"{row['tick_ms_p99']:7.1f} {row['tick_ms_max']:7.1f} "
-                  f"{(agent if agent is not None else math.nan):6.1f} "
-                  f"{row['formation_rms_m']:6.3f} {row['min_separation_m']:6.2f} "
-                  f"{row['collisions']:>4} {row['solver_failures']:>4} "
-                  f"{(kb / 1e3 if kb else math.nan):8.1f} {row['tick_cpu_ms_median']:6.1f} "
-                  f"{row['worker_cpu_ms_per_tick'] or math.nan:6.1f}", flush=True)
+            _print_row(str(n), row)
     if args.live or args.live_only:
         report["live"] = live(args.live_engine, args.live_seconds, workdir)
         lv = report["live"]
@@ -361,8 +392,9 @@ def main(argv: list[str] | None = None) -> int:
     report["load_end"] = os.getloadavg()
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(report, indent=2, default=float))
-    if report["rows"]:
-        plot(report["rows"], args.plot)
+    grid = [r for r in report["rows"] if "scenario" not in r]
+    if grid:
+        plot(grid, args.plot)
         print(f"wrote {args.out} and {args.plot}")
     else:
         print(f"wrote {args.out}")
