@@ -24,12 +24,15 @@ pickled here, so that what crosses the wire per tick is known exactly (``bytes_s
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import multiprocessing as mp
 import pickle
 from collections.abc import Callable, Sequence
 from functools import partial
 from multiprocessing.connection import Connection
 from typing import Any
+
+import numpy as np
 
 from service.mpc.distributed import AgentPlan, AgentTick, Engine
 from service.mpc.distributed.agent import solve_batch
@@ -48,6 +51,40 @@ class EngineError(RuntimeError):
     """A worker failed or died; names the worker and what happened."""
 
 
+#: A batch on the wire: the indices (M,) and shared predicted positions (M, K + 1, 3) of every
+#: neighbour its vehicles name, and the ticks, each without the neighbours' positions where
+#: they are that table's rows (_pack / _unpack).
+Packed = tuple[np.ndarray, np.ndarray, list[AgentTick]]
+_IN_TABLE = np.zeros((0, 0, 3))  # neighbour_x of a packed tick: in the batch's table
+
+
+def _pack(batch: Sequence[AgentTick], every: dict[int, AgentTick]) -> Packed:
+    """``batch`` for the wire. A neighbour's shared predicted positions are the same for every
+    vehicle that names it (its own prediction, ``AgentTick.guess_x``), so they travel once per
+    batch instead of once per vehicle that names it; a tick whose ``neighbour_x`` is anything
+    else travels as it is. Roughly halves the bytes per tick (docs/distributed.md)."""
+    need = sorted({j for t in batch for j in t.neighbours if j in every})
+    if not need:
+        return np.zeros(0, dtype=np.intp), np.zeros((0, 1, 3)), list(batch)
+    table = np.stack([np.asarray(every[j].guess_x)[:, :3] for j in need])
+    row = {j: r for r, j in enumerate(need)}
+    out = []
+    for t in batch:
+        if t.neighbours and all(j in row for j in t.neighbours) and np.array_equal(
+                t.neighbour_x, table[[row[j] for j in t.neighbours]]):
+            t = dataclasses.replace(t, neighbour_x=_IN_TABLE)
+        out.append(t)
+    return np.array(need, dtype=np.intp), table, out
+
+
+def _unpack(packed: Packed) -> list[AgentTick]:
+    """The ticks of a packed batch, each with its neighbours' positions again."""
+    need, table, batch = packed
+    row = {int(j): r for r, j in enumerate(need.tolist())}
+    return [dataclasses.replace(t, neighbour_x=table[[row[j] for j in t.neighbours]])
+            if t.neighbours and t.neighbour_x.shape == _IN_TABLE.shape else t for t in batch]
+
+
 def _serve(conn: Connection, factory: AgentFactory, indices: Sequence[int]) -> None:
     """A worker's loop: build its agents, then answer solve / reset / forget_duals / close."""
     agents = {i: factory(i) for i in indices}
@@ -61,7 +98,8 @@ def _serve(conn: Connection, factory: AgentFactory, indices: Sequence[int]) -> N
             return
         try:
             if cmd == "solve":
-                conn.send(("ok", solve_batch([agents[t.index] for t in payload], payload)))
+                ticks = _unpack(payload)
+                conn.send(("ok", solve_batch([agents[t.index] for t in ticks], ticks)))
             elif cmd in ("reset", "forget_duals"):
                 for agent in agents.values():
                     getattr(agent, cmd)()
@@ -126,9 +164,11 @@ class ProcessEngine:
         for t in ticks:
             batches[self._owner[t.index]].append(t)
         busy = [w for w, batch in enumerate(batches) if batch]
+        every = {t.index: t for t in ticks}
         for w in busy:  # all sent before any answer is awaited: the workers run together
             # Pickled here (what Connection.send would do) so that the bytes are counted.
-            data = pickle.dumps(("solve", batches[w]), protocol=pickle.HIGHEST_PROTOCOL)
+            data = pickle.dumps(("solve", _pack(batches[w], every)),
+                                protocol=pickle.HIGHEST_PROTOCOL)
             self.bytes_sent += len(data)
             self._conns[w].send_bytes(data)
         plans: dict[int, AgentPlan] = {}
@@ -183,7 +223,7 @@ class _RayWorker:
         return len(self._agents)
 
     def solve(self, batch: bytes) -> bytes:
-        ticks: list[AgentTick] = pickle.loads(batch)
+        ticks = _unpack(pickle.loads(batch))
         return pickle.dumps(solve_batch([self._agents[t.index] for t in ticks], ticks),
                             protocol=pickle.HIGHEST_PROTOCOL)
 
@@ -261,9 +301,10 @@ class RayEngine:
         for t in ticks:
             batches[self._owner[t.index]].append(t)
         refs = []
+        every = {t.index: t for t in ticks}
         for w, batch in enumerate(batches):  # all submitted before any answer is awaited
             if batch:
-                data = pickle.dumps(batch, protocol=pickle.HIGHEST_PROTOCOL)
+                data = pickle.dumps(_pack(batch, every), protocol=pickle.HIGHEST_PROTOCOL)
                 self.bytes_sent += len(data)
                 refs.append(self._actors[w].solve.remote(data))
         plans: dict[int, AgentPlan] = {}

@@ -97,3 +97,52 @@ def test_join_stages_and_speed_limits_fly_the_same_worker_processes() -> None:
     for p in procs:
         p.join(10.0)
     assert not any(p.is_alive() for p in procs)
+
+
+def test_a_batch_on_the_wire_carries_each_neighbours_positions_once() -> None:
+    """The process and ray engines send a neighbour's predicted positions once per batch, not
+    once per vehicle naming it; the worker gets exactly the ticks the coordinator made."""
+    import pickle
+
+    from service.engines import _pack, _unpack
+
+    seen: list[list[AgentTick]] = []
+
+    class Recording:
+        name = "recording"
+
+        def __init__(self, factory, n) -> None:
+            from service.mpc.distributed import LocalEngine
+
+            self.inner = LocalEngine(factory, n)
+
+        def solve(self, ticks):
+            seen.append(list(ticks))
+            return self.inner.solve(ticks)
+
+        def reset(self) -> None:
+            self.inner.reset()
+
+        def forget_duals(self) -> None:
+            self.inner.forget_duals()
+
+        def close(self) -> None:
+            self.inner.close()
+
+    scenario = load_scenario("forest", duration_s=0.5)
+    simulate(scenario, controller=DistributedMPC(scenario.mpc, scenario.formation,
+                                                 engine=Recording))
+    ticks = seen[-1]
+    every = {t.index: t for t in ticks}
+    batch = [t for t in ticks if t.index % 2 == 0]
+    assert sum(len(t.neighbours) for t in batch) > len(batch)
+    back = _unpack(pickle.loads(pickle.dumps(_pack(batch, every))))
+    for sent, got in zip(batch, back, strict=True):
+        assert got.neighbours == sent.neighbours
+        np.testing.assert_array_equal(got.neighbour_x, sent.neighbour_x)
+        np.testing.assert_array_equal(got.neighbour_n, sent.neighbour_n)
+    assert len(pickle.dumps(_pack(batch, every))) < 0.8 * len(pickle.dumps(batch))
+    # A tick whose neighbour_x is not the neighbours' own predictions travels as it is.
+    odd = dataclasses.replace(batch[0], neighbour_x=batch[0].neighbour_x + 1.0)
+    (got,) = _unpack(_pack([odd], every))
+    np.testing.assert_array_equal(got.neighbour_x, odd.neighbour_x)
