@@ -2,6 +2,7 @@
 cases and the forest, the pairwise-safety argument of its buffered-Voronoi half-spaces, and a
 vehicle whose solve fails braking alone while the others fly on."""
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -413,3 +414,41 @@ def test_the_batched_cylinder_rows_are_the_generic_ones() -> None:
     assert sorted(where) == [0, 1, 2, 5, 6, 7] and not none
     np.testing.assert_allclose(fast_c, slow_c, atol=1e-12)
     np.testing.assert_allclose(fast_l, slow_l, atol=1e-12)
+
+
+def test_a_batch_solves_each_vehicle_as_it_would_alone() -> None:
+    """agent.solve_batch does the rows, gradients, projection and propagation for the whole
+    batch at once; every vehicle's plan is the one it gets solved alone (so any split of the
+    fleet over workers flies the same plans), and a malformed tick names its field."""
+    from service.mpc.distributed import AgentBuilder, LocalEngine
+    from service.mpc.distributed.agent import solve_batch
+
+    seen: list[list] = []
+    builders: list[AgentBuilder] = []
+
+    class Recording(LocalEngine):
+        def __init__(self, factory, n) -> None:
+            builders.append(factory)
+            super().__init__(factory, n)
+
+        def solve(self, ticks):
+            seen.append(list(ticks))
+            return super().solve(ticks)
+
+    scenario = load_scenario("forest", duration_s=1.5)
+    simulate(scenario, controller=DistributedMPC(scenario.mpc, scenario.formation,
+                                                 engine=Recording))
+    n = scenario.n_drones
+    together = [builders[0](i) for i in range(n)]
+    alone = [builders[0](i) for i in range(n)]
+    assert any(t.obstacles for t in seen[-1]) and any(t.neighbours for t in seen[-1])
+    for ticks in seen:
+        batch = solve_batch([together[t.index] for t in ticks], ticks)
+        for t, plan in zip(ticks, batch, strict=True):
+            single = alone[t.index].solve(t)
+            assert (plan.ok, plan.status) == (single.ok, single.status)
+            np.testing.assert_allclose(plan.u, single.u, atol=1e-12)
+            np.testing.assert_allclose(plan.x, single.x, atol=1e-12)
+    bad = dataclasses.replace(seen[0][0], x0=np.zeros(5))
+    with pytest.raises(ValueError, match=r"AgentTick\.x0 must be \(6,\)"):
+        solve_batch([together[0]], [bad])
