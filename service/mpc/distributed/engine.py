@@ -5,9 +5,9 @@ An engine holds the built :class:`~.agent.Agent` of every vehicle it owns and so
 that interface, so that an engine may keep its agents elsewhere: a ``process`` engine (a pool of
 worker processes, each holding a fixed set of vehicles, fed one pickled batch per tick) or a
 ``ray`` engine (one actor per worker) implement the same three methods. ``local`` (in-process,
-one after the other) is the reference every other engine must reproduce. ``close`` releases
-what an engine holds (workers); the controller's owner calls it through
-``DistributedMPC.close``.
+as one batch, :func:`~.agent.solve_batch`) is the reference every other engine must
+reproduce. ``close`` releases what an engine holds (workers); the controller's owner calls it
+through ``DistributedMPC.close``.
 
 Engines that need processes, sockets or a cluster do not belong in the pure core: they live
 outside ``service/mpc`` and are handed to ``DistributedMPC(engine=...)`` as a callable
@@ -42,7 +42,7 @@ class Engine(Protocol):
 
 
 class LocalEngine:
-    """Every agent in this process, solved in turn."""
+    """Every agent in this process; a tick's vehicles solved as one batch (solve_batch)."""
 
     name = "local"
 
