@@ -2,6 +2,7 @@
 cases and the forest, the pairwise-safety argument of its buffered-Voronoi half-spaces, and a
 vehicle whose solve fails braking alone while the others fly on."""
 
+import dataclasses
 import itertools
 
 import numpy as np
@@ -388,30 +389,66 @@ def test_both_ends_of_a_pair_get_exactly_opposite_rows_also_with_kept_normals() 
 
 
 def test_the_batched_cylinder_rows_are_the_generic_ones() -> None:
-    """Agent._cylinder_rows (all unbounded cylinders at once) gives the rows the generic
-    per-obstacle path (geometry.obstacle_halfspaces and the "inside" rule) gives."""
+    """agent.obstacle_rows computes the unbounded cylinders of every vehicle of a batch at once;
+    its rows are those of the generic per-obstacle path (geometry.obstacle_halfspaces and the
+    "inside" rule), for two vehicles sharing some obstacles."""
     from service.mpc import Cylinder, Prism
-    from service.mpc.distributed import Agent, AgentTick
-    from service.mpc.model import double_integrator
+    from service.mpc.distributed.agent import obstacle_rows
 
     cfg = MPCConfig(horizon=12, control_horizon=4)
     k = cfg.horizon
-    x0 = np.array([0.0, 0.0, 5.0, 1.5, 0.2, 0.0])
-    guess_x = np.zeros((k + 1, 6))
-    guess_x[:, :3] = x0[:3] + np.outer(cfg.dt * np.arange(k + 1), x0[3:])
+    times = cfg.dt * np.arange(1, k + 1)
+    x0 = np.array([[0.0, 0.0, 5.0, 1.5, 0.2, 0.0], [1.0, -3.0, 5.0, 0.5, 1.0, 0.0]])
+    pts = x0[:, None, :3] + times[None, :, None] * x0[:, None, 3:]
     obstacles = (
         Cylinder("far", (6.0, 3.0), 1.0),
         Cylinder("crossing", (2.0, -4.0), 0.8, velocity=(0.0, 2.0)),
-        Cylinder("on the path", (1.2, 0.15), 0.6),    # the prediction runs inside it
+        Cylinder("on the path", (1.2, 0.15), 0.6),    # vehicle 0's prediction runs inside it
         Cylinder("bounded", (4.0, -1.0), 0.5, z_max=3.0),   # generic path
         Prism("box", ((3.0, 2.0), (4.0, 2.0), (4.0, 3.0), (3.0, 3.0))),
     )
-    tick = AgentTick(index=0, x0=x0, u_prev=np.zeros(3), xd=guess_x, guess_u=np.zeros((4, 3)),
-                     guess_x=guess_x, separation=1.0, obstacles=obstacles)
-    a, b = double_integrator(cfg.dt)
-    fast_c, fast_l = Agent(cfg, a, b)._rows(tick)
-    generic = Agent(cfg, a, b)
-    generic._cylinder_rows = lambda t, p, s: ([None] * len(obstacles), [None] * len(obstacles))
-    slow_c, slow_l = generic._rows(tick)
+    rows = obstacles + obstacles[:3]
+    owner = np.array([0] * len(obstacles) + [1] * 3)
+    fast_c, fast_l, where, _, _ = obstacle_rows(rows, owner, pts, x0, times, 0.5)
+    slow_c, slow_l, none, _, _ = obstacle_rows(rows, owner, pts, x0, times, 0.5, fast=False)
+    assert sorted(where) == [0, 1, 2, 5, 6, 7] and not none
     np.testing.assert_allclose(fast_c, slow_c, atol=1e-12)
     np.testing.assert_allclose(fast_l, slow_l, atol=1e-12)
+
+
+def test_a_batch_solves_each_vehicle_as_it_would_alone() -> None:
+    """agent.solve_batch does the rows, gradients, projection and propagation for the whole
+    batch at once; every vehicle's plan is the one it gets solved alone (so any split of the
+    fleet over workers flies the same plans), and a malformed tick names its field."""
+    from service.mpc.distributed import AgentBuilder, LocalEngine
+    from service.mpc.distributed.agent import solve_batch
+
+    seen: list[list] = []
+    builders: list[AgentBuilder] = []
+
+    class Recording(LocalEngine):
+        def __init__(self, factory, n) -> None:
+            builders.append(factory)
+            super().__init__(factory, n)
+
+        def solve(self, ticks):
+            seen.append(list(ticks))
+            return super().solve(ticks)
+
+    scenario = load_scenario("forest", duration_s=1.5)
+    simulate(scenario, controller=DistributedMPC(scenario.mpc, scenario.formation,
+                                                 engine=Recording))
+    n = scenario.n_drones
+    together = [builders[0](i) for i in range(n)]
+    alone = [builders[0](i) for i in range(n)]
+    assert any(t.obstacles for t in seen[-1]) and any(t.neighbours for t in seen[-1])
+    for ticks in seen:
+        batch = solve_batch([together[t.index] for t in ticks], ticks)
+        for t, plan in zip(ticks, batch, strict=True):
+            single = alone[t.index].solve(t)
+            assert (plan.ok, plan.status) == (single.ok, single.status)
+            np.testing.assert_allclose(plan.u, single.u, atol=1e-12)
+            np.testing.assert_allclose(plan.x, single.x, atol=1e-12)
+    bad = dataclasses.replace(seen[0][0], x0=np.zeros(5))
+    with pytest.raises(ValueError, match=r"AgentTick\.x0 must be \(6,\)"):
+        solve_batch([together[0]], [bad])

@@ -5,9 +5,9 @@ An engine holds the built :class:`~.agent.Agent` of every vehicle it owns and so
 that interface, so that an engine may keep its agents elsewhere: a ``process`` engine (a pool of
 worker processes, each holding a fixed set of vehicles, fed one pickled batch per tick) or a
 ``ray`` engine (one actor per worker) implement the same three methods. ``local`` (in-process,
-one after the other) is the reference every other engine must reproduce. ``close`` releases
-what an engine holds (workers); the controller's owner calls it through
-``DistributedMPC.close``.
+as one batch, :func:`~.agent.solve_batch`) is the reference every other engine must
+reproduce. ``close`` releases what an engine holds (workers); the controller's owner calls it
+through ``DistributedMPC.close``.
 
 Engines that need processes, sockets or a cluster do not belong in the pure core: they live
 outside ``service/mpc`` and are handed to ``DistributedMPC(engine=...)`` as a callable
@@ -21,7 +21,7 @@ from collections.abc import Callable, Sequence
 from typing import Protocol
 
 from ..errors import ConfigError
-from .agent import Agent, AgentPlan, AgentTick
+from .agent import Agent, AgentPlan, AgentTick, solve_batch
 
 __all__ = ["ENGINES", "AgentFactory", "Engine", "LocalEngine", "make_engine"]
 
@@ -42,7 +42,7 @@ class Engine(Protocol):
 
 
 class LocalEngine:
-    """Every agent in this process, solved in turn."""
+    """Every agent in this process; a tick's vehicles solved as one batch (solve_batch)."""
 
     name = "local"
 
@@ -50,7 +50,7 @@ class LocalEngine:
         self.agents = [factory(i) for i in range(n)]
 
     def solve(self, ticks: Sequence[AgentTick]) -> list[AgentPlan]:
-        return [self.agents[t.index].solve(t) for t in ticks]
+        return solve_batch([self.agents[t.index] for t in ticks], ticks)
 
     def reset(self) -> None:
         for agent in self.agents:
