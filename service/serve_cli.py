@@ -142,6 +142,18 @@ async def start_stub_process(config: ServiceConfig,
     return (await start_stub_processes(config, signing_key))[0]
 
 
+def with_stub_origin(config: ServiceConfig) -> ServiceConfig:
+    """``config`` with the fleet origin at the stubs' first home when it names none. Without
+    one the fleet frame is anchored at whichever vehicle's first fix arrives first: with 64
+    stubs that was vehicle 1 in one run and vehicle 33 (160 m east) in the next, and the
+    scenario's obstacles, given in the fleet frame, moved 160 m relative to the vehicles."""
+    if not config.stub or config.origin is not None:
+        return config
+    from sim_sitl_stub.config import StubConfig
+
+    return dataclasses.replace(config, origin=StubConfig().home)
+
+
 async def start_stub_processes(config: ServiceConfig, signing_key: bytes | None = None
                                ) -> list[asyncio.subprocess.Process]:
     """``config.stub`` vehicles in shares of STUBS_PER_PROCESS, vehicle i on base port + i."""
@@ -309,6 +321,7 @@ async def run_serve(config: ServiceConfig, sock: socket.socket | None = None,
     links = stub_links(config) if config.stub else config.links
     if not links:
         raise ServiceConfigError("links", (), "no vehicles: give --stub N or --connect URL")
+    config = with_stub_origin(config)
     from service.control.solver import solver_factory
 
     plan = read_mission_plan(config)

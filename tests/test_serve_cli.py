@@ -94,3 +94,30 @@ def test_a_runtime_is_not_started_without_the_scenario_its_config_names():
     with pytest.raises(ValueError, match=r"config\.scenario 'case2' names a scenario: give "
                                          r"the Runtime it parsed"):
         Runtime(ServiceConfig(scenario="case2", record=False))
+
+
+@pytest.mark.parametrize("origin", [None, (47.4, 8.5, 400.0)])
+def test_stubs_anchor_the_fleet_frame_at_their_first_home(tmp_path: Path, monkeypatch, origin):
+    """Without a configured origin the fleet frame was anchored at whichever vehicle's fix came
+    first: with 64 stubs vehicle 1 in one run, vehicle 33 (160 m east) in the next, and the
+    scenario's obstacles moved with it. `--stub` anchors it at the stubs' first home; a
+    configured origin is kept."""
+    from service.runtime import Runtime
+    from sim_sitl_stub.config import StubConfig
+
+    started = []
+
+    async def start(self):
+        started.append(self)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(Runtime, "start", start)
+    args = ["serve", "--stub", "64", "--port", "0", "--record-dir", str(tmp_path),
+            "--scenario", "swarm64"]
+    if origin is not None:
+        toml = tmp_path / "gcs.toml"
+        toml.write_text(f"origin = {list(origin)}\n")
+        args += ["--config", str(toml)]
+    assert main(args) == 0
+    (runtime,) = started
+    assert runtime.config.origin == (origin or StubConfig().home)
