@@ -7,6 +7,7 @@ import multiprocessing
 
 import numpy as np
 import pytest
+from engine_doubles import WrappedEngine
 from solve_requests import SQUARE, request
 
 from service.control.solver import SolverWorker, solver_factory
@@ -108,26 +109,12 @@ def test_a_batch_on_the_wire_carries_each_neighbours_positions_once() -> None:
 
     seen: list[list[AgentTick]] = []
 
-    class Recording:
+    class Recording(WrappedEngine):
         name = "recording"
-
-        def __init__(self, factory, n) -> None:
-            from service.mpc.distributed import LocalEngine
-
-            self.inner = LocalEngine(factory, n)
 
         def solve(self, ticks):
             seen.append(list(ticks))
             return self.inner.solve(ticks)
-
-        def reset(self) -> None:
-            self.inner.reset()
-
-        def forget_duals(self) -> None:
-            self.inner.forget_duals()
-
-        def close(self) -> None:
-            self.inner.close()
 
     scenario = load_scenario("forest", duration_s=0.5)
     simulate(scenario, controller=DistributedMPC(scenario.mpc, scenario.formation,

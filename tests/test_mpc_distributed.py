@@ -12,6 +12,7 @@ from conftest import (
     assert_completed_without_collision,
     assert_formation_kept,
 )
+from engine_doubles import WrappedEngine
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -315,28 +316,17 @@ def test_an_engine_from_outside_gets_picklable_ticks_and_gives_the_local_outcome
     engine built from the factory elsewhere reproduces the local engine's plans."""
     import pickle
 
-    from service.mpc.distributed import LocalEngine
-
-    class PickledEngine:
+    class PickledEngine(WrappedEngine):
         name = "pickled"
 
         def __init__(self, factory, n) -> None:
-            self.inner = LocalEngine(pickle.loads(pickle.dumps(factory)), n)
+            super().__init__(pickle.loads(pickle.dumps(factory)), n)
             self.batches = 0
 
         def solve(self, ticks):
             self.batches += 1
             plans = self.inner.solve(pickle.loads(pickle.dumps(list(ticks))))
             return pickle.loads(pickle.dumps(plans))
-
-        def reset(self) -> None:
-            self.inner.reset()
-
-        def forget_duals(self) -> None:
-            self.inner.forget_duals()
-
-        def close(self) -> None:
-            self.inner.close()
 
     scenario = load_scenario("case2", duration_s=3.0)
     local = simulate(scenario, controller=DistributedMPC(scenario.mpc, scenario.formation))
