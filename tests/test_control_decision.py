@@ -251,7 +251,7 @@ def test_shifting_stops_while_braking_along_the_path_still_fits_the_box():
     """Fast plans: the shifted plan is flown only while braking along its path from the next
     tick would add at most BRAKING_SHARE of a_max; after that the fleet brakes."""
     from service.control.decision import BRAKING_SHARE
-    from service.mpc.fallback import braking_peak, path_braking_plan
+    from service.mpc.fallback import path_braking_plan
 
     fast = np.array(X0)
     fast[:, 3] = [2.0, -2.0]
@@ -272,7 +272,7 @@ def test_shifting_stops_while_braking_along_the_path_still_fits_the_box():
                    x0=fast, limits=LIM, dt=DT, max_age=K, tracking=(0.0, 0.0))
     assert d.source == "brake" and isinstance(d.plan, BrakingPlan)
     assert 0 < len(ages) < K - 2
-    assert braking_peak(d.plan) <= LIM.a_max
+    assert float(np.max(np.abs(d.plan.u))) <= LIM.a_max     # the largest per-axis input
     later = path_braking_plan(prev, start=len(ages) + 2, solved_steps=K)
     assert later is None or later.decel_m_s2 > BRAKING_SHARE * LIM.a_max
 

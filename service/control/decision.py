@@ -56,6 +56,11 @@ from service.mpc import (
     clearance,
     shifted_plan,
 )
+from service.mpc.controller import (  # the core's own tolerances for a cut-short plan
+    TRUNCATED_BOX_TOL_M,
+    TRUNCATED_MARGIN_FRACTION,
+    TRUNCATED_SPEED_TOL,
+)
 from service.mpc.fallback import BrakingPlan, path_braking_plan
 
 Source = Literal["solve", "shifted", "brake"]
@@ -73,10 +78,6 @@ TRACKING_SHARE = 0.5
 #: deceleration of at most this share of a_max (the rest: the feedback, against wind and lag).
 BRAKING_SHARE = 0.75
 
-#: The plan check of a solve cut short by its budget (mirrors the core's own, controller.py).
-TRUNCATED_MARGIN_SHARE = 0.5
-TRUNCATED_SPEED_TOL = 0.02
-TRUNCATED_BOX_TOL_M = 0.01
 
 
 @dataclass(frozen=True)
@@ -160,7 +161,7 @@ def tracked(plan: MPCResult, x0: np.ndarray, limits: Limits,
 def plan_check(result: MPCResult, limits: Limits, r_drone: float, margin: float,
                obstacles: Sequence[Cylinder | Prism], dt: float) -> str:
     """What keeps a plan the solver did not finish (``truncated``) from being flown ("" when
-    nothing does): every pair's centres at least ``2 r_drone + TRUNCATED_MARGIN_SHARE * margin``
+    nothing does): every pair's centres at least ``2 r_drone + TRUNCATED_MARGIN_FRACTION * margin``
     apart and every drone ``r_drone`` + that share of the margin clear of every obstacle known
     now at each step 1..K, the speed box (within ``TRUNCATED_SPEED_TOL``) and the position
     box. The solver checks its own pairs and obstacles (the reachable ones); this one checks
@@ -176,7 +177,7 @@ def plan_check(result: MPCResult, limits: Limits, r_drone: float, margin: float,
     hi = np.asarray(limits.p_max) + TRUNCATED_BOX_TOL_M
     if np.any(steps[:, :, :3] < lo) or np.any(steps[:, :, :3] > hi):
         return "cut-short plan leaves the position box"
-    keep = TRUNCATED_MARGIN_SHARE * margin
+    keep = TRUNCATED_MARGIN_FRACTION * margin
     n = x.shape[1]
     if n >= 2:
         i, j = np.triu_indices(n, 1)

@@ -148,8 +148,7 @@ def path_braking_plan(plan: MPCResult, *, start: int = 1, solved_steps: int | No
 
     The inputs are the feed-forward accelerations between the braking states ((v_{j+1} - v_j)
     / dt): the plan's own, scaled by sigma^2, plus the deceleration of the scaling
-    (``decel_m_s2``); they may exceed the acceleration box when braking starts late (see
-    ``braking_peak``)."""
+    (``decel_m_s2``); they may exceed the acceleration box when braking starts late."""
     u = np.asarray(plan.u, float)
     x = np.asarray(plan.x, float)
     if u.ndim != 3 or x.ndim != 3 or x.shape[0] != u.shape[0] + 1:
@@ -182,12 +181,6 @@ def path_braking_plan(plan: MPCResult, *, start: int = 1, solved_steps: int | No
                 status=f"braking along the path of the plan solved {age} step(s) ago",
                 age=age + start)
     return BrakingPlan(**base, stop_step=ticks, decel_m_s2=speed / (ticks * dt))
-
-
-def braking_peak(plan: MPCResult) -> float:
-    """The largest per-axis input of ``plan`` (m/s^2), to compare with the acceleration box."""
-    u = np.asarray(plan.u, float)
-    return float(np.max(np.abs(u), initial=0.0))
 
 
 def _advance_braking(plan: BrakingPlan) -> BrakingPlan:
