@@ -124,6 +124,7 @@ def run_simulate(args: argparse.Namespace) -> int:
             horizon=args.horizon,
             control_horizon=args.control_horizon,
             time_budget_s=None if args.time_budget is None else args.time_budget / 1e3,
+            nlp_hessian=args.nlp_hessian,
         )
     except ScenarioError as err:
         if err.key == "name":
@@ -263,6 +264,10 @@ def add_simulate_parser(subparsers: SubParsers) -> None:
     p.add_argument("--control-horizon", type=_positive_int, metavar="C", help="control horizon C")
     p.add_argument("--time-budget", type=_budget_ms, metavar="MS",
                    help="wall-clock budget per solve in ms (default 0.6 dt - 10 ms; inf: none)")
+    p.add_argument("--nlp-hessian", choices=("method", "exact", "limited-memory"),
+                   dest="nlp_hessian",
+                   help="IPOPT's Hessian for explicit / log-barrier (default: the method's own, "
+                        "limited-memory for log-barrier, exact for explicit)")
     p.add_argument("--json", type=Path, metavar="OUT", help="write metrics and config as JSON")
     p.add_argument("--plot", type=Path, metavar="OUT.png", help="write top and side view PNG")
     p.add_argument("--quiet", action="store_true", help="print nothing; use the exit code")

@@ -88,6 +88,7 @@ class MPCSettings(Table):
     formation: Literal["virtual", "consensus"] = MPCConfig.formation
     avoidance: Text = MPCConfig.avoidance
     max_iter: MaxIter = MPCConfig.max_iter
+    nlp_hessian: Literal["method", "exact", "limited-memory"] = MPCConfig.nlp_hessian
     limits: LimitsTable = LimitsTable()
     weights: WeightsTable = WeightsTable()
     avoidance_params: AvoidanceParamsTable = AvoidanceParamsTable()

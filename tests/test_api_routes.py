@@ -103,6 +103,18 @@ async def test_controller_partial_update_validated(client):
     assert r.status_code == 200 and r.json()["avoidance_params"]["trust_region"] == 0.7
 
 
+async def test_the_nlp_hessian_is_shown_and_switched(client):
+    assert (await client.get("/api/controller")).json()["nlp_hessian"] == "method"
+    r = await client.put("/api/controller", json={"nlp_hessian": "newton"})
+    assert r.status_code == 422 and field_of(r) == [("body", "nlp_hessian")]
+    r = await client.put("/api/controller", json={"nlp_hessian": "exact"})
+    assert r.status_code == 200 and r.json()["nlp_hessian"] == "exact"
+    r = await client.put("/api/controller", json={"avoidance": "log-barrier"})
+    assert r.json()["nlp_hessian"] == "exact"                         # a partial update keeps it
+    r = await client.put("/api/controller", json={"nlp_hessian": "method"})
+    assert r.status_code == 200 and r.json()["nlp_hessian"] == "method"
+
+
 async def test_delay_compensation_switched_at_run_time(client):
     assert (await client.get("/api/controller")).json()["delay_compensation"] is True
     r = await client.put("/api/controller", json={"delay_compensation": False})

@@ -223,6 +223,15 @@ penalty_weight = 12.0
     assert tuned.avoidance_params.margin == 0.3  # the common value stays
     plain = load_scenario(path, avoidance="explicit").mpc
     assert plain.max_iter == MPCConfig().max_iter and plain.avoidance_params.penalty_weight == 40.0
+    assert plain.nlp_hessian == "method"
+    exact = _write(tmp_path, MINIMAL + "[mpc.tuning.log-barrier]\nnlp_hessian = \"exact\"\n",
+                   "exact.toml")
+    assert load_scenario(exact, avoidance="log-barrier").mpc.nlp_hessian == "exact"
+    assert load_scenario(exact, avoidance="log-barrier",
+                         nlp_hessian="limited-memory").mpc.nlp_hessian == "limited-memory"
+    wrong = _write(tmp_path, MINIMAL + "[mpc]\nnlp_hessian = \"newton\"\n", "wrong.toml")
+    with pytest.raises(ScenarioError, match="nlp_hessian"):
+        load_scenario(wrong)
     bad = _write(tmp_path, MINIMAL + "[mpc.tuning.magic]\nmax_iter = 3\n", "bad.toml")
     with pytest.raises(ScenarioError, match="magic") as info:
         load_scenario(bad)

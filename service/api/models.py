@@ -270,6 +270,8 @@ class ControllerUpdate(Input):
     horizon: Annotated[Horizon, Field(ge=2)] | None = None
     control_horizon: Horizon | None = None
     max_iter: Annotated[MaxIter, Field(ge=1)] | None = None
+    nlp_hessian: Literal["method", "exact", "limited-memory"] | None = Field(
+        None, description="IPOPT's Hessian of the NLP methods; 'method': the method's own")
     weights: WeightsUpdate | None = None
     limits: LimitsUpdate | None = None
     avoidance_params: AvoidanceParamsUpdate | None = None

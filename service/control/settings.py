@@ -16,7 +16,7 @@ from service.errors import InvalidField
 from service.mpc import AVOIDANCE_METHODS, ConfigError, MPCConfig
 
 _GROUPS = ("weights", "limits", "avoidance_params")
-_TOP = ("formation", "avoidance", "horizon", "control_horizon", "max_iter")
+_TOP = ("formation", "avoidance", "horizon", "control_horizon", "max_iter", "nlp_hessian")
 
 
 class SettingsError(InvalidField):
@@ -87,6 +87,7 @@ class ControllerSettings:
             "formation": cfg.formation, "avoidance": cfg.avoidance, "horizon": cfg.horizon,
             "control_horizon": cfg.control_horizon, "dt": cfg.dt, "tick_hz": self.tick_hz,
             "max_iter": cfg.max_iter,
+            "nlp_hessian": cfg.nlp_hessian,
             "weights": asdict(cfg.weights),
             "limits": {"a_max": lim["a_max"], "v_max": lim["v_max"],
                        "jerk_max": lim["jerk_max"]},

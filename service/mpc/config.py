@@ -140,6 +140,12 @@ class MPCConfig:
     #: IPOPT iteration cap of the NLP methods (explicit, log-barrier); the OSQP methods use
     #: OSQP's own limit.
     max_iter: int = 100
+    #: IPOPT's Hessian of the NLP methods: "exact" (second derivatives) or "limited-memory"
+    #: (L-BFGS); "method": the method's own (log-barrier limited-memory, explicit exact). The exact
+    #: Hessian of the log barrier is indefinite near every obstacle, and IPOPT's inertia
+    #: correction then refactors one iteration's KKT system up to 8 times, with no stop in
+    #: between (docs/benchmarks.md, "Sixth pass"); L-BFGS is positive definite by construction.
+    nlp_hessian: Literal["method", "exact", "limited-memory"] = "method"
     #: Wall-clock budget (s) of one solve; the solvers stop at it and the best plan found so
     #: far is checked and used (see controller.py). A solver construction extends it by its own
     #: duration (FormationMPC.warm_up builds before flight, so none should happen in flight).
@@ -176,6 +182,9 @@ class MPCConfig:
         mi = self.max_iter
         if isinstance(mi, bool) or not isinstance(mi, int) or mi < 0:
             raise ConfigError(f"MPCConfig.max_iter must be an integer >= 0, got {self.max_iter!r}")
+        if self.nlp_hessian not in ("method", "exact", "limited-memory"):
+            raise ConfigError("MPCConfig.nlp_hessian must be 'method' (the method's own), "
+                              f"'exact' or 'limited-memory', got {self.nlp_hessian!r}")
         tb = self.time_budget_s
         if tb is not None and (isinstance(tb, bool) or not isinstance(tb, int | float)
                                or math.isnan(tb) or tb <= 0):

@@ -43,6 +43,11 @@ class LogBarrierAvoidance(NLPAvoidance):
     name = "log-barrier"
     hard = True
     rows = False
+    #: Eq. 10's exact Hessian is indefinite near obstacles (-log of a convex distance), so
+    #: IPOPT's inertia correction refactors whole iterations; L-BFGS is positive definite:
+    #: forest p99 91-154 -> 55-95 ms and max 395-421 -> 96-144 ms under load (docs/benchmarks.md,
+    #: "Sixth pass").
+    hessian = "limited-memory"
     #: Eq. 10 is undefined at l <= 0, so any contact at all fails the plan.
     contact_clearance_m = 0.0
 

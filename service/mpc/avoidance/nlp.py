@@ -157,7 +157,8 @@ class SlotParams:
         return slice(self.edge(0, name), None, len(self.EDGE))
 
 
-def ipopt_options(max_iter: int) -> dict[str, str | int | float | bool]:
+def ipopt_options(max_iter: int, hessian: str = "exact") -> dict[str, str | int | float | bool]:
+    """IPOPT's options; ``hessian``: "exact" or "limited-memory" (MPCConfig.nlp_hessian)."""
     return {
         "expand": True,
         "print_time": False,
@@ -179,6 +180,7 @@ def ipopt_options(max_iter: int) -> dict[str, str | int | float | bool]:
         "ipopt.warm_start_bound_push": 1e-6,
         "ipopt.warm_start_mult_bound_push": 1e-6,
         "ipopt.mu_init": 1e-4,
+        "ipopt.hessian_approximation": hessian,
         "ipopt.hessian_constant": "no",
         "ipopt.linear_solver": "mumps",
         # The KKT systems here are well scaled (unit dynamics rows, O(1) weights); MUMPS's own
@@ -202,6 +204,8 @@ class NLPAvoidance(AvoidanceMethod):
 
     #: True: the terms are constraint rows term >= 0 (Eq. 8); False: they are added to the cost.
     rows: bool = True
+    #: IPOPT's Hessian unless MPCConfig.nlp_hessian says otherwise.
+    hessian: str = "exact"
 
     def __init__(self, problem: Problem) -> None:
         super().__init__(problem)
@@ -221,6 +225,10 @@ class NLPAvoidance(AvoidanceMethod):
         #: iterations (between callbacks).
         self._inits_s: deque[float] = deque(maxlen=ITERATION_WINDOW)
         self._iterations_s: deque[float] = deque(maxlen=ITERATION_WINDOW)
+
+    def _hessian(self) -> str:
+        chosen = self.problem.config.nlp_hessian
+        return self.hessian if chosen == "method" else chosen
 
     def iteration_s(self) -> float:
         """Expected wall time (s) of one IPOPT iteration: the longest of the recent ones (0
@@ -371,7 +379,8 @@ class NLPAvoidance(AvoidanceMethod):
         self.builds += 1
         self._stop = _Deadline(lay.nz, int(g_all.numel()))
         self._solver = ca.nlpsol(f"mpc_{self.name.replace('-', '_')}", "ipopt", nlp,
-                                 {**ipopt_options(prob.config.max_iter),
+                                 {**ipopt_options(prob.config.max_iter,
+                                                  self._hessian()),
                                   "iteration_callback": self._stop})
         self._structure = st
         self._pair_i = np.array([p[0] for p in st.pairs], dtype=np.intp)
