@@ -232,12 +232,13 @@ def test_the_rows_of_a_fresh_qp_are_separations_a_tick_short_of_time_may_keep():
 
 def test_closest_approach_is_the_smallest_clearance_along_each_velocity_ray():
     """Eq. 13 for several drones at once, against the clearance sampled densely along each ray
-    (relative to the obstacle's own motion); a drone at rest relative to it keeps its distance."""
+    over the prediction horizon (relative to the obstacle's own motion); a drone at rest relative
+    to it keeps its distance."""
     pillar = Cylinder("pillar", (5.0, 0.0), 1.0, velocity=(0.0, 0.5))
     p = np.array([[0.0, 0.0, -5.0], [0.0, 3.0, -5.0], [8.0, 0.0, -5.0], [0.0, -2.0, -5.0]])
     v = np.array([[2.0, 0.0, 0.0], [2.0, 0.5, 0.0], [2.0, 0.0, 0.0], [0.0, 0.5, 0.0]])
-    got = closest_approach(pillar, p, v, horizon_s=2.0)
-    ts = np.linspace(0.0, 20.0, 20001)
+    got = closest_approach(pillar, p, v, horizon_s=3.0)
+    ts = np.linspace(0.0, 3.0, 20001)
     for i in range(len(p)):
         rel = v[i, :2] - np.array(pillar.velocity)
         ray = np.zeros((len(ts), 3))
@@ -245,6 +246,29 @@ def test_closest_approach_is_the_smallest_clearance_along_each_velocity_ray():
         assert got[i] == pytest.approx(float(np.min(clearance(pillar, ray))), abs=2e-3)
     assert got[2] == pytest.approx(2.0)  # moving away: the distance now
     assert got[3] == pytest.approx(np.hypot(5.0, 2.0) - 1.0)  # at rest relative to it
+    # Beyond the horizon nothing counts: 2 s of the first ray end 1 m short of the pillar's path.
+    short = closest_approach(pillar, p[:1], v[:1], horizon_s=2.0)
+    assert short[0] == pytest.approx(float(clearance(pillar, np.array([[4.0, -1.0, -5.0]]))[0]))
+
+
+def test_the_linear_penalty_counts_an_approach_only_within_the_prediction_horizon():
+    """Eq. 9's prediction is over the horizon (paper Sec. II-D): two formation neighbours 2.5 m
+    apart drifting together at 2 cm/s (closing in about a minute) are not in danger; the same
+    pair closing at 1.5 m/s within the horizon is."""
+    from service.mpc.avoidance.penalty_linear import LinearPenaltyAvoidance
+
+    offsets = np.array([[0.0, -1.25, 0.0], [0.0, 1.25, 0.0]])
+    mpc = FormationMPC(MPCConfig(avoidance="penalty-linear"), FormationSpec(offsets=offsets))
+    method = mpc.method
+    assert isinstance(method, LinearPenaltyAvoidance)
+    ref = np.tile([0.0, 0.0, -5.0], (21, 1))
+    for closing, in_danger in ((0.01, False), (0.75, True)):
+        x0 = np.array([[0.0, -1.25, -5.0, 0.0, closing, 0.0],
+                       [0.0, 1.25, -5.0, 0.0, -closing, 0.0]])
+        tick = mpc._tick(x0, np.zeros((2, 3)), ref, np.zeros((21, 3)), [], None, math.inf)
+        assert tick.pairs == ((0, 1),)
+        _, pairs = method.active(tick)
+        assert (pairs == [(0, 1)]) is in_danger, (closing, pairs)
 
 
 def test_a_confined_drones_trust_box_holds_the_move_its_half_space_asks_for():
@@ -510,3 +534,43 @@ def test_rows_whose_normals_cannot_be_kept_are_held_by_axis_bounds():
         in second.status
     assert second.success, second.status
     assert np.min(clearance(box, second.x[1:, 0, :3])) > R_DRONE
+
+
+def _regularised_iterations(mpc) -> int:
+    """IPOPT iterations of the last solve whose KKT system needed an inertia correction."""
+    stats = mpc.method._solver.stats()
+    return sum(1 for r in stats["iterations"]["regularization_size"] if r > 0)
+
+
+def test_the_log_barrier_solves_with_lbfgs_so_no_iteration_is_inertia_corrected():
+    """Eq. 10's exact Hessian is indefinite near an obstacle (-log of a convex distance): on this
+    tick IPOPT corrects its inertia, refactoring an iteration's KKT system with no stop between.
+    The log barrier's own Hessian (MPCConfig.nlp_hessian = "method") is L-BFGS, positive
+    definite by construction, and solves the same tick without one."""
+    pillar = Cylinder("pillar", (0.0, 0.0), 0.5)
+    x0 = np.array([[-3.0, 1.8, -5.0, 1.0, -1.0, 0.0]])
+    ref = np.tile([8.0, 0.0, -5.0], (21, 1))
+    corrected = {}
+    for hessian in ("exact", "method"):
+        mpc = FormationMPC(MPCConfig(avoidance="log-barrier", nlp_hessian=hessian),
+                           FormationSpec(offsets=np.zeros((1, 3))))
+        out = mpc.solve(x0, np.zeros((1, 3)), ref, np.zeros((21, 3)), [pillar], budget_s=60.0)
+        assert out.success and out.status.startswith("ipopt"), out.status
+        assert out.min_clearance_m > 0.0
+        corrected[hessian] = _regularised_iterations(mpc)
+    assert corrected["exact"] >= 1 and corrected["method"] == 0, corrected
+
+
+def test_nlp_hessian_is_validated_and_reaches_the_explicit_method_too():
+    with pytest.raises(ConfigError, match="nlp_hessian"):
+        MPCConfig(nlp_hessian="newton")
+    from service.mpc.avoidance.explicit import ExplicitAvoidance
+    from service.mpc.avoidance.log_barrier import LogBarrierAvoidance
+
+    assert (ExplicitAvoidance.hessian, LogBarrierAvoidance.hessian) == ("exact", "limited-memory")
+    mpc = FormationMPC(MPCConfig(avoidance="explicit", nlp_hessian="limited-memory"),
+                       FormationSpec(offsets=np.zeros((1, 3))))
+    assert mpc.method._hessian() == "limited-memory"
+    out = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=60.0)
+    assert out.success and out.status.startswith("ipopt"), out.status
+    assert _regularised_iterations(mpc) == 0
