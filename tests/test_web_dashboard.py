@@ -147,6 +147,22 @@ def test_controller_kind_and_engine_shown_and_switched(page: Any, service: ws.Se
     assert page.console_errors == []
 
 
+def test_the_nlp_hessian_is_shown_and_switched(page: Any, service: ws.Served) -> None:
+    before = api(service, "GET", "/api/controller")["nlp_hessian"]
+    page.click("#ctrl-reload")
+    page.wait_for_function(
+        f"document.querySelector('#ctrl-form select[name=nlp_hessian]').value === '{before}'",
+        timeout=5000)
+    for choice in ("exact", before):  # there and back, for the tests after
+        page.select_option("#ctrl-form select[name=nlp_hessian]", choice)
+        page.click("#ctrl-apply")
+        page.wait_for_function(
+            "document.querySelector('#ctrl-status').textContent === 'applied'", timeout=30000)
+        assert api(service, "GET", "/api/controller")["nlp_hessian"] == choice
+        page.evaluate("document.querySelector('#ctrl-status').textContent = ''")
+    assert page.console_errors == []
+
+
 def test_start_flies_the_mission_and_plots_update(page: Any, service: ws.Served) -> None:
     start = page.locator("#mission-buttons [data-cmd=start]")
     page.wait_for_function(
