@@ -252,3 +252,44 @@ def test_set_formation_swaps_offsets_without_a_rebuild():
     np.testing.assert_allclose(res.x[-1, :, :3], fresh.x[-1, :, :3], atol=1e-2)
     with pytest.raises(ConfigError, match="same drone count"):
         mpc.set_formation(FormationSpec(offsets=SQUARE[:3]))
+
+
+def _fly_by_obstacles(method: str, shift: np.ndarray, ticks: int = 30) -> list[MPCResult]:
+    """The square flying past a pillar and a prism under a finite position box, ``shift`` (3,)
+    from the fleet frame's origin: ``ticks`` solves of a closed loop on the plan's own states."""
+    sx, sy, sz = shift
+    cfg = MPCConfig(avoidance=method,
+                    limits=Limits(p_min=(sx - 50.0, sy - 50.0, sz - 30.0),
+                                  p_max=(sx + 50.0, sy + 50.0, sz - 8.5)))
+    mpc = FormationMPC(cfg, FormationSpec(offsets=SQUARE))
+    obstacles = [Cylinder("pillar", (sx + 4.0, sy + 1.2), 0.5),
+                 Prism("block", ((sx + 8.0, sy - 3.0), (sx + 9.0, sy - 3.0), (sx + 9.0, sy - 1.8),
+                                 (sx + 8.0, sy - 1.8)), z_min=sz - 15.0, z_max=sz - 5.0)]
+    x0 = square_states(down=-10.0, north_speed=2.0)
+    x0[:, :3] += shift
+    u_prev = np.zeros((4, 3))
+    out = []
+    for t in range(ticks):
+        ref, vel = reference(cfg.horizon, t0=0.1 * t, speed=2.0)
+        res = mpc.solve(x0, u_prev, ref + shift, vel, obstacles, budget_s=math.inf)
+        out.append(res)
+        x0, u_prev = res.x[1], res.u[0]
+    return out
+
+
+@pytest.mark.parametrize("method", ["polyhedral", "penalty-linear", "log-barrier"])
+def test_a_fleet_far_from_the_frame_origin_flies_the_plan_it_would_fly_at_it(method):
+    """The solve is posed in a frame centred on the fleet: 2 km from the fleet frame's origin the
+    same flight gives the same plans (in the fleet frame) as at the origin, every solve as good.
+    Posed in the fleet frame, the solvers' relative tolerances (OSQP: eps_rel |A z|) grew with
+    the distance: polyhedral failed 22 of these 30 solves on avoidance slack it did not need,
+    penalty-linear 11, log-barrier 4."""
+    shift = np.array([1500.0, -1300.0, -20.0])
+    near = _fly_by_obstacles(method, np.zeros(3))
+    far = _fly_by_obstacles(method, shift)
+    assert all(r.success for r in near), [r.status for r in near if not r.success]
+    assert all(r.success for r in far), [r.status for r in far if not r.success]
+    for a, b in zip(near, far, strict=True):
+        np.testing.assert_allclose(b.u, a.u, atol=2e-2)
+        np.testing.assert_allclose(b.x[..., :3] - shift, a.x[..., :3], atol=1e-2)
+        assert b.min_clearance_m == pytest.approx(a.min_clearance_m, abs=1e-2)

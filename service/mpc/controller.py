@@ -24,7 +24,7 @@ from .formation import (
 )
 from .layout import Layout
 from .model import double_integrator, rollout, shift_inputs, validate_model
-from .obstacles import Cylinder, Obstacle, Prism, clearance
+from .obstacles import Cylinder, Obstacle, Prism, clearance, translated
 from .problem import MethodOutput, Problem, Tick
 from .reach import reachable_obstacles, reachable_pairs
 from .result import MPCResult
@@ -65,6 +65,11 @@ class FormationMPC:
         self._previous: MPCResult | None = None
         self._hold: np.ndarray | None = None
         self._pair_cache: tuple[tuple[tuple[int, int], ...], np.ndarray] | None = None
+        #: The model moves a position only through its velocity (A's position columns [I; 0]:
+        #: Eq. 1, or a response model with drag on the velocity), so a solve may be posed in a
+        #: frame centred on the fleet (see _tick).
+        self._centred = bool(np.array_equal(self.problem.a[:3, :3], np.eye(3))
+                             and not np.any(self.problem.a[3:, :3]))
 
     @property
     def n(self) -> int:
@@ -162,6 +167,18 @@ class FormationMPC:
             n, k, x0, u_prev, ref_pos, ref_vel, obstacles)
         cl0, seen, known = sensed_obstacles(x0, obstacles, cfg)
         self._check_start(x0, obstacles, cl0)
+        # The solve is posed in a frame centred on the fleet. OSQP meets a row only to
+        # eps_abs + eps_rel |A z| (IPOPT's tolerances are relative too), and in the fleet frame
+        # |A z| grows with the fleet's distance from the frame's origin: case2 flown 400 m from
+        # it failed 97 of 361 solves on avoidance slack it did not need (1 at the origin).
+        # Everything positional moves with the frame (x0, the targets, the sensed obstacles, the
+        # position box); the inputs do not, and the plan's states are moved back in _finish.
+        origin = np.round(np.mean(x0[:, :3], axis=0), 1) if self._centred else np.zeros(3)
+        if np.any(origin):
+            x0 = x0.copy()
+            x0[:, :3] -= origin
+            ref_pos = ref_pos - origin
+            known = tuple(translated(o, -origin) for o in known)
         lim = cfg.limits
         u_prev = np.clip(u_prev, -lim.a_max, lim.a_max)
 
@@ -183,6 +200,7 @@ class FormationMPC:
             pairs=reachable_pairs(x0, cfg, grow),
             guess_u=guess_u, guess_x=guess_x, warm_from_solution=from_solution,
             q=self.problem.cost.gradient(xd, drel), deadline=deadline, pair_grow=grow,
+            origin=origin,
         )
 
     # ---------------------------------------------------------------- helpers
@@ -226,7 +244,8 @@ class FormationMPC:
             min_cl, min_sep = self._plan_clearance(tick, x)
             touching = min(min_cl, min_sep) <= self.method.contact_clearance_m
             if truncated:
-                ok, status = self._check_truncated(x, min(min_cl, min_sep), status)
+                ok, status = self._check_truncated(x, min(min_cl, min_sep), status,
+                                                   tick.origin)
                 touching = touching and ok
             if touching and self.method.hard:
                 ok = False
@@ -243,6 +262,9 @@ class FormationMPC:
             cost = prob.cost.value(x, u, tick.xd, tick.drel)
             if not math.isfinite(cost):
                 cost = math.inf
+        if np.any(tick.origin):
+            x = x.copy()
+            x[..., :3] += tick.origin  # back into the caller's frame
         elapsed = time.perf_counter() - t_start
         return MPCResult(
             success=bool(ok), status=status, method=self.method.name, u=u, x=x, cost=cost,
@@ -252,8 +274,8 @@ class FormationMPC:
             age=age, truncated=truncated, model=(prob.a, prob.b),
         )
 
-    def _check_truncated(self, x: np.ndarray, clearance_m: float,
-                         status: str) -> tuple[bool, str]:
+    def _check_truncated(self, x: np.ndarray, clearance_m: float, status: str,
+                         origin: np.ndarray) -> tuple[bool, str]:
         """Accept the plan of a solve cut short only if it keeps the speed box (within
         TRUNCATED_SPEED_TOL), the position box (within TRUNCATED_BOX_TOL_M) and, for the hard
         methods, TRUNCATED_MARGIN_FRACTION of the margin
@@ -262,7 +284,7 @@ class FormationMPC:
         speed = float(np.max(np.abs(x[1:, :, 3:]), initial=0.0))
         if speed > cfg.limits.v_max * (1.0 + TRUNCATED_SPEED_TOL):
             return False, f"{status}; truncated plan exceeds v_max ({speed:.2f} m/s)"
-        pos = x[1:, :, :3]
+        pos = x[1:, :, :3] + origin
         lo = np.array(cfg.limits.p_min) - TRUNCATED_BOX_TOL_M
         hi = np.array(cfg.limits.p_max) + TRUNCATED_BOX_TOL_M
         if np.any(pos < lo) or np.any(pos > hi):

@@ -90,16 +90,19 @@ class Layout:
         hi[0] = u_prev + step
         return lo.ravel(), hi.ravel()
 
-    def variable_bounds(self, limits: Limits) -> tuple[np.ndarray, np.ndarray]:
-        """Input box, position box and per-axis speed box of Eq. 5 as bounds on z."""
+    def variable_bounds(self, limits: Limits,
+                        origin: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Input box, position box and per-axis speed box of Eq. 5 as bounds on z; the
+        position box in a frame centred at ``origin`` (3,) of the limits' own."""
         lo = np.empty(self.nz)
         hi = np.empty(self.nz)
         lo[: self.nu] = -limits.a_max
         hi[: self.nu] = limits.a_max
         xl = np.empty((self.k, self.n, 6))
         xh = np.empty((self.k, self.n, 6))
-        xl[:, :, :3] = np.array(limits.p_min)
-        xh[:, :, :3] = np.array(limits.p_max)
+        shift = np.zeros(3) if origin is None else np.asarray(origin, dtype=float)
+        xl[:, :, :3] = np.array(limits.p_min) - shift
+        xh[:, :, :3] = np.array(limits.p_max) - shift
         # Back off 0.1 %: first-order solvers meet the box only to their tolerance.
         xl[:, :, 3:] = -limits.v_max * (1.0 - SPEED_BACKOFF)
         xh[:, :, 3:] = limits.v_max * (1.0 - SPEED_BACKOFF)

@@ -157,6 +157,17 @@ def at_time(obstacle: Obstacle, t: float) -> Obstacle:
     return replace(obstacle, vertices=tuple((x + vx * t, y + vy * t) for x, y in obstacle.vertices))
 
 
+def translated(obstacle: Obstacle, shift: np.ndarray) -> Obstacle:
+    """The obstacle moved by ``shift`` (3,) m: its footprint and its vertical extent."""
+    dx, dy, dz = (float(v) for v in shift)
+    if isinstance(obstacle, Cylinder):
+        cx, cy = obstacle.center
+        return replace(obstacle, center=(cx + dx, cy + dy), z_min=obstacle.z_min + dz,
+                       z_max=obstacle.z_max + dz)
+    return replace(obstacle, vertices=tuple((x + dx, y + dy) for x, y in obstacle.vertices),
+                   z_min=obstacle.z_min + dz, z_max=obstacle.z_max + dz)
+
+
 def to_segments(points: np.ndarray, starts: np.ndarray, vectors: np.ndarray) -> np.ndarray:
     """Offsets (P, E, 2) from the closest point of each segment a -> a + ab (starts, vectors
     (E, 2)) to each point (P, 2): ``points[:, None] - closest``. The one closest-point-on-segment

@@ -58,6 +58,10 @@ class Tick:
     # (N,) position uncertainty per drone (m): each pair keeps 2 R_drone + margin + the sum
     # (capped; service.mpc.separation). Empty: no growth.
     pair_grow: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    # (3,) where the solve's frame is in the caller's (fleet) frame: every position of the tick
+    # (x0, xd, guess_x, obstacles) is relative to it; absolute bounds (Limits.p_min / p_max)
+    # are shifted by it (FormationMPC._tick).
+    origin: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 @dataclass

@@ -56,7 +56,7 @@ def trust_bounds(problem: Problem, tick: Tick, rho: np.ndarray,
     """Variable bounds of Eq. 5 with the position box intersected with the trust region for the
     drones that have an omitted pair or obstacle."""
     lay = problem.layout
-    lo, hi = lay.variable_bounds(problem.config.limits)
+    lo, hi = lay.variable_bounds(problem.config.limits, tick.origin)
     confined = confined_drones(tick, combos, pairs)
     if not np.any(confined):
         return lo, hi
