@@ -173,7 +173,9 @@ class FormationMPC:
         # it failed 97 of 361 solves on avoidance slack it did not need (1 at the origin).
         # Everything positional moves with the frame (x0, the targets, the sensed obstacles, the
         # position box); the inputs do not, and the plan's states are moved back in _finish.
-        origin = np.round(np.mean(x0[:, :3], axis=0), 1) if self._centred else np.zeros(3)
+        origin = np.zeros(3)
+        if self._centred:
+            origin = np.round(x0[:, :3].mean(axis=0), 1)
         if np.any(origin):
             x0 = x0.copy()
             x0[:, :3] -= origin
