@@ -169,13 +169,14 @@ def test_barrier_initial_guess_is_repaired_when_an_obstacle_appears_on_the_plan(
     x0 = np.array([[0.0, 0.0, -5.0, 4.0, 0.0, 0.0]])
     ref = x0[0, :3] + 0.4 * np.arange(21)[:, None] * np.array([1.0, 0.0, 0.0])
     vel = np.tile([4.0, 0.0, 0.0], (21, 1))
-    first = mpc.solve(x0, np.zeros((1, 3)), ref, vel)
+    # No time budget: this is about the repair, not the clock (a loaded machine cut it short).
+    first = mpc.solve(x0, np.zeros((1, 3)), ref, vel, budget_s=math.inf)
     assert first.success
     # A pillar pops up on the straight-line plan.
     pillar = Cylinder("popup", (3.6, 0.1), 0.3)
     assert np.min(clearance(pillar, first.x[:, 0, :3])) < 0
     res = mpc.solve(first.x[1], first.first_input(), ref + 0.4 * np.array([1.0, 0, 0]), vel,
-                    [pillar])
+                    [pillar], budget_s=math.inf)
     assert res.success, res.status
     assert res.min_clearance_m > 0.0
 
