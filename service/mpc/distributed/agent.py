@@ -195,6 +195,13 @@ class Agent:
         self.builds = 0
         self.limits = config.limits
         self._box_lo, self._box_hi = self.layout.variable_bounds(config.limits)
+        #: The model moves a state's position only through its velocity (x_{s+1} = A x_s + B u
+        #: with A's position columns [I; 0]: a double integrator, drag on the velocity), so the
+        #: QP may be solved in the vehicle's own frame, centred where it is (solve_batch).
+        a_arr = np.asarray(a, dtype=float)
+        self.translation_invariant = bool(
+            np.array_equal(a_arr[:3, :3], np.eye(3)) and not np.any(a_arr[3:, :3]))
+        self._pos_rows = self.layout.pos_idx()[1:, 0].ravel()  # z indices of the positions
 
     def reset(self) -> None:
         """Forget the solver state; the next solve sets OSQP up afresh (slots are kept)."""
@@ -280,6 +287,9 @@ class Agent:
         self._hi[self._row_dyn: self._row_box] = step
         self._lo[self._row_box: self._row_half] = np.maximum(self._box_lo, -INF)
         self._hi[self._row_box: self._row_half] = np.minimum(self._box_hi, INF)
+        # A finite position box is absolute: a tick solved in the vehicle's frame shifts it.
+        self._pos_box = bool(np.any(np.isfinite(self._box_lo[self._pos_rows]))
+                             or np.any(np.isfinite(self._box_hi[self._pos_rows])))
 
     def _set_limits(self, limits: Limits | None) -> Limits:
         """The tick's limits (the box bounds recomputed only when they change)."""
@@ -334,10 +344,11 @@ class Agent:
 
     # ---------------------------------------------------------------- solve
     def _load(self, coef: np.ndarray, lows: np.ndarray, keys: np.ndarray, grad_x: np.ndarray,
-              ax0: np.ndarray, u_prev: np.ndarray) -> float:
+              ax0: np.ndarray, u_prev: np.ndarray, centre: np.ndarray | None = None) -> float:
         """Write the tick's rows (R, K, 3) / (R, K), state gradient ``grad_x`` (K 6,), first
         dynamics right-hand side A x0 and first jerk block (against ``u_prev``) into the OSQP
-        problem (built or grown as needed); returns the build time."""
+        problem (built or grown as needed); returns the build time. ``centre`` (3,): the origin
+        of the frame all of them are given in (the position box is shifted to it)."""
         lay = self.layout
         k = lay.k
         slots, grown = self._assign(keys)
@@ -352,6 +363,11 @@ class Agent:
         r = self._row_dyn
         lo[r: r + 3] = u_prev - self._jerk_step
         hi[r: r + 3] = u_prev + self._jerk_step
+        if self._pos_box:
+            shift = np.zeros(3) if centre is None else centre
+            at = self._row_box + self._pos_rows
+            lo[at] = np.maximum(self._box_lo[self._pos_rows] - np.tile(shift, lay.k), -INF)
+            hi[at] = np.minimum(self._box_hi[self._pos_rows] - np.tile(shift, lay.k), INF)
         half = lo[self._row_half: self._row_slack].reshape(self._slots, k)
         half.fill(-INF)
         values = self._values
@@ -650,16 +666,34 @@ def solve_batch(agents: Sequence[Agent], ticks: Sequence[AgentTick]) -> list[Age
         # shape a fresh build for the same rows has.
         coef, lows = coef[rows], np.where(keep, lows, -FAR_BOUND)[rows]
         owner, keys = owner[rows], keys[rows]
+    # Each QP is solved in its vehicle's own frame, centred where the vehicle is now. OSQP meets
+    # a row only to eps_abs + eps_rel |A z|, and in the fleet frame |A z| is the vehicle's
+    # distance from the frame's origin: 120 m out, the slacks' sigma >= 0 rows alone were off
+    # by 1.2 cm, over SLACK_TOL, and every vehicle of a 315 m line past that distance "failed"
+    # its corridor on rows it cleared by metres (live swarm64 take-off). Centred, |A z| is the
+    # horizon's reach and the neighbours' distances. Rows, targets, x0 and the warm start move
+    # with the frame; the inputs, which are all the batch keeps of a solution, do not.
+    centre = np.where(np.array([a.translation_invariant for a in agents])[:, None],
+                      x0[:, :3], 0.0)  # (V, 3)
+    if coef.shape[0]:
+        lows = np.where(lows > -FAR_BOUND,
+                        lows - np.einsum("rka,ra->rk", coef, centre[owner]), lows)
+    x0_c = x0.copy()
+    x0_c[:, :3] -= centre
+    xd_c = xd.copy()
+    xd_c[..., :3] -= centre[:, None]
+    guess_c = guess_x.copy()
+    guess_c[..., :3] -= centre[:, None]
     starts = np.searchsorted(owner, np.arange(v_n + 1)).tolist()
     # Gradients of the tracking cost (Eq. 6 toward xd) and A x0, for all at once.
     same = all(a.model_key == agents[0].model_key for a in agents)
     q_st = np.stack([a.cost.q for a in agents])
     w_t = np.stack([a.cost.w for a in agents])
     grad = np.empty((v_n, k, 6))
-    grad[:, :-1] = -2.0 * np.einsum("vsj,vij->vsi", xd[:, 1:-1], q_st)
-    grad[:, -1] = -2.0 * np.einsum("vj,vij->vi", xd[:, -1], w_t)
+    grad[:, :-1] = -2.0 * np.einsum("vsj,vij->vsi", xd_c[:, 1:-1], q_st)
+    grad[:, -1] = -2.0 * np.einsum("vj,vij->vi", xd_c[:, -1], w_t)
     grad_x = grad.reshape(v_n, -1)
-    ax0 = np.einsum("vij,vj->vi", np.stack([a.a for a in agents]), x0)
+    ax0 = np.einsum("vij,vj->vi", np.stack([a.a for a in agents]), x0_c)
     common = time.perf_counter() - t_start
     own = np.zeros(v_n)
     solutions: list[np.ndarray | None] = []
@@ -668,18 +702,18 @@ def solve_batch(agents: Sequence[Agent], ticks: Sequence[AgentTick]) -> list[Age
         t0 = time.perf_counter()
         lo, hi = starts[v], starts[v + 1]
         build = agent._load(coef[lo:hi], lows[lo:hi], keys[lo:hi], grad_x[v], ax0[v],
-                            u_prev[v])
+                            u_prev[v], centre[v])
         z0 = agent._z0
         if tick.inject_failure:
             ok, status, z, iters, slack = False, "injected failure", None, 0, 0.0
         else:
             z0[:nu] = guess_u[v].ravel()
-            z0[nu:nz] = guess_x[v, 1:].ravel()
+            z0[nu:nz] = guess_c[v, 1:].ravel()
             z0[nz:] = 0.0
             ok, status, z, iters, slack = agent._run(None, z0)  # q set by _load
         if not ok:
             # Braking has other targets but the same feasible set: the same rows hold.
-            u_b, x_b = braking_plan(x0[v:v + 1], lims[v], cfg.dt, k)
+            u_b, x_b = braking_plan(x0_c[v:v + 1], lims[v], cfg.dt, k)
             z0 = np.concatenate([lay.pack(u_b[:c], x_b), np.zeros(agent._nvar - nz)])
             _, b_status, b_z, b_iters, b_slack = agent._run(x_b[:, 0], z0, brake=True)
             iters += b_iters

@@ -1,0 +1,124 @@
+"""A vehicle's QP of the distributed MPC (service.mpc.distributed.agent) solved in its own frame:
+its plan does not depend on where the fleet frame's origin is.
+
+Live swarm64 took off from a 315 m line of stubs with the fleet frame at vehicle 1's home. OSQP
+meets a row only to eps_rel of the problem's largest row value, which in the fleet frame is the
+vehicle's distance from the origin; every vehicle more than ~120 m out "leaned" on 1-1.8 cm of
+corridor slack on rows it cleared by metres, counted as failed and braked (the take-off timed
+out). These ticks are that take-off's, at the live distances.
+"""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from service.mpc import Cylinder, MPCConfig
+from service.mpc.avoidance.polyhedral import SLACK_TOL
+from service.mpc.config import Limits
+from service.mpc.distributed import DistributedMPC
+from service.mpc.formation import FormationSpec
+from service.mpc.model import double_integrator
+
+CFG = MPCConfig(horizon=20, control_horizon=10,
+                limits=Limits(a_max=3.0, v_max=3.0, jerk_max=30.0))
+
+
+def _climb(east: float, n: int = 6, seed: int = 3):
+    """The first tick of a vertical take-off of ``n`` vehicles on the ground 5 m apart in a
+    line starting ``east`` m from the origin: measured velocities with the stubs' estimate noise
+    (~0.2 m/s), the reference at their centroid starting up. Returns the solve's arguments."""
+    rng = np.random.default_rng(seed)
+    x0 = np.zeros((n, 6))
+    x0[:, 1] = east + 5.0 * np.arange(n)
+    x0[:, :3] += rng.normal(0.0, 0.02, (n, 3))
+    x0[:, 3:] = rng.normal(0.0, 0.2, (n, 3))
+    centroid = x0[:, :3].mean(axis=0)
+    offsets = x0[:, :3] - centroid
+    offsets[:, 2] = 0.0
+    k = CFG.horizon
+    t = CFG.dt * np.arange(k + 1)
+    ref_pos = np.tile(centroid, (k + 1, 1))
+    ref_pos[:, 2] = -0.5 * 0.8 * t**2   # the take-off's climb, 0.8 m/s² from rest (NED: up < 0)
+    ref_vel = np.zeros((k + 1, 3))
+    ref_vel[:, 2] = -0.8 * t
+    return FormationSpec(offsets=offsets), x0, np.zeros((n, 3)), ref_pos, ref_vel
+
+
+@pytest.mark.parametrize("east", [0.0, 150.0, 300.0])
+def test_a_line_far_from_the_origin_climbs_without_leaning_on_its_corridor(east: float) -> None:
+    spec, x0, u_prev, ref_pos, ref_vel = _climb(east)
+    result = DistributedMPC(CFG, spec).solve(x0, u_prev, ref_pos, ref_vel)
+    # Neighbours 5 m apart climbing straight up need no slack at all, wherever they stand.
+    assert result.braked == ()
+    assert result.success
+    assert result.slack < 0.1 * SLACK_TOL
+    assert np.all(result.u[0, :, 2] < -0.5)  # every vehicle starts to climb
+
+
+def _near_obstacle(shift: np.ndarray):
+    """Three vehicles flying past a cylinder close enough that its rows and their pair rows
+    bind, the whole tick translated by ``shift`` (3,)."""
+    x0 = np.array([[0.0, 0.0, -5.0, 2.0, 0.0, 0.0],
+                   [0.0, 1.6, -5.0, 2.0, 0.0, 0.0],
+                   [-1.4, 0.8, -5.0, 2.0, 0.0, 0.0]])
+    offsets = np.array([[0.0, -0.9, 0.0], [0.0, 0.9, 0.0], [-1.4, 0.0, 0.0]])
+    k = CFG.horizon
+    t = CFG.dt * np.arange(k + 1)
+    ref_pos = np.stack([2.0 * t, 0.8 + 0.0 * t, -5.0 + 0.0 * t], axis=1)
+    ref_vel = np.tile([2.0, 0.0, 0.0], (k + 1, 1))
+    x0[:, :3] += shift
+    ref_pos = ref_pos + shift
+    cyl = Cylinder("tree", center=(3.0 + shift[0], 0.8 + shift[1]), radius=0.6)
+    return FormationSpec(offsets=offsets), x0, np.zeros((3, 3)), ref_pos, ref_vel, (cyl,)
+
+
+def test_the_plan_does_not_depend_on_where_the_frame_origin_is() -> None:
+    near = _near_obstacle(np.zeros(3))
+    far = _near_obstacle(np.array([700.0, -900.0, 0.0]))
+    a = DistributedMPC(CFG, near[0]).solve(*near[1:5], near[5])
+    b = DistributedMPC(CFG, far[0]).solve(*far[1:5], far[5])
+    assert a.n_obstacle_terms > 0 and a.n_pair_terms > 0
+    assert a.braked == () and b.braked == ()
+    assert b.slack < 0.1 * SLACK_TOL
+    # The same problem: the same plan, to the solver's tolerance at the vehicles' own scale.
+    np.testing.assert_allclose(b.u, a.u, atol=5e-3)
+    np.testing.assert_allclose(b.x[..., :3] - far[1][None, :, :3] + near[1][None, :, :3],
+                               a.x[..., :3], atol=5e-3)
+
+
+@pytest.mark.parametrize("east", [0.0, 400.0])
+def test_a_finite_position_box_stays_absolute_in_the_vehicles_frame(east: float) -> None:
+    # An altitude ceiling 3 m up (NED z >= -3) and a fence 1 m ahead (x <= east + 1): asked to
+    # climb to 10 m and fly on, the plan stops at both, in the fleet frame.
+    limits = dataclasses.replace(CFG.limits, p_min=(-np.inf, -np.inf, -3.0),
+                                 p_max=(east + 1.0, np.inf, np.inf))
+    cfg = dataclasses.replace(CFG, limits=limits)
+    x0 = np.array([[east, 50.0, -1.0, 0.0, 0.0, 0.0]])
+    k = cfg.horizon
+    ref_pos = np.tile([east + 6.0, 50.0, -10.0], (k + 1, 1))
+    result = DistributedMPC(cfg, FormationSpec(offsets=np.zeros((1, 3)))).solve(
+        x0, np.zeros((1, 3)), ref_pos, np.zeros((k + 1, 3)))
+    assert result.braked == ()
+    z, x = result.x[:, 0, 2], result.x[:, 0, 0]
+    assert z.min() >= -3.0 - 1e-2 and z.min() < -2.5     # climbed up to the ceiling, not past
+    assert x.max() <= east + 1.0 + 1e-2 and x.max() > east + 0.5
+
+
+def test_a_model_that_is_not_translation_invariant_is_solved_in_the_fleet_frame() -> None:
+    # A position that feeds back into the dynamics (a spring to the origin) cannot be moved:
+    # the agent keeps the fleet frame for it, and its plan follows its own model.
+    a, b = double_integrator(CFG.dt)
+    spring = a.copy()
+    spring[3, 0] = -0.05
+    x0 = np.array([[2.0, 0.0, -5.0, 0.0, 0.0, 0.0]])
+    k = CFG.horizon
+    ctrl = DistributedMPC(CFG, FormationSpec(offsets=np.zeros((1, 3))), model=(spring, b))
+    assert not ctrl.engine.agents[0].translation_invariant
+    assert DistributedMPC(CFG, FormationSpec(offsets=np.zeros((1, 3)))).engine.agents[0] \
+        .translation_invariant
+    result = ctrl.solve(x0, np.zeros((1, 3)), np.tile([2.0, 0.0, -5.0], (k + 1, 1)),
+                        np.zeros((k + 1, 3)))
+    # Holding x = 2 against the spring takes a steady +0.05 x 2 / dt push on the x axis.
+    assert result.braked == ()
+    assert result.u[-1, 0, 0] == pytest.approx(0.05 * 2.0 / CFG.dt, rel=0.2)
