@@ -179,7 +179,7 @@ class Runtime:
             bridge, cfg, self._load_reference, now=loop.now, emit=self.emit,
             formation_error=lambda: loop.metrics.formation_error_m,
             expected_vehicles=self.expected_vehicles, safety=self._safety,
-            slot_error=loop.formation_error.slot_error)
+            slot_error=loop.formation_error.slot_error, overload=loop.overload.cause)
         mission.on_mission_plan = self._on_mission_plan
         mission.on_plan = lambda plan, t0: self._record_plan(plan, t0, "phase")
         mission.prepare_controller = loop.prepare

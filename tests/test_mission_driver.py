@@ -160,6 +160,21 @@ async def test_lifecycle_mixed_fleet_with_arming_retries():
     assert [k for k, _ in events].count("mission_state") >= 6
 
 
+async def test_a_takeoff_timeout_names_the_lowest_vehicles_and_an_overloaded_controller():
+    # The fleet never climbs (the controller could not keep up): the failure says which
+    # vehicles lag and why, not only that the altitude was not reached.
+    drv, bridge, events = make(("px4", "px4"), takeoff_timeout_s=2.0)
+    bridge.arm_refusals = 0
+    drv.overload = lambda: "controller overloaded: 40 of the last 50 solves missed their 80 ms"
+    drv.command("start")
+    await wait_for(lambda: drv.state == S.TAKING_OFF)
+    await wait_for(lambda: any(k == "command_failed" for k, _ in events), limit_s=10)
+    failed = next(msg for k, msg in events if k == "command_failed")
+    assert failed.startswith("takeoff: formation altitude 4.0 m not reached in 2.0 s")
+    assert "(lowest: vehicle 1 at 0.0 m, vehicle 2 at 0.0 m)" in failed
+    assert failed.endswith("; controller overloaded: 40 of the last 50 solves missed their 80 ms")
+
+
 async def test_abort_holds_then_lands_and_ends_aborted():
     drv, bridge, _ = make(("px4",))
     bridge.arm_refusals = 0

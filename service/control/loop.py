@@ -38,6 +38,7 @@ from service.control.identification import VehicleModels
 from service.control.memory import PlanMemory
 from service.control.metrics import LoopMetrics
 from service.control.obstacles import ObstacleStore
+from service.control.overload import OverloadMonitor
 from service.control.prediction import position_uncertainty_m
 from service.control.report import (
     FormationError,
@@ -164,6 +165,7 @@ class ControlLoop:
         self.setups = SetupCache(self.settings.dt)
         self.formation_error = FormationError()
         self.supervision = Supervision()
+        self.overload = OverloadMonitor()
         self.running = False
         self._start = self.clock()
         self._last_demand: ControlDemand = IDLE
@@ -498,6 +500,11 @@ class ControlLoop:
 
     def _count(self, decision: Decision, late: bool) -> None:
         """The decision in the metrics and the events."""
+        change = self.overload.observe(late, self.metrics.solve_ms.summary,
+                                       self.metrics.deadline_ms)
+        self.metrics.overloaded = self.overload.overloaded
+        if change is not None:
+            self.on_event("controller_overloaded", change[1], change[0], None)
         if late:
             self.metrics.late_solves += 1
         if decision.failed:
@@ -512,7 +519,10 @@ class ControlLoop:
         elif decision.source == "brake":
             self.metrics.brake += 1
         if decision.source != "solve":
-            self.on_event("fallback", f"{decision.source}: {decision.reason}", "warning", None)
+            # While overloaded, a late tick is one of many the overload event already names.
+            if not (late and self.overload.overloaded):
+                self.on_event("fallback", f"{decision.source}: {decision.reason}", "warning",
+                              None)
         elif decision.reason:  # distributed: some vehicles brake in their corridors
             self.on_event("fallback", f"agent braking: {decision.reason}", "warning", None)
 

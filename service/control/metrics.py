@@ -35,6 +35,7 @@ class LoopMetrics:
     clearance_limit_m: float = 0.3
     worst_separation_m: float | None = None
     worst_clearance_m: float | None = None
+    overloaded: bool = False           # most recent solves late (service.control.overload)
     _colliding: set[tuple[str, ...]] = field(default_factory=set)
     new_collisions: list[str] = field(default_factory=list)
 
@@ -45,6 +46,7 @@ class LoopMetrics:
             "tick_period_ms": self.period_ms.summary(), "tick_jitter_ms": self.jitter_ms.summary(),
             "solve_ms": {"last": self.solve_ms.last, **solve}, "deadline_ms": self.deadline_ms,
             "solver_failures": self.solver_failures, "late_solves": self.late_solves,
+            "controller_overloaded": self.overloaded,
             "fallbacks": {"shifted": self.shifted, "brake": self.brake},
             "min_separation_m": self.min_separation_m, "min_clearance_m": self.min_clearance_m,
             "formation_error_m": self.formation_error_m, "collisions": self.collisions,

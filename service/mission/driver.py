@@ -75,7 +75,8 @@ class MissionDriver(FormationMoves):
                  expected_vehicles: int = 0,
                  safety: Callable[[], tuple[float, float]] = lambda: DEFAULT_SAFETY,
                  clock: Clock = MONOTONIC,
-                 slot_error: Callable[[int], float | None] | None = None) -> None:
+                 slot_error: Callable[[int], float | None] | None = None,
+                 overload: Callable[[], str | None] = lambda: None) -> None:
         self.bridge = bridge
         self.clock = clock                            # what the mission's waits sleep on
         self.config = config
@@ -84,6 +85,7 @@ class MissionDriver(FormationMoves):
         self.emit = emit
         self.formation_error = formation_error
         self.slot_error = slot_error                  # one vehicle's distance from its slot
+        self.overload = overload                      # why the controller lags, or None
         self.expected_vehicles = expected_vehicles
         self.safety = safety                          # (r_drone, margin), live
         self.machine = MissionMachine()
@@ -497,8 +499,15 @@ class MissionDriver(FormationMoves):
             if alts and all(a >= pacing.TAKEOFF_REACHED_FRACTION * alt for a in alts.values()):
                 return
             if self.now() > deadline:
-                raise MissionFailed(f"takeoff: formation altitude {alt} m not reached in "
-                                    f"{self.config.takeoff_timeout_s} s")
+                # Which vehicles lag, and whether the controller could keep up: a starved
+                # loop (late solves on most ticks) is another cause than one stuck vehicle.
+                low = sorted(alts, key=alts.__getitem__)[:3]
+                lowest = ", ".join(f"vehicle {s} at {alts[s] + 0.0:.1f} m" for s in low)  # no -0.0
+                why = self.overload()
+                raise MissionFailed(
+                    f"takeoff: formation altitude {alt} m not reached in "
+                    f"{self.config.takeoff_timeout_s} s"
+                    + (f" (lowest: {lowest})" if lowest else "") + (f"; {why}" if why else ""))
             await self._sleep_sim(pacing.PHASE_POLL_S)
 
     async def _fly(self) -> None:
