@@ -102,3 +102,26 @@ def test_the_same_fix_twice_is_filtered_once_and_a_gap_starts_again() -> None:
 def test_bad_parameters_name_the_field() -> None:
     with pytest.raises(ValueError, match="velocity_error_tau_s"):
         EstimatorParams(velocity_error_tau_s=0.0)
+
+
+def test_vehicles_with_nearly_equal_models_share_the_cached_matrices(monkeypatch) -> None:
+    # Every vehicle identifies its own model; models within MODEL_RESOLUTION of each other
+    # must not each pay the two matrix exponentials (64 vehicles missed on nearly every fix).
+    import service.control.estimation as estimation
+
+    calls = []
+    exact = estimation._discrete
+    monkeypatch.setattr(estimation, "_discrete", lambda h, p, m: calls.append(m) or exact(h, p, m))
+    est = StateEstimator()
+    commands = [(0.0, (0.5, 0.0, 0.0))]
+    for i in range(64):
+        model = ResponseModel(gain=1.0 + 5e-5 * i, drag=0.8 - 5e-5 * i)
+        est.update(i, 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), commands, 0.0, model)
+        est.update(i, 0.05, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), commands, 0.0, model)
+    assert len(calls) == 1
+    assert calls[0].gain == pytest.approx(1.0) and calls[0].drag == pytest.approx(0.8)
+    # A model that differs by more than the resolution gets its own matrices.
+    other = ResponseModel(gain=1.2, drag=0.8)
+    est.update(99, 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), commands, 0.0, other)
+    est.update(99, 0.05, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), commands, 0.0, other)
+    assert len(calls) == 2 and calls[1].gain == pytest.approx(1.2)

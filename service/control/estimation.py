@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -61,7 +61,13 @@ class EstimatorParams:
 
 
 STEP_RESOLUTION_S = 1e-3   # propagation steps rounded to this: their matrices are cached
-_CACHE_MAX = 512
+#: A response model's gain and drag (1/s) are rounded to this for the cached matrices: every
+#: vehicle has its own identified model, and with the exact floats in the key 64 of them missed
+#: the cache on nearly every fix (the matrices are two 8 x 8 expm; live swarm64: the filter was
+#: a sixth of the service's main thread). 0.005 of gain or drag is well inside what the
+#: identification resolves.
+MODEL_RESOLUTION = 1e-2
+_CACHE_MAX = 16384
 
 
 def _discrete(h: float, params: EstimatorParams, model: ResponseModel,
@@ -93,16 +99,20 @@ class _Discretisation:
 
     def __init__(self, params: EstimatorParams) -> None:
         self.params = params
-        self._cache: dict[tuple[int, float, float], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self._cache: dict[tuple[int, int, int], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
 
     def __call__(self, h: float, model: ResponseModel,
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        key = (max(1, round(h / STEP_RESOLUTION_S)), model.gain, model.drag)
+        gain = max(1, round(model.gain / MODEL_RESOLUTION))
+        drag = round(model.drag / MODEL_RESOLUTION)
+        key = (max(1, round(h / STEP_RESOLUTION_S)), gain, drag)
         hit = self._cache.get(key)
         if hit is None:
             if len(self._cache) >= _CACHE_MAX:
                 self._cache.clear()
-            hit = _discrete(key[0] * STEP_RESOLUTION_S, self.params, model)
+            # From the key alone, so that equal keys always give equal matrices.
+            rounded = replace(model, gain=gain * MODEL_RESOLUTION, drag=drag * MODEL_RESOLUTION)
+            hit = _discrete(key[0] * STEP_RESOLUTION_S, self.params, rounded)
             self._cache[key] = hit
         return hit
 
