@@ -55,6 +55,33 @@ def test_late_without_previous_plan_brakes():
     np.testing.assert_allclose(d.inputs, np.clip(-X0[:, 3:] / DT, -3, 3))
 
 
+def test_per_axis_braking_held_longer_than_a_step_still_slows_the_vehicle_down():
+    # A starved loop holds each input for its tick period (0.4 s here, 4 steps). Braking
+    # deadbeat over dt flips the velocity from +0.3 to -0.9 m/s and back, at +-a_max for ever
+    # (live swarm64: +-3 m/s^2 on the stubs' velocity noise); over the hold it comes to rest.
+    hold = 0.4
+    x = np.array([[0.0, 0.0, -5.0, 0.3, -0.2, 0.1]])
+
+    def fly(hold_s):
+        v = x[:, 3:].copy()
+        speeds = []
+        for _ in range(6):
+            state = np.concatenate([x[:, :3], v], axis=1)
+            d = decide(None, late=True, error=None, previous=None, x0=state, limits=LIM, dt=DT,
+                       hold_s=hold_s)
+            assert d.source == "brake"
+            v = v + d.inputs * hold                  # the input held for the whole period
+            speeds.append(float(np.abs(v).max()))
+        return speeds
+
+    assert fly(hold) == pytest.approx([0.0] * 6, abs=1e-9)
+    flipped = fly(None)                              # deadbeat over dt, held 4 dt
+    assert flipped[0] == pytest.approx(0.9) and min(flipped) >= 0.3 - 1e-9  # never at rest
+    # Held for one step (a loop that keeps up), the braking is deadbeat as before.
+    d = decide(None, late=True, error=None, previous=None, x0=X0, limits=LIM, dt=DT, hold_s=0.1)
+    np.testing.assert_allclose(d.inputs, np.clip(-X0[:, 3:] / DT, -3, 3))
+
+
 def test_plan_is_never_shifted_beyond_max_age_or_its_horizon():
     assert call(None, late=True, previous=result(), age=2, max_age=3).source == "shifted"
     assert call(None, late=True, previous=result(), age=3, max_age=3).source == "brake"

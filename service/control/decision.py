@@ -39,6 +39,7 @@ to the acceleration box.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Literal
@@ -211,13 +212,14 @@ def decide(result: MPCResult | None, *, late: bool, error: str | None, previous:
            x0: np.ndarray, limits: Limits, dt: float, previous_age: int = 0,
            max_age: int = 10, obstacles: Sequence[Cylinder | Prism] = (),
            clear_m: float = 0.0, r_drone: float | None = None, margin: float = 0.0,
-           tracking: tuple[float, float] = TRACKING) -> Decision:
+           tracking: tuple[float, float] = TRACKING, hold_s: float | None = None) -> Decision:
     """Inputs for this tick (see the module docstring for the policy).
 
     ``result``/``error``: this tick's solve (``error`` when it raised or was refused), ignored
     when ``late``; ``previous``/``previous_age``: the plan flown last tick and its shifts.
     ``r_drone``/``margin``: the plan check of a cut-short plan (``plan_check``; None: none);
-    ``tracking``: the fallback plans' feedback gains (kp, kv)."""
+    ``tracking``: the fallback plans' feedback gains (kp, kv); ``hold_s``: how long these
+    inputs will be held, when longer than ``dt`` (a loop whose ticks come late)."""
     n = x0.shape[0]
     why = "" if late else solve_problem(result, error, n)
     cut = ""
@@ -237,7 +239,12 @@ def decide(result: MPCResult | None, *, late: bool, error: str | None, previous:
     reason = LATE if late else failure_text(why)
     fly = _fallback_plan(previous, n, previous_age, max_age, limits, dt, obstacles, clear_m)
     if isinstance(fly, str):
-        return _brake(x0, limits, dt, f"{reason}; {fly}", failed, why)
+        # Per-axis braking is deadbeat (-v / dt): held for more than 2 dt it reverses the
+        # velocity by more than it removes. A starved loop holds its inputs for its tick period
+        # (live swarm64 on a loaded machine: 0.3-0.5 s, the braking flipping between +-a_max
+        # on the stubs' noisy velocities), so it brakes over the hold instead.
+        hold = dt if hold_s is None or not math.isfinite(hold_s) else max(dt, hold_s)
+        return _brake(x0, limits, hold, f"{reason}; {fly}", failed, why)
     plan, how = fly
     inputs = _clip(tracked(plan, x0, limits, tracking), limits)
     if isinstance(plan, BrakingPlan):
@@ -294,7 +301,8 @@ def _brake(x0: np.ndarray, limits: Limits, dt: float, reason: str, failed: bool,
 
 def decide_for(cfg: MPCConfig, result: MPCResult | None, *, late: bool, error: str | None,
                previous: MPCResult | None, previous_age: int, x0: np.ndarray,
-               obstacles: Sequence[Cylinder | Prism] = ()) -> Decision:
+               obstacles: Sequence[Cylinder | Prism] = (), hold_s: float | None = None
+               ) -> Decision:
     """:func:`decide` with the policy's parameters taken from the controller settings: a plan
     is shifted at most C (``control_horizon``) times and must keep ``r_drone`` from the
     obstacles known now. The live loop and ``simulate`` both call this."""
@@ -302,4 +310,4 @@ def decide_for(cfg: MPCConfig, result: MPCResult | None, *, late: bool, error: s
     return decide(result, late=late, error=error, previous=previous, x0=x0, limits=cfg.limits,
                   dt=cfg.dt, previous_age=previous_age, max_age=cfg.control_horizon,
                   obstacles=obstacles, clear_m=ap.r_drone, r_drone=ap.r_drone,
-                  margin=ap.margin, tracking=TRACKING)
+                  margin=ap.margin, tracking=TRACKING, hold_s=hold_s)

@@ -428,7 +428,7 @@ class ControlLoop:
         decision = decide_for(cfg, outcome.result if outcome else None, late=late,
                               error=outcome.error if outcome else None,
                               previous=self.memory.plan, previous_age=self.memory.age,
-                              x0=start.x0_plan, obstacles=seen.visible)
+                              x0=start.x0_plan, obstacles=seen.visible, hold_s=self._hold_s())
         self._count(decision, late)
         self.memory.remember(decision, sysids)
 
@@ -451,6 +451,11 @@ class ControlLoop:
                          source=decision.source, warnings=warnings)
         self.on_tick(report)
         return report
+
+    def _hold_s(self) -> float | None:
+        """How long this tick's inputs are likely held (simulated s): the last tick period."""
+        last = self.metrics.period_ms.last
+        return None if last is None else last * 1e-3 * self.time_scale
 
     def _observe_models(self, t: float, states: Mapping[int, VehicleView],
                         sent: Mapping[int, Vec3]) -> None:
