@@ -85,13 +85,17 @@ def health(loop: ControlLoop | None, dog: Watchdog | None,
         reasons.append(f"solver failing: {consecutive} failed solve(s) in a row")
     elif failures:
         reasons.append(f"{failures} failed solve(s) in the last {HEALTH_WINDOW_S:g} s")
+    overloaded = bool(loop is not None and getattr(loop.metrics, "overloaded", False))
+    if overloaded:
+        reasons.append("controller overloaded: most recent solves missed their deadline")
     lost = [s for s, st in sorted(vehicles.items()) if st.lost]
     suspect = [s for s, st in sorted(vehicles.items()) if st.suspect]
     if lost:
         reasons.append(f"vehicle(s) {lost} lost")
     if suspect:
         reasons.append(f"vehicle(s) {suspect} suspect (implausible position)")
-    if status == "healthy" and (errors or solver_failing or failures or lost or suspect):
+    if status == "healthy" and (errors or solver_failing or failures or lost or suspect
+                                or overloaded):
         status = "degraded"
     m = loop.metrics if loop else None
     return {
@@ -107,7 +111,7 @@ def health(loop: ControlLoop | None, dog: Watchdog | None,
                      "stall_after_s": dog.stall_s if dog else None,
                      "stalls": dog.stalls if dog else 0},
         "solver": {"failing": solver_failing, "consecutive_failures": consecutive,
-                   "recent_failures": failures},
+                   "recent_failures": failures, "overloaded": overloaded},
         "vehicles": {"lost": lost, "suspect": suspect},
         "mission": {"state": mission_state, "message": mission_message},
     }

@@ -1,10 +1,13 @@
 """service.control.overload: a controller that cannot keep up is reported once per episode (and
 not once per late tick), and the loop wires it in."""
 
+from types import SimpleNamespace
+
 import pytest
 from test_control_loop import make_loop
 
 from service.control.overload import OverloadMonitor
+from service.status import health
 
 
 def _times():
@@ -55,12 +58,20 @@ async def test_the_loop_reports_the_overload_once_instead_of_every_late_tick() -
         first = kinds.index("controller_overloaded")
         assert "fallback" in kinds[:first] and "fallback" not in kinds[first:]
         assert loop.metrics.late_solves >= 10       # still every one of them counted
+        # GET /api/health says so: degraded, with the reason.
+        loop.running = True
+        loop.supervision.last_good_tick_wall = loop.clock()
+        dog = SimpleNamespace(stalled=False, stall_s=1.0, reason=None, stalls=0)
+        h = health(loop, dog, {}, "flying", None, restarts=0)
+        assert h["status"] == "degraded" and h["solver"]["overloaded"]
+        assert any(r.startswith("controller overloaded") for r in h["reasons"])
         release.set()
         for _ in range(12):
             await loop.step()
         back = [msg for kind, msg in events if kind == "controller_overloaded"]
         assert len(back) == 2 and back[1].startswith("controller keeping up again")
         assert not loop.metrics.overloaded
+        assert not health(loop, dog, {}, "flying", None, restarts=0)["solver"]["overloaded"]
     finally:
         release.set()
         worker.close()
