@@ -38,6 +38,7 @@ from service.control.identification import VehicleModels
 from service.control.memory import PlanMemory
 from service.control.metrics import LoopMetrics
 from service.control.obstacles import ObstacleStore
+from service.control.overload import OverloadMonitor
 from service.control.prediction import position_uncertainty_m
 from service.control.report import (
     FormationError,
@@ -164,6 +165,7 @@ class ControlLoop:
         self.setups = SetupCache(self.settings.dt)
         self.formation_error = FormationError()
         self.supervision = Supervision()
+        self.overload = OverloadMonitor()
         self.running = False
         self._start = self.clock()
         self._last_demand: ControlDemand = IDLE
@@ -426,7 +428,7 @@ class ControlLoop:
         decision = decide_for(cfg, outcome.result if outcome else None, late=late,
                               error=outcome.error if outcome else None,
                               previous=self.memory.plan, previous_age=self.memory.age,
-                              x0=start.x0_plan, obstacles=seen.visible)
+                              x0=start.x0_plan, obstacles=seen.visible, hold_s=self._hold_s())
         self._count(decision, late)
         self.memory.remember(decision, sysids)
 
@@ -449,6 +451,11 @@ class ControlLoop:
                          source=decision.source, warnings=warnings)
         self.on_tick(report)
         return report
+
+    def _hold_s(self) -> float | None:
+        """How long this tick's inputs are likely held (simulated s): the last tick period."""
+        last = self.metrics.period_ms.last
+        return None if last is None else last * 1e-3 * self.time_scale
 
     def _observe_models(self, t: float, states: Mapping[int, VehicleView],
                         sent: Mapping[int, Vec3]) -> None:
@@ -498,6 +505,11 @@ class ControlLoop:
 
     def _count(self, decision: Decision, late: bool) -> None:
         """The decision in the metrics and the events."""
+        change = self.overload.observe(late, self.metrics.solve_ms.summary,
+                                       self.metrics.deadline_ms)
+        self.metrics.overloaded = self.overload.overloaded
+        if change is not None:
+            self.on_event("controller_overloaded", change[1], change[0], None)
         if late:
             self.metrics.late_solves += 1
         if decision.failed:
@@ -512,7 +524,10 @@ class ControlLoop:
         elif decision.source == "brake":
             self.metrics.brake += 1
         if decision.source != "solve":
-            self.on_event("fallback", f"{decision.source}: {decision.reason}", "warning", None)
+            # While overloaded, a late tick is one of many the overload event already names.
+            if not (late and self.overload.overloaded):
+                self.on_event("fallback", f"{decision.source}: {decision.reason}", "warning",
+                              None)
         elif decision.reason:  # distributed: some vehicles brake in their corridors
             self.on_event("fallback", f"agent braking: {decision.reason}", "warning", None)
 
