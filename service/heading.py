@@ -199,6 +199,18 @@ class HeadingProfile:
         return rotations_of(psi, gamma)
 
 
+class LevelHeading:
+    """The heading of a plan flown level and unturned (FlightPlan.level): the identity at every
+    time, so that fleet-frame offsets are flown as they are whatever the reference does."""
+
+    def rotations(self, t: np.ndarray) -> np.ndarray:
+        """Identity rotations (T, 3, 3) at reference times ``t``."""
+        return np.tile(np.eye(3), (len(np.atleast_1d(t)), 1, 1))
+
+
+LEVEL = LevelHeading()
+
+
 def heading_profile(reference: Reference, offsets: np.ndarray, a_max: float,
                     previous: HeadingProfile | None = None) -> HeadingProfile | None:
     """The turn-limited heading of ``offsets`` along ``reference`` for vehicles of ``a_max``;

@@ -11,7 +11,13 @@ from service.mpc import MPCConfig
 
 def plan_for(ids):
     pos = np.array([[0.0, 3.0 * i, -5.0] for i in range(len(ids))])
-    return build_hold_plan(build_takeoff_plan(tuple(ids), pos, 5.0, 1.0), pos.mean(axis=0))
+    return build_hold_plan(pitched(build_takeoff_plan(tuple(ids), pos, 5.0, 1.0)),
+                           pos.mean(axis=0))
+
+
+def pitched(plan):
+    """``plan`` flown with Eq. 3's heading (a take-off is flown level)."""
+    return replace(plan, level=False)
 
 
 def test_settings_and_formation_are_rebuilt_only_when_their_inputs_change():
@@ -51,7 +57,7 @@ def test_a_moving_plan_is_flown_on_its_turn_limited_heading_kept_per_reference()
     cfg = cache.config(MPCConfig(horizon=6, control_horizon=3), None)
     ids = (1, 2, 3)
     pos = np.array([[0.0, 3.0 * i, -5.0] for i in range(3)])
-    plan = build_takeoff_plan(ids, pos, 10.0, 1.0)            # a climb: the reference moves
+    plan = pitched(build_takeoff_plan(ids, pos, 10.0, 1.0))   # a climb: the reference moves
     setup = cache.setup(cfg, plan, ids)
     assert setup.heading is not None
     req, _, _ = solve_request(setup, plan, 2.0, np.zeros((3, 6)), np.zeros((3, 3)), (), None,
@@ -70,7 +76,7 @@ def test_another_a_max_continues_the_heading_being_flown() -> None:
     cache = SetupCache(0.1)
     ids = (1, 2, 3)
     pos = np.array([[0.0, 3.0 * i, -5.0] for i in range(3)])
-    plan = build_takeoff_plan(ids, pos, 10.0, 1.0)
+    plan = pitched(build_takeoff_plan(ids, pos, 10.0, 1.0))
     base = MPCConfig(horizon=6, control_horizon=3)
     first = cache.setup(cache.config(base, None), plan, ids).heading
     assert first is not None
@@ -83,3 +89,26 @@ def test_another_a_max_continues_the_heading_being_flown() -> None:
     # Back to the first a_max: the newest profile (the one flown) is continued, not the old one.
     third = cache.setup(cache.config(base, None), plan, ids).heading
     assert third is not None and third is not first and third.w_max == first.w_max
+
+
+def test_the_takeoff_climbs_a_ground_layout_level_and_the_hold_after_it_too() -> None:
+    """Eq. 3 pitches the formation with a vertical reference (case2's square stands up while
+    it climbs); the take-off's offsets are the layout on the ground, so the take-off is flown
+    level: a north-south row climbs as a row, none of it commanded below the ground."""
+    from service.mpc.formation import desired_states
+
+    ground = np.array([[0.0, 0.0, 0.0], [5.0, 0.0, 0.0], [10.0, 0.0, 0.0], [0.0, 5.0, 0.0]])
+    ids = (1, 2, 3, 4)
+    plan = build_takeoff_plan(ids, ground, 10.0, 1.0)
+    cache = SetupCache(0.1)
+    x0 = np.zeros((4, 6))
+    x0[:, :3] = ground
+    for flown in (plan, build_hold_plan(plan, plan.goal)):
+        cfg = cache.config(MPCConfig(), None)
+        setup = cache.setup(cfg, flown, ids)
+        req, ref_pos, ref_vel = solve_request(setup, flown, 3.0, x0, np.zeros((4, 3)), (), None)
+        assert req.rotations is not None
+        xd = desired_states(setup.formation, ref_pos, ref_vel, rotations=req.rotations)
+        for s in (0, cfg.horizon):
+            np.testing.assert_allclose(xd[s, :, :3] - ref_pos[s], ground - ground.mean(axis=0),
+                                       atol=1e-12)

@@ -29,6 +29,9 @@ class FlightPlan:
     waypoints: np.ndarray                 # (M, 3) for display
     obstacle_shift: tuple[float, float]   # applied to scenario obstacles
     goal: np.ndarray                      # (3,) reference end point
+    #: The offsets are fleet-frame and the formation is flown level and unturned (take-off:
+    #: Eq. 3 would pitch a ground layout on its edge while the reference climbs straight up).
+    level: bool = False
 
     @property
     def duration(self) -> float:

@@ -13,7 +13,7 @@ import numpy as np
 
 from service.control.demand import FlightPlan
 from service.control.solver import Obstacle, SolveKey, SolveRequest
-from service.heading import HeadingProfile, heading_profile
+from service.heading import LEVEL, HeadingProfile, LevelHeading, heading_profile
 from service.mpc import FormationSpec, MPCConfig, MPCResult
 from service.reference import Reference, reference_window
 
@@ -48,7 +48,8 @@ class Setup:
     sysids: tuple[int, ...]
     formation: FormationSpec
     key: SolveKey
-    heading: HeadingProfile | None = None   # the plan's turn-limited heading (service.heading)
+    # The plan's turn-limited heading (service.heading), or LEVEL for a plan flown level.
+    heading: HeadingProfile | LevelHeading | None = None
 
 
 #: Heading profiles kept (one per reference and a_max: the phases of a mission and a change).
@@ -88,9 +89,12 @@ class SetupCache:
         self._setup = (cfg, plan, setup)
         return setup
 
-    def heading(self, plan: FlightPlan, a_max: float) -> HeadingProfile | None:
+    def heading(self, plan: FlightPlan, a_max: float) -> HeadingProfile | LevelHeading | None:
         """The turn-limited heading of ``plan`` for vehicles of ``a_max`` (all of its offsets
-        count: the limit does not change as vehicles leave and come back)."""
+        count: the limit does not change as vehicles leave and come back); LEVEL for a plan
+        flown level (the take-off)."""
+        if plan.level:
+            return LEVEL
         # Only the newest profile of this reference is what is being flown: another a_max
         # continues it (an older one of the same a_max would jump back to its own heading).
         latest = [(acc, profile) for ref, acc, profile in self._headings if ref is plan.reference]

@@ -164,11 +164,14 @@ def build_takeoff_plan(sysids: tuple[int, ...], positions: np.ndarray, altitude_
     else:
         reference = WaypointReference(np.stack([bottom, top]), climb_speed,
                                       accel=CLIMB_ACCEL_MPS2)
-    return FlightPlan(reference, tuple(sysids), offsets, np.stack([top]), (0.0, 0.0), top)
+    # Level: Eq. 3 would pitch the formation 90 degrees with the climb, flying the layout's
+    # north offsets as altitude differences (half of them below the ground at the start).
+    return FlightPlan(reference, tuple(sysids), offsets, np.stack([top]), (0.0, 0.0), top,
+                      level=True)
 
 
 def build_hold_plan(base: FlightPlan, point: np.ndarray) -> FlightPlan:
     """Hold the formation of ``base`` about a fixed point."""
     ref = WaypointReference(np.asarray(point, float)[None, :])
     return FlightPlan(ref, base.sysids, base.offsets, base.waypoints, base.obstacle_shift,
-                      np.asarray(point, float))
+                      np.asarray(point, float), level=base.level)
