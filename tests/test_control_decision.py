@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from service.control.decision import BRAKING_PATH, HOLDING_STOP, decide, plan_check
-from service.mpc import Limits, MPCResult
+from service.mpc import Limits, MPCResult, shifted_plan
 from service.mpc.fallback import BrakingPlan
 
 K, N, DT = 10, 2, 0.1
@@ -47,6 +47,28 @@ def test_late_solve_uses_previous_plan_shifted_one_step():
     np.testing.assert_allclose(d.inputs[:, 0], [0.2, 0.2])   # step 1 of the previous plan
     d2 = call(None, late=True, previous=d.plan, age=d.age)
     np.testing.assert_allclose(d2.inputs[:, 0], [0.3, 0.3])
+
+
+def test_a_late_tick_flies_the_plan_at_the_time_that_has_passed():
+    """In a loop whose ticks come late, the previous plan is shifted by the plan steps that
+    have passed since it was flown (the last tick period), not by one per tick: the inputs are
+    those of the plan's step for now, and the age counts those steps against max_age."""
+    prev = result(1.0)
+    d = decide(None, late=True, error=None, previous=prev, x0=X0, limits=LIM, dt=DT,
+               previous_age=0, max_age=5, tracking=(0.0, 0.0), hold_s=0.3)
+    assert d.source == "shifted" and d.age == 3
+    np.testing.assert_allclose(d.inputs[:, 0], [0.4, 0.4])   # step 3 of the previous plan
+    three = shifted_plan(shifted_plan(shifted_plan(prev)))
+    np.testing.assert_allclose(d.plan.x, three.x)
+    # Two more such ticks would pass max_age: the fleet brakes along the path instead.
+    d2 = decide(None, late=True, error=None, previous=d.plan, x0=X0, limits=LIM, dt=DT,
+                previous_age=d.age, max_age=5, tracking=(0.0, 0.0), hold_s=0.3)
+    assert d2.source == "brake" and BRAKING_PATH in d2.reason
+    # At the tick rate (or a little late) it is one step, as before.
+    for hold in (None, 0.1, 0.14):
+        d3 = decide(None, late=True, error=None, previous=prev, x0=X0, limits=LIM, dt=DT,
+                    previous_age=0, max_age=5, tracking=(0.0, 0.0), hold_s=hold)
+        assert d3.age == 1
 
 
 def test_late_without_previous_plan_brakes():

@@ -14,7 +14,8 @@ the previous plan:
 * a fresh, flyable, finite solve -> its first input (age 0);
 * a solve cut short by its time budget (``truncated``) counts as fresh only if it passes
   :func:`plan_check` (every pair, every obstacle known now, finite, the boxes); else it failed;
-* a late or failed solve -> the last good plan shifted by one more step (``shifted_plan``) while
+* a late or failed solve -> the last good plan shifted by one more step (``shifted_plan``; by
+  the steps the last tick period spans in a loop whose ticks come late, ``elapsed_steps``) while
   (a) it has been shifted at most ``max_age`` times (the control horizon C: the inputs flown are
   then all optimised ones; beyond C a move-blocked plan only repeats its last input, which nobody
   optimised for the obstacles now in view), (b) it still has a step of its own left (K - 1),
@@ -132,14 +133,34 @@ def plan_clear(plan: MPCResult, obstacles: Sequence[Cylinder | Prism], clear_m: 
     return True
 
 
-def _shift(previous: MPCResult | None, n: int, age: int, max_age: int) -> MPCResult | None:
+def _shift(previous: MPCResult | None, n: int, age: int, max_age: int,
+           steps: int = 1) -> MPCResult | None:
     # shifted_plan repeats the last input forever; a plan is only trusted for max_age steps.
     if previous is None or not _finite_plan(previous, n):
         return None
-    if age + 1 > min(max_age, previous.u.shape[0] - 1):
+    if age + steps > min(max_age, previous.u.shape[0] - 1):
         return None
-    shifted = shifted_plan(previous)
-    return shifted if _finite_plan(shifted, n) else None
+    shifted = _advanced(previous, steps)
+    return shifted if shifted is not None and _finite_plan(shifted, n) else None
+
+
+def _advanced(plan: MPCResult | None, steps: int) -> MPCResult | None:
+    """``plan`` shifted ``steps`` steps (a braking plan advanced along its path)."""
+    for _ in range(steps):
+        if plan is None:
+            return None
+        plan = shifted_plan(plan)
+    return plan
+
+
+def elapsed_steps(hold_s: float | None, dt: float) -> int:
+    """Plan steps since the last tick's inputs went out: 1 at the tick rate; more in a loop
+    whose ticks come late (its last period ``hold_s``), where one step per tick would fly a
+    fallback plan behind the time it was made for (live swarm64 on a loaded machine: ticks of
+    0.2-0.7 s against dt 0.1 s)."""
+    if hold_s is None or not math.isfinite(hold_s) or not dt > 0:
+        return 1
+    return max(1, round(hold_s / dt))
 
 
 def tracked(plan: MPCResult, x0: np.ndarray, limits: Limits,
@@ -237,7 +258,9 @@ def decide(result: MPCResult | None, *, late: bool, error: str | None, previous:
                         "solve", braking, failed=not result.success, why=why)
     failed = not late
     reason = LATE if late else failure_text(why)
-    fly = _fallback_plan(previous, n, previous_age, max_age, limits, dt, obstacles, clear_m)
+    steps = elapsed_steps(hold_s, dt)
+    fly = _fallback_plan(previous, n, previous_age, max_age, limits, dt, obstacles, clear_m,
+                         steps)
     if isinstance(fly, str):
         # Per-axis braking is deadbeat (-v / dt): held for more than 2 dt it reverses the
         # velocity by more than it removes. A starved loop holds its inputs for its tick period
@@ -249,16 +272,17 @@ def decide(result: MPCResult | None, *, late: bool, error: str | None, previous:
     inputs = _clip(tracked(plan, x0, limits, tracking), limits)
     if isinstance(plan, BrakingPlan):
         return Decision(inputs, plan, "brake", f"{reason}; {how}", plan.age, failed, why)
-    return Decision(inputs, plan, "shifted", reason, previous_age + 1, failed, why)
+    return Decision(inputs, plan, "shifted", reason, previous_age + steps, failed, why)
 
 
 def _fallback_plan(previous: MPCResult | None, n: int, age: int, max_age: int, limits: Limits,
-                   dt: float, obstacles: Sequence[Cylinder | Prism], clear_m: float
-                   ) -> tuple[MPCResult, str] | str:
+                   dt: float, obstacles: Sequence[Cylinder | Prism], clear_m: float,
+                   steps: int = 1) -> tuple[MPCResult, str] | str:
     """The plan a failed or late tick flies, and how; or why there is none (then: per-axis
     braking). Every plan returned keeps the whole fleet on one solve's plan at one common plan
     time: the shifted plan (while braking along its path is still possible from the next
-    tick), else braking along that path, else (already braking) the braking plan advanced."""
+    tick), else braking along that path, else (already braking) the braking plan advanced.
+    ``steps``: plan steps since ``previous`` was flown (elapsed_steps)."""
     if previous is None or not _finite_plan(previous, n):
         return "no usable previous plan: braking"
 
@@ -266,22 +290,22 @@ def _fallback_plan(previous: MPCResult | None, n: int, age: int, max_age: int, l
         return not obstacles or plan_clear(plan, obstacles, clear_m, dt)
 
     if isinstance(previous, BrakingPlan):
-        on = shifted_plan(previous)
+        on = _advanced(previous, steps)
         if on is None or not _finite_plan(on, n):
             return "the braking plan is not finite: braking"
         if not clear(on):
             return "the braking path runs into an obstacle known now: braking"
         assert isinstance(on, BrakingPlan)
         return on, (BRAKING_PATH if on.stop_step > 0 else HOLDING_STOP)
-    shifted = _shift(previous, n, age, max_age)
+    shifted = _shift(previous, n, age, max_age, steps)
     if shifted is not None and clear(shifted):
         # Shift only while braking along the path can still start next tick with a
         # deceleration the box leaves room for (beyond the plan's own accelerations, which
         # the fleet flies anyway).
-        later = path_braking_plan(previous, start=2, dt=dt)
+        later = path_braking_plan(previous, start=steps + 1, dt=dt)
         if later is not None and later.decel_m_s2 <= BRAKING_SHARE * limits.a_max:
             return shifted, "shifted"
-    now = path_braking_plan(previous, start=1, dt=dt)
+    now = path_braking_plan(previous, start=steps, dt=dt)
     if now is None or not _finite_plan(now, n):
         return "no solved step of the previous plan left: braking"
     if not clear(now):
