@@ -63,23 +63,32 @@ async def test_a_supervised_task_is_started_again_until_cancelled() -> None:
 
 
 async def test_a_task_whose_cancel_lands_with_a_result_still_ends():
-    """The control tick's shape: wait_for on a future whose result lands as the cancel does
-    (Python 3.11's wait_for then returns the result and drops the cancel)."""
+    """The control tick's shape (service.control.solver.SolveWorker.solve): a bounded wait on a
+    future whose result lands as the cancel does. With asyncio.timeout the cancel is kept; with
+    Python 3.11's wait_for it was dropped on every such collision, and on a loaded machine
+    cancel_and_wait's re-cancels missed for more than 10 s (the test failed, and its teardown
+    then spun for ever on the same task)."""
     loop = asyncio.get_running_loop()
     ticks = 0
+    stop = False
 
     async def ticking():
         nonlocal ticks
-        while True:
+        while not stop:
             fut = loop.create_future()
             loop.call_soon(fut.set_result, None)        # the solve lands ...
-            await asyncio.wait_for(asyncio.shield(fut), 1.0)
+            async with asyncio.timeout(1.0):
+                await asyncio.shield(fut)
             ticks += 1
 
     task = asyncio.create_task(ticking())
-    await asyncio.sleep(0.05)
-    await asyncio.wait_for(cancel_and_wait([task]), 10.0)
-    assert task.done() and ticks > 0
+    try:
+        await asyncio.sleep(0.05)
+        await asyncio.wait_for(cancel_and_wait([task]), 10.0)
+        assert task.done() and task.cancelled() and ticks > 0
+    finally:
+        stop = True  # however the above ended, the task ends (no teardown spinning on it)
+        await asyncio.wait([task], timeout=5.0)
 
 
 async def test_none_entries_and_failed_tasks_are_fine():

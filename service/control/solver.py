@@ -320,7 +320,10 @@ class SolverWorker:
         self._pending = fut
         wrapped = asyncio.wrap_future(fut, loop=loop)
         try:
-            return await asyncio.wait_for(asyncio.shield(wrapped), deadline_s)
+            # asyncio.timeout, not wait_for: Python 3.11's wait_for returns the result and
+            # drops a cancel that lands as the solve does, and the loop's task then ticks on.
+            async with asyncio.timeout(deadline_s):
+                return await asyncio.shield(wrapped)
         except TimeoutError:
             # Kept: once it lands, the caller may still use it (shifted) as its previous plan.
             wrapped.add_done_callback(lambda f: f.exception() if not f.cancelled() else None)
@@ -333,7 +336,8 @@ class SolverWorker:
         if fut is None or fut.done():
             return True
         try:
-            await asyncio.wait_for(asyncio.shield(asyncio.wrap_future(fut)), timeout_s)
+            async with asyncio.timeout(timeout_s):
+                await asyncio.shield(asyncio.wrap_future(fut))
         except TimeoutError:
             return False
         except Exception:  # its outcome is read through take_late()
