@@ -73,11 +73,10 @@ from ..fallback import braking_plan
 from ..layout import Layout
 from ..obstacles import Cylinder, Obstacle
 from ..terminal import stage_weights, terminal_weight
-from .corridor import pair_halfspaces
+from .corridor import pair_halfspaces, possibly_binding, reach_box
 
 __all__ = ["Agent", "AgentPlan", "AgentTick", "obstacle_rows", "solve_batch", "tick_rows"]
 
-ROOT3 = math.sqrt(3.0)
 #: The centralized method's OSQP settings, but checking for convergence every 5 iterations
 #: rather than 10: a vehicle's warm-started QP converges in a few tens of iterations, and a
 #: check costs little next to the iterations it saves (swarm64: OSQP solve time -20 %).
@@ -175,6 +174,9 @@ class Agent:
         for s in range(1, k + 1):
             for t in range(s):
                 self._gamma[6 * s: 6 * s + 6, 3 * t: 3 * t + 3] = powers[s - 1 - t] @ b
+        # Where the vehicle can be at steps 1..K (corridor.reach_box): free response and
+        # radii for a_max = 1, for leaving out the rows no plan can violate (solve_batch).
+        self._reach_phi, self._reach_rho = reach_box(a, b, k)
         #: Vehicles with equal keys share one model and weights: a batch of them propagates
         #: and scores its plans in one product (solve_batch).
         self.model_key = hash((np.asarray(a, float).tobytes(), np.asarray(b, float).tobytes(),
@@ -606,13 +608,14 @@ def solve_batch(agents: Sequence[Agent], ticks: Sequence[AgentTick]) -> list[Age
     inputs, the propagation and the costs run for the whole batch at once. A vehicle's
     ``solve_time_s`` is its own part plus its share of the batch's common part.
 
-    Rows that no plan of this tick can violate are dropped: the prediction is itself a plan
-    from x0 with inputs in the box, and any two such plans differ per axis at t_s = s dt by at
-    most dev_s = min(a_max t_s^2, 2 v_max t_s) (inputs and speeds are boxed). A row a . p >= lo
-    (|a| = 1) therefore holds for every plan once a . guess - lo > sqrt(3) dev_s: its step needs
-    no row (lo = -inf), and a row all of whose steps pass is dropped. Nothing is confined (a
-    trust region, as the centralized selection.py uses, would drop more rows but slowed the
-    consensus formation of case1 down to twice its formation error).
+    Rows that no plan of this tick can violate are dropped: every plan from x0 with its inputs
+    in the box lies, at step s, within a_max rho_a(s) per axis of the free response A^s x0
+    (corridor.reach_box, exact for the vehicle's own model), so a row a . p >= lo holds for
+    every plan where a . [A^s x0] - sum_a |a_a| a_max rho_a(s) >= lo (corridor.possibly_binding):
+    that step needs no constraint (a never-binding bound), and a row all of whose steps pass is
+    dropped. Nothing is confined (a trust region, as the centralized selection.py uses, would
+    drop more rows but slowed the consensus formation of case1 down to twice its formation
+    error).
     """
     if len(agents) != len(ticks):
         raise ValueError(f"solve_batch: {len(agents)} agents for {len(ticks)} ticks")
@@ -630,17 +633,21 @@ def solve_batch(agents: Sequence[Agent], ticks: Sequence[AgentTick]) -> list[Age
     guess_x = _stacked("guess_x", [t.guess_x for t in ticks], (k + 1, 6))
     lims = [a._set_limits(t.limits) for a, t in zip(agents, ticks, strict=True)]
     a_max = np.array([lim.a_max for lim in lims])
-    v_max = np.array([lim.v_max for lim in lims])
     u_prev = np.clip(u_prev, -a_max[:, None], a_max[:, None])
     ap = cfg.avoidance_params
     times = cfg.dt * np.arange(1, k + 1)
     pts = guess_x[:, 1:, :3]
     coef, lows, owner, keys, mask = tick_rows(agents, ticks, pts, x0, times,
                                               ap.r_drone + ap.margin)
+    same = all(a.model_key == agents[0].model_key for a in agents)
     if coef.shape[0]:
-        gap = np.einsum("rka,rka->rk", coef, pts[owner]) - lows  # >= 0: the guess passes
-        dev = np.minimum(a_max[:, None] * times**2, 2.0 * v_max[:, None] * times)
-        keep = (gap < ROOT3 * dev[owner] + 1e-9) & mask
+        if same:
+            centre = np.einsum("kaj,vj->vka", agents[0]._reach_phi, x0)
+            radius = a_max[:, None, None] * agents[0]._reach_rho
+        else:
+            centre = np.einsum("vkaj,vj->vka", np.stack([a._reach_phi for a in agents]), x0)
+            radius = a_max[:, None, None] * np.stack([a._reach_rho for a in agents])
+        keep = possibly_binding(coef, lows, centre[owner], radius[owner]) & mask
         rows = np.any(keep, axis=1)
         # A step of a kept row that needs no constraint gets a bound that never binds rather
         # than -inf: OSQP gives loose rows (both bounds infinite) another step size than
@@ -652,7 +659,6 @@ def solve_batch(agents: Sequence[Agent], ticks: Sequence[AgentTick]) -> list[Age
         owner, keys = owner[rows], keys[rows]
     starts = np.searchsorted(owner, np.arange(v_n + 1)).tolist()
     # Gradients of the tracking cost (Eq. 6 toward xd) and A x0, for all at once.
-    same = all(a.model_key == agents[0].model_key for a in agents)
     q_st = np.stack([a.cost.q for a in agents])
     w_t = np.stack([a.cost.w for a in agents])
     grad = np.empty((v_n, k, 6))

@@ -50,7 +50,15 @@ from ..obstacles import Obstacle
 from ..reach import reachable_obstacles
 from ..result import MPCResult
 from .agent import Agent, AgentPlan, AgentTick
-from .corridor import cell_neighbours, neighbour_pairs, neighbour_radius, required_separation
+from .corridor import (
+    cell_rows,
+    neighbour_pairs,
+    neighbour_radius,
+    pair_rows_binding,
+    pair_rows_reachable,
+    reach_box,
+    required_separation,
+)
 from .engine import AgentFactory, Engine, make_engine
 
 __all__ = ["AgentBuilder", "DistributedMPC"]
@@ -121,6 +129,16 @@ class DistributedMPC:
             self.engine = engine(builder, n)
             self.engine_name = str(getattr(self.engine, "name", type(self.engine).__name__))
         self.separation = required_separation(config)
+        # Every vehicle's reachable box (corridor.reach_box): free response phi x0 (N, K, 3, 6)
+        # and radii for a_max = 1 (N, K, 3), computed once per distinct model.
+        boxes: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+        for i in range(n):
+            key = self._a[i].tobytes() + self._b[i].tobytes()
+            if key not in boxes:
+                boxes[key] = reach_box(self._a[i], self._b[i], config.horizon)
+        keys = [self._a[i].tobytes() + self._b[i].tobytes() for i in range(n)]
+        self._reach_phi = np.stack([boxes[key][0] for key in keys])
+        self._reach_rho = np.stack([boxes[key][1] for key in keys])
         self._fault = fault
         self._thin = thin_rows
         self._ticks = 0
@@ -223,13 +241,17 @@ class DistributedMPC:
         for i, o in reach:
             per_vehicle[i].append(known[o])
             keys[i].append(seen[o])  # its index in ``obstacles``: stable from tick to tick
-        pairs = neighbour_pairs(x0[:, :3], neighbour_radius(cfg))
-        # Only the rows that shape a buffered Voronoi cell (corridor.cell_neighbours): a
-        # neighbour none of whose rows does is not sent at all.
-        cells = cell_neighbours(guess_x[1:, :, :3]) if self._thin else None
-        if cells is not None and len(pairs):
-            pairs = pairs[cells[:, pairs[:, 0], pairs[:, 1]].any(axis=0)]
+        radius_pairs = pairs = neighbour_pairs(x0[:, :3], neighbour_radius(cfg))
+        rows = None
+        if self._thin and len(pairs):
+            pairs, rows = self._needed_rows(x0, guess_x, pairs)
         normals = self._pair_normals(x0, guess_x, pairs)
+        if rows is not None and len(pairs):
+            # The exact test with the normals flown (either end's rows may be needed: both
+            # ends get the pair, each with its own steps).
+            rows &= self._binding(x0, guess_x, pairs, normals)
+            sent = np.flatnonzero(rows.any(axis=(1, 2)))
+            pairs, normals, rows = pairs[sent], normals[sent], rows[sent]
         # Both ends of every pair, by vehicle and then by pair (each vehicle's neighbours in
         # pair order), with the pair's normal from that end: +n for the lower index, -n else.
         n_p = len(pairs)
@@ -242,7 +264,8 @@ class DistributedMPC:
         starts = np.searchsorted(owner, np.arange(n + 1)).tolist()
         nbr_x = guess_x[:, other, :3].transpose(1, 0, 2)  # (2 P, K + 1, 3)
         nbr_n = normals[via] * sign[:, None, None]
-        nbr_rows = None if cells is None else cells[:, owner, other].T  # (2 P, K)
+        nbr_rows = None if rows is None else np.concatenate(
+            [rows[:, :, 0], rows[:, :, 1]])[order]  # (2 P, K)
         nbr_list = other.tolist()
         # Limits travel only when a phase flies other ones than the agents were built with.
         limits = None if cfg.limits == self._built_config.limits else cfg.limits
@@ -262,11 +285,39 @@ class DistributedMPC:
         ]
         plans = self.engine.solve(ticks)
         self._ticks += 1
-        result = self._assemble(plans, pairs, reach, known, t_start)
+        result = self._assemble(plans, radius_pairs, n_p, reach, known, t_start)
         self._previous = result
         return result
 
     # ---------------------------------------------------------------- helpers
+    def _reach(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Every vehicle's reachable box at steps 1..K (corridor.reach_box): centres and
+        per-axis radii (K, N, 3), for this tick's a_max."""
+        centre = np.einsum("nkaj,nj->kna", self._reach_phi, x0)
+        return centre, self.config.limits.a_max * self._reach_rho.swapaxes(0, 1)
+
+    def _needed_rows(self, x0: np.ndarray, guess_x: np.ndarray,
+                     pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pairs (of ``pairs``) that may need a row, and where (P, K, 2: step, lower /
+        higher end): rows that can bind somewhere in the vehicle's reachable box for any
+        normal the pair may fly (corridor.pair_rows_reachable) and shape a buffered Voronoi
+        cell there (corridor.cell_rows, triangulating only the steps that need it). Leaving
+        out the others changes no vehicle's feasible set (docs/distributed.md)."""
+        pos = guess_x[1:, :, :3]
+        centre, radius = self._reach(x0)
+        wanted = pair_rows_reachable(pos, centre, radius, pairs, self.separation, KEEP_PAIR_DEG)
+        rows = wanted & cell_rows(pos, pairs, wanted)
+        sent = np.flatnonzero(rows.any(axis=1))
+        return pairs[sent], np.repeat(rows[sent][..., None], 2, axis=2)
+
+    def _binding(self, x0: np.ndarray, guess_x: np.ndarray, pairs: np.ndarray,
+                 normals: np.ndarray) -> np.ndarray:
+        """(P, K, 2): the pairs' rows with their normals that can bind in the reachable box
+        of their end (corridor.pair_rows_binding)."""
+        centre, radius = self._reach(x0)
+        return pair_rows_binding(normals, guess_x[1:, :, :3], centre, radius, pairs,
+                                 self.separation)
+
     def _pair_normals(self, x0: np.ndarray, guess_x: np.ndarray,
                       pairs: np.ndarray) -> np.ndarray:
         """Unit normals (P, K, 3) from the lower index of each pair toward the higher one at
@@ -340,7 +391,7 @@ class DistributedMPC:
         out[:-1, has] = total[:-1, has] / self._degree[has][None, :, None]
         return out
 
-    def _assemble(self, plans: list[AgentPlan], pairs: np.ndarray,
+    def _assemble(self, plans: list[AgentPlan], pairs: np.ndarray, pair_terms: int,
                   reach: tuple[tuple[int, int], ...], known: tuple[Obstacle, ...],
                   t_start: float) -> MPCResult:
         cfg = self.config
@@ -364,7 +415,7 @@ class DistributedMPC:
             cost=float(sum(p.cost for p in plans)), solve_time_s=time.perf_counter() - t_start,
             build_time_s=float(sum(p.build_time_s for p in plans)),
             iterations=max((p.iterations for p in plans), default=0),
-            n_obstacle_terms=sum(p.n_obstacle_terms for p in plans), n_pair_terms=len(pairs),
+            n_obstacle_terms=sum(p.n_obstacle_terms for p in plans), n_pair_terms=pair_terms,
             slack=max(slacks, default=0.0), min_clearance_m=min_cl, min_separation_m=min_sep,
             dt=cfg.dt, agent_solve_times_s=agent_times, braked=braked,
         )
