@@ -24,7 +24,6 @@ pickled here, so that what crosses the wire per tick is known exactly (``bytes_s
 from __future__ import annotations
 
 import contextlib
-import dataclasses
 import multiprocessing as mp
 import pickle
 from collections.abc import Callable, Sequence
@@ -51,38 +50,91 @@ class EngineError(RuntimeError):
     """A worker failed or died; names the worker and what happened."""
 
 
-#: A batch on the wire: the indices (M,) and shared predicted positions (M, K + 1, 3) of every
-#: neighbour its vehicles name, and the ticks, each without the neighbours' positions where
-#: they are that table's rows (_pack / _unpack).
-Packed = tuple[np.ndarray, np.ndarray, list[AgentTick]]
-_IN_TABLE = np.zeros((0, 0, 3))  # neighbour_x of a packed tick: in the batch's table
+#: A batch on the wire (_pack / _unpack): its ticks column by column - the per-vehicle arrays
+#: stacked (V, ...), the per-neighbour ones concatenated over the vehicles' neighbours, every
+#: neighbour's shared predicted positions once - and the rest of each tick as a tuple; or, for
+#: a batch whose arrays do not line up, the ticks as they are (``plain``).
+Packed = dict[str, Any]
+_PER_VEHICLE = ("x0", "u_prev", "xd", "guess_u", "guess_x")
+_PER_NEIGHBOUR = ("neighbour_x", "neighbour_n", "neighbour_rows")
+_REST = ("index", "separation", "neighbours", "obstacles", "inject_failure", "limits",
+         "obstacle_keys")
 
 
 def _pack(batch: Sequence[AgentTick], every: dict[int, AgentTick]) -> Packed:
-    """``batch`` for the wire. A neighbour's shared predicted positions are the same for every
-    vehicle that names it (its own prediction, ``AgentTick.guess_x``), so they travel once per
-    batch instead of once per vehicle that names it; a tick whose ``neighbour_x`` is anything
-    else travels as it is. Roughly halves the bytes per tick (docs/distributed.md)."""
-    need = sorted({j for t in batch for j in t.neighbours if j in every})
-    if not need:
-        return np.zeros(0, dtype=np.intp), np.zeros((0, 1, 3)), list(batch)
-    table = np.stack([np.asarray(every[j].guess_x)[:, :3] for j in need])
-    row = {j: r for r, j in enumerate(need)}
-    out = []
-    for t in batch:
-        if t.neighbours and all(j in row for j in t.neighbours) and np.array_equal(
-                t.neighbour_x, table[[row[j] for j in t.neighbours]]):
-            t = dataclasses.replace(t, neighbour_x=_IN_TABLE)
-        out.append(t)
-    return np.array(need, dtype=np.intp), table, out
+    """``batch`` for the wire. Pickling a few large arrays instead of one dataclass with a
+    dozen small arrays per vehicle is what makes a batch cheap to send (swarm64, 32 vehicles:
+    2.4 -> 0.6 ms to pack and pickle in the coordinator, which does it for every worker in
+    turn). A neighbour's shared predicted positions are the same for every vehicle that names
+    it (its own ``AgentTick.guess_x``), so they travel once per batch (``table``) when every
+    tick's ``neighbour_x`` is made of them."""
+    batch = list(batch)
+    plain: Packed = {"plain": batch}
+    if not batch:
+        return plain
+    out: Packed = {"rest": [tuple(getattr(t, f) for f in _REST) for t in batch]}
+    for name in _PER_VEHICLE:
+        arrays = [np.asarray(getattr(t, name)) for t in batch]
+        if len({(a.shape, a.dtype) for a in arrays}) != 1 or arrays[0].dtype == object:
+            return plain
+        out[name] = np.stack(arrays)
+    counts = [len(t.neighbours) for t in batch]
+    out["counts"] = counts
+    for name in _PER_NEIGHBOUR:
+        values = [getattr(t, name) for t in batch]
+        if all(v is None for v in values):
+            out[name] = None
+            continue
+        if any(v is None for v in values):
+            return plain
+        arrays = [np.asarray(v) for v in values]
+        filled = [a for a, c in zip(arrays, counts, strict=True) if c]
+        if (any(a.shape[:1] != (c,) for a, c in zip(arrays, counts, strict=True))
+                or len({(a.shape[1:], a.dtype) for a in filled}) > 1):
+            return plain
+        # A tick without neighbours keeps its own (empty) array, shape and all.
+        out[name + "_empty"] = {r: a for r, (a, c) in enumerate(zip(arrays, counts,
+                                                                    strict=True)) if not c}
+        out[name] = np.concatenate(filled) if filled else None
+    ids = np.array([j for t in batch for j in t.neighbours], dtype=np.intp)
+    need = np.unique(ids)
+    if need.size and all(int(j) in every for j in need) and out["neighbour_x"] is not None:
+        table = np.stack([np.asarray(every[int(j)].guess_x)[:, :3] for j in need])
+        nx = out["neighbour_x"]
+        if nx.shape[1:] == table.shape[1:] and np.array_equal(
+                nx, table[np.searchsorted(need, ids)]):
+            out["neighbour_x"] = None
+            out["table"] = (need, table)
+    return out
 
 
 def _unpack(packed: Packed) -> list[AgentTick]:
-    """The ticks of a packed batch, each with its neighbours' positions again."""
-    need, table, batch = packed
-    row = {int(j): r for r, j in enumerate(need.tolist())}
-    return [dataclasses.replace(t, neighbour_x=table[[row[j] for j in t.neighbours]])
-            if t.neighbours and t.neighbour_x.shape == _IN_TABLE.shape else t for t in batch]
+    """The ticks of a packed batch, as the coordinator made them."""
+    if "plain" in packed:
+        return list(packed["plain"])
+    counts = packed["counts"]
+    starts = np.concatenate([[0], np.cumsum(counts)]).astype(int).tolist()
+    per_neighbour: dict[str, Any] = {name: packed[name] for name in _PER_NEIGHBOUR}
+    if "table" in packed:
+        need, table = packed["table"]
+        ids = np.array([j for rest in packed["rest"] for j in rest[2]], dtype=np.intp)
+        per_neighbour["neighbour_x"] = table[np.searchsorted(need, ids)]
+    out = []
+    for r, rest in enumerate(packed["rest"]):
+        fields = dict(zip(_REST, rest, strict=True))
+        for name in _PER_VEHICLE:
+            fields[name] = packed[name][r]
+        for name in _PER_NEIGHBOUR:
+            column = per_neighbour[name]
+            empty = packed.get(name + "_empty", {})
+            if r in empty:
+                fields[name] = empty[r]
+            elif column is not None:
+                fields[name] = column[starts[r]: starts[r + 1]]
+            else:
+                fields[name] = None
+        out.append(AgentTick(**fields))
+    return out
 
 
 def _serve(conn: Connection, factory: AgentFactory, indices: Sequence[int]) -> None:
