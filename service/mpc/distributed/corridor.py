@@ -125,11 +125,11 @@ def pair_rows_reachable(pos: np.ndarray, centre: np.ndarray, radius: np.ndarray,
     ``pos`` (K, N, 3) are the shared predictions at steps 1..K, ``centre`` / ``radius`` (K, N,
     3) each vehicle's reachable box (reach_box). Row i, n . x_i <= n . m - d / 2, has the slack
     n . (p_j - p_i) / 2 + n . (p_i - c_i) - d / 2 at its box centre c_i, and the box moves
-    n . x_i by at most sum_a |n_a| rho_a. With n . f >= cos(keep_deg), |n - f| <= 2 sin(keep_deg
-    / 2) = chord and Cauchy-Schwarz, the slack is at least cos(keep_deg) D / 2 - |p_i - c_i| -
-    d / 2 and the reach at most (1 + chord) |rho_i|; row j likewise with |p_j - c_j|. So neither
-    end can bind where cos(keep_deg) D / 2 - d / 2 >= (1 + chord) (|p_v - c_v| + |rho_v|) for
-    v = i and j (including coinciding predictions, D = 0: "may bind")."""
+    n . x_i by at most sum_a |n_a| rho_a. With n . f >= cos(keep_deg) and Cauchy-Schwarz (|n| =
+    1), the slack is at least cos(keep_deg) D / 2 - |p_i - c_i| - d / 2 and the reach at most
+    |rho_i|; row j likewise with |p_j - c_j|. So neither end can bind where cos(keep_deg) D / 2 -
+    d / 2 >= |p_v - c_v| + |rho_v| for v = i and j (coinciding predictions, D = 0: "may
+    bind")."""
     k = pos.shape[0]
     if not len(pairs):
         return np.zeros((0, k), dtype=bool)
@@ -137,9 +137,8 @@ def pair_rows_reachable(pos: np.ndarray, centre: np.ndarray, radius: np.ndarray,
     p = np.ascontiguousarray(pos.transpose(1, 0, 2))  # (N, K, 3)
     off = p - centre.transpose(1, 0, 2)
     rad = radius.transpose(1, 0, 2)
-    chord = 2.0 * math.sin(math.radians(keep_deg) / 2.0)
-    give = (1.0 + chord) * (np.sqrt(np.einsum("nka,nka->nk", off, off))
-                            + np.sqrt(np.einsum("nka,nka->nk", rad, rad)))  # (N, K)
+    give = (np.sqrt(np.einsum("nka,nka->nk", off, off))
+            + np.sqrt(np.einsum("nka,nka->nk", rad, rad)))  # (N, K)
     diff = p[j] - p[i]  # (P, K, 3)
     dist = np.sqrt(np.einsum("pka,pka->pk", diff, diff))
     lower = 0.5 * math.cos(math.radians(keep_deg)) * dist - 0.5 * separation
