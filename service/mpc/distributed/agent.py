@@ -15,8 +15,8 @@ Avoidance rows are linear half-spaces a . p(s) + sigma >= lo on the position at 
   inflated obstacle);
 * neighbours: the buffered-Voronoi half of :func:`.corridor.pair_halfspaces`.
 
-Rows that no plan of the tick can violate are left out (:func:`solve_batch`), mostly the
-early steps, where the plan cannot move far from the prediction.
+Rows that no plan of the tick can violate are left out (:func:`solve_batch`): every plan lies
+in the vehicle's reachable box (:func:`.corridor.reach_box`), which at the early steps is small.
 
 An engine solves its vehicles as one batch (:func:`solve_batch`): everything but the OSQP
 calls and the slot bookkeeping - the rows, leaving rows out, the gradients, projecting the
@@ -108,8 +108,8 @@ class AgentTick:
     neighbour_x: np.ndarray = field(default_factory=lambda: np.zeros((0, 1, 3)))
     obstacles: tuple[Obstacle, ...] = ()
     inject_failure: bool = False
-    #: (J, K): False where neighbour j's row at step s + 1 is redundant (corridor.cell_neighbours);
-    #: None keeps every row.
+    #: (J, K): False where neighbour j's row at step s + 1 is redundant (corridor.cell_rows) or
+    #: cannot bind (corridor.pair_rows_binding); None keeps every row.
     neighbour_rows: np.ndarray | None = None
     #: The Eq. 5 limits of this tick (a phase's speed limit); None: the agent's config's. They
     #: enter only the bounds l / u, so another phase flies the same built problem.

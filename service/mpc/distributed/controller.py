@@ -91,8 +91,10 @@ class DistributedMPC:
     ``engine`` is where the vehicle problems run: a name registered in ``ENGINES`` or a callable
     ``(agent factory, n) -> Engine`` (how engines living outside the pure core plug in, see
     engine.py); ``fault`` is an optional failure-injection hook. ``thin_rows`` leaves out the
-    neighbour rows that shape no buffered Voronoi cell (corridor.cell_neighbours: the same
-    feasible set, fewer rows); False keeps every neighbour's rows (the reference).
+    neighbour rows that cannot bind in the vehicle's reachable box or shape no buffered Voronoi
+    cell (corridor.pair_rows_binding, corridor.cell_rows: the same feasible set, fewer rows);
+    False sends every neighbour within reach (the reference; each agent still leaves out the
+    rows that cannot bind).
     """
 
     def __init__(self, config: MPCConfig, formation: FormationSpec, *,
