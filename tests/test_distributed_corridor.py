@@ -168,3 +168,50 @@ def test_a_step_whose_wanted_pairs_are_gabriel_edges_is_not_triangulated(monkeyp
     assert not calls and got[side].all()
     cell_rows(pos, pairs, (dist < 4.5)[:, None])  # diagonals too: those need Qhull
     assert calls == [36]
+
+
+def test_the_rows_a_flight_leaves_out_as_unbinding_hold_for_the_plans_flown() -> None:
+    """End to end (swarm64's grid, the coordinator and the agents): wherever a sent neighbour's
+    row is left out at a step at which the pair shapes a buffered Voronoi cell - so only the
+    reach test can have dropped it - the plan the vehicle flies satisfies that row, and so do the
+    eight plans at full acceleration along every diagonal (the corners of the reachable box)."""
+    from engine_doubles import WrappedEngine
+
+    from service.mpc.distributed import DistributedMPC, required_separation
+    from service.scenario import load_scenario
+    from service.simulation import simulate
+
+    seen: list[tuple[list, list]] = []
+
+    class Recording(WrappedEngine):
+        name = "recording"
+
+        def solve(self, ticks):
+            plans = self.inner.solve(ticks)
+            seen.append((list(ticks), list(plans)))
+            return plans
+
+    scenario = load_scenario("swarm64", duration_s=2.0)
+    simulate(scenario, controller=DistributedMPC(scenario.mpc, scenario.formation,
+                                                 engine=Recording))
+    cfg = scenario.mpc
+    d = required_separation(cfg)
+    a, b = double_integrator(cfg.dt)
+    signs = np.array(np.meshgrid([-1.0, 1.0], [-1.0, 1.0], [-1.0, 1.0])).reshape(3, -1).T
+    checked = 0
+    for ticks, plans in seen[1:]:
+        by_index = {p.index: p for p in plans}
+        guess = np.stack([t.guess_x for t in sorted(ticks, key=lambda t: t.index)], axis=1)
+        cells = cell_neighbours(guess[1:, :, :3])
+        for t in ticks:
+            corners = [_propagate(a, b, t.x0, np.tile(sign * cfg.limits.a_max,
+                                                      (cfg.horizon, 1)))[1:, :3]
+                       for sign in signs]
+            x = np.stack([by_index[t.index].x[1:, :3], *corners])  # (9, K, 3)
+            for j, n, x_j, rows in zip(t.neighbours, t.neighbour_n, t.neighbour_x,
+                                       t.neighbour_rows, strict=True):
+                h = 0.5 * np.einsum("ka,ka->k", n, t.guess_x[1:, :3] + x_j[1:]) - 0.5 * d
+                dropped = ~rows & cells[:, t.index, j]
+                assert np.all(np.einsum("ka,mka->mk", n, x)[:, dropped] <= h[dropped] + 1e-9)
+                checked += int(dropped.sum())
+    assert checked > 1000
