@@ -83,14 +83,16 @@ SLACK_QUAD = 1.0
 SLACK_TOL = 1e-2
 #: OSQP's initial ADMM step size (its default), restored by forget_duals.
 OSQP_RHO = 0.1
-#: OSQP's absolute tolerance, in the problem's units (m, m/s, m/s^2 on the rows). The solves
-#: are posed in a frame centred on the fleet (FormationMPC._tick); in the fleet frame, OSQP's
-#: relative tolerance (eps_rel |A z|, eps_rel |q|) had made the effective one ~3e-3 at case2's
-#: 0-30 m from the origin and 4 cm at 400 m. 3e-3 keeps case2's speed where it was (p99 22-24
-#: against 36-50 ms with 1e-4 in the centred frame) for every distance, 3x inside SLACK_TOL.
-OSQP_EPS_ABS = 3e-3
+#: OSQP's tolerances; the absolute one in the problem's units (m, m/s, m/s^2 on the rows). The
+#: solves are posed in a frame centred on the fleet (FormationMPC._tick); in the fleet frame,
+#: the relative tolerance (eps_rel |A z|, eps_rel |q|) had made the effective one a few mm at
+#: case2's 0-30 m from the origin and 4 cm at 400 m. Centred, 1e-4 / 1e-4 made case2's p99
+#: 22-38 ms (quiet); 2e-3 / 3e-4 gives it 14-18 ms at any distance, 5x inside SLACK_TOL, with
+#: formation RMS 0.22 / 0.40 m (polyhedral / penalty-linear; 0.20 / 0.37 in the fleet frame).
+OSQP_EPS_ABS = 2e-3
+OSQP_EPS_REL = 3e-4
 OSQP_SETTINGS = dict(
-    rho=OSQP_RHO, verbose=False, eps_abs=OSQP_EPS_ABS, eps_rel=1e-4, polishing=False,
+    rho=OSQP_RHO, verbose=False, eps_abs=OSQP_EPS_ABS, eps_rel=OSQP_EPS_REL, polishing=False,
     warm_starting=True,
     max_iter=4000, adaptive_rho=True, check_termination=10,
     # OSQP 1.x also stops on a relative duality gap by default; against this objective (a

@@ -80,9 +80,10 @@ __all__ = ["Agent", "AgentPlan", "AgentTick", "obstacle_rows", "solve_batch", "t
 #: The centralized method's OSQP settings, but checking for convergence every 5 iterations
 #: rather than 10: a vehicle's warm-started QP converges in a few tens of iterations, and a
 #: check costs little next to the iterations it saves (swarm64: OSQP solve time -20 %). Its
-#: absolute tolerance stays 1e-4: a vehicle's rows are few and its speed box is met to the
-#: 0.1 % back-off (layout.SPEED_BACKOFF) only at that tolerance.
-AGENT_OSQP_SETTINGS = {**OSQP_SETTINGS, "check_termination": 5, "eps_abs": 1e-4}
+#: tolerances stay 1e-4: its speed box is met to the 0.1 % back-off (layout.SPEED_BACKOFF)
+#: only at that tolerance.
+AGENT_OSQP_SETTINGS = {**OSQP_SETTINGS, "check_termination": 5, "eps_abs": 1e-4,
+                       "eps_rel": 1e-4}
 #: An obstacle row keeps last tick's normals while the fresh ones are within this angle.
 KEEP_OBSTACLE_DEG = 15.0
 
