@@ -233,13 +233,12 @@ def test_the_rows_of_a_fresh_qp_are_separations_a_tick_short_of_time_may_keep():
 
 def test_closest_approach_is_the_smallest_clearance_along_each_velocity_ray():
     """Eq. 13 for several drones at once, against the clearance sampled densely along each ray
-    over the prediction horizon (relative to the obstacle's own motion); a drone at rest relative
-    to it keeps its distance."""
+    (relative to the obstacle's own motion); a drone at rest relative to it keeps its distance."""
     pillar = Cylinder("pillar", (5.0, 0.0), 1.0, velocity=(0.0, 0.5))
     p = np.array([[0.0, 0.0, -5.0], [0.0, 3.0, -5.0], [8.0, 0.0, -5.0], [0.0, -2.0, -5.0]])
     v = np.array([[2.0, 0.0, 0.0], [2.0, 0.5, 0.0], [2.0, 0.0, 0.0], [0.0, 0.5, 0.0]])
-    got = closest_approach(pillar, p, v, horizon_s=3.0)
-    ts = np.linspace(0.0, 3.0, 20001)
+    got = closest_approach(pillar, p, v, horizon_s=2.0)
+    ts = np.linspace(0.0, 20.0, 20001)
     for i in range(len(p)):
         rel = v[i, :2] - np.array(pillar.velocity)
         ray = np.zeros((len(ts), 3))
@@ -247,15 +246,12 @@ def test_closest_approach_is_the_smallest_clearance_along_each_velocity_ray():
         assert got[i] == pytest.approx(float(np.min(clearance(pillar, ray))), abs=2e-3)
     assert got[2] == pytest.approx(2.0)  # moving away: the distance now
     assert got[3] == pytest.approx(np.hypot(5.0, 2.0) - 1.0)  # at rest relative to it
-    # Beyond the horizon nothing counts: 2 s of the first ray end 1 m short of the pillar's path.
-    short = closest_approach(pillar, p[:1], v[:1], horizon_s=2.0)
-    assert short[0] == pytest.approx(float(clearance(pillar, np.array([[4.0, -1.0, -5.0]]))[0]))
 
 
 def test_the_linear_penalty_counts_an_approach_only_within_the_prediction_horizon():
-    """Eq. 9's prediction is over the horizon (paper Sec. II-D): two formation neighbours 2.5 m
-    apart drifting together at 2 cm/s (closing in about a minute) are not in danger; the same
-    pair closing at 1.5 m/s within the horizon is."""
+    """A pair's predicted approach is over the horizon (paper Sec. II-D): two formation
+    neighbours 2.5 m apart drifting together at 2 cm/s (closing in about a minute) are not in
+    danger; the same pair closing at 1.5 m/s within the horizon is."""
     from service.mpc.avoidance.penalty_linear import LinearPenaltyAvoidance
 
     offsets = np.array([[0.0, -1.25, 0.0], [0.0, 1.25, 0.0]])

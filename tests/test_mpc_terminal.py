@@ -5,6 +5,7 @@ import pytest
 import scipy.linalg
 
 from service.mpc import FormationMPC, FormationSpec, Limits, MPCConfig, Weights, double_integrator
+from service.mpc.avoidance import polyhedral
 from service.mpc.terminal import lqr_gain, lyapunov_terminal, stage_weights, terminal_weight
 
 #: Relative tolerance between the Lyapunov (Eq. 18) and the DARE solution.
@@ -34,12 +35,16 @@ def test_qn_terminal_is_scaled_q():
 
 
 @pytest.mark.parametrize("method", ["polyhedral", "explicit"])
-def test_optimal_cost_decreases_along_closed_loop(method):
+def test_optimal_cost_decreases_along_closed_loop(method, monkeypatch):
     """Eq. 19: V(x_{k+1}) - V(x_k) <= -(e_k^T Q e_k + u_k^T R u_k) + tol (error coordinates).
 
     C = K so that the Eq. 20 candidate (shifted plan plus the LQR input at the end) is in the
-    problem; bounds are wide so the candidate is feasible; the loop uses the exact model.
+    problem; bounds are wide so the candidate is feasible; the loop uses the exact model. Eq. 19
+    holds for the optimum: OSQP is run to a tight tolerance here (in flight it stops at
+    polyhedral.OSQP_EPS_ABS / OSQP_EPS_REL, whose suboptimality is of the order of ``tol``).
     """
+    monkeypatch.setitem(polyhedral.OSQP_SETTINGS, "eps_abs", 1e-6)
+    monkeypatch.setitem(polyhedral.OSQP_SETTINGS, "eps_rel", 1e-6)
     k_h = 12
     cfg = MPCConfig(horizon=k_h, control_horizon=k_h, avoidance=method,
                     limits=Limits(a_max=50.0, v_max=50.0, jerk_max=5000.0))

@@ -4,16 +4,18 @@ Per tick and per (drone, obstacle) combination in reach, the term is switched on
 in danger (Eq. 9 as the text describes it; the printed inequality l > l_D is a typo):
     l(k) < l_D   and   l_sp(k) < l_M      (or already l(k) < l_M),
 with l(k) the current clearance minus R_drone (Eq. 11) and l_sp the predicted closest approach
-(Eq. 13): the distance from the obstacle to the drone's velocity ray p + v t (velocity relative
-to a moving obstacle) over the prediction horizon, 0 <= t <= K dt, minus R_obs and R_drone — i.e.
-the perpendicular distance from the obstacle to the velocity line when the closest point of the
-line is ahead within the horizon, the distance at either end of the segment otherwise. For prisms
-the segment is sampled against the exact clearance. Pairs likewise, with
-l = ||p_i - p_j|| - 2 R_drone and the relative velocity. The paper predicts the approach "over
-the prediction horizon"; an unbounded ray switched the pair terms on between formation
-neighbours whose relative drift of a few cm/s would close in only a minute from now, and their
-push made the drift that kept them on (forest, no time budget: drones 0.2-1.2 m off their slots
-and still moving at 0.1-0.7 m/s at the end, the goal not reached).
+(Eq. 13): the distance from the obstacle to the drone's velocity ray p + v t, t >= 0 (velocity
+relative to a moving obstacle), minus R_obs and R_drone — i.e. the perpendicular distance from the
+obstacle to the velocity line when the obstacle is ahead, the current distance when it is behind.
+For prisms the ray is sampled against the exact clearance. Pairs likewise, with
+l = ||p_i - p_j|| - 2 R_drone and the relative velocity, but over the prediction horizon only,
+0 <= t <= K dt (the paper predicts the approach "over the prediction horizon"). Formation
+neighbours are always within l_D of each other: along an unbounded ray, a relative drift of a
+few cm/s that would close them in a minute switched their pair terms on, the push made the next
+drift, and the formation never settled (forest, no time budget: drones 0.2-1.2 m off their slots
+and moving at 0.1-0.7 m/s at the end, the goal not reached; now 0.002 m, at rest). Obstacles keep
+the whole ray: an obstacle switches a term on only within l_D anyway, and cut at the horizon its
+term comes on later and the swerve is sharper (paper Case 1: tracking error RMS 0.73 -> 1.19 m).
 
 When on, the cost gets sum_{s=1..K} -a (l(k+s|k) - l_M) (Eq. 12, 14), a = penalty_weight. The
 term is linear in l; l itself is linearised at the warm start (the shifted previous plan): around
@@ -76,7 +78,7 @@ FREE_WINDOW = 8
 def closest_approach(obstacle: Obstacle, p: np.ndarray, v: np.ndarray,
                      horizon_s: float) -> np.ndarray:
     """Eq. 13 for drones at p (D, 3) with velocities v (D, 3): the smallest clearance (m, surface)
-    of each along its ray p + (v - v_obs) t over the horizon, 0 <= t <= horizon_s, (D,)."""
+    of each along its ray p + (v - v_obs) t, t >= 0, (D,)."""
     p = np.asarray(p, dtype=float).reshape(-1, 3)
     rel = np.asarray(v, dtype=float).reshape(-1, 3)[:, :2] - np.array(obstacle.velocity)
     speed2 = np.einsum("da,da->d", rel, rel)
@@ -90,10 +92,13 @@ def closest_approach(obstacle: Obstacle, p: np.ndarray, v: np.ndarray,
     pg, rg, s2 = p[go], rel[go], speed2[go]
     if isinstance(obstacle, Cylinder):
         c = np.array(obstacle.center)
-        t = np.clip(np.einsum("da,da->d", c - pg[:, :2], rg) / s2, 0.0, horizon_s)
+        t = np.maximum(0.0, np.einsum("da,da->d", c - pg[:, :2], rg) / s2)
         out[go] = np.linalg.norm(pg[:, :2] + rg * t[:, None] - c, axis=1) - obstacle.radius
         return out
-    ts = np.broadcast_to(np.linspace(0.0, horizon_s, RAY_SAMPLES), (len(pg), RAY_SAMPLES))
+    verts = np.array(obstacle.vertices)
+    reach = np.max(np.linalg.norm(verts[None] - pg[:, None, :2], axis=-1), axis=1)
+    t_end = np.maximum(horizon_s, reach / np.sqrt(s2))
+    ts = np.linspace(0.0, t_end, RAY_SAMPLES, axis=-1)  # (D, RAY_SAMPLES)
     pts = np.repeat(pg[:, None, :], RAY_SAMPLES, axis=1)
     pts[..., :2] += ts[..., None] * rg[:, None]
     out[go] = np.min(clearance(obstacle, pts), axis=1)
