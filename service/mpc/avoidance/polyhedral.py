@@ -87,10 +87,11 @@ OSQP_RHO = 0.1
 #: solves are posed in a frame centred on the fleet (FormationMPC._tick); in the fleet frame,
 #: the relative tolerance (eps_rel |A z|, eps_rel |q|) had made the effective one a few mm at
 #: case2's 0-30 m from the origin and 4 cm at 400 m. Centred, 1e-4 / 1e-4 made case2's p99
-#: 22-38 ms (quiet); 2e-3 / 3e-4 gives it 14-18 ms at any distance, 5x inside SLACK_TOL, with
-#: formation RMS 0.22 / 0.40 m (polyhedral / penalty-linear; 0.20 / 0.37 in the fleet frame).
-OSQP_EPS_ABS = 2e-3
-OSQP_EPS_REL = 3e-4
+#: 31-41 ms (quiet); 3e-3 / 1e-4 gives 22-23 ms at any distance, 3x inside SLACK_TOL. A looser
+#: relative one (2e-3 / 3e-4: p99 13-18 ms) cost the PX4 stubs' cruise formation RMS 0.14 ->
+#: 0.28-0.32 m (docs/benchmarks.md, "Sixth pass").
+OSQP_EPS_ABS = 3e-3
+OSQP_EPS_REL = 1e-4
 OSQP_SETTINGS = dict(
     rho=OSQP_RHO, verbose=False, eps_abs=OSQP_EPS_ABS, eps_rel=OSQP_EPS_REL, polishing=False,
     warm_starting=True,
