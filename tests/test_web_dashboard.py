@@ -137,14 +137,21 @@ def test_controller_kind_and_engine_shown_and_switched(page: Any, service: ws.Se
     assert page.eval_on_selector_all(sel.format("controller"),
                                      "os => os.map(o => o.value)") == before["controllers"]
     assert page.input_value("#ctrl-form select[name=controller]") == before["controller"]
-    for kind in ("distributed", before["controller"]):  # there and back, for the tests after
-        page.select_option("#ctrl-form select[name=controller]", kind)
+    apply_choices(page, service, "controller", ("distributed", before["controller"]))
+    assert page.console_errors == []
+
+
+def apply_choices(page: Any, service: ws.Served, name: str, choices: tuple[str, ...]) -> None:
+    """Choose each of ``choices`` in the controller panel's select ``name`` and apply it: the
+    panel says so and the service has it. End on the value the service had, for the tests
+    after."""
+    for choice in choices:
+        page.select_option(f"#ctrl-form select[name={name}]", choice)
         page.click("#ctrl-apply")
         page.wait_for_function(
             "document.querySelector('#ctrl-status').textContent === 'applied'", timeout=30000)
-        assert api(service, "GET", "/api/controller")["controller"] == kind
+        assert api(service, "GET", "/api/controller")[name] == choice
         page.evaluate("document.querySelector('#ctrl-status').textContent = ''")
-    assert page.console_errors == []
 
 
 def test_the_nlp_hessian_is_shown_and_switched(page: Any, service: ws.Served) -> None:
@@ -153,13 +160,7 @@ def test_the_nlp_hessian_is_shown_and_switched(page: Any, service: ws.Served) ->
     page.wait_for_function(
         f"document.querySelector('#ctrl-form select[name=nlp_hessian]').value === '{before}'",
         timeout=5000)
-    for choice in ("exact", before):  # there and back, for the tests after
-        page.select_option("#ctrl-form select[name=nlp_hessian]", choice)
-        page.click("#ctrl-apply")
-        page.wait_for_function(
-            "document.querySelector('#ctrl-status').textContent === 'applied'", timeout=30000)
-        assert api(service, "GET", "/api/controller")["nlp_hessian"] == choice
-        page.evaluate("document.querySelector('#ctrl-status').textContent = ''")
+    apply_choices(page, service, "nlp_hessian", ("exact", before))
     assert page.console_errors == []
 
 
