@@ -38,9 +38,6 @@ class OverloadMonitor:
                              f"0 <= leave {self.leave} < enter {self.enter} <= 1")
         self._late = deque(maxlen=self.window)
 
-    def reset(self) -> None:
-        self._late.clear()
-
     def observe(self, late: bool, solve_ms: Callable[[], dict[str, float | None]],
                 deadline_ms: float) -> tuple[str, str] | None:
         """Record one tick with a solve; returns (level, message) when the state changes.
