@@ -23,7 +23,13 @@ from .formation import (
     same_fleet,
 )
 from .layout import Layout
-from .model import double_integrator, rollout, shift_inputs, validate_model
+from .model import (
+    double_integrator,
+    rollout,
+    shift_inputs,
+    translation_invariant,
+    validate_model,
+)
 from .obstacles import Cylinder, Obstacle, Prism, clearance, translated
 from .problem import MethodOutput, Problem, Tick
 from .reach import reachable_obstacles, reachable_pairs
@@ -65,11 +71,8 @@ class FormationMPC:
         self._previous: MPCResult | None = None
         self._hold: np.ndarray | None = None
         self._pair_cache: tuple[tuple[tuple[int, int], ...], np.ndarray] | None = None
-        #: The model moves a position only through its velocity (A's position columns [I; 0]:
-        #: Eq. 1, or a response model with drag on the velocity), so a solve may be posed in a
-        #: frame centred on the fleet (see _tick).
-        self._centred = bool(np.array_equal(self.problem.a[:3, :3], np.eye(3))
-                             and not np.any(self.problem.a[3:, :3]))
+        #: A solve may be posed in a frame centred on the fleet (see _tick).
+        self._centred = translation_invariant(self.problem.a)
 
     @property
     def n(self) -> int:

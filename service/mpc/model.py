@@ -40,6 +40,14 @@ def validate_model(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return a, b
 
 
+def translation_invariant(a: np.ndarray) -> bool:
+    """Does the model move a position only through its velocity (A's position columns
+    [I; 0]: Eq. 1, or a response model with drag on the velocity)? Then a solve may be posed in
+    any translated frame (one centred where the vehicles are) and give the same inputs."""
+    a = np.asarray(a, dtype=float)
+    return bool(np.array_equal(a[:3, :3], np.eye(3)) and not np.any(a[3:, :3]))
+
+
 def fleet_matrices(n: int, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Fleet model of Eq. 1: (I_N (x) A, I_N (x) B) for the stacked state (6N) and input (3N)."""
     if n < 1:

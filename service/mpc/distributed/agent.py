@@ -71,6 +71,7 @@ from ..controller import project_inputs
 from ..cost import TrackingCost
 from ..fallback import braking_plan
 from ..layout import Layout
+from ..model import translation_invariant
 from ..obstacles import Cylinder, Obstacle
 from ..terminal import stage_weights, terminal_weight
 from .corridor import pair_halfspaces, possibly_binding, reach_box
@@ -200,12 +201,8 @@ class Agent:
         self.builds = 0
         self.limits = config.limits
         self._box_lo, self._box_hi = self.layout.variable_bounds(config.limits)
-        #: The model moves a state's position only through its velocity (x_{s+1} = A x_s + B u
-        #: with A's position columns [I; 0]: a double integrator, drag on the velocity), so the
-        #: QP may be solved in the vehicle's own frame, centred where it is (solve_batch).
-        a_arr = np.asarray(a, dtype=float)
-        self.translation_invariant = bool(
-            np.array_equal(a_arr[:3, :3], np.eye(3)) and not np.any(a_arr[3:, :3]))
+        #: The QP may be solved in the vehicle's own frame, centred where it is (solve_batch).
+        self.translation_invariant = translation_invariant(a)
         self._pos_rows = self.layout.pos_idx()[1:, 0].ravel()  # z indices of the positions
 
     def reset(self) -> None:
