@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -151,13 +151,10 @@ def at_time(obstacle: Obstacle, t: float) -> Obstacle:
     vx, vy = obstacle.velocity
     if vx == 0.0 and vy == 0.0:
         return obstacle
-    if isinstance(obstacle, Cylinder):
-        cx, cy = obstacle.center
-        return replace(obstacle, center=(cx + vx * t, cy + vy * t))
-    return replace(obstacle, vertices=tuple((x + vx * t, y + vy * t) for x, y in obstacle.vertices))
+    return translated(obstacle, (vx * t, vy * t, 0.0))
 
 
-def translated(obstacle: Obstacle, shift: np.ndarray) -> Obstacle:
+def translated(obstacle: Obstacle, shift: Sequence[float] | np.ndarray) -> Obstacle:
     """The obstacle moved by ``shift`` (3,) m: its footprint and its vertical extent."""
     dx, dy, dz = (float(v) for v in shift)
     if isinstance(obstacle, Cylinder):
