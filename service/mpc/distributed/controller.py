@@ -246,12 +246,13 @@ class DistributedMPC:
         radius_pairs = pairs = neighbour_pairs(x0[:, :3], neighbour_radius(cfg))
         rows = None
         if self._thin and len(pairs):
-            pairs, rows = self._needed_rows(x0, guess_x, pairs)
+            box = self._reach(x0)
+            pairs, rows = self._needed_rows(guess_x, pairs, box)
         normals = self._pair_normals(x0, guess_x, pairs)
         if rows is not None and len(pairs):
             # The exact test with the normals flown (either end's rows may be needed: both
             # ends get the pair, each with its own steps).
-            rows &= self._binding(x0, guess_x, pairs, normals)
+            rows &= self._binding(guess_x, pairs, normals, box)
             sent = np.flatnonzero(rows.any(axis=(1, 2)))
             pairs, normals, rows = pairs[sent], normals[sent], rows[sent]
         # Both ends of every pair, by vehicle and then by pair (each vehicle's neighbours in
@@ -298,25 +299,25 @@ class DistributedMPC:
         centre = np.einsum("nkaj,nj->kna", self._reach_phi, x0)
         return centre, self.config.limits.a_max * self._reach_rho.swapaxes(0, 1)
 
-    def _needed_rows(self, x0: np.ndarray, guess_x: np.ndarray,
-                     pairs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _needed_rows(self, guess_x: np.ndarray, pairs: np.ndarray,
+                     box: tuple[np.ndarray, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """The pairs (of ``pairs``) that may need a row, and where (P, K, 2: step, lower /
         higher end): rows that can bind somewhere in the vehicle's reachable box for any
         normal the pair may fly (corridor.pair_rows_reachable) and shape a buffered Voronoi
         cell there (corridor.cell_rows, triangulating only the steps that need it). Leaving
         out the others changes no vehicle's feasible set (docs/distributed.md)."""
         pos = guess_x[1:, :, :3]
-        centre, radius = self._reach(x0)
+        centre, radius = box
         wanted = pair_rows_reachable(pos, centre, radius, pairs, self.separation, KEEP_PAIR_DEG)
         rows = wanted & cell_rows(pos, pairs, wanted)
         sent = np.flatnonzero(rows.any(axis=1))
         return pairs[sent], np.repeat(rows[sent][..., None], 2, axis=2)
 
-    def _binding(self, x0: np.ndarray, guess_x: np.ndarray, pairs: np.ndarray,
-                 normals: np.ndarray) -> np.ndarray:
+    def _binding(self, guess_x: np.ndarray, pairs: np.ndarray, normals: np.ndarray,
+                 box: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         """(P, K, 2): the pairs' rows with their normals that can bind in the reachable box
-        of their end (corridor.pair_rows_binding)."""
-        centre, radius = self._reach(x0)
+        of their end (corridor.pair_rows_binding); ``box``: :meth:`_reach`'s."""
+        centre, radius = box
         return pair_rows_binding(normals, guess_x[1:, :, :3], centre, radius, pairs,
                                  self.separation)
 
