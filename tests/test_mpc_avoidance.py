@@ -571,3 +571,53 @@ def test_nlp_hessian_is_validated_and_reaches_the_explicit_method_too():
     out = solve_near_pillar(mpc, (-1.0, 1.45), (1.0, 0.0), budget_s=60.0)
     assert out.success and out.status.startswith("ipopt"), out.status
     assert _regularised_iterations(mpc) == 0
+
+
+
+def _swerve_plan(monkeypatch, *, polish_below_s, eps_rel, eps_abs=None):
+    """A drone at 1 m/s with a pillar ahead, a little off its track: its first (cold) plan."""
+    monkeypatch.setattr(polyhedral, "POLISH_MAX_REFACTOR_S", polish_below_s)
+    monkeypatch.setattr(polyhedral, "OSQP_EPS_REL", eps_rel)
+    monkeypatch.setattr(polyhedral, "OSQP_EPS_REL_POLISHED", eps_rel)
+    if eps_abs is not None:
+        monkeypatch.setitem(polyhedral.OSQP_SETTINGS, "eps_abs", eps_abs)
+        monkeypatch.setitem(polyhedral.OSQP_SETTINGS, "max_iter", 200_000)
+    mpc = FormationMPC(MPCConfig(), FormationSpec(offsets=np.zeros((1, 3))))
+    ts = np.arange(mpc.config.horizon + 1) * mpc.config.dt
+    ref = np.stack([ts, np.zeros_like(ts), np.full_like(ts, -5.0)], axis=1)
+    res = mpc.solve(np.array([[0.0, 0.0, -5.0, 1.0, 0.0, 0.0]]), np.zeros((1, 3)), ref,
+                    np.tile([1.0, 0.0, 0.0], (len(ts), 1)), [Cylinder("pillar", (2.5, 0.8), 1.0)],
+                    budget_s=math.inf)
+    assert res.success and res.n_obstacle_terms == 1, res.status
+    return res, mpc.method
+
+
+def test_a_qp_cheap_to_factor_is_polished_to_its_exact_optimum(monkeypatch):
+    """Where a refactorisation is cheap OSQP polishes: from ADMM's active set it solves the
+    reduced KKT system, which is the optimum itself. ADMM's own stop at the flight tolerance
+    (its dual test is relative to the slacks' weight) leaves the plan far from it."""
+    with monkeypatch.context() as m:
+        exact, _ = _swerve_plan(m, polish_below_s=0.0, eps_rel=1e-8, eps_abs=1e-8)
+    with monkeypatch.context() as m:
+        admm, method = _swerve_plan(m, polish_below_s=0.0,
+                                    eps_rel=polyhedral.OSQP_EPS_REL_POLISHED)
+        assert method.polished == 0
+    polished, method = _swerve_plan(monkeypatch,
+                                    polish_below_s=polyhedral.POLISH_MAX_REFACTOR_S,
+                                    eps_rel=polyhedral.OSQP_EPS_REL_POLISHED)
+    assert method.polished == 1
+    assert np.max(np.abs(polished.u - exact.u)) < 2e-3
+    assert np.max(np.abs(admm.u - exact.u)) > 0.1
+
+
+def test_a_qp_dear_to_factor_is_not_polished():
+    """Where the factorisation is dear (forest's 15-45 ms), a polish would cost another one."""
+    mpc = FormationMPC(MPCConfig(), FormationSpec(offsets=np.zeros((1, 3))))
+    mpc.method._refactors.extend([2.0 * polyhedral.POLISH_MAX_REFACTOR_S] * 8)
+    ts = np.arange(mpc.config.horizon + 1) * mpc.config.dt
+    ref = np.stack([ts, np.zeros_like(ts), np.full_like(ts, -5.0)], axis=1)
+    res = mpc.solve(np.array([[0.0, 0.0, -5.0, 1.0, 0.0, 0.0]]), np.zeros((1, 3)), ref,
+                    np.tile([1.0, 0.0, 0.0], (len(ts), 1)), [Cylinder("pillar", (2.5, 0.8), 1.0)],
+                    budget_s=math.inf)
+    assert res.success, res.status
+    assert mpc.method.polished == 0

@@ -92,6 +92,17 @@ OSQP_RHO = 0.1
 #: 0.28-0.32 m (docs/benchmarks.md, "Sixth pass").
 OSQP_EPS_ABS = 3e-3
 OSQP_EPS_REL = 1e-4
+#: Where the KKT system is cheap to factor (typical refactorisation below POLISH_MAX_REFACTOR_S:
+#: case1, case2, crossing, swap; not forest), OSQP polishes: from ADMM's guess of the active set
+#: it solves the reduced KKT system once, which gives the exact optimum when the guess is right
+#: (85-90 % of case2's ticks). OSQP's dual tolerance is eps_rel |q|, and |q| is the avoidance
+#: slacks' weight (SLACK_WEIGHT): at 1e-4 ADMM stopped 0.16 m/s^2 off the optimal first input on
+#: the hard ticks after 300-700 iterations, the whole solve-time tail. With polish ADMM only has to
+#: find the active set: eps_rel 3e-4 there. Case2 p99 22-23 -> 14 ms (polyhedral), 21-24 -> 16 ms
+#: (penalty-linear), PX4 stubs' cruise formation RMS 0.136 -> 0.108 m (docs/benchmarks.md,
+#: "Seventh pass"). A polish whose guess was wrong is discarded by OSQP (the ADMM iterate stays).
+OSQP_EPS_REL_POLISHED = 3e-4
+POLISH_MAX_REFACTOR_S = 0.01
 OSQP_SETTINGS = dict(
     rho=OSQP_RHO, verbose=False, eps_abs=OSQP_EPS_ABS, eps_rel=OSQP_EPS_REL, polishing=False,
     warm_starting=True,
@@ -138,6 +149,7 @@ _KEEP_COS = float(np.cos(np.radians(NORMAL_KEEP_DEG)))
 class OSQPInfo(Protocol):
     status: str
     iter: int
+    status_polish: int
 
 
 class OSQPResult(Protocol):
@@ -237,6 +249,8 @@ class PolyhedralAvoidance(AvoidanceMethod):
         #: Solves that sent new A values (each a KKT refactorisation), counted like ``builds``:
         #: a tick that kept last tick's normals for want of time leaves it unchanged.
         self.refactorisations = 0
+        #: Solves whose plan is OSQP's polished solution (POLISH_MAX_REFACTOR_S).
+        self.polished = 0
 
     def reset(self) -> None:
         """Forget the solver state (duals, adapted rho): the next solve sets OSQP up afresh,
@@ -564,9 +578,14 @@ class PolyhedralAvoidance(AvoidanceMethod):
             np.clip(hi, -FAR_BOUND, FAR_BOUND, out=hi)
         q = np.concatenate([tick.q, self._q_slack])
         solver = self._solver
+        polish = self.typical_refactor_s() < POLISH_MAX_REFACTOR_S
+        # The polish runs after ADMM, outside OSQP's time limit: its factorisation (about a
+        # refactorisation's time) is kept from the limit.
+        reserve = POST_SOLVE_S + (self.refactor_s() if polish else 0.0)
         # Set before update(): OSQP counts the refactorisation an Ax update triggers in its limit.
         solver.update_settings(
-            time_limit=max(deadline - time.perf_counter() - POST_SOLVE_S, MIN_TIME_LIMIT_S)
+            polishing=polish, eps_rel=OSQP_EPS_REL_POLISHED if polish else OSQP_EPS_REL,
+            time_limit=max(deadline - time.perf_counter() - reserve, MIN_TIME_LIMIT_S)
             if np.isfinite(deadline) else 1e10)
         if forced and self._last_ax is None:
             self._last_ax = values[self._perm]  # the set-up's values: nothing to send
@@ -583,6 +602,8 @@ class PolyhedralAvoidance(AvoidanceMethod):
         res = solver.solve(raise_error=False)
         iterations = int(res.info.iter)
         status = str(res.info.status)
+        if polish and res.info.status_polish == 1:
+            self.polished += 1
         truncated = status in CUT_SHORT
         ok = status in ("solved", "solved inaccurate") or truncated
         z = np.asarray(res.x, dtype=float) if res.x is not None else np.full(self._nvar, np.nan)
