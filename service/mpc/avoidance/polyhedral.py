@@ -581,11 +581,11 @@ class PolyhedralAvoidance(AvoidanceMethod):
         polish = self.typical_refactor_s() < POLISH_MAX_REFACTOR_S
         # The polish runs after ADMM, outside OSQP's time limit: its factorisation (about a
         # refactorisation's time) is kept from the limit.
-        reserve = POST_SOLVE_S + (self.refactor_s() if polish else 0.0)
+        after_admm = POST_SOLVE_S + (self.refactor_s() if polish else 0.0)
         # Set before update(): OSQP counts the refactorisation an Ax update triggers in its limit.
         solver.update_settings(
             polishing=polish, eps_rel=OSQP_EPS_REL_POLISHED if polish else OSQP_EPS_REL,
-            time_limit=max(deadline - time.perf_counter() - reserve, MIN_TIME_LIMIT_S)
+            time_limit=max(deadline - time.perf_counter() - after_admm, MIN_TIME_LIMIT_S)
             if np.isfinite(deadline) else 1e10)
         if forced and self._last_ax is None:
             self._last_ax = values[self._perm]  # the set-up's values: nothing to send
