@@ -122,3 +122,34 @@ def test_a_model_that_is_not_translation_invariant_is_solved_in_the_fleet_frame(
     # Holding x = 2 against the spring takes a steady +0.05 x 2 / dt push on the x axis.
     assert result.braked == ()
     assert result.u[-1, 0, 0] == pytest.approx(0.05 * 2.0 / CFG.dt, rel=0.2)
+
+
+
+def _join_at_its_limit(ctrl: DistributedMPC, ticks: int = 4) -> float:
+    """Three vehicles past the cylinder asked for more than the join's 1 m/s: the fastest
+    planned speed over ``ticks`` ticks."""
+    _spec, x0, u_prev, ref_pos, ref_vel, obstacles = _near_obstacle(np.zeros(3))
+    x0 = x0.copy()
+    x0[:, 3] = 0.9
+    ref_pos = ref_pos.copy()
+    ref_pos[:, 0] *= 3.0
+    fastest = 0.0
+    for _ in range(ticks):
+        res = ctrl.solve(x0, u_prev, ref_pos, ref_vel, obstacles)
+        assert res.braked == (), res.status
+        fastest = max(fastest, float(np.abs(res.x[1:, :, 3:]).max()))
+        x0, u_prev = res.x[1], res.u[0]
+    return fastest
+
+
+JOIN = dataclasses.replace(CFG, limits=dataclasses.replace(CFG.limits, v_max=1.0))
+
+
+def test_a_vehicles_qp_is_polished() -> None:
+    """A vehicle's KKT system is small: its QPs are polished. (Where a polish is refused and
+    ADMM's iterate passes v_max, it is solved on: tests/test_engines.py's join flies into that
+    at its 1.6 stage.)"""
+    ctrl = DistributedMPC(JOIN, _near_obstacle(np.zeros(3))[0])
+    assert _join_at_its_limit(ctrl) <= 1.0 + 1e-6
+    assert sum(a.polished for a in ctrl.engine.agents) > 0
+

@@ -57,6 +57,7 @@ from ..avoidance.geometry import obstacle_halfspaces, predicted_clearance, side_
 from ..avoidance.polyhedral import (
     FAR_BOUND,
     INF,
+    OSQP_EPS_REL_POLISHED,
     OSQP_SETTINGS,
     SLACK_QUAD,
     SLACK_TOL,
@@ -81,10 +82,15 @@ __all__ = ["Agent", "AgentPlan", "AgentTick", "obstacle_rows", "solve_batch", "t
 #: The centralized method's OSQP settings, but checking for convergence every 5 iterations
 #: rather than 10: a vehicle's warm-started QP converges in a few tens of iterations, and a
 #: check costs little next to the iterations it saves (swarm64: OSQP solve time -20 %). Its
-#: tolerances stay 1e-4: its speed box is met to the 0.1 % back-off (layout.SPEED_BACKOFF)
-#: only at that tolerance.
+#: absolute tolerance stays 1e-4: its speed box is met to the 0.1 % back-off
+#: (layout.SPEED_BACKOFF) only at that tolerance. One vehicle's KKT system is small, so it is
+#: always polished (polyhedral.POLISH_MAX_REFACTOR_S), with the relative tolerance the polish
+#: allows (OSQP_EPS_REL_POLISHED): swarm64 process W = 2, 30 s, two pairs, load ~1.2: tick p95
+#: 160-178 -> 116-124 ms, p99 240-252 -> 161-171 ms, the workers' CPU 97-99 -> 71-77 ms a tick.
 AGENT_OSQP_SETTINGS = {**OSQP_SETTINGS, "check_termination": 5, "eps_abs": 1e-4,
-                       "eps_rel": 1e-4}
+                       "eps_rel": OSQP_EPS_REL_POLISHED, "polishing": True}
+#: A solve whose polish failed goes on to this relative tolerance (Agent._run).
+AGENT_EPS_REL_UNPOLISHED = 1e-4
 #: An obstacle row keeps last tick's normals while the fresh ones are within this angle.
 KEEP_OBSTACLE_DEG = 15.0
 
@@ -199,11 +205,14 @@ class Agent:
         self._zero_duals = False
         #: OSQP setups so far (a grown slot pool or a reset): none should happen in flight.
         self.builds = 0
+        #: Solves whose plan is OSQP's polished solution (AGENT_OSQP_SETTINGS).
+        self.polished = 0
         self.limits = config.limits
         self._box_lo, self._box_hi = self.layout.variable_bounds(config.limits)
         #: The QP may be solved in the vehicle's own frame, centred where it is (solve_batch).
         self.translation_invariant = translation_invariant(a)
         self._pos_rows = self.layout.pos_idx()[1:, 0].ravel()  # z indices of the positions
+        self._vel_rows = self.layout.x_idx[1:, 0, 3:].ravel()  # ... and of the velocities
 
     def reset(self) -> None:
         """Forget the solver state; the next solve sets OSQP up afresh (slots are kept)."""
@@ -416,13 +425,27 @@ class Agent:
             ext.warm_start(z0, None)
             ext.solve()
             info = ext.info
-            status_val, iters = str(info.status), int(info.iter)
+            status_val, iters, polished = str(info.status), int(info.iter), info.status_polish
             x = ext.solution.x
         else:
             warm_start(solver, z0, self._m, self._zero_duals)
             res = solver.solve(raise_error=False)
             status_val, iters, x = str(res.info.status), int(res.info.iter), res.x
+            polished = res.info.status_polish
         self._zero_duals = False
+        if polished == 1:
+            self.polished += 1
+        elif (status_val == "solved" and x is not None
+              and float(np.max(np.abs(x[self._vel_rows]))) > self.limits.v_max):
+            # Not polished, ADMM's iterate meets the rows only to the looser relative tolerance
+            # and here that put a speed past v_max (the pair argument's bound, corridor.py):
+            # ADMM goes on from it to AGENT_EPS_REL_UNPOLISHED, which meets the speed box's
+            # back-off.
+            solver.update_settings(eps_rel=AGENT_EPS_REL_UNPOLISHED, polishing=False)
+            res = solver.solve(raise_error=False)
+            solver.update_settings(eps_rel=OSQP_EPS_REL_POLISHED, polishing=True)
+            status_val, x = str(res.info.status), res.x
+            iters += int(res.info.iter)
         status = f"osqp: {status_val}"
         z = np.array(x, dtype=float) if x is not None else None
         solved = status_val in ("solved", "solved inaccurate")
