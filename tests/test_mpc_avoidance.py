@@ -579,6 +579,7 @@ def _swerve_plan(monkeypatch, *, polish_below_s, eps_rel, eps_abs=None):
     monkeypatch.setattr(polyhedral, "POLISH_MAX_REFACTOR_S", polish_below_s)
     monkeypatch.setattr(polyhedral, "OSQP_EPS_REL", eps_rel)
     monkeypatch.setattr(polyhedral, "OSQP_EPS_REL_POLISHED", eps_rel)
+    monkeypatch.setitem(polyhedral.OSQP_SETTINGS, "eps_rel", eps_rel)
     if eps_abs is not None:
         monkeypatch.setitem(polyhedral.OSQP_SETTINGS, "eps_abs", eps_abs)
         monkeypatch.setitem(polyhedral.OSQP_SETTINGS, "max_iter", 200_000)
@@ -610,8 +611,19 @@ def test_a_qp_cheap_to_factor_is_polished_to_its_exact_optimum(monkeypatch):
     assert np.max(np.abs(admm.u - exact.u)) > 0.1
 
 
-def test_a_qp_dear_to_factor_is_not_polished():
-    """Where the factorisation is dear (forest's 15-45 ms), a polish would cost another one."""
+def test_a_qp_dear_to_factor_or_not_yet_timed_is_not_polished():
+    """Where the factorisation is dear (forest's 15-45 ms), a polish would cost another one.
+    A QP method built in flight (an NLP's fallback) decides on its first refactorisation, timed
+    in its first solve (the first update sends A), not on none."""
+    fresh = FormationMPC(MPCConfig(), FormationSpec(offsets=np.zeros((1, 3))))
+    ts = np.arange(fresh.config.horizon + 1) * fresh.config.dt
+    ref = np.stack([ts, np.zeros_like(ts), np.full_like(ts, -5.0)], axis=1)
+    tick = fresh._tick(np.array([[0.0, 0.0, -5.0, 1.0, 0.0, 0.0]]), np.zeros((1, 3)), ref,
+                       np.tile([1.0, 0.0, 0.0], (len(ts), 1)),
+                       [Cylinder("pillar", (2.5, 0.8), 1.0)], None, math.inf)
+    assert not fresh.method._polishing
+    fresh.method.solve(tick)
+    assert fresh.method._polishing and len(fresh.method._refactors) == 1
     mpc = FormationMPC(MPCConfig(), FormationSpec(offsets=np.zeros((1, 3))))
     mpc.method._refactors.extend([2.0 * polyhedral.POLISH_MAX_REFACTOR_S] * 8)
     ts = np.arange(mpc.config.horizon + 1) * mpc.config.dt

@@ -249,8 +249,10 @@ class PolyhedralAvoidance(AvoidanceMethod):
         #: Solves that sent new A values (each a KKT refactorisation), counted like ``builds``:
         #: a tick that kept last tick's normals for want of time leaves it unchanged.
         self.refactorisations = 0
-        #: Solves whose plan is OSQP's polished solution (POLISH_MAX_REFACTOR_S).
+        #: Solves whose plan is OSQP's polished solution (POLISH_MAX_REFACTOR_S), and whether
+        #: the solver polishes now (a set-up does not: OSQP_SETTINGS).
         self.polished = 0
+        self._polishing = False
 
     def reset(self) -> None:
         """Forget the solver state (duals, adapted rho): the next solve sets OSQP up afresh,
@@ -352,6 +354,7 @@ class PolyhedralAvoidance(AvoidanceMethod):
         solver.setup(P=self._p, q=np.zeros(nv), A=a, l=np.full(r0, -INF), u=np.full(r0, INF),
                      **OSQP_SETTINGS)
         self._solver = solver
+        self._polishing = False
         self._last_ax = None
 
     # ---------------------------------------------------------------- solve
@@ -578,13 +581,11 @@ class PolyhedralAvoidance(AvoidanceMethod):
             np.clip(hi, -FAR_BOUND, FAR_BOUND, out=hi)
         q = np.concatenate([tick.q, self._q_slack])
         solver = self._solver
-        polish = self.typical_refactor_s() < POLISH_MAX_REFACTOR_S
         # The polish runs after ADMM, outside OSQP's time limit: its factorisation (about a
         # refactorisation's time) is kept from the limit.
-        after_admm = POST_SOLVE_S + (self.refactor_s() if polish else 0.0)
+        after_admm = POST_SOLVE_S + (self.refactor_s() if self._polishing else 0.0)
         # Set before update(): OSQP counts the refactorisation an Ax update triggers in its limit.
         solver.update_settings(
-            polishing=polish, eps_rel=OSQP_EPS_REL_POLISHED if polish else OSQP_EPS_REL,
             time_limit=max(deadline - time.perf_counter() - after_admm, MIN_TIME_LIMIT_S)
             if np.isfinite(deadline) else 1e10)
         if forced and self._last_ax is None:
@@ -595,6 +596,14 @@ class PolyhedralAvoidance(AvoidanceMethod):
         if self._last_ax is not before:
             self.refactorisations += 1
             self._refactors.append(time.perf_counter() - t_update)
+        # Decided on a measured refactorisation (this tick's at the latest, the first update
+        # sends A): a QP method built in flight (an NLP's fallback) must not start with a
+        # polish of forest's size.
+        polish = bool(self._refactors) and self.typical_refactor_s() < POLISH_MAX_REFACTOR_S
+        if polish != self._polishing:
+            solver.update_settings(polishing=polish,
+                                   eps_rel=OSQP_EPS_REL_POLISHED if polish else OSQP_EPS_REL)
+            self._polishing = polish
         z0 = np.concatenate([lay.pack(tick.guess_u, tick.guess_x),
                              np.zeros(self._nvar - nz)])
         warm_start(solver, z0, self._m, self._zero_duals)
