@@ -35,7 +35,7 @@ def lossy_flight(spec: str, *, loss: float, latency_s: float, with_ages: bool,
     given to the check when ``with_ages``, as the bridge's ``fix_age_s``)."""
     rng = random.Random(seed)
     pm = PointMass(DynamicsParams(), position=(0.0, 0.0, -50.0), response=parse_response(spec))
-    models = VehicleModels(DT)
+    models = VehicleModels(DT, background=False)  # fits at fixed ticks: no thread timing
     in_flight: deque[tuple[float, tuple]] = deque()     # setpoints on their way up
     fixes: deque[tuple[float, tuple, tuple]] = deque()  # (sample time, p, v) on their way down
     seen = None
