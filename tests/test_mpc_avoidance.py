@@ -573,9 +573,17 @@ def test_nlp_hessian_is_validated_and_reaches_the_explicit_method_too():
     assert _regularised_iterations(mpc) == 0
 
 
+def _swerve(mpc):
+    """A drone at 1 m/s with a pillar ahead, a little off its track: ``mpc.solve``'s arguments
+    (without the budget)."""
+    ts = np.arange(mpc.config.horizon + 1) * mpc.config.dt
+    ref = np.stack([ts, np.zeros_like(ts), np.full_like(ts, -5.0)], axis=1)
+    return (np.array([[0.0, 0.0, -5.0, 1.0, 0.0, 0.0]]), np.zeros((1, 3)), ref,
+            np.tile([1.0, 0.0, 0.0], (len(ts), 1)), [Cylinder("pillar", (2.5, 0.8), 1.0)])
+
 
 def _swerve_plan(monkeypatch, *, polish_below_s, eps_rel, eps_abs=None):
-    """A drone at 1 m/s with a pillar ahead, a little off its track: its first (cold) plan."""
+    """The swerve's first (cold) plan."""
     monkeypatch.setattr(polyhedral, "POLISH_MAX_REFACTOR_S", polish_below_s)
     monkeypatch.setattr(polyhedral, "OSQP_EPS_REL", eps_rel)
     monkeypatch.setattr(polyhedral, "OSQP_EPS_REL_POLISHED", eps_rel)
@@ -584,11 +592,7 @@ def _swerve_plan(monkeypatch, *, polish_below_s, eps_rel, eps_abs=None):
         monkeypatch.setitem(polyhedral.OSQP_SETTINGS, "eps_abs", eps_abs)
         monkeypatch.setitem(polyhedral.OSQP_SETTINGS, "max_iter", 200_000)
     mpc = FormationMPC(MPCConfig(), FormationSpec(offsets=np.zeros((1, 3))))
-    ts = np.arange(mpc.config.horizon + 1) * mpc.config.dt
-    ref = np.stack([ts, np.zeros_like(ts), np.full_like(ts, -5.0)], axis=1)
-    res = mpc.solve(np.array([[0.0, 0.0, -5.0, 1.0, 0.0, 0.0]]), np.zeros((1, 3)), ref,
-                    np.tile([1.0, 0.0, 0.0], (len(ts), 1)), [Cylinder("pillar", (2.5, 0.8), 1.0)],
-                    budget_s=math.inf)
+    res = mpc.solve(*_swerve(mpc), budget_s=math.inf)
     assert res.success and res.n_obstacle_terms == 1, res.status
     return res, mpc.method
 
@@ -616,20 +620,12 @@ def test_a_qp_dear_to_factor_or_not_yet_timed_is_not_polished():
     A QP method built in flight (an NLP's fallback) decides on its first refactorisation, timed
     in its first solve (the first update sends A), not on none."""
     fresh = FormationMPC(MPCConfig(), FormationSpec(offsets=np.zeros((1, 3))))
-    ts = np.arange(fresh.config.horizon + 1) * fresh.config.dt
-    ref = np.stack([ts, np.zeros_like(ts), np.full_like(ts, -5.0)], axis=1)
-    tick = fresh._tick(np.array([[0.0, 0.0, -5.0, 1.0, 0.0, 0.0]]), np.zeros((1, 3)), ref,
-                       np.tile([1.0, 0.0, 0.0], (len(ts), 1)),
-                       [Cylinder("pillar", (2.5, 0.8), 1.0)], None, math.inf)
+    tick = fresh._tick(*_swerve(fresh), None, math.inf)
     assert not fresh.method._polishing
     fresh.method.solve(tick)
     assert fresh.method._polishing and len(fresh.method._refactors) == 1
     mpc = FormationMPC(MPCConfig(), FormationSpec(offsets=np.zeros((1, 3))))
     mpc.method._refactors.extend([2.0 * polyhedral.POLISH_MAX_REFACTOR_S] * 8)
-    ts = np.arange(mpc.config.horizon + 1) * mpc.config.dt
-    ref = np.stack([ts, np.zeros_like(ts), np.full_like(ts, -5.0)], axis=1)
-    res = mpc.solve(np.array([[0.0, 0.0, -5.0, 1.0, 0.0, 0.0]]), np.zeros((1, 3)), ref,
-                    np.tile([1.0, 0.0, 0.0], (len(ts), 1)), [Cylinder("pillar", (2.5, 0.8), 1.0)],
-                    budget_s=math.inf)
+    res = mpc.solve(*_swerve(mpc), budget_s=math.inf)
     assert res.success, res.status
     assert mpc.method.polished == 0

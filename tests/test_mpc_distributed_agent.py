@@ -124,7 +124,6 @@ def test_a_model_that_is_not_translation_invariant_is_solved_in_the_fleet_frame(
     assert result.u[-1, 0, 0] == pytest.approx(0.05 * 2.0 / CFG.dt, rel=0.2)
 
 
-
 def _join_at_its_limit(ctrl: DistributedMPC, ticks: int = 4) -> float:
     """Three vehicles past the cylinder asked for more than the join's 1 m/s: the fastest
     planned speed over ``ticks`` ticks."""
@@ -152,4 +151,3 @@ def test_a_vehicles_qp_is_polished() -> None:
     ctrl = DistributedMPC(JOIN, _near_obstacle(np.zeros(3))[0])
     assert _join_at_its_limit(ctrl) <= 1.0 + 1e-6
     assert sum(a.polished for a in ctrl.engine.agents) > 0
-

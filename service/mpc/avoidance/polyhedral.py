@@ -98,9 +98,10 @@ OSQP_EPS_REL = 1e-4
 #: (85-90 % of case2's ticks). OSQP's dual tolerance is eps_rel |q|, and |q| is the avoidance
 #: slacks' weight (SLACK_WEIGHT): at 1e-4 ADMM stopped 0.16 m/s^2 off the optimal first input on
 #: the hard ticks after 300-700 iterations, the whole solve-time tail. With polish ADMM only has to
-#: find the active set: eps_rel 3e-4 there. Case2 p99 22-23 -> 14 ms (polyhedral), 21-24 -> 16 ms
-#: (penalty-linear), PX4 stubs' cruise formation RMS 0.136 -> 0.108 m (docs/benchmarks.md,
-#: "Seventh pass"). A polish whose guess was wrong is discarded by OSQP (the ADMM iterate stays).
+#: find the active set: eps_rel 3e-4 there. Case2 p99 22-23 -> 13-15 ms (polyhedral), 21-22 ->
+#: 16-19 ms (penalty-linear), PX4 stubs' cruise formation RMS 0.136 -> 0.108-0.113 m
+#: (docs/benchmarks.md, "Seventh pass"). A polish whose guess was wrong is discarded by OSQP (the
+#: ADMM iterate stays).
 OSQP_EPS_REL_POLISHED = 3e-4
 POLISH_MAX_REFACTOR_S = 0.01
 OSQP_SETTINGS = dict(

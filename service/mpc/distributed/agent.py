@@ -85,11 +85,13 @@ __all__ = ["Agent", "AgentPlan", "AgentTick", "obstacle_rows", "solve_batch", "t
 #: absolute tolerance stays 1e-4: its speed box is met to the 0.1 % back-off
 #: (layout.SPEED_BACKOFF) only at that tolerance. One vehicle's KKT system is small, so it is
 #: always polished (polyhedral.POLISH_MAX_REFACTOR_S), with the relative tolerance the polish
-#: allows (OSQP_EPS_REL_POLISHED): swarm64 process W = 2, 30 s, two pairs, load ~1.2: tick p95
-#: 160-178 -> 116-124 ms, p99 240-252 -> 161-171 ms, the workers' CPU 97-99 -> 71-77 ms a tick.
+#: allows (OSQP_EPS_REL_POLISHED): swarm64 process W = 2, 30 s, two pairs back to back, load
+#: ~1.3: tick p95 141-154 -> 104-111 ms, max 422-433 -> 177-237 ms, the workers' CPU 89-98 ->
+#: 66-70 ms a tick (docs/distributed.md, sixth round).
 AGENT_OSQP_SETTINGS = {**OSQP_SETTINGS, "check_termination": 5, "eps_abs": 1e-4,
                        "eps_rel": OSQP_EPS_REL_POLISHED, "polishing": True}
-#: A solve whose polish failed goes on to this relative tolerance (Agent._run).
+#: A solve whose polish was refused and whose plan passes v_max goes on to this relative
+#: tolerance (Agent._run).
 AGENT_EPS_REL_UNPOLISHED = 1e-4
 #: An obstacle row keeps last tick's normals while the fresh ones are within this angle.
 KEEP_OBSTACLE_DEG = 15.0
