@@ -444,6 +444,37 @@ def test_prepare_times_the_refactorisation_before_flight():
     assert fresh.refactor_s() > 0.0 and fresh.refactorisations == 0
 
 
+def test_prepare_ends_osqps_first_run_so_a_first_solve_in_flight_counts_its_refactorisation(
+        monkeypatch):
+    """OSQP's time limit counts the set-up instead of the updates in the first solve after a
+    set-up: a QP first solved in flight (an NLP's fallback, penalty-linear's backstop) ran its
+    refactorisation outside the limit (forest explicit's first tick: 73 ms against 49 left).
+    prepare() therefore solves once, after its timed refactorisations."""
+    calls = []
+    real = polyhedral.new_osqp
+
+    class Recording:
+        def __init__(self):
+            self._inner = real()
+
+        def __getattr__(self, name):
+            attr = getattr(self._inner, name)
+            if callable(attr):
+                def call(*args, **kwargs):
+                    calls.append(name)
+                    return attr(*args, **kwargs)
+                return call
+            return attr
+
+    monkeypatch.setattr(polyhedral, "new_osqp", Recording)
+    mpc, (x0, u_prev, ref, vel, pillars) = between_two_pillars("polyhedral", obstacle_slots=2)
+    fresh = PolyhedralAvoidance(mpc.problem)
+    calls.clear()
+    fresh.prepare(mpc._tick(x0, u_prev, ref, vel, pillars, None, math.inf), 2)
+    assert calls[0] == "setup" and calls.count("update") == polyhedral.PREPARE_REFACTORS
+    assert calls[-1] == "solve"
+
+
 def test_ipopts_stop_asks_before_an_iteration_that_would_end_past_the_deadline():
     import time
 

@@ -33,7 +33,8 @@ stays within NORMAL_KEEP_DEG (no change of A, so no refactorisation); cheaper on
 tick, since a stale linearisation costs ADMM more than the refactorisation saves (see solve).
 
 Deadline: OSQP stops at ``time_limit``, set each tick to what is left of the tick's deadline (OSQP
-counts the refactorisation of ``update(Ax=)`` in it). A solve stopped by it returns its last
+counts the refactorisation of ``update(Ax=)`` in it, except in the first solve after a set-up,
+which ``prepare`` therefore runs). A solve stopped by it returns its last
 iterate marked ``truncated``; the controller checks that plan before using it (controller.py).
 The refactorisation itself cannot be interrupted (15-45 ms of CPU at N = 16, several times that in
 wall time on a loaded machine), so the budget is made binding before it starts: when what is left
@@ -273,6 +274,12 @@ class PolyhedralAvoidance(AvoidanceMethod):
             t_update = time.perf_counter()
             self._solver.update(Ax=self._values[self._perm])
             self._refactors.append(time.perf_counter() - t_update)
+        # OSQP's time limit counts the set-up, not the updates, in the first solve after a
+        # set-up: a QP prepared but first solved in flight (an NLP's fallback, penalty-linear's
+        # backstop) ran its refactorisation outside the limit (forest explicit: 30.7 ms of
+        # update, the tick 73 ms against its 49). One solve of the empty problem (every row
+        # free, q = 0: z = 0 at once) ends that first run here.
+        self._solver.solve(raise_error=False)
         return time.perf_counter() - t0
 
     def forget_duals(self) -> None:
