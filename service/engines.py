@@ -59,6 +59,7 @@ _PER_VEHICLE = ("x0", "u_prev", "xd", "guess_u", "guess_x")
 _PER_NEIGHBOUR = ("neighbour_x", "neighbour_n", "neighbour_rows")
 _REST = ("index", "separation", "neighbours", "obstacles", "inject_failure", "limits",
          "obstacle_keys")
+_NEIGHBOURS = _REST.index("neighbours")
 
 
 def _pack(batch: Sequence[AgentTick], every: dict[int, AgentTick]) -> Packed:
@@ -117,7 +118,7 @@ def _unpack(packed: Packed) -> list[AgentTick]:
     per_neighbour: dict[str, Any] = {name: packed[name] for name in _PER_NEIGHBOUR}
     if "table" in packed:
         need, table = packed["table"]
-        ids = np.array([j for rest in packed["rest"] for j in rest[2]], dtype=np.intp)
+        ids = np.array([j for rest in packed["rest"] for j in rest[_NEIGHBOURS]], dtype=np.intp)
         per_neighbour["neighbour_x"] = table[np.searchsorted(need, ids)]
     out = []
     for r, rest in enumerate(packed["rest"]):

@@ -85,7 +85,7 @@ def health(loop: ControlLoop | None, dog: Watchdog | None,
         reasons.append(f"solver failing: {consecutive} failed solve(s) in a row")
     elif failures:
         reasons.append(f"{failures} failed solve(s) in the last {HEALTH_WINDOW_S:g} s")
-    overloaded = bool(loop is not None and getattr(loop.metrics, "overloaded", False))
+    overloaded = bool(loop is not None and loop.metrics.overloaded)
     if overloaded:
         reasons.append("controller overloaded: most recent solves missed their deadline")
     lost = [s for s, st in sorted(vehicles.items()) if st.lost]

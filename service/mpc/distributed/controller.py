@@ -133,12 +133,11 @@ class DistributedMPC:
         self.separation = required_separation(config)
         # Every vehicle's reachable box (corridor.reach_box): free response phi x0 (N, K, 3, 6)
         # and radii for a_max = 1 (N, K, 3), computed once per distinct model.
+        keys = [self._a[i].tobytes() + self._b[i].tobytes() for i in range(n)]
         boxes: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
-        for i in range(n):
-            key = self._a[i].tobytes() + self._b[i].tobytes()
+        for i, key in enumerate(keys):
             if key not in boxes:
                 boxes[key] = reach_box(self._a[i], self._b[i], config.horizon)
-        keys = [self._a[i].tobytes() + self._b[i].tobytes() for i in range(n)]
         self._reach_phi = np.stack([boxes[key][0] for key in keys])
         self._reach_rho = np.stack([boxes[key][1] for key in keys])
         self._fault = fault
