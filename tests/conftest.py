@@ -145,9 +145,16 @@ def _hang_report(request):
         timer.cancel()
 
 
+#: What failed in each attempt that was rerun, for the terminal summary.
+_RERUN_FAILURES: list[tuple[str, str]] = []
+
+
 def pytest_runtest_logreport(report):
-    """With HANG_REPORT_DIR set, what failed in an attempt that was rerun goes there too: the
-    terminal shows only the R of it, and a flake's cause is in this report."""
+    """What failed in an attempt that was rerun goes to the terminal summary (the progress
+    line shows only its R, and a rerun that passes hid it) and, with HANG_REPORT_DIR set, to a
+    file there with the captured output: a flake's cause is in this report."""
+    if report.outcome == "rerun":
+        _RERUN_FAILURES.append((report.nodeid, report.longreprtext))
     folder = os.environ.get("HANG_REPORT_DIR")
     if folder and report.outcome == "rerun":
         name = "rerun-" + "".join(c if c.isalnum() else "_" for c in report.nodeid)[-120:]
@@ -156,6 +163,12 @@ def pytest_runtest_logreport(report):
             print(report.longreprtext, file=f)
             for title, text in report.sections:
                 print(f"--- {title}\n{text[-20000:]}", file=f)
+
+
+def pytest_terminal_summary(terminalreporter):
+    for nodeid, text in _RERUN_FAILURES:
+        terminalreporter.write_sep("-", f"first failure of rerun test {nodeid}")
+        terminalreporter.write_line(text[-4000:])
 
 
 #: Closed-loop formation bounds of the paper cases (final / RMS shape error, m), shared by every
@@ -183,3 +196,4 @@ def assert_formation_kept(metrics: dict) -> None:
     """Final and RMS formation error within FINAL_ERROR_M / RMS_ERROR_M."""
     assert metrics["formation_error_final_m"] < FINAL_ERROR_M, metrics
     assert metrics["formation_error_rms_m"] < RMS_ERROR_M, metrics
+
