@@ -16,7 +16,7 @@ import pytest
 from service.mpc import Cylinder, MPCConfig
 from service.mpc.avoidance.polyhedral import SLACK_TOL
 from service.mpc.config import Limits
-from service.mpc.distributed import DistributedMPC
+from service.mpc.distributed import DistributedMPC, agent
 from service.mpc.formation import FormationSpec
 from service.mpc.model import double_integrator
 
@@ -151,3 +151,26 @@ def test_a_vehicles_qp_is_polished() -> None:
     ctrl = DistributedMPC(JOIN, _near_obstacle(np.zeros(3))[0])
     assert _join_at_its_limit(ctrl) <= 1.0 + 1e-6
     assert sum(a.polished for a in ctrl.engine.agents) > 0
+
+
+def test_a_solve_admm_does_not_finish_is_finished_by_the_interior_point_method(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """ADMM stops after AGENT_ADMM_MAX_ITER iterations and PIQP solves the same QP
+    (service/mpc/interior.py): with ADMM allowed one iteration, every vehicle flies the plan
+    ADMM finds when it is let run to a tight tolerance. (At the agents' own tolerance, ADMM
+    stops this cold first tick "solved" after 555-590 iterations, unpolished, with inputs up
+    to 1 m/s^2 off that optimum.)"""
+    spec, x0, u_prev, ref_pos, ref_vel, obstacles = _near_obstacle(np.zeros(3))
+    base = dict(agent.AGENT_OSQP_SETTINGS)
+    # Read when a QP is built, at its first solve.
+    monkeypatch.setattr(agent, "AGENT_OSQP_SETTINGS",
+                        {**base, "max_iter": 1_000_000, "eps_abs": 1e-9, "eps_rel": 1e-9})
+    full = DistributedMPC(CFG, spec)
+    ref = full.solve(x0, u_prev, ref_pos, ref_vel, obstacles)
+    monkeypatch.setattr(agent, "AGENT_OSQP_SETTINGS", {**base, "max_iter": 1})
+    capped = DistributedMPC(CFG, spec)
+    res = capped.solve(x0, u_prev, ref_pos, ref_vel, obstacles)
+    assert ref.braked == res.braked == (), res.status
+    assert np.abs(res.u - ref.u).max() < 1e-4
+    assert [a.interior for a in full.engine.agents] == [0, 0, 0]
+    assert [a.interior for a in capped.engine.agents] == [1, 1, 1]

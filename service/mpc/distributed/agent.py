@@ -33,6 +33,11 @@ KEEP_OBSTACLE_DEG. Each slot owns one slack (shared by its K steps: the L-infini
 the row) with the centralized method's exact L1 weight; a solution leaning on more than
 SLACK_TOL of it is a failure (the last resort is reported, never hidden).
 
+OSQP (ADMM) solves the QP warm from the last plan and its duals, polished; where it has not
+converged after AGENT_ADMM_MAX_ITER iterations, fails, or stops unpolished with a speed past
+v_max, the interior-point method (PIQP, :mod:`service.mpc.interior`) solves the same QP in a
+time that hardly depends on it, and OSQP takes the next tick up from that optimum's duals.
+
 The Eq. 5 limits may differ per tick (``AgentTick.limits``: a phase's speed limit): they enter
 only the bounds, so one built problem serves every phase of a mission.
 
@@ -71,6 +76,7 @@ from ..config import Limits, MPCConfig
 from ..controller import project_inputs
 from ..cost import TrackingCost
 from ..fallback import braking_plan
+from ..interior import solve_interior
 from ..layout import Layout
 from ..model import translation_invariant
 from ..obstacles import Cylinder, Obstacle
@@ -79,6 +85,14 @@ from .corridor import pair_halfspaces, possibly_binding, reach_box
 
 __all__ = ["Agent", "AgentPlan", "AgentTick", "obstacle_rows", "solve_batch", "tick_rows"]
 
+#: ADMM (OSQP) stops after this many iterations and the interior-point method (PIQP,
+#: service/mpc/interior.py) solves the QP instead. A warm-started vehicle QP converges in 5
+#: iterations on most ticks (the median over a swarm64 flight; 95 % within 100), but the rest
+#: took up to 2,600 (110 ms), while PIQP takes 13-30 iterations, 1.5-9 ms, whatever the QP, and
+#: leaves OSQP the optimum's duals to start the next tick from. swarm64 process W = 2, 25 against
+#: 50 back to back: tick p95 97.3 -> 80.8 ms, the workers' CPU 63.1 -> 57.8 ms a tick; forest
+#: local median 15.5 -> 14.2 ms (docs/distributed.md, seventh round).
+AGENT_ADMM_MAX_ITER = 25
 #: The centralized method's OSQP settings, but checking for convergence every 5 iterations
 #: rather than 10: a vehicle's warm-started QP converges in a few tens of iterations, and a
 #: check costs little next to the iterations it saves (swarm64: OSQP solve time -20 %). Its
@@ -89,10 +103,8 @@ __all__ = ["Agent", "AgentPlan", "AgentTick", "obstacle_rows", "solve_batch", "t
 #: ~1.3: tick p95 141-154 -> 104-111 ms, max 422-433 -> 177-237 ms, the workers' CPU 89-98 ->
 #: 66-70 ms a tick (docs/distributed.md, sixth round).
 AGENT_OSQP_SETTINGS = {**OSQP_SETTINGS, "check_termination": 5, "eps_abs": 1e-4,
-                       "eps_rel": OSQP_EPS_REL_POLISHED, "polishing": True}
-#: A solve whose polish was refused and whose plan passes v_max goes on to this relative
-#: tolerance (Agent._run).
-AGENT_EPS_REL_UNPOLISHED = 1e-4
+                       "eps_rel": OSQP_EPS_REL_POLISHED, "polishing": True,
+                       "max_iter": AGENT_ADMM_MAX_ITER}
 #: An obstacle row keeps last tick's normals while the fresh ones are within this angle.
 KEEP_OBSTACLE_DEG = 15.0
 
@@ -209,6 +221,8 @@ class Agent:
         self.builds = 0
         #: Solves whose plan is OSQP's polished solution (AGENT_OSQP_SETTINGS).
         self.polished = 0
+        #: Solves finished by the interior-point method (Agent._run).
+        self.interior = 0
         self.limits = config.limits
         self._box_lo, self._box_hi = self.layout.variable_bounds(config.limits)
         #: The QP may be solved in the vehicle's own frame, centred where it is (solve_batch).
@@ -281,8 +295,9 @@ class Agent:
         self._q[nz:] = self._q_slack
         self._z0 = np.zeros(self._nvar)
         self.builds += 1
+        self._p_upper = sp.triu(hess, format="csc")
         solver = osqp.OSQP()
-        solver.setup(P=sp.triu(hess, format="csc"), q=self._q, A=a_mat,
+        solver.setup(P=self._p_upper, q=self._q, A=a_mat,
                      l=self._lo, u=self._hi, **AGENT_OSQP_SETTINGS)
         self._solver = solver
         # The extension object behind osqp's Python wrapper: its update / solve skip the
@@ -418,6 +433,7 @@ class Agent:
         plan, which respects no corridor at all."""
         solver = self._solver
         assert solver is not None
+        q = self._q
         if xd is not None:
             q = np.concatenate([self.cost.gradient(xd[:, None], self._no_edges),
                                 self._q_slack])
@@ -435,22 +451,32 @@ class Agent:
             status_val, iters, x = str(res.info.status), int(res.info.iter), res.x
             polished = res.info.status_polish
         self._zero_duals = False
-        if polished == 1:
+        # "solved inaccurate" is what OSQP says when it runs out of iterations near a looser
+        # tolerance: a plan up to 1 m/s^2 off, not one to fly.
+        solved = status_val == "solved"
+        if solved and polished == 1:
             self.polished += 1
-        elif (status_val == "solved" and x is not None
-              and float(np.max(np.abs(x[self._vel_rows]))) > self.limits.v_max):
-            # Not polished, ADMM's iterate meets the rows only to the looser relative tolerance
-            # and here that put a speed past v_max (the pair argument's bound, corridor.py):
-            # ADMM goes on from it to AGENT_EPS_REL_UNPOLISHED, which meets the speed box's
-            # back-off.
-            solver.update_settings(eps_rel=AGENT_EPS_REL_UNPOLISHED, polishing=False)
-            res = solver.solve(raise_error=False)
-            solver.update_settings(eps_rel=OSQP_EPS_REL_POLISHED, polishing=True)
-            status_val, x = str(res.info.status), res.x
-            iters += int(res.info.iter)
+        elif (not solved or x is None
+              or float(np.max(np.abs(x[self._vel_rows]))) > self.limits.v_max):
+            # ADMM ran out of iterations (AGENT_ADMM_MAX_ITER) or failed, or stopped unpolished
+            # with a speed past v_max (its iterate meets the rows only to its tolerance, and
+            # v_max is the pair argument's bound, corridor.py): the interior-point method
+            # solves the same QP, in a time that hardly depends on it.
+            sol = self._interior(q)
+            iters += sol.iterations
+            if sol.solved:
+                self.interior += 1
+                status_val, x, solved = f"{status_val}, finished by PIQP", sol.x, True
+                # OSQP starts the next tick from the optimum's duals (a close problem).
+                if ext is not None:
+                    ext.warm_start(sol.x, sol.y)
+                else:
+                    solver.warm_start(x=sol.x, y=sol.y)
+            else:
+                # Neither solver's answer is to be flown: the caller brakes.
+                status_val, solved = f"{status_val}; PIQP {sol.status}", False
         status = f"osqp: {status_val}"
         z = np.array(x, dtype=float) if x is not None else None
-        solved = status_val in ("solved", "solved inaccurate")
         if z is None or not np.all(np.isfinite(z)) or (not solved and not brake):
             return False, status, None, iters, 0.0
         slack = float(np.max(z[self.layout.nz:], initial=0.0))
@@ -458,6 +484,14 @@ class Agent:
             return False, f"{status}, corridor relaxed (max slack {slack:.3g} m)", None, \
                 iters, slack
         return True, status, z, iters, slack
+
+    def _interior(self, q: np.ndarray) -> Any:
+        """The interior-point solution of the QP as loaded (gradient ``q``)."""
+        assert self._last_ax is not None
+        a_mat = sp.csc_matrix((self._last_ax, self._a_indices, self._a_indptr),
+                              shape=(self._m, self._nvar))
+        return solve_interior(self._p_upper, q, a_mat, self._lo, self._hi, self._row_dyn,
+                              loose=FAR_BOUND)
 
     def _propagate(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         """States (K + 1, 6) of inputs (K, 3) from x0: x = Phi x0 + Gamma u, one product."""
