@@ -151,13 +151,13 @@ def test_a_step_whose_wanted_pairs_are_gabriel_edges_is_not_triangulated(monkeyp
     import service.mpc.distributed.corridor as corridor
 
     calls: list[int] = []
-    real = corridor._delaunay_adjacency
+    real = corridor._delaunay_codes
 
     def counting(p: np.ndarray) -> np.ndarray | None:
         calls.append(len(p))
         return real(p)
 
-    monkeypatch.setattr(corridor, "_delaunay_adjacency", counting)
+    monkeypatch.setattr(corridor, "_delaunay_codes", counting)
     rng = np.random.default_rng(5)
     grid = np.array([(3.0 * x, 3.0 * y, 0.0) for x in range(6) for y in range(6)])
     pos = (grid + rng.normal(0.0, 0.05, grid.shape))[None]

@@ -193,6 +193,18 @@ def cell_neighbours(positions: np.ndarray) -> np.ndarray:
 def _delaunay_adjacency(p: np.ndarray) -> np.ndarray | None:
     """(N, N) bool, True where two of the points p (N, 3) are Delaunay neighbours; None for a
     degenerate set (cell_neighbours: then every row is kept)."""
+    codes = _delaunay_codes(p)
+    if codes is None:
+        return None
+    n = p.shape[0]
+    adj = np.zeros(n * n, dtype=bool)
+    adj[codes] = True
+    return adj.reshape(n, n)
+
+
+def _delaunay_codes(p: np.ndarray) -> np.ndarray | None:
+    """Sorted codes i N + j of the ordered pairs (both orders) of Delaunay neighbours among the
+    points p (N, 3); None for a degenerate set (see cell_neighbours)."""
     n = p.shape[0]
     if n < 5:
         return None
@@ -204,9 +216,10 @@ def _delaunay_adjacency(p: np.ndarray) -> np.ndarray | None:
     if len(tri.coplanar):  # a point that is no vertex (coincident): keep everything
         return None
     indptr, indices = tri.vertex_neighbor_vertices
-    adj = np.zeros((n, n), dtype=bool)
-    adj[np.repeat(np.arange(n), np.diff(indptr)), indices] = True
-    return adj | adj.T
+    # Qhull lists each neighbour of i once, and j among i's exactly when i is among j's.
+    codes: np.ndarray = np.repeat(np.arange(n) * n, np.diff(indptr)) + indices
+    codes.sort()
+    return codes
 
 
 def cell_rows(positions: np.ndarray, pairs: np.ndarray, wanted: np.ndarray) -> np.ndarray:
@@ -242,8 +255,13 @@ def cell_rows(positions: np.ndarray, pairs: np.ndarray, wanted: np.ndarray) -> n
                 out[rows, s] = True
                 continue
             qhull = True
-        adj = _delaunay_adjacency(p)
-        out[rows, s] = True if adj is None else adj[a, b]
+        codes = _delaunay_codes(p)
+        if codes is None:
+            out[rows, s] = True
+            continue
+        want = a * p.shape[0] + b
+        at = np.minimum(np.searchsorted(codes, want), codes.size - 1)
+        out[rows, s] = codes[at] == want
     return out
 
 
