@@ -79,3 +79,13 @@ def test_a_malformed_problem_is_refused_naming_what_is_wrong() -> None:
         solve_interior(p, q[:-1], a, lo, hi, N_EQ, loose=FAR_BOUND)
     with pytest.raises(ValueError, match="equalities"):
         solve_interior(p, q, a, lo, hi, N_EQ + 1, loose=FAR_BOUND)
+
+
+def test_a_solve_that_needs_more_iterations_than_allowed_is_reported_unsolved(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    import service.mpc.interior as interior
+
+    monkeypatch.setattr(interior, "INTERIOR_MAX_ITER", 2)
+    sol = solve_interior(*_qp(0), N_EQ, loose=FAR_BOUND)
+    assert not sol.solved and sol.iterations <= 2
+    assert "iter" in sol.status

@@ -25,12 +25,17 @@ import numpy as np
 import piqp
 import scipy.sparse as sp
 
-__all__ = ["INTERIOR_EPS_ABS", "INTERIOR_EPS_REL", "InteriorSolution", "solve_interior"]
+__all__ = ["INTERIOR_EPS_ABS", "INTERIOR_EPS_REL", "INTERIOR_MAX_ITER", "InteriorSolution",
+           "solve_interior"]
 
 #: PIQP's tolerances: far tighter than ADMM's (1e-4), at a cost of a few iterations; the
 #: solutions agree with an interior-point reference at 1e-9 to 1e-7 in the inputs.
 INTERIOR_EPS_ABS = 1e-6
 INTERIOR_EPS_REL = 1e-7
+#: Three times the most a vehicle's QP took in flight (21 of 888 solves over forest, 20 of
+#: 3,785 over swarm64): a solve that needs more is reported unsolved (the vehicle brakes in its
+#: corridor) rather than run on past the deadline.
+INTERIOR_MAX_ITER = 60
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,6 +73,7 @@ def solve_interior(p_upper: sp.csc_matrix, q: np.ndarray, a: sp.csc_matrix, lo: 
     solver.settings.verbose = False
     solver.settings.eps_abs = INTERIOR_EPS_ABS
     solver.settings.eps_rel = INTERIOR_EPS_REL
+    solver.settings.max_iter = INTERIOR_MAX_ITER
     solver.setup(sp.csc_matrix(p_upper), q, a[:n_eq].tocsc(), lo[:n_eq], g, h_l, h_u)
     status = solver.solve()
     res = solver.result
