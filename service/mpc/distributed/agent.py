@@ -34,9 +34,10 @@ the row) with the centralized method's exact L1 weight; a solution leaning on mo
 SLACK_TOL of it is a failure (the last resort is reported, never hidden).
 
 OSQP (ADMM) solves the QP warm from the last plan and its duals, polished; where it has not
-converged after AGENT_ADMM_MAX_ITER iterations, fails, or stops unpolished with a speed past
-v_max, the interior-point method (PIQP, :mod:`service.mpc.interior`) solves the same QP in a
-time that hardly depends on it, and OSQP takes the next tick up from that optimum's duals.
+converged after AGENT_ADMM_MAX_ITER iterations, stops "solved inaccurate", fails, or stops
+unpolished with a speed past v_max, the interior-point method (PIQP,
+:mod:`service.mpc.interior`) solves the same QP in a time that hardly depends on it, and OSQP
+takes the next tick up from that optimum's duals.
 
 The Eq. 5 limits may differ per tick (``AgentTick.limits``: a phase's speed limit): they enter
 only the bounds, so one built problem serves every phase of a mission.
@@ -76,7 +77,7 @@ from ..config import Limits, MPCConfig
 from ..controller import project_inputs
 from ..cost import TrackingCost
 from ..fallback import braking_plan
-from ..interior import solve_interior
+from ..interior import InteriorSolution, solve_interior
 from ..layout import Layout
 from ..model import translation_invariant
 from ..obstacles import Cylinder, Obstacle
@@ -485,7 +486,7 @@ class Agent:
                 iters, slack
         return True, status, z, iters, slack
 
-    def _interior(self, q: np.ndarray) -> Any:
+    def _interior(self, q: np.ndarray) -> InteriorSolution:
         """The interior-point solution of the QP as loaded (gradient ``q``)."""
         assert self._last_ax is not None
         a_mat = sp.csc_matrix((self._last_ax, self._a_indices, self._a_indptr),
