@@ -153,10 +153,11 @@ def pytest_runtest_logreport(report):
     """What failed in an attempt that was rerun goes to the terminal summary (the progress
     line shows only its R, and a rerun that passes hid it) and, with HANG_REPORT_DIR set, to a
     file there with the captured output: a flake's cause is in this report."""
-    if report.outcome == "rerun":
-        _RERUN_FAILURES.append((report.nodeid, report.longreprtext))
+    if report.outcome != "rerun":
+        return
+    _RERUN_FAILURES.append((report.nodeid, report.longreprtext))
     folder = os.environ.get("HANG_REPORT_DIR")
-    if folder and report.outcome == "rerun":
+    if folder:
         name = "rerun-" + "".join(c if c.isalnum() else "_" for c in report.nodeid)[-120:]
         with contextlib.suppress(OSError), open(Path(folder) / f"{name}.txt", "a") as f:
             print(f"=== {report.nodeid} ({report.when}, {report.duration:.1f} s)", file=f)
@@ -196,4 +197,3 @@ def assert_formation_kept(metrics: dict) -> None:
     """Final and RMS formation error within FINAL_ERROR_M / RMS_ERROR_M."""
     assert metrics["formation_error_final_m"] < FINAL_ERROR_M, metrics
     assert metrics["formation_error_rms_m"] < RMS_ERROR_M, metrics
-

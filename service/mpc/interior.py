@@ -66,7 +66,7 @@ def solve_interior(p_upper: sp.csc_matrix, q: np.ndarray, a: sp.csc_matrix, lo: 
     lower = l_in > -loose
     upper = h_in < loose
     rows = np.flatnonzero(lower | upper)
-    g = a[n_eq:][rows].tocsc()
+    g = a[n_eq + rows].tocsc()
     h_l = np.where(lower[rows], l_in[rows], -np.inf)
     h_u = np.where(upper[rows], h_in[rows], np.inf)
     solver = piqp.SparseSolver()
