@@ -487,32 +487,37 @@ async def test_far_obstacles_are_neither_examined_nor_reported_by_the_tick():
         worker.close()
 
 
-def test_prediction_uses_the_vehicle_models_dead_time_net_of_the_link():
+def test_prediction_uses_the_vehicle_models_own_dead_time():
     from service.control.identification import AxisModel, VehicleModel, VehicleModels
     from service.control.start import identified_response
 
     loop, _, worker, release, _ = make_loop(["ok"])
     try:
         still = State(1, (0, 0, 0), (0, 0, 0))
-        assert identified_response(loop.models, 1, still, 0.0).dead_time_s == 0
+        assert identified_response(loop.models, 1, still).dead_time_s == 0
         models = VehicleModels(0.1)
         loop.start_state.models = models
         st = SimpleNamespace(autopilot="px4", latency_s=0.05)
         # Not identified yet: PX4's measured default (0.1 s), as a pure vehicle delay; while
         # the online check has not confirmed it the mapping inverts nothing, so the prediction
         # integrates its drag; once confirmed (inverted) it is a delayed double integrator.
-        m = identified_response(loop.models, 1, st, 0.2)
+        m = identified_response(loop.models, 1, st)
         assert (m.gain, m.drag, m.dead_time_s) == (1.0, 1.0, pytest.approx(0.1))
         models.seed(1, "px4", status=["confirmed"] * 3)
-        m = identified_response(loop.models, 1, st, 0.2)
+        m = identified_response(loop.models, 1, st)
         assert (m.gain, m.drag, m.dead_time_s) == (1.0, 0.0, pytest.approx(0.1))
-        # Identified through the link (0.45 s seen): the link's 0.25 s is taken off.
+        # Identified (fitted on the fixes' sample times: the autopilot's own), taken as it is;
+        # the link's delays are the prediction's to add, and a dead time past the trusted
+        # bound is cut to it.
+        ax = AxisModel(1.1, 0.9, 0.2, 0.07, None, identified=True)
+        models.seed(1, "px4", model=VehicleModel("px4", (ax, ax, ax)))
+        assert identified_response(loop.models, 1, st).dead_time_s == pytest.approx(0.2)
         ax = AxisModel(1.1, 0.9, 0.45, 0.07, None, identified=True)
         models.seed(1, "px4", model=VehicleModel("px4", (ax, ax, ax)))
-        assert identified_response(loop.models, 1, st, 0.2).dead_time_s == pytest.approx(0.2)
+        assert identified_response(loop.models, 1, st).dead_time_s == pytest.approx(0.3)
         # Mapping off: the prediction integrates the vehicle's own gain and drag.
         models.enabled = False
-        m = identified_response(loop.models, 1, st, 0.2)
+        m = identified_response(loop.models, 1, st)
         assert (m.gain, m.drag) == (1.1, 0.9)
     finally:
         release.set()

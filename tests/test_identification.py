@@ -79,6 +79,68 @@ def test_jittered_ticks_and_noisy_velocities_still_recover_gain_and_drag() -> No
     assert fit.dead_time_s == pytest.approx(0.12, abs=0.03)
 
 
+def flown_over_a_link(spec: str, ticks: int = 130, uplink_steps: int = 6, loss: float = 0.3,
+                      seed: int = 5):
+    """(t, u, v, age) as the loop sees a stub point mass through a link: telemetry at 20 Hz
+    (every 10 physics steps, out of phase with the ticks), a ``loss`` fraction of it lost (a
+    tick then sees an older fix again) and each command arriving ``uplink_steps`` after it went
+    out."""
+    pm = PointMass(DynamicsParams(), position=(0.0, 0.0, -50.0), response=parse_response(spec))
+    rng = random.Random(seed)
+    ts, us, vs, ages = [], [], [], []
+    fix_v, fix_t = tuple(pm.v), 0.0
+    acting = pending = (0.0, 0.0, 0.0)
+    n = 0
+    for k in range(ticks):
+        t = n * pm.dt
+        ts.append(t)
+        vs.append(fix_v)
+        ages.append(t - fix_t)
+        if k % 5 == 0:
+            pending = excitation(rng, list(fix_v))
+        us.append(pending)
+        for step in range(20):
+            if step == uplink_steps:
+                acting = pending
+            pm.step((0.0, 0.0, 0.0), acting)
+            n += 1
+            if n % 10 == 3 and rng.random() >= loss:
+                fix_v, fix_t = tuple(pm.v), n * pm.dt
+    return np.array(ts), np.array(us), np.array(vs), np.array(ages)
+
+
+def test_fixes_at_their_sample_times_give_the_autopilots_own_dead_time() -> None:
+    # The ticks see fixes 0-0.2 s old (20 Hz, 30 % lost: some seen twice) and the commands
+    # arrive 30 ms after they went out. Placed at their sample times, the fit gets the
+    # vehicle's own 0.12 s and its drag; at the tick times the dead time holds the link's delays.
+    t, u, v, age = flown_over_a_link(KNOWN)
+    uplink = 6 * 0.005
+    ident = ResponseIdentifier("px4", DT)
+    on_ticks = ResponseIdentifier("px4", DT)
+    for k in range(len(t)):
+        ident.observe(float(t[k]), v[k], u[k], age=float(age[k]), uplink_s=uplink)
+        on_ticks.observe(float(t[k]), v[k], u[k])
+    _, _, _, _, sampled = ident.fit_job()
+    assert sampled is not None and np.allclose(sampled, t[-sampled.size:] - age[-sampled.size:]
+                                               - uplink)
+    for axis in ident.fit().axes[:2]:
+        assert axis.identified
+        assert axis.gain == pytest.approx(1.1, rel=0.05)
+        assert axis.drag_per_s == pytest.approx(0.8, rel=0.05)
+        assert axis.dead_time_s == pytest.approx(0.12, abs=0.015)
+    for axis in on_ticks.fit().axes[:2]:
+        assert not axis.identified or axis.dead_time_s > 0.12 + uplink
+
+
+def test_a_window_without_every_fix_age_is_fitted_on_tick_times() -> None:
+    ident = ResponseIdentifier("px4", DT)
+    t, u, v = flown(KNOWN)
+    for k in range(len(t)):
+        ident.observe(float(t[k]), v[k], u[k], age=None if k == 70 else 0.0)
+    assert ident.fit_job()[4] is None
+    assert ident.fit().identified
+
+
 def test_px4_and_ardupilot_presets_identify_as_their_table() -> None:
     t, u, v = flown("preset=px4,noise=0,drift=0")
     px4 = fit_axis(u[:-1, 0], v[:, 0], DT, t)
@@ -231,17 +293,24 @@ async def test_identification_through_a_stub_vehicle_over_mavlink() -> None:
                 gcs.send_accel(1, (0.0, 0.0, 0.0))
                 await fleet.sleep(DT)
             assert (await gcs.command(1, 176, 1, 6)).result == 0        # OFFBOARD
-            velocity = None
+            velocity = sampled_at = None
             u = (0.0, 0.0, 0.0)
+            boot = fleet.vehicles[0].start_time     # the stub's boot clock, on the fleet's time
             for k in range(140):
                 for msg in gcs.poll():
                     if msg.get_type() == "LOCAL_POSITION_NED":
                         velocity = (msg.vx, msg.vy, msg.vz)
+                        sampled_at = boot + msg.time_boot_ms / 1000.0
                 if k % 5 == 0 and velocity is not None:
                     u = excitation(rng, list(velocity))
                     u = (u[0], u[1], 0.3 * u[2])                        # stay airborne
                 gcs.send_accel(1, u)
-                ident.observe(fleet.time, velocity, u if velocity is not None else None)
+                # Each fix with its age, as the bridge gives it (fix_age_s): LOCAL_POSITION_NED
+                # at 20 Hz read at 10 Hz ticks is 0-50 ms old, which taken as tick-time
+                # velocities put the fitted drag 10-15 % off one flight in six.
+                now = fleet.time
+                ident.observe(now, velocity, u if velocity is not None else None,
+                              age=None if sampled_at is None else now - sampled_at)
                 await fleet.sleep(DT)
     finally:
         gcs.close()
@@ -250,10 +319,12 @@ async def test_identification_through_a_stub_vehicle_over_mavlink() -> None:
         assert axis.identified
         assert axis.gain == pytest.approx(1.1, rel=0.1)
         assert axis.drag_per_s == pytest.approx(0.8, rel=0.1)
-        # Through the link the dead time seen is the vehicle's plus the age of the velocity
-        # sample (LOCAL_POSITION_NED at 20 Hz, read at the tick) and the setpoint's wait for
-        # the next physics step: the vehicle's 0.12 s plus at most a telemetry period and a tick.
-        assert 0.12 - 0.01 <= axis.dead_time_s <= 0.12 + 0.05 + DT
+        # On the fixes' sample times the dead time is the vehicle's own 0.12 s plus what the
+        # test does not measure as uplink: a setpoint waits for the stub's scheduler, which
+        # runs every 10 ms of wall time (20 ms simulated at time scale 2), up to two of those
+        # periods as the test's ticks and the scheduler's interleave, and a physics step.
+        # Measured 0.12-0.16 s over 16 flights (on tick times it was 0.12-0.27 s).
+        assert 0.12 - 0.01 <= axis.dead_time_s <= 0.12 + 2 * 0.02 + 0.02
 
 
 def test_a_non_finite_velocity_never_becomes_a_nan_setpoint() -> None:

@@ -160,11 +160,18 @@ def _jerk_limited(u: np.ndarray, counts: np.ndarray, jerk_steps: np.ndarray) -> 
     return out
 
 
-def fit_axis(u: np.ndarray, v: np.ndarray, dt: float,
-             t: np.ndarray | None = None) -> AxisFitResult | None:
-    """Fit one axis from ``u`` (m, command held from sample k to k + 1) and ``v`` (m + 1,
-    velocity at sample k), sampled at ``t`` (m + 1; default every ``dt``: the real ticks jitter,
-    and each command is held until the next one went out).
+def fit_axis(u: np.ndarray, v: np.ndarray, dt: float, t: np.ndarray | None = None,
+             sampled: np.ndarray | None = None) -> AxisFitResult | None:
+    """Fit one axis from ``u`` (m, command held from tick k to k + 1) and ``v`` (m + 1,
+    velocity seen at tick k), the ticks at ``t`` (m + 1; default every ``dt``: the real ticks
+    jitter, and each command is held until the next one went out).
+
+    ``sampled`` (m + 1): when each velocity was sampled, on the same clock, less the setpoints'
+    uplink latency (``ResponseIdentifier.fit_job``). The fitted dead time is then the
+    autopilot's own, not the age of the fix a tick happened to see (0-50 ms at 20 Hz telemetry,
+    read at 10 Hz ticks: velocities misplaced by that much gave fitted drags 10-15 % off one
+    flight in six). A fix seen again at a later tick spans no time and is dropped. Default: the
+    velocities are taken at the tick times, and the dead time holds the link's delays.
 
     None when the window carries too little excitation (the command barely varied).
     """
@@ -175,10 +182,24 @@ def fit_axis(u: np.ndarray, v: np.ndarray, dt: float,
         return None
     h = dt / FINE
     t = np.arange(m + 1) * dt if t is None else np.asarray(t, dtype=float)
-    idx = np.round((t - t[0]) / h).astype(int)                       # fine index of sample k
+    idx = np.round((t - t[0]) / h).astype(int)                       # fine index of tick k
     if np.any(np.diff(idx) < 1):
         return None
     counts = np.diff(idx)
+    if sampled is None:
+        iv = idx
+    else:
+        sampled = np.asarray(sampled, dtype=float)
+        if sampled.size != m + 1 or not np.all(np.isfinite(sampled)):
+            return None
+        # Fine index of each velocity's sample time: never after its tick, and only a fix newer
+        # than every one before it is kept (a repeated or reordered fix adds nothing).
+        iv = np.minimum(np.round((sampled - t[0]) / h).astype(int), idx)
+        keep = np.ones(iv.size, dtype=bool)
+        keep[1:] = iv[1:] > np.maximum.accumulate(iv)[:-1]
+        iv, v = iv[keep], v[keep]
+        if v.size < MIN_TICKS + 1:
+            return None
     u_fine = np.repeat(u, counts)
     jerks = np.array(JERK_GRID)
     shaped = _jerk_limited(u, counts, jerks * h)                     # (J, n)
@@ -195,14 +216,14 @@ def fit_axis(u: np.ndarray, v: np.ndarray, dt: float,
                          axis=2)                                     # integral from the start
     delays = np.arange(0, round(MAX_DEAD_TIME_S / h) + 1)
     k0 = BURN_IN_TICKS
-    ks = np.arange(k0, m)
+    ks = np.arange(k0, v.size - 1)
     y_target = v[k0 + 1:] - v[k0:-1]                                 # (S,)
-    spans = (idx[k0 + 1:] - idx[k0:-1]) * h                          # sample intervals, s
+    spans = (iv[k0 + 1:] - iv[k0:-1]) * h                            # sample intervals, s
     v_int = 0.5 * (v[k0 + 1:] + v[k0:-1]) * spans
-    # int over interval k of w(t - L): cum[idx[k + 1] - d] - cum[idx[k] - d]; before the window
+    # int over interval k of w(t - L): cum[iv[k + 1] - d] - cum[iv[k] - d]; before the window
     # the command is taken as its first value (the filters' start state).
-    hi = idx[ks + 1][None, :] - delays[:, None]                      # (D, S)
-    lo = idx[ks][None, :] - delays[:, None]
+    hi = iv[ks + 1][None, :] - delays[:, None]                       # (D, S)
+    lo = iv[ks][None, :] - delays[:, None]
     first = u[0]
     w_int = (cum[:, :, np.clip(hi, 0, None)] - cum[:, :, np.clip(lo, 0, None)]
              + first * h * (np.clip(-lo, 0, None) - np.clip(-hi, 0, None))[None, None])
@@ -288,6 +309,7 @@ class ResponseIdentifier:
         self._t: deque[float] = deque(maxlen=WINDOW_TICKS + 1)
         self._v: deque[tuple[float, float, float]] = deque(maxlen=WINDOW_TICKS + 1)
         self._u: deque[tuple[float, float, float]] = deque(maxlen=WINDOW_TICKS + 1)
+        self._age: deque[float | None] = deque(maxlen=WINDOW_TICKS + 1)
         self._since_fit = 0
         self._axis = 0
         # The check's own window: a late tick is no hole for it (the autopilot keeps the last
@@ -320,9 +342,11 @@ class ResponseIdentifier:
         cmd = (float(sent[0]), float(sent[1]), float(sent[2]))
         if self._t and not 0.3 * self.dt < t - self._t[-1] < MAX_GAP_TICKS * self.dt:
             self._reset()       # skipped ticks: the command history has a hole
+        fix_age = None if age is None or not math.isfinite(age) else max(0.0, float(age))
         self._t.append(t)
         self._v.append(vel)
         self._u.append(cmd)
+        self._age.append(fix_age)
         self._since_fit += 1
         if self._check_t and not 0.3 * self.dt < t - self._check_t[-1] < CHECK_MAX_GAP_S:
             self._reset_check()
@@ -333,7 +357,7 @@ class ResponseIdentifier:
         if position is not None:
             pos = (float(position[0]), float(position[1]), float(position[2]))
         self._check_p.append(pos)
-        self._check_age.append(None if age is None else float(age))
+        self._check_age.append(fix_age)
         if uplink_s is not None and math.isfinite(uplink_s):
             self._uplink_s = max(0.0, float(uplink_s))
         return self._check()
@@ -358,11 +382,11 @@ class ResponseIdentifier:
         for i, axis in enumerate(self.model.axes):
             if harmless(axis):
                 continue
-            # An identified dead time was fitted on tick times, so it holds the link's delays
-            # already; a default one is the autopilot's own: the fixes go to their sample times.
+            # Default or identified (fitted on sample times too, fit_job), the dead time is the
+            # autopilot's own: the fixes go to their sample times.
             score = check_axis(t, u[:, i], v[:, i], axis.gain, axis.drag_per_s,
                                axis.dead_time_s, None if p is None else p[:, i],
-                               None if axis.identified else ages, self._uplink_s)
+                               ages, self._uplink_s)
             note = self.check.update(i, axis, score)
             if note is not None:
                 notes.append(note)
@@ -392,21 +416,33 @@ class ResponseIdentifier:
         self._t.clear()
         self._v.clear()
         self._u.clear()
+        self._age.clear()
 
     @property
     def due(self) -> bool:
         return len(self._t) >= MIN_TICKS + 1 and self._since_fit >= FIT_EVERY_TICKS
 
-    def fit_job(self) -> tuple[int, np.ndarray, np.ndarray, np.ndarray]:
-        """The next axis to refit and copies of its window (u, v, t), for ``fit_axis`` to run
-        anywhere (it touches nothing shared); ``apply_fit`` takes the result."""
+    def fit_job(self) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+        """The next axis to refit and copies of its window (u, v, t, sampled), for ``fit_axis``
+        to run anywhere (it touches nothing shared); ``apply_fit`` takes the result.
+
+        ``sampled``: each fix's sample time (its tick less its age) less the uplink latency, so
+        that the commands, which act from their send time plus the uplink, fit the autopilot's
+        own dead time, the one the prediction and the check add the link's delays to. None
+        when a fix in the window has no known age (no clock offset yet): then the fit is on
+        tick times and its dead time holds the link's delays, which the prediction, knowing no
+        age either, does not add again."""
         i = self._axis
         self._axis = (i + 1) % 3
         if self._axis == 0:
             self._since_fit = 0
         v = np.array([x[i] for x in self._v])
         u = np.array([x[i] for x in self._u])[:-1]   # the last command has no velocity after it
-        return i, u, v, np.array(self._t)
+        t = np.array(self._t)
+        sampled = None
+        if all(a is not None for a in self._age):
+            sampled = t - np.array(self._age, dtype=float) - self._uplink_s
+        return i, u, v, t, sampled
 
     def apply_fit(self, i: int, result: AxisFitResult | None) -> VehicleModel:
         """Take a fit of axis ``i`` if it is acceptable; an axis without one keeps its model."""
@@ -420,8 +456,8 @@ class ResponseIdentifier:
 
     def fit_axis(self) -> VehicleModel:
         """Refit the next axis from the window now (one axis per call: a few ms)."""
-        i, u, v, t = self.fit_job()
-        return self.apply_fit(i, fit_axis(u, v, self.dt, t))
+        i, u, v, t, sampled = self.fit_job()
+        return self.apply_fit(i, fit_axis(u, v, self.dt, t, sampled))
 
     def fit(self) -> VehicleModel:
         """Refit all three axes now."""
@@ -467,10 +503,12 @@ class VehicleModels:
         notes: list[tuple[int, str]] = []
         for sysid, state in snapshot.items():
             ident = self._get(sysid, getattr(state, "autopilot", "unknown") or "unknown")
+            uplink = getattr(state, "uplink_latency_s", None)
+            if uplink is None:   # no TIMESYNC answers: a symmetric link, as the prediction takes
+                uplink = getattr(state, "latency_s", None)
             for note in ident.observe(t, getattr(state, "velocity", None), sent.get(sysid),
                                       getattr(state, "position", None),
-                                      getattr(state, "fix_age_s", None),
-                                      getattr(state, "uplink_latency_s", None)):
+                                      getattr(state, "fix_age_s", None), uplink):
                 notes.append((sysid, note))
         if self._pending is not None:
             # A fit landed (applied now) or is still running: the next starts a tick later at
@@ -487,15 +525,16 @@ class VehicleModels:
             self._fitting = due[self._next % len(due)]
             current = self._ids[self._fitting]
         assert self._fitting is not None
-        i, u, v, times = current.fit_job()
+        i, u, v, times, sampled = current.fit_job()
         if not self.background:
-            current.apply_fit(i, fit_axis(u, v, self.dt, times))
+            current.apply_fit(i, fit_axis(u, v, self.dt, times, sampled))
             self.fits_applied += 1
             return notes
         if self._executor is None:
             self._executor = ThreadPoolExecutor(max_workers=1,
                                                 thread_name_prefix="vehicle-model-fit")
-        self._pending = (self._fitting, i, self._executor.submit(fit_axis, u, v, self.dt, times))
+        self._pending = (self._fitting, i, self._executor.submit(fit_axis, u, v, self.dt, times,
+                                                                     sampled))
         return notes
 
     def _collect(self) -> None:

@@ -41,19 +41,16 @@ class Start:
     fix_ages: list[float]   # simulated s since each fix was sampled
 
 
-def identified_response(models: VehicleModels | None, sysid: int, st: VehicleView,
-                        uplink: float) -> ResponseModel:
+def identified_response(models: VehicleModels | None, sysid: int,
+                        st: VehicleView) -> ResponseModel:
     """The vehicle's response for the prediction, from its identified model: its dead time
     always; gain and drag only when the setpoint mapping does not already invert them.
-    An identified dead time is measured through the link, so the link's own delays (which
-    the prediction adds separately) are taken off it."""
+    An identified dead time is the autopilot's own (fitted on the fixes' sample times and the
+    commands' arrival, ``ResponseIdentifier.fit_job``): the prediction adds the link's delays."""
     if models is None:
         return DOUBLE_INTEGRATOR
     ax = models.model(sysid, getattr(st, "autopilot", "unknown") or "unknown").axes[0]
-    dead = ax.dead_time_s
-    if ax.identified:
-        dead -= (getattr(st, "latency_s", None) or 0.0) + uplink
-    dead = min(max(0.0, dead), MAX_DEAD_TIME_S)
+    dead = min(max(0.0, ax.dead_time_s), MAX_DEAD_TIME_S)
     # What the setpoint mapping leaves uninverted (all of it while the model is checked).
     gain, drag = models.uncompensated(sysid, getattr(st, "autopilot", "unknown") or "unknown")
     return ResponseModel(gain, drag, dead)
@@ -90,8 +87,7 @@ class StartState:
             uplink = getattr(st, "uplink_latency_s", None)
             if uplink is None:   # no TIMESYNC answers: assume a symmetric link
                 uplink = getattr(st, "latency_s", None) or 0.0
-            model = self.response_models.get(s) or identified_response(self.models, s, st,
-                                                                       uplink)
+            model = self.response_models.get(s) or identified_response(self.models, s, st)
             out.append(VehicleDelay(age, max(0.0, uplink), model))
         return out
 
