@@ -7,7 +7,7 @@ import pytest
 import scipy.sparse as sp
 
 from service.mpc.avoidance.polyhedral import FAR_BOUND, INF
-from service.mpc.interior import solve_interior
+from service.mpc.interior import csc_rows, solve_interior
 
 N_EQ = 4
 
@@ -89,3 +89,20 @@ def test_a_solve_that_needs_more_iterations_than_allowed_is_reported_unsolved(
     sol = solve_interior(*_qp(0), N_EQ, loose=FAR_BOUND)
     assert not sol.solved and sol.iterations <= 2
     assert "iter" in sol.status
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_csc_rows_are_scipys_row_selection(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    dense = sp.random(40, 25, density=0.2, random_state=seed).toarray()
+    dense[rng.integers(0, 40)] = 0.0          # a row with no entries
+    a = sp.csc_matrix(dense)
+    first = np.sort(rng.choice(40, 10, replace=False))
+    rest = np.setdiff1d(np.arange(40), first)[::2]
+    got = csc_rows(a, first, rest)
+    for rows, g in zip((first, rest), got, strict=True):
+        want = a.tocsr()[rows].tocsc()
+        assert g.shape == want.shape and g.has_sorted_indices
+        assert np.array_equal(g.toarray(), want.toarray())
+    empty = csc_rows(a, np.zeros(0, dtype=np.int64))[0]
+    assert empty.shape == (0, 25) and empty.nnz == 0

@@ -26,7 +26,7 @@ import piqp
 import scipy.sparse as sp
 
 __all__ = ["INTERIOR_EPS_ABS", "INTERIOR_EPS_REL", "INTERIOR_MAX_ITER", "InteriorSolution",
-           "solve_interior"]
+           "csc_rows", "solve_interior"]
 
 #: PIQP's tolerances: far tighter than ADMM's (1e-4), at a cost of a few iterations; the
 #: solutions agree with an interior-point reference at 1e-9 to 1e-7 in the inputs.
@@ -61,20 +61,21 @@ def solve_interior(p_upper: sp.csc_matrix, q: np.ndarray, a: sp.csc_matrix, lo: 
                          f"lo {lo.shape}, hi {hi.shape} do not fit together")
     if not 0 <= n_eq <= m or not np.array_equal(lo[:n_eq], hi[:n_eq]):
         raise ValueError(f"solve_interior: rows [0, {n_eq}) must be equalities (lo == hi)")
-    a = sp.csr_matrix(a)
+    a = a if isinstance(a, sp.csc_matrix) else sp.csc_matrix(a)
+    p_upper = p_upper if isinstance(p_upper, sp.csc_matrix) else sp.csc_matrix(p_upper)
     l_in, h_in = lo[n_eq:], hi[n_eq:]
     lower = l_in > -loose
     upper = h_in < loose
     rows = np.flatnonzero(lower | upper)
-    g = a[n_eq + rows].tocsc()
     h_l = np.where(lower[rows], l_in[rows], -np.inf)
     h_u = np.where(upper[rows], h_in[rows], np.inf)
+    equalities, g = csc_rows(a, np.arange(n_eq), n_eq + rows)
     solver = piqp.SparseSolver()
     solver.settings.verbose = False
     solver.settings.eps_abs = INTERIOR_EPS_ABS
     solver.settings.eps_rel = INTERIOR_EPS_REL
     solver.settings.max_iter = INTERIOR_MAX_ITER
-    solver.setup(sp.csc_matrix(p_upper), q, a[:n_eq].tocsc(), lo[:n_eq], g, h_l, h_u)
+    solver.setup(p_upper, q, equalities, lo[:n_eq], g, h_l, h_u)
     status = solver.solve()
     res = solver.result
     y = np.zeros(m)
@@ -84,3 +85,27 @@ def solve_interior(p_upper: sp.csc_matrix, q: np.ndarray, a: sp.csc_matrix, lo: 
     solved = status == piqp.PIQP_SOLVED and bool(np.all(np.isfinite(x)))
     name = str(status).rsplit(".", 1)[-1].removeprefix("PIQP_").lower()
     return InteriorSolution(solved=solved, status=name, x=x, y=y, iterations=int(res.info.iter))
+
+
+def csc_rows(a: sp.csc_matrix, *row_sets: np.ndarray) -> tuple[sp.csc_matrix, ...]:
+    """For each of ``row_sets`` (increasing row indices of ``a``), those rows of ``a`` as a CSC
+    matrix, in one pass over ``a``'s entries: scipy's CSR round trip and fancy indexing cost
+    ~0.6 ms a call here, 40 % of a vehicle's interior-point solve."""
+    m, n = a.shape
+    which = np.full(m, -1, dtype=np.int64)       # the set each row goes to
+    where = np.zeros(m, dtype=np.int64)          # ... and its index there
+    for s, rows in enumerate(row_sets):
+        which[rows] = s
+        where[rows] = np.arange(rows.size)
+    col = np.repeat(np.arange(n), np.diff(a.indptr))
+    dest = which[a.indices]
+    out = []
+    for s, rows in enumerate(row_sets):
+        keep = dest == s
+        indptr = np.zeros(n + 1, dtype=np.int32)
+        np.cumsum(np.bincount(col[keep], minlength=n), out=indptr[1:])
+        # The map from a row to its index in the set is increasing: each column's entries
+        # stay sorted, as CSC wants.
+        out.append(sp.csc_matrix((a.data[keep], where[a.indices[keep]].astype(np.int32), indptr),
+                                 shape=(rows.size, n)))
+    return tuple(out)
