@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from service.mpc import Cylinder, MPCConfig
-from service.mpc.avoidance.polyhedral import SLACK_TOL
+from service.mpc.avoidance.polyhedral import FAR_BOUND, SLACK_TOL
 from service.mpc.config import Limits
 from service.mpc.distributed import DistributedMPC, agent
 from service.mpc.formation import FormationSpec
@@ -174,3 +174,20 @@ def test_a_solve_admm_does_not_finish_is_finished_by_the_interior_point_method(
     assert np.abs(res.u - ref.u).max() < 1e-4
     assert [a.interior for a in full.engine.agents] == [0, 0, 0]
     assert [a.interior for a in capped.engine.agents] == [1, 1, 1]
+
+
+def test_a_slot_without_a_row_is_a_never_binding_inequality_not_a_loose_row() -> None:
+    """OSQP gives loose rows (no finite bound) another step size than inequalities and
+    refactors its KKT system when a row changes kind: a slot a row leaves (or has not taken
+    yet) keeps a finite bound no plan reaches, so rows coming and going cost no refactor (a
+    third of forest's vector updates refactored, 0.6 ms a tick)."""
+    spec, x0, u_prev, ref_pos, ref_vel, obstacles = _near_obstacle(np.zeros(3))
+    ctrl = DistributedMPC(CFG, spec)
+    ctrl.solve(x0, u_prev, ref_pos, ref_vel, obstacles)
+    agents = ctrl.engine.agents
+    assert sum(len(a._slot_of) for a in agents) > 0          # the obstacle and pairs took slots
+    res = ctrl.solve(x0, u_prev, ref_pos, ref_vel, ())       # the obstacle's rows leave
+    assert res.braked == ()
+    for a in agents:
+        half = a._lo[a._row_half: a._row_slack]
+        assert np.all(half >= -FAR_BOUND) and np.all(np.isfinite(half))

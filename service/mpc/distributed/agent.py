@@ -290,6 +290,7 @@ class Agent:
         self._hi = np.full(r0, INF)
         self._lo[: self._row_dyn] = 0.0
         self._hi[: self._row_dyn] = 0.0
+        self._lo[self._row_half: self._row_slack] = -FAR_BOUND
         self._lo[self._row_slack:] = 0.0
         self._fill_limits()
         self._q = np.zeros(self._nvar)
@@ -398,7 +399,10 @@ class Agent:
             lo[at] = np.maximum(self._box_lo[self._pos_rows] - np.tile(shift, lay.k), -INF)
             hi[at] = np.minimum(self._box_hi[self._pos_rows] - np.tile(shift, lay.k), INF)
         half = lo[self._row_half: self._row_slack].reshape(self._slots, k)
-        half.fill(-INF)
+        # A slot no row uses this tick never binds but stays an inequality: a row changing
+        # kind (loose <-> inequality) makes OSQP refactor in update_data_vec, which a third of
+        # forest's vehicle ticks did as rows came and went (0.6 ms a tick).
+        half.fill(-FAR_BOUND)
         values = self._values
         if coef.shape[0]:
             block = values[self._static_nnz: self._static_nnz + self._slots * k * 4]
@@ -729,8 +733,8 @@ def solve_batch(agents: Sequence[Agent], ticks: Sequence[AgentTick]) -> list[Age
         # than -inf: OSQP gives loose rows (both bounds infinite) another step size than
         # inequalities, and a row that changes kind refactors the KKT system - which the
         # steps leaving and entering this selection did on 93 % of the vehicle ticks
-        # (swarm64). Slots without a row stay loose (-inf), so a vehicle's problem keeps the
-        # shape a fresh build for the same rows has.
+        # (swarm64). For the same reason a slot without a row is never loose either
+        # (Agent._load: -FAR_BOUND, as a fresh build has it).
         coef, lows = coef[rows], np.where(keep, lows, -FAR_BOUND)[rows]
         owner, keys = owner[rows], keys[rows]
     # Each QP is solved in its vehicle's own frame, centred where the vehicle is now. OSQP meets
