@@ -86,14 +86,16 @@ from .corridor import pair_halfspaces, possibly_binding, reach_box
 
 __all__ = ["Agent", "AgentPlan", "AgentTick", "obstacle_rows", "solve_batch", "tick_rows"]
 
-#: ADMM (OSQP) stops after this many iterations and the interior-point method (PIQP,
-#: service/mpc/interior.py) solves the QP instead. A warm-started vehicle QP converges in 5
-#: iterations on most ticks (the median over a swarm64 flight; 95 % within 100), but the rest
-#: took up to 2,600 (110 ms), while PIQP takes 13-30 iterations, 1.5-9 ms, whatever the QP, and
-#: leaves OSQP the optimum's duals to start the next tick from. swarm64 process W = 2, 25 against
-#: 50 back to back: tick p95 97.3 -> 80.8 ms, the workers' CPU 63.1 -> 57.8 ms a tick; forest
-#: local median 15.5 -> 14.2 ms (docs/distributed.md, seventh round).
-AGENT_ADMM_MAX_ITER = 25
+#: ADMM (OSQP) stops after this many iterations (one convergence check) and the interior-point
+#: method (PIQP, service/mpc/interior.py) solves the QP instead. A warm-started vehicle QP
+#: converges within 5 iterations or hardly at all: of a swarm64 flight's 38,413 solves at a cap
+#: of 25, 34,555 stopped at the first check, 102 at the next three and 3,756 ran into the cap
+#: (2.2 s of the vehicles' 10.8 s, all of it spent before PIQP solved them anyway; forest: 6,188,
+#: 102 and 912). PIQP takes 13-30 iterations whatever the QP and leaves OSQP the optimum's duals
+#: to start the next tick from. swarm64 process W = 2, 5 against 25 (two rounds each, back to
+#: back): tick median 42.7-48.4 -> 34.2-38.5 ms, p95 82.7-87.3 -> 54.2-65.6 ms, the workers' CPU
+#: 53.0-59.5 -> 41.9-49.2 ms a tick (docs/distributed.md, eighth round).
+AGENT_ADMM_MAX_ITER = 5
 #: The centralized method's OSQP settings, but checking for convergence every 5 iterations
 #: rather than 10: a vehicle's warm-started QP converges in a few tens of iterations, and a
 #: check costs little next to the iterations it saves (swarm64: OSQP solve time -20 %). Its
