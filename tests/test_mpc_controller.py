@@ -17,6 +17,7 @@ from service.mpc import (
     ObstacleError,
     Prism,
 )
+from service.mpc.avoidance import polyhedral
 
 #: Input box / jerk / hold residual tolerance: the controller projects the solver's inputs, so
 #: these hold to rounding.
@@ -175,10 +176,15 @@ def test_formation_and_config_types_are_checked():
 
 
 @pytest.mark.parametrize("method", AVOIDANCE_METHODS)
-def test_warm_up_builds_ahead_and_forgets_its_plan(method):
+def test_warm_up_builds_ahead_and_forgets_its_plan(method, monkeypatch):
     """warm_up() moves the construction out of the first tick: that tick builds nothing, and it
     plans as a fresh controller does (warm_up's plan is not used as a warm start)."""
     cfg = MPCConfig(avoidance=method, time_budget_s=math.inf)  # compares plans: no cut-off
+    # Whether a QP method polishes follows its measured refactorisation time: on a loaded
+    # machine one controller's first (cold) refactorisation passed the limit and it did not
+    # polish while the other did, plans 0.6 m/s^2 apart (the suite under 2 workers). The
+    # comparison is of the problems, so both polish.
+    monkeypatch.setattr(polyhedral, "POLISH_MAX_REFACTOR_S", math.inf)
     x = square_states(-10.0, 3.0)
     ref_pos, ref_vel = reference(cfg.horizon)
     obstacles = [Cylinder("pillar", (6.0, 1.5), 0.6), Prism("box", ((5, -3), (7, -3), (6, -1)))]
