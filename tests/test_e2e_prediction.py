@@ -53,7 +53,9 @@ async def _flight(delay_compensation: bool, tmp_path) -> dict:
         deadline = time.monotonic() + 150
         while True:
             m = (await c.get("/api/mission")).json()
-            assert m["state"] not in ("aborted", "idle"), m
+            # The reason first: pytest cuts a long dict's repr before "message".
+            assert m["state"] not in ("aborted", "idle"), (m["message"], m["released"],
+                                                           m["excluded"], m["elapsed_s"])
             if m["state"] == "flying":
                 met = (await c.get("/api/metrics")).json()
                 if met["formation_error_m"] is not None:
