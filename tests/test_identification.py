@@ -403,3 +403,63 @@ def test_without_the_check_the_ideal_vehicle_overshoots_past_v_max(monkeypatch) 
     monkeypatch.setattr(model_check, "MIN_SEPARATION", math.inf)   # never decides
     _, top, _ = closed_loop("ideal")
     assert top > 3.5
+
+
+@pytest.mark.e2e
+@pytest.mark.timeout(120)
+async def test_identification_through_the_bridge_uses_its_fix_ages(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """The product's path: the bridge's fix ages (its TIMESYNC clock offset) and uplink latency
+    feed the fits VehicleModels.observe runs from the snapshots; the dead time comes out the
+    vehicle's own and the drag within 10 %."""
+    from mavlink_bridge import Bridge, BridgeConfig
+    from service.control import identification
+
+    on_sample_times: list[bool] = []
+
+    def recorded(*args: object) -> object:
+        on_sample_times.append(len(args) == 5 and args[4] is not None)
+        return fit_axis(*args)
+
+    monkeypatch.setattr(identification, "fit_axis", recorded)
+    port = free_udp_base_port(1)
+    scale = 2.0
+    config = StubConfig(ready_after_s=0.5, time_scale=scale, response=parse_response(KNOWN))
+    rng = random.Random(11)
+    models = VehicleModels(DT, background=False)
+    ages: list[float] = []
+    async with StubFleet(1, config, gcs_port=port) as fleet, \
+            Bridge(BridgeConfig(links=(f"udpin://127.0.0.1:{port}",), origin=config.home,
+                                time_scale=scale)) as bridge:
+        (s,) = await bridge.wait_for_vehicles(1, timeout_s=10)
+        deadline = time.monotonic() + 20
+        while not (await bridge.for_all("arm", [s]))[s].ok:
+            assert time.monotonic() < deadline, "arming refused"
+            await asyncio.sleep(0.2)
+        assert (await bridge.for_all("takeoff", [s], altitude_m=15.0))[s].ok
+        await fleet.wait_until(lambda: fleet.vehicles[0].state.mode == "AUTO.LOITER", 40.0)
+        for _ in range(12):
+            bridge.send_acceleration(s, (0.0, 0.0, 0.0))
+            await fleet.sleep(DT)
+        assert (await bridge.for_all("set_offboard", [s]))[s].ok
+        u = (0.0, 0.0, 0.0)
+        for k in range(140):
+            st = bridge.snapshot()[s]
+            if k % 5 == 0:
+                u = excitation(rng, list(st.velocity))
+                u = (u[0], u[1], 0.3 * u[2])                        # stay airborne
+            bridge.send_acceleration(s, u)
+            if st.fix_age_s is not None:
+                ages.append(st.fix_age_s)
+            models.observe(bridge.vehicle_time(), {s: st}, {s: u})
+            await fleet.sleep(DT)
+    models.close()
+    assert len(ages) == 140 and max(ages) < 0.2            # the clock offset was known
+    assert on_sample_times and all(on_sample_times)
+    for axis in models.model(s, "px4").axes[:2]:
+        assert axis.identified
+        assert axis.gain == pytest.approx(1.1, rel=0.1)
+        assert axis.drag_per_s == pytest.approx(0.8, rel=0.1)
+        # On the bridge's clock (continuous, unlike the stub fleet's 10 ms steps) the vehicle's
+        # own 0.12 s: 0.114-0.130 s over 8 flights, D 0.78-0.82, K 1.09-1.12.
+        assert 0.12 - 0.015 <= axis.dead_time_s <= 0.12 + 0.03
