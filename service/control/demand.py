@@ -61,6 +61,16 @@ class VehicleView(Protocol):
     def lost(self) -> bool: ...
 
 
+def uplink_latency_s(state: object) -> float | None:
+    """The setpoints' way to the vehicle (s): TIMESYNC's uplink estimate, else the measured
+    latency (a symmetric link), else None. One rule for the prediction and the identification,
+    which must add and take off the same delay."""
+    uplink = getattr(state, "uplink_latency_s", None)
+    if uplink is None:
+        uplink = getattr(state, "latency_s", None)
+    return None if uplink is None else float(uplink)
+
+
 class Fleet(Protocol):
     """What the loop needs of the bridge (or of a replay's)."""
 

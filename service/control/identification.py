@@ -45,6 +45,7 @@ from typing import Any
 import numpy as np
 from scipy.signal import lfilter
 
+from service.control.demand import uplink_latency_s
 from service.control.model_check import (
     AXES,
     CHECK_MAX_GAP_S,
@@ -503,12 +504,10 @@ class VehicleModels:
         notes: list[tuple[int, str]] = []
         for sysid, state in snapshot.items():
             ident = self._get(sysid, getattr(state, "autopilot", "unknown") or "unknown")
-            uplink = getattr(state, "uplink_latency_s", None)
-            if uplink is None:   # no TIMESYNC answers: a symmetric link, as the prediction takes
-                uplink = getattr(state, "latency_s", None)
             for note in ident.observe(t, getattr(state, "velocity", None), sent.get(sysid),
                                       getattr(state, "position", None),
-                                      getattr(state, "fix_age_s", None), uplink):
+                                      getattr(state, "fix_age_s", None),
+                                      uplink_latency_s(state)):
                 notes.append((sysid, note))
         if self._pending is not None:
             # A fit landed (applied now) or is still running: the next starts a tick later at

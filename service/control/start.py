@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from service.control.demand import VehicleView
+from service.control.demand import VehicleView, uplink_latency_s
 from service.control.estimation import StateEstimator
 from service.control.identification import VehicleModels
 from service.control.prediction import (
@@ -84,9 +84,7 @@ class StartState:
         out = []
         for s, age in zip(sysids, ages, strict=True):
             st = snap.states[s]
-            uplink = getattr(st, "uplink_latency_s", None)
-            if uplink is None:   # no TIMESYNC answers: assume a symmetric link
-                uplink = getattr(st, "latency_s", None) or 0.0
+            uplink = uplink_latency_s(st) or 0.0
             model = self.response_models.get(s) or identified_response(self.models, s, st)
             out.append(VehicleDelay(age, max(0.0, uplink), model))
         return out
