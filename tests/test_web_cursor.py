@@ -32,8 +32,10 @@ def page(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
             errors: list[str] = []
             page.on("pageerror", lambda e: errors.append(str(e)))
             page.goto(served.base_url + "/")
-            page.wait_for_function("window.gcs && window.gcs.cursor.plane !== null",
-                                   timeout=20_000)
+            # The first fit moves the view once the fleet's positions arrive; hovering
+            # before it would read the view the pointer was first moved in.
+            page.wait_for_function("window.gcs && window.gcs.cursor.plane !== null"
+                                   " && window.gcs.map.fitted", timeout=20_000)
             page.errors = errors
             yield page
             context.close()
@@ -50,10 +52,21 @@ def test_js_conversion_matches_the_bridge(page: Any) -> None:
         assert (n, e) == pytest.approx((north, east), abs=1e-4)
 
 
-def test_hovering_the_map_shows_lat_lon_under_the_cursor(page: Any) -> None:
+def hover(page: Any, fx: float, fy: float) -> tuple[float, float]:
+    """Move the pointer to a fraction of the map; return its CSS px on the map once the page
+    has seen the move (Chromium delivers pointer moves with the next animation frame, after
+    mouse.move has returned)."""
     box = page.locator("#map").bounding_box()
-    sx, sy = 0.37 * box["width"], 0.61 * box["height"]
+    sx, sy = fx * box["width"], fy * box["height"]
     page.mouse.move(box["x"] + sx, box["y"] + sy)
+    page.wait_for_function("([x, y]) => { const p = window.gcs.map.pointer;"
+                           " return p !== null && Math.hypot(p[0] - x, p[1] - y) < 1; }",
+                           arg=[sx, sy], timeout=5_000)
+    return sx, sy
+
+
+def test_hovering_the_map_shows_lat_lon_under_the_cursor(page: Any) -> None:
+    sx, sy = hover(page, 0.37, 0.61)
     text = page.inner_text("#cursor-pos")
     north, east = page.evaluate(f"window.gcs.map.view.toWorld({sx}, {sy})")
     m = re.search(r"N (-?[\d.]+)\s+E (-?[\d.]+) m\s+·\s+([\d.]+)° ([NS])\s+([\d.]+)° ([EW])", text)
@@ -64,6 +77,23 @@ def test_hovering_the_map_shows_lat_lon_under_the_cursor(page: Any) -> None:
     lon = float(m[5]) * (1 if m[6] == "E" else -1)
     want = PLANE.to_geodetic(north, east, 0.0)
     assert (lat, lon) == pytest.approx(want[:2], abs=2e-6)            # 6 decimals shown
+    assert page.errors == []
+
+
+def test_the_readout_follows_the_view_moving_under_a_still_pointer(page: Any) -> None:
+    sx, sy = hover(page, 0.52, 0.33)
+    before = page.text_content("#cursor-pos")
+    # What follow mode or a zoom does between pointer moves: the view shifts 25 m north.
+    page.evaluate("() => { window.gcs.map.view.cn += 25; window.gcs.map.dirty = true; }")
+    page.wait_for_function("t => document.querySelector('#cursor-pos').textContent !== t",
+                           arg=before, timeout=5_000)
+    north, east = page.evaluate(f"window.gcs.map.view.toWorld({sx}, {sy})")
+    m = re.search(r"N (-?[\d.]+)\s+E (-?[\d.]+) m", page.inner_text("#cursor-pos"))
+    assert m
+    assert float(m[1]) == pytest.approx(north, abs=0.06)
+    assert float(m[2]) == pytest.approx(east, abs=0.06)
+    m0 = re.search(r"N (-?[\d.]+)", before)
+    assert m0 and float(m[1]) - float(m0[1]) == pytest.approx(25.0, abs=0.11)
     assert page.errors == []
 
 

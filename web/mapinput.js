@@ -70,7 +70,10 @@ export function bindMapInput(map) {
 
   // The view never re-fits itself under the operator's pointer (a click would land elsewhere).
   c.addEventListener("pointerenter", () => (map.hover = true));
-  c.addEventListener("pointerleave", () => (map.hover = false));
+  c.addEventListener("pointerleave", () => {
+    map.hover = false;
+    map.pointer = null;
+  });
   c.addEventListener("dblclick", () => {
     if (map.tool === "prism") map.finishPrism();
     else map.fit();
@@ -118,6 +121,7 @@ export function bindMapInput(map) {
 
   c.addEventListener("pointermove", (ev) => {
     const [sx, sy] = eventPos(map, ev);
+    map.pointer = [sx, sy];
     const [wx, wy] = map.view.toWorld(sx, sy);
     map.hooks.onCursor(wx, wy);
     const d = map.drag;

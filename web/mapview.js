@@ -35,6 +35,7 @@ export class MapView {
     // double-click hands the view back to this automatic mode.
     this.autoFit = true;
     this.hover = false;            // pointer over the map
+    this.pointer = null;           // [sx, sy] CSS px of the pointer while over the map
     this.prism = null;             // [[x, y], ...] corners clicked so far with the prism tool
     this.staleText = "";           // set while no live frames arrive: drawn across the map
     this.dpr = 1;
@@ -123,6 +124,9 @@ export class MapView {
     if (!this.fitted && s.vehicles.size && this.fit()) this.fitted = true;
     if (this.show.follow) this.follow();
     else if (this.autoFit && this.fitted && !this.drag && !this.hover) this.keepInView();
+    // The view can move under a still pointer (the first fit, follow, a zoom): the readout
+    // names the point under the pointer in the view being drawn, not the one it moved in.
+    if (this.hover && this.pointer) this.hooks.onCursor(...this.view.toWorld(...this.pointer));
     const ctx = this.ctx;
     ctx.setTransform(this.dpr, 0, 0, this.dpr, 0, 0);
     ctx.clearRect(0, 0, this.view.width, this.view.height);
