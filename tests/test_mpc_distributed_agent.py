@@ -172,8 +172,41 @@ def test_a_solve_admm_does_not_finish_is_finished_by_the_interior_point_method(
     res = capped.solve(x0, u_prev, ref_pos, ref_vel, obstacles)
     assert ref.braked == res.braked == (), res.status
     assert np.abs(res.u - ref.u).max() < 1e-4
-    assert [a.interior for a in full.engine.agents] == [0, 0, 0]
-    assert [a.interior for a in capped.engine.agents] == [1, 1, 1]
+    assert [a.interior + a.iterate_polished for a in full.engine.agents] == [0, 0, 0]
+    assert [a.interior + a.iterate_polished for a in capped.engine.agents] == [1, 1, 1]
+
+
+def test_a_polished_admm_iterate_is_flown_only_where_it_is_the_optimum(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    """Where ADMM stops short, OSQP's polish of its iterate is flown only where it passes the
+    KKT test (service/mpc/optimality.py): every such plan over 20 s of forest is PIQP's
+    optimum of the same QP, and some ticks are finished that way. (Over these 20 s, 47 of the
+    270 polishes OSQP accepts fail the test, their inputs up to 0.28 m/s^2 off the optimum.)"""
+    from service.scenario import load_scenario
+    from service.simulation.closed_loop import simulate
+
+    flown: list[float] = []
+    rejected = [0]
+    original = agent.Agent._polish_iterate
+
+    def checked(self: agent.Agent, q: np.ndarray) -> np.ndarray | None:
+        z = original(self, q)
+        if z is None:
+            rejected[0] += 1
+            return None
+        ref = self._interior(q)
+        assert ref.solved
+        nu = self.layout.nu
+        flown.append(float(np.max(np.abs(z[:nu] - ref.x[:nu]))))
+        return z
+
+    monkeypatch.setattr(agent.Agent, "_polish_iterate", checked)
+    scenario = load_scenario("forest", duration_s=20.0)
+    ctrl = DistributedMPC(scenario.mpc, scenario.formation)
+    simulate(scenario, controller=ctrl)
+    assert len(flown) > 0 and rejected[0] > 0, (len(flown), rejected)
+    assert max(flown) < 1e-3, max(flown)          # inputs, m/s^2
+    assert sum(a.iterate_polished for a in ctrl.engine.agents) == len(flown)
 
 
 def test_a_slot_without_a_row_is_a_never_binding_inequality_not_a_loose_row() -> None:

@@ -35,7 +35,9 @@ SLACK_TOL of it is a failure (the last resort is reported, never hidden).
 
 OSQP (ADMM) solves the QP warm from the last plan and its duals, polished; where it has not
 converged after AGENT_ADMM_MAX_ITER iterations, stops "solved inaccurate", fails, or stops
-unpolished with a speed past v_max, the interior-point method (PIQP,
+unpolished with a speed past v_max, OSQP first polishes the iterate it stopped at (the active
+set read off it), which is flown only where it passes the KKT test of
+:mod:`service.mpc.optimality`; otherwise the interior-point method (PIQP,
 :mod:`service.mpc.interior`) solves the same QP in a time that hardly depends on it, and OSQP
 takes the next tick up from that optimum's duals.
 
@@ -49,6 +51,7 @@ is what its neighbours rely on. Only if that fails too does it fly the plain bra
 
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from collections.abc import Sequence
@@ -81,6 +84,7 @@ from ..interior import InteriorSolution, solve_interior
 from ..layout import Layout
 from ..model import translation_invariant
 from ..obstacles import Cylinder, Obstacle
+from ..optimality import is_optimal
 from ..terminal import stage_weights, terminal_weight
 from .corridor import pair_halfspaces, possibly_binding, reach_box
 
@@ -108,6 +112,14 @@ AGENT_ADMM_MAX_ITER = 5
 AGENT_OSQP_SETTINGS = {**OSQP_SETTINGS, "check_termination": 5, "eps_abs": 1e-4,
                        "eps_rel": OSQP_EPS_REL_POLISHED, "polishing": True,
                        "max_iter": AGENT_ADMM_MAX_ITER}
+#: What the polish of a stopped ADMM iterate changes in AGENT_OSQP_SETTINGS (Agent._polish_
+#: iterate): one more iteration, a termination test any iterate passes (so that OSQP polishes),
+#: the polish's own refinement as it is. Whether the polished pair is flown is the KKT test's
+#: call (optimality.is_optimal), not OSQP's. Over a forest flight, 499 of the 1,109 vehicle
+#: QPs ADMM did not finish passed it (inputs within 3.3e-4 m/s^2 of PIQP's optimum), at about
+#: 0.2 ms each against PIQP's 1.7 (docs/distributed.md, ninth round).
+ITERATE_POLISH_SETTINGS = {"max_iter": 1, "check_termination": 1, "eps_abs": 1e3,
+                           "eps_rel": 1e3}
 #: An obstacle row keeps last tick's normals while the fresh ones are within this angle.
 KEEP_OBSTACLE_DEG = 15.0
 
@@ -226,6 +238,9 @@ class Agent:
         self.polished = 0
         #: Solves finished by the interior-point method (Agent._run).
         self.interior = 0
+        #: Solves whose plan is the polish of the iterate ADMM stopped at (Agent._run).
+        self.iterate_polished = 0
+        self._iterate_settings: Any = None
         self.limits = config.limits
         self._box_lo, self._box_hi = self.layout.variable_bounds(config.limits)
         #: The QP may be solved in the vehicle's own frame, centred where it is (solve_batch).
@@ -309,6 +324,8 @@ class Agent:
         # future osqp hides it, the public calls are used.
         ext = getattr(solver, "_solver", None)
         self._ext = ext if all(hasattr(ext, f) for f in _EXT_CALLS) else None
+        self._iterate_settings = (_settings_with(solver, ITERATE_POLISH_SETTINGS)
+                                  if self._ext is not None else None)
         self._last_ax: np.ndarray | None = None
 
     def _fill_limits(self) -> None:
@@ -468,10 +485,16 @@ class Agent:
             # ADMM ran out of iterations (AGENT_ADMM_MAX_ITER) or failed, or stopped unpolished
             # with a speed past v_max (its iterate meets the rows only to its tolerance, and
             # v_max is the pair argument's bound, corridor.py): the interior-point method
-            # solves the same QP, in a time that hardly depends on it.
-            sol = self._interior(q)
-            iters += sol.iterations
-            if sol.solved:
+            # solves the same QP, in a time that hardly depends on it - unless the polish of
+            # the iterate ADMM stopped at is the optimum, which is a fraction of that time.
+            polished_z = self._polish_iterate(q)
+            iters += 1 if self._iterate_settings is not None else 0
+            sol = self._interior(q) if polished_z is None else None
+            if sol is None:
+                self.iterate_polished += 1
+                status_val, x, solved = f"{status_val}, its iterate polished", polished_z, True
+            elif sol.solved:
+                iters += sol.iterations
                 self.interior += 1
                 status_val, x, solved = f"{status_val}, finished by PIQP", sol.x, True
                 # OSQP starts the next tick from the optimum's duals (a close problem).
@@ -481,6 +504,7 @@ class Agent:
                     solver.warm_start(x=sol.x, y=sol.y)
             else:
                 # Neither solver's answer is to be flown: the caller brakes.
+                iters += sol.iterations
                 status_val, solved = f"{status_val}; PIQP {sol.status}", False
         status = f"osqp: {status_val}"
         z = np.array(x, dtype=float) if x is not None else None
@@ -492,13 +516,38 @@ class Agent:
                 iters, slack
         return True, status, z, iters, slack
 
+    def _a_matrix(self) -> sp.csc_matrix:
+        """The constraint matrix as loaded."""
+        assert self._last_ax is not None
+        return sp.csc_matrix((self._last_ax, self._a_indices, self._a_indptr),
+                             shape=(self._m, self._nvar))
+
     def _interior(self, q: np.ndarray) -> InteriorSolution:
         """The interior-point solution of the QP as loaded (gradient ``q``)."""
-        assert self._last_ax is not None
-        a_mat = sp.csc_matrix((self._last_ax, self._a_indices, self._a_indptr),
-                              shape=(self._m, self._nvar))
-        return solve_interior(self._p_upper, q, a_mat, self._lo, self._hi, self._row_dyn,
-                              loose=FAR_BOUND)
+        return solve_interior(self._p_upper, q, self._a_matrix(), self._lo, self._hi,
+                              self._row_dyn, loose=FAR_BOUND)
+
+    def _polish_iterate(self, q: np.ndarray) -> np.ndarray | None:
+        """OSQP's polish of the iterate its last solve stopped at (ITERATE_POLISH_SETTINGS),
+        if it is the optimum of the QP as loaded (gradient ``q``); None otherwise, and where
+        the extension object is not at hand."""
+        ext = self._ext
+        if ext is None or self._iterate_settings is None:
+            return None
+        assert self._solver is not None
+        ext.update_settings(self._iterate_settings)
+        try:
+            ext.solve()
+        finally:
+            ext.update_settings(self._solver.settings)
+        info = ext.info
+        if str(info.status) != "solved" or info.status_polish != 1:
+            return None
+        z = np.array(ext.solution.x, dtype=float)
+        y = np.asarray(ext.solution.y, dtype=float)
+        if not is_optimal(self._p_upper, q, self._a_matrix(), self._lo, self._hi, z, y):
+            return None
+        return z
 
     def _propagate(self, x0: np.ndarray, u: np.ndarray) -> np.ndarray:
         """States (K + 1, 6) of inputs (K, 3) from x0: x = Phi x0 + Gamma u, one product."""
@@ -506,8 +555,24 @@ class Agent:
         return states
 
 
+def _settings_with(solver: osqp.OSQP, changes: dict[str, Any]) -> Any:
+    """A copy of ``solver``'s settings object with ``changes`` (for the extension object's
+    update_settings: swapping two prepared objects costs nothing next to a solve)."""
+    current = solver.settings
+    out = type(current)()
+    for name in dir(current):
+        if name.startswith("_") or callable(getattr(current, name)):
+            continue
+        with contextlib.suppress(AttributeError, TypeError):  # the binding's read-only ones
+            setattr(out, name, getattr(current, name))
+    for name, value in changes.items():
+        setattr(out, name, value)
+    return out
+
+
 #: What Agent uses of osqp's extension object (Agent._build).
-_EXT_CALLS = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info", "solution")
+_EXT_CALLS = ("update_data_vec", "update_data_mat", "warm_start", "solve", "info", "solution",
+              "update_settings")
 
 
 def _stacked(name: str, arrays: Sequence[np.ndarray], shape: tuple[int, ...]) -> np.ndarray:

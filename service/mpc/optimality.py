@@ -1,0 +1,48 @@
+"""Whether a candidate solution of a QP in OSQP's form is its optimum (the KKT conditions).
+
+    minimise  1/2 z' P z + q' z   subject to   lo <= A z <= hi
+
+A point z with multipliers y (OSQP's sign convention: y > 0 where an upper bound binds, y < 0
+where a lower one does) is the optimum of this convex QP when it is feasible, the multipliers
+have the right sign and only on rows that bind, and P z + q + A' y = 0. OSQP's polish returns
+such a pair from an active set guessed off an ADMM iterate, but it accepts its result on the
+residuals improving on ADMM's, which a wrong guess from a poor iterate can pass: over a forest
+flight, 130 of the 629 polishes OSQP accepted from iterates ADMM had not finished were not the
+optimum, their inputs up to 0.27 m/s^2 off PIQP's (docs/distributed.md, ninth round). This
+check is what lets such a polish be flown: a pair that passes it is the optimum, whatever
+produced it.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+__all__ = ["KKT_TOL", "is_optimal"]
+
+#: Tolerance of every test, relative to max(1, |value|): PIQP's own (interior.py) is 1e-6.
+KKT_TOL = 1e-6
+
+
+def is_optimal(p_upper: sp.csc_matrix, q: np.ndarray, a: sp.csc_matrix, lo: np.ndarray,
+               hi: np.ndarray, z: np.ndarray, y: np.ndarray, *, tol: float = KKT_TOL) -> bool:
+    """Whether (z, y) meets the KKT conditions of ``min 1/2 z' P z + q' z, lo <= A z <= hi``
+    to ``tol`` (relative to max(1, |A z|) on the rows, to max(1, max |q|) in the multipliers'
+    signs and the stationarity).
+    ``p_upper`` is P's upper triangle (OSQP's form). Non-finite input is never optimal."""
+    if not (np.all(np.isfinite(z)) and np.all(np.isfinite(y))):
+        return False
+    az = a @ z
+    slack = tol * np.maximum(1.0, np.abs(az))
+    if np.any(az < lo - slack) or np.any(az > hi + slack):
+        return False
+    # Multipliers within the stationarity tolerance count as zero: an interior point leaves
+    # ~1e-13 on every row, and one that small moves the gradient by less than is tolerated.
+    dual_tol = tol * max(1.0, float(np.max(np.abs(q), initial=0.0)))
+    upper, lower = y > dual_tol, y < -dual_tol
+    if np.any(hi[upper] - az[upper] > slack[upper]) or np.any(az[lower] - lo[lower] > slack[lower]):
+        return False
+    # P z from its upper triangle: the triangle and its transpose count the diagonal twice.
+    pz = p_upper @ z + p_upper.T @ z - p_upper.diagonal() * z
+    residual = pz + q + a.T @ y
+    return bool(np.max(np.abs(residual), initial=0.0) <= dual_tol)
