@@ -9,6 +9,7 @@ out). These ticks are that take-off's, at the live distances.
 """
 
 import dataclasses
+from typing import Any
 
 import numpy as np
 import pytest
@@ -189,12 +190,12 @@ def test_a_polished_admm_iterate_is_flown_only_where_it_is_the_optimum(
     rejected = [0]
     original = agent.Agent._polish_iterate
 
-    def checked(self: agent.Agent, q: np.ndarray) -> np.ndarray | None:
-        z = original(self, q)
+    def checked(self: agent.Agent, q: np.ndarray, a_mat: Any) -> np.ndarray | None:
+        z = original(self, q, a_mat)
         if z is None:
             rejected[0] += 1
             return None
-        ref = self._interior(q)
+        ref = self._interior(q, a_mat)
         assert ref.solved
         nu = self.layout.nu
         flown.append(float(np.max(np.abs(z[:nu] - ref.x[:nu]))))

@@ -26,7 +26,7 @@ def _qp(seed: int):
     hi = np.concatenate([a[:4] @ x_eq, np.abs(rng.normal(size=30))])
     sol = solve_interior(sp.triu(p, format="csc"), q, a, lo, hi, 4, loose=1e20)
     assert sol.solved
-    return sp.triu(p, format="csc"), q, a, lo, hi, sol
+    return p, q, a, lo, hi, sol
 
 
 @pytest.mark.parametrize("seed", range(5))

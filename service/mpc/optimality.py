@@ -24,15 +24,19 @@ __all__ = ["KKT_TOL", "is_optimal"]
 KKT_TOL = 1e-6
 
 
-def is_optimal(p_upper: sp.csc_matrix, q: np.ndarray, a: sp.csc_matrix, lo: np.ndarray,
-               hi: np.ndarray, z: np.ndarray, y: np.ndarray, *, tol: float = KKT_TOL) -> bool:
+def is_optimal(p: sp.spmatrix, q: np.ndarray, a: sp.csc_matrix, lo: np.ndarray, hi: np.ndarray,
+               z: np.ndarray, y: np.ndarray, *, tol: float = KKT_TOL) -> bool:
     """Whether (z, y) meets the KKT conditions of ``min 1/2 z' P z + q' z, lo <= A z <= hi``
     to ``tol`` (relative to max(1, |A z|) on the rows, to max(1, max |q|) in the multipliers'
-    signs and the stationarity).
-    ``p_upper`` is P's upper triangle (OSQP's form). Non-finite input is never optimal."""
+    signs and the stationarity). ``p`` is the whole symmetric P (not OSQP's upper triangle),
+    ``a`` in CSC form. Non-finite input is never optimal."""
     if not (np.all(np.isfinite(z)) and np.all(np.isfinite(y))):
         return False
-    az = a @ z
+    m, n = a.shape
+    # A z and A' y from the CSC arrays: scipy's transpose and matrix products cost several
+    # times these two bincounts on a vehicle's QP (~1,300 entries).
+    cols = np.repeat(np.arange(n), np.diff(a.indptr))
+    az = np.bincount(a.indices, weights=a.data * z[cols], minlength=m)
     slack = tol * np.maximum(1.0, np.abs(az))
     if np.any(az < lo - slack) or np.any(az > hi + slack):
         return False
@@ -42,7 +46,5 @@ def is_optimal(p_upper: sp.csc_matrix, q: np.ndarray, a: sp.csc_matrix, lo: np.n
     upper, lower = y > dual_tol, y < -dual_tol
     if np.any(hi[upper] - az[upper] > slack[upper]) or np.any(az[lower] - lo[lower] > slack[lower]):
         return False
-    # P z from its upper triangle: the triangle and its transpose count the diagonal twice.
-    pz = p_upper @ z + p_upper.T @ z - p_upper.diagonal() * z
-    residual = pz + q + a.T @ y
+    residual = p @ z + q + np.bincount(cols, weights=a.data * y[a.indices], minlength=n)
     return bool(np.max(np.abs(residual), initial=0.0) <= dual_tol)

@@ -231,6 +231,7 @@ class Agent:
         self._obstacle_normals: dict[int, np.ndarray] = {}  # last tick's, by obstacle id
         self._solver: osqp.OSQP | None = None
         self._ext: Any = None
+        self._p_full: sp.csr_matrix | None = None
         self._zero_duals = False
         #: OSQP setups so far (a grown slot pool or a reset): none should happen in flight.
         self.builds = 0
@@ -315,6 +316,7 @@ class Agent:
         self._z0 = np.zeros(self._nvar)
         self.builds += 1
         self._p_upper = sp.triu(hess, format="csc")
+        self._p_full = sp.csr_matrix(hess)  # for the KKT test (_polish_iterate)
         solver = osqp.OSQP()
         solver.setup(P=self._p_upper, q=self._q, A=a_mat,
                      l=self._lo, u=self._hi, **AGENT_OSQP_SETTINGS)
@@ -487,9 +489,10 @@ class Agent:
             # v_max is the pair argument's bound, corridor.py): the interior-point method
             # solves the same QP, in a time that hardly depends on it - unless the polish of
             # the iterate ADMM stopped at is the optimum, which is a fraction of that time.
-            polished_z = self._polish_iterate(q)
+            a_mat = self._a_matrix()
+            polished_z = self._polish_iterate(q, a_mat)
             iters += 1 if self._iterate_settings is not None else 0
-            sol = self._interior(q) if polished_z is None else None
+            sol = self._interior(q, a_mat) if polished_z is None else None
             if sol is None:
                 self.iterate_polished += 1
                 status_val, x, solved = f"{status_val}, its iterate polished", polished_z, True
@@ -522,19 +525,20 @@ class Agent:
         return sp.csc_matrix((self._last_ax, self._a_indices, self._a_indptr),
                              shape=(self._m, self._nvar))
 
-    def _interior(self, q: np.ndarray) -> InteriorSolution:
-        """The interior-point solution of the QP as loaded (gradient ``q``)."""
-        return solve_interior(self._p_upper, q, self._a_matrix(), self._lo, self._hi,
-                              self._row_dyn, loose=FAR_BOUND)
+    def _interior(self, q: np.ndarray, a_mat: sp.csc_matrix) -> InteriorSolution:
+        """The interior-point solution of the QP as loaded (gradient ``q``, constraint matrix
+        ``a_mat``: _a_matrix)."""
+        return solve_interior(self._p_upper, q, a_mat, self._lo, self._hi, self._row_dyn,
+                              loose=FAR_BOUND)
 
-    def _polish_iterate(self, q: np.ndarray) -> np.ndarray | None:
+    def _polish_iterate(self, q: np.ndarray, a_mat: sp.csc_matrix) -> np.ndarray | None:
         """OSQP's polish of the iterate its last solve stopped at (ITERATE_POLISH_SETTINGS),
-        if it is the optimum of the QP as loaded (gradient ``q``); None otherwise, and where
-        the extension object is not at hand."""
+        if it is the optimum of the QP as loaded (gradient ``q``, constraint matrix ``a_mat``);
+        None otherwise, and where the extension object is not at hand."""
         ext = self._ext
         if ext is None or self._iterate_settings is None:
             return None
-        assert self._solver is not None
+        assert self._solver is not None and self._p_full is not None
         ext.update_settings(self._iterate_settings)
         try:
             ext.solve()
@@ -545,7 +549,7 @@ class Agent:
             return None
         z = np.array(ext.solution.x, dtype=float)
         y = np.asarray(ext.solution.y, dtype=float)
-        if not is_optimal(self._p_upper, q, self._a_matrix(), self._lo, self._hi, z, y):
+        if not is_optimal(self._p_full, q, a_mat, self._lo, self._hi, z, y):
             return None
         return z
 
