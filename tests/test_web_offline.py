@@ -63,6 +63,19 @@ def enter_token(page: Any, token: str) -> None:
     page.click("#token-form button[value=ok]")
 
 
+@pytest.fixture(autouse=True)
+def signed_in(request: pytest.FixtureRequest, page: Any) -> None:
+    """Every test but the token prompt's own starts live with the token, so that each also runs
+    alone (-k): in file order the prompt's test has entered it already."""
+    if request.node.name == "test_token_prompt_then_live":
+        return
+    if page.evaluate("sessionStorage.getItem('formation-gcs.token')") != TOKEN:
+        enter_token(page, TOKEN)
+    page.wait_for_function(
+        "document.querySelector('#conn').dataset.state === 'live'", timeout=10000
+    )
+
+
 def test_token_prompt_then_live(page: Any, fake: ws.Served) -> None:
     # No token yet: the prompt opens by itself; a wrong token is refused by the WS and asked again.
     enter_token(page, "wrong")
