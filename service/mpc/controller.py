@@ -400,9 +400,24 @@ def plan_clearance(x: np.ndarray, obstacle_pairs: Sequence[tuple[int, int]],
     min_cl = math.inf
     if obstacle_pairs:
         groups: dict[int, list[int]] = {}
+        cyl_i: list[int] = []
+        cyl_o: list[Cylinder] = []
         for i, o in obstacle_pairs:
-            groups.setdefault(o, []).append(i)
+            ob = obstacles[o]
+            if isinstance(ob, Cylinder) and math.isinf(ob.z_min) and math.isinf(ob.z_max):
+                cyl_i.append(i)
+                cyl_o.append(ob)
+            else:
+                groups.setdefault(o, []).append(i)
         steps = x.shape[0] - 1
+        if cyl_i:
+            # Every unbounded cylinder at once (the forests' obstacles): the horizontal
+            # distance to its axis, where it is at each step, less its radius.
+            t = cfg.dt * np.arange(1, steps + 1)
+            pts = x[1:, cyl_i, :2] - t[:, None, None] * np.array([c.velocity for c in cyl_o])
+            cl_c = (np.linalg.norm(pts - np.array([c.center for c in cyl_o]), axis=-1)
+                    - np.array([c.radius for c in cyl_o]))
+            min_cl = float(np.min(cl_c)) - ap.r_drone
         for oi, drones in groups.items():
             ob = obstacles[oi]
             pts = x[1:, drones, :3]

@@ -674,12 +674,14 @@ def _keep_obstacle_normals(agents: Sequence[Agent], obstacles: Sequence[Obstacle
             use = has & ((known > 0) & (turned == 0))[owner]
             if np.any(use):
                 nrm[use] = old[use]
-                for r in np.flatnonzero(use).tolist():
-                    f = where.get(r)
-                    if f is not None:  # support of an unbounded cylinder: n . c(t) + radius
-                        off[r] = np.einsum("ka,ka->k", old[r, :, :2], centre[f]) + radius[f]
-                    else:
-                        off[r] = support(obstacles[r], old[r], times)
+                rows = np.flatnonzero(use)
+                f_of = np.array([where.get(r, -1) for r in rows.tolist()], dtype=np.intp)
+                cyl, f = rows[f_of >= 0], f_of[f_of >= 0]
+                # Support of an unbounded cylinder, n . c(t) + radius, for all of them at once.
+                off[cyl] = (np.einsum("rka,rka->rk", old[cyl, :, :2], centre[f])
+                            + radius[f][:, None])
+                for r in rows[f_of < 0].tolist():
+                    off[r] = support(obstacles[r], old[r], times)
     starts = np.searchsorted(owner, np.arange(v_n + 1))
     for v, agent in enumerate(agents):
         lo, hi = int(starts[v]), int(starts[v + 1])
