@@ -442,3 +442,33 @@ def test_a_batch_solves_each_vehicle_as_it_would_alone() -> None:
     bad = dataclasses.replace(seen[0][0], x0=np.zeros(5))
     with pytest.raises(ValueError, match=r"AgentTick\.x0 must be \(6,\)"):
         solve_batch([together[0]], [bad])
+
+
+def test_the_local_engine_flies_the_same_plans_on_two_threads_as_on_one() -> None:
+    """The local engine runs every other vehicle's ADMM solve on a second thread (OSQP releases
+    the GIL): the plans are the one-thread plans to the last bit, and close() stops the
+    thread."""
+    import os
+
+    from service.mpc.distributed import LocalEngine
+
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("one core: the local engine keeps to one thread")
+
+    class OneThread(LocalEngine):
+        def __init__(self, factory, n):  # type: ignore[no-untyped-def]
+            super().__init__(factory, n)
+            self.close()  # no pool: the batch on this thread alone
+
+    scenario = load_scenario("forest", duration_s=3.0)
+    two = DistributedMPC(scenario.mpc, scenario.formation)
+    one = DistributedMPC(scenario.mpc, scenario.formation, engine=OneThread)
+    a = simulate(scenario, controller=two)
+    threads = list(two.engine._pool._threads)   # created by the first batch's submit
+    assert threads and all(t.name.startswith("mpc-admm") for t in threads)
+    b = simulate(scenario, controller=one)
+    assert one.engine._pool is None
+    assert np.array_equal(a.inputs, b.inputs)
+    two.close()
+    two.close()  # idempotent
+    assert two.engine._pool is None and not any(t.is_alive() for t in threads)

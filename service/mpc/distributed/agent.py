@@ -55,6 +55,7 @@ import contextlib
 import math
 import time
 from collections.abc import Sequence
+from concurrent.futures import Executor, wait
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -122,6 +123,17 @@ ITERATE_POLISH_SETTINGS = {"max_iter": 1, "check_termination": 1, "eps_abs": 1e3
                            "eps_rel": 1e3}
 #: An obstacle row keeps last tick's normals while the fresh ones are within this angle.
 KEEP_OBSTACLE_DEG = 15.0
+
+
+@dataclass(frozen=True, eq=False)
+class Admm:
+    """What one ADMM solve of a vehicle's QP gave (Agent._admm): OSQP's status, iterations,
+    polish status (1: polished) and solution (None where there is none)."""
+
+    status: str
+    iterations: int
+    polish: int
+    x: np.ndarray | None
 
 
 @dataclass(frozen=True, eq=False)
@@ -464,19 +476,35 @@ class Agent:
             q = np.concatenate([self.cost.gradient(xd[:, None], self._no_edges),
                                 self._q_slack])
             solver.update(q=q)
+        return self._finish(q, self._admm(z0), brake)
+
+    def _admm(self, z0: np.ndarray) -> Admm:
+        """ADMM (and OSQP's polish) from ``z0`` on the QP as loaded. Nothing but OSQP's own
+        calls, which release the GIL: solve_batch runs the vehicles' ADMM phases on two threads."""
+        solver = self._solver
+        assert solver is not None
         ext = self._ext
         if ext is not None and not self._zero_duals:
             ext.warm_start(z0, None)
             ext.solve()
             info = ext.info
-            status_val, iters, polished = str(info.status), int(info.iter), info.status_polish
-            x = ext.solution.x
+            out = Admm(str(info.status), int(info.iter), int(info.status_polish),
+                       ext.solution.x)
         else:
             warm_start(solver, z0, self._m, self._zero_duals)
             res = solver.solve(raise_error=False)
-            status_val, iters, x = str(res.info.status), int(res.info.iter), res.x
-            polished = res.info.status_polish
+            out = Admm(str(res.info.status), int(res.info.iter), int(res.info.status_polish),
+                       res.x)
         self._zero_duals = False
+        return out
+
+    def _finish(self, q: np.ndarray, admm: Admm,
+                brake: bool) -> tuple[bool, str, np.ndarray | None, int, float]:
+        """_run's verdict on an ADMM solve (``q`` the gradient loaded): see _run."""
+        solver = self._solver
+        assert solver is not None
+        ext = self._ext
+        status_val, iters, polished, x = admm.status, admm.iterations, admm.polish, admm.x
         # "solved inaccurate" is what OSQP says when it runs out of iterations near a looser
         # tolerance: a plan up to 1 m/s^2 off, not one to fly.
         solved = status_val == "solved"
@@ -753,12 +781,43 @@ def tick_rows(agents: Sequence[Agent], ticks: Sequence[AgentTick], pts: np.ndarr
     return coef[order], lows[order], owner[order], keys[order], mask[order]
 
 
-def solve_batch(agents: Sequence[Agent], ticks: Sequence[AgentTick]) -> list[AgentPlan]:
+def _admm_all(agents: Sequence[Agent], which: Sequence[int], own: np.ndarray,
+              pool: Executor | None) -> dict[int, Admm]:
+    """The ADMM phase of the vehicles ``which`` (each one's time added to ``own``): with a
+    ``pool``, every other one on its thread while this thread solves the rest (forest: 2.0-2.1
+    ms a tick against 3.1-3.4 on one thread)."""
+    def run(part: Sequence[int]) -> list[tuple[int, Admm, float]]:
+        out = []
+        for v in part:
+            t0 = time.perf_counter()
+            out.append((v, agents[v]._admm(agents[v]._z0), time.perf_counter() - t0))
+        return out
+
+    if pool is None or len(which) < 2:
+        done = run(which)
+    else:
+        helper = pool.submit(run, which[1::2])
+        try:
+            done = run(which[0::2])
+        except BaseException:
+            wait([helper])  # its agents are not touched again before it is done with them
+            raise
+        done += helper.result()
+    for v, _, dt in done:
+        own[v] += dt
+    return {v: result for v, result, _ in done}
+
+
+def solve_batch(agents: Sequence[Agent], ticks: Sequence[AgentTick],
+                pool: Executor | None = None) -> list[AgentPlan]:
     """The plans of ``ticks`` (one per agent, in order), every vehicle's QP solved on its own.
 
     Only the OSQP calls and the slot bookkeeping run vehicle by vehicle; the rows (obstacles,
     neighbours), leaving out the rows no plan can violate, the gradients, the projection of the
-    inputs, the propagation and the costs run for the whole batch at once. A vehicle's
+    inputs, the propagation and the costs run for the whole batch at once. With a ``pool`` (one
+    thread: the local engine's), the vehicles' ADMM solves - OSQP's own calls, which release the
+    GIL - run every other one on its thread while this one solves the rest: loading the rows
+    before and judging the solves after stay on this thread, in vehicle order. A vehicle's
     ``solve_time_s`` is its own part plus its share of the batch's common part.
 
     Rows that no plan of this tick can violate are dropped: every plan from x0 with its inputs
@@ -841,19 +900,26 @@ def solve_batch(agents: Sequence[Agent], ticks: Sequence[AgentTick]) -> list[Age
     own = np.zeros(v_n)
     solutions: list[np.ndarray | None] = []
     outcome: list[tuple[bool, str, int, float, float]] = []
-    for v, (agent, tick) in enumerate(zip(agents, ticks, strict=True)):
+    builds = np.zeros(v_n)
+    for v, agent in enumerate(agents):
         t0 = time.perf_counter()
         lo, hi = starts[v], starts[v + 1]
-        build = agent._load(coef[lo:hi], lows[lo:hi], keys[lo:hi], grad_x[v], ax0[v],
-                            u_prev[v], centre[v])
+        builds[v] = agent._load(coef[lo:hi], lows[lo:hi], keys[lo:hi], grad_x[v], ax0[v],
+                                u_prev[v], centre[v])
         z0 = agent._z0
+        z0[:nu] = guess_u[v].ravel()
+        z0[nu:nz] = guess_c[v, 1:].ravel()
+        z0[nz:] = 0.0
+        own[v] = time.perf_counter() - t0
+    solving = [v for v, tick in enumerate(ticks) if not tick.inject_failure]
+    admm = _admm_all(agents, solving, own, pool)
+    for v, (agent, tick) in enumerate(zip(agents, ticks, strict=True)):
+        t0 = time.perf_counter()
+        build = float(builds[v])
         if tick.inject_failure:
             ok, status, z, iters, slack = False, "injected failure", None, 0, 0.0
         else:
-            z0[:nu] = guess_u[v].ravel()
-            z0[nu:nz] = guess_c[v, 1:].ravel()
-            z0[nz:] = 0.0
-            ok, status, z, iters, slack = agent._run(None, z0)  # q set by _load
+            ok, status, z, iters, slack = agent._finish(agent._q, admm[v], False)
         if not ok:
             # Braking has other targets but the same feasible set: the same rows hold.
             u_b, x_b = braking_plan(x0_c[v:v + 1], lims[v], cfg.dt, k)
@@ -868,7 +934,7 @@ def solve_batch(agents: Sequence[Agent], ticks: Sequence[AgentTick]) -> list[Age
                 status = f"{status}; braking plan ({b_status})"
         solutions.append(z)
         outcome.append((ok, status, iters, slack, build))
-        own[v] = time.perf_counter() - t0
+        own[v] += time.perf_counter() - t0
     t_post = time.perf_counter()
     u = _inputs(solutions, u_prev, lims, x0, cfg.dt, lay)  # (V, K, 3)
     if same:
