@@ -30,7 +30,7 @@ from .model import (
     translation_invariant,
     validate_model,
 )
-from .obstacles import Cylinder, Obstacle, Prism, clearance, translated
+from .obstacles import Cylinder, Obstacle, Prism, clearance, translated, unbounded_cylinder
 from .problem import MethodOutput, Problem, Tick
 from .reach import reachable_obstacles, reachable_pairs
 from .result import MPCResult
@@ -404,7 +404,7 @@ def plan_clearance(x: np.ndarray, obstacle_pairs: Sequence[tuple[int, int]],
         cyl_o: list[Cylinder] = []
         for i, o in obstacle_pairs:
             ob = obstacles[o]
-            if isinstance(ob, Cylinder) and math.isinf(ob.z_min) and math.isinf(ob.z_max):
+            if unbounded_cylinder(ob):
                 cyl_i.append(i)
                 cyl_o.append(ob)
             else:

@@ -10,6 +10,7 @@ import functools
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
+from typing import TypeGuard
 
 import numpy as np
 
@@ -144,6 +145,13 @@ def _on_hull_boundary(points: np.ndarray, hull: np.ndarray) -> np.ndarray:
     normals = np.stack([d[:, 1], -d[:, 0]], axis=1) / np.linalg.norm(d, axis=1)[:, None]
     gaps = np.einsum("ea,pa->pe", normals, points) - np.einsum("ea,ea->e", normals, hull)[None]
     return np.asarray(np.max(gaps, axis=1) >= -1e-7)
+
+
+def unbounded_cylinder(obstacle: Obstacle) -> TypeGuard[Cylinder]:
+    """Whether ``obstacle`` is a cylinder infinite in z: its clearance and half-spaces are the
+    horizontal ones, which the batched paths compute for many at once."""
+    return (isinstance(obstacle, Cylinder) and math.isinf(obstacle.z_min)
+            and math.isinf(obstacle.z_max))
 
 
 def at_time(obstacle: Obstacle, t: float) -> Obstacle:

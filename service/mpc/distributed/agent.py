@@ -84,7 +84,7 @@ from ..fallback import braking_plan
 from ..interior import InteriorSolution, solve_interior
 from ..layout import Layout
 from ..model import translation_invariant
-from ..obstacles import Cylinder, Obstacle
+from ..obstacles import Cylinder, Obstacle, unbounded_cylinder
 from ..optimality import is_optimal
 from ..terminal import stage_weights, terminal_weight
 from .corridor import pair_halfspaces, possibly_binding, reach_box
@@ -616,10 +616,6 @@ def _stacked(name: str, arrays: Sequence[np.ndarray], shape: tuple[int, ...]) ->
     return out
 
 
-def _unbounded_cylinder(ob: Obstacle) -> bool:
-    return isinstance(ob, Cylinder) and math.isinf(ob.z_min) and math.isinf(ob.z_max)
-
-
 def obstacle_rows(obstacles: Sequence[Obstacle], owner: np.ndarray, pts: np.ndarray,
                   x0: np.ndarray, times: np.ndarray, inflated: float, *,
                   fast: bool = True) -> tuple[np.ndarray, np.ndarray, dict[int, int],
@@ -635,7 +631,7 @@ def obstacle_rows(obstacles: Sequence[Obstacle], owner: np.ndarray, pts: np.ndar
     n_rows, k = len(obstacles), times.shape[0]
     nrm = np.empty((n_rows, k, 3))
     off = np.empty((n_rows, k))
-    quick = [r for r, ob in enumerate(obstacles) if fast and _unbounded_cylinder(ob)]
+    quick = [r for r, ob in enumerate(obstacles) if fast and unbounded_cylinder(ob)]
     where = {r: f for f, r in enumerate(quick)}
     centre = np.zeros((0, k, 2))
     radius = np.zeros(0)
