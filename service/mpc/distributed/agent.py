@@ -519,7 +519,7 @@ class Agent:
             # the iterate ADMM stopped at is the optimum, which is a fraction of that time.
             a_mat = self._a_matrix()
             polished_z = self._polish_iterate(q, a_mat)
-            iters += 1 if self._iterate_settings is not None else 0
+            iters += 1 if ext is not None else 0  # the polish's one ADMM iteration
             sol = self._interior(q, a_mat) if polished_z is None else None
             if sol is None:
                 self.iterate_polished += 1
@@ -564,7 +564,7 @@ class Agent:
         if it is the optimum of the QP as loaded (gradient ``q``, constraint matrix ``a_mat``);
         None otherwise, and where the extension object is not at hand."""
         ext = self._ext
-        if ext is None or self._iterate_settings is None:
+        if ext is None:  # the public calls only: no settings to swap (Agent._build)
             return None
         assert self._solver is not None and self._p_full is not None
         ext.update_settings(self._iterate_settings)
